@@ -200,11 +200,11 @@ def geodetic_to_local_ned(lat, lon, h, lat0, lon0, h0):
     """Exact local NED coordinates [m] of points relative to a reference point (via ECEF)."""
     r = geodetic_to_ecef(lat, lon, h) - geodetic_to_ecef(lat0, lon0, h0)
     cne = dcm_ned_to_ecef(lat0, lon0)
-    return r @ cne  # (C_n^e)^T r for row vectors
+    return np.einsum("...ji,...j->...i", cne, r)  # (C_n^e)^T r; broadcasts over the reference too
 
 
 def local_ned_to_geodetic(ned, lat0, lon0, h0):
     """Inverse of :func:`geodetic_to_local_ned`."""
     cne = dcm_ned_to_ecef(lat0, lon0)
-    r = np.asarray(ned, dtype=float) @ cne.T + geodetic_to_ecef(lat0, lon0, h0)
+    r = np.einsum("...ij,...j->...i", cne, np.asarray(ned, dtype=float)) + geodetic_to_ecef(lat0, lon0, h0)
     return ecef_to_geodetic(r)

@@ -69,6 +69,12 @@ SCENARIOS = ("circle", "straight", "figure8", "static", "profile")
 def scenario(name: str, *, lat=None, lon=None, h=None, heading=None, speed=None, duration=None,
              profile_path=None) -> Trajectory:
     """Build a named scenario. Angles in radians, speeds in m/s, durations in s; None = default."""
+    if name == "profile":  # [initial] of the file supplies what the caller leaves at None
+        if duration is not None and not duration > 0:
+            raise UsageError(f"duration must be positive, not {duration}")
+        if profile_path is None:
+            raise UsageError("scenario 'profile' needs a profile file: insgps generate profile FILE -o OUT")
+        return load_profile(profile_path, lat=lat, lon=lon, h=h, heading=heading, speed=speed)
     lat = DEFAULT_START[0] if lat is None else lat
     lon = DEFAULT_START[1] if lon is None else lon
     h = DEFAULT_START[2] if h is None else h
@@ -106,10 +112,6 @@ def scenario(name: str, *, lat=None, lon=None, h=None, heading=None, speed=None,
         T = 600.0 if duration is None else duration
         return Trajectory(lat, lon, h, heading, 0.0 if speed is None else speed, (Segment(T),), name=name,
                           params={"duration": T})
-    if name == "profile":
-        if profile_path is None:
-            raise UsageError("scenario 'profile' needs a profile file: insgps generate profile FILE -o OUT")
-        return load_profile(profile_path, lat=lat, lon=lon, h=h, heading=heading, speed=speed)
     raise UsageError(f"unknown scenario '{name}' (choose from: {', '.join(SCENARIOS)})")
 
 
@@ -339,14 +341,16 @@ class TrajectoryModel:
             f, w = self._quad(a, b, xg, wg)
             dv[s0:s1], dth[s0:s1] = f, w
         # intervals straddling a breakpoint: integrate each smooth piece separately
+        # (an interval may hold several breakpoints: cut it at all of them)
         bps = self.kin.breakpoints
         if len(bps):
             ia = np.searchsorted(t_edges, bps, side="right") - 1   # interval containing bp
-            for bp, k in zip(bps, ia):
-                if 0 <= k < n and t_edges[k] < bp < t_edges[k + 1]:
-                    f1, w1 = self._quad(np.array([t_edges[k]]), np.array([bp]), xg, wg, side="left")
-                    f2, w2 = self._quad(np.array([bp]), np.array([t_edges[k + 1]]), xg, wg)
-                    dv[k], dth[k] = f1[0] + f2[0], w1[0] + w2[0]
+            ok = (ia >= 0) & (ia < n)
+            ok[ok] &= (t_edges[ia[ok]] < bps[ok]) & (bps[ok] < t_edges[ia[ok] + 1])
+            for k in np.unique(ia[ok]):
+                cuts = np.concatenate([[t_edges[k]], bps[ok & (ia == k)], [t_edges[k + 1]]])
+                f, w = self._quad(cuts[:-1], cuts[1:], xg, wg)
+                dv[k], dth[k] = f.sum(axis=0), w.sum(axis=0)
         return dth, dv
 
     def _quad(self, a, b, xg, wg, side="right"):
