@@ -1,0 +1,274 @@
+"""Filter tuning: TOML files, presets, validation with key-named errors, conversion to SI.
+
+The configuration is a two-level table in datasheet units (the units users read off a data
+sheet); :func:`to_si` converts it once. Every key, its unit and its meaning are in ``SCHEMA``;
+``insgps replay --print-config`` prints the resolved table. See formats/config.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError, UsageError
+
+DEG = math.pi / 180.0
+MG = 9.80665e-3          # m/s^2 per milli-g
+DEG_H = DEG / 3600.0     # rad/s per deg/h
+
+# key -> (kind, unit, description); kind: "vec" (number or 3 numbers), "num", "bool", "str"
+SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
+    "imu": {
+        "arw": ("vec", "deg/sqrt(h)", "gyro angle random walk (white rate noise)"),
+        "vrw": ("vec", "m/s/sqrt(h)", "accelerometer velocity random walk (white specific-force noise)"),
+        "gyro_bias_instability": ("vec", "deg/h", "gyro bias Gauss-Markov steady-state sigma"),
+        "gyro_bias_tau": ("vec", "s", "gyro bias Gauss-Markov correlation time (inf = random walk)"),
+        "gyro_bias_rw": ("vec", "deg/h/sqrt(h)", "gyro rate random walk (bias random-walk PSD)"),
+        "accel_bias_instability": ("vec", "mg", "accelerometer bias Gauss-Markov steady-state sigma"),
+        "accel_bias_tau": ("vec", "s", "accelerometer bias correlation time (inf = random walk)"),
+        "accel_bias_rw": ("vec", "m/s/h/sqrt(h)", "accelerometer bias random walk"),
+        "gyro_turn_on_bias": ("vec", "deg/h", "initial gyro bias uncertainty (with the instability, gives P0)"),
+        "accel_turn_on_bias": ("vec", "mg", "initial accelerometer bias uncertainty"),
+        "gyro_bias_init": ("vec", "deg/h", "initial gyro bias estimate"),
+        "accel_bias_init": ("vec", "mg", "initial accelerometer bias estimate"),
+        "gyro_psd": ("vec", "rad^2/s", "SI override of arw: gyro white-noise PSD q_g"),
+        "accel_psd": ("vec", "m^2/s^3", "SI override of vrw: accelerometer white-noise PSD q_a"),
+        "gyro_bias_psd": ("vec", "rad^2/s^3", "SI override: gyro bias driving-noise PSD q_bg"),
+        "accel_bias_psd": ("vec", "m^2/s^5", "SI override: accelerometer bias driving-noise PSD q_ba"),
+    },
+    "init": {
+        "sigma_pos": ("vec", "m", "initial position sigma (N, E, D)"),
+        "sigma_vel": ("vec", "m/s", "initial velocity sigma (N, E, D)"),
+        "sigma_att": ("vec", "deg", "initial attitude sigma (phi N, E, D)"),
+        "attitude_error": ("vec", "deg", "error (roll, pitch, yaw) added to a truth initialisation"),
+        "align_duration": ("num", "s", "length of the static interval used by --init align"),
+    },
+    "gps": {
+        "sigma_pos": ("vec", "m", "fix position sigma (N, E, D) when the receiver gives none"),
+        "sigma_vel": ("vec", "m/s", "fix velocity sigma (N, E, D) when the receiver gives none"),
+        "use_receiver_covariance": ("bool", "", "use the covariance the log carries when it has one"),
+        "lever_arm": ("vec", "m", "IMU -> antenna lever arm in body axes (F, R, D)"),
+        "gate_probability": ("num", "", "chi-square gate probability (0 = no gating)"),
+        "use_velocity": ("bool", "", "use the GPS velocity as well as the position"),
+    },
+    "filter": {
+        "q_discretization": ("str", "", "first (Q = G Qc G' dt) or trapezoid (KF-GINS)"),
+    },
+}
+Q_DISCRETIZATIONS = ("first", "trapezoid")
+
+_BASE = {
+    "imu": {"arw": 0.2, "vrw": 0.1, "gyro_bias_instability": 10.0, "gyro_bias_tau": 1000.0, "gyro_bias_rw": 0.0,
+            "accel_bias_instability": 0.5, "accel_bias_tau": 1000.0, "accel_bias_rw": 0.0,
+            "gyro_turn_on_bias": 100.0, "accel_turn_on_bias": 10.0,
+            "gyro_bias_init": [0.0, 0.0, 0.0], "accel_bias_init": [0.0, 0.0, 0.0]},
+    "init": {"sigma_pos": [1.0, 1.0, 1.0], "sigma_vel": [0.1, 0.1, 0.1], "sigma_att": [1.0, 1.0, 1.0],
+             "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0},
+    "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
+            "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "use_velocity": True},
+    "filter": {"q_discretization": "trapezoid"},
+}
+
+# [T] tuning (SPEC §7.5): Q_c = diag(q) at the IMU rate, GM rates 0.1 and 0.01 1/s, R = 1e-2 I;
+# P0 from the injected bias distribution U[0, B) (SPEC §5.7): estimate B/2, sigma B/sqrt(12).
+_THESIS_BA, _THESIS_BG = 0.1, 0.01
+THESIS = {
+    "imu": {"accel_psd": [1e-1, 1e-1, 1e-3], "gyro_psd": [1e-3, 1e-5, 1e-3],
+            "accel_bias_psd": [1e-6, 1e-4, 1e-5], "gyro_bias_psd": [1e-5, 1e-4, 1e-6],
+            "accel_bias_tau": 10.0, "gyro_bias_tau": 100.0,
+            "accel_bias_instability": 0.0, "gyro_bias_instability": 0.0,
+            "accel_turn_on_bias": _THESIS_BA / math.sqrt(12.0) / MG,
+            "gyro_turn_on_bias": _THESIS_BG / math.sqrt(12.0) / DEG_H,
+            "accel_bias_init": [_THESIS_BA / 2 / MG] * 3, "gyro_bias_init": [_THESIS_BG / 2 / DEG_H] * 3},
+    "init": {"sigma_pos": [1.0, 1.0, 1.0], "sigma_vel": [0.1, 0.1, 0.1], "sigma_att": [0.5, 0.5, 0.5]},
+    "gps": {"sigma_pos": [0.1, 0.1, 0.1], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": False},
+}
+
+PRESETS = ("default", "thesis", "physical")
+
+
+def _merge(base, over):
+    out = {k: dict(v) for k, v in base.items()}
+    for sec, tab in over.items():
+        out.setdefault(sec, {}).update(tab)
+    return out
+
+
+def validate(doc, path=None) -> dict:
+    """Check sections, keys and value types; returns a normalised copy. Errors name the key."""
+    if not isinstance(doc, dict):
+        raise ConfigError(path, None, "the configuration must be a table")
+    out = {}
+    for sec, tab in doc.items():
+        if sec == "preset":
+            continue
+        if sec not in SCHEMA:
+            raise ConfigError(path, sec, f"unknown section (known: {', '.join(SCHEMA)})")
+        if not isinstance(tab, dict):
+            raise ConfigError(path, sec, "must be a table")
+        out[sec] = {}
+        for key, val in tab.items():
+            full = f"{sec}.{key}"
+            if key not in SCHEMA[sec]:
+                raise ConfigError(path, full, f"unknown key (known in [{sec}]: {', '.join(SCHEMA[sec])})")
+            kind, unit, _ = SCHEMA[sec][key]
+            out[sec][key] = _check_value(path, full, kind, val)
+    return out
+
+
+def _check_value(path, key, kind, val):
+    def num(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+            raise ConfigError(path, key, f"must be a number, not {v!r}")
+        return float(v)
+
+    if kind == "bool":
+        if not isinstance(val, bool):
+            raise ConfigError(path, key, f"must be true or false, not {val!r}")
+        return val
+    if kind == "str":
+        if not isinstance(val, str):
+            raise ConfigError(path, key, f"must be a string, not {val!r}")
+        if key == "filter.q_discretization" and val not in Q_DISCRETIZATIONS:
+            raise ConfigError(path, key, f"must be one of {', '.join(Q_DISCRETIZATIONS)}, not {val!r}")
+        return val
+    if kind == "num":
+        v = num(val)
+        if key == "gps.gate_probability" and not 0.0 <= v < 1.0:
+            raise ConfigError(path, key, f"must be in [0, 1), not {v}")
+        if key == "init.align_duration" and not v > 0:
+            raise ConfigError(path, key, f"must be positive, not {v}")
+        return v
+    # vec
+    if isinstance(val, list):
+        if len(val) != 3:
+            raise ConfigError(path, key, f"must be a number or a list of 3 numbers, not {len(val)} values")
+        v = [num(x) for x in val]
+    else:
+        v = num(val)
+    vals = v if isinstance(v, list) else [v]
+    signed = key.endswith(("_init", "lever_arm", "attitude_error"))
+    if not signed and any(x < 0 for x in vals):
+        raise ConfigError(path, key, f"must not be negative ({val!r})")
+    if key.endswith("_tau") and any(x <= 0 for x in vals):
+        raise ConfigError(path, key, f"must be positive (use inf for a random walk), not {val!r}")
+    return v
+
+
+def load_toml(path) -> dict:
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(path, None, "configuration file not found") from None
+    except OSError as e:
+        raise ConfigError(path, None, f"cannot read: {e.strerror}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(path, None, f"invalid TOML: {e}") from None
+
+
+def resolve(preset: str | None, user: dict | None = None, user_path=None, physical: dict | None = None):
+    """Merge: base <- preset <- user file. Returns (doc, preset_name). `physical` is the table derived
+    from the log's sensor model (None when the log has none)."""
+    user = validate(user or {}, user_path)
+    name = preset or (physical is not None and "physical") or "default"
+    if name not in PRESETS:
+        raise UsageError(f"unknown tuning preset '{name}' (choose from: {', '.join(PRESETS)})")
+    doc = _merge(_BASE, {})
+    if name == "thesis":
+        doc = _merge(doc, THESIS)
+    elif name == "physical":
+        if physical is None:
+            raise UsageError("preset 'physical' needs the sensor model that logs made by 'insgps generate' "
+                             "carry; this log has none: give --config FILE or --preset default")
+        doc = _merge(doc, physical)
+    return _merge(doc, user), name
+
+
+def to_toml(doc: dict, header: str = "") -> str:
+    """Serialise a resolved configuration (numbers, lists, booleans, strings) as TOML with units."""
+    lines = [f"# {line}" for line in header.splitlines()] if header else []
+    for sec, tab in doc.items():
+        lines.append(f"\n[{sec}]")
+        for key, val in tab.items():
+            unit = SCHEMA.get(sec, {}).get(key, ("", "", ""))
+            lines.append(f"{key} = {_toml_value(val)}" + (f"    # {unit[1]}: {unit[2]}" if unit[2] else ""))
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    x = float(v)
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return repr(x)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The configuration in SI, per axis."""
+
+    q_accel: np.ndarray        # (3,) m^2/s^3
+    q_gyro: np.ndarray         # (3,) rad^2/s
+    tau_accel: np.ndarray      # (3,) s (inf allowed)
+    tau_gyro: np.ndarray
+    q_bias_accel: np.ndarray   # (3,) (m/s^2)^2/s
+    q_bias_gyro: np.ndarray    # (3,) (rad/s)^2/s
+    bias_accel0: np.ndarray    # (3,) m/s^2
+    bias_gyro0: np.ndarray     # (3,) rad/s
+    sigma0: np.ndarray         # (15,) initial error-state sigma
+    attitude_error0: np.ndarray  # (3,) rad roll, pitch, yaw
+    align_duration: float
+    gps_sigma_pos: np.ndarray  # (3,) m
+    gps_sigma_vel: np.ndarray  # (3,) m/s
+    use_receiver_cov: bool
+    lever_arm: np.ndarray      # (3,) m
+    gate_probability: float
+    use_velocity: bool
+    q_discretization: str
+
+
+def _v3(x):
+    return np.broadcast_to(np.asarray(x, dtype=float), (3,)).copy()
+
+
+def to_si(doc: dict) -> FilterConfig:
+    imu, ini, gps, flt = doc["imu"], doc["init"], doc["gps"], doc["filter"]
+    q_gyro = _v3(imu["gyro_psd"]) if "gyro_psd" in imu else (_v3(imu["arw"]) * DEG / 60.0) ** 2
+    q_accel = _v3(imu["accel_psd"]) if "accel_psd" in imu else (_v3(imu["vrw"]) / 60.0) ** 2
+    tau_g, tau_a = _v3(imu["gyro_bias_tau"]), _v3(imu["accel_bias_tau"])
+    bi_g = _v3(imu["gyro_bias_instability"]) * DEG_H
+    bi_a = _v3(imu["accel_bias_instability"]) * MG
+    if "gyro_bias_psd" in imu:
+        q_bg = _v3(imu["gyro_bias_psd"])
+    else:
+        q_bg = np.where(np.isinf(tau_g), 0.0, 2 * bi_g ** 2 / tau_g) + (_v3(imu["gyro_bias_rw"]) * DEG_H / 60.0) ** 2
+    if "accel_bias_psd" in imu:
+        q_ba = _v3(imu["accel_bias_psd"])
+    else:
+        q_ba = np.where(np.isinf(tau_a), 0.0, 2 * bi_a ** 2 / tau_a) + (_v3(imu["accel_bias_rw"]) / 3600.0 / 60.0) ** 2
+    sig_ba = np.hypot(_v3(imu["accel_turn_on_bias"]) * MG, bi_a)
+    sig_bg = np.hypot(_v3(imu["gyro_turn_on_bias"]) * DEG_H, bi_g)
+    sigma0 = np.concatenate([_v3(ini["sigma_pos"]), _v3(ini["sigma_vel"]), _v3(ini["sigma_att"]) * DEG, sig_ba, sig_bg])
+    if np.any(sigma0 <= 0):
+        i = int(np.argmin(sigma0))
+        raise ConfigError(None, ["init.sigma_pos", "init.sigma_vel", "init.sigma_att", "imu.accel_turn_on_bias",
+                                 "imu.gyro_turn_on_bias"][i // 3],
+                          "initial sigmas must be positive (P0 must be positive definite)")
+    return FilterConfig(
+        q_accel=q_accel, q_gyro=q_gyro, tau_accel=tau_a, tau_gyro=tau_g, q_bias_accel=q_ba, q_bias_gyro=q_bg,
+        bias_accel0=_v3(imu["accel_bias_init"]) * MG, bias_gyro0=_v3(imu["gyro_bias_init"]) * DEG_H,
+        sigma0=sigma0, attitude_error0=_v3(ini["attitude_error"]) * DEG, align_duration=float(ini["align_duration"]),
+        gps_sigma_pos=_v3(gps["sigma_pos"]), gps_sigma_vel=_v3(gps["sigma_vel"]),
+        use_receiver_cov=bool(gps["use_receiver_covariance"]), lever_arm=_v3(gps["lever_arm"]),
+        gate_probability=float(gps["gate_probability"]), use_velocity=bool(gps["use_velocity"]),
+        q_discretization=flt["q_discretization"])

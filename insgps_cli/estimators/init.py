@@ -1,0 +1,103 @@
+"""Initial state for the estimators: from the log's truth, by coarse alignment, or from GPS."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import rotation
+from ..alignment import coarse_alignment
+from ..config import FilterConfig
+from ..errors import LogError, UsageError
+from ..log import Log
+from .base import InitialState
+
+INIT_METHODS = ("truth", "align", "gps")
+
+
+def default_method(log: Log) -> str:
+    if log.truth is not None and len(log.truth):
+        return "truth"
+    if log.gps is not None and log.gps.vel is not None and len(log.gps) and \
+            np.nanmax(np.linalg.norm(log.gps.vel[:5], axis=1)) > 1.0:
+        return "gps"
+    return "align"
+
+
+def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialState:
+    method = method or default_method(log)
+    if method not in INIT_METHODS:
+        raise UsageError(f"unknown --init '{method}' (choose from: {', '.join(INIT_METHODS)})")
+    src = log.meta.get("source", "log")
+    if method == "truth":
+        tr = log.truth
+        if tr is None or not len(tr):
+            raise UsageError(f"--init truth: {src} has no truth channel; use --init align or --init gps")
+        t0 = max(float(tr.t[0]), float(log.imu.t[0]))
+        k = int(np.searchsorted(tr.t, t0 - 1e-9))
+        k = min(k, len(tr.t) - 1)
+        t0 = float(tr.t[k])
+        q = tr.quat[k]
+        note = "truth at t=%.3f s" % t0
+        if np.any(cfg.attitude_error0 != 0):
+            r, p, y = rotation.quat_to_euler(q)
+            q = rotation.euler_to_quat(r + cfg.attitude_error0[0], p + cfg.attitude_error0[1], y + cfg.attitude_error0[2])
+            note += " + attitude error %s deg" % np.round(np.degrees(cfg.attitude_error0), 3).tolist()
+        return InitialState(t0, float(tr.lat[k]), float(tr.lon[k]), float(tr.h[k]), tr.vel[k].astype(float).copy(),
+                            np.asarray(q, float), cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(), cfg.sigma0.copy(),
+                            "truth", note)
+    gps = log.gps
+    if gps is None or not len(gps):
+        raise LogError(src, None, f"--init {method} needs GPS fixes for the initial position, and the log has none")
+    imu = log.imu
+    if method == "align":
+        t_end = imu.t[0] + cfg.align_duration
+        m = imu.t <= t_end
+        if m.sum() < 10:
+            raise LogError(src, None, "too few IMU samples for a coarse alignment")
+        dth, dv = imu.increments()
+        dur = float(np.sum(np.diff(imu.t[m])))
+        f_mean = dv[m][1:].sum(axis=0) / dur
+        w_mean = dth[m][1:].sum(axis=0) / dur
+        j = int(np.argmin(np.abs(gps.t - imu.t[m][-1])))
+        lat, lon, h = float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j])
+        spin = np.linalg.norm(w_mean)
+        f_norm = np.linalg.norm(f_mean)
+        if abs(f_norm - 9.8) > 0.5 or spin > 1e-3:
+            raise LogError(src, None, f"--init align: the first {cfg.align_duration:g} s are not static "
+                           f"(|f| = {f_norm:.2f} m/s^2, |w| = {spin:.2e} rad/s); use --init gps")
+        roll, pitch, yaw = coarse_alignment(f_mean, w_mean, lat)
+        t0 = float(imu.t[m][-1])
+        sigma = cfg.sigma0.copy()
+        sigma[8] = max(sigma[8], np.radians(10.0))   # gyrocompassed heading is coarse
+        return InitialState(t0, lat, lon, h, np.zeros(3), rotation.euler_to_quat(roll, pitch, yaw),
+                            cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(), sigma, "align",
+                            f"coarse alignment over {dur:.1f} s: roll {np.degrees(roll):.2f}, pitch "
+                            f"{np.degrees(pitch):.2f}, yaw {np.degrees(yaw):.2f} deg")
+    # gps: position and velocity from the first fix with a velocity, heading from the velocity
+    if gps.vel is None:
+        raise LogError(src, None, "--init gps needs GPS velocity (the heading comes from it); use --init align")
+    speed = np.linalg.norm(gps.vel[:, :2], axis=1)
+    ok = np.flatnonzero(np.isfinite(speed) & (speed > 1.0) & (gps.t >= imu.t[0]))
+    if not len(ok):
+        raise LogError(src, None, "--init gps: the GPS never reports a ground speed above 1 m/s")
+    j = int(ok[0])
+    v = gps.vel[j].astype(float)
+    yaw = float(np.arctan2(v[1], v[0]))
+    # roll/pitch from the accelerometer over 1 s around the fix (valid when not accelerating hard)
+    m = (imu.t >= gps.t[j] - 0.5) & (imu.t <= gps.t[j] + 0.5)
+    if m.sum() >= 2:
+        _, dv = imu.increments()
+        f_mean = dv[m].sum(axis=0) / max(float(np.sum(np.diff(imu.t[m]))), 1e-9)
+        roll = float(np.arctan2(-f_mean[1], -f_mean[2]))
+        pitch = float(np.arctan2(f_mean[0], np.hypot(f_mean[1], f_mean[2])))
+    else:
+        roll = pitch = 0.0
+    sigma = cfg.sigma0.copy()
+    sigma[6:8] = np.maximum(sigma[6:8], np.radians(3.0))
+    sigma[8] = max(sigma[8], np.radians(5.0))
+    sigma[0:3] = np.maximum(sigma[0:3], 2.0)
+    sigma[3:6] = np.maximum(sigma[3:6], 0.3)
+    return InitialState(float(gps.t[j]), float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j]), v,
+                        rotation.euler_to_quat(roll, pitch, yaw), cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(),
+                        sigma, "gps", f"GPS fix at t={gps.t[j]:.3f} s, heading {np.degrees(yaw):.2f} deg from "
+                        f"GPS velocity, roll/pitch {np.degrees(roll):.2f}/{np.degrees(pitch):.2f} deg from levelling")

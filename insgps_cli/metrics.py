@@ -1,0 +1,205 @@
+"""Error statistics against truth, NEES/NIS with chi-square bands, GNSS-outage drift (SPEC §5.8, §8).
+
+Everything here runs at the estimator's full rate; only the recording decimates for display.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+from scipy.stats import chi2
+
+from . import earth, rotation
+from .estimators.base import Result
+from .log import Truth
+
+
+@dataclass
+class ErrorSeries:
+    t: np.ndarray
+    pos: np.ndarray            # (N, 3) NED m, estimate - truth
+    vel: np.ndarray            # (N, 3) m/s
+    att: np.ndarray            # (N, 3) roll/pitch/yaw error, rad, wrapped
+    phi: np.ndarray            # (N, 3) phi-angle attitude error (SPEC §5.1), rad
+    sigma_pos: np.ndarray | None = None
+    sigma_vel: np.ndarray | None = None
+    sigma_att: np.ndarray | None = None     # Euler-angle sigma, rad (M P_phiphi M^T)
+    bias_accel: np.ndarray | None = None    # estimate - truth
+    bias_gyro: np.ndarray | None = None
+    sigma_bias_accel: np.ndarray | None = None
+    sigma_bias_gyro: np.ndarray | None = None
+    nees_t: np.ndarray | None = None
+    nees: np.ndarray | None = None
+    nees_blocks: dict | None = None
+    nees_bounds: tuple | None = None
+
+
+def truth_at(truth: Truth, t: np.ndarray):
+    """Truth interpolated to times t (inside its span): linear in lat/lon/h/v/biases, slerp for attitude.
+    Returns (mask of usable t, dict of arrays for t[mask])."""
+    t = np.asarray(t, dtype=float)
+    m = (t >= truth.t[0] - 1e-9) & (t <= truth.t[-1] + 1e-9)
+    tt = np.clip(t[m], truth.t[0], truth.t[-1])
+    idx = np.searchsorted(truth.t, tt)
+    exact = (idx < len(truth.t)) & (np.abs(truth.t[np.minimum(idx, len(truth.t) - 1)] - tt) < 1e-9)
+    out = {}
+    if np.all(exact):
+        i = idx
+        out = {"lat": truth.lat[i], "lon": truth.lon[i], "h": truth.h[i], "vel": truth.vel[i], "quat": truth.quat[i],
+               "bias_accel": None if truth.bias_accel is None else truth.bias_accel[i],
+               "bias_gyro": None if truth.bias_gyro is None else truth.bias_gyro[i]}
+        return m, out
+    lin = lambda y: np.stack([np.interp(tt, truth.t, y[:, j]) for j in range(y.shape[1])], axis=1)  # noqa: E731
+    out["lat"] = np.interp(tt, truth.t, truth.lat)
+    out["lon"] = np.interp(tt, truth.t, np.unwrap(truth.lon))
+    out["h"] = np.interp(tt, truth.t, truth.h)
+    out["vel"] = lin(truth.vel)
+    slerp = Slerp(truth.t, Rotation.from_quat(rotation.quat_to_xyzw(truth.quat)))
+    out["quat"] = rotation.quat_from_xyzw(slerp(tt).as_quat())
+    out["bias_accel"] = None if truth.bias_accel is None else lin(truth.bias_accel)
+    out["bias_gyro"] = None if truth.bias_gyro is None else lin(truth.bias_gyro)
+    return m, out
+
+
+def position_error_ned(lat, lon, h, lat_ref, lon_ref, h_ref):
+    """D_R (p_est - p_ref) in NED metres (SPEC §5.1 definition of dr)."""
+    rm, rn = earth.radii(lat_ref)
+    dlon = rotation.wrap_angle(lon - lon_ref)
+    return np.stack([(lat - lat_ref) * (rm + h_ref), dlon * (rn + h_ref) * np.cos(lat_ref), -(h - h_ref)], axis=-1)
+
+
+def error_series(res: Result, truth: Truth) -> ErrorSeries | None:
+    m, tr = truth_at(truth, res.t)
+    if not np.any(m):
+        return None
+    pos = position_error_ned(res.lat[m], res.lon[m], res.h[m], tr["lat"], tr["lon"], tr["h"])
+    vel = res.vel[m] - tr["vel"]
+    r_e, p_e, y_e = rotation.quat_to_euler(res.quat[m])
+    r_t, p_t, y_t = rotation.quat_to_euler(tr["quat"])
+    att = np.stack([rotation.wrap_angle(r_e - r_t), rotation.wrap_angle(p_e - p_t), rotation.wrap_angle(y_e - y_t)], -1)
+    phi = rotation.attitude_error_phi(res.quat[m], tr["quat"])
+    es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
+    if res.sigma is not None:
+        s = res.sigma[m]
+        es.sigma_pos, es.sigma_vel = s[:, 0:3], s[:, 3:6]
+        es.sigma_bias_accel, es.sigma_bias_gyro = s[:, 9:12], s[:, 12:15]
+        if res.cov_att is not None:
+            M = rotation.phi_to_euler_error_matrix(p_e, y_e)
+            pe = M @ res.cov_att[m] @ np.swapaxes(M, -1, -2)
+            es.sigma_att = np.sqrt(np.maximum(np.diagonal(pe, axis1=-2, axis2=-1), 0.0))
+    if res.bias_accel is not None and tr["bias_accel"] is not None:
+        es.bias_accel = res.bias_accel[m] - tr["bias_accel"]
+    if res.bias_gyro is not None and tr["bias_gyro"] is not None:
+        es.bias_gyro = res.bias_gyro[m] - tr["bias_gyro"]
+    if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
+        _nees(es, res)
+    return es
+
+
+def _nees(es: ErrorSeries, res: Result):
+    """NEES at the update epochs with P after the update/reset (SPEC §8)."""
+    idx = np.searchsorted(es.t, res.p_update_t - 1e-9)
+    ok = (idx < len(es.t))
+    idx = idx[ok]
+    ok2 = np.abs(es.t[idx] - res.p_update_t[ok]) < 1e-6
+    idx = idx[ok2]
+    P = res.p_update[ok][ok2]
+    # error in the state's own convention: dr, dv, phi, b - b_hat
+    e = np.concatenate([es.pos[idx], es.vel[idx], es.phi[idx], -es.bias_accel[idx], -es.bias_gyro[idx]], axis=1)
+    blocks = {"total": slice(0, 15), "position": slice(0, 3), "velocity": slice(3, 6), "attitude": slice(6, 9),
+              "biases": slice(9, 15)}
+    out = {}
+    for name, sl in blocks.items():
+        Pb = P[:, sl, sl]
+        eb = e[:, sl]
+        out[name] = np.einsum("ni,ni->n", eb, np.linalg.solve(Pb, eb[..., None])[..., 0])
+    es.nees_t = es.t[idx]
+    es.nees = out["total"]
+    es.nees_blocks = out
+    es.nees_bounds = chi2_band(15, 1)
+
+
+def chi2_band(dof, n_avg=1, p=0.95):
+    """Two-sided band of an average of n_avg chi-square(dof) variables (SPEC §8)."""
+    a = (1.0 - p) / 2.0
+    return (float(chi2.ppf(a, dof * n_avg) / n_avg), float(chi2.ppf(1.0 - a, dof * n_avg) / n_avg))
+
+
+def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h):
+    """Max horizontal / 3-D position error in each outage window against reference points
+    (truth or held-back fixes) inside it: the KF-GINS Table 2 metric."""
+    rows = []
+    for (a, b) in windows:
+        m = (ref_t >= a) & (ref_t <= b)
+        if not np.any(m) or ref_t[m][0] > res.t[-1] or ref_t[m][-1] < res.t[0]:
+            continue
+        tt = ref_t[m]
+        inside = (tt >= res.t[0]) & (tt <= res.t[-1])
+        tt = tt[inside]
+        lat = np.interp(tt, res.t, res.lat)
+        lon = np.interp(tt, res.t, res.lon)
+        h = np.interp(tt, res.t, res.h)
+        e = position_error_ned(lat, lon, h, ref_lat[m][inside], ref_lon[m][inside], ref_h[m][inside])
+        hor = np.hypot(e[:, 0], e[:, 1])
+        rows.append({"start": float(a), "end": float(b), "max_horizontal": float(hor.max()),
+                     "max_3d": float(np.linalg.norm(e, axis=1).max()), "final_horizontal": float(hor[-1])})
+    summary = {"windows": rows}
+    if rows:
+        summary["rms_max_horizontal"] = float(np.sqrt(np.mean([r["max_horizontal"] ** 2 for r in rows])))
+        summary["rms_max_3d"] = float(np.sqrt(np.mean([r["max_3d"] ** 2 for r in rows])))
+    return summary
+
+
+def _stats(x):
+    x = np.asarray(x, dtype=float)
+    return {"rms": float(np.sqrt(np.mean(x ** 2))), "max": float(np.max(np.abs(x)))}
+
+
+def summarize(res: Result, es: ErrorSeries | None) -> dict:
+    """The numbers of the terminal table and of --summary-json for one estimator."""
+    out = {"estimator": res.name, "epochs": int(len(res.t)), "duration_s": float(res.t[-1] - res.t[0]),
+           "init": res.meta.get("init"), "init_note": res.meta.get("init_note")}
+    if es is not None:
+        comp = {}
+        for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
+                                       ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
+            comp[key] = {n: _stats(arr[:, i] * scale) for i, n in enumerate(names)}
+        comp["position_m"]["horizontal"] = _stats(np.hypot(es.pos[:, 0], es.pos[:, 1]))
+        comp["position_m"]["3d"] = _stats(np.linalg.norm(es.pos, axis=1))
+        out["errors"] = comp
+        if es.sigma_pos is not None:
+            z = {}
+            for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
+                              ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
+                              ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
+                if e is not None and s is not None:
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        z[key] = np.sqrt(np.nanmean((e / s) ** 2, axis=0)).round(4).tolist()
+            out["rms_error_over_sigma"] = z
+        if es.bias_accel is not None:
+            out["final_bias_error"] = {
+                "accel_mps2": es.bias_accel[-1].tolist(), "gyro_degph": np.degrees(es.bias_gyro[-1] * 3600).tolist(),
+                "accel_sigma_mps2": None if es.sigma_bias_accel is None else es.sigma_bias_accel[-1].tolist(),
+                "gyro_sigma_degph": None if es.sigma_bias_gyro is None else
+                np.degrees(es.sigma_bias_gyro[-1] * 3600).tolist()}
+        if es.nees is not None and len(es.nees):
+            band = chi2_band(15, len(es.nees))
+            out["nees"] = {"mean": float(np.mean(es.nees)), "band_time_mean": band, "epochs": int(len(es.nees)),
+                           "fraction_in_single_epoch_band": float(np.mean((es.nees >= es.nees_bounds[0]) &
+                                                                          (es.nees <= es.nees_bounds[1]))),
+                           "blocks_mean": {k: float(np.mean(v)) for k, v in es.nees_blocks.items()}}
+    inn = res.innovations
+    if inn is not None:
+        considered = ~np.isnan(inn.nis)
+        k = int(considered.sum())
+        out["gps"] = {"available": int(res.meta.get("fixes_available", len(inn.t))),
+                      "used": int(inn.accepted.sum()), "rejected": int((considered & ~inn.accepted).sum())}
+        if k:
+            dof = float(np.mean(inn.dof[considered]))
+            mean_nis = float(np.mean(inn.nis[considered]))
+            band = (float(chi2.ppf(0.025, dof * k) / k), float(chi2.ppf(0.975, dof * k) / k))
+            out["nis"] = {"mean": mean_nis, "dof": dof, "fixes": k, "band_time_mean": band,
+                          "inside": bool(band[0] <= mean_nis <= band[1])}
+    return out
