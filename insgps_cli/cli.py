@@ -1,0 +1,466 @@
+"""The `insgps` command line: parse, wire, report. No math here.
+
+Heavy modules (numpy, scipy, rerun, mcap) are imported inside the commands so that
+``insgps --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+
+import click
+
+from . import __version__
+from .errors import InsgpsError
+
+SCENARIO_HELP = """Scenarios: circle (the thesis's level circle: 300 m/s, period 300π s, 36.5°N 2.9°E 3000 m),
+straight (cruise, +1 m/s² acceleration, cruise, deceleration, cruise), figure8 (two 120 s loops of
+opposite turn), static (at rest), profile FILE (a TOML list of segments, see formats/profile.md)."""
+
+
+class _Group(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except InsgpsError as e:
+            click.echo(f"insgps: error: {e}", err=True)
+            ctx.exit(e.exit_code)
+        except KeyboardInterrupt:
+            click.echo("insgps: interrupted", err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, "--version", prog_name="insgps")
+def main():
+    """insgps: offline INS/GPS analysis.
+
+    Simulate a trajectory with exact IMU data and realistic sensor errors (generate), replay
+    estimators over a log (replay: free strapdown, a 15-state error-state EKF in closed and open
+    loop), and open the resulting Rerun recording to see truth, estimates, ±3σ envelopes,
+    innovations and error statistics side by side.
+
+    Frames: NED navigation, FRD body; SI units; Hamilton quaternions body->NED.
+    """
+
+
+# --------------------------------------------------------------------------------------------
+def _parse_triple(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        parts = [float(x) for x in value.split(",")]
+    except ValueError:
+        raise click.BadParameter(f"'{value}' is not a comma-separated list of numbers") from None
+    if len(parts) == 1:
+        parts = parts * 3
+    if len(parts) != 3 or not all(math.isfinite(x) for x in parts):
+        raise click.BadParameter(f"'{value}' must be 1 or 3 finite numbers")
+    return tuple(parts)
+
+
+def _parse_windows(ctx, param, value):
+    out = []
+    for v in value or ():
+        try:
+            a, b = (float(x) for x in v.split(":"))
+        except ValueError:
+            raise click.BadParameter(f"'{v}' is not START:LENGTH in seconds") from None
+        if not (b > 0 and a >= 0):
+            raise click.BadParameter(f"'{v}': START must be >= 0 and LENGTH > 0")
+        out.append((a, b))
+    return tuple(out)
+
+
+def _positive(ctx, param, value):
+    if value is not None and not value > 0:
+        raise click.BadParameter(f"must be positive, not {value}")
+    return value
+
+
+@main.command(epilog=SCENARIO_HELP)
+@click.argument("scenario")
+@click.argument("profile_file", required=False, type=click.Path(dir_okay=False))
+@click.option("-o", "--output", required=True, type=click.Path(),
+              help="Output log: FILE.mcap (ROS 2 messages, REP-103/145 frames) or a folder (CSV files in NED/FRD).")
+@click.option("--preset", default="tactical", show_default=True,
+              help="IMU error preset: ideal, thesis, consumer, tactical, navigation.")
+@click.option("--thesis-bias-mode", type=click.Choice(["constant", "per_sample"]), default=None,
+              help="With --preset thesis: bias drawn once per run (constant, default) or at every sample.")
+@click.option("--gps-preset", default=None, help="GPS noise preset: thesis (0.1 m, 0.1 m/s) or realistic "
+              "(2/2/4 m, 0.1 m/s). Default: thesis for --preset thesis, else realistic.")
+@click.option("--gps-sigma-pos", callback=_parse_triple, help="GPS position sigma N,E,D [m] (overrides the preset).")
+@click.option("--gps-sigma-vel", callback=_parse_triple, help="GPS velocity sigma N,E,D [m/s].")
+@click.option("--lever-arm", callback=_parse_triple, help="IMU->antenna lever arm F,R,D [m] in body axes.")
+@click.option("--outage", "outages", multiple=True, callback=_parse_windows,
+              help="GPS outage START:LENGTH [s]; repeatable.")
+@click.option("--seed", type=int, default=1, show_default=True, help="Random seed (same seed -> same bytes).")
+@click.option("--duration", type=float, callback=_positive, help="Duration [s] (default per scenario; circle: 300π).")
+@click.option("--imu-rate", type=float, default=100.0, show_default=True, callback=_positive, help="IMU rate [Hz].")
+@click.option("--gps-rate", type=float, default=1.0, show_default=True, callback=_positive,
+              help="GPS rate [Hz]; must divide the IMU rate.")
+@click.option("--mag-rate", type=float, default=None, callback=_positive,
+              help="Magnetometer rate [Hz] (default: the IMU rate).")
+@click.option("--mag-noise", type=float, default=None, help="Magnetometer white noise sigma [µT] (default 0 for "
+              "thesis, 0.1 otherwise).")
+@click.option("--no-mag", is_flag=True, help="Do not write a magnetometer stream.")
+@click.option("--truth-rate", type=float, default=None, callback=_positive,
+              help="Truth rate [Hz] (default: the IMU rate).")
+@click.option("--imu-sampling", type=click.Choice(["average", "instantaneous"]), default="average", show_default=True,
+              help="What the IMU rate columns hold: the mean rate over each interval (increment/dt, an "
+              "integrating IMU) or the instantaneous rate at the stamp.")
+@click.option("--lat", type=float, help="Start latitude [deg] (default 36.5).")
+@click.option("--lon", type=float, help="Start longitude [deg] (default 2.9).")
+@click.option("--height", type=float, help="Start ellipsoidal height [m] (default 3000).")
+@click.option("--heading", type=float, help="Start heading [deg from north] (default 0).")
+@click.option("--speed", type=float, help="Start ground speed [m/s] (default per scenario).")
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def generate(scenario, profile_file, output, preset, thesis_bias_mode, gps_preset, gps_sigma_pos, gps_sigma_vel,
+             lever_arm, outages, seed, duration, imu_rate, gps_rate, mag_rate, mag_noise, no_mag, truth_rate,
+             imu_sampling, lat, lon, height, heading, speed, force):
+    """Simulate SCENARIO and write a log with exact ideal IMU data, sensor errors, GPS fixes,
+    magnetometer and the truth alongside.
+
+    The ideal IMU follows SPEC §7.2 (earth rate, transport rate, normal gravity), integrated to
+    increments with Gauss-Legendre quadrature; sensor errors (bias, Gauss-Markov instability,
+    ARW/VRW, rate random walk, scale factor, misalignment) are seeded by --seed.
+    """
+    import dataclasses
+
+    from .errors import UsageError
+    from .io import write_log
+    from .sim import gnss, sensors
+    from .sim.generate import generate as gen
+    from .sim.trajectory import SCENARIOS, scenario as make_scenario
+
+    if scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario '{scenario}' (choose from: {', '.join(SCENARIOS)})")
+    if profile_file is not None and scenario != "profile":
+        raise UsageError(f"unexpected argument '{profile_file}' (only 'profile' takes a file)")
+    rad = lambda x: None if x is None else math.radians(x)  # noqa: E731
+    traj = make_scenario(scenario, lat=rad(lat), lon=rad(lon), h=height, heading=rad(heading), speed=speed,
+                         duration=duration, profile_path=profile_file)
+    spec = sensors.get_preset(preset)
+    if thesis_bias_mode is not None:
+        if preset != "thesis":
+            raise UsageError("--thesis-bias-mode applies to --preset thesis only")
+        spec = dataclasses.replace(spec, thesis_bias_mode=thesis_bias_mode)
+    gps_name = gps_preset or ("thesis" if preset in ("thesis", "ideal") else "realistic")
+    gspec = gnss.get_gps_preset(gps_name)
+    over = {"rate": gps_rate}
+    if gps_sigma_pos:
+        over["sigma_pos"] = gps_sigma_pos
+    if gps_sigma_vel:
+        over["sigma_vel"] = gps_sigma_vel
+    if lever_arm:
+        over["lever_arm"] = lever_arm
+    if outages:
+        over["outages"] = outages
+    gspec = dataclasses.replace(gspec, **over)
+    mspec = None
+    if not no_mag:
+        mspec = gnss.get_mag_preset("thesis" if preset in ("thesis", "ideal") else "realistic")
+        mover = {"rate": mag_rate or imu_rate}
+        if mag_noise is not None:
+            mover["noise"] = (mag_noise * 1e-6,) * 3
+        mspec = dataclasses.replace(mspec, **mover)
+    t_start = time.monotonic()
+    log = gen(traj, imu_rate=imu_rate, imu_spec=spec, preset_name=preset, gps_spec=gspec, gps_preset=gps_name,
+              mag_spec=mspec, seed=seed, imu_sampling=imu_sampling, truth_rate=truth_rate)
+    write_log(log, output, force=force)
+    el = time.monotonic() - t_start
+    click.echo(f"wrote {output}: {traj.name}, {log.imu.t[-1]:.1f} s, {len(log.imu.t)} IMU samples at {imu_rate:g} Hz, "
+               f"{len(log.gps.t)} GPS fixes, {0 if log.mag is None else len(log.mag.t)} magnetometer samples, "
+               f"preset {preset}, seed {seed} ({el:.1f} s)")
+
+
+# --------------------------------------------------------------------------------------------
+def _sha256(path):
+    h = hashlib.sha256()
+    paths = [path]
+    if os.path.isdir(path):
+        paths = [os.path.join(path, f) for f in sorted(os.listdir(path)) if os.path.isfile(os.path.join(path, f))]
+    for p in paths:
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _parse_outage_schedule(ctx, param, value):
+    if value is None:
+        return None
+    parts = value.split(":")
+    try:
+        nums = [float(x) for x in parts]
+    except ValueError:
+        raise click.BadParameter(f"'{value}' is not START:LENGTH[:PERIOD] in seconds") from None
+    if len(nums) not in (2, 3) or nums[0] < 0 or nums[1] <= 0 or (len(nums) == 3 and nums[2] <= nums[1]):
+        raise click.BadParameter(f"'{value}': need START >= 0, LENGTH > 0 and PERIOD > LENGTH")
+    return tuple(nums)
+
+
+class _Progress:
+    """A progress line on stderr for runs longer than ~1.5 s (only on a terminal)."""
+
+    def __init__(self, label):
+        self.label, self.t0, self.shown = label, time.monotonic(), False
+        self.enabled = sys.stderr.isatty() or os.environ.get("INSGPS_PROGRESS") == "1"
+
+    def __call__(self, k, n):
+        if not self.enabled:
+            return
+        el = time.monotonic() - self.t0
+        if el < 1.5 and k < n:
+            return
+        if k >= n and not self.shown:
+            return
+        frac = k / max(n, 1)
+        bar = "#" * int(30 * frac)
+        eta = el / frac - el if frac > 0 else 0
+        click.echo(f"\r{self.label:>11} [{bar:<30}] {100 * frac:5.1f}%  {el:5.1f} s  eta {eta:5.1f} s", err=True,
+                   nl=k >= n)
+        self.shown = True
+
+
+@main.command()
+@click.argument("log_path", metavar="LOG", type=click.Path())
+@click.option("-e", "--estimator", "estimators", multiple=True,
+              help="Estimator to run (repeatable): ins, ekf-closed, ekf-open. Default: ekf-closed and ins.")
+@click.option("-o", "--output", type=click.Path(), default=None,
+              help="Rerun recording to write (default: LOG's name with .rrd, in the current folder).")
+@click.option("--no-recording", is_flag=True, help="Do not write a recording (summary only).")
+@click.option("--config", "config_path", type=click.Path(), default=None, help="Tuning TOML (see formats/config.md).")
+@click.option("--preset", type=click.Choice(["default", "thesis", "physical"]), default=None,
+              help="Tuning preset under the config file. Default: physical when the log carries its sensor "
+              "model (logs from insgps generate), else default.")
+@click.option("--print-config", is_flag=True, help="Print the resolved configuration as TOML and exit.")
+@click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps"]), default=None,
+              help="Initialisation: from the log's truth, by coarse alignment over a static start, or from GPS "
+              "position and GPS-velocity heading. Default: truth when the log has it, else gps when moving, else align.")
+@click.option("--gnss-outage", callback=_parse_outage_schedule, default=None, metavar="START:LENGTH[:PERIOD]",
+              help="Remove GPS fixes in windows [START, START+LENGTH) (repeated every PERIOD s); the summary "
+              "reports the drift in each window.")
+@click.option("--summary-json", type=click.Path(), default=None, help="Write the summary numbers as JSON.")
+@click.option("--max-plot-rate", type=float, default=50.0, show_default=True,
+              help="Decimate plotted series to at most this rate [Hz]; 0 = full rate. Statistics use all samples.")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
+           summary_json, max_plot_rate, force):
+    """Run estimators over LOG offline and write a Rerun recording and an error summary.
+
+    LOG is an MCAP file or a CSV folder written by `insgps generate` (other people's formats
+    arrive with their readers). Open the recording with `rerun RUN.rrd`.
+    """
+    from . import config as cfgmod
+    from . import estimators as est
+    from .errors import OutputError, UsageError
+    from .io import read_log
+
+    names = list(estimators) or ["ekf-closed", "ins"]
+    for n in names:
+        if n not in est.names():
+            raise UsageError(f"unknown estimator '{n}' (choose from: {', '.join(est.names())})")
+    names = list(dict.fromkeys(names))
+    if not os.path.exists(log_path):
+        raise UsageError(f"{log_path}: no such file or folder")
+    rrd = None
+    if not no_recording and not print_config:
+        rrd = output or (os.path.splitext(os.path.basename(os.path.normpath(log_path)))[0] + ".rrd")
+        _check_output(rrd, force)
+    if summary_json and not print_config:
+        _check_output(summary_json, force)
+
+    log = read_log(log_path)
+    from .sim.generate import physical_tuning
+
+    user = cfgmod.load_toml(config_path) if config_path else {}
+    physical = physical_tuning(log.meta)
+    doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
+    toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"
+                               + (f" + {config_path}" if config_path else ""))
+    if print_config:
+        click.echo(toml_text, nl=False)
+        return
+    cfg = cfgmod.to_si(doc)
+
+    from .estimators.init import initial_state
+    from . import metrics
+    import numpy as np
+
+    held_back = None
+    windows = []
+    if gnss_outage is not None:
+        log, held_back, windows = _apply_outages(log, gnss_outage)
+    if log.gps is None or not len(log.gps.t):
+        if any(n != "ins" for n in names):
+            raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}; "
+                             "only -e ins can run")
+    init = initial_state(log, cfg, init_method)
+    click.echo(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
+               f"{0 if log.gps is None else len(log.gps.t)} GPS fixes{', truth' if log.truth is not None else ''})")
+    click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}; "
+               f"init: {init.method} ({init.note})")
+    results, errs, summaries = [], {}, []
+    for n in names:
+        t1 = time.monotonic()
+        res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
+        res.meta["wall_time_s"] = time.monotonic() - t1
+        results.append(res)
+        es = metrics.error_series(res, log.truth) if log.truth is not None else None
+        if es is not None:
+            errs[n] = es
+        s = metrics.summarize(res, es)
+        s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
+        if windows:
+            if log.truth is not None:
+                ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
+            elif held_back is not None and len(held_back.t):
+                ref = (held_back.t, held_back.lat, held_back.lon, held_back.h)
+            else:
+                ref = None
+            if ref is not None:
+                s["outages"] = metrics.outage_drift(res, windows, *ref)
+                s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
+        summaries.append(s)
+    summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
+               "init_note": init.note, "estimators": summaries}
+    _print_summary(summaries)
+    if rrd:
+        from .recording import write_recording
+
+        props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
+                 "input_file": os.path.abspath(log_path), "input_sha256": _sha256(log_path),
+                 "preset": preset_name, "init": init.method}
+        if "seed" in log.meta:
+            props["seed"] = int(log.meta["seed"])
+        write_recording(rrd, log, results, errors=errs, props=props,
+                        max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
+        click.echo(f"wrote {rrd}  (open it with: rerun {rrd})")
+    if summary_json:
+        from .io.atomic import atomic_output
+
+        with atomic_output(summary_json, force=True) as tmp:
+            with open(tmp, "w") as f:
+                json.dump(_clean(summary), f, indent=2)
+        click.echo(f"wrote {summary_json}")
+
+
+def _check_output(path, force):
+    from .errors import OutputError
+
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise OutputError(f"{path}: folder {parent} does not exist")
+    if os.path.exists(path) and not force:
+        raise OutputError(f"{path} exists; use --force to overwrite")
+
+
+def _apply_outages(log, sched):
+    import numpy as np
+
+    from .log import Gps
+
+    start, length = sched[0], sched[1]
+    period = sched[2] if len(sched) == 3 else None
+    t_end = float(log.imu.t[-1])
+    windows = []
+    a = start
+    while a < t_end:
+        windows.append((a, min(a + length, t_end)))
+        if period is None:
+            break
+        a += period
+    g = log.gps
+    if g is None:
+        return log, None, windows
+    drop = np.zeros(len(g.t), dtype=bool)
+    for a, b in windows:
+        drop |= (g.t >= a) & (g.t < b)
+
+    def sub(mask):
+        pick = lambda x: None if x is None else x[mask]  # noqa: E731
+        return Gps(t=g.t[mask], lat=g.lat[mask], lon=g.lon[mask], h=g.h[mask], pos_cov=pick(g.pos_cov),
+                   vel=pick(g.vel), vel_cov=pick(g.vel_cov))
+
+    meta = dict(log.meta)
+    meta["gnss_outage"] = {"windows": windows, "removed_fixes": int(drop.sum())}
+    return log.with_(gps=sub(~drop), meta=meta), sub(drop), windows
+
+
+def _clean(x):
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _fmt(v, w=9, p=3):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-".rjust(w)
+    return f"{v:{w}.{p}f}" if abs(v) < 1e5 else f"{v:{w}.3g}"
+
+
+def _print_summary(summaries):
+    for s in summaries:
+        click.echo("")
+        click.echo(f"== {s['estimator']}  ({s['epochs']} epochs, {s['duration_s']:.1f} s, {s.get('wall_time_s', 0):.1f} s wall)")
+        e = s.get("errors")
+        if e:
+            click.echo(f"   {'':14}{'N':>9}{'E':>9}{'D':>9}   (RMS / max)")
+            for key, label in (("position_m", "position [m]"), ("velocity_mps", "velocity [m/s]")):
+                c = e[key]
+                click.echo(f"   {label:<14}" + "".join(_fmt(c[a]['rms']) for a in "NED") + "   RMS")
+                click.echo(f"   {'':<14}" + "".join(_fmt(c[a]['max']) for a in "NED") + "   max")
+            c = e["attitude_deg"]
+            click.echo(f"   {'':14}{'roll':>9}{'pitch':>9}{'yaw':>9}")
+            click.echo(f"   {'attitude [deg]':<14}" + "".join(_fmt(c[a]['rms'], p=4) for a in ("roll", "pitch", "yaw"))
+                       + "   RMS")
+            click.echo(f"   {'':<14}" + "".join(_fmt(c[a]['max'], p=4) for a in ("roll", "pitch", "yaw")) + "   max")
+            click.echo(f"   horizontal position RMS {e['position_m']['horizontal']['rms']:.3f} m, "
+                       f"3-D max {e['position_m']['3d']['max']:.3f} m")
+        fb = s.get("final_bias_error")
+        if fb and fb.get("accel_sigma_mps2") is not None:
+            click.echo("   final bias error: accel " + ", ".join(f"{x:+.2e}" for x in fb["accel_mps2"]) + " m/s² (σ "
+                       + ", ".join(f"{x:.1e}" for x in fb["accel_sigma_mps2"]) + "); gyro "
+                       + ", ".join(f"{x:+.3f}" for x in fb["gyro_degph"]) + " deg/h (σ "
+                       + ", ".join(f"{x:.3f}" for x in fb["gyro_sigma_degph"]) + ")")
+        g = s.get("gps")
+        if g:
+            click.echo(f"   GPS fixes: {g['used']} used, {g['rejected']} rejected by the χ² gate, of {g['available']}")
+        nis = s.get("nis")
+        if nis:
+            click.echo(f"   mean NIS {nis['mean']:.2f} (dof {nis['dof']:.0f}, 95% band for the mean "
+                       f"[{nis['band_time_mean'][0]:.2f}, {nis['band_time_mean'][1]:.2f}]: "
+                       f"{'inside' if nis['inside'] else 'OUTSIDE'})")
+        nees = s.get("nees")
+        if nees:
+            click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof; band for the mean [{nees['band_time_mean'][0]:.2f}, "
+                       f"{nees['band_time_mean'][1]:.2f}]; {100 * nees['fraction_in_single_epoch_band']:.0f}% of "
+                       "update epochs inside the single-epoch band)")
+        o = s.get("outages")
+        if o and o.get("windows"):
+            click.echo(f"   GNSS outages (drift against {o['reference']}):")
+            for w in o["windows"]:
+                click.echo(f"     {w['start']:8.1f}–{w['end']:8.1f} s: max horizontal {w['max_horizontal']:.3f} m, "
+                           f"max 3-D {w['max_3d']:.3f} m")
+            click.echo(f"     RMS of the maxima: horizontal {o['rms_max_horizontal']:.3f} m, 3-D {o['rms_max_3d']:.3f} m")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

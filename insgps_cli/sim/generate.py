@@ -1,0 +1,135 @@
+"""`insgps generate`: trajectory -> exact ideal IMU -> sensor errors -> GPS / magnetometer -> Log."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import __version__
+from ..errors import UsageError
+from ..log import Imu, Log, Truth
+from . import gnss, sensors
+from .trajectory import Trajectory, TrajectoryModel
+
+IMU_SAMPLINGS = ("average", "instantaneous")
+
+
+def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec, preset_name: str,
+             gps_spec: gnss.GpsSpec, gps_preset: str, mag_spec: gnss.MagSpec | None, seed: int = 0,
+             imu_sampling="average", truth_rate=None, t0_ns=0) -> Log:
+    if not imu_rate > 0:
+        raise UsageError(f"--imu-rate must be positive, not {imu_rate}")
+    if imu_sampling not in IMU_SAMPLINGS:
+        raise UsageError(f"--imu-sampling must be one of {', '.join(IMU_SAMPLINGS)}")
+    dt = 1.0 / imu_rate
+    n = int(math.floor(traj.duration * imu_rate + 1e-9))
+    if n < 2:
+        raise UsageError(f"duration {traj.duration} s gives fewer than 2 IMU samples at {imu_rate} Hz")
+    t = np.arange(n + 1) * dt
+    model = TrajectoryModel(traj)
+    # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
+    dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
+    state = model.state(t)
+    f_b, w_b = model.imu_rates(t)
+    seq = np.random.SeedSequence(seed)
+    rng_imu, rng_gps, rng_mag = (np.random.default_rng(s) for s in seq.spawn(3))
+    err = sensors.apply_imu_errors(t, w_b, f_b, dth, dv, imu_spec.to_si(), rng_imu, dt0=dt)
+    if imu_sampling == "average":
+        imu = Imu(t=t, gyro=err.dtheta / dt, accel=err.dv / dt, sampling="average", dtheta=err.dtheta, dv=err.dv)
+    else:
+        imu = Imu(t=t, gyro=err.gyro, accel=err.accel, sampling="instantaneous", dtheta=err.dtheta, dv=err.dv)
+    gi = gnss.gps_epochs(t, gps_spec.rate)
+    gps = gnss.simulate_gps(t[gi], state["lat"][gi], state["lon"][gi], state["h"][gi], state["vel"][gi],
+                            state["quat"][gi], w_b[gi], gps_spec, rng_gps)
+    mag = None
+    if mag_spec is not None:
+        mi = gnss.gps_epochs(t, mag_spec.rate)
+        mag = gnss.simulate_mag(t[mi], state["quat"][mi], mag_spec, rng_mag)
+    ti = np.arange(n + 1) if truth_rate is None else gnss.gps_epochs(t, truth_rate)
+    truth = Truth(t=t[ti], lat=state["lat"][ti], lon=state["lon"][ti], h=state["h"][ti], vel=state["vel"][ti],
+                  quat=state["quat"][ti], bias_accel=err.bias_accel[ti], bias_gyro=err.bias_gyro[ti])
+    meta = {
+        "source": "insgps generate", "generator": f"insgps {__version__}", "scenario": traj.name,
+        "scenario_params": _jsonable(traj.params), "preset": preset_name, "gps_preset": gps_preset, "seed": int(seed),
+        "imu_rate": float(imu_rate), "imu_sampling": imu_sampling,
+        "imu_error_spec": _jsonable(dataclasses.asdict(imu_spec)),
+        "gps_spec": _jsonable(dataclasses.asdict(gps_spec)),
+        "mag_spec": None if mag_spec is None else _jsonable(dataclasses.asdict(mag_spec)),
+        "lever_arm": list(map(float, gps_spec.lever_arm)),
+        "mag_reference_ned": None if mag_spec is None else list(map(float, mag_spec.reference_ned)),
+        "start": {"lat_deg": math.degrees(traj.lat0), "lon_deg": math.degrees(traj.lon0), "h_m": traj.h0,
+                  "heading_deg": math.degrees(traj.heading0), "speed_mps": traj.speed0},
+        "scale_gyro": err.scale_gyro.tolist(), "scale_accel": err.scale_accel.tolist(),
+        "misalign_gyro": err.misalign_gyro.tolist(), "misalign_accel": err.misalign_accel.tolist(),
+        "conversions": [],
+    }
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else str(v)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def physical_tuning(meta: dict) -> dict | None:
+    """The 'physical' filter tuning (config tables, datasheet units) derived from a generated log's
+    sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5)."""
+    spec = meta.get("imu_error_spec")
+    if not isinstance(spec, dict):
+        return None
+
+    def f(key, default=0.0):
+        v = spec.get(key, default)
+        v = [float(x) for x in v] if isinstance(v, (list, tuple)) else float(v)
+        return v
+
+    imu = {"arw": f("gyro_arw"), "vrw": f("accel_vrw"),
+           "gyro_bias_instability": f("gyro_bias_instability"), "gyro_bias_tau": f("gyro_bias_tau", 3600.0),
+           "gyro_bias_rw": f("gyro_rrw"),
+           "accel_bias_instability": f("accel_bias_instability"), "accel_bias_tau": f("accel_bias_tau", 3600.0),
+           "accel_bias_rw": f("accel_bias_random_walk"),
+           "gyro_turn_on_bias": f("gyro_turn_on_bias"), "accel_turn_on_bias": f("accel_turn_on_bias")}
+    mode = spec.get("thesis_bias_mode")
+    if mode in ("constant", "per_sample"):
+        ba, bg = float(spec.get("thesis_accel_bound", 0.1)), float(spec.get("thesis_gyro_bound", 0.01))
+        mg, degh = sensors.MG, sensors.DEG_PER_H
+        imu["accel_bias_init"] = [ba / 2 / mg] * 3
+        imu["gyro_bias_init"] = [bg / 2 / degh] * 3
+        if mode == "constant":
+            imu["accel_turn_on_bias"] = np.hypot(np.asarray(imu["accel_turn_on_bias"]), ba / math.sqrt(12) / mg).tolist()
+            imu["gyro_turn_on_bias"] = np.hypot(np.asarray(imu["gyro_turn_on_bias"]), bg / math.sqrt(12) / degh).tolist()
+        else:   # zero-mean part is white noise of sigma bound/sqrt(12) per sample: PSD = sigma^2 dt
+            dt = 1.0 / float(meta.get("imu_rate", 100.0))
+            q_a = (ba / math.sqrt(12)) ** 2 * dt + (np.asarray(imu["vrw"]) / 60.0) ** 2
+            q_g = (bg / math.sqrt(12)) ** 2 * dt + (np.asarray(imu["arw"]) * math.pi / 180 / 60) ** 2
+            imu["accel_psd"] = np.broadcast_to(q_a, (3,)).tolist()
+            imu["gyro_psd"] = np.broadcast_to(q_g, (3,)).tolist()
+    # P0 needs positive bias sigmas even for ideal sensors
+    for k, floor in (("gyro_turn_on_bias", 0.01), ("accel_turn_on_bias", 0.01)):
+        v = np.maximum(np.asarray(imu[k], dtype=float), floor)
+        imu[k] = v.tolist() if v.ndim else float(v)
+    for k in ("gyro_bias_tau", "accel_bias_tau"):
+        v = np.asarray(imu[k], dtype=float)
+        imu[k] = v.tolist() if v.ndim else float(v)
+    gps = {}
+    g = meta.get("gps_spec")
+    if isinstance(g, dict):
+        gps = {"sigma_pos": [float(x) for x in g["sigma_pos"]], "sigma_vel": [float(x) for x in g["sigma_vel"]],
+               "lever_arm": [float(x) for x in g["lever_arm"]]}
+    # ideal white noise -> tiny PSD floors keep the filter from becoming singular
+    for k, floor in (("arw", 1e-4), ("vrw", 1e-4)):
+        v = np.maximum(np.asarray(imu[k], dtype=float), floor)
+        imu[k] = v.tolist() if v.ndim else float(v)
+    return {"imu": imu, "gps": gps}
