@@ -1,0 +1,106 @@
+"""Log readers and writers, chosen by path.
+
+Readers register with :func:`register_reader` (name, sniff(path) -> bool, read(path, **options)
+-> Log); a new input format is one module plus one ``register_reader`` call. :func:`read_log`
+tries the sniffers in registration order. :func:`write_log` chooses the writer by the path:
+``.mcap`` -> MCAP file; a path ending in ``/``, without a suffix or ending in ``.csv`` -> CSV
+folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from ..errors import LogError, OutputError
+from ..log import Log
+
+
+@dataclass(frozen=True)
+class Reader:
+    name: str
+    sniff: Callable[[Path], bool]
+    read: Callable[..., Log]
+
+
+_READERS: list[Reader] = []
+
+
+def register_reader(name: str, sniff: Callable[[Path], bool], read: Callable[..., Log]) -> None:
+    """Add (or replace, by name) an input format. ``sniff(path)`` must be cheap and never raise."""
+    global _READERS
+    _READERS = [r for r in _READERS if r.name != name] + [Reader(name, sniff, read)]
+
+
+def readers() -> list[Reader]:
+    return list(_READERS)
+
+
+def read_log(path, **options) -> Log:
+    """Read any supported log (``format=NAME`` forces a reader)."""
+    path = Path(path)
+    if not path.exists():
+        raise LogError(path, None, "no such file or folder")
+    forced = options.pop("format", None)
+    if forced is not None:
+        for r in _READERS:
+            if r.name == forced:
+                return r.read(path, **options)
+        raise LogError(path, None, f"unknown input format {forced!r} (known: {', '.join(r.name for r in _READERS)})")
+    for r in _READERS:
+        try:
+            ok = r.sniff(path)
+        except OSError:
+            ok = False
+        if ok:
+            return r.read(path, **options)
+    raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)})")
+
+
+def output_kind(path) -> str:
+    """'mcap' or 'csv' for an output path (see module docstring)."""
+    s = str(path)
+    p = Path(s)
+    if s.endswith(("/", "\\")) or p.suffix == "" or p.suffix.lower() == ".csv":
+        return "csv"
+    if p.suffix.lower() == ".mcap":
+        return "mcap"
+    raise OutputError(f"{path}: unknown output format {p.suffix!r} (use .mcap, or a folder for CSV)")
+
+
+def write_log(log: Log, path, force: bool = False) -> Path:
+    """Write ``log`` atomically as MCAP or as a CSV folder (chosen by :func:`output_kind`)."""
+    kind = output_kind(path)
+    if kind == "mcap":
+        from .mcap_log import write_mcap
+        return write_mcap(log, path, force=force)
+    from .csv_log import write_csv
+    return write_csv(log, Path(str(path).rstrip("/\\") or "."), force=force)
+
+
+def _sniff_mcap(path: Path) -> bool:
+    if path.is_dir():
+        return False
+    if path.suffix.lower() == ".mcap":
+        return True
+    with open(path, "rb") as f:
+        return f.read(8) == b"\x89MCAP0\r\n"
+
+
+def _sniff_csv(path: Path) -> bool:
+    return path.is_dir() and (path / "imu.csv").is_file()
+
+
+def _read_mcap(path, **options):
+    from .mcap_log import read_mcap
+    return read_mcap(path, **options)
+
+
+def _read_csv(path, **options):
+    from .csv_log import read_csv
+    return read_csv(path, **options)
+
+
+register_reader("mcap", _sniff_mcap, _read_mcap)
+register_reader("csv", _sniff_csv, _read_csv)

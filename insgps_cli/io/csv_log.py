@@ -1,0 +1,252 @@
+"""CSV folder log: ``imu.csv`` (+ ``gps.csv``, ``mag.csv``, ``truth.csv``) and ``meta.json``.
+
+Columns, units and frames are specified in ``formats/csv/*.json`` and ``meta.json`` by
+``formats/jsonschema/insgps.CsvMeta.json``; frames are ours (NED/FRD), lat/lon in degrees, time
+``t`` in seconds relative to ``meta.json: t0_ns``. Values are written as Python's shortest
+round-trip repr (lossless), NaN as ``nan``; the reader also accepts empty fields as NaN.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogError, OutputError
+from ..log import Gps, Imu, Log, Mag, Truth
+from .atomic import atomic_output
+from .formats import csv_columns
+
+_COV_IJ = (("nn", 0, 0), ("ne", 0, 1), ("nd", 0, 2), ("ee", 1, 1), ("ed", 1, 2), ("dd", 2, 2))
+CONVERSION = "CSV: lat/lon deg -> rad"
+
+
+def _rows_text(header: list[str], cols: list[np.ndarray]) -> str:
+    arr = np.column_stack([np.asarray(c, dtype=np.float64) for c in cols])
+    lines = [",".join(header)]
+    lines += [",".join(map(repr, r)) for r in arr.tolist()]
+    return "\n".join(lines) + "\n"
+
+
+def _cov_cols(prefix: str, cov: np.ndarray) -> tuple[list[str], list[np.ndarray]]:
+    return [f"{prefix}_{ij}" for ij, _i, _j in _COV_IJ], [cov[:, i, j] for _ij, i, j in _COV_IJ]
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def log_to_tables(log: Log) -> dict[str, str]:
+    """{file name: CSV text} for the log (lat/lon written in degrees)."""
+    out = {}
+    imu = log.imu
+    h = ["t", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
+    c = [imu.t, *np.asarray(imu.gyro, float).T, *np.asarray(imu.accel, float).T]
+    if imu.dtheta is not None and imu.dv is not None:
+        h += ["dtheta_x", "dtheta_y", "dtheta_z", "dv_x", "dv_y", "dv_z"]
+        c += [*np.asarray(imu.dtheta, float).T, *np.asarray(imu.dv, float).T]
+    out["imu.csv"] = _rows_text(h, c)
+    g = log.gps
+    if g is not None:
+        h = ["t", "lat", "lon", "h"]
+        c = [g.t, np.degrees(g.lat), np.degrees(g.lon), g.h]
+        if g.pos_cov is not None:
+            hh, cc = _cov_cols("cov", np.asarray(g.pos_cov, float))
+            h += hh
+            c += cc
+        if g.vel is not None:
+            h += ["vel_n", "vel_e", "vel_d"]
+            c += [*np.asarray(g.vel, float).T]
+        if g.vel_cov is not None:
+            hh, cc = _cov_cols("vel_cov", np.asarray(g.vel_cov, float))
+            h += hh
+            c += cc
+        out["gps.csv"] = _rows_text(h, c)
+    m = log.mag
+    if m is not None:
+        out["mag.csv"] = _rows_text(["t", "mag_x", "mag_y", "mag_z"], [m.t, *np.asarray(m.field, float).T])
+    tr = log.truth
+    if tr is not None:
+        h = ["t", "lat", "lon", "h", "vel_n", "vel_e", "vel_d", "qw", "qx", "qy", "qz"]
+        c = [tr.t, np.degrees(tr.lat), np.degrees(tr.lon), tr.h, *np.asarray(tr.vel, float).T,
+             *np.asarray(tr.quat, float).T]
+        if tr.bias_accel is not None:
+            h += ["bias_accel_x", "bias_accel_y", "bias_accel_z"]
+            c += [*np.asarray(tr.bias_accel, float).T]
+        if tr.bias_gyro is not None:
+            h += ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"]
+            c += [*np.asarray(tr.bias_gyro, float).T]
+        out["truth.csv"] = _rows_text(h, c)
+    for name, text in out.items():     # the writer must produce what the spec describes
+        kind = name[:-4]
+        known = {col["name"] for col in csv_columns(kind)}
+        bad = [x for x in text.split("\n", 1)[0].split(",") if x not in known]
+        if bad:
+            raise AssertionError(f"{name}: columns {bad} not in formats/csv/{kind}.json")
+    meta = {"format": "insgps-csv", "version": 1, "t0_ns": int(log.t0_ns), "time_base": log.time_base,
+            "imu_sampling": imu.sampling, "meta": log.meta}
+    out["meta.json"] = json.dumps(meta, indent=2, sort_keys=True, default=_jsonable) + "\n"
+    return out
+
+
+def write_csv(log: Log, folder, force: bool = False) -> Path:
+    """Write ``log`` as a CSV folder at ``folder`` (atomically: a temp folder renamed into place)."""
+    folder = Path(folder)
+    tables = log_to_tables(log)
+    with atomic_output(folder, force, directory=True) as tmp:
+        for name, text in tables.items():
+            (tmp / name).write_text(text, encoding="utf-8")
+    return folder
+
+
+# ------------------------------------------------------------------------------------------------
+def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
+    """Parse ``path`` against ``formats/csv/<kind>.json``: {column: float64 array}."""
+    spec = csv_columns(kind)
+    known = {c["name"]: c for c in spec}
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise LogError(path, None, f"cannot read: {e}") from None
+    lines = text.splitlines()
+    if not lines or not lines[0].strip():
+        raise LogError(path, "line 1", "missing header row")
+    header = [h.strip() for h in lines[0].split(",")]
+    for h in header:
+        if h not in known:
+            raise LogError(path, "line 1", f"unknown column {h!r} (expected: {', '.join(known)})")
+    dup = {h for h in header if header.count(h) > 1}
+    if dup:
+        raise LogError(path, "line 1", f"duplicate column(s) {', '.join(sorted(dup))}")
+    missing = [c["name"] for c in spec if c["required"] and c["name"] not in header]
+    if missing:
+        raise LogError(path, "line 1", f"missing required column(s) {', '.join(missing)}")
+    body = [(i + 2, ln) for i, ln in enumerate(lines[1:]) if ln.strip()]
+    k = len(header)
+    data = None
+    if body:
+        try:
+            data = np.loadtxt([ln for _i, ln in body], delimiter=",", dtype=np.float64, ndmin=2)
+            if data.shape[1] != k:
+                data = None
+        except ValueError:
+            data = None
+    if data is None:
+        data = np.empty((len(body), k))
+        for r, (lineno, ln) in enumerate(body):
+            fields = ln.split(",")
+            if len(fields) != k:
+                raise LogError(path, f"line {lineno}", f"expected {k} values, found {len(fields)}")
+            for j, s in enumerate(fields):
+                s = s.strip()
+                if s == "":
+                    data[r, j] = math.nan
+                    continue
+                try:
+                    data[r, j] = float(s)
+                except ValueError:
+                    raise LogError(path, f"line {lineno}", f"column {header[j]}: {s!r} is not a number") from None
+    cols = {h: data[:, j] for j, h in enumerate(header)}
+    t = cols["t"]
+    if not np.isfinite(t).all():
+        lineno = body[int(np.flatnonzero(~np.isfinite(t))[0])][0]
+        raise LogError(path, f"line {lineno}", "column t: time must be finite")
+    if len(t) > 1 and (np.diff(t) < 0).any():
+        lineno = body[int(np.flatnonzero(np.diff(t) < 0)[0]) + 1][0]
+        raise LogError(path, f"line {lineno}", "column t: time goes backwards")
+    for c in spec:
+        if c["required"] and c["name"] != "t" and c["name"] in cols and len(t):
+            bad = ~np.isfinite(cols[c["name"]])
+            if kind != "gps" or c["name"] in ("lat", "lon", "h"):
+                if bad.any():
+                    lineno = body[int(np.flatnonzero(bad)[0])][0]
+                    raise LogError(path, f"line {lineno}", f"column {c['name']}: value required")
+    return cols
+
+
+def _group(cols, path, names: list[str], label: str):
+    have = [n in cols for n in names]
+    if not any(have):
+        return None
+    if not all(have):
+        raise LogError(path, "line 1", f"{label}: columns {', '.join(n for n, h in zip(names, have) if not h)} missing")
+    return np.column_stack([cols[n] for n in names])
+
+
+def _cov(cols, path, prefix):
+    names = [f"{prefix}_{ij}" for ij, _i, _j in _COV_IJ]
+    flat = _group(cols, path, names, f"{prefix} covariance")
+    if flat is None:
+        return None
+    cov = np.empty((len(flat), 3, 3))
+    for k, (_ij, i, j) in enumerate(_COV_IJ):
+        cov[:, i, j] = flat[:, k]
+        cov[:, j, i] = flat[:, k]
+    return cov
+
+
+def read_csv(folder, **_options) -> Log:
+    """Read a CSV folder log (see module docstring) into a :class:`Log` (lat/lon -> rad)."""
+    folder = Path(folder)
+    mp = folder / "meta.json"
+    md: dict = {}
+    if mp.exists():
+        try:
+            md = json.loads(mp.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise LogError(mp, None, f"invalid JSON: {e}") from None
+        if not isinstance(md, dict):
+            raise LogError(mp, None, "must be a JSON object")
+    try:
+        t0_ns = int(md.get("t0_ns", 0))
+    except (TypeError, ValueError):
+        raise LogError(mp, "key 't0_ns'", "must be an integer") from None
+    time_base = md.get("time_base", "relative")
+    if time_base not in ("unix", "gps", "relative"):
+        raise LogError(mp, "key 'time_base'", f"must be unix, gps or relative, not {time_base!r}")
+    sampling = md.get("imu_sampling", "average")
+    if sampling not in ("instantaneous", "average"):
+        raise LogError(mp, "key 'imu_sampling'", f"must be instantaneous or average, not {sampling!r}")
+    meta = dict(md.get("meta") or {})
+    if not (folder / "imu.csv").is_file():
+        raise LogError(folder, None, "no imu.csv in the folder")
+    p = folder / "imu.csv"
+    c = _parse_table(p, "imu")
+    imu = Imu(t=c["t"], gyro=_group(c, p, ["gyro_x", "gyro_y", "gyro_z"], "gyro"),
+              accel=_group(c, p, ["accel_x", "accel_y", "accel_z"], "accel"), sampling=sampling,
+              dtheta=_group(c, p, ["dtheta_x", "dtheta_y", "dtheta_z"], "dtheta"),
+              dv=_group(c, p, ["dv_x", "dv_y", "dv_z"], "dv"))
+    gps = mag = truth = None
+    p = folder / "gps.csv"
+    if p.is_file():
+        c = _parse_table(p, "gps")
+        gps = Gps(t=c["t"], lat=np.radians(c["lat"]), lon=np.radians(c["lon"]), h=c["h"],
+                  pos_cov=_cov(c, p, "cov"), vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
+                  vel_cov=_cov(c, p, "vel_cov"))
+    p = folder / "mag.csv"
+    if p.is_file():
+        c = _parse_table(p, "mag")
+        mag = Mag(t=c["t"], field=_group(c, p, ["mag_x", "mag_y", "mag_z"], "mag"))
+    p = folder / "truth.csv"
+    if p.is_file():
+        c = _parse_table(p, "truth")
+        truth = Truth(t=c["t"], lat=np.radians(c["lat"]), lon=np.radians(c["lon"]), h=c["h"],
+                      vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
+                      quat=_group(c, p, ["qw", "qx", "qy", "qz"], "quaternion"),
+                      bias_accel=_group(c, p, ["bias_accel_x", "bias_accel_y", "bias_accel_z"], "bias_accel"),
+                      bias_gyro=_group(c, p, ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"], "bias_gyro"))
+    conv = list(meta.get("conversions", []))
+    if CONVERSION not in conv:
+        conv.append(CONVERSION)
+    meta["conversions"] = conv
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta)

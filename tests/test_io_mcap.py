@@ -1,0 +1,425 @@
+"""MCAP writer/reader: round trip, determinism, ROS conventions, mcap/mcap_ros2 compatibility,
+damaged files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from insgps_cli.errors import LogError
+from insgps_cli.io import read_log, write_log
+from insgps_cli.io import mcap_log as M
+from insgps_cli.log import Gps, Imu, Log, Mag, Truth
+
+T0 = 1_700_000_000_123_456_789
+
+
+def make_log(dur=10.0, seed=0, static=False) -> Log:
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(dur * 200)) / 200.0
+    n = len(t)
+    if static:
+        gyro, accel = np.zeros((n, 3)), np.tile([0.0, 0.0, -9.8], (n, 1))
+    else:
+        gyro = rng.normal(0, 0.01, (n, 3))
+        accel = np.array([0.0, 0.0, -9.8]) + rng.normal(0, 0.05, (n, 3))
+    imu = Imu(t=t, gyro=gyro, accel=accel, sampling="average")
+    tg = np.arange(int(dur)) * 1.0 + 0.0025
+    m = len(tg)
+    a = rng.normal(size=(m, 3, 3))
+    cov = a @ a.transpose(0, 2, 1) + np.eye(3)
+    vel = rng.normal(size=(m, 3))
+    vel[min(3, m - 1)] = np.nan
+    gps = Gps(t=tg, lat=np.radians(47.0) + rng.normal(0, 1e-6, m), lon=np.radians(8.0) + rng.normal(0, 1e-6, m),
+              h=400 + rng.normal(size=m), pos_cov=cov, vel=vel, vel_cov=cov * 0.01)
+    tm = np.arange(int(dur * 50)) / 50.0
+    mag = Mag(t=tm, field=rng.normal(0, 5e-5, (len(tm), 3)))
+    tt = np.arange(int(dur * 100)) / 100.0
+    q = rng.normal(size=(len(tt), 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    truth = Truth(t=tt, lat=np.radians(47.0) + rng.normal(0, 1e-6, len(tt)),
+                  lon=np.radians(8.0) + rng.normal(0, 1e-6, len(tt)), h=400 + rng.normal(size=len(tt)),
+                  vel=rng.normal(size=(len(tt), 3)) * 10.0 ** rng.integers(-8, 3, (len(tt), 3)), quat=q,
+                  bias_accel=rng.normal(0, 1e-3, (len(tt), 3)), bias_gyro=rng.normal(0, 1e-5, (len(tt), 3)))
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=T0, time_base="unix",
+               meta={"scenario": "static", "preset": "tactical", "seed": 42, "lever_arm": [0.1, -0.2, 0.3],
+                     "notes": {"a": 1, "b": "x"}})
+
+
+def _close(a, b, tol=1e-12):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=0, atol=tol)
+
+
+def assert_logs_equal(a: Log, b: Log, vel_rows=None):
+    assert a.t0_ns == b.t0_ns and a.time_base == b.time_base
+    _close(a.imu.t, b.imu.t, 1e-9)          # stamps are integer ns
+    _close(a.imu.gyro, b.imu.gyro)
+    _close(a.imu.accel, b.imu.accel)
+    assert a.imu.sampling == b.imu.sampling
+    _close(a.gps.t, b.gps.t, 1e-9)
+    for k in ("lat", "lon", "h", "pos_cov"):
+        _close(getattr(a.gps, k), getattr(b.gps, k))
+    ok = np.isfinite(a.gps.vel).all(axis=1)
+    assert np.isnan(b.gps.vel[~ok]).all()
+    _close(a.gps.vel[ok], b.gps.vel[ok])
+    _close(a.gps.vel_cov[ok], b.gps.vel_cov[ok])
+    _close(a.mag.t, b.mag.t, 1e-9)
+    _close(a.mag.field, b.mag.field)
+    _close(a.truth.t, b.truth.t, 1e-9)
+    for k in ("lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro"):
+        _close(getattr(a.truth, k), getattr(b.truth, k))
+    ma = {k: v for k, v in a.meta.items() if k not in ("conversions", "warnings")}
+    mb = {k: v for k, v in b.meta.items() if k not in ("conversions", "warnings")}
+    assert ma == mb
+
+
+@pytest.fixture(scope="module")
+def log():
+    return make_log()
+
+
+@pytest.fixture(scope="module")
+def mcap_path(tmp_path_factory, log):
+    p = tmp_path_factory.mktemp("mcap") / "log.mcap"
+    write_log(log, p)
+    return p
+
+
+def test_round_trip(log, mcap_path):
+    back = read_log(mcap_path)
+    assert_logs_equal(log, back)
+    # values are not merely close: they are bit-exact (CDR float64, lossless JSON numbers);
+    # only lat/lon go through deg <-> rad
+    assert np.array_equal(back.imu.gyro, log.imu.gyro)
+    assert np.array_equal(back.truth.vel, log.truth.vel)
+    assert np.array_equal(back.truth.quat, log.truth.quat)
+    assert np.abs(back.truth.lat - log.truth.lat).max() < 1e-15
+    assert "warnings" not in back.meta
+    assert any("FLU -> FRD" in c for c in back.meta["conversions"])
+
+
+def test_byte_identical(log, mcap_path, tmp_path):
+    p2 = tmp_path / "again.mcap"
+    M.write_mcap(make_log(), p2)
+    assert p2.read_bytes() == mcap_path.read_bytes()
+    assert b"insgps " in mcap_path.read_bytes()[:64]
+
+
+def _all_messages(path):
+    with open(path, "rb") as f:
+        r = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        out = []
+        for schema, channel, message in r.iter_messages():
+            out.append((channel.topic, schema.name, message.log_time, message.publish_time, message.data))
+        return r.get_header(), r.get_summary(), out
+
+
+def test_opens_with_mcap_and_decodes_with_mcap_ros2(log, mcap_path):
+    header, summary, msgs = _all_messages(mcap_path)
+    assert header.profile == "ros2" and header.library.startswith("insgps ")
+    counts = {ch.topic: summary.statistics.channel_message_counts[cid] for cid, ch in summary.channels.items()}
+    nvel = int(np.isfinite(log.gps.vel).all(axis=1).sum())
+    assert counts == {"/imu/data": len(log.imu.t), "/gps/fix": len(log.gps.t), "/gps/vel": nvel,
+                      "/imu/mag": len(log.mag.t), "/insgps/truth": len(log.truth.t)}
+    assert summary.statistics.message_count == len(msgs) and len(summary.chunk_indexes) >= 1
+    logs = [m[2] for m in msgs]
+    assert logs == sorted(logs)
+    factory = DecoderFactory()
+    with open(mcap_path, "rb") as f:
+        r = make_reader(f, validate_crcs=True, decoder_factories=[factory])
+        n = 0
+        for schema, channel, message, dec in r.iter_decoded_messages(
+                topics=["/imu/data", "/gps/fix", "/gps/vel", "/imu/mag"]):
+            st = dec.header.stamp.sec * 1_000_000_000 + dec.header.stamp.nanosec
+            assert st == message.log_time == message.publish_time
+            n += 1
+    assert n == len(log.imu.t) + len(log.gps.t) + nvel + len(log.mag.t)
+    for topic, name, _lt, _pt, data in msgs:
+        if topic == "/insgps/truth":
+            assert name == "insgps.Truth"
+            d = json.loads(data)
+            assert set(d) == {"timestamp", "latitude", "longitude", "altitude", "velocity_ned", "orientation",
+                              "bias_accel", "bias_gyro"}
+    md = {m.name: m.metadata for m in make_reader(open(mcap_path, "rb")).iter_metadata()}["insgps"]
+    assert md["t0_ns"] == str(T0) and md["imu_sampling"] == "average" and md["scenario"] == "static"
+    assert json.loads(md["lever_arm"]) == [0.1, -0.2, 0.3] and md["seed"] == "42"
+
+
+def test_numpy_fast_path_agrees_with_mcap_ros2(mcap_path):
+    """Every CDR message decoded by mcap_ros2 equals the numpy fast-path decoding, message for message."""
+    with open(mcap_path, "rb") as f:
+        r = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        per = {}
+        for schema, channel, message, dec in r.iter_decoded_messages(
+                topics=["/imu/data", "/gps/fix", "/gps/vel", "/imu/mag"]):
+            per.setdefault(schema.name, []).append((message.data, dec))
+    assert set(per) == {M.SCHEMA_IMU, M.SCHEMA_FIX, M.SCHEMA_VEL, M.SCHEMA_MAG}
+    for name, items in per.items():
+        mat = np.frombuffer(b"".join(d for d, _ in items), np.uint8).reshape(len(items), -1)
+        rec = M.view_payloads(name, mat)
+        assert rec is not None
+        for k, (_d, dec) in enumerate(items):
+            assert rec["sec"][k] == dec.header.stamp.sec and rec["nanosec"][k] == dec.header.stamp.nanosec
+            assert rec["frame_id"][k].decode() == dec.header.frame_id
+            if name == M.SCHEMA_IMU:
+                o = dec.orientation
+                assert list(rec["orientation"][k]) == [o.x, o.y, o.z, o.w]
+                assert list(rec["orientation_covariance"][k]) == list(dec.orientation_covariance)
+                assert list(rec["angular_velocity"][k]) == [dec.angular_velocity.x, dec.angular_velocity.y,
+                                                            dec.angular_velocity.z]
+                assert list(rec["linear_acceleration"][k]) == [dec.linear_acceleration.x,
+                                                               dec.linear_acceleration.y, dec.linear_acceleration.z]
+            elif name == M.SCHEMA_FIX:
+                assert rec["status"][k] == dec.status.status and rec["service"][k] == dec.status.service
+                assert [rec["latitude"][k], rec["longitude"][k], rec["altitude"][k]] == \
+                    [dec.latitude, dec.longitude, dec.altitude]
+                assert list(rec["position_covariance"][k]) == list(dec.position_covariance)
+                assert rec["position_covariance_type"][k] == dec.position_covariance_type
+            elif name == M.SCHEMA_VEL:
+                li = dec.twist.twist.linear
+                assert list(rec["linear"][k]) == [li.x, li.y, li.z]
+                assert list(rec["covariance"][k]) == list(dec.twist.covariance)
+            else:
+                mf = dec.magnetic_field
+                assert list(rec["magnetic_field"][k]) == [mf.x, mf.y, mf.z]
+        # and the mcap_ros2-based fallback of the reader gives the same columns
+        slow = M._decode_cdr(_schema(mcap_path, name), name, [d for d, _ in items])
+        fast = M._decode_cdr(None, name, mat)
+        for k in slow:
+            assert np.array_equal(np.asarray(slow[k], float), np.asarray(fast[k], float).reshape(slow[k].shape))
+
+
+def _schema(path, name):
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+    return next(sc for sc in s.schemas.values() if sc.name == name)
+
+
+def test_cdr_encoding_matches_mcap_ros2_encoder(log):
+    """Our vectorised CDR bytes equal mcap_ros2's own serialisation of the same message."""
+    from mcap_ros2._dynamic import serialize_dynamic
+    schemas, _channels, _md, streams = M.encode_log(log)
+    for (name, _enc, data), (_lt, pay) in zip(schemas, streams):
+        if name == M.SCHEMA_TRUTH:
+            continue
+        enc = serialize_dynamic(name, data.decode())[name]
+        dec = DecoderFactory().decoder_for("cdr", _schema_obj(name, data))
+        for k in (0, len(pay) // 2, len(pay) - 1):
+            obj = dec(pay[k].tobytes())
+            assert enc(obj) == pay[k].tobytes(), name
+
+
+def _schema_obj(name, data):
+    from mcap.records import Schema
+    return Schema(id=1, name=name, encoding="ros2msg", data=data)
+
+
+def test_rep145_static_imu_reads_plus_g_on_ros_z(tmp_path):
+    log = make_log(static=True)
+    p = tmp_path / "static.mcap"
+    M.write_mcap(log, p)
+    with open(p, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        zs = [m.linear_acceleration.z for _s, _c, _m, m in r.iter_decoded_messages(topics="/imu/data")]
+        first = next(r.iter_decoded_messages(topics="/imu/data"))[3]
+    assert len(zs) == len(log.imu.t)
+    assert np.allclose(zs, 9.8)
+    assert first.orientation_covariance[0] == -1.0
+    assert first.header.frame_id == "imu_link"
+    back = M.read_mcap(p)
+    assert np.allclose(back.imu.accel, [0.0, 0.0, -9.8])
+
+
+def test_enu_covariance_and_frames(tmp_path):
+    """A NED covariance with distinct N/E/D variances lands in the right ENU slots; velocity and
+    magnetic field are converted too."""
+    base = make_log(dur=5.0)
+    m = len(base.gps.t)
+    cov = np.zeros((m, 3, 3))
+    cov[:] = [[1.0, 0.25, 0.5], [0.25, 4.0, -0.75], [0.5, -0.75, 9.0]]   # NN=1, EE=4, DD=9
+    vel = np.tile([1.0, 2.0, 3.0], (m, 1))                               # N, E, D
+    gps = Gps(t=base.gps.t, lat=base.gps.lat, lon=base.gps.lon, h=base.gps.h, pos_cov=cov, vel=vel,
+              vel_cov=cov * 0.01)
+    mag = Mag(t=base.mag.t, field=np.tile([2e-5, 1e-6, 4e-5], (len(base.mag.t), 1)))
+    log = base.with_(gps=gps, mag=mag)
+    p = tmp_path / "enu.mcap"
+    M.write_mcap(log, p)
+    with open(p, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        fix = next(r.iter_decoded_messages(topics="/gps/fix"))[3]
+        tw = next(r.iter_decoded_messages(topics="/gps/vel"))[3]
+        mg = next(r.iter_decoded_messages(topics="/imu/mag"))[3]
+    c = np.array(fix.position_covariance).reshape(3, 3)
+    assert c[0, 0] == 4.0 and c[1, 1] == 1.0 and c[2, 2] == 9.0       # E E, N N, U U
+    assert c[0, 1] == 0.25 and c[0, 2] == 0.75 and c[1, 2] == -0.5   # EN = NE, EU = -ED, NU = -ND
+    assert fix.position_covariance_type == 3 and fix.status.status == 0 and fix.status.service == 1
+    assert abs(fix.latitude - np.degrees(log.gps.lat[0])) < 1e-12
+    li = tw.twist.twist.linear
+    assert (li.x, li.y, li.z) == (2.0, 1.0, -3.0)
+    vc = np.array(tw.twist.covariance).reshape(6, 6)
+    assert vc[0, 0] == 0.04 and vc[1, 1] == 0.01 and vc[2, 2] == 0.09 and not vc[3:, :].any()
+    assert (mg.magnetic_field.x, mg.magnetic_field.y, mg.magnetic_field.z) == (2e-5, -1e-6, -4e-5)
+    back = M.read_mcap(p)
+    _close(back.gps.pos_cov, cov)
+    _close(back.gps.vel, vel)
+
+
+def test_diagonal_and_unknown_covariance(tmp_path):
+    base = make_log(dur=4.0)
+    m = len(base.gps.t)
+    cov = np.tile(np.diag([1.0, 2.0, 3.0]), (m, 1, 1))
+    cov[1] = np.nan
+    log = base.with_(gps=Gps(t=base.gps.t, lat=base.gps.lat, lon=base.gps.lon, h=base.gps.h, pos_cov=cov))
+    p = tmp_path / "d.mcap"
+    M.write_mcap(log, p)
+    with open(p, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        types = [m.position_covariance_type for *_x, m in r.iter_decoded_messages(topics="/gps/fix")]
+    assert types == [2, 0, 2, 2]
+    back = M.read_mcap(p)
+    assert np.isnan(back.gps.pos_cov[1]).all() and np.allclose(back.gps.pos_cov[0], np.diag([1.0, 2.0, 3.0]))
+    assert back.gps.vel is None
+
+
+def test_engine_mcap_writer_gives_same_messages(log, mcap_path, tmp_path):
+    p = tmp_path / "ref.mcap"
+    M.write_mcap(log, p, engine="mcap")
+    _h1, s1, a = _all_messages(mcap_path)
+    _h2, s2, b = _all_messages(p)
+    assert a == b
+    assert s1.statistics.message_count == s2.statistics.message_count
+    assert_logs_equal(M.read_mcap(p), M.read_mcap(mcap_path))
+
+
+def test_truncated_file_keeps_complete_chunks(tmp_path):
+    log = make_log(dur=60.0)
+    p = tmp_path / "full.mcap"
+    M.write_mcap(log, p, chunk_size=64 * 1024)
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    back = M.read_mcap(cut)
+    n = len(back.imu.t)
+    assert 0 < n < len(log.imu.t)
+    assert any("truncated" in w for w in back.meta["warnings"])
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
+    assert back.t0_ns == T0 and back.meta["scenario"] == "static"     # metadata precedes the chunks
+
+
+def test_corrupted_chunk_is_detected(tmp_path, log):
+    """A flipped byte in a later chunk: CRC/decompression failure is caught, the chunks before it
+    are kept, a warning is recorded; in the first chunk: LogError (no IMU data), no traceback."""
+    p = tmp_path / "ok.mcap"
+    M.write_mcap(log, p, chunk_size=32 * 1024)
+    with open(p, "rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    assert len(cis) > 4
+    for k, expect_error in ((len(cis) // 2, False), (0, True)):
+        data = bytearray(p.read_bytes())
+        data[cis[k].chunk_start_offset + cis[k].chunk_length // 2] ^= 0xFF
+        bad = tmp_path / f"bad{k}.mcap"
+        bad.write_bytes(bytes(data))
+        if expect_error:
+            with pytest.raises(LogError):
+                M.read_mcap(bad)
+            continue
+        back = M.read_mcap(bad)
+        assert any("damaged or truncated" in w for w in back.meta["warnings"])
+        n = len(back.imu.t)
+        assert 0 < n < len(log.imu.t)
+        np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
+
+
+def test_not_mcap_and_empty(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"this is not an mcap file at all")
+    with pytest.raises(LogError, match="bad magic"):
+        read_log(p)
+    e = tmp_path / "empty.mcap"
+    e.write_bytes(b"")
+    with pytest.raises(LogError, match="empty"):
+        read_log(e)
+
+
+def test_no_imu_channel_names_channels(tmp_path):
+    from mcap.writer import Writer
+    p = tmp_path / "noimu.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("foo.Bar", "jsonschema", b"{}")
+        cid = w.register_channel("/foo", "json", sid)
+        w.add_message(cid, log_time=1, publish_time=1, data=b"{}")
+        w.finish()
+    with pytest.raises(LogError, match=r"/foo \(foo.Bar\)"):
+        M.read_mcap(p)
+
+
+def test_no_fix_rows_dropped_and_duplicates(tmp_path, log):
+    """status < 0 rows are dropped; an exact duplicate IMU message is dropped; the mcap_ros2
+    fallback is used for messages of unequal length (different frame_id)."""
+    from mcap.writer import Writer
+    schemas, channels, _md, streams = M.encode_log(log)
+    imu_lt, imu_pay = streams[0]
+    fix_lt, fix_pay = streams[1]
+    fix_pay = fix_pay.copy()
+    rec = fix_pay.view(M.layout(M.SCHEMA_FIX, 3))[:, 0]
+    rec["status"][2] = -1
+    p = tmp_path / "odd.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        for name, enc, data in schemas[:2]:
+            w.register_schema(name, enc, data)
+        w.register_channel("/imu", "cdr", 1)
+        w.register_channel("/fix", "cdr", 2)
+        for k in range(len(imu_lt)):
+            w.add_message(1, log_time=int(imu_lt[k]), publish_time=0, data=imu_pay[k].tobytes())
+            if k == 5:
+                w.add_message(1, log_time=int(imu_lt[k]), publish_time=0, data=imu_pay[k].tobytes())
+        other = M.new_payloads(M.SCHEMA_FIX, "antenna", 1, fix_lt[:1] + 500_000_000)
+        other["latitude"] = 10.0
+        for k in range(len(fix_lt)):
+            w.add_message(2, log_time=int(fix_lt[k]), publish_time=0, data=fix_pay[k].tobytes())
+        w.add_message(2, log_time=int(fix_lt[0]) + 1, publish_time=0, data=other.tobytes())
+        w.finish()
+    back = M.read_mcap(p)
+    assert len(back.imu.t) == len(log.imu.t)
+    assert back.meta["gps_dropped_no_fix"] == 1
+    assert len(back.gps.t) == len(log.gps.t)        # one dropped, one extra
+    assert np.isclose(np.degrees(back.gps.lat[1]), 10.0)
+    assert back.t0_ns == int(imu_lt[0]) and back.time_base == "unix"   # no insgps metadata
+
+
+def test_fixed_width_numbers_are_lossless_and_match_python():
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.standard_normal(20000) * 10.0 ** rng.integers(-30, 30, 20000),
+                        [0.0, -0.0, 0.5, 1e-5, 123.0, 2.0 ** -1074, 1.7976931348623157e308, 9.5, 0.1]])
+    txt = M.format_e16(x)
+    big = txt.shape[1] == 24
+    assert [r.tobytes().decode() for r in txt] == [M._e16_text(v, big) for v in x.tolist()]
+    back = M.parse_e16(txt)
+    assert np.array_equal(back, x) and np.array_equal(np.signbit(back), np.signbit(x))
+    assert [json.loads(r.tobytes()) for r in txt[:100]] == x[:100].tolist()
+    y = np.array([1.5, np.nan, -np.inf])
+    assert [r.tobytes().decode().strip() for r in M.format_e16(y)] == ["1.5000000000000000e+00", "null", "null"]
+
+
+def test_truth_generic_json_fallback(log):
+    """The json.loads path (for foreign JSON) and the vectorised path agree."""
+    ns = np.rint(log.truth.t * 1e9).astype(np.int64) + T0
+    mat = M.encode_truth_json(log.truth, ns)
+    fast = M.decode_json_block(mat)
+    slow = M._decode_json_list([r.tobytes() for r in mat])
+    assert fast is not None and set(fast) == set(slow)
+    for k in fast:
+        assert np.array_equal(np.asarray(fast[k], float), np.asarray(slow[k], float))
+    bad = mat.copy()
+    bad[7, 30] = ord("x")
+    assert M.decode_json_block(bad) is None
