@@ -24,6 +24,24 @@ opposite turn), static (at rest), profile FILE (a TOML list of segments, see for
 
 
 class _Group(click.Group):
+    """Every user-facing failure is one line on stderr and an exit code, never a traceback."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(args=args, prog_name=prog_name or "insgps", complete_var=complete_var,
+                              standalone_mode=False, **extra)
+        except click.exceptions.Exit as e:
+            sys.exit(e.exit_code)
+        except click.ClickException as e:
+            click.echo(f"insgps: error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("insgps: aborted", err=True)
+            sys.exit(1)
+        except BrokenPipeError:
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
@@ -92,6 +110,9 @@ def _positive(ctx, param, value):
               help="IMU error preset: ideal, thesis, consumer, tactical, navigation.")
 @click.option("--thesis-bias-mode", type=click.Choice(["constant", "per_sample"]), default=None,
               help="With --preset thesis: bias drawn once per run (constant, default) or at every sample.")
+@click.option("--no-scale-misalignment", is_flag=True,
+              help="Leave out the preset's scale-factor and misalignment errors (the 15-state filter does not "
+              "estimate them, so they make its bias states and NEES inconsistent).")
 @click.option("--gps-preset", default=None, help="GPS noise preset: thesis (0.1 m, 0.1 m/s) or realistic "
               "(2/2/4 m, 0.1 m/s). Default: thesis for --preset thesis, else realistic.")
 @click.option("--gps-sigma-pos", callback=_parse_triple, help="GPS position sigma N,E,D [m] (overrides the preset).")
@@ -120,7 +141,7 @@ def _positive(ctx, param, value):
 @click.option("--heading", type=float, help="Start heading [deg from north] (default 0).")
 @click.option("--speed", type=float, help="Start ground speed [m/s] (default per scenario).")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
-def generate(scenario, profile_file, output, preset, thesis_bias_mode, gps_preset, gps_sigma_pos, gps_sigma_vel,
+def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_misalignment, gps_preset, gps_sigma_pos, gps_sigma_vel,
              lever_arm, outages, seed, duration, imu_rate, gps_rate, mag_rate, mag_noise, no_mag, truth_rate,
              imu_sampling, lat, lon, height, heading, speed, force):
     """Simulate SCENARIO and write a log with exact ideal IMU data, sensor errors, GPS fixes,
@@ -150,6 +171,9 @@ def generate(scenario, profile_file, output, preset, thesis_bias_mode, gps_prese
         if preset != "thesis":
             raise UsageError("--thesis-bias-mode applies to --preset thesis only")
         spec = dataclasses.replace(spec, thesis_bias_mode=thesis_bias_mode)
+    if no_scale_misalignment:
+        spec = dataclasses.replace(spec, gyro_scale_factor=0.0, accel_scale_factor=0.0, gyro_misalignment=0.0,
+                                   accel_misalignment=0.0)
     gps_name = gps_preset or ("thesis" if preset in ("thesis", "ideal") else "realistic")
     gspec = gnss.get_gps_preset(gps_name)
     over = {"rate": gps_rate}
@@ -277,6 +301,8 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         _check_output(summary_json, force)
 
     log = read_log(log_path)
+    if log.meta.get("warnings"):  # e.g. a truncated MCAP read up to its last complete chunk: say so
+        click.echo(f"insgps: warning: {log_path}: {'; '.join(map(str, log.meta['warnings']))}", err=True)
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
