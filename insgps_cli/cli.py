@@ -126,7 +126,7 @@ def _positive(ctx, param, value):
 @click.option("--gps-rate", type=float, default=1.0, show_default=True, callback=_positive,
               help="GPS rate [Hz]; must divide the IMU rate.")
 @click.option("--mag-rate", type=float, default=None, callback=_positive,
-              help="Magnetometer rate [Hz] (default: the IMU rate).")
+              help="Magnetometer rate [Hz] (default: the IMU rate up to 100 Hz, else the largest divisor of it below 100 Hz).")
 @click.option("--mag-noise", type=float, default=None, help="Magnetometer white noise sigma [µT] (default 0 for "
               "thesis, 0.1 otherwise).")
 @click.option("--no-mag", is_flag=True, help="Do not write a magnetometer stream.")
@@ -189,7 +189,7 @@ def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_
     mspec = None
     if not no_mag:
         mspec = gnss.get_mag_preset("thesis" if preset in ("thesis", "ideal") else "realistic")
-        mover = {"rate": mag_rate or imu_rate}
+        mover = {"rate": mag_rate or imu_rate / math.ceil(imu_rate / 100.0 - 1e-9)}
         if mag_noise is not None:
             mover["noise"] = (mag_noise * 1e-6,) * 3
         mspec = dataclasses.replace(mspec, **mover)

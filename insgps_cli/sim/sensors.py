@@ -44,7 +44,6 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
-from scipy.signal import lfilter
 
 from ..errors import ConfigError, UsageError
 
@@ -413,15 +412,11 @@ def _gauss_markov(sigma: float, tau: float, dt, b0: float, nu: np.ndarray) -> np
     """Exact discrete first-order GM at N+1 points (SPEC §5.2) separated by the N steps ``dt``.
 
     b[0] = b0, b[k+1] = a_k b[k] + σ sqrt(1 − a_k²) ν_k with a_k = exp(−dt_k/τ). ``dt`` is a float
-    (uniform steps: one scipy.signal.lfilter call) or an (N,) array (exact block-wise closed form,
-    one numpy pass per block of at most 30 time constants; no per-sample loop)."""
+    or an (N,) array; exact block-wise closed form, one numpy pass per block of at most 30 time
+    constants, no per-sample loop (and no scipy.signal, whose import alone costs ~1.4 s here)."""
     n = len(nu)
     if np.ndim(dt) == 0:
-        a = math.exp(-dt / tau)
-        x = np.empty(n + 1)
-        x[0] = b0
-        np.multiply(nu, sigma * math.sqrt(-math.expm1(-2.0 * dt / tau)), out=x[1:])
-        return lfilter([1.0], [1.0, -a], x)
+        dt = np.full(n, float(dt))
     u = sigma * np.sqrt(-np.expm1(-2.0 * dt / tau)) * nu
     # b[k+1] = P_k (b_start + Σ_{j≤k} u_j / P_j), P_k = Π_{i≤k} a_i = exp(−e_k), in blocks of bounded e.
     out = np.empty(n + 1)

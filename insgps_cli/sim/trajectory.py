@@ -335,10 +335,18 @@ class TrajectoryModel:
         dth = np.empty((n, 3))
         dv = np.empty((n, 3))
         xg, wg = np.polynomial.legendre.leggauss(nodes)
+        # latitude and height change by ~1e-7 rad and centimetres over one IMU step: evaluate them at
+        # the interval edges and interpolate linearly to the nodes (error ~ lat'' dt^2/8 ~ 1e-12 rad,
+        # far below what the earth-rate and gravity terms can feel); everything else is analytic
+        # (only for IMU-like steps of at most 0.05 s; longer intervals evaluate the ODE at every node)
+        fast = n > 0 and float(np.max(np.diff(t_edges))) <= 0.05
+        if fast:
+            lat_e, _, h_e = self.position(t_edges)
         for s0 in range(0, n, chunk):
             s1 = min(n, s0 + chunk)
             a, b = t_edges[s0:s1], t_edges[s0 + 1:s1 + 1]
-            f, w = self._quad(a, b, xg, wg)
+            edges = (lat_e[s0:s1], lat_e[s0 + 1:s1 + 1], h_e[s0:s1], h_e[s0 + 1:s1 + 1]) if fast else None
+            f, w = self._quad(a, b, xg, wg, edges=edges)
             dv[s0:s1], dth[s0:s1] = f, w
         # intervals straddling a breakpoint: integrate each smooth piece separately
         # (an interval may hold several breakpoints: cut it at all of them)
@@ -353,21 +361,35 @@ class TrajectoryModel:
                 dv[k], dth[k] = f.sum(axis=0), w.sum(axis=0)
         return dth, dv
 
-    def _quad(self, a, b, xg, wg, side="right"):
+    def _quad(self, a, b, xg, wg, edges=None):
         half = 0.5 * (b - a)
         mid = 0.5 * (b + a)
-        tn = mid[:, None] + half[:, None] * xg[None, :]          # (m, 8) nodes
-        f, w = self.imu_rates(tn)
+        tn = mid[:, None] + half[:, None] * xg[None, :]          # (m, nodes) nodes
+        if edges is None:
+            f, w = self.imu_rates(tn)
+        else:
+            la, lb, ha, hb = edges
+            frac = 0.5 * (1.0 + xg)[None, :]
+            lat = la[:, None] + (lb - la)[:, None] * frac
+            h = ha[:, None] + (hb - ha)[:, None] * frac
+            k = self.kin(tn)
+            v, acc = _vel_acc(k)
+            cbn = rotation.euler_to_dcm(k["r"], k["p"], k["psi"])
+            f, w = ideal_imu_from_dcm(lat, h, v, acc, cbn, _omega_nb_b(k))
         return (np.einsum("j,mjk->mk", wg, f) * half[:, None],
                 np.einsum("j,mjk->mk", wg, w) * half[:, None])
 
 
 def ideal_imu_from_state(lat, h, vel, acc, quat, omega_nb_b):
     """f_ib^b = C_n^b [a + (2 w_ie + w_en) x v - g],  w_ib^b = C_n^b (w_ie + w_en) + w_nb^b."""
+    return ideal_imu_from_dcm(lat, h, vel, acc, rotation.quat_to_dcm(quat), omega_nb_b)
+
+
+def ideal_imu_from_dcm(lat, h, vel, acc, cbn, omega_nb_b):
+    """As :func:`ideal_imu_from_state` with the attitude given as C_b^n."""
     wie = earth.earth_rate_ned(lat)
     wen = earth.transport_rate_ned(lat, h, vel)
     g = earth.gravity_ned(lat, h)
-    cbn = rotation.quat_to_dcm(quat)
     f_n = acc + np.cross(2.0 * wie + wen, vel) - g
     f_b = np.einsum("...ji,...j->...i", cbn, f_n)
     w_b = np.einsum("...ji,...j->...i", cbn, wie + wen) + omega_nb_b
