@@ -1,0 +1,663 @@
+"""The Rerun recording (.rrd) writer, its default blueprint, and read-back helpers for tests.
+
+Entity layout (time index ``time`` = int64 ns since the log start, i.e. round(t * 1e9) of the Log's
+float seconds; only ``send_columns`` is used for time series, styles are static):
+
+* ``/position/{north,east,down}/{truth,<est>,gps}``      NED metres relative to the reference point
+  (first truth sample, else first GPS fix, else the first epoch of the first estimator);
+* ``/velocity/{north,east,down}/{truth,<est>,gps}``      m/s;
+* ``/attitude/{roll,pitch,yaw}/{truth,<est>}``           deg (yaw wrapped to (-180, 180]);
+* ``/bias/accel/{x,y,z}/{truth,<est>}`` m/s^2, ``/bias/gyro/{x,y,z}/{truth,<est>}`` deg/h;
+* ``/error/<est>/{position,velocity}/{n,e,d}``, ``/error/<est>/attitude/{roll,pitch,yaw}`` and
+  ``/error/<est>/bias/{accel,gyro}/{x,y,z}``: one entity, three series ``[error, +3σ, −3σ]``
+  (m, m/s, deg, m/s^2, deg/h); without a σ the entity has the error alone;
+* ``/innovation/<est>/{pos_n,pos_e,pos_d,vel_n,vel_e,vel_d}``: ``[ν, +3√S, −3√S]`` at the fixes
+  where the component exists; ``/innovation/<est>/nis``: ``[NIS, χ²(2.5 %, dof), χ²(97.5 %, dof)]``;
+  ``/innovation/<est>/rejected``: NIS of the fixes the gate rejected (points);
+* ``/nees/<est>``: ``[NEES, lower, upper]`` (or NEES alone without bounds);
+* ``/map/truth``, ``/map/gps``, ``/map/<est>`` static tracks (GeoLineStrings / GeoPoints, degrees),
+  ``/map/<est>/marker`` a moving GeoPoints marker;
+* ``/world`` (ViewCoordinates.FRD: X north, Y east, Z down), ``/world/truth_path``, ``/world/gps``,
+  ``/world/<est>/path`` static, ``/world/<est>/body`` Transform3D columns (translation NED,
+  quaternion xyzw of C_b^n) with ``/world/<est>/body/{box,axes}`` static. The two moving markers
+  (``/map/<est>/marker``, ``/world/<est>/body``) are written at <= min(10 Hz, max_rate_hz).
+
+One entity per source and plot (not one k-series entity per plot) so that sources with different
+time bases (truth, GPS, an estimator that starts after alignment) need no resampling. The error,
+innovation, NIS and NEES plots share one time base and are one entity with k series each.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import time as _time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import earth, rotation
+
+__all__ = ["write_recording", "make_blueprint", "read_scalar_series", "read_component",
+           "read_properties", "estimator_colors", "entity_name"]
+
+RAD2DEG = 180.0 / math.pi
+RADS2DEGH = RAD2DEG * 3600.0          # rad/s -> deg/h
+
+TRUTH_COLOR = [200, 200, 200]
+GPS_COLOR = [0, 170, 0]
+SIGMA_COLOR = [255, 90, 90, 150]      # ±3σ / ±3√S lines: semi-transparent red
+BOUND_COLOR = [255, 200, 40, 170]     # χ² bounds: semi-transparent amber
+REJECT_COLOR = [255, 40, 40]
+PALETTE = [
+    [30, 120, 255],    # blue
+    [255, 150, 30],    # orange
+    [220, 60, 200],    # magenta
+    [0, 200, 200],     # cyan
+    [150, 110, 255],   # violet
+    [230, 220, 50],    # yellow
+    [140, 90, 40],     # brown
+    [255, 110, 150],   # pink
+]
+
+NED_AXES = (("north", "n"), ("east", "e"), ("down", "d"))
+ATT_AXES = ("roll", "pitch", "yaw")
+XYZ = ("x", "y", "z")
+MARKER_RATE_HZ = 10.0                 # moving map marker and 3D body pose (display only)
+INNOV_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")
+
+
+def entity_name(name: str) -> str:
+    """An estimator name as one entity path part (letters, digits, '_', '-', '.')."""
+    s = re.sub(r"[^A-Za-z0-9_.\-]", "_", str(name))
+    return s or "_"
+
+
+def estimator_colors(names) -> dict[str, list[int]]:
+    return {n: PALETTE[i % len(PALETTE)] for i, n in enumerate(names)}
+
+
+def _ns(t) -> np.ndarray:
+    return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+
+
+def _stride(t, max_rate_hz) -> int:
+    """Index stride that brings the series' median rate down to <= max_rate_hz (None: 1)."""
+    if max_rate_hz is None or t is None or len(t) < 2:
+        return 1
+    if max_rate_hz <= 0:
+        raise ValueError(f"max_rate_hz must be positive, not {max_rate_hz}")
+    dt = float(np.median(np.diff(np.asarray(t, dtype=float))))
+    if not np.isfinite(dt) or dt <= 0:
+        return 1
+    return max(1, int(math.ceil((1.0 / dt) / max_rate_hz - 1e-9)))
+
+
+def _get(obj, name):
+    v = getattr(obj, name, None)
+    return None if v is None else v
+
+
+def _arr(v, ncols=None):
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=np.float64)
+    if ncols is not None and (a.ndim != 2 or a.shape[1] < ncols):
+        return None
+    return a
+
+
+class _Writer:
+    def __init__(self, rec, max_rate_hz):
+        import rerun as rr
+        self.rr = rr
+        self.rec = rec
+        self.max_rate_hz = max_rate_hz
+        self.entities: set[str] = set()
+        self.rows = 0
+        self.scalars = 0
+        self.series: dict[str, int] = {}
+
+    # -- static ------------------------------------------------------------------------------
+    def static(self, path, *archetypes):
+        for a in archetypes:
+            self.rec.log(path, a, static=True)
+        self.entities.add(path)
+
+    def lines(self, path, names, colors, widths=None):
+        names = list(names)
+        if widths is None:
+            widths = [1.5] * len(names)
+        self.static(path, self.rr.SeriesLines(colors=colors, names=names, widths=widths))
+
+    def points(self, path, names, colors, markers="cross", sizes=4.0):
+        self.static(path, self.rr.SeriesPoints(colors=colors, names=list(names), markers=markers,
+                                               marker_sizes=sizes))
+
+    # -- temporal ----------------------------------------------------------------------------
+    def time_column(self, t_ns):
+        return self.rr.TimeColumn("time", duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]"))
+
+    def scalars_(self, path, t_ns, values):
+        """send_columns of Scalars; values (N,) or (N, k). Returns the number of rows."""
+        v = np.ascontiguousarray(values, dtype=np.float64)
+        if v.ndim == 1:
+            v = v[:, None]
+        if len(t_ns) == 0:
+            return 0
+        self.rec.send_columns(path, indexes=[self.time_column(t_ns)],
+                              columns=self.rr.Scalars.columns(scalars=v))
+        self.entities.add(path)
+        self.rows += len(t_ns)
+        self.scalars += v.size
+        self.series[path] = v.shape[1]
+        return len(t_ns)
+
+    def decimate(self, t, *arrays):
+        """(t_ns, *arrays) strided for display; arrays may be None."""
+        s = _stride(t, self.max_rate_hz)
+        t = np.asarray(t, dtype=float)
+        out = [_ns(t[::s])]
+        for a in arrays:
+            out.append(None if a is None else np.asarray(a)[::s])
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+def _reference(log, results):
+    tr = getattr(log, "truth", None)
+    if tr is not None and len(tr.t):
+        return float(tr.lat[0]), float(tr.lon[0]), float(tr.h[0])
+    gps = getattr(log, "gps", None)
+    if gps is not None and len(gps.t):
+        return float(gps.lat[0]), float(gps.lon[0]), float(gps.h[0])
+    for r in results:
+        if len(r.t):
+            return float(r.lat[0]), float(r.lon[0]), float(r.h[0])
+    return 0.0, 0.0, 0.0
+
+
+def _ned(lat, lon, h, ref):
+    return earth.geodetic_to_local_ned(np.asarray(lat, float), np.asarray(lon, float),
+                                       np.asarray(h, float), *ref)
+
+
+def _euler_deg(q):
+    r, p, y = rotation.quat_to_euler(np.asarray(q, float))
+    return np.column_stack([r, p, rotation.wrap_angle(y)]) * RAD2DEG
+
+
+def _latlon_deg(lat, lon):
+    return np.column_stack([np.asarray(lat, float) * RAD2DEG,
+                            np.asarray(rotation.wrap_angle(np.asarray(lon, float)), float) * RAD2DEG])
+
+
+def _body_scale(extent_m):
+    """Display scale of the vehicle box: life-size (4 x 2 x 1 m) up to a 200 m run, then 1% of it."""
+    return float(np.clip(extent_m / 200.0, 1.0, 200.0))
+
+
+def _track_stride(n, max_vertices=5000):
+    return max(1, int(math.ceil(n / max_vertices)))
+
+
+def _write_all(w: _Writer, log, results, errors, colors):
+    rr = w.rr
+    ref = _reference(log, results)
+    truth = getattr(log, "truth", None)
+    gps = getattr(log, "gps", None)
+    est = [(entity_name(r.name), r) for r in results]
+
+    # ---- truth ---------------------------------------------------------------------------------
+    if truth is not None and len(truth.t):
+        t_ns, lat, lon, h, vel, q = w.decimate(truth.t, truth.lat, truth.lon, truth.h, truth.vel, truth.quat)
+        ned = _ned(lat, lon, h, ref)
+        for j, (ax, _) in enumerate(NED_AXES):
+            w.lines(f"/position/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
+            w.scalars_(f"/position/{ax}/truth", t_ns, ned[:, j])
+            w.lines(f"/velocity/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
+            w.scalars_(f"/velocity/{ax}/truth", t_ns, vel[:, j])
+        eul = _euler_deg(q)
+        for j, ax in enumerate(ATT_AXES):
+            w.lines(f"/attitude/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
+            w.scalars_(f"/attitude/{ax}/truth", t_ns, eul[:, j])
+        for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
+            b = _arr(getattr(truth, field, None), 3)
+            if b is None:
+                continue
+            b = b[:: _stride(truth.t, w.max_rate_hz)] * scale
+            for j, ax in enumerate(XYZ):
+                w.lines(f"/bias/{kind}/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
+                w.scalars_(f"/bias/{kind}/{ax}/truth", t_ns, b[:, j])
+        # map + 3D (static, decimated to a bounded vertex count)
+        k = _track_stride(len(truth.t))
+        w.static("/map/truth", rr.GeoLineStrings(lat_lon=[_latlon_deg(truth.lat[::k], truth.lon[::k])],
+                                                 radii=rr.Radius.ui_points(1.5), colors=[TRUTH_COLOR]))
+        ned_full = _ned(truth.lat[::k], truth.lon[::k], truth.h[::k], ref)
+        w.static("/world/truth_path", rr.LineStrips3D([ned_full.astype(np.float32)], colors=[TRUTH_COLOR],
+                                                      radii=rr.Radius.ui_points(1.0)))
+
+    # ---- GPS -------------------------------------------------------------------------------------
+    if gps is not None and len(gps.t):
+        t_ns, lat, lon, h = w.decimate(gps.t, gps.lat, gps.lon, gps.h)
+        ned = _ned(lat, lon, h, ref)
+        for j, (ax, _) in enumerate(NED_AXES):
+            w.points(f"/position/{ax}/gps", ["GPS"], [GPS_COLOR])
+            w.scalars_(f"/position/{ax}/gps", t_ns, ned[:, j])
+        gv = _arr(getattr(gps, "vel", None), 3)
+        if gv is not None:
+            gv = gv[:: _stride(gps.t, w.max_rate_hz)]
+            for j, (ax, _) in enumerate(NED_AXES):
+                ok = np.isfinite(gv[:, j])
+                if ok.any():
+                    w.points(f"/velocity/{ax}/gps", ["GPS"], [GPS_COLOR])
+                    w.scalars_(f"/velocity/{ax}/gps", t_ns[ok], gv[ok, j])
+        k = _track_stride(len(gps.t), 20000)
+        w.static("/map/gps", rr.GeoPoints(lat_lon=_latlon_deg(gps.lat[::k], gps.lon[::k]),
+                                          radii=rr.Radius.ui_points(1.5), colors=[GPS_COLOR]))
+        ned_all = _ned(gps.lat[::k], gps.lon[::k], gps.h[::k], ref)
+        w.static("/world/gps", rr.Points3D(ned_all.astype(np.float32), colors=[GPS_COLOR],
+                                           radii=rr.Radius.ui_points(2.5)))
+
+    # ---- estimators ----------------------------------------------------------------------------
+    w.static("/world", rr.ViewCoordinates.FRD)
+    ned_extent = 0.0
+    for r in results:
+        if len(r.t):
+            k = _track_stride(len(r.t), 500)
+            e = _ned(r.lat[::k], r.lon[::k], r.h[::k], ref)
+            ned_extent = max(ned_extent, float(np.max(np.ptp(e, axis=0))))
+    for en, r in est:
+        c = colors[r.name]
+        if len(r.t) == 0:
+            continue
+        t_ns, lat, lon, h, vel, q = w.decimate(r.t, r.lat, r.lon, r.h, r.vel, r.quat)
+        ned = _ned(lat, lon, h, ref)
+        for j, (ax, _) in enumerate(NED_AXES):
+            w.lines(f"/position/{ax}/{en}", [r.name], [c])
+            w.scalars_(f"/position/{ax}/{en}", t_ns, ned[:, j])
+            w.lines(f"/velocity/{ax}/{en}", [r.name], [c])
+            w.scalars_(f"/velocity/{ax}/{en}", t_ns, vel[:, j])
+        eul = _euler_deg(q)
+        for j, ax in enumerate(ATT_AXES):
+            w.lines(f"/attitude/{ax}/{en}", [r.name], [c])
+            w.scalars_(f"/attitude/{ax}/{en}", t_ns, eul[:, j])
+        s = _stride(r.t, w.max_rate_hz)
+        for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
+            b = _arr(getattr(r, field, None), 3)
+            if b is None:
+                continue
+            b = b[::s] * scale
+            for j, ax in enumerate(XYZ):
+                w.lines(f"/bias/{kind}/{ax}/{en}", [r.name], [c])
+                w.scalars_(f"/bias/{kind}/{ax}/{en}", t_ns, b[:, j])
+        # map: static track + moving marker
+        k = _track_stride(len(r.t))
+        w.static(f"/map/{en}", rr.GeoLineStrings(lat_lon=[_latlon_deg(r.lat[::k], r.lon[::k])],
+                                                 radii=rr.Radius.ui_points(2.0), colors=[c]))
+        # moving markers (map, 3D body) at <= MARKER_RATE_HZ: they only follow the time cursor
+        mrate = MARKER_RATE_HZ if w.max_rate_hz is None else min(MARKER_RATE_HZ, w.max_rate_hz)
+        ms = _stride(r.t, mrate)
+        tm_ns = _ns(np.asarray(r.t, float)[::ms])
+        ll = _latlon_deg(r.lat[::ms], r.lon[::ms])
+        w.rec.send_columns(f"/map/{en}/marker", indexes=[w.time_column(tm_ns)],
+                           columns=rr.GeoPoints.columns(positions=ll, radii=np.full(len(ll), -5.0, np.float32),
+                                                        colors=np.tile(np.asarray(c, np.uint8), (len(ll), 1))))
+        w.entities.add(f"/map/{en}/marker")
+        w.rows += len(ll)
+        # 3D: static path + moving body
+        w.static(f"/world/{en}/path", rr.LineStrips3D([_ned(r.lat[::k], r.lon[::k], r.h[::k], ref).astype(np.float32)],
+                                                      colors=[c], radii=rr.Radius.ui_points(1.0)))
+        qn = rotation.quat_normalize(np.asarray(r.quat, float)[::ms])
+        ned_m = _ned(r.lat[::ms], r.lon[::ms], r.h[::ms], ref)
+        w.rec.send_columns(f"/world/{en}/body", indexes=[w.time_column(tm_ns)],
+                           columns=rr.Transform3D.columns(translation=ned_m.astype(np.float32),
+                                                          quaternion=rotation.quat_to_xyzw(qn).astype(np.float32)))
+        w.entities.add(f"/world/{en}/body")
+        w.rows += len(tm_ns)
+        hs = _body_scale(ned_extent) * np.array([2.0, 1.0, 0.5])
+        w.static(f"/world/{en}/body/box", rr.Boxes3D(half_sizes=[hs], colors=[c + [140]], fill_mode="solid"))
+        w.static(f"/world/{en}/body/axes", rr.Arrows3D(vectors=np.diag([2.0 * hs[0]] * 3),
+                                                       colors=[[255, 0, 0], [0, 255, 0], [0, 0, 255]]))
+
+        # ---- innovations ----------------------------------------------------------------------
+        inn = getattr(r, "innovations", None)
+        if inn is not None and len(getattr(inn, "t", ())):
+            _write_innovations(w, en, r.name, c, inn)
+
+    # ---- errors vs truth (computed by metrics at full rate) ----------------------------------
+    if errors:
+        for name, es in errors.items():
+            if es is None:
+                continue
+            c = colors.get(name, PALETTE[0])
+            _write_errors(w, entity_name(name), name, c, es)
+
+
+def _envelope(w, path, label, color, t_ns, err, sig):
+    if sig is not None:
+        w.lines(path, [label, "+3σ", "−3σ"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
+        w.scalars_(path, t_ns, np.column_stack([err, 3.0 * sig, -3.0 * sig]))
+    else:
+        w.lines(path, [label], [color], [1.5])
+        w.scalars_(path, t_ns, err)
+
+
+def _write_errors(w, en, name, color, es):
+    t = _get(es, "t")
+    if t is None or len(t) == 0:
+        return
+    s = _stride(t, w.max_rate_hz)
+    t_ns = _ns(np.asarray(t, float)[::s])
+    groups = [
+        ("position", "pos", "sigma_pos", [a[1] for a in NED_AXES], 1.0),
+        ("velocity", "vel", "sigma_vel", [a[1] for a in NED_AXES], 1.0),
+        ("attitude", "att", "sigma_att", list(ATT_AXES), RAD2DEG),
+        ("bias/accel", "bias_accel", "sigma_bias_accel", list(XYZ), 1.0),
+        ("bias/gyro", "bias_gyro", "sigma_bias_gyro", list(XYZ), RADS2DEGH),
+    ]
+    for group, field, sfield, axes, scale in groups:
+        e = _arr(_get(es, field), 3)
+        if e is None or len(e) != len(t):
+            continue
+        sg = _arr(_get(es, sfield), 3)
+        if sg is not None and len(sg) != len(t):
+            sg = None
+        e = e[::s] * scale
+        if field == "att":
+            e = rotation.wrap_angle(e / RAD2DEG) * RAD2DEG
+        sg = None if sg is None else sg[::s] * scale
+        for j, ax in enumerate(axes):
+            _envelope(w, f"/error/{en}/{group}/{ax}", f"{name} error", color, t_ns, e[:, j],
+                      None if sg is None else sg[:, j])
+
+    nees, nt = _get(es, "nees"), _get(es, "nees_t")
+    if nees is not None and nt is not None and len(nees) == len(nt) and len(nt):
+        s = _stride(nt, w.max_rate_hz)
+        tn = _ns(np.asarray(nt, float)[::s])
+        v = np.asarray(nees, float)[::s]
+        b = _get(es, "nees_bounds")
+        path = f"/nees/{en}"
+        if b is not None and len(b) == 2:
+            w.lines(path, ["NEES", "lower 95%", "upper 95%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
+            w.scalars_(path, tn, np.column_stack([v, np.full_like(v, float(b[0])), np.full_like(v, float(b[1]))]))
+        else:
+            w.lines(path, ["NEES"], [color])
+            w.scalars_(path, tn, v)
+
+
+def _write_innovations(w, en, name, color, inn):
+    from scipy.stats import chi2
+
+    t = np.asarray(inn.t, float)
+    s = _stride(t, w.max_rate_hz)
+    idx = np.arange(len(t))[::s]
+    nu = _arr(getattr(inn, "nu", None), 6)
+    sd = _arr(getattr(inn, "s_diag", None), 6)
+    if nu is not None:
+        for j, comp in enumerate(INNOV_NAMES):
+            v = nu[idx, j]
+            ok = np.isfinite(v)
+            if not ok.any():
+                continue
+            path = f"/innovation/{en}/{comp}"
+            if sd is not None:
+                bound = 3.0 * np.sqrt(np.clip(sd[idx, j], 0.0, None))
+                w.lines(path, ["innovation", "+3√S", "−3√S"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
+                w.scalars_(path, _ns(t[idx][ok]), np.column_stack([v[ok], bound[ok], -bound[ok]]))
+            else:
+                w.lines(path, ["innovation"], [color])
+                w.scalars_(path, _ns(t[idx][ok]), v[ok])
+    nis = getattr(inn, "nis", None)
+    if nis is None:
+        return
+    nis = np.asarray(nis, float)[idx]
+    dof = getattr(inn, "dof", None)
+    dof = np.full(len(idx), 6, int) if dof is None else np.asarray(dof)[idx].astype(int)
+    ok = np.isfinite(nis) & (dof > 0)
+    if ok.any():
+        lo = chi2.ppf(0.025, dof[ok])
+        hi = chi2.ppf(0.975, dof[ok])
+        path = f"/innovation/{en}/nis"
+        w.lines(path, ["NIS", "χ² 2.5%", "χ² 97.5%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
+        w.scalars_(path, _ns(t[idx][ok]), np.column_stack([nis[ok], lo, hi]))
+    acc = getattr(inn, "accepted", None)
+    if acc is not None:
+        rej = ok & ~np.asarray(acc, bool)[idx]
+        if rej.any():
+            path = f"/innovation/{en}/rejected"
+            w.points(path, ["rejected"], [REJECT_COLOR], markers="cross", sizes=6.0)
+            w.scalars_(path, _ns(t[idx][rej]), nis[rej])
+
+
+# --------------------------------------------------------------------------------------------
+def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
+                   bias_error=None, nees_names=()):
+    """The default blueprint: one tab per topic, every time-series view showing the whole run."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    full = rrb.TimeAxis(view_range=rr.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                end=rrb.TimeRangeBoundary.infinite()))
+    legend = rrb.PlotLegend(corner="RightTop", visible=True)
+
+    def ts(origin, name, contents="$origin/**", legend_on=True):
+        return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, axis_x=full,
+                                  plot_legend=legend if legend_on else rrb.PlotLegend(visible=False))
+
+    tabs = [
+        rrb.MapView(origin="/map", name="Map", zoom=15.0),
+        rrb.Spatial3DView(origin="/world", name="3D (NED)"),
+        rrb.Vertical(*[ts(f"/position/{ax}", f"{ax.capitalize()} [m]") for ax, _ in NED_AXES], name="Position"),
+        rrb.Vertical(*[ts(f"/velocity/{ax}", f"v {ax} [m/s]") for ax, _ in NED_AXES], name="Velocity"),
+        rrb.Vertical(*[ts(f"/attitude/{ax}", f"{ax.capitalize()} [deg]") for ax in ATT_AXES], name="Attitude"),
+    ]
+    if has_biases:
+        tabs.append(rrb.Grid(*[ts(f"/bias/accel/{ax}", f"accel bias {ax} [m/s²]") for ax in XYZ],
+                             *[ts(f"/bias/gyro/{ax}", f"gyro bias {ax} [deg/h]") for ax in XYZ],
+                             grid_columns=3, name="Biases"))
+    bias_error = bias_error or {}
+    if error_names:
+        per = []
+        for n in error_names:
+            en = entity_name(n)
+            views = [ts(f"/error/{en}/position/{a}", f"{n}: {a.upper()} error [m] ±3σ", legend_on=False)
+                     for _, a in NED_AXES]
+            views += [ts(f"/error/{en}/velocity/{a}", f"{n}: v{a.upper()} error [m/s] ±3σ", legend_on=False)
+                      for _, a in NED_AXES]
+            views += [ts(f"/error/{en}/attitude/{a}", f"{n}: {a} error [deg] ±3σ", legend_on=False)
+                      for a in ATT_AXES]
+            kinds = bias_error.get(n, ())
+            if "accel" in kinds:
+                views += [ts(f"/error/{en}/bias/accel/{a}", f"{n}: accel bias {a} error [m/s²] ±3σ",
+                             legend_on=False) for a in XYZ]
+            if "gyro" in kinds:
+                views += [ts(f"/error/{en}/bias/gyro/{a}", f"{n}: gyro bias {a} error [deg/h] ±3σ",
+                             legend_on=False) for a in XYZ]
+            grid = rrb.Grid(*views, grid_columns=3, name=f"{n} errors")
+            if n in nees_names:
+                nrows = len(views) // 3
+                per.append(rrb.Vertical(grid, ts(f"/nees/{en}", f"{n}: NEES [-] with 95% bounds"),
+                                        row_shares=[nrows, 1], name=n))
+            else:
+                per.append(rrb.Vertical(grid, name=n))
+        tabs.append(rrb.Tabs(*per, name="Errors") if len(per) > 1 else rrb.Vertical(*per, name="Errors"))
+    if innov_names:
+        per = []
+        for n in innov_names:
+            en = entity_name(n)
+            views = [ts(f"/innovation/{en}/{c}", f"{n}: {c} innovation [{'m' if c.startswith('pos') else 'm/s'}] ±3√S",
+                        legend_on=False) for c in INNOV_NAMES]
+            grid = rrb.Grid(*views, grid_columns=3)
+            nis = ts(f"/innovation/{en}", f"{n}: NIS [-] with 95% χ² bounds, rejected fixes ×",
+                     contents=["$origin/nis", "$origin/rejected"])
+            per.append(rrb.Vertical(grid, nis, row_shares=[2, 1], name=n))
+        tabs.append(rrb.Tabs(*per, name="Innovations") if len(per) > 1 else rrb.Vertical(*per, name="Innovations"))
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=2),   # "Position" (by name only works for views)
+                         rrb.TimePanel(state="collapsed"), collapse_panels=False)
+
+
+def _clean_props(props: dict) -> dict:
+    out = {}
+    for k, v in (props or {}).items():
+        key = re.sub(r"[^A-Za-z0-9_]", "_", str(k))
+        if v is None:
+            continue
+        if isinstance(v, (bool, np.bool_)):
+            out[key] = bool(v)
+        elif isinstance(v, (int, np.integer)):
+            out[key] = int(v)
+        elif isinstance(v, (float, np.floating)):
+            out[key] = float(v)
+        else:
+            out[key] = str(v)
+    return out
+
+
+def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.0,
+                    application_id="insgps", recording_id=None) -> dict[str, Any]:
+    """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically).
+
+    ``errors``: optional {estimator name: metrics.ErrorSeries} (full rate; decimated here for display).
+    ``props``: recording properties (strings/numbers) stored under ``/__properties/insgps``.
+    ``max_rate_hz``: display rate limit of the plotted series (index striding); None = full rate.
+    An existing file at ``path`` is replaced (the caller checks --force). Returns stats.
+    """
+    import rerun as rr
+    from .io.atomic import atomic_output
+
+    t_start = _time.perf_counter()
+    results = list(results or [])
+    errors = dict(errors or {})
+    names = [r.name for r in results]
+    colors = estimator_colors(names)
+    for n in errors:
+        colors.setdefault(n, PALETTE[len(colors) % len(PALETTE)])
+
+    bias_error = {}
+    for n, es in errors.items():
+        kinds = [k for k, f in (("accel", "bias_accel"), ("gyro", "bias_gyro")) if _arr(_get(es, f), 3) is not None]
+        bias_error[n] = kinds
+    truth = getattr(log, "truth", None)
+    has_biases = any(getattr(r, "bias_accel", None) is not None or getattr(r, "bias_gyro", None) is not None
+                     for r in results) or (truth is not None and (truth.bias_accel is not None
+                                                                  or truth.bias_gyro is not None))
+    bp = make_blueprint(
+        names, has_truth=truth is not None, has_gps=getattr(log, "gps", None) is not None,
+        has_biases=has_biases,
+        error_names=[n for n, es in errors.items() if es is not None and _get(es, "t") is not None],
+        innov_names=[r.name for r in results if getattr(r, "innovations", None) is not None
+                     and len(r.innovations.t)],
+        bias_error=bias_error,
+        nees_names=[n for n, es in errors.items() if es is not None and _get(es, "nees") is not None],
+    )
+
+    prev_strict = rr.strict_mode()
+    rr.set_strict_mode(True)
+    try:
+        with atomic_output(path, force=True) as tmp:
+            rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
+            try:
+                rec.set_log_time_enabled(False)
+                rec.save(str(tmp), default_blueprint=bp)
+                src = (getattr(log, "meta", None) or {}).get("source")
+                label = ", ".join(names) if names else "log"
+                rec.send_recording_name(f"{label} on {Path(str(src)).name}" if src else label)
+                if getattr(log, "time_base", "relative") == "unix" and int(getattr(log, "t0_ns", 0) or 0) > 0:
+                    rec.send_recording_start_time_nanos(int(log.t0_ns))
+                p = _clean_props(props)
+                if p:
+                    rec.send_property("insgps", rr.AnyValues(**p))
+                w = _Writer(rec, max_rate_hz)
+                _write_all(w, log, results, errors, colors)
+            finally:
+                rec.disconnect()
+        size = os.path.getsize(path)
+    finally:
+        rr.set_strict_mode(prev_strict)
+    return {"path": str(path), "entities": len(w.entities), "rows": int(w.rows), "scalars": int(w.scalars),
+            "bytes": int(size), "seconds": round(_time.perf_counter() - t_start, 3),
+            "max_rate_hz": max_rate_hz}
+
+
+# --------------------------------------------------------------------------------------------
+# read-back (golden tests)
+def _list_values(col) -> np.ndarray:
+    """A list<...> arrow column (one list per row) -> (rows, k) float64."""
+    import pyarrow as pa
+
+    col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    lens = col.value_lengths().to_numpy(zero_copy_only=False)
+    flat = col.flatten()
+    while pa.types.is_fixed_size_list(flat.type) or pa.types.is_list(flat.type):
+        inner = flat.type.list_size if pa.types.is_fixed_size_list(flat.type) else None
+        flat = flat.flatten()
+        if inner is not None:
+            lens = lens * inner
+    vals = flat.to_numpy(zero_copy_only=False).astype(np.float64)
+    if len(lens) == 0:
+        return np.zeros((0, 0))
+    k = int(lens.max()) if len(lens) else 0
+    if np.all(lens == k):
+        return vals.reshape(len(lens), k)
+    out = np.full((len(lens), k), np.nan)
+    off = np.concatenate([[0], np.cumsum(lens)])
+    for i in range(len(lens)):
+        out[i, : lens[i]] = vals[off[i]:off[i + 1]]
+    return out
+
+
+def read_component(path, entity_path=None, component="Scalars:scalars", contents="/**", timeline="time"):
+    """{entity: (t_ns int64 (N,), values (N, k) float64)} for one temporal component, sorted by time.
+
+    Nested components (e.g. ``Transform3D:quaternion``, a list of fixed-size 4-vectors) come out
+    as (N, 4). With ``entity_path`` only that entity is returned, as a tuple (KeyError if absent).
+    """
+    from rerun.chunk import RrdReader
+
+    parts: dict[str, list] = {}
+    flt = RrdReader(str(path)).stream().filter(content=entity_path if entity_path else contents,
+                                                  is_static=False, components=component)
+    for ch in flt:
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        if component not in names or timeline not in names:
+            continue
+        t = rb.column(names.index(timeline)).cast("int64").to_numpy(zero_copy_only=False)
+        v = _list_values(rb.column(names.index(component)))
+        parts.setdefault(str(ch.entity_path), []).append((t, v))
+    out = {}
+    for ep, lst in parts.items():
+        t = np.concatenate([a for a, _ in lst]).astype(np.int64)
+        k = max(v.shape[1] for _, v in lst)
+        v = np.concatenate([np.pad(v, ((0, 0), (0, k - v.shape[1])), constant_values=np.nan) for _, v in lst])
+        o = np.argsort(t, kind="stable")
+        out[ep] = (t[o], v[o])
+    if entity_path is not None:
+        key = entity_path if entity_path.startswith("/") else "/" + entity_path
+        return out[key]
+    return out
+
+
+def read_scalar_series(path, contents="/**") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{entity_path: (t_ns int64 (N,), values (N, k) float64)} of every Scalars entity (time-sorted)."""
+    return read_component(path, None, "Scalars:scalars", contents=contents)
+
+
+def read_properties(path, name="insgps") -> dict[str, Any]:
+    """The recording properties written under ``/__properties/<name>`` (scalars unwrapped)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, Any] = {}
+    for ch in RrdReader(str(path)).stream().filter(content=f"/__properties/{name}"):
+        d = ch.to_record_batch().to_pydict()
+        for k, v in d.items():
+            if k.startswith("rerun.controls"):
+                continue
+            x = v[-1] if v else None
+            if isinstance(x, list) and len(x) == 1:
+                x = x[0]
+            out[k] = x
+    return out

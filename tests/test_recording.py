@@ -1,0 +1,281 @@
+"""Tests of the Rerun writer: decoded data, time base, decimation, quaternion order, properties, atomicity."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+pytest.importorskip("rerun")
+
+from insgps_cli import earth, recording, rotation  # noqa: E402
+from insgps_cli.estimators.base import Innovations, Result  # noqa: E402
+from insgps_cli.log import Gps, Imu, Log, Truth  # noqa: E402
+
+DT = 0.01          # 100 Hz
+T_END = 60.0
+LAT0, LON0, H0 = np.deg2rad(47.4), np.deg2rad(8.5), 500.0
+
+
+def _straight_line(rng):
+    """60 s at 100 Hz: 10 m/s heading 30°, slow roll/pitch wobble, with truth biases."""
+    t = np.arange(0.0, T_END, DT)
+    n = len(t)
+    yaw = np.deg2rad(30.0)
+    vel = np.tile([10.0 * np.cos(yaw), 10.0 * np.sin(yaw), 0.0], (n, 1))
+    ned = vel * t[:, None]
+    rm, rn = earth.radii(LAT0)
+    lat = LAT0 + ned[:, 0] / (rm + H0)
+    lon = LON0 + ned[:, 1] / ((rn + H0) * np.cos(LAT0))
+    h = H0 - ned[:, 2]
+    roll = 0.02 * np.sin(0.3 * t)
+    pitch = 0.01 * np.cos(0.2 * t)
+    q = rotation.euler_to_quat(roll, pitch, np.full(n, yaw))
+    truth = Truth(t=t, lat=lat, lon=lon, h=h, vel=vel, quat=q,
+                  bias_accel=np.tile([0.01, -0.02, 0.03], (n, 1)),
+                  bias_gyro=np.tile([1e-5, -2e-5, 3e-5], (n, 1)))
+    imu = Imu(t=t, gyro=rng.normal(0, 1e-3, (n, 3)), accel=rng.normal(0, 1e-2, (n, 3)) + [0, 0, -9.81])
+    tg = t[::100]                                   # 1 Hz, 60 fixes
+    ig = np.arange(0, n, 100)
+    gvel = vel[ig] + rng.normal(0, 0.05, (len(ig), 3))
+    gvel[5] = np.nan                                # one fix without velocity
+    gps = Gps(t=tg, lat=lat[ig] + rng.normal(0, 1e-7, len(ig)), lon=lon[ig] + rng.normal(0, 1e-7, len(ig)),
+              h=h[ig] + rng.normal(0, 1.0, len(ig)), vel=gvel)
+    return Log(imu=imu, gps=gps, truth=truth, t0_ns=1_700_000_000_000_000_000, time_base="unix",
+               meta={"source": "synthetic.mcap"})
+
+
+def _fake_result(name, log, rng, scale):
+    tr = log.truth
+    n = len(tr.t)
+    drift = scale * rng.normal(0, 1.0, (n, 3)).cumsum(axis=0) * 1e-3
+    rm, rn = earth.radii(tr.lat)
+    lat = tr.lat + drift[:, 0] / (rm + tr.h)
+    lon = tr.lon + drift[:, 1] / ((rn + tr.h) * np.cos(tr.lat))
+    h = tr.h - drift[:, 2]
+    dq = rotation.rotvec_to_quat(rng.normal(0, 1e-3 * scale, (n, 3)))
+    q = rotation.quat_normalize(rotation.quat_multiply(dq, tr.quat))
+    sigma = np.abs(rng.normal(1.0, 0.1, (n, 15))) * scale + 0.01
+    m = len(log.gps.t)
+    nu = rng.normal(0, 1.0, (m, 6))
+    nu[5, 3:] = np.nan
+    s_diag = np.abs(rng.normal(2.0, 0.2, (m, 6)))
+    dof = np.where(np.isnan(nu).any(axis=1), 3, 6)
+    nis = np.nansum(nu ** 2 / s_diag, axis=1)
+    accepted = np.ones(m, bool)
+    accepted[[7, 21]] = False
+    inn = Innovations(t=log.gps.t.copy(), nu=nu, s_diag=s_diag, nis=nis, dof=dof, accepted=accepted)
+    return Result(name=name, t=tr.t.copy(), lat=lat, lon=lon, h=h, vel=tr.vel + drift * 0.1, quat=q,
+                  bias_accel=tr.bias_accel + rng.normal(0, 1e-3, (n, 3)),
+                  bias_gyro=tr.bias_gyro + rng.normal(0, 1e-6, (n, 3)),
+                  sigma=sigma, innovations=inn)
+
+
+def _errors(res, log):
+    tr = log.truth
+    ned_e = earth.geodetic_to_local_ned(res.lat, res.lon, res.h, LAT0, LON0, H0)
+    ned_t = earth.geodetic_to_local_ned(tr.lat, tr.lon, tr.h, LAT0, LON0, H0)
+    er = np.column_stack(rotation.quat_to_euler(res.quat))
+    et = np.column_stack(rotation.quat_to_euler(tr.quat))
+    nees_t = log.gps.t
+    return SimpleNamespace(  # duck-typed like metrics.ErrorSeries; sigma_bias_gyro deliberately absent
+        t=res.t, pos=ned_e - ned_t, vel=res.vel - tr.vel, att=rotation.wrap_angle(er - et),
+        sigma_pos=res.sigma[:, 0:3], sigma_vel=res.sigma[:, 3:6], sigma_att=res.sigma[:, 6:9] * 1e-3,
+        bias_accel=res.bias_accel - tr.bias_accel, sigma_bias_accel=res.sigma[:, 9:12] * 1e-2,
+        bias_gyro=res.bias_gyro - tr.bias_gyro,
+        nees=np.linspace(5, 25, len(nees_t)), nees_t=nees_t, nees_bounds=(6.26, 27.49))
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    rng = np.random.default_rng(7)
+    log = _straight_line(rng)
+    results = [_fake_result("ekf-closed", log, rng, 1.0), _fake_result("ins", log, rng, 3.0)]
+    errors = {r.name: _errors(r, log) for r in results}
+    return log, results, errors
+
+
+PROPS = {"tool_version": "0.1.0", "command": "insgps run x.mcap -o out.rrd", "seed": 42,
+         "config_toml": "[ekf]\nsigma_pos = 1.5\n", "input_sha256": "ab" * 32, "dt": 0.01}
+
+
+@pytest.fixture(scope="module")
+def written(scenario, tmp_path_factory):
+    log, results, errors = scenario
+    p = tmp_path_factory.mktemp("rrd") / "run.rrd"
+    stats = recording.write_recording(p, log, results, errors=errors, props=PROPS, max_rate_hz=30.0,
+                                      recording_id="test-run")
+    return p, stats, recording.read_scalar_series(p)
+
+
+def test_entities_exist(written):
+    p, stats, series = written
+    assert p.exists() and stats["bytes"] == p.stat().st_size > 0
+    expected = ["/position/north/truth", "/position/north/ekf-closed", "/position/north/ins",
+                "/position/north/gps", "/velocity/down/gps", "/attitude/yaw/ins",
+                "/bias/accel/x/truth", "/bias/gyro/z/ekf-closed",
+                "/error/ekf-closed/position/n", "/error/ins/attitude/yaw", "/error/ins/bias/accel/y",
+                "/error/ins/bias/gyro/x",
+                "/innovation/ins/pos_n", "/innovation/ins/vel_d", "/innovation/ins/nis",
+                "/innovation/ins/rejected", "/nees/ekf-closed"]
+    missing = [e for e in expected if e not in series]
+    assert not missing, missing
+    assert stats["entities"] >= len(expected)
+    assert not any(k.startswith("/log_time") for k in series)
+
+
+def test_values_roundtrip(written, scenario):
+    p, _, series = written
+    log, results, errors = scenario
+    r = results[0]
+    stride = 4                                  # 100 Hz -> <= 30 Hz: ceil(100/30) = 4
+    t_ns, v = series["/position/north/ekf-closed"]
+    ned = earth.geodetic_to_local_ned(r.lat, r.lon, r.h, log.truth.lat[0], log.truth.lon[0], log.truth.h[0])
+    np.testing.assert_allclose(v[:, 0], ned[::stride, 0], rtol=0, atol=1e-9)
+    assert v.shape[1] == 1
+    # truth starts at the reference point
+    assert series["/position/east/truth"][1][0, 0] == pytest.approx(0.0, abs=1e-9)
+    # error with its ±3σ columns
+    t_e, e = series["/error/ekf-closed/position/e"]
+    es = errors["ekf-closed"]
+    assert e.shape[1] == 3
+    np.testing.assert_allclose(e[:, 0], es.pos[::stride, 1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(e[:, 1], 3.0 * es.sigma_pos[::stride, 1])
+    np.testing.assert_array_equal(e[:, 2], -3.0 * es.sigma_pos[::stride, 1])
+    # attitude in degrees
+    _, a = series["/attitude/roll/ins"]
+    roll = rotation.quat_to_euler(results[1].quat)[0]
+    np.testing.assert_allclose(a[:, 0], np.rad2deg(roll[::stride]), atol=1e-9)
+    # gyro bias in deg/h; no σ for it -> the error entity has one series
+    _, bg = series["/bias/gyro/y/truth"]
+    np.testing.assert_allclose(bg[:, 0], -2e-5 * 180 / np.pi * 3600, rtol=1e-12)
+    assert series["/error/ins/bias/gyro/x"][1].shape[1] == 1
+    assert series["/error/ins/bias/accel/x"][1].shape[1] == 3
+
+
+def test_time_base_and_decimation(written):
+    _, _, series = written
+    t_ns, _ = series["/position/north/ekf-closed"]
+    assert t_ns.dtype == np.int64
+    assert t_ns[0] == 0
+    d = np.diff(t_ns)
+    assert np.all(d == 4 * 10_000_000)          # decimation x dt, exact integer ns
+    assert len(t_ns) == len(range(0, 6000, 4))
+    for ent in ("/error/ins/velocity/d", "/attitude/pitch/truth", "/bias/accel/z/ins"):
+        t, _ = series[ent]
+        assert np.median(np.diff(t)) * 1e-9 >= 1.0 / 30.0 - 1e-12
+    # GPS at 1 Hz is below the limit: all 60 fixes kept, at whole seconds
+    tg, _ = series["/position/down/gps"]
+    np.testing.assert_array_equal(tg, np.arange(60) * 1_000_000_000)
+    # the fix without velocity is skipped in the velocity plot and the innovation plot
+    assert len(series["/velocity/north/gps"][0]) == 59
+    assert len(series["/innovation/ins/vel_e"][0]) == 59
+    assert len(series["/innovation/ins/pos_e"][0]) == 60
+
+
+def test_innovation_nis_and_rejected(written, scenario):
+    from scipy.stats import chi2
+
+    _, _, series = written
+    inn = scenario[1][1].innovations
+    t, v = series["/innovation/ins/nis"]
+    assert v.shape == (60, 3)
+    np.testing.assert_allclose(v[:, 0], inn.nis)
+    np.testing.assert_allclose(v[:, 1], chi2.ppf(0.025, inn.dof))
+    np.testing.assert_allclose(v[:, 2], chi2.ppf(0.975, inn.dof))
+    assert v[5, 2] == pytest.approx(chi2.ppf(0.975, 3))       # the 3-dof fix
+    tr, vr = series["/innovation/ins/rejected"]
+    np.testing.assert_array_equal(tr, [7_000_000_000, 21_000_000_000])
+    np.testing.assert_allclose(vr[:, 0], inn.nis[[7, 21]])
+    _, ip = series["/innovation/ins/pos_d"]
+    np.testing.assert_allclose(ip[:, 1], 3 * np.sqrt(inn.s_diag[:, 2]))
+    _, nees = series["/nees/ekf-closed"]
+    assert nees.shape[1] == 3 and np.all(nees[:, 1] == 6.26) and np.all(nees[:, 2] == 27.49)
+
+
+def test_full_rate(scenario, tmp_path):
+    log, results, errors = scenario
+    p = tmp_path / "full.rrd"
+    recording.write_recording(p, log, results[:1], errors=None, max_rate_hz=None)
+    series = recording.read_scalar_series(p, contents="/position/**")
+    assert all(k.startswith("/position/") for k in series)
+    t, v = series["/position/north/ekf-closed"]
+    assert len(t) == 6000
+    np.testing.assert_array_equal(t, np.round(log.truth.t * 1e9).astype(np.int64))
+    assert not any(k.startswith("/error") for k in recording.read_scalar_series(p))
+
+
+def test_quaternion_xyzw(written, scenario):
+    p, _, _ = written
+    r = scenario[1][0]
+    t, qx = recording.read_component(p, "/world/ekf-closed/body", "Transform3D:quaternion")
+    ms = 10                                     # moving markers at <= 10 Hz
+    assert qx.shape == (len(range(0, 6000, ms)), 4)
+    np.testing.assert_array_equal(t, np.arange(0, 6000, ms) * 10_000_000)
+    expect = rotation.quat_to_xyzw(r.quat[::ms])
+    np.testing.assert_allclose(qx, expect, atol=1e-6)
+    # the stored quaternion (xyzw) rotates body -> NED: scipy gives our C_b^n
+    c = Rotation.from_quat(qx[:50]).as_matrix()
+    np.testing.assert_allclose(c, rotation.quat_to_dcm(r.quat[:500:ms]), atol=1e-6)
+    # not the scalar-first array read as xyzw
+    assert not np.allclose(qx, r.quat[::ms], atol=1e-3)
+    _, tr = recording.read_component(p, "/world/ekf-closed/body", "Transform3D:translation")
+    _, north = recording.read_scalar_series(p, "/position/north/ekf-closed")["/position/north/ekf-closed"]
+    np.testing.assert_allclose(tr[::2, 0], north[::5, 0], atol=1e-3)  # float32; common samples: every 20th
+
+
+def test_properties(written):
+    p, _, _ = written
+    props = recording.read_properties(p)
+    for k, v in PROPS.items():
+        assert props[k] == v, k
+
+
+def test_map_marker_degrees(written, scenario):
+    p, _, _ = written
+    r = scenario[1][1]
+    _, ll = recording.read_component(p, "/map/ins/marker", "GeoPoints:positions")
+    np.testing.assert_allclose(ll[:, 0], np.rad2deg(r.lat[::10]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ll[:, 1], np.rad2deg(r.lon[::10]), rtol=0, atol=1e-12)
+
+
+def test_failed_write_leaves_no_file(scenario, tmp_path, monkeypatch):
+    log, results, errors = scenario
+    calls = {"n": 0}
+    real = recording._Writer.scalars_
+
+    def boom(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            raise RuntimeError("disk on fire")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(recording._Writer, "scalars_", boom)
+    out = tmp_path / "bad.rrd"
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        recording.write_recording(out, log, results, errors=errors)
+    assert calls["n"] == 10
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_replaces_existing_atomically(scenario, tmp_path):
+    log, results, _ = scenario
+    out = tmp_path / "r.rrd"
+    out.write_bytes(b"old")
+    recording.write_recording(out, log, results[:1], max_rate_hz=5.0)
+    assert out.read_bytes()[:4] == b"RRF2"
+    assert [x.name for x in tmp_path.iterdir()] == ["r.rrd"]
+
+
+def test_no_truth_no_gps(scenario, tmp_path):
+    log, results, _ = scenario
+    bare = log.with_(truth=None, gps=None)
+    r = results[0]
+    out = tmp_path / "bare.rrd"
+    recording.write_recording(out, bare, [r], max_rate_hz=10.0)
+    series = recording.read_scalar_series(out)
+    assert "/position/north/truth" not in series and "/position/north/gps" not in series
+    _, v = series["/position/north/ekf-closed"]
+    assert v[0, 0] == pytest.approx(0.0, abs=1e-9)      # reference = first estimator epoch
