@@ -25,7 +25,8 @@ from ..config import FilterConfig
 from ..log import Log
 from ..mechanization import step_b
 from .base import Innovations, InitialState, Result
-from .error_model import discretize, gps_model, noise_gqg, system_matrix
+from ..rotation import quat_to_dcm_s
+from .error_model import discretize, gps_model, noise_gqg, skew3, system_matrix
 
 MODES = ("closed", "open", "none")
 
@@ -87,6 +88,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     disc = cfg.q_discretization
     feedback = mode == "closed"
     eye15 = np.eye(15)
+    eye3 = np.eye(3)
 
     th_l = th.tolist()
     vv_l = vv.tolist()
@@ -114,10 +116,10 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         prev_th, prev_dv = cth, cdv
         # --- covariance propagation with F at the start of the step (on the corrected solution in open loop)
         lat, _, h, vn, ve, vd = s_prev[:6]
-        cbn = rotation.quat_to_dcm(np.asarray(s_prev[6:10]))
+        cbn = np.array(quat_to_dcm_s(*s_prev[6:10])).reshape(3, 3)
         if mode == "open":
             vn, ve, vd = vn - dx[3], ve - dx[4], vd - dx[5]
-            cbn = (eye15[:3, :3] + rotation.skew(dx[6:9])) @ cbn
+            cbn = (eye3 + skew3(dx[6], dx[7], dx[8])) @ cbn
         f_b = np.array(cdv) / dt
         f_n = cbn @ f_b
         F = system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g)
@@ -132,7 +134,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
                 j += 1
                 continue
             lat, lon, h, vn, ve, vd = s[:6]
-            cbn = rotation.quat_to_dcm(np.asarray(s[6:10]))
+            cbn = np.array(quat_to_dcm_s(*s[6:10])).reshape(3, 3)
             vel = np.array([vn, ve, vd])
             wie_n, wie_d, wen_n, wen_e, wen_d = earth.rates_s(lat, h, vn, ve)
             w_in = np.array([wie_n + wen_n, wen_e, wie_d + wen_d])

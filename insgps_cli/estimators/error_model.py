@@ -81,14 +81,19 @@ def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro):
     Q = np.zeros((15, 15))
     Q[3:6, 3:6] = (cbn * q_accel) @ cbn.T
     Q[6:9, 6:9] = (cbn * q_gyro) @ cbn.T
-    Q[9:12, 9:12] = np.diag(q_bias_accel)
-    Q[12:15, 12:15] = np.diag(q_bias_gyro)
+    i = np.arange(3)
+    Q[9 + i, 9 + i] = q_bias_accel
+    Q[12 + i, 12 + i] = q_bias_gyro
     return Q
+
+
+_DIAG = np.arange(15)
 
 
 def discretize(F, gqg, dt, method="trapezoid"):
     """(Phi, Q_d) with Phi = I + F dt and Q_d first order or trapezoidal (SPEC §5.3)."""
-    phi = np.eye(15) + F * dt
+    phi = F * dt
+    phi[_DIAG, _DIAG] += 1.0
     if method == "first":
         qd = gqg * dt
     else:

@@ -47,6 +47,9 @@ def atomic_output(path, force: bool = False, *, directory: bool = False) -> Iter
     try:
         if directory:
             tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)   # mkdtemp makes 0700; a normal folder follows the umask
         else:
             fd, name = tempfile.mkstemp(prefix=prefix, dir=parent)
             os.close(fd)
