@@ -306,7 +306,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
-    physical = physical_tuning(log.meta)
+    physical = physical_tuning(log.meta, log.imu)
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
     toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"
                                + (f" + {config_path}" if config_path else ""))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -15,15 +13,12 @@ from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 
 
-def _run(preset, duration, seed, tuning, names, unmodeled=False, user=None):
+def _run(preset, duration, seed, tuning, names, user=None):
     spec = sensors.get_preset(preset)
-    if preset == "tactical" and not unmodeled:
-        spec = dataclasses.replace(spec, gyro_scale_factor=0.0, accel_scale_factor=0.0, gyro_misalignment=0.0,
-                                   accel_misalignment=0.0)
     log = generate(scenario("circle", duration=duration), imu_rate=50, imu_spec=spec, preset_name=preset,
                    gps_spec=gnss.get_gps_preset("thesis" if preset == "thesis" else "realistic"), gps_preset="",
                    mag_spec=None, seed=seed)
-    doc, _ = config.resolve(tuning, user or {}, None, physical_tuning(log.meta))
+    doc, _ = config.resolve(tuning, user or {}, None, physical_tuning(log.meta, log.imu))
     cfg = config.to_si(doc)
     init = initial_state(log, cfg, None)
     out = {}
@@ -40,8 +35,8 @@ def tactical():
 
 
 def test_closed_loop_tactical_is_consistent(tactical):
-    """Physical tuning on a tactical log (no scale factor / misalignment, which 15 states cannot model):
-    RMS(error/sigma) per state in [0.5, 1.5] where the state is observable on a level circle, mean NIS
+    """Physical tuning on a tactical log (scale factor and misalignment included: the truth bias is the
+    total systematic error, which is what the 15 states can estimate): RMS(error/sigma) per state in [0.5, 1.5] where the state is observable on a level circle, mean NIS
     inside its chi-square band, final bias errors within 3 sigma."""
     _, out = tactical
     _, es, s = out["ekf-closed"]

@@ -48,8 +48,14 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
         mi = gnss.gps_epochs(t, mag_spec.rate)
         mag = gnss.simulate_mag(t[mi], state["quat"][mi], mag_spec, rng_mag)
     ti = np.arange(n + 1) if truth_rate is None else gnss.gps_epochs(t, truth_rate)
+    # the truth "bias" is the total systematic error of each output, b(t) + (S + M) x(t): the additive
+    # bias plus the scale-factor and misalignment terms on the true rate / specific force. That is
+    # what a 15-state filter's bias estimate converges to; the drawn S and M are in the metadata.
+    eye = np.eye(3)
+    bias_a = err.bias_accel + f_b @ (err.gain_accel - eye).T
+    bias_g = err.bias_gyro + w_b @ (err.gain_gyro - eye).T
     truth = Truth(t=t[ti], lat=state["lat"][ti], lon=state["lon"][ti], h=state["h"][ti], vel=state["vel"][ti],
-                  quat=state["quat"][ti], bias_accel=err.bias_accel[ti], bias_gyro=err.bias_gyro[ti])
+                  quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti])
     meta = {
         "source": "insgps generate", "generator": f"insgps {__version__}", "scenario": traj.name,
         "scenario_params": _jsonable(traj.params), "preset": preset_name, "gps_preset": gps_preset, "seed": int(seed),
@@ -83,7 +89,7 @@ def _jsonable(x):
     return x
 
 
-def physical_tuning(meta: dict) -> dict | None:
+def physical_tuning(meta: dict, imu_data=None) -> dict | None:
     """The 'physical' filter tuning (config tables, datasheet units) derived from a generated log's
     sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5)."""
     spec = meta.get("imu_error_spec")
@@ -116,6 +122,16 @@ def physical_tuning(meta: dict) -> dict | None:
             q_g = (bg / math.sqrt(12)) ** 2 * dt + (np.asarray(imu["arw"]) * math.pi / 180 / 60) ** 2
             imu["accel_psd"] = np.broadcast_to(q_a, (3,)).tolist()
             imu["gyro_psd"] = np.broadcast_to(q_g, (3,)).tolist()
+    # scale factor and misalignment act, for a 15-state filter, as extra bias of about (s, m) * |x|,
+    # with |x| the RMS specific force / rate of the log (g and 0.1 rad/s when no IMU data is given)
+    f_rms, w_rms = 9.80665, 0.1
+    if imu_data is not None and len(imu_data.t):
+        f_rms = float(np.sqrt(np.mean(np.sum(imu_data.accel ** 2, axis=1))))
+        w_rms = float(np.sqrt(np.mean(np.sum(imu_data.gyro ** 2, axis=1))))
+    sf_a = np.hypot(np.asarray(f("accel_scale_factor")) * 1e-6, np.asarray(f("accel_misalignment")) * 1e-3) * f_rms
+    sf_g = np.hypot(np.asarray(f("gyro_scale_factor")) * 1e-6, np.asarray(f("gyro_misalignment")) * 1e-3) * w_rms
+    imu["accel_turn_on_bias"] = np.hypot(np.asarray(imu["accel_turn_on_bias"]), sf_a / sensors.MG).tolist()
+    imu["gyro_turn_on_bias"] = np.hypot(np.asarray(imu["gyro_turn_on_bias"]), sf_g / sensors.DEG_PER_H).tolist()
     # P0 needs positive bias sigmas even for ideal sensors
     for k, floor in (("gyro_turn_on_bias", 0.01), ("accel_turn_on_bias", 0.01)):
         v = np.maximum(np.asarray(imu[k], dtype=float), floor)
