@@ -108,6 +108,10 @@ def _positive(ctx, param, value):
               help="Output log: FILE.mcap (ROS 2 messages, REP-103/145 frames) or a folder (CSV files in NED/FRD).")
 @click.option("--preset", default="tactical", show_default=True,
               help="IMU error preset: ideal, thesis, consumer, tactical, navigation.")
+@click.option("--sensors", "sensors_path", type=click.Path(dir_okay=False), default=None,
+              help="TOML with [imu], [gps] and [mag] tables in datasheet units (deg/√h, m/s/√h, deg/h, mg, ppm, "
+              "mrad; see formats/sensors.md); each table starts from --preset / --gps-preset unless it names "
+              "its own preset. Options given on the command line override the file.")
 @click.option("--thesis-bias-mode", type=click.Choice(["constant", "per_sample"]), default=None,
               help="With --preset thesis: bias drawn once per run (constant, default) or at every sample.")
 @click.option("--no-scale-misalignment", is_flag=True,
@@ -141,7 +145,7 @@ def _positive(ctx, param, value):
 @click.option("--heading", type=float, help="Start heading [deg from north] (default 0).")
 @click.option("--speed", type=float, help="Start ground speed [m/s] (default per scenario).")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
-def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_misalignment, gps_preset, gps_sigma_pos, gps_sigma_vel,
+def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_mode, no_scale_misalignment, gps_preset, gps_sigma_pos, gps_sigma_vel,
              lever_arm, outages, seed, duration, imu_rate, gps_rate, mag_rate, mag_noise, no_mag, truth_rate,
              imu_sampling, lat, lon, height, heading, speed, force):
     """Simulate SCENARIO and write a log with exact ideal IMU data, sensor errors, GPS fixes,
@@ -167,6 +171,19 @@ def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_
     traj = make_scenario(scenario, lat=rad(lat), lon=rad(lon), h=height, heading=rad(heading), speed=speed,
                          duration=duration, profile_path=profile_file)
     spec = sensors.get_preset(preset)
+    preset_label = preset
+    tables = {}
+    if sensors_path is not None:
+        from .config import load_toml
+        from .errors import ConfigError
+
+        tables = load_toml(sensors_path)
+        for k in tables:
+            if k not in ("imu", "gps", "mag"):
+                raise ConfigError(sensors_path, k, "unknown table (expected [imu], [gps], [mag])")
+        if "imu" in tables:
+            spec = sensors.spec_from_mapping({"preset": preset, **tables["imu"]}, sensors_path, section="imu")
+            preset_label = f"{tables['imu'].get('preset', preset)}+{os.path.basename(sensors_path)}"
     if thesis_bias_mode is not None:
         if preset != "thesis":
             raise UsageError("--thesis-bias-mode applies to --preset thesis only")
@@ -176,7 +193,11 @@ def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_
                                    accel_misalignment=0.0)
     gps_name = gps_preset or ("thesis" if preset in ("thesis", "ideal") else "realistic")
     gspec = gnss.get_gps_preset(gps_name)
-    over = {"rate": gps_rate}
+    src = click.get_current_context().get_parameter_source("gps_rate")
+    gps_rate_given = src == click.core.ParameterSource.COMMANDLINE
+    if "gps" in tables:
+        gspec = gnss.gps_spec_from_mapping({"preset": gps_name, **tables["gps"]}, sensors_path, section="gps")
+    over = {"rate": gps_rate} if (gps_rate_given or "rate" not in tables.get("gps", {})) else {}
     if gps_sigma_pos:
         over["sigma_pos"] = gps_sigma_pos
     if gps_sigma_vel:
@@ -188,19 +209,24 @@ def generate(scenario, profile_file, output, preset, thesis_bias_mode, no_scale_
     gspec = dataclasses.replace(gspec, **over)
     mspec = None
     if not no_mag:
-        mspec = gnss.get_mag_preset("thesis" if preset in ("thesis", "ideal") else "realistic")
+        mag_name = "thesis" if preset in ("thesis", "ideal") else "realistic"
+        mspec = gnss.get_mag_preset(mag_name)
         mover = {"rate": mag_rate or imu_rate / math.ceil(imu_rate / 100.0 - 1e-9)}
+        if "mag" in tables:
+            mspec = gnss.mag_spec_from_mapping({"preset": mag_name, **tables["mag"]}, sensors_path, section="mag")
+            if mag_rate is None and "rate" in tables["mag"]:
+                mover = {}
         if mag_noise is not None:
             mover["noise"] = (mag_noise * 1e-6,) * 3
         mspec = dataclasses.replace(mspec, **mover)
     t_start = time.monotonic()
-    log = gen(traj, imu_rate=imu_rate, imu_spec=spec, preset_name=preset, gps_spec=gspec, gps_preset=gps_name,
+    log = gen(traj, imu_rate=imu_rate, imu_spec=spec, preset_name=preset_label, gps_spec=gspec, gps_preset=gps_name,
               mag_spec=mspec, seed=seed, imu_sampling=imu_sampling, truth_rate=truth_rate)
     write_log(log, output, force=force)
     el = time.monotonic() - t_start
     click.echo(f"wrote {output}: {traj.name}, {log.imu.t[-1]:.1f} s, {len(log.imu.t)} IMU samples at {imu_rate:g} Hz, "
                f"{len(log.gps.t)} GPS fixes, {0 if log.mag is None else len(log.mag.t)} magnetometer samples, "
-               f"preset {preset}, seed {seed} ({el:.1f} s)")
+               f"preset {preset_label}, seed {seed} ({el:.1f} s)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -437,9 +463,11 @@ def _clean(x):
 
 
 def _fmt(v, w=9, p=3):
+    """A right-aligned number that never runs into its neighbour."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-".rjust(w)
-    return f"{v:{w}.{p}f}" if abs(v) < 1e5 else f"{v:{w}.3g}"
+    txt = f"{v:.{p}f}" if abs(v) < 10 ** (w - p - 3) else f"{v:.4g}"
+    return " " + txt.rjust(w - 1)
 
 
 def _print_summary(summaries):
