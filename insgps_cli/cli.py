@@ -296,12 +296,15 @@ class _Progress:
 @click.option("--gnss-outage", callback=_parse_outage_schedule, default=None, metavar="START:LENGTH[:PERIOD]",
               help="Remove GPS fixes in windows [START, START+LENGTH) (repeated every PERIOD s); the summary "
               "reports the drift in each window.")
+@click.option("--mechanization", type=click.Choice(["B", "A"], case_sensitive=False), default=None,
+              help="Strapdown algorithm for every estimator: B (increments with coning/sculling, the default) or "
+              "A (first order on rates, the thesis's); overrides [filter] mechanization.")
 @click.option("--summary-json", type=click.Path(), default=None, help="Write the summary numbers as JSON.")
 @click.option("--max-plot-rate", type=float, default=50.0, show_default=True,
               help="Decimate plotted series to at most this rate [Hz]; 0 = full rate. Statistics use all samples.")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           summary_json, max_plot_rate, force):
+           mechanization, summary_json, max_plot_rate, force):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
     LOG is an MCAP file or a CSV folder written by `insgps generate` (other people's formats
@@ -332,6 +335,8 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
+    if mechanization:
+        user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
     physical = physical_tuning(log.meta, log.imu)
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
     toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"

@@ -55,9 +55,12 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
     },
     "filter": {
         "q_discretization": ("str", "", "first (Q = G Qc G' dt) or trapezoid (KF-GINS)"),
+        "mechanization": ("str", "", "strapdown algorithm: B (increments, coning/sculling; default) or A "
+                          "(first order on rates, the thesis's)"),
     },
 }
 Q_DISCRETIZATIONS = ("first", "trapezoid")
+MECHANIZATIONS = ("B", "A")
 
 _BASE = {
     "imu": {"arw": 0.2, "vrw": 0.1, "gyro_bias_instability": 10.0, "gyro_bias_tau": 1000.0, "gyro_bias_rw": 0.0,
@@ -68,7 +71,7 @@ _BASE = {
              "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0},
     "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
             "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "use_velocity": True},
-    "filter": {"q_discretization": "trapezoid"},
+    "filter": {"q_discretization": "trapezoid", "mechanization": "B"},
 }
 
 # [T] tuning (SPEC §7.5): Q_c = diag(q) at the IMU rate, GM rates 0.1 and 0.01 1/s, R = 1e-2 I;
@@ -133,6 +136,8 @@ def _check_value(path, key, kind, val):
             raise ConfigError(path, key, f"must be a string, not {val!r}")
         if key == "filter.q_discretization" and val not in Q_DISCRETIZATIONS:
             raise ConfigError(path, key, f"must be one of {', '.join(Q_DISCRETIZATIONS)}, not {val!r}")
+        if key == "filter.mechanization" and val not in MECHANIZATIONS:
+            raise ConfigError(path, key, f"must be one of {', '.join(MECHANIZATIONS)}, not {val!r}")
         return val
     if kind == "num":
         v = num(val)
@@ -235,6 +240,7 @@ class FilterConfig:
     gate_probability: float
     use_velocity: bool
     q_discretization: str
+    mechanization: str = "B"
 
 
 def _v3(x):
@@ -271,4 +277,4 @@ def to_si(doc: dict) -> FilterConfig:
         gps_sigma_pos=_v3(gps["sigma_pos"]), gps_sigma_vel=_v3(gps["sigma_vel"]),
         use_receiver_cov=bool(gps["use_receiver_covariance"]), lever_arm=_v3(gps["lever_arm"]),
         gate_probability=float(gps["gate_probability"]), use_velocity=bool(gps["use_velocity"]),
-        q_discretization=flt["q_discretization"])
+        q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"))

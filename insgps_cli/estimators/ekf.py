@@ -23,7 +23,7 @@ from scipy.stats import chi2
 from .. import earth, rotation
 from ..config import FilterConfig
 from ..log import Log
-from ..mechanization import step_b
+from ..mechanization import step_a, step_b
 from .base import Innovations, InitialState, Result
 from ..rotation import quat_to_dcm_s
 from .error_model import discretize, gps_model, noise_gqg, skew3, system_matrix
@@ -90,6 +90,11 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     eye15 = np.eye(15)
     eye3 = np.eye(3)
 
+    alg_b = cfg.mechanization == "B"
+    inst = imu.sampling == "instantaneous"
+    if not alg_b and inst:
+        gy_l = imu.gyro[k0:].tolist()
+        ac_l = imu.accel[k0:].tolist()
     th_l = th.tolist()
     vv_l = vv.tolist()
     dts = np.diff(t)
@@ -112,7 +117,13 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         if prev_th is None:
             prev_th, prev_dv = cth, cdv
         s_prev = s
-        s = step_b(s, cth, cdv, prev_th, prev_dv, dt)
+        if alg_b:
+            s = step_b(s, cth, cdv, prev_th, prev_dv, dt)
+        elif inst:   # Algorithm A on instantaneous rates: hold the sample at t[k-1] over the step
+            g, f = gy_l[k - 1], ac_l[k - 1]
+            s = step_a(s, (g[0] - bg[0], g[1] - bg[1], g[2] - bg[2]), (f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]), dt)
+        else:        # Algorithm A on interval-average rates
+            s = step_a(s, (cth[0] / dt, cth[1] / dt, cth[2] / dt), (cdv[0] / dt, cdv[1] / dt, cdv[2] / dt), dt)
         prev_th, prev_dv = cth, cdv
         # --- covariance propagation with F at the start of the step (on the corrected solution in open loop)
         lat, _, h, vn, ve, vd = s_prev[:6]
@@ -211,7 +222,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         p_update_t=p_upd_t[considered], p_update=p_upd[considered],
         meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
-              "q_discretization": disc})
+              "q_discretization": disc, "mechanization": cfg.mechanization})
 
 
 def _feedback(s, ba, bg, dx):

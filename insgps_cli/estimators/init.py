@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-from .. import rotation
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .. import earth, rotation
 from ..alignment import coarse_alignment
 from ..config import FilterConfig
 from ..errors import LogError, UsageError
@@ -83,15 +86,27 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
     j = int(ok[0])
     v = gps.vel[j].astype(float)
     yaw = float(np.arctan2(v[1], v[0]))
-    # roll/pitch from the accelerometer over 1 s around the fix (valid when not accelerating hard)
+    # roll/pitch: the specific force measured over 1 s around the fix must equal, in NED, the
+    # acceleration seen by GPS minus gravity (plus Coriolis/transport): align the two exactly and
+    # put the body x axis as close as possible to the track (scipy's align_vectors, primary vector
+    # exact). Plain levelling would be off by atan(a/g), 11 deg in the thesis's skidding turn.
     m = (imu.t >= gps.t[j] - 0.5) & (imu.t <= gps.t[j] + 0.5)
+    roll = pitch = 0.0
     if m.sum() >= 2:
         _, dv = imu.increments()
-        f_mean = dv[m].sum(axis=0) / max(float(np.sum(np.diff(imu.t[m]))), 1e-9)
-        roll = float(np.arctan2(-f_mean[1], -f_mean[2]))
-        pitch = float(np.arctan2(f_mean[0], np.hypot(f_mean[1], f_mean[2])))
-    else:
-        roll = pitch = 0.0
+        f_b = dv[m].sum(axis=0) / max(float(np.sum(np.diff(imu.t[m]))), 1e-9)
+        jj = [i for i in (j - 1, j, j + 1) if 0 <= i < len(gps.t) and np.all(np.isfinite(gps.vel[i]))]
+        a_n = np.zeros(3)
+        if len(jj) >= 2 and gps.t[jj[-1]] > gps.t[jj[0]]:
+            a_n = (gps.vel[jj[-1]] - gps.vel[jj[0]]) / (gps.t[jj[-1]] - gps.t[jj[0]])
+        lat, h = float(gps.lat[j]), float(gps.h[j])
+        w = 2.0 * earth.earth_rate_ned(lat) + earth.transport_rate_ned(lat, h, v)
+        f_n = a_n + np.cross(w, v) - earth.gravity_ned(lat, h)
+        track = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        rot, _ = Rotation.align_vectors([f_n / np.linalg.norm(f_n), track], [f_b / np.linalg.norm(f_b), [1.0, 0.0, 0.0]],
+                                        weights=[np.inf, 1.0])
+        roll, pitch, yaw = rotation.quat_to_euler(rotation.quat_from_xyzw(rot.as_quat()))
+        roll, pitch, yaw = float(roll), float(pitch), float(yaw)
     sigma = cfg.sigma0.copy()
     sigma[6:8] = np.maximum(sigma[6:8], np.radians(3.0))
     sigma[8] = max(sigma[8], np.radians(5.0))
@@ -100,4 +115,5 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
     return InitialState(float(gps.t[j]), float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j]), v,
                         rotation.euler_to_quat(roll, pitch, yaw), cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(),
                         sigma, "gps", f"GPS fix at t={gps.t[j]:.3f} s, heading {np.degrees(yaw):.2f} deg from "
-                        f"GPS velocity, roll/pitch {np.degrees(roll):.2f}/{np.degrees(pitch):.2f} deg from levelling")
+                        f"GPS velocity, roll/pitch {np.degrees(roll):.2f}/{np.degrees(pitch):.2f} deg from the specific force "
+                        "against the GPS acceleration")

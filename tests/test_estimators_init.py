@@ -1,0 +1,91 @@
+"""Coarse alignment (SPEC §4), the three initialisations, and the selectable mechanization."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from insgps_cli import config, earth, metrics, rotation
+from insgps_cli.alignment import alignment_dcm_triad, coarse_alignment
+from insgps_cli.errors import LogError
+from insgps_cli.estimators import get
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate, physical_tuning
+from insgps_cli.sim.trajectory import scenario
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_coarse_alignment_recovers_attitude_from_ideal_data(seed):
+    rng = np.random.default_rng(seed)
+    roll, pitch, yaw = rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-math.pi, math.pi)
+    lat = math.radians(36.5)
+    cbn = rotation.euler_to_dcm(roll, pitch, yaw)
+    f = -cbn.T @ earth.gravity_ned(lat, 0.0)           # accelerometers sense the reaction to gravity
+    w = cbn.T @ earth.earth_rate_ned(lat)
+    r, p, y = coarse_alignment(f, w, lat)
+    assert abs(rotation.wrap_angle(r - roll)) < 1e-10 and abs(p - pitch) < 1e-10
+    assert abs(rotation.wrap_angle(y - yaw)) < 1e-9
+    np.testing.assert_allclose(alignment_dcm_triad(f, w, lat), cbn, atol=1e-10)
+
+
+def _log(name, preset, duration, seed=1, **kw):
+    return generate(scenario(name, duration=duration, **kw), imu_rate=50, imu_spec=sensors.get_preset(preset),
+                    preset_name=preset, gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                    mag_spec=None, seed=seed)
+
+
+def _cfg(log, **user):
+    return config.to_si(config.resolve(None, user, None, physical_tuning(log.meta, log.imu))[0])
+
+
+def test_init_align_on_a_static_navigation_grade_log():
+    log = _log("static", "navigation", 120.0, heading=math.radians(40.0))
+    init = initial_state(log, _cfg(log), "align")
+    assert init.method == "align"
+    r, p, y = rotation.quat_to_euler(init.quat)
+    rt, pt, yt = rotation.quat_to_euler(log.truth.quat[0])
+    assert abs(r - rt) < math.radians(0.01) and abs(p - pt) < math.radians(0.01)   # tilt ~ b_a / g
+    assert abs(rotation.wrap_angle(y - yt)) < math.radians(1.0)                    # gyrocompassing
+    assert np.linalg.norm(init.vel) == 0.0
+
+
+def test_init_align_refuses_a_moving_start():
+    log = _log("circle", "tactical", 30.0)
+    with pytest.raises(LogError, match="not static"):
+        initial_state(log, _cfg(log), "align")
+
+
+def test_init_gps_takes_heading_from_gps_velocity():
+    log = _log("circle", "tactical", 30.0, heading=math.radians(75.0))
+    init = initial_state(log, _cfg(log), "gps")
+    assert init.method == "gps"
+    k = int(np.searchsorted(log.truth.t, init.t - 1e-9))
+    yt = rotation.quat_to_euler(log.truth.quat[k])[2]
+    assert abs(rotation.wrap_angle(rotation.quat_to_euler(init.quat)[2] - yt)) < math.radians(0.5)
+    # and the closed loop started that way converges: attitude error small after 30 s
+    cfg = _cfg(log)
+    res = get("ekf-closed")(log, cfg, init, "ekf-closed")
+    es = metrics.error_series(res, log.truth)
+    assert np.degrees(np.abs(es.att[-1])).max() < 1.0
+
+
+def test_init_truth_applies_the_configured_attitude_error():
+    log = _log("circle", "ideal", 5.0)
+    init = initial_state(log, _cfg(log, init={"attitude_error": [1.0, -2.0, 3.0]}), "truth")
+    d = np.degrees(np.array(rotation.quat_to_euler(init.quat)) - np.array(rotation.quat_to_euler(log.truth.quat[0])))
+    np.testing.assert_allclose(d, [1.0, -2.0, 3.0], atol=1e-9)
+
+
+def test_mechanization_is_selectable_and_b_beats_a():
+    log = _log("circle", "ideal", 120.0)
+    out = {}
+    for alg in ("B", "A"):
+        cfg = _cfg(log, filter={"mechanization": alg})
+        res = get("ins")(log, cfg, initial_state(log, cfg, "truth"), "ins")
+        assert res.meta["mechanization"] == alg
+        out[alg] = np.linalg.norm(metrics.error_series(res, log.truth).pos[-1])
+    assert out["B"] < 1e-3          # exact increments: sub-millimetre after 120 s
+    assert out["A"] > 100 * out["B"]
