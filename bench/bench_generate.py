@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 
 
 _WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "

@@ -278,7 +278,13 @@ class _Progress:
         self.shown = True
 
 
-@main.command()
+REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
+drift), ekf-closed (15-state error-state EKF, errors fed back after each fix), ekf-open (the same
+filter in open loop: the INS is never corrected and the output is INS minus the estimated error).
+Tuning keys and presets: formats/config.md."""
+
+
+@main.command(epilog=REPLAY_EPILOG)
 @click.argument("log_path", metavar="LOG", type=click.Path())
 @click.option("-e", "--estimator", "estimators", multiple=True,
               help="Estimator to run (repeatable): ins, ekf-closed, ekf-open. Default: ekf-closed and ins.")
@@ -312,7 +318,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     """
     from . import config as cfgmod
     from . import estimators as est
-    from .errors import OutputError, UsageError
+    from .errors import UsageError
     from .io import read_log
 
     names = list(estimators) or ["ekf-closed", "ins"]
@@ -348,7 +354,6 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
     from .estimators.init import initial_state
     from . import metrics
-    import numpy as np
 
     held_back = None
     windows = []

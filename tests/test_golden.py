@@ -6,14 +6,12 @@ from __future__ import annotations
 
 import filecmp
 import json
-import math
-import os
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from goldens import ATOL, CASES, GOLDEN, RTOL, SERIES_STRIDE, log_path
+from goldens import ATOL, CASES, GOLDEN, RTOL, log_path
 from insgps_cli.cli import main
 from make_goldens import golden_series
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from .base import Result, describe, get, names, register  # noqa: F401
+from .base import Result, describe, get, names, register
+
+__all__ = ["Result", "describe", "get", "names", "register"]
 
 
 def _ekf(mode):
@@ -14,6 +16,6 @@ def _ekf(mode):
     return run
 
 
-register("ins", _ekf("none"), "free strapdown navigation (algorithm B), covariance propagated, no aiding")
+register("ins", _ekf("none"), "free strapdown navigation (no aiding), with its covariance propagated so the ±3σ envelopes show the drift")
 register("ekf-closed", _ekf("closed"), "15-state error-state EKF, closed loop (errors fed back after each fix)")
 register("ekf-open", _ekf("open"), "15-state error-state EKF, open loop (INS uncorrected, output = INS - dx)")

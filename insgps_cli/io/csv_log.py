@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import LogError, OutputError
+from ..errors import LogError
 from ..log import Gps, Imu, Log, Mag, Truth
 from .atomic import atomic_output
 from .formats import csv_columns
+from .formats import json_default as _jsonable
 
 _COV_IJ = (("nn", 0, 0), ("ne", 0, 1), ("nd", 0, 2), ("ee", 1, 1), ("ed", 1, 2), ("dd", 2, 2))
 CONVERSION = "CSV: lat/lon deg -> rad"
@@ -32,18 +33,6 @@ def _rows_text(header: list[str], cols: list[np.ndarray]) -> str:
 
 def _cov_cols(prefix: str, cov: np.ndarray) -> tuple[list[str], list[np.ndarray]]:
     return [f"{prefix}_{ij}" for ij, _i, _j in _COV_IJ], [cov[:, i, j] for _ij, i, j in _COV_IJ]
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def log_to_tables(log: Log) -> dict[str, str]:

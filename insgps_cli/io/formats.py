@@ -57,3 +57,19 @@ def csv_columns(kind: str) -> list[dict]:
     """Column spec of ``<kind>.csv`` (kind in imu, gps, mag, truth): list of
     ``{name, unit, description, required}`` in file order."""
     return [dict(name=n, unit=u, description=d, required=r) for n, u, d, r in _csv_spec(kind)]
+
+
+def json_default(o):
+    """``json.dumps(default=...)`` for the metadata we write: numpy arrays and scalars, tuples, paths."""
+    import numpy as np
+    from pathlib import Path as _P
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    if isinstance(o, _P):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")

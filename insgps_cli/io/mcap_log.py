@@ -33,7 +33,6 @@ The reader picks channels by schema name, decodes fixed-layout CDR with numpy (f
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -51,6 +50,7 @@ from ..errors import LogError, OutputError
 from ..log import Gps, Imu, Log, Mag, Truth
 from .atomic import atomic_output
 from .formats import json_schema_text, ros2_msgdef
+from .formats import json_default as _jsonable
 
 try:
     from importlib.metadata import version as _pkg_version
@@ -564,7 +564,7 @@ def _write_container(f, schemas: list[tuple[str, str, bytes]],
     crc = zlib.crc32(head)
 
     # ---- per-channel record blobs, merged order ----
-    blobs, lens, logs, chans, seqs = [], [], [], [], []
+    lens, logs, chans, seqs = [], [], [], []
     parts: list[bytes] = []
     for cid, (lt, pay) in enumerate(streams, 1):
         n = len(lt)
@@ -725,18 +725,6 @@ def _stamps(t: np.ndarray, t0_ns: int, what: str) -> np.ndarray:
     if len(ns) and ns.min() < 0:
         raise OutputError(f"cannot write {what}: time stamps before the epoch (t0_ns + t < 0)")
     return ns
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def _dumps(o) -> str:
