@@ -433,8 +433,33 @@ def _write_innovations(w, en, name, color, inn):
 
 
 # --------------------------------------------------------------------------------------------
+def map_zoom(lat, lon, view_px=1000.0):
+    """Web-map zoom level that shows a track of these lat/lon [rad] with some margin: at zoom z the
+    world is 256·2^z px wide for 360 deg, so z = log2(360 view_px / (256 · 1.5 · span_deg))."""
+    lat = np.asarray(lat, dtype=float)
+    lon = np.asarray(lon, dtype=float)
+    ok = np.isfinite(lat) & np.isfinite(lon)
+    if not np.any(ok):
+        return 15.0
+    lat, lon = np.degrees(lat[ok]), np.degrees(lon[ok])
+    span = max(float(np.ptp(lat)), float(np.ptp(lon)) * math.cos(math.radians(float(np.mean(lat)))), 1e-6)
+    return float(np.clip(math.log2(360.0 * view_px / (256.0 * 1.5 * span)), 1.0, 18.0))
+
+
+def _track_zoom(log, results):
+    truth = getattr(log, "truth", None)
+    if truth is not None and len(truth.t):
+        return map_zoom(truth.lat, truth.lon)
+    gps = getattr(log, "gps", None)
+    if gps is not None and len(gps.t):
+        return map_zoom(gps.lat, gps.lon)
+    if results:
+        return map_zoom(results[0].lat, results[0].lon)
+    return 15.0
+
+
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
-                   bias_error=None, nees_names=()):
+                   bias_error=None, nees_names=(), zoom=15.0):
     """The default blueprint: one tab per topic, every time-series view showing the whole run."""
     import rerun as rr
     import rerun.blueprint as rrb
@@ -448,7 +473,7 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                                   plot_legend=legend if legend_on else rrb.PlotLegend(visible=False))
 
     tabs = [
-        rrb.MapView(origin="/map", name="Map", zoom=15.0),
+        rrb.MapView(origin="/map", name="Map", zoom=zoom),
         rrb.Spatial3DView(origin="/world", name="3D (NED)"),
         rrb.Vertical(*[ts(f"/position/{ax}", f"{ax.capitalize()} [m]") for ax, _ in NED_AXES], name="Position"),
         rrb.Vertical(*[ts(f"/velocity/{ax}", f"v {ax} [m/s]") for ax, _ in NED_AXES], name="Velocity"),
@@ -552,6 +577,7 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
                      and len(r.innovations.t)],
         bias_error=bias_error,
         nees_names=[n for n, es in errors.items() if es is not None and _get(es, "nees") is not None],
+        zoom=_track_zoom(log, results),
     )
 
     prev_strict = rr.strict_mode()

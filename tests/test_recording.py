@@ -279,3 +279,14 @@ def test_no_truth_no_gps(scenario, tmp_path):
     assert "/position/north/truth" not in series and "/position/north/gps" not in series
     _, v = series["/position/north/ekf-closed"]
     assert v[0, 0] == pytest.approx(0.0, abs=1e-9)      # reference = first estimator epoch
+
+
+def test_map_zoom_fits_the_track():
+    from insgps_cli.recording import map_zoom
+
+    lat0 = np.radians(36.5)
+    # a 90 km track (the thesis circle) needs zoom ~10 to be seen whole; a 100 m one the closest zoom
+    z_big = map_zoom(lat0 + np.radians([0.0, 0.8]), np.radians([2.9, 3.9]))
+    assert 9.0 <= z_big <= 10.5
+    assert map_zoom(lat0 + np.array([0.0, 1e-5]), np.radians([2.9, 2.9])) == 18.0
+    assert map_zoom(np.array([np.nan]), np.array([np.nan])) == 15.0
