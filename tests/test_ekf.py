@@ -74,10 +74,9 @@ def thesis():
 
 @pytest.fixture(scope="module")
 def thesis_physical():
-    # the thesis's sensor errors, physical tuning; white-noise floors (0.5 deg/sqrt(h), 0.1 m/s/sqrt(h))
-    # stand for the model error of the first minute, when 0.01 rad/s gyro biases make degrees of
-    # attitude error: without them the random-constant bias states become overconfident (measured)
-    return _run("thesis", 300.0, 1, "physical", ["ekf-closed"], user={"imu": {"arw": 0.5, "vrw": 0.1}})
+    # the thesis's sensor errors with the physical tuning (which, for a log without white noise, puts a
+    # model-error floor of 0.5 deg/sqrt(h) and 0.1 m/s/sqrt(h) under the filter: see physical_tuning)
+    return _run("thesis", 300.0, 1, "physical", ["ekf-closed"])
 
 
 def test_thesis_open_loop_diverges(thesis):
