@@ -7,25 +7,11 @@ CSV folder and for a 10-minute log (to show the scaling). Usage: python bench/be
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import tempfile
 
-
-_WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
-         "p = subprocess.run(sys.argv[1:], capture_output=True, text=True); w = time.perf_counter() - t0; "
-         "sys.stderr.write(p.stderr); "
-         "print(p.returncode, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-
-
-def run(args):
-    """Wall time [s] and peak RSS [kB] of one `insgps` command, measured in a fresh wrapper process."""
-    p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
-                       capture_output=True, text=True)
-    rc, wall, peak = p.stdout.split()
-    if int(rc):
-        sys.exit(f"failed: {' '.join(args)}\n{p.stderr}")
-    return float(wall), int(peak)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _measure import run_insgps as run  # noqa: E402
 
 
 def main():
@@ -44,7 +30,7 @@ def main():
             out = args[-1]
             size = (sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out))
                     if os.path.isdir(out) else os.path.getsize(out)) / 1e6
-            print(f"{label:<36}{wall:>10.2f}{peak / 1024:>15.0f}{size:>11.1f}")
+            print(f"{label:<36}{wall:>10.2f}{peak:>15.0f}{size:>11.1f}")
         print("(target: 1 h MCAP <= 10 s on 2 cores)")
 
 

@@ -8,24 +8,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import tempfile
 
-_WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
-         "p = subprocess.run(sys.argv[1:], capture_output=True, text=True); w = time.perf_counter() - t0; "
-         "sys.stderr.write(p.stderr); "
-         "print(p.returncode, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-
-
-def run(args):
-    p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
-                       capture_output=True, text=True)
-    rc, wall, peak = p.stdout.split()
-    if int(rc):
-        sys.exit(f"failed: {' '.join(args)}\n{p.stderr}")
-    return float(wall), int(peak) / 1024.0
-
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _measure import run_insgps as run  # noqa: E402
 
 def main():
     dur = float(sys.argv[1]) if len(sys.argv) > 1 else 3600.0

@@ -6,7 +6,6 @@ Heavy modules (numpy, scipy, rerun, mcap) are imported inside the commands so th
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -230,18 +229,6 @@ def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_m
 
 
 # --------------------------------------------------------------------------------------------
-def _sha256(path):
-    h = hashlib.sha256()
-    paths = [path]
-    if os.path.isdir(path):
-        paths = [os.path.join(path, f) for f in sorted(os.listdir(path)) if os.path.isfile(os.path.join(path, f))]
-    for p in paths:
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
 def _parse_outage_schedule(ctx, param, value):
     if value is None:
         return None
@@ -358,7 +345,11 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     held_back = None
     windows = []
     if gnss_outage is not None:
-        log, held_back, windows = _apply_outages(log, gnss_outage)
+        from .outages import outage_windows, remove_gps
+
+        windows = outage_windows(gnss_outage[0], gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
+                                 float(log.imu.t[-1]))
+        log, held_back = remove_gps(log, windows)
     if log.gps is None or not len(log.gps.t):
         if any(n != "ins" for n in names):
             raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}; "
@@ -394,10 +385,11 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)
     if rrd:
+        from .io import file_sha256
         from .recording import write_recording
 
         props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
-                 "input_file": os.path.abspath(log_path), "input_sha256": _sha256(log_path),
+                 "input_file": os.path.abspath(log_path), "input_sha256": file_sha256(log_path),
                  "preset": preset_name, "init": init.method}
         if "seed" in log.meta:
             props["seed"] = int(log.meta["seed"])
@@ -421,38 +413,6 @@ def _check_output(path, force):
         raise OutputError(f"{path}: folder {parent} does not exist")
     if os.path.exists(path) and not force:
         raise OutputError(f"{path} exists; use --force to overwrite")
-
-
-def _apply_outages(log, sched):
-    import numpy as np
-
-    from .log import Gps
-
-    start, length = sched[0], sched[1]
-    period = sched[2] if len(sched) == 3 else None
-    t_end = float(log.imu.t[-1])
-    windows = []
-    a = start
-    while a < t_end:
-        windows.append((a, min(a + length, t_end)))
-        if period is None:
-            break
-        a += period
-    g = log.gps
-    if g is None:
-        return log, None, windows
-    drop = np.zeros(len(g.t), dtype=bool)
-    for a, b in windows:
-        drop |= (g.t >= a) & (g.t < b)
-
-    def sub(mask):
-        pick = lambda x: None if x is None else x[mask]  # noqa: E731
-        return Gps(t=g.t[mask], lat=g.lat[mask], lon=g.lon[mask], h=g.h[mask], pos_cov=pick(g.pos_cov),
-                   vel=pick(g.vel), vel_cov=pick(g.vel_cov))
-
-    meta = dict(log.meta)
-    meta["gnss_outage"] = {"windows": windows, "removed_fixes": int(drop.sum())}
-    return log.with_(gps=sub(~drop), meta=meta), sub(drop), windows
 
 
 def _clean(x):

@@ -104,3 +104,17 @@ def _read_csv(path, **options):
 
 register_reader("mcap", _sniff_mcap, _read_mcap)
 register_reader("csv", _sniff_csv, _read_csv)
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a log file, or of a log folder's files in name order (the recording's provenance)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    p = Path(path)
+    files = sorted(f for f in p.iterdir() if f.is_file()) if p.is_dir() else [p]
+    for f in files:
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
