@@ -8,7 +8,7 @@ sheet); :func:`to_si` converts it once. Every key, its unit and its meaning are 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,7 +18,8 @@ DEG = math.pi / 180.0
 MG = 9.80665e-3          # m/s^2 per milli-g
 DEG_H = DEG / 3600.0     # rad/s per deg/h
 
-# key -> (kind, unit, description); kind: "vec" (number or 3 numbers), "num", "bool", "str"
+# key -> (kind, unit, description); kind: "vec" (number or 3 numbers), "num", "bool", "str",
+# "ref" (3 numbers or the string "log")
 SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
     "imu": {
         "arw": ("vec", "deg/sqrt(h)", "gyro angle random walk (white rate noise)"),
@@ -57,10 +58,32 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "q_discretization": ("str", "", "first (Q = G Qc G' dt) or trapezoid (KF-GINS)"),
         "mechanization": ("str", "", "strapdown algorithm: B (increments, coning/sculling; default) or A "
                           "(first order on rates, the thesis's)"),
+        "covariance_step": ("num", "s", "covariance propagation step: 0 = every IMU sample (default, as KF-GINS); "
+                            "> 0 = accumulate Phi and Q over steps of this length (always propagated before an update)"),
+    },
+    "ogg": {
+        "earth_model": ("str", "", "paper (flat non-rotating Earth, as in the thesis; default, for fidelity) or ned "
+                        "(earth rate, transport rate and Coriolis removed; recommended for real use, SPEC 6.7)"),
+        "normalization": ("str", "", "unit (default: unit vectors and b2/g, k1 v~/g, so gamma1, gamma2 are in rad/s) "
+                          "or none (the printed form, numerically stiff; SPEC 6.4)"),
+        "k1": ("num", "1/s", "velocity-innovation gain k1"),
+        "gamma1": ("num", "rad/s", "gain of the magnetometer (r1) correction"),
+        "gamma2": ("num", "rad/s", "gain of the apparent-acceleration (r2) correction (s^3/m^2 with normalization none)"),
+        "initial_attitude_error": ("vec", "deg", "error (roll, pitch, yaw) added to the --init attitude for the "
+                                   "observer's Q(0) (the thesis test: 30, -20, 120 = a 128 deg rotation)"),
+        "initial_velocity": ("str", "", "v_hat(0): gps (the GPS velocity at the start; default) or thesis ([0, 1, 0] m/s)"),
+        "saturation": ("num", "m/s^2", "bound a_max on the norm of k1 v~ (0 = off)"),
+        "velocity_interpolation": ("str", "", "GPS velocity and magnetometer at the IMU epochs: linear (offline "
+                                   "interpolation between samples; default) or hold (zero-order hold, real-time-like)"),
+        "mag_reference": ("ref", "T", "reference field r1 in NED (3 numbers, tesla; normalised) or \"log\" (the "
+                          "log's mag_reference_ned metadata)"),
     },
 }
 Q_DISCRETIZATIONS = ("first", "trapezoid")
 MECHANIZATIONS = ("B", "A")
+OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
+               "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
+THESIS_MAG_REFERENCE_T = [18e-6, 0.0, 45e-6]   # [T] r1 = [0.18, 0, 0.45] G in NED (SPEC 6.5)
 
 _BASE = {
     "imu": {"arw": 0.2, "vrw": 0.1, "gyro_bias_instability": 10.0, "gyro_bias_tau": 1000.0, "gyro_bias_rw": 0.0,
@@ -71,7 +94,10 @@ _BASE = {
              "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0},
     "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
             "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "use_velocity": True},
-    "filter": {"q_discretization": "trapezoid", "mechanization": "B"},
+    "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0},
+    "ogg": {"earth_model": "paper", "normalization": "unit", "k1": 1.0, "gamma1": 10.0, "gamma2": 10.0,
+            "initial_attitude_error": [30.0, -20.0, 120.0], "initial_velocity": "gps", "saturation": 0.0,
+            "velocity_interpolation": "linear", "mag_reference": list(THESIS_MAG_REFERENCE_T)},
 }
 
 # [T] tuning (SPEC §7.5): Q_c = diag(q) at the IMU rate, GM rates 0.1 and 0.01 1/s, R = 1e-2 I;
@@ -138,11 +164,28 @@ def _check_value(path, key, kind, val):
             raise ConfigError(path, key, f"must be one of {', '.join(Q_DISCRETIZATIONS)}, not {val!r}")
         if key == "filter.mechanization" and val not in MECHANIZATIONS:
             raise ConfigError(path, key, f"must be one of {', '.join(MECHANIZATIONS)}, not {val!r}")
+        if key in OGG_CHOICES and val not in OGG_CHOICES[key]:
+            raise ConfigError(path, key, f"must be one of {', '.join(OGG_CHOICES[key])}, not {val!r}")
         return val
+    if kind == "ref":
+        if val == "log":
+            return val
+        if isinstance(val, list) and len(val) == 3:
+            v = [num(x) for x in val]
+            if not any(x != 0 for x in v) or not all(math.isfinite(x) for x in v):
+                raise ConfigError(path, key, "must be a finite, non-zero field vector")
+            return v
+        raise ConfigError(path, key, f'must be 3 numbers (NED field, tesla) or "log", not {val!r}')
     if kind == "num":
         v = num(val)
+        if key in ("ogg.k1", "ogg.gamma1", "ogg.gamma2") and not (v > 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be a positive number, not {v}")
+        if key == "ogg.saturation" and not (v >= 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be >= 0 (0 = off), not {v}")
         if key == "gps.gate_probability" and not 0.0 <= v < 1.0:
             raise ConfigError(path, key, f"must be in [0, 1), not {v}")
+        if key == "filter.covariance_step" and not (v >= 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be >= 0 (0 = every IMU sample), not {v}")
         if key == "init.align_duration" and not v > 0:
             raise ConfigError(path, key, f"must be positive, not {v}")
         return v
@@ -219,6 +262,33 @@ def _toml_value(v):
 
 
 @dataclass(frozen=True)
+class OggConfig:
+    """The [ogg] section in SI (SPEC §6)."""
+
+    earth_model: str = "paper"
+    normalization: str = "unit"
+    k1: float = 1.0
+    gamma1: float = 10.0
+    gamma2: float = 10.0
+    initial_attitude_error: np.ndarray = field(default_factory=lambda: np.radians([30.0, -20.0, 120.0]))  # rad
+    initial_velocity: str = "gps"
+    saturation: float = 0.0            # m/s^2, 0 = off
+    velocity_interpolation: str = "linear"
+    mag_reference: object = field(default_factory=lambda: np.array(THESIS_MAG_REFERENCE_T))  # (3,) T or "log"
+
+
+def ogg_to_si(tab: dict | None) -> OggConfig:
+    t = {**_BASE["ogg"], **(tab or {})}
+    ref = t["mag_reference"]
+    return OggConfig(earth_model=t["earth_model"], normalization=t["normalization"], k1=float(t["k1"]),
+                     gamma1=float(t["gamma1"]), gamma2=float(t["gamma2"]),
+                     initial_attitude_error=_v3(t["initial_attitude_error"]) * DEG,
+                     initial_velocity=t["initial_velocity"], saturation=float(t["saturation"]),
+                     velocity_interpolation=t["velocity_interpolation"],
+                     mag_reference=ref if isinstance(ref, str) else np.asarray(ref, dtype=float))
+
+
+@dataclass(frozen=True)
 class FilterConfig:
     """The configuration in SI, per axis."""
 
@@ -241,6 +311,8 @@ class FilterConfig:
     use_velocity: bool
     q_discretization: str
     mechanization: str = "B"
+    covariance_step: float = 0.0   # s, 0 = propagate P at every IMU sample
+    ogg: OggConfig = field(default_factory=OggConfig)
 
 
 def _v3(x):
@@ -277,4 +349,6 @@ def to_si(doc: dict) -> FilterConfig:
         gps_sigma_pos=_v3(gps["sigma_pos"]), gps_sigma_vel=_v3(gps["sigma_vel"]),
         use_receiver_cov=bool(gps["use_receiver_covariance"]), lever_arm=_v3(gps["lever_arm"]),
         gate_probability=float(gps["gate_probability"]), use_velocity=bool(gps["use_velocity"]),
-        q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"))
+        q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
+        covariance_step=float(flt.get("covariance_step", 0.0)),
+        ogg=ogg_to_si(doc.get("ogg")))

@@ -154,13 +154,51 @@ def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h):
 
 def _stats(x):
     x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]          # e.g. an estimator whose position starts at the first GPS fix
+    if not len(x):
+        return {"rms": float("nan"), "max": float("nan")}
     return {"rms": float(np.sqrt(np.mean(x ** 2))), "max": float(np.max(np.abs(x)))}
+
+
+def _stays_below(t, x, thr):
+    """(first time x < thr, first time after which x < thr until the end); None when never."""
+    ok = np.isfinite(x) & (x < thr)
+    first = float(t[np.argmax(ok)]) if ok.any() else None
+    if not ok[-1]:
+        return first, None
+    bad = np.flatnonzero(~ok)
+    return first, float(t[0] if not len(bad) else t[bad[-1] + 1])
+
+
+def attitude_convergence(es: ErrorSeries, threshold_deg=1.0, steady_from=None) -> dict:
+    """Convergence of the attitude error: the first time the total attitude error (rotation angle
+    |phi|) drops below ``threshold_deg`` and the time after which it stays below (also per Euler
+    axis); the RMS / max roll, pitch, yaw errors from ``steady_from`` [s] on (default: the time it
+    stays below the threshold, else the second half of the run)."""
+    t = es.t
+    ang = np.degrees(np.linalg.norm(es.phi, axis=1))
+    att = np.degrees(np.abs(es.att))
+    first, stays = _stays_below(t, ang, threshold_deg)
+    axes = [_stays_below(t, att[:, i], threshold_deg)[1] for i in range(3)]
+    if steady_from is None:
+        steady_from = stays if stays is not None else float(t[0] + 0.5 * (t[-1] - t[0]))
+    m = t >= steady_from
+    a = att[m]
+    return {"threshold_deg": float(threshold_deg), "first_below_s": first, "stays_below_s": stays,
+            "stays_below_axes_s": axes, "steady_from_s": float(steady_from),
+            "steady_rms_deg": np.sqrt(np.nanmean(a ** 2, axis=0)).tolist() if len(a) else [float("nan")] * 3,
+            "steady_max_deg": np.nanmax(a, axis=0).tolist() if len(a) else [float("nan")] * 3,
+            "steady_angle_max_deg": float(np.nanmax(ang[m])) if len(a) else float("nan")}
 
 
 def summarize(res: Result, es: ErrorSeries | None) -> dict:
     """The numbers of the terminal table and of --summary-json for one estimator."""
     out = {"estimator": res.name, "epochs": int(len(res.t)), "duration_s": float(res.t[-1] - res.t[0]),
            "init": res.meta.get("init"), "init_note": res.meta.get("init_note")}
+    if res.meta.get("position_estimated") is False:   # e.g. the attitude observer: position = GPS, not estimated
+        out["position_estimated"] = False
+        out["note"] = (f"position is not estimated ({res.meta.get('position_source', 'taken from the GPS')}): its "
+                       "errors below are those of that source")
     if es is not None:
         comp = {}
         for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),

@@ -15,6 +15,11 @@ float seconds; only ``send_columns`` is used for time series, styles are static)
   where the component exists; ``/innovation/<est>/nis``: ``[NIS, χ²(2.5 %, dof), χ²(97.5 %, dof)]``;
   ``/innovation/<est>/rejected``: NIS of the fixes the gate rejected (points);
 * ``/nees/<est>``: ``[NEES, lower, upper]`` (or NEES alone without bounds);
+* ``/attitude_error/{roll,pitch,yaw}/<est>``: the Euler-angle error alone (deg), one entity per
+  estimator so that the "Attitude comparison" tab shows every estimator on one plot per angle;
+* ``/ogg/<est>/v_tilde/{n,e,d}`` (m/s), ``/ogg/<est>/r2_hat/{n,e,d}`` (m/s², apparent acceleration),
+  ``/ogg/<est>/sigma`` (|σ|, rad/s), and with truth ``/ogg/<est>/eta_tilde`` (η̃ of
+  Q̃ = Q ⊗ Q̂⁻¹, η̃ ≥ 0) and ``/ogg/<est>/q_tilde`` ``[q̃1, q̃2, q̃3]``: the attitude observer's series;
 * ``/map/truth``, ``/map/gps``, ``/map/<est>`` static tracks (GeoLineStrings / GeoPoints, degrees),
   ``/map/<est>/marker`` a moving GeoPoints marker;
 * ``/world`` (ViewCoordinates.FRD: X north, Y east, Z down), ``/world/truth_path``, ``/world/gps``,
@@ -327,6 +332,12 @@ def _write_all(w: _Writer, log, results, errors, colors):
         if inn is not None and len(getattr(inn, "t", ())):
             _write_innovations(w, en, r.name, c, inn)
 
+    # ---- observer series (ṽ, r̂₂, |σ|, Q̃) -----------------------------------------------------
+    for en, r in est:
+        ex = getattr(r, "extra", None)
+        if ex and len(r.t):
+            _write_observer(w, en, r.name, colors[r.name], r.t, ex)
+
     # ---- errors vs truth (computed by metrics at full rate) ----------------------------------
     if errors:
         for name, es in errors.items():
@@ -334,6 +345,52 @@ def _write_all(w: _Writer, log, results, errors, colors):
                 continue
             c = colors.get(name, PALETTE[0])
             _write_errors(w, entity_name(name), name, c, es)
+        # one entity per estimator and angle, for the "Attitude comparison" tab
+        for name, es in errors.items():
+            att = None if es is None else _arr(_get(es, "att"), 3)
+            if att is None or _get(es, "t") is None or len(att) != len(es.t) or not len(es.t):
+                continue
+            s = _stride(es.t, w.max_rate_hz)
+            t_ns = _ns(np.asarray(es.t, float)[::s])
+            e = rotation.wrap_angle(att[::s]) * RAD2DEG
+            c = colors.get(name, PALETTE[0])
+            for j, ax in enumerate(ATT_AXES):
+                path = f"/attitude_error/{ax}/{entity_name(name)}"
+                w.lines(path, [name], [c])
+                w.scalars_(path, t_ns, e[:, j])
+
+
+OBSERVER_VECTORS = (("v_tilde", "ṽ"), ("r2_hat", "r̂₂"))
+
+
+def _write_observer(w, en, name, color, t, ex):
+    s = _stride(t, w.max_rate_hz)
+    t = np.asarray(t, float)
+    for key, label in OBSERVER_VECTORS:
+        v = _arr(ex.get(key), 3)
+        if v is None or len(v) != len(t):
+            continue
+        v = v[::s]
+        for j, (_, a) in enumerate(NED_AXES):
+            ok = np.isfinite(v[:, j])
+            path = f"/ogg/{en}/{key}/{a}"
+            w.lines(path, [f"{name} {label} {a.upper()}"], [color])
+            w.scalars_(path, _ns(t[::s][ok]), v[ok, j])
+    sg = ex.get("sigma_norm")
+    if sg is not None and len(sg) == len(t):
+        v = np.asarray(sg, float)[::s]
+        ok = np.isfinite(v)
+        w.lines(f"/ogg/{en}/sigma", [f"{name} |σ|"], [color])
+        w.scalars_(f"/ogg/{en}/sigma", _ns(t[::s][ok]), v[ok])
+    qt = _arr(ex.get("q_tilde"), 4)
+    if qt is not None and len(qt) == len(t):
+        qt = qt[::s]
+        ok = np.all(np.isfinite(qt), axis=1)
+        tn = _ns(t[::s][ok])
+        w.lines(f"/ogg/{en}/eta_tilde", [f"{name} η̃"], [color])
+        w.scalars_(f"/ogg/{en}/eta_tilde", tn, qt[ok, 0])
+        w.lines(f"/ogg/{en}/q_tilde", ["q̃1", "q̃2", "q̃3"], [[230, 60, 60], [60, 180, 60], [60, 110, 230]])
+        w.scalars_(f"/ogg/{en}/q_tilde", tn, qt[ok, 1:])
 
 
 def _envelope(w, path, label, color, t_ns, err, sig):
@@ -459,7 +516,8 @@ def _track_zoom(log, results):
 
 
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
-                   bias_error=None, nees_names=(), zoom=15.0):
+                   bias_error=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
+                   observer_truth=()):
     """The default blueprint: one tab per topic, every time-series view showing the whole run."""
     import rerun as rr
     import rerun.blueprint as rrb
@@ -520,6 +578,24 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                      contents=["$origin/nis", "$origin/rejected"])
             per.append(rrb.Vertical(grid, nis, row_shares=[2, 1], name=n))
         tabs.append(rrb.Tabs(*per, name="Innovations") if len(per) > 1 else rrb.Vertical(*per, name="Innovations"))
+    if compare_names:
+        tabs.append(rrb.Vertical(*[ts(f"/attitude_error/{ax}", f"{ax} error [deg], every estimator")
+                                   for ax in ATT_AXES], name="Attitude comparison"))
+    if observer_names:
+        per = []
+        for n in observer_names:
+            en = entity_name(n)
+            views = [ts(f"/ogg/{en}/v_tilde/{a}", f"{n}: ṽ {a.upper()} = v_GPS − v̂ [m/s]", legend_on=False)
+                     for _, a in NED_AXES]
+            views += [ts(f"/ogg/{en}/r2_hat/{a}", f"{n}: r̂₂ {a.upper()} (apparent acceleration) [m/s²]",
+                         legend_on=False) for _, a in NED_AXES]
+            views.append(ts(f"/ogg/{en}/sigma", f"{n}: |σ| [rad/s]", legend_on=False))
+            if n in observer_truth:
+                views.append(ts(f"/ogg/{en}/eta_tilde", f"{n}: η̃ (scalar part of Q̃ = Q ⊗ Q̂⁻¹) [-]",
+                                legend_on=False))
+                views.append(ts(f"/ogg/{en}/q_tilde", f"{n}: q̃ (vector part of Q̃) [-]"))
+            per.append(rrb.Grid(*views, grid_columns=3, name=n))
+        tabs.append(rrb.Tabs(*per, name="Observer") if len(per) > 1 else rrb.Vertical(*per, name="Observer"))
     return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=2),   # "Position" (by name only works for views)
                          rrb.TimePanel(state="collapsed"), collapse_panels=False)
 
@@ -578,6 +654,9 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
         bias_error=bias_error,
         nees_names=[n for n, es in errors.items() if es is not None and _get(es, "nees") is not None],
         zoom=_track_zoom(log, results),
+        compare_names=[n for n, es in errors.items() if es is not None and _get(es, "att") is not None],
+        observer_names=[r.name for r in results if getattr(r, "extra", None)],
+        observer_truth=[r.name for r in results if (getattr(r, "extra", None) or {}).get("q_tilde") is not None],
     )
 
     prev_strict = rr.strict_mode()

@@ -19,3 +19,14 @@ def _ekf(mode):
 register("ins", _ekf("none"), "free strapdown navigation (no aiding), with its covariance propagated so the ±3σ envelopes show the drift")
 register("ekf-closed", _ekf("closed"), "15-state error-state EKF, closed loop (errors fed back after each fix)")
 register("ekf-open", _ekf("open"), "15-state error-state EKF, open loop (INS uncorrected, output = INS - dx)")
+
+
+def _ogg(log, cfg, init, name, progress=None):
+    from .ogg import run_ogg
+
+    return run_ogg(log, cfg, init, name, progress=progress)
+
+
+register("ogg", _ogg, "velocity-aided nonlinear attitude observer of the thesis (ch. IV, corrected: SPEC 6); "
+         "attitude only, no bias estimation; needs a magnetometer and GPS velocity; [ogg] earth_model = paper "
+         "(default, fidelity to the thesis) or ned (recommended for real use)")

@@ -67,6 +67,9 @@ class Result:
     innovations: Innovations | None = None
     p_update_t: np.ndarray | None = None   # (M,) epochs at which the full P is kept
     p_update: np.ndarray | None = None     # (M, 15, 15) P after each update (NEES)
+    # estimator-specific series at the same epochs, e.g. the observer's {"v_tilde": (N, 3),
+    # "r2_hat": (N, 3), "q_tilde": (N, 4)}; None for estimators that have none
+    extra: dict[str, np.ndarray] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
 

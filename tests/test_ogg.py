@@ -1,0 +1,220 @@
+"""The velocity-aided attitude observer ("OGG", SPEC §6): convergence from the 128° error of §6.5 in
+both earth models, the limitation with [T]'s biases next to the EKF (§6.8), the sign / k1 ṽ checks
+of §6.1(c), and the command line. Seeded; each test can fail."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from insgps_cli import config, metrics
+from insgps_cli.errors import LogError
+from insgps_cli.estimators import get, names
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.estimators.ogg import attitude_error_deg, run_ogg
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate, physical_tuning
+from insgps_cli.sim.trajectory import scenario
+
+
+def _log(preset="ideal", duration=90.0, rate=100.0, seed=1, sigma_vel=0.0, mag=True):
+    spec = sensors.get_preset(preset)
+    if preset == "thesis":
+        spec = dataclasses.replace(spec, thesis_bias_mode="constant")
+    g = gnss.get_gps_preset("thesis")
+    if sigma_vel is not None:
+        g = dataclasses.replace(g, sigma_vel=(sigma_vel,) * 3)
+    m = dataclasses.replace(gnss.get_mag_preset("thesis"), rate=min(rate, 100.0)) if mag else None
+    return generate(scenario("circle", duration=duration), imu_rate=rate, imu_spec=spec, preset_name=preset,
+                    gps_spec=g, gps_preset="thesis", mag_spec=m, seed=seed)
+
+
+def _cfg(log, user=None):
+    doc, _ = config.resolve(None, user or {}, None, physical_tuning(log.meta, log.imu))
+    cfg = config.to_si(doc)
+    return cfg, initial_state(log, cfg, None)
+
+
+def _ogg(log, variant=None, **ogg):
+    cfg, init = _cfg(log, {"ogg": ogg})
+    r = run_ogg(log, cfg, init, "ogg", _variant=variant)
+    return r, attitude_error_deg(r)
+
+
+def _at(r, e, t):
+    return float(e[min(int(np.searchsorted(r.t, t)), len(r.t) - 1)])
+
+
+@pytest.fixture(scope="module")
+def ideal():
+    # ideal IMU, noise-free magnetometer and GPS velocity (1 Hz, linearly interpolated), 100 Hz
+    return _log("ideal", 90.0, 100.0)
+
+
+def test_registered_and_defaults():
+    assert "ogg" in names()
+    oc = config.to_si(config.resolve(None, {}, None, None)[0]).ogg
+    assert (oc.earth_model, oc.normalization, oc.k1, oc.gamma1, oc.gamma2) == ("paper", "unit", 1.0, 10.0, 10.0)
+    assert np.allclose(np.degrees(oc.initial_attitude_error), [30, -20, 120])
+    assert np.allclose(oc.mag_reference, [18e-6, 0, 45e-6])
+    # the default initial error is the 128 deg rotation of SPEC §6.5
+    from insgps_cli import rotation
+    q = rotation.euler_to_quat(*oc.initial_attitude_error)
+    assert math.degrees(2 * math.acos(q[0])) == pytest.approx(128.0, abs=0.5)
+
+
+@pytest.mark.parametrize("key, val", [("earth_model", "flat"), ("normalization", "l2"), ("k1", 0.0),
+                                      ("saturation", -1.0), ("mag_reference", "meta"), ("mag_reference", [0, 0, 0]),
+                                      ("velocity_interpolation", "cubic"), ("initial_velocity", "zero")])
+def test_bad_ogg_config_names_the_key(key, val):
+    with pytest.raises(config.ConfigError, match=f"ogg.{key}"):
+        config.validate({"ogg": {key: val}})
+
+
+def test_paper_mode_converges_from_128_deg(ideal):
+    """SPEC §6.6: 0.44° at 10 s; here: below 0.5° within 60 s and staying there, η̃ → 1. The paper
+    (flat-Earth) model leaves a heading-dependent bias of a few tenths of a degree on this data."""
+    r, e = _ogg(ideal, earth_model="paper")
+    assert e[0] == pytest.approx(128.0, abs=1.0)
+    assert r.extra["q_tilde"][0, 0] == pytest.approx(math.cos(math.radians(64.0)), abs=0.01)
+    t, eta = r.t, r.extra["q_tilde"][:, 0]
+    first, stays = metrics._stays_below(t[t <= 60.0], e[t <= 60.0], 0.5)
+    assert stays is not None and stays <= 60.0, (first, stays)
+    assert _at(r, e, 10.0) == pytest.approx(0.44, abs=0.05)            # SPEC §6.6's 0.44° at 10 s
+    assert eta[t >= 60.0].min() > math.cos(math.radians(0.6) / 2)
+    assert 0.2 < e[t >= 60.0].max() < 0.6                               # the paper model's bias, not zero
+    assert r.meta["position_estimated"] is False and r.sigma is None
+
+
+def test_ned_mode_is_exact_to_hundredths(ideal):
+    """SPEC §6.7: with the earth-rate / transport / Coriolis terms the steady error is ~0.003°."""
+    r, e = _ogg(ideal, earth_model="ned")
+    t = r.t
+    assert _at(r, e, 60.0) < 0.05
+    assert e[t >= 30.0].max() < 0.05
+    assert r.extra["q_tilde"][t >= 30.0, 0].min() > math.cos(math.radians(0.05) / 2)
+    # ṽ → 0 and r̂₂ → r2 = R^T b2 = C_b^n f (≈ 2 m/s² centripetal + Coriolis horizontally, −g down)
+    vt = r.extra["v_tilde"][t >= 30.0]
+    assert np.abs(vt).max() < 0.01
+    from insgps_cli import rotation
+    r2_true = rotation.quat_to_dcm(ideal.truth.quat[-1]) @ ideal.imu.accel[-1]
+    assert np.abs(r.extra["r2_hat"][-1] - r2_true).max() < 0.005
+    assert np.hypot(*r2_true[:2]) == pytest.approx(2.0, abs=0.05)
+
+
+def test_thesis_vhat0_and_saturation_converge(ideal):
+    """[T]'s v̂(0) = [0, 1, 0] against 300 m/s: converges (with sub-steps), with or without saturation."""
+    for kw in ({}, {"saturation": 20.0}):
+        r, e = _ogg(ideal, initial_velocity="thesis", earth_model="ned", **kw)
+        assert np.all(np.isfinite(e))
+        assert _at(r, e, 60.0) < 0.05, kw
+    r, _ = _ogg(ideal, initial_velocity="thesis", earth_model="ned")
+    assert r.meta["max_substeps"] > 10                    # |σ| Δt > 0.05 at the start forced sub-steps
+
+
+def test_hold_is_worse_than_linear_with_1hz_gps(ideal):
+    """Zero-order hold of 1 Hz GPS velocity lags ~0.5 s: on the 2 m/s² circle that is a ~1 m/s ṽ bias,
+    degrees of attitude error. This is why linear interpolation is the offline default."""
+    r_l, e_l = _ogg(ideal, earth_model="ned")
+    r_h, e_h = _ogg(ideal, earth_model="ned", velocity_interpolation="hold")
+    t = r_l.t
+    assert e_h[t >= 30].mean() > 1.0 > 0.05 > e_l[t >= 30].mean()
+
+
+def test_wrong_sign_or_printed_k1_vhat_diverges():
+    """SPEC §6.1(c): flipping σ or keeping [T]'s printed k1 v̂ makes the observer diverge (to 180° and
+    ~124°); the corrected one converges on the same data."""
+    log = _log("ideal", 20.0, 50.0)
+    r, e = _ogg(log)
+    assert _at(r, e, 20.0) < 0.5
+    r, e = _ogg(log, "flipped_sigma")
+    assert _at(r, e, 20.0) > 150.0
+    r, e = _ogg(log.with_(imu=_head(log.imu, 10.0)), "printed_k1_vhat")   # 10 s: v̂ ~ e^t needs ever more sub-steps
+    assert _at(r, e, 10.0) > 60.0
+    assert np.nanmax(np.abs(r.vel[-1])) > 1e3            # v̂ blows up: v̂̇ = k1 v̂ + ... is unstable
+
+
+def _head(imu, t_end):
+    m = imu.t <= t_end + 1e-9
+    return dataclasses.replace(imu, t=imu.t[m], gyro=imu.gyro[m], accel=imu.accel[m],
+                               dtheta=None if imu.dtheta is None else imu.dtheta[m],
+                               dv=None if imu.dv is None else imu.dv[m])
+
+
+@pytest.fixture(scope="module")
+def thesis():
+    log = _log("thesis", 120.0, 50.0, seed=1, sigma_vel=None)      # [T] biases, GPS σ_v = 0.1 m/s
+    out = {}
+    for em in ("paper", "ned"):
+        r, _ = _ogg(log, earth_model=em)
+        out[f"ogg-{em}"] = metrics.attitude_convergence(metrics.error_series(r, log.truth), 1.0, 60.0)
+    cfg, init = _cfg(log)
+    r = get("ekf-closed")(log, cfg, init, "ekf-closed")
+    out["ekf-closed"] = metrics.attitude_convergence(metrics.error_series(r, log.truth), 1.0, 60.0)
+    return out
+
+
+def test_thesis_biases_observer_vs_ekf(thesis):
+    """SPEC §6.8: the observer estimates no biases. From 128° it gets below 1° within 60 s, but stays
+    biased (tenths of a degree in roll/pitch, about a degree in yaw with these draws); the EKF, which
+    estimates the biases and starts from the truth, is better in yaw."""
+    for k in ("ogg-paper", "ogg-ned"):
+        c = thesis[k]
+        assert c["first_below_s"] is not None and c["first_below_s"] < 60.0, (k, c)
+        assert max(c["steady_rms_deg"][:2]) < 1.0, (k, c)
+        assert 0.1 < np.linalg.norm(c["steady_rms_deg"]) < 3.0, (k, c)
+    ekf = thesis["ekf-closed"]
+    assert ekf["steady_rms_deg"][2] < min(thesis["ogg-paper"]["steady_rms_deg"][2],
+                                          thesis["ogg-ned"]["steady_rms_deg"][2])
+
+
+def test_no_magnetometer_or_no_gps_velocity_is_refused():
+    log = _log("ideal", 5.0, 50.0, mag=False)
+    cfg, init = _cfg(log)
+    with pytest.raises(LogError, match="needs a magnetometer"):
+        run_ogg(log, cfg, init, "ogg")
+    log = _log("ideal", 5.0, 50.0)
+    log = log.with_(gps=dataclasses.replace(log.gps, vel=None))
+    with pytest.raises(LogError, match="needs GPS velocity"):
+        run_ogg(log, cfg, init, "ogg")
+
+
+def _cli(*args, cwd):
+    env = dict(os.environ)
+    env.pop("INSGPS_PROGRESS", None)
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", *map(str, args)], cwd=cwd, capture_output=True,
+                       text=True, timeout=180, env=env)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_cli_replay_ogg_and_ekf(tmp_path):
+    from insgps_cli.recording import read_scalar_series
+
+    short = ("--duration", "20", "--imu-rate", "50", "--preset", "ideal")
+    assert _cli("generate", "circle", "-o", "log.mcap", *short, cwd=tmp_path)[0] == 0
+    rc, out, err = _cli("replay", "log.mcap", "-e", "ogg", "-e", "ekf-closed", "-o", "x.rrd", "--summary-json",
+                        "s.json", cwd=tmp_path)
+    assert rc == 0, err
+    assert "== ogg" in out and "== ekf-closed" in out
+    s = read_scalar_series(str(tmp_path / "x.rrd"))
+    for ent in ("/ogg/ogg/eta_tilde", "/ogg/ogg/q_tilde", "/ogg/ogg/v_tilde/n", "/ogg/ogg/r2_hat/d",
+                "/attitude/yaw/ogg", "/attitude_error/roll/ogg", "/attitude_error/yaw/ekf-closed"):
+        assert ent in s, ent
+    assert s["/ogg/ogg/eta_tilde"][1][-1, 0] > 0.9999
+    import json
+    summ = json.loads((tmp_path / "s.json").read_text())
+    o = next(e for e in summ["estimators"] if e["estimator"] == "ogg")
+    assert o["position_estimated"] is False and "not estimated" in o["note"]
+    # a log without a magnetometer: one line, exit 3
+    assert _cli("generate", "circle", "-o", "nomag.mcap", *short, "--no-mag", cwd=tmp_path)[0] == 0
+    rc, out, err = _cli("replay", "nomag.mcap", "-e", "ogg", "--no-recording", cwd=tmp_path)
+    assert rc == 3
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("insgps: error: ") and "needs a magnetometer" in lines[0], err
+    assert "Traceback" not in err
