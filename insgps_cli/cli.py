@@ -267,14 +267,17 @@ class _Progress:
 
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
 drift), ekf-closed (15-state error-state EKF, errors fed back after each fix), ekf-open (the same
-filter in open loop: the INS is never corrected and the output is INS minus the estimated error).
+filter in open loop: the INS is never corrected and the output is INS minus the estimated error),
+ogg (the thesis's velocity-aided attitude observer, SPEC §6, corrected: attitude only, no bias
+estimation, position = the GPS fixes; needs a magnetometer and GPS velocity; [ogg] earth_model =
+paper by default for fidelity to the thesis, ned recommended for real use).
 Tuning keys and presets: formats/config.md."""
 
 
 @main.command(epilog=REPLAY_EPILOG)
 @click.argument("log_path", metavar="LOG", type=click.Path())
 @click.option("-e", "--estimator", "estimators", multiple=True,
-              help="Estimator to run (repeatable): ins, ekf-closed, ekf-open. Default: ekf-closed and ins.")
+              help="Estimator to run (repeatable): ins, ekf-closed, ekf-open, ogg. Default: ekf-closed and ins.")
 @click.option("-o", "--output", type=click.Path(), default=None,
               help="Rerun recording to write (default: LOG's name with .rrd, in the current folder).")
 @click.option("--no-recording", is_flag=True, help="Do not write a recording (summary only).")
