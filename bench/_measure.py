@@ -3,6 +3,7 @@ wall time [s] and peak RSS [MB] (the wrapper's RUSAGE_CHILDREN sees only that co
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -12,9 +13,10 @@ _WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
          "print(p.returncode, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
 
-def run_insgps(args):
+def run_insgps(args, env=None):
+    """env: extra environment variables for the command (e.g. NUMBA_CACHE_DIR for a cold JIT cache)."""
     p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env={**os.environ, **(env or {})})
     rc, wall, peak = p.stdout.split()
     if int(rc):
         sys.exit(f"failed: insgps {' '.join(args)}\n{p.stderr}")

@@ -7,13 +7,19 @@
 * ``none``: free strapdown navigation with the covariance propagated (the ``ins`` estimator): its
   sigma envelopes show how fast a free INS of this grade drifts.
 
-Per-sample work lives in this plain loop over preallocated arrays; the model kernels are in
-:mod:`.error_model`.
+Per-sample work runs in one loop over preallocated arrays, in two implementations with the same
+results: the compiled kernel of :mod:`._ekf_kernel` (numba, imported lazily; the default when numba
+is importable) and the plain Python loop here with the float kernels of :mod:`..mechanization` and
+:mod:`.error_model` (the reference, and the fallback; ``INSGPS_NO_JIT=1`` forces it). The covariance
+is propagated at every IMU step, or with ``[filter] covariance_step`` > 0 once per step of that length
+(and always before an update) with the accumulated transition Phi = Phi_k ... Phi_1 and the summed
+noise S = sum G Qc G^T dt.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -26,69 +32,130 @@ from ..log import Log
 from ..mechanization import step_a, step_b
 from .base import Innovations, InitialState, Result
 from ..rotation import quat_to_dcm_s
-from .error_model import discretize, gps_model, noise_gqg, skew3, system_matrix
+from .error_model import _DIAG, discretize, gps_model, noise_gqg, skew3, system_matrix
 
 MODES = ("closed", "open", "none")
 
 
-def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None) -> Result:
+def use_jit() -> bool:
+    """True when the compiled kernel is used: numba importable and INSGPS_NO_JIT not set."""
+    if os.environ.get("INSGPS_NO_JIT", "") not in ("", "0"):
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None,
+               jit: bool | None = None) -> Result:
+    """Run the filter over the log. ``jit``: None = compiled when numba is available (see :func:`use_jit`),
+    False = the plain Python loop (the reference), True = compiled (fails without numba)."""
     if mode not in MODES:
         raise ValueError(mode)
+    if jit is None:
+        jit = use_jit()
     imu = log.imu
     t_all = imu.t
     dth_all, dv_all = imu.increments()
     k0 = int(np.searchsorted(t_all, init.t - 1e-9))    # first sample at or after the init time
-    t = t_all[k0:]
+    t = np.ascontiguousarray(t_all[k0:], dtype=float)
     n = len(t)
-    th = dth_all[k0:]
-    vv = dv_all[k0:]
+    th = np.ascontiguousarray(dth_all[k0:], dtype=float)
+    vv = np.ascontiguousarray(dv_all[k0:], dtype=float)
 
-    nav = np.empty((n, 10))
-    dx_hist = np.zeros((n, 15)) if mode == "open" else None
-    sig = np.empty((n, 15))
-    catt = np.empty((n, 3, 3))
-    ba_hist = np.empty((n, 3))
-    bg_hist = np.empty((n, 3))
+    # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
+    o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
+         "sig": np.empty((n, 15)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
+         "dx": np.zeros((n, 15)) if mode == "open" else None}
 
-    s = init.nav_tuple()
+    s0 = init.nav_tuple()
     ba = np.array(init.bias_accel, dtype=float)
     bg = np.array(init.bias_gyro, dtype=float)
     P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
-    dx = np.zeros(15)
-    nav[0] = s
-    sig[0] = np.sqrt(np.diag(P))
-    catt[0] = P[6:9, 6:9]
-    ba_hist[0], bg_hist[0] = ba, bg
+    o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
+    o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
+    o["sig"][0] = np.sqrt(np.diag(P))
+    o["catt"][0] = P[6:9, 6:9]
+    o["ba"][0], o["bg"][0] = ba, bg
 
     # GPS fixes to use (after the init time)
     gps = log.gps if mode != "none" else None
+    fx = {"pcov": None, "vcov": None}
     if gps is not None and len(gps):
         gm = gps.t > init.t + 1e-9
-        g_t, g_lat, g_lon, g_h = gps.t[gm], gps.lat[gm], gps.lon[gm], gps.h[gm]
-        g_vel = gps.vel[gm] if (gps.vel is not None and cfg.use_velocity) else np.full((len(g_t), 3), np.nan)
-        g_pcov = gps.pos_cov[gm] if (gps.pos_cov is not None and cfg.use_receiver_cov) else None
-        g_vcov = gps.vel_cov[gm] if (gps.vel_cov is not None and cfg.use_receiver_cov) else None
+        fx["t"], fx["lat"], fx["lon"], fx["h"] = gps.t[gm], gps.lat[gm], gps.lon[gm], gps.h[gm]
+        fx["vel"] = gps.vel[gm] if (gps.vel is not None and cfg.use_velocity) else np.full((int(gm.sum()), 3), np.nan)
+        if gps.pos_cov is not None and cfg.use_receiver_cov:
+            fx["pcov"] = gps.pos_cov[gm]
+        if gps.vel_cov is not None and cfg.use_receiver_cov:
+            fx["vcov"] = gps.vel_cov[gm]
     else:
-        g_t = np.empty(0)
+        fx["t"] = fx["lat"] = fx["lon"] = fx["h"] = np.empty(0)
+        fx["vel"] = np.empty((0, 3))
+    m_fix = len(fx["t"])
+    inn = {"nu": np.full((m_fix, 6), np.nan), "s": np.full((m_fix, 6), np.nan), "nis": np.full(m_fix, np.nan),
+           "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
+           "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan)}
+    cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
+    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
+    kernel = "numba" if jit else "python"
+    if jit:
+        _run_compiled(*args)
+    else:
+        _run_plain(*args)
+    if progress is not None:
+        progress(n, n)
+
+    lat, lon, h, vel, quat, ba_hist, bg_hist = o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["ba"], o["bg"]
+    if mode == "open":
+        dx_hist = o["dx"]
+        lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_hist)
+        ba_hist += dx_hist[:, 9:12]
+        bg_hist += dx_hist[:, 12:15]
+        o["dx"] = dx_hist = None
+    inn_ok, inn_nis = inn["ok"], inn["nis"]
+    fixes_used = int(inn_ok.sum())
+    innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok)
+    considered = ~np.isnan(inn_nis)
+    return Result(
+        name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
+        sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
+        p_update_t=inn["pt"][considered], p_update=inn["p"][considered],
+        meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
+              "fixes_available": m_fix, "init": init.method, "init_note": init.note,
+              "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
+              "covariance_step": cov_step, "kernel": kernel})
+
+
+def _gates(cfg):
+    """chi-square gate per number of components used (index 0..6)."""
+    return np.array([chi2.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf
+                     for m in range(7)])
+
+
+def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
+    """The reference loop: plain Python with the float kernels of mechanization / error_model."""
+    n = len(t)
+    o_lat, o_lon, o_h, o_vel, o_quat = o["lat"], o["lon"], o["h"], o["vel"], o["quat"]
+    sig, catt, ba_hist, bg_hist, dx_hist = o["sig"], o["catt"], o["ba"], o["bg"], o["dx"]
+    g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov = (fx[k] for k in ("t", "lat", "lon", "h", "vel", "pcov", "vcov"))
+    inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t = (inn[k] for k in ("nu", "s", "nis", "dof", "ok", "p", "pt"))
     m_fix = len(g_t)
-    inn_nu = np.full((m_fix, 6), np.nan)
-    inn_s = np.full((m_fix, 6), np.nan)
-    inn_nis = np.full(m_fix, np.nan)
-    inn_dof = np.zeros(m_fix, dtype=np.int64)
-    inn_ok = np.zeros(m_fix, dtype=bool)
-    p_upd = np.empty((m_fix, 15, 15))
-    p_upd_t = np.full(m_fix, np.nan)
+    dx = np.zeros(15)
     r_default = np.concatenate([cfg.gps_sigma_pos, cfg.gps_sigma_vel]) ** 2
-    gate = {m: (chi2.ppf(cfg.gate_probability, m) if cfg.gate_probability > 0 else np.inf) for m in (3, 6)}
+    gate = _gates(cfg)
     lever = np.asarray(cfg.lever_arm, dtype=float)
     j = 0
-    # skip fixes earlier than the first IMU epoch processed
     q_a, q_g, q_ba, q_bg = cfg.q_accel, cfg.q_gyro, cfg.q_bias_accel, cfg.q_bias_gyro
     tau_a, tau_g = cfg.tau_accel, cfg.tau_gyro
     disc = cfg.q_discretization
     feedback = mode == "closed"
     eye15 = np.eye(15)
     eye3 = np.eye(3)
+    coarse = cov_step > 0
+    n_acc, acc_t, phi_acc, s_acc, phi1, qd1 = 0, 0.0, None, None, None, None
 
     alg_b = cfg.mechanization == "B"
     inst = imu.sampling == "instantaneous"
@@ -97,14 +164,13 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         ac_l = imu.accel[k0:].tolist()
     th_l = th.tolist()
     vv_l = vv.tolist()
-    dts = np.diff(t)
-    dts_l = dts.tolist()
+    dts_l = np.diff(t).tolist()
     last_report = time.monotonic()
     prev_th = prev_dv = None
     for k in range(1, n):
         dt = dts_l[k - 1]
         if not dt > 0:
-            nav[k] = s
+            o_lat[k], o_lon[k], o_h[k], o_vel[k], o_quat[k] = s[0], s[1], s[2], s[3:6], s[6:10]
             sig[k], catt[k] = sig[k - 1], catt[k - 1]
             ba_hist[k], bg_hist[k] = ba, bg
             if dx_hist is not None:
@@ -134,12 +200,37 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         f_b = np.array(cdv) / dt
         f_n = cbn @ f_b
         F = system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g)
-        phi, qd = discretize(F, noise_gqg(cbn, q_a, q_g, q_ba, q_bg), dt, disc)
-        P = phi @ P @ phi.T + qd
-        if mode == "open":
-            dx = phi @ dx
-        # --- GPS updates due by this epoch
+        gqg = noise_gqg(cbn, q_a, q_g, q_ba, q_bg)
         tk = t[k]
+        if not coarse:
+            phi, qd = discretize(F, gqg, dt, disc)
+            P = phi @ P @ phi.T + qd
+            if mode == "open":
+                dx = phi @ dx
+        else:
+            # accumulate Phi = Phi_k ... Phi_1 and S = sum G Qc G^T dt over the step; propagate once per step
+            # (and before any update): P = Phi P Phi^T + S (first) or Phi (P + S/2) Phi^T + S/2 (trapezoid)
+            phi = F * dt
+            phi[_DIAG, _DIAG] += 1.0
+            if n_acc == 0:
+                phi1, qd1 = discretize(F, gqg, dt, disc)
+                phi_acc, s_acc, acc_t = phi, gqg * dt, dt
+            else:
+                phi_acc = phi @ phi_acc
+                s_acc = s_acc + gqg * dt
+                acc_t += dt
+            n_acc += 1
+            if acc_t >= cov_step * (1.0 - 1e-9) or k == n - 1 or (j < m_fix and g_t[j] <= tk + 1e-6):
+                if n_acc == 1:
+                    P = phi1 @ P @ phi1.T + qd1
+                elif disc == "first":
+                    P = phi_acc @ P @ phi_acc.T + s_acc
+                else:
+                    P = phi_acc @ (P + 0.5 * s_acc) @ phi_acc.T + 0.5 * s_acc
+                if mode == "open":
+                    dx = (phi1 if n_acc == 1 else phi_acc) @ dx
+                n_acc = 0
+        # --- GPS updates due by this epoch
         while j < m_fix and g_t[j] <= tk + 1e-6:
             if g_t[j] < t[k - 1] - 1e-6:      # older than the previous epoch: too late to use well
                 j += 1
@@ -174,11 +265,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
             inn_s[j, use] = np.diag(S)
             inn_nis[j] = nis
             inn_dof[j] = m
-            thr = gate.get(m)
-            if thr is None:
-                thr = chi2.ppf(cfg.gate_probability, m) if cfg.gate_probability > 0 else np.inf
-                gate[m] = thr
-            if nis <= thr:
+            if nis <= gate[m]:
                 inn_ok[j] = True
                 K = cho_solve(cf, Hi @ P).T           # P H^T S^-1
                 dx = dx + K @ nu
@@ -191,7 +278,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
             p_upd[j] = P
             p_upd_t[j] = tk
             j += 1
-        nav[k] = s
+        o_lat[k], o_lon[k], o_h[k], o_vel[k], o_quat[k] = s[0], s[1], s[2], s[3:6], s[6:10]
         d = np.diag(P)
         sig[k] = np.sqrt(np.maximum(d, 0.0))
         catt[k] = P[6:9, 6:9]
@@ -203,26 +290,53 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
             if now - last_report > 0.2:
                 progress(k, n)
                 last_report = now
-    if progress is not None:
-        progress(n, n)
 
-    lat, lon, h = nav[:, 0].copy(), nav[:, 1].copy(), nav[:, 2].copy()
-    vel = nav[:, 3:6].copy()
-    quat = nav[:, 6:10].copy()
-    if mode == "open":
-        lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_hist)
-        ba_hist = ba_hist + dx_hist[:, 9:12]
-        bg_hist = bg_hist + dx_hist[:, 12:15]
-    fixes_used = int(inn_ok.sum())
-    inn = Innovations(t=g_t, nu=inn_nu, s_diag=inn_s, nis=inn_nis, dof=inn_dof, accepted=inn_ok)
-    considered = ~np.isnan(inn_nis)
-    return Result(
-        name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
-        sigma=sig, cov_att=catt, innovations=inn if mode != "none" else None,
-        p_update_t=p_upd_t[considered], p_update=p_upd[considered],
-        meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
-              "fixes_available": m_fix, "init": init.method, "init_note": init.note,
-              "q_discretization": disc, "mechanization": cfg.mechanization})
+
+_CHUNK = 1 << 16
+
+
+def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
+    """The same loop through the numba kernel (:mod:`._ekf_kernel`), in chunks (progress between them)."""
+    from . import _ekf_kernel as kn
+
+    n = len(t)
+    m_fix = len(fx["t"])
+    alg = kn.ALG_B if cfg.mechanization == "B" else (kn.ALG_A_INST if imu.sampling == "instantaneous" else kn.ALG_A_AVG)
+    if alg == kn.ALG_A_INST:
+        gy = np.ascontiguousarray(imu.gyro[k0:], dtype=float)
+        ac = np.ascontiguousarray(imu.accel[k0:], dtype=float)
+    else:
+        gy = ac = np.zeros((1, 3))
+    c = np.ascontiguousarray
+    g_vel = c(fx["vel"], dtype=float)
+    use_pcov, use_vcov = fx["pcov"] is not None, fx["vcov"] is not None
+    g_pcov = c(fx["pcov"], dtype=float) if use_pcov else np.zeros((m_fix, 3, 3))
+    g_vcov = c(fx["vcov"], dtype=float) if use_vcov else np.zeros((m_fix, 3, 3))
+    r_default = np.concatenate([cfg.gps_sigma_pos, cfg.gps_sigma_vel]).astype(float) ** 2
+    fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
+    fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
+    v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
+    mode_i = {"closed": kn.MODE_CLOSED, "open": kn.MODE_OPEN, "none": kn.MODE_NONE}[mode]
+    s = np.array(s0, dtype=float)
+    ba, bg, P = ba.copy(), bg.copy(), c(P, dtype=float).copy()
+    dx, prev = np.zeros(15), np.zeros(6)
+    Phi, S_acc, F1, F, Sg, M = (np.zeros((15, 15)) for _ in range(6))
+    ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
+    o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, 15))
+    k = 1
+    while k < n:
+        k_end = min(n, k + _CHUNK)
+        kn.run_chunk(k, k_end, mode_i, alg, t, th, vv, gy, ac,
+                     c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
+                     c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
+                     v3(cfg.lever_arm), v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro),
+                     fa, fg, cfg.q_discretization != "first", cov_step,
+                     s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
+                     o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
+                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"])
+        k = k_end
+        if progress is not None and k < n:
+            progress(k, n)
 
 
 def _feedback(s, ba, bg, dx):

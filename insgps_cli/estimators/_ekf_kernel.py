@@ -1,0 +1,740 @@
+"""The error-state EKF's per-sample loop compiled with numba (private; see :mod:`.ekf`).
+
+One ``@njit(cache=True, error_model="numpy")`` function runs a chunk of IMU samples: strapdown (Algorithm B or A), the
+covariance propagation with the block structure of F exploited, the GPS update (Joseph form,
+Cholesky, chi-square gate), the closed-loop reset and the open-loop dx propagation. It works only on
+preallocated arrays: the filter state lives in small arrays carried from one chunk to the next (so
+the caller can report progress between chunks), the outputs in the caller's (N, ...) arrays.
+
+The scalar helpers are transcriptions of :mod:`insgps_cli.earth`, :mod:`insgps_cli.rotation`,
+:mod:`insgps_cli.mechanization` and :mod:`.error_model` (same formulas, same operation order where
+it matters), which stay the reference: ``tests/test_jit.py`` runs both paths and compares them.
+This module imports numba at import time; :mod:`.ekf` imports it lazily.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .. import earth as _earth
+from ._ekf_codegen import F_ROWS as _F_ROWS
+from ._ekf_unrolled import accumulate_phi, propagate
+
+A = _earth.A
+E2 = _earth.E2
+OMEGA_IE = _earth.OMEGA_IE
+GA1, GA2, GA3, GA4, GA5, GA6 = _earth.GA1, _earth.GA2, _earth.GA3, _earth.GA4, _earth.GA5, _earth.GA6
+
+MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
+ALG_B, ALG_A_INST, ALG_A_AVG = 0, 1, 2
+
+# F's sparsity pattern in CSR form (for the loop kernels; the unrolled ones are generated from it)
+F_PTR = np.cumsum([0] + [len(r) for r in _F_ROWS]).astype(np.int64)
+F_COL = np.array([c for r in _F_ROWS for c in r], dtype=np.int64)
+
+# indices into the integer / float state arrays carried between chunks
+I_J, I_HAVE_PREV, I_NACC = 0, 1, 2
+X_ACC_T, X_DT1 = 0, 1
+
+
+# --- earth and rotation (transcribed from earth.py / rotation.py) ------------------------------
+@njit(cache=True, error_model="numpy")
+def radii(lat):
+    s = math.sin(lat)
+    w = 1.0 - E2 * s * s
+    sw = math.sqrt(w)
+    return A * (1.0 - E2) / (w * sw), A / sw
+
+
+@njit(cache=True, error_model="numpy")
+def gravity(lat, h):
+    s = math.sin(lat)
+    s2 = s * s
+    g0 = GA1 * (1.0 + GA2 * s2 + GA3 * s2 * s2)
+    if h < 0.0:
+        rm, rn = radii(lat)
+        return g0 * (1.0 + h / math.sqrt(rm * rn))
+    return g0 + (GA4 + GA5 * s2) * h + GA6 * h * h
+
+
+@njit(cache=True, error_model="numpy")
+def rates(lat, h, vn, ve):
+    rm, rn = radii(lat)
+    s, c = math.sin(lat), math.cos(lat)
+    return (OMEGA_IE * c, -OMEGA_IE * s, ve / (rn + h), -vn / (rm + h), -ve * s / c / (rn + h))
+
+
+@njit(cache=True, error_model="numpy")
+def quat_mul(a0, a1, a2, a3, b0, b1, b2, b3):
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+@njit(cache=True, error_model="numpy")
+def rotvec_to_quat(x, y, z):
+    a = math.sqrt(x * x + y * y + z * z)
+    if a < 1e-12:
+        n = math.sqrt(1.0 + 0.25 * a * a)
+        return 1.0 / n, 0.5 * x / n, 0.5 * y / n, 0.5 * z / n
+    k = math.sin(0.5 * a) / a
+    return math.cos(0.5 * a), k * x, k * y, k * z
+
+
+@njit(cache=True, error_model="numpy")
+def quat_to_dcm(q0, q1, q2, q3):
+    return (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
+            2 * (q1 * q2 + q0 * q3), q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3, 2 * (q2 * q3 - q0 * q1),
+            2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3)
+
+
+@njit(cache=True, error_model="numpy")
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+# --- strapdown (transcribed from mechanization.py) ----------------------------------------------
+@njit(cache=True, error_model="numpy")
+def _frame_terms(lat, h, vn, ve, vd, dt):
+    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
+    g = gravity(lat, h)
+    z0, z1, z2 = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
+    c0, c1, c2 = _cross(2.0 * wie_n + wen_n, wen_e, 2.0 * wie_d + wen_d, vn, ve, vd)
+    return z0, z1, z2, -c0 * dt, -c1 * dt, (g - c2) * dt
+
+
+@njit(cache=True, error_model="numpy")
+def _dv_f(c, z0, z1, z2, d0, d1, d2):
+    x = c[0] * d0 + c[1] * d1 + c[2] * d2
+    y = c[3] * d0 + c[4] * d1 + c[5] * d2
+    z = c[6] * d0 + c[7] * d1 + c[8] * d2
+    k0, k1, k2 = _cross(z0, z1, z2, x, y, z)
+    return x - 0.5 * k0, y - 0.5 * k1, z - 0.5 * k2
+
+
+@njit(cache=True, error_model="numpy")
+def step_b(s, t0, t1, t2, v0, v1, v2, pt0, pt1, pt2, pv0, pv1, pv2, dt):
+    """mechanization.step_b on the state array `s` (10,), in place."""
+    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9]
+    r0, r1, r2 = _cross(t0, t1, t2, v0, v1, v2)
+    a0, a1, a2 = _cross(pt0, pt1, pt2, v0, v1, v2)
+    b0, b1, b2 = _cross(pv0, pv1, pv2, t0, t1, t2)
+    d0 = v0 + 0.5 * r0 + (a0 + b0) / 12.0
+    d1 = v1 + 0.5 * r1 + (a1 + b1) / 12.0
+    d2 = v2 + 0.5 * r2 + (a2 + b2) / 12.0
+    c = quat_to_dcm(q0, q1, q2, q3)
+    z0, z1, z2, g0, g1, g2 = _frame_terms(lat, h, vn, ve, vd, dt)
+    f0, f1, f2 = _dv_f(c, z0, z1, z2, d0, d1, d2)
+    hn, he, hd = vn + 0.5 * (f0 + g0), ve + 0.5 * (f1 + g1), vd + 0.5 * (f2 + g2)
+    rm, rn = radii(lat)
+    lat_h = lat + 0.5 * hn * dt / (rm + h)
+    h_h = h - 0.5 * hd * dt
+    z0, z1, z2, g0, g1, g2 = _frame_terms(lat_h, h_h, hn, he, hd, dt)
+    f0, f1, f2 = _dv_f(c, z0, z1, z2, d0, d1, d2)
+    vn1, ve1, vd1 = vn + f0 + g0, ve + f1 + g1, vd + f2 + g2
+    mn, me, md = 0.5 * (vn + vn1), 0.5 * (ve + ve1), 0.5 * (vd + vd1)
+    h1 = h - md * dt
+    hb = 0.5 * (h + h1)
+    rm, _ = radii(lat)
+    lat_mid = lat + 0.5 * mn * dt / (rm + hb)
+    rm, _ = radii(lat_mid)
+    lat1 = lat + mn * dt / (rm + hb)
+    latb = 0.5 * (lat + lat1)
+    _, rn = radii(latb)
+    lon1 = lon + me * dt / ((rn + hb) * math.cos(latb))
+    wie_n, wie_d, wen_n, wen_e, wen_d = rates(latb, hb, mn, me)
+    y0, y1, y2 = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
+    c0, c1, c2 = _cross(pt0, pt1, pt2, t0, t1, t2)
+    qb = rotvec_to_quat(t0 + c0 / 12.0, t1 + c1 / 12.0, t2 + c2 / 12.0)
+    qn = rotvec_to_quat(-y0, -y1, -y2)
+    p = quat_mul(q0, q1, q2, q3, qb[0], qb[1], qb[2], qb[3])
+    p = quat_mul(qn[0], qn[1], qn[2], qn[3], p[0], p[1], p[2], p[3])
+    nq = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
+    s[0], s[1], s[2], s[3], s[4], s[5] = lat1, lon1, h1, vn1, ve1, vd1
+    s[6], s[7], s[8], s[9] = p[0] / nq, p[1] / nq, p[2] / nq, p[3] / nq
+
+
+@njit(cache=True, error_model="numpy")
+def step_a(s, w0, w1, w2, a0, a1, a2, dt):
+    """mechanization.step_a on the state array `s` (10,), in place."""
+    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9]
+    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
+    i0, i1, i2 = wie_n + wen_n, wen_e, wie_d + wen_d
+    c = quat_to_dcm(q0, q1, q2, q3)
+    wb0 = w0 - (c[0] * i0 + c[3] * i1 + c[6] * i2)
+    wb1 = w1 - (c[1] * i0 + c[4] * i1 + c[7] * i2)
+    wb2 = w2 - (c[2] * i0 + c[5] * i1 + c[8] * i2)
+    fn = c[0] * a0 + c[1] * a1 + c[2] * a2
+    fe = c[3] * a0 + c[4] * a1 + c[5] * a2
+    fd = c[6] * a0 + c[7] * a1 + c[8] * a2
+    k0, k1, k2 = _cross(2.0 * wie_n + wen_n, wen_e, 2.0 * wie_d + wen_d, vn, ve, vd)
+    g = gravity(lat, h)
+    vn1, ve1, vd1 = vn + (fn - k0) * dt, ve + (fe - k1) * dt, vd + (fd - k2 + g) * dt
+    mn, me, md = 0.5 * (vn + vn1), 0.5 * (ve + ve1), 0.5 * (vd + vd1)
+    h1 = h - md * dt
+    hb = 0.5 * (h + h1)
+    rm, _ = radii(lat)
+    lat1 = lat + mn * dt / (rm + hb)
+    latb = 0.5 * (lat + lat1)
+    _, rn = radii(latb)
+    lon1 = lon + me * dt / ((rn + hb) * math.cos(latb))
+    dq = rotvec_to_quat(wb0 * dt, wb1 * dt, wb2 * dt)
+    p = quat_mul(q0, q1, q2, q3, dq[0], dq[1], dq[2], dq[3])
+    nq = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
+    s[0], s[1], s[2], s[3], s[4], s[5] = lat1, lon1, h1, vn1, ve1, vd1
+    s[6], s[7], s[8], s[9] = p[0] / nq, p[1] / nq, p[2] / nq, p[3] / nq
+
+
+# --- error model (transcribed from error_model.py) -----------------------------------------------
+@njit(cache=True, error_model="numpy")
+def fill_system_matrix(F, lat, h, vn, ve, vd, c, fn0, fn1, fn2, fa, fg):
+    """error_model.system_matrix into F (15x15, zero outside the pattern); c = C_b^n flat (9,)."""
+    rm, rn = radii(lat)
+    rm += h
+    rn += h
+    w = OMEGA_IE
+    s, co = math.sin(lat), math.cos(lat)
+    t = s / co
+    g = gravity(lat, h)
+    rm0, rn0 = rm - h, rn - h
+    F[0, 0] = -vd / rm
+    F[0, 2] = vn / rm
+    F[1, 0] = ve * t / rn
+    F[1, 1] = -(vd + vn * t) / rn
+    F[1, 2] = ve / rn
+    F[0, 3] = 1.0
+    F[1, 4] = 1.0
+    F[2, 5] = 1.0
+    F[3, 0] = -2 * ve * w * co / rm - ve * ve / (rm * rn * co * co)
+    F[3, 2] = vn * vd / (rm * rm) - ve * ve * t / (rn * rn)
+    F[4, 0] = 2 * w * (vn * co - vd * s) / rm + vn * ve / (rm * rn * co * co)
+    F[4, 2] = (ve * vd + vn * ve * t) / (rn * rn)
+    F[5, 0] = 2 * w * ve * s / rm
+    F[5, 2] = -ve * ve / (rn * rn) - vn * vn / (rm * rm) + 2 * g / (math.sqrt(rm0 * rn0) + h)
+    F[3, 3] = vd / rm
+    F[3, 4] = -2 * (w * s + ve * t / rn)
+    F[3, 5] = vn / rm
+    F[4, 3] = 2 * w * s + ve * t / rn
+    F[4, 4] = (vd + vn * t) / rn
+    F[4, 5] = 2 * w * co + ve / rn
+    F[5, 3] = -2 * vn / rm
+    F[5, 4] = -2 * (w * co + ve / rn)
+    # [f^n x]
+    F[3, 7] = -fn2
+    F[3, 8] = fn1
+    F[4, 6] = fn2
+    F[4, 8] = -fn0
+    F[5, 6] = -fn1
+    F[5, 7] = fn0
+    for i in range(3):
+        for j in range(3):
+            F[3 + i, 9 + j] = c[3 * i + j]
+            F[6 + i, 12 + j] = -c[3 * i + j]
+    F[6, 0] = -w * s / rm
+    F[6, 2] = ve / (rn * rn)
+    F[7, 2] = -vn / (rm * rm)
+    F[8, 0] = -w * co / rm - ve / (rm * rn * co * co)
+    F[8, 2] = -ve * t / (rn * rn)
+    F[6, 4] = 1.0 / rn
+    F[7, 3] = -1.0 / rm
+    F[8, 4] = -t / rn
+    # -[w_in x]
+    x0, x1, x2 = w * co + ve / rn, -vn / rm, -w * s - ve * t / rn
+    F[6, 7] = x2
+    F[6, 8] = -x1
+    F[7, 6] = -x2
+    F[7, 8] = x0
+    F[8, 6] = x1
+    F[8, 7] = -x0
+    for i in range(3):
+        F[9 + i, 9 + i] = fa[i]
+        F[12 + i, 12 + i] = fg[i]
+
+
+@njit(cache=True, error_model="numpy")
+def fill_noise(Sg, c, qa, qg, qba, qbg, dt):
+    """G Q_c G^T dt (SPEC §5.2) into Sg (zero outside its blocks)."""
+    for i in range(3):
+        for k in range(3):
+            va = 0.0
+            vg = 0.0
+            for j in range(3):
+                va += c[3 * i + j] * qa[j] * c[3 * k + j]
+                vg += c[3 * i + j] * qg[j] * c[3 * k + j]
+            Sg[3 + i, 3 + k] = va * dt
+            Sg[6 + i, 6 + k] = vg * dt
+        Sg[9 + i, 9 + i] = qba[i] * dt
+        Sg[12 + i, 12 + i] = qbg[i] * dt
+
+
+@njit(cache=True, error_model="numpy")
+def _add_noise(P, Sg, a):
+    """P += a * Sg over Sg's non-zero blocks."""
+    for i in range(3):
+        for k in range(3):
+            P[3 + i, 3 + k] += a * Sg[3 + i, 3 + k]
+            P[6 + i, 6 + k] += a * Sg[6 + i, 6 + k]
+        P[9 + i, 9 + i] += a * Sg[9 + i, 9 + i]
+        P[12 + i, 12 + i] += a * Sg[12 + i, 12 + i]
+
+
+@njit(cache=True, error_model="numpy")
+def propagate_sparse(P, F, dt, Sg, trap, M, fptr, fcol):
+    """P <- Phi P Phi^T + Q_d with Phi = I + F dt, Q_d from Sg = G Qc G^T dt (first order, or trapezoidal:
+    Phi (P + Sg/2) Phi^T + Sg/2, which is 1/2 (Phi Sg Phi^T + Sg) + Phi P Phi^T), as
+    A + dt (F A + (F A)^T) + dt^2 (F A) F^T over the non-zeros of F. M is a (15, 15) work array."""
+    if trap:
+        _add_noise(P, Sg, 0.5)
+    # M = F A
+    for i in range(15):
+        for c in range(15):
+            M[i, c] = 0.0
+        for p in range(fptr[i], fptr[i + 1]):
+            j = fcol[p]
+            f = F[i, j]
+            for c in range(15):
+                M[i, c] += f * P[j, c]
+    dt2 = dt * dt
+    for i in range(15):
+        for k in range(i, 15):
+            acc = 0.0
+            for p in range(fptr[k], fptr[k + 1]):
+                j = fcol[p]
+                acc += M[i, j] * F[k, j]
+            v = P[i, k] + dt * (M[i, k] + M[k, i]) + dt2 * acc
+            P[i, k] = v
+            P[k, i] = v
+    _add_noise(P, Sg, 0.5 if trap else 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def propagate_dense(P, Phi, Sg, trap, M):
+    """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition)."""
+    if trap:
+        _add_noise(P, Sg, 0.5)
+    for i in range(15):
+        for c in range(15):
+            acc = 0.0
+            for j in range(15):
+                acc += Phi[i, j] * P[j, c]
+            M[i, c] = acc
+    for i in range(15):
+        for k in range(i, 15):
+            acc = 0.0
+            for j in range(15):
+                acc += M[i, j] * Phi[k, j]
+            P[i, k] = acc
+            P[k, i] = acc
+    _add_noise(P, Sg, 0.5 if trap else 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _phi_vec(x, F, dt, fptr, fcol, tmp):
+    """x <- (I + F dt) x."""
+    for i in range(15):
+        acc = 0.0
+        for p in range(fptr[i], fptr[i + 1]):
+            acc += F[i, fcol[p]] * x[fcol[p]]
+        tmp[i] = acc
+    for i in range(15):
+        x[i] += dt * tmp[i]
+
+
+@njit(cache=True, error_model="numpy")
+def _accumulate_phi(Phi, F, dt, M, fptr, fcol):
+    """Phi <- (I + F dt) Phi."""
+    for i in range(15):
+        for c in range(15):
+            M[i, c] = 0.0
+        for p in range(fptr[i], fptr[i + 1]):
+            j = fcol[p]
+            f = F[i, j]
+            for c in range(15):
+                M[i, c] += f * Phi[j, c]
+    for i in range(15):
+        for c in range(15):
+            Phi[i, c] += dt * M[i, c]
+
+
+# --- GPS update ---------------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def _cholesky(S, L, m):
+    """Lower Cholesky factor of S[:m, :m] into L; False if not positive definite (as LAPACK potrf)."""
+    for j in range(m):
+        d = S[j, j]
+        for p in range(j):
+            d -= L[j, p] * L[j, p]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            v = S[i, j]
+            for p in range(j):
+                v -= L[i, p] * L[j, p]
+            L[i, j] = v / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_solve(L, m, b):
+    """Solve (L L^T) x = b in place (b of length >= m)."""
+    for i in range(m):
+        v = b[i]
+        for p in range(i):
+            v -= L[i, p] * b[p]
+        b[i] = v / L[i, i]
+    for i in range(m - 1, -1, -1):
+        v = b[i]
+        for p in range(i + 1, m):
+            v -= L[p, i] * b[p]
+        b[i] = v / L[i, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _feedback(s, ba, bg, dx):
+    lat, lon, h = s[0], s[1], s[2]
+    rm, rn = radii(lat)
+    lat_new = lat - dx[0] / (rm + h)
+    lon_new = lon - dx[1] / ((rn + h) * math.cos(lat))
+    h_new = h + dx[2]
+    dq = rotvec_to_quat(dx[6], dx[7], dx[8])
+    q = quat_mul(dq[0], dq[1], dq[2], dq[3], s[6], s[7], s[8], s[9])
+    nq = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    s[0], s[1], s[2] = lat_new, lon_new, h_new
+    s[3], s[4], s[5] = s[3] - dx[3], s[4] - dx[4], s[5] - dx[5]
+    s[6], s[7], s[8], s[9] = q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq
+    for i in range(3):
+        ba[i] = ba[i] + dx[9 + i]
+        bg[i] = bg[i] + dx[12 + i]
+    for i in range(15):
+        dx[i] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
+                g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
+                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N):
+    """One fix (error_model.gps_model + the update of ekf.run_filter). Work arrays: H (6,15),
+    W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped)."""
+    lat, lon, h, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
+    c = quat_to_dcm(s[6], s[7], s[8], s[9])
+    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
+    wn0, wn1, wn2 = wie_n + wen_n, wen_e, wie_d + wen_d
+    wb0, wb1, wb2 = cth0 / dt, cth1 / dt, cth2 / dt
+    l0, l1, l2 = lever[0], lever[1], lever[2]
+    rm, rn = radii(lat)
+    cl0 = c[0] * l0 + c[1] * l1 + c[2] * l2
+    cl1 = c[3] * l0 + c[4] * l1 + c[5] * l2
+    cl2 = c[6] * l0 + c[7] * l1 + c[8] * l2
+    x0, x1, x2 = _cross(wb0, wb1, wb2, l0, l1, l2)
+    y0, y1, y2 = _cross(wn0, wn1, wn2, cl0, cl1, cl2)
+    va0 = vn + (c[0] * x0 + c[1] * x1 + c[2] * x2) - y0
+    va1 = ve + (c[3] * x0 + c[4] * x1 + c[5] * x2) - y1
+    va2 = vd + (c[6] * x0 + c[7] * x1 + c[8] * x2) - y2
+    z = np.empty(6)
+    z[0] = (lat - g_lat) * (rm + h) + cl0
+    z[1] = (lon - g_lon) * (rn + h) * math.cos(lat) + cl1
+    z[2] = -(h - g_h) + cl2
+    z[0] -= va0 * dt_align
+    z[1] -= va1 * dt_align
+    z[2] -= va2 * dt_align
+    z[3] = va0 - g_vel[0]
+    z[4] = va1 - g_vel[1]
+    z[5] = va2 - g_vel[2]
+    for r in range(6):
+        for q in range(15):
+            H[r, q] = 0.0
+        H[r, r] = 1.0
+    if l0 != 0.0 or l1 != 0.0 or l2 != 0.0:
+        # H_r,phi = [cl x]
+        H[0, 7], H[0, 8], H[1, 6], H[1, 8], H[2, 6], H[2, 7] = -cl2, cl1, cl2, -cl0, -cl1, cl0
+        # -[w_in x][cl x] - [(C (l x w_ib)) x]
+        u0, u1, u2 = _cross(l0, l1, l2, wb0, wb1, wb2)
+        e0 = c[0] * u0 + c[1] * u1 + c[2] * u2
+        e1 = c[3] * u0 + c[4] * u1 + c[5] * u2
+        e2 = c[6] * u0 + c[7] * u1 + c[8] * u2
+        sw = ((0.0, -wn2, wn1), (wn2, 0.0, -wn0), (-wn1, wn0, 0.0))
+        sc = ((0.0, -cl2, cl1), (cl2, 0.0, -cl0), (-cl1, cl0, 0.0))
+        se = ((0.0, -e2, e1), (e2, 0.0, -e0), (-e1, e0, 0.0))
+        sl = ((0.0, -l2, l1), (l2, 0.0, -l0), (-l1, l0, 0.0))
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                acc2 = 0.0
+                for q in range(3):
+                    acc += sw[a][q] * sc[q][b]
+                    acc2 += c[3 * a + q] * sl[q][b]
+                H[3 + a, 6 + b] = -acc - se[a][b]
+                H[3 + a, 12 + b] = -acc2
+    # R (6x6) and the components present
+    R = np.zeros((6, 6))
+    for r in range(6):
+        R[r, r] = r_default[r]
+    if use_pcov:
+        ok = True
+        for a in range(3):
+            for b in range(3):
+                if not math.isfinite(g_pcov[a, b]):
+                    ok = False
+        if ok:
+            for a in range(3):
+                for b in range(3):
+                    R[a, b] = g_pcov[a, b]
+    if use_vcov:
+        ok = True
+        for a in range(3):
+            for b in range(3):
+                if not math.isfinite(g_vcov[a, b]):
+                    ok = False
+        if ok:
+            for a in range(3):
+                for b in range(3):
+                    R[3 + a, 3 + b] = g_vcov[a, b]
+    idx = np.empty(6, dtype=np.int64)
+    m = 0
+    for r in range(6):
+        if math.isfinite(z[r]):
+            idx[m] = r
+            m += 1
+    # nu = z - H dx; W = P H^T (15 x m); S = H W + R
+    nu = np.empty(6)
+    for a in range(m):
+        acc = 0.0
+        for q in range(15):
+            acc += H[idx[a], q] * dx[q]
+        nu[a] = z[idx[a]] - acc
+    for i in range(15):
+        for a in range(m):
+            acc = 0.0
+            for q in range(15):
+                acc += P[i, q] * H[idx[a], q]
+            W[i, a] = acc
+    S = np.empty((6, 6))
+    for a in range(m):
+        for b in range(m):
+            acc = 0.0
+            for q in range(15):
+                acc += H[idx[a], q] * W[q, b]
+            S[a, b] = acc + R[idx[a], idx[b]]
+    for a in range(m):
+        for b in range(a + 1, m):
+            v = 0.5 * (S[a, b] + S[b, a])
+            S[a, b] = v
+            S[b, a] = v
+    if not _cholesky(S, L, m):
+        return False
+    y = np.empty(6)
+    for a in range(m):
+        y[a] = nu[a]
+    _chol_solve(L, m, y)
+    nis = 0.0
+    for a in range(m):
+        nis += nu[a] * y[a]
+    for a in range(m):
+        inn_nu[j, idx[a]] = nu[a]
+        inn_s[j, idx[a]] = S[a, a]
+    inn_nis[j] = nis
+    inn_dof[j] = m
+    if nis <= gate[m]:
+        inn_ok[j] = True
+        # K = W S^-1 (15 x m), row by row: solve S k_i = w_i
+        K = np.empty((15, 6))
+        row = np.empty(6)
+        for i in range(15):
+            for a in range(m):
+                row[a] = W[i, a]
+            _chol_solve(L, m, row)
+            for a in range(m):
+                K[i, a] = row[a]
+        for i in range(15):
+            acc = 0.0
+            for a in range(m):
+                acc += K[i, a] * nu[a]
+            dx[i] = dx[i] + acc
+        # I - K H into N; M = (I - K H) P; P = M (I - K H)^T + K R K^T
+        for i in range(15):
+            for q in range(15):
+                acc = 0.0
+                for a in range(m):
+                    acc += K[i, a] * H[idx[a], q]
+                N[i, q] = (1.0 if i == q else 0.0) - acc
+        for i in range(15):
+            for q in range(15):
+                acc = 0.0
+                for p in range(15):
+                    acc += N[i, p] * P[p, q]
+                M[i, q] = acc
+        KR = np.empty((15, 6))
+        for i in range(15):
+            for b in range(m):
+                acc = 0.0
+                for a in range(m):
+                    acc += K[i, a] * R[idx[a], idx[b]]
+                KR[i, b] = acc
+        for i in range(15):
+            for q in range(15):
+                acc = 0.0
+                for p in range(15):
+                    acc += M[i, p] * N[q, p]
+                acc2 = 0.0
+                for b in range(m):
+                    acc2 += KR[i, b] * K[q, b]
+                P[i, q] = acc + acc2
+        for i in range(15):
+            for q in range(i + 1, 15):
+                v = 0.5 * (P[i, q] + P[q, i])
+                P[i, q] = v
+                P[q, i] = v
+        if feedback:
+            _feedback(s, ba, bg, dx)
+    for a in range(15):
+        for b in range(15):
+            p_upd[j, a, b] = P[a, b]
+    p_upd_t[j] = tk
+    return True
+
+
+# --- the loop -----------------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
+              g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
+              qa, qg, qba, qbg, fa, fg, trap, cov_step,
+              s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
+              o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
+              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t):
+    """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. State arrays (in/out): s (10,), ba, bg (3,),
+    P (15,15), dx (15,), prev (6,) = previous compensated (dtheta, dv), Phi / S_acc / F1 (15,15) the
+    coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float)."""
+    m_fix = len(g_t)
+    feedback = mode == MODE_CLOSED
+    openl = mode == MODE_OPEN
+    coarse = cov_step > 0.0
+    H = np.zeros((6, 15))
+    W = np.zeros((15, 6))
+    L = np.zeros((6, 6))
+    N = np.zeros((15, 15))
+    tmp = np.zeros(15)
+    sp = np.empty(10)
+    j = ist[I_J]
+    for k in range(k_beg, k_end):
+        dt = t[k] - t[k - 1]
+        if not dt > 0:
+            o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
+            for i in range(3):
+                o_vel[k, i] = s[3 + i]
+                o_ba[k, i] = ba[i]
+                o_bg[k, i] = bg[i]
+            for i in range(4):
+                o_quat[k, i] = s[6 + i]
+            for i in range(15):
+                o_sig[k, i] = o_sig[k - 1, i]
+                if openl:
+                    o_dx[k, i] = dx[i]
+            for a in range(3):
+                for b in range(3):
+                    o_catt[k, a, b] = o_catt[k - 1, a, b]
+            continue
+        c0, c1, c2 = th[k, 0] - bg[0] * dt, th[k, 1] - bg[1] * dt, th[k, 2] - bg[2] * dt
+        d0, d1, d2 = vv[k, 0] - ba[0] * dt, vv[k, 1] - ba[1] * dt, vv[k, 2] - ba[2] * dt
+        if ist[I_HAVE_PREV] == 0:
+            prev[0], prev[1], prev[2], prev[3], prev[4], prev[5] = c0, c1, c2, d0, d1, d2
+            ist[I_HAVE_PREV] = 1
+        for i in range(10):
+            sp[i] = s[i]
+        if alg == ALG_B:
+            step_b(s, c0, c1, c2, d0, d1, d2, prev[0], prev[1], prev[2], prev[3], prev[4], prev[5], dt)
+        elif alg == ALG_A_INST:
+            step_a(s, gy[k - 1, 0] - bg[0], gy[k - 1, 1] - bg[1], gy[k - 1, 2] - bg[2],
+                   ac[k - 1, 0] - ba[0], ac[k - 1, 1] - ba[1], ac[k - 1, 2] - ba[2], dt)
+        else:
+            step_a(s, c0 / dt, c1 / dt, c2 / dt, d0 / dt, d1 / dt, d2 / dt, dt)
+        prev[0], prev[1], prev[2], prev[3], prev[4], prev[5] = c0, c1, c2, d0, d1, d2
+        # --- covariance propagation with F at the start of the step
+        vn, ve, vd = sp[3], sp[4], sp[5]
+        cb = quat_to_dcm(sp[6], sp[7], sp[8], sp[9])
+        if openl:
+            vn, ve, vd = vn - dx[3], ve - dx[4], vd - dx[5]
+            e0, e1, e2 = dx[6], dx[7], dx[8]
+            # (I + [e x]) C
+            cb = (cb[0] - e2 * cb[3] + e1 * cb[6], cb[1] - e2 * cb[4] + e1 * cb[7], cb[2] - e2 * cb[5] + e1 * cb[8],
+                  e2 * cb[0] + cb[3] - e0 * cb[6], e2 * cb[1] + cb[4] - e0 * cb[7], e2 * cb[2] + cb[5] - e0 * cb[8],
+                  -e1 * cb[0] + e0 * cb[3] + cb[6], -e1 * cb[1] + e0 * cb[4] + cb[7], -e1 * cb[2] + e0 * cb[5] + cb[8])
+        fb0, fb1, fb2 = d0 / dt, d1 / dt, d2 / dt
+        fn0 = cb[0] * fb0 + cb[1] * fb1 + cb[2] * fb2
+        fn1 = cb[3] * fb0 + cb[4] * fb1 + cb[5] * fb2
+        fn2 = cb[6] * fb0 + cb[7] * fb1 + cb[8] * fb2
+        fill_system_matrix(F, sp[0], sp[2], vn, ve, vd, cb, fn0, fn1, fn2, fa, fg)
+        fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
+        tk = t[k]
+        if not coarse:
+            propagate(P, F, dt, Sg, trap)
+            if openl:
+                _phi_vec(dx, F, dt, fptr, fcol, tmp)
+        else:
+            nacc = ist[I_NACC]
+            if nacc == 0:
+                for a in range(15):
+                    for b in range(15):
+                        F1[a, b] = F[a, b]
+                        S_acc[a, b] = Sg[a, b]     # (Sg is zero outside its blocks)
+                xst[X_DT1] = dt
+                xst[X_ACC_T] = dt
+            else:
+                if nacc == 1:   # Phi = I + F1 dt1
+                    for a in range(15):
+                        for b in range(15):
+                            Phi[a, b] = F1[a, b] * xst[X_DT1] + (1.0 if a == b else 0.0)
+                accumulate_phi(Phi, F, dt)
+                _add_noise(S_acc, Sg, 1.0)
+                xst[X_ACC_T] += dt
+            ist[I_NACC] = nacc + 1
+            due = (xst[X_ACC_T] >= cov_step * (1.0 - 1e-9) or k == len(t) - 1
+                   or (j < m_fix and g_t[j] <= tk + 1e-6))
+            if due:
+                if ist[I_NACC] == 1:
+                    propagate(P, F1, xst[X_DT1], S_acc, trap)
+                    if openl:
+                        _phi_vec(dx, F1, xst[X_DT1], fptr, fcol, tmp)
+                else:
+                    propagate_dense(P, Phi, S_acc, trap, M)
+                    if openl:
+                        for a in range(15):
+                            acc = 0.0
+                            for b in range(15):
+                                acc += Phi[a, b] * dx[b]
+                            tmp[a] = acc
+                        for a in range(15):
+                            dx[a] = tmp[a]
+                ist[I_NACC] = 0
+        # --- GPS updates due by this epoch
+        while j < m_fix and g_t[j] <= tk + 1e-6:
+            if g_t[j] < t[k - 1] - 1e-6:
+                j += 1
+                continue
+            _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
+                        g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
+                        r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
+                        H, W, L, M, N)
+            j += 1
+        o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
+        for i in range(3):
+            o_vel[k, i] = s[3 + i]
+            o_ba[k, i] = ba[i]
+            o_bg[k, i] = bg[i]
+        for i in range(4):
+            o_quat[k, i] = s[6 + i]
+        for i in range(15):
+            o_sig[k, i] = math.sqrt(max(P[i, i], 0.0))
+            if openl:
+                o_dx[k, i] = dx[i]
+        for a in range(3):
+            for b in range(3):
+                o_catt[k, a, b] = P[6 + a, 6 + b]
+    ist[I_J] = j
