@@ -114,8 +114,8 @@ def _positive(ctx, param, value):
 @click.option("--thesis-bias-mode", type=click.Choice(["constant", "per_sample"]), default=None,
               help="With --preset thesis: bias drawn once per run (constant, default) or at every sample.")
 @click.option("--no-scale-misalignment", is_flag=True,
-              help="Leave out the preset's scale-factor and misalignment errors (the 15-state filter does not "
-              "estimate them, so they make its bias states and NEES inconsistent).")
+              help="Leave out the preset's scale-factor and misalignment errors: the injected errors are then purely "
+              "additive biases and noise (a 15-state filter absorbs scale and misalignment into its biases).")
 @click.option("--gps-preset", default=None, help="GPS noise preset: thesis (0.1 m, 0.1 m/s) or realistic "
               "(2/2/4 m, 0.1 m/s). Default: thesis for --preset thesis, else realistic.")
 @click.option("--gps-sigma-pos", callback=_parse_triple, help="GPS position sigma N,E,D [m] (overrides the preset).")
