@@ -11,7 +11,7 @@ from .. import __version__
 from ..errors import UsageError
 from ..log import Imu, Log, Truth
 from . import gnss, sensors
-from .trajectory import Trajectory, TrajectoryModel
+from .trajectory import Trajectory, TrajectoryModel, ideal_imu_from_state
 
 IMU_SAMPLINGS = ("average", "instantaneous")
 
@@ -32,7 +32,8 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
     dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
     state = model.state(t)
-    f_b, w_b = model.imu_rates(t)
+    f_b, w_b = ideal_imu_from_state(state["lat"], state["h"], state["vel"], state["acc"], state["quat"],
+                                    state["omega_nb_b"])
     seq = np.random.SeedSequence(seed)
     rng_imu, rng_gps, rng_mag = (np.random.default_rng(s) for s in seq.spawn(3))
     err = sensors.apply_imu_errors(t, w_b, f_b, dth, dv, imu_spec.to_si(), rng_imu, dt0=dt)
