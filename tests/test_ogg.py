@@ -218,3 +218,62 @@ def test_cli_replay_ogg_and_ekf(tmp_path):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("insgps: error: ") and "needs a magnetometer" in lines[0], err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("earth_model", ["paper", "ned"])
+@pytest.mark.parametrize("normalization", ["unit", "none"])
+def test_compiled_equals_plain(earth_model, normalization):
+    """The numba loop (_ogg_kernel) against the plain reference loop, with sub-steps forced by [T]'s
+    v̂(0) = [0, 1, 0] (and, for "none", by the stiff v̂ equation) and, in one case, saturation."""
+    pytest.importorskip("numba")
+    log = _log("thesis", 20.0, 50.0, seed=1, sigma_vel=None)
+    user = {"earth_model": earth_model, "normalization": normalization, "initial_velocity": "thesis"}
+    if normalization == "unit" and earth_model == "ned":
+        user["saturation"] = 20.0
+    cfg, init = _cfg(log, {"ogg": user})
+    plain = run_ogg(log, cfg, init, "ogg", jit=False)
+    comp = run_ogg(log, cfg, init, "ogg", jit=True)
+    assert plain.meta["kernel"] == "python" and comp.meta["kernel"] == "numba"
+    assert plain.meta["max_substeps"] > 5 and plain.meta["substepped_epochs"] > 1
+    for k in plain.meta:
+        if k != "kernel":
+            assert plain.meta[k] == comp.meta[k], k
+    assert set(plain.extra) == set(comp.extra) == {"v_tilde", "r2_hat", "sigma_norm", "substeps", "q_tilde"}
+    np.testing.assert_array_equal(plain.extra["substeps"], comp.extra["substeps"])
+    pairs = [("quat", plain.quat, comp.quat), ("vel", plain.vel, comp.vel), ("lat", plain.lat, comp.lat)]
+    pairs += [(k, plain.extra[k], comp.extra[k]) for k in ("v_tilde", "r2_hat", "sigma_norm", "q_tilde")]
+    for name, a, b in pairs:
+        a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=name)
+        scale = np.nanmax(np.abs(a), axis=0) + 1e-300
+        err = np.nanmax(np.abs(a - b), axis=0) / scale
+        assert np.all(err <= 1e-9), f"{name}: relative difference {err.max():.2e}"
+
+
+def test_no_jit_env_and_variants_run_plain(monkeypatch):
+    pytest.importorskip("numba")
+    log = _log("ideal", 3.0, 50.0)
+    cfg, init = _cfg(log)
+    assert run_ogg(log, cfg, init, "ogg").meta["kernel"] == "numba"
+    assert run_ogg(log, cfg, init, "ogg", _variant="flipped_sigma").meta["kernel"] == "python"
+    monkeypatch.setenv("INSGPS_NO_JIT", "1")
+    assert run_ogg(log, cfg, init, "ogg").meta["kernel"] == "python"
+
+
+def test_compiled_stops_like_plain_on_non_finite_input():
+    """A NaN gyro sample makes the state non-finite: both loops stop there and fill the rest with NaN."""
+    pytest.importorskip("numba")
+    log = _log("ideal", 5.0, 50.0)
+    imu = log.imu
+    gyro = imu.gyro.copy()
+    gyro[100] = np.nan
+    dth = None if imu.dtheta is None else imu.dtheta.copy()
+    if dth is not None:
+        dth[100] = np.nan
+    log = log.with_(imu=dataclasses.replace(imu, gyro=gyro, dtheta=dth))
+    cfg, init = _cfg(log)
+    plain = run_ogg(log, cfg, init, "ogg", jit=False)
+    comp = run_ogg(log, cfg, init, "ogg", jit=True)
+    assert plain.meta["diverged_at"] == comp.meta["diverged_at"] == pytest.approx(2.0)
+    for a, b in [(plain.quat, comp.quat), (plain.vel, comp.vel)] + [(plain.extra[k], comp.extra[k]) for k in plain.extra]:
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)      # NaN in the same places (equal_nan)

@@ -28,7 +28,10 @@ estimates NO position; NaN before the first fix, held after the last; ``meta["po
 is False), ``extra`` = {"v_tilde", "r2_hat", "sigma_norm", "substeps"} and, with truth, "q_tilde" =
 Q_true (x) Q_hat^-1 with its scalar part eta~ >= 0 (q and -q are the same rotation).
 
-The kernels below work on Python floats and tuples only (numba-compatible style).
+The kernels below work on Python floats and tuples only (numba-compatible style). They and the loop of
+:func:`_run_plain` are the reference and the fallback; :mod:`._ogg_kernel` is their numba transcription,
+used by default when numba is importable (``INSGPS_NO_JIT=1`` forces the plain loop; the test-only
+``_variant`` switches always run it). ``meta["kernel"]`` says which one ran.
 """
 
 from __future__ import annotations
@@ -215,9 +218,13 @@ def error_quaternion(q_true, q_hat):
 
 
 # --- runner -----------------------------------------------------------------------------------
-def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _variant=None) -> Result:
+def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _variant=None,
+            jit: bool | None = None) -> Result:
     """Run the observer over ``log``. ``_variant`` ("flipped_sigma" | "printed_k1_vhat") is for tests
-    only: it deliberately breaks the observer the way SPEC §6.1(c) says makes it diverge."""
+    only: it deliberately breaks the observer the way SPEC §6.1(c) says makes it diverge (it always
+    runs the plain loop). ``jit``: None = the compiled loop of :mod:`._ogg_kernel` when numba is
+    available (see :func:`.ekf.use_jit`: ``INSGPS_NO_JIT=1`` forces the plain loop), False = the plain
+    Python loop (the reference), True = compiled (fails without numba)."""
     oc = cfg.ogg
     src = log.meta.get("source", "log")
     if _variant not in VARIANTS:
@@ -289,6 +296,52 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     nsub = np.ones(n, dtype=np.int64)
     k1, g1, g2, a_max = oc.k1, oc.gamma1, oc.gamma2, oc.saturation
     unit = oc.normalization == "unit"
+    if variant != 0:
+        jit = False
+    elif jit is None:
+        from .ekf import use_jit
+
+        jit = use_jit()
+    if jit:
+        diverged_at = _run_compiled(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
+                                    a_max, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress)
+    else:
+        diverged_at = _run_plain(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
+                                 a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress)
+    if progress is not None:
+        progress(n, n)
+
+    extra = {"v_tilde": vt_out, "r2_hat": r2_out, "sigma_norm": sig_out, "substeps": nsub}
+    tr = log.truth
+    if tr is not None and len(tr):
+        from ..metrics import truth_at
+
+        m, tv = truth_at(tr, t)
+        qt = np.full((n, 4), np.nan)
+        if np.any(m):
+            qt[m] = error_quaternion(tv["quat"], quat[m])
+        extra["q_tilde"] = qt
+    note = (f"{init.note}; observer Q(0) = that attitude + error (roll, pitch, yaw) "
+            f"{np.round(np.degrees(ae), 3).tolist()} deg, v_hat(0) = "
+            f"{'[0, 1, 0] m/s (thesis)' if oc.initial_velocity == 'thesis' else 'GPS velocity'}")
+    meta = {"init": init.method, "init_note": note, "earth_model": oc.earth_model, "normalization": oc.normalization,
+            "k1": k1, "gamma1": g1, "gamma2": g2, "saturation": a_max, "velocity_interpolation": interp,
+            "mag_reference_ned": [float(x) for x in r1], "initial_velocity": oc.initial_velocity,
+            "initial_attitude_error_deg": np.degrees(ae).tolist(),
+            "max_substeps": int(nsub.max()), "substepped_epochs": int((nsub > 1).sum()),
+            "diverged_at": diverged_at, "variant": _variant or "correct",
+            "position_estimated": False,
+            "position_source": "GPS position interpolated to the IMU epochs (the observer estimates attitude only)",
+            "velocity_source": "v_hat, the observer's auxiliary velocity (it tracks the GPS velocity)",
+            "biases_estimated": False, "kernel": "numba" if jit else "python"}
+    return Result(name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, extra=extra, meta=meta)
+
+
+def _run_plain(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max, variant,
+               q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress):
+    """The reference loop: plain Python with the float kernels above. Writes the outputs in place and
+    returns the time of the first non-finite step (None if none)."""
+    n = len(t)
     w_l, f_l, b1_l, v_l = w_rate.tolist(), f_rate.tolist(), b1.tolist(), v_gps.tolist()
     ge_l, wi_l, g_l, dt_l = g_eff.tolist(), w_in.tolist(), gmag.tolist(), dts.tolist()
 
@@ -327,33 +380,36 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
             if now - last_report > 0.2:
                 progress(k, n)
                 last_report = now
-    if progress is not None:
-        progress(n, n)
+    return diverged_at
 
-    extra = {"v_tilde": vt_out, "r2_hat": r2_out, "sigma_norm": sig_out, "substeps": nsub}
-    tr = log.truth
-    if tr is not None and len(tr):
-        from ..metrics import truth_at
 
-        m, tv = truth_at(tr, t)
-        qt = np.full((n, 4), np.nan)
-        if np.any(m):
-            qt[m] = error_quaternion(tv["quat"], quat[m])
-        extra["q_tilde"] = qt
-    note = (f"{init.note}; observer Q(0) = that attitude + error (roll, pitch, yaw) "
-            f"{np.round(np.degrees(ae), 3).tolist()} deg, v_hat(0) = "
-            f"{'[0, 1, 0] m/s (thesis)' if oc.initial_velocity == 'thesis' else 'GPS velocity'}")
-    meta = {"init": init.method, "init_note": note, "earth_model": oc.earth_model, "normalization": oc.normalization,
-            "k1": k1, "gamma1": g1, "gamma2": g2, "saturation": a_max, "velocity_interpolation": interp,
-            "mag_reference_ned": [float(x) for x in r1], "initial_velocity": oc.initial_velocity,
-            "initial_attitude_error_deg": np.degrees(ae).tolist(),
-            "max_substeps": int(nsub.max()), "substepped_epochs": int((nsub > 1).sum()),
-            "diverged_at": diverged_at, "variant": _variant or "correct",
-            "position_estimated": False,
-            "position_source": "GPS position interpolated to the IMU epochs (the observer estimates attitude only)",
-            "velocity_source": "v_hat, the observer's auxiliary velocity (it tracks the GPS velocity)",
-            "biases_estimated": False}
-    return Result(name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, extra=extra, meta=meta)
+_CHUNK = 1 << 16
+
+
+def _run_compiled(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max,
+                  q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress):
+    """The same loop through the numba kernel (:mod:`._ogg_kernel`), in chunks (progress between them)."""
+    from . import _ogg_kernel as kn
+
+    n = len(t)
+    c = np.ascontiguousarray
+    args = (c(w_rate, dtype=float), c(f_rate, dtype=float), c(b1, dtype=float), c(v_gps, dtype=float),
+            c(g_eff, dtype=float), c(w_in, dtype=float), c(gmag, dtype=float), c(dts, dtype=float),
+            np.array(r1, dtype=float), float(k1), float(g1), float(g2), bool(unit), float(a_max))
+    qs = np.array(q, dtype=float)
+    vs = np.array(vh, dtype=float)
+    k = 0
+    while k < n:
+        k_end = min(n, k + _CHUNK)
+        bad = kn.run_chunk(k, k_end, *args, qs, vs, quat, vel, vt_out, r2_out, sig_out, nsub)
+        if bad >= 0:
+            for a in (quat, vel, vt_out, r2_out, sig_out):
+                a[bad:] = np.nan
+            return float(t[bad])
+        k = k_end
+        if progress is not None and k < n:
+            progress(k, n)
+    return None
 
 
 def attitude_error_deg(res: Result) -> np.ndarray:
