@@ -367,10 +367,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         t1 = time.monotonic()
         res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
         res.meta["wall_time_s"] = time.monotonic() - t1
-        results.append(res)
         es = metrics.error_series(res, log.truth) if log.truth is not None else None
-        if es is not None:
-            errs[n] = es
         s = metrics.summarize(res, es)
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
         if windows:
@@ -384,6 +381,16 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                 s["outages"] = metrics.outage_drift(res, windows, *ref)
                 s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
         summaries.append(s)
+        # statistics done (full rate): keep only what the recording shows, so that memory holds
+        # one estimator's full-rate error series at a time
+        if rrd:
+            from .recording import decimate_errors
+
+            if es is not None:
+                errs[n] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
+            res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
+            results.append(res)
+        del es, res
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)

@@ -34,6 +34,9 @@ class ErrorSeries:
     nees: np.ndarray | None = None
     nees_blocks: dict | None = None
     nees_bounds: tuple | None = None
+    # True for a copy whose full-rate series were already strided for display
+    # (recording.decimate_errors); the statistics are always computed on the full-rate series
+    display_strided: bool = False
 
 
 def truth_at(truth: Truth, t: np.ndarray):
@@ -82,13 +85,12 @@ def error_series(res: Result, truth: Truth) -> ErrorSeries | None:
     phi = rotation.attitude_error_phi(res.quat[m], tr["quat"])
     es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
     if res.sigma is not None:
-        s = res.sigma[m]
-        es.sigma_pos, es.sigma_vel = s[:, 0:3], s[:, 3:6]
-        es.sigma_bias_accel, es.sigma_bias_gyro = s[:, 9:12], s[:, 12:15]
+        sig = res.sigma if m.all() else res.sigma[m]
+        es.sigma_pos, es.sigma_vel = sig[:, 0:3].copy(), sig[:, 3:6].copy()
+        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12].copy(), sig[:, 12:15].copy()
+        del sig
         if res.cov_att is not None:
-            M = rotation.phi_to_euler_error_matrix(p_e, y_e)
-            pe = M @ res.cov_att[m] @ np.swapaxes(M, -1, -2)
-            es.sigma_att = np.sqrt(np.maximum(np.diagonal(pe, axis1=-2, axis2=-1), 0.0))
+            es.sigma_att = _sigma_euler(p_e, y_e, res.cov_att, m)
     if res.bias_accel is not None and tr["bias_accel"] is not None:
         es.bias_accel = res.bias_accel[m] - tr["bias_accel"]
     if res.bias_gyro is not None and tr["bias_gyro"] is not None:
@@ -96,6 +98,26 @@ def error_series(res: Result, truth: Truth) -> ErrorSeries | None:
     if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
         _nees(es, res)
     return es
+
+
+#: rows per block of the Euler-angle sigma (bounds the (n, 3, 3) temporaries)
+SIGMA_BLOCK = 1 << 15
+
+
+def _sigma_euler(pitch, yaw, cov_att, m):
+    """sqrt(diag(M P_phiphi M^T)) of the rows ``m`` of ``cov_att``, block by block (each row on its
+    own: the same numbers as one full-size product)."""
+    idx = np.flatnonzero(m)
+    n = len(idx)
+    out = np.empty((n, 3))
+    full = n == len(cov_att)
+    for a in range(0, n, SIGMA_BLOCK):
+        b = min(n, a + SIGMA_BLOCK)
+        M = rotation.phi_to_euler_error_matrix(pitch[a:b], yaw[a:b])
+        P = cov_att[a:b] if full else cov_att[idx[a:b]]
+        pe = M @ P @ np.swapaxes(M, -1, -2)
+        out[a:b] = np.sqrt(np.maximum(np.diagonal(pe, axis1=-2, axis2=-1), 0.0))
+    return out
 
 
 def _nees(es: ErrorSeries, res: Result):

@@ -170,6 +170,32 @@ class _Writer:
         return out
 
 
+def decimate_errors(es, max_rate_hz):
+    """A copy of the error series ``es`` (metrics.ErrorSeries) with its full-rate series strided
+    exactly as :func:`write_recording` strides them for display, so that the caller can drop the
+    full-rate series once its statistics are computed. The NEES series (at the update epochs) are
+    kept as they are (they have their own stride). ``es`` itself when nothing would be strided."""
+    import dataclasses
+
+    t = None if es is None else _get(es, "t")
+    if t is None or not len(t) or getattr(es, "display_strided", False) or not dataclasses.is_dataclass(es):
+        return es
+    s = _stride(t, max_rate_hz)
+    if s == 1:
+        return es
+    n = len(t)
+    kw = {}
+    for f in dataclasses.fields(es):
+        v = getattr(es, f.name)
+        if not f.name.startswith("nees") and isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n:
+            kw[f.name] = np.ascontiguousarray(v[::s])
+    return dataclasses.replace(es, display_strided=True, **kw)
+
+
+def _err_stride(es, max_rate_hz) -> int:
+    return 1 if getattr(es, "display_strided", False) else _stride(es.t, max_rate_hz)
+
+
 # --------------------------------------------------------------------------------------------
 def _reference(log, results):
     tr = getattr(log, "truth", None)
@@ -350,7 +376,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
             att = None if es is None else _arr(_get(es, "att"), 3)
             if att is None or _get(es, "t") is None or len(att) != len(es.t) or not len(es.t):
                 continue
-            s = _stride(es.t, w.max_rate_hz)
+            s = _err_stride(es, w.max_rate_hz)
             t_ns = _ns(np.asarray(es.t, float)[::s])
             e = rotation.wrap_angle(att[::s]) * RAD2DEG
             c = colors.get(name, PALETTE[0])
@@ -406,7 +432,7 @@ def _write_errors(w, en, name, color, es):
     t = _get(es, "t")
     if t is None or len(t) == 0:
         return
-    s = _stride(t, w.max_rate_hz)
+    s = _err_stride(es, w.max_rate_hz)
     t_ns = _ns(np.asarray(t, float)[::s])
     groups = [
         ("position", "pos", "sigma_pos", [a[1] for a in NED_AXES], 1.0),
@@ -621,7 +647,8 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
                     application_id="insgps", recording_id=None) -> dict[str, Any]:
     """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically).
 
-    ``errors``: optional {estimator name: metrics.ErrorSeries} (full rate; decimated here for display).
+    ``errors``: optional {estimator name: metrics.ErrorSeries} (full rate, decimated here for display,
+    or already strided by :func:`decimate_errors`).
     ``props``: recording properties (strings/numbers) stored under ``/__properties/insgps``.
     ``max_rate_hz``: display rate limit of the plotted series (index striding); None = full rate.
     An existing file at ``path`` is replaced (the caller checks --force). Returns stats.

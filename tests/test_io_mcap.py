@@ -423,3 +423,27 @@ def test_truth_generic_json_fallback(log):
     bad = mat.copy()
     bad[7, 30] = ord("x")
     assert M.decode_json_block(bad) is None
+
+
+def test_chunk_by_chunk_decode_equals_whole_channel_decode(log, tmp_path, monkeypatch):
+    """The reader decodes chunk by chunk (bounded memory); with many small chunks the Log is the
+    same as when every channel is collected raw and decoded at once (the fallback)."""
+    p = tmp_path / "small_chunks.mcap"
+    M.write_mcap(log, p, chunk_size=4096)
+    fast = M.read_mcap(p)
+
+    def irregular(*a, **k):
+        raise M._Irregular
+
+    monkeypatch.setattr(M._DecodedChannels, "add_block", irregular)
+    raw = M.read_mcap(p)
+    for part in ("imu", "gps", "mag", "truth"):
+        a, b = getattr(fast, part), getattr(raw, part)
+        for k, v in vars(a).items():
+            if isinstance(v, np.ndarray):
+                w = getattr(b, k)
+                assert v.dtype == w.dtype and np.array_equal(v, w, equal_nan=True), (part, k)
+            else:
+                assert v == getattr(b, k)
+    assert fast.meta == raw.meta and fast.t0_ns == raw.t0_ns
+    assert_logs_equal(fast, log)

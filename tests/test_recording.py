@@ -290,3 +290,25 @@ def test_map_zoom_fits_the_track():
     assert 9.0 <= z_big <= 10.5
     assert map_zoom(lat0 + np.array([0.0, 1e-5]), np.radians([2.9, 2.9])) == 18.0
     assert map_zoom(np.array([np.nan]), np.array([np.nan])) == 15.0
+
+
+def test_decimated_errors_give_the_same_recording(scenario, tmp_path):
+    """replay drops the full-rate error series once its statistics are computed and hands the
+    recording a copy strided for display (decimate_errors): the recording is the same."""
+    from insgps_cli import metrics
+
+    log, results, _ = scenario
+    es = metrics.error_series(results[0], log.truth)
+    dec = recording.decimate_errors(es, 30.0)
+    assert dec.display_strided and len(dec.t) < len(es.t) and dec.nees_t is es.nees_t
+    assert recording.decimate_errors(es, None) is es
+    out = []
+    for k, e in enumerate((es, dec)):
+        p = tmp_path / f"r{k}.rrd"
+        recording.write_recording(p, log, results[:1], errors={results[0].name: e}, max_rate_hz=30.0,
+                                  recording_id="same")
+        out.append(recording.read_scalar_series(p))
+    assert out[0].keys() == out[1].keys() and any(k.startswith("/error/") for k in out[0])
+    for k in out[0]:
+        np.testing.assert_array_equal(out[0][k][0], out[1][k][0])
+        np.testing.assert_array_equal(out[0][k][1], out[1][k][1])

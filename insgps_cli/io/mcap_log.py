@@ -434,30 +434,50 @@ def _json_spans(first: bytes):
     return spans
 
 
-def decode_json_block(mat: np.ndarray) -> dict[tuple[str, ...], np.ndarray] | None:
+@lru_cache(maxsize=16)
+def _json_spans_cached(first: bytes):
+    return _json_spans(first)
+
+
+def decode_json_block(mat: np.ndarray, first: bytes | None = None) -> dict[tuple[str, ...], np.ndarray] | None:
     """Vectorised decode of equal-length JSON payloads written with fixed-width numbers
     (:func:`encode_truth_json`): {path: float64 column}. None when the layout does not fit
-    (different literal bytes between rows, other number forms, arrays): use :func:`_decode_json_list`."""
-    first = mat[0].tobytes()
-    spans = _json_spans(first)
+    (different literal bytes between rows, other number forms, arrays): use :func:`_decode_json_list`.
+
+    ``first``: the reference payload whose layout every row must have (default: the first row),
+    e.g. the channel's first message when a channel is decoded block by block."""
+    if first is None:
+        first = mat[0].tobytes()
+    if len(first) != mat.shape[1]:
+        return None
+    spans = _json_spans_cached(first)
     if not spans:
         return None
     mask = np.ones(mat.shape[1], bool)
-    out = {}
+    out: dict = {}
+    e16: dict[int, list] = {}          # width -> [(path, start, end)]: parsed together
     for path, s, e in spans:
         mask[s:e] = False
-        block = mat[:, s:e]
-        if e - s in (23, 24) and first[e - 4:e] != b"null" and b"e" in first[s:e]:
-            v = parse_e16(block)
-        elif e - s in (23, 24) and first[e - 4:e] == b"null":
-            v = parse_e16(block)
+        out[path] = None
+        if e - s in (23, 24) and (first[e - 4:e] == b"null" or b"e" in first[s:e]):
+            e16.setdefault(e - s, []).append((path, s, e))
         else:
-            iv = parse_uint(block)
-            v = None if iv is None else iv
+            v = parse_uint(mat[:, s:e])
+            if v is None:
+                return None
+            out[path] = v
+    n = mat.shape[0]
+    for w, grp in e16.items():
+        block = np.empty((len(grp), n, w), np.uint8)
+        for i, (_p, s, e) in enumerate(grp):
+            block[i] = mat[:, s:e]
+        v = parse_e16(block.reshape(-1, w))        # row by row: the same numbers as field by field
         if v is None:
             return None
-        out[path] = v
-    if not (mat[:, mask] == mat[0, mask]).all():
+        v = v.reshape(len(grp), n)
+        for i, (path, _s, _e) in enumerate(grp):
+            out[path] = v[i]
+    if not (mat[:, mask] == np.frombuffer(first, np.uint8)[mask]).all():
         return None
     return out
 
@@ -853,6 +873,7 @@ class _Collected:
     def __init__(self):
         self.blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self.singles: dict[int, tuple[list[int], list[bytes]]] = {}
+        self.decoded: _DecodedChannels | None = None   # set when the channels were decoded while reading
 
     def add_block(self, cid, lt, mat):
         self.blocks.setdefault(cid, []).append((lt, mat))
@@ -881,6 +902,87 @@ class _Collected:
         return np.array(lts, np.int64), ds
 
 
+#: CDR fields that :func:`_to_log` uses (the others only take part in the duplicate test)
+_USED = {SCHEMA_IMU: ("angular_velocity", "linear_acceleration"), SCHEMA_MAG: ("magnetic_field",)}
+
+
+class _Irregular(Exception):
+    """A channel cannot be decoded block by block exactly as a whole: read it raw instead."""
+
+
+def _eq_rows(a: np.ndarray, row: np.ndarray) -> bool:
+    """Every row of ``a`` equals ``row`` (NaN equal to NaN, as in the duplicate test of :func:`_order`)."""
+    if a.dtype.kind == "f":
+        return bool(((a == row) | (np.isnan(a) & np.isnan(row))).all())
+    return bool((a == row).all())
+
+
+class _DecodedChannels:
+    """Channels decoded chunk by chunk while reading (memory: the decoded columns only, never all
+    raw payloads at once). A block is decoded with the same vectorised decoders as a whole
+    channel; whenever that could give a different result than decoding the whole channel
+    (layouts differing between chunks, a block that needs the per-message decoder, messages
+    outside the message indexes) :class:`_Irregular` is raised and the file is read raw.
+
+    CDR fields :func:`_to_log` does not use are kept per block only as a constant row when they
+    are constant there; when they are constant over the whole channel they are left out (they
+    cannot change the duplicate test), else expanded again."""
+
+    def __init__(self, names: dict[int, str]):
+        self.names = names                  # channel id -> schema name
+        self.sig: dict[int, Any] = {}
+        self.parts: dict[int, list] = {}
+
+    def add_block(self, cid, lt, mat):
+        name = self.names.get(cid)
+        if name is None:
+            return
+        if name == SCHEMA_TRUTH:
+            # the layout of the channel's first message, as when the whole channel is decoded
+            first = self.sig.setdefault(cid, mat[0].tobytes())
+            sig = first
+            cols = decode_json_block(mat, first)
+            if cols is None:
+                raise _Irregular
+            d = {k: ("full", v) for k, v in cols.items()}
+        else:
+            rec = view_payloads(name, mat)
+            if rec is None:
+                raise _Irregular
+            sig = (mat.shape[1], rec.dtype)
+            used = _USED.get(name)
+            d = {}
+            for k, _dt, _c in BODIES[name]:
+                v = rec[k]
+                if used is not None and k not in used and len(v) and _eq_rows(v, v[0]):
+                    d[k] = ("const", np.array(v[0]), len(v))
+                else:
+                    d[k] = ("full", np.array(v))
+            d["stamp"] = ("full", stamps_ns(rec))
+        if self.sig.setdefault(cid, sig) != sig:
+            raise _Irregular
+        self.parts.setdefault(cid, []).append((np.asarray(lt, np.int64), d))
+
+    def add_single(self, cid, lt, data):
+        raise _Irregular
+
+    def get(self, cid):
+        """(log_time int64 (n,), {field: column}) in file order, or None when nothing was read;
+        the channel's blocks are released."""
+        parts = self.parts.pop(cid, None)
+        if not parts:
+            return None
+        lt = np.concatenate([p[0] for p in parts])
+        out = {}
+        for k in parts[0][1]:
+            items = [p[1][k] for p in parts]
+            if all(it[0] == "const" for it in items) and all(_eq_rows(it[1][None], items[0][1]) for it in items):
+                continue
+            out[k] = np.concatenate([it[1] if it[0] == "full" else np.repeat(it[1][None], it[2], axis=0)
+                                     for it in items])
+        return lt, out
+
+
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
     """Chunk data -> records; every failure is a ValueError."""
     try:
@@ -899,7 +1001,7 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def _read_indexed(f, summary, wanted: set[int], col: _Collected) -> None:
+def _read_indexed(f, summary, wanted: set[int], col) -> None:
     """Read the wanted channels chunk by chunk (seeking via the chunk indexes), CRC-checked.
     Uses the message indexes to gather equal-length records with numpy; otherwise walks the
     chunk's records."""
@@ -1050,16 +1152,21 @@ def _order(stamp: np.ndarray, log_time: np.ndarray, cols: dict[str, np.ndarray])
     """Stamp (log_time where the stamp is 0), sorted stably; exact duplicate rows dropped.
     Returns (stamp, cols, n_dropped)."""
     st = np.where(stamp == 0, log_time, stamp).astype(np.int64)
-    o = np.argsort(st, kind="stable")
-    st = st[o]
-    cols = {k: v[o] for k, v in cols.items()}
     if len(st) < 2:
         return st, cols, 0
+    if not (st[1:] >= st[:-1]).all():          # else the stable sort is the identity: no copies
+        o = np.argsort(st, kind="stable")
+        st = st[o]
+        cols = {k: v[o] for k, v in cols.items()}
     dup = st[1:] == st[:-1]
+    if not dup.any():
+        return st, cols, 0
     for v in cols.values():
         vv = v.reshape(len(st), -1)
         dup &= ((vv[1:] == vv[:-1]) | (np.isnan(vv[1:]) & np.isnan(vv[:-1])) if vv.dtype.kind == "f"
                 else (vv[1:] == vv[:-1])).all(axis=1)
+    if not dup.any():
+        return st, cols, 0
     keep = np.concatenate([[True], ~dup])
     return st[keep], {k: v[keep] for k, v in cols.items()}, int((~keep).sum())
 
@@ -1123,7 +1230,14 @@ def read_mcap(path, **_options) -> Log:
             wanted = {cid for cid, ch in channels.items()
                       if ch.schema_id in schemas and schemas[ch.schema_id].name in _WANTED}
             try:
-                _read_indexed(f, summary, wanted, col)
+                # decoded chunk by chunk; read raw (all payloads, decoded per channel) when a
+                # channel is irregular
+                dec = _DecodedChannels({cid: schemas[channels[cid].schema_id].name for cid in wanted})
+                try:
+                    _read_indexed(f, summary, wanted, dec)
+                    col.decoded = dec
+                except _Irregular:
+                    _read_indexed(f, summary, wanted, col)
                 indexed_ok = True
             except (McapError, struct.error, ValueError, EOFError, KeyError, OSError, IndexError) as e:
                 warnings.append(f"indexed read failed ({type(e).__name__}: {e}); file read linearly")
@@ -1148,6 +1262,23 @@ def _first(schemas, channels, name):
     return None
 
 
+def _channel(col: _Collected, ch, name):
+    """(log_time (n,), decoded columns or None when n = 0) of channel ``ch`` (from :func:`_first`):
+    CDR columns as :func:`_decode_cdr` (with ``stamp``), truth JSON {path: column}."""
+    got = col.decoded.get(ch[0]) if col.decoded is not None else None
+    if got is not None:
+        return got
+    lt, pay = col.get(ch[0])
+    if not len(lt):
+        return lt, None
+    if name != SCHEMA_TRUTH:
+        return lt, _decode_cdr(ch[1], name, pay)
+    cols = decode_json_block(pay) if isinstance(pay, np.ndarray) else None
+    if cols is None:
+        cols = _decode_json_list([r.tobytes() for r in pay] if isinstance(pay, np.ndarray) else pay)
+    return lt, cols
+
+
 def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[str]) -> Log:
     md = metadata.get("insgps", {})
     meta: dict[str, Any] = {}
@@ -1169,10 +1300,9 @@ def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[s
                        f"{_describe_channels(schemas, channels)}")
     record = f"channel {imu_ch[2].topic}"
     try:
-        lt, pay = col.get(imu_ch[0])
+        lt, d = _channel(col, imu_ch, SCHEMA_IMU)
         if len(lt) == 0:
             raise LogError(path, record, "no IMU messages could be read")
-        d = _decode_cdr(imu_ch[1], SCHEMA_IMU, pay)
         st, d, ndup = _order(d.pop("stamp"), lt, d)
         if ndup:
             warnings.append(f"{ndup} duplicate IMU messages dropped")
@@ -1189,9 +1319,8 @@ def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[s
         fix = _first(schemas, channels, SCHEMA_FIX)
         if fix is not None:
             record = f"channel {fix[2].topic}"
-            lt, pay = col.get(fix[0])
+            lt, d = _channel(col, fix, SCHEMA_FIX)
             if len(lt):
-                d = _decode_cdr(fix[1], SCHEMA_FIX, pay)
                 st, d, _ = _order(d.pop("stamp"), lt, d)
                 good = d["status"] >= 0
                 if (~good).any():
@@ -1206,11 +1335,10 @@ def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[s
                 vch = _first(schemas, channels, SCHEMA_VEL)
                 if vch is not None:
                     record = f"channel {vch[2].topic}"
-                    vlt, vpay = col.get(vch[0])
+                    vlt, vd = _channel(col, vch, SCHEMA_VEL)
                     vel = np.full((m, 3), np.nan)
                     vel_cov = np.full((m, 3, 3), np.nan)
                     if len(vlt):
-                        vd = _decode_cdr(vch[1], SCHEMA_VEL, vpay)
                         vst, vd, _ = _order(vd.pop("stamp"), vlt, vd)
                         idx = np.searchsorted(st, vst)
                         hit = (idx < m) & (st[np.minimum(idx, m - 1)] == vst)
@@ -1225,9 +1353,8 @@ def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[s
         mch = _first(schemas, channels, SCHEMA_MAG)
         if mch is not None:
             record = f"channel {mch[2].topic}"
-            lt, pay = col.get(mch[0])
+            lt, d = _channel(col, mch, SCHEMA_MAG)
             if len(lt):
-                d = _decode_cdr(mch[1], SCHEMA_MAG, pay)
                 st, d, _ = _order(d.pop("stamp"), lt, d)
                 mag = Mag(t=rel(st), field=d["magnetic_field"] * _FLIP)
 
@@ -1235,11 +1362,8 @@ def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[s
         tch = _first(schemas, channels, SCHEMA_TRUTH)
         if tch is not None:
             record = f"channel {tch[2].topic}"
-            lt, pay = col.get(tch[0])
+            lt, cols = _channel(col, tch, SCHEMA_TRUTH)
             if len(lt):
-                cols = decode_json_block(pay) if isinstance(pay, np.ndarray) else None
-                if cols is None:
-                    cols = _decode_json_list([r.tobytes() for r in pay] if isinstance(pay, np.ndarray) else pay)
                 truth = _truth_from_cols(cols, lt, rel, path, record)
     except LogError:
         raise
@@ -1267,5 +1391,5 @@ def _truth_from_cols(cols, lt, rel, path, record) -> Truth:
         if all((name, k) in cols for k in "xyz"):
             d[name] = np.column_stack([c(name, k) for k in "xyz"])
     st, d, _ = _order(stamp, np.asarray(lt, np.int64), d)
-    return Truth(t=rel(st), lat=np.radians(d["lat"]), lon=np.radians(d["lon"]), h=d["h"], vel=d["vel"],
+    return Truth(t=rel(st), lat=np.radians(d["lat"]), lon=np.radians(d["lon"]), h=np.array(d["h"]), vel=d["vel"],
                  quat=d["quat"], bias_accel=d.get("bias_accel"), bias_gyro=d.get("bias_gyro"))
