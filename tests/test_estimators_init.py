@@ -52,6 +52,19 @@ def test_init_align_on_a_static_navigation_grade_log():
     assert np.linalg.norm(init.vel) == 0.0
 
 
+def test_closed_loop_from_align_keeps_the_gyrocompassed_heading():
+    """The align P0 follows SPEC §4 (tilt ~ sigma_ba/g, heading ~ sigma_bg/(w_ie cos lat)): at rest,
+    where the aiding cannot see heading, the filter must not wander off the aligned heading."""
+    log = _log("static", "navigation", 120.0, heading=math.radians(40.0))
+    cfg = _cfg(log)
+    init = initial_state(log, cfg, "align")
+    assert init.sigma[8] < math.radians(0.5)       # navigation grade: a sub-degree gyrocompass
+    res = get("ekf-closed")(log, cfg, init, "ekf-closed")
+    es = metrics.error_series(res, log.truth)
+    assert np.degrees(np.abs(es.att[:, 2])).max() < 0.2
+    assert np.degrees(np.abs(es.att[:, :2])).max() < 0.02
+
+
 def test_init_align_refuses_a_moving_start():
     log = _log("circle", "tactical", 30.0)
     with pytest.raises(LogError, match="not static"):

@@ -70,12 +70,18 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
                            f"(|f| = {f_norm:.2f} m/s^2, |w| = {spin:.2e} rad/s); use --init gps")
         roll, pitch, yaw = coarse_alignment(f_mean, w_mean, lat)
         t0 = float(imu.t[m][-1])
+        # SPEC §4: the tilt error is about b_a/g and the heading error about eps_E/(w_ie cos lat), so
+        # the attitude P0 follows from the bias uncertainty (a fixed 10 deg let the filter wander)
         sigma = cfg.sigma0.copy()
-        sigma[8] = max(sigma[8], np.radians(10.0))   # gyrocompassed heading is coarse
+        g = float(earth.gravity(lat, h))
+        sigma[6:8] = np.maximum(np.hypot(sigma[9:11], 0.0) / g, np.radians(0.01))
+        sigma[8] = float(np.clip(np.hypot(sigma[12], sigma[13]) / (earth.OMEGA_IE * math.cos(lat)),
+                                 np.radians(0.05), np.radians(60.0)))
         return InitialState(t0, lat, lon, h, np.zeros(3), rotation.euler_to_quat(roll, pitch, yaw),
                             cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(), sigma, "align",
                             f"coarse alignment over {dur:.1f} s: roll {np.degrees(roll):.2f}, pitch "
-                            f"{np.degrees(pitch):.2f}, yaw {np.degrees(yaw):.2f} deg")
+                            f"{np.degrees(pitch):.2f}, yaw {np.degrees(yaw):.2f} deg; sigma tilt "
+                            f"{np.degrees(sigma[6]):.3f}, yaw {np.degrees(sigma[8]):.2f} deg from the bias sigmas")
     # gps: position and velocity from the first fix with a velocity, heading from the velocity
     if gps.vel is None:
         raise LogError(src, None, "--init gps needs GPS velocity (the heading comes from it); use --init align")
