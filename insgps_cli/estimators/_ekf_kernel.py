@@ -20,11 +20,10 @@ import numpy as np
 from numba import njit
 
 from .. import earth as _earth
+from .. import rotation as _rotation
 from ._ekf_codegen import F_ROWS as _F_ROWS
 from ._ekf_unrolled import accumulate_phi, propagate
 
-A = _earth.A
-E2 = _earth.E2
 OMEGA_IE = _earth.OMEGA_IE
 GA1, GA2, GA3, GA4, GA5, GA6 = _earth.GA1, _earth.GA2, _earth.GA3, _earth.GA4, _earth.GA5, _earth.GA6
 
@@ -40,13 +39,13 @@ I_J, I_HAVE_PREV, I_NACC = 0, 1, 2
 X_ACC_T, X_DT1 = 0, 1
 
 
-# --- earth and rotation (transcribed from earth.py / rotation.py) ------------------------------
-@njit(cache=True, error_model="numpy")
-def radii(lat):
-    s = math.sin(lat)
-    w = 1.0 - E2 * s * s
-    sw = math.sqrt(w)
-    return A * (1.0 - E2) / (w * sw), A / sw
+# --- earth and rotation ------------------------------------------------------------------------
+# The leaf kernels are the reference functions of earth.py / rotation.py themselves, compiled; the
+# two that call another kernel are transcribed (numba cannot call an uncompiled Python function).
+radii = njit(cache=True, error_model="numpy")(_earth.radii_s)
+quat_mul = njit(cache=True, error_model="numpy")(_rotation.quat_mul_s)
+rotvec_to_quat = njit(cache=True, error_model="numpy")(_rotation.rotvec_to_quat_s)
+quat_to_dcm = njit(cache=True, error_model="numpy")(_rotation.quat_to_dcm_s)
 
 
 @njit(cache=True, error_model="numpy")
@@ -65,31 +64,6 @@ def rates(lat, h, vn, ve):
     rm, rn = radii(lat)
     s, c = math.sin(lat), math.cos(lat)
     return (OMEGA_IE * c, -OMEGA_IE * s, ve / (rn + h), -vn / (rm + h), -ve * s / c / (rn + h))
-
-
-@njit(cache=True, error_model="numpy")
-def quat_mul(a0, a1, a2, a3, b0, b1, b2, b3):
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
-
-
-@njit(cache=True, error_model="numpy")
-def rotvec_to_quat(x, y, z):
-    a = math.sqrt(x * x + y * y + z * z)
-    if a < 1e-12:
-        n = math.sqrt(1.0 + 0.25 * a * a)
-        return 1.0 / n, 0.5 * x / n, 0.5 * y / n, 0.5 * z / n
-    k = math.sin(0.5 * a) / a
-    return math.cos(0.5 * a), k * x, k * y, k * z
-
-
-@njit(cache=True, error_model="numpy")
-def quat_to_dcm(q0, q1, q2, q3):
-    return (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
-            2 * (q1 * q2 + q0 * q3), q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3, 2 * (q2 * q3 - q0 * q1),
-            2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3)
 
 
 @njit(cache=True, error_model="numpy")

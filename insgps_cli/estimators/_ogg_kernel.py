@@ -15,14 +15,12 @@ import math
 
 from numba import njit
 
+from .. import rotation as _rotation
 from .ogg import K1_DT_MAX, LAMBDA_DT_MAX, MAX_SUBSTEPS, SIGMA_DT_MAX
 
 
-@njit(cache=True)
-def _cbn(q0, q1, q2, q3):
-    return (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
-            2 * (q1 * q2 + q0 * q3), q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3, 2 * (q2 * q3 - q0 * q1),
-            2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3)
+# C_b^n as a flat 9-tuple: the reference kernel of rotation.py, compiled
+_cbn = njit(cache=True)(_rotation.quat_to_dcm_s)
 
 
 @njit(cache=True)
