@@ -22,8 +22,33 @@ straight (cruise, +1 m/s² acceleration, cruise, deceleration, cruise), figure8 
 opposite turn), static (at rest), profile FILE (a TOML list of segments, see formats/profile.md)."""
 
 
+#: commands defined in their own modules, imported only when listed or run (each module imports
+#: click only at module level, so ``insgps --help`` stays fast)
+_LAZY = {
+    "inspect": "insgps_cli.cli_inspect:inspect",
+    "score": "insgps_cli.cli_score:score",
+    "montecarlo": "insgps_cli.cli_montecarlo:montecarlo",
+}
+
+
 class _Group(click.Group):
     """Every user-facing failure is one line on stderr and an exit code, never a traceback."""
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(_LAZY))
+
+    def get_command(self, ctx, name):
+        cmd = super().get_command(ctx, name)
+        if cmd is None and name in _LAZY:
+            import importlib
+
+            mod, attr = _LAZY[name].split(":")
+            try:
+                cmd = getattr(importlib.import_module(mod), attr)
+            except (ImportError, AttributeError):   # a command module not installed in this build
+                return None
+            self.add_command(cmd, name)
+        return cmd
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         try:
@@ -265,6 +290,64 @@ class _Progress:
         self.shown = True
 
 
+def reader_options(f):
+    """The options that tell the readers how to read a log (shared by replay, inspect, score)."""
+    opts = [
+        click.option("--format", "log_format", default=None,
+                     help="Force the input reader (mcap, csv, rtklib-pos, kfgins, mapped; default: detected)."),
+        click.option("--mapping", type=click.Path(dir_okay=False), default=None,
+                     help="TOML column mapping for generic CSV/text logs (formats/mapping.md)."),
+        click.option("--imu-frame", type=click.Choice(["flu", "frd"]), default=None,
+                     help="Body frame of the log's IMU axes (ROS REP-145 default: flu)."),
+        click.option("--imu-topic", default=None, help="MCAP topic of the IMU (default: chosen by schema)."),
+        click.option("--gps-topic", default=None, help="MCAP topic of the GNSS fixes."),
+        click.option("--vel-topic", default=None, help="MCAP topic of the GNSS velocity (Twist[WithCovariance]Stamped)."),
+        click.option("--mag-topic", default=None, help="MCAP topic of the magnetometer."),
+        click.option("--truth-topic", default=None, help="MCAP topic of the reference (truth) trajectory."),
+        click.option("--time", "time_source", type=click.Choice(["header", "log"]), default=None,
+                     help="MCAP message time: header.stamp (default) or the log time."),
+        click.option("--gps-quality", default=None, metavar="Q[,Q...]",
+                     help="Accepted solution quality flags of RTKLIB .pos fixes (default: 1,2 = fix, float)."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def reader_kwargs(log_format=None, mapping=None, imu_frame=None, imu_topic=None, gps_topic=None, vel_topic=None,
+                  mag_topic=None, truth_topic=None, time_source=None, gps_quality=None) -> dict:
+    """The read_log keyword options from the values of :func:`reader_options` (None = not given)."""
+    from .errors import UsageError
+
+    topics = {k: v for k, v in (("imu", imu_topic), ("gps", gps_topic), ("vel", vel_topic), ("mag", mag_topic),
+                                ("truth", truth_topic)) if v}
+    q = None
+    if gps_quality:
+        try:
+            q = tuple(int(x) for x in gps_quality.split(","))
+        except ValueError:
+            raise UsageError(f"--gps-quality: '{gps_quality}' is not a comma-separated list of integers") from None
+    return {"format": log_format, "mapping": mapping, "imu_frame": imu_frame, "topics": topics or None,
+            "time": time_source, "gps_quality": q}
+
+
+READER_KEYS = ("log_format", "mapping", "imu_frame", "imu_topic", "gps_topic", "vel_topic", "mag_topic",
+               "truth_topic", "time_source", "gps_quality")
+
+
+def load_checked_log(log_path, **reader_values):
+    """read_log + the load-time sanity checks (insgps_cli.sanity): warnings printed on stderr,
+    an error (a result that would be meaningless) raised as LogError."""
+    from .io import read_log
+    from .sanity import check_log
+
+    log = read_log(log_path, **reader_kwargs(**reader_values))
+    log, findings = check_log(log, log_path)
+    for w in findings:
+        click.echo(f"insgps: warning: {log_path}: {w}", err=True)
+    return log
+
+
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
 drift), ekf-closed (15-state error-state EKF, errors fed back after each fix), ekf-open (the same
 filter in open loop: the INS is never corrected and the output is INS minus the estimated error),
@@ -298,9 +381,15 @@ Tuning keys and presets: formats/config.md."""
 @click.option("--summary-json", type=click.Path(), default=None, help="Write the summary numbers as JSON.")
 @click.option("--max-plot-rate", type=float, default=50.0, show_default=True,
               help="Decimate plotted series to at most this rate [Hz]; 0 = full rate. Statistics use all samples.")
+@click.option("--export", "export_dir", type=click.Path(file_okay=False), default=None,
+              help="Write each estimator's solution (time, position, velocity, attitude, their sigmas, biases) "
+              "to DIR/ESTIMATOR.csv (formats/export.md).")
+@click.option("--export-format", type=click.Choice(["csv", "parquet", "both"]), default="csv", show_default=True,
+              help="File format of --export.")
+@reader_options
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           mechanization, summary_json, max_plot_rate, force):
+           mechanization, summary_json, max_plot_rate, export_dir, export_format, force, **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
     LOG is an MCAP file or a CSV folder written by `insgps generate` (other people's formats
@@ -309,7 +398,6 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     from . import config as cfgmod
     from . import estimators as est
     from .errors import UsageError
-    from .io import read_log
 
     names = list(estimators) or ["ekf-closed", "ins"]
     for n in names:
@@ -325,9 +413,11 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     if summary_json and not print_config:
         _check_output(summary_json, force)
 
-    log = read_log(log_path)
-    if log.meta.get("warnings"):  # e.g. a truncated MCAP read up to its last complete chunk: say so
-        click.echo(f"insgps: warning: {log_path}: {'; '.join(map(str, log.meta['warnings']))}", err=True)
+    if export_dir and not print_config:
+        from .export import check_export_dir
+
+        check_export_dir(export_dir, names, export_format, force)
+    log = load_checked_log(log_path, **reader_values)
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
@@ -381,6 +471,11 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                 s["outages"] = metrics.outage_drift(res, windows, *ref)
                 s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
         summaries.append(s)
+        if export_dir:
+            from .export import export_result
+
+            for p in export_result(res, log, export_dir, export_format, force=force):
+                click.echo(f"wrote {p}")
         # statistics done (full rate): keep only what the recording shows, so that memory holds
         # one estimator's full-rate error series at a time
         if rrd:

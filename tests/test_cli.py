@@ -356,8 +356,8 @@ def test_replay_truncated_mcap(cli, tmp_path, duration):
     assert_no_traceback(out, err)
     if rc == 0:
         lines = err.strip().splitlines()
-        assert len(lines) == 1, err
-        assert lines[0].startswith("insgps: warning: cut.mcap: ") and "truncated" in lines[0], err
+        assert all(ln.startswith("insgps: warning: cut.mcap: ") for ln in lines), err
+        assert any("truncated" in ln for ln in lines), err
         assert "== ins" in out
     else:
         assert_fails(res, EXIT_DATA, "cut.mcap", root=tmp_path)

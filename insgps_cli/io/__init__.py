@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from ..errors import LogError, OutputError
+from ..errors import LogError, OutputError, UsageError
 from ..log import Log
 
 
@@ -22,39 +22,64 @@ class Reader:
     name: str
     sniff: Callable[[Path], bool]
     read: Callable[..., Log]
+    options: tuple[str, ...] = ()     # keyword options read() accepts (see READER_OPTIONS)
+
+
+#: reader options and the command-line flags that set them (for "does not apply" messages)
+READER_OPTIONS = {
+    "imu_frame": "--imu-frame",        # "flu" | "frd": the frame the source's IMU axes are in
+    "topics": "--imu-topic/--gps-topic/--vel-topic/--mag-topic/--truth-topic",  # {role: topic}
+    "time": "--time",                  # "header" | "log": which MCAP time to use
+    "mapping": "--mapping",            # path of a TOML column mapping (formats/mapping.md)
+    "gps_quality": "--gps-quality",    # tuple of accepted solution quality flags (RTKLIB Q)
+}
 
 
 _READERS: list[Reader] = []
 
 
-def register_reader(name: str, sniff: Callable[[Path], bool], read: Callable[..., Log]) -> None:
-    """Add (or replace, by name) an input format. ``sniff(path)`` must be cheap and never raise."""
+def register_reader(name: str, sniff: Callable[[Path], bool], read: Callable[..., Log],
+                    options: tuple[str, ...] = ()) -> None:
+    """Add (or replace, by name) an input format. ``sniff(path)`` must be cheap and never raise;
+    ``options`` names the keyword options of :data:`READER_OPTIONS` that ``read`` accepts."""
     global _READERS
-    _READERS = [r for r in _READERS if r.name != name] + [Reader(name, sniff, read)]
+    _READERS = [r for r in _READERS if r.name != name] + [Reader(name, sniff, read, tuple(options))]
 
 
 def readers() -> list[Reader]:
     return list(_READERS)
 
 
+def _call(r: Reader, path: Path, options: dict) -> Log:
+    for k, v in options.items():
+        if k not in r.options:
+            flag = READER_OPTIONS.get(k, k)
+            raise UsageError(f"{flag} does not apply to {r.name} logs ({path})")
+    return r.read(path, **options)
+
+
 def read_log(path, **options) -> Log:
-    """Read any supported log (``format=NAME`` forces a reader)."""
+    """Read any supported log. ``format=NAME`` forces a reader; options whose value is None are
+    dropped, and an option the chosen reader does not accept is a UsageError."""
     path = Path(path)
+    options = {k: v for k, v in options.items() if v is not None}
+    forced = options.pop("format", None)
+    if forced is None and "mapping" in options:
+        forced = "mapped"          # a column mapping names its own reader (formats/mapping.md)
     if not path.exists():
         raise LogError(path, None, "no such file or folder")
-    forced = options.pop("format", None)
     if forced is not None:
         for r in _READERS:
             if r.name == forced:
-                return r.read(path, **options)
-        raise LogError(path, None, f"unknown input format {forced!r} (known: {', '.join(r.name for r in _READERS)})")
+                return _call(r, path, options)
+        raise UsageError(f"unknown input format {forced!r} (known: {', '.join(r.name for r in _READERS)})")
     for r in _READERS:
         try:
             ok = r.sniff(path)
-        except OSError:
+        except (OSError, ValueError, TypeError):
             ok = False
         if ok:
-            return r.read(path, **options)
+            return _call(r, path, options)
     raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)})")
 
 
@@ -102,7 +127,7 @@ def _read_csv(path, **options):
     return read_csv(path, **options)
 
 
-register_reader("mcap", _sniff_mcap, _read_mcap)
+register_reader("mcap", _sniff_mcap, _read_mcap, ("imu_frame", "topics", "time"))
 register_reader("csv", _sniff_csv, _read_csv)
 
 

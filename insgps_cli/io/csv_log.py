@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import LogError
 from ..log import Gps, Imu, Log, Mag, Truth
+from ..timebase import TIME_BASES
 from .atomic import atomic_output
 from .formats import csv_columns
 from .formats import json_default as _jsonable
@@ -201,8 +202,8 @@ def read_csv(folder, **_options) -> Log:
     except (TypeError, ValueError):
         raise LogError(mp, "key 't0_ns'", "must be an integer") from None
     time_base = md.get("time_base", "relative")
-    if time_base not in ("unix", "gps", "relative"):
-        raise LogError(mp, "key 'time_base'", f"must be unix, gps or relative, not {time_base!r}")
+    if time_base not in TIME_BASES:
+        raise LogError(mp, "key 'time_base'", f"must be one of unix, gps, gps_sow, relative, not {time_base!r}")
     sampling = md.get("imu_sampling", "average")
     if sampling not in ("instantaneous", "average"):
         raise LogError(mp, "key 'imu_sampling'", f"must be instantaneous or average, not {sampling!r}")
