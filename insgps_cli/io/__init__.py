@@ -143,3 +143,38 @@ def file_sha256(path) -> str:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
+
+
+def _sniff_rtklib_pos(path: Path) -> bool:
+    from .rtklib_pos import sniff
+    return sniff(path)
+
+
+def _read_rtklib_pos(path, **options):
+    from .rtklib_pos import read
+    return read(path, **options)
+
+
+def _sniff_kfgins(path: Path) -> bool:
+    from .kfgins import sniff
+    return sniff(path)
+
+
+def _read_kfgins(path, **options):
+    from .kfgins import read
+    return read(path, **options)
+
+
+def _sniff_mapped(path: Path) -> bool:
+    from .mapped import sniff
+    return sniff(path)
+
+
+def _read_mapped(path, **options):
+    from .mapped import read
+    return read(path, **options)
+
+
+register_reader("rtklib-pos", _sniff_rtklib_pos, _read_rtklib_pos, ("gps_quality",))
+register_reader("kfgins", _sniff_kfgins, _read_kfgins)
+register_reader("mapped", _sniff_mapped, _read_mapped, ("mapping", "imu_frame", "gps_quality"))

@@ -1,0 +1,416 @@
+"""KF-GINS / i2Nav text data (formats/kfgins.md).
+
+* IMU file, 7 columns: ``sow  dθx dθy dθz [rad]  dvx dvy dvz [m/s]``, body FRD, increments over
+  (t[k-1], t[k]] (an 8th odometer column is ignored); or the binary ``.bin`` form of
+  awesome-gins-datasets (7 little-endian float64 per record).
+* GNSS file, 7 columns ``sow lat lon [deg] h [m] σN σE σD [m]``, or 13 columns with
+  ``vN vE vD [m/s] σvN σvE σvD [m/s]`` after the position sigmas (KF-GINS-Matlab's GNSS-POSVEL).
+* truth / result ``.nav``, 11 columns ``week sow lat lon [deg] h [m] vN vE vD [m/s] roll pitch yaw
+  [deg]`` (ZYX Euler angles of body FRD in NED). KF-GINS writes week 0 in its own results: the
+  week is then unknown.
+
+A dataset is a folder holding an IMU file and a GNSS file (and optionally a truth ``.nav``); the
+files are recognised by their content (column count, sample interval, value ranges), not by name.
+LOG may also be a KF-GINS configuration YAML (``imupath``, ``gnsspath``, ``antlever``,
+``starttime``/``endtime``): its few top-level ``key: value`` lines are read without a YAML library.
+Times are GPS seconds of week: the Log's time base is "gps_sow".
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogError
+from ..log import Gps, Imu, Log, Truth
+from ..rotation import euler_to_quat
+from ..timebase import NS, WEEK_S, convert_t0
+from . import text_common as tc
+
+_SUFFIXES = {".txt", ".pos", ".nav", ".bin", ".dat", ".imu", ".gnss", ".gps", ""}
+_OUTPUT_PREFIX = ("kf_gins_", "navresult", "imuerr", "navstd")
+
+
+def _rows(path, lines=None):
+    lines = tc.read_lines(path) if lines is None else lines
+    rows = [(n, ln) for n, ln in lines if ln.strip() and not ln.lstrip().startswith(("#", "%", "//"))]
+    delim = "," if rows and "," in rows[0][1] else None
+    return rows, delim
+
+
+def _table(path, ncols_allowed: tuple[int, ...], what: str, use: int | None = None):
+    """Numeric table of a whitespace/comma text file: (data (n, use), line numbers, ncols)."""
+    rows, delim = _rows(path)
+    if not rows:
+        raise LogError(path, None, f"no data lines in this {what} file")
+    ncols = len(tc.split_fields(rows[0][1], delim))
+    if ncols not in ncols_allowed:
+        raise LogError(path, f"line {rows[0][0]}", f"{ncols} columns; a KF-GINS {what} file has "
+                       f"{' or '.join(map(str, ncols_allowed))}")
+    use = ncols if use is None else use
+    for lineno, ln in rows:            # every line must have the same number of columns
+        if len(tc.split_fields(ln, delim)) != ncols:
+            raise LogError(path, f"line {lineno}", f"expected {ncols} columns as on line {rows[0][0]}, "
+                           f"found {len(tc.split_fields(ln, delim))}")
+    data, lines, _d, _r = tc.parse_numeric(path, rows, delim, list(range(use)), [f"{i + 1}" for i in range(use)])
+    bad = ~np.all(np.isfinite(data), axis=1)
+    if bad.any():
+        raise LogError(path, f"line {int(lines[int(np.flatnonzero(bad)[0])])}", "empty or non-finite value")
+    return data, lines, ncols
+
+
+def _sow(path, sow, lines, what, rec="line"):
+    bad = (sow < 0) | (sow > WEEK_S)
+    if bad.any():
+        raise LogError(path, f"{rec} {int(lines[int(np.flatnonzero(bad)[0])])}",
+                       f"column 1: {sow[bad][0]!r} is not GPS seconds of week (0 .. 604800)")
+    sow, wraps = tc.unwrap_week(sow)
+    keep, warnings = tc.check_time(path, sow, lines, what, rec)
+    if wraps:
+        warnings.append(f"{Path(path).name}: seconds of week roll over {wraps} time(s); made continuous")
+    return sow, keep, warnings
+
+
+def read_imu_file(path):
+    """(sow (N,), dtheta (N,3), dv (N,3), warnings) of a KF-GINS IMU text or .bin file."""
+    path = Path(path)
+    warnings = []
+    if path.suffix.lower() == ".bin":
+        try:
+            raw = path.read_bytes()
+        except OSError as e:
+            raise LogError(path, None, f"cannot read: {e.strerror or e}") from None
+        if len(raw) < 56 or len(raw) % 56:
+            raise LogError(path, None, f"{len(raw)} bytes: not a whole number of 56-byte IMU records "
+                           "(7 float64: sow, dtheta xyz, dv xyz)")
+        data = np.frombuffer(raw, dtype="<f8").reshape(-1, 7).astype(float)
+        lines = np.arange(len(data), dtype=np.int64)
+        bad = ~np.all(np.isfinite(data), axis=1)
+        if bad.any():
+            raise LogError(path, f"record {int(np.flatnonzero(bad)[0])}", "non-finite value")
+        rec = "record"
+    else:
+        data, lines, ncols = _table(path, (7, 8), "IMU", use=7)
+        if ncols == 8:
+            warnings.append(f"{path.name}: 8th column (odometer) ignored")
+        rec = "line"
+    sow, keep, w = _sow(path, data[:, 0], lines, "IMU", rec)
+    warnings += w
+    big = np.abs(data[:, 1:7]) > 10.0
+    if big.any():
+        r = int(np.flatnonzero(big.any(axis=1))[0])
+        raise LogError(path, f"{rec} {int(lines[r])}", "increments larger than 10 rad or 10 m/s: not a KF-GINS IMU "
+                       "file (increments in rad and m/s), or rates instead of increments")
+    return sow[keep], data[keep, 1:4], data[keep, 4:7], warnings
+
+
+def imu_from_increments(sow, dth, dv) -> Imu:
+    dt = np.diff(sow)
+    nominal = float(np.median(dt)) if len(dt) else 0.005
+    dt = np.concatenate([[nominal], dt])
+    return Imu(t=sow - sow[0], gyro=dth / dt[:, None], accel=dv / dt[:, None], sampling="average",
+               dtheta=np.array(dth), dv=np.array(dv))
+
+
+def read_gnss_file(path):
+    """(sow, lat rad, lon rad, h, pos_cov NED, vel or None, vel_cov or None, warnings)."""
+    path = Path(path)
+    data, lines, ncols = _table(path, (7, 13), "GNSS")
+    sow, keep, warnings = _sow(path, data[:, 0], lines, "GNSS")
+    lat, lon, h = data[:, 1], data[:, 2], data[:, 3]
+    bad = (np.abs(lat) > 90) | (np.abs(lon) > 360)
+    if bad.any():
+        raise LogError(path, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
+                       "latitude/longitude out of range (columns 2, 3 must be degrees)")
+    sig = data[:, 4:7]
+    if (sig < 0).any():
+        raise LogError(path, f"line {int(lines[int(np.flatnonzero((sig < 0).any(axis=1))[0])])}",
+                       "negative position std dev in columns 5-7 (σN σE σD); a 13-column file must be "
+                       "sow lat lon h σN σE σD vN vE vD σvN σvE σvD")
+    cov = np.zeros((len(sow), 3, 3))
+    for i in range(3):
+        cov[:, i, i] = sig[:, i] ** 2
+    cov[np.all(sig == 0, axis=1)] = np.nan
+    vel = vcov = None
+    if ncols == 13:
+        vel = data[:, 7:10].copy()
+        vs = data[:, 10:13]
+        if (vs < 0).any():
+            raise LogError(path, f"line {int(lines[int(np.flatnonzero((vs < 0).any(axis=1))[0])])}",
+                           "negative velocity std dev in columns 11-13")
+        vcov = np.zeros((len(sow), 3, 3))
+        for i in range(3):
+            vcov[:, i, i] = vs[:, i] ** 2
+        vcov[np.all(vs == 0, axis=1)] = np.nan
+    k = keep
+    return (sow[k], np.radians(lat[k]), np.radians(lon[k]), h[k], cov[k], None if vel is None else vel[k],
+            None if vcov is None else vcov[k], warnings)
+
+
+def _nav_table(path):
+    data, lines, ncols = _table(path, (11,), "truth/result .nav")
+    week = data[:, 0]
+    if np.any(week != np.round(week)) or np.any(week < 0) or np.any(week > 9999):
+        r = int(np.flatnonzero((week != np.round(week)) | (week < 0) | (week > 9999))[0])
+        raise LogError(path, f"line {int(lines[r])}", f"column 1: {week[r]!r} is not a GPS week")
+    return data, lines
+
+
+def read_nav(path) -> tuple[Truth, int, str]:
+    """(Truth, t0_ns, time_base) of a KF-GINS .nav file: "gps" when the week column is set,
+    "gps_sow" when it is 0 (KF-GINS's own results)."""
+    path = Path(path)
+    data, lines = _nav_table(path)
+    week = data[:, 0].astype(np.int64)
+    sow = data[:, 1]
+    bad = (sow < 0) | (sow > WEEK_S)
+    if bad.any():
+        raise LogError(path, f"line {int(lines[int(np.flatnonzero(bad)[0])])}", "column 2 is not seconds of week")
+    if np.all(week == 0):
+        base = "gps_sow"
+        sow_u, _w = tc.unwrap_week(sow)
+        t0_ns = int(round(sow_u[0] * 1e9))
+        t = sow_u - sow_u[0]
+    else:
+        if np.any(week == 0):
+            r = int(np.flatnonzero(week == 0)[0])
+            raise LogError(path, f"line {int(lines[r])}", "GPS week 0 among rows with a week")
+        base = "gps"
+        t0_ns = int(week[0]) * WEEK_S * NS + int(round(sow[0] * 1e9))
+        t = (week - week[0]) * float(WEEK_S) + (sow - sow[0])
+    keep, _w = tc.check_time(path, t, lines, "truth")
+    d = data[keep]
+    lat, lon = d[:, 2], d[:, 3]
+    bad = (np.abs(lat) > 90) | (np.abs(lon) > 360)
+    if bad.any():
+        raise LogError(path, f"line {int(lines[keep][int(np.flatnonzero(bad)[0])])}", "latitude/longitude out of range")
+    q = euler_to_quat(np.radians(d[:, 8]), np.radians(d[:, 9]), np.radians(d[:, 10]))
+    truth = Truth(t=t[keep], lat=np.radians(lat), lon=np.radians(lon), h=d[:, 4], vel=d[:, 5:8].copy(), quat=q)
+    return truth, t0_ns, base
+
+
+# --- dataset discovery ---------------------------------------------------------------------------
+def _classify(path: Path) -> str | None:
+    """'imu', 'gnss', 'nav' or None, from the first lines of ``path`` (cheap, never raises)."""
+    try:
+        if path.suffix.lower() == ".bin":
+            size = path.stat().st_size
+            if size < 112 or size % 56:
+                return None
+            with open(path, "rb") as f:
+                a = np.frombuffer(f.read(56 * 20 if size >= 56 * 20 else size), dtype="<f8").reshape(-1, 7)
+            if np.all(np.isfinite(a)) and 0 <= a[0, 0] <= WEEK_S and np.all(np.diff(a[:, 0]) > 0) \
+                    and np.all(np.abs(a[:, 1:]) < 10):
+                return "imu"
+            return None
+        rows, delim = _rows(path, tc.read_lines(path, max_bytes=16384))
+        rows = rows[:30]
+        if len(rows) < 2:
+            return None
+        fl = [tc.split_fields(ln, delim) for _n, ln in rows]
+        fl = [f for f in fl if len(f) == len(fl[0])]     # ragged lines are reported when the file is read
+        if len(fl) < 2:
+            return None
+        a = np.array([[float(x) for x in f] for f in fl])
+    except (OSError, ValueError, LogError):
+        return None
+    if a.ndim != 2 or not np.all(np.isfinite(a)):
+        return None
+    nc = a.shape[1]
+    if nc == 11:
+        return "nav" if 0 <= a[0, 1] <= WEEK_S and np.all(np.abs(a[:, 2]) <= 90) else None
+    if nc not in (7, 8, 13):
+        return None
+    sow = a[:, 0]
+    if not (0 <= sow[0] <= WEEK_S) or not np.all(np.diff(sow) > 0):
+        return None
+    dt = float(np.median(np.diff(sow)))
+    if nc in (7, 8) and dt <= 0.05 and np.all(np.abs(a[:, 1:7]) < 10):
+        return "imu"
+    if nc in (7, 13) and np.all(np.abs(a[:, 1]) <= 90) and np.all(np.abs(a[:, 2]) <= 360) \
+            and np.all(np.abs(a[:, 3]) < 1e5):
+        return "gnss"           # sigma signs etc. are checked when the file is read, with line numbers
+    return None
+
+
+def _is_output(p: Path) -> bool:
+    return p.name.lower().startswith(_OUTPUT_PREFIX)
+
+
+def _candidates(folder: Path):
+    found = {"imu": [], "gnss": [], "nav": []}
+    skipped = []
+    try:
+        files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _SUFFIXES)
+    except OSError:
+        return found, skipped
+    for p in files[:60]:
+        kind = _classify(p)
+        if kind is None:
+            continue
+        if _is_output(p):
+            skipped.append(p)
+            continue
+        found[kind].append(p)
+    return found, skipped
+
+
+def _pick(kind, paths, folder, hints):
+    if not paths:
+        return None
+    if len(paths) == 1:
+        return paths[0]
+    hinted = [p for p in paths if any(h in p.name.lower() for h in hints)]
+    if len(hinted) == 1:
+        return hinted[0]
+    raise LogError(folder, None, f"several KF-GINS {kind} files: {', '.join(p.name for p in paths)}; point at a "
+                   "KF-GINS YAML (imupath/gnsspath) or use a --mapping")
+
+
+def parse_yaml(path) -> dict:
+    """The top-level scalar and flow-list ``key: value`` entries of a KF-GINS YAML file."""
+    out = {}
+    for lineno, ln in tc.read_lines(path):
+        if not ln or ln[0] in " \t#-":
+            continue
+        m = re.match(r"^([A-Za-z_][\w-]*)\s*:\s*(.*)$", ln)
+        if not m:
+            continue
+        key, val = m.group(1), m.group(2)
+        val = re.sub(r"\s+#.*$", "", val).strip()
+        if val == "":
+            continue
+        if val[0] in "\"'":
+            q = val[0]
+            end = val.find(q, 1)
+            if end < 0:
+                raise LogError(path, f"line {lineno}", f"{key}: unterminated quoted string")
+            out[key] = val[1:end]
+        elif val.startswith("["):
+            if not val.endswith("]"):
+                raise LogError(path, f"line {lineno}", f"{key}: a list must be written [a, b, c] on one line")
+            try:
+                out[key] = [float(x) for x in val[1:-1].split(",") if x.strip()]
+            except ValueError:
+                raise LogError(path, f"line {lineno}", f"{key}: not a list of numbers") from None
+        else:
+            try:
+                out[key] = float(val)
+            except ValueError:
+                out[key] = val
+    return out
+
+
+def _resolve(yaml_path: Path, rel: str) -> Path:
+    p = Path(rel)
+    if p.is_absolute():
+        return p
+    for base in (yaml_path.parent, yaml_path.parent.parent, Path.cwd()):
+        if (base / p).exists():
+            return base / p
+    return yaml_path.parent / p
+
+
+def is_yaml(path: Path) -> bool:
+    if path.is_dir() or path.suffix.lower() not in (".yaml", ".yml"):
+        return False
+    try:
+        text = "\n".join(ln for _n, ln in tc.read_lines(path, max_bytes=65536))
+    except LogError:
+        return False
+    return re.search(r"^imupath\s*:", text, re.M) is not None and re.search(r"^gnsspath\s*:", text, re.M) is not None
+
+
+def sniff(path: Path) -> bool:
+    if is_yaml(path):
+        return True
+    if not path.is_dir() or (path / "imu.csv").is_file():
+        return False
+    found, _s = _candidates(path)
+    return bool(found["imu"]) and bool(found["gnss"])
+
+
+def read(path, **_options) -> Log:
+    """Read a KF-GINS dataset folder or configuration YAML into a Log (time base gps_sow)."""
+    path = Path(path)
+    conversions = ["KF-GINS: IMU increments (rad, m/s, FRD) kept; rates = increment / dt",
+                   "KF-GINS: lat/lon deg -> rad"]
+    warnings, streams, meta = [], [], {"format": "kfgins", "source": str(path)}
+    lever = None
+    t_window = None
+    if path.is_file():
+        if not is_yaml(path):
+            raise LogError(path, None, "not a KF-GINS YAML (needs imupath and gnsspath) nor a dataset folder")
+        y = parse_yaml(path)
+        for k in ("imupath", "gnsspath"):
+            if not isinstance(y.get(k), str):
+                raise LogError(path, k, "must be a file path")
+        imu_p, gnss_p = _resolve(path, y["imupath"]), _resolve(path, y["gnsspath"])
+        for k, p in (("imupath", imu_p), ("gnsspath", gnss_p)):
+            if not p.is_file():
+                raise LogError(path, k, f"{p}: no such file")
+        if "antlever" in y:
+            if not (isinstance(y["antlever"], list) and len(y["antlever"]) == 3):
+                raise LogError(path, "antlever", "must be [forward, right, down] in m")
+            lever = [float(x) for x in y["antlever"]]
+        st, et = y.get("starttime"), y.get("endtime")
+        if isinstance(st, float) or isinstance(et, float):
+            t_window = (st if isinstance(st, float) else -np.inf,
+                        et if isinstance(et, float) and et >= 0 else np.inf)
+        navs = [p for p in _candidates(imu_p.parent)[0]["nav"]]
+        nav_p = _pick("truth .nav", navs, imu_p.parent, ("truth", "ref", "gt")) if navs else None
+        meta["kfgins_yaml"] = {k: v for k, v in y.items() if isinstance(v, (str, float, list))}
+    else:
+        if not path.is_dir():
+            raise LogError(path, None, "no such file or folder")
+        found, skipped = _candidates(path)
+        imu_p = _pick("IMU", found["imu"], path, ("imu",))
+        gnss_p = _pick("GNSS", found["gnss"], path, ("gnss", "gps", "rtk"))
+        if imu_p is None or gnss_p is None:
+            seen = f"IMU: {imu_p.name if imu_p else 'none'}, GNSS: {gnss_p.name if gnss_p else 'none'}"
+            raise LogError(path, None, "not a KF-GINS dataset: needs an IMU file (7 columns: sow, dtheta, dv) and a "
+                           f"GNSS file (7 or 13 columns: sow, lat, lon, h, sigmas [, velocity]); found {seen}")
+        nav_p = _pick("truth .nav", found["nav"], path, ("truth", "ref", "gt"))
+        for p in skipped:
+            streams.append(tc.stream_entry(p.name, "kfgins-output", 0, None, note="KF-GINS output file, not read"))
+    sow, dth, dv, w = read_imu_file(imu_p)
+    warnings += w
+    if t_window is not None:
+        m = (sow >= t_window[0]) & (sow <= t_window[1])
+        if m.sum() < 2:
+            raise LogError(path, "starttime/endtime", "fewer than 2 IMU samples in the processing interval")
+        if not m.all():
+            conversions.append(f"KF-GINS YAML: IMU cut to starttime/endtime ({int((~m).sum())} samples outside)")
+        sow, dth, dv = sow[m], dth[m], dv[m]
+    if len(sow) < 2:
+        raise LogError(imu_p, None, "fewer than 2 IMU samples")
+    imu = imu_from_increments(sow, dth, dv)
+    sow0 = float(sow[0])
+    t0_ns = int(round(sow0 * 1e9))
+    streams.append(tc.stream_entry(imu_p.name, "kfgins-imu", len(imu.t), "imu", frame="FRD", units="rad, m/s (increments)",
+                                   t=imu.t))
+    g = read_gnss_file(gnss_p)
+    gs, glat, glon, gh, gcov, gvel, gvcov, w = g
+    warnings += w
+    gps = Gps(t=gs - sow0, lat=glat, lon=glon, h=gh, pos_cov=gcov, vel=gvel, vel_cov=gvcov)
+    streams.append(tc.stream_entry(gnss_p.name, "kfgins-gnss", len(gps.t), "gps", frame="NED",
+                                   units="deg, m" + (", m/s" if gvel is not None else ""), t=gps.t))
+    truth = None
+    if nav_p is not None:
+        tr, tr_t0, tr_base = read_nav(nav_p)
+        sow_t0 = convert_t0(tr_t0, tr_base, "gps_sow")
+        shift = (sow_t0 - t0_ns) / 1e9
+        if shift < -WEEK_S / 2:
+            shift += WEEK_S
+        truth = Truth(t=tr.t + shift, lat=tr.lat, lon=tr.lon, h=tr.h, vel=tr.vel, quat=tr.quat)
+        conversions.append("KF-GINS .nav: roll/pitch/yaw deg (ZYX, FRD -> NED) -> quaternion")
+        streams.append(tc.stream_entry(nav_p.name, "kfgins-nav", len(truth.t), "truth", frame="NED / FRD",
+                                       units="deg, m, m/s", t=truth.t,
+                                       note=None if tr_base == "gps" else "week 0: seconds of week only"))
+    if lever is not None:
+        meta["lever_arm"] = lever
+        conversions.append("KF-GINS YAML: antlever -> lever_arm (IMU -> antenna, FRD)")
+    meta.update({"conversions": conversions, "warnings": warnings, "streams": streams})
+    return Log(imu=imu, gps=gps, mag=None, truth=truth, t0_ns=t0_ns, time_base="gps_sow", meta=meta)

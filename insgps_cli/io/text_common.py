@@ -1,0 +1,198 @@
+"""Shared helpers of the text readers (RTKLIB .pos, KF-GINS, mapped CSV).
+
+* :func:`read_lines`: a text file as ``(line number, text)`` pairs; unreadable files are a
+  :class:`LogError`, undecodable bytes become U+FFFD so that the error names the line.
+* :func:`parse_numeric`: selected columns of delimited lines as float64, with a fast numpy path and
+  a per-line fallback that finds the first bad line (or drops bad lines, when asked).
+* covariance helpers: RTKLIB's signed square roots, ENU -> NED, ECEF -> NED.
+* :func:`check_time`: time must be finite and never go backwards; exact duplicates are dropped.
+* :func:`stream_entry`: one ``Log.meta["streams"]`` record (see COMMON contract).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LogError
+
+#: delimiters a mapping may name, and their meaning for str.split
+DELIMITERS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "|": "|", " ": None, "whitespace": None}
+
+
+def read_lines(path, max_bytes: int | None = None) -> list[tuple[int, str]]:
+    """(1-based line number, line without end-of-line) for every line of ``path``."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read() if max_bytes is None else f.read(max_bytes)
+    except IsADirectoryError:
+        raise LogError(path, None, "is a folder, not a file") from None
+    except OSError as e:
+        raise LogError(path, None, f"cannot read: {e.strerror or e}") from None
+    if b"\x00" in raw[:4096] and not raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise LogError(path, None, "binary data, not a text file")
+    text = raw.decode("utf-8-sig", errors="replace")
+    lines = text.splitlines()
+    if max_bytes is not None and len(raw) == max_bytes and lines:
+        lines = lines[:-1]          # the last line may be cut
+    return [(i + 1, ln) for i, ln in enumerate(lines)]
+
+
+def split_fields(line: str, delim):
+    """Fields of one line (``delim`` None = runs of whitespace), stripped of blanks and quotes."""
+    parts = line.split() if delim is None else line.split(delim)
+    return [p.strip().strip('"').strip("'").strip() for p in parts]
+
+
+def _to_float(s: str) -> float:
+    s = s.strip()
+    if s == "":
+        return math.nan
+    if "_" in s:            # Python's float() would accept 1_000
+        raise ValueError(s)
+    return float(s)
+
+
+def parse_numeric(path, rows: list[tuple[int, str]], delim, usecols: list[int], names: list[str],
+                  on_bad: str = "error") -> tuple[np.ndarray, np.ndarray, int, str | None]:
+    """Columns ``usecols`` (0-based field indexes) of ``rows`` as float64 (n, len(usecols)).
+
+    Empty fields are NaN. A field that is not a number, or a line with too few fields, is a
+    LogError naming the file, the line and the column (``names[j]``), unless ``on_bad == "drop"``:
+    then the line is dropped and counted. Returns (data, line numbers, dropped count, first
+    dropped line's reason)."""
+    k = len(usecols)
+    if not rows:
+        return np.empty((0, k)), np.empty(0, dtype=np.int64), 0, None
+    texts = [ln for _n, ln in rows]
+    try:
+        data = np.loadtxt(texts, delimiter=delim, usecols=usecols, dtype=np.float64, ndmin=2, comments=None,
+                          quotechar='"')
+        if data.shape != (len(rows), k):
+            data = None
+    except Exception:       # numpy's parser refused something: find it line by line below
+        data = None
+    if data is not None:
+        return data, np.fromiter((n for n, _l in rows), dtype=np.int64, count=len(rows)), 0, None
+    need = max(usecols) + 1
+    out = np.empty((len(rows), k))
+    keep = np.ones(len(rows), dtype=bool)
+    dropped, first_reason = 0, None
+    for r, (lineno, ln) in enumerate(rows):
+        f = split_fields(ln, delim)
+        reason = None
+        if len(f) < need:
+            reason = f"expected at least {need} fields, found {len(f)}"
+        else:
+            for j, c in enumerate(usecols):
+                try:
+                    out[r, j] = _to_float(f[c])
+                except ValueError:
+                    shown = f[c] if len(f[c]) <= 40 else f[c][:37] + "..."
+                    reason = f"column {names[j]}: {shown!r} is not a number"
+                    break
+        if reason is not None:
+            if on_bad != "drop":
+                raise LogError(path, f"line {lineno}", reason)
+            keep[r] = False
+            dropped += 1
+            if first_reason is None:
+                first_reason = f"line {lineno}: {reason}"
+    lines = np.fromiter((n for n, _l in rows), dtype=np.int64, count=len(rows))
+    return out[keep], lines[keep], dropped, first_reason
+
+
+# --- covariance ---------------------------------------------------------------------------------
+def signed_square(s):
+    """RTKLIB writes off-diagonal covariances as sign(c) * sqrt(|c|): c = sign(s) * s^2."""
+    s = np.asarray(s, dtype=float)
+    return np.sign(s) * s * s
+
+
+def enu_sd_to_ned_cov(sdn, sde, sdu, sdne=None, sdeu=None, sdun=None) -> np.ndarray:
+    """(M, 3, 3) NED covariance from RTKLIB ENU std devs and signed-sqrt off-diagonals."""
+    sdn, sde, sdu = (np.asarray(x, dtype=float) for x in (sdn, sde, sdu))
+    m = len(sdn)
+    z = np.zeros(m)
+    ne = z if sdne is None else signed_square(sdne)
+    eu = z if sdeu is None else signed_square(sdeu)
+    nu = z if sdun is None else signed_square(sdun)
+    cov = np.empty((m, 3, 3))
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2] = sdn * sdn, sde * sde, sdu * sdu
+    cov[:, 0, 1] = cov[:, 1, 0] = ne
+    cov[:, 0, 2] = cov[:, 2, 0] = -nu      # N-D = -(N-U)
+    cov[:, 1, 2] = cov[:, 2, 1] = -eu      # E-D = -(E-U)
+    return cov
+
+
+def ecef_cov_to_ned(cov_e: np.ndarray, lat, lon) -> np.ndarray:
+    """P_n = C_e^n P_e C_n^e for (M, 3, 3) ECEF covariances at (lat, lon) [rad]."""
+    from ..earth import dcm_ned_to_ecef
+
+    c = dcm_ned_to_ecef(lat, lon)          # C_n^e
+    return np.einsum("mji,mjk,mkl->mil", c, cov_e, c)
+
+
+def ecef_vec_to_ned(v_e: np.ndarray, lat, lon) -> np.ndarray:
+    from ..earth import dcm_ned_to_ecef
+
+    c = dcm_ned_to_ecef(lat, lon)
+    return np.einsum("mji,mj->mi", c, v_e)
+
+
+def sym_from_6(xx, yy, zz, xy, yz, zx) -> np.ndarray:
+    m = len(np.asarray(xx))
+    cov = np.empty((m, 3, 3))
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2] = xx, yy, zz
+    cov[:, 0, 1] = cov[:, 1, 0] = xy
+    cov[:, 1, 2] = cov[:, 2, 1] = yz
+    cov[:, 0, 2] = cov[:, 2, 0] = zx
+    return cov
+
+
+# --- time ---------------------------------------------------------------------------------------
+def check_time(path, t: np.ndarray, lines: np.ndarray, what: str, rec: str = "line") -> tuple[np.ndarray, list[str]]:
+    """Mask of rows to keep and warnings: non-finite time or time going backwards is a LogError;
+    exact duplicate stamps are dropped (the first is kept)."""
+    warnings: list[str] = []
+    t = np.asarray(t, dtype=float)
+    bad = ~np.isfinite(t)
+    if bad.any():
+        raise LogError(path, f"{rec} {int(lines[int(np.flatnonzero(bad)[0])])}", f"{what}: time is not a finite number")
+    keep = np.ones(len(t), dtype=bool)
+    if len(t) > 1:
+        d = np.diff(t)
+        back = d < 0
+        if back.any():
+            i = int(np.flatnonzero(back)[0]) + 1
+            raise LogError(path, f"{rec} {int(lines[i])}",
+                           f"{what}: time goes backwards ({t[i - 1]!r} then {t[i]!r})")
+        dup = d == 0
+        if dup.any():
+            keep[1:][dup] = False
+            warnings.append(f"{Path(path).name}: {int(dup.sum())} {what} rows with a duplicate time stamp dropped "
+                            f"(first at {rec} {int(lines[int(np.flatnonzero(dup)[0]) + 1])})")
+    return keep, warnings
+
+
+def unwrap_week(sow: np.ndarray) -> tuple[np.ndarray, int]:
+    """Seconds of week that roll over (604799 -> 0) made continuous; returns (sow, rollovers)."""
+    sow = np.asarray(sow, dtype=float)
+    if len(sow) < 2:
+        return sow, 0
+    jumps = np.diff(sow) < -302_400.0
+    if not jumps.any():
+        return sow, 0
+    return sow + 604_800.0 * np.concatenate([[0], np.cumsum(jumps)]), int(jumps.sum())
+
+
+def stream_entry(source, schema, count, role, frame=None, units=None, t=None, note=None) -> dict:
+    """One ``Log.meta["streams"]`` record."""
+    t_first = t_last = None
+    if t is not None and len(t):
+        t_first, t_last = float(t[0]), float(t[-1])
+    return {"source": str(source), "schema": schema, "count": int(count), "role": role, "frame": frame,
+            "units": units, "t_first": t_first, "t_last": t_last, "note": note}

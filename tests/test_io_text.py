@@ -1,0 +1,696 @@
+"""Text readers: RTKLIB .pos, KF-GINS / i2Nav text, generic CSV through a TOML mapping.
+
+Every input is written here, in tmp_path; nothing depends on ../shared/data."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from insgps_cli.earth import dcm_ned_to_ecef, geodetic_to_ecef
+from insgps_cli.errors import ConfigError, InsgpsError, LogError, UsageError
+from insgps_cli.io import read_log
+from insgps_cli.io.kfgins import read_nav
+from insgps_cli.io.rtklib_pos import parse_pos, read_pos
+from insgps_cli.rotation import quat_to_dcm
+from insgps_cli.timebase import (GPS_EPOCH_UNIX_S, NS, WEEK_S, gps_ns_from_calendar, gps_ns_from_week_sow,
+                                 unix_ns_from_calendar)
+
+G0 = 9.80665
+LAT, LON, H = 40.0966268, -105.1474483, 1601.474
+
+# ENU covariance with known off-diagonals: ne = -1e-4, eu = 4e-4, nu = -2.25e-4 (m^2)
+SDN, SDE, SDU = 0.02, 0.03, 0.05
+C_NE, C_EU, C_NU = -1.0e-4, 4.0e-4, -2.25e-4
+
+
+def ssq(c):
+    """RTKLIB's sign(c) * sqrt(|c|)."""
+    return math.copysign(math.sqrt(abs(c)), c)
+
+
+def p_ned_expected():
+    # build the ENU matrix and rotate it with T (NED = T ENU), independently of the reader's formula
+    p_enu = np.array([[SDE ** 2, C_NE, C_EU], [C_NE, SDN ** 2, C_NU], [C_EU, C_NU, SDU ** 2]])
+    t = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1.0]])
+    return t @ p_enu @ t.T
+
+
+LLH_HEADER = ("%  GPST                  latitude(deg) longitude(deg)  height(m)   Q  ns   sdn(m)   sde(m)   sdu(m)  "
+              "sdne(m)  sdeu(m)  sdun(m) age(s)  ratio    vn(m/s)    ve(m/s)    vu(m/s)      sdvn     sdve     sdvu    "
+              "sdvne    sdveu    sdvun")
+
+
+def _sd_fields(scale=1.0):
+    return (f"{SDN * scale:.7f} {SDE * scale:.7f} {SDU * scale:.7f} {ssq(C_NE * scale ** 2):.7f} "
+            f"{ssq(C_EU * scale ** 2):.7f} {ssq(C_NU * scale ** 2):.7f}")
+
+
+def write_pos(path, times, q=None, header=LLH_HEADER, system="GPST", extra_header=(), pos_fields=None):
+    lines = list(extra_header) + [header.replace("GPST", system)]
+    for i, t in enumerate(times):
+        qq = 1 if q is None else q[i]
+        pf = pos_fields or f"{LAT:.9f} {LON:.9f} {H + i * 0.01:.4f}"
+        lines.append(f"{t} {pf} {qq:3d} 21 {_sd_fields()}   0.00    0.0 "
+                     f"1.00000 2.00000 0.50000 {_sd_fields(0.5)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# --- RTKLIB .pos ---------------------------------------------------------------------------------
+def test_pos_gpst_date_time_covariance_and_velocity(tmp_path):
+    p = write_pos(tmp_path / "a.pos", ["2025/07/08 19:34:18.499", "2025/07/08 19:34:18.749"])
+    gps, t0, base, q = read_pos(p)
+    assert base == "gps"
+    assert t0 == gps_ns_from_calendar(2025, 7, 8, 19, 34, 18.499)
+    np.testing.assert_allclose(gps.t, [0.0, 0.25], atol=1e-12)
+    np.testing.assert_allclose(np.degrees(gps.lat), LAT, atol=1e-12)
+    np.testing.assert_allclose(np.degrees(gps.lon), LON, atol=1e-12)
+    np.testing.assert_allclose(gps.h, [H, H + 0.01])
+    np.testing.assert_allclose(gps.pos_cov[0], p_ned_expected(), rtol=1e-6, atol=1e-12)
+    # signed-sqrt off-diagonals: N-E negative, E-D = -(E-U) negative, N-D = -(N-U) positive
+    assert gps.pos_cov[0, 0, 1] < 0 and gps.pos_cov[0, 1, 2] < 0 and gps.pos_cov[0, 0, 2] > 0
+    np.testing.assert_allclose(gps.vel[0], [1.0, 2.0, -0.5])            # N-E-Up -> NED
+    np.testing.assert_allclose(gps.vel_cov[0], p_ned_expected() * 0.25, rtol=1e-5, atol=1e-12)
+    assert list(q) == [1, 1]
+
+
+def test_pos_utc_jst_and_week_tow(tmp_path):
+    times = ["2025/07/08 19:34:18.499"]
+    _g, t0, base, _q = read_pos(write_pos(tmp_path / "u.pos", times, system="UTC "))
+    assert base == "unix" and t0 == unix_ns_from_calendar(2025, 7, 8, 19, 34, 18.499)
+    _g, t0j, base, _q = read_pos(write_pos(tmp_path / "j.pos", times, system="JST "))
+    assert base == "unix" and t0j == t0 - 9 * 3600 * NS
+    g, t0w, base, _q = read_pos(write_pos(tmp_path / "w.pos", ["2373 243258.499", "2373 243258.999"]))
+    assert base == "gps" and t0w == gps_ns_from_week_sow(2373, 243258.499)
+    np.testing.assert_allclose(g.t, [0, 0.5])
+
+
+def test_pos_dms(tmp_path):
+    hdr = LLH_HEADER.replace("latitude(deg) longitude(deg)", "latitude(d'\") longitude(d'\")")
+    pf = "  40 06 00.00000  -105 12 00.00000  1600.0000"
+    g, *_ = read_pos(write_pos(tmp_path / "d.pos", ["2025/07/08 19:34:18.499"], header=hdr, pos_fields=pf))
+    np.testing.assert_allclose(np.degrees([g.lat[0], g.lon[0]]), [40.1, -105.2], atol=1e-12)
+    # a negative value under one degree keeps its sign ('-0 30 00')
+    pf = "  -0 30 00.00000  0 15 00.00000  10.0000"
+    g, *_ = read_pos(write_pos(tmp_path / "d2.pos", ["2025/07/08 19:34:18.499"], header=hdr, pos_fields=pf))
+    np.testing.assert_allclose(np.degrees([g.lat[0], g.lon[0]]), [-0.5, 0.25], atol=1e-12)
+
+
+def test_pos_ecef_position_covariance_velocity(tmp_path):
+    lat, lon, h = math.radians(LAT), math.radians(LON), H
+    xyz = geodetic_to_ecef(lat, lon, h)
+    c = dcm_ned_to_ecef(lat, lon)
+    p_n = p_ned_expected()
+    p_e = c @ p_n @ c.T
+    v_n = np.array([1.0, 2.0, -0.5])
+    v_e = c @ v_n
+    sd = [math.sqrt(p_e[0, 0]), math.sqrt(p_e[1, 1]), math.sqrt(p_e[2, 2]), ssq(p_e[0, 1]), ssq(p_e[1, 2]), ssq(p_e[2, 0])]
+    hdr = ("%  GPST                      x-ecef(m)      y-ecef(m)      z-ecef(m)   Q  ns   sdx(m)   sdy(m)   sdz(m)  "
+           "sdxy(m)  sdyz(m)  sdzx(m) age(s)  ratio    vx(m/s)    vy(m/s)    vz(m/s)      sdvx     sdvy     sdvz    "
+           "sdvxy    sdvyz    sdvzx")
+    sdt = " ".join(f"{x:.9f}" for x in sd)
+    line = (f"2025/07/08 19:34:18.499 {xyz[0]:.6f} {xyz[1]:.6f} {xyz[2]:.6f} 1 20 {sdt} 0.0 0.0 "
+            f"{v_e[0]:.9f} {v_e[1]:.9f} {v_e[2]:.9f} {sdt}")
+    p = tmp_path / "x.pos"
+    p.write_text(hdr + "\n" + line + "\n")
+    g, _t0, base, _q = read_pos(p)
+    assert base == "gps"
+    np.testing.assert_allclose([g.lat[0], g.lon[0]], [lat, lon], atol=1e-10)
+    np.testing.assert_allclose(g.h[0], h, atol=1e-4)
+    np.testing.assert_allclose(g.pos_cov[0], p_n, atol=1e-9)
+    np.testing.assert_allclose(g.vel[0], v_n, atol=1e-8)
+    np.testing.assert_allclose(g.vel_cov[0], p_n, atol=1e-9)
+
+
+def test_pos_quality_selection(tmp_path):
+    times = [f"2025/07/08 19:34:{18 + i}.000" for i in range(6)]
+    p = write_pos(tmp_path / "q.pos", times, q=[1, 2, 5, 1, 5, 2])
+    gps, _t0, _b, q = read_pos(p)
+    assert list(q) == [1, 2, 1, 2] and len(gps.t) == 4
+    np.testing.assert_allclose(gps.t, [0, 1, 3, 5])
+    pf = parse_pos(p)
+    assert any("2 fixes dropped" in w and "Q=5 single: 2" in w for w in pf.warnings)
+    gps, t0, _b, q = read_pos(p, quality=(5,))
+    assert list(q) == [5, 5] and t0 == gps_ns_from_calendar(2025, 7, 8, 19, 34, 20.0)
+    with pytest.raises(LogError, match=r"no fixes with Q in \{4\}"):
+        read_pos(p, quality=[4])
+
+
+def test_pos_without_velocity_or_header_and_zero_sd(tmp_path):
+    p = tmp_path / "n.pos"
+    p.write_text("2025/07/08 19:34:18.499 40.1 -105.2 1600.0 1 20 0.0 0.0 0.0 0.0 0.0 0.0 0.0 0.0\n"
+                 "2025/07/08 19:34:18.749 40.1 -105.2 1600.0 1 20 0.01 0.01 0.02 0.0 0.0 0.0 0.0 0.0\n")
+    pf = parse_pos(p)
+    assert pf.gps.vel is None and pf.gps.vel_cov is None
+    assert np.isnan(pf.gps.pos_cov[0]).all() and np.allclose(np.diag(pf.gps.pos_cov[1]), [1e-4, 1e-4, 4e-4])
+    assert any("zero or missing std devs" in w for w in pf.warnings)
+
+
+def test_pos_errors(tmp_path):
+    p = tmp_path / "b.pos"
+    p.write_text("%  GPST e-baseline(m) n-baseline(m) u-baseline(m) Q ns\n2025/07/08 19:34:18.499 1 2 3 1 5\n")
+    with pytest.raises(LogError, match="base position"):
+        read_pos(p)
+    p = write_pos(tmp_path / "c.pos", ["2025/07/08 19:34:18.499", "2025/07/08 19:34:18.749"])
+    text = p.read_text().splitlines()
+    text[2] = text[2].replace("40.096626800", "4O.096626800")
+    p.write_text("\n".join(text) + "\n")
+    with pytest.raises(LogError, match=r"c\.pos \(line 3\): column lat: '4O\.096626800' is not a number"):
+        read_pos(p)
+    text[2] = " ".join(text[2].split()[:-2])
+    p.write_text("\n".join(text) + "\n")
+    with pytest.raises(LogError, match=r"line 3\): expected 24 fields"):
+        read_pos(p)
+    p = write_pos(tmp_path / "r.pos", ["2025/07/08 19:34:19.000", "2025/07/08 19:34:18.000"])
+    with pytest.raises(LogError, match=r"line 3\): fix: time goes backwards"):
+        read_pos(p)
+    p = write_pos(tmp_path / "t.pos", ["2025/13/08 19:34:19.000"])
+    with pytest.raises(LogError, match=r"line 2\): bad date"):
+        read_pos(p)
+
+
+def test_pos_alone_is_not_a_log(tmp_path):
+    p = write_pos(tmp_path / "alone.pos", ["2025/07/08 19:34:18.499"])
+    with pytest.raises(LogError, match="holds no IMU data; use a mapping"):
+        read_log(p)
+    with pytest.raises(UsageError, match="--imu-frame does not apply to rtklib-pos"):
+        read_log(p, imu_frame="frd")
+
+
+# --- KF-GINS -------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sim_log():
+    from insgps_cli.sim import gnss, sensors
+    from insgps_cli.sim.generate import generate
+    from insgps_cli.sim.trajectory import scenario
+
+    return generate(scenario("circle", duration=20.0), imu_rate=100, imu_spec=sensors.get_preset("tactical"),
+                    preset_name="tactical", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                    mag_spec=None, seed=3)
+
+
+SOW0 = 456300.0
+
+
+def write_kfgins(folder, log, gnss13=False, week=2200, names=("IMU-A15.txt", "GNSS-RTK.txt", "truth.nav")):
+    folder.mkdir(parents=True, exist_ok=True)
+    imu = log.imu
+    rows = np.column_stack([SOW0 + imu.t, imu.dtheta, imu.dv])
+    (folder / names[0]).write_text("\n".join(" ".join(repr(float(x)) for x in r) for r in rows) + "\n")
+    g = log.gps
+    sig = np.sqrt(np.stack([g.pos_cov[:, i, i] for i in range(3)], axis=1))
+    cols = [SOW0 + g.t, np.degrees(g.lat), np.degrees(g.lon), g.h, sig]
+    if gnss13:
+        vs = np.sqrt(np.stack([g.vel_cov[:, i, i] for i in range(3)], axis=1))
+        cols += [g.vel, vs]
+    rows = np.column_stack(cols)
+    (folder / names[1]).write_text("\n".join("  ".join(repr(float(x)) for x in r) for r in rows) + "\n")
+    tr = log.truth
+    rpy = Rotation.from_quat(np.column_stack([tr.quat[:, 1:], tr.quat[:, :1]])).as_euler("ZYX", degrees=True)[:, ::-1]
+    rows = np.column_stack([np.full(len(tr.t), week), SOW0 + tr.t, np.degrees(tr.lat), np.degrees(tr.lon), tr.h, tr.vel,
+                            rpy])
+    (folder / names[2]).write_text("\n".join(" ".join(repr(float(x)) for x in r) for r in rows) + "\n")
+    return folder
+
+
+def test_kfgins_folder_round_trip(tmp_path, sim_log):
+    folder = write_kfgins(tmp_path / "ds", sim_log, names=("a.txt", "b.txt", "c.nav"))   # content, not names
+    log = read_log(folder)
+    assert log.meta["format"] == "kfgins" and log.time_base == "gps_sow"
+    assert log.t0_ns == int(round((SOW0 + sim_log.imu.t[0]) * 1e9))
+    imu, ref = log.imu, sim_log.imu
+    np.testing.assert_array_equal(imu.dtheta, ref.dtheta)
+    np.testing.assert_array_equal(imu.dv, ref.dv)
+    np.testing.assert_allclose(imu.t, ref.t - ref.t[0], atol=1e-9)
+    assert imu.sampling == "average"
+    dt = np.diff(ref.t)
+    np.testing.assert_allclose(imu.gyro[1:], ref.dtheta[1:] / dt[:, None], rtol=1e-6, atol=1e-12)
+    g = log.gps
+    np.testing.assert_allclose(g.t, sim_log.gps.t - ref.t[0], atol=1e-9)
+    np.testing.assert_allclose(g.lat, sim_log.gps.lat, atol=1e-15)
+    np.testing.assert_allclose(np.diagonal(g.pos_cov, axis1=1, axis2=2), np.diagonal(sim_log.gps.pos_cov, axis1=1, axis2=2),
+                               rtol=1e-9)
+    assert g.vel is None
+    tr, rt = log.truth, sim_log.truth
+    np.testing.assert_allclose(tr.t, rt.t - ref.t[0], atol=1e-9)
+    np.testing.assert_allclose(tr.vel, rt.vel)
+    # attitude: the same rotation (quaternion sign free)
+    err = np.einsum("nij,nik->njk", quat_to_dcm(tr.quat), quat_to_dcm(rt.quat))
+    ang = np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert ang.max() < 1e-7          # arccos resolution near 0
+    roles = {s["role"] for s in log.meta["streams"]}
+    assert {"imu", "gps", "truth"} <= roles
+
+
+def test_kfgins_gnss13_and_nav_time_bases(tmp_path, sim_log):
+    folder = write_kfgins(tmp_path / "ds13", sim_log, gnss13=True, week=2200)
+    log = read_log(folder)
+    np.testing.assert_allclose(log.gps.vel, sim_log.gps.vel)
+    np.testing.assert_allclose(np.diagonal(log.gps.vel_cov, axis1=1, axis2=2),
+                               np.diagonal(sim_log.gps.vel_cov, axis1=1, axis2=2), rtol=1e-9)
+    tr, t0, base = read_nav(folder / "truth.nav")
+    assert base == "gps" and t0 == 2200 * WEEK_S * NS + int(round((SOW0 + sim_log.truth.t[0]) * 1e9))
+    nav0 = write_kfgins(tmp_path / "w0", sim_log, week=0)
+    tr, t0, base = read_nav(nav0 / "truth.nav")
+    assert base == "gps_sow" and t0 == int(round((SOW0 + sim_log.truth.t[0]) * 1e9))
+
+
+def test_kfgins_yaml(tmp_path, sim_log):
+    root = tmp_path / "KF-GINS"
+    write_kfgins(root / "dataset", sim_log)
+    y = root / "dataset" / "kf-gins.yaml"
+    y.write_text("# KF-GINS configuration file\nimupath: \"./dataset/IMU-A15.txt\"   # comment\n"
+                 "gnsspath: './dataset/GNSS-RTK.txt'\noutputpath: \"./dataset\"\nimudatalen: 7\n"
+                 f"starttime: {SOW0 + 5.0}\nendtime: -1\ninitpos: [ 30.44, 114.47, 20.9 ]\n"
+                 "imunoise:\n  arw: [0.003, 0.003, 0.003]\nantlever:  [ 0.136, -0.301, -0.184 ]\n")
+    log = read_log(y)
+    assert log.meta["lever_arm"] == [0.136, -0.301, -0.184]
+    assert log.t0_ns == int(round((SOW0 + 5.0) * 1e9))
+    assert len(log.imu.t) == int(np.sum(sim_log.imu.t >= 5.0 - 1e-9))
+    assert log.truth is not None
+
+
+def test_kfgins_errors(tmp_path, sim_log):
+    folder = write_kfgins(tmp_path / "two", sim_log)
+    (folder / "second-imu.txt").write_text((folder / "IMU-A15.txt").read_text())
+    (folder / "imu-b.txt").write_text((folder / "IMU-A15.txt").read_text())
+    with pytest.raises(LogError, match="several KF-GINS IMU files"):
+        read_log(folder, format="kfgins")
+    folder = write_kfgins(tmp_path / "neg", sim_log)
+    text = (folder / "GNSS-RTK.txt").read_text().splitlines()
+    f = text[3].split()
+    f[4] = "-" + f[4]
+    text[3] = " ".join(f)
+    (folder / "GNSS-RTK.txt").write_text("\n".join(text) + "\n")
+    with pytest.raises(LogError, match=r"GNSS-RTK\.txt \(line 4\): negative position std dev"):
+        read_log(folder, format="kfgins")
+    folder = write_kfgins(tmp_path / "cols", sim_log)
+    text = (folder / "IMU-A15.txt").read_text().splitlines()
+    text[9] = text[9] + " 1.0 2.0"
+    (folder / "IMU-A15.txt").write_text("\n".join(text) + "\n")
+    with pytest.raises(LogError, match=r"IMU-A15\.txt \(line 10\): expected 7 columns"):
+        read_log(folder, format="kfgins")
+
+
+def test_kfgins_binary_imu(tmp_path, sim_log):
+    folder = write_kfgins(tmp_path / "bin", sim_log)
+    imu = sim_log.imu
+    rows = np.column_stack([SOW0 + imu.t, imu.dtheta, imu.dv]).astype("<f8")
+    (folder / "IMU-A15.txt").unlink()
+    (folder / "ADIS16465.bin").write_bytes(rows.tobytes())
+    log = read_log(folder)
+    np.testing.assert_array_equal(log.imu.dv, imu.dv)
+    (folder / "ADIS16465.bin").write_bytes(rows.tobytes()[:-3])
+    with pytest.raises(LogError, match="not a KF-GINS dataset|56-byte"):
+        read_log(folder, format="kfgins")
+
+
+# --- mapped CSV ---------------------------------------------------------------------------------
+def body_signals(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    f = np.array([0.3, -0.2, -9.8]) + rng.normal(0, 0.5, (n, 3))
+    w = rng.normal(0, 0.3, (n, 3))
+    return f, w
+
+
+def write_csv(path, cols, header=None, delim=","):
+    lines = [delim.join(header)] if header else []
+    arr = np.column_stack(cols)
+    lines += [delim.join(repr(float(x)) for x in r) for r in arr]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_mapped_units_flu_ms_time(tmp_path):
+    f, w = body_signals()
+    n = len(f)
+    flu = np.diag([1.0, -1.0, -1.0])
+    t_ms = 5000.0 + 10.0 * np.arange(n)
+    write_csv(tmp_path / "imu.csv", [t_ms, (f @ flu) / G0, np.degrees(w @ flu)],
+              header=["time_ms", "ax", "ay", "az", "gx", "gy", "gz"])
+    (tmp_path / "m.toml").write_text("""
+[imu]
+file = "imu.csv"
+frame = "FLU"
+[imu.columns]
+accel = ["ax", "ay", "az"]
+gyro = ["gx", "gy", "gz"]
+[imu.units]
+accel = "g"
+gyro = "deg/s"
+[imu.time]
+column = "time_ms"
+unit = "ms"
+base = "relative"
+""")
+    log = read_log(tmp_path, mapping=tmp_path / "m.toml")
+    np.testing.assert_allclose(log.imu.accel, f, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(log.imu.gyro, w, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(log.imu.t, 0.01 * np.arange(n), atol=1e-9)
+    assert log.time_base == "relative" and log.t0_ns == 5 * NS
+    assert log.imu.sampling == "instantaneous"
+    assert "IMU FLU -> FRD" in log.meta["conversions"]
+    assert any("g -> m/s^2" in c for c in log.meta["conversions"])
+    # --imu-frame overrides the mapping's frame
+    log2 = read_log(tmp_path, mapping=tmp_path / "m.toml", imu_frame="frd")
+    np.testing.assert_allclose(log2.imu.accel, f @ flu, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("conv", ["groves", "zyx", "matrix"])
+def test_mapped_rotation(tmp_path, conv):
+    f, w = body_signals()
+    e = [12.0, -6.79, 185.35]
+    # scipy reference: zyx = Rz(yaw) Ry(pitch) Rx(roll); groves = its transpose (Euler_to_CTM)
+    r_zyx = Rotation.from_euler("ZYX", e[::-1], degrees=True).as_matrix()
+    c = r_zyx.T if conv == "groves" else r_zyx
+    sensor = f @ c            # v_body = C v_sensor  ->  v_sensor = C^T v_body (row form: v C)
+    gsensor = w @ c
+    write_csv(tmp_path / "imu.csv", [np.arange(len(f)) * 0.01, sensor, gsensor])
+    rot = (f"{{ matrix = {[list(map(float, r)) for r in c]} }}" if conv == "matrix"
+           else f"{{ euler_deg = {e}, convention = \"{conv}\" }}")
+    (tmp_path / "m.toml").write_text(f"""
+[imu]
+file = "imu.csv"
+rotation = {rot}
+[imu.columns]
+accel = [1, 2, 3]
+gyro = [4, 5, 6]
+[imu.units]
+accel = "m/s^2"
+gyro = "rad/s"
+[imu.time]
+column = 0
+base = "relative"
+""")
+    log = read_log(tmp_path, mapping=tmp_path / "m.toml")
+    np.testing.assert_allclose(log.imu.accel, f, atol=1e-9)
+    np.testing.assert_allclose(log.imu.gyro, w, atol=1e-9)
+
+
+def test_groves_drive_rotation_maps_resting_sensor_to_frd(tmp_path):
+    # the rtklibexplorer drive: at rest the sensor reads ~(0.118, 0.031, 1.005) g (z up)
+    write_csv(tmp_path / "imu.csv", [[0.118] * 3, [0.031] * 3, [1.005] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3,
+                                     [0.0, 10.0, 20.0]])
+    (tmp_path / "m.toml").write_text("""
+[imu]
+file = "imu.csv"
+rotation = { euler_deg = [180.0, -6.79, 185.35], convention = "groves" }
+columns = { accel = [0, 1, 2], gyro = [3, 4, 5] }
+units = { accel = "g", gyro = "deg/s" }
+time = { column = 6, unit = "ms", base = "relative" }
+""")
+    a = read_log(tmp_path, mapping=tmp_path / "m.toml").imu.accel[0]
+    assert abs(a[0]) < 0.05 and abs(a[1]) < 0.25 and -10.0 < a[2] < -9.7
+
+
+def write_tag(path, t_int, sec, ticks):
+    head = b"TIMETAG RTKLIB demo5".ljust(60, b"\0")
+    body = struct.pack("<IId", 0x43826DBC, t_int, sec) + b"".join(struct.pack("<II", k, 100 * i) for i, k in enumerate(ticks))
+    path.write_bytes(head + body)
+
+
+def test_mapped_rtklib_tag_time_axis(tmp_path):
+    n = 101
+    ticks = 261906 + 10 * np.arange(n) + np.r_[0, np.zeros(n - 2), 1]    # the last tick is 1 ms late
+    write_csv(tmp_path / "imu.csv", [np.full(n, 0.1), np.zeros(n), np.full(n, 1.0), np.zeros((n, 3)), ticks])
+    t_int, sec = 1752003261, 0.854
+    write_tag(tmp_path / "imu.csv.tag", t_int, sec, [0, 500, 2000])     # last tick: 2.000 s over 1.001 s of ticks
+    (tmp_path / "m.toml").write_text("""
+[imu]
+file = "imu.csv"
+frame = "FLU"
+columns = { accel = [0, 1, 2], gyro = [3, 4, 5] }
+units = { accel = "g", gyro = "deg/s" }
+[imu.time]
+column = 6
+base = "rtklib_tag"
+offset = -0.125
+""")
+    log = read_log(tmp_path, mapping=tmp_path / "m.toml")
+    assert log.time_base == "gps"
+    assert log.t0_ns == (t_int - GPS_EPOCH_UNIX_S) * NS + 854_000_000 - 125_000_000
+    # the author's formula: ts = start + (t_ms - t_ms[0]) * (end - start) / (t_ms[-1] - t_ms[0])
+    expect = (ticks - ticks[0]) * 2.0 / (ticks[-1] - ticks[0])
+    np.testing.assert_allclose(log.imu.t, expect, atol=1e-12)
+    assert any(".tag" in c for c in log.meta["conversions"])
+    assert any("factor" in w for w in log.meta["warnings"])       # 2 s of tag over 1 s of ticks is flagged
+    # a broken tag file is one clean error naming it
+    (tmp_path / "imu.csv.tag").write_bytes(b"TIMETAG" + b"\0" * 20)
+    with pytest.raises(LogError, match=r"imu\.csv\.tag \(header\): not an RTKLIB time-tag file"):
+        read_log(tmp_path, mapping=tmp_path / "m.toml")
+
+
+def test_mapped_week_sow_gps_csv_enu_and_mag(tmp_path):
+    n = 50
+    t = 403575.0 + 0.02 * np.arange(n)
+    f, w = body_signals(n)
+    mag = np.tile([2e-5, 1e-6, 4e-5], (n, 1))
+    write_csv(tmp_path / "imu.csv", [np.full(n, 2303), t, f, w, mag * 1e4],
+              header=["week", "tow [s]", "fx", "fy", "fz", "wx", "wy", "wz", "mx", "my", "mz"])
+    tg = 403575.1 + 0.2 * np.arange(5)
+    v_enu = np.tile([2.0, 1.0, 0.5], (5, 1))
+    write_csv(tmp_path / "gnss.csv", [np.full(5, 2303), tg, np.full(5, 48.78), np.full(5, 9.17), np.full(5, 327.0),
+                                      v_enu, np.tile([1.0, 2.0, 3.0], (5, 1)), np.full(5, 4.0)],
+              header=["wk", "sow", "lat", "lon", "alt", "ve", "vn", "vu", "se", "sn", "su", "fix"])
+    (tmp_path / "m.toml").write_text("""
+version = 1
+[imu]
+file = "imu.csv"
+frame = "FRD"
+columns = { accel = ["fx", "fy", "fz"], gyro = ["wx", "wy", "wz"] }
+units = { accel = "m/s^2", gyro = "rad/s" }
+time = { column = "tow", week = "week", base = "gps" }
+[mag]
+columns = { field = ["mx", "my", "mz"] }
+units = { field = "gauss" }
+[gps]
+file = "gnss.csv"
+frame = "ENU"
+lever_arm = [0.1, 0.0, -0.2]
+quality = [4]
+columns = { lat = "lat", lon = "lon", h = "alt", vel = ["ve", "vn", "vu"], sigma_pos = ["se", "sn", "su"], quality = "fix" }
+time = { column = "sow", week = "wk", base = "gps" }
+""")
+    log = read_log(tmp_path, mapping=tmp_path / "m.toml")
+    assert log.time_base == "gps" and log.t0_ns == gps_ns_from_week_sow(2303, 403575.0)
+    np.testing.assert_allclose(log.gps.t, 0.1 + 0.2 * np.arange(5), atol=1e-9)
+    np.testing.assert_allclose(log.gps.vel[0], [1.0, 2.0, -0.5])
+    np.testing.assert_allclose(np.diag(log.gps.pos_cov[0]), [4.0, 1.0, 9.0])
+    np.testing.assert_allclose(log.mag.field, mag)
+    assert log.meta["lever_arm"] == [0.1, 0.0, -0.2]
+    assert {s["role"] for s in log.meta["streams"]} >= {"imu", "gps", "mag"}
+    with pytest.raises(LogError, match=r"no rows with quality in \[1\]"):
+        read_log(tmp_path, mapping=tmp_path / "m.toml", gps_quality=(1,))
+
+
+def test_mapped_rtklib_pos_gps_unix_imu_and_mapping_as_log(tmp_path):
+    write_pos(tmp_path / "sol.pos", ["2025/07/08 19:34:18.000", "2025/07/08 19:34:19.000"])
+    n = 30
+    t_unix = (gps_ns_from_calendar(2025, 7, 8, 19, 34, 18.0) / 1e9 + GPS_EPOCH_UNIX_S) - 18 + 0.1 * np.arange(n)
+    f, w = body_signals(n)
+    write_csv(tmp_path / "imu.txt", [t_unix, f, w], delim=" ")
+    mp = tmp_path / "drive.toml"
+    mp.write_text("""
+[imu]
+file = "imu.txt"
+delimiter = "whitespace"
+frame = "FRD"
+columns = { accel = [1, 2, 3], gyro = [4, 5, 6] }
+units = { accel = "m/s^2", gyro = "rad/s" }
+time = { column = 0, base = "unix" }
+[gps]
+format = "rtklib-pos"
+file = "sol.pos"
+lever_arm = [0.0, -0.05, 0.0]
+""")
+    log = read_log(mp)                     # the mapping TOML is LOG itself
+    assert log.meta["format"] == "mapped" and log.time_base == "gps"     # unix + gps -> gps (18 leap seconds)
+    np.testing.assert_allclose(log.gps.t[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(log.gps.vel[0], [1, 2, -0.5])
+    assert log.meta["lever_arm"] == [0.0, -0.05, 0.0]
+    assert any("rtklib-pos" == s["schema"] for s in log.meta["streams"])
+
+
+def test_mapped_data_file_as_log_and_truth(tmp_path):
+    n = 20
+    f, w = body_signals(n)
+    rpy = np.tile([1.0, -2.0, 30.0], (n, 1))
+    write_csv(tmp_path / "all.csv", [np.arange(n) * 0.1, f, w, np.full(n, 47.0), np.full(n, 8.0), np.full(n, 400.0),
+                                     np.zeros((n, 3)), rpy], header=[f"c{i}" for i in range(16)])
+    (tmp_path / "m.toml").write_text("""
+[imu]
+header = true
+frame = "FRD"
+columns = { accel = [1, 2, 3], gyro = [4, 5, 6] }
+units = { accel = "m/s^2", gyro = "rad/s" }
+time = { column = 0, base = "relative" }
+[truth]
+frame = "NED"
+columns = { lat = 7, lon = 8, h = 9, vel = [10, 11, 12], euler = [13, 14, 15] }
+units = { euler = "deg" }
+""")
+    log = read_log(tmp_path / "all.csv", mapping=tmp_path / "m.toml")
+    ref = Rotation.from_euler("ZYX", [30.0, -2.0, 1.0], degrees=True).as_matrix()
+    np.testing.assert_allclose(quat_to_dcm(log.truth.quat[0]), ref, atol=1e-12)
+    np.testing.assert_allclose(np.degrees(log.truth.lat), 47.0)
+
+
+def _imu_mapping(extra="", imu=None):
+    imu = imu or """
+[imu]
+file = "imu.csv"
+frame = "FRD"
+columns = { accel = [1, 2, 3], gyro = [4, 5, 6] }
+units = { accel = "m/s^2", gyro = "rad/s" }
+time = { column = 0, base = "relative" }
+"""
+    return imu + extra
+
+
+@pytest.mark.parametrize("toml,key,msg", [
+    (_imu_mapping("bogus = 1\n"), "imu.bogus", "unknown key"),
+    ("nonsense = 1\n" + _imu_mapping(), "nonsense", "unknown key"),
+    (_imu_mapping().replace('"rad/s"', '"rad/sec"'), "imu.units.gyro", "unknown unit 'rad/sec'"),
+    (_imu_mapping().replace(', gyro = "rad/s"', ""), "imu.units.gyro", "required"),
+    (_imu_mapping().replace('"FRD"', '"FRU"'), "imu.frame", "left-handed"),
+    (_imu_mapping().replace('"FRD"', '"XYZ"'), "imu.frame", "unknown frame"),
+    (_imu_mapping().replace('gyro = [4, 5, 6]', 'gyro = [4, 5]'), "imu.columns.gyro", "needs 3 columns"),
+    (_imu_mapping().replace('"relative"', '"local"'), "imu.time.base", "one of unix"),
+    (_imu_mapping().replace('frame = "FRD"\n', ""), "imu.frame", "required"),
+    (_imu_mapping().replace('frame = "FRD"', 'frame = "FRD"\nrotation = { euler_deg = [1, 2, 3] }'),
+     "imu.rotation.convention", "required: groves or zyx"),
+    (_imu_mapping('[gps]\nfile = "imu.csv"\ncolumns = { lat = 1, lon = 2 }\ntime = { column = 0, base = "relative" }\n'),
+     "gps.columns", "needs lat, lon and h"),
+    (_imu_mapping('[gps]\nformat = "rtklib-pos"\nfile = "x.pos"\ndelimiter = ","\n'), "gps.delimiter", "unknown key"),
+])
+def test_mapped_config_errors(tmp_path, toml, key, msg):
+    write_csv(tmp_path / "imu.csv", [np.arange(5.0), np.zeros((5, 6))])
+    mp = tmp_path / "bad.toml"
+    mp.write_text(toml)
+    with pytest.raises(ConfigError) as e:
+        read_log(tmp_path, mapping=mp)
+    s = str(e.value)
+    assert s.startswith(str(mp)) and f"key '{key}'" in s and msg in s, s
+    assert "\n" not in s
+
+
+def test_mapped_missing_named_column(tmp_path):
+    write_csv(tmp_path / "imu.csv", [np.arange(5.0), np.zeros((5, 6))], header=["t", "a", "b", "c", "d", "e", "f"])
+    mp = tmp_path / "m.toml"
+    mp.write_text(_imu_mapping().replace("accel = [1, 2, 3]", 'accel = ["a", "b", "cc"]'))
+    with pytest.raises(ConfigError, match=r"key 'imu.columns.accel': column 'cc' is not in the header of imu\.csv"):
+        read_log(tmp_path, mapping=mp)
+
+
+def test_mapped_bad_rows(tmp_path):
+    rows = np.column_stack([np.arange(10.0) * 0.1, np.zeros((10, 6))])
+    text = ["t,ax,ay,az,gx,gy,gz"] + [",".join(repr(float(x)) for x in r) for r in rows]
+    text[4] = text[4].replace("0.0", "zero", 1)           # line 5: not a number
+    (tmp_path / "imu.csv").write_text("\n".join(text) + "\n")
+    mp = tmp_path / "m.toml"
+    mp.write_text(_imu_mapping().replace('frame = "FRD"', 'frame = "FRD"\nheader = true'))
+    with pytest.raises(LogError, match=r"imu\.csv \(line 5\): column 'ax': 'zero' is not a number"):
+        read_log(tmp_path, mapping=mp)
+    mp.write_text(_imu_mapping().replace('frame = "FRD"', 'frame = "FRD"\nheader = true\non_bad_row = "drop"'))
+    log = read_log(tmp_path, mapping=mp)
+    assert len(log.imu.t) == 9 and any("1 unreadable [imu] lines dropped (line 5" in w for w in log.meta["warnings"])
+    # empty fields: the row is dropped and counted
+    text[4] = "0.3,,0.0,0.0,0.0,0.0,0.0"
+    (tmp_path / "imu.csv").write_text("\n".join(text) + "\n")
+    mp.write_text(_imu_mapping().replace('frame = "FRD"', 'frame = "FRD"\nheader = true'))
+    log = read_log(tmp_path, mapping=mp)
+    assert len(log.imu.t) == 9 and any("1 [imu] rows with empty or non-finite" in w for w in log.meta["warnings"])
+    # most rows empty: an error
+    (tmp_path / "imu.csv").write_text(text[0] + "\n" + "\n".join(f"{i},,,,,," for i in range(8)) + "\n" + text[9] + "\n")
+    with pytest.raises(LogError, match="8 of 9 rows have empty or non-finite"):
+        read_log(tmp_path, mapping=mp)
+    # a header line read as data: the error says so
+    (tmp_path / "imu.csv").write_text("\n".join(text[:4]) + "\n")
+    mp.write_text(_imu_mapping())
+    with pytest.raises(LogError, match=r"line 1\).*is it a header line\?"):
+        read_log(tmp_path, mapping=mp)
+    # time going backwards
+    (tmp_path / "imu.csv").write_text("0.0,0,0,0,0,0,0\n0.2,0,0,0,0,0,0\n0.1,0,0,0,0,0,0\n")
+    with pytest.raises(LogError, match=r"line 3\): \[imu\]: time goes backwards"):
+        read_log(tmp_path, mapping=mp)
+
+
+def test_mapped_usage_errors(tmp_path):
+    write_csv(tmp_path / "imu.csv", [np.arange(5.0), np.zeros((5, 6))])
+    mp = tmp_path / "m.toml"
+    mp.write_text(_imu_mapping())
+    with pytest.raises(UsageError, match="--gps-quality does not apply"):
+        read_log(tmp_path, mapping=mp, gps_quality=(1,))
+    with pytest.raises(UsageError, match="no such file"):
+        read_log(tmp_path, mapping=tmp_path / "missing.toml")
+    mp.write_text("[imu\nfile = 1")
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        read_log(tmp_path, mapping=mp)
+
+
+def test_mapped_increments_dt_column(tmp_path):
+    n = 40
+    f, w = body_signals(n)
+    dt = np.full(n, 0.02)
+    write_csv(tmp_path / "imu.csv", [0.02 * np.arange(n), np.degrees(w * 0.02), f * 0.02, dt])
+    mp = tmp_path / "m.toml"
+    mp.write_text("""
+[imu]
+file = "imu.csv"
+frame = "FRD"
+columns = { dtheta = [1, 2, 3], dv = [4, 5, 6], dt = 7 }
+units = { dtheta = "deg", dv = "m/s" }
+time = { column = 0, base = "gps_sow" }
+""")
+    log = read_log(tmp_path, mapping=mp)
+    assert log.imu.sampling == "average" and log.time_base == "gps_sow"
+    np.testing.assert_allclose(log.imu.dtheta, w * 0.02, atol=1e-15)
+    np.testing.assert_allclose(log.imu.gyro, w, atol=1e-12)
+    np.testing.assert_allclose(log.imu.accel, f, atol=1e-12)
+
+
+def test_sniffing_mapping_and_errors_are_insgps(tmp_path):
+    write_csv(tmp_path / "imu.csv", [np.arange(5.0), np.zeros((5, 6))])
+    mp = tmp_path / "m.toml"
+    mp.write_text(_imu_mapping())
+    assert read_log(mp).meta["format"] == "mapped"
+    other = tmp_path / "other.toml"
+    other.write_text("[imu]\narw = 1\n")       # a tuning file is not a mapping
+    with pytest.raises(InsgpsError):
+        read_log(other)
+
+
+def test_example_mappings_are_valid():
+    """formats/examples/*.toml: the mappings validate (no data needed), the tuning file is a valid config."""
+    from pathlib import Path
+
+    from insgps_cli import config
+    from insgps_cli.io.mapped import load_mapping
+
+    ex = Path(__file__).resolve().parents[1] / "formats" / "examples"
+    mappings = sorted(p for p in ex.glob("*.toml") if not p.stem.endswith("-tuning"))
+    assert {p.stem for p in mappings} >= {"rtklibexplorer-drive", "rtklibexplorer-walk", "instinct-vn310e"}
+    for p in mappings:
+        m = load_mapping(p)
+        assert "imu" in m.streams and "gps" in m.streams
+    drive = load_mapping(ex / "rtklibexplorer-drive.toml")
+    assert drive.streams["imu"].time["offset"] == -0.125
+    assert drive.streams["gps"].tab["lever_arm"] == [0.0, -0.05, 0.0]
+    for p in ex.glob("*-tuning.toml"):
+        config.validate(config.load_toml(p), p)
+
+
+def test_unit_aliases():
+    from insgps_cli.io.mapped import _unit_factor
+
+    f = _unit_factor
+    assert f("m", "k", "mag", "µT") == f("m", "k", "mag", "uT") == f("m", "k", "mag", "μT") == 1e-6
+    assert f("m", "k", "mag", "Gauss") == f("m", "k", "mag", "gauss") == 1e-4
+    assert f("m", "k", "accel", "g") == G0 and f("m", "k", "accel", "mg") == pytest.approx(G0 * 1e-3)
+    assert f("m", "k", "rate", "DEG/S") == pytest.approx(math.pi / 180)
+    with pytest.raises(ConfigError, match="unknown unit 'G'"):
+        f("m", "k", "accel", "G")         # G is gauss, not g
