@@ -44,7 +44,12 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "sigma_vel": ("vec", "m/s", "initial velocity sigma (N, E, D)"),
         "sigma_att": ("vec", "deg", "initial attitude sigma (phi N, E, D)"),
         "attitude_error": ("vec", "deg", "error (roll, pitch, yaw) added to a truth initialisation"),
-        "align_duration": ("num", "s", "length of the static interval used by --init align"),
+        "align_duration": ("num", "s", "longest static interval used by --init align (it ends earlier at the "
+                           "first motion)"),
+        "heading": ("num", "deg", "heading for --init align when the gyros cannot gyrocompass and there is no "
+                    "magnetometer (not set by default)"),
+        "heading_sigma": ("num", "deg", "sigma of a heading from [init] heading or the magnetometer"),
+        "declination": ("num", "deg", "magnetic declination added to the magnetometer heading (east positive)"),
     },
     "gps": {
         "sigma_pos": ("vec", "m", "fix position sigma (N, E, D) when the receiver gives none"),
@@ -52,6 +57,11 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "use_receiver_covariance": ("bool", "", "use the covariance the log carries when it has one"),
         "lever_arm": ("vec", "m", "IMU -> antenna lever arm in body axes (F, R, D)"),
         "gate_probability": ("num", "", "chi-square gate probability (0 = no gating)"),
+        "gate_reset_after": ("num", "", "after this many consecutive fixes rejected by the gate, the next one is used "
+                             "with P scaled up so that its NIS equals the gate (the filter re-converges instead of "
+                             "locking itself out); 0 = never"),
+        "min_sigma_pos": ("vec", "m", "floor on the receiver's position sigma (N, E, D); 0 = none"),
+        "min_sigma_vel": ("vec", "m/s", "floor on the receiver's velocity sigma (N, E, D); 0 = none"),
         "use_velocity": ("bool", "", "use the GPS velocity as well as the position"),
     },
     "filter": {
@@ -91,9 +101,11 @@ _BASE = {
             "gyro_turn_on_bias": 100.0, "accel_turn_on_bias": 10.0,
             "gyro_bias_init": [0.0, 0.0, 0.0], "accel_bias_init": [0.0, 0.0, 0.0]},
     "init": {"sigma_pos": [1.0, 1.0, 1.0], "sigma_vel": [0.1, 0.1, 0.1], "sigma_att": [1.0, 1.0, 1.0],
-             "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0},
+             "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0,
+             "heading_sigma": 5.0, "declination": 0.0},     # init.heading: not set by default
     "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
-            "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "use_velocity": True},
+            "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 10,
+            "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0},
     "ogg": {"earth_model": "paper", "normalization": "unit", "k1": 1.0, "gamma1": 10.0, "gamma2": 10.0,
             "initial_attitude_error": [30.0, -20.0, 120.0], "initial_velocity": "gps", "saturation": 0.0,
@@ -112,7 +124,9 @@ THESIS = {
             "gyro_turn_on_bias": _THESIS_BG / math.sqrt(12.0) / DEG_H,
             "accel_bias_init": [_THESIS_BA / 2 / MG] * 3, "gyro_bias_init": [_THESIS_BG / 2 / DEG_H] * 3},
     "init": {"sigma_pos": [1.0, 1.0, 1.0], "sigma_vel": [0.1, 0.1, 0.1], "sigma_att": [0.5, 0.5, 0.5]},
-    "gps": {"sigma_pos": [0.1, 0.1, 0.1], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": False},
+    "gps": {"sigma_pos": [0.1, 0.1, 0.1], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": False,
+            # no gate recovery: keeps the open loop's divergence with [T]'s biases visible (SPEC §5.5)
+            "gate_reset_after": 0},
 }
 
 PRESETS = ("default", "thesis", "physical")
@@ -184,6 +198,8 @@ def _check_value(path, key, kind, val):
             raise ConfigError(path, key, f"must be >= 0 (0 = off), not {v}")
         if key == "gps.gate_probability" and not 0.0 <= v < 1.0:
             raise ConfigError(path, key, f"must be in [0, 1), not {v}")
+        if key == "gps.gate_reset_after" and not (v >= 0 and v == int(v)):
+            raise ConfigError(path, key, f"must be a whole number >= 0 (0 = never), not {v}")
         if key == "filter.covariance_step" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 (0 = every IMU sample), not {v}")
         if key == "init.align_duration" and not v > 0:
@@ -312,6 +328,12 @@ class FilterConfig:
     q_discretization: str
     mechanization: str = "B"
     covariance_step: float = 0.0   # s, 0 = propagate P at every IMU sample
+    init_heading: float = float("nan")      # rad, nan = not given
+    init_heading_sigma: float = 0.08726646259971647  # rad
+    declination: float = 0.0                # rad
+    gate_reset_after: int = 10
+    min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ogg: OggConfig = field(default_factory=OggConfig)
 
 
@@ -349,6 +371,10 @@ def to_si(doc: dict) -> FilterConfig:
         gps_sigma_pos=_v3(gps["sigma_pos"]), gps_sigma_vel=_v3(gps["sigma_vel"]),
         use_receiver_cov=bool(gps["use_receiver_covariance"]), lever_arm=_v3(gps["lever_arm"]),
         gate_probability=float(gps["gate_probability"]), use_velocity=bool(gps["use_velocity"]),
+        init_heading=float(ini.get("heading", float("nan"))) * DEG,
+        init_heading_sigma=float(ini.get("heading_sigma", 5.0)) * DEG, declination=float(ini.get("declination", 0.0)) * DEG,
+        gate_reset_after=int(gps.get("gate_reset_after", 10)), min_sigma_pos=_v3(gps.get("min_sigma_pos", 0.0)),
+        min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
         ogg=ogg_to_si(doc.get("ogg")))

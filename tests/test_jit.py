@@ -155,3 +155,53 @@ def test_unrolled_module_is_generated():
 
     assert _ekf_codegen.TARGET.read_text() == _ekf_codegen.source(), \
         "run: python -m insgps_cli.estimators._ekf_codegen"
+
+
+# --- gate recovery and receiver-sigma floors ([gps] gate_reset_after, min_sigma_pos/vel) -----------
+def _offset_start(log, cfg, north_m=200.0):
+    """A start 200 m off with a 0.5 m position sigma: every fix fails the gate at first."""
+    init = initial_state(log, cfg, "truth")
+    init.lat += north_m / 6.37e6
+    init.sigma[0:3] = 0.5
+    return init
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_gate_recovery_re_converges_instead_of_locking_out(jit):
+    log = _log("figure8", duration=60.0, rate=50.0)
+    locked = _cfg(log)
+    locked = dataclasses.replace(locked, gate_reset_after=0)
+    a = run_filter(log, locked, _offset_start(log, locked), "closed", "x", jit=jit)
+    cfg = _cfg(log)
+    assert cfg.gate_reset_after == 10
+    b = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=jit)
+    assert a.meta["fixes_used"] == 0                            # locked out for good
+    ib = b.innovations
+    assert not ib.accepted[:10].any() and ib.accepted[10]      # the 11th consecutive fix is used ...
+    assert ib.nis[10] > 1e3                                    # ... and its recorded NIS is the honest one
+    assert ib.accepted[-20:].all()                             # then it tracks again
+    tr_lat = np.interp(b.t[-1], log.truth.t, log.truth.lat)
+    assert abs(b.lat[-1] - tr_lat) * 6.37e6 < 5.0
+
+
+def test_gate_recovery_compiled_equals_plain():
+    log = _log("figure8", duration=60.0, rate=50.0)
+    cfg = _cfg(log)
+    plain = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=False)
+    comp = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=True)
+    assert plain.meta["fixes_rejected"] >= 10
+    _close(plain, comp, rtol=1e-7)
+
+
+def test_receiver_sigma_floor():
+    from insgps_cli.estimators.ekf import floor_covariance
+
+    c = np.array([[[1e-4, 5e-5, 0.0], [5e-5, 1e-4, 0.0], [0.0, 0.0, 4.0]]])
+    f = floor_covariance(c, np.array([0.05, 0.0, 1.0]))
+    sd = np.sqrt(np.diagonal(f[0]))
+    np.testing.assert_allclose(sd, [0.05, 0.01, 2.0])
+    corr = lambda m: m[0, 1] / np.sqrt(m[0, 0] * m[1, 1])  # noqa: E731
+    assert corr(f[0]) == pytest.approx(corr(c[0]))             # correlations kept
+    z = floor_covariance(np.zeros((1, 3, 3)), np.array([0.1, 0.1, 0.2]))
+    np.testing.assert_allclose(np.diagonal(z[0]), [0.01, 0.01, 0.04])
+    assert floor_covariance(c, np.zeros(3)) is c

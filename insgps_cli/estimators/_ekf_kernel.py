@@ -392,6 +392,40 @@ def _feedback(s, ba, bg, dx):
 
 
 @njit(cache=True, error_model="numpy")
+def _consecutive_rejections(inn_ok, inn_nis, j, limit):
+    """ekf.consecutive_rejections."""
+    n = 0
+    i = j - 1
+    while i >= 0 and n < limit and not inn_ok[i] and inn_nis[i] == inn_nis[i]:
+        n += 1
+        i -= 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
+def _innovation_cov(P, H, idx, m, R, W, S, L):
+    """W = P H^T (15 x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
+    for i in range(15):
+        for a in range(m):
+            acc = 0.0
+            for q in range(15):
+                acc += P[i, q] * H[idx[a], q]
+            W[i, a] = acc
+    for a in range(m):
+        for b in range(m):
+            acc = 0.0
+            for q in range(15):
+                acc += H[idx[a], q] * W[q, b]
+            S[a, b] = acc + R[idx[a], idx[b]]
+    for a in range(m):
+        for b in range(a + 1, m):
+            v = 0.5 * (S[a, b] + S[b, a])
+            S[a, b] = v
+            S[b, a] = v
+    return _cholesky(S, L, m)
+
+
+@njit(cache=True, error_model="numpy")
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N):
@@ -484,39 +518,42 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
         for q in range(15):
             acc += H[idx[a], q] * dx[q]
         nu[a] = z[idx[a]] - acc
-    for i in range(15):
-        for a in range(m):
-            acc = 0.0
-            for q in range(15):
-                acc += P[i, q] * H[idx[a], q]
-            W[i, a] = acc
     S = np.empty((6, 6))
-    for a in range(m):
-        for b in range(m):
-            acc = 0.0
-            for q in range(15):
-                acc += H[idx[a], q] * W[q, b]
-            S[a, b] = acc + R[idx[a], idx[b]]
-    for a in range(m):
-        for b in range(a + 1, m):
-            v = 0.5 * (S[a, b] + S[b, a])
-            S[a, b] = v
-            S[b, a] = v
-    if not _cholesky(S, L, m):
-        return False
     y = np.empty(6)
-    for a in range(m):
-        y[a] = nu[a]
-    _chol_solve(L, m, y)
-    nis = 0.0
-    for a in range(m):
-        nis += nu[a] * y[a]
+    nis_first = 0.0
+    forced = False
+    for attempt in range(2):
+        if not _innovation_cov(P, H, idx, m, R, W, S, L):
+            return False
+        for a in range(m):
+            y[a] = nu[a]
+        _chol_solve(L, m, y)
+        nis = 0.0
+        for a in range(m):
+            nis += nu[a] * y[a]
+        if attempt == 1:
+            break
+        nis_first = nis
+        # gate recovery (ekf.run_filter): after gate[7] consecutive rejections P is inflated and the fix used
+        if not (nis > gate[m] and gate[7] > 0
+                and _consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
+            break
+        forced = True
+        # attitude rows/columns scaled by sqrt(NIS/gate) (a congruence), then the measured states
+        sq = math.sqrt(nis / gate[m])
+        for a in range(15):
+            for b in range(15):
+                fa = sq if 6 <= a <= 8 else 1.0
+                fb = sq if 6 <= b <= 8 else 1.0
+                P[a, b] *= fa * fb
+        for a in range(m):
+            P[idx[a], idx[a]] += nu[a] * nu[a]
     for a in range(m):
         inn_nu[j, idx[a]] = nu[a]
         inn_s[j, idx[a]] = S[a, a]
-    inn_nis[j] = nis
+    inn_nis[j] = nis_first
     inn_dof[j] = m
-    if nis <= gate[m]:
+    if nis <= gate[m] or forced:
         inn_ok[j] = True
         # K = W S^-1 (15 x m), row by row: solve S k_i = w_i
         K = np.empty((15, 6))

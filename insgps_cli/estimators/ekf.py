@@ -88,9 +88,9 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         fx["t"], fx["lat"], fx["lon"], fx["h"] = gps.t[gm], gps.lat[gm], gps.lon[gm], gps.h[gm]
         fx["vel"] = gps.vel[gm] if (gps.vel is not None and cfg.use_velocity) else np.full((int(gm.sum()), 3), np.nan)
         if gps.pos_cov is not None and cfg.use_receiver_cov:
-            fx["pcov"] = gps.pos_cov[gm]
+            fx["pcov"] = floor_covariance(gps.pos_cov[gm], getattr(cfg, "min_sigma_pos", None))
         if gps.vel_cov is not None and cfg.use_receiver_cov:
-            fx["vcov"] = gps.vel_cov[gm]
+            fx["vcov"] = floor_covariance(gps.vel_cov[gm], getattr(cfg, "min_sigma_vel", None))
     else:
         fx["t"] = fx["lat"] = fx["lon"] = fx["h"] = np.empty(0)
         fx["vel"] = np.empty((0, 3))
@@ -129,10 +129,39 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
               "covariance_step": cov_step, "kernel": kernel})
 
 
+def floor_covariance(cov, floor):
+    """Receiver covariances (M, 3, 3) with each sigma raised to at least ``floor`` (3,): rows and
+    columns scaled by max(sigma, floor)/sigma, so the correlations are kept. NaN rows stay NaN."""
+    if floor is None or not np.any(np.asarray(floor) > 0):
+        return cov
+    floor = np.asarray(floor, dtype=float)
+    d = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(d > 0, np.maximum(d, floor) / d, 1.0)
+    out = cov * f[:, :, None] * f[:, None, :]
+    zero = (d == 0) & (floor > 0)
+    if zero.any():
+        i, a = np.nonzero(zero)
+        out[i, a, a] = floor[a] ** 2
+    return out
+
+
 def _gates(cfg):
-    """chi-square gate per number of components used (index 0..6)."""
-    return np.array([chi2.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf
-                     for m in range(7)])
+    """chi-square gate per number of components used (index 0..6), then [7] = the number of consecutive
+    rejections after which the next fix is used with P scaled up (0 = never; SCHEMA gps.gate_reset_after)."""
+    g = [chi2.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf for m in range(7)]
+    return np.array(g + [float(getattr(cfg, "gate_reset_after", 0) or 0)])
+
+
+def consecutive_rejections(inn_ok, inn_nis, j, limit):
+    """Fixes rejected by the gate immediately before fix j (counting back at most ``limit``; a fix not
+    considered, NaN NIS, ends the run)."""
+    n = 0
+    i = j - 1
+    while i >= 0 and n < limit and not inn_ok[i] and inn_nis[i] == inn_nis[i]:
+        n += 1
+        i -= 1
+    return n
 
 
 def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
@@ -252,20 +281,43 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
             use = np.isfinite(z)
             zi, Hi, Ri = z[use], H[use], R[np.ix_(use, use)]
             nu = zi - Hi @ dx
-            S = Hi @ P @ Hi.T + Ri
-            S = 0.5 * (S + S.T)
-            try:
-                cf = cho_factor(S, lower=True)
-            except np.linalg.LinAlgError:
+            m = int(use.sum())
+            forced = False
+            for attempt in range(2):
+                S = Hi @ P @ Hi.T + Ri
+                S = 0.5 * (S + S.T)
+                try:
+                    cf = cho_factor(S, lower=True)
+                except np.linalg.LinAlgError:
+                    cf = None
+                    break
+                nis = float(nu @ cho_solve(cf, nu))
+                if attempt == 1:
+                    break
+                nis_first = nis          # the recorded NIS: the innovation against the P before any reset
+                # gate recovery: after gate[7] consecutive rejections, admit that the measured states
+                # (position, velocity: z[r] measures state r) may be off by their innovation, P[r, r] +=
+                # nu_r^2, and use the fix; attitude and biases keep their covariance (scaling all of P
+                # throws the position jump into them through the correlations)
+                if not (nis > gate[m] and gate[7] > 0
+                        and consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
+                    break
+                forced = True
+                # and the attitude, whose error is what usually drives the INS off: its rows and
+                # columns scaled by sqrt(NIS/gate) (a congruence, P stays positive definite)
+                d = np.ones(15)
+                d[6:9] = math.sqrt(nis / gate[m])
+                P = P * d[:, None] * d[None, :]
+                rows = np.flatnonzero(use)
+                P[rows, rows] += nu ** 2
+            if cf is None:
                 j += 1
                 continue
-            nis = float(nu @ cho_solve(cf, nu))
-            m = int(use.sum())
             inn_nu[j, use] = nu
             inn_s[j, use] = np.diag(S)
-            inn_nis[j] = nis
+            inn_nis[j] = nis_first
             inn_dof[j] = m
-            if nis <= gate[m]:
+            if nis <= gate[m] or forced:
                 inn_ok[j] = True
                 K = cho_solve(cf, Hi @ P).T           # P H^T S^-1
                 dx = dx + K @ nu
