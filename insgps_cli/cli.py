@@ -179,73 +179,20 @@ def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_m
     increments with Gauss-Legendre quadrature; sensor errors (bias, Gauss-Markov instability,
     ARW/VRW, rate random walk, scale factor, misalignment) are seeded by --seed.
     """
-    import dataclasses
-
-    from .errors import UsageError
     from .io import write_log
-    from .sim import gnss, sensors
-    from .sim.generate import generate as gen
-    from .sim.trajectory import SCENARIOS, scenario as make_scenario
+    from .sim.setup import build_generation
 
-    if scenario not in SCENARIOS:
-        raise UsageError(f"unknown scenario '{scenario}' (choose from: {', '.join(SCENARIOS)})")
-    if profile_file is not None and scenario != "profile":
-        raise UsageError(f"unexpected argument '{profile_file}' (only 'profile' takes a file)")
-    rad = lambda x: None if x is None else math.radians(x)  # noqa: E731
-    traj = make_scenario(scenario, lat=rad(lat), lon=rad(lon), h=height, heading=rad(heading), speed=speed,
-                         duration=duration, profile_path=profile_file)
-    spec = sensors.get_preset(preset)
-    preset_label = preset
-    tables = {}
-    if sensors_path is not None:
-        from .config import load_toml
-        from .errors import ConfigError
-
-        tables = load_toml(sensors_path)
-        for k in tables:
-            if k not in ("imu", "gps", "mag"):
-                raise ConfigError(sensors_path, k, "unknown table (expected [imu], [gps], [mag])")
-        if "imu" in tables:
-            spec = sensors.spec_from_mapping({"preset": preset, **tables["imu"]}, sensors_path, section="imu")
-            preset_label = f"{tables['imu'].get('preset', preset)}+{os.path.basename(sensors_path)}"
-    if thesis_bias_mode is not None:
-        if preset != "thesis":
-            raise UsageError("--thesis-bias-mode applies to --preset thesis only")
-        spec = dataclasses.replace(spec, thesis_bias_mode=thesis_bias_mode)
-    if no_scale_misalignment:
-        spec = dataclasses.replace(spec, gyro_scale_factor=0.0, accel_scale_factor=0.0, gyro_misalignment=0.0,
-                                   accel_misalignment=0.0)
-    gps_name = gps_preset or ("thesis" if preset in ("thesis", "ideal") else "realistic")
-    gspec = gnss.get_gps_preset(gps_name)
     src = click.get_current_context().get_parameter_source("gps_rate")
-    gps_rate_given = src == click.core.ParameterSource.COMMANDLINE
-    if "gps" in tables:
-        gspec = gnss.gps_spec_from_mapping({"preset": gps_name, **tables["gps"]}, sensors_path, section="gps")
-    over = {"rate": gps_rate} if (gps_rate_given or "rate" not in tables.get("gps", {})) else {}
-    if gps_sigma_pos:
-        over["sigma_pos"] = gps_sigma_pos
-    if gps_sigma_vel:
-        over["sigma_vel"] = gps_sigma_vel
-    if lever_arm:
-        over["lever_arm"] = lever_arm
-    if outages:
-        over["outages"] = outages
-    gspec = dataclasses.replace(gspec, **over)
-    mspec = None
-    if not no_mag:
-        mag_name = "thesis" if preset in ("thesis", "ideal") else "realistic"
-        mspec = gnss.get_mag_preset(mag_name)
-        mover = {"rate": mag_rate or imu_rate / math.ceil(imu_rate / 100.0 - 1e-9)}
-        if "mag" in tables:
-            mspec = gnss.mag_spec_from_mapping({"preset": mag_name, **tables["mag"]}, sensors_path, section="mag")
-            if mag_rate is None and "rate" in tables["mag"]:
-                mover = {}
-        if mag_noise is not None:
-            mover["noise"] = (mag_noise * 1e-6,) * 3
-        mspec = dataclasses.replace(mspec, **mover)
+    setup = build_generation(
+        scenario, profile_file, preset=preset, sensors_path=sensors_path, thesis_bias_mode=thesis_bias_mode,
+        no_scale_misalignment=no_scale_misalignment, gps_preset=gps_preset, gps_sigma_pos=gps_sigma_pos,
+        gps_sigma_vel=gps_sigma_vel, lever_arm=lever_arm, outages=outages, duration=duration, imu_rate=imu_rate,
+        gps_rate=gps_rate, gps_rate_given=src == click.core.ParameterSource.COMMANDLINE, mag_rate=mag_rate,
+        mag_noise=mag_noise, no_mag=no_mag, truth_rate=truth_rate, imu_sampling=imu_sampling, lat=lat, lon=lon,
+        height=height, heading=heading, speed=speed)
+    traj, preset_label = setup.traj, setup.preset_label
     t_start = time.monotonic()
-    log = gen(traj, imu_rate=imu_rate, imu_spec=spec, preset_name=preset_label, gps_spec=gspec, gps_preset=gps_name,
-              mag_spec=mspec, seed=seed, imu_sampling=imu_sampling, truth_rate=truth_rate)
+    log = setup.generate(seed)
     write_log(log, output, force=force)
     el = time.monotonic() - t_start
     click.echo(f"wrote {output}: {traj.name}, {log.imu.t[-1]:.1f} s, {len(log.imu.t)} IMU samples at {imu_rate:g} Hz, "
@@ -425,6 +372,14 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
     physical = physical_tuning(log.meta, log.imu)
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
+    lever_note = ""
+    if log.meta.get("lever_arm") is not None and "lever_arm" not in user.get("gps", {}):
+        # the log states where its antenna is (a mapping, a KF-GINS config, our generator): use it
+        # unless the user's configuration says otherwise
+        la = [float(x) for x in log.meta["lever_arm"]]
+        if la != [float(x) for x in doc["gps"]["lever_arm"]]:
+            doc["gps"]["lever_arm"] = la
+            lever_note = f"; lever arm {la} m (F, R, D) from the log"
     toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"
                                + (f" + {config_path}" if config_path else ""))
     if print_config:
@@ -450,7 +405,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     init = initial_state(log, cfg, init_method)
     click.echo(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
                f"{0 if log.gps is None else len(log.gps.t)} GPS fixes{', truth' if log.truth is not None else ''})")
-    click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}; "
+    click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
                f"init: {init.method} ({init.note})")
     results, errs, summaries = [], {}, []
     for n in names:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -67,7 +68,7 @@ def test_closed_loop_from_align_keeps_the_gyrocompassed_heading():
 
 def test_init_align_refuses_a_moving_start():
     log = _log("circle", "tactical", 30.0)
-    with pytest.raises(LogError, match="not static"):
+    with pytest.raises(LogError, match="static start"):
         initial_state(log, _cfg(log), "align")
 
 
@@ -102,3 +103,56 @@ def test_mechanization_is_selectable_and_b_beats_a():
         out[alg] = np.linalg.norm(metrics.error_series(res, log.truth).pos[-1])
     assert out["B"] < 1e-3          # exact increments: sub-millimetre after 120 s
     assert out["A"] > 100 * out["B"]
+
+
+# --- alignment when the gyros cannot gyrocompass (MEMS), static-interval detection ------------------
+def _mag_log(preset, duration, seed=1, with_mag=True, **kw):
+    return generate(scenario("static", duration=duration, **kw), imu_rate=50, imu_spec=sensors.get_preset(preset),
+                    preset_name=preset, gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                    mag_spec=dataclasses.replace(gnss.get_mag_preset("realistic"), rate=10.0) if with_mag else None,
+                    seed=seed)
+
+
+def test_align_takes_the_heading_from_the_magnetometer_when_gyrocompassing_is_meaningless():
+    """Consumer gyros (bias sigma ~ deg/s) cannot see the earth rate: the heading must come from the
+    magnetometer, levelled by the accelerometer tilt (the generator's field is declination-free)."""
+    log = _mag_log("consumer", 60.0, heading=math.radians(-92.0))
+    init = initial_state(log, _cfg(log), "align")
+    _, _, y = rotation.quat_to_euler(init.quat)
+    assert "magnetometer" in init.note
+    assert abs(math.degrees(rotation.wrap_angle(y - math.radians(-92.0)))) < 2.0
+    assert init.sigma[8] == pytest.approx(math.radians(5.0))
+    # the declination is added
+    init2 = initial_state(log, _cfg(log, init={"declination": 3.0}), "align")
+    assert math.degrees(rotation.quat_to_euler(init2.quat)[2] - y) == pytest.approx(3.0, abs=1e-9)
+
+
+def test_align_without_a_heading_source_says_what_to_give():
+    log = _mag_log("consumer", 60.0, with_mag=False, heading=math.radians(30.0))
+    with pytest.raises(LogError, match=r"\[init\] heading"):
+        initial_state(log, _cfg(log), "align")
+    init = initial_state(log, _cfg(log, init={"heading": 30.0, "heading_sigma": 2.0}), "align")
+    assert math.degrees(rotation.quat_to_euler(init.quat)[2]) == pytest.approx(30.0, abs=1e-9)
+    assert init.sigma[8] == pytest.approx(math.radians(2.0))
+
+
+def test_align_uses_the_static_prefix_only(tmp_path):
+    """Static 20 s, then driving off: the alignment must stop at the first motion (not average the
+    acceleration into the tilt), and the automatic choice on a log whose static start cannot give a
+    heading (consumer gyros, no magnetometer) falls back to the GPS course, saying why."""
+    prof = tmp_path / "p.toml"
+    prof.write_text("[initial]\nspeed = 0.0\nheading = 45.0\n[[segment]]\nduration = 20.0\n"
+                    "[[segment]]\nduration = 40.0\naccel = 2.0\n")
+    tr = scenario("profile", profile_path=str(prof))
+    log = generate(tr, imu_rate=50, imu_spec=sensors.get_preset("navigation"), preset_name="navigation",
+                   gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic", mag_spec=None, seed=3)
+    init = initial_state(log, _cfg(log), "align")
+    assert 15.0 <= init.t <= 21.0, init.note
+    assert "motion at t=" in init.note
+    r, p, _ = rotation.quat_to_euler(init.quat)
+    assert abs(math.degrees(p)) < 0.05 and abs(math.degrees(r)) < 0.05   # no 2 m/s^2 averaged in (11 deg)
+    log2 = generate(tr, imu_rate=50, imu_spec=sensors.get_preset("consumer"), preset_name="consumer",
+                    gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic", mag_spec=None, seed=3)
+    log2 = log2.with_(truth=None)
+    auto = initial_state(log2, _cfg(log2), None)
+    assert auto.method == "gps" and "align impossible" in auto.note

@@ -27,7 +27,25 @@ def default_method(log: Log) -> str:
 
 
 def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialState:
-    method = method or default_method(log)
+    if method is None:
+        method = default_method(log)
+        if method == "align" and log.gps is not None and log.gps.vel is not None:
+            # automatic choice: when the static start cannot give an attitude (too short, or no
+            # heading source) but the GPS moves later, start from the GPS course instead, and say so
+            try:
+                return _initial_state(log, cfg, "align")
+            except LogError as e:
+                try:
+                    st = _initial_state(log, cfg, "gps")
+                except LogError:
+                    raise e from None
+                why = str(e).split(": ", 1)[-1]
+                st.note = f"{st.note} (align impossible: {why})"
+                return st
+    return _initial_state(log, cfg, method)
+
+
+def _initial_state(log: Log, cfg: FilterConfig, method: str) -> InitialState:
     if method not in INIT_METHODS:
         raise UsageError(f"unknown --init '{method}' (choose from: {', '.join(INIT_METHODS)})")
     src = log.meta.get("source", "log")
@@ -53,35 +71,7 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
         raise LogError(src, None, f"--init {method} needs GPS fixes for the initial position, and the log has none")
     imu = log.imu
     if method == "align":
-        t_end = imu.t[0] + cfg.align_duration
-        m = imu.t <= t_end
-        if m.sum() < 10:
-            raise LogError(src, None, "too few IMU samples for a coarse alignment")
-        dth, dv = imu.increments()
-        dur = float(np.sum(np.diff(imu.t[m])))
-        f_mean = dv[m][1:].sum(axis=0) / dur
-        w_mean = dth[m][1:].sum(axis=0) / dur
-        j = int(np.argmin(np.abs(gps.t - imu.t[m][-1])))
-        lat, lon, h = float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j])
-        spin = np.linalg.norm(w_mean)
-        f_norm = np.linalg.norm(f_mean)
-        if abs(f_norm - 9.8) > 0.5 or spin > 1e-3:
-            raise LogError(src, None, f"--init align: the first {cfg.align_duration:g} s are not static "
-                           f"(|f| = {f_norm:.2f} m/s^2, |w| = {spin:.2e} rad/s); use --init gps")
-        roll, pitch, yaw = coarse_alignment(f_mean, w_mean, lat)
-        t0 = float(imu.t[m][-1])
-        # SPEC §4: the tilt error is about b_a/g and the heading error about eps_E/(w_ie cos lat), so
-        # the attitude P0 follows from the bias uncertainty (a fixed 10 deg let the filter wander)
-        sigma = cfg.sigma0.copy()
-        g = float(earth.gravity(lat, h))
-        sigma[6:8] = np.maximum(np.hypot(sigma[9:11], 0.0) / g, np.radians(0.01))
-        sigma[8] = float(np.clip(np.hypot(sigma[12], sigma[13]) / (earth.OMEGA_IE * math.cos(lat)),
-                                 np.radians(0.05), np.radians(60.0)))
-        return InitialState(t0, lat, lon, h, np.zeros(3), rotation.euler_to_quat(roll, pitch, yaw),
-                            cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(), sigma, "align",
-                            f"coarse alignment over {dur:.1f} s: roll {np.degrees(roll):.2f}, pitch "
-                            f"{np.degrees(pitch):.2f}, yaw {np.degrees(yaw):.2f} deg; sigma tilt "
-                            f"{np.degrees(sigma[6]):.3f}, yaw {np.degrees(sigma[8]):.2f} deg from the bias sigmas")
+        return _align(log, cfg, src)
     # gps: position and velocity from the first fix with a velocity, heading from the velocity
     if gps.vel is None:
         raise LogError(src, None, "--init gps needs GPS velocity (the heading comes from it); use --init align")
@@ -123,3 +113,134 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
                         sigma, "gps", f"GPS fix at t={gps.t[j]:.3f} s, heading {np.degrees(yaw):.2f} deg from "
                         f"GPS velocity, roll/pitch {np.degrees(roll):.2f}/{np.degrees(pitch):.2f} deg from the specific force "
                         "against the GPS acceleration")
+
+
+#: motion test of the static interval, per 1 s window: the GPS ground speed (when the log has GPS
+#: velocity), the change of the window's mean gyro rate from the first window's (a turn or a tilt;
+#: the mean itself holds the gyro bias, which for MEMS units is 10-100x the earth rate, so it is not
+#: tested), and loose bounds on the gyro and |f| scatter (a parked car with its engine running shows
+#: up to ~0.05 rad/s and ~0.15 m/s^2 of vibration: measured on the rtklibexplorer drive).
+STATIC_GYRO_STD = 0.1       # rad/s
+STATIC_GYRO_MEAN_CHANGE = 0.01   # rad/s
+STATIC_ACCEL_STD = 0.5      # m/s^2
+STATIC_GPS_SPEED = 0.3      # m/s
+MIN_ALIGN_S = 5.0
+#: above this heading sigma (from the gyro bias sigma) gyrocompassing tells nothing: the heading
+#: must come from the magnetometer or from [init] heading
+GYROCOMPASS_MAX_SIGMA = np.radians(20.0)
+
+
+def _static_prefix(log: Log, t_max: float) -> tuple[np.ndarray, str]:
+    """Mask of the IMU samples of the static interval at the start (up to ``t_max`` s), and a
+    description of what ended it."""
+    imu = log.imu
+    t = imu.t
+    dth, dv = imu.increments()
+    dt = np.diff(t, prepend=t[0] - imu.dt_nominal)
+    w = dth / dt[:, None]
+    fn = np.linalg.norm(dv / dt[:, None], axis=1)
+    t_end = min(float(t[0]) + t_max, float(t[-1]))
+    edges = np.arange(float(t[0]), t_end + 1e-9, 1.0)
+    if len(edges) < 2 or edges[-1] < t_end - 1e-6:
+        edges = np.append(edges, t_end)
+    stop, why = t_end, f"the end of the alignment window, {t_end - t[0]:.1f} s"
+    gps = log.gps
+    w_first = None
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (t >= a) & (t <= b)
+        if m.sum() < 3:
+            continue
+        gstd = float(np.max(np.std(w[m], axis=0)))
+        fstd = float(np.std(fn[m]))
+        w_mean = np.mean(w[m], axis=0)
+        if w_first is None:
+            w_first = w_mean
+        dmean = float(np.max(np.abs(w_mean - w_first)))
+        moving = None
+        if dmean > STATIC_GYRO_MEAN_CHANGE:
+            moving = f"mean gyro rate changed by {dmean:.3f} rad/s"
+        elif gstd > STATIC_GYRO_STD:
+            moving = f"gyro std {gstd:.3f} rad/s"
+        elif fstd > STATIC_ACCEL_STD:
+            moving = f"|f| std {fstd:.2f} m/s^2"
+        elif gps is not None and gps.vel is not None:
+            gm = (gps.t >= a) & (gps.t <= b)
+            sp = np.linalg.norm(gps.vel[gm][:, :2], axis=1) if gm.any() else np.empty(0)
+            sp = sp[np.isfinite(sp)]
+            if len(sp) and float(sp.max()) > STATIC_GPS_SPEED:
+                moving = f"GPS speed {float(sp.max()):.2f} m/s"
+        if moving is not None:
+            stop, why = a, f"motion at t={a:.1f} s ({moving})"
+            break
+    return (t <= stop + 1e-9), why
+
+
+def _align(log: Log, cfg: FilterConfig, src) -> InitialState:
+    """Static coarse alignment (SPEC §4) over the static interval at the start: levelling from the
+    mean specific force; heading by gyrocompassing when the gyro bias sigma allows it, else from the
+    magnetometer ([init] declination added), else [init] heading."""
+    gps = log.gps
+    imu = log.imu
+    span = float(imu.t[-1] - imu.t[0])
+    # at most half the log, so that the filter has something left to run on
+    m, why = _static_prefix(log, min(cfg.align_duration, 0.5 * span))
+    dur = float(imu.t[m][-1] - imu.t[0]) if m.any() else 0.0
+    if m.sum() < 10 or dur < min(MIN_ALIGN_S, cfg.align_duration):
+        raise LogError(src, None, f"--init align needs a static start of at least {MIN_ALIGN_S:g} s; the log moves "
+                       f"after {dur:.1f} s ({why}); use --init gps")
+    dth, dv = imu.increments()
+    f_mean = dv[m][1:].sum(axis=0) / dur
+    w_mean = dth[m][1:].sum(axis=0) / dur
+    t0 = float(imu.t[m][-1])
+    j = int(np.argmin(np.abs(gps.t - t0)))
+    lat, lon, h = float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j])
+    g = float(earth.gravity(lat, h))
+    f_norm = float(np.linalg.norm(f_mean))
+    if abs(f_norm - g) > 0.5:
+        raise LogError(src, None, f"--init align: the mean specific force over the static start is {f_norm:.2f} m/s^2, "
+                       f"not gravity ({g:.2f}): check the accelerometer units")
+    roll, pitch, yaw = coarse_alignment(f_mean, w_mean, lat)
+    sigma = cfg.sigma0.copy()
+    # SPEC §4: the tilt error is about b_a/g and the heading error about eps_E/(w_ie cos lat), so
+    # the attitude P0 follows from the bias uncertainty (a fixed 10 deg let the filter wander)
+    sigma[6:8] = np.maximum(np.hypot(sigma[9:11], 0.0) / g, np.radians(0.01))
+    sig_gc = float(np.hypot(sigma[12], sigma[13]) / (earth.OMEGA_IE * max(math.cos(lat), 1e-3)))
+    heading_note = f"gyrocompassing (sigma {np.degrees(min(sig_gc, np.pi)):.2f} deg from the gyro bias sigma)"
+    sigma[8] = float(np.clip(sig_gc, np.radians(0.05), np.radians(60.0)))
+    if sig_gc > GYROCOMPASS_MAX_SIGMA:
+        heading = getattr(cfg, "init_heading", None)
+        decl = float(getattr(cfg, "declination", 0.0) or 0.0)
+        mag = log.mag
+        mm = None if mag is None else (mag.t >= imu.t[0]) & (mag.t <= t0)
+        if heading is not None and math.isfinite(heading):
+            yaw = float(heading)
+            sigma[8] = max(float(getattr(cfg, "init_heading_sigma", np.radians(5.0))), np.radians(0.05))
+            heading_note = f"[init] heading {np.degrees(yaw):.2f} deg (gyro bias too large for gyrocompassing)"
+        elif mm is not None and mm.sum() >= 3:
+            b = np.mean(mag.field[mm], axis=0)
+            yaw = magnetic_heading(b, roll, pitch) + decl
+            sigma[8] = max(float(getattr(cfg, "init_heading_sigma", np.radians(5.0))), np.radians(0.05))
+            heading_note = (f"magnetometer (declination {np.degrees(decl):.2f} deg; the gyro bias sigma "
+                            f"{np.degrees(sig_gc):.0f} deg rules out gyrocompassing)")
+        else:
+            raise LogError(src, None, "--init align: the gyro bias sigma ([imu] gyro_turn_on_bias) makes the "
+                           f"gyrocompassing heading meaningless (sigma {np.degrees(min(sig_gc, np.pi)):.0f} deg) and "
+                           "the log has no magnetometer: give [init] heading, or use --init gps on a moving start")
+    yaw = float(rotation.wrap_angle(yaw))
+    return InitialState(t0, lat, lon, h, np.zeros(3), rotation.euler_to_quat(roll, pitch, yaw),
+                        cfg.bias_accel0.copy(), cfg.bias_gyro0.copy(), sigma, "align",
+                        f"coarse alignment over {dur:.1f} s (static until {why}): roll {np.degrees(roll):.2f}, "
+                        f"pitch {np.degrees(pitch):.2f}, yaw {np.degrees(yaw):.2f} deg by {heading_note}; sigma tilt "
+                        f"{np.degrees(sigma[6]):.3f}, yaw {np.degrees(sigma[8]):.2f} deg")
+
+
+def magnetic_heading(b_frd, roll, pitch) -> float:
+    """Magnetic heading [rad] of the body x axis from the body-frame field (any unit) levelled by roll
+    and pitch: psi = atan2(-B_east_level..., B_north_level) (the field's horizontal part points to
+    magnetic north)."""
+    bx, by, bz = (float(x) for x in b_frd)
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    # horizontal components in the yaw-only frame (rotate body by roll then pitch)
+    xh = bx * cp + by * sr * sp + bz * cr * sp
+    yh = by * cr - bz * sr
+    return math.atan2(-yh, xh)
