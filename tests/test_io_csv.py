@@ -61,7 +61,7 @@ def test_round_trip(tmp_path):
     for k in ("t", "h", "vel", "quat", "bias_accel"):
         _eq(getattr(back.truth, k), getattr(log.truth, k))
     assert back.truth.bias_gyro is None
-    assert {k: v for k, v in back.meta.items() if k != "conversions"} == log.meta
+    assert {k: v for k, v in back.meta.items() if k not in ("conversions", "streams", "format")} == log.meta
 
 
 def test_header_matches_spec_and_meta_schema(tmp_path):

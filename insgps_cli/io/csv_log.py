@@ -3,7 +3,11 @@
 Columns, units and frames are specified in ``formats/csv/*.json`` and ``meta.json`` by
 ``formats/jsonschema/insgps.CsvMeta.json``; frames are ours (NED/FRD), lat/lon in degrees, time
 ``t`` in seconds relative to ``meta.json: t0_ns``. Values are written as Python's shortest
-round-trip repr (lossless), NaN as ``nan``; the reader also accepts empty fields as NaN.
+round-trip repr (lossless), NaN as ``nan``; the reader also accepts empty fields as NaN. The
+reader rejects what it cannot parse (header, field count, non-numbers); rows with NaN/Inf
+values, times out of order and duplicate times are left to the load-time checks
+(insgps_cli.sanity), which drop, sort and count them as for every reader. ``meta["streams"]``
+lists the files read (for ``insgps inspect``).
 """
 
 from __future__ import annotations
@@ -146,22 +150,9 @@ def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
                     data[r, j] = float(s)
                 except ValueError:
                     raise LogError(path, f"line {lineno}", f"column {header[j]}: {s!r} is not a number") from None
-    cols = {h: data[:, j] for j, h in enumerate(header)}
-    t = cols["t"]
-    if not np.isfinite(t).all():
-        lineno = body[int(np.flatnonzero(~np.isfinite(t))[0])][0]
-        raise LogError(path, f"line {lineno}", "column t: time must be finite")
-    if len(t) > 1 and (np.diff(t) < 0).any():
-        lineno = body[int(np.flatnonzero(np.diff(t) < 0)[0]) + 1][0]
-        raise LogError(path, f"line {lineno}", "column t: time goes backwards")
-    for c in spec:
-        if c["required"] and c["name"] != "t" and c["name"] in cols and len(t):
-            bad = ~np.isfinite(cols[c["name"]])
-            if kind != "gps" or c["name"] in ("lat", "lon", "h"):
-                if bad.any():
-                    lineno = body[int(np.flatnonzero(bad)[0])][0]
-                    raise LogError(path, f"line {lineno}", f"column {c['name']}: value required")
-    return cols
+    # Values are not judged here: NaN/Inf rows, unsorted and duplicate stamps are dropped,
+    # sorted and counted by the load-time checks (insgps_cli.sanity), as for every reader.
+    return {h: data[:, j] for j, h in enumerate(header)}
 
 
 def _group(cols, path, names: list[str], label: str):
@@ -193,13 +184,16 @@ def read_csv(folder, **_options) -> Log:
     if mp.exists():
         try:
             md = json.loads(mp.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, RecursionError) as e:
             raise LogError(mp, None, f"invalid JSON: {e}") from None
         if not isinstance(md, dict):
             raise LogError(mp, None, "must be a JSON object")
+    t0 = md.get("t0_ns", 0)
     try:
-        t0_ns = int(md.get("t0_ns", 0))
-    except (TypeError, ValueError):
+        if isinstance(t0, bool) or not isinstance(t0, (int, float)):
+            raise TypeError
+        t0_ns = int(t0)
+    except (TypeError, ValueError, OverflowError):
         raise LogError(mp, "key 't0_ns'", "must be an integer") from None
     time_base = md.get("time_base", "relative")
     if time_base not in TIME_BASES:
@@ -207,7 +201,10 @@ def read_csv(folder, **_options) -> Log:
     sampling = md.get("imu_sampling", "average")
     if sampling not in ("instantaneous", "average"):
         raise LogError(mp, "key 'imu_sampling'", f"must be instantaneous or average, not {sampling!r}")
-    meta = dict(md.get("meta") or {})
+    meta = md.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise LogError(mp, "key 'meta'", "must be a JSON object")
+    meta = dict(meta)
     if not (folder / "imu.csv").is_file():
         raise LogError(folder, None, "no imu.csv in the folder")
     p = folder / "imu.csv"
@@ -235,8 +232,51 @@ def read_csv(folder, **_options) -> Log:
                       quat=_group(c, p, ["qw", "qx", "qy", "qz"], "quaternion"),
                       bias_accel=_group(c, p, ["bias_accel_x", "bias_accel_y", "bias_accel_z"], "bias_accel"),
                       bias_gyro=_group(c, p, ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"], "bias_gyro"))
-    conv = list(meta.get("conversions", []))
+    conv = meta.get("conversions", [])
+    conv = [str(c) for c in conv] if isinstance(conv, list) else []
     if CONVERSION not in conv:
         conv.append(CONVERSION)
     meta["conversions"] = conv
+    # what this reader found (insgps inspect); a stored copy of another reader's findings is kept
+    # under source_* names so that it is not shown as this file's
+    for k in ("warnings", "streams", "format"):
+        if k in meta:
+            meta[f"source_{k}"] = meta.pop(k)
+    meta["format"] = "csv"
+    meta["streams"] = _streams(folder, imu, gps, mag, truth)
     return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta)
+
+
+def _span(t):
+    t = np.asarray(t, dtype=float)
+    t = t[np.isfinite(t)]
+    return (float(t.min()), float(t.max())) if len(t) else (None, None)
+
+
+def _streams(folder: Path, imu, gps, mag, truth) -> list[dict]:
+    """meta["streams"]: one entry per file (the reader metadata contract of insgps inspect)."""
+    out = []
+
+    def add(name, obj, role, frame, units, note=None):
+        a, b = _span(obj.t)
+        out.append({"source": name, "schema": f"insgps-csv {name[:-4]}", "count": int(len(obj.t)), "role": role,
+                    "frame": frame, "units": units, "t_first": a, "t_last": b, "note": note})
+
+    add("imu.csv", imu, "imu", "FRD", "rad/s, m/s^2" + ("; increments rad, m/s" if imu.dtheta is not None else ""),
+        f"{imu.sampling} rates")
+    if gps is not None:
+        parts = ["lat/lon deg, h m"]
+        if gps.pos_cov is not None:
+            parts.append("cov m^2 NED")
+        if gps.vel is not None:
+            parts.append("vel m/s NED")
+        add("gps.csv", gps, "gps", "NED", ", ".join(parts))
+    if mag is not None:
+        add("mag.csv", mag, "mag", "FRD", "T")
+    if truth is not None:
+        add("truth.csv", truth, "truth", "NED, q_b^n FRD->NED", "lat/lon deg, h m, vel m/s")
+    for extra in sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".csv"
+                        and p.name not in ("imu.csv", "gps.csv", "mag.csv", "truth.csv")):
+        out.append({"source": extra, "schema": None, "count": None, "role": None, "frame": None, "units": None,
+                    "t_first": None, "t_last": None, "note": "not an insgps CSV table: ignored"})
+    return out
