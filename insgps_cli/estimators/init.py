@@ -39,7 +39,7 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
                     st = _initial_state(log, cfg, "gps")
                 except LogError:
                     raise e from None
-                why = str(e).split(": ", 1)[-1]
+                why = str(e).split(": ", 1)[-1].replace("--init align: ", "")
                 st.note = f"{st.note} (align impossible: {why})"
                 return st
     return _initial_state(log, cfg, method)
