@@ -74,8 +74,8 @@ def assert_logs_equal(a: Log, b: Log, vel_rows=None):
     _close(a.truth.t, b.truth.t, 1e-9)
     for k in ("lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro"):
         _close(getattr(a.truth, k), getattr(b.truth, k))
-    ma = {k: v for k, v in a.meta.items() if k not in ("conversions", "warnings")}
-    mb = {k: v for k, v in b.meta.items() if k not in ("conversions", "warnings")}
+    ma = {k: v for k, v in a.meta.items() if k not in ("conversions", "warnings", "streams", "format")}
+    mb = {k: v for k, v in b.meta.items() if k not in ("conversions", "warnings", "streams", "format")}
     assert ma == mb
 
 

@@ -18,6 +18,8 @@ ROS2_MSGDEFS = {
     "sensor_msgs/msg/NavSatFix": "sensor_msgs/msg/NavSatFix.msg",
     "sensor_msgs/msg/MagneticField": "sensor_msgs/msg/MagneticField.msg",
     "geometry_msgs/msg/TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped.msg",
+    "geometry_msgs/msg/TwistStamped": "geometry_msgs/msg/TwistStamped.msg",
+    "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry.msg",
 }
 
 

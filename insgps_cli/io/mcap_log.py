@@ -27,8 +27,8 @@ records built with numpy, chunks zstd-compressed in a thread pool) that produces
 JSON numbers are written in the fixed-width form of ``'% .16e'`` (17 significant digits, lossless),
 so every truth payload has the same length and both encoding and decoding are vectorised.
 
-The reader picks channels by schema name, decodes fixed-layout CDR with numpy (falling back to
-``mcap_ros2`` per message) and converts FLU->FRD, ENU->NED.
+The reading side (our files and other people's: ROS 2, Foxglove, any MCAP writer) is
+:mod:`insgps_cli.io.mcap_read`; :func:`read_mcap` here delegates to it.
 """
 
 from __future__ import annotations
@@ -42,12 +42,11 @@ import zlib
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from ..errors import LogError, OutputError
-from ..log import Gps, Imu, Log, Mag, Truth
+from ..errors import OutputError
+from ..log import Log, Truth
 from .atomic import atomic_output
 from .formats import json_schema_text, ros2_msgdef
 from .formats import json_default as _jsonable
@@ -861,250 +860,20 @@ def write_mcap(log: Log, path, force: bool = False, *, engine: str = "fast",
 
 
 # =================================================================================================
-# MCAP -> Log
+# MCAP -> Log: see mcap_read.py (the reading side, for our own files and other people's)
 # =================================================================================================
-_WANTED = (SCHEMA_IMU, SCHEMA_FIX, SCHEMA_VEL, SCHEMA_MAG, SCHEMA_TRUTH)
+def read_mcap(path, **options) -> Log:
+    """Read an MCAP file into a :class:`Log` (see :func:`insgps_cli.io.mcap_read.read_mcap`)."""
+    from .mcap_read import read_mcap as _read
+    return _read(path, **options)
 
 
-class _Collected:
-    """Raw payloads of the channels we decode: per channel id, lists of (log_time array, payload
-    matrix) blocks and of single payloads."""
-
-    def __init__(self):
-        self.blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-        self.singles: dict[int, tuple[list[int], list[bytes]]] = {}
-        self.decoded: _DecodedChannels | None = None   # set when the channels were decoded while reading
-
-    def add_block(self, cid, lt, mat):
-        self.blocks.setdefault(cid, []).append((lt, mat))
-
-    def add_single(self, cid, lt, data):
-        lts, ds = self.singles.setdefault(cid, ([], []))
-        lts.append(lt)
-        ds.append(data)
-
-    def get(self, cid):
-        """(log_time int64 (n,), payloads: (n, P) uint8 matrix or list of bytes) in file order."""
-        blocks = self.blocks.get(cid, [])
-        lts, ds = self.singles.get(cid, ([], []))
-        if ds and blocks:
-            ds = [r.tobytes() for _lt, m in blocks for r in m] + ds
-            lts = [int(x) for lt, _m in blocks for x in lt] + lts
-            blocks = []
-        if blocks:
-            widths = {m.shape[1] for _lt, m in blocks}
-            lt = np.concatenate([b[0] for b in blocks])
-            if len(widths) == 1:
-                return lt, np.concatenate([b[1] for b in blocks])
-            return lt, [r.tobytes() for _lt, m in blocks for r in m]
-        if ds and len({len(d) for d in ds}) == 1:
-            return np.array(lts, np.int64), np.frombuffer(b"".join(ds), np.uint8).reshape(len(ds), -1)
-        return np.array(lts, np.int64), ds
-
-
-#: CDR fields that :func:`_to_log` uses (the others only take part in the duplicate test)
-_USED = {SCHEMA_IMU: ("angular_velocity", "linear_acceleration"), SCHEMA_MAG: ("magnetic_field",)}
-
-
-class _Irregular(Exception):
-    """A channel cannot be decoded block by block exactly as a whole: read it raw instead."""
-
-
-def _eq_rows(a: np.ndarray, row: np.ndarray) -> bool:
-    """Every row of ``a`` equals ``row`` (NaN equal to NaN, as in the duplicate test of :func:`_order`)."""
-    if a.dtype.kind == "f":
-        return bool(((a == row) | (np.isnan(a) & np.isnan(row))).all())
-    return bool((a == row).all())
-
-
-class _DecodedChannels:
-    """Channels decoded chunk by chunk while reading (memory: the decoded columns only, never all
-    raw payloads at once). A block is decoded with the same vectorised decoders as a whole
-    channel; whenever that could give a different result than decoding the whole channel
-    (layouts differing between chunks, a block that needs the per-message decoder, messages
-    outside the message indexes) :class:`_Irregular` is raised and the file is read raw.
-
-    CDR fields :func:`_to_log` does not use are kept per block only as a constant row when they
-    are constant there; when they are constant over the whole channel they are left out (they
-    cannot change the duplicate test), else expanded again."""
-
-    def __init__(self, names: dict[int, str]):
-        self.names = names                  # channel id -> schema name
-        self.sig: dict[int, Any] = {}
-        self.parts: dict[int, list] = {}
-
-    def add_block(self, cid, lt, mat):
-        name = self.names.get(cid)
-        if name is None:
-            return
-        if name == SCHEMA_TRUTH:
-            # the layout of the channel's first message, as when the whole channel is decoded
-            first = self.sig.setdefault(cid, mat[0].tobytes())
-            sig = first
-            cols = decode_json_block(mat, first)
-            if cols is None:
-                raise _Irregular
-            d = {k: ("full", v) for k, v in cols.items()}
-        else:
-            rec = view_payloads(name, mat)
-            if rec is None:
-                raise _Irregular
-            sig = (mat.shape[1], rec.dtype)
-            used = _USED.get(name)
-            d = {}
-            for k, _dt, _c in BODIES[name]:
-                v = rec[k]
-                if used is not None and k not in used and len(v) and _eq_rows(v, v[0]):
-                    d[k] = ("const", np.array(v[0]), len(v))
-                else:
-                    d[k] = ("full", np.array(v))
-            d["stamp"] = ("full", stamps_ns(rec))
-        if self.sig.setdefault(cid, sig) != sig:
-            raise _Irregular
-        self.parts.setdefault(cid, []).append((np.asarray(lt, np.int64), d))
-
-    def add_single(self, cid, lt, data):
-        raise _Irregular
-
-    def get(self, cid):
-        """(log_time int64 (n,), {field: column}) in file order, or None when nothing was read;
-        the channel's blocks are released."""
-        parts = self.parts.pop(cid, None)
-        if not parts:
-            return None
-        lt = np.concatenate([p[0] for p in parts])
-        out = {}
-        for k in parts[0][1]:
-            items = [p[1][k] for p in parts]
-            if all(it[0] == "const" for it in items) and all(_eq_rows(it[1][None], items[0][1]) for it in items):
-                continue
-            out[k] = np.concatenate([it[1] if it[0] == "full" else np.repeat(it[1][None], it[2], axis=0)
-                                     for it in items])
-        return lt, out
-
-
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    """Chunk data -> records; every failure is a ValueError."""
-    try:
-        if compression == "zstd":
-            import zstandard
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if compression == "lz4":
-            import lz4.frame  # type: ignore
-            return lz4.frame.decompress(data)
-    except ValueError:
-        raise
-    except Exception as e:  # noqa: BLE001 - zstandard.ZstdError, lz4 RuntimeError
-        raise ValueError(f"{compression} decompression failed: {e}") from None
-    if compression == "":
-        return data
-    raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
-def _read_indexed(f, summary, wanted: set[int], col) -> None:
-    """Read the wanted channels chunk by chunk (seeking via the chunk indexes), CRC-checked.
-    Uses the message indexes to gather equal-length records with numpy; otherwise walks the
-    chunk's records."""
-    for ci in summary.chunk_indexes:
-        if ci.message_index_length and ci.message_index_offsets and not any(
-                c in wanted for c in ci.message_index_offsets):
-            continue
-        f.seek(ci.chunk_start_offset)
-        raw = f.read(ci.chunk_length)
-        if len(raw) != ci.chunk_length or raw[0] != _OP_CHUNK:
-            raise ValueError(f"chunk at offset {ci.chunk_start_offset}: bad chunk record")
-        t0, t1, usize, ucrc = struct.unpack_from("<QQQI", raw, 9)
-        (clen,) = struct.unpack_from("<I", raw, 37)
-        comp = raw[41:41 + clen].decode()
-        (dlen,) = struct.unpack_from("<Q", raw, 41 + clen)
-        data = raw[49 + clen:49 + clen + dlen]
-        if len(data) != dlen:
-            raise ValueError(f"chunk at offset {ci.chunk_start_offset}: truncated")
-        buf = _decompress(comp, data, usize)
-        if len(buf) != usize:
-            raise ValueError(f"chunk at offset {ci.chunk_start_offset}: size mismatch")
-        if ucrc != 0 and zlib.crc32(buf) != ucrc:
-            raise ValueError(f"chunk at offset {ci.chunk_start_offset}: CRC mismatch")
-        present = [c for c in ci.message_index_offsets if c in wanted]
-        if ci.message_index_length and ci.message_index_offsets:
-            if not present:
-                continue
-            u8 = np.frombuffer(buf, np.uint8)
-            got = _gather_indexed(f, ci, present, buf, u8)
-            if got is not None:
-                for cid, lt, mat in got:
-                    col.add_block(cid, lt, mat)
-                continue
-        _walk_chunk(buf, wanted, col)
-
-
-def _gather_indexed(f, ci, present, buf, u8):
-    """Equal-length records of each channel in ``present`` gathered through the chunk's message
-    indexes; None when an index does not match the chunk (then the chunk is walked instead)."""
-    got = []
-    for cid in present:
-        f.seek(ci.message_index_offsets[cid])
-        hdr = f.read(15)
-        if len(hdr) != 15 or hdr[0] != _OP_MESSAGE_INDEX:
-            return None
-        c2, rlen = struct.unpack_from("<HI", hdr, 9)
-        body = f.read(rlen)
-        if c2 != cid or len(body) != rlen or rlen % 16 or rlen == 0:
-            return None
-        off = np.frombuffer(body, "<u8").reshape(-1, 2)[:, 1].astype(np.int64)
-        if off.min() < 0 or off.max() + 31 > len(buf):
-            return None
-        h = np.lib.stride_tricks.sliding_window_view(u8, 31)[off].view(_MSG_HDR)[:, 0]
-        rl = int(h["len"][0])
-        if (rl < 22 or (h["op"] != _OP_MESSAGE).any() or (h["ch"] != cid).any() or (h["len"] != rl).any()
-                or off.max() + 9 + rl > len(buf) or len(np.unique(off)) != len(off)):
-            return None
-        mat = np.lib.stride_tricks.sliding_window_view(u8, rl - 22)[off + 31]
-        got.append((cid, h["log"].astype(np.int64), mat))
-    return got
-
-
-def _walk_chunk(buf: bytes, wanted: set[int], col: _Collected) -> None:
-    pos, end = 0, len(buf)
-    unpack = struct.unpack_from
-    while pos + 9 <= end:
-        op, ln = unpack("<BQ", buf, pos)
-        if pos + 9 + ln > end:
-            raise ValueError("record overruns its chunk")
-        if op == _OP_MESSAGE:
-            cid, _seq, lt, _pt = unpack("<HIQQ", buf, pos + 9)
-            if cid in wanted:
-                col.add_single(cid, lt, buf[pos + 31:pos + 9 + ln])
-        pos += 9 + ln
-
-
-def _read_stream(f, col: _Collected, schemas: dict, channels: dict, metadata: dict,
-                 wanted_names=_WANTED) -> tuple[int, str | None]:
-    """Linear scan (no summary needed): every record up to the first damaged one. Returns
-    (messages kept, error text or None)."""
-    from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
-    f.seek(0)
-    n = 0
-    wanted: set[int] = set()
-    try:
-        for r in StreamReader(f, validate_crcs=True).records:
-            if isinstance(r, Message):
-                if r.channel_id in wanted:
-                    col.add_single(r.channel_id, r.log_time, r.data)
-                n += 1
-            elif isinstance(r, Schema):
-                schemas[r.id] = r
-            elif isinstance(r, Channel):
-                channels[r.id] = r
-                sc = schemas.get(r.schema_id)
-                if sc is not None and sc.name in wanted_names:
-                    wanted.add(r.id)
-            elif isinstance(r, Metadata):
-                metadata[r.name] = dict(r.metadata)
-    except Exception as e:  # noqa: BLE001 - every failure here means "file ends/damaged here"
-        return n, f"{type(e).__name__}: {e}"
-    return n, None
+def __getattr__(name):
+    # the reader's block-decoding classes, reachable here too (tests patch them through this module)
+    if name in ("_DecodedChannels", "_RawChannels", "_Irregular"):
+        from . import mcap_read
+        return getattr(mcap_read, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _ros2_decoder(schema):
@@ -1118,7 +887,8 @@ def _vec(o, names="xyz"):
 
 def _decode_cdr(schema, name: str, payload) -> dict[str, np.ndarray]:
     """Decode one channel's CDR payloads into column arrays (names as in :data:`BODIES`, plus
-    ``stamp``). Vectorised when the payloads share one fixed layout, else via mcap_ros2."""
+    ``stamp``). Vectorised when the payloads share one fixed layout, else via mcap_ros2 (a
+    cross-check of the writer's layout; the reader uses :mod:`.mcap_read`)."""
     if isinstance(payload, np.ndarray):
         rec = view_payloads(name, payload)
         if rec is not None:
@@ -1146,250 +916,3 @@ def _decode_cdr(schema, name: str, payload) -> dict[str, np.ndarray]:
         d = {"magnetic_field": np.array([_vec(r.magnetic_field) for r in rows]).reshape(-1, 3)}
     d["stamp"] = st
     return d
-
-
-def _order(stamp: np.ndarray, log_time: np.ndarray, cols: dict[str, np.ndarray]):
-    """Stamp (log_time where the stamp is 0), sorted stably; exact duplicate rows dropped.
-    Returns (stamp, cols, n_dropped)."""
-    st = np.where(stamp == 0, log_time, stamp).astype(np.int64)
-    if len(st) < 2:
-        return st, cols, 0
-    if not (st[1:] >= st[:-1]).all():          # else the stable sort is the identity: no copies
-        o = np.argsort(st, kind="stable")
-        st = st[o]
-        cols = {k: v[o] for k, v in cols.items()}
-    dup = st[1:] == st[:-1]
-    if not dup.any():
-        return st, cols, 0
-    for v in cols.values():
-        vv = v.reshape(len(st), -1)
-        dup &= ((vv[1:] == vv[:-1]) | (np.isnan(vv[1:]) & np.isnan(vv[:-1])) if vv.dtype.kind == "f"
-                else (vv[1:] == vv[:-1])).all(axis=1)
-    if not dup.any():
-        return st, cols, 0
-    keep = np.concatenate([[True], ~dup])
-    return st[keep], {k: v[keep] for k, v in cols.items()}, int((~keep).sum())
-
-
-def _describe_channels(schemas, channels) -> str:
-    items = []
-    for ch in channels.values():
-        sc = schemas.get(ch.schema_id)
-        items.append(f"{ch.topic} ({sc.name if sc else 'no schema'})")
-    return ", ".join(items) if items else "none"
-
-
-def read_mcap(path, **_options) -> Log:
-    """Read an MCAP file into a :class:`Log` (NED/FRD, SI, lat/lon rad, t relative to t0_ns).
-
-    Channels are chosen by schema name (first channel of each kind). Conversions: FLU -> FRD
-    (x, -y, -z) for IMU and magnetometer; ENU -> NED for GPS covariances and velocities;
-    lat/lon deg -> rad. Times come from header.stamp (log_time when the stamp is 0), sorted;
-    exact duplicates are dropped. NavSatFix rows with status < 0 are dropped
-    (``meta["gps_dropped_no_fix"]``); rows with covariance type 0 (unknown) get an all-NaN
-    ``pos_cov`` matrix (``pos_cov`` is None when no row has one). GPS velocity is attached to
-    the fix with the same stamp (NaN where there is none). A damaged or truncated file is read
-    up to the last complete chunk with a warning in ``meta["warnings"]``.
-    """
-    from mcap.exceptions import InvalidMagic, McapError
-    from mcap.reader import make_reader
-    path = Path(path)
-    try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise LogError(path, None, f"cannot open: {e.strerror or e}") from None
-    warnings: list[str] = []
-    with f:
-        head = f.read(8)
-        if len(head) == 0:
-            raise LogError(path, None, "empty file (not an MCAP file)")
-        if head != _MAGIC:
-            raise LogError(path, None, "not an MCAP file (bad magic)")
-        f.seek(0)
-        col = _Collected()
-        schemas: dict = {}
-        channels: dict = {}
-        metadata: dict = {}
-        summary = None
-        try:
-            reader = make_reader(f, validate_crcs=True)
-            summary = reader.get_summary()
-            if summary is not None:
-                schemas, channels = dict(summary.schemas), dict(summary.channels)
-                for ch in channels.values():     # KeyError when the summary lacks schema records
-                    if ch.schema_id:
-                        schemas[ch.schema_id]
-                metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except (McapError, struct.error, ValueError, EOFError, KeyError, OSError) as e:
-            if isinstance(e, InvalidMagic):
-                raise LogError(path, None, "not an MCAP file (bad magic)") from None
-            summary = None
-            warnings.append(f"MCAP summary unreadable ({type(e).__name__}: {e}); file read linearly")
-        indexed_ok = False
-        if summary is not None and summary.chunk_indexes:
-            wanted = {cid for cid, ch in channels.items()
-                      if ch.schema_id in schemas and schemas[ch.schema_id].name in _WANTED}
-            try:
-                # decoded chunk by chunk; read raw (all payloads, decoded per channel) when a
-                # channel is irregular
-                dec = _DecodedChannels({cid: schemas[channels[cid].schema_id].name for cid in wanted})
-                try:
-                    _read_indexed(f, summary, wanted, dec)
-                    col.decoded = dec
-                except _Irregular:
-                    _read_indexed(f, summary, wanted, col)
-                indexed_ok = True
-            except (McapError, struct.error, ValueError, EOFError, KeyError, OSError, IndexError) as e:
-                warnings.append(f"indexed read failed ({type(e).__name__}: {e}); file read linearly")
-                col = _Collected()
-        if not indexed_ok:
-            schemas2, channels2, metadata2 = {}, {}, {}
-            nmsg, err = _read_stream(f, col, schemas2, channels2, metadata2)
-            schemas = {**schemas2, **schemas} if summary is not None else schemas2
-            channels = {**channels2, **channels} if summary is not None else channels2
-            metadata = {**metadata2, **metadata}
-            if err is not None:
-                warnings.append(f"MCAP file damaged or truncated: stopped after {nmsg} messages ({err}); "
-                                f"data after the last complete chunk is lost")
-        return _to_log(path, schemas, channels, metadata, col, warnings)
-
-
-def _first(schemas, channels, name):
-    for cid, ch in sorted(channels.items()):
-        sc = schemas.get(ch.schema_id)
-        if sc is not None and sc.name == name:
-            return cid, sc, ch
-    return None
-
-
-def _channel(col: _Collected, ch, name):
-    """(log_time (n,), decoded columns or None when n = 0) of channel ``ch`` (from :func:`_first`):
-    CDR columns as :func:`_decode_cdr` (with ``stamp``), truth JSON {path: column}."""
-    got = col.decoded.get(ch[0]) if col.decoded is not None else None
-    if got is not None:
-        return got
-    lt, pay = col.get(ch[0])
-    if not len(lt):
-        return lt, None
-    if name != SCHEMA_TRUTH:
-        return lt, _decode_cdr(ch[1], name, pay)
-    cols = decode_json_block(pay) if isinstance(pay, np.ndarray) else None
-    if cols is None:
-        cols = _decode_json_list([r.tobytes() for r in pay] if isinstance(pay, np.ndarray) else pay)
-    return lt, cols
-
-
-def _to_log(path, schemas, channels, metadata, col: _Collected, warnings: list[str]) -> Log:
-    md = metadata.get("insgps", {})
-    meta: dict[str, Any] = {}
-    try:
-        if md.get("meta"):
-            meta.update(json.loads(md["meta"]))
-        for k in ("scenario", "preset"):
-            if k in md:
-                meta[k] = md[k]
-        for k in ("seed", "lever_arm"):
-            if k in md:
-                meta[k] = json.loads(md[k])
-        t0_md = int(md["t0_ns"]) if "t0_ns" in md else None
-    except (ValueError, TypeError) as e:
-        raise LogError(path, "metadata 'insgps'", f"bad value: {e}") from None
-    imu_ch = _first(schemas, channels, SCHEMA_IMU)
-    if imu_ch is None:
-        raise LogError(path, None, f"no IMU channel (sensor_msgs/msg/Imu) found; channels: "
-                       f"{_describe_channels(schemas, channels)}")
-    record = f"channel {imu_ch[2].topic}"
-    try:
-        lt, d = _channel(col, imu_ch, SCHEMA_IMU)
-        if len(lt) == 0:
-            raise LogError(path, record, "no IMU messages could be read")
-        st, d, ndup = _order(d.pop("stamp"), lt, d)
-        if ndup:
-            warnings.append(f"{ndup} duplicate IMU messages dropped")
-        t0 = t0_md if t0_md is not None else int(st[0])
-        time_base = md.get("time_base") or ("unix" if st[0] > 10 ** 17 else "relative")
-        sampling = md.get("imu_sampling") or imu_ch[2].metadata.get("sampling") or "instantaneous"
-        if sampling not in ("instantaneous", "average"):
-            raise LogError(path, "metadata 'insgps'", f"bad imu_sampling {sampling!r}")
-        rel = lambda s: (s - t0) / 1e9  # noqa: E731
-        imu = Imu(t=rel(st), gyro=d["angular_velocity"] * _FLIP, accel=d["linear_acceleration"] * _FLIP,
-                  sampling=sampling)
-
-        gps = None
-        fix = _first(schemas, channels, SCHEMA_FIX)
-        if fix is not None:
-            record = f"channel {fix[2].topic}"
-            lt, d = _channel(col, fix, SCHEMA_FIX)
-            if len(lt):
-                st, d, _ = _order(d.pop("stamp"), lt, d)
-                good = d["status"] >= 0
-                if (~good).any():
-                    meta["gps_dropped_no_fix"] = int((~good).sum())
-                st = st[good]
-                d = {k: v[good] for k, v in d.items()}
-                m = len(st)
-                pc = cov_ned_to_enu(d["position_covariance"].reshape(m, 3, 3))
-                pc[d["position_covariance_type"] == 0] = np.nan
-                pos_cov = pc if (d["position_covariance_type"] != 0).any() else None
-                vel = vel_cov = None
-                vch = _first(schemas, channels, SCHEMA_VEL)
-                if vch is not None:
-                    record = f"channel {vch[2].topic}"
-                    vlt, vd = _channel(col, vch, SCHEMA_VEL)
-                    vel = np.full((m, 3), np.nan)
-                    vel_cov = np.full((m, 3, 3), np.nan)
-                    if len(vlt):
-                        vst, vd, _ = _order(vd.pop("stamp"), vlt, vd)
-                        idx = np.searchsorted(st, vst)
-                        hit = (idx < m) & (st[np.minimum(idx, m - 1)] == vst)
-                        vel[idx[hit]] = ned_to_enu(vd["linear"][hit])
-                        vel_cov[idx[hit]] = cov_ned_to_enu(vd["covariance"].reshape(-1, 6, 6)[hit, :3, :3])
-                        if (~hit).any():
-                            warnings.append(f"{int((~hit).sum())} GPS velocity messages without a fix at the same stamp ignored")
-                gps = Gps(t=rel(st), lat=np.radians(d["latitude"]), lon=np.radians(d["longitude"]),
-                          h=d["altitude"], pos_cov=pos_cov, vel=vel, vel_cov=vel_cov)
-
-        mag = None
-        mch = _first(schemas, channels, SCHEMA_MAG)
-        if mch is not None:
-            record = f"channel {mch[2].topic}"
-            lt, d = _channel(col, mch, SCHEMA_MAG)
-            if len(lt):
-                st, d, _ = _order(d.pop("stamp"), lt, d)
-                mag = Mag(t=rel(st), field=d["magnetic_field"] * _FLIP)
-
-        truth = None
-        tch = _first(schemas, channels, SCHEMA_TRUTH)
-        if tch is not None:
-            record = f"channel {tch[2].topic}"
-            lt, cols = _channel(col, tch, SCHEMA_TRUTH)
-            if len(lt):
-                truth = _truth_from_cols(cols, lt, rel, path, record)
-    except LogError:
-        raise
-    except (struct.error, ValueError, EOFError, KeyError, TypeError, IndexError, AttributeError) as e:
-        raise LogError(path, record, f"cannot decode: {type(e).__name__}: {e}") from None
-    conv = "MCAP (ROS REP-103): body FLU -> FRD (x, -y, -z), ENU -> NED, lat/lon deg -> rad"
-    meta.setdefault("conversions", [])
-    if conv not in meta["conversions"]:
-        meta["conversions"] = list(meta["conversions"]) + [conv]
-    if warnings:
-        meta["warnings"] = list(meta.get("warnings", [])) + warnings
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0, time_base=time_base, meta=meta)
-
-
-def _truth_from_cols(cols, lt, rel, path, record) -> Truth:
-    def c(*p):
-        if p not in cols:
-            raise LogError(path, record, f"truth field {'.'.join(p)} missing")
-        return np.asarray(cols[p], dtype=float) if p[0] != "timestamp" else np.asarray(cols[p], np.int64)
-    stamp = c("timestamp", "sec") * 1_000_000_000 + c("timestamp", "nsec")
-    d = {"lat": c("latitude"), "lon": c("longitude"), "h": c("altitude"),
-         "vel": np.column_stack([c("velocity_ned", k) for k in ("north", "east", "down")]),
-         "quat": np.column_stack([c("orientation", k) for k in "wxyz"])}
-    for name in ("bias_accel", "bias_gyro"):
-        if all((name, k) in cols for k in "xyz"):
-            d[name] = np.column_stack([c(name, k) for k in "xyz"])
-    st, d, _ = _order(stamp, np.asarray(lt, np.int64), d)
-    return Truth(t=rel(st), lat=np.radians(d["lat"]), lon=np.radians(d["lon"]), h=np.array(d["h"]), vel=d["vel"],
-                 quat=d["quat"], bias_accel=d.get("bias_accel"), bias_gyro=d.get("bias_gyro"))
