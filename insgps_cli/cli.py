@@ -364,7 +364,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         from .export import check_export_dir
 
         check_export_dir(export_dir, names, export_format, force)
+    t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
+    timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
+              "recording_s": 0.0}
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
@@ -412,6 +415,8 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         t1 = time.monotonic()
         res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
         res.meta["wall_time_s"] = time.monotonic() - t1
+        timing["estimators_s"] += res.meta["wall_time_s"]
+        t1 = time.monotonic()
         es = metrics.error_series(res, log.truth) if log.truth is not None else None
         s = metrics.summarize(res, es)
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
@@ -426,11 +431,14 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                 s["outages"] = metrics.outage_drift(res, windows, *ref)
                 s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
         summaries.append(s)
+        timing["statistics_s"] += time.monotonic() - t1
         if export_dir:
             from .export import export_result
 
+            t1 = time.monotonic()
             for p in export_result(res, log, export_dir, export_format, force=force):
                 click.echo(f"wrote {p}")
+            timing["export_s"] += time.monotonic() - t1
         # statistics done (full rate): keep only what the recording shows, so that memory holds
         # one estimator's full-rate error series at a time
         if rrd:
@@ -453,9 +461,12 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                  "preset": preset_name, "init": init.method}
         if "seed" in log.meta:
             props["seed"] = int(log.meta["seed"])
+        t1 = time.monotonic()
         write_recording(rrd, log, results, errors=errs, props=props,
                         max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
+        timing["recording_s"] = time.monotonic() - t1
         click.echo(f"wrote {rrd}  (open it with: rerun {rrd})")
+    summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
     if summary_json:
         from .io.atomic import atomic_output
 

@@ -57,9 +57,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "use_receiver_covariance": ("bool", "", "use the covariance the log carries when it has one"),
         "lever_arm": ("vec", "m", "IMU -> antenna lever arm in body axes (F, R, D)"),
         "gate_probability": ("num", "", "chi-square gate probability (0 = no gating)"),
-        "gate_reset_after": ("num", "", "after this many consecutive fixes rejected by the gate, the next one is used "
-                             "with P scaled up so that its NIS equals the gate (the filter re-converges instead of "
-                             "locking itself out); 0 = never"),
+        "gate_reset_after": ("num", "", "closed loop: after this many consecutive fixes rejected by the gate, the next one is used "
+                             "with the position/velocity variance raised by its innovation and the attitude variance by "
+                             "NIS/gate (the filter re-converges instead of locking itself out); 0 = never"),
         "min_sigma_pos": ("vec", "m", "floor on the receiver's position sigma (N, E, D); 0 = none"),
         "min_sigma_vel": ("vec", "m/s", "floor on the receiver's velocity sigma (N, E, D); 0 = none"),
         "use_velocity": ("bool", "", "use the GPS velocity as well as the position"),

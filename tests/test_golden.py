@@ -15,7 +15,7 @@ from goldens import ATOL, CASES, GOLDEN, RTOL, log_path
 from insgps_cli.cli import main
 from make_goldens import golden_series
 
-SKIP_KEYS = {"wall_time_s", "log", "insgps"}
+SKIP_KEYS = {"wall_time_s", "log", "insgps", "timing"}
 
 
 def _run(args):

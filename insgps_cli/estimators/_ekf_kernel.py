@@ -535,7 +535,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
             break
         nis_first = nis
         # gate recovery (ekf.run_filter): after gate[7] consecutive rejections P is inflated and the fix used
-        if not (nis > gate[m] and gate[7] > 0
+        if not (feedback and nis > gate[m] and gate[7] > 0
                 and _consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
             break
         forced = True

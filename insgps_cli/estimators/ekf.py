@@ -299,7 +299,9 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
                 # (position, velocity: z[r] measures state r) may be off by their innovation, P[r, r] +=
                 # nu_r^2, and use the fix; attitude and biases keep their covariance (scaling all of P
                 # throws the position jump into them through the correlations)
-                if not (nis > gate[m] and gate[7] > 0
+                # (closed loop only: the open loop's reference INS is never corrected, so its growing
+                # innovations are the honest result and the gate keeps them out)
+                if not (feedback and nis > gate[m] and gate[7] > 0
                         and consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
                     break
                 forced = True

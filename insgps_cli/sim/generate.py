@@ -137,9 +137,21 @@ def physical_tuning(meta: dict, imu_data=None) -> dict | None:
     for k, floor in (("gyro_turn_on_bias", 0.01), ("accel_turn_on_bias", 0.01)):
         v = np.maximum(np.asarray(imu[k], dtype=float), floor)
         imu[k] = v.tolist() if v.ndim else float(v)
-    for k in ("gyro_bias_tau", "accel_bias_tau"):
-        v = np.asarray(imu[k], dtype=float)
-        imu[k] = v.tolist() if v.ndim else float(v)
+    # One bias state carries both the turn-on bias (a random constant) and the Gauss-Markov
+    # instability. As a first-order Markov state with the instability's tau it would let P of the
+    # turn-on part decay as exp(-2t/tau) while the true bias does not (measured in Monte Carlo, 100 x
+    # 600 s tactical: 80 % of the NEES epochs inside the band, the bias blocks rising late). So: tau =
+    # inf (random constant + random walk) with the instability's PSD 2 BI^2 / tau as extra random walk,
+    # exact for t << tau and conservative by at most 2.3x in the instability's variance at t = tau.
+    for kind, to_rw in (("gyro", math.sqrt(2.0) * 60.0), ("accel", math.sqrt(2.0) * 60.0 * 3600.0 * sensors.MG)):
+        bi = np.asarray(imu[f"{kind}_bias_instability"], dtype=float)
+        tau = np.asarray(imu[f"{kind}_bias_tau"], dtype=float)
+        finite = np.isfinite(tau) & (tau > 0)
+        rw_gm = np.where(finite, bi * to_rw / np.sqrt(np.where(finite, tau, 1.0)), 0.0)
+        rw = np.hypot(np.asarray(imu[f"{kind}_bias_rw"], dtype=float), rw_gm)
+        imu[f"{kind}_bias_rw"] = rw.tolist() if rw.ndim else float(rw)
+        imu[f"{kind}_bias_instability"] = 0.0
+        imu[f"{kind}_bias_tau"] = math.inf
     gps = {}
     g = meta.get("gps_spec")
     if isinstance(g, dict):
