@@ -31,6 +31,24 @@ _LAZY = {
 }
 
 
+def _fixed_mmap_threshold(nbytes: int = 8 << 20) -> None:
+    """glibc raises its mmap threshold (up to 32 MB) each time a large block is freed, after which
+    the tens-of-MB numpy arrays of one estimator come from the heap and their memory is not given
+    back when freed: the peak then grows with every estimator run. A fixed 8 MB threshold keeps
+    the large arrays in their own mappings (returned to the system on free) while the reader's
+    chunk-sized buffers stay on the heap (1 MB made the read 2 s slower: page faults). Measured on
+    1 h at 200 Hz with ins + ekf-closed + ogg: peak RSS 993 -> 949 MB. No-op off glibc."""
+    if not sys.platform.startswith("linux") or os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, int(nbytes))      # M_MMAP_THRESHOLD (setting it disables the dynamic rule)
+    except (OSError, AttributeError):
+        pass
+
+
 class _Group(click.Group):
     """Every user-facing failure is one line on stderr and an exit code, never a traceback."""
 
@@ -51,6 +69,7 @@ class _Group(click.Group):
         return cmd
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        _fixed_mmap_threshold()
         try:
             rv = super().main(args=args, prog_name=prog_name or "insgps", complete_var=complete_var,
                               standalone_mode=False, **extra)
@@ -446,8 +465,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
             if es is not None:
                 errs[n] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
+            from .recording import decimate_result
+
             res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
-            results.append(res)
+            results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
         del es, res
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "estimators": summaries}

@@ -50,6 +50,8 @@ def truth_at(truth: Truth, t: np.ndarray):
     out = {}
     if np.all(exact):
         i = idx
+        if len(idx) and idx[-1] - idx[0] == len(idx) - 1 and (len(idx) < 2 or bool(np.all(np.diff(idx) == 1))):
+            i = slice(int(idx[0]), int(idx[-1]) + 1)     # the same epochs in order: views, not copies
         out = {"lat": truth.lat[i], "lon": truth.lon[i], "h": truth.h[i], "vel": truth.vel[i], "quat": truth.quat[i],
                "bias_accel": None if truth.bias_accel is None else truth.bias_accel[i],
                "bias_gyro": None if truth.bias_gyro is None else truth.bias_gyro[i]}

@@ -160,6 +160,11 @@ class _Writer:
         self.series[path] = v.shape[1]
         return len(t_ns)
 
+    def flush(self):
+        """Wait until what was sent is encoded and written: bounds the SDK's queue (on 1 h at
+        200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
+        self.rec.flush()
+
     def decimate(self, t, *arrays):
         """(t_ns, *arrays) strided for display; arrays may be None."""
         s = _stride(t, self.max_rate_hz)
@@ -190,6 +195,31 @@ def decimate_errors(es, max_rate_hz):
         if not f.name.startswith("nees") and isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n:
             kw[f.name] = np.ascontiguousarray(v[::s])
     return dataclasses.replace(es, display_strided=True, **kw)
+
+
+def decimate_result(res, max_rate_hz):
+    """A copy of an estimator Result with its per-epoch series strided for display exactly as
+    :func:`write_recording` would stride them (``extra`` series too; innovations, at the fix
+    epochs, kept), so that the caller keeps only what the recording shows once the full-rate
+    statistics are done. The recording then finds nothing left to stride."""
+    import dataclasses
+
+    t = getattr(res, "t", None)
+    if t is None or len(t) < 2 or not dataclasses.is_dataclass(res):
+        return res
+    s = _stride(t, max_rate_hz)
+    if s == 1:
+        return res
+    n = len(t)
+    kw = {}
+    for f in dataclasses.fields(res):
+        v = getattr(res, f.name)
+        if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n:
+            kw[f.name] = np.ascontiguousarray(v[::s])
+    if isinstance(res.extra, dict):
+        kw["extra"] = {k: (np.ascontiguousarray(v[::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n
+                           else v) for k, v in res.extra.items()}
+    return dataclasses.replace(res, **kw)
 
 
 def _err_stride(es, max_rate_hz) -> int:
@@ -357,6 +387,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
         inn = getattr(r, "innovations", None)
         if inn is not None and len(getattr(inn, "t", ())):
             _write_innovations(w, en, r.name, c, inn)
+        w.flush()
 
     # ---- observer series (ṽ, r̂₂, |σ|, Q̃) -----------------------------------------------------
     for en, r in est:
@@ -371,6 +402,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
                 continue
             c = colors.get(name, PALETTE[0])
             _write_errors(w, entity_name(name), name, c, es)
+            w.flush()
         # one entity per estimator and angle, for the "Attitude comparison" tab
         for name, es in errors.items():
             att = None if es is None else _arr(_get(es, "att"), 3)
