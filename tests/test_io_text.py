@@ -694,3 +694,150 @@ def test_unit_aliases():
     assert f("m", "k", "rate", "DEG/S") == pytest.approx(math.pi / 180)
     with pytest.raises(ConfigError, match="unknown unit 'G'"):
         f("m", "k", "accel", "G")         # G is gauss, not g
+
+
+# ------------------------------------------------------------------------------------------------
+# reference mappings ([truth] and/or [gps], no [imu]): read_reference_streams
+def _ref_files(folder, n=30):
+    """truth.csv (Unix time, 10 Hz, from 2 s after the first fix) and gps.csv (GPS week + seconds, 1 Hz)."""
+    from insgps_cli.timebase import unix_to_gps_ns, week_sow_from_gps_ns
+
+    u0 = unix_ns_from_calendar(2024, 3, 1, 12, 0, 0.0) // NS
+    tu = u0 + 2.0 + 0.1 * np.arange(n)
+    rpy = np.column_stack([np.full(n, 1.0), np.full(n, -2.0), np.linspace(10, 40, n)])
+    write_csv(folder / "truth.csv", [tu, np.full(n, 47.0), np.full(n, 8.0), np.full(n, 400.0), np.zeros((n, 3)), rpy],
+              header=["unix", "lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw"])
+    g0 = unix_to_gps_ns(u0 * NS)
+    week, sow0 = week_sow_from_gps_ns(g0)
+    m = 6
+    write_csv(folder / "gps.csv", [np.full(m, week), sow0 + np.arange(m), np.full(m, 47.0), np.full(m, 8.0),
+                                   np.full(m, 401.0), np.full(m, 1.5), np.full(m, 3.0)],
+              header=["week", "sow", "lat", "lon", "h", "sh", "sv"])
+    return g0
+
+
+_REF_MAP = """
+[truth]
+{tfile}frame = "NED"
+columns = {{ lat = "lat", lon = "lon", h = "h", vel = ["vn", "ve", "vd"], euler = ["roll", "pitch", "yaw"] }}
+units = {{ euler = "deg" }}
+time = {{ column = "unix", base = "unix" }}
+[gps]
+{gfile}columns = {{ lat = "lat", lon = "lon", h = "h", sigma_pos = ["sh", "sv"] }}
+time = {{ column = "sow", week = "week", base = "gps" }}
+"""
+
+
+def test_reference_streams_time_origin_bases_and_files(tmp_path):
+    from insgps_cli.io.mapped import read_reference_streams
+
+    g0 = _ref_files(tmp_path)
+    mp = tmp_path / "ref.toml"
+    mp.write_text(_REF_MAP.format(tfile='file = "truth.csv"\n', gfile='file = "gps.csv"\n'))
+    for log in (tmp_path, mp):            # LOG a folder, or the mapping itself
+        truth, gps, t0, tb, meta = read_reference_streams(log, mp)
+        assert tb == "gps" and t0 == g0                   # the first epoch of the streams read: the first fix
+        np.testing.assert_allclose(gps.t, np.arange(6.0), atol=1e-9)
+        np.testing.assert_allclose(truth.t, 2.0 + 0.1 * np.arange(30), atol=1e-6)   # unix -> GPST (leap seconds)
+        np.testing.assert_allclose(np.degrees(truth.lat), 47.0)
+        ref = Rotation.from_euler("ZYX", [10.0, -2.0, 1.0], degrees=True).as_matrix()
+        np.testing.assert_allclose(quat_to_dcm(truth.quat[0]), ref, atol=1e-12)
+        np.testing.assert_allclose(np.sqrt(np.diagonal(gps.pos_cov[0])), [1.5, 1.5, 3.0])
+        assert meta["truth_has"] == {"velocity": True, "attitude": True} and meta["format"] == "mapped"
+        assert any("time bases" in c and "-> gps" in c for c in meta["conversions"])
+        assert {s["role"] for s in meta["streams"]} >= {"truth", "gps"}
+    # LOG a data file: a stream without file reads it (each with its own time)
+    mp.write_text(_REF_MAP.format(tfile="", gfile='file = "gps.csv"\n'))
+    truth, gps, t0, tb, meta = read_reference_streams(tmp_path / "truth.csv", mp)
+    assert len(truth.t) == 30 and len(gps.t) == 6 and t0 == g0
+    # ... but not when LOG is a folder or the mapping
+    with pytest.raises(ConfigError, match=r"key 'truth.file': required when LOG is a folder or the mapping itself"):
+        read_reference_streams(tmp_path, mp)
+    # position only: attitude and velocity NaN, and meta says so
+    mp.write_text('[truth]\nfile = "truth.csv"\ncolumns = { lat = 1, lon = 2, h = 3 }\nheader = true\n'
+                  'time = { column = 0, base = "unix" }\n')
+    truth, gps, t0, tb, meta = read_reference_streams(tmp_path, mp)
+    assert gps is None and tb == "unix" and np.isnan(truth.quat).all() and np.isnan(truth.vel).all()
+    assert meta["truth_has"] == {"velocity": False, "attitude": False} and truth.t[0] == 0.0
+    assert t0 == (unix_ns_from_calendar(2024, 3, 1, 12, 0, 0.0) // NS + 2) * NS
+    # but read_log (a log for replay) still needs an [imu]
+    with pytest.raises(ConfigError, match=r"key 'imu': missing: a mapping needs an \[imu\] table"):
+        read_log(tmp_path, mapping=mp)
+
+
+def test_reference_streams_with_imu_table_and_rtklib_pos(tmp_path):
+    """With [imu], a stream without file shares the IMU's file, layout and time; the IMU itself is not read.
+    A [gps] from an RTKLIB .pos file works alone too."""
+    from insgps_cli.io.mapped import read_reference_streams
+
+    n = 20
+    write_csv(tmp_path / "all.csv", [np.arange(n) * 0.1, np.full((n, 6), np.nan), np.full(n, 47.0), np.full(n, 8.0),
+                                     np.full(n, 400.0)], header=[f"c{i}" for i in range(10)])
+    (tmp_path / "m.toml").write_text(_imu_mapping("""
+[truth]
+columns = { lat = 7, lon = 8, h = 9 }
+""", imu=_imu_mapping().replace('file = "imu.csv"', 'file = "all.csv"\nheader = true')))
+    truth, gps, t0, tb, meta = read_reference_streams(tmp_path, tmp_path / "m.toml")
+    assert len(truth.t) == n and tb == "relative" and t0 == 0 and meta["not_read"] == ["imu"]
+    with pytest.raises(LogError, match=r"\[imu\]: 20 of 20 rows have empty or non-finite values"):
+        read_log(tmp_path, mapping=tmp_path / "m.toml")      # the replay reader does read the (empty) IMU
+    # an RTKLIB .pos [gps] alone, with a time offset
+    write_pos(tmp_path / "sol.pos", [f"2025/07/08 19:34:{18 + k:02d}.000" for k in range(5)])
+    first = gps_ns_from_calendar(2025, 7, 8, 19, 34, 18.0)
+    (tmp_path / "p.toml").write_text('[gps]\nformat = "rtklib-pos"\nfile = "sol.pos"\ntime = { offset = 0.5 }\n')
+    truth, gps, t0, tb, meta = read_reference_streams(tmp_path / "p.toml", tmp_path / "p.toml")
+    assert truth is None and tb == "gps" and len(gps.t) == 5
+    assert t0 == first + NS // 2 and gps.t[0] == 0.0 and meta["format"] == "mapped"
+    np.testing.assert_allclose(gps.t, np.arange(5.0), atol=1e-9)
+
+
+@pytest.mark.parametrize("toml,exc,msg", [
+    ('[mag]\nfile = "truth.csv"\ncolumns = { field = [1, 2, 3] }\nunits = { field = "uT" }\n'
+     'time = { column = 0, base = "unix" }\n', ConfigError, "needs a [truth] or a [gps] table"),
+    ('[truth]\nfile = "truth.csv"\ncolumns = { lat = "lat", lon = "lon", h = "h" }\n', ConfigError,
+     "key 'truth.time': missing: [truth] reads truth.csv, and the mapping has no [imu]"),
+    ('[truth]\nfile = "truth.csv"\nbogus = 1\ncolumns = { lat = "lat", lon = "lon", h = "h" }\n', ConfigError,
+     "key 'truth.bogus': unknown key"),
+    ('[truth]\nfile = "truth.csv"\nframe = "NED"\ncolumns = { lat = "lat", lon = "lon", h = "h", euler = ["roll", '
+     '"pitch", "yaw"] }\nunits = { euler = "degrees" }\ntime = { column = "unix", base = "unix" }\n', ConfigError,
+     "key 'truth.units.euler': unknown unit 'degrees'"),
+    ('[truth]\nfile = "truth.csv"\ncolumns = { lat = "lat", lon = "lon", h = "height" }\n'
+     'time = { column = "unix", base = "unix" }\n', ConfigError, "key 'truth.columns.h': column 'height' is not in"),
+    ('[truth]\nfile = "missing.csv"\ncolumns = { lat = "lat", lon = "lon", h = "h" }\n'
+     'time = { column = "unix", base = "unix" }\n', LogError, "missing.csv: no such file"),
+    ('[gps]\nfile = "gps.csv"\ncolumns = { lat = "lat", lon = "lon", h = "h" }\ntime = { column = "sow", base = '
+     '"relative" }\n[truth]\nfile = "truth.csv"\ncolumns = { lat = "lat", lon = "lon", h = "h" }\n'
+     'time = { column = "unix", base = "unix" }\n', ConfigError, "cannot be put on the same scale as the [truth]"),
+])
+def test_reference_streams_errors(tmp_path, toml, exc, msg):
+    from insgps_cli.io.mapped import read_reference_streams
+
+    _ref_files(tmp_path)
+    mp = tmp_path / "bad.toml"
+    mp.write_text(toml)
+    with pytest.raises(exc) as e:
+        read_reference_streams(tmp_path, mp)
+    s = str(e.value)
+    assert msg in s and "\n" not in s, s
+    assert s.startswith(str(mp) if exc is ConfigError else str(tmp_path)), s
+
+
+def test_reference_streams_bad_data_line(tmp_path):
+    from insgps_cli.io.mapped import read_reference_streams
+
+    _ref_files(tmp_path)
+    lines = (tmp_path / "truth.csv").read_text().splitlines()
+    lines[4] = lines[4].replace("47.0", "north", 1)
+    (tmp_path / "truth.csv").write_text("\n".join(lines) + "\n")
+    mp = tmp_path / "m.toml"
+    mp.write_text('[truth]\nfile = "truth.csv"\ncolumns = { lat = "lat", lon = "lon", h = "h" }\n'
+                  'time = { column = "unix", base = "unix" }\n')
+    with pytest.raises(LogError, match=r"truth\.csv \(line 5\): column 'lat': 'north' is not a number"):
+        read_reference_streams(tmp_path, mp)
+    mp.write_text(mp.read_text().replace('[truth]\n', '[truth]\non_bad_row = "drop"\n'))
+    truth, _g, _t0, _tb, meta = read_reference_streams(tmp_path, mp)
+    assert len(truth.t) == 29 and any("1 unreadable [truth] lines dropped" in w for w in meta["warnings"])
+    # latitude in the wrong unit
+    mp.write_text(mp.read_text().replace("[truth]\n", '[truth]\nunits = { lat = "rad" }\n'))
+    with pytest.raises(LogError, match=r"truth\.csv \(line 2\): \[truth\] latitude/longitude out of range"):
+        read_reference_streams(tmp_path, mp)

@@ -469,3 +469,154 @@ def test_generic_csv_through_a_mapping(roundtrip, tmp_path):
     assert g["window"]["epochs"] == 121 and "attitude_deg" not in g["errors"]
     assert 0.5 < g["errors"]["position_m"]["horizontal"]["rms"] < 10        # the simulated GNSS noise (2 m)
     assert "velocity not scored" in res.stdout or "velocity_mps" in g["errors"]
+
+
+# ------------------------------------------------------------------------------------------------
+# reference-only mappings (no [imu]): insgps_cli.io.mapped.read_reference_streams
+def _export_table(path):
+    """An export CSV as {column: float array} (comment lines skipped)."""
+    lines = [ln for ln in Path(path).read_text().splitlines() if ln and not ln.startswith("#")]
+    names = lines[0].split(",")
+    data = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+    return {n: data[:, j] for j, n in enumerate(names)}
+
+
+def _write_table(path, header, cols, delim=","):
+    arr = np.column_stack(cols)
+    path.write_text(delim.join(header) + "\n" + "\n".join(delim.join(repr(float(x)) for x in r) for r in arr) + "\n")
+    return path
+
+
+_REF_TRUTH = """version = 1
+name = "reference only"
+[truth]
+{file}frame = "NED"
+[truth.columns]
+lat = "Latitude"
+lon = "lon_deg"
+h = "alt_m"
+vel = ["vn", "ve", "vd"]
+euler = ["roll", "pitch", "yaw"]
+[truth.units]
+euler = "deg"
+[truth.time]
+column = "t"
+base = "relative"
+"""
+
+
+@pytest.fixture(scope="module")
+def export_ref(roundtrip, tmp_path_factory):
+    """ekf-closed.csv of the replay rewritten as a foreign CSV (other column names, a [unit] suffix)."""
+    d = tmp_path_factory.mktemp("export_ref")
+    x = _export_table(roundtrip / "out" / "ekf-closed.csv")
+    (d / "data").mkdir()
+    _write_table(d / "data" / "ref.csv", ["t", "Latitude [deg]", "lon_deg", "alt_m", "vn", "ve", "vd", "roll", "pitch",
+                                          "yaw"],
+                 [x[k] for k in ("time", "lat", "lon", "h", "v_N", "v_E", "v_D", "roll", "pitch", "yaw")])
+    return d
+
+
+def _all_max(errors):
+    return {(k, a): v["max"] for k, g in errors.items() for a, v in g.items()}
+
+
+@pytest.mark.parametrize("how", ["folder", "mapping-as-ref", "data-file"])
+def test_reference_only_mapping_against_its_export_is_zero(roundtrip, export_ref, tmp_path, how):
+    sol = roundtrip / "out" / "ekf-closed.csv"
+    if how == "folder":          # file relative to the folder REF
+        (tmp_path / "r.toml").write_text(_REF_TRUTH.format(file='file = "ref.csv"\n'))
+        args = ("-r", export_ref / "data", "--mapping", tmp_path / "r.toml")
+    elif how == "mapping-as-ref":   # REF is the mapping: file relative to it, recognised without --mapping
+        (tmp_path / "r.toml").write_text(_REF_TRUTH.format(file=f'file = "{export_ref / "data" / "ref.csv"}"\n'))
+        args = ("-r", tmp_path / "r.toml")
+    else:                        # REF is the data file, the stream has no file
+        (tmp_path / "r.toml").write_text(_REF_TRUTH.format(file=""))
+        args = ("-r", export_ref / "data" / "ref.csv", "--mapping", tmp_path / "r.toml")
+    ok("score", sol, *args, "--summary-json", tmp_path / "z.json")
+    z = json.loads((tmp_path / "z.json").read_text())
+    assert z["reference"]["kind"] == "truth of the mapped log"
+    assert z["reference"]["has"] == ["velocity", "attitude"] and z["reference"]["epochs"] == 12001
+    assert z["window"]["epochs"] == 12001 and z["alignment"]["at"] == "solution"
+    mx = _all_max(z["errors"])
+    assert {k for k, _a in mx} == {"position_m", "velocity_mps", "attitude_deg"}
+    assert all(v < 1e-6 for v in mx.values()), mx
+    assert not any("not scored" in n for n in z["notes"])
+    # and a mapping that does have an [imu] table gives the same reference (its IMU is not read)
+    if how == "folder":
+        (tmp_path / "i.toml").write_text(_MAPPING.replace('file = "imu.csv"', 'file = "no-such-imu.csv"')
+                                         + _REF_TRUTH.format(file='file = "ref.csv"\n').replace("version = 1\n", "")
+                                         .replace('name = "reference only"\n', ""))
+        ok("score", sol, "-r", export_ref / "data", "--mapping", tmp_path / "i.toml", "--summary-json",
+           tmp_path / "i.json")
+        assert _all_max(json.loads((tmp_path / "i.json").read_text())["errors"]) == mx
+
+
+def test_position_only_truth_mapping(roundtrip, export_ref, tmp_path):
+    sol = roundtrip / "out" / "ekf-closed.csv"
+    text = _REF_TRUTH.format(file='file = "ref.csv"\n')
+    text = text.replace('frame = "NED"\n', "").replace('vel = ["vn", "ve", "vd"]\n', "")
+    text = text.replace('euler = ["roll", "pitch", "yaw"]\n', "").replace('[truth.units]\neuler = "deg"\n', "")
+    (tmp_path / "p.toml").write_text(text)
+    res = ok("score", sol, "-r", export_ref / "data", "--mapping", tmp_path / "p.toml", "--summary-json",
+             tmp_path / "p.json")
+    p = json.loads((tmp_path / "p.json").read_text())
+    assert set(p["errors"]) == {"position_m"} and p["reference"]["has"] == []
+    assert all(v < 1e-6 for v in _all_max(p["errors"]).values())
+    assert "attitude not scored (reference has none)" in p["notes"]
+    assert "velocity not scored (reference has none)" in p["notes"]
+    assert "attitude not scored" in res.stdout
+    assert any("[truth] has no attitude columns" in n for n in p["notes"])
+
+
+def test_gps_only_mapping_with_sigmas(roundtrip, tmp_path):
+    """[gps] only (lat/lon/h, 3 sigmas North-East-Up, whitespace-separated): the same position errors as
+    the GNSS of the full CSV log read through a mapping with [imu], and the sigmas are used."""
+    from insgps_cli.io import read_log, write_log
+
+    write_log(read_log(roundtrip / "log.mcap"), tmp_path / "csvlog")
+    lines = (tmp_path / "csvlog" / "gps.csv").read_text().splitlines()
+    names = lines[0].split(",")
+    arr = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+    g = {n: arr[:, j] for j, n in enumerate(names)}
+    (tmp_path / "fixes").mkdir()
+    _write_table(tmp_path / "fixes" / "fixes.txt", ["sec", "lat", "lon", "hgt", "sdn", "sde", "sdu"],
+                 [g["t"], g["lat"], g["lon"], g["h"], np.sqrt(g["cov_nn"]), np.sqrt(g["cov_ee"]),
+                  np.sqrt(g["cov_dd"])], delim=" ")
+    (tmp_path / "gps.toml").write_text("""
+[gps]
+file = "fixes.txt"
+delimiter = "whitespace"
+frame = "NEU"
+columns = { lat = "lat", lon = "lon", h = "hgt", sigma_pos = ["sdn", "sde", "sdu"] }
+time = { column = "sec", base = "relative" }
+""")
+    (tmp_path / "g.toml").write_text(_MAPPING + _GPS)
+    sol = roundtrip / "out" / "ekf-closed.csv"
+    ok("score", sol, "-r", tmp_path / "fixes", "--mapping", tmp_path / "gps.toml", "--summary-json", tmp_path / "a.json")
+    ok("score", sol, "-r", tmp_path / "csvlog", "--mapping", tmp_path / "g.toml", "--summary-json", tmp_path / "b.json")
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert a["reference"]["kind"] == "GNSS positions of the mapped file" and a["alignment"]["at"] == "reference"
+    assert a["reference"]["has"] == ["sigmas"] and a["window"]["epochs"] == b["window"]["epochs"] == 121
+    for ax in ("N", "E", "D", "horizontal", "3d"):
+        assert a["errors"]["position_m"][ax]["rms"] == pytest.approx(b["errors"]["position_m"][ax]["rms"], rel=1e-9)
+    assert 0.5 < a["errors"]["position_m"]["horizontal"]["rms"] < 10
+    assert "attitude_deg" not in a["errors"] and "velocity_mps" not in a["errors"]
+    # the reference's sigmas (2, 2, 4 m) read in N-E-Up are NED sigmas of the same size
+    from insgps_cli.io.reference import read_reference as rr
+
+    ref = rr(tmp_path / "fixes", mapping=tmp_path / "gps.toml")
+    np.testing.assert_allclose(ref.sigma_pos, np.tile([2.0, 2.0, 4.0], (121, 1)), rtol=1e-12)
+    # --gps-quality needs a quality column; --imu-frame does not apply to a reference mapping
+    fails(EXIT_USAGE, "score", sol, "-r", tmp_path / "fixes", "--mapping", tmp_path / "gps.toml", "--gps-quality", "1",
+          needles=("--gps-quality does not apply", "maps no quality column"))
+    fails(EXIT_USAGE, "score", sol, "-r", tmp_path / "fixes", "--mapping", tmp_path / "gps.toml", "--imu-frame", "flu",
+          needles=("--imu-frame does not apply",))
+
+
+def test_replay_on_a_mapping_without_imu_is_one_line(export_ref, tmp_path):
+    (tmp_path / "r.toml").write_text(_REF_TRUTH.format(file=f'file = "{export_ref / "data" / "ref.csv"}"\n'))
+    for args in (("replay", tmp_path / "r.toml", "-e", "ins", "--no-recording"),
+                 ("replay", export_ref / "data", "--mapping", tmp_path / "r.toml", "-e", "ins", "--no-recording"),
+                 ("inspect", tmp_path / "r.toml")):
+        fails(EXIT_USAGE, *args, needles=("r.toml", "key 'imu'", "missing: a mapping needs an [imu] table"))

@@ -127,12 +127,13 @@ class Stream:
     unit_names: dict = field(default_factory=dict)
     time: dict | None = None
     time_inherited: bool = False
+    sparse: bool = False            # shares another stream's file (rows with empty fields dropped silently)
 
 
 class _Mapping:
     """A validated mapping document."""
 
-    def __init__(self, mp: Path, doc: dict):
+    def __init__(self, mp: Path, doc: dict, require_imu: bool = True):
         self.mp = mp
         self.doc = doc
         if not isinstance(doc, dict):
@@ -145,7 +146,7 @@ class _Mapping:
         for k in ("name", "description"):
             if k in doc and not isinstance(doc[k], str):
                 raise ConfigError(mp, k, "must be a string")
-        if "imu" not in doc:
+        if "imu" not in doc and require_imu:
             raise ConfigError(mp, "imu", "missing: a mapping needs an [imu] table")
         self.streams: dict[str, Stream] = {}
         for role in ("imu", "gps", "mag", "truth"):
@@ -635,20 +636,45 @@ def _diag_cov(sig, frame_m, lat, lon):
     return np.einsum("ij,mjk,lk->mil", frame_m, cov, frame_m)
 
 
-def sniff(path: Path) -> bool:
-    """A .toml file with an [imu] table that names a file."""
-    if path.is_dir() or path.suffix.lower() != ".toml":
-        return False
+def _toml_doc(path) -> dict | None:
+    """The TOML document of a small ``.toml`` file, or None (a sniffer: never raises)."""
+    p = Path(path)
+    if p.is_dir() or p.suffix.lower() != ".toml":
+        return None
     try:
-        if path.stat().st_size > 1 << 20:
-            return False
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        if p.stat().st_size > 1 << 20:
+            return None
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _names_file(doc, role) -> bool:
+    return isinstance(doc.get(role), dict) and "file" in doc[role]
+
+
+def sniff(path: Path) -> bool:
+    """A .toml file with an [imu] table that names a file, or without [imu] but with a [gps] or [truth]
+    table that names one (a reference mapping: read() then says that a log needs an [imu] table)."""
+    doc = _toml_doc(path)
+    if doc is None:
         return False
-    return isinstance(doc.get("imu"), dict) and "file" in doc["imu"]
+    if "imu" in doc:
+        return _names_file(doc, "imu")
+    return _names_file(doc, "gps") or _names_file(doc, "truth")
 
 
-def load_mapping(mp) -> _Mapping:
+def sniff_reference(path) -> bool:
+    """A .toml mapping that :func:`read_reference_streams` reads as LOG itself: its [imu], [gps] or
+    [truth] names a file."""
+    doc = _toml_doc(path)
+    return doc is not None and any(_names_file(doc, r) for r in ("imu", "gps", "truth"))
+
+
+def load_mapping(mp, require_imu: bool = True) -> _Mapping:
+    """The validated mapping ``mp``; ``require_imu=False`` accepts one without [imu] (a reference:
+    [truth] and/or [gps] only, :func:`read_reference_streams`)."""
     mp = Path(mp)
     try:
         text = mp.read_text(encoding="utf-8")
@@ -660,99 +686,121 @@ def load_mapping(mp) -> _Mapping:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(mp, None, f"invalid TOML: {e}") from None
-    return _Mapping(mp, doc)
+    return _Mapping(mp, doc, require_imu=require_imu)
 
 
-def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Log:
-    """Read LOG (a folder, a data file, or the mapping TOML itself) with a column mapping."""
-    path = Path(path)
-    if mapping is None:
-        if path.is_file() and path.suffix.lower() == ".toml":
-            mapping = path
+class _Reader:
+    """The state of one read of a mapping: files, accumulated metadata and the streams read so far."""
+
+    def __init__(self, path, mapping, require_imu: bool):
+        path = Path(path)
+        if mapping is None:
+            if path.is_file() and path.suffix.lower() == ".toml":
+                mapping = path
+            else:
+                raise UsageError(f"{path}: the mapped reader needs --mapping FILE.toml (formats/mapping.md)")
+        self.path = path
+        self.mp = mp = Path(mapping)
+        self.m = m = load_mapping(mp, require_imu=require_imu)
+        self.log_is_mapping = path.is_file() and path.resolve() == mp.resolve()
+        if self.log_is_mapping:
+            self.base_dir = mp.parent
+        elif path.is_dir():
+            self.base_dir = path
         else:
-            raise UsageError(f"{path}: the mapped reader needs --mapping FILE.toml (formats/mapping.md)")
-    mp = Path(mapping)
-    m = load_mapping(mp)
-    log_is_mapping = path.is_file() and path.resolve() == mp.resolve()
-    if log_is_mapping:
-        base_dir = mp.parent
-    elif path.is_dir():
-        base_dir = path
-    else:
-        base_dir = path.parent
-    conversions, warnings, streams = [], [], []
-    meta = {"format": "mapped", "source": str(path), "mapping": str(mp)}
-    if "name" in m.doc:
-        meta["name"] = m.doc["name"]
-    if "description" in m.doc:
-        meta["description"] = m.doc["description"]
+            self.base_dir = path.parent
+        self.conversions, self.warnings, self.streams = [], [], []
+        self.meta = {"format": "mapped", "source": str(path), "mapping": str(mp)}
+        for k in ("name", "description"):
+            if k in m.doc:
+                self.meta[k] = m.doc[k]
+        self.lines_cache: dict = {}
+        self.timed: dict = {}       # role -> (base, origin_ns, rel)
+        self.data: dict = {}
+        self.used: dict = {}
+        self.tables: dict = {}
 
-    # files
-    imu_s = m.streams["imu"]
-    if "file" in imu_s.tab:
-        imu_s.file = _resolve_file(imu_s.tab["file"], base_dir)
-    elif path.is_file() and not log_is_mapping:
-        imu_s.file = path
-    else:
-        raise ConfigError(mp, "imu.file", "required when LOG is a folder or the mapping itself")
-    for role, s in m.streams.items():
-        if role == "imu":
-            continue
-        if "file" in s.tab:
-            s.file = _resolve_file(s.tab["file"], base_dir)
-        else:
-            s.file = imu_s.file
-            # the IMU's file: its layout too, unless this table says otherwise
-            s.tab = dict(s.tab)
-            for k in ("delimiter", "header", "skip_rows", "skip_footer", "comment", "on_bad_row"):
-                if k in imu_s.tab and k not in s.tab:
-                    s.tab[k] = imu_s.tab[k]
+    # -- files
+    def resolve(self, roles) -> None:
+        """Set ``file`` (and inherited layout/time) of the streams in ``roles``; check they exist."""
+        m, mp, path = self.m, self.mp, self.path
+        imu_s = m.streams.get("imu")
+        data_file = path.is_file() and not self.log_is_mapping
+        if imu_s is not None and "imu" in roles:
+            self._resolve_imu(imu_s)
+        no_file = [r for r in roles if r != "imu" and "file" not in m.streams[r].tab]
+        for role in roles:
+            s = m.streams[role]
+            if role == "imu":
+                continue
+            if "file" in s.tab:
+                s.file = _resolve_file(s.tab["file"], self.base_dir)
+                s.sparse = False
+            elif imu_s is not None:
+                if imu_s.file is None:
+                    self._resolve_imu(imu_s)
+                s.file = imu_s.file
+                s.sparse = True
+                # the IMU's file: its layout too, unless this table says otherwise
+                s.tab = dict(s.tab)
+                for k in ("delimiter", "header", "skip_rows", "skip_footer", "comment", "on_bad_row"):
+                    if k in imu_s.tab and k not in s.tab:
+                        s.tab[k] = imu_s.tab[k]
+                if s.time is None:
+                    s.time = imu_s.time
+                    s.time_inherited = True
+            elif data_file:
+                s.file = path            # no [imu]: LOG itself is the stream's file
+                s.sparse = len(no_file) > 1
+            else:
+                raise ConfigError(mp, f"{role}.file", "required when LOG is a folder or the mapping itself")
             if s.time is None:
-                s.time = imu_s.time
-                s.time_inherited = True
-        if s.time is None:
-            raise ConfigError(mp, f"{role}.time", f"missing: [{role}] reads {s.file.name}, not the IMU's file, so it "
-                              "needs its own time table")
-    for role, s in m.streams.items():
-        if not s.file.is_file():
-            raise LogError(s.file, None, f"no such file (named by {mp.name} [{role}] file)")
+                why = "not the IMU's file" if imu_s is not None else "and the mapping has no [imu] to take it from"
+                raise ConfigError(mp, f"{role}.time", f"missing: [{role}] reads {s.file.name}, {why}, so it "
+                                  "needs its own time table")
+        for role in roles:
+            s = m.streams[role]
+            if not s.file.is_file():
+                raise LogError(s.file, None, f"no such file (named by {mp.name} [{role}] file)")
 
-    # imu_frame / gps_quality options
-    imu_frame_m = None
-    if imu_frame is not None:
-        if str(imu_frame).lower() not in ("flu", "frd"):
-            raise UsageError(f"--imu-frame must be flu or frd, not {imu_frame!r}")
-        imu_frame_m = _frame_matrix(mp, "imu.frame", str(imu_frame).upper(), _BODY_AXES)
-    quality = None
-    if gps_quality is not None:
+    def _resolve_imu(self, imu_s) -> None:
+        if "file" in imu_s.tab:
+            imu_s.file = _resolve_file(imu_s.tab["file"], self.base_dir)
+        elif self.path.is_file() and not self.log_is_mapping:
+            imu_s.file = self.path
+        else:
+            raise ConfigError(self.mp, "imu.file", "required when LOG is a folder or the mapping itself")
+
+    def quality(self, gps_quality):
+        if gps_quality is None:
+            return None
+        mp = self.mp
         try:
             quality = tuple(int(x) for x in (gps_quality if isinstance(gps_quality, (list, tuple)) else [gps_quality]))
         except (TypeError, ValueError):
             raise UsageError(f"--gps-quality: {gps_quality!r} is not a list of integers") from None
-        gs = m.streams.get("gps")
+        gs = self.m.streams.get("gps")
         if gs is None:
             raise UsageError(f"--gps-quality does not apply: the mapping {mp} has no [gps] stream")
         if gs.tab.get("format", "csv") == "csv" and "quality" not in gs.cols:
             raise UsageError(f"--gps-quality does not apply: [gps] in {mp} maps no quality column")
+        return quality
 
-    lines_cache: dict = {}
-    timed: dict = {}       # role -> (base, origin_ns, rel)
-    data: dict = {}
-
-    def csv_stream(s: Stream, required: list[str]):
-        tbl = _Table(s.file, s, mp, lines_cache)
+    # -- one CSV stream: columns read, NaN rows dropped, time on the stream's own base
+    def csv_stream(self, s: Stream, required: list[str]):
+        mp, warnings = self.mp, self.warnings
+        tbl = _Table(s.file, s, mp, self.lines_cache)
         extra = {"column": s.time["column"]}
         for k in ("week", "cycle"):
             if k in s.time:
                 extra[k] = s.time[k]
         raw, lines, w = _read_columns(tbl, s, mp, extra)
         warnings.extend(w)
-        sparse = s.role != "imu" and "file" not in s.tab
         raw, lines = _drop_nan(s.file, raw, lines, required + ["column"] + [k for k in ("week", "cycle") if k in extra],
-                               s.key, warnings, len(lines), sparse)
+                               s.key, warnings, len(lines), s.sparse)
         if len(lines) == 0:
             raise LogError(s.file, None, f"[{s.key}]: no data rows")
-        lb, origin, rel, note = _stream_time(s, raw, lines, s.file, base_dir, mp, warnings)
+        lb, origin, rel, note = _stream_time(s, raw, lines, s.file, self.base_dir, mp, warnings)
         far = ~(np.abs(rel) < 3.2e9)
         if far.any() or not abs(origin) < 4 * 10**18:
             i = int(np.flatnonzero(far)[0]) if far.any() else 0
@@ -763,12 +811,192 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         raw = {q: v[keep] for q, v in raw.items()}
         rel = rel[keep]
         lines = lines[keep]
+        self.used.setdefault(str(s.file), set()).update(tbl.used)
+        self.tables.setdefault(str(s.file), tbl)
         return tbl, raw, lines, (lb, origin, rel), note
+
+    # -- GNSS
+    def gps(self, gs: Stream, quality) -> None:
+        mp, conversions, warnings, streams = self.mp, self.conversions, self.warnings, self.streams
+        if gs.tab.get("format", "csv") == "rtklib-pos":
+            from .rtklib_pos import parse_pos, stream_meta
+
+            acc_q = quality if quality is not None else gs.tab.get("quality")
+            p = parse_pos(gs.file, acc_q)
+            conversions.extend(p.conversions)
+            warnings.extend(p.warnings)
+            rel_g = p.gps.t + gs.time["offset"]
+            if gs.time["offset"]:
+                conversions.append(f"GPS time offset {gs.time['offset']:+g} s")
+            self.timed["gps"] = (p.time_base, p.t0_ns, rel_g)
+            self.data["gps"] = ("pos", p.gps)
+            st = stream_meta(p, gs.file)
+            streams.append(dict((k, st[k]) for k in ("source", "schema", "role", "frame", "units", "count", "note")))
+            return
+        req = ["ecef"] if "ecef" in gs.cols else ["lat", "lon", "h"]
+        _tbl, raw, lines, self.timed["gps"], tnote = self.csv_stream(gs, req)
+        if "quality" in gs.cols:
+            acc_q = quality if quality is not None else gs.tab.get("quality")
+            if acc_q is not None:
+                qv = raw["quality"][:, 0]
+                keep = np.isin(qv, np.asarray(acc_q, dtype=float))
+                if not keep.any():
+                    vals = ", ".join(str(int(x)) if math.isfinite(x) else "nan" for x in np.unique(qv)[:10])
+                    raise LogError(gs.file, None, f"[gps]: no rows with quality in {list(acc_q)} (found: {vals})")
+                if (~keep).any():
+                    warnings.append(f"{gs.file.name}: {int((~keep).sum())} [gps] rows dropped, quality not in "
+                                    f"{list(acc_q)}")
+                raw = {q: v[keep] for q, v in raw.items()}
+                lines = lines[keep]
+                tg = self.timed["gps"]
+                self.timed["gps"] = (tg[0], tg[1], tg[2][keep])
+        if "ecef" in raw:
+            from ..earth import ecef_to_geodetic
+
+            xyz = raw["ecef"] * gs.units["ecef"]
+            r_ = np.linalg.norm(xyz, axis=1)
+            bad = (r_ < 6.0e6) | (r_ > 5.0e7)
+            if bad.any():
+                raise LogError(gs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
+                               "[gps] ecef is not a position near the Earth (check units)")
+            lat, lon, h = ecef_to_geodetic(xyz)
+            conversions.append("GPS ECEF -> geodetic lat/lon/h")
+        else:
+            lat = raw["lat"][:, 0] * gs.units["lat"]
+            lon = raw["lon"][:, 0] * gs.units["lon"]
+            h = raw["h"][:, 0] * gs.units["h"]
+            bad = (np.abs(lat) > math.pi / 2) | (np.abs(lon) > 2 * math.pi)
+            if bad.any():
+                raise LogError(gs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
+                               f"[gps] latitude/longitude out of range (units {gs.unit_names['lat']})")
+            conversions.append(f"GPS lat/lon {gs.unit_names['lat']} -> rad")
+        fm = _nav_matrix(gs.tab["frame"], mp, "gps.frame") if "frame" in gs.tab else np.eye(3)
+        vel = vcov = pcov = None
+        if "vel" in raw:
+            vel = _to_ned(raw["vel"] * gs.units["vel"], fm, lat, lon)
+            vel[~np.all(np.isfinite(vel), axis=1)] = np.nan
+            if str(gs.tab["frame"]).upper() != "NED":
+                conversions.append(f"GPS velocity {str(gs.tab['frame']).upper()} -> NED")
+        if "sigma_pos" in raw:
+            pcov = _diag_cov(raw["sigma_pos"] * gs.units["sigma_pos"], fm, lat, lon)
+            badc = ~np.all(np.isfinite(pcov.reshape(len(lat), 9)), axis=1) | np.all(raw["sigma_pos"] == 0, axis=1)
+            pcov[badc] = np.nan
+            if badc.any():
+                warnings.append(f"{gs.file.name}: {int(badc.sum())} [gps] rows without a position sigma: the "
+                                "configured [gps] sigma_pos is used for them")
+        if "sigma_vel" in raw:
+            vcov = _diag_cov(raw["sigma_vel"] * gs.units["sigma_vel"], fm, lat, lon)
+            badc = ~np.all(np.isfinite(vcov.reshape(len(lat), 9)), axis=1) | np.all(raw["sigma_vel"] == 0, axis=1)
+            vcov[badc] = np.nan
+        self.data["gps"] = ("csv", dict(lat=lat, lon=lon, h=h, pos_cov=pcov, vel=vel, vel_cov=vcov))
+        streams.append(dict(source=gs.file.name, schema=f"csv ({mp.name} [gps])", role="gps",
+                            frame=(None if "frame" not in gs.tab else "NED" if str(gs.tab["frame"]).upper() == "NED"
+                                   else f"{str(gs.tab['frame']).upper()} -> NED"),
+                            units=", ".join(f"{q} {u}" for q, u in gs.unit_names.items() if q != "quality"),
+                            count=len(lat), note=tnote))
+
+    # -- reference trajectory
+    def truth(self, trs: Stream) -> None:
+        mp, conversions, warnings = self.mp, self.conversions, self.warnings
+        _tbl, raw, lines, self.timed["truth"], tnote = self.csv_stream(trs, ["lat", "lon", "h"])
+        lat = raw["lat"][:, 0] * trs.units["lat"]
+        lon = raw["lon"][:, 0] * trs.units["lon"]
+        h = raw["h"][:, 0] * trs.units["h"]
+        bad = (np.abs(lat) > math.pi / 2) | (np.abs(lon) > 2 * math.pi)
+        if bad.any():
+            raise LogError(trs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
+                           f"[truth] latitude/longitude out of range (units {trs.unit_names['lat']})")
+        n_t = len(lat)
+        if "vel" in raw:
+            fm = _nav_matrix(trs.tab["frame"], mp, "truth.frame")
+            vel = _to_ned(raw["vel"] * trs.units["vel"], fm, lat, lon)
+        else:
+            vel = np.full((n_t, 3), np.nan)
+            warnings.append(f"{trs.file.name}: the truth has no velocity columns (NaN)")
+        if "euler" in raw:
+            from ..rotation import euler_to_quat
+
+            e = raw["euler"] * trs.units["euler"]
+            quat = euler_to_quat(e[:, 0], e[:, 1], e[:, 2])
+            conversions.append("truth roll/pitch/yaw (ZYX, body FRD -> NED) -> quaternion")
+        elif "quat" in raw:
+            qq = raw["quat"]
+            quat = qq if trs.tab["quat_order"] == "wxyz" else qq[:, [3, 0, 1, 2]]
+            nq = np.linalg.norm(quat, axis=1, keepdims=True)
+            quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.nan)
+        else:
+            quat = np.full((n_t, 4), np.nan)
+            warnings.append(f"{trs.file.name}: the truth has no attitude columns (NaN)")
+        self.data["truth"] = dict(lat=lat, lon=lon, h=h, vel=vel, quat=quat)
+        self.streams.append(dict(source=trs.file.name, schema=f"csv ({mp.name} [truth])", role="truth",
+                                 frame="NED / FRD", units=", ".join(f"{q} {u}" for q, u in trs.unit_names.items()),
+                                 count=n_t, note=tnote))
+
+    # -- common time base
+    def common_time(self, first: str):
+        """(common base, {role: (origin_ns on it, rel)}); ``first`` names the stream the others are put on."""
+        bases = {r: v[0] for r, v in self.timed.items()}
+        cb = bases[first]
+        for r, b in bases.items():
+            nb = common_base(cb, b)
+            if nb is None:
+                raise ConfigError(self.mp, f"{r}.time.base", f"[{r}] time ({b}) cannot be put on the same scale as "
+                                  f"the [{first}] time ({bases[first]})")
+            cb = nb
+        shifted = {}
+        for r, (b, origin, rel) in self.timed.items():
+            try:
+                o = convert_t0(origin, b, cb)
+            except ValueError as e:
+                raise ConfigError(self.mp, f"{r}.time.base", str(e)) from None
+            shifted[r] = (o, rel)
+        if len(set(bases.values())) > 1:
+            self.conversions.append(f"time bases {', '.join(f'[{r}] {b}' for r, b in bases.items())} -> {cb}")
+        return cb, shifted
+
+    def gps_obj(self, tg) -> Gps:
+        kind, g = self.data["gps"]
+        if kind == "pos":
+            return Gps(t=tg, lat=g.lat, lon=g.lon, h=g.h, pos_cov=g.pos_cov, vel=g.vel, vel_cov=g.vel_cov)
+        return Gps(t=tg, **g)
+
+    def finish_meta(self, tmap: dict) -> dict:
+        out_streams = []
+        for st in self.streams:
+            tt = tmap.get(st["role"])
+            out_streams.append(tc.stream_entry(st["source"], st["schema"], st["count"], st["role"], st["frame"],
+                                               st["units"], tt, st["note"]))
+        for fname, tbl in self.tables.items():
+            if tbl.names is not None:
+                unused = [n for i, n in enumerate(tbl.names) if i not in self.used.get(fname, set())]
+                if unused:
+                    shown = ", ".join(unused[:8]) + (f", ... ({len(unused)} in all)" if len(unused) > 8 else "")
+                    out_streams.append(tc.stream_entry(Path(fname).name, "csv columns", len(tbl.rows), None,
+                                                       note=f"not used: {shown}"))
+        self.meta.update({"conversions": self.conversions, "warnings": self.warnings, "streams": out_streams})
+        return self.meta
+
+
+def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Log:
+    """Read LOG (a folder, a data file, or the mapping TOML itself) with a column mapping."""
+    rd = _Reader(path, mapping, require_imu=True)
+    m, mp = rd.m, rd.mp
+    conversions, warnings, streams, meta = rd.conversions, rd.warnings, rd.streams, rd.meta
+    rd.resolve(list(m.streams))
+    imu_s = m.streams["imu"]
+
+    # imu_frame / gps_quality options
+    imu_frame_m = None
+    if imu_frame is not None:
+        if str(imu_frame).lower() not in ("flu", "frd"):
+            raise UsageError(f"--imu-frame must be flu or frd, not {imu_frame!r}")
+        imu_frame_m = _frame_matrix(mp, "imu.frame", str(imu_frame).upper(), _BODY_AXES)
+    quality = rd.quality(gps_quality)
 
     # ---- IMU
     s = imu_s
     incr = "dtheta" in s.cols
-    tbl, raw, lines, timed["imu"], tnote = csv_stream(s, ["dtheta", "dv", "dt"] if incr else ["gyro", "accel"])
+    _tbl, raw, lines, rd.timed["imu"], tnote = rd.csv_stream(s, ["dtheta", "dv", "dt"] if incr else ["gyro", "accel"])
     if len(lines) < 2:
         raise LogError(s.file, None, "[imu]: fewer than 2 samples")
     frame_name = s.tab.get("frame", "FRD")
@@ -788,7 +1016,7 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         desc = (f"Euler {r['euler_deg']} deg ({r['convention']})" if "euler_deg" in r else "matrix")
         conversions.append(f"IMU fixed rotation sensor -> body ({desc})")
         frame_txt += f" -> FRD by rotation ({desc})" if frame_txt == "sensor axes" else f" + rotation ({desc})"
-    rel = timed["imu"][2]
+    rel = rd.timed["imu"][2]
     if incr:
         dth = raw["dtheta"] * s.units["dtheta"] @ a_imu.T
         dvv = raw["dv"] * s.units["dv"] @ a_imu.T
@@ -817,105 +1045,22 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         conversions.append("IMU time: " + tnote.split("; offset")[0].removeprefix("time: "))
     if s.time["offset"]:
         conversions.append(f"IMU time offset {s.time['offset']:+g} s")
-    data["imu"] = (imu_kw, lines)
     streams.append(dict(source=s.file.name, schema=f"csv ({mp.name} [imu])", role="imu", frame=frame_txt,
                         units=units_txt, count=len(lines), note=tnote))
-    used = {str(s.file): set(tbl.used)}
-    tables = {str(s.file): tbl}
 
     # ---- GPS
-    lever = None
     gs = m.streams.get("gps")
     if gs is not None:
+        rd.gps(gs, quality)
         if "lever_arm" in gs.tab:
             lever = [float(x) for x in gs.tab["lever_arm"]]
-        if gs.tab.get("format", "csv") == "rtklib-pos":
-            from .rtklib_pos import parse_pos, stream_meta
-
-            acc_q = quality if quality is not None else gs.tab.get("quality")
-            p = parse_pos(gs.file, acc_q)
-            conversions.extend(p.conversions)
-            warnings.extend(p.warnings)
-            rel_g = p.gps.t + gs.time["offset"]
-            if gs.time["offset"]:
-                conversions.append(f"GPS time offset {gs.time['offset']:+g} s")
-            timed["gps"] = (p.time_base, p.t0_ns, rel_g)
-            data["gps"] = ("pos", p.gps)
-            st = stream_meta(p, gs.file)
-            streams.append(dict((k, st[k]) for k in ("source", "schema", "role", "frame", "units", "count", "note")))
-        else:
-            req = ["ecef"] if "ecef" in gs.cols else ["lat", "lon", "h"]
-            tbl, raw, lines, timed["gps"], tnote = csv_stream(gs, req)
-            used.setdefault(str(gs.file), set()).update(tbl.used)
-            tables.setdefault(str(gs.file), tbl)
-            if "quality" in gs.cols:
-                acc_q = quality if quality is not None else gs.tab.get("quality")
-                if acc_q is not None:
-                    qv = raw["quality"][:, 0]
-                    keep = np.isin(qv, np.asarray(acc_q, dtype=float))
-                    if not keep.any():
-                        vals = ", ".join(str(int(x)) if math.isfinite(x) else "nan" for x in np.unique(qv)[:10])
-                        raise LogError(gs.file, None, f"[gps]: no rows with quality in {list(acc_q)} (found: {vals})")
-                    if (~keep).any():
-                        warnings.append(f"{gs.file.name}: {int((~keep).sum())} [gps] rows dropped, quality not in "
-                                        f"{list(acc_q)}")
-                    raw = {q: v[keep] for q, v in raw.items()}
-                    lines = lines[keep]
-                    timed["gps"] = (timed["gps"][0], timed["gps"][1], timed["gps"][2][keep])
-            if "ecef" in raw:
-                from ..earth import ecef_to_geodetic
-
-                xyz = raw["ecef"] * gs.units["ecef"]
-                r_ = np.linalg.norm(xyz, axis=1)
-                bad = (r_ < 6.0e6) | (r_ > 5.0e7)
-                if bad.any():
-                    raise LogError(gs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
-                                   "[gps] ecef is not a position near the Earth (check units)")
-                lat, lon, h = ecef_to_geodetic(xyz)
-                conversions.append("GPS ECEF -> geodetic lat/lon/h")
-            else:
-                lat = raw["lat"][:, 0] * gs.units["lat"]
-                lon = raw["lon"][:, 0] * gs.units["lon"]
-                h = raw["h"][:, 0] * gs.units["h"]
-                bad = (np.abs(lat) > math.pi / 2) | (np.abs(lon) > 2 * math.pi)
-                if bad.any():
-                    raise LogError(gs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
-                                   f"[gps] latitude/longitude out of range (units {gs.unit_names['lat']})")
-                conversions.append(f"GPS lat/lon {gs.unit_names['lat']} -> rad")
-            fm = _nav_matrix(gs.tab["frame"], mp, "gps.frame") if "frame" in gs.tab else np.eye(3)
-            vel = vcov = pcov = None
-            if "vel" in raw:
-                vel = _to_ned(raw["vel"] * gs.units["vel"], fm, lat, lon)
-                vel[~np.all(np.isfinite(vel), axis=1)] = np.nan
-                if str(gs.tab["frame"]).upper() != "NED":
-                    conversions.append(f"GPS velocity {str(gs.tab['frame']).upper()} -> NED")
-            if "sigma_pos" in raw:
-                pcov = _diag_cov(raw["sigma_pos"] * gs.units["sigma_pos"], fm, lat, lon)
-                badc = ~np.all(np.isfinite(pcov.reshape(len(lat), 9)), axis=1) | np.all(raw["sigma_pos"] == 0, axis=1)
-                pcov[badc] = np.nan
-                if badc.any():
-                    warnings.append(f"{gs.file.name}: {int(badc.sum())} [gps] rows without a position sigma: the "
-                                    "configured [gps] sigma_pos is used for them")
-            if "sigma_vel" in raw:
-                vcov = _diag_cov(raw["sigma_vel"] * gs.units["sigma_vel"], fm, lat, lon)
-                badc = ~np.all(np.isfinite(vcov.reshape(len(lat), 9)), axis=1) | np.all(raw["sigma_vel"] == 0, axis=1)
-                vcov[badc] = np.nan
-            data["gps"] = ("csv", dict(lat=lat, lon=lon, h=h, pos_cov=pcov, vel=vel, vel_cov=vcov))
-            streams.append(dict(source=gs.file.name, schema=f"csv ({mp.name} [gps])", role="gps",
-                                frame=(None if "frame" not in gs.tab else "NED" if str(gs.tab["frame"]).upper() == "NED"
-                                       else f"{str(gs.tab['frame']).upper()} -> NED"),
-                                units=", ".join(f"{q} {u}" for q, u in gs.unit_names.items() if q != "quality"),
-                                count=len(lat), note=tnote))
-        if lever is not None:
             meta["lever_arm"] = lever
             conversions.append(f"lever arm IMU -> antenna {lever} m (body FRD) from the mapping")
 
     # ---- magnetometer
     ms = m.streams.get("mag")
     if ms is not None:
-        tbl, raw, lines, timed["mag"], tnote = csv_stream(ms, ["field"])
-        used.setdefault(str(ms.file), set()).update(tbl.used)
-        tables.setdefault(str(ms.file), tbl)
+        _tbl, raw, lines, rd.timed["mag"], tnote = rd.csv_stream(ms, ["field"])
         if "frame" in ms.tab or "rotation" in ms.tab:
             fr = ms.tab.get("frame", "FRD")
             a_m = _frame_matrix(mp, "mag.frame", fr, _BODY_AXES)
@@ -926,7 +1071,7 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
             a_m = a_imu
             mframe = f"as [imu]: {frame_txt}"
         fld = raw["field"] * ms.units["field"] @ a_m.T
-        data["mag"] = fld
+        rd.data["mag"] = fld
         conversions.append(f"magnetometer {ms.unit_names['field']} -> T, {mframe}")
         streams.append(dict(source=ms.file.name, schema=f"csv ({mp.name} [mag])", role="mag", frame=mframe,
                             units=f"{ms.unit_names['field']} -> T", count=len(fld), note=tnote))
@@ -934,94 +1079,76 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
     # ---- truth
     trs = m.streams.get("truth")
     if trs is not None:
-        tbl, raw, lines, timed["truth"], tnote = csv_stream(trs, ["lat", "lon", "h"])
-        used.setdefault(str(trs.file), set()).update(tbl.used)
-        tables.setdefault(str(trs.file), tbl)
-        lat = raw["lat"][:, 0] * trs.units["lat"]
-        lon = raw["lon"][:, 0] * trs.units["lon"]
-        h = raw["h"][:, 0] * trs.units["h"]
-        n_t = len(lat)
-        if "vel" in raw:
-            fm = _nav_matrix(trs.tab["frame"], mp, "truth.frame")
-            vel = _to_ned(raw["vel"] * trs.units["vel"], fm, lat, lon)
-        else:
-            vel = np.full((n_t, 3), np.nan)
-            warnings.append(f"{trs.file.name}: the truth has no velocity columns (NaN)")
-        if "euler" in raw:
-            from ..rotation import euler_to_quat
+        rd.truth(trs)
 
-            e = raw["euler"] * trs.units["euler"]
-            quat = euler_to_quat(e[:, 0], e[:, 1], e[:, 2])
-            conversions.append("truth roll/pitch/yaw (ZYX, body FRD -> NED) -> quaternion")
-        elif "quat" in raw:
-            qq = raw["quat"]
-            quat = qq if trs.tab["quat_order"] == "wxyz" else qq[:, [3, 0, 1, 2]]
-            nq = np.linalg.norm(quat, axis=1, keepdims=True)
-            quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.nan)
-        else:
-            quat = np.full((n_t, 4), np.nan)
-            warnings.append(f"{trs.file.name}: the truth has no attitude columns (NaN)")
-        data["truth"] = dict(lat=lat, lon=lon, h=h, vel=vel, quat=quat)
-        streams.append(dict(source=trs.file.name, schema=f"csv ({mp.name} [truth])", role="truth",
-                            frame="NED / FRD", units=", ".join(f"{q} {u}" for q, u in trs.unit_names.items()),
-                            count=n_t, note=tnote))
-
-    # ---- common time base
-    bases = {r: v[0] for r, v in timed.items()}
-    cb = bases["imu"]
-    for r, b in bases.items():
-        nb = common_base(cb, b)
-        if nb is None:
-            raise ConfigError(mp, f"{r}.time.base", f"[{r}] time ({b}) cannot be put on the same scale as the [imu] "
-                              f"time ({bases['imu']})")
-        cb = nb
-    shifted = {}
-    for r, (b, origin, rel) in timed.items():
-        try:
-            o = convert_t0(origin, b, cb)
-        except ValueError as e:
-            raise ConfigError(mp, f"{r}.time.base", str(e)) from None
-        shifted[r] = (o, rel)
+    # ---- common time base: t0 is the first IMU sample
+    cb, shifted = rd.common_time("imu")
     o_imu, rel_imu = shifted["imu"]
     t0_ns = o_imu + int(round(float(rel_imu[0]) * 1e9))
 
     def rel_to_t0(r):
-        o, rel = shifted[r]
-        return rel + (o - t0_ns) / 1e9
+        o, rel_ = shifted[r]
+        return rel_ + (o - t0_ns) / 1e9
 
-    if len(set(bases.values())) > 1:
-        conversions.append(f"time bases {', '.join(f'[{r}] {b}' for r, b in bases.items())} -> {cb}")
     t_imu = rel_imu - rel_imu[0]        # exactly 0 at the first sample (t0_ns rounds it to the ns)
-    imu_kw, _l = data["imu"]
     imu = Imu(t=t_imu, **imu_kw)
     gps = mag = truth = None
-    if "gps" in data:
-        kind, g = data["gps"]
+    if "gps" in rd.data:
         tg = rel_to_t0("gps")
-        if kind == "pos":
-            gps = Gps(t=tg, lat=g.lat, lon=g.lon, h=g.h, pos_cov=g.pos_cov, vel=g.vel, vel_cov=g.vel_cov)
-        else:
-            gps = Gps(t=tg, **g)
+        gps = rd.gps_obj(tg)
         if len(tg) and (tg[-1] < t_imu[0] or tg[0] > t_imu[-1]):
             warnings.append(f"GPS fixes ({tg[0]:.3f} .. {tg[-1]:.3f} s) do not overlap the IMU samples (0 .. "
                             f"{t_imu[-1]:.3f} s): check the time bases and offsets in {mp.name}")
-    if "mag" in data:
-        mag = Mag(t=rel_to_t0("mag"), field=data["mag"])
-    if "truth" in data:
-        truth = Truth(t=rel_to_t0("truth"), **data["truth"])
+    if "mag" in rd.data:
+        mag = Mag(t=rel_to_t0("mag"), field=rd.data["mag"])
+    if "truth" in rd.data:
+        truth = Truth(t=rel_to_t0("truth"), **rd.data["truth"])
     tmap = {"imu": imu.t, "gps": None if gps is None else gps.t, "mag": None if mag is None else mag.t,
             "truth": None if truth is None else truth.t}
-    out_streams = []
-    for st in streams:
-        tt = tmap.get(st["role"])
-        out_streams.append(tc.stream_entry(st["source"], st["schema"], st["count"], st["role"], st["frame"], st["units"],
-                                           tt, st["note"]))
-    for fname, tbl in tables.items():
-        if tbl.names is not None:
-            unused = [n for i, n in enumerate(tbl.names) if i not in used.get(fname, set())]
-            if unused:
-                shown = ", ".join(unused[:8]) + (f", ... ({len(unused)} in all)" if len(unused) > 8 else "")
-                out_streams.append(tc.stream_entry(Path(fname).name, "csv columns", len(tbl.rows), None,
-                                                   note=f"not used: {shown}"))
-    meta.update({"conversions": conversions, "warnings": warnings, "streams": out_streams})
+    rd.finish_meta(tmap)
     return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base=cb, meta=meta)
+
+
+def read_reference_streams(path, mapping, gps_quality=None):
+    """The [truth] and/or [gps] streams of a mapping (with or without [imu]) for ``insgps score``.
+
+    Files are found as in :func:`read` (relative to LOG when LOG is a folder, to the mapping when LOG
+    is the mapping itself; LOG itself when LOG is a data file and the stream has no ``file``; with an
+    [imu] table, a stream without ``file`` shares the IMU's file, layout and time as in a full read).
+    The IMU and the magnetometer are not read. Returns ``(truth | None, gps | None, t0_ns, time_base,
+    meta)``: times relative to ``t0_ns``, the first epoch of the streams read. A [truth] without
+    velocity or attitude columns has NaN there, and ``meta["truth_has"]`` says which it has
+    (``{"velocity": bool, "attitude": bool}``)."""
+    rd = _Reader(path, mapping, require_imu=False)
+    m, mp = rd.m, rd.mp
+    roles = [r for r in ("truth", "gps") if r in m.streams]
+    if not roles:
+        raise ConfigError(mp, None, "a reference mapping needs a [truth] or a [gps] table (formats/mapping.md)")
+    rd.resolve(roles)
+    quality = rd.quality(gps_quality)
+    if "truth" in roles:
+        rd.truth(m.streams["truth"])
+    if "gps" in roles:
+        gs = m.streams["gps"]
+        rd.gps(gs, quality)
+        if "lever_arm" in gs.tab:
+            rd.meta["lever_arm"] = [float(x) for x in gs.tab["lever_arm"]]
+    skipped = [r for r in ("imu", "mag") if r in m.streams]
+    if skipped:
+        rd.meta["not_read"] = skipped
+    cb, shifted = rd.common_time(roles[0])
+    t0_ns = min(o + int(round(float(rel[0]) * 1e9)) for o, rel in shifted.values())
+
+    def rel_to_t0(r):
+        o, rel_ = shifted[r]
+        return rel_ + (o - t0_ns) / 1e9
+
+    truth = gps = None
+    if "truth" in rd.data:
+        truth = Truth(t=rel_to_t0("truth"), **rd.data["truth"])
+        trs = m.streams["truth"]
+        rd.meta["truth_has"] = {"velocity": "vel" in trs.cols, "attitude": "euler" in trs.cols or "quat" in trs.cols}
+    if "gps" in rd.data:
+        gps = rd.gps_obj(rel_to_t0("gps"))
+    rd.finish_meta({"gps": None if gps is None else gps.t, "truth": None if truth is None else truth.t})
+    return truth, gps, int(t0_ns), cb, rd.meta

@@ -6,8 +6,12 @@ Accepted inputs (detected, or forced with ``format``):
 * ``kfgins`` (a file): a KF-GINS ``.nav`` result or truth file (:func:`insgps_cli.io.kfgins.read_nav`);
 * ``rtklib-pos``: an RTKLIB ``.pos`` solution (:func:`insgps_cli.io.rtklib_pos.read_pos`; position,
   velocity when the file has it, sigmas from its covariance);
-* any log :func:`insgps_cli.io.read_log` reads (MCAP, CSV folder, a generic CSV with a column
-  ``mapping``...): its truth channel (a mapped file without truth: its GNSS positions).
+* ``mapping``: a generic CSV described by a TOML column ``mapping`` (formats/mapping.md), with or
+  without an [imu] table (:func:`insgps_cli.io.mapped.read_reference_streams`): its [truth] stream,
+  or without one its [gps] positions; a ``.toml`` mapping whose streams name their files is
+  recognised as REF itself;
+* any log :func:`insgps_cli.io.read_log` reads (MCAP, CSV folder, KF-GINS folder...): its truth
+  channel.
 
 Everything comes out in our conventions: time ``t`` float seconds relative to ``t0_ns`` on scale
 ``time_base``, lat/lon rad, h m (WGS-84 ellipsoid), velocity NED m/s, attitude q_b^n (Hamilton,
@@ -76,10 +80,15 @@ def _first_bytes(path: Path, n: int = 4096) -> bytes:
 
 
 def sniff(path) -> str:
-    """'export-csv', 'export-parquet', 'nav', 'pos' or 'log' (anything else: left to read_log)."""
+    """'export-csv', 'export-parquet', 'nav', 'pos', 'mapping' or 'log' (anything else: left to read_log)."""
     p = Path(path)
     if p.is_dir():
         return "log"
+    if p.suffix.lower() == ".toml":
+        from .mapped import sniff_reference
+
+        if sniff_reference(p):
+            return "mapping"
     head = _first_bytes(p)
     if head[:4] == b"PAR1":
         return "export-parquet"
@@ -146,6 +155,8 @@ def read_reference(path, format: str | None = None, mapping=None, gps_quality=No
         kind = "nav"
     elif format in ("rtklib-pos", "rtklib") and p.is_file():
         kind = "pos"
+    elif format == "mapped" or (mapping is not None and format is None):
+        kind = "mapping"
     elif format is not None or mapping is not None:
         kind = "log"
     else:
@@ -162,6 +173,10 @@ def read_reference(path, format: str | None = None, mapping=None, gps_quality=No
     elif kind == "pos":
         _no_options(p, "RTKLIB .pos files", opts, allowed=("gps_quality",))
         ref = _read_pos(p, gps_quality)
+    elif kind == "mapping":
+        _no_options(p, "a reference read through a column mapping (only its [truth] and [gps] are read)", opts,
+                    allowed=("mapping", "gps_quality"))
+        ref = _read_mapped(p, mapping if mapping is not None else p, gps_quality)
     else:
         ref = _read_log(p, format, opts)
     return check_time(ref)
@@ -470,10 +485,31 @@ def _read_log(path, format, opts) -> Reference:
     fmt = log.meta.get("format") or format or _sniffed_reader(path)
     if log.truth is not None and len(log.truth.t):
         return _from_truth(path, log.truth, log.t0_ns, log.time_base, f"truth of the {fmt} log")
-    if opts.get("mapping") is not None and log.gps is not None and len(log.gps.t):
-        ref = _from_gps(path, log.gps, log.t0_ns, log.time_base, f"GNSS positions of the {fmt} file")
-        return ref
     raise LogError(path, None, f"the {fmt} log has no truth channel to score against")
+
+
+def _read_mapped(path, mapping, gps_quality) -> Reference:
+    """A generic CSV through a column mapping: its [truth] (velocity/attitude absent when the mapping
+    has no such columns), else its [gps] positions (with their sigmas and velocity)."""
+    from .mapped import read_reference_streams
+
+    truth, gps, t0, tb, meta = read_reference_streams(path, mapping, gps_quality=gps_quality)
+    if truth is not None and len(truth.t):
+        has = meta.get("truth_has", {})
+        ref = _from_truth(path, truth, t0, tb, "truth of the mapped log")
+        for k, what, name in (("vel", "velocity", "velocity"), ("quat", "attitude", "attitude")):
+            if not has.get(name, True):
+                setattr(ref, k, None)
+                ref.notes.append(f"the mapping's [truth] has no {what} columns")
+    elif gps is not None and len(gps.t):
+        ref = _from_gps(path, gps, t0, tb, "GNSS positions of the mapped file")
+        if gps.vel is not None and not np.isfinite(gps.vel).any():
+            ref.vel = None
+    else:
+        raise LogError(path, None, f"the mapping {mapping} has no [truth] or [gps] rows to score against")
+    ref.notes.extend(w for w in meta.get("warnings", ()) if "the truth has no" not in w)
+    ref.meta = dict(meta)
+    return ref
 
 
 def _sniffed_reader(path) -> str:
