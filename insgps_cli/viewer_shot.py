@@ -104,7 +104,7 @@ def _select_tab(client, tab) -> None:
         if not cb or cb.get("container_kind") != "Tabs":
             continue
         for child in cb.get("contents", []):
-            nm = label.get(child)
+            nm = label.get(str(child).lstrip("/"))
             if nm in names:
                 cb["active_tab"] = child
                 found.add(nm)
