@@ -358,8 +358,9 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
            mechanization, summary_json, max_plot_rate, export_dir, export_format, force, **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
-    LOG is an MCAP file or a CSV folder written by `insgps generate` (other people's formats
-    arrive with their readers). Open the recording with `rerun RUN.rrd`.
+    LOG is any log the readers know: MCAP (ours, ROS 2 / rosbag2, Foxglove), our CSV folder, a
+    KF-GINS dataset, or any CSV/text log with --mapping FILE.toml (formats/mapping.md); see
+    `insgps inspect LOG`. Open the recording with `rerun RUN.rrd`.
     """
     from . import config as cfgmod
     from . import estimators as est

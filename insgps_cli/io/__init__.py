@@ -80,7 +80,8 @@ def read_log(path, **options) -> Log:
             ok = False
         if ok:
             return _call(r, path, options)
-    raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)})")
+    raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)}); for a CSV "
+                   "or text log give --mapping FILE.toml (formats/mapping.md)")
 
 
 def output_kind(path) -> str:
