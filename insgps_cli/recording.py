@@ -175,6 +175,26 @@ class _Writer:
         return out
 
 
+def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
+    """dataclasses.replace of ``obj`` with every ndarray field of length n strided by s (``skip``:
+    field-name prefixes kept as they are); a dict field's arrays of length n are strided too."""
+    import dataclasses
+
+    def st(v):
+        return np.ascontiguousarray(v[::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n else v
+
+    kw = {}
+    for f in dataclasses.fields(obj):
+        if f.name.startswith(tuple(skip)):
+            continue
+        v = getattr(obj, f.name)
+        if isinstance(v, dict):
+            kw[f.name] = {k: st(x) for k, x in v.items()}
+        elif st(v) is not v:
+            kw[f.name] = st(v)
+    return dataclasses.replace(obj, **kw, **extra_fields)
+
+
 def decimate_errors(es, max_rate_hz):
     """A copy of the error series ``es`` (metrics.ErrorSeries) with its full-rate series strided
     exactly as :func:`write_recording` strides them for display, so that the caller can drop the
@@ -188,13 +208,7 @@ def decimate_errors(es, max_rate_hz):
     s = _stride(t, max_rate_hz)
     if s == 1:
         return es
-    n = len(t)
-    kw = {}
-    for f in dataclasses.fields(es):
-        v = getattr(es, f.name)
-        if not f.name.startswith("nees") and isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n:
-            kw[f.name] = np.ascontiguousarray(v[::s])
-    return dataclasses.replace(es, display_strided=True, **kw)
+    return _strided_copy(es, s, len(t), skip=("nees",), display_strided=True)
 
 
 def decimate_result(res, max_rate_hz):
@@ -210,16 +224,7 @@ def decimate_result(res, max_rate_hz):
     s = _stride(t, max_rate_hz)
     if s == 1:
         return res
-    n = len(t)
-    kw = {}
-    for f in dataclasses.fields(res):
-        v = getattr(res, f.name)
-        if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n:
-            kw[f.name] = np.ascontiguousarray(v[::s])
-    if isinstance(res.extra, dict):
-        kw["extra"] = {k: (np.ascontiguousarray(v[::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n
-                           else v) for k, v in res.extra.items()}
-    return dataclasses.replace(res, **kw)
+    return _strided_copy(res, s, len(t))
 
 
 def _err_stride(es, max_rate_hz) -> int:

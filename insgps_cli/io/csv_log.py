@@ -104,6 +104,35 @@ def write_csv(log: Log, folder, force: bool = False) -> Path:
 
 
 # ------------------------------------------------------------------------------------------------
+def parse_numeric_rows(path, body: list[tuple[int, str]], header: list[str]) -> np.ndarray:
+    """(line number, text) rows of comma-separated numbers -> (n, len(header)) float64; empty fields
+    are NaN. Fast path np.loadtxt; on any irregularity the rows are parsed one by one so that the
+    error names the line and the column."""
+    k = len(header)
+    if body:
+        try:
+            data = np.loadtxt([ln for _i, ln in body], delimiter=",", dtype=np.float64, ndmin=2)
+            if data.shape[1] == k:
+                return data
+        except ValueError:
+            pass
+    data = np.empty((len(body), k))
+    for r, (lineno, ln) in enumerate(body):
+        fields = ln.split(",")
+        if len(fields) != k:
+            raise LogError(path, f"line {lineno}", f"expected {k} values, found {len(fields)}")
+        for j, f in enumerate(fields):
+            f = f.strip()
+            if f == "":
+                data[r, j] = math.nan
+                continue
+            try:
+                data[r, j] = float(f)
+            except ValueError:
+                raise LogError(path, f"line {lineno}", f"column {header[j]}: {f!r} is not a number") from None
+    return data
+
+
 def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
     """Parse ``path`` against ``formats/csv/<kind>.json``: {column: float64 array}."""
     spec = csv_columns(kind)
@@ -126,30 +155,7 @@ def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
     if missing:
         raise LogError(path, "line 1", f"missing required column(s) {', '.join(missing)}")
     body = [(i + 2, ln) for i, ln in enumerate(lines[1:]) if ln.strip()]
-    k = len(header)
-    data = None
-    if body:
-        try:
-            data = np.loadtxt([ln for _i, ln in body], delimiter=",", dtype=np.float64, ndmin=2)
-            if data.shape[1] != k:
-                data = None
-        except ValueError:
-            data = None
-    if data is None:
-        data = np.empty((len(body), k))
-        for r, (lineno, ln) in enumerate(body):
-            fields = ln.split(",")
-            if len(fields) != k:
-                raise LogError(path, f"line {lineno}", f"expected {k} values, found {len(fields)}")
-            for j, s in enumerate(fields):
-                s = s.strip()
-                if s == "":
-                    data[r, j] = math.nan
-                    continue
-                try:
-                    data[r, j] = float(s)
-                except ValueError:
-                    raise LogError(path, f"line {lineno}", f"column {header[j]}: {s!r} is not a number") from None
+    data = parse_numeric_rows(path, body, header)
     # Values are not judged here: NaN/Inf rows, unsorted and duplicate stamps are dropped,
     # sorted and counted by the load-time checks (insgps_cli.sanity), as for every reader.
     return {h: data[:, j] for j, h in enumerate(header)}

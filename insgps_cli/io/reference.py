@@ -344,27 +344,9 @@ def _read_body_text(path, n_skip, header):
     except (OSError, UnicodeDecodeError) as e:
         raise LogError(path, None, f"cannot read: {e}") from None
     body = [(k + 1, ln) for k, ln in enumerate(lines) if k > n_skip and ln.strip()]
-    ncol = len(header)
-    data = None
-    if body:
-        try:
-            data = np.loadtxt([ln for _k, ln in body], delimiter=",", dtype=np.float64, ndmin=2)
-            if data.shape[1] != ncol:
-                data = None
-        except ValueError:
-            data = None
-    if data is None:
-        data = np.empty((len(body), ncol))
-        for r, (lineno, ln) in enumerate(body):
-            fields = ln.split(",")
-            if len(fields) != ncol:
-                raise LogError(path, f"line {lineno}", f"expected {ncol} values, found {len(fields)}")
-            for j, s in enumerate(fields):
-                s = s.strip()
-                try:
-                    data[r, j] = math.nan if s == "" else float(s)
-                except ValueError:
-                    raise LogError(path, f"line {lineno}", f"column {header[j]}: {s!r} is not a number") from None
+    from .csv_log import parse_numeric_rows
+
+    data = parse_numeric_rows(path, body, header)
     cols = {h: data[:, j] for j, h in enumerate(header)}
     jt = header.index("time")
     return cols, [ln.split(",")[jt] for _k, ln in body], lambda i: body[i][0]
