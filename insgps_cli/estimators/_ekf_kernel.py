@@ -392,6 +392,18 @@ def _feedback(s, ba, bg, dx):
 
 
 @njit(cache=True, error_model="numpy")
+def _put_cov(R, off, c):
+    """R[off:off+3, off:off+3] = c when every entry of the receiver covariance c is finite."""
+    for a in range(3):
+        for b in range(3):
+            if not math.isfinite(c[a, b]):
+                return
+    for a in range(3):
+        for b in range(3):
+            R[off + a, off + b] = c[a, b]
+
+
+@njit(cache=True, error_model="numpy")
 def _consecutive_rejections(inn_ok, inn_nis, j, limit):
     """ekf.consecutive_rejections."""
     n = 0
@@ -486,25 +498,9 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     for r in range(6):
         R[r, r] = r_default[r]
     if use_pcov:
-        ok = True
-        for a in range(3):
-            for b in range(3):
-                if not math.isfinite(g_pcov[a, b]):
-                    ok = False
-        if ok:
-            for a in range(3):
-                for b in range(3):
-                    R[a, b] = g_pcov[a, b]
+        _put_cov(R, 0, g_pcov)
     if use_vcov:
-        ok = True
-        for a in range(3):
-            for b in range(3):
-                if not math.isfinite(g_vcov[a, b]):
-                    ok = False
-        if ok:
-            for a in range(3):
-                for b in range(3):
-                    R[3 + a, 3 + b] = g_vcov[a, b]
+        _put_cov(R, 3, g_vcov)
     idx = np.empty(6, dtype=np.int64)
     m = 0
     for r in range(6):
