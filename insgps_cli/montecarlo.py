@@ -464,7 +464,7 @@ def _stack_on_times(items, key_t, key_v):
 def _consistency(values, dof):
     """Run average per epoch of chi2(dof) statistics (R runs x K epochs, NaN = absent) against the
     two-sided 95 % band of an N-run average (N = runs present at that epoch)."""
-    from scipy.stats import chi2
+    from . import chisq
 
     cnt = np.sum(np.isfinite(values), axis=0)
     keep = cnt > 0
@@ -472,8 +472,8 @@ def _consistency(values, dof):
     dof = np.broadcast_to(np.asarray(dof, float), values.shape)
     dof_e = np.nanmean(np.where(np.isfinite(values), dof, np.nan), axis=0) if values.size else np.zeros(0)
     avg = np.nanmean(values, axis=0) if values.size else np.zeros(0)
-    lo = chi2.ppf(0.025, dof_e * cnt) / cnt
-    hi = chi2.ppf(0.975, dof_e * cnt) / cnt
+    lo = chisq.ppf(0.025, dof_e * cnt) / cnt
+    hi = chisq.ppf(0.975, dof_e * cnt) / cnt
     if not len(avg):
         return None, keep, None
     n_runs = int(cnt.max())

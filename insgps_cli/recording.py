@@ -509,7 +509,7 @@ def _write_errors(w, en, name, color, es):
 
 
 def _write_innovations(w, en, name, color, inn):
-    from scipy.stats import chi2
+    from . import chisq
 
     t = np.asarray(inn.t, float)
     s = _stride(t, w.max_rate_hz)
@@ -538,8 +538,8 @@ def _write_innovations(w, en, name, color, inn):
     dof = np.full(len(idx), 6, int) if dof is None else np.asarray(dof)[idx].astype(int)
     ok = np.isfinite(nis) & (dof > 0)
     if ok.any():
-        lo = chi2.ppf(0.025, dof[ok])
-        hi = chi2.ppf(0.975, dof[ok])
+        lo = chisq.ppf(0.025, dof[ok])
+        hi = chisq.ppf(0.975, dof[ok])
         path = f"/innovation/{en}/nis"
         w.lines(path, ["NIS", "χ² 2.5%", "χ² 97.5%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
         w.scalars_(path, _ns(t[idx][ok]), np.column_stack([nis[ok], lo, hi]))

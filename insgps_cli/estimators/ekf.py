@@ -24,9 +24,8 @@ import time
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.stats import chi2
 
-from .. import earth, rotation
+from .. import chisq, earth, rotation
 from ..config import FilterConfig
 from ..log import Log
 from ..mechanization import step_a, step_b
@@ -149,7 +148,7 @@ def floor_covariance(cov, floor):
 def _gates(cfg):
     """chi-square gate per number of components used (index 0..6), then [7] = the number of consecutive
     rejections after which the next fix is used with P scaled up (0 = never; SCHEMA gps.gate_reset_after)."""
-    g = [chi2.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf for m in range(7)]
+    g = [chisq.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf for m in range(7)]
     return np.array(g + [float(getattr(cfg, "gate_reset_after", 0) or 0)])
 
 

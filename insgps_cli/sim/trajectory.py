@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .. import earth, rotation
 from ..errors import ConfigError, UsageError
@@ -286,6 +285,8 @@ class TrajectoryModel:
         self.sols = []
         y = np.array([traj.lat0, traj.lon0, traj.h0])
         for a, b in zip(edges[:-1], edges[1:]):
+            from scipy.integrate import solve_ivp   # lazy: 0.6 s of import, only for numeric profiles
+
             sol = solve_ivp(self._rhs, (a, b), y, method="DOP853", rtol=1e-12, atol=[1e-15, 1e-15, 1e-9],
                             dense_output=True)
             if not sol.success:  # pragma: no cover - DOP853 does not fail on these smooth problems
