@@ -447,3 +447,54 @@ def test_chunk_by_chunk_decode_equals_whole_channel_decode(log, tmp_path, monkey
                 assert v == getattr(b, k)
     assert fast.meta == raw.meta and fast.t0_ns == raw.t0_ns
     assert_logs_equal(fast, log)
+
+
+def _json_block_plain(mat, monkeypatch):
+    monkeypatch.setenv("INSGPS_NO_JIT", "1")
+    try:
+        return M.decode_json_block(mat)
+    finally:
+        monkeypatch.delenv("INSGPS_NO_JIT")
+
+
+def test_compiled_json_scan_equals_numpy_path(monkeypatch):
+    """The compiled scan (io/_json_kernel.py) and the numpy path give the same bits on numbers of
+    every magnitude, signs, -0, nulls and 3-digit exponents, and both refuse every damaged byte."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(11)
+    n = 3000
+    x = rng.standard_normal((3, n)) * 10.0 ** rng.integers(-300, 300, (3, n))
+    x[0, :5] = [0.0, -0.0, np.nan, np.inf, 5e-324]
+    x[1, 10:20] = np.nan
+    tr = Truth(t=np.arange(n) * 0.01, lat=np.radians(rng.uniform(-89, 89, n)), lon=np.radians(rng.uniform(-179, 179, n)),
+               h=x[0], vel=x.T.copy(), quat=rng.standard_normal((n, 4)), bias_accel=x.T[:, ::-1].copy(),
+               bias_gyro=None)
+    mat = M.encode_truth_json(tr, T0 + np.arange(n, dtype=np.int64) * 10_000_000)
+    assert M._json_scan_kernel() is not None
+    fast = M.decode_json_block(mat)
+    plain = _json_block_plain(mat, monkeypatch)
+    assert fast is not None and plain is not None and list(fast) == list(plain)
+    for k in fast:
+        assert fast[k].dtype == plain[k].dtype
+        assert np.array_equal(fast[k], plain[k], equal_nan=True), k
+        assert np.array_equal(np.signbit(fast[k]), np.signbit(plain[k])), k
+    assert np.array_equal(fast[("altitude",)], np.where(np.isfinite(x[0]), x[0], np.nan), equal_nan=True)
+    # one damaged byte anywhere (literal, digit, sign, exponent, null): both refuse, or both accept
+    # with the same numbers (e.g. a digit changed into another digit)
+    for pos in rng.choice(mat.shape[1], 120, replace=False):
+        for val in (ord("x"), ord(" "), ord("-"), ord("7"), ord("+"), ord("n")):
+            bad = mat[:50].copy()
+            bad[rng.integers(0, 50), pos] = val
+            f, p = M.decode_json_block(bad, mat[0].tobytes()), _json_block_plain_first(bad, mat[0].tobytes(), monkeypatch)
+            assert (f is None) == (p is None), (pos, chr(val))
+            if f is not None:
+                for k in f:
+                    assert np.array_equal(f[k], p[k], equal_nan=True)
+
+
+def _json_block_plain_first(mat, first, monkeypatch):
+    monkeypatch.setenv("INSGPS_NO_JIT", "1")
+    try:
+        return M.decode_json_block(mat, first)
+    finally:
+        monkeypatch.delenv("INSGPS_NO_JIT")

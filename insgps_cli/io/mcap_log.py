@@ -208,6 +208,7 @@ _HAVE_LD = np.finfo(np.longdouble).nmant >= 63
 _P10_OFF = 400
 _PW17 = 10 ** np.arange(16, -1, -1, dtype=np.int64)
 _SP, _MINUS, _PLUS, _DOT, _E, _ZERO = (ord(c) for c in " -+.e0")
+_E_MIN, _E_MAX = -324, 308      # the decimal exponents of finite float64 ('% .16e' of 5e-324 .. 1.8e308)
 
 
 @lru_cache(maxsize=1)
@@ -304,6 +305,8 @@ def parse_e16(cols: np.ndarray) -> np.ndarray | None:
     m = hi.astype(np.int64) * 1_000_000_000 + lo.astype(np.int64)
     e = (f[:, 17:] @ (10.0 ** np.arange(w - 22, -1, -1))).astype(np.int64)
     e = np.where(c[:, 20] == _MINUS, -e, e)
+    if len(e) and (e.min() < _E_MIN or e.max() > _E_MAX):    # not what format_e16 writes (damaged?)
+        return None
     if _HAVE_LD:
         v = (m.astype(np.longdouble) * _pow10()[_P10_OFF + e - 16]).astype(np.float64)
     else:
@@ -452,6 +455,11 @@ def decode_json_block(mat: np.ndarray, first: bytes | None = None) -> dict[tuple
     spans = _json_spans_cached(first)
     if not spans:
         return None
+    kinds = [0 if (e - s in (23, 24) and (first[e - 4:e] == b"null" or b"e" in first[s:e])) else 1
+             for _p, s, e in spans]
+    kernel = _json_scan_kernel()
+    if kernel is not None and all(k == 0 or e - s <= 18 for k, (_p, s, e) in zip(kinds, spans)):
+        return _decode_json_block_compiled(kernel, mat, first, spans, kinds)
     mask = np.ones(mat.shape[1], bool)
     out: dict = {}
     e16: dict[int, list] = {}          # width -> [(path, start, end)]: parsed together
@@ -479,6 +487,57 @@ def decode_json_block(mat: np.ndarray, first: bytes | None = None) -> dict[tuple
     if not (mat[:, mask] == np.frombuffer(first, np.uint8)[mask]).all():
         return None
     return out
+
+
+def _json_scan_kernel():
+    """The compiled scan of :mod:`._json_kernel`, or None (numba missing, or INSGPS_NO_JIT set:
+    the numpy path of :func:`decode_json_block`, which gives the same numbers)."""
+    if os.environ.get("INSGPS_NO_JIT", "") not in ("", "0"):
+        return None
+    try:
+        from ._json_kernel import scan
+    except ImportError:   # pragma: no cover - numba is a dependency
+        return None
+    return scan
+
+
+def _decode_json_block_compiled(kernel, mat, first, spans, kinds):
+    n, w = mat.shape
+    ref = np.frombuffer(first, np.uint8)
+    lit = np.ones(w + 1, bool)
+    for _p, s, e in spans:
+        lit[s:e] = False
+    lit[w] = False
+    edge = np.flatnonzero(np.diff(np.concatenate([[False], lit]).astype(np.int8)))
+    segs = edge.reshape(-1, 2).astype(np.int64)          # [start, end) of each literal run
+    j = len(spans)
+    starts = np.array([s for _p, s, _e in spans], np.int64)
+    widths = np.array([e - s for _p, s, e in spans], np.int64)
+    kind = np.array(kinds, np.int64)
+    mant = np.empty((j, n), np.int64)
+    expo = np.empty((j, n), np.int64)
+    flags = np.empty((j, n), np.uint8)
+    if kernel(np.ascontiguousarray(mat), ref, segs, starts, widths, kind, mant, expo, flags) >= 0:
+        return None
+    out: dict = {}
+    fl = [i for i, k in enumerate(kinds) if k == 0]
+    if fl:
+        m, e, f = mant[fl], expo[fl], flags[fl]
+        if e.size and (e.min() < _E_MIN or e.max() > _E_MAX):
+            return None
+        if _HAVE_LD:
+            v = (m.astype(np.longdouble) * _pow10()[_P10_OFF + e - 16]).astype(np.float64)
+        else:
+            v = np.array([float(f"{mi}e{ei - 16}") for mi, ei in zip(m.ravel().tolist(), e.ravel().tolist())]
+                         ).reshape(m.shape)
+        np.negative(v, out=v, where=(f & 1).astype(bool))
+        v[(f & 2).astype(bool)] = np.nan
+        for r, i in enumerate(fl):
+            out[spans[i][0]] = v[r]
+    for i, k in enumerate(kinds):
+        if k == 1:
+            out[spans[i][0]] = mant[i]
+    return {p: out[p] for p, _s, _e in spans}
 
 
 def _decode_json_list(payloads: list[bytes]) -> dict[tuple[str, ...], np.ndarray]:

@@ -1,0 +1,95 @@
+"""Compiled scan of fixed-layout JSON payloads (private; see :func:`.mcap_log.decode_json_block`).
+
+One pass over an (n, P) uint8 block of equal-length payloads: every byte outside a number span
+must equal the reference payload's, every number span is parsed in place — ``'% .16e'`` spans
+(sign or space, d.dddddddddddddddde±XX[X], or ``null`` right-aligned) into an exact 17-digit
+integer mantissa and a decimal exponent, unsigned spans (spaces then digits) into their value.
+The conversion of mantissa × 10^exponent to float64 stays in numpy (80-bit long double), exactly
+as in the plain path, so both give the same bits; tests/test_io_mcap.py compares them.
+
+This replaces about ten full-size numpy temporaries per block (concatenate, compare, matmul); on
+one hour of 200 Hz truth (720 k payloads, 16 numbers each) it is 0.2 s against 2.3 s.
+This module imports numba at import time; :mod:`.mcap_log` imports it lazily.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_SP, _MINUS, _PLUS, _DOT, _E, _ZERO = (ord(c) for c in " -+.e0")
+_N, _U, _L = ord("n"), ord("u"), ord("l")
+
+
+@njit(cache=True, nogil=True)
+def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
+    """mat (n, P) uint8; ref (P,) uint8 the reference payload; segs (S, 2) the [start, end) byte
+    ranges that are literal (must equal ref); per span j: starts[j], widths[j], kinds[j] (0 = e16,
+    1 = unsigned). Fills mant/expo (J, n) int64 and flags (J, n) uint8 (bit 0 negative, bit 1
+    null). Returns -1 when every row fits, else the index of the first row that does not.
+
+    Each row is checked without branches (a flag accumulated over its bytes) and refused at its
+    end; the mantissa is built as 8 + 9 digits (two short dependency chains)."""
+    n = mat.shape[0]
+    nj = len(starts)
+    ns = segs.shape[0]
+    for i in range(n):
+        diff = 0
+        for k in range(ns):
+            for b in range(segs[k, 0], segs[k, 1]):
+                diff |= mat[i, b] ^ ref[b]
+        bad = diff != 0
+        for j in range(nj):
+            s = starts[j]
+            w = widths[j]
+            if kinds[j] == 1:
+                # unsigned: spaces, then at least one digit, no space after a digit
+                v = np.int64(0)
+                seen = False
+                for b in range(s, s + w):
+                    c = np.int64(mat[i, b])
+                    d = c - _ZERO
+                    isd = (d >= 0) & (d <= 9)
+                    bad |= (not isd) & ((c != _SP) | seen)
+                    seen |= isd
+                    v = v * 10 + (d if isd else 0)
+                bad |= not seen
+                mant[j, i] = v
+                expo[j, i] = 0
+                flags[j, i] = 0
+                continue
+            c0 = mat[i, s]
+            if c0 == _SP and mat[i, s + w - 4] == _N:
+                # null, right-aligned: spaces then "null"
+                for b in range(s + 1, s + w - 4):
+                    bad |= mat[i, b] != _SP
+                bad |= (mat[i, s + w - 3] != _U) | (mat[i, s + w - 2] != _L) | (mat[i, s + w - 1] != _L)
+                mant[j, i] = 0
+                expo[j, i] = 0
+                flags[j, i] = 2
+                continue
+            hi = np.int64(mat[i, s + 1]) - _ZERO
+            bad |= (hi < 0) | (hi > 9)
+            for b in range(s + 3, s + 10):
+                d = np.int64(mat[i, b]) - _ZERO
+                bad |= (d < 0) | (d > 9)
+                hi = hi * 10 + d
+            lo = np.int64(0)
+            for b in range(s + 10, s + 19):
+                d = np.int64(mat[i, b]) - _ZERO
+                bad |= (d < 0) | (d > 9)
+                lo = lo * 10 + d
+            e = np.int64(0)
+            for b in range(s + 21, s + w):
+                d = np.int64(mat[i, b]) - _ZERO
+                bad |= (d < 0) | (d > 9)
+                e = e * 10 + d
+            es = mat[i, s + 20]
+            bad |= ((mat[i, s + 2] != _DOT) | (mat[i, s + 19] != _E) | ((es != _PLUS) & (es != _MINUS))
+                    | ((c0 != _SP) & (c0 != _MINUS)))
+            mant[j, i] = hi * 1_000_000_000 + lo
+            expo[j, i] = -e if es == _MINUS else e
+            flags[j, i] = 1 if c0 == _MINUS else 0
+        if bad:
+            return i
+    return -1
