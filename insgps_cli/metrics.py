@@ -9,9 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
-from scipy.stats import chi2
 
-from . import earth, rotation
+from . import chisq, earth, rotation
 from .estimators.base import Result
 from .log import Truth
 
@@ -75,10 +74,26 @@ def position_error_ned(lat, lon, h, lat_ref, lon_ref, h_ref):
     return np.stack([(lat - lat_ref) * (rm + h_ref), dlon * (rn + h_ref) * np.cos(lat_ref), -(h - h_ref)], axis=-1)
 
 
-def error_series(res: Result, truth: Truth) -> ErrorSeries | None:
+def _error_kernel():
+    """The compiled pass of :mod:`._metrics_kernel`, or None (no numba, or INSGPS_NO_JIT set)."""
+    from .estimators.ekf import use_jit
+
+    if not use_jit():
+        return None
+    from ._metrics_kernel import error_rows
+
+    return error_rows
+
+
+def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSeries | None:
+    """Errors of ``res`` against ``truth`` at every epoch of ``res`` inside the truth's span.
+    ``jit``: None = the compiled pass when numba is available, False = the numpy reference."""
     m, tr = truth_at(truth, res.t)
     if not np.any(m):
         return None
+    kernel = _error_kernel() if jit is None else (None if not jit else _error_kernel_required())
+    if kernel is not None:
+        return _error_series_compiled(kernel, res, m, tr)
     pos = position_error_ned(res.lat[m], res.lon[m], res.h[m], tr["lat"], tr["lon"], tr["h"])
     vel = res.vel[m] - tr["vel"]
     r_e, p_e, y_e = rotation.quat_to_euler(res.quat[m])
@@ -97,6 +112,41 @@ def error_series(res: Result, truth: Truth) -> ErrorSeries | None:
         es.bias_accel = res.bias_accel[m] - tr["bias_accel"]
     if res.bias_gyro is not None and tr["bias_gyro"] is not None:
         es.bias_gyro = res.bias_gyro[m] - tr["bias_gyro"]
+    if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
+        _nees(es, res)
+    return es
+
+
+def _error_kernel_required():
+    from ._metrics_kernel import error_rows
+
+    return error_rows
+
+
+def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
+    """error_series through the compiled pass (the same numbers as the numpy lines above)."""
+    allm = bool(m.all())
+    sel = (lambda a: a) if allm else (lambda a: a[m])   # noqa: E731
+    n = int(m.sum())
+    pos, vel, att, phi = (np.empty((n, 3)) for _ in range(4))
+    with_cov = res.sigma is not None and res.cov_att is not None
+    sig_att = np.empty((n, 3)) if with_cov else np.empty((0, 3))
+    cov = sel(res.cov_att) if with_cov else np.empty((0, 3, 3))
+    c = np.ascontiguousarray
+    kernel(c(sel(res.lat)), c(sel(res.lon)), c(sel(res.h)), c(sel(res.vel)), c(sel(res.quat)),
+           c(tr["lat"]), c(tr["lon"]), c(tr["h"]), c(tr["vel"]), c(tr["quat"]), c(cov), pos, vel, att, phi, sig_att)
+    es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
+    if res.sigma is not None:
+        sig = sel(res.sigma)
+        es.sigma_pos, es.sigma_vel = sig[:, 0:3].copy(), sig[:, 3:6].copy()
+        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12].copy(), sig[:, 12:15].copy()
+        del sig
+        if with_cov:
+            es.sigma_att = sig_att
+    if res.bias_accel is not None and tr["bias_accel"] is not None:
+        es.bias_accel = sel(res.bias_accel) - tr["bias_accel"]
+    if res.bias_gyro is not None and tr["bias_gyro"] is not None:
+        es.bias_gyro = sel(res.bias_gyro) - tr["bias_gyro"]
     if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
         _nees(es, res)
     return es
@@ -148,7 +198,7 @@ def _nees(es: ErrorSeries, res: Result):
 def chi2_band(dof, n_avg=1, p=0.95):
     """Two-sided band of an average of n_avg chi-square(dof) variables (SPEC §8)."""
     a = (1.0 - p) / 2.0
-    return (float(chi2.ppf(a, dof * n_avg) / n_avg), float(chi2.ppf(1.0 - a, dof * n_avg) / n_avg))
+    return (float(chisq.ppf(a, dof * n_avg) / n_avg), float(chisq.ppf(1.0 - a, dof * n_avg) / n_avg))
 
 
 def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h):
@@ -261,7 +311,7 @@ def summarize(res: Result, es: ErrorSeries | None) -> dict:
         if k:
             dof = float(np.mean(inn.dof[considered]))
             mean_nis = float(np.mean(inn.nis[considered]))
-            band = (float(chi2.ppf(0.025, dof * k) / k), float(chi2.ppf(0.975, dof * k) / k))
+            band = (float(chisq.ppf(0.025, dof * k) / k), float(chisq.ppf(0.975, dof * k) / k))
             out["nis"] = {"mean": mean_nis, "dof": dof, "fixes": k, "band_time_mean": band,
                           "inside": bool(band[0] <= mean_nis <= band[1])}
     return out

@@ -1,0 +1,122 @@
+"""The full-rate error series of :func:`.metrics.error_series` in one compiled pass (private).
+
+Per sample: the NED position error (SPEC §5.1), the velocity error, the wrapped roll/pitch/yaw
+errors, the φ-angle attitude error and the Euler-angle σ (sqrt diag M P_φφ Mᵀ, SPEC §5.8). The
+numpy functions of :mod:`.rotation`, :mod:`.earth` and :mod:`.metrics` are the reference: each
+line below transcribes one of them in the same order of operations, and tests/test_metrics.py
+checks the two paths agree. One pass instead of about forty (N, 3, 3) and (N, 3) temporaries:
+on one hour at 200 Hz, 0.1 s against 1.3 s per estimator. Imports numba at import time;
+:mod:`.metrics` imports it lazily.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .earth import A, E2
+
+_TWO_PI = 2.0 * math.pi
+_SING = 1.0 - 1e-9       # rotation.dcm_to_euler's singular_tol
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _wrap(a):
+    # rotation.wrap_angle: pi - mod(pi - a, 2 pi), Python/numpy modulo (sign of the divisor)
+    return math.pi - ((math.pi - a) % _TWO_PI)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _euler(q0, q1, q2, q3):
+    # rotation.quat_to_dcm then rotation.dcm_to_euler (KF-GINS handling of pitch = ±90°)
+    c11 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+    c12 = 2 * (q1 * q2 - q0 * q3)
+    c13 = 2 * (q1 * q3 + q0 * q2)
+    c21 = 2 * (q1 * q2 + q0 * q3)
+    c22 = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
+    c23 = 2 * (q2 * q3 - q0 * q1)
+    c31 = 2 * (q1 * q3 - q0 * q2)
+    c32 = 2 * (q2 * q3 + q0 * q1)
+    c33 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+    c31 = min(max(c31, -1.0), 1.0)
+    pitch = -math.asin(c31)
+    roll = math.atan2(c32, c33)
+    yaw = math.atan2(c21, c11)
+    if abs(c31) > _SING:
+        if c31 <= -_SING:
+            yaw = math.atan2(c23 - c12, c13 + c22)
+        else:
+            yaw = _wrap(math.pi + math.atan2(c23 + c12, c13 - c22))
+        roll = 0.0
+    return roll, pitch, yaw
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def error_rows(lat, lon, h, vel, quat, tlat, tlon, th, tvel, tquat, cov_att, pos, dvel, att, phi, sig_att):
+    """Rows i of the inputs (estimate, truth at the same epochs) -> pos, dvel, att, phi (N, 3);
+    sig_att (N, 3) when cov_att has N rows (else untouched)."""
+    n = len(lat)
+    with_cov = cov_att.shape[0] == n
+    for i in range(n):
+        # metrics.position_error_ned with earth.radii at the truth's latitude
+        lr = tlat[i]
+        s = math.sin(lr)
+        w = 1.0 - E2 * (s * s)
+        sw = math.sqrt(w)
+        rn = A / sw
+        rm = A * (1.0 - E2) / (w * sw)
+        hr = th[i]
+        pos[i, 0] = (lat[i] - lr) * (rm + hr)
+        pos[i, 1] = _wrap(lon[i] - tlon[i]) * (rn + hr) * math.cos(lr)
+        pos[i, 2] = -(h[i] - hr)
+        for k in range(3):
+            dvel[i, k] = vel[i, k] - tvel[i, k]
+        e0, e1, e2, e3 = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+        t0, t1, t2, t3 = tquat[i, 0], -tquat[i, 1], -tquat[i, 2], -tquat[i, 3]
+        re, pe, ye = _euler(e0, e1, e2, e3)
+        rt, pt, yt = _euler(tquat[i, 0], tquat[i, 1], tquat[i, 2], tquat[i, 3])
+        att[i, 0] = _wrap(re - rt)
+        att[i, 1] = _wrap(pe - pt)
+        att[i, 2] = _wrap(ye - yt)
+        # rotation.attitude_error_phi: -Log(q_est ⊗ conj(q_true)), canonical (scalar >= 0)
+        d0 = e0 * t0 - e1 * t1 - e2 * t2 - e3 * t3
+        d1 = e0 * t1 + e1 * t0 + e2 * t3 - e3 * t2
+        d2 = e0 * t2 - e1 * t3 + e2 * t0 + e3 * t1
+        d3 = e0 * t3 + e1 * t2 - e2 * t1 + e3 * t0
+        if d0 < 0:
+            d0, d1, d2, d3 = -d0, -d1, -d2, -d3
+        sv = math.sqrt(d1 * d1 + d2 * d2 + d3 * d3)
+        if sv < 1e-12:
+            kk = 2.0 / d0
+        else:
+            kk = 2.0 * math.atan2(sv, d0) / sv
+        phi[i, 0] = -(kk * d1)
+        phi[i, 1] = -(kk * d2)
+        phi[i, 2] = -(kk * d3)
+        if with_cov:
+            # sqrt(diag(M P M^T)), M of rotation.phi_to_euler_error_matrix (its sign drops out)
+            cy, sy, cp, tp = math.cos(ye), math.sin(ye), math.cos(pe), math.tan(pe)
+            m00, m01 = cy / cp, sy / cp
+            m10, m11 = -sy, cy
+            m20, m21 = cy * tp, sy * tp
+            P = cov_att[i]
+            v0 = (m00 * (m00 * P[0, 0] + m01 * P[1, 0]) + m01 * (m00 * P[0, 1] + m01 * P[1, 1]))
+            v1 = (m10 * (m10 * P[0, 0] + m11 * P[1, 0]) + m11 * (m10 * P[0, 1] + m11 * P[1, 1]))
+            a0 = m20 * P[0, 0] + m21 * P[1, 0] + P[2, 0]
+            a1 = m20 * P[0, 1] + m21 * P[1, 1] + P[2, 1]
+            a2 = m20 * P[0, 2] + m21 * P[1, 2] + P[2, 2]
+            v2 = m20 * a0 + m21 * a1 + a2
+            sig_att[i, 0] = math.sqrt(max(v0, 0.0))
+            sig_att[i, 1] = math.sqrt(max(v1, 0.0))
+            sig_att[i, 2] = math.sqrt(max(v2, 0.0))
+
+
+def warm() -> None:
+    """Compile (or load from the cache) for the dtypes error_series passes."""
+    z1 = np.zeros(1)
+    z3 = np.zeros((1, 3))
+    q = np.array([[1.0, 0.0, 0.0, 0.0]])
+    error_rows(z1, z1, z1, z3, q, z1, z1, z1, z3, q, np.zeros((1, 3, 3)), z3.copy(), z3.copy(), z3.copy(),
+               z3.copy(), z3.copy())

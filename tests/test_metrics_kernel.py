@@ -1,0 +1,84 @@
+"""The compiled error series (insgps_cli/_metrics_kernel.py) against the numpy reference."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from insgps_cli import metrics, rotation
+from insgps_cli.estimators.base import Result
+from insgps_cli.log import Truth
+
+pytest.importorskip("numba")
+
+
+def _random_case(n, rng, t_res=None):
+    t = np.arange(n) * 0.01
+    eul_t = np.stack([rng.uniform(-np.pi, np.pi, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-np.pi, np.pi, n)])
+    eul_t[1, :6] = [np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-10, -np.pi / 2 + 1e-11, 0.0, 1e-300]   # singular pitch
+    qt = rotation.euler_to_quat(*eul_t)
+    qt[::7] *= -1                                        # both signs of the same attitude
+    dq = rotation.rotvec_to_quat(rng.standard_normal((n, 3)) * 10.0 ** rng.uniform(-14, 0.5, (n, 1)))
+    dq[3] = [1.0, 0.0, 0.0, 0.0]                         # no error at all
+    qe = rotation.quat_multiply(dq, qt)
+    qe[::5] *= -1
+    lat_t = rng.uniform(-1.4, 1.4, n)
+    lon_t = rng.uniform(-np.pi, np.pi, n)
+    lon_t[:4] = [np.pi - 1e-9, -np.pi + 1e-9, np.pi, -np.pi]
+    h_t = rng.uniform(-100, 1e4, n)
+    truth = Truth(t=t, lat=lat_t, lon=lon_t, h=h_t, vel=rng.standard_normal((n, 3)) * 100, quat=qt,
+                  bias_accel=rng.standard_normal((n, 3)) * 1e-3, bias_gyro=rng.standard_normal((n, 3)) * 1e-5)
+    tr = t if t_res is None else t_res
+    lon_e = rotation.wrap_angle(lon_t + rng.standard_normal(n) * 1e-5)
+    A = rng.standard_normal((n, 3, 3)) * 1e-3
+    cov_att = A @ np.swapaxes(A, 1, 2)
+    cov_att[1] = -1e-20 * np.eye(3)                       # a slightly negative variance -> sigma 0
+    res = Result(name="x", t=tr, lat=lat_t + rng.standard_normal(n) * 1e-6, lon=lon_e, h=h_t + rng.standard_normal(n),
+                 vel=truth.vel + rng.standard_normal((n, 3)), quat=qe,
+                 bias_accel=rng.standard_normal((n, 3)) * 1e-3, bias_gyro=rng.standard_normal((n, 3)) * 1e-5,
+                 sigma=np.abs(rng.standard_normal((n, 15))), cov_att=cov_att)
+    return res, truth
+
+
+def _compare(a, b):
+    for f in ("t", "pos", "vel", "att", "phi", "sigma_pos", "sigma_vel", "sigma_att", "bias_accel", "bias_gyro",
+              "sigma_bias_accel", "sigma_bias_gyro"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert (x is None) == (y is None), f
+        if x is not None:
+            assert x.shape == y.shape, f
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12, err_msg=f)
+
+
+def test_compiled_error_series_equals_numpy():
+    rng = np.random.default_rng(5)
+    res, truth = _random_case(4000, rng)
+    fast = metrics.error_series(res, truth, jit=True)
+    ref = metrics.error_series(res, truth, jit=False)
+    _compare(fast, ref)
+    # the singular-pitch rows and the sign flips really were exercised, with finite output
+    assert np.isfinite(fast.att).all() and np.isfinite(fast.phi).all() and np.isfinite(fast.sigma_att[6:]).all()
+    assert np.array_equal(fast.sigma_att[1], [0.0, 0.0, 0.0])
+
+
+def test_compiled_error_series_partial_span_and_interpolated_truth():
+    """Estimate epochs between truth epochs (slerp path) and partly outside the truth's span."""
+    rng = np.random.default_rng(6)
+    n = 3000
+    t_res = np.arange(n) * 0.01 + 0.0037 - 1.0           # the first 100 epochs precede the truth
+    res, truth = _random_case(n, rng, t_res=t_res)
+    # smooth truth, so that interpolation is meaningful
+    truth = dataclasses.replace(truth, quat=rotation.euler_to_quat(np.linspace(0, 1, n), np.linspace(-0.5, 0.5, n), np.linspace(-3, 3, n)))
+    fast = metrics.error_series(res, truth, jit=True)
+    ref = metrics.error_series(res, truth, jit=False)
+    assert len(fast.t) < n
+    _compare(fast, ref)
+
+
+def test_default_follows_insgps_no_jit(monkeypatch):
+    monkeypatch.setenv("INSGPS_NO_JIT", "1")
+    assert metrics._error_kernel() is None
+    monkeypatch.delenv("INSGPS_NO_JIT")
+    assert metrics._error_kernel() is not None
