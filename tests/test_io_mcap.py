@@ -498,3 +498,39 @@ def _json_block_plain_first(mat, first, monkeypatch):
         return M.decode_json_block(mat, first)
     finally:
         monkeypatch.delenv("INSGPS_NO_JIT")
+
+
+def _read_or_error(p):
+    try:
+        return M.read_mcap(p), None
+    except LogError as e:
+        return None, str(e)
+
+
+def test_chunk_prefetch_thread_changes_nothing(log, tmp_path, monkeypatch):
+    """The next chunk is inflated in a worker thread while the current one is decoded: the Log,
+    the warnings about a damaged chunk and the errors are the same as with the thread off."""
+    from insgps_cli.io import mcap_read as R
+
+    p = tmp_path / "small_chunks.mcap"
+    M.write_mcap(log, p, chunk_size=4096)
+    data = bytearray(p.read_bytes())
+    cases = {"intact": bytes(data)}
+    for frac in (0.3, 0.6):                       # a flipped byte inside a chunk (CRC or zstd fails)
+        d = bytearray(data)
+        d[int(len(d) * frac)] ^= 0xFF
+        cases[f"flip{frac}"] = bytes(d)
+    cases["cut"] = bytes(data[: int(len(data) * 0.7)])
+    for name, blob in cases.items():
+        q = tmp_path / f"{name}.mcap"
+        q.write_bytes(blob)
+        out = {}
+        for on in (True, False):
+            monkeypatch.setattr(R, "_PREFETCH", on)
+            out[on] = _read_or_error(q)
+        (a, ea), (b, eb) = out[True], out[False]
+        assert ea == eb, name
+        if a is not None:
+            assert a.meta == b.meta, name
+            assert_logs_equal(a, b)
+    assert_logs_equal(_read_or_error(tmp_path / "intact.mcap")[0], log)

@@ -273,6 +273,21 @@ def _decompress(compression: str, data, size: int) -> bytes:
     raise _Damaged(f"unsupported chunk compression {compression!r}")
 
 
+_PREFETCH = True     # inflate the next chunk in a worker thread (see _Scan._prefetch)
+
+
+def _inflate(comp: str, mm, d0: int, rlen: int, usize: int, ucrc: int) -> bytes:
+    """A chunk's records: decompressed, length and CRC checked (_Damaged otherwise)."""
+    if usize > _MAX_CHUNK:
+        raise _Damaged(f"implausible uncompressed size {usize}")
+    buf = _decompress(comp, mm[d0:d0 + rlen], usize)
+    if len(buf) != usize:
+        raise _Damaged(f"decompressed to {len(buf)} bytes, expected {usize}")
+    if ucrc != 0 and zlib.crc32(buf) != ucrc:
+        raise _Damaged("CRC mismatch")
+    return buf
+
+
 # =================================================================================================
 # Linear scan of the file
 # =================================================================================================
@@ -372,6 +387,8 @@ class _Scan:
         self._released = 0
         self._crc, self._crc_pos = 0, 0         # running data-section CRC of the bytes before _crc_pos
         self.unchunked = 0
+        self._pool = None                       # one thread inflating the next chunk (see _prefetch)
+        self._ahead: dict[int, object] = {}     # chunk record position -> Future of its bytes
 
     # ---- channels ----
     def wanted(self, cid: int) -> bool:
@@ -418,6 +435,10 @@ class _Scan:
         try:
             self._run(mm, n, pos, unpack, runs)
         finally:
+            if self._pool is not None:          # no thread may still read the mapping after this
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool = None
+            self._ahead.clear()
             del self._u8
 
     def _run(self, mm, n, pos, unpack, runs) -> None:
@@ -466,6 +487,7 @@ class _Scan:
                         mis.append((q, q + 9 + l2))
                         q += 9 + l2
                     self._flush_top()
+                    self._prefetch(q)
                     try:
                         self._chunk(pos, end, mis)
                     except _Damaged as e:
@@ -537,8 +559,48 @@ class _Scan:
             if self.wanted(cid):
                 self.sink.add_block(cid, u8, offs[sel], lens[sel], lt)
 
+    def _prefetch(self, q: int) -> None:
+        """Start inflating (decompression and CRC, which release the GIL) the chunk record at ``q``
+        in a worker thread, so that it overlaps the decoding of the chunk before it. Only a
+        well-formed record that will not be skipped; anything odd is left to the main walk, which
+        reports it in order. At most one chunk is in flight (memory stays bounded)."""
+        mm, n = self.mm, self.size
+        if not _PREFETCH or q + 9 > n or mm[q] != _OP_CHUNK or q in self._ahead:
+            return
+        try:
+            (ln,) = struct.unpack_from("<Q", mm, q + 1)
+            if q + 9 + ln > n:
+                return
+            c = _Cur(mm, q + 9, q + 9 + ln)
+            _t0, _t1, usize, ucrc = c.u("<QQQI")
+            comp = c.blob().decode("ascii", "replace")
+            (rlen,) = c.u("<Q")
+            d0 = c.take(rlen)
+        except (_Bad, struct.error):
+            return
+        if usize > _MAX_CHUNK or comp not in ("zstd", "lz4", ""):
+            return
+        if self.skippable and self._would_skip(q + 9 + ln):
+            return
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="insgps-mcap")
+        self._ahead[q] = self._pool.submit(_inflate, comp, mm, d0, rlen, usize, ucrc)
+
+    def _would_skip(self, q: int) -> bool:
+        """True when the message indexes after a chunk ending at ``q`` name only channels that are
+        known now and not wanted (such a chunk is skipped without inflating it)."""
+        mm, n, cids = self.mm, self.size, []
+        while q + 15 <= n and mm[q] == _OP_MESSAGE_INDEX:
+            (l2,) = struct.unpack_from("<Q", mm, q + 1)
+            cids.append(struct.unpack_from("<H", mm, q + 9)[0])
+            q += 9 + l2
+        return bool(cids) and all(self.resolved(k) and k in self.skippable and not self.wanted(k) for k in cids)
+
     def _chunk(self, pos: int, end: int, mis) -> None:
         mm = self.mm
+        fut = self._ahead.pop(pos, None)
         c = _Cur(mm, pos + 9, end)
         _t0, _t1, usize, ucrc = c.u("<QQQI")
         comp = c.blob().decode("ascii", "replace")
@@ -558,14 +620,10 @@ class _Scan:
             for k, arr in index.items():
                 self._count(k, arr[:, 0].astype(np.int64))
             self.n_skipped += 1
+            if fut is not None:
+                fut.cancel()
             return
-        if usize > _MAX_CHUNK:
-            raise _Damaged(f"implausible uncompressed size {usize}")
-        buf = _decompress(comp, mm[d0:d0 + rlen], usize)
-        if len(buf) != usize:
-            raise _Damaged(f"decompressed to {len(buf)} bytes, expected {usize}")
-        if ucrc != 0 and zlib.crc32(buf) != ucrc:
-            raise _Damaged("CRC mismatch")
+        buf = fut.result() if fut is not None else _inflate(comp, mm, d0, rlen, usize, ucrc)
         u8 = np.frombuffer(buf, np.uint8)
         if resolved and self._gather(u8, index):
             return
