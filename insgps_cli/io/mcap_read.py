@@ -434,6 +434,13 @@ class _Scan:
         self._u8 = np.frombuffer(mm, np.uint8)
         try:
             self._run(mm, n, pos, unpack, runs)
+            flush = getattr(self.sink, "flush", None)
+            if flush is not None:
+                flush()                         # decode the last batch here (a decoder may raise _Irregular)
+        except BaseException:
+            if isinstance(self.sink, _DecodedChannels):
+                self.sink.discard()             # held blocks may be views of the mapping
+            raise
         finally:
             if self._pool is not None:          # no thread may still read the mapping after this
                 self._pool.shutdown(wait=True, cancel_futures=True)
@@ -1194,10 +1201,19 @@ class _DecodedChannels:
     """Sink of :class:`_Scan` that decodes every block as it arrives (memory: decoded columns only).
     ``factory(cid)`` makes the channel's decoder on its first block."""
 
+    #: blocks from chunk buffers are held until their buffers add up to this many bytes, then decoded
+    #: together (one decode per channel per batch instead of one per chunk: a 1 MiB chunk holds only
+    #: about a thousand messages, and each decode has a fixed cost of some thirty numpy calls)
+    BATCH_BYTES = 8 << 20
+
     def __init__(self, factory: Callable[[int], _Decoder]):
         self.factory = factory
         self.decoders: dict[int, _Decoder] = {}
         self.parts: dict[int, list] = {}
+        self._pending: list = []                 # (cid, buffer index, offs, lens, lts)
+        self._buffers: list[np.ndarray] = []
+        self._buffer_ids: dict[int, int] = {}
+        self._pending_bytes = 0
 
     def decoder(self, cid) -> _Decoder:
         dec = self.decoders.get(cid)
@@ -1206,9 +1222,46 @@ class _DecodedChannels:
         return dec
 
     def add_block(self, cid, u8, offs, lens, lts):
-        self.parts.setdefault(cid, []).append(self.decoder(cid).decode(u8, offs, lens, lts))
+        if len(u8) > self.BATCH_BYTES:           # e.g. the whole file, for messages outside chunks
+            self.flush()
+            self.parts.setdefault(cid, []).append(self.decoder(cid).decode(u8, offs, lens, lts))
+            return
+        self.decoder(cid)
+        b = self._buffer_ids.get(id(u8))
+        if b is None:
+            b = self._buffer_ids[id(u8)] = len(self._buffers)
+            self._buffers.append(u8)
+            self._pending_bytes += len(u8)
+        self._pending.append((cid, b, offs, lens, lts))
+        if self._pending_bytes >= self.BATCH_BYTES:
+            self.flush()
+
+    def flush(self) -> None:
+        """Decode the held blocks: per channel, in the order they came, as one block."""
+        pending, buffers = self._pending, self._buffers
+        if not pending:
+            return
+        self._pending, self._buffers, self._buffer_ids, self._pending_bytes = [], [], {}, 0
+        if len(buffers) == 1:
+            u8, base = buffers[0], [0]
+        else:
+            base = np.concatenate([[0], np.cumsum([len(x) for x in buffers])[:-1]]).tolist()
+            u8 = np.concatenate(buffers)
+        by: dict[int, list] = {}
+        for cid, b, offs, lens, lts in pending:
+            by.setdefault(cid, []).append((offs + base[b], lens, lts))
+        for cid, blocks in by.items():
+            if len(blocks) == 1:
+                offs, lens, lts = blocks[0]
+            else:
+                offs, lens, lts = (np.concatenate([x[i] for x in blocks]) for i in range(3))
+            self.parts.setdefault(cid, []).append(self.decoder(cid).decode(u8, offs, lens, lts))
+
+    def discard(self) -> None:
+        self._pending, self._buffers, self._buffer_ids, self._pending_bytes = [], [], {}, 0
 
     def result(self, cid) -> dict:
+        self.flush()
         return _concat(self.parts.pop(cid, []))
 
 
