@@ -384,6 +384,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         from .export import check_export_dir
 
         check_export_dir(export_dir, names, export_format, force)
+    input_hash = _InBackground(_file_sha256, log_path) if rrd else None   # overlaps the read (hashlib frees the GIL)
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
     timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
@@ -475,11 +476,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)
     if rrd:
-        from .io import file_sha256
         from .recording import write_recording
 
         props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
-                 "input_file": os.path.abspath(log_path), "input_sha256": file_sha256(log_path),
+                 "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
                  "preset": preset_name, "init": init.method}
         if "seed" in log.meta:
             props["seed"] = int(log.meta["seed"])
@@ -496,6 +496,38 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
             with open(tmp, "w") as f:
                 json.dump(_clean(summary), f, indent=2)
         click.echo(f"wrote {summary_json}")
+
+
+def _file_sha256(path):
+    from .io import file_sha256
+
+    return file_sha256(path)
+
+
+class _InBackground:
+    """fn(*args) in a daemon thread (an error exit does not wait for it); result() joins and returns
+    its value or raises its exception."""
+
+    def __init__(self, fn, *args):
+        import threading
+
+        self._out = None
+        self._err = None
+
+        def run():
+            try:
+                self._out = fn(*args)
+            except BaseException as e:  # noqa: BLE001 - handed to result()
+                self._err = e
+
+        self._thread = threading.Thread(target=run, daemon=True, name="insgps-background")
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out
 
 
 def _check_output(path, force):

@@ -407,3 +407,21 @@ def test_replay_csv_default_estimators(cli, tmp_path, csv_log):
     out = assert_ok(cli("replay", "csvlog", "--no-recording", "--gnss-outage", "2:1"))
     assert "== ekf-closed" in out and "== ins" in out
     assert "GNSS outages" in out
+
+
+def test_replay_records_the_input_hash(cli, tmp_path, mcap_log, csv_log):
+    """The input's SHA-256 (hashed in a background thread while the log is read) is the file's,
+    for a file and for a folder log (its files in name order)."""
+    import hashlib
+
+    from insgps_cli import recording
+    from insgps_cli.io import file_sha256
+
+    assert_ok(cli("replay", "log.mcap", "-o", "a.rrd"))
+    assert recording.read_properties(tmp_path / "a.rrd")["input_sha256"] == \
+        hashlib.sha256(mcap_log.read_bytes()).hexdigest()
+    assert_ok(cli("replay", "csvlog", "-o", "b.rrd", "-e", "ins"))
+    h = hashlib.sha256()
+    for f in sorted(p for p in csv_log.iterdir() if p.is_file()):
+        h.update(f.read_bytes())
+    assert recording.read_properties(tmp_path / "b.rrd")["input_sha256"] == h.hexdigest() == file_sha256(csv_log)
