@@ -22,11 +22,16 @@ _N, _U, _L = ord("n"), ord("u"), ord("l")
 
 
 @njit(cache=True, nogil=True)
-def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
+def scan(mat, ref, segs, starts, widths, kinds, slots, p10_off, e_min, e_max, nan_idx, negz_idx, mant, pidx, uval):
     """mat (n, P) uint8; ref (P,) uint8 the reference payload; segs (S, 2) the [start, end) byte
     ranges that are literal (must equal ref); per span j: starts[j], widths[j], kinds[j] (0 = e16,
-    1 = unsigned). Fills mant/expo (J, n) int64 and flags (J, n) uint8 (bit 0 negative, bit 1
-    null). Returns -1 when every row fits, else the index of the first row that does not.
+    1 = unsigned) and slots[j], its row in mant/pidx (e16) or in uval (unsigned).
+
+    An e16 span gives the signed 17-digit integer mantissa (mant) and the index into the caller's
+    long-double table of 10^k (pidx = p10_off + exponent - 16), or nan_idx for null, or negz_idx
+    for a negative zero (the table holds NaN and -0.0 there). An unsigned span gives its value.
+    Returns -1 when every row fits, else the index of the first row that does not (a byte that is
+    not the layout's, or a decimal exponent outside [e_min, e_max]).
 
     Each row is checked without branches (a flag accumulated over its bytes) and refused at its
     end; the mantissa is built as 8 + 9 digits (two short dependency chains)."""
@@ -42,6 +47,7 @@ def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
         for j in range(nj):
             s = starts[j]
             w = widths[j]
+            r = slots[j]
             if kinds[j] == 1:
                 # unsigned: spaces, then at least one digit, no space after a digit
                 v = np.int64(0)
@@ -54,9 +60,7 @@ def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
                     seen |= isd
                     v = v * 10 + (d if isd else 0)
                 bad |= not seen
-                mant[j, i] = v
-                expo[j, i] = 0
-                flags[j, i] = 0
+                uval[r, i] = v
                 continue
             c0 = mat[i, s]
             if c0 == _SP and mat[i, s + w - 4] == _N:
@@ -64,9 +68,8 @@ def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
                 for b in range(s + 1, s + w - 4):
                     bad |= mat[i, b] != _SP
                 bad |= (mat[i, s + w - 3] != _U) | (mat[i, s + w - 2] != _L) | (mat[i, s + w - 1] != _L)
-                mant[j, i] = 0
-                expo[j, i] = 0
-                flags[j, i] = 2
+                mant[r, i] = 0
+                pidx[r, i] = nan_idx
                 continue
             hi = np.int64(mat[i, s + 1]) - _ZERO
             bad |= (hi < 0) | (hi > 9)
@@ -85,11 +88,14 @@ def scan(mat, ref, segs, starts, widths, kinds, mant, expo, flags):
                 bad |= (d < 0) | (d > 9)
                 e = e * 10 + d
             es = mat[i, s + 20]
+            if es == _MINUS:
+                e = -e
             bad |= ((mat[i, s + 2] != _DOT) | (mat[i, s + 19] != _E) | ((es != _PLUS) & (es != _MINUS))
-                    | ((c0 != _SP) & (c0 != _MINUS)))
-            mant[j, i] = hi * 1_000_000_000 + lo
-            expo[j, i] = -e if es == _MINUS else e
-            flags[j, i] = 1 if c0 == _MINUS else 0
+                    | ((c0 != _SP) & (c0 != _MINUS)) | (e < e_min) | (e > e_max))
+            m = hi * 1_000_000_000 + lo
+            neg = c0 == _MINUS
+            mant[r, i] = -m if neg else m
+            pidx[r, i] = negz_idx if (neg and m == 0) else p10_off + e - 16
         if bad:
             return i
     return -1

@@ -494,11 +494,19 @@ def _json_scan_kernel():
     the numpy path of :func:`decode_json_block`, which gives the same numbers)."""
     if os.environ.get("INSGPS_NO_JIT", "") not in ("", "0"):
         return None
+    if not _HAVE_LD:      # pragma: no cover - the numpy path converts through Python floats then
+        return None
     try:
         from ._json_kernel import scan
     except ImportError:   # pragma: no cover - numba is a dependency
         return None
     return scan
+
+
+@lru_cache(maxsize=1)
+def _pow10_ext() -> np.ndarray:
+    """_pow10() followed by NaN (null) and -0.0 (0 x -0.0 = -0.0): the compiled scan's table."""
+    return np.concatenate([_pow10(), np.array([np.nan, -0.0], np.longdouble)])
 
 
 def _decode_json_block_compiled(kernel, mat, first, spans, kinds):
@@ -510,34 +518,25 @@ def _decode_json_block_compiled(kernel, mat, first, spans, kinds):
     lit[w] = False
     edge = np.flatnonzero(np.diff(np.concatenate([[False], lit]).astype(np.int8)))
     segs = edge.reshape(-1, 2).astype(np.int64)          # [start, end) of each literal run
-    j = len(spans)
     starts = np.array([s for _p, s, _e in spans], np.int64)
     widths = np.array([e - s for _p, s, e in spans], np.int64)
     kind = np.array(kinds, np.int64)
-    mant = np.empty((j, n), np.int64)
-    expo = np.empty((j, n), np.int64)
-    flags = np.empty((j, n), np.uint8)
-    if kernel(np.ascontiguousarray(mat), ref, segs, starts, widths, kind, mant, expo, flags) >= 0:
-        return None
-    out: dict = {}
-    fl = [i for i, k in enumerate(kinds) if k == 0]
-    if fl:
-        m, e, f = mant[fl], expo[fl], flags[fl]
-        if e.size and (e.min() < _E_MIN or e.max() > _E_MAX):
-            return None
-        if _HAVE_LD:
-            v = (m.astype(np.longdouble) * _pow10()[_P10_OFF + e - 16]).astype(np.float64)
-        else:
-            v = np.array([float(f"{mi}e{ei - 16}") for mi, ei in zip(m.ravel().tolist(), e.ravel().tolist())]
-                         ).reshape(m.shape)
-        np.negative(v, out=v, where=(f & 1).astype(bool))
-        v[(f & 2).astype(bool)] = np.nan
-        for r, i in enumerate(fl):
-            out[spans[i][0]] = v[r]
+    slots = np.zeros(len(spans), np.int64)
+    n16 = nu = 0
     for i, k in enumerate(kinds):
-        if k == 1:
-            out[spans[i][0]] = mant[i]
-    return {p: out[p] for p, _s, _e in spans}
+        if k == 0:
+            slots[i], n16 = n16, n16 + 1
+        else:
+            slots[i], nu = nu, nu + 1
+    mant = np.empty((n16, n), np.int64)
+    pidx = np.empty((n16, n), np.int64)
+    uval = np.empty((nu, n), np.int64)
+    table = _pow10_ext()
+    if kernel(np.ascontiguousarray(mat), ref, segs, starts, widths, kind, slots, _P10_OFF, _E_MIN, _E_MAX,
+              len(table) - 2, len(table) - 1, mant, pidx, uval) >= 0:
+        return None
+    v = (mant.astype(np.longdouble) * table[pidx]).astype(np.float64) if n16 else None
+    return {p: (v[slots[i]] if k == 0 else uval[slots[i]]) for i, ((p, _s, _e), k) in enumerate(zip(spans, kinds))}
 
 
 def _decode_json_list(payloads: list[bytes]) -> dict[tuple[str, ...], np.ndarray]:
