@@ -120,3 +120,13 @@ def warm() -> None:
     q = np.array([[1.0, 0.0, 0.0, 0.0]])
     error_rows(z1, z1, z1, z3, q, z1, z1, z1, z3, q, np.zeros((1, 3, 3)), z3.copy(), z3.copy(), z3.copy(),
                z3.copy(), z3.copy())
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def euler_rows(quat, out):
+    """rotation.quat_to_euler of every row of quat (N, 4) into out (N, 3) [rad]; yaw wrapped."""
+    for i in range(quat.shape[0]):
+        r, p, y = _euler(quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3])
+        out[i, 0] = r
+        out[i, 1] = p
+        out[i, 2] = _wrap(y)

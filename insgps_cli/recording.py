@@ -124,6 +124,7 @@ class _Writer:
         self.rows = 0
         self.scalars = 0
         self.series: dict[str, int] = {}
+        self._time_columns: dict = {}
 
     # -- static ------------------------------------------------------------------------------
     def static(self, path, *archetypes):
@@ -143,7 +144,18 @@ class _Writer:
 
     # -- temporal ----------------------------------------------------------------------------
     def time_column(self, t_ns):
-        return self.rr.TimeColumn("time", duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]"))
+        """The "time" index column; the same stamps (truth, every estimator and its errors share
+        them) are converted to Arrow once."""
+        t_ns = np.ascontiguousarray(t_ns, np.int64)
+        key = (len(t_ns), int(t_ns[0]), int(t_ns[-1])) if len(t_ns) else (0, 0, 0)
+        hit = self._time_columns.get(key)
+        if hit is not None and np.array_equal(hit[0], t_ns):
+            return hit[1]
+        if len(self._time_columns) >= 64:
+            self._time_columns.clear()
+        col = self.rr.TimeColumn("time", duration=t_ns.astype("timedelta64[ns]"))
+        self._time_columns[key] = (t_ns, col)
+        return col
 
     def scalars_(self, path, t_ns, values):
         """send_columns of Scalars; values (N,) or (N, k). Returns the number of rows."""
@@ -251,8 +263,27 @@ def _ned(lat, lon, h, ref):
 
 
 def _euler_deg(q):
-    r, p, y = rotation.quat_to_euler(np.asarray(q, float))
+    q = np.ascontiguousarray(q, dtype=float)
+    from .estimators.ekf import use_jit
+
+    if use_jit() and q.ndim == 2 and q.shape[1] == 4:
+        from ._metrics_kernel import euler_rows
+
+        out = np.empty((len(q), 3))
+        euler_rows(q, out)
+        out *= RAD2DEG
+        return out
+    r, p, y = rotation.quat_to_euler(q)
     return np.column_stack([r, p, rotation.wrap_angle(y)]) * RAD2DEG
+
+
+def _wrapped(a):
+    """rotation.wrap_angle, skipped when every angle is already inside (-π, π] (the error series
+    of metrics are)."""
+    a = np.asarray(a, dtype=float)
+    if a.size and np.nanmax(a) <= np.pi and np.nanmin(a) > -np.pi:
+        return a
+    return rotation.wrap_angle(a)
 
 
 def _latlon_deg(lat, lon):
@@ -415,7 +446,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
                 continue
             s = _err_stride(es, w.max_rate_hz)
             t_ns = _ns(np.asarray(es.t, float)[::s])
-            e = rotation.wrap_angle(att[::s]) * RAD2DEG
+            e = _wrapped(att[::s]) * RAD2DEG
             c = colors.get(name, PALETTE[0])
             for j, ax in enumerate(ATT_AXES):
                 path = f"/attitude_error/{ax}/{entity_name(name)}"
@@ -487,7 +518,7 @@ def _write_errors(w, en, name, color, es):
             sg = None
         e = e[::s] * scale
         if field == "att":
-            e = rotation.wrap_angle(e / RAD2DEG) * RAD2DEG
+            e = _wrapped(e / RAD2DEG) * RAD2DEG
         sg = None if sg is None else sg[::s] * scale
         for j, ax in enumerate(axes):
             _envelope(w, f"/error/{en}/{group}/{ax}", f"{name} error", color, t_ns, e[:, j],

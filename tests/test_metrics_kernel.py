@@ -82,3 +82,17 @@ def test_default_follows_insgps_no_jit(monkeypatch):
     assert metrics._error_kernel() is None
     monkeypatch.delenv("INSGPS_NO_JIT")
     assert metrics._error_kernel() is not None
+
+
+def test_compiled_euler_rows_equal_numpy():
+    from insgps_cli import _metrics_kernel as K
+
+    rng = np.random.default_rng(9)
+    q = rotation.euler_to_quat(rng.uniform(-4, 4, 5000), rng.uniform(-1.6, 1.6, 5000), rng.uniform(-7, 7, 5000))
+    q[:4] = rotation.euler_to_quat(np.array([0.3, -1.0, 2.0, 0.0]), np.array([np.pi / 2, -np.pi / 2, 0.0, 0.0]),
+                                   np.array([1.0, -2.0, np.pi, -np.pi]))
+    q[::3] *= -1
+    out = np.empty((len(q), 3))
+    K.euler_rows(q, out)
+    r, p, y = rotation.quat_to_euler(q)
+    np.testing.assert_allclose(out, np.column_stack([r, p, rotation.wrap_angle(y)]), rtol=0, atol=1e-13)
