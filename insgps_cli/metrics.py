@@ -227,11 +227,25 @@ def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h):
 
 
 def _stats(x):
-    x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)]          # e.g. an estimator whose position starts at the first GPS fix
+    x = np.ascontiguousarray(x, dtype=float)
+    fin = np.isfinite(x)
+    if not fin.all():
+        x = x[fin]                 # e.g. an estimator whose position starts at the first GPS fix
     if not len(x):
         return {"rms": float("nan"), "max": float("nan")}
-    return {"rms": float(np.sqrt(np.mean(x ** 2))), "max": float(np.max(np.abs(x)))}
+    return {"rms": float(np.sqrt(np.dot(x, x) / len(x))), "max": float(max(x.max(), -x.min()))}
+
+
+def _rms_ratio(e, s):
+    """sqrt(nanmean((e / s)^2, axis=0)) of (N, k) errors over sigmas (one temporary, no NaN copy
+    when every ratio is finite)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.divide(e, s)
+    np.multiply(r, r, out=r)
+    if np.isfinite(r).all():
+        return np.sqrt(r.mean(axis=0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.nanmean(r, axis=0))      # NaN ignored, inf kept (as nanmean((e/s)**2))
 
 
 def _stays_below(t, x, thr):
@@ -287,8 +301,8 @@ def summarize(res: Result, es: ErrorSeries | None) -> dict:
                               ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
                               ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
                 if e is not None and s is not None:
-                    with np.errstate(divide="ignore", invalid="ignore"):
-                        z[key] = np.sqrt(np.nanmean((e / s) ** 2, axis=0)).round(4).tolist()
+                    with np.errstate(all="ignore"):
+                        z[key] = _rms_ratio(e, s).round(4).tolist()
             out["rms_error_over_sigma"] = z
         if es.bias_accel is not None:
             out["final_bias_error"] = {

@@ -96,3 +96,24 @@ def test_compiled_euler_rows_equal_numpy():
     K.euler_rows(q, out)
     r, p, y = rotation.quat_to_euler(q)
     np.testing.assert_allclose(out, np.column_stack([r, p, rotation.wrap_angle(y)]), rtol=0, atol=1e-13)
+
+
+def test_summary_reductions_equal_their_definitions():
+    rng = np.random.default_rng(2)
+    e = rng.standard_normal((1000, 3))
+    s = np.abs(rng.standard_normal((1000, 3)))
+    ref = np.sqrt(np.nanmean((e / s) ** 2, axis=0))
+    np.testing.assert_allclose(metrics._rms_ratio(e, s), ref, rtol=1e-13)
+    e[5, 0], s[7, 1], e[9, 2], s[9, 2] = np.nan, 0.0, 0.0, 0.0      # NaN ignored, inf kept, 0/0 ignored
+    with np.errstate(all="ignore"):
+        ref = np.sqrt(np.nanmean((e / s) ** 2, axis=0))
+        got = metrics._rms_ratio(e, s)
+    assert np.isinf(got[1]) and np.isinf(ref[1])
+    np.testing.assert_allclose(got[[0, 2]], ref[[0, 2]], rtol=1e-13)
+    x = rng.standard_normal(999) * 5
+    x[[3, 50]] = [np.nan, np.inf]
+    fin = x[np.isfinite(x)]
+    st = metrics._stats(x)
+    np.testing.assert_allclose(st["rms"], np.sqrt(np.mean(fin ** 2)), rtol=1e-13)
+    assert st["max"] == np.max(np.abs(fin))
+    assert np.isnan(metrics._stats(np.array([np.nan]))["rms"])
