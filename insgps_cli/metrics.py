@@ -5,6 +5,7 @@ Everything here runs at the estimator's full rate; only the recording decimates 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +124,37 @@ def _error_kernel_required():
     return error_rows
 
 
+#: rows below which the compiled pass runs in the calling thread only
+THREAD_MIN_ROWS = 200_000
+
+
+def _rows_in_threads(kernel, n, args, with_cov):
+    """kernel(*args) over rows [0, n), split in halves on two threads when n is large (the kernel is
+    compiled with nogil; every row is independent, so the result is the same as one call)."""
+    workers = min(2, os.cpu_count() or 1)
+    if n < THREAD_MIN_ROWS or workers < 2:
+        kernel(*args)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    cov_i = 10
+    cuts = [0, n // 2, n]
+
+    def part(a, b):
+        sl = []
+        for i, x in enumerate(args):
+            if i == cov_i and not with_cov:
+                sl.append(x)               # (0, 3, 3): no covariance
+            elif i == len(args) - 1 and not with_cov:
+                sl.append(x)               # sig_att (0, 3)
+            else:
+                sl.append(x[a:b])
+        kernel(*sl)
+
+    with ThreadPoolExecutor(workers) as ex:
+        list(ex.map(part, cuts[:-1], cuts[1:]))
+
+
 def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
     """error_series through the compiled pass (the same numbers as the numpy lines above)."""
     allm = bool(m.all())
@@ -133,8 +165,9 @@ def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
     sig_att = np.empty((n, 3)) if with_cov else np.empty((0, 3))
     cov = sel(res.cov_att) if with_cov else np.empty((0, 3, 3))
     c = np.ascontiguousarray
-    kernel(c(sel(res.lat)), c(sel(res.lon)), c(sel(res.h)), c(sel(res.vel)), c(sel(res.quat)),
-           c(tr["lat"]), c(tr["lon"]), c(tr["h"]), c(tr["vel"]), c(tr["quat"]), c(cov), pos, vel, att, phi, sig_att)
+    args = (c(sel(res.lat)), c(sel(res.lon)), c(sel(res.h)), c(sel(res.vel)), c(sel(res.quat)),
+            c(tr["lat"]), c(tr["lon"]), c(tr["h"]), c(tr["vel"]), c(tr["quat"]), c(cov), pos, vel, att, phi, sig_att)
+    _rows_in_threads(kernel, n, args, with_cov)
     es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
     if res.sigma is not None:
         sig = sel(res.sigma)

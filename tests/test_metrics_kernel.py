@@ -117,3 +117,19 @@ def test_summary_reductions_equal_their_definitions():
     np.testing.assert_allclose(st["rms"], np.sqrt(np.mean(fin ** 2)), rtol=1e-13)
     assert st["max"] == np.max(np.abs(fin))
     assert np.isnan(metrics._stats(np.array([np.nan]))["rms"])
+
+
+def test_threaded_error_rows_equal_one_call(monkeypatch):
+    """Above THREAD_MIN_ROWS the compiled pass runs on two threads: the same bits as one call."""
+    rng = np.random.default_rng(8)
+    res, truth = _random_case(3001, rng)
+    one = metrics.error_series(res, truth, jit=True)
+    monkeypatch.setattr(metrics, "THREAD_MIN_ROWS", 10)
+    two = metrics.error_series(res, truth, jit=True)
+    for f in ("pos", "vel", "att", "phi", "sigma_att"):
+        assert np.array_equal(getattr(one, f), getattr(two, f)), f
+    res.cov_att = None
+    a = metrics.error_series(res, truth, jit=True)
+    monkeypatch.setattr(metrics, "THREAD_MIN_ROWS", 10 ** 9)
+    b = metrics.error_series(res, truth, jit=True)
+    assert a.sigma_att is None and b.sigma_att is None and np.array_equal(a.phi, b.phi)
