@@ -104,8 +104,8 @@ def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSer
     es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
     if res.sigma is not None:
         sig = res.sigma if m.all() else res.sigma[m]
-        es.sigma_pos, es.sigma_vel = sig[:, 0:3].copy(), sig[:, 3:6].copy()
-        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12].copy(), sig[:, 12:15].copy()
+        es.sigma_pos, es.sigma_vel = sig[:, 0:3], sig[:, 3:6]          # views: no full-rate copies
+        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12], sig[:, 12:15]
         del sig
         if res.cov_att is not None:
             es.sigma_att = _sigma_euler(p_e, y_e, res.cov_att, m)
@@ -171,8 +171,8 @@ def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
     es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
     if res.sigma is not None:
         sig = sel(res.sigma)
-        es.sigma_pos, es.sigma_vel = sig[:, 0:3].copy(), sig[:, 3:6].copy()
-        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12].copy(), sig[:, 12:15].copy()
+        es.sigma_pos, es.sigma_vel = sig[:, 0:3], sig[:, 3:6]          # views: no full-rate copies
+        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12], sig[:, 12:15]
         del sig
         if with_cov:
             es.sigma_att = sig_att
