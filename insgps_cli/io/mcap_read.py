@@ -280,7 +280,8 @@ def _inflate(comp: str, mm, d0: int, rlen: int, usize: int, ucrc: int) -> bytes:
     """A chunk's records: decompressed, length and CRC checked (_Damaged otherwise)."""
     if usize > _MAX_CHUNK:
         raise _Damaged(f"implausible uncompressed size {usize}")
-    buf = _decompress(comp, mm[d0:d0 + rlen], usize)
+    with memoryview(mm) as whole, whole[d0:d0 + rlen] as data:    # no copy of the compressed bytes
+        buf = _decompress(comp, data, usize)
     if len(buf) != usize:
         raise _Damaged(f"decompressed to {len(buf)} bytes, expected {usize}")
     if ucrc != 0 and zlib.crc32(buf) != ucrc:
