@@ -385,8 +385,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
         check_export_dir(export_dir, names, export_format, force)
     input_hash = _InBackground(_file_sha256, log_path) if rrd else None   # overlaps the read (hashlib frees the GIL)
+    preload = _InBackground(_preload_modules, names, bool(rrd))
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
+    preload.result()
     timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
               "recording_s": 0.0}
     from .sim.generate import physical_tuning
@@ -496,6 +498,25 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
             with open(tmp, "w") as f:
                 json.dump(_clean(summary), f, indent=2)
         click.echo(f"wrote {summary_json}")
+
+
+def _preload_modules(names, recording):
+    """Import what the estimators and the recording will need while the log is read (the reader
+    spends most of its time outside the GIL: decompression, the compiled JSON scan, numpy)."""
+    import importlib
+
+    mods = ["insgps_cli.estimators.init", "insgps_cli.metrics", "insgps_cli._metrics_kernel"]
+    if any(n.startswith("ekf") or n == "ins" for n in names):
+        mods += ["insgps_cli.estimators.ekf", "insgps_cli.estimators._ekf_kernel"]
+    if "ogg" in names:
+        mods += ["insgps_cli.estimators.ogg", "insgps_cli.estimators._ogg_kernel"]
+    if recording:
+        mods += ["rerun", "rerun.blueprint", "insgps_cli.recording"]
+    for m in mods:
+        try:
+            importlib.import_module(m)
+        except Exception:  # noqa: BLE001 - the real import later reports it where it matters
+            return
 
 
 def _file_sha256(path):
