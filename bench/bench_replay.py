@@ -18,6 +18,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _measure import run_insgps as run  # noqa: E402
 
 
+def _spin() -> float:
+    import time
+
+    t = time.perf_counter()
+    x = 0
+    for i in range(20_000_000):
+        x += i
+    return time.perf_counter() - t
+
+
 def main():
     durs = [float(x) for x in sys.argv[1:]] or [3600.0]
     rate = 200.0
@@ -25,6 +35,8 @@ def main():
 
     names = ["ins", "ekf-closed"] + (["ogg"] if "ogg" in estimators.names() else [])
     print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, tactical; estimators: {', '.join(names)}")
+    print(f"host speed now: a pure-Python loop of 2e7 additions takes {_spin():.2f} s (compare runs by it; "
+          "this shared host has varied by 3x)")
     keep = os.environ.get("INSGPS_BENCH_DIR")
     tmp = tempfile.TemporaryDirectory()
     d = keep or tmp.name
@@ -44,8 +56,12 @@ def main():
                 res[label] = (w, m)
                 s = json.load(open(sj))
                 kern = ", ".join(f"{e['estimator']} {e['wall_time_s']:.2f} s" for e in s["estimators"])
+                ph = s.get("timing", {})
+                phases = ", ".join(f"{k[:-2]} {v:.1f}" for k, v in ph.items() if v)
+                rest = w - sum(ph.values())
                 print(f"replay {dur:g} s, {label}: {w:.1f} s wall, peak RSS {m:.0f} MB, .rrd "
-                      f"{os.path.getsize(rrd) / 1e6:.1f} MB; estimators: {kern}")
+                      f"{os.path.getsize(rrd) / 1e6:.1f} MB; estimators: {kern}; phases [s]: {phases}, "
+                      f"start-up and the rest {rest:.1f}")
         w, m = res["warm JIT cache"]
         rows.append((dur, w, m))
     if len(rows) > 1:

@@ -310,6 +310,9 @@ def warm_jit(spec: CampaignSpec) -> float:
             get(name)(log, cfg, init, name)
         except Exception:  # noqa: BLE001 - the campaign itself reports the estimator's failure
             pass
+    from ._metrics_kernel import warm   # the error series of every run
+
+    warm()
     return time.perf_counter() - t0
 
 
