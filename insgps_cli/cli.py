@@ -37,14 +37,21 @@ def _fixed_mmap_threshold(nbytes: int = 8 << 20) -> None:
     back when freed: the peak then grows with every estimator run. A fixed 8 MB threshold keeps
     the large arrays in their own mappings (returned to the system on free) while the reader's
     chunk-sized buffers stay on the heap (1 MB made the read 2 s slower: page faults). Measured on
-    1 h at 200 Hz with ins + ekf-closed + ogg: peak RSS 993 -> 949 MB. No-op off glibc."""
-    if not sys.platform.startswith("linux") or os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+    1 h at 200 Hz with ins + ekf-closed + ogg: peak RSS 993 -> 949 MB.
+
+    Also one malloc arena for all threads: the reader's worker thread allocates the inflated chunks,
+    the main thread frees them, and a second arena kept those pages through the estimators
+    (peak 938 -> 918 MB measured). No-op off glibc."""
+    if not sys.platform.startswith("linux"):
         return
     try:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, int(nbytes))      # M_MMAP_THRESHOLD (setting it disables the dynamic rule)
+        if not os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+            libc.mallopt(-3, int(nbytes))  # M_MMAP_THRESHOLD (setting it disables the dynamic rule)
+        if not os.environ.get("MALLOC_ARENA_MAX"):
+            libc.mallopt(-8, 1)            # M_ARENA_MAX
     except (OSError, AttributeError):
         pass
 
@@ -385,7 +392,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
         check_export_dir(export_dir, names, export_format, force)
     input_hash = _InBackground(_file_sha256, log_path) if rrd else None   # overlaps the read (hashlib frees the GIL)
-    preload = _InBackground(_preload_modules, names, bool(rrd))
+    preload = _InBackground(_preload_modules, names)
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
     preload.result()
@@ -500,9 +507,9 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         click.echo(f"wrote {summary_json}")
 
 
-def _preload_modules(names, recording):
-    """Import what the estimators and the recording will need while the log is read (the reader
-    spends most of its time outside the GIL: decompression, the compiled JSON scan, numpy)."""
+def _preload_modules(names):
+    """Import what the estimators will need while the log is read (the reader spends much of its
+    time outside the GIL: decompression, the compiled JSON scan, numpy)."""
     import importlib
 
     mods = ["insgps_cli.estimators.init", "insgps_cli.metrics", "insgps_cli._metrics_kernel"]
@@ -510,8 +517,8 @@ def _preload_modules(names, recording):
         mods += ["insgps_cli.estimators.ekf", "insgps_cli.estimators._ekf_kernel"]
     if "ogg" in names:
         mods += ["insgps_cli.estimators.ogg", "insgps_cli.estimators._ogg_kernel"]
-    if recording:
-        mods += ["rerun", "rerun.blueprint", "insgps_cli.recording"]
+    # not rerun: imported here it stays resident through the estimators, where the peak memory is
+    # (+30-45 MB measured on 1 h); it is imported after the results are cut to the display rate
     for m in mods:
         try:
             importlib.import_module(m)
