@@ -134,18 +134,21 @@ def test_opens_with_mcap_and_decodes_with_mcap_ros2(log, mcap_path):
     with open(mcap_path, "rb") as f:
         r = make_reader(f, validate_crcs=True, decoder_factories=[factory])
         n = 0
+        truth = []
         for schema, channel, message, dec in r.iter_decoded_messages(
-                topics=["/imu/data", "/gps/fix", "/gps/vel", "/imu/mag"]):
+                topics=["/imu/data", "/gps/fix", "/gps/vel", "/imu/mag", "/insgps/truth"]):
             st = dec.header.stamp.sec * 1_000_000_000 + dec.header.stamp.nanosec
             assert st == message.log_time == message.publish_time
-            n += 1
+            if channel.topic == "/insgps/truth":
+                assert schema.name == "insgps_msgs/msg/Truth" and dec.header.frame_id == "ned"
+                truth.append([dec.latitude, dec.longitude, dec.altitude, *dec.velocity_ned, *dec.orientation,
+                              *dec.bias_accel, *dec.bias_gyro])
+            else:
+                n += 1
     assert n == len(log.imu.t) + len(log.gps.t) + nvel + len(log.mag.t)
-    for topic, name, _lt, _pt, data in msgs:
-        if topic == "/insgps/truth":
-            assert name == "insgps.Truth"
-            d = json.loads(data)
-            assert set(d) == {"timestamp", "latitude", "longitude", "altitude", "velocity_ned", "orientation",
-                              "bias_accel", "bias_gyro"}
+    tr = log.truth     # decoded by mcap_ros2 from our CDR: the log's numbers, bit for bit
+    assert np.array_equal(np.array(truth), np.column_stack([np.degrees(tr.lat), np.degrees(tr.lon), tr.h, tr.vel,
+                                                            tr.quat, tr.bias_accel, tr.bias_gyro]))
     md = {m.name: m.metadata for m in make_reader(open(mcap_path, "rb")).iter_metadata()}["insgps"]
     assert md["t0_ns"] == str(T0) and md["imu_sampling"] == "average" and md["scenario"] == "static"
     assert json.loads(md["lever_arm"]) == [0.1, -0.2, 0.3] and md["seed"] == "42"
@@ -534,3 +537,21 @@ def test_chunk_prefetch_thread_changes_nothing(log, tmp_path, monkeypatch):
             assert a.meta == b.meta, name
             assert_logs_equal(a, b)
     assert_logs_equal(_read_or_error(tmp_path / "intact.mcap")[0], log)
+
+
+@pytest.mark.parametrize("encoding", ["cdr", "json"])
+def test_truth_encodings_round_trip_bit_exact(tmp_path, encoding):
+    """Truth is written as insgps_msgs/msg/Truth (CDR) by default; the JSON insgps.Truth of older
+    logs is still read. Both give the log's numbers back bit for bit, biases absent stay absent."""
+    import dataclasses
+
+    log = make_log()
+    for lg in (log, dataclasses.replace(log, truth=dataclasses.replace(log.truth, bias_accel=None, bias_gyro=None))):
+        p = tmp_path / f"{encoding}.mcap"
+        M.write_mcap(lg, p, force=True, truth_encoding=encoding)
+        back = read_log(p)
+        assert_logs_equal(back, lg)
+        assert (back.truth.bias_accel is None) == (lg.truth.bias_accel is None)
+        st = {s["source"]: s for s in back.meta["streams"]}["/insgps/truth"]
+        assert st["schema"] == ("insgps_msgs/msg/Truth" if encoding == "cdr" else "insgps.Truth")
+        assert st["role"] == "truth"

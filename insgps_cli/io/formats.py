@@ -20,6 +20,7 @@ ROS2_MSGDEFS = {
     "geometry_msgs/msg/TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped.msg",
     "geometry_msgs/msg/TwistStamped": "geometry_msgs/msg/TwistStamped.msg",
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry.msg",
+    "insgps_msgs/msg/Truth": "insgps_msgs/msg/Truth.msg",
 }
 
 

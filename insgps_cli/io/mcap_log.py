@@ -13,7 +13,9 @@ topic              schema (encoding)                               content
 ``/gps/vel``       ``geometry_msgs/msg/TwistWithCovarianceStamped``linear = ENU velocity m/s,
                                                                    cov 6x6, ENU 3x3 block
 ``/imu/mag``       ``sensor_msgs/msg/MagneticField``               FLU, tesla
-``/insgps/truth``  ``insgps.Truth`` (jsonschema / json)            NED/FRD, see the JSON Schema
+``/insgps/truth``  ``insgps_msgs/msg/Truth`` (ros2msg / cdr)       NED/FRD, lat/lon deg, float64
+                                                                   (``truth_encoding="json"``: the
+                                                                   older ``insgps.Truth`` JSON)
 =================  ==============================================  ================================
 
 header.stamp = log_time = publish_time = ``t0_ns + round(t * 1e9)``; metadata record ``insgps``
@@ -24,8 +26,9 @@ Speed: the container is written by a small vectorised MCAP writer of our own (:f
 records built with numpy, chunks zstd-compressed in a thread pool) that produces the same records as
 ``mcap.writer.Writer`` (chunked, message indexes, chunk indexes, statistics, summary offsets, CRCs);
 ``engine="mcap"`` uses ``mcap.writer.Writer.add_message`` instead (slower; used as a cross-check).
-JSON numbers are written in the fixed-width form of ``'% .16e'`` (17 significant digits, lossless),
-so every truth payload has the same length and both encoding and decoding are vectorised.
+The JSON truth (older logs, ``truth_encoding="json"``) has its numbers in the fixed-width form of
+``'% .16e'`` (17 significant digits, lossless), so every payload has the same length and both
+encoding and decoding are vectorised.
 
 The reading side (our files and other people's: ROS 2, Foxglove, any MCAP writer) is
 :mod:`insgps_cli.io.mcap_read`; :func:`read_mcap` here delegates to it.
@@ -65,7 +68,8 @@ SCHEMA_IMU = "sensor_msgs/msg/Imu"
 SCHEMA_FIX = "sensor_msgs/msg/NavSatFix"
 SCHEMA_VEL = "geometry_msgs/msg/TwistWithCovarianceStamped"
 SCHEMA_MAG = "sensor_msgs/msg/MagneticField"
-SCHEMA_TRUTH = "insgps.Truth"
+SCHEMA_TRUTH = "insgps.Truth"                 # JSON (written before 2026-12; still read)
+SCHEMA_TRUTH_CDR = "insgps_msgs/msg/Truth"    # CDR (written by default)
 
 TOPIC_IMU, FRAME_IMU = "/imu/data", "imu_link"
 TOPIC_FIX, FRAME_FIX = "/gps/fix", "gps"
@@ -133,6 +137,15 @@ BODIES: dict[str, tuple] = {
     "sensor_msgs/msg/MagneticField": (
         ("magnetic_field", "<f8", 3),
         ("magnetic_field_covariance", "<f8", 9),
+    ),
+    "insgps_msgs/msg/Truth": (                # formats/ros2/insgps_msgs/msg/Truth.msg
+        ("latitude", "<f8", 1),               # deg
+        ("longitude", "<f8", 1),              # deg
+        ("altitude", "<f8", 1),               # m above the ellipsoid
+        ("velocity_ned", "<f8", 3),           # m/s
+        ("orientation", "<f8", 4),            # q_b^n w, x, y, z (FRD -> NED)
+        ("bias_accel", "<f8", 3),             # m/s^2, FRD; NaN when the log has none
+        ("bias_gyro", "<f8", 3),              # rad/s, FRD; NaN when the log has none
     ),
 }
 
@@ -824,7 +837,7 @@ def log_metadata(log: Log) -> dict[str, str]:
     return dict(sorted(d.items()))
 
 
-def encode_log(log: Log):
+def encode_log(log: Log, truth_encoding: str = "cdr"):
     """Log -> (schemas, channels, metadata, streams) for :func:`_write_container`.
 
     Conversions: body FRD -> FLU (x, -y, -z); NED -> ENU (E, N, -D) for positions'
@@ -892,20 +905,35 @@ def encode_log(log: Log):
     tr = log.truth
     if tr is not None and len(tr.t):
         ns = _stamps(tr.t, t0, "truth")
-        pay = encode_truth_json(tr, ns)
-        add(SCHEMA_TRUTH, "jsonschema", json_schema_text(SCHEMA_TRUTH).encode(), TOPIC_TRUTH, "json",
-            {"frame": "NED/FRD"}, ns, pay)
+        if truth_encoding == "json":
+            pay = encode_truth_json(tr, ns)
+            add(SCHEMA_TRUTH, "jsonschema", json_schema_text(SCHEMA_TRUTH).encode(), TOPIC_TRUTH, "json",
+                {"frame": "NED/FRD"}, ns, pay)
+        elif truth_encoding == "cdr":
+            rec = new_payloads(SCHEMA_TRUTH_CDR, FRAME_TRUTH, len(tr.t), ns)
+            rec["latitude"] = np.degrees(tr.lat)
+            rec["longitude"] = np.degrees(tr.lon)
+            rec["altitude"] = tr.h
+            rec["velocity_ned"] = tr.vel
+            rec["orientation"] = tr.quat
+            for name in ("bias_accel", "bias_gyro"):
+                b = getattr(tr, name)
+                rec[name] = np.nan if b is None else b
+            add(SCHEMA_TRUTH_CDR, "ros2msg", ros2_msgdef(SCHEMA_TRUTH_CDR).encode(), TOPIC_TRUTH, "cdr",
+                {"frame": "NED/FRD"}, ns, rec)
+        else:
+            raise ValueError(f"unknown truth encoding {truth_encoding!r}")
     return schemas, channels, [("insgps", log_metadata(log))], streams
 
 
 def write_mcap(log: Log, path, force: bool = False, *, engine: str = "fast",
-               chunk_size: int = CHUNK_SIZE) -> Path:
+               chunk_size: int = CHUNK_SIZE, truth_encoding: str = "cdr") -> Path:
     """Write ``log`` as an MCAP file at ``path`` (atomically; see :func:`atomic_output`).
 
     ``engine="fast"``: vectorised container writer (default); ``"mcap"``: mcap.writer.Writer.
     The output is a pure function of ``log`` (no wall-clock time, fixed library string)."""
     path = Path(path)
-    enc = encode_log(log)
+    enc = encode_log(log, truth_encoding)
     with atomic_output(path, force) as tmp:
         with open(tmp, "wb") as f:
             if engine == "fast":

@@ -14,7 +14,8 @@ gps         ``foxglove.LocationFix``                          json              
 vel         ``geometry_msgs/msg/TwistWithCovarianceStamped``  cdr               ENU -> NED, attached to
             ``geometry_msgs/msg/TwistStamped``                                  the nearest fix
 mag         ``sensor_msgs/msg/MagneticField``                 cdr               FLU -> FRD
-truth       ``insgps.Truth``                                  json              none (NED/FRD)
+truth       ``insgps_msgs/msg/Truth`` (ours)                   cdr               deg -> rad (NED/FRD)
+truth       ``insgps.Truth`` (ours, before 2026-12)           json              deg -> rad (NED/FRD)
 truth       ``nav_msgs/msg/Odometry``                         cdr               ECEF or local ENU ->
                                                                                 geodetic, FLU/ENU ->
                                                                                 q_b^n FRD/NED
@@ -68,14 +69,15 @@ S_TW = "geometry_msgs/msg/TwistStamped"
 S_MAG = "sensor_msgs/msg/MagneticField"
 S_ODOM = "nav_msgs/msg/Odometry"
 S_LOCFIX = "foxglove.LocationFix"
-S_TRUTH = "insgps.Truth"
+S_TRUTH = "insgps.Truth"                  # our JSON truth (logs written before 2026-12)
+S_TRUTH_CDR = "insgps_msgs/msg/Truth"     # our CDR truth
 
 ROLES = ("imu", "gps", "vel", "mag", "truth")
 ROLE_OF = {S_IMU: "imu", S_FIX: "gps", S_LOCFIX: "gps", S_TWC: "vel", S_TW: "vel", S_MAG: "mag",
-           S_ODOM: "truth", S_TRUTH: "truth"}
+           S_ODOM: "truth", S_TRUTH: "truth", S_TRUTH_CDR: "truth"}
 ROLE_NAME = {"imu": "IMU", "gps": "GPS fix", "vel": "GPS velocity", "mag": "magnetometer", "truth": "truth"}
 ROLE_FLAG = {r: f"--{r}-topic" for r in ROLES}
-CDR_SCHEMAS = (S_IMU, S_FIX, S_TWC, S_TW, S_MAG, S_ODOM)
+CDR_SCHEMAS = (S_IMU, S_FIX, S_TWC, S_TW, S_MAG, S_ODOM, S_TRUTH_CDR)
 JSON_SCHEMAS = (S_LOCFIX, S_TRUTH)
 
 
@@ -716,6 +718,9 @@ CDR_SPECS: dict[str, tuple] = {
     S_ODOM: _HDR + (("child_frame_id", _STR), ("position", "f8", 3), ("orientation", "f8", 4),
                     ("pose_covariance", "f8", 36), ("linear", "f8", 3), ("angular", "f8", 3),
                     ("twist_covariance", "f8", 36)),
+    S_TRUTH_CDR: _HDR + (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1),
+                         ("velocity_ned", "f8", 3), ("orientation", "f8", 4), ("bias_accel", "f8", 3),
+                         ("bias_gyro", "f8", 3)),
 }
 
 #: decoded columns kept per schema: (name, dtype, count)
@@ -727,6 +732,8 @@ CDR_OUT: dict[str, tuple] = {
     S_TW: (("linear", "f8", 3),),
     S_MAG: (("magnetic_field", "f8", 3),),
     S_ODOM: (("position", "f8", 3), ("orientation", "f8", 4), ("linear", "f8", 3), ("angular", "f8", 3)),
+    S_TRUTH_CDR: (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1), ("velocity_ned", "f8", 3),
+                  ("orientation", "f8", 4), ("bias_accel", "f8", 3), ("bias_gyro", "f8", 3)),
 }
 
 
@@ -744,6 +751,8 @@ ROS2_GET: dict[str, Callable] = {
     S_MAG: lambda m: (_xyz(m.magnetic_field),),
     S_ODOM: lambda m: (_xyz(m.pose.pose.position), _xyz(m.pose.pose.orientation, "xyzw"),
                        _xyz(m.twist.twist.linear), _xyz(m.twist.twist.angular)),
+    S_TRUTH_CDR: lambda m: (m.latitude, m.longitude, m.altitude, list(m.velocity_ned), list(m.orientation),
+                            list(m.bias_accel), list(m.bias_gyro)),
 }
 ROS2_STRINGS: dict[str, Callable] = {
     S_ODOM: lambda m: (m.header.frame_id, m.child_frame_id),
@@ -1797,6 +1806,9 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
             if infos[tr_ids[0]].name == S_TRUTH:
                 truth = _truth_json(tcols, tt, rel, path, record)
                 sinfo.update(frame="NED/FRD", units="deg, m, m/s")
+            elif infos[tr_ids[0]].name == S_TRUTH_CDR:
+                truth = _truth_cdr(tcols, tt, rel)
+                sinfo.update(frame="NED/FRD", units="deg, m, m/s")
             else:
                 truth, tconv, twarn, tframe = _truth_odometry(tcols, tt, rel, tdec, gps, gps_t, topic)
                 if tconv:
@@ -1922,6 +1934,21 @@ def _truth_json(cols, t, rel, path, record) -> Truth:
     np.radians(d["lon"], out=d["lon"])
     return Truth(t=rel(t), lat=d["lat"], lon=d["lon"], h=d["h"], vel=d["vel"],
                  quat=d["quat"], bias_accel=d.get("bias_accel"), bias_gyro=d.get("bias_gyro"))
+
+
+def _truth_cdr(cols, t, rel) -> Truth:
+    """insgps_msgs/msg/Truth columns -> Truth (lat/lon deg -> rad; a bias that is NaN in every
+    message is absent)."""
+    f = lambda k: np.ascontiguousarray(cols.pop(k), dtype=float)     # noqa: E731
+    lat, lon, h = f("latitude"), f("longitude"), f("altitude")
+    vel, quat = f("velocity_ned"), f("orientation")
+    b = {k: f(k) for k in ("bias_accel", "bias_gyro")}
+    cols.clear()
+    b = {k: (None if np.isnan(v).all() else v) for k, v in b.items()}
+    np.radians(lat, out=lat)
+    np.radians(lon, out=lon)
+    return Truth(t=rel(t), lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=b["bias_accel"],
+                 bias_gyro=b["bias_gyro"])
 
 
 _T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])   # ENU <-> NED
