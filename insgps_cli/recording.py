@@ -19,7 +19,7 @@ float seconds; only ``send_columns`` is used for time series, styles are static)
   estimator so that the "Attitude comparison" tab shows every estimator on one plot per angle;
 * ``/ogg/<est>/v_tilde/{n,e,d}`` (m/s), ``/ogg/<est>/r2_hat/{n,e,d}`` (m/s², apparent acceleration),
   ``/ogg/<est>/sigma`` (|σ|, rad/s), and with truth ``/ogg/<est>/eta_tilde`` (η̃ of
-  Q̃ = Q ⊗ Q̂⁻¹, η̃ ≥ 0) and ``/ogg/<est>/q_tilde`` ``[q̃1, q̃2, q̃3]``: the attitude observer's series;
+  Q̃ = Q·Q̂⁻¹, η̃ ≥ 0) and ``/ogg/<est>/q_tilde`` ``[q̃1, q̃2, q̃3]``: the attitude observer's series;
 * ``/map/truth``, ``/map/gps``, ``/map/<est>`` static tracks (GeoLineStrings / GeoPoints, degrees),
   ``/map/<est>/marker`` a moving GeoPoints marker;
 * ``/world`` (ViewCoordinates.FRD: X north, Y east, Z down), ``/world/truth_path``, ``/world/gps``,
@@ -685,7 +685,7 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                          legend_on=False) for _, a in NED_AXES]
             views.append(ts(f"/ogg/{en}/sigma", f"{n}: |σ| [rad/s]", legend_on=False))
             if n in observer_truth:
-                views.append(ts(f"/ogg/{en}/eta_tilde", f"{n}: η̃ (scalar part of Q̃ = Q ⊗ Q̂⁻¹) [-]",
+                views.append(ts(f"/ogg/{en}/eta_tilde", f"{n}: η̃ (scalar part of Q̃ = Q·Q̂⁻¹) [-]",
                                 legend_on=False))
                 views.append(ts(f"/ogg/{en}/q_tilde", f"{n}: q̃ (vector part of Q̃) [-]"))
             per.append(rrb.Grid(*views, grid_columns=3, name=n))
