@@ -5,7 +5,7 @@ errors, the φ-angle attitude error and the Euler-angle σ (sqrt diag M P_φφ M
 numpy functions of :mod:`.rotation`, :mod:`.earth` and :mod:`.metrics` are the reference: each
 line below transcribes one of them in the same order of operations, and tests/test_metrics.py
 checks the two paths agree. One pass instead of about forty (N, 3, 3) and (N, 3) temporaries:
-on one hour at 200 Hz, 0.1 s against 1.3 s per estimator. Imports numba at import time;
+on one hour at 200 Hz, about 0.3 s against 1.3 s per estimator (profiled). Imports numba at import time;
 :mod:`.metrics` imports it lazily.
 """
 

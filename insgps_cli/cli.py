@@ -499,12 +499,18 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         click.echo(f"wrote {rrd}  (open it with: rerun {rrd})")
     summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
     if summary_json:
-        from .io.atomic import atomic_output
+        write_summary_json(summary_json, summary)
 
-        with atomic_output(summary_json, force=True) as tmp:
-            with open(tmp, "w") as f:
-                json.dump(_clean(summary), f, indent=2)
-        click.echo(f"wrote {summary_json}")
+
+def write_summary_json(path, summary: dict) -> None:
+    """--summary-json: the summary as JSON (NaN/inf as null), written atomically (the caller has
+    checked --force before the run)."""
+    from .io.atomic import atomic_output
+
+    with atomic_output(path, force=True) as tmp:
+        with open(tmp, "w") as f:
+            json.dump(_clean(summary), f, indent=2)
+    click.echo(f"wrote {path}")
 
 
 def _preload_modules(names):

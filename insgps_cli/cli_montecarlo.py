@@ -6,13 +6,12 @@ imported inside the command.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 
 import click
 
-from .cli import SCENARIO_HELP, _check_output, _clean, _parse_triple, _parse_windows, _positive, _Progress
+from .cli import SCENARIO_HELP, _check_output, _parse_triple, _parse_windows, _positive, _Progress, write_summary_json
 
 EPILOG = """Each run i generates SCENARIO with seed BASE_SEED + i (the options of `insgps generate`), runs the
 estimators (tuning: the physical preset derived from the sensor model unless --tuning-preset/--config say
@@ -167,12 +166,7 @@ def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, t
         write_campaign_recording(output, summary, series, props=props)
         click.echo(f"wrote {output}  (open it with: rerun {output})")
     if summary_json:
-        from .io.atomic import atomic_output
-
-        with atomic_output(summary_json, force=True) as tmp:
-            with open(tmp, "w") as f:
-                json.dump(_clean(summary), f, indent=2)
-        click.echo(f"wrote {summary_json}")
+        write_summary_json(summary_json, summary)
 
 
 def _mean(xs):

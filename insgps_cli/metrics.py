@@ -128,7 +128,7 @@ def _error_kernel_required():
 THREAD_MIN_ROWS = 200_000
 
 
-def _rows_in_threads(kernel, n, args, with_cov):
+def _rows_in_threads(kernel, n, args):
     """kernel(*args) over rows [0, n), split in halves on two threads when n is large (the kernel is
     compiled with nogil; every row is independent, so the result is the same as one call)."""
     workers = min(2, os.cpu_count() or 1)
@@ -137,19 +137,11 @@ def _rows_in_threads(kernel, n, args, with_cov):
         return
     from concurrent.futures import ThreadPoolExecutor
 
-    cov_i = 10
     cuts = [0, n // 2, n]
 
     def part(a, b):
-        sl = []
-        for i, x in enumerate(args):
-            if i == cov_i and not with_cov:
-                sl.append(x)               # (0, 3, 3): no covariance
-            elif i == len(args) - 1 and not with_cov:
-                sl.append(x)               # sig_att (0, 3)
-            else:
-                sl.append(x[a:b])
-        kernel(*sl)
+        # every per-row array is cut; an empty one (no covariance: cov_att and sig_att) is passed as is
+        kernel(*(x[a:b] if len(x) == n else x for x in args))
 
     with ThreadPoolExecutor(workers) as ex:
         list(ex.map(part, cuts[:-1], cuts[1:]))
@@ -167,7 +159,7 @@ def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
     c = np.ascontiguousarray
     args = (c(sel(res.lat)), c(sel(res.lon)), c(sel(res.h)), c(sel(res.vel)), c(sel(res.quat)),
             c(tr["lat"]), c(tr["lon"]), c(tr["h"]), c(tr["vel"]), c(tr["quat"]), c(cov), pos, vel, att, phi, sig_att)
-    _rows_in_threads(kernel, n, args, with_cov)
+    _rows_in_threads(kernel, n, args)
     es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
     if res.sigma is not None:
         sig = sel(res.sigma)

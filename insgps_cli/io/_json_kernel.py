@@ -7,8 +7,8 @@ integer mantissa and a decimal exponent, unsigned spans (spaces then digits) int
 The conversion of mantissa × 10^exponent to float64 stays in numpy (80-bit long double), exactly
 as in the plain path, so both give the same bits; tests/test_io_mcap.py compares them.
 
-This replaces about ten full-size numpy temporaries per block (concatenate, compare, matmul); on
-one hour of 200 Hz truth (720 k payloads, 16 numbers each) it is 0.2 s against 2.3 s.
+This replaces about ten full-size numpy temporaries per block (concatenate, compare, matmul):
+0.25 s against 0.78 s per 100 k truth payloads of 591 bytes, measured here.
 This module imports numba at import time; :mod:`.mcap_log` imports it lazily.
 """
 
