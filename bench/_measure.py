@@ -13,11 +13,24 @@ _WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
          "print(p.returncode, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
 
-def run_insgps(args, env=None):
-    """env: extra environment variables for the command (e.g. NUMBA_CACHE_DIR for a cold JIT cache)."""
+def run_insgps(args, env=None, cwd=None):
+    """env: extra environment variables for the command (e.g. NUMBA_CACHE_DIR for a cold JIT cache);
+    cwd: folder to run in (``python -m`` then imports insgps_cli from there first)."""
     p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
-                       capture_output=True, text=True, env={**os.environ, **(env or {})})
+                       capture_output=True, text=True, env={**os.environ, **(env or {})}, cwd=cwd)
     rc, wall, peak = p.stdout.split()
     if int(rc):
         sys.exit(f"failed: insgps {' '.join(args)}\n{p.stderr}")
     return float(wall), int(peak) / 1024.0
+
+
+def host_speed() -> float:
+    """Seconds for a pure-Python loop of 2e7 additions: printed by the benchmarks so that runs on
+    this shared host (whose speed varies by up to 3x) can be compared."""
+    import time
+
+    t = time.perf_counter()
+    x = 0
+    for i in range(20_000_000):
+        x += i
+    return time.perf_counter() - t

@@ -15,17 +15,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _measure import run_insgps as run  # noqa: E402
-
-
-def _spin() -> float:
-    import time
-
-    t = time.perf_counter()
-    x = 0
-    for i in range(20_000_000):
-        x += i
-    return time.perf_counter() - t
+from _measure import host_speed, run_insgps as run  # noqa: E402
 
 
 def main():
@@ -35,7 +25,7 @@ def main():
 
     names = ["ins", "ekf-closed"] + (["ogg"] if "ogg" in estimators.names() else [])
     print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, tactical; estimators: {', '.join(names)}")
-    print(f"host speed now: a pure-Python loop of 2e7 additions takes {_spin():.2f} s (compare runs by it; "
+    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s (compare runs by it; "
           "this shared host has varied by 3x)")
     keep = os.environ.get("INSGPS_BENCH_DIR")
     tmp = tempfile.TemporaryDirectory()

@@ -17,34 +17,16 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+from _measure import host_speed, run_insgps  # noqa: E402
 
 
-def _run(src: str, args: list[str], env_extra=None) -> tuple[float, float]:
-    """Wall time [s] and peak RSS [MB] of `python -m insgps_cli.cli ARGS` importing from ``src``."""
-    env = dict(os.environ, PYTHONPATH=src, **(env_extra or {}))
-    with tempfile.TemporaryFile() as err:
-        t = time.perf_counter()
-        p = subprocess.Popen([sys.executable, "-m", "insgps_cli.cli", *args], cwd=src, env=env,
-                             stdout=subprocess.DEVNULL, stderr=err)
-        _pid, status, ru = os.wait4(p.pid, 0)          # this child's own peak RSS
-        wall = time.perf_counter() - t
-        p.returncode = os.waitstatus_to_exitcode(status)
-        if p.returncode:
-            err.seek(0)
-            raise SystemExit(f"{' '.join(args)} failed ({p.returncode}): {err.read().decode(errors='replace')[-800:]}")
-    return wall, ru.ru_maxrss / 1024.0
-
-
-def _spin() -> float:
-    t = time.perf_counter()
-    x = 0
-    for i in range(20_000_000):
-        x += i
-    return time.perf_counter() - t
+def _run(src: str, args: list[str]) -> tuple[float, float]:
+    """Wall time [s] and peak RSS [MB] of `insgps ARGS` importing insgps_cli from ``src``."""
+    return run_insgps(args, env={"PYTHONPATH": src}, cwd=src)
 
 
 def main():
@@ -71,7 +53,7 @@ def main():
             args = [a for n in est for a in ("-e", n)]
             for name, src in versions.items():       # warm each version's JIT cache
                 _run(src, ["replay", logs[name], *args, "-o", os.path.join(tmp, "w.rrd"), "--force"])
-            print(f"machine: {os.cpu_count()} cores; host speed: spin {_spin():.2f} s; estimators {', '.join(est)}")
+            print(f"machine: {os.cpu_count()} cores; host speed: spin {host_speed():.2f} s; estimators {', '.join(est)}")
             walls = {n: [] for n in versions}
             for _ in range(rounds):
                 for name, src in versions.items():
@@ -83,7 +65,7 @@ def main():
                     phases = ", ".join(f"{k[:-2]} {v:.1f}" for k, v in ph.items() if v)
                     walls[name].append(w)
                     print(f"  {name:22s} {w:6.1f} s  peak RSS {m:5.0f} MB  {phases}")
-            print(f"host speed after: spin {_spin():.2f} s")
+            print(f"host speed after: spin {host_speed():.2f} s")
             a, b = (statistics.median(walls[n]) for n in versions)
             print(f"median wall: {rev} {a:.1f} s, HEAD {b:.1f} s; ratio HEAD / {rev} = {b / a:.2f}")
         finally:

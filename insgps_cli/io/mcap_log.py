@@ -476,10 +476,10 @@ def decode_json_block(mat: np.ndarray, first: bytes | None = None) -> dict[tuple
     mask = np.ones(mat.shape[1], bool)
     out: dict = {}
     e16: dict[int, list] = {}          # width -> [(path, start, end)]: parsed together
-    for path, s, e in spans:
+    for (path, s, e), kind in zip(spans, kinds):
         mask[s:e] = False
         out[path] = None
-        if e - s in (23, 24) and (first[e - 4:e] == b"null" or b"e" in first[s:e]):
+        if kind == 0:
             e16.setdefault(e - s, []).append((path, s, e))
         else:
             v = parse_uint(mat[:, s:e])
