@@ -1,24 +1,31 @@
 """The Rerun recording (.rrd) writer, its default blueprint, and read-back helpers for tests.
 
 Entity layout (time index ``time`` = int64 ns since the log start, i.e. round(t * 1e9) of the Log's
-float seconds; only ``send_columns`` is used for time series, styles are static):
+float seconds; only ``send_columns`` is used for time series, styles are static). Series that share
+a plot and a time base share one entity (one row per epoch holds all of them): Rerun stores about
+28 bytes per row besides the values, so on one hour this halves the file against one entity per
+line.
 
-* ``/position/{north,east,down}/{truth,<est>,gps}``      NED metres relative to the reference point
-  (first truth sample, else first GPS fix, else the first epoch of the first estimator);
-* ``/velocity/{north,east,down}/{truth,<est>,gps}``      m/s;
-* ``/attitude/{roll,pitch,yaw}/{truth,<est>}``           deg (yaw wrapped to (-180, 180]);
-* ``/bias/accel/{x,y,z}/{truth,<est>}`` m/s^2, ``/bias/gyro/{x,y,z}/{truth,<est>}`` deg/h;
-* ``/error/<est>/{position,velocity}/{n,e,d}``, ``/error/<est>/attitude/{roll,pitch,yaw}`` and
-  ``/error/<est>/bias/{accel,gyro}/{x,y,z}``: one entity, three series ``[error, +3σ, −3σ]``
-  (m, m/s, deg, m/s^2, deg/h); without a σ the entity has the error alone;
+* ``/position/{north,east,down}``, ``/velocity/{north,east,down}`` (NED m relative to the reference
+  point: first truth sample, else first GPS fix, else the first epoch of the first estimator; m/s),
+  ``/attitude/{roll,pitch,yaw}`` (deg, yaw wrapped to (-180, 180]), ``/bias/accel/{x,y,z}`` (m/s^2)
+  and ``/bias/gyro/{x,y,z}`` (deg/h): one series per source, in the order truth, then the
+  estimators, for every source on the same time stamps as the first (truth when there is one);
+  a source on other stamps is its own entity ``<plot>/<source>`` (GPS fixes always:
+  ``/position/north/gps`` ..., as points, the fixes without that component left out);
+* ``/error/<est>/{position,velocity,attitude,bias/accel,bias/gyro}``: one entity per estimator and
+  group; for axis j the series 3j, 3j+1, 3j+2 are ``[error, +3σ, −3σ]`` (m, m/s, deg, m/s^2,
+  deg/h), without a σ series j is the error alone. Each error view shows one axis through a
+  ``visible_series`` override (:func:`series_mask`);
 * ``/innovation/<est>/{pos_n,pos_e,pos_d,vel_n,vel_e,vel_d}``: ``[ν, +3√S, −3√S]`` at the fixes
   where the component exists; ``/innovation/<est>/nis``: ``[NIS, χ²(2.5 %, dof), χ²(97.5 %, dof)]``;
   ``/innovation/<est>/rejected``: NIS of the fixes the gate rejected (points);
 * ``/nees/<est>``: ``[NEES, lower, upper]`` (or NEES alone without bounds);
-* ``/attitude_error/{roll,pitch,yaw}/<est>``: the Euler-angle error alone (deg), one entity per
-  estimator so that the "Attitude comparison" tab shows every estimator on one plot per angle;
-* ``/ogg/<est>/v_tilde/{n,e,d}`` (m/s), ``/ogg/<est>/r2_hat/{n,e,d}`` (m/s², apparent acceleration),
-  ``/ogg/<est>/sigma`` (|σ|, rad/s), and with truth ``/ogg/<est>/eta_tilde`` (η̃ of
+* ``/attitude_error/{roll,pitch,yaw}``: the Euler-angle error of every estimator (deg), one series
+  each, grouped like the value plots (an estimator on other stamps: ``/attitude_error/<angle>/<est>``),
+  for the "Attitude comparison" tab;
+* ``/ogg/<est>/v_tilde`` ``[n, e, d]`` (m/s), ``/ogg/<est>/r2_hat`` ``[n, e, d]`` (m/s², apparent
+  acceleration), ``/ogg/<est>/sigma`` (|σ|, rad/s), and with truth ``/ogg/<est>/eta_tilde`` (η̃ of
   Q̃ = Q·Q̂⁻¹, η̃ ≥ 0) and ``/ogg/<est>/q_tilde`` ``[q̃1, q̃2, q̃3]``: the attitude observer's series;
 * ``/map/truth``, ``/map/gps``, ``/map/<est>`` static tracks (GeoLineStrings / GeoPoints, degrees),
   ``/map/<est>/marker`` a moving GeoPoints marker;
@@ -27,9 +34,9 @@ float seconds; only ``send_columns`` is used for time series, styles are static)
   quaternion xyzw of C_b^n) with ``/world/<est>/body/{box,axes}`` static. The two moving markers
   (``/map/<est>/marker``, ``/world/<est>/body``) are written at <= min(10 Hz, max_rate_hz).
 
-One entity per source and plot (not one k-series entity per plot) so that sources with different
-time bases (truth, GPS, an estimator that starts after alignment) need no resampling. The error,
-innovation, NIS and NEES plots share one time base and are one entity with k series each.
+Grouping by plot, not by source, keeps each plot's legend to one entry per source; a view that
+hides series of an entity still lists them (dimmed) in its legend, so that is used only where the
+legend is off (errors, observer).
 """
 
 from __future__ import annotations
@@ -125,6 +132,8 @@ class _Writer:
         self.scalars = 0
         self.series: dict[str, int] = {}
         self._time_columns: dict = {}
+        self.pending: dict[str, list] = {}
+        self.same: dict = {}
 
     # -- static ------------------------------------------------------------------------------
     def static(self, path, *archetypes):
@@ -300,6 +309,70 @@ def _track_stride(n, max_vertices=5000):
     return max(1, int(math.ceil(n / max_vertices)))
 
 
+#: axis labels of the three series of each grouped entity (series names and view titles)
+AXIS_LABELS = {"position": ("N", "E", "D"), "velocity": ("N", "E", "D"), "attitude": ATT_AXES,
+               "bias/accel": XYZ, "bias/gyro": XYZ}
+#: axis parts of the per-axis value plots (``/position/north`` ...)
+AXIS_PATHS = {"position": tuple(a for a, _ in NED_AXES), "velocity": tuple(a for a, _ in NED_AXES),
+              "attitude": ATT_AXES, "bias/accel": XYZ, "bias/gyro": XYZ, "attitude_error": ATT_AXES}
+
+
+def _values(w, group, src, label, color, t_ns, v3, width=1.5, points=False):
+    """Queue one source's three axes of a value group for :func:`_emit_values`."""
+    w.pending.setdefault(group, []).append((src, label, color, width, points, t_ns, np.asarray(v3, float)))
+
+
+def _same_stamps(w, a, b) -> bool:
+    if a is b:
+        return True
+    key = (id(a), id(b))
+    hit = w.same.get(key)
+    if hit is None:
+        hit = w.same[key] = len(a) == len(b) and bool(np.array_equal(a, b))
+    return hit
+
+
+def _emit_values(w):
+    """One plot per group and axis (``/position/north``, ...). The sources on the same time stamps
+    as the first line source (truth when there is one) are one entity at the plot's path with one
+    series per source, in the order queued; every other source (GPS, always as points; an
+    estimator on other stamps) is its own entity ``<plot>/<source>``. Non-finite values of a
+    points source are left out per axis."""
+    for group, srcs in w.pending.items():
+        lines = [x for x in srcs if not x[4]]
+        base = lines[0][5] if lines else None
+        shared = [x for x in lines if _same_stamps(w, x[5], base)]
+        alone = [x for x in srcs if not any(x is y for y in shared)]
+        for j, ax in enumerate(AXIS_PATHS[group]):
+            plot = f"/{group}/{ax}"
+            if shared:
+                w.lines(plot, [x[1] for x in shared], [x[2] for x in shared], [x[3] for x in shared])
+                v = np.empty((len(base), len(shared)))
+                for i, x in enumerate(shared):
+                    v[:, i] = x[6][:, j]
+                w.scalars_(plot, base, v)
+            for src, label, color, width, points, t_ns, v3 in alone:
+                path = f"{plot}/{src}"
+                col = v3[:, j]
+                if points:
+                    ok = np.isfinite(col)
+                    if not ok.any():
+                        continue
+                    w.points(path, [label], [color])
+                    w.scalars_(path, t_ns[ok], col[ok])
+                else:
+                    w.lines(path, [label], [color], [width])
+                    w.scalars_(path, t_ns, col)
+    w.pending.clear()
+    w.same.clear()
+
+
+def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
+    """visible_series of a grouped entity in the view of axis ``j``: the ``per_axis`` series
+    j*per_axis ... (j+1)*per_axis - 1 (values: 1 of 3; error with ±3σ: 3 of 9)."""
+    return [j * per_axis <= i < (j + 1) * per_axis for i in range(n_series)]
+
+
 def _write_all(w: _Writer, log, results, errors, colors):
     rr = w.rr
     ref = _reference(log, results)
@@ -311,23 +384,15 @@ def _write_all(w: _Writer, log, results, errors, colors):
     if truth is not None and len(truth.t):
         t_ns, lat, lon, h, vel, q = w.decimate(truth.t, truth.lat, truth.lon, truth.h, truth.vel, truth.quat)
         ned = _ned(lat, lon, h, ref)
-        for j, (ax, _) in enumerate(NED_AXES):
-            w.lines(f"/position/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
-            w.scalars_(f"/position/{ax}/truth", t_ns, ned[:, j])
-            w.lines(f"/velocity/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
-            w.scalars_(f"/velocity/{ax}/truth", t_ns, vel[:, j])
-        eul = _euler_deg(q)
-        for j, ax in enumerate(ATT_AXES):
-            w.lines(f"/attitude/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
-            w.scalars_(f"/attitude/{ax}/truth", t_ns, eul[:, j])
+        _values(w, "position", "truth", "truth", TRUTH_COLOR, t_ns, ned, 1.0)
+        _values(w, "velocity", "truth", "truth", TRUTH_COLOR, t_ns, vel, 1.0)
+        _values(w, "attitude", "truth", "truth", TRUTH_COLOR, t_ns, _euler_deg(q), 1.0)
         for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
             b = _arr(getattr(truth, field, None), 3)
             if b is None:
                 continue
             b = b[:: _stride(truth.t, w.max_rate_hz)] * scale
-            for j, ax in enumerate(XYZ):
-                w.lines(f"/bias/{kind}/{ax}/truth", ["truth"], [TRUTH_COLOR], [1.0])
-                w.scalars_(f"/bias/{kind}/{ax}/truth", t_ns, b[:, j])
+            _values(w, f"bias/{kind}", "truth", "truth", TRUTH_COLOR, t_ns, b, 1.0)
         # map + 3D (static, decimated to a bounded vertex count)
         k = _track_stride(len(truth.t))
         w.static("/map/truth", rr.GeoLineStrings(lat_lon=[_latlon_deg(truth.lat[::k], truth.lon[::k])],
@@ -340,17 +405,11 @@ def _write_all(w: _Writer, log, results, errors, colors):
     if gps is not None and len(gps.t):
         t_ns, lat, lon, h = w.decimate(gps.t, gps.lat, gps.lon, gps.h)
         ned = _ned(lat, lon, h, ref)
-        for j, (ax, _) in enumerate(NED_AXES):
-            w.points(f"/position/{ax}/gps", ["GPS"], [GPS_COLOR])
-            w.scalars_(f"/position/{ax}/gps", t_ns, ned[:, j])
+        _values(w, "position", "gps", "GPS", GPS_COLOR, t_ns, ned, points=True)
         gv = _arr(getattr(gps, "vel", None), 3)
         if gv is not None:
             gv = gv[:: _stride(gps.t, w.max_rate_hz)]
-            for j, (ax, _) in enumerate(NED_AXES):
-                ok = np.isfinite(gv[:, j])
-                if ok.any():
-                    w.points(f"/velocity/{ax}/gps", ["GPS"], [GPS_COLOR])
-                    w.scalars_(f"/velocity/{ax}/gps", t_ns[ok], gv[ok, j])
+            _values(w, "velocity", "gps", "GPS", GPS_COLOR, t_ns, gv, points=True)
         k = _track_stride(len(gps.t), 20000)
         w.static("/map/gps", rr.GeoPoints(lat_lon=_latlon_deg(gps.lat[::k], gps.lon[::k]),
                                           radii=rr.Radius.ui_points(1.5), colors=[GPS_COLOR]))
@@ -372,24 +431,15 @@ def _write_all(w: _Writer, log, results, errors, colors):
             continue
         t_ns, lat, lon, h, vel, q = w.decimate(r.t, r.lat, r.lon, r.h, r.vel, r.quat)
         ned = _ned(lat, lon, h, ref)
-        for j, (ax, _) in enumerate(NED_AXES):
-            w.lines(f"/position/{ax}/{en}", [r.name], [c])
-            w.scalars_(f"/position/{ax}/{en}", t_ns, ned[:, j])
-            w.lines(f"/velocity/{ax}/{en}", [r.name], [c])
-            w.scalars_(f"/velocity/{ax}/{en}", t_ns, vel[:, j])
-        eul = _euler_deg(q)
-        for j, ax in enumerate(ATT_AXES):
-            w.lines(f"/attitude/{ax}/{en}", [r.name], [c])
-            w.scalars_(f"/attitude/{ax}/{en}", t_ns, eul[:, j])
+        _values(w, "position", en, r.name, c, t_ns, ned)
+        _values(w, "velocity", en, r.name, c, t_ns, vel)
+        _values(w, "attitude", en, r.name, c, t_ns, _euler_deg(q))
         s = _stride(r.t, w.max_rate_hz)
         for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
             b = _arr(getattr(r, field, None), 3)
             if b is None:
                 continue
-            b = b[::s] * scale
-            for j, ax in enumerate(XYZ):
-                w.lines(f"/bias/{kind}/{ax}/{en}", [r.name], [c])
-                w.scalars_(f"/bias/{kind}/{ax}/{en}", t_ns, b[:, j])
+            _values(w, f"bias/{kind}", en, r.name, c, t_ns, b[::s] * scale)
         # map: static track + moving marker
         k = _track_stride(len(r.t))
         w.static(f"/map/{en}", rr.GeoLineStrings(lat_lon=[_latlon_deg(r.lat[::k], r.lon[::k])],
@@ -425,6 +475,9 @@ def _write_all(w: _Writer, log, results, errors, colors):
             _write_innovations(w, en, r.name, c, inn)
         w.flush()
 
+    _emit_values(w)
+    w.flush()
+
     # ---- observer series (ṽ, r̂₂, |σ|, Q̃) -----------------------------------------------------
     for en, r in est:
         ex = getattr(r, "extra", None)
@@ -439,7 +492,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
             c = colors.get(name, PALETTE[0])
             _write_errors(w, entity_name(name), name, c, es)
             w.flush()
-        # one entity per estimator and angle, for the "Attitude comparison" tab
+        # the Euler-angle errors of every estimator, for the "Attitude comparison" tab
         for name, es in errors.items():
             att = None if es is None else _arr(_get(es, "att"), 3)
             if att is None or _get(es, "t") is None or len(att) != len(es.t) or not len(es.t):
@@ -447,11 +500,8 @@ def _write_all(w: _Writer, log, results, errors, colors):
             s = _err_stride(es, w.max_rate_hz)
             t_ns = _ns(np.asarray(es.t, float)[::s])
             e = _wrapped(att[::s]) * RAD2DEG
-            c = colors.get(name, PALETTE[0])
-            for j, ax in enumerate(ATT_AXES):
-                path = f"/attitude_error/{ax}/{entity_name(name)}"
-                w.lines(path, [name], [c])
-                w.scalars_(path, t_ns, e[:, j])
+            _values(w, "attitude_error", entity_name(name), name, colors.get(name, PALETTE[0]), t_ns, e)
+        _emit_values(w)
 
 
 OBSERVER_VECTORS = (("v_tilde", "ṽ"), ("r2_hat", "r̂₂"))
@@ -465,11 +515,10 @@ def _write_observer(w, en, name, color, t, ex):
         if v is None or len(v) != len(t):
             continue
         v = v[::s]
-        for j, (_, a) in enumerate(NED_AXES):
-            ok = np.isfinite(v[:, j])
-            path = f"/ogg/{en}/{key}/{a}"
-            w.lines(path, [f"{name} {label} {a.upper()}"], [color])
-            w.scalars_(path, _ns(t[::s][ok]), v[ok, j])
+        ok = np.all(np.isfinite(v), axis=1)
+        path = f"/ogg/{en}/{key}"
+        w.lines(path, [f"{name} {label} {a.upper()}" for _, a in NED_AXES], [color] * 3)
+        w.scalars_(path, _ns(t[::s][ok]), v[ok])
     sg = ex.get("sigma_norm")
     if sg is not None and len(sg) == len(t):
         v = np.asarray(sg, float)[::s]
@@ -487,13 +536,45 @@ def _write_observer(w, en, name, color, t, ex):
         w.scalars_(f"/ogg/{en}/q_tilde", tn, qt[ok, 1:])
 
 
-def _envelope(w, path, label, color, t_ns, err, sig):
+def _envelope(w, path, label, color, t_ns, err, sig, axes):
+    """One entity per estimator and error group: per axis j the series 3j, 3j+1, 3j+2 are
+    [error, +3σ, −3σ] (without σ: series j is the error); see :func:`error_series_mask`."""
     if sig is not None:
-        w.lines(path, [label, "+3σ", "−3σ"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
-        w.scalars_(path, t_ns, np.column_stack([err, 3.0 * sig, -3.0 * sig]))
+        names, cols, widths = [], [], []
+        for a in axes:
+            names += [f"{label} {a}", f"+3σ {a}", f"−3σ {a}"]
+            cols += [color, SIGMA_COLOR, SIGMA_COLOR]
+            widths += [1.5, 1.0, 1.0]
+        v = np.empty((len(err), 9))
+        v[:, 0::3] = err
+        np.multiply(sig, 3.0, out=v[:, 1::3])
+        np.multiply(sig, -3.0, out=v[:, 2::3])
+        w.lines(path, names, cols, widths)
+        w.scalars_(path, t_ns, v)
     else:
-        w.lines(path, [label], [color], [1.5])
+        w.lines(path, [f"{label} {a}" for a in axes], [color] * len(axes), [1.5] * len(axes))
         w.scalars_(path, t_ns, err)
+
+
+#: error entity groups: (group, ErrorSeries field, its σ field, display scale)
+ERROR_GROUPS = (("position", "pos", "sigma_pos", 1.0), ("velocity", "vel", "sigma_vel", 1.0),
+                ("attitude", "att", "sigma_att", RAD2DEG), ("bias/accel", "bias_accel", "sigma_bias_accel", 1.0),
+                ("bias/gyro", "bias_gyro", "sigma_bias_gyro", RADS2DEGH))
+
+
+def error_groups(es) -> dict[str, bool]:
+    """{group: has ±3σ} of the error entities :func:`_write_errors` writes for ``es``."""
+    t = _get(es, "t")
+    out = {}
+    if t is None or len(t) == 0:
+        return out
+    for group, field, sfield, _ in ERROR_GROUPS:
+        e = _arr(_get(es, field), 3)
+        if e is None or len(e) != len(t):
+            continue
+        sg = _arr(_get(es, sfield), 3)
+        out[group] = sg is not None and len(sg) == len(t)
+    return out
 
 
 def _write_errors(w, en, name, color, es):
@@ -502,14 +583,8 @@ def _write_errors(w, en, name, color, es):
         return
     s = _err_stride(es, w.max_rate_hz)
     t_ns = _ns(np.asarray(t, float)[::s])
-    groups = [
-        ("position", "pos", "sigma_pos", [a[1] for a in NED_AXES], 1.0),
-        ("velocity", "vel", "sigma_vel", [a[1] for a in NED_AXES], 1.0),
-        ("attitude", "att", "sigma_att", list(ATT_AXES), RAD2DEG),
-        ("bias/accel", "bias_accel", "sigma_bias_accel", list(XYZ), 1.0),
-        ("bias/gyro", "bias_gyro", "sigma_bias_gyro", list(XYZ), RADS2DEGH),
-    ]
-    for group, field, sfield, axes, scale in groups:
+    for group, field, sfield, scale in ERROR_GROUPS:
+        axes = AXIS_LABELS[group]
         e = _arr(_get(es, field), 3)
         if e is None or len(e) != len(t):
             continue
@@ -520,9 +595,7 @@ def _write_errors(w, en, name, color, es):
         if field == "att":
             e = _wrapped(e / RAD2DEG) * RAD2DEG
         sg = None if sg is None else sg[::s] * scale
-        for j, ax in enumerate(axes):
-            _envelope(w, f"/error/{en}/{group}/{ax}", f"{name} error", color, t_ns, e[:, j],
-                      None if sg is None else sg[:, j])
+        _envelope(w, f"/error/{en}/{group}", f"{name} error", color, t_ns, e, sg, axes)
 
     nees, nt = _get(es, "nees"), _get(es, "nees_t")
     if nees is not None and nt is not None and len(nees) == len(nt) and len(nt):
@@ -610,9 +683,15 @@ def _track_zoom(log, results):
 
 
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
-                   bias_error=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
+                   error_sigma=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
                    observer_truth=()):
-    """The default blueprint: one tab per topic, every time-series view showing the whole run."""
+    """The default blueprint: one tab per topic, every time-series view showing the whole run.
+
+    The error and observer entities of one estimator hold three axes (× [error, ±3σ]); each view
+    shows one axis of them through a ``visible_series`` override. ``error_sigma``:
+    {estimator: {error group: has ±3σ}} (:func:`error_groups`); groups absent are not shown
+    (the bias groups) and, when the argument is None, every group is assumed with its σ.
+    """
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -620,9 +699,12 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                                                 end=rrb.TimeRangeBoundary.infinite()))
     legend = rrb.PlotLegend(corner="RightTop", visible=True)
 
-    def ts(origin, name, contents="$origin/**", legend_on=True):
+    def ts(origin, name, contents="$origin/**", legend_on=True, show=None):
+        """``show``: {entity: visible_series} of SeriesLines entities."""
+        over = {e: rr.SeriesLines.from_fields(visible_series=m) for e, m in show.items()} if show else None
         return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, axis_x=full,
-                                  plot_legend=legend if legend_on else rrb.PlotLegend(visible=False))
+                                  plot_legend=legend if legend_on else rrb.PlotLegend(visible=False),
+                                  overrides=over)
 
     tabs = [
         rrb.MapView(origin="/map", name="Map", zoom=zoom),
@@ -635,24 +717,27 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
         tabs.append(rrb.Grid(*[ts(f"/bias/accel/{ax}", f"accel bias {ax} [m/s²]") for ax in XYZ],
                              *[ts(f"/bias/gyro/{ax}", f"gyro bias {ax} [deg/h]") for ax in XYZ],
                              grid_columns=3, name="Biases"))
-    bias_error = bias_error or {}
+    titles = {"position": ("{a} error [m] ±3σ", "N", "E", "D"), "velocity": ("v{a} error [m/s] ±3σ", "N", "E", "D"),
+              "attitude": ("{a} error [deg] ±3σ",) + ATT_AXES,
+              "bias/accel": ("accel bias {a} error [m/s²] ±3σ",) + XYZ,
+              "bias/gyro": ("gyro bias {a} error [deg/h] ±3σ",) + XYZ}
     if error_names:
         per = []
         for n in error_names:
             en = entity_name(n)
-            views = [ts(f"/error/{en}/position/{a}", f"{n}: {a.upper()} error [m] ±3σ", legend_on=False)
-                     for _, a in NED_AXES]
-            views += [ts(f"/error/{en}/velocity/{a}", f"{n}: v{a.upper()} error [m/s] ±3σ", legend_on=False)
-                      for _, a in NED_AXES]
-            views += [ts(f"/error/{en}/attitude/{a}", f"{n}: {a} error [deg] ±3σ", legend_on=False)
-                      for a in ATT_AXES]
-            kinds = bias_error.get(n, ())
-            if "accel" in kinds:
-                views += [ts(f"/error/{en}/bias/accel/{a}", f"{n}: accel bias {a} error [m/s²] ±3σ",
-                             legend_on=False) for a in XYZ]
-            if "gyro" in kinds:
-                views += [ts(f"/error/{en}/bias/gyro/{a}", f"{n}: gyro bias {a} error [deg/h] ±3σ",
-                             legend_on=False) for a in XYZ]
+            groups = (error_sigma or {}).get(n) if error_sigma is not None else \
+                {"position": True, "velocity": True, "attitude": True}
+            views = []
+            for group in ("position", "velocity", "attitude", "bias/accel", "bias/gyro"):
+                if group not in (groups or {}):
+                    continue
+                sig = groups[group]
+                fmt, *axes = titles[group]
+                path = f"/error/{en}/{group}"
+                for j, a in enumerate(axes):
+                    mask = series_mask(9, j, 3) if sig else series_mask(3, j)
+                    title = f"{n}: " + (fmt if sig else fmt.removesuffix(" ±3σ")).format(a=a)
+                    views.append(ts(path, title, legend_on=False, show={path: mask}))
             grid = rrb.Grid(*views, grid_columns=3, name=f"{n} errors")
             if n in nees_names:
                 nrows = len(views) // 3
@@ -679,10 +764,11 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
         per = []
         for n in observer_names:
             en = entity_name(n)
-            views = [ts(f"/ogg/{en}/v_tilde/{a}", f"{n}: ṽ {a.upper()} = v_GPS − v̂ [m/s]", legend_on=False)
-                     for _, a in NED_AXES]
-            views += [ts(f"/ogg/{en}/r2_hat/{a}", f"{n}: r̂₂ {a.upper()} (apparent acceleration) [m/s²]",
-                         legend_on=False) for _, a in NED_AXES]
+            views = []
+            for key, fmt in (("v_tilde", "ṽ {a} = v_GPS − v̂ [m/s]"), ("r2_hat", "r̂₂ {a} (apparent acceleration) [m/s²]")):
+                path = f"/ogg/{en}/{key}"
+                views += [ts(path, f"{n}: " + fmt.format(a=a.upper()), legend_on=False, show={path: series_mask(3, j)})
+                          for j, (_, a) in enumerate(NED_AXES)]
             views.append(ts(f"/ogg/{en}/sigma", f"{n}: |σ| [rad/s]", legend_on=False))
             if n in observer_truth:
                 views.append(ts(f"/ogg/{en}/eta_tilde", f"{n}: η̃ (scalar part of Q̃ = Q·Q̂⁻¹) [-]",
@@ -732,10 +818,7 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
     for n in errors:
         colors.setdefault(n, PALETTE[len(colors) % len(PALETTE)])
 
-    bias_error = {}
-    for n, es in errors.items():
-        kinds = [k for k, f in (("accel", "bias_accel"), ("gyro", "bias_gyro")) if _arr(_get(es, f), 3) is not None]
-        bias_error[n] = kinds
+    error_sigma = {n: error_groups(es) for n, es in errors.items() if es is not None}
     truth = getattr(log, "truth", None)
     has_biases = any(getattr(r, "bias_accel", None) is not None or getattr(r, "bias_gyro", None) is not None
                      for r in results) or (truth is not None and (truth.bias_accel is not None
@@ -746,7 +829,7 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
         error_names=[n for n, es in errors.items() if es is not None and _get(es, "t") is not None],
         innov_names=[r.name for r in results if getattr(r, "innovations", None) is not None
                      and len(r.innovations.t)],
-        bias_error=bias_error,
+        error_sigma=error_sigma,
         nees_names=[n for n, es in errors.items() if es is not None and _get(es, "nees") is not None],
         zoom=_track_zoom(log, results),
         compare_names=[n for n, es in errors.items() if es is not None and _get(es, "att") is not None],

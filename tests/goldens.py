@@ -29,7 +29,7 @@ def log_path(name: str) -> Path:
 
 
 # decoded recording series kept in the golden (entity suffixes), decimated further to keep files small
-SERIES = ("/position/north", "/error/ekf-closed/position/n", "/error/ekf-closed/attitude/yaw",
+SERIES = ("/position/north", "/error/ekf-closed/position", "/error/ekf-closed/attitude",
           "/bias/accel/x", "/innovation/ekf-closed/nis")
 SERIES_STRIDE = 25
 

@@ -203,9 +203,12 @@ def test_cli_replay_ogg_and_ekf(tmp_path):
     assert rc == 0, err
     assert "== ogg" in out and "== ekf-closed" in out
     s = read_scalar_series(str(tmp_path / "x.rrd"))
-    for ent in ("/ogg/ogg/eta_tilde", "/ogg/ogg/q_tilde", "/ogg/ogg/v_tilde/n", "/ogg/ogg/r2_hat/d",
-                "/attitude/yaw/ogg", "/attitude_error/roll/ogg", "/attitude_error/yaw/ekf-closed"):
+    for ent in ("/ogg/ogg/eta_tilde", "/ogg/ogg/q_tilde", "/ogg/ogg/v_tilde", "/ogg/ogg/r2_hat",
+                "/attitude/yaw", "/attitude_error/roll"):
         assert ent in s, ent
+    # truth, ogg, ekf-closed on one time base: one series each
+    assert s["/attitude/yaw"][1].shape[1] == 3 and s["/attitude_error/roll"][1].shape[1] == 2
+    assert s["/ogg/ogg/v_tilde"][1].shape[1] == 3
     assert s["/ogg/ogg/eta_tilde"][1][-1, 0] > 0.9999
     import json
     summ = json.loads((tmp_path / "s.json").read_text())

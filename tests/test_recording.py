@@ -113,11 +113,10 @@ def written(scenario, tmp_path_factory):
 def test_entities_exist(written):
     p, stats, series = written
     assert p.exists() and stats["bytes"] == p.stat().st_size > 0
-    expected = ["/position/north/truth", "/position/north/ekf-closed", "/position/north/ins",
-                "/position/north/gps", "/velocity/down/gps", "/attitude/yaw/ins",
-                "/bias/accel/x/truth", "/bias/gyro/z/ekf-closed",
-                "/error/ekf-closed/position/n", "/error/ins/attitude/yaw", "/error/ins/bias/accel/y",
-                "/error/ins/bias/gyro/x",
+    expected = ["/position/north", "/position/north/gps", "/velocity/down", "/velocity/down/gps",
+                "/attitude/yaw", "/bias/accel/x", "/bias/gyro/z",
+                "/error/ekf-closed/position", "/error/ins/attitude", "/error/ins/bias/accel",
+                "/error/ins/bias/gyro", "/attitude_error/pitch",
                 "/innovation/ins/pos_n", "/innovation/ins/vel_d", "/innovation/ins/nis",
                 "/innovation/ins/rejected", "/nees/ekf-closed"]
     missing = [e for e in expected if e not in series]
@@ -131,39 +130,51 @@ def test_values_roundtrip(written, scenario):
     log, results, errors = scenario
     r = results[0]
     stride = 4                                  # 100 Hz -> <= 30 Hz: ceil(100/30) = 4
-    t_ns, v = series["/position/north/ekf-closed"]
+    # truth and both estimators share the stamps: one entity per plot, series [truth, ekf-closed, ins]
+    t_ns, v = series["/position/north"]
+    assert v.shape[1] == 3
     ned = earth.geodetic_to_local_ned(r.lat, r.lon, r.h, log.truth.lat[0], log.truth.lon[0], log.truth.h[0])
-    np.testing.assert_allclose(v[:, 0], ned[::stride, 0], rtol=0, atol=1e-9)
-    assert v.shape[1] == 1
+    np.testing.assert_allclose(v[:, 1], ned[::stride, 0], rtol=0, atol=1e-9)
+    ned_ins = earth.geodetic_to_local_ned(results[1].lat, results[1].lon, results[1].h, log.truth.lat[0],
+                                          log.truth.lon[0], log.truth.h[0])
+    np.testing.assert_allclose(v[:, 2], ned_ins[::stride, 0], rtol=0, atol=1e-9)
     # truth starts at the reference point
-    assert series["/position/east/truth"][1][0, 0] == pytest.approx(0.0, abs=1e-9)
-    # error with its ±3σ columns
-    t_e, e = series["/error/ekf-closed/position/e"]
+    assert series["/position/east"][1][0, 0] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(series["/velocity/down"][1][:, 0], log.truth.vel[::stride, 2], rtol=0, atol=0)
+    # errors: per axis j the series [error, +3σ, −3σ] at 3j, 3j+1, 3j+2
+    t_e, e = series["/error/ekf-closed/position"]
     es = errors["ekf-closed"]
-    assert e.shape[1] == 3
-    np.testing.assert_allclose(e[:, 0], es.pos[::stride, 1], rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(e[:, 1], 3.0 * es.sigma_pos[::stride, 1])
-    np.testing.assert_array_equal(e[:, 2], -3.0 * es.sigma_pos[::stride, 1])
+    assert e.shape[1] == 9
+    np.testing.assert_array_equal(t_e, t_ns)
+    for j in range(3):
+        np.testing.assert_allclose(e[:, 3 * j], es.pos[::stride, j], rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(e[:, 3 * j + 1], 3.0 * es.sigma_pos[::stride, j])
+        np.testing.assert_array_equal(e[:, 3 * j + 2], -3.0 * es.sigma_pos[::stride, j])
     # attitude in degrees
-    _, a = series["/attitude/roll/ins"]
+    _, a = series["/attitude/roll"]
     roll = rotation.quat_to_euler(results[1].quat)[0]
-    np.testing.assert_allclose(a[:, 0], np.rad2deg(roll[::stride]), atol=1e-9)
-    # gyro bias in deg/h; no σ for it -> the error entity has one series
-    _, bg = series["/bias/gyro/y/truth"]
+    np.testing.assert_allclose(a[:, 2], np.rad2deg(roll[::stride]), atol=1e-9)
+    # the attitude comparison: every estimator's error of that angle, in estimator order
+    _, ae = series["/attitude_error/yaw"]
+    np.testing.assert_allclose(ae[:, 1], np.rad2deg(errors["ins"].att[::stride, 2]), rtol=1e-12, atol=1e-12)
+    # gyro bias in deg/h; no σ for it -> the error entity has the three errors alone
+    _, bg = series["/bias/gyro/y"]
     np.testing.assert_allclose(bg[:, 0], -2e-5 * 180 / np.pi * 3600, rtol=1e-12)
-    assert series["/error/ins/bias/gyro/x"][1].shape[1] == 1
-    assert series["/error/ins/bias/accel/x"][1].shape[1] == 3
+    assert series["/error/ins/bias/gyro"][1].shape[1] == 3
+    np.testing.assert_allclose(series["/error/ins/bias/gyro"][1][:, 1],
+                               errors["ins"].bias_gyro[::stride, 1] * 180 / np.pi * 3600, rtol=1e-12)
+    assert series["/error/ins/bias/accel"][1].shape[1] == 9
 
 
 def test_time_base_and_decimation(written):
     _, _, series = written
-    t_ns, _ = series["/position/north/ekf-closed"]
+    t_ns, _ = series["/position/north"]
     assert t_ns.dtype == np.int64
     assert t_ns[0] == 0
     d = np.diff(t_ns)
     assert np.all(d == 4 * 10_000_000)          # decimation x dt, exact integer ns
     assert len(t_ns) == len(range(0, 6000, 4))
-    for ent in ("/error/ins/velocity/d", "/attitude/pitch/truth", "/bias/accel/z/ins"):
+    for ent in ("/error/ins/velocity", "/attitude/pitch", "/bias/accel/z"):
         t, _ = series[ent]
         assert np.median(np.diff(t)) * 1e-9 >= 1.0 / 30.0 - 1e-12
     # GPS at 1 Hz is below the limit: all 60 fixes kept, at whole seconds
@@ -201,8 +212,8 @@ def test_full_rate(scenario, tmp_path):
     recording.write_recording(p, log, results[:1], errors=None, max_rate_hz=None)
     series = recording.read_scalar_series(p, contents="/position/**")
     assert all(k.startswith("/position/") for k in series)
-    t, v = series["/position/north/ekf-closed"]
-    assert len(t) == 6000
+    t, v = series["/position/north"]
+    assert len(t) == 6000 and v.shape[1] == 2                  # truth, ekf-closed
     np.testing.assert_array_equal(t, np.round(log.truth.t * 1e9).astype(np.int64))
     assert not any(k.startswith("/error") for k in recording.read_scalar_series(p))
 
@@ -222,8 +233,8 @@ def test_quaternion_xyzw(written, scenario):
     # not the scalar-first array read as xyzw
     assert not np.allclose(qx, r.quat[::ms], atol=1e-3)
     _, tr = recording.read_component(p, "/world/ekf-closed/body", "Transform3D:translation")
-    _, north = recording.read_scalar_series(p, "/position/north/ekf-closed")["/position/north/ekf-closed"]
-    np.testing.assert_allclose(tr[::2, 0], north[::5, 0], atol=1e-3)  # float32; common samples: every 20th
+    _, north = recording.read_scalar_series(p, "/position/north")["/position/north"]
+    np.testing.assert_allclose(tr[::2, 0], north[::5, 1], atol=1e-3)  # float32; common samples: every 20th
 
 
 def test_properties(written):
@@ -276,9 +287,9 @@ def test_no_truth_no_gps(scenario, tmp_path):
     out = tmp_path / "bare.rrd"
     recording.write_recording(out, bare, [r], max_rate_hz=10.0)
     series = recording.read_scalar_series(out)
-    assert "/position/north/truth" not in series and "/position/north/gps" not in series
-    _, v = series["/position/north/ekf-closed"]
-    assert v[0, 0] == pytest.approx(0.0, abs=1e-9)      # reference = first estimator epoch
+    assert "/position/north/gps" not in series
+    _, v = series["/position/north"]
+    assert v.shape[1] == 1 and v[0, 0] == pytest.approx(0.0, abs=1e-9)      # reference = first estimator epoch
 
 
 def test_map_zoom_fits_the_track():
@@ -312,3 +323,32 @@ def test_decimated_errors_give_the_same_recording(scenario, tmp_path):
     for k in out[0]:
         np.testing.assert_array_equal(out[0][k][0], out[1][k][0])
         np.testing.assert_array_equal(out[0][k][1], out[1][k][1])
+
+
+def test_source_on_other_stamps_is_its_own_entity(scenario, tmp_path):
+    """An estimator that starts later (after an alignment) does not share the truth's display
+    stamps: it keeps its own entity in the same plot, nothing is resampled."""
+    import dataclasses
+
+    log, results, _ = scenario
+    late = results[1]
+    k = 7                                            # not a multiple of the display stride 4
+    late = dataclasses.replace(late, name="late", t=late.t[k:], lat=late.lat[k:], lon=late.lon[k:],
+                               h=late.h[k:], vel=late.vel[k:], quat=late.quat[k:],
+                               bias_accel=late.bias_accel[k:], bias_gyro=late.bias_gyro[k:],
+                               sigma=late.sigma[k:])
+    out = tmp_path / "late.rrd"
+    recording.write_recording(out, log, [results[0], late], max_rate_hz=30.0)
+    series = recording.read_scalar_series(out)
+    t, v = series["/position/north"]
+    assert v.shape[1] == 2                           # truth, ekf-closed
+    tl, vl = series["/position/north/late"]
+    assert vl.shape[1] == 1 and tl[0] == round(late.t[0] * 1e9)
+    np.testing.assert_array_equal(tl, np.round(late.t[::4] * 1e9).astype(np.int64))
+    assert "/bias/gyro/x/late" in series and "/attitude/yaw/late" in series
+
+
+def test_series_mask():
+    assert recording.series_mask(3, 1) == [False, True, False]
+    assert recording.series_mask(9, 2, 3) == [False] * 6 + [True] * 3
+    assert recording.series_mask(9, 0, 3) == [True] * 3 + [False] * 6
