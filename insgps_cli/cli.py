@@ -391,11 +391,13 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         from .export import check_export_dir
 
         check_export_dir(export_dir, names, export_format, force)
-    input_hash = _InBackground(_file_sha256, log_path) if rrd else None   # overlaps the read (hashlib frees the GIL)
     preload = _InBackground(_preload_modules, names)
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
     preload.result()
+    # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
+    # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
+    input_hash = _InBackground(_file_sha256, log_path) if rrd else None
     timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
               "recording_s": 0.0}
     from .sim.generate import physical_tuning

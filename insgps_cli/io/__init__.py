@@ -139,10 +139,14 @@ def file_sha256(path) -> str:
     h = hashlib.sha256()
     p = Path(path)
     files = sorted(f for f in p.iterdir() if f.is_file()) if p.is_dir() else [p]
+    # 8 MiB blocks read into one buffer: few GIL acquisitions (replay runs this in a thread beside
+    # compiled kernels that hold the GIL), and no mapping of the file that would count in the RSS
+    buf = bytearray(8 << 20)
+    view = memoryview(buf)
     for f in files:
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        with open(f, "rb", buffering=0) as fh:
+            while n := fh.readinto(buf):
+                h.update(view[:n])
     return h.hexdigest()
 
 
