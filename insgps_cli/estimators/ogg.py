@@ -257,6 +257,7 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     with np.errstate(invalid="ignore", divide="ignore"):
         w_rate = np.where(dts[:, None] > 0, dth_all[k0:] / dts[:, None], 0.0)
         f_rate = np.where(dts[:, None] > 0, dv_all[k0:] / dts[:, None], 0.0)
+    del dth_all, dv_all           # the log's own arrays, or temporaries (memory: 1 h is 720k rows)
 
     interp = oc.velocity_interpolation
     v_gps = _to_epochs(gps.t[vok], gps.vel[vok], t, interp)
@@ -274,6 +275,7 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
         wen = earth.transport_rate_ned(lat_e, h_e, v_gps)
         w_in = wie + wen
         g_eff = earth.gravity_ned(lat_e, h_e) - np.cross(2.0 * wie + wen, v_gps)
+        del wie, wen
     else:
         w_in = np.zeros((n, 3))
         g_eff = np.zeros((n, 3))
@@ -310,6 +312,7 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
                                  a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress)
     if progress is not None:
         progress(n, n)
+    del w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, lat_e, h_e   # before the truth comparison below
 
     extra = {"v_tilde": vt_out, "r2_hat": r2_out, "sigma_norm": sig_out, "substeps": nsub}
     tr = log.truth
