@@ -443,8 +443,6 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
                f"init: {init.method} ({init.note})")
     results, errs, summaries = [], {}, []
-    # Rerun's imports overlap the estimators (not the read: both cores are busy there)
-    display = _InBackground(_warm_display) if rrd else None
     for n in names:
         t1 = time.monotonic()
         res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
@@ -497,7 +495,6 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         if "seed" in log.meta:
             props["seed"] = int(log.meta["seed"])
         t1 = time.monotonic()
-        display.result()
         write_recording(rrd, log, results, errors=errs, props=props,
                         max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
         timing["recording_s"] = time.monotonic() - t1
@@ -535,12 +532,6 @@ def _preload_modules(names):
             importlib.import_module(m)
         except Exception:  # noqa: BLE001 - the real import later reports it where it matters
             return
-
-
-def _warm_display():
-    from .recording import warm_imports
-
-    warm_imports()
 
 
 def _file_sha256(path):

@@ -780,18 +780,6 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                          rrb.TimePanel(state="collapsed"), collapse_panels=False)
 
 
-def warm_imports() -> None:
-    """Import Rerun and build a throwaway blueprint with every tab: the first build pays Rerun's
-    lazy imports (and pyarrow's of pandas, where installed), 1-1.5 s on this machine. replay runs
-    this in a thread beside the estimators, whose compiled kernels free the GIL."""
-    import rerun  # noqa: F401
-    import rerun.blueprint  # noqa: F401
-
-    n = ["warm"]
-    make_blueprint(n, error_names=n, innov_names=n, error_sigma={"warm": {"position": True}}, nees_names=n,
-                   compare_names=n, observer_names=n, observer_truth=n)
-
-
 def _clean_props(props: dict) -> dict:
     out = {}
     for k, v in (props or {}).items():
