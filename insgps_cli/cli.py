@@ -56,6 +56,21 @@ def _fixed_mmap_threshold(nbytes: int = 8 << 20) -> None:
         pass
 
 
+def trim_heap() -> None:
+    """Give the heap's free pages back to the system (glibc ``malloc_trim``). The reader's many
+    chunk-sized buffers are freed in an order that leaves the heap fragmented, and glibc returns
+    only its top on its own: after reading 1 h at 200 Hz, 360 MB were resident for 150 MB of
+    arrays, 166 MB after this call (measured). A few ms; no-op off glibc."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class _Group(click.Group):
     """Every user-facing failure is one line on stderr and an exit code, never a traceback."""
 
@@ -395,6 +410,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
     preload.result()
+    trim_heap()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
     input_hash = _InBackground(_file_sha256, log_path) if rrd else None

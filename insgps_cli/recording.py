@@ -185,6 +185,7 @@ class _Writer:
         """Wait until what was sent is encoded and written: bounds the SDK's queue (on 1 h at
         200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
         self.rec.flush()
+        _trim_heap()
 
     def decimate(self, t, *arrays):
         """(t_ns, *arrays) strided for display; arrays may be None."""
@@ -194,6 +195,12 @@ class _Writer:
         for a in arrays:
             out.append(None if a is None else np.asarray(a)[::s])
         return out
+
+
+def _trim_heap():
+    from .cli import trim_heap
+
+    trim_heap()
 
 
 def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
@@ -473,7 +480,6 @@ def _write_all(w: _Writer, log, results, errors, colors):
         inn = getattr(r, "innovations", None)
         if inn is not None and len(getattr(inn, "t", ())):
             _write_innovations(w, en, r.name, c, inn)
-        w.flush()
 
     _emit_values(w)
     w.flush()
