@@ -499,17 +499,21 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
             res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
             results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
         del es, res
+        trim_heap()
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)
     if rrd:
-        from .recording import write_recording
+        from .recording import decimate_log, write_recording
 
+        seed = log.meta.get("seed")
+        log = decimate_log(log, None if max_plot_rate == 0 else max_plot_rate)   # frees the full-rate arrays
+        trim_heap()
         props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
                  "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
                  "preset": preset_name, "init": init.method}
-        if "seed" in log.meta:
-            props["seed"] = int(log.meta["seed"])
+        if seed is not None:
+            props["seed"] = int(seed)
         t1 = time.monotonic()
         write_recording(rrd, log, results, errors=errs, props=props,
                         max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)

@@ -255,6 +255,22 @@ def decimate_result(res, max_rate_hz):
     return _strided_copy(res, s, len(t))
 
 
+def decimate_log(log, max_rate_hz):
+    """What the recording needs of ``log``, for the caller to drop the rest once the estimators
+    and their statistics are done: the truth strided for display exactly as
+    :func:`write_recording` strides it (the recording then finds nothing left to stride), GPS
+    and metadata as they are, no IMU or magnetometer samples (the recording shows neither). On
+    1 h at 200 Hz this frees 125 MB before the recording's own peak."""
+    import dataclasses
+
+    truth = getattr(log, "truth", None)
+    if truth is not None and len(truth.t) >= 2 and dataclasses.is_dataclass(truth):
+        s = _stride(truth.t, max_rate_hz)
+        if s > 1:
+            truth = _strided_copy(truth, s, len(truth.t))
+    return log.with_(imu=None, mag=None, truth=truth)
+
+
 def _err_stride(es, max_rate_hz) -> int:
     return 1 if getattr(es, "display_strided", False) else _stride(es.t, max_rate_hz)
 

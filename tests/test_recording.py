@@ -352,3 +352,21 @@ def test_series_mask():
     assert recording.series_mask(3, 1) == [False, True, False]
     assert recording.series_mask(9, 2, 3) == [False] * 6 + [True] * 3
     assert recording.series_mask(9, 0, 3) == [True] * 3 + [False] * 6
+
+
+def test_decimated_log_gives_the_same_series(scenario, tmp_path):
+    """replay hands the recording decimate_log(log): truth strided for display, no IMU or
+    magnetometer samples. Every plotted series is the same as with the full log."""
+    log, results, errors = scenario
+    small = recording.decimate_log(log, 30.0)
+    assert small.imu is None and small.mag is None and len(small.truth.t) == len(range(0, 6000, 4))
+    assert recording.decimate_log(log, None).truth is log.truth
+    out = []
+    for k, lg in enumerate((log, small)):
+        p = tmp_path / f"l{k}.rrd"
+        recording.write_recording(p, lg, results, errors=errors, max_rate_hz=30.0, recording_id="same")
+        out.append(recording.read_scalar_series(p))
+    assert out[0].keys() == out[1].keys()
+    for k in out[0]:
+        np.testing.assert_array_equal(out[0][k][0], out[1][k][0], err_msg=k)
+        np.testing.assert_array_equal(out[0][k][1], out[1][k][1], err_msg=k)
