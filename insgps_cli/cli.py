@@ -667,5 +667,34 @@ def _print_summary(summaries):
             click.echo(f"     RMS of the maxima: horizontal {o['rms_max_horizontal']:.3f} m, 3-D {o['rms_max_3d']:.3f} m")
 
 
+def entry():
+    """The ``insgps`` console script: :func:`main`, then a fast exit.
+
+    After a replay the interpreter's own finalization (tearing down numba's LLVM and Rerun's
+    runtime, freeing every module) took 0.5-0.6 s, measured after the last atexit handler. By the
+    time main returns, every output is written, closed and renamed, so the standard streams are
+    flushed, the atexit handlers run, and the process ends with os._exit. In-process callers
+    (tests, CliRunner) use ``main`` and are unaffected."""
+    import atexit
+
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):      # a closed pipe: nothing more can be said there
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    entry()

@@ -425,3 +425,30 @@ def test_replay_records_the_input_hash(cli, tmp_path, mcap_log, csv_log):
     for f in sorted(p for p in csv_log.iterdir() if p.is_file()):
         h.update(f.read_bytes())
     assert recording.read_properties(tmp_path / "b.rrd")["input_sha256"] == h.hexdigest() == file_sha256(csv_log)
+
+
+def test_console_entry_fast_exit_keeps_codes_and_output(tmp_path):
+    """The console script (cli.entry) ends with os._exit after main: exit codes, stdout and stderr
+    are those of main, and the written outputs are complete."""
+    import subprocess
+
+    code = "import sys; from insgps_cli.cli import entry; sys.argv[0] = 'insgps'; entry()"
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=tmp_path)
+
+    p = run("--version")
+    assert p.returncode == 0 and "insgps, version" in p.stdout
+    p = run("replay", "missing.mcap")
+    assert p.returncode == 2 and p.stderr.startswith("insgps: error:") and "Traceback" not in p.stderr
+    (tmp_path / "bad.mcap").write_bytes(b"not an mcap")
+    p = run("replay", "bad.mcap", "-o", "bad.rrd")
+    assert p.returncode == 3 and "bad.mcap" in p.stderr and not (tmp_path / "bad.rrd").exists()
+    p = run("generate", "circle", "--duration", "5", "--imu-rate", "50", "-o", "g.mcap")
+    assert p.returncode == 0, p.stderr
+    p = run("replay", "g.mcap", "-e", "ekf-closed", "-o", "g.rrd", "--summary-json", "g.json")
+    assert p.returncode == 0, p.stderr
+    assert "wrote" in p.stdout and json.loads((tmp_path / "g.json").read_text())["estimators"]
+    from insgps_cli.recording import read_scalar_series
+
+    assert read_scalar_series(str(tmp_path / "g.rrd"))["/position/north"][1].shape[1] == 2
