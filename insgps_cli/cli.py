@@ -14,7 +14,8 @@ import time
 
 import click
 
-from . import __version__
+from . import __version__, heap
+from .heap import fixed_mmap_threshold
 from .errors import InsgpsError
 
 SCENARIO_HELP = """Scenarios: circle (the thesis's level circle: 300 m/s, period 300π s, 36.5°N 2.9°E 3000 m),
@@ -29,46 +30,6 @@ _LAZY = {
     "score": "insgps_cli.cli_score:score",
     "montecarlo": "insgps_cli.cli_montecarlo:montecarlo",
 }
-
-
-def _fixed_mmap_threshold(nbytes: int = 8 << 20) -> None:
-    """glibc raises its mmap threshold (up to 32 MB) each time a large block is freed, after which
-    the tens-of-MB numpy arrays of one estimator come from the heap and their memory is not given
-    back when freed: the peak then grows with every estimator run. A fixed 8 MB threshold keeps
-    the large arrays in their own mappings (returned to the system on free) while the reader's
-    chunk-sized buffers stay on the heap (1 MB made the read 2 s slower: page faults). Measured on
-    1 h at 200 Hz with ins + ekf-closed + ogg: peak RSS 993 -> 949 MB.
-
-    Also one malloc arena for all threads: the reader's worker thread allocates the inflated chunks,
-    the main thread frees them, and a second arena kept those pages through the estimators
-    (peak 938 -> 918 MB measured). No-op off glibc."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        if not os.environ.get("MALLOC_MMAP_THRESHOLD_"):
-            libc.mallopt(-3, int(nbytes))  # M_MMAP_THRESHOLD (setting it disables the dynamic rule)
-        if not os.environ.get("MALLOC_ARENA_MAX"):
-            libc.mallopt(-8, 1)            # M_ARENA_MAX
-    except (OSError, AttributeError):
-        pass
-
-
-def trim_heap() -> None:
-    """Give the heap's free pages back to the system (glibc ``malloc_trim``). The reader's many
-    chunk-sized buffers are freed in an order that leaves the heap fragmented, and glibc returns
-    only its top on its own: after reading 1 h at 200 Hz, 360 MB were resident for 150 MB of
-    arrays, 166 MB after this call (measured). A few ms; no-op off glibc."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 class _Group(click.Group):
@@ -91,7 +52,7 @@ class _Group(click.Group):
         return cmd
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        _fixed_mmap_threshold()
+        fixed_mmap_threshold()
         try:
             rv = super().main(args=args, prog_name=prog_name or "insgps", complete_var=complete_var,
                               standalone_mode=False, **extra)
@@ -410,7 +371,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     t_read = time.monotonic()
     log = load_checked_log(log_path, **reader_values)
     preload.result()
-    trim_heap()
+    heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
     input_hash = _InBackground(_file_sha256, log_path) if rrd else None
@@ -499,7 +460,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
             res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
             results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
         del es, res
-        trim_heap()
+        heap.trim()
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)
@@ -508,7 +469,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
         seed = log.meta.get("seed")
         log = decimate_log(log, None if max_plot_rate == 0 else max_plot_rate)   # frees the full-rate arrays
-        trim_heap()
+        heap.trim()
         props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
                  "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
                  "preset": preset_name, "init": init.method}

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from . import earth, rotation
+from . import earth, heap, rotation
 
 __all__ = ["write_recording", "make_blueprint", "read_scalar_series", "read_component",
            "read_properties", "estimator_colors", "entity_name"]
@@ -185,7 +185,7 @@ class _Writer:
         """Wait until what was sent is encoded and written: bounds the SDK's queue (on 1 h at
         200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
         self.rec.flush()
-        _trim_heap()
+        heap.trim()
 
     def decimate(self, t, *arrays):
         """(t_ns, *arrays) strided for display; arrays may be None."""
@@ -195,12 +195,6 @@ class _Writer:
         for a in arrays:
             out.append(None if a is None else np.asarray(a)[::s])
         return out
-
-
-def _trim_heap():
-    from .cli import trim_heap
-
-    trim_heap()
 
 
 def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
