@@ -15,7 +15,6 @@ import time
 import click
 
 from . import __version__, heap
-from .heap import fixed_mmap_threshold
 from .errors import InsgpsError
 
 SCENARIO_HELP = """Scenarios: circle (the thesis's level circle: 300 m/s, period 300π s, 36.5°N 2.9°E 3000 m),
@@ -52,7 +51,7 @@ class _Group(click.Group):
         return cmd
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        fixed_mmap_threshold()
+        heap.fixed_mmap_threshold()
         try:
             rv = super().main(args=args, prog_name=prog_name or "insgps", complete_var=complete_var,
                               standalone_mode=False, **extra)
@@ -653,7 +652,7 @@ def entry():
             stream.flush()
         except (OSError, ValueError):      # a closed pipe: nothing more can be said there
             pass
-    atexit._run_exitfuncs()
+    atexit._run_exitfuncs()               # CPython's own; what normal interpreter exit runs first
     os._exit(code)
 
 

@@ -554,7 +554,7 @@ def _write_observer(w, en, name, color, t, ex):
 
 def _envelope(w, path, label, color, t_ns, err, sig, axes):
     """One entity per estimator and error group: per axis j the series 3j, 3j+1, 3j+2 are
-    [error, +3σ, −3σ] (without σ: series j is the error); see :func:`error_series_mask`."""
+    [error, +3σ, −3σ] (without σ: series j is the error); see :func:`series_mask`."""
     if sig is not None:
         names, cols, widths = [], [], []
         for a in axes:
@@ -599,19 +599,15 @@ def _write_errors(w, en, name, color, es):
         return
     s = _err_stride(es, w.max_rate_hz)
     t_ns = _ns(np.asarray(t, float)[::s])
+    present = error_groups(es)          # the same groups (and σ) the blueprint was built for
     for group, field, sfield, scale in ERROR_GROUPS:
-        axes = AXIS_LABELS[group]
-        e = _arr(_get(es, field), 3)
-        if e is None or len(e) != len(t):
+        if group not in present:
             continue
-        sg = _arr(_get(es, sfield), 3)
-        if sg is not None and len(sg) != len(t):
-            sg = None
-        e = e[::s] * scale
+        e = _arr(_get(es, field), 3)[::s] * scale
         if field == "att":
             e = _wrapped(e / RAD2DEG) * RAD2DEG
-        sg = None if sg is None else sg[::s] * scale
-        _envelope(w, f"/error/{en}/{group}", f"{name} error", color, t_ns, e, sg, axes)
+        sg = _arr(_get(es, sfield), 3)[::s] * scale if present[group] else None
+        _envelope(w, f"/error/{en}/{group}", f"{name} error", color, t_ns, e, sg, AXIS_LABELS[group])
 
     nees, nt = _get(es, "nees"), _get(es, "nees_t")
     if nees is not None and nt is not None and len(nees) == len(nt) and len(nt):
