@@ -133,7 +133,6 @@ class _Writer:
         self.series: dict[str, int] = {}
         self._time_columns: dict = {}
         self.pending: dict[str, list] = {}
-        self.same: dict = {}
 
     # -- static ------------------------------------------------------------------------------
     def static(self, path, *archetypes):
@@ -339,16 +338,6 @@ def _values(w, group, src, label, color, t_ns, v3, width=1.5, points=False):
     w.pending.setdefault(group, []).append((src, label, color, width, points, t_ns, np.asarray(v3, float)))
 
 
-def _same_stamps(w, a, b) -> bool:
-    if a is b:
-        return True
-    key = (id(a), id(b))
-    hit = w.same.get(key)
-    if hit is None:
-        hit = w.same[key] = len(a) == len(b) and bool(np.array_equal(a, b))
-    return hit
-
-
 def _emit_values(w):
     """One plot per group and axis (``/position/north``, ...). The sources on the same time stamps
     as the first line source (truth when there is one) are one entity at the plot's path with one
@@ -358,7 +347,7 @@ def _emit_values(w):
     for group, srcs in w.pending.items():
         lines = [x for x in srcs if not x[4]]
         base = lines[0][5] if lines else None
-        shared = [x for x in lines if _same_stamps(w, x[5], base)]
+        shared = [x for x in lines if x[5] is base or np.array_equal(x[5], base)]
         alone = [x for x in srcs if not any(x is y for y in shared)]
         for j, ax in enumerate(AXIS_PATHS[group]):
             plot = f"/{group}/{ax}"
@@ -381,7 +370,6 @@ def _emit_values(w):
                     w.lines(path, [label], [color], [width])
                     w.scalars_(path, t_ns, col)
     w.pending.clear()
-    w.same.clear()
 
 
 def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
@@ -737,11 +725,11 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
         per = []
         for n in error_names:
             en = entity_name(n)
-            groups = (error_sigma or {}).get(n) if error_sigma is not None else \
+            groups = (error_sigma.get(n) or {}) if error_sigma is not None else \
                 {"position": True, "velocity": True, "attitude": True}
             views = []
             for group in ("position", "velocity", "attitude", "bias/accel", "bias/gyro"):
-                if group not in (groups or {}):
+                if group not in groups:
                     continue
                 sig = groups[group]
                 fmt, *axes = titles[group]
