@@ -78,6 +78,10 @@ NED_AXES = (("north", "n"), ("east", "e"), ("down", "d"))
 ATT_AXES = ("roll", "pitch", "yaw")
 XYZ = ("x", "y", "z")
 MARKER_RATE_HZ = 10.0                 # moving map marker and 3D body pose (display only)
+#: rows per send_columns call of a time series: the SDK encodes (and LZ4-compresses) smaller chunks
+#: faster; on 1 h (180k display rows per entity) 16k-row blocks wrote the same file in 2.7-3.0 s
+#: against 3.1-3.3 s for one call per entity (4 interleaved runs each; 32k: 2.6-3.5 s, 4k: 3.1 s)
+SEND_ROWS = 16384
 INNOV_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")
 
 
@@ -159,7 +163,7 @@ class _Writer:
         hit = self._time_columns.get(key)
         if hit is not None and np.array_equal(hit[0], t_ns):
             return hit[1]
-        if len(self._time_columns) >= 64:
+        if len(self._time_columns) >= 128:
             self._time_columns.clear()
         col = self.rr.TimeColumn("time", duration=t_ns.astype("timedelta64[ns]"))
         self._time_columns[key] = (t_ns, col)
@@ -172,8 +176,9 @@ class _Writer:
             v = v[:, None]
         if len(t_ns) == 0:
             return 0
-        self.rec.send_columns(path, indexes=[self.time_column(t_ns)],
-                              columns=self.rr.Scalars.columns(scalars=v))
+        for a in range(0, len(t_ns), SEND_ROWS):
+            self.rec.send_columns(path, indexes=[self.time_column(t_ns[a:a + SEND_ROWS])],
+                                  columns=self.rr.Scalars.columns(scalars=v[a:a + SEND_ROWS]))
         self.entities.add(path)
         self.rows += len(t_ns)
         self.scalars += v.size

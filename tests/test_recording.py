@@ -218,6 +218,23 @@ def test_full_rate(scenario, tmp_path):
     assert not any(k.startswith("/error") for k in recording.read_scalar_series(p))
 
 
+def test_series_sent_in_blocks_read_back_whole(scenario, tmp_path, monkeypatch):
+    """A series longer than SEND_ROWS goes out in several send_columns calls (several chunks):
+    read back, every series has the same stamps and values as when sent in one call."""
+    log, results, errors = scenario
+    out = []
+    for rows, name in ((10 ** 9, "one.rrd"), (1000, "blocks.rrd")):
+        monkeypatch.setattr(recording, "SEND_ROWS", rows)
+        p = tmp_path / name
+        recording.write_recording(p, log, results, errors=errors, max_rate_hz=None)
+        out.append(recording.read_scalar_series(p))
+    one, blocks = out
+    assert one.keys() == blocks.keys() and len(one["/position/north"][0]) == 6000
+    for k in one:
+        np.testing.assert_array_equal(blocks[k][0], one[k][0], err_msg=k)
+        np.testing.assert_array_equal(blocks[k][1], one[k][1], err_msg=k)
+
+
 def test_quaternion_xyzw(written, scenario):
     p, _, _ = written
     r = scenario[1][0]
