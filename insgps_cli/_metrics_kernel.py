@@ -130,3 +130,108 @@ def euler_rows(quat, out):
         out[i, 0] = r
         out[i, 1] = p
         out[i, 2] = _wrap(y)
+
+
+# ------------------------------------------------------------------------------------------------
+# Reductions of metrics.summarize (reference: metrics._stats, metrics._rms_ratio)
+# Sums run in blocks of _BLOCK rows added together at the end (a two-level sum: its rounding error
+# stays near that of numpy's pairwise sum instead of growing with N).
+_BLOCK = 4096
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def abs_stats(x, scale, out):
+    """Per column j of x (N, k), over the finite values v = x[i, j] * scale: out[j] = (sum of v²,
+    max |v|, count) (metrics._stats of x[:, j] * scale). Row by row (one pass over memory)."""
+    n, k = x.shape
+    total = np.zeros(k)
+    part = np.zeros(k)
+    mx = np.zeros(k)
+    cnt = np.zeros(k, np.int64)
+    for a in range(0, n, _BLOCK):
+        part[:] = 0.0
+        for i in range(a, min(n, a + _BLOCK)):
+            for j in range(k):
+                v = x[i, j] * scale
+                if math.isfinite(v):
+                    part[j] += v * v
+                    av = abs(v)
+                    if av > mx[j]:
+                        mx[j] = av
+                    cnt[j] += 1
+        total += part
+    for j in range(k):
+        out[j, 0] = total[j]
+        out[j, 1] = mx[j]
+        out[j, 2] = cnt[j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def norm_stats(pos, out):
+    """The horizontal (hypot of columns 0, 1) and 3-D (sqrt of the sum of squares, in
+    np.linalg.norm's order) norms of pos (N, 3): out[0], out[1] as in :func:`abs_stats`."""
+    n = pos.shape[0]
+    th = 0.0
+    t3 = 0.0
+    mh = 0.0
+    m3 = 0.0
+    ch = 0
+    c3 = 0
+    for a in range(0, n, _BLOCK):
+        ph = 0.0
+        p3 = 0.0
+        for i in range(a, min(n, a + _BLOCK)):
+            x0, x1, x2 = pos[i, 0], pos[i, 1], pos[i, 2]
+            hv = math.hypot(x0, x1)
+            dv = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            if math.isfinite(hv):
+                ph += hv * hv
+                if hv > mh:
+                    mh = hv
+                ch += 1
+            if math.isfinite(dv):
+                p3 += dv * dv
+                if dv > m3:
+                    m3 = dv
+                c3 += 1
+        th += ph
+        t3 += p3
+    out[0, 0] = th
+    out[0, 1] = mh
+    out[0, 2] = ch
+    out[1, 0] = t3
+    out[1, 1] = m3
+    out[1, 2] = c3
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def ratio_stats(e, s, out):
+    """Per column j of e, s (N, k), over the ratios r = e/s that are not NaN (inf kept, 0/0
+    dropped): out[j] = (sum of r², count) (metrics._rms_ratio). Row by row (one pass over memory)."""
+    n, k = e.shape
+    total = np.zeros(k)
+    part = np.zeros(k)
+    cnt = np.zeros(k, np.int64)
+    for a in range(0, n, _BLOCK):
+        part[:] = 0.0
+        for i in range(a, min(n, a + _BLOCK)):
+            for j in range(k):
+                r = e[i, j] / s[i, j]
+                if r == r:
+                    part[j] += r * r
+                    cnt[j] += 1
+        total += part
+    for j in range(k):
+        out[j, 0] = total[j]
+        out[j, 1] = cnt[j]
+
+
+def warm_summary() -> None:
+    """Compile (or load from the cache) the reductions for the layouts summarize passes: C-contiguous
+    (N, 3) errors and column slices of the (N, 15) sigma."""
+    z3 = np.zeros((2, 3))
+    sig = np.ones((2, 15))
+    abs_stats(z3, 1.0, np.zeros((3, 3)))
+    norm_stats(z3, np.zeros((2, 3)))
+    ratio_stats(z3, z3 + 1.0, np.zeros((3, 2)))
+    ratio_stats(z3, sig[:, 0:3], np.zeros((3, 2)))

@@ -269,8 +269,83 @@ def _rms_ratio(e, s):
     np.multiply(r, r, out=r)
     if np.isfinite(r).all():
         return np.sqrt(r.mean(axis=0))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    import warnings
+
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # an axis without any ratio: NaN, said once
         return np.sqrt(np.nanmean(r, axis=0))      # NaN ignored, inf kept (as nanmean((e/s)**2))
+
+
+def _summary_kernel():
+    """:mod:`._metrics_kernel` for the reductions of :func:`summarize`, or None (no numba, or
+    INSGPS_NO_JIT set: then the numpy reductions above)."""
+    from .estimators.ekf import use_jit
+
+    if not use_jit():
+        return None
+    from . import _metrics_kernel
+
+    return _metrics_kernel
+
+
+def _moments(acc) -> dict:
+    """{"rms", "max"} from a row (sum of squares, max |x|, count) of the compiled reductions."""
+    ss, mx, cnt = (float(v) for v in acc)
+    if not cnt:
+        return {"rms": float("nan"), "max": float("nan")}
+    return {"rms": float(np.sqrt(ss / cnt)), "max": mx}
+
+
+def _error_stats(es: ErrorSeries, jit: bool | None = None) -> dict:
+    """The "errors" table of :func:`summarize`: RMS and max |e| per axis of position, velocity and
+    attitude (deg), and of the horizontal and 3-D position error, over the finite values.
+    ``jit``: None = compiled when available, False = the numpy reference (``_stats``)."""
+    K = _summary_kernel() if jit is None else (None if not jit else _summary_kernel_required())
+    comp = {}
+    for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
+                                   ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
+        if K is None:
+            comp[key] = {n: _stats(arr[:, i] * scale) for i, n in enumerate(names)}
+        else:
+            acc = np.zeros((arr.shape[1], 3))
+            K.abs_stats(arr, float(scale), acc)
+            comp[key] = {n: _moments(acc[i]) for i, n in enumerate(names)}
+    if K is None:
+        comp["position_m"]["horizontal"] = _stats(np.hypot(es.pos[:, 0], es.pos[:, 1]))
+        comp["position_m"]["3d"] = _stats(np.linalg.norm(es.pos, axis=1))
+    else:
+        acc = np.zeros((2, 3))
+        K.norm_stats(es.pos, acc)
+        comp["position_m"]["horizontal"] = _moments(acc[0])
+        comp["position_m"]["3d"] = _moments(acc[1])
+    return comp
+
+
+def _sigma_ratios(es: ErrorSeries, jit: bool | None = None) -> dict:
+    """The "rms_error_over_sigma" table of :func:`summarize`: sqrt(mean((e/σ)²)) per axis of each
+    group with a σ (NaN ratios ignored, inf kept), rounded to 4 digits."""
+    K = _summary_kernel() if jit is None else (None if not jit else _summary_kernel_required())
+    z = {}
+    for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
+                      ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
+                      ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
+        if e is None or s is None:
+            continue
+        if K is None or e.shape != s.shape or e.ndim != 2:
+            with np.errstate(all="ignore"):
+                z[key] = _rms_ratio(e, s).round(4).tolist()
+            continue
+        acc = np.zeros((e.shape[1], 2))
+        K.ratio_stats(e, s, acc)
+        with np.errstate(all="ignore"):
+            z[key] = np.sqrt(acc[:, 0] / acc[:, 1]).round(4).tolist()
+    return z
+
+
+def _summary_kernel_required():
+    from . import _metrics_kernel
+
+    return _metrics_kernel
 
 
 def _stays_below(t, x, thr):
@@ -304,8 +379,9 @@ def attitude_convergence(es: ErrorSeries, threshold_deg=1.0, steady_from=None) -
             "steady_angle_max_deg": float(np.nanmax(ang[m])) if len(a) else float("nan")}
 
 
-def summarize(res: Result, es: ErrorSeries | None) -> dict:
-    """The numbers of the terminal table and of --summary-json for one estimator."""
+def summarize(res: Result, es: ErrorSeries | None, jit: bool | None = None) -> dict:
+    """The numbers of the terminal table and of --summary-json for one estimator. ``jit``: None =
+    the compiled reductions of the full-rate errors when numba is available, False = numpy."""
     out = {"estimator": res.name, "epochs": int(len(res.t)), "duration_s": float(res.t[-1] - res.t[0]),
            "init": res.meta.get("init"), "init_note": res.meta.get("init_note")}
     if res.meta.get("position_estimated") is False:   # e.g. the attitude observer: position = GPS, not estimated
@@ -313,22 +389,9 @@ def summarize(res: Result, es: ErrorSeries | None) -> dict:
         out["note"] = (f"position is not estimated ({res.meta.get('position_source', 'taken from the GPS')}): its "
                        "errors below are those of that source")
     if es is not None:
-        comp = {}
-        for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
-                                       ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
-            comp[key] = {n: _stats(arr[:, i] * scale) for i, n in enumerate(names)}
-        comp["position_m"]["horizontal"] = _stats(np.hypot(es.pos[:, 0], es.pos[:, 1]))
-        comp["position_m"]["3d"] = _stats(np.linalg.norm(es.pos, axis=1))
-        out["errors"] = comp
+        out["errors"] = _error_stats(es, jit)
         if es.sigma_pos is not None:
-            z = {}
-            for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
-                              ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
-                              ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
-                if e is not None and s is not None:
-                    with np.errstate(all="ignore"):
-                        z[key] = _rms_ratio(e, s).round(4).tolist()
-            out["rms_error_over_sigma"] = z
+            out["rms_error_over_sigma"] = _sigma_ratios(es, jit)
         if es.bias_accel is not None:
             out["final_bias_error"] = {
                 "accel_mps2": es.bias_accel[-1].tolist(), "gyro_degph": np.degrees(es.bias_gyro[-1] * 3600).tolist(),

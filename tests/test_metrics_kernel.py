@@ -133,3 +133,56 @@ def test_threaded_error_rows_equal_one_call(monkeypatch):
     monkeypatch.setattr(metrics, "THREAD_MIN_ROWS", 10 ** 9)
     b = metrics.error_series(res, truth, jit=True)
     assert a.sigma_att is None and b.sigma_att is None and np.array_equal(a.phi, b.phi)
+
+
+def _assert_same_tables(a, b, path=""):
+    assert type(a) is type(b) or (isinstance(a, float) and isinstance(b, float)), path
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_same_tables(a[k], b[k], f"{path}/{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_tables(x, y, f"{path}[{i}]")
+    elif isinstance(a, float):
+        assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, rel=1e-12, abs=0.0), (path, a, b)
+    else:
+        assert a == b, path
+
+
+@pytest.mark.parametrize("damage", [False, True])
+def test_compiled_summary_reductions_equal_numpy(damage):
+    """summarize's compiled reductions (errors table, rms error over sigma) against the numpy ones,
+    on 10^5 rows (several summation blocks); damaged: NaN and inf errors, zero and NaN sigmas, and
+    an axis with no finite value at all."""
+    rng = np.random.default_rng(11)
+    res, truth = _random_case(100_000, rng)
+    es = metrics.error_series(res, truth, jit=True)
+    if damage:
+        es.pos[[3, 70_000], 0] = np.nan
+        es.pos[9, 1] = np.inf
+        es.vel[:, 2] = np.nan                              # no finite value on this axis
+        es.att[123, 1] = -np.inf
+        es.sigma_vel[[5, 6]] = 0.0                         # e/0: inf (kept); 0/0: dropped
+        es.vel[6, 0] = 0.0
+        es.bias_accel[10] = np.nan
+        es.sigma_att[[11, 12], 2] = np.nan
+    fast = metrics.summarize(res, es, jit=True)
+    ref = metrics.summarize(res, es, jit=False)
+    _assert_same_tables(fast, ref)
+    if damage:
+        assert np.isnan(fast["errors"]["velocity_mps"]["D"]["rms"]) and np.isnan(fast["errors"]["velocity_mps"]["D"]["max"])
+        assert np.isinf(fast["rms_error_over_sigma"]["velocity"][1])
+        assert np.isfinite(fast["errors"]["position_m"]["horizontal"]["max"])    # the inf east error is left out
+    else:
+        # the blocks really add up: the RMS of the north error is that of the whole column
+        n = es.pos[:, 0]
+        assert fast["errors"]["position_m"]["N"]["rms"] == pytest.approx(np.sqrt(np.mean(n ** 2)), rel=1e-13)
+
+
+def test_summary_follows_insgps_no_jit(monkeypatch):
+    monkeypatch.setenv("INSGPS_NO_JIT", "1")
+    assert metrics._summary_kernel() is None
+    monkeypatch.delenv("INSGPS_NO_JIT")
+    assert metrics._summary_kernel() is not None
