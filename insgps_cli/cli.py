@@ -419,7 +419,13 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
                f"init: {init.method} ({init.note})")
     results, errs, summaries = [], {}, []
+    rec_preload = None
     for n in names:
+        if rrd and n == names[-1]:
+            # import Rerun beside the last estimator (whose kernel releases the GIL), where memory is
+            # below the peak of the EKF statistics; 1 h: recording 0.4-2.3 s faster, the estimator
+            # 0.1-0.5 s slower (GIL hand-offs), 0.3-1.8 s less in all (4 interleaved pairs)
+            rec_preload = _InBackground(_preload_recording)
         t1 = time.monotonic()
         res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
         res.meta["wall_time_s"] = time.monotonic() - t1
@@ -464,6 +470,8 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                "init_note": init.note, "estimators": summaries}
     _print_summary(summaries)
     if rrd:
+        if rec_preload is not None:
+            rec_preload.result()
         from .recording import decimate_log, write_recording
 
         seed = log.meta.get("seed")
@@ -512,6 +520,23 @@ def _preload_modules(names):
             importlib.import_module(m)
         except Exception:  # noqa: BLE001 - the real import later reports it where it matters
             return
+
+
+def _preload_recording():
+    """recording.preload in the background, beside the last estimator (whose kernels release the
+    GIL); any failure is left to the recording's own import, which reports it."""
+    si = sys.getswitchinterval()
+    # hand the GIL back within 0.2 ms instead of 5: with the default the estimator's own Python
+    # steps waited on the import (0.5-1.9 s slower, measured; with 0.2 ms, -0.1..+1.0 s)
+    sys.setswitchinterval(0.0002)
+    try:
+        from .recording import preload
+
+        preload()
+    except Exception:  # noqa: BLE001
+        pass
+    finally:
+        sys.setswitchinterval(si)
 
 
 def _file_sha256(path):

@@ -802,6 +802,17 @@ def _clean_props(props: dict) -> dict:
     return out
 
 
+def preload() -> None:
+    """Import what :func:`write_recording` needs (rerun, its blueprint classes, and whatever
+    pyarrow loads on its first conversion of a Python list: pandas when it is installed), so that
+    a caller can do it in a thread while something else keeps the main thread busy."""
+    import pyarrow as pa
+    import rerun  # noqa: F401
+    import rerun.blueprint  # noqa: F401
+
+    pa.array(["insgps"])
+
+
 def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.0,
                     application_id="insgps", recording_id=None) -> dict[str, Any]:
     """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically).

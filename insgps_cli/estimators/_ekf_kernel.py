@@ -609,7 +609,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
 
 
 # --- the loop -----------------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
               qa, qg, qba, qbg, fa, fg, trap, cov_step,

@@ -65,7 +65,7 @@ def _sigma(c, b1_0, b1_1, b1_2, r1_0, r1_1, r1_2, f0, f1, f2, u0, u1, u2, s2, ga
     return gam1 * e10 + s2 * e20, gam1 * e11 + s2 * e21, gam1 * e12 + s2 * e22
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run_chunk(k_beg, k_end, w, f, b1, v, ge, wi, gm, dts, r1, k1, gam1, gam2, unit, a_max, q, vh,
               o_quat, o_vel, o_vt, o_r2, o_sig, o_nsub):
     """Samples k_beg .. k_end-1 of ogg.run_ogg (k = 0 only records the initial state). q (4,), vh (3,):
