@@ -432,6 +432,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         timing["estimators_s"] += res.meta["wall_time_s"]
         t1 = time.monotonic()
         es = metrics.error_series(res, log.truth) if log.truth is not None else None
+        if not export_dir:
+            # the attitude block of P is only read by the error series (its Euler sigma) and the
+            # export: freed here, 51 MB less at the peak of the statistics on 1 h
+            res.cov_att = None
         s = metrics.summarize(res, es)
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
         if windows:

@@ -254,10 +254,20 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     t = imu.t[k0:]
     n = len(t)
     dts = np.diff(t, prepend=t[0] - imu.dt_nominal)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w_rate = np.where(dts[:, None] > 0, dth_all[k0:] / dts[:, None], 0.0)
-        f_rate = np.where(dts[:, None] > 0, dv_all[k0:] / dts[:, None], 0.0)
-    del dth_all, dv_all           # the log's own arrays, or temporaries (memory: 1 h is 720k rows)
+    own = imu.dtheta is not None and imu.dv is not None      # increments() returned the log's arrays
+    bad = ~(dts > 0)
+    rates = []
+    for inc in (dth_all, dv_all):
+        x = inc[k0:]
+        # rate = increment / dt (0 where dt <= 0), into the temporary increments when they are ours:
+        # no (N, 3) temporaries beside them (1 h: 70 MB less at the observer's peak)
+        out = np.empty_like(x) if own else x
+        with np.errstate(invalid="ignore", divide="ignore"):
+            np.divide(x, dts[:, None], out=out)
+        out[bad] = 0.0
+        rates.append(out)
+    w_rate, f_rate = rates
+    del dth_all, dv_all, rates, inc, x, out
 
     interp = oc.velocity_interpolation
     v_gps = _to_epochs(gps.t[vok], gps.vel[vok], t, interp)
