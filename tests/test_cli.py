@@ -452,3 +452,35 @@ def test_console_entry_fast_exit_keeps_codes_and_output(tmp_path):
     from insgps_cli.recording import read_scalar_series
 
     assert read_scalar_series(str(tmp_path / "g.rrd"))["/position/north"][1].shape[1] == 2
+
+
+def test_jit_compiled_here_reads_the_dispatchers_cache_misses(monkeypatch):
+    """replay imports Rerun beside the last estimator only when no kernel was compiled in this run
+    (LLVM then holds its compile memory): the test reads numba's per-dispatcher cache-miss counts."""
+    import collections
+    import sys
+    import types
+
+    from insgps_cli import cli
+
+    def fake(misses):
+        m = types.ModuleType("fake_kernels")
+        m.kernel = types.SimpleNamespace(stats=types.SimpleNamespace(cache_misses=collections.Counter(misses)))
+        m.other = 3
+        return m
+
+    monkeypatch.setattr(cli, "_KERNEL_MODULES", ("fake_kernels",))
+    monkeypatch.setitem(sys.modules, "fake_kernels", fake({}))
+    assert cli._jit_compiled_here() is False
+    monkeypatch.setitem(sys.modules, "fake_kernels", fake({("float64",): 1}))
+    assert cli._jit_compiled_here() is True
+    monkeypatch.delitem(sys.modules, "fake_kernels")
+    assert cli._jit_compiled_here() is False               # a module not imported: nothing compiled
+
+
+def test_real_kernels_report_cache_misses():
+    """The numba attribute _jit_compiled_here relies on exists on our dispatchers."""
+    pytest.importorskip("numba")
+    from insgps_cli.estimators import _ekf_kernel
+
+    assert hasattr(_ekf_kernel.run_chunk.stats, "cache_misses")
