@@ -9,7 +9,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from . import chisq, earth, rotation
 from .estimators.base import Result
@@ -61,6 +60,8 @@ def truth_at(truth: Truth, t: np.ndarray):
     out["lon"] = np.interp(tt, truth.t, np.unwrap(truth.lon))
     out["h"] = np.interp(tt, truth.t, truth.h)
     out["vel"] = lin(truth.vel)
+    from scipy.spatial.transform import Rotation, Slerp   # here: 0.5 s of imports the exact-epoch path never needs
+
     slerp = Slerp(truth.t, Rotation.from_quat(rotation.quat_to_xyzw(truth.quat)))
     out["quat"] = rotation.quat_from_xyzw(slerp(tt).as_quat())
     out["bias_accel"] = None if truth.bias_accel is None else lin(truth.bias_accel)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .. import earth, rotation
 from ..alignment import coarse_alignment
@@ -99,6 +98,8 @@ def _initial_state(log: Log, cfg: FilterConfig, method: str) -> InitialState:
         w = 2.0 * earth.earth_rate_ned(lat) + earth.transport_rate_ned(lat, h, v)
         f_n = a_n + np.cross(w, v) - earth.gravity_ned(lat, h)
         track = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        from scipy.spatial.transform import Rotation   # only this method needs scipy.spatial (0.5 s to import)
+
         rot, _ = Rotation.align_vectors([f_n / np.linalg.norm(f_n), track], [f_b / np.linalg.norm(f_b), [1.0, 0.0, 0.0]],
                                         weights=[np.inf, 1.0])
         roll, pitch, yaw = rotation.quat_to_euler(rotation.quat_from_xyzw(rot.as_quat()))
