@@ -437,7 +437,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         es = metrics.error_series(res, log.truth) if log.truth is not None else None
         if not export_dir:
             # the attitude block of P is only read by the error series (its Euler sigma) and the
-            # export: freed here, 51 MB less at the peak of the statistics on 1 h
+            # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
             res.cov_att = None
         s = metrics.summarize(res, es)
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
@@ -551,7 +551,8 @@ def _preload_recording():
     GIL); any failure is left to the recording's own import, which reports it."""
     si = sys.getswitchinterval()
     # hand the GIL back within 0.2 ms instead of 5: with the default the estimator's own Python
-    # steps waited on the import (0.5-1.9 s slower, measured; with 0.2 ms, -0.1..+1.0 s)
+    # steps waited on the import (its phase 0.3-1.9 s slower in 4 interleaved pairs; with 0.2 ms,
+    # -0.5..+1.0 s)
     sys.setswitchinterval(0.0002)
     try:
         from .recording import preload

@@ -260,7 +260,7 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     for inc in (dth_all, dv_all):
         x = inc[k0:]
         # rate = increment / dt (0 where dt <= 0), into the temporary increments when they are ours:
-        # no (N, 3) temporaries beside them (1 h: 70 MB less at the observer's peak)
+        # no (N, 3) temporaries beside them (1 h: the observer's peak 822 -> 798 MB, measured)
         out = np.empty_like(x) if own else x
         with np.errstate(invalid="ignore", divide="ignore"):
             np.divide(x, dts[:, None], out=out)
