@@ -375,7 +375,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
     input_hash = _InBackground(_file_sha256, log_path) if rrd else None
     timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
-              "recording_s": 0.0}
+              "display_s": 0.0, "recording_s": 0.0}
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
@@ -463,14 +463,14 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         # statistics done (full rate): keep only what the recording shows, so that memory holds
         # one estimator's full-rate error series at a time
         if rrd:
-            from .recording import decimate_errors
+            from .recording import decimate_errors, decimate_result
 
+            t1 = time.monotonic()
             if es is not None:
                 errs[n] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
-            from .recording import decimate_result
-
             res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
             results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
+            timing["display_s"] += time.monotonic() - t1
         del es, res
         heap.trim()
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
@@ -482,7 +482,9 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         from .recording import decimate_log, write_recording
 
         seed = log.meta.get("seed")
+        t1 = time.monotonic()
         log = decimate_log(log, None if max_plot_rate == 0 else max_plot_rate)   # frees the full-rate arrays
+        timing["display_s"] += time.monotonic() - t1
         heap.trim()
         props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
                  "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
