@@ -216,8 +216,10 @@ def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
         v = getattr(obj, f.name)
         if isinstance(v, dict):
             kw[f.name] = {k: st(x) for k, x in v.items()}
-        elif st(v) is not v:
-            kw[f.name] = st(v)
+        else:
+            c = st(v)                      # once: the copy is the work (a second call copied again)
+            if c is not v:
+                kw[f.name] = c
     return dataclasses.replace(obj, **kw, **extra_fields)
 
 
