@@ -398,6 +398,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         return
     cfg = cfgmod.to_si(doc)
 
+    from .estimators.ekf import jit_compiled_here
     from .estimators.init import initial_state
     from . import metrics
 
@@ -421,7 +422,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     results, errs, summaries = [], {}, []
     rec_preload = None
     for n in names:
-        if rrd and n == names[-1] and not _jit_compiled_here():
+        if rrd and n == names[-1] and not jit_compiled_here():
             # import Rerun beside the last estimator (its kernel releases the GIL); 1 h, 4 interleaved
             # triples: 12.4-13.1 s against 13.1-14.2 s without, peak +50-70 MB (the observer's
             # inputs are resident then). Not after a compile in this run, where LLVM already holds
@@ -529,23 +530,6 @@ def _preload_modules(names):
             importlib.import_module(m)
         except Exception:  # noqa: BLE001 - the real import later reports it where it matters
             return
-
-
-#: the modules whose compiled kernels replay runs (their numba dispatchers count cache misses)
-_KERNEL_MODULES = ("insgps_cli.estimators._ekf_kernel", "insgps_cli.estimators._ogg_kernel",
-                   "insgps_cli._metrics_kernel")
-
-
-def _jit_compiled_here() -> bool:
-    """True when a kernel of :data:`_KERNEL_MODULES` was compiled in this process (not loaded from
-    numba's cache): a cold JIT cache, or none usable."""
-    for name in _KERNEL_MODULES:
-        mod = sys.modules.get(name)
-        for obj in vars(mod).values() if mod is not None else ():
-            stats = getattr(obj, "stats", None)
-            if stats is not None and getattr(stats, "cache_misses", None):
-                return True
-    return False
 
 
 def _preload_recording():

@@ -76,15 +76,26 @@ def position_error_ned(lat, lon, h, lat_ref, lon_ref, h_ref):
     return np.stack([(lat - lat_ref) * (rm + h_ref), dlon * (rn + h_ref) * np.cos(lat_ref), -(h - h_ref)], axis=-1)
 
 
+def _kernels(jit: bool | None = None):
+    """:mod:`._metrics_kernel` (the compiled passes of the error series and of :func:`summarize`),
+    or None for the numpy reference. ``jit``: None = compiled when available (numba importable,
+    INSGPS_NO_JIT not set, see :func:`.estimators.ekf.use_jit`), False = numpy, True = compiled
+    (fails without numba)."""
+    if jit is None:
+        from .estimators.ekf import use_jit
+
+        jit = use_jit()
+    if not jit:
+        return None
+    from . import _metrics_kernel
+
+    return _metrics_kernel
+
+
 def _error_kernel():
     """The compiled pass of :mod:`._metrics_kernel`, or None (no numba, or INSGPS_NO_JIT set)."""
-    from .estimators.ekf import use_jit
-
-    if not use_jit():
-        return None
-    from ._metrics_kernel import error_rows
-
-    return error_rows
+    K = _kernels()
+    return None if K is None else K.error_rows
 
 
 def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSeries | None:
@@ -93,9 +104,9 @@ def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSer
     m, tr = truth_at(truth, res.t)
     if not np.any(m):
         return None
-    kernel = _error_kernel() if jit is None else (None if not jit else _error_kernel_required())
-    if kernel is not None:
-        return _error_series_compiled(kernel, res, m, tr)
+    K = _kernels(jit)
+    if K is not None:
+        return _error_series_compiled(K.error_rows, res, m, tr)
     pos = position_error_ned(res.lat[m], res.lon[m], res.h[m], tr["lat"], tr["lon"], tr["h"])
     vel = res.vel[m] - tr["vel"]
     r_e, p_e, y_e = rotation.quat_to_euler(res.quat[m])
@@ -117,12 +128,6 @@ def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSer
     if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
         _nees(es, res)
     return es
-
-
-def _error_kernel_required():
-    from ._metrics_kernel import error_rows
-
-    return error_rows
 
 
 #: rows below which the compiled pass runs in the calling thread only
@@ -277,18 +282,6 @@ def _rms_ratio(e, s):
         return np.sqrt(np.nanmean(r, axis=0))      # NaN ignored, inf kept (as nanmean((e/s)**2))
 
 
-def _summary_kernel():
-    """:mod:`._metrics_kernel` for the reductions of :func:`summarize`, or None (no numba, or
-    INSGPS_NO_JIT set: then the numpy reductions above)."""
-    from .estimators.ekf import use_jit
-
-    if not use_jit():
-        return None
-    from . import _metrics_kernel
-
-    return _metrics_kernel
-
-
 def _moments(acc) -> dict:
     """{"rms", "max"} from a row (sum of squares, max |x|, count) of the compiled reductions."""
     ss, mx, cnt = (float(v) for v in acc)
@@ -301,7 +294,7 @@ def _error_stats(es: ErrorSeries, jit: bool | None = None) -> dict:
     """The "errors" table of :func:`summarize`: RMS and max |e| per axis of position, velocity and
     attitude (deg), and of the horizontal and 3-D position error, over the finite values.
     ``jit``: None = compiled when available, False = the numpy reference (``_stats``)."""
-    K = _summary_kernel() if jit is None else (None if not jit else _summary_kernel_required())
+    K = _kernels(jit)
     comp = {}
     for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
                                    ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
@@ -325,7 +318,7 @@ def _error_stats(es: ErrorSeries, jit: bool | None = None) -> dict:
 def _sigma_ratios(es: ErrorSeries, jit: bool | None = None) -> dict:
     """The "rms_error_over_sigma" table of :func:`summarize`: sqrt(mean((e/σ)²)) per axis of each
     group with a σ (NaN ratios ignored, inf kept), rounded to 4 digits."""
-    K = _summary_kernel() if jit is None else (None if not jit else _summary_kernel_required())
+    K = _kernels(jit)
     z = {}
     for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
                       ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
@@ -341,12 +334,6 @@ def _sigma_ratios(es: ErrorSeries, jit: bool | None = None) -> dict:
         with np.errstate(all="ignore"):
             z[key] = np.sqrt(acc[:, 0] / acc[:, 1]).round(4).tolist()
     return z
-
-
-def _summary_kernel_required():
-    from . import _metrics_kernel
-
-    return _metrics_kernel
 
 
 def _stays_below(t, x, thr):

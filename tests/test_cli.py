@@ -461,7 +461,7 @@ def test_jit_compiled_here_reads_the_dispatchers_cache_misses(monkeypatch):
     import sys
     import types
 
-    from insgps_cli import cli
+    from insgps_cli.estimators import ekf
 
     def fake(misses):
         m = types.ModuleType("fake_kernels")
@@ -469,17 +469,17 @@ def test_jit_compiled_here_reads_the_dispatchers_cache_misses(monkeypatch):
         m.other = 3
         return m
 
-    monkeypatch.setattr(cli, "_KERNEL_MODULES", ("fake_kernels",))
+    monkeypatch.setattr(ekf, "KERNEL_MODULES", ("fake_kernels",))
     monkeypatch.setitem(sys.modules, "fake_kernels", fake({}))
-    assert cli._jit_compiled_here() is False
+    assert ekf.jit_compiled_here() is False
     monkeypatch.setitem(sys.modules, "fake_kernels", fake({("float64",): 1}))
-    assert cli._jit_compiled_here() is True
+    assert ekf.jit_compiled_here() is True
     monkeypatch.delitem(sys.modules, "fake_kernels")
-    assert cli._jit_compiled_here() is False               # a module not imported: nothing compiled
+    assert ekf.jit_compiled_here() is False               # a module not imported: nothing compiled
 
 
 def test_real_kernels_report_cache_misses():
-    """The numba attribute _jit_compiled_here relies on exists on our dispatchers."""
+    """The numba attribute jit_compiled_here relies on exists on our dispatchers."""
     pytest.importorskip("numba")
     from insgps_cli.estimators import _ekf_kernel
 

@@ -183,6 +183,6 @@ def test_compiled_summary_reductions_equal_numpy(damage):
 
 def test_summary_follows_insgps_no_jit(monkeypatch):
     monkeypatch.setenv("INSGPS_NO_JIT", "1")
-    assert metrics._summary_kernel() is None
+    assert metrics._kernels() is None
     monkeypatch.delenv("INSGPS_NO_JIT")
-    assert metrics._summary_kernel() is not None
+    assert metrics._kernels() is not None

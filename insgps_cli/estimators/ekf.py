@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 
 import numpy as np
@@ -45,6 +46,23 @@ def use_jit() -> bool:
     except ImportError:
         return False
     return True
+
+
+#: the modules of the compiled kernels (their numba dispatchers count cache misses)
+KERNEL_MODULES = ("insgps_cli.estimators._ekf_kernel", "insgps_cli.estimators._ogg_kernel",
+                  "insgps_cli._metrics_kernel")
+
+
+def jit_compiled_here() -> bool:
+    """True when a kernel of :data:`KERNEL_MODULES` was compiled in this process (not loaded from
+    numba's cache): a cold JIT cache, or none usable; LLVM then holds its compile memory."""
+    for name in KERNEL_MODULES:
+        mod = sys.modules.get(name)
+        for obj in vars(mod).values() if mod is not None else ():
+            stats = getattr(obj, "stats", None)
+            if stats is not None and getattr(stats, "cache_misses", None):
+                return True
+    return False
 
 
 def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None,
