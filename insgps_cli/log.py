@@ -103,6 +103,13 @@ class Log:
     t0_ns: int = 0
     time_base: str = "relative"
     meta: dict[str, Any] = field(default_factory=dict)
+    path: str = ""           # the file or folder it was read from (set by io.read_log; not written)
 
     def with_(self, **kw) -> "Log":
         return replace(self, **kw)
+
+    @property
+    def name(self) -> str:
+        """What messages call this log: the path it was read from (set by :func:`.io.read_log`),
+        else its declared source (e.g. "insgps generate"), else "log"."""
+        return self.path or str(self.meta.get("source") or "log")

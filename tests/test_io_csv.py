@@ -130,3 +130,18 @@ def test_read_log_unknown(tmp_path):
         read_log(tmp_path / "d")
     with pytest.raises(LogError, match="no such"):
         read_log(tmp_path / "missing.mcap")
+
+
+@pytest.mark.parametrize("ext", ["", ".mcap"])
+def test_log_name_is_the_path_read_and_not_written_back(tmp_path, ext):
+    """Log.name (what estimator errors call the file) is the path read_log was given; a log read
+    and written again does not carry the old path into the new file's metadata."""
+    log = make_log()
+    assert log.name == "log" and Log(imu=log.imu, meta={"source": "insgps generate"}).name == "insgps generate"
+    first = write_log(log, tmp_path / f"a{ext}")
+    back = read_log(first)
+    assert back.name == str(first)
+    second = write_log(back, tmp_path / f"b{ext}")
+    files = sorted(second.iterdir()) if second.is_dir() else [second]
+    assert not any(str(first).encode() in f.read_bytes() for f in files)
+    assert read_log(second).name == str(second)

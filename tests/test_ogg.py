@@ -219,7 +219,7 @@ def test_cli_replay_ogg_and_ekf(tmp_path):
     rc, out, err = _cli("replay", "nomag.mcap", "-e", "ogg", "--no-recording", cwd=tmp_path)
     assert rc == 3
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("insgps: error: ") and "needs a magnetometer" in lines[0], err
+    assert len(lines) == 1 and lines[0].startswith("insgps: error: nomag.mcap: ") and "needs a magnetometer" in lines[0], err
     assert "Traceback" not in err
 
 

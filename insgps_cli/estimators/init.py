@@ -47,7 +47,7 @@ def initial_state(log: Log, cfg: FilterConfig, method: str | None) -> InitialSta
 def _initial_state(log: Log, cfg: FilterConfig, method: str) -> InitialState:
     if method not in INIT_METHODS:
         raise UsageError(f"unknown --init '{method}' (choose from: {', '.join(INIT_METHODS)})")
-    src = log.meta.get("source", "log")
+    src = log.name
     if method == "truth":
         tr = log.truth
         if tr is None or not len(tr):

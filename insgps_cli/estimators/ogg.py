@@ -199,7 +199,7 @@ def mag_reference(cfg_ref, log: Log):
     if isinstance(cfg_ref, str):
         ref = log.meta.get("mag_reference_ned")
         if ref is None:
-            raise UsageError(f"{log.meta.get('source', 'log')}: [ogg] mag_reference = \"log\" but the log has no "
+            raise UsageError(f"{log.name}: [ogg] mag_reference = \"log\" but the log has no "
                              "mag_reference_ned metadata; give the NED field in tesla, e.g. "
                              "mag_reference = [18e-6, 0.0, 45e-6]")
         return np.asarray(ref, dtype=float)
@@ -226,7 +226,7 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     available (see :func:`.ekf.use_jit`: ``INSGPS_NO_JIT=1`` forces the plain loop), False = the plain
     Python loop (the reference), True = compiled (fails without numba)."""
     oc = cfg.ogg
-    src = log.meta.get("source", "log")
+    src = log.name
     if _variant not in VARIANTS:
         raise ValueError(f"unknown observer variant {_variant!r}")
     variant = VARIANTS[_variant]

@@ -55,7 +55,7 @@ def _call(r: Reader, path: Path, options: dict) -> Log:
         if k not in r.options:
             flag = READER_OPTIONS.get(k, k)
             raise UsageError(f"{flag} does not apply to {r.name} logs ({path})")
-    return r.read(path, **options)
+    return r.read(path, **options).with_(path=str(path))     # Log.name: what later messages call it
 
 
 def read_log(path, **options) -> Log:
