@@ -315,28 +315,54 @@ def test_truncated_file_keeps_complete_chunks(tmp_path):
     assert back.t0_ns == T0 and back.meta["scenario"] == "static"     # metadata precedes the chunks
 
 
-def test_corrupted_chunk_is_detected(tmp_path, log):
-    """A flipped byte in a later chunk: CRC/decompression failure is caught, the chunks before it
-    are kept, a warning is recorded; in the first chunk: LogError (no IMU data), no traceback."""
+def test_corrupted_chunk_is_skipped_and_reading_goes_on(tmp_path, log):
+    """A flipped byte inside a chunk (CRC or decompression failure): that chunk is skipped, with a
+    warning naming it and what it held, and the chunks after it are read (a bad sector in an hour
+    of log loses seconds, not the rest of the hour). The first chunk too."""
     p = tmp_path / "ok.mcap"
     M.write_mcap(log, p, chunk_size=32 * 1024)
     with open(p, "rb") as f:
         cis = make_reader(f).get_summary().chunk_indexes
     assert len(cis) > 4
-    for k, expect_error in ((len(cis) // 2, False), (0, True)):
+    for k in (len(cis) // 2, 0):
         data = bytearray(p.read_bytes())
         data[cis[k].chunk_start_offset + cis[k].chunk_length // 2] ^= 0xFF
         bad = tmp_path / f"bad{k}.mcap"
         bad.write_bytes(bytes(data))
-        if expect_error:
-            with pytest.raises(LogError):
-                M.read_mcap(bad)
-            continue
         back = M.read_mcap(bad)
-        assert any("damaged or truncated" in w for w in back.meta["warnings"])
-        n = len(back.imu.t)
-        assert 0 < n < len(log.imu.t)
-        np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
+        w = [x for x in back.meta["warnings"] if "skipped" in x]
+        assert len(w) == 1 and f"chunk {k + 1} at byte {cis[k].chunk_start_offset}" in w[0], back.meta["warnings"]
+        # exactly one contiguous block of IMU rows is missing, the rest is intact and in order
+        t_ns = np.round(log.imu.t * 1e9).astype(np.int64)
+        keep = np.isin(t_ns, np.round(back.imu.t * 1e9).astype(np.int64))
+        lost = np.flatnonzero(~keep)
+        assert len(lost) > 0 and np.all(np.diff(lost) == 1)
+        assert f"/imu/data {len(lost)}" in w[0]
+        np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[keep])
+        assert back.imu.t[-1] == pytest.approx(log.imu.t[-1])
+        assert (lost[0] == 0) == (k == 0)
+
+
+def test_damaged_chunk_with_wrong_length_stops_there(tmp_path, log):
+    """A damaged chunk whose record length is wrong too: where the next record starts is unknown,
+    so reading stops there and the chunks before it are kept (nothing after it is trusted)."""
+    p = tmp_path / "ok.mcap"
+    M.write_mcap(log, p, chunk_size=32 * 1024)
+    with open(p, "rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    k = len(cis) // 2
+    data = bytearray(p.read_bytes())
+    c0 = cis[k].chunk_start_offset
+    data[c0 + cis[k].chunk_length // 2] ^= 0xFF
+    data[c0 + 1] ^= 0x01                      # the record length's low byte: off by one
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    back = M.read_mcap(bad)
+    assert any("damaged or truncated" in x for x in back.meta["warnings"]), back.meta["warnings"]
+    assert not any("skipped" in x for x in back.meta["warnings"])
+    n = len(back.imu.t)
+    assert 0 < n < len(log.imu.t)
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
 
 
 def test_not_mcap_and_empty(tmp_path):
@@ -555,3 +581,32 @@ def test_truth_encodings_round_trip_bit_exact(tmp_path, encoding):
         st = {s["source"]: s for s in back.meta["streams"]}["/insgps/truth"]
         assert st["schema"] == ("insgps_msgs/msg/Truth" if encoding == "cdr" else "insgps.Truth")
         assert st["role"] == "truth"
+
+
+def test_resync_after_a_damaged_chunk_accepts_only_intact_records():
+    """Where a damaged chunk's record says the file goes on, the reader goes on only if an intact
+    record starts there: a chunk whose header adds up, a schema/channel/metadata record whose
+    fields fill it, the data end, or the end of the file. One byte off, none of them is accepted."""
+    import os
+    import struct
+
+    from insgps_cli.io import mcap_read as R
+
+    data = open(os.path.join(os.path.dirname(__file__), "..", "fixtures", "circle_tactical.mcap"), "rb").read()
+    scan = R._Scan(data, len(data), R._Summary(), sink=None, want=lambda ch, sc: True)
+    pos, starts = 8, {}
+    while True:
+        op, ln = struct.unpack_from("<BQ", data, pos)
+        starts.setdefault(op, []).append(pos)
+        pos += 9 + ln
+        if op == 15:
+            break
+    accepted = {3: "schema", 4: "channel", 6: "chunk", 12: "metadata", 15: "data end"}
+    for op, name in accepted.items():
+        assert op in starts, name
+        for q in starts[op]:
+            assert scan._next_is_intact(q), (name, q)
+            assert not scan._next_is_intact(q + 1) and not scan._next_is_intact(q - 1), (name, q)
+    for op in (1, 7):                      # the header, message indexes: not where a chunk's successor is
+        assert not any(scan._next_is_intact(q) for q in starts[op])
+    assert scan._next_is_intact(len(data)) and not scan._next_is_intact(len(data) - 5)

@@ -704,7 +704,7 @@ def test_truncated_warning_says_what_was_lost(tmp_path, drive):
     assert f"{span:.3f} s of log time" in w
 
 
-def test_corrupted_chunk_stops_with_one_warning(tmp_path, drive):
+def test_corrupted_chunk_is_skipped_with_one_warning(tmp_path, drive):
     full = tmp_path / "full.mcap"
     write(full, drive[0], chunk_size=4096)
     with open(full, "rb") as f:
@@ -716,8 +716,10 @@ def test_corrupted_chunk_stops_with_one_warning(tmp_path, drive):
     p.write_bytes(bytes(data))
     log = read_log(p)
     (w,) = log.meta["warnings"]
-    assert w.startswith(f"MCAP file damaged or truncated: chunk {k + 1} at byte {cis[k].chunk_start_offset}: ")
-    assert len(log.imu.t) < 400
+    assert w.startswith("MCAP file damaged: 1 chunk skipped, ")
+    assert f"chunk {k + 1} at byte {cis[k].chunk_start_offset} (" in w
+    lost = int(w.split("/sensors/imu ")[1].split(",")[0].rstrip(")"))
+    assert 0 < lost and len(log.imu.t) == 400 - lost            # only that chunk's messages are missing
 
 
 def test_summary_damaged_data_complete(tmp_path, drive):

@@ -94,6 +94,12 @@ class _Bad(Exception):
     """A malformed record (field overruns its record)."""
 
 
+class _BadChunk(_Damaged):
+    """A chunk whose header or compressed records are damaged, found before any of its messages
+    was delivered: when the records after it are intact (see _Scan._next_is_intact) only this
+    chunk is lost."""
+
+
 # =================================================================================================
 # Records
 # =================================================================================================
@@ -382,6 +388,7 @@ class _Scan:
         self.n_skipped = 0
         self.data_end = False
         self.stop: dict | None = None          # why reading stopped early (see _stop_warning)
+        self.bad_chunks: list[dict] = []       # damaged chunks skipped, reading went on after them
         self.crc_note: str | None = None
         self.end_pos = 8                       # end of the last record read completely
         self._wanted: dict[int, bool] = {}
@@ -498,12 +505,21 @@ class _Scan:
                         q += 9 + l2
                     self._flush_top()
                     self._prefetch(q)
+                    k_chunk = self.n_chunks + len(self.bad_chunks) + 1
                     try:
                         self._chunk(pos, end, mis)
+                    except _BadChunk as e:
+                        if not self._next_is_intact(q):
+                            raise _Damaged(f"chunk {k_chunk} at byte {pos}: {e}") from None
+                        # only this chunk is lost: its message indexes (outside it) tell what it held
+                        self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": str(e),
+                                                "lost": _index_counts(mm, mis), "t_span": _chunk_span(mm, pos, end)})
+                        self.end_pos = pos = q
+                        continue
                     except _Damaged as e:
-                        raise _Damaged(f"chunk {self.n_chunks + 1} at byte {pos}: {e}") from None
+                        raise _Damaged(f"chunk {k_chunk} at byte {pos}: {e}") from None
                     except (_Bad, struct.error, ValueError, UnicodeError) as e:
-                        raise _Damaged(f"chunk {self.n_chunks + 1} at byte {pos}: bad record ({e})") from None
+                        raise _Damaged(f"chunk {k_chunk} at byte {pos}: bad record ({e})") from None
                     self.n_chunks += 1
                     self.end_pos = pos = q
                     if pos - self._released > _RELEASE:
@@ -538,6 +554,43 @@ class _Scan:
         except (_Bad, struct.error, UnicodeError, ValueError) as e:
             self.stop = {"kind": "damaged", "pos": pos, "why": f"bad record at byte {pos} ({e})"}
         self._flush_top()            # the complete messages before a damaged or truncated record
+
+    def _next_is_intact(self, q: int) -> bool:
+        """After a damaged chunk whose record ends at ``q`` (its message indexes included): True when
+        the file goes on there with an intact record, so the chunk's own length field was right.
+        Only a chunk whose header fields add up to its record length, a schema, channel or
+        metadata record whose fields fill it, the data-end record, or the end of the file counts
+        (a wrong length lands on such a record with odds of ~2^-60)."""
+        mm, n = self.mm, self.size
+        if q == n:
+            return True
+        if q + 9 > n:
+            return False
+        op, ln = struct.unpack_from("<BQ", mm, q)
+        if op == _OP_DATA_END:
+            return ln == 4 and q + 13 <= n
+        if q + 9 + ln > n:
+            return False
+        if op == _OP_CHUNK:
+            if ln < 40:
+                return False
+            (clen,) = struct.unpack_from("<I", mm, q + 9 + 28)
+            if clen > 16 or 32 + clen + 8 > ln:
+                return False
+            comp = bytes(mm[q + 41:q + 41 + clen])
+            (rlen,) = struct.unpack_from("<Q", mm, q + 41 + clen)
+            return comp in (b"", b"zstd", b"lz4") and 32 + clen + 8 + rlen == ln
+        # schema (id, name, encoding, data), channel (id, schema id, topic, encoding, metadata) and
+        # metadata (name, map) records between chunks: their length-prefixed fields must fill them
+        fields = {_OP_SCHEMA: (2, 3), _OP_CHANNEL: (4, 3), _OP_METADATA: (0, 2)}.get(op)
+        if fields is None:
+            return False
+        p, end = q + 9 + fields[0], q + 9 + ln
+        for _ in range(fields[1]):
+            if p + 4 > end:
+                return False
+            p += 4 + struct.unpack_from("<I", mm, p)[0]
+        return p == end
 
     def _release(self, pos: int) -> None:
         """Drop the mapped pages before ``pos`` from memory (they are read again if needed), after
@@ -611,11 +664,16 @@ class _Scan:
     def _chunk(self, pos: int, end: int, mis) -> None:
         mm = self.mm
         fut = self._ahead.pop(pos, None)
-        c = _Cur(mm, pos + 9, end)
-        _t0, _t1, usize, ucrc = c.u("<QQQI")
-        comp = c.blob().decode("ascii", "replace")
-        (rlen,) = c.u("<Q")
-        d0 = c.take(rlen)
+        try:
+            c = _Cur(mm, pos + 9, end)
+            _t0, _t1, usize, ucrc = c.u("<QQQI")
+            comp = c.blob().decode("ascii", "replace")
+            (rlen,) = c.u("<Q")
+            d0 = c.take(rlen)
+        except (_Bad, struct.error) as e:
+            if fut is not None:
+                fut.cancel()
+            raise _BadChunk(f"bad chunk header ({e})") from None
         index: dict[int, np.ndarray] | None = {}
         for q, e2 in mis:
             cid, alen = struct.unpack_from("<HI", mm, q + 9) if e2 - q >= 15 else (0, -1)
@@ -633,7 +691,10 @@ class _Scan:
             if fut is not None:
                 fut.cancel()
             return
-        buf = fut.result() if fut is not None else _inflate(comp, mm, d0, rlen, usize, ucrc)
+        try:
+            buf = fut.result() if fut is not None else _inflate(comp, mm, d0, rlen, usize, ucrc)
+        except _Damaged as e:                  # nothing of this chunk was delivered yet
+            raise _BadChunk(str(e)) from None
         u8 = np.frombuffer(buf, np.uint8)
         if resolved and self._gather(u8, index):
             return
@@ -1562,6 +1623,51 @@ def _read(path, mm, size, frd, topics, use_log) -> Log:
         raise LogError(path, scan.record, f"cannot convert: {type(e).__name__}: {e}") from None
 
 
+def _index_counts(mm, mis) -> dict[int, int]:
+    """Messages per channel listed by a chunk's message-index records (empty when they are unreadable)."""
+    out: dict[int, int] = {}
+    for q, e2 in mis:
+        if e2 - q < 15:
+            return {}
+        cid, alen = struct.unpack_from("<HI", mm, q + 9)
+        if alen % 16 or q + 15 + alen > e2:
+            return {}
+        out[cid] = out.get(cid, 0) + alen // 16
+    return out
+
+
+def _chunk_span(mm, pos: int, end: int) -> float | None:
+    """Seconds of log time a chunk's header says it holds (None when implausible)."""
+    if pos + 9 + 16 > end:
+        return None
+    a, b = struct.unpack_from("<QQ", mm, pos + 9)
+    return (b - a) / 1e9 if 0 <= b - a < 10 ** 15 else None
+
+
+def _bad_chunk_warning(scan: _Scan) -> str | None:
+    """One line about the damaged chunks skipped (reading went on after each)."""
+    bad = scan.bad_chunks
+    if not bad:
+        return None
+    lost: dict[int, int] = {}
+    for b in bad:
+        for cid, k in b["lost"].items():
+            lost[cid] = lost.get(cid, 0) + k
+    spans = [b["t_span"] for b in bad if b["t_span"] is not None]
+
+    def topic(cid):
+        ch = scan.channels.get(cid)
+        return ch.topic if ch is not None else f"channel {cid}"
+
+    what = ", ".join(f"{b['chunk']} at byte {b['pos']} ({b['why']})" for b in bad[:3]) + (
+        f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+    held = (f"{sum(lost.values())} messages (" + ", ".join(f"{topic(c)} {k}" for c, k in sorted(lost.items()))
+            + ")") if lost else "their messages"
+    span = f", {sum(spans):.3f} s of log time" if spans else ""
+    return (f"MCAP file damaged: {len(bad)} chunk{'s' if len(bad) > 1 else ''} skipped, {held}{span} missing: "
+            f"chunk{'s' if len(bad) > 1 else ''} {what}; the {scan.n_chunks} other chunks were read")
+
+
 def _stop_warning(scan: _Scan, summary: _Summary, size: int) -> str | None:
     """One line about a damaged/truncated/unfinished file (None: nothing to say)."""
     n = sum(scan.counts.values())
@@ -1574,7 +1680,7 @@ def _stop_warning(scan: _Scan, summary: _Summary, size: int) -> str | None:
         if scan.data_end and summary.problem:
             return (f"MCAP summary section damaged ({summary.problem}); the data section is complete and was "
                     f"read in full")
-        if scan.crc_note:
+        if scan.crc_note and not scan.bad_chunks:      # a skipped chunk already explains it
             extra = (" (messages outside chunks have no CRC of their own: they may be corrupted)"
                      if scan.unchunked else " (every chunk CRC was valid)")
             return f"MCAP file damaged: {scan.crc_note}{extra}"
@@ -1598,10 +1704,10 @@ def _stop_warning(scan: _Scan, summary: _Summary, size: int) -> str | None:
 
 def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics, use_log) -> Log:
     warnings: list[str] = []
-    w = _stop_warning(scan, summary, scan.size)
-    if w:
-        warnings.append(w)
-    complete = scan.stop is None
+    for w in (_bad_chunk_warning(scan), _stop_warning(scan, summary, scan.size)):
+        if w:
+            warnings.append(w)
+    complete = scan.stop is None and not scan.bad_chunks
     infos: dict[int, _Info] = {}
     for cid, ch in scan.channels.items():
         i = classify(ch, scan.schemas.get(ch.schema_id) if ch.schema_id else None)
