@@ -1661,7 +1661,8 @@ def _bad_chunk_warning(scan: _Scan) -> str | None:
 
     what = ", ".join(f"{b['chunk']} at byte {b['pos']} ({b['why']})" for b in bad[:3]) + (
         f" and {len(bad) - 3} more" if len(bad) > 3 else "")
-    held = (f"{sum(lost.values())} messages (" + ", ".join(f"{topic(c)} {k}" for c, k in sorted(lost.items()))
+    some = "at least " if any(not b["lost"] for b in bad) else ""       # a chunk whose index is unreadable too
+    held = (f"{some}{sum(lost.values())} messages (" + ", ".join(f"{topic(c)} {k}" for c, k in sorted(lost.items()))
             + ")") if lost else "their messages"
     span = f", {sum(spans):.3f} s of log time" if spans else ""
     return (f"MCAP file damaged: {len(bad)} chunk{'s' if len(bad) > 1 else ''} skipped, {held}{span} missing: "
