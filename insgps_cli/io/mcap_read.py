@@ -512,8 +512,10 @@ class _Scan:
                         if not self._next_is_intact(q):
                             raise _Damaged(f"chunk {k_chunk} at byte {pos}: {e}") from None
                         # only this chunk is lost: its message indexes (outside it) tell what it held
+                        index = _message_index(mm, mis) or {}
                         self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": str(e),
-                                                "lost": _index_counts(mm, mis), "t_span": _chunk_span(mm, pos, end)})
+                                                "lost": {k: len(v) for k, v in index.items()},
+                                                "t_span": _chunk_span(mm, pos, end)})
                         self.end_pos = pos = q
                         continue
                     except _Damaged as e:
@@ -674,15 +676,7 @@ class _Scan:
             if fut is not None:
                 fut.cancel()
             raise _BadChunk(f"bad chunk header ({e})") from None
-        index: dict[int, np.ndarray] | None = {}
-        for q, e2 in mis:
-            cid, alen = struct.unpack_from("<HI", mm, q + 9) if e2 - q >= 15 else (0, -1)
-            if alen < 0 or alen % 16 or q + 15 + alen > e2 or cid in index:
-                index = None
-                break
-            index[cid] = np.frombuffer(bytes(mm[q + 15:q + 15 + alen]), "<u8").reshape(-1, 2)
-        if index is not None and not index:
-            index = None
+        index = _message_index(mm, mis)
         resolved = index is not None and all(self.resolved(k) for k in index)
         if (resolved and all(k in self.skippable for k in index) and not any(self.wanted(k) for k in index)):
             for k, arr in index.items():
@@ -1623,17 +1617,16 @@ def _read(path, mm, size, frd, topics, use_log) -> Log:
         raise LogError(path, scan.record, f"cannot convert: {type(e).__name__}: {e}") from None
 
 
-def _index_counts(mm, mis) -> dict[int, int]:
-    """Messages per channel listed by a chunk's message-index records (empty when they are unreadable)."""
-    out: dict[int, int] = {}
+def _message_index(mm, mis) -> dict[int, np.ndarray] | None:
+    """A chunk's message-index records (``mis``: their (start, end) positions): channel id -> (n, 2)
+    uint64 rows (log time, offset in the chunk); None when there are none or one is malformed."""
+    index: dict[int, np.ndarray] = {}
     for q, e2 in mis:
-        if e2 - q < 15:
-            return {}
-        cid, alen = struct.unpack_from("<HI", mm, q + 9)
-        if alen % 16 or q + 15 + alen > e2:
-            return {}
-        out[cid] = out.get(cid, 0) + alen // 16
-    return out
+        cid, alen = struct.unpack_from("<HI", mm, q + 9) if e2 - q >= 15 else (0, -1)
+        if alen < 0 or alen % 16 or q + 15 + alen > e2 or cid in index:
+            return None
+        index[cid] = np.frombuffer(bytes(mm[q + 15:q + 15 + alen]), "<u8").reshape(-1, 2)
+    return index or None
 
 
 def _chunk_span(mm, pos: int, end: int) -> float | None:
