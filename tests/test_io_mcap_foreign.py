@@ -604,23 +604,73 @@ def _to_big_endian(name, le: bytes) -> bytes:
     return be.tobytes()
 
 
-def test_protobuf_channel_is_reported_not_crashed(tmp_path):
-    t = T0 + np.arange(20) * 10_000_000
+def test_foxglove_location_fix_protobuf_as_the_foxglove_sdk_encodes_it(tmp_path):
+    """foxglove.LocationFix in protobuf, the encoding the Foxglove SDK logs it in: messages and
+    schema made by the SDK itself (the reference encoder), the IMU as ROS 2 CDR beside it. Fields
+    left at their proto3 default (0, no covariance) are omitted on the wire and read as such;
+    fields we do not use (heading, colour) are skipped; velocity (ENU) is found through the
+    schema's descriptor."""
+    fx = pytest.importorskip("foxglove.messages")
+    sch = fx.LocationFix.get_schema()
+    t = T0 + np.arange(100) * 10_000_000
+    cov = np.array([4.0, 0.3, 0, 0.3, 1.0, 0, 0, 0, 9.0])
+    p = tmp_path / "foxpb.mcap"
+    with open(p, "wb") as f:
+        w = Foreign(f, profile="")
+        for x in t:
+            w.write("/imu", IMU, imu_msg(x, [0, 0, 0], [0, 0, 9.8]), x)
+        w.channel("/gnss", sch.name, encoding="protobuf", schema_encoding=sch.encoding, schema_data=bytes(sch.data))
+        for k, x in enumerate(t[::10]):
+            kw = dict(position_covariance=cov.tolist(),
+                      position_covariance_type=fx.LocationFixPositionCovarianceType.Known) if k % 3 else {}
+            if k % 2:
+                kw["velocity"] = fx.Vector3(x=1.0, y=2.0, z=3.0)       # ENU
+            m = fx.LocationFix(timestamp=fx.Timestamp(sec=int(x // 10 ** 9), nsec=int(x % 10 ** 9)), frame_id="gps",
+                               latitude=47.0 + k * 1e-5, longitude=-8.0 if k != 4 else 0.0, altitude=400.0 + k,
+                               heading=1.0, color=fx.Color(r=1.0, g=0.5, b=0.0, a=1.0), **kw)
+            w.write("/gnss", sch.name, bytes(m.encode()), x + 50_000_000)
+        w.finish()
+    assert R._pb_message_fields(sch.data, "foxglove.LocationFix") == {           # as google.protobuf reads it
+        "timestamp": 6, "frame_id": 7, "latitude": 1, "longitude": 2, "altitude": 3, "position_covariance": 4,
+        "position_covariance_type": 5, "heading": 10, "velocity": 11, "color": 8, "metadata": 9}
+    log = read_log(p)
+    assert "warnings" not in log.meta, log.meta.get("warnings")
+    np.testing.assert_array_equal(log.gps.t, (t[::10] - T0) / 1e9)                   # header stamps
+    np.testing.assert_allclose(np.degrees(log.gps.lat), 47.0 + np.arange(10) * 1e-5, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.degrees(log.gps.lon), [-8.0] * 4 + [0.0] + [-8.0] * 5)
+    np.testing.assert_array_equal(log.gps.h, 400.0 + np.arange(10))
+    np.testing.assert_array_equal(log.gps.pos_cov[1], T_ENU_NED @ cov.reshape(3, 3) @ T_ENU_NED.T)
+    np.testing.assert_array_equal(log.gps.vel[1::2], np.tile([2.0, 1.0, -3.0], (5, 1)))     # ENU -> NED
+    assert np.isnan(log.gps.vel[0::2]).all()
+    streams = {s["source"]: s for s in log.meta["streams"]}
+    assert streams["/gnss"]["role"] == "gps" and streams["/gnss"]["count"] == 10
+
+
+def test_protobuf_garbage_and_unknown_schemas_are_reported_not_crashed(tmp_path):
+    """A LocationFix payload that is not valid protobuf is dropped and counted; a protobuf channel
+    of a schema we cannot decode is named with the reason; nothing raises but LogError."""
+    t = T0 + np.arange(40) * 10_000_000
     p = tmp_path / "pb.mcap"
+    good = b"\x09" + np.float64(47.0).tobytes() + b"\x11" + np.float64(8.0).tobytes()   # latitude, longitude
+    bad = [b"\x09\x00", b"\xff" * 12, b"\x0a\x05ab", b"\x22\x10" + b"\x00" * 16, b"\x0b"]
     with open(p, "wb") as f:
         w = Foreign(f)
         for x in t:
             w.write("/imu", IMU, imu_msg(x, [0, 0, 0], [0, 0, 9.8]), x)
         w.channel("/gnss", "foxglove.LocationFix", encoding="protobuf", schema_encoding="protobuf",
                   schema_data=b"\x0a\x00")
-        for x in t[::5]:
-            w.write("/gnss", "foxglove.LocationFix", b"\x09" + b"\x00" * 8, x)
+        w.channel("/pbimu", IMU, encoding="protobuf", schema_encoding="protobuf", schema_data=b"\x0a\x00")
+        for k, x in enumerate(t[::4]):
+            w.write("/gnss", "foxglove.LocationFix", good if k % 2 else bad[k // 2 % len(bad)], x)
+            w.write("/pbimu", IMU, b"\x09" + b"\x00" * 8, x)
         w.finish()
     log = read_log(p)
-    assert log.gps is None
-    assert any("/gnss" in w and "protobuf" in w for w in log.meta["warnings"])
-    with pytest.raises(LogError, match="/gnss.*protobuf"):
-        read_log(p, topics={"gps": "/gnss"})
+    np.testing.assert_array_equal(np.degrees(log.gps.lat), [47.0] * 5)
+    ws = log.meta["warnings"]
+    assert any("/gnss" in x and "5" in x and "protobuf" in x for x in ws), ws
+    assert any("/pbimu" in x and "protobuf" in x for x in ws), ws
+    with pytest.raises(LogError, match="/pbimu.*protobuf"):
+        read_log(p, topics={"imu": "/pbimu"})
 
 
 def test_foxglove_location_fix_json(tmp_path):
