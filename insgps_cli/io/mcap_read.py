@@ -10,7 +10,7 @@ imu         ``sensor_msgs/msg/Imu``                           cdr               
                                                                                 ="frd"``: no flip)
 gps         ``sensor_msgs/msg/NavSatFix``                     cdr               deg -> rad, covariance
                                                                                 ENU -> NED by its type
-gps         ``foxglove.LocationFix``                          json              same (+ velocity ENU)
+gps         ``foxglove.LocationFix``                          json, protobuf    same (+ velocity ENU)
 vel         ``geometry_msgs/msg/TwistWithCovarianceStamped``  cdr               ENU -> NED, attached to
             ``geometry_msgs/msg/TwistStamped``                                  the nearest fix
 mag         ``sensor_msgs/msg/MagneticField``                 cdr               FLU -> FRD
@@ -26,8 +26,10 @@ writer read the same way: chunked or not, zstd / lz4 / uncompressed chunks, with
 message indexes, chunk indexes, statistics or summary, summaries without schema or channel
 records. The summary, when present and intact, supplies the message counts and lets chunks that
 hold no wanted channel be skipped without decompressing them. Every chunk used is CRC-checked
-(and the data section CRC when nothing was skipped). A truncated or damaged file is read up to
-the last complete, intact chunk (unchunked: message) and one warning line says what was lost.
+(and the data section CRC when nothing was skipped). A chunk that fails its CRC or does not
+decompress is skipped when an intact record follows it, and reading goes on; otherwise, and for
+a truncated file, reading stops after the last complete, intact chunk (unchunked: message). One
+warning line says what was lost.
 
 Decoding: fixed-layout CDR is decoded with numpy over the chunk bytes, grouped by payload length
 and string lengths (frame ids may differ between messages), little- or big-endian, trailing
