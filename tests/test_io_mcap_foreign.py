@@ -673,6 +673,56 @@ def test_protobuf_garbage_and_unknown_schemas_are_reported_not_crashed(tmp_path)
         read_log(p, topics={"imu": "/pbimu"})
 
 
+FOXFIX_OLD = """builtin_interfaces/Time timestamp
+string frame_id
+float64 latitude
+float64 longitude
+float64 altitude
+float64[9] position_covariance
+uint8 position_covariance_type
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+
+
+@pytest.mark.parametrize("version", ["current", "first"])
+def test_foxglove_msgs_location_fix_cdr(tmp_path, version):
+    """foxglove_msgs/msg/LocationFix in ROS 2 (CDR, encoded by mcap_ros2): the fields we use are a
+    prefix of the message, so the current definition (heading, speed, course, colour and a
+    metadata sequence of varying length after them) and the first one (without) both read."""
+    name = R.S_LOCFIX_ROS
+    text = msgdef(name) if version == "current" else FOXFIX_OLD
+    enc = serialize_dynamic(name, text)[name]
+    t = T0 + np.arange(100) * 10_000_000
+    cov = np.array([4.0, 0.3, 0, 0.3, 1.0, 0, 0, 0, 9.0])
+    p = tmp_path / "foxros.mcap"
+    with open(p, "wb") as f:
+        w = Foreign(f)
+        for x in t:
+            w.write("/imu", IMU, imu_msg(x, [0, 0, 0], [0, 0, 9.8]), x)
+        w.channel("/gnss", name, schema_data=text.encode())
+        for k, x in enumerate(t[::10]):
+            m = {"timestamp": stamp(x), "frame_id": "gps" * (1 + k % 3), "latitude": 47.0 + k * 1e-5,
+                 "longitude": 8.0, "altitude": 400.0 + k, "position_covariance": cov.tolist(),
+                 "position_covariance_type": 3}
+            if version == "current":
+                m.update(heading=1.0, heading_variance=0.1, speed=3.0, course=0.5,
+                         color={"r": 1.0, "g": 0.0, "b": 0.0, "a": 1.0},
+                         metadata=[{"key": f"k{j}", "value": "v" * j} for j in range(k % 4)])
+            w.write("/gnss", name, enc(m), x + 50_000_000)
+        w.finish()
+    log = read_log(p)
+    assert "warnings" not in log.meta, log.meta.get("warnings")
+    np.testing.assert_array_equal(log.gps.t, (t[::10] - T0) / 1e9)                  # the timestamp field
+    np.testing.assert_allclose(np.degrees(log.gps.lat), 47.0 + np.arange(10) * 1e-5, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(log.gps.h, 400.0 + np.arange(10))
+    np.testing.assert_array_equal(log.gps.pos_cov[3], T_ENU_NED @ cov.reshape(3, 3) @ T_ENU_NED.T)
+    streams = {s["source"]: s for s in log.meta["streams"]}
+    assert streams["/gnss"]["role"] == "gps" and streams["/gnss"]["schema"] == name
+
+
 def test_foxglove_location_fix_json(tmp_path):
     schema = (formats_dir() / "jsonschema" / "foxglove.LocationFix.json").read_bytes()
     assert json.loads(schema)["title"] == "foxglove.LocationFix"

@@ -11,6 +11,7 @@ imu         ``sensor_msgs/msg/Imu``                           cdr               
 gps         ``sensor_msgs/msg/NavSatFix``                     cdr               deg -> rad, covariance
                                                                                 ENU -> NED by its type
 gps         ``foxglove.LocationFix``                          json, protobuf    same (+ velocity ENU)
+gps         ``foxglove_msgs/msg/LocationFix``                 cdr               same
 vel         ``geometry_msgs/msg/TwistWithCovarianceStamped``  cdr               ENU -> NED, attached to
             ``geometry_msgs/msg/TwistStamped``                                  the nearest fix
 mag         ``sensor_msgs/msg/MagneticField``                 cdr               FLU -> FRD
@@ -71,15 +72,16 @@ S_TW = "geometry_msgs/msg/TwistStamped"
 S_MAG = "sensor_msgs/msg/MagneticField"
 S_ODOM = "nav_msgs/msg/Odometry"
 S_LOCFIX = "foxglove.LocationFix"
+S_LOCFIX_ROS = "foxglove_msgs/msg/LocationFix"   # the same in ROS 2 (CDR), as foxglove_msgs defines it
 S_TRUTH = "insgps.Truth"                  # our JSON truth (logs written before 2026-12)
 S_TRUTH_CDR = "insgps_msgs/msg/Truth"     # our CDR truth
 
 ROLES = ("imu", "gps", "vel", "mag", "truth")
-ROLE_OF = {S_IMU: "imu", S_FIX: "gps", S_LOCFIX: "gps", S_TWC: "vel", S_TW: "vel", S_MAG: "mag",
+ROLE_OF = {S_IMU: "imu", S_FIX: "gps", S_LOCFIX: "gps", S_LOCFIX_ROS: "gps", S_TWC: "vel", S_TW: "vel", S_MAG: "mag",
            S_ODOM: "truth", S_TRUTH: "truth", S_TRUTH_CDR: "truth"}
 ROLE_NAME = {"imu": "IMU", "gps": "GPS fix", "vel": "GPS velocity", "mag": "magnetometer", "truth": "truth"}
 ROLE_FLAG = {r: f"--{r}-topic" for r in ROLES}
-CDR_SCHEMAS = (S_IMU, S_FIX, S_TWC, S_TW, S_MAG, S_ODOM, S_TRUTH_CDR)
+CDR_SCHEMAS = (S_IMU, S_FIX, S_LOCFIX_ROS, S_TWC, S_TW, S_MAG, S_ODOM, S_TRUTH_CDR)
 JSON_SCHEMAS = (S_LOCFIX, S_TRUTH)
 
 
@@ -769,6 +771,10 @@ CDR_SPECS: dict[str, tuple] = {
                    ("linear_acceleration_covariance", "f8", 9)),
     S_FIX: _HDR + (("status", "i1", 1), ("service", "u2", 1), ("latitude", "f8", 1), ("longitude", "f8", 1),
                    ("altitude", "f8", 1), ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
+    # its header is `builtin_interfaces/Time timestamp, string frame_id`: the wire layout of _HDR.
+    # Later versions append heading, speed, course, colour and metadata[]: see CDR_PREFIX
+    S_LOCFIX_ROS: _HDR + (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1),
+                          ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
     S_TWC: _HDR + (("linear", "f8", 3), ("angular", "f8", 3), ("covariance", "f8", 36)),
     S_TW: _HDR + (("linear", "f8", 3), ("angular", "f8", 3)),
     S_MAG: _HDR + (("magnetic_field", "f8", 3), ("magnetic_field_covariance", "f8", 9)),
@@ -785,6 +791,8 @@ CDR_OUT: dict[str, tuple] = {
     S_IMU: (("angular_velocity", "f8", 3), ("linear_acceleration", "f8", 3)),
     S_FIX: (("status", "i1", 1), ("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1),
             ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
+    S_LOCFIX_ROS: (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1),
+                   ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
     S_TWC: (("linear", "f8", 3), ("covariance", "f8", 36)),
     S_TW: (("linear", "f8", 3),),
     S_MAG: (("magnetic_field", "f8", 3),),
@@ -803,6 +811,8 @@ ROS2_GET: dict[str, Callable] = {
     S_IMU: lambda m: (_xyz(m.angular_velocity), _xyz(m.linear_acceleration)),
     S_FIX: lambda m: (m.status.status, m.latitude, m.longitude, m.altitude, list(m.position_covariance),
                       m.position_covariance_type),
+    S_LOCFIX_ROS: lambda m: (m.latitude, m.longitude, m.altitude, list(m.position_covariance),
+                             m.position_covariance_type),
     S_TWC: lambda m: (_xyz(m.twist.twist.linear), list(m.twist.covariance)),
     S_TW: lambda m: (_xyz(m.twist.linear),),
     S_MAG: lambda m: (_xyz(m.magnetic_field),),
@@ -813,7 +823,18 @@ ROS2_GET: dict[str, Callable] = {
 }
 ROS2_STRINGS: dict[str, Callable] = {
     S_ODOM: lambda m: (m.header.frame_id, m.child_frame_id),
+    S_LOCFIX_ROS: lambda m: (m.frame_id,),
 }
+
+#: schemas whose fields we use are a prefix of the message: any bytes after them are accepted
+#: (foxglove_msgs/LocationFix has grown trailing fields, some of variable length)
+CDR_PREFIX = frozenset({S_LOCFIX_ROS})
+
+
+def _ros2_stamp(m) -> tuple[int, int]:
+    """(sec, nanosec) of an mcap_ros2-decoded message: header.stamp, or foxglove's timestamp."""
+    st = m.header.stamp if hasattr(m, "header") else m.timestamp
+    return st.sec, st.nanosec
 
 
 def _n_strings(name: str) -> int:
@@ -916,7 +937,7 @@ def _split(name, mat, rows, lens, big, L, nstr, ok, cols, strings):
                 r = np.flatnonzero(v == n)
                 _split(name, mat, r if rows is None else rows[r], lens + (n,), big, L, nstr, ok, cols, strings)
         return
-    if not size <= L < size + _MAX_PAD:
+    if not size <= L or (L >= size + _MAX_PAD and name not in CDR_PREFIX):
         return
     dt = _dtype(name, lens, big, L)
     rec = np.ascontiguousarray(sub).view(dt)[:, 0]
@@ -1092,7 +1113,7 @@ class _CdrDecoder(_Decoder):
         try:
             m = dec(mat[i].tobytes())
             ref = ROS2_GET[self.name](m)
-            st = (m.header.stamp.sec, m.header.stamp.nanosec)
+            st = _ros2_stamp(m)
         except Exception:  # noqa: BLE001 - the reference cannot read it either
             return
         same = st == (int(cols["sec"][i]), int(cols["nanosec"][i]))
@@ -1113,8 +1134,7 @@ class _CdrDecoder(_Decoder):
             try:
                 m = dec(mat[i].tobytes())
                 vals = get(m)
-                cols["sec"][i] = m.header.stamp.sec
-                cols["nanosec"][i] = m.header.stamp.nanosec
+                cols["sec"][i], cols["nanosec"][i] = _ros2_stamp(m)
                 for (f, _dt, _c), v in zip(outs, vals):
                     cols[f][i] = v
                 strs = sget(m) if sget is not None else (m.header.frame_id,)
