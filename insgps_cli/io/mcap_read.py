@@ -475,8 +475,8 @@ class _Scan:
                 end = pos + 9 + ln
                 if end > n:
                     st = {"kind": "truncated", "pos": pos, "op": op}
-                    if op == _OP_CHUNK and pos + 9 + 16 <= n:
-                        st["t_span"] = unpack("<QQ", mm, pos + 9)
+                    if op == _OP_CHUNK:
+                        st["t_span"] = _chunk_span(mm, pos, n)
                     self.stop = st
                     break
                 if op == _OP_MESSAGE:
@@ -1873,11 +1873,7 @@ def _stop_warning(scan: _Scan, summary: _Summary, size: int) -> str | None:
                 f"or the writer did not finish): {kept}")
     if st["kind"] == "truncated":
         what = "an incomplete chunk" if st.get("op") == _OP_CHUNK else "an incomplete record"
-        span = ""
-        if "t_span" in st:
-            a, b = st["t_span"]
-            if 0 <= b - a < 10 ** 15:
-                span = f" holding {(b - a) / 1e9:.3f} s of log time"
+        span = "" if st.get("t_span") is None else f" holding {st['t_span']:.3f} s of log time"
         return (f"MCAP file truncated (no summary or footer): {kept}; the last {lost} bytes "
                 f"({what}{span}) were lost")
     return (f"MCAP file damaged or truncated: {st['why']}; {kept} read before it; the remaining "
