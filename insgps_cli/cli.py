@@ -283,19 +283,6 @@ READER_KEYS = ("log_format", "mapping", "imu_frame", "imu_topic", "gps_topic", "
                "truth_topic", "time_source", "gps_quality")
 
 
-def load_checked_log(log_path, **reader_values):
-    """read_log + the load-time sanity checks (insgps_cli.sanity): warnings printed on stderr,
-    an error (a result that would be meaningless) raised as LogError."""
-    from .io import read_log
-    from .sanity import check_log
-
-    log = read_log(log_path, **reader_kwargs(**reader_values))
-    log, findings = check_log(log, log_path)
-    for w in findings:
-        click.echo(f"insgps: warning: {log_path}: {w}", err=True)
-    return log
-
-
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
 drift), ekf-closed (15-state error-state EKF, errors fed back after each fix), ekf-open (the same
 filter in open loop: the INS is never corrected and the output is INS minus the estimated error),
@@ -344,9 +331,9 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     KF-GINS dataset, or any CSV/text log with --mapping FILE.toml (formats/mapping.md); see
     `insgps inspect LOG`. Open the recording with `rerun RUN.rrd`.
     """
-    from . import config as cfgmod
     from . import estimators as est
     from .errors import UsageError
+    from .pipeline import ReplayJob, run_replay
 
     names = list(estimators) or ["ekf-closed", "ins"]
     for n in names:
@@ -366,140 +353,31 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         from .export import check_export_dir
 
         check_export_dir(export_dir, names, export_format, force)
-    preload = _InBackground(_preload_modules, names)
-    t_read = time.monotonic()
-    log = load_checked_log(log_path, **reader_values)
-    preload.result()
-    heap.trim()
-    # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
-    # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
-    input_hash = _InBackground(_file_sha256, log_path) if rrd else None
-    timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
-              "display_s": 0.0, "recording_s": 0.0}
-    from .sim.generate import physical_tuning
-
-    user = cfgmod.load_toml(config_path) if config_path else {}
-    if mechanization:
-        user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
-    physical = physical_tuning(log.meta, log.imu)
-    doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
-    lever_note = ""
-    if log.meta.get("lever_arm") is not None and "lever_arm" not in user.get("gps", {}):
-        # the log states where its antenna is (a mapping, a KF-GINS config, our generator): use it
-        # unless the user's configuration says otherwise
-        la = [float(x) for x in log.meta["lever_arm"]]
-        if la != [float(x) for x in doc["gps"]["lever_arm"]]:
-            doc["gps"]["lever_arm"] = la
-            lever_note = f"; lever arm {la} m (F, R, D) from the log"
-    toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"
-                               + (f" + {config_path}" if config_path else ""))
-    if print_config:
-        click.echo(toml_text, nl=False)
-        return
-    cfg = cfgmod.to_si(doc)
-
-    from .estimators.ekf import jit_compiled_here
-    from .estimators.init import initial_state
-    from . import metrics
-
-    held_back = None
-    windows = []
-    if gnss_outage is not None:
-        from .outages import outage_windows, remove_gps
-
-        windows = outage_windows(gnss_outage[0], gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
-                                 float(log.imu.t[-1]))
-        log, held_back = remove_gps(log, windows)
-    if log.gps is None or not len(log.gps.t):
-        if any(n != "ins" for n in names):
-            raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}; "
-                             "only -e ins can run")
-    init = initial_state(log, cfg, init_method)
-    click.echo(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
-               f"{0 if log.gps is None else len(log.gps.t)} GPS fixes{', truth' if log.truth is not None else ''})")
-    click.echo(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
-               f"init: {init.method} ({init.note})")
-    results, errs, summaries = [], {}, []
-    rec_preload = None
-    for n in names:
-        if rrd and n == names[-1] and not jit_compiled_here():
-            # import Rerun beside the last estimator (its kernel releases the GIL); 1 h, 4 interleaved
-            # triples: 12.4-13.1 s against 13.1-14.2 s without, peak +50-70 MB (the observer's
-            # inputs are resident then). Not after a compile in this run, where LLVM already holds
-            # ~150 MB: then only beside the last statistics (no memory cost, 0.1-0.3 s gained).
-            rec_preload = _InBackground(_preload_recording)
-        t1 = time.monotonic()
-        res = est.get(n)(log, cfg, init, n, progress=_Progress(n))
-        if rrd and n == names[-1] and rec_preload is None:
-            rec_preload = _InBackground(_preload_recording)
-        res.meta["wall_time_s"] = time.monotonic() - t1
-        timing["estimators_s"] += res.meta["wall_time_s"]
-        t1 = time.monotonic()
-        es = metrics.error_series(res, log.truth) if log.truth is not None else None
-        if not export_dir:
-            # the attitude block of P is only read by the error series (its Euler sigma) and the
-            # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
-            res.cov_att = None
-        s = metrics.summarize(res, es)
-        s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
-        if windows:
-            if log.truth is not None:
-                ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
-            elif held_back is not None and len(held_back.t):
-                ref = (held_back.t, held_back.lat, held_back.lon, held_back.h)
-            else:
-                ref = None
-            if ref is not None:
-                s["outages"] = metrics.outage_drift(res, windows, *ref)
-                s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
-        summaries.append(s)
-        timing["statistics_s"] += time.monotonic() - t1
-        if export_dir:
-            from .export import export_result
-
-            t1 = time.monotonic()
-            for p in export_result(res, log, export_dir, export_format, force=force):
-                click.echo(f"wrote {p}")
-            timing["export_s"] += time.monotonic() - t1
-        # statistics done (full rate): keep only what the recording shows, so that memory holds
-        # one estimator's full-rate error series at a time
-        if rrd:
-            from .recording import decimate_errors, decimate_result
-
-            t1 = time.monotonic()
-            if es is not None:
-                errs[n] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
-            res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
-            results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
-            timing["display_s"] += time.monotonic() - t1
-        del es, res
-        heap.trim()
-    summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
-               "init_note": init.note, "estimators": summaries}
-    _print_summary(summaries)
-    if rrd:
-        if rec_preload is not None:
-            rec_preload.result()
-        from .recording import decimate_log, write_recording
-
-        seed = log.meta.get("seed")
-        t1 = time.monotonic()
-        log = decimate_log(log, None if max_plot_rate == 0 else max_plot_rate)   # frees the full-rate arrays
-        timing["display_s"] += time.monotonic() - t1
-        heap.trim()
-        props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "config_toml": toml_text,
-                 "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
-                 "preset": preset_name, "init": init.method}
-        if seed is not None:
-            props["seed"] = int(seed)
-        t1 = time.monotonic()
-        write_recording(rrd, log, results, errors=errs, props=props,
-                        max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
-        timing["recording_s"] = time.monotonic() - t1
-        click.echo(f"wrote {rrd}  (open it with: rerun {rrd})")
-    summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
-    if summary_json:
+    job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
+                    init_method=init_method, gnss_outage=gnss_outage, mechanization=mechanization,
+                    max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
+                    read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
+    summary = run_replay(job, _EchoReport())
+    if summary is not None and summary_json:
         write_summary_json(summary_json, summary)
+
+
+class _EchoReport:
+    """The pipeline's report on stdout (warnings on stderr), progress lines on a terminal."""
+
+    line = staticmethod(click.echo)
+
+    def warning(self, text):
+        click.echo(f"insgps: warning: {text}", err=True)
+
+    def config(self, toml_text):
+        click.echo(toml_text, nl=False)
+
+    def summaries(self, summaries):
+        _print_summary(summaries)
+
+    def progress(self, name):
+        return _Progress(name)
 
 
 def write_summary_json(path, summary: dict) -> None:
@@ -511,75 +389,6 @@ def write_summary_json(path, summary: dict) -> None:
         with open(tmp, "w") as f:
             json.dump(_clean(summary), f, indent=2)
     click.echo(f"wrote {path}")
-
-
-def _preload_modules(names):
-    """Import what the estimators will need while the log is read (the reader spends much of its
-    time outside the GIL: decompression, the compiled JSON scan, numpy)."""
-    import importlib
-
-    mods = ["insgps_cli.estimators.init", "insgps_cli.metrics", "insgps_cli._metrics_kernel"]
-    if any(n.startswith("ekf") or n == "ins" for n in names):
-        mods += ["insgps_cli.estimators.ekf", "insgps_cli.estimators._ekf_kernel"]
-    if "ogg" in names:
-        mods += ["insgps_cli.estimators.ogg", "insgps_cli.estimators._ogg_kernel"]
-    # not rerun: imported here it stays resident through the estimators, where the peak memory is
-    # (+30-45 MB measured on 1 h); it is imported after the results are cut to the display rate
-    for m in mods:
-        try:
-            importlib.import_module(m)
-        except Exception:  # noqa: BLE001 - the real import later reports it where it matters
-            return
-
-
-def _preload_recording():
-    """recording.preload in the background, beside the last estimator (whose kernels release the
-    GIL); any failure is left to the recording's own import, which reports it."""
-    si = sys.getswitchinterval()
-    # hand the GIL back within 0.2 ms instead of 5: with the default the estimator's own Python
-    # steps waited on the import (its phase 0.3-1.9 s slower in 4 interleaved pairs; with 0.2 ms,
-    # -0.5..+1.0 s)
-    sys.setswitchinterval(0.0002)
-    try:
-        from .recording import preload
-
-        preload()
-    except Exception:  # noqa: BLE001
-        pass
-    finally:
-        sys.setswitchinterval(si)
-
-
-def _file_sha256(path):
-    from .io import file_sha256
-
-    return file_sha256(path)
-
-
-class _InBackground:
-    """fn(*args) in a daemon thread (an error exit does not wait for it); result() joins and returns
-    its value or raises its exception."""
-
-    def __init__(self, fn, *args):
-        import threading
-
-        self._out = None
-        self._err = None
-
-        def run():
-            try:
-                self._out = fn(*args)
-            except BaseException as e:  # noqa: BLE001 - handed to result()
-                self._err = e
-
-        self._thread = threading.Thread(target=run, daemon=True, name="insgps-background")
-        self._thread.start()
-
-    def result(self):
-        self._thread.join()
-        if self._err is not None:
-            raise self._err
-        return self._out
 
 
 def _check_output(path, force):
