@@ -440,9 +440,11 @@ def _innovation_cov(P, H, idx, m, R, W, S, L):
 @njit(cache=True, error_model="numpy")
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
-                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N):
+                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx):
     """One fix (error_model.gps_model + the update of ekf.run_filter). Work arrays: H (6,15),
-    W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped)."""
+    W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped).
+    ``store`` (for the RTS smoother): an accepted fix's prior P (after any gate-recovery inflation) into
+    r_pm[j] and its correction dx (before the reset) into r_dx[j]."""
     lat, lon, h, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
     c = quat_to_dcm(s[6], s[7], s[8], s[9])
     wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
@@ -551,6 +553,10 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     inn_dof[j] = m
     if nis <= gate[m] or forced:
         inn_ok[j] = True
+        if store:
+            for a in range(15):
+                for b in range(15):
+                    r_pm[j, a, b] = P[a, b]
         # K = W S^-1 (15 x m), row by row: solve S k_i = w_i
         K = np.empty((15, 6))
         row = np.empty(6)
@@ -565,6 +571,9 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
             for a in range(m):
                 acc += K[i, a] * nu[a]
             dx[i] = dx[i] + acc
+        if store:
+            for i in range(15):
+                r_dx[j, i] = dx[i]
         # I - K H into N; M = (I - K H) P; P = M (I - K H)^T + K R K^T
         for i in range(15):
             for q in range(15):
@@ -615,10 +624,13 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               qa, qg, qba, qbg, fa, fg, trap, cov_step,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
-              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t):
+              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. State arrays (in/out): s (10,), ba, bg (3,),
     P (15,15), dx (15,), prev (6,) = previous compensated (dtheta, dv), Phi / S_acc / F1 (15,15) the
-    coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float)."""
+    coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float).
+    What the RTS smoother needs (ck_every > 0 only, else ck_p, r_pm, r_dx may be dummies): P at every
+    epoch k with k % ck_every == 0 into ck_p[k // ck_every], and per accepted fix (see _gps_update)."""
+    store = ck_every > 0
     m_fix = len(g_t)
     feedback = mode == MODE_CLOSED
     openl = mode == MODE_OPEN
@@ -647,6 +659,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             for a in range(3):
                 for b in range(3):
                     o_catt[k, a, b] = o_catt[k - 1, a, b]
+            if store and k % ck_every == 0:
+                ck_p[k // ck_every, :, :] = P
             continue
         c0, c1, c2 = th[k, 0] - bg[0] * dt, th[k, 1] - bg[1] * dt, th[k, 2] - bg[2] * dt
         d0, d1, d2 = vv[k, 0] - ba[0] * dt, vv[k, 1] - ba[1] * dt, vv[k, 2] - ba[2] * dt
@@ -728,7 +742,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
-                        H, W, L, M, N)
+                        H, W, L, M, N, store, r_pm, r_dx)
             j += 1
         o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
         for i in range(3):
@@ -744,4 +758,6 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         for a in range(3):
             for b in range(3):
                 o_catt[k, a, b] = P[6 + a, 6 + b]
+        if store and k % ck_every == 0:
+            ck_p[k // ck_every, :, :] = P
     ist[I_J] = j

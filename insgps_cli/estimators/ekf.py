@@ -66,9 +66,15 @@ def jit_compiled_here() -> bool:
 
 
 def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None,
-               jit: bool | None = None) -> Result:
+               jit: bool | None = None, store: dict | None = None) -> Result:
     """Run the filter over the log. ``jit``: None = compiled when numba is available (see :func:`use_jit`),
-    False = the plain Python loop (the reference), True = compiled (fails without numba)."""
+    False = the plain Python loop (the reference), True = compiled (fails without numba).
+    ``store`` (closed loop, for the RTS smoother of :mod:`.rts`): a dict with ``ck_every`` (> 0) and
+    ``alloc(shape)`` (returns a float64 array, in memory or in a temporary file); receives ``ck_p``
+    (N // ck_every + 1, 15, 15) = P every ck_every epochs, ``r_pm`` (M, 15, 15) and ``r_dx`` (M, 15) =
+    each accepted fix's prior P (after any gate-recovery inflation) and correction dx (M = fixes after
+    the init time), the per-fix arrays of the run (``p_upd``, ``p_upd_t``, ``ok``) and the inputs
+    (``t``, ``dv``, ``k0``)."""
     if mode not in MODES:
         raise ValueError(mode)
     if jit is None:
@@ -85,7 +91,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
          "sig": np.empty((n, 15)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
-         "dx": np.zeros((n, 15)) if mode == "open" else None}
+         "dx": np.zeros((n, 15)) if mode == "open" else None,
+         "ck_every": 0, "ck_p": np.zeros((1, 15, 15)), "r_pm": np.zeros((1, 15, 15)), "r_dx": np.zeros((1, 15))}
 
     s0 = init.nav_tuple()
     ba = np.array(init.bias_accel, dtype=float)
@@ -112,6 +119,14 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         fx["t"] = fx["lat"] = fx["lon"] = fx["h"] = np.empty(0)
         fx["vel"] = np.empty((0, 3))
     m_fix = len(fx["t"])
+    if store is not None:
+        if mode != "closed" or not store["ck_every"] > 0:
+            raise ValueError("store: closed loop and ck_every > 0 only")
+        every = o["ck_every"] = int(store["ck_every"])
+        o["ck_p"] = store["ck_p"] = store["alloc"]((n // every + 1, 15, 15))
+        o["r_pm"] = store["r_pm"] = store["alloc"]((max(m_fix, 1), 15, 15))
+        o["r_dx"] = store["r_dx"] = store["alloc"]((max(m_fix, 1), 15))
+        o["ck_p"][0] = P
     inn = {"nu": np.full((m_fix, 6), np.nan), "s": np.full((m_fix, 6), np.nan), "nis": np.full(m_fix, np.nan),
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
            "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan)}
@@ -124,6 +139,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         _run_plain(*args)
     if progress is not None:
         progress(n, n)
+    if store is not None:
+        store.update(p_upd=inn["p"], p_upd_t=inn["pt"], ok=inn["ok"], t=t, dv=vv, k0=k0)
 
     lat, lon, h, vel, quat, ba_hist, bg_hist = o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["ba"], o["bg"]
     if mode == "open":
@@ -186,6 +203,7 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
     n = len(t)
     o_lat, o_lon, o_h, o_vel, o_quat = o["lat"], o["lon"], o["h"], o["vel"], o["quat"]
     sig, catt, ba_hist, bg_hist, dx_hist = o["sig"], o["catt"], o["ba"], o["bg"], o["dx"]
+    ck_every, ck_p, r_pm, r_dx = o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"]
     g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov = (fx[k] for k in ("t", "lat", "lon", "h", "vel", "pcov", "vcov"))
     inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t = (inn[k] for k in ("nu", "s", "nis", "dof", "ok", "p", "pt"))
     m_fix = len(g_t)
@@ -221,6 +239,8 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
             ba_hist[k], bg_hist[k] = ba, bg
             if dx_hist is not None:
                 dx_hist[k] = dx
+            if ck_every and k % ck_every == 0:
+                ck_p[k // ck_every] = P
             continue
         a = th_l[k]
         b = vv_l[k]
@@ -338,8 +358,12 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
             inn_dof[j] = m
             if nis <= gate[m] or forced:
                 inn_ok[j] = True
+                if ck_every:
+                    r_pm[j] = P                       # the prior the smoother needs (after any inflation)
                 K = cho_solve(cf, Hi @ P).T           # P H^T S^-1
                 dx = dx + K @ nu
+                if ck_every:
+                    r_dx[j] = dx
                 ikh = eye15 - K @ Hi
                 P = ikh @ P @ ikh.T + K @ Ri @ K.T
                 P = 0.5 * (P + P.T)
@@ -356,6 +380,8 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
         ba_hist[k], bg_hist[k] = ba, bg
         if dx_hist is not None:
             dx_hist[k] = dx
+        if ck_every and k % ck_every == 0:
+            ck_p[k // ck_every] = P
         if progress is not None and (k & 1023) == 0:
             now = time.monotonic()
             if now - last_report > 0.2:
@@ -404,7 +430,8 @@ def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_
                      fa, fg, cfg.q_discretization != "first", cov_step,
                      s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
                      o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
-                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"])
+                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
+                     o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"])
         k = k_end
         if progress is not None and k < n:
             progress(k, n)
