@@ -466,10 +466,27 @@ def _print_summary(summaries):
         o = s.get("outages")
         if o and o.get("windows"):
             click.echo(f"   GNSS outages (drift against {o['reference']}):")
-            for w in o["windows"]:
-                click.echo(f"     {w['start']:8.1f}–{w['end']:8.1f} s: max horizontal {w['max_horizontal']:.3f} m, "
-                           f"max 3-D {w['max_3d']:.3f} m")
-            click.echo(f"     RMS of the maxima: horizontal {o['rms_max_horizontal']:.3f} m, 3-D {o['rms_max_3d']:.3f} m")
+            print_outage_table(o["windows"], o["kfgins_table2"])
+
+
+def print_outage_table(rows, table2, indent="     "):
+    """The per-outage maxima and the KF-GINS Table 2 line (replay, score, montecarlo)."""
+    att = any(r.get("max_roll") is not None for r in rows)
+    click.echo(f"{indent}{'outage [s]':^19}{'N':>9}{'E':>9}{'horiz.':>9}{'height':>9}{'3-D':>9}"
+               + (f"{'roll':>9}{'pitch':>9}{'yaw':>9}" if att else "") + "   max |error| [m" + (", deg]" if att else "]"))
+    for w in rows:
+        click.echo(f"{indent}{w['start']:>8.1f} – {w['end']:<8.1f}" + "".join(
+            _fmt(w.get(k), 9) for k in ("max_north", "max_east", "max_horizontal", "max_height", "max_3d"))
+            + ("".join(_fmt(w.get(k), 9, 4) for k in ("max_roll", "max_pitch", "max_yaw")) if att else ""))
+    t = table2
+    if t.get("outages"):
+        click.echo(f"{indent}KF-GINS Table 2 (RMS over {t['outages']} outages of each outage's max): horizontal "
+                   f"{t['horizontal_m']:.3f} m, height {t['height_m']:.3f} m, 3D {t['3d_m']:.3f} m "
+                   f"(N {t['north_m']:.3f}, E {t['east_m']:.3f} m)")
+        if t.get("yaw_deg") is not None:
+            click.echo(f"{indent}  attitude: roll {t['roll_deg']:.4f}, pitch {t['pitch_deg']:.4f}, "
+                       f"yaw {t['yaw_deg']:.4f} deg")
+        click.echo(f"{indent}  RMS of the max 3-D error norm (not Table 2's 3D): {t['rms_max_3d_norm_m']:.3f} m")
 
 
 def entry():

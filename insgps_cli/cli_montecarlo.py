@@ -218,6 +218,12 @@ def print_campaign(summary):
                 label = f"{_COMP_LABEL[c]} [{v['unit']}]"
                 click.echo(f"   {label:<22}{_num(v['rms_error'], 11, 4)}{_num(v['mean_sigma'], 11, 4)}"
                            f"{_num(v['ratio'], 8, 2)}{_num(v['mean_error'], 11, 4)}")
+        t2 = s.get("outages")
+        if t2 and t2.get("outages"):
+            click.echo(f"   GNSS outages, KF-GINS Table 2 (RMS over {t2['outages']} outages of all runs of each "
+                       f"outage's max |error|): horizontal {t2['horizontal_m']:.3f} m, height {t2['height_m']:.3f} m, "
+                       f"3D {t2['3d_m']:.3f} m; roll {t2['roll_deg']:.4f}, pitch {t2['pitch_deg']:.4f}, "
+                       f"yaw {t2['yaw_deg']:.4f} deg")
         click.echo(f"   verdict: {s['verdict']}: {s['verdict_reason']}")
     if summary["failed"]:
         click.echo("")

@@ -10,7 +10,7 @@ import json
 
 import click
 
-from .cli import _check_output, _clean, _parse_outage_schedule, _parse_triple, _positive, reader_options
+from .cli import _check_output, _clean, _parse_outage_schedule, _parse_triple, _positive, print_outage_table, reader_options
 
 SCORE_EPILOG = """SOLUTION and REF may each be: an export of `insgps replay --export` (CSV or Parquet), a
 KF-GINS .nav result or truth file, an RTKLIB .pos solution, a generic CSV read through --mapping,
@@ -175,8 +175,5 @@ def _print(s):
     o = s.get("outages")
     if o and o.get("windows"):
         click.echo("")
-        click.echo("   GNSS outage windows (position error inside each):")
-        for w in o["windows"]:
-            click.echo(f"     {w['start']:9.1f} - {w['end']:9.1f} s: max horizontal {w['max_horizontal']:.3f} m, "
-                       f"max 3-D {w['max_3d']:.3f} m, RMS horizontal {w['rms_horizontal']:.3f} m")
-        click.echo(f"     RMS of the maxima: horizontal {o['rms_max_horizontal']:.3f} m, 3-D {o['rms_max_3d']:.3f} m")
+        click.echo("   GNSS outage windows (error inside each):")
+        print_outage_table(o["windows"], o["kfgins_table2"])

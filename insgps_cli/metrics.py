@@ -232,29 +232,81 @@ def chi2_band(dof, n_avg=1, p=0.95):
     return (float(chisq.ppf(a, dof * n_avg) / n_avg), float(chisq.ppf(1.0 - a, dof * n_avg) / n_avg))
 
 
-def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h):
-    """Max horizontal / 3-D position error in each outage window against reference points
-    (truth or held-back fixes) inside it: the KF-GINS Table 2 metric."""
+#: the axes of the KF-GINS Table 2 statistic (:func:`kfgins_table2`) and their units
+TABLE2_AXES = (("north_m", "max_north"), ("east_m", "max_east"), ("horizontal_m", "max_horizontal"),
+               ("height_m", "max_height"), ("roll_deg", "max_roll"), ("pitch_deg", "max_pitch"),
+               ("yaw_deg", "max_yaw"))
+
+
+def window_drift(t, pos_err, windows, att_err=None) -> list[dict]:
+    """Per outage window [a, b): the largest error of the coasting solution at the epochs
+    ``a <= t < b`` (the fixes of [a, b) are removed; the one at b is the first returning fix).
+
+    ``pos_err`` (N, 3) NED [m], ``att_err`` (N, 3) roll/pitch/yaw [rad] or None. Each row: start, end,
+    epochs, max |N|, |E|, horizontal, |D| (height), 3-D norm [m], the horizontal error at the last
+    epoch, and with attitude max |roll|, |pitch|, |yaw| [deg]. Non-finite epochs are left out; a
+    window without a finite epoch gives no row."""
+    t = np.asarray(t, dtype=float)
     rows = []
     for (a, b) in windows:
-        m = (ref_t >= a) & (ref_t <= b)
-        if not np.any(m) or ref_t[m][0] > res.t[-1] or ref_t[m][-1] < res.t[0]:
+        i0, i1 = np.searchsorted(t, a, "left"), np.searchsorted(t, b, "left")
+        e = np.asarray(pos_err[i0:i1], dtype=float)
+        ok = np.all(np.isfinite(e), axis=1)
+        if not ok.any():
             continue
-        tt = ref_t[m]
-        inside = (tt >= res.t[0]) & (tt <= res.t[-1])
-        tt = tt[inside]
-        lat = np.interp(tt, res.t, res.lat)
-        lon = np.interp(tt, res.t, res.lon)
-        h = np.interp(tt, res.t, res.h)
-        e = position_error_ned(lat, lon, h, ref_lat[m][inside], ref_lon[m][inside], ref_h[m][inside])
+        e = e[ok]
         hor = np.hypot(e[:, 0], e[:, 1])
-        rows.append({"start": float(a), "end": float(b), "max_horizontal": float(hor.max()),
-                     "max_3d": float(np.linalg.norm(e, axis=1).max()), "final_horizontal": float(hor[-1])})
-    summary = {"windows": rows}
-    if rows:
-        summary["rms_max_horizontal"] = float(np.sqrt(np.mean([r["max_horizontal"] ** 2 for r in rows])))
-        summary["rms_max_3d"] = float(np.sqrt(np.mean([r["max_3d"] ** 2 for r in rows])))
-    return summary
+        r = {"start": float(a), "end": float(b), "epochs": int(ok.sum()),
+             "max_north": float(np.abs(e[:, 0]).max()), "max_east": float(np.abs(e[:, 1]).max()),
+             "max_horizontal": float(hor.max()), "max_height": float(np.abs(e[:, 2]).max()),
+             "max_3d": float(np.sqrt(np.einsum("ij,ij->i", e, e)).max()), "final_horizontal": float(hor[-1])}
+        if att_err is not None:
+            d = np.abs(np.degrees(np.asarray(att_err[i0:i1], dtype=float)[ok]))
+            fin = np.isfinite(d)
+            for j, k in enumerate(("max_roll", "max_pitch", "max_yaw")):
+                r[k] = float(d[fin[:, j], j].max()) if fin[:, j].any() else None
+        rows.append(r)
+    return rows
+
+
+def kfgins_table2(rows) -> dict:
+    """The outage statistic of KF-GINS (Tang et al. 2023, Table 2; i2Nav's OutageStatistic.m): the
+    maximum error of each outage, then the RMS over the outages, per axis: north, east,
+    horizontal, height [m], roll, pitch, yaw [deg] (None when no row has the axis), and
+    ``3d_m`` = hypot(horizontal RMS, height RMS) as the paper's 3D column (0.647 and 0.587 give
+    0.874). ``rms_max_3d_norm_m`` is a different number: the RMS over the outages of the maximum
+    of the 3-D error norm (never above ``3d_m``)."""
+    out = {"outages": len(rows)}
+    if not rows:
+        return out
+
+    def rms(key):
+        v = [r[key] for r in rows if r.get(key) is not None]
+        return float(np.sqrt(np.mean(np.square(v)))) if v else None
+
+    for name, key in TABLE2_AXES:
+        out[name] = rms(key)
+    out["3d_m"] = float(np.hypot(out["horizontal_m"], out["height_m"]))
+    out["rms_max_3d_norm_m"] = rms("max_3d")
+    return out
+
+
+def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: ErrorSeries | None = None):
+    """Drift in each outage window (:func:`window_drift`) and the KF-GINS Table 2 statistic over them
+    (:func:`kfgins_table2`). With an error series against truth (``es``) the errors are those at the
+    estimator's epochs, attitude included; else the solution is interpolated to the reference
+    points (the held-back fixes) inside each window, position only."""
+    if es is not None:
+        rows = window_drift(es.t, es.pos, windows, es.att)
+    else:
+        ref_t = np.asarray(ref_t, dtype=float)
+        inside = (ref_t >= res.t[0]) & (ref_t <= res.t[-1])
+        tt = ref_t[inside]
+        e = position_error_ned(np.interp(tt, res.t, res.lat), np.interp(tt, res.t, res.lon),
+                               np.interp(tt, res.t, res.h), np.asarray(ref_lat)[inside], np.asarray(ref_lon)[inside],
+                               np.asarray(ref_h)[inside])
+        rows = window_drift(tt, e, windows)
+    return {"windows": rows, "kfgins_table2": kfgins_table2(rows)}
 
 
 def _stats(x):

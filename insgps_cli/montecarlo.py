@@ -244,7 +244,16 @@ def _run_estimator(spec, name, log, cfg, init, t_grid):
                         "rejected": int((considered & ~inn.accepted).sum())}
     s = metrics.summarize(res, es)
     out["summary"] = {k: s[k] for k in ("errors", "final_bias_error") if k in s}
+    windows = outage_windows_of(spec)
+    if windows:
+        out["outages"] = metrics.window_drift(es.t, es.pos, windows, es.att)
     return out
+
+
+def outage_windows_of(spec: CampaignSpec) -> list[tuple[float, float]]:
+    """The [start, end) GPS outage windows of the generated runs (--outage), cut at the run's end."""
+    end = float(spec.setup.traj.duration)
+    return [(float(a), min(float(a) + float(d), end)) for a, d in spec.setup.gps_spec.outages if a < end and d > 0]
 
 
 def run_one(spec: CampaignSpec, i: int) -> dict:
@@ -634,6 +643,11 @@ def aggregate(spec: CampaignSpec, results: list[dict], keep_runs: int = 5) -> tu
                                      "mean_sigma": _f(ms * sc) if ms else None,
                                      "ratio": _f(r_ / ms) if ms else None}
             s["final_bias_error"] = fb
+        if all("outages" in e for e in items):
+            # the KF-GINS Table 2 statistic over the outages of every successful run, pooled
+            from .metrics import kfgins_table2
+
+            s["outages"] = kfgins_table2([w for e in items for w in e["outages"]])
         s["per_run"] = [{"run": run, "seed": seed,
                          "nees_mean": _f(np.mean(e["nees"]["total"])) if "nees" in e else None,
                          "nis_mean": _f(np.mean(e["nis"])) if "nis" in e and len(e["nis"]) else None,

@@ -157,7 +157,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
             else:
                 ref = None
             if ref is not None:
-                s["outages"] = metrics.outage_drift(res, windows, *ref)
+                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es)
                 s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
         summaries.append(s)
         timing["statistics_s"] += time.monotonic() - t1

@@ -23,7 +23,7 @@ import numpy as np
 from . import earth, rotation
 from .errors import EXIT_DATA, InsgpsError, UsageError
 from .io.reference import Reference, drop_nonfinite
-from .metrics import position_error_ned
+from .metrics import kfgins_table2, position_error_ned, window_drift
 from .timebase import WEEK_S, NS, common_base, convert_t0
 
 #: epochs closer than this to a sample take the sample itself [s]
@@ -304,19 +304,14 @@ def error_over_sigma(c: Comparison, mask=None) -> dict:
 
 
 def outage_table(c: Comparison, windows) -> dict:
-    """Per outage window: epochs, RMS and max horizontal / 3-D position error (and the RMS of the maxima)."""
-    rows = []
+    """Per outage window [a, b) (:func:`metrics.window_drift`): epochs, max |N|, |E|, horizontal,
+    height, 3-D (and attitude) error, the RMS horizontal error inside it; and the KF-GINS Table 2
+    statistic over the windows (:func:`metrics.kfgins_table2`)."""
+    rows = window_drift(c.t, c.pos, windows, c.att)
     hor = np.hypot(c.pos[:, 0], c.pos[:, 1])
-    d3 = np.linalg.norm(c.pos, axis=1)
-    for a, b in windows:
-        m = (c.t >= a) & (c.t < b) & np.isfinite(hor)
-        if not m.any():
-            continue
-        rows.append({"start": float(a), "end": float(b), "epochs": int(m.sum()),
-                     "rms_horizontal": float(np.sqrt(np.mean(hor[m] ** 2))), "max_horizontal": float(hor[m].max()),
-                     "max_3d": float(d3[m].max()), "final_horizontal": float(hor[m][-1])})
-    out = {"windows": rows}
-    if rows:
-        out["rms_max_horizontal"] = float(np.sqrt(np.mean([r["max_horizontal"] ** 2 for r in rows])))
-        out["rms_max_3d"] = float(np.sqrt(np.mean([r["max_3d"] ** 2 for r in rows])))
-    return out
+    for r in rows:
+        i0, i1 = np.searchsorted(c.t, r["start"], "left"), np.searchsorted(c.t, r["end"], "left")
+        h = hor[i0:i1]
+        h = h[np.isfinite(h)]
+        r["rms_horizontal"] = float(np.sqrt(np.mean(h ** 2)))
+    return {"windows": rows, "kfgins_table2": kfgins_table2(rows)}

@@ -100,7 +100,15 @@ def test_roundtrip_windows_and_outages(roundtrip, tmp_path):
     hor = np.hypot(c.pos[:, 0], c.pos[:, 1])
     m = (c.t >= 70) & (c.t < 90)
     assert o["outages"]["windows"][1]["max_horizontal"] == pytest.approx(float(hor[m].max()))
-    assert "GNSS outage windows" in res.stdout
+    assert o["outages"]["windows"][1]["max_height"] == pytest.approx(float(np.abs(c.pos[m, 2]).max()))
+    assert o["outages"]["windows"][1]["max_yaw"] == pytest.approx(float(np.degrees(np.abs(c.att[m, 2]).max())))
+    # the KF-GINS Table 2 statistic: RMS over the windows of each one's max, 3D = hypot(horizontal, height)
+    t2 = o["outages"]["kfgins_table2"]
+    rows = o["outages"]["windows"]
+    assert t2["outages"] == 3
+    assert t2["horizontal_m"] == pytest.approx(float(np.sqrt(np.mean([r["max_horizontal"] ** 2 for r in rows]))))
+    assert t2["3d_m"] == pytest.approx(float(np.hypot(t2["horizontal_m"], t2["height_m"])))
+    assert "GNSS outage windows" in res.stdout and "KF-GINS Table 2" in res.stdout
 
 
 # ------------------------------------------------------------------------------------------------
