@@ -1,7 +1,8 @@
 """Filter tuning: TOML files, presets, validation with key-named errors, conversion to SI.
 
 The configuration is a two-level table in datasheet units (the units users read off a data
-sheet); :func:`to_si` converts it once. Every key, its unit and its meaning are in ``SCHEMA``;
+sheet); a value may carry its own unit ("15 mGal", converted to the key's unit at load by
+:mod:`.units`); :func:`to_si` converts the table once. Every key, its unit and its meaning are in ``SCHEMA``;
 ``insgps replay --print-config`` prints the resolved table. See formats/config.md.
 """
 
@@ -157,12 +158,20 @@ def validate(doc, path=None) -> dict:
             if key not in SCHEMA[sec]:
                 raise ConfigError(path, full, f"unknown key (known in [{sec}]: {', '.join(SCHEMA[sec])})")
             kind, unit, _ = SCHEMA[sec][key]
-            out[sec][key] = _check_value(path, full, kind, val)
+            out[sec][key] = _check_value(path, full, kind, val, unit)
     return out
 
 
-def _check_value(path, key, kind, val):
+def _check_value(path, key, kind, val, unit=""):
     def num(v):
+        if isinstance(v, str) and kind != "str":
+            # a value with its unit ("15 mGal", "0.1 deg/sqrt(h)"): converted once, here, to the key's unit
+            from .units import UnitError, convert
+
+            try:
+                v = convert(v, unit)
+            except UnitError as e:
+                raise ConfigError(path, key, f"{e} (the key's unit: {unit or 'none'})") from None
         if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
             raise ConfigError(path, key, f"must be a number, not {v!r}")
         return float(v)
@@ -256,12 +265,29 @@ def resolve(preset: str | None, user: dict | None = None, user_path=None, physic
 def to_toml(doc: dict, header: str = "") -> str:
     """Serialise a resolved configuration (numbers, lists, booleans, strings) as TOML with units."""
     lines = [f"# {line}" for line in header.splitlines()] if header else []
+    lines.append("# each value in its key's unit (the comment; then the value in SI base units); a value may also be "
+                 "written with a unit, e.g. \"15 mGal\" (formats/config.md)")
     for sec, tab in doc.items():
         lines.append(f"\n[{sec}]")
         for key, val in tab.items():
             unit = SCHEMA.get(sec, {}).get(key, ("", "", ""))
-            lines.append(f"{key} = {_toml_value(val)}" + (f"    # {unit[1]}: {unit[2]}" if unit[2] else ""))
+            lines.append(f"{key} = {_toml_value(val)}" + (f"    # {unit[1]}{_si_note(val, unit[1])}: {unit[2]}"
+                                                          if unit[2] else ""))
     return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _si_note(val, unit) -> str:
+    """' = 5.818e-05 rad s^-1/2' (the value in SI base units) when ``unit`` is not SI itself."""
+    from .units import to_si
+
+    if not unit or isinstance(val, (str, bool)):
+        return ""
+    factor, si = to_si(1.0, unit)
+    if factor == 1.0:
+        return ""
+    vals = val if isinstance(val, (list, tuple, np.ndarray)) else [val]
+    txt = ", ".join(f"{float(x) * factor:.6g}" for x in vals)
+    return f" = {'[' + txt + ']' if len(vals) > 1 else txt} {si}"
 
 
 def _toml_value(v):
