@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from insgps_cli.io.mcap_log import SCHEMA_IMU, encode_log, write_mcap
-from insgps_cli.io.mcap_read import read_mcap
+from insgps_cli.io.mcap import read_mcap
 from insgps_cli.log import Imu, Log
 
 

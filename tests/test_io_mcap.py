@@ -13,6 +13,7 @@ from mcap_ros2.decoder import DecoderFactory
 from insgps_cli.errors import LogError
 from insgps_cli.io import read_log, write_log
 from insgps_cli.io import mcap_log as M
+from insgps_cli.io.mcap import channels, decoder
 from insgps_cli.log import Gps, Imu, Log, Mag, Truth
 
 T0 = 1_700_000_000_123_456_789
@@ -462,9 +463,9 @@ def test_chunk_by_chunk_decode_equals_whole_channel_decode(log, tmp_path, monkey
     fast = M.read_mcap(p)
 
     def irregular(*a, **k):
-        raise M._Irregular
+        raise decoder._Irregular
 
-    monkeypatch.setattr(M._DecodedChannels, "add_block", irregular)
+    monkeypatch.setattr(channels._DecodedChannels, "add_block", irregular)
     raw = M.read_mcap(p)
     for part in ("imu", "gps", "mag", "truth"):
         a, b = getattr(fast, part), getattr(raw, part)
@@ -539,7 +540,7 @@ def _read_or_error(p):
 def test_chunk_prefetch_thread_changes_nothing(log, tmp_path, monkeypatch):
     """The next chunk is inflated in a worker thread while the current one is decoded: the Log,
     the warnings about a damaged chunk and the errors are the same as with the thread off."""
-    from insgps_cli.io import mcap_read as R
+    from insgps_cli.io.mcap import container
 
     p = tmp_path / "small_chunks.mcap"
     M.write_mcap(log, p, chunk_size=4096)
@@ -555,7 +556,7 @@ def test_chunk_prefetch_thread_changes_nothing(log, tmp_path, monkeypatch):
         q.write_bytes(blob)
         out = {}
         for on in (True, False):
-            monkeypatch.setattr(R, "_PREFETCH", on)
+            monkeypatch.setattr(container, "_PREFETCH", on)
             out[on] = _read_or_error(q)
         (a, ea), (b, eb) = out[True], out[False]
         assert ea == eb, name
@@ -590,7 +591,7 @@ def test_resync_after_a_damaged_chunk_accepts_only_intact_records():
     import os
     import struct
 
-    from insgps_cli.io import mcap_read as R
+    from insgps_cli.io.mcap import container as R
 
     data = open(os.path.join(os.path.dirname(__file__), "..", "fixtures", "circle_tactical.mcap"), "rb").read()
     scan = R._Scan(data, len(data), R._Summary(), sink=None, want=lambda ch, sc: True)

@@ -24,7 +24,8 @@ from scipy.spatial.transform import Rotation
 from insgps_cli.earth import dcm_ned_to_ecef, geodetic_to_ecef, local_ned_to_geodetic
 from insgps_cli.errors import LogError, UsageError
 from insgps_cli.io import read_log
-from insgps_cli.io import mcap_read as R
+from insgps_cli.io import mcap as R
+from insgps_cli.io.mcap import cdr, channels, decoder, foxglove, inflate
 from insgps_cli.io.formats import formats_dir
 from insgps_cli.rotation import quat_to_euler, quat_to_xyzw
 
@@ -591,7 +592,7 @@ def _to_big_endian(name, le: bytes) -> bytes:
     mat = np.frombuffer(le, np.uint8)[None]
     n1 = int(np.frombuffer(le[12:16], "<u4")[0])
     lens = (n1,)
-    if R._n_strings(name) == 2:
+    if cdr._n_strings(name) == 2:
         names, fmts, offs, _s, nxt = R.cdr_fields(name, lens)
         lens = (n1, int(np.frombuffer(le[nxt:nxt + 4], "<u4")[0]))
     out = []
@@ -630,7 +631,7 @@ def test_foxglove_location_fix_protobuf_as_the_foxglove_sdk_encodes_it(tmp_path)
                                heading=1.0, color=fx.Color(r=1.0, g=0.5, b=0.0, a=1.0), **kw)
             w.write("/gnss", sch.name, bytes(m.encode()), x + 50_000_000)
         w.finish()
-    assert R._pb_message_fields(sch.data, "foxglove.LocationFix") == {           # as google.protobuf reads it
+    assert foxglove._pb_message_fields(sch.data, "foxglove.LocationFix") == {           # as google.protobuf reads it
         "timestamp": 6, "frame_id": 7, "latitude": 1, "longitude": 2, "altitude": 3, "position_covariance": 4,
         "position_covariance_type": 5, "heading": 10, "velocity": 11, "color": 8, "metadata": 9}
     log = read_log(p)
@@ -909,7 +910,7 @@ def test_fast_path_equals_mcap_ros2_message_for_message(tmp_path, name):
                  .iter_decoded_messages()]
     lens = {len(d) for d, _ in items}
     assert len({len(m.header.frame_id) for _d, m in items}) > 8 and len(lens) > 1   # frame ids of many lengths
-    get = R.ROS2_GET[name]
+    get = cdr.ROS2_GET[name]
     for L in sorted(lens):
         group = [(d, m) for d, m in items if len(d) == L]
         mat = np.frombuffer(b"".join(d for d, _ in group), np.uint8).reshape(len(group), L)
@@ -952,9 +953,9 @@ def test_chunk_and_raw_decoding_agree(tmp_path, drive, monkeypatch):
     a = read_log(p)
 
     def irregular(*_a, **_k):
-        raise R._Irregular
+        raise decoder._Irregular
 
-    monkeypatch.setattr(R._DecodedChannels, "add_block", irregular)
+    monkeypatch.setattr(channels._DecodedChannels, "add_block", irregular)
     b = read_log(p)
     for part in ("imu", "gps", "mag"):
         for k, v in vars(getattr(a, part)).items():
@@ -1067,8 +1068,8 @@ def test_chunks_of_unwanted_channels_are_not_decompressed(tmp_path, monkeypatch,
         w.finish()
     n_chunks = _top_level_ops(p.read_bytes()).count(6)
     calls = []
-    real = R._decompress
-    monkeypatch.setattr(R, "_decompress", lambda *a: calls.append(1) or real(*a))
+    real = inflate._decompress
+    monkeypatch.setattr(inflate, "_decompress", lambda *a: calls.append(1) or real(*a))
     log = read_log(p)
     np.testing.assert_array_equal(log.imu.gyro[:, 0], np.arange(400.0))
     st = {s["source"]: s for s in log.meta["streams"]}

@@ -119,7 +119,7 @@ def _sniff_csv(path: Path) -> bool:
 
 
 def _read_mcap(path, **options):
-    from .mcap_log import read_mcap
+    from .mcap import read_mcap
     return read_mcap(path, **options)
 
 
