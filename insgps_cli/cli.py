@@ -309,7 +309,11 @@ Tuning keys and presets: formats/config.md."""
               "position and GPS-velocity heading. Default: truth when the log has it, else gps when moving, else align.")
 @click.option("--gnss-outage", callback=_parse_outage_schedule, default=None, metavar="START:LENGTH[:PERIOD]",
               help="Remove GPS fixes in windows [START, START+LENGTH) (repeated every PERIOD s); the summary "
-              "reports the drift in each window.")
+              "reports the drift in each window and the KF-GINS Table 2 statistic.")
+@click.option("--outage-passes", type=click.IntRange(min=1), default=1, show_default=True, metavar="N",
+              help="Run the --gnss-outage schedule N times, the starts shifted by PERIOD/N each (900:60:180 with 3 "
+              "passes: outages from 900, 960 and 1020 s, as the KF-GINS paper), and pool every outage in the "
+              "statistic; the recording and the export keep each pass apart (ESTIMATOR.passK).")
 @click.option("--mechanization", type=click.Choice(["B", "A"], case_sensitive=False), default=None,
               help="Strapdown algorithm for every estimator: B (increments with coning/sculling, the default) or "
               "A (first order on rates, the thesis's); overrides [filter] mechanization.")
@@ -324,7 +328,7 @@ Tuning keys and presets: formats/config.md."""
 @reader_options
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           mechanization, summary_json, max_plot_rate, export_dir, export_format, force, **reader_values):
+           outage_passes, mechanization, summary_json, max_plot_rate, export_dir, export_format, force, **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
     LOG is any log the readers know: MCAP (ours, ROS 2 / rosbag2, Foxglove), our CSV folder, a
@@ -333,13 +337,16 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     """
     from . import estimators as est
     from .errors import UsageError
-    from .pipeline import ReplayJob, run_replay
+    from .pipeline import ReplayJob, pass_names, run_replay
 
     names = list(estimators) or ["ekf-closed", "ins"]
     for n in names:
         if n not in est.names():
             raise UsageError(f"unknown estimator '{n}' (choose from: {', '.join(est.names())})")
     names = list(dict.fromkeys(names))
+    if outage_passes > 1 and (gnss_outage is None or len(gnss_outage) != 3):
+        raise UsageError("--outage-passes needs --gnss-outage START:LENGTH:PERIOD (the passes shift the starts by "
+                         "PERIOD / passes)")
     if not os.path.exists(log_path):
         raise UsageError(f"{log_path}: no such file or folder")
     rrd = None
@@ -352,9 +359,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     if export_dir and not print_config:
         from .export import check_export_dir
 
-        check_export_dir(export_dir, names, export_format, force)
+        check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force)
     job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
-                    init_method=init_method, gnss_outage=gnss_outage, mechanization=mechanization,
+                    init_method=init_method, gnss_outage=gnss_outage, outage_passes=outage_passes,
+                    mechanization=mechanization,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
                     read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
     summary = run_replay(job, _EchoReport())
@@ -375,6 +383,9 @@ class _EchoReport:
 
     def summaries(self, summaries):
         _print_summary(summaries)
+
+    def pooled(self, passes):
+        _print_pooled(passes)
 
     def progress(self, name):
         return _Progress(name)
@@ -467,6 +478,19 @@ def _print_summary(summaries):
         if o and o.get("windows"):
             click.echo(f"   GNSS outages (drift against {o['reference']}):")
             print_outage_table(o["windows"], o["kfgins_table2"])
+
+
+def _print_pooled(p):
+    """--outage-passes: the KF-GINS Table 2 statistic over the outages of every pass."""
+    click.echo("")
+    click.echo(f"== pooled over {p['passes']} outage passes ({p['length_s']:g} s every {p['period_s']:g} s, starts "
+               + ", ".join(f"{x:g}" for x in p["starts_s"]) + " s): KF-GINS Table 2")
+    click.echo(f"   {'estimator':<14}{'outages':>8}{'N':>9}{'E':>9}{'horiz.':>9}{'height':>9}{'3D':>9}"
+               f"{'roll':>9}{'pitch':>9}{'yaw':>9}   RMS of the per-outage max [m, deg]")
+    for n, t in p["pooled"].items():
+        click.echo(f"   {n:<14}{t['outages']:>8}" + "".join(_fmt(t.get(k), 9) for k in
+                   ("north_m", "east_m", "horizontal_m", "height_m", "3d_m"))
+                   + "".join(_fmt(t.get(k), 9, 4) for k in ("roll_deg", "pitch_deg", "yaw_deg")))
 
 
 def print_outage_table(rows, table2, indent="     "):

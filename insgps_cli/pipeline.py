@@ -31,6 +31,7 @@ class ReplayJob:
     print_config: bool = False
     init_method: str | None = None
     gnss_outage: tuple | None = None       # (START, LENGTH[, PERIOD]) [s]
+    outage_passes: int = 1                 # passes of the schedule, starts shifted by PERIOD / passes
     mechanization: str | None = None
     max_plot_rate: float = 50.0            # 0 = full rate
     export_dir: str | None = None
@@ -47,7 +48,24 @@ class Report(Protocol):
     def warning(self, text: str) -> None: ...              # a warning about the input
     def config(self, toml_text: str) -> None: ...          # --print-config
     def summaries(self, summaries: list) -> None: ...      # the per-estimator summaries
+    def pooled(self, passes: dict) -> None: ...            # --outage-passes: the pooled outage statistic
     def progress(self, name: str) -> Callable | None: ...  # progress(k, n) callback of one estimator
+
+
+def pass_names(names, passes: int) -> list:
+    """The estimators' names per outage pass: NAME.passK (K = 1..passes) when there are several
+    passes (the entity path in the recording, the file name of the export), else NAME."""
+    if passes <= 1:
+        return list(names)
+    return [f"{n}.pass{k + 1}" for k in range(passes) for n in names]
+
+
+def pass_starts(gnss_outage, passes: int) -> list:
+    """Start of the outage schedule of each pass [s]: START + k PERIOD / passes (the KF-GINS paper's
+    60 s outages every 180 s, repeated with the starts shifted by 60 and 120 s: 3 passes)."""
+    if passes <= 1:
+        return [float(gnss_outage[0])]
+    return [float(gnss_outage[0]) + k * float(gnss_outage[2]) / passes for k in range(passes)]
 
 
 def load_checked_log(log_path, read_kwargs: dict, warn: Callable[[str], None]):
@@ -105,85 +123,60 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         return None
     cfg = cfgmod.to_si(doc)
 
-    from .estimators.ekf import jit_compiled_here
     from .estimators.init import initial_state
-    from . import metrics
 
-    held_back = None
-    windows = []
-    if gnss_outage is not None:
-        from .outages import outage_windows, remove_gps
-
-        windows = outage_windows(gnss_outage[0], gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
-                                 float(log.imu.t[-1]))
-        log, held_back = remove_gps(log, windows)
-    if log.gps is None or not len(log.gps.t):
-        if any(n != "ins" for n in names):
-            raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}; "
-                             "only -e ins can run")
-    init = initial_state(log, cfg, init_method)
-    report.line(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
-               f"{0 if log.gps is None else len(log.gps.t)} GPS fixes{', truth' if log.truth is not None else ''})")
-    report.line(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
-               f"init: {init.method} ({init.note})")
+    passes = max(int(job.outage_passes), 1) if gnss_outage is not None else 1
+    if passes > 1 and (gnss_outage is None or len(gnss_outage) != 3):
+        raise UsageError("--outage-passes needs --gnss-outage START:LENGTH:PERIOD (the passes shift the starts by "
+                         "PERIOD / passes)")
+    full_log = log
     results, errs, summaries = [], {}, []
-    rec_preload = None
-    for n in names:
-        if rrd and n == names[-1] and not jit_compiled_here():
-            # import Rerun beside the last estimator (its kernel releases the GIL); 1 h, 4 interleaved
-            # triples: 12.4-13.1 s against 13.1-14.2 s without, peak +50-70 MB (the observer's
-            # inputs are resident then). Not after a compile in this run, where LLVM already holds
-            # ~150 MB: then only beside the last statistics (no memory cost, 0.1-0.3 s gained).
-            rec_preload = _InBackground(_preload_recording)
-        t1 = time.monotonic()
-        res = est.get(n)(log, cfg, init, n, progress=report.progress(n))
-        if rrd and n == names[-1] and rec_preload is None:
-            rec_preload = _InBackground(_preload_recording)
-        res.meta["wall_time_s"] = time.monotonic() - t1
-        timing["estimators_s"] += res.meta["wall_time_s"]
-        t1 = time.monotonic()
-        es = metrics.error_series(res, log.truth) if log.truth is not None else None
-        if not export_dir:
-            # the attitude block of P is only read by the error series (its Euler sigma) and the
-            # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
-            res.cov_att = None
-        s = metrics.summarize(res, es)
-        s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
-        if windows:
-            if log.truth is not None:
-                ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
-            elif held_back is not None and len(held_back.t):
-                ref = (held_back.t, held_back.lat, held_back.lon, held_back.h)
-            else:
-                ref = None
-            if ref is not None:
-                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es)
-                s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
-        summaries.append(s)
-        timing["statistics_s"] += time.monotonic() - t1
-        if export_dir:
-            from .export import export_result
+    pooled = {n: [] for n in names}
+    state = {"preload": None}      # the Rerun preload thread, started beside the last estimator
+    init = None
+    for k in range(passes):
+        held_back = None
+        windows = []
+        log = full_log
+        if gnss_outage is not None:
+            from .outages import outage_windows, remove_gps
 
-            t1 = time.monotonic()
-            for p in export_result(res, log, export_dir, export_format, force=force):
-                report.line(f"wrote {p}")
-            timing["export_s"] += time.monotonic() - t1
-        # statistics done (full rate): keep only what the recording shows, so that memory holds
-        # one estimator's full-rate error series at a time
-        if rrd:
-            from .recording import decimate_errors, decimate_result
-
-            t1 = time.monotonic()
-            if es is not None:
-                errs[n] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
-            res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
-            results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
-            timing["display_s"] += time.monotonic() - t1
-        del es, res
-        heap.trim()
+            start = pass_starts(gnss_outage, passes)[k]
+            windows = outage_windows(start, gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
+                                     float(log.imu.t[-1]))
+            log, held_back = remove_gps(log, windows)
+        if log.gps is None or not len(log.gps.t):
+            if any(n != "ins" for n in names):
+                raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}"
+                                 "; only -e ins can run")
+        first = init is None
+        init = initial_state(log, cfg, init_method)
+        if first:
+            shown = full_log if passes > 1 else log
+            report.line(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
+                        f"{0 if shown.gps is None else len(shown.gps.t)} GPS fixes"
+                        f"{', truth' if log.truth is not None else ''})")
+            report.line(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
+                        f"init: {init.method} ({init.note})")
+        if passes > 1:
+            report.line(f"pass {k + 1} of {passes}: {len(windows)} outages of {gnss_outage[1]:g} s every "
+                        f"{gnss_outage[2]:g} s from {windows[0][0] if windows else start:g} s, "
+                        f"{log.meta.get('gnss_outage', {}).get('removed_fixes', 0)} fixes removed")
+        _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs,
+                  summaries, pooled, state)
+    rec_preload = state["preload"]
+    log = full_log if passes > 1 else log
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "estimators": summaries}
+    if passes > 1:
+        from .metrics import kfgins_table2
+
+        summary["outage_passes"] = {"passes": passes, "starts_s": pass_starts(gnss_outage, passes),
+                                    "length_s": float(gnss_outage[1]), "period_s": float(gnss_outage[2]),
+                                    "pooled": {n: kfgins_table2(rows) for n, rows in pooled.items() if rows}}
     report.summaries(summaries)
+    if passes > 1:
+        report.pooled(summary["outage_passes"])
     if rrd:
         if rec_preload is not None:
             rec_preload.result()
@@ -207,6 +200,75 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
     return summary
 
+
+def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs, summaries,
+              pooled, rrd_state):
+    """The estimators of one outage pass (all of them when there is no --outage-passes): run,
+    statistics, export, cut to the display rate."""
+    from . import estimators as est
+    from . import metrics
+    from .estimators.ekf import jit_compiled_here
+
+    rrd, export_dir, export_format, force = job.rrd, job.export_dir, job.export_format, job.force
+    max_plot_rate = job.max_plot_rate
+    last = k == passes - 1
+    for n in names:
+        name = n if passes == 1 else f"{n}.pass{k + 1}"
+        if rrd and last and n == names[-1] and not jit_compiled_here():
+            # import Rerun beside the last estimator (its kernel releases the GIL); 1 h, 4 interleaved
+            # triples: 12.4-13.1 s against 13.1-14.2 s without, peak +50-70 MB (the observer's
+            # inputs are resident then). Not after a compile in this run, where LLVM already holds
+            # ~150 MB: then only beside the last statistics (no memory cost, 0.1-0.3 s gained).
+            rrd_state["preload"] = _InBackground(_preload_recording)
+        t1 = time.monotonic()
+        res = est.get(n)(log, cfg, init, name, progress=report.progress(name))
+        if rrd and last and n == names[-1] and rrd_state["preload"] is None:
+            rrd_state["preload"] = _InBackground(_preload_recording)
+        res.meta["wall_time_s"] = time.monotonic() - t1
+        timing["estimators_s"] += res.meta["wall_time_s"]
+        t1 = time.monotonic()
+        es = metrics.error_series(res, log.truth) if log.truth is not None else None
+        if not export_dir:
+            # the attitude block of P is only read by the error series (its Euler sigma) and the
+            # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
+            res.cov_att = None
+        s = metrics.summarize(res, es)
+        s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
+        if windows:
+            if log.truth is not None:
+                ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
+            elif held_back is not None and len(held_back.t):
+                ref = (held_back.t, held_back.lat, held_back.lon, held_back.h)
+            else:
+                ref = None
+            if ref is not None:
+                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es)
+                s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
+                pooled[n] += s["outages"]["windows"]
+        if passes > 1:
+            s["pass"] = k + 1
+        summaries.append(s)
+        timing["statistics_s"] += time.monotonic() - t1
+        if export_dir:
+            from .export import export_result
+
+            t1 = time.monotonic()
+            for p in export_result(res, log, export_dir, export_format, force=force):
+                report.line(f"wrote {p}")
+            timing["export_s"] += time.monotonic() - t1
+        # statistics done (full rate): keep only what the recording shows, so that memory holds
+        # one estimator's full-rate error series at a time
+        if rrd:
+            from .recording import decimate_errors, decimate_result
+
+            t1 = time.monotonic()
+            if es is not None:
+                errs[name] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
+            res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
+            results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
+            timing["display_s"] += time.monotonic() - t1
+        del es, res
+        heap.trim()
 
 
 def _preload_modules(names):
