@@ -13,14 +13,17 @@ _WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
          "print(p.returncode, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
 
-def run_insgps(args, env=None, cwd=None):
+def run_insgps(args, env=None, cwd=None, stderr=False):
     """env: extra environment variables for the command (e.g. NUMBA_CACHE_DIR for a cold JIT cache);
-    cwd: folder to run in (``python -m`` then imports insgps_cli from there first)."""
+    cwd: folder to run in (``python -m`` then imports insgps_cli from there first); stderr: also
+    return what the command wrote on stderr."""
     p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
                        capture_output=True, text=True, env={**os.environ, **(env or {})}, cwd=cwd)
     rc, wall, peak = p.stdout.split()
     if int(rc):
         sys.exit(f"failed: insgps {' '.join(args)}\n{p.stderr}")
+    if stderr:
+        return float(wall), int(peak) / 1024.0, p.stderr
     return float(wall), int(peak) / 1024.0
 
 

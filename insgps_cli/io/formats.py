@@ -1,8 +1,15 @@
-"""Machine-readable format specs, loaded at run time from ``<repo>/formats``.
+"""Machine-readable format specs, loaded at run time as package data of ``insgps_cli.formats``.
 
-The specs live at the repository root (``formats/``) next to the ``insgps_cli`` package; with the
-editable install (``pip install -e .``) ``Path(__file__).resolve().parents[2] / "formats"`` is that
-folder. ``INSGPS_FORMATS_DIR`` overrides the location (e.g. for a non-editable install).
+The specs live in the repository's top-level ``formats/`` folder, where the README and the docs point;
+``pyproject.toml`` maps that folder to the subpackage ``insgps_cli.formats`` (``package-dir``), so a
+wheel, ``pip install .`` and the editable install all carry it and :func:`formats_dir` finds it through
+:mod:`importlib.resources`. ``INSGPS_FORMATS_DIR`` overrides the location.
+
+One case has no ``insgps_cli.formats``: a source checkout imported directly (``python -m pytest`` or
+``python -m insgps_cli.cli`` inside a checkout that is not installed editable puts the checkout's
+``insgps_cli`` first, and its subpackages are searched only there); then the checkout's own
+``formats/`` is used. tests/test_package.py builds the wheel and checks that it ships every file
+loaded here.
 """
 
 from __future__ import annotations
@@ -10,7 +17,11 @@ from __future__ import annotations
 import json
 import os
 from functools import lru_cache
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
+
+PACKAGE = "insgps_cli.formats"
 
 #: ROS 2 schema name -> path of its concatenated msgdef (rosbag2 layout) below ``formats/ros2``.
 ROS2_MSGDEFS = {
@@ -24,13 +35,44 @@ ROS2_MSGDEFS = {
 }
 
 
-def formats_dir() -> Path:
-    """The folder holding the format specs (``<repo>/formats``)."""
+#: JSON Schemas below ``formats/jsonschema`` written into MCAP schema records / used by the readers
+JSON_SCHEMAS = ("foxglove.LocationFix", "insgps.CsvMeta", "insgps.Truth")
+
+#: column specs below ``formats/csv`` (``export`` is the solution export, :mod:`insgps_cli.export`)
+CSV_SPECS = ("imu", "gps", "mag", "truth", "export")
+
+
+def resource_files() -> list[str]:
+    """Every file below ``formats/`` that the code loads at run time (relative POSIX paths)."""
+    return ([f"ros2/{v}" for v in ROS2_MSGDEFS.values()] + [f"jsonschema/{n}.json" for n in JSON_SCHEMAS]
+            + [f"csv/{k}.json" for k in CSV_SPECS])
+
+
+@lru_cache(maxsize=1)
+def _package_root() -> Traversable | None:
+    try:
+        return resources.files(PACKAGE)
+    except ModuleNotFoundError:
+        return None
+
+
+def formats_dir() -> Traversable:
+    """The folder holding the format specs: the package data ``insgps_cli.formats`` (a
+    :class:`~importlib.abc.Traversable`: ``/``, ``read_text``, ``read_bytes``, ``is_file``)."""
     env = os.environ.get("INSGPS_FORMATS_DIR")
-    d = Path(env) if env else Path(__file__).resolve().parents[2] / "formats"
-    if not d.is_dir():
-        raise FileNotFoundError(f"insgps format specs not found at {d} (set INSGPS_FORMATS_DIR)")
-    return d
+    if env:
+        d = Path(env)
+        if not d.is_dir():
+            raise FileNotFoundError(f"INSGPS_FORMATS_DIR={env}: no such folder")
+        return d
+    root = _package_root()
+    if root is not None:
+        return root
+    checkout = Path(__file__).resolve().parents[2] / "formats"     # a source checkout, not installed
+    if (checkout / "__init__.py").is_file():
+        return checkout
+    raise FileNotFoundError(f"insgps format specs not found: no package {PACKAGE} (a broken install? "
+                            "reinstall insgps) and no source checkout's formats/ beside the package")
 
 
 @lru_cache(maxsize=None)
@@ -65,14 +107,12 @@ def csv_columns(kind: str) -> list[dict]:
 def json_default(o):
     """``json.dumps(default=...)`` for the metadata we write: numpy arrays and scalars, tuples, paths."""
     import numpy as np
-    from pathlib import Path as _P
-
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, (set, tuple)):
         return list(o)
-    if isinstance(o, _P):
+    if isinstance(o, Path):
         return str(o)
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
