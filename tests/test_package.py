@@ -27,6 +27,11 @@ def _tree_files(d: Path) -> set[str]:
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
     """The wheel built (without network: the test extras carry setuptools) from a copy of the sources."""
+    from importlib.metadata import version
+
+    have = version("setuptools")
+    if int(have.split(".")[0]) < 77:
+        pytest.skip(f"setuptools {have} here, the build needs >= 77: reinstall the test extras (pip install -e '.[test]')")
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"
     src.mkdir()
