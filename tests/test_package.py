@@ -49,9 +49,11 @@ def wheel(tmp_path_factory):
 def test_wheel_ships_every_module_and_format_file(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     code = {f"insgps_cli/{f}" for f in _tree_files(ROOT / "insgps_cli")}
-    assert not code - names, f"modules missing from the wheel (pyproject.toml packages): {sorted(code - names)}"
+    missing = sorted(code - names)
+    assert not missing, f"modules missing from the wheel (pyproject.toml packages): {missing}"
     specs = {f"insgps_cli/formats/{f}" for f in _tree_files(ROOT / "formats")}
-    assert not specs - names, f"formats/ files missing from the wheel (package-data): {sorted(specs - names)}"
+    missing = sorted(specs - names)
+    assert not missing, f"formats/ files missing from the wheel (package-data): {missing}"
     loaded = {f"insgps_cli/formats/{f}" for f in F.resource_files()}
     assert loaded <= specs                      # the list of loaded files names files that exist
     assert any(n.endswith("entry_points.txt") for n in names)
