@@ -226,6 +226,20 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             rrd_state["preload"] = _InBackground(_preload_recording)
         res.meta["wall_time_s"] = time.monotonic() - t1
         timing["estimators_s"] += res.meta["wall_time_s"]
+        # a two-pass estimator's forward pass (ekf-rts): recorded beside it (cut to the display rate
+        # first, so that one full-rate error series is held at a time), else dropped
+        fwd, res.forward, fwd_shown = res.forward, None, None
+        if fwd is not None and rrd:
+            from .recording import decimate_errors, decimate_result
+
+            t1 = time.monotonic()
+            if log.truth is not None:
+                errs[fwd.name] = decimate_errors(metrics.error_series(fwd, log.truth),
+                                                 None if max_plot_rate == 0 else max_plot_rate)
+            fwd.sigma = fwd.cov_att = fwd.p_update = fwd.p_update_t = None
+            fwd_shown = decimate_result(fwd, None if max_plot_rate == 0 else max_plot_rate)
+            timing["display_s"] += time.monotonic() - t1
+        del fwd
         t1 = time.monotonic()
         es = metrics.error_series(res, log.truth) if log.truth is not None else None
         if not export_dir:
@@ -265,7 +279,11 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             if es is not None:
                 errs[name] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
             res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
+            if fwd_shown is not None:
+                res.innovations = None   # the forward pass's, shown with it
             results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
+            if fwd_shown is not None:
+                results.append(fwd_shown)
             timing["display_s"] += time.monotonic() - t1
         del es, res
         heap.trim()
@@ -279,6 +297,8 @@ def _preload_modules(names):
     mods = ["insgps_cli.estimators.init", "insgps_cli.metrics", "insgps_cli._metrics_kernel"]
     if any(n.startswith("ekf") or n == "ins" for n in names):
         mods += ["insgps_cli.estimators.ekf", "insgps_cli.estimators._ekf_kernel"]
+    if "ekf-rts" in names:
+        mods += ["insgps_cli.estimators.rts", "insgps_cli.estimators._rts_kernel"]
     if "ogg" in names:
         mods += ["insgps_cli.estimators.ogg", "insgps_cli.estimators._ogg_kernel"]
     # not rerun: imported here it stays resident through the estimators, where the peak memory is

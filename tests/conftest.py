@@ -29,7 +29,7 @@ def _warm_jit_cache():
                    mag_spec=None, seed=0)
     cfg = config.to_si(config.resolve(None, {}, None, physical_tuning(log.meta, log.imu))[0])
     init = initial_state(log, cfg, "truth")
-    for name in ("ekf-closed", "ekf-open", "ins"):
+    for name in ("ekf-closed", "ekf-open", "ins", "ekf-rts"):
         get(name)(log, cfg, init, name)
     # and the observer's kernel (it needs a magnetometer)
     log = generate(scenario("circle", duration=3.0), imu_rate=50, imu_spec=sensors.get_preset("tactical"),

@@ -21,6 +21,17 @@ register("ekf-closed", _ekf("closed"), "15-state error-state EKF, closed loop (e
 register("ekf-open", _ekf("open"), "15-state error-state EKF, open loop (INS uncorrected, output = INS - dx)")
 
 
+def _rts(log, cfg, init, name, progress=None):
+    from .rts import run_rts
+
+    return run_rts(log, cfg, init, name, progress=progress)
+
+
+register("ekf-rts", _rts, "Rauch-Tung-Striebel fixed-interval smoother over ekf-closed (a backward pass over what "
+         "the forward pass stored): every epoch uses the fixes before and after it; recorded beside its forward pass "
+         "(docs/rts.md)")
+
+
 def _ogg(log, cfg, init, name, progress=None):
     from .ogg import run_ogg
 

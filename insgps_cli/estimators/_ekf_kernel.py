@@ -443,8 +443,8 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx):
     """One fix (error_model.gps_model + the update of ekf.run_filter). Work arrays: H (6,15),
     W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped).
-    ``store`` (for the RTS smoother): an accepted fix's prior P (after any gate-recovery inflation) into
-    r_pm[j] and its correction dx (before the reset) into r_dx[j]."""
+    ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
+    (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P (ekf.run_filter)."""
     lat, lon, h, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
     c = quat_to_dcm(s[6], s[7], s[8], s[9])
     wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
@@ -537,6 +537,8 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 and _consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
             break
         forced = True
+        if store:     # a smoother's forward pass: no inflation (ekf.run_filter)
+            break
         # attitude rows/columns scaled by sqrt(NIS/gate) (a congruence), then the measured states
         sq = math.sqrt(nis / gate[m])
         for a in range(15):

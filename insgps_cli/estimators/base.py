@@ -71,6 +71,8 @@ class Result:
     # "r2_hat": (N, 3), "q_tilde": (N, 4)}; None for estimators that have none
     extra: dict[str, np.ndarray] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    # a two-pass estimator's forward pass (e.g. ekf-rts's closed-loop EKF), recorded beside it
+    forward: "Result | None" = None
 
 
 Runner = Callable[..., Result]

@@ -49,7 +49,7 @@ def use_jit() -> bool:
 
 
 #: the modules of the compiled kernels (their numba dispatchers count cache misses)
-KERNEL_MODULES = ("insgps_cli.estimators._ekf_kernel", "insgps_cli.estimators._ogg_kernel",
+KERNEL_MODULES = ("insgps_cli.estimators._ekf_kernel", "insgps_cli.estimators._rts_kernel", "insgps_cli.estimators._ogg_kernel",
                   "insgps_cli._metrics_kernel")
 
 
@@ -72,9 +72,11 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     ``store`` (closed loop, for the RTS smoother of :mod:`.rts`): a dict with ``ck_every`` (> 0) and
     ``alloc(shape)`` (returns a float64 array, in memory or in a temporary file); receives ``ck_p``
     (N // ck_every + 1, 15, 15) = P every ck_every epochs, ``r_pm`` (M, 15, 15) and ``r_dx`` (M, 15) =
-    each accepted fix's prior P (after any gate-recovery inflation) and correction dx (M = fixes after
-    the init time), the per-fix arrays of the run (``p_upd``, ``p_upd_t``, ``ok``) and the inputs
-    (``t``, ``dv``, ``k0``)."""
+    each accepted fix's prior P and correction dx (M = fixes after the init time), the per-fix arrays of
+    the run (``p_upd``, ``p_upd_t``, ``ok``) and the inputs (``t``, ``dv``, ``k0``). With ``store`` the
+    gate recovery (gps.gate_reset_after) uses the fix with its prior P instead of inflating P first:
+    the attitude congruence is no positive semi-definite process noise, and the smoother's model must
+    be linear-Gaussian (docs/rts.md)."""
     if mode not in MODES:
         raise ValueError(mode)
     if jit is None:
@@ -342,6 +344,10 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
                         and consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
                     break
                 forced = True
+                if ck_every:
+                    # a smoother's forward pass (store): the fix is used with its prior P; the inflation
+                    # below is no process noise of a linear-Gaussian model (docs/rts.md)
+                    break
                 # and the attitude, whose error is what usually drives the INS off: its rows and
                 # columns scaled by sqrt(NIS/gate) (a congruence, P stays positive definite)
                 d = np.ones(15)

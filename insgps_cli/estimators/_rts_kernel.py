@@ -1,0 +1,345 @@
+"""The backward pass of the RTS smoother (private; see :mod:`.rts` and docs/rts.md), compiled with numba.
+
+One function, :func:`smooth`, runs the whole backward pass over what the closed-loop forward pass
+stored: the forward nominal trajectory (its output rows), P every ``L`` epochs (checkpoints), and per
+accepted fix the prior P, the correction dx (before the reset) and the posterior P. Blocks of ``L``
+epochs are processed from the last to the first: P_k is re-propagated forward from the block's
+checkpoint with the forward filter's own F_k, G Q G^T and ``propagate`` (F_k is rebuilt from output
+row k-1 and the IMU increment of step k, exactly as the forward kernel built it), then swept
+backward with the adjoint pair (lambda_k, Lambda_k):
+
+    e_k = P_k lambda_k                 smoothed error of the forward nominal at epoch k
+    P^s_k = P_k + P_k Lambda_k P_k     its covariance
+    at an accepted fix (posterior P+, prior P-, correction dx):
+        e- = e (+) dx                  (SO(3) composition for the attitude, additive otherwise)
+        lambda <- P-^-1 e-,  Lambda <- P-^-1 (P^s - P-) P-^-1
+    one IMU step back (Phi_k = I + F_k dt_k): lambda <- Phi_k^T lambda, Lambda <- Phi_k^T Lambda Phi_k
+
+Only O(L) matrices are held at a time; the work per epoch is about two forward covariance
+propagations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from numba import njit
+
+from ._ekf_kernel import (_cholesky, _chol_solve, _feedback, fill_noise, fill_system_matrix, quat_mul,
+                          quat_to_dcm, rotvec_to_quat)
+from ._ekf_unrolled import propagate
+
+_jit = njit(cache=True, error_model="numpy")
+
+
+@_jit
+def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
+    """F_k and G Q G^T dt_k of the forward step k-1 -> k (closed loop: from output row k-1); returns dt_k."""
+    dt = t[k] - t[k - 1]
+    if not dt > 0:
+        return dt
+    cb = quat_to_dcm(quat[k - 1, 0], quat[k - 1, 1], quat[k - 1, 2], quat[k - 1, 3])
+    d0, d1, d2 = dv[k, 0] - ba[k - 1, 0] * dt, dv[k, 1] - ba[k - 1, 1] * dt, dv[k, 2] - ba[k - 1, 2] * dt
+    fb0, fb1, fb2 = d0 / dt, d1 / dt, d2 / dt
+    fn0 = cb[0] * fb0 + cb[1] * fb1 + cb[2] * fb2
+    fn1 = cb[3] * fb0 + cb[4] * fb1 + cb[5] * fb2
+    fn2 = cb[6] * fb0 + cb[7] * fb1 + cb[8] * fb2
+    fill_system_matrix(F, lat[k - 1], h[k - 1], vel[k - 1, 0], vel[k - 1, 1], vel[k - 1, 2], cb, fn0, fn1, fn2, fa, fg)
+    fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
+    return dt
+
+
+@_jit
+def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all):
+    """F_k and G Q G^T dt_k: from the nominal (:func:`_fill_f`), or given (F_all, Sg_all (N, 15, 15) when
+    len(F_all) > 1: the linear-Gaussian test)."""
+    if len(F_all) > 1:
+        dt = t[k] - t[k - 1]
+        F[:, :] = F_all[k]
+        Sg[:, :] = Sg_all[k]
+        return dt
+    return _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg)
+
+
+@_jit
+def _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp):
+    """lambda <- Phi^T lambda, Lambda <- Phi^T Lambda Phi with Phi = I + F dt, over the non-zeros of F."""
+    for c in range(15):
+        tmp[c] = 0.0
+        for i in range(15):
+            M[i, c] = 0.0
+            N[i, c] = 0.0
+    for j in range(15):
+        for p in range(fptr[j], fptr[j + 1]):
+            c = fcol[p]
+            f = F[j, c]
+            tmp[c] += f * lam[j]
+            for i in range(15):
+                M[i, c] += Lam[i, j] * f          # M = Lambda F
+    for j in range(15):
+        for p in range(fptr[j], fptr[j + 1]):
+            a = fcol[p]
+            f = F[j, a]
+            for b in range(15):
+                N[a, b] += f * M[j, b]            # N = F^T Lambda F
+    dt2 = dt * dt
+    for i in range(15):
+        lam[i] += dt * tmp[i]
+        for k in range(i, 15):
+            v = Lam[i, k] + dt * (M[i, k] + M[k, i]) + dt2 * N[i, k]
+            Lam[i, k] = v
+            Lam[k, i] = v
+
+
+@_jit
+def _smoothed_cov(P, Lam, A, Ps, full):
+    """Ps = P + P Lambda P: in full, or only its diagonal and attitude block (the rest left stale)."""
+    for i in range(15):
+        for c in range(15):
+            acc = 0.0
+            for j in range(15):
+                acc += P[i, j] * Lam[j, c]
+            A[i, c] = acc
+    if full:
+        for i in range(15):
+            for c in range(i, 15):
+                acc = 0.0
+                for j in range(15):
+                    acc += A[i, j] * P[j, c]
+                v = P[i, c] + acc
+                Ps[i, c] = v
+                Ps[c, i] = v
+    else:
+        for i in range(15):
+            acc = 0.0
+            for j in range(15):
+                acc += A[i, j] * P[j, i]
+            Ps[i, i] = P[i, i] + acc
+        for a in range(6, 9):
+            for b in range(6, 9):
+                acc = 0.0
+                for j in range(15):
+                    acc += A[a, j] * P[j, b]
+                Ps[a, b] = P[a, b] + acc
+
+
+@_jit
+def _solve_sym(Pm, d, L, S, v):
+    """v <- Pm^-1 v with the Cholesky factor L of D Pm D (D = diag(d), d = diag(Pm)^-1/2, see _factor)."""
+    for i in range(15):
+        v[i] *= d[i]
+    _chol_solve(L, 15, v)
+    for i in range(15):
+        v[i] *= d[i]
+
+
+@_jit
+def _factor(Pm, d, L, S):
+    """Cholesky of the diagonally scaled prior; False when it is not positive definite."""
+    for i in range(15):
+        if not Pm[i, i] > 0.0:
+            return False
+        d[i] = 1.0 / math.sqrt(Pm[i, i])
+    for i in range(15):
+        for c in range(15):
+            S[i, c] = Pm[i, c] * d[i] * d[c]
+    return _cholesky(S, L, 15)
+
+
+@_jit
+def _rotvec_of(q0, q1, q2, q3):
+    """Log map of a unit quaternion (rotation vector, angle in [0, pi])."""
+    if q0 < 0.0:
+        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+    s = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3)
+    if s < 1e-12:
+        k = 2.0 / q0
+    else:
+        k = 2.0 * math.atan2(s, q0) / s
+    return k * q1, k * q2, k * q3
+
+
+@_jit
+def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
+    """Back through one accepted fix: from (e, Ps) w.r.t. the nominal after its reset to (lambda, Lambda) of
+    its prior. e <- e (+) dx: NED position, velocity and biases add; attitude composes on SO(3) (so3),
+    exp(e-) = exp(e) exp(dx) (the reset was q+ = exp(dx) q-). Returns False if the prior is not PD."""
+    for i in range(15):
+        v[i] = e[i] + dx[i]
+    if so3:
+        qa = rotvec_to_quat(e[6], e[7], e[8])
+        qb = rotvec_to_quat(dx[6], dx[7], dx[8])
+        q = quat_mul(qa[0], qa[1], qa[2], qa[3], qb[0], qb[1], qb[2], qb[3])
+        v[6], v[7], v[8] = _rotvec_of(q[0], q[1], q[2], q[3])
+    if not _factor(Pm, d, L, S):
+        return False
+    _solve_sym(Pm, d, L, S, v)
+    for i in range(15):
+        lam[i] = v[i]
+    # X = Pm^-1 (Ps - Pm), then Lambda = Pm^-1 X^T (symmetric: both factors are)
+    for c in range(15):
+        for i in range(15):
+            v[i] = Ps[i, c] - Pm[i, c]
+        _solve_sym(Pm, d, L, S, v)
+        for i in range(15):
+            X[i, c] = v[i]
+    for c in range(15):
+        for i in range(15):
+            v[i] = X[c, i]
+        _solve_sym(Pm, d, L, S, v)
+        for i in range(15):
+            Lam[i, c] = v[i]
+    for i in range(15):
+        for c in range(i + 1, 15):
+            w = 0.5 * (Lam[i, c] + Lam[c, i])
+            Lam[i, c] = w
+            Lam[c, i] = w
+    return True
+
+
+@_jit
+def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, qbg, fa, fg, trap, fptr, fcol,
+           ev_k, ev_j, p_upd, r_pm, r_dx, pk_k,
+           s_lat, s_lon, s_h, s_vel, s_quat, s_ba, s_bg, s_sig, s_catt, s_pk, ratio_max, Pbuf, Fbuf, dtbuf,
+           F_all, Sg_all, s_err):
+    """The backward pass (see the module docstring). Forward rows lat .. sig (N, ...); events = accepted fixes
+    (ev_k epoch, ev_j fix index into p_upd / r_pm / r_dx), ascending; pk_k: ascending epochs whose full smoothed
+    P goes to s_pk. Outputs s_* (N, ...); ratio_max (15,) = max over epochs of smoothed / forward sigma.
+    Pbuf, Fbuf (L, 15, 15), dtbuf (L,) are work arrays. The linear-Gaussian test gives F_all, Sg_all (N, 15, 15)
+    (else (1, 15, 15) dummies: F from the nominal) and s_err (N, 15) for e_k itself (else (1, 15)); the attitude
+    then composes additively. Returns -1, or the fix index whose prior P was not positive definite."""
+    linear = len(F_all) > 1
+    want_err = len(s_err) > 1
+    n = len(t)
+    lam = np.zeros(15)
+    Lam = np.zeros((15, 15))
+    F = np.zeros((15, 15))
+    Sg = np.zeros((15, 15))
+    A = np.zeros((15, 15))
+    M = np.zeros((15, 15))
+    N = np.zeros((15, 15))
+    Ps = np.zeros((15, 15))
+    X = np.zeros((15, 15))
+    Lc = np.zeros((15, 15))
+    Sc = np.zeros((15, 15))
+    d = np.zeros(15)
+    v = np.zeros(15)
+    e = np.zeros(15)
+    e2 = np.zeros(15)
+    tmp = np.zeros(15)
+    st = np.empty(10)
+    b3a = np.empty(3)
+    b3g = np.empty(3)
+    for i in range(15):
+        ratio_max[i] = 0.0
+    ie = len(ev_k) - 1           # last event not yet passed (backward)
+    ip = len(pk_k) - 1
+    nb = (n - 1) // L_ck + 1
+    for b in range(nb - 1, -1, -1):
+        k0 = b * L_ck
+        k1 = min(n, k0 + L_ck)
+        # --- forward: P_k of the block from its checkpoint (the forward filter's own arithmetic)
+        Pbuf[0, :, :] = ck_p[b]
+        je = ie
+        while je >= 0 and ev_k[je] > k1 - 1:
+            je -= 1
+        # first event of the block at or after epoch k0 + 1
+        jf = je
+        while jf >= 0 and ev_k[jf] > k0:
+            jf -= 1
+        jf += 1
+        for k in range(k0 + 1, k1):
+            r = k - k0
+            dt = _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
+            dtbuf[r] = dt
+            for a in range(15):
+                for c in range(15):
+                    Pbuf[r, a, c] = Pbuf[r - 1, a, c]
+            if not dt > 0:
+                continue
+            for a in range(15):
+                for c in range(15):
+                    Fbuf[r, a, c] = F[a, c]
+            propagate(Pbuf[r], F, dt, Sg, trap)
+            # the posterior of the last accepted fix at this epoch replaces the prediction
+            last = -1
+            while jf <= je and ev_k[jf] == k:
+                last = ev_j[jf]
+                jf += 1
+            if last >= 0:
+                Pbuf[r, :, :] = p_upd[last]
+        # --- backward sweep over the block
+        for k in range(k1 - 1, k0 - 1, -1):
+            r = k - k0
+            P = Pbuf[r]
+            has_ev = ie >= 0 and ev_k[ie] == k
+            want = ip >= 0 and pk_k[ip] == k
+            for i in range(15):
+                acc = 0.0
+                for c in range(15):
+                    acc += P[i, c] * lam[c]
+                e[i] = acc
+            _smoothed_cov(P, Lam, A, Ps, has_ev or want)
+            if want:
+                s_pk[ip, :, :] = Ps
+                ip -= 1
+            if want_err:
+                for i in range(15):
+                    s_err[k, i] = e[i]
+            # the smoothed state: the forward nominal of row k corrected by e (the closed-loop reset)
+            st[0], st[1], st[2] = lat[k], lon[k], h[k]
+            for i in range(3):
+                st[3 + i] = vel[k, i]
+                b3a[i] = ba[k, i]
+                b3g[i] = bg[k, i]
+            for i in range(4):
+                st[6 + i] = quat[k, i]
+            for i in range(15):
+                e2[i] = e[i]
+            _feedback(st, b3a, b3g, e2)
+            s_lat[k], s_lon[k], s_h[k] = st[0], st[1], st[2]
+            for i in range(3):
+                s_vel[k, i] = st[3 + i]
+                s_ba[k, i] = b3a[i]
+                s_bg[k, i] = b3g[i]
+            for i in range(4):
+                s_quat[k, i] = st[6 + i]
+            for i in range(15):
+                sv = math.sqrt(max(Ps[i, i], 0.0))
+                s_sig[k, i] = sv
+                if sig[k, i] > 0.0:
+                    q = sv / sig[k, i]
+                    if q > ratio_max[i]:
+                        ratio_max[i] = q
+            for a in range(3):
+                for c in range(3):
+                    s_catt[k, a, c] = Ps[6 + a, 6 + c]
+            # back through the accepted fixes of this epoch, last first
+            first = True
+            while ie >= 0 and ev_k[ie] == k:
+                j = ev_j[ie]
+                if not first:     # (e, Ps) w.r.t. the nominal after this fix: from its posterior
+                    Pp = p_upd[j]
+                    for i in range(15):
+                        acc = 0.0
+                        for c in range(15):
+                            acc += Pp[i, c] * lam[c]
+                        e[i] = acc
+                    _smoothed_cov(Pp, Lam, A, Ps, True)
+                if not _through_fix(lam, Lam, r_pm[j], r_dx[j], e, Ps, d, Lc, Sc, X, v, not linear):
+                    return j
+                first = False
+                ie -= 1
+            # one IMU step back
+            if k >= 1:
+                if k > k0:
+                    dt = dtbuf[r]
+                    if dt > 0:
+                        _step_back(lam, Lam, Fbuf[r], dt, fptr, fcol, M, N, tmp)
+                else:
+                    dt = _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
+                    if dt > 0:
+                        _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp)
+    return -1
