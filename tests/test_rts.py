@@ -183,7 +183,7 @@ def test_smoother_on_generated_circle(circle_run):
     ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
     d_f = metrics.outage_drift(fwd, windows, *ref)
     d_s = metrics.outage_drift(sm, windows, *ref)
-    assert d_s["rms_max_3d"] < d_f["rms_max_3d"] / 3
+    assert d_s["kfgins_table2"]["rms_max_3d_norm_m"] < d_f["kfgins_table2"]["rms_max_3d_norm_m"] / 3
     # the smoothed error lies within its smoothed sigma (not just smaller): RMS(err / sigma) near 1
     es = metrics.error_series(sm, log.truth)
     z = es.pos / es.sigma_pos
