@@ -303,14 +303,30 @@ def parse_yaml(path) -> dict:
     return out
 
 
-def _resolve(yaml_path: Path, rel: str) -> Path:
+def resolve_path(yaml_path: Path, key: str, rel: str) -> tuple[Path, str]:
+    """(file, how it was found) of the YAML's ``key: rel``. Relative paths are the YAML's folder's:
+    1. YAML folder / path; 2. the file name beside the YAML (a dataset copied flat with its YAML:
+    ``./dataset/IMU.txt`` next to it); 3. the YAML's parent / path (KF-GINS's repository: the YAML
+    in ``dataset/`` or ``config/``, paths from the repository root); 4. the current folder / path,
+    which is what KF-GINS itself reads, tried last and only when the file is there. None found: a
+    one-line LogError naming the key, the path and the places looked in."""
     p = Path(rel)
     if p.is_absolute():
-        return p
-    for base in (yaml_path.parent, yaml_path.parent.parent, Path.cwd()):
-        if (base / p).exists():
-            return base / p
-    return yaml_path.parent / p
+        if p.is_file():
+            return p, "absolute path"
+        raise LogError(yaml_path, key, f"'{rel}': no such file")
+    here = yaml_path.parent
+    tries = [(here / p, "relative to the YAML's folder"), (here / p.name, "the file of that name beside the YAML"),
+             (here.parent / p, "relative to the YAML's parent folder (KF-GINS's repository layout)"),
+             (Path.cwd() / p, "relative to the current folder (as KF-GINS reads it)")]
+    seen = []
+    for cand, how in tries:
+        if cand in seen:
+            continue
+        seen.append(cand)
+        if cand.is_file():
+            return cand, how
+    raise LogError(yaml_path, key, f"'{rel}': no such file (looked for {', '.join(str(c) for c in seen)})")
 
 
 def is_yaml(path: Path) -> bool:
@@ -323,13 +339,21 @@ def is_yaml(path: Path) -> bool:
     return re.search(r"^imupath\s*:", text, re.M) is not None and re.search(r"^gnsspath\s*:", text, re.M) is not None
 
 
+def folder_yamls(folder: Path) -> list[Path]:
+    """The KF-GINS configuration YAMLs (top-level imupath and gnsspath) in ``folder``."""
+    try:
+        return sorted(p for p in folder.iterdir() if p.is_file() and is_yaml(p))
+    except OSError:
+        return []
+
+
 def sniff(path: Path) -> bool:
     if is_yaml(path):
         return True
     if not path.is_dir() or (path / "imu.csv").is_file():
         return False
     found, _s = _candidates(path)
-    return bool(found["imu"]) and bool(found["gnss"])
+    return (bool(found["imu"]) and bool(found["gnss"])) or bool(folder_yamls(path))
 
 
 def read(path, **_options) -> Log:
@@ -340,6 +364,25 @@ def read(path, **_options) -> Log:
     warnings, streams, meta = [], [], {"format": "kfgins", "source": str(path)}
     lever = None
     t_window = None
+    if path.is_dir():
+        # a folder with its KF-GINS YAML is read through the YAML (its files, lever arm, interval)
+        yamls = folder_yamls(path)
+        if len(yamls) > 1:
+            raise LogError(path, None, f"several KF-GINS YAML files: {', '.join(p.name for p in yamls)}; "
+                           "give the one to use as LOG")
+        if yamls:
+            try:
+                y = parse_yaml(yamls[0])
+                for k in ("imupath", "gnsspath"):
+                    if isinstance(y.get(k), str):
+                        resolve_path(yamls[0], k, y[k])
+                path = yamls[0]
+            except LogError as e:
+                found, _s = _candidates(path)
+                if not (found["imu"] and found["gnss"]):
+                    raise
+                # the YAML points elsewhere, but the folder holds a dataset: read that, and say so
+                warnings.append(f"{e}; the folder's IMU and GNSS files are found by content instead")
     if path.is_file():
         if not is_yaml(path):
             raise LogError(path, None, "not a KF-GINS YAML (needs imupath and gnsspath) nor a dataset folder")
@@ -347,10 +390,9 @@ def read(path, **_options) -> Log:
         for k in ("imupath", "gnsspath"):
             if not isinstance(y.get(k), str):
                 raise LogError(path, k, "must be a file path")
-        imu_p, gnss_p = _resolve(path, y["imupath"]), _resolve(path, y["gnsspath"])
-        for k, p in (("imupath", imu_p), ("gnsspath", gnss_p)):
-            if not p.is_file():
-                raise LogError(path, k, f"{p}: no such file")
+        (imu_p, imu_how), (gnss_p, gnss_how) = (resolve_path(path, k, y[k]) for k in ("imupath", "gnsspath"))
+        for k, p, how in (("imupath", imu_p, imu_how), ("gnsspath", gnss_p, gnss_how)):
+            conversions.append(f"KF-GINS YAML: {k} '{y[k]}' -> {p} ({how})")
         if "antlever" in y:
             if not (isinstance(y["antlever"], list) and len(y["antlever"]) == 3):
                 raise LogError(path, "antlever", "must be [forward, right, down] in m")
