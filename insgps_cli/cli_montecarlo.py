@@ -224,6 +224,8 @@ def print_campaign(summary):
                        f"outage's max |error|): horizontal {t2['horizontal_m']:.3f} m, height {t2['height_m']:.3f} m, "
                        f"3D {t2['3d_m']:.3f} m; roll {t2['roll_deg']:.4f}, pitch {t2['pitch_deg']:.4f}, "
                        f"yaw {t2['yaw_deg']:.4f} deg")
+        if s.get("sigma_ratio_max") is not None:
+            click.echo(f"   smoothed σ / forward σ: at most {s['sigma_ratio_max']:.6f} (every epoch, state and run)")
         click.echo(f"   verdict: {s['verdict']}: {s['verdict_reason']}")
     if summary["failed"]:
         click.echo("")

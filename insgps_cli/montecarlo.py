@@ -247,6 +247,8 @@ def _run_estimator(spec, name, log, cfg, init, t_grid):
     windows = outage_windows_of(spec)
     if windows:
         out["outages"] = metrics.window_drift(es.t, es.pos, windows, es.att)
+    if "sigma_ratio_max" in res.meta:      # a smoother: its sigma against its forward pass's, max over epochs
+        out["sigma_ratio_max"] = float(max(res.meta["sigma_ratio_max"]))
     return out
 
 
@@ -596,6 +598,9 @@ def aggregate(spec: CampaignSpec, results: list[dict], keep_runs: int = 5) -> tu
                 ser["nis"] = (t[keep], *arr)
             s["fixes"] = {k: int(sum(e["fixes"][k] for e in items)) for k in ("available", "used", "rejected")}
         s["verdict"], s["verdict_reason"] = verdict(nees_stats.get("total"), nis_st)
+        if all("sigma_ratio_max" in e for e in items):
+            # smoothed sigma / forward sigma, the largest over every epoch, state and run (<= 1 expected)
+            s["sigma_ratio_max"] = max(e["sigma_ratio_max"] for e in items)
         s["blocks"] = {b: _side(st) for b, st in nees_stats.items()}
         # --- RMS over runs against the mean sigma, per component, on the grid
         err = np.stack([e["err"] for e in items])      # (R, G, 15)
