@@ -1,6 +1,7 @@
 """Regenerate the golden fixtures on purpose: python tests/make_goldens.py
 
-1. generate each fixture log with our own command (seeded, so the bytes are reproducible);
+1. generate each fixture log with our own command (seeded, so the values are reproducible:
+   tests/test_golden.py compares a regenerated log value by value, to the last bits);
 2. replay it and store the summary JSON and a decimated set of decoded recording series.
 Review `git diff fixtures/` before committing.
 """

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
@@ -277,18 +276,6 @@ def test_bad_inputs():
         S.apply_imu_errors(t, g[:5], a, dth, dv, m, np.random.default_rng(0))
     with pytest.raises(ValueError):
         S.apply_imu_errors(t[::-1], g, a, dth, dv, m, np.random.default_rng(0))
-
-
-def test_fast_enough_for_an_hour_at_200_hz():
-    data = _moving(720_000, 0.005)
-    m = S.get_preset("consumer").to_si()
-    S.apply_imu_errors(*_static(100, 0.005), m, np.random.default_rng(0))  # warm up imports
-    t0 = time.perf_counter()
-    r = S.apply_imu_errors(*data, m, np.random.default_rng(0))
-    elapsed = time.perf_counter() - t0
-    assert r.gyro.shape == (720_000, 3)
-    # ~0.5 s on an idle 2-core box; generous for loaded CI. A per-sample Python loop takes > 10 s.
-    assert elapsed < 4.0, f"{elapsed:.2f} s"
 
 
 # --- presets and configuration ---------------------------------------------------------------

@@ -1,6 +1,11 @@
 """The Rerun viewer itself opens our recordings and renders every view name (headless, software
 rendering). The headless viewer panics on a glyph its font lacks: "⊗" in the observer tab's
-title did that, with every recording that had the attitude observer."""
+title did that, with every recording that had the attitude observer.
+
+It needs a Vulkan adapter (a GPU, or Mesa's software lavapipe: ``apt-get install mesa-vulkan-drivers``
+on Debian/Ubuntu; .ci/run installs it where it can). Without one the viewer panics with "Failed to get
+render context" (at start or when the recording opens); that one condition skips the test, any other
+exit of the viewer fails it."""
 
 from __future__ import annotations
 
@@ -11,20 +16,34 @@ import pytest
 
 from insgps_cli import viewer_shot as V
 
+NO_RENDER_CONTEXT = "Failed to get render context"
+SKIP_REASON = ("no Vulkan adapter for the headless Rerun viewer (it panicked: 'Failed to get render context'); "
+               "install a GPU driver or Mesa's software Vulkan (Debian/Ubuntu: apt-get install mesa-vulkan-drivers)")
 
-def _viewer():
+
+def _died(proc, err_file) -> str:
+    """The viewer's stderr after it exited; skips when it exited for want of a render context."""
+    err = err_file.read_text(errors="replace")
+    if NO_RENDER_CONTEXT in err:
+        pytest.skip(SKIP_REASON)
+    return err
+
+
+def _viewer(err_file):
     try:
         exe = V._rerun_binary()
         from rerun.experimental import ViewerClient
     except (ImportError, FileNotFoundError) as e:
         pytest.skip(f"no rerun viewer: {e}")
     port = V._free_port()
-    proc = subprocess.Popen([exe, "--headless", "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen",
-                             "--window-size", "1600x900"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 60
+    with open(err_file, "wb") as err:
+        proc = subprocess.Popen([exe, "--headless", "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen",
+                                 "--window-size", "1600x900"], stdout=subprocess.DEVNULL, stderr=err)
+    deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            pytest.skip("the headless viewer does not start here (no software Vulkan?)")
+            err = _died(proc, err_file)
+            pytest.fail(f"the headless viewer exited with {proc.returncode} at start: {err[-2000:]}")
         try:
             c = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
             c.get_state()
@@ -32,7 +51,8 @@ def _viewer():
         except Exception:  # noqa: BLE001 - not up yet
             time.sleep(0.5)
     proc.kill()
-    pytest.skip("the headless viewer did not come up in 60 s")
+    proc.wait()
+    pytest.fail(f"the headless viewer did not come up in 120 s: {err_file.read_text(errors='replace')[-2000:]}")
 
 
 def test_viewer_opens_a_recording_with_every_estimator(tmp_path):
@@ -46,16 +66,17 @@ def test_viewer_opens_a_recording_with_every_estimator(tmp_path):
     res = r.invoke(main, ["replay", str(log), "-e", "ins", "-e", "ekf-closed", "-e", "ekf-open", "-e", "ogg",
                           "-o", str(rrd)])
     assert res.exit_code == 0, res.output
-    proc, client = _viewer()
+    err_file = tmp_path / "viewer.stderr"
+    proc, client = _viewer(err_file)
     try:
         try:
             client.open(str(rrd))
             time.sleep(5.0)               # the blueprint panel lists every view name at once
         except ConnectionError:
             time.sleep(1.0)               # the viewer went away: its stderr says why
-        alive = proc.poll() is None
-        err = "" if alive else proc.stderr.read().decode(errors="replace")
-        assert alive, [ln for ln in err.splitlines() if "panicked" in ln] or err[-2000:]
+        if proc.poll() is not None:
+            err = _died(proc, err_file)
+            pytest.fail("; ".join(ln for ln in err.splitlines() if "panicked" in ln) or err[-2000:])
     finally:
         proc.kill()
         proc.wait()
