@@ -365,9 +365,18 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                     mechanization=mechanization,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
                     read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
+    from .estimators.ekf import on_first_compile
+
+    on_first_compile(lambda: click.echo(COMPILE_NOTICE, err=True))
     summary = run_replay(job, _EchoReport())
     if summary is not None and summary_json:
         write_summary_json(summary_json, summary)
+
+
+#: said once on stderr when a replay compiles the numba kernels (a cache miss: first run after an
+#: install or a change; bench/bench_coldstart.py measures that run against a warm one)
+COMPILE_NOTICE = ("insgps: compiling the numba kernels for this machine (first run after an install or an "
+                  "update; cached for later runs)")
 
 
 class _EchoReport:

@@ -65,6 +65,32 @@ def jit_compiled_here() -> bool:
     return False
 
 
+def on_first_compile(callback) -> None:
+    """Call ``callback()`` once in this process, when numba starts to compile a function: numba fires
+    its ``numba:compile`` event only after the lookup in its cache missed (a fresh install, a changed
+    kernel, another machine), never for a kernel loaded from the cache. Does nothing without numba."""
+    if not use_jit():
+        return
+    import threading
+
+    from numba.core import event
+
+    lock, fired = threading.Lock(), []
+
+    class _First(event.Listener):
+        def on_start(self, ev):
+            with lock:
+                if fired:
+                    return
+                fired.append(True)
+            callback()
+
+        def on_end(self, ev):
+            pass
+
+    event.register("numba:compile", _First())
+
+
 def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None,
                jit: bool | None = None, store: dict | None = None) -> Result:
     """Run the filter over the log. ``jit``: None = compiled when numba is available (see :func:`use_jit`),
