@@ -28,6 +28,7 @@ _LAZY = {
     "inspect": "insgps_cli.cli_inspect:inspect",
     "score": "insgps_cli.cli_score:score",
     "montecarlo": "insgps_cli.cli_montecarlo:montecarlo",
+    "datasheet": "insgps_cli.cli_datasheet:datasheet",
 }
 
 

@@ -90,9 +90,11 @@ def _jsonable(x):
     return x
 
 
-def physical_tuning(meta: dict, imu_data=None) -> dict | None:
+def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms: float | None = None) -> dict | None:
     """The 'physical' filter tuning (config tables, datasheet units) derived from a generated log's
-    sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5)."""
+    sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5).
+    ``f_rms`` [m/s^2], ``w_rms`` [rad/s]: the RMS specific force and rate of the scale-factor terms
+    (default: those of ``imu_data``, else g and 0.1 rad/s); `insgps datasheet` uses the same conversion."""
     spec = meta.get("imu_error_spec")
     if not isinstance(spec, dict):
         return None
@@ -125,10 +127,13 @@ def physical_tuning(meta: dict, imu_data=None) -> dict | None:
             imu["gyro_psd"] = np.broadcast_to(q_g, (3,)).tolist()
     # scale factor and misalignment act, for a 15-state filter, as extra bias of about (s, m) * |x|,
     # with |x| the RMS specific force / rate of the log (g and 0.1 rad/s when no IMU data is given)
-    f_rms, w_rms = 9.80665, 0.1
-    if imu_data is not None and len(imu_data.t):
-        f_rms = float(np.sqrt(np.mean(np.sum(imu_data.accel ** 2, axis=1))))
-        w_rms = float(np.sqrt(np.mean(np.sum(imu_data.gyro ** 2, axis=1))))
+    if f_rms is None or w_rms is None:
+        f0, w0 = 9.80665, 0.1
+        if imu_data is not None and len(imu_data.t):
+            f0 = float(np.sqrt(np.mean(np.sum(imu_data.accel ** 2, axis=1))))
+            w0 = float(np.sqrt(np.mean(np.sum(imu_data.gyro ** 2, axis=1))))
+        f_rms = f0 if f_rms is None else f_rms
+        w_rms = w0 if w_rms is None else w_rms
     sf_a = np.hypot(np.asarray(f("accel_scale_factor")) * 1e-6, np.asarray(f("accel_misalignment")) * 1e-3) * f_rms
     sf_g = np.hypot(np.asarray(f("gyro_scale_factor")) * 1e-6, np.asarray(f("gyro_misalignment")) * 1e-3) * w_rms
     imu["accel_turn_on_bias"] = np.hypot(np.asarray(imu["accel_turn_on_bias"]), sf_a / sensors.MG).tolist()
