@@ -473,12 +473,17 @@ def _print_summary(summaries):
                        + ", ".join(f"{x:.3f}" for x in fb["gyro_sigma_degph"]) + ")")
         g = s.get("gps")
         if g:
-            click.echo(f"   GPS fixes: {g['used']} used, {g['rejected']} rejected by the χ² gate, of {g['available']}")
+            re = g.get("reanchored", 0)
+            click.echo(f"   GPS fixes: {g['used']} used{f' ({re} of them re-anchoring the filter)' if re else ''}, "
+                       f"{g['rejected']} rejected by the χ² gate, of {g['available']}")
         nis = s.get("nis")
         if nis:
-            click.echo(f"   mean NIS {nis['mean']:.2f} (dof {nis['dof']:.0f}, 95% band for the mean "
-                       f"[{nis['band_time_mean'][0]:.2f}, {nis['band_time_mean'][1]:.2f}]: "
-                       f"{'inside' if nis['inside'] else 'OUTSIDE'})")
+            ex = nis.get("excluded") or 0
+            click.echo(f"   mean NIS {nis['mean']:.2f} over the {nis['fixes']} fixes inside the gate (dof {nis['dof']:.0f}, "
+                       f"95% band for the mean [{nis['band_time_mean'][0]:.2f}, {nis['band_time_mean'][1]:.2f}]: "
+                       f"{'inside' if nis['inside'] else 'OUTSIDE'})"
+                       + (f"; the {ex} outside it (rejected or re-anchoring) have mean NIS {nis['excluded_mean']:.4g}"
+                          if ex else ""))
         nees = s.get("nees")
         if nees:
             click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof; band for the mean [{nees['band_time_mean'][0]:.2f}, "

@@ -58,9 +58,12 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "use_receiver_covariance": ("bool", "", "use the covariance the log carries when it has one"),
         "lever_arm": ("vec", "m", "IMU -> antenna lever arm in body axes (F, R, D)"),
         "gate_probability": ("num", "", "chi-square gate probability (0 = no gating)"),
-        "gate_reset_after": ("num", "", "closed loop: after this many consecutive fixes rejected by the gate, the next one is used "
-                             "with the position/velocity variance raised by its innovation and the attitude variance by "
-                             "NIS/gate (the filter re-converges instead of locking itself out); 0 = never"),
+        "gate_reset_after": ("num", "", "closed loop: this many consecutive fixes rejected by the gate whose innovations "
+                             "agree with each other re-anchor the filter on the last one (P of position, velocity and "
+                             "attitude scaled by the innovation test ratio until its NIS is its expected value, with a "
+                             "warning; position alone after a GNSS jump); 0 = never"),
+        "reanchor_timeout": ("num", "s", "closed loop: a run of gate rejections lasting this long re-anchors the filter "
+                             "even when the fixes disagree with each other; 0 = never"),
         "min_sigma_pos": ("vec", "m", "floor on the receiver's position sigma (N, E, D); 0 = none"),
         "min_sigma_vel": ("vec", "m/s", "floor on the receiver's velocity sigma (N, E, D); 0 = none"),
         "use_velocity": ("bool", "", "use the GPS velocity as well as the position"),
@@ -105,7 +108,8 @@ _BASE = {
              "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0,
              "heading_sigma": 5.0, "declination": 0.0},     # init.heading: not set by default
     "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
-            "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 10,
+            "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 2,
+            "reanchor_timeout": 5.0,
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0},
     "ogg": {"earth_model": "paper", "normalization": "unit", "k1": 1.0, "gamma1": 10.0, "gamma2": 10.0,
@@ -209,6 +213,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be in [0, 1), not {v}")
         if key == "gps.gate_reset_after" and not (v >= 0 and v == int(v)):
             raise ConfigError(path, key, f"must be a whole number >= 0 (0 = never), not {v}")
+        if key == "gps.reanchor_timeout" and not (v >= 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be >= 0 s (0 = never), not {v}")
         if key == "filter.covariance_step" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 (0 = every IMU sample), not {v}")
         if key == "init.align_duration" and not v > 0:
@@ -357,7 +363,8 @@ class FilterConfig:
     init_heading: float = float("nan")      # rad, nan = not given
     init_heading_sigma: float = 0.08726646259971647  # rad
     declination: float = 0.0                # rad
-    gate_reset_after: int = 10
+    gate_reset_after: int = 2
+    reanchor_timeout: float = 5.0           # s, 0 = never
     min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ogg: OggConfig = field(default_factory=OggConfig)
@@ -399,7 +406,8 @@ def to_si(doc: dict) -> FilterConfig:
         gate_probability=float(gps["gate_probability"]), use_velocity=bool(gps["use_velocity"]),
         init_heading=float(ini.get("heading", float("nan"))) * DEG,
         init_heading_sigma=float(ini.get("heading_sigma", 5.0)) * DEG, declination=float(ini.get("declination", 0.0)) * DEG,
-        gate_reset_after=int(gps.get("gate_reset_after", 10)), min_sigma_pos=_v3(gps.get("min_sigma_pos", 0.0)),
+        gate_reset_after=int(gps.get("gate_reset_after", 2)),
+        reanchor_timeout=float(gps.get("reanchor_timeout", 5.0)), min_sigma_pos=_v3(gps.get("min_sigma_pos", 0.0)),
         min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),

@@ -448,12 +448,21 @@ def summarize(res: Result, es: ErrorSeries | None, jit: bool | None = None) -> d
     if inn is not None:
         considered = ~np.isnan(inn.nis)
         k = int(considered.sum())
+        re = inn.reanchor if inn.reanchor is not None else np.zeros(len(inn.t), dtype=np.int64)
+        passed = considered & inn.accepted & (re == 0)      # inside the gate: what the NIS test is about
+        outside = considered & ~passed                      # rejected, or used only by re-anchoring
+        events = res.meta.get("reanchors") or []
         out["gps"] = {"available": int(res.meta.get("fixes_available", len(inn.t))),
-                      "used": int(inn.accepted.sum()), "rejected": int((considered & ~inn.accepted).sum())}
+                      "used": int(inn.accepted.sum()), "rejected": int((considered & ~inn.accepted).sum()),
+                      "reanchored": int((re > 0).sum()), "jumps": int(sum(e["kind"] == "jump" for e in events)),
+                      "reanchors": events}
+        k = int(passed.sum())
         if k:
-            dof = float(np.mean(inn.dof[considered]))
-            mean_nis = float(np.mean(inn.nis[considered]))
+            dof = float(np.mean(inn.dof[passed]))
+            mean_nis = float(np.mean(inn.nis[passed]))
             band = (float(chisq.ppf(0.025, dof * k) / k), float(chisq.ppf(0.975, dof * k) / k))
             out["nis"] = {"mean": mean_nis, "dof": dof, "fixes": k, "band_time_mean": band,
-                          "inside": bool(band[0] <= mean_nis <= band[1])}
+                          "inside": bool(band[0] <= mean_nis <= band[1]),
+                          "excluded": int(outside.sum()),
+                          "excluded_mean": float(np.mean(inn.nis[outside])) if outside.any() else None}
     return out

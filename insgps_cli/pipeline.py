@@ -226,6 +226,8 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             rrd_state["preload"] = _InBackground(_preload_recording)
         res.meta["wall_time_s"] = time.monotonic() - t1
         timing["estimators_s"] += res.meta["wall_time_s"]
+        fwd_meta = res.forward.meta if getattr(res, "forward", None) is not None else {}
+        _report_reanchors(name, res.meta.get("reanchors") or fwd_meta.get("reanchors") or [], report.warning)
         # a two-pass estimator's forward pass (ekf-rts): recorded beside it (cut to the display rate
         # first, so that one full-rate error series is held at a time), else dropped
         fwd, res.forward, fwd_shown = res.forward, None, None
@@ -287,6 +289,23 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             timing["display_s"] += time.monotonic() - t1
         del es, res
         heap.trim()
+
+
+#: re-anchorings after INS drift reported one by one up to this many (then counted); GNSS jumps always
+MAX_DRIFT_WARNINGS = 5
+
+
+def _report_reanchors(name, events, warn):
+    """A warning per re-anchoring of the filter on the GNSS (ekf.reanchor_events)."""
+    from .estimators.ekf import reanchor_message
+
+    drift = [e for e in events if e["kind"] == "drift"]
+    for e in events:
+        if e["kind"] == "jump" or drift.index(e) < MAX_DRIFT_WARNINGS:
+            warn(reanchor_message(name, e))
+    if len(drift) > MAX_DRIFT_WARNINGS:
+        warn(f"{name}: re-anchored on the GNSS after INS drift {len(drift) - MAX_DRIFT_WARNINGS} more times, at t="
+             + ", ".join(f"{e['t']:.1f}" for e in drift[MAX_DRIFT_WARNINGS:]) + " s")
 
 
 def _preload_modules(names):

@@ -4,6 +4,9 @@
    tests/test_golden.py compares a regenerated log value by value, to the last bits);
 2. replay it and store the summary JSON and a decimated set of decoded recording series.
 Review `git diff fixtures/` before committing.
+
+``--keep-logs``: step 2 only, on the committed fixture logs (where step 1 does not reproduce the
+bytes, e.g. another numpy/libm, and only the replay's numbers are meant to change).
 """
 
 from __future__ import annotations
@@ -41,11 +44,13 @@ def golden_series(rrd):
 
 def main_():
     GOLDEN.mkdir(parents=True, exist_ok=True)
+    keep = "--keep-logs" in sys.argv[1:]
     for name, (gen_args, rep_args) in CASES.items():
         out = log_path(name)
-        if out.is_dir():
-            shutil.rmtree(out)
-        run(["generate", *gen_args, "-o", str(out), "--force"])
+        if not keep:
+            if out.is_dir():
+                shutil.rmtree(out)
+            run(["generate", *gen_args, "-o", str(out), "--force"])
         with tempfile.TemporaryDirectory() as d:
             rrd = Path(d) / "run.rrd"
             sj = Path(d) / "summary.json"

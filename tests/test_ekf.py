@@ -88,7 +88,10 @@ def test_thesis_open_loop_diverges(thesis):
     k = len(p) // 3
     assert p[-k:].max() > 1000.0                 # kilometres by the end
     assert p[-k:].max() > 50 * p[:k].max()       # and growing
-    assert s["nis"]["mean"] > 100.0              # innovations far outside what the filter expects
+    # innovations far outside what the filter expects: most fixes rejected by the gate, and those are
+    # reported apart from the mean NIS (which covers the fixes inside the gate only)
+    assert s["gps"]["rejected"] > 0.5 * s["gps"]["available"]
+    assert s["nis"]["excluded"] == s["gps"]["rejected"] and s["nis"]["excluded_mean"] > 100.0
 
 
 def test_thesis_tuning_closed_loop_bounded(thesis):

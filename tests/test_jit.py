@@ -173,12 +173,13 @@ def test_gate_recovery_re_converges_instead_of_locking_out(jit):
     locked = dataclasses.replace(locked, gate_reset_after=0)
     a = run_filter(log, locked, _offset_start(log, locked), "closed", "x", jit=jit)
     cfg = _cfg(log)
-    assert cfg.gate_reset_after == 10
+    assert cfg.gate_reset_after == 2
     b = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=jit)
     assert a.meta["fixes_used"] == 0                            # locked out for good
     ib = b.innovations
-    assert not ib.accepted[:10].any() and ib.accepted[10]      # the 11th consecutive fix is used ...
-    assert ib.nis[10] > 1e3                                    # ... and its recorded NIS is the honest one
+    assert not ib.accepted[0] and ib.accepted[1]               # the 2nd agreeing rejected fix re-anchors ...
+    assert ib.reanchor[1] == 1 and not ib.reanchor[2:].any()
+    assert ib.nis[1] > 1e3                                     # ... and its recorded NIS is the honest one
     assert ib.accepted[-20:].all()                             # then it tracks again
     tr_lat = np.interp(b.t[-1], log.truth.t, log.truth.lat)
     assert abs(b.lat[-1] - tr_lat) * 6.37e6 < 5.0
@@ -189,8 +190,9 @@ def test_gate_recovery_compiled_equals_plain():
     cfg = _cfg(log)
     plain = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=False)
     comp = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=True)
-    assert plain.meta["fixes_rejected"] >= 10
+    assert plain.meta["fixes_rejected"] >= 1 and plain.meta["reanchors"]
     _close(plain, comp, rtol=1e-7)
+    np.testing.assert_array_equal(plain.innovations.reanchor, comp.innovations.reanchor)
 
 
 def test_receiver_sigma_floor():

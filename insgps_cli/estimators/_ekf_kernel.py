@@ -28,6 +28,7 @@ OMEGA_IE = _earth.OMEGA_IE
 GA1, GA2, GA3, GA4, GA5, GA6 = _earth.GA1, _earth.GA2, _earth.GA3, _earth.GA4, _earth.GA5, _earth.GA6
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
+JUMP_ACCEL = 9.80665   # m/s^2: ekf.JUMP_ACCEL
 ALG_B, ALG_A_INST, ALG_A_AVG = 0, 1, 2
 
 # F's sparsity pattern in CSR form (for the loop kernels; the unrolled ones are generated from it)
@@ -415,6 +416,53 @@ def _consecutive_rejections(inn_ok, inn_nis, j, limit):
 
 
 @njit(cache=True, error_model="numpy")
+def _nis(nu, L, m, y):
+    """nu^T S^-1 nu with L = chol(S); y is work space."""
+    for a in range(m):
+        y[a] = nu[a]
+    _chol_solve(L, m, y)
+    nis = 0.0
+    for a in range(m):
+        nis += nu[a] * y[a]
+    return nis
+
+
+@njit(cache=True, error_model="numpy")
+def _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate):
+    """ekf.reanchor_kind: 0 = keep rejecting fix j, 1 = re-anchor (the INS drifted), 2 = re-anchor
+    on a GNSS jump (more than the INS can drift since the last accepted fix)."""
+    n_prev = _consecutive_rejections(inn_ok, inn_nis, j, 1 << 30)
+    need = int(gate[7])
+    kind = 0
+    if n_prev + 1 >= need:
+        kind = 1
+        for q in range(need - 1):
+            a = j - q
+            b = a - 1
+            chi = 0.0
+            c = 0
+            for r in range(6):
+                if math.isfinite(inn_nu[a, r]) and math.isfinite(inn_nu[b, r]):
+                    d = inn_nu[a, r] - inn_nu[b, r]
+                    chi += d * d / (inn_s[a, r] + inn_s[b, r])
+                    c += 1
+            if c > 0 and chi > gate[c]:
+                kind = 0
+                break
+    if kind == 0 and n_prev >= 1 and gate[8] > 0 and tk - g_t[j - n_prev] >= gate[8]:
+        kind = 1
+    if kind == 1 and math.isfinite(inn_nu[j, 0]) and math.isfinite(inn_nu[j, 1]):
+        i = j - n_prev - 1
+        while i >= 0 and not inn_ok[i]:
+            i -= 1
+        gap = tk - g_t[i] if i >= 0 else math.inf
+        bound = 3.0 * math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) + 0.5 * JUMP_ACCEL * gap * gap
+        if math.hypot(inn_nu[j, 0], inn_nu[j, 1]) > bound:
+            kind = 2
+    return kind
+
+
+@njit(cache=True, error_model="numpy")
 def _innovation_cov(P, H, idx, m, R, W, S, L):
     """W = P H^T (15 x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
     for i in range(15):
@@ -440,7 +488,7 @@ def _innovation_cov(P, H, idx, m, R, W, S, L):
 @njit(cache=True, error_model="numpy")
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
-                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx):
+                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re):
     """One fix (error_model.gps_model + the update of ekf.run_filter). Work arrays: H (6,15),
     W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped).
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
@@ -518,38 +566,44 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
         nu[a] = z[idx[a]] - acc
     S = np.empty((6, 6))
     y = np.empty(6)
-    nis_first = 0.0
-    forced = False
-    for attempt in range(2):
-        if not _innovation_cov(P, H, idx, m, R, W, S, L):
-            return False
-        for a in range(m):
-            y[a] = nu[a]
-        _chol_solve(L, m, y)
-        nis = 0.0
-        for a in range(m):
-            nis += nu[a] * y[a]
-        if attempt == 1:
-            break
-        nis_first = nis
-        # gate recovery (ekf.run_filter): after gate[7] consecutive rejections P is inflated and the fix used
-        if not (feedback and nis > gate[m] and gate[7] > 0
-                and _consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
-            break
-        forced = True
-        if store:     # a smoother's forward pass: no inflation (ekf.run_filter)
-            break
-        # attitude rows/columns scaled by sqrt(NIS/gate) (a congruence), then the measured states
-        sq = math.sqrt(nis / gate[m])
-        for a in range(15):
-            for b in range(15):
-                fa = sq if 6 <= a <= 8 else 1.0
-                fb = sq if 6 <= b <= 8 else 1.0
-                P[a, b] *= fa * fb
-        for a in range(m):
-            P[idx[a], idx[a]] += nu[a] * nu[a]
+    if not _innovation_cov(P, H, idx, m, R, W, S, L):
+        return False
+    nis = _nis(nu, L, m, y)
+    nis_first = nis                  # the recorded NIS: the innovation against P before any re-anchoring
     for a in range(m):
         inn_nu[j, idx[a]] = nu[a]
+        inn_s[j, idx[a]] = S[a, a]
+    forced = False
+    if feedback and nis > gate[m] and gate[7] > 0:
+        kind = _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate)
+        if kind > 0 and store:
+            # a smoother's forward pass: the fix is used with its prior P, no inflation (ekf.run_filter)
+            inn_re[j] = kind
+            forced = True
+        elif kind > 0:
+            # re-anchor (ekf.run_filter): the rows/columns of the states that drifted (position,
+            # velocity and attitude; position alone after a GNSS jump) scaled by sqrt(NIS/m), the
+            # innovation test ratio, until the NIS is its expected value m (a congruence: P stays
+            # positive definite and keeps its correlations)
+            inn_re[j] = kind
+            hi = 9 if kind == 1 else 3
+            for _ in range(30):
+                if nis <= m:
+                    break
+                prev_nis = nis
+                sq = math.sqrt(nis / m)
+                for a in range(15):
+                    for b in range(15):
+                        fa = sq if a < hi else 1.0
+                        fb = sq if b < hi else 1.0
+                        P[a, b] *= fa * fb
+                if not _innovation_cov(P, H, idx, m, R, W, S, L):
+                    return False
+                nis = _nis(nu, L, m, y)
+                if nis > 0.9 * prev_nis:     # what is left is not in the scaled states
+                    break
+            forced = True
+    for a in range(m):
         inn_s[j, idx[a]] = S[a, a]
     inn_nis[j] = nis_first
     inn_dof[j] = m
@@ -626,7 +680,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               qa, qg, qba, qbg, fa, fg, trap, cov_step,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
-              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx):
+              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. State arrays (in/out): s (10,), ba, bg (3,),
     P (15,15), dx (15,), prev (6,) = previous compensated (dtheta, dv), Phi / S_acc / F1 (15,15) the
     coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float).
@@ -744,7 +798,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
-                        H, W, L, M, N, store, r_pm, r_dx)
+                        H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re)
             j += 1
         o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
         for i in range(3):

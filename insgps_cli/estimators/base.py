@@ -46,7 +46,10 @@ class Innovations:
     s_diag: np.ndarray     # (M, 6) diagonal of S
     nis: np.ndarray        # (M,) normalised innovation squared
     dof: np.ndarray        # (M,) number of components used
-    accepted: np.ndarray   # (M,) bool: passed the chi-square gate
+    accepted: np.ndarray   # (M,) bool: used (passed the chi-square gate, or re-anchored the filter)
+    # (M,) int: 0, or 1 where the fix re-anchored the filter after rejections (the INS had drifted),
+    # 2 where it re-anchored it on a GNSS jump (further than the INS can drift); None = no gating
+    reanchor: np.ndarray | None = None
 
 
 @dataclass

@@ -157,7 +157,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         o["ck_p"][0] = P
     inn = {"nu": np.full((m_fix, 6), np.nan), "s": np.full((m_fix, 6), np.nan), "nis": np.full(m_fix, np.nan),
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
-           "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan)}
+           "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan), "re": np.zeros(m_fix, dtype=np.int64)}
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
     kernel = "numba" if jit else "python"
@@ -179,7 +179,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         o["dx"] = dx_hist = None
     inn_ok, inn_nis = inn["ok"], inn["nis"]
     fixes_used = int(inn_ok.sum())
-    innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok)
+    innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok,
+                              reanchor=inn["re"])
     considered = ~np.isnan(inn_nis)
     return Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
@@ -188,7 +189,26 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
-              "covariance_step": cov_step, "kernel": kernel})
+              "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations)})
+
+
+def reanchor_events(inn: Innovations) -> list[dict]:
+    """The fixes that re-anchored the filter: time, kind ("drift": the INS had drifted; "jump": the
+    GNSS jumped further than the INS can drift), the fixes rejected just before, the time since the
+    last accepted fix, and the horizontal innovation (solution - fix) [m]."""
+    out = []
+    if inn.reanchor is None:
+        return out
+    for j in np.flatnonzero(inn.reanchor):
+        n = consecutive_rejections(inn.accepted, inn.nis, int(j), 1 << 30)
+        i = int(j) - n - 1
+        while i >= 0 and not inn.accepted[i]:
+            i -= 1
+        out.append({"t": float(inn.t[j]), "kind": "jump" if inn.reanchor[j] == 2 else "drift", "rejected_before": n,
+                    "first_rejected_t": float(inn.t[j - n]) if n else float(inn.t[j]),
+                    "since_accepted_s": float(inn.t[j] - inn.t[i]) if i >= 0 else None,
+                    "innovation_m": float(np.hypot(inn.nu[j, 0], inn.nu[j, 1]))})
+    return out
 
 
 def floor_covariance(cov, floor):
@@ -208,11 +228,30 @@ def floor_covariance(cov, floor):
     return out
 
 
+def reanchor_message(name: str, ev: dict) -> str:
+    """One line for a re-anchoring (an event of :func:`reanchor_events`)."""
+    since = ev["since_accepted_s"]
+    since_txt = "since the start" if since is None else f"in the {since:.2f} s since the last accepted fix"
+    rej = ev["rejected_before"]
+    rej_txt = f"after {rej} fix{'es' if rej != 1 else ''} rejected by the gate from t={ev['first_rejected_t']:.2f} s"
+    if ev["kind"] == "jump":
+        return (f"{name}: GNSS position jump at t={ev['first_rejected_t']:.2f} s: the fixes are "
+                f"{ev['innovation_m']:.1f} m from the solution, further than the INS can drift {since_txt}; the filter "
+                f"re-anchored on them (position only) at t={ev['t']:.2f} s {rej_txt}: check the receiver and antenna, "
+                "or keep the fixes out ([gps] gate_reset_after = 0 never re-anchors)")
+    return (f"{name}: re-anchored on the GNSS at t={ev['t']:.2f} s {rej_txt}: the solution was "
+            f"{ev['innovation_m']:.2f} m from the fixes (the INS drifted {since_txt} further than its covariance "
+            "allowed; position, velocity and attitude covariance scaled up)")
+
+
 def _gates(cfg):
     """chi-square gate per number of components used (index 0..6), then [7] = the number of consecutive
-    rejections after which the next fix is used with P scaled up (0 = never; SCHEMA gps.gate_reset_after)."""
+    agreeing rejected fixes that re-anchor the filter (0 = never; gps.gate_reset_after) and [8] = the
+    time [s] after which a run of rejections re-anchors it even when they disagree (0 = never;
+    gps.reanchor_timeout); see :func:`reanchor_kind`."""
     g = [chisq.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf for m in range(7)]
-    return np.array(g + [float(getattr(cfg, "gate_reset_after", 0) or 0)])
+    return np.array(g + [float(getattr(cfg, "gate_reset_after", 0) or 0),
+                         float(getattr(cfg, "reanchor_timeout", 0.0) or 0.0)])
 
 
 def consecutive_rejections(inn_ok, inn_nis, j, limit):
@@ -226,6 +265,45 @@ def consecutive_rejections(inn_ok, inn_nis, j, limit):
     return n
 
 
+#: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
+#: tilt error of 90 deg, or an accelerometer off by 1 g); a fix further from the solution than
+#: 3 sigma_h + JUMP_ACCEL dt^2 / 2, dt after the last accepted fix, is a GNSS jump, not INS drift
+JUMP_ACCEL = 9.80665
+
+
+def reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate) -> int:
+    """Whether the gate-rejected fix j re-anchors the filter: 0 = no (still rejected), 1 = yes, the
+    INS drifted, 2 = yes, on a GNSS jump (further from the solution than the INS can have drifted
+    since the last accepted fix). It re-anchors when it ends a run of gate[7] consecutive rejected
+    fixes whose innovations agree pairwise (componentwise chi-square of their difference against
+    S_a + S_b, at the gate): the fixes agree with each other and the filter is what is off; or when
+    the rejections have lasted gate[8] s (fixes that keep disagreeing: the filter gives way anyway)."""
+    n_prev = consecutive_rejections(inn_ok, inn_nis, j, 1 << 30)
+    need = int(gate[7])
+    kind = 0
+    if n_prev + 1 >= need:
+        kind = 1
+        for q in range(need - 1):
+            a, b = j - q, j - q - 1
+            both = np.isfinite(inn_nu[a]) & np.isfinite(inn_nu[b])
+            c = int(both.sum())
+            chi = float(np.sum((inn_nu[a, both] - inn_nu[b, both]) ** 2 / (inn_s[a, both] + inn_s[b, both])))
+            if c > 0 and chi > gate[c]:
+                kind = 0
+                break
+    if kind == 0 and n_prev >= 1 and gate[8] > 0 and tk - g_t[j - n_prev] >= gate[8]:
+        kind = 1
+    if kind == 1 and np.all(np.isfinite(inn_nu[j, :2])):
+        i = j - n_prev - 1
+        while i >= 0 and not inn_ok[i]:
+            i -= 1
+        gap = tk - g_t[i] if i >= 0 else math.inf
+        bound = 3.0 * math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) + 0.5 * JUMP_ACCEL * gap * gap
+        if math.hypot(inn_nu[j, 0], inn_nu[j, 1]) > bound:
+            kind = 2
+    return kind
+
+
 def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
     """The reference loop: plain Python with the float kernels of mechanization / error_model."""
     n = len(t)
@@ -233,7 +311,8 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
     sig, catt, ba_hist, bg_hist, dx_hist = o["sig"], o["catt"], o["ba"], o["bg"], o["dx"]
     ck_every, ck_p, r_pm, r_dx = o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"]
     g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov = (fx[k] for k in ("t", "lat", "lon", "h", "vel", "pcov", "vcov"))
-    inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t = (inn[k] for k in ("nu", "s", "nis", "dof", "ok", "p", "pt"))
+    inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, inn_re = (
+        inn[k] for k in ("nu", "s", "nis", "dof", "ok", "p", "pt", "re"))
     m_fix = len(g_t)
     dx = np.zeros(15)
     r_default = np.concatenate([cfg.gps_sigma_pos, cfg.gps_sigma_vel]) ** 2
@@ -348,43 +427,53 @@ def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step
             nu = zi - Hi @ dx
             m = int(use.sum())
             forced = False
-            for attempt in range(2):
-                S = Hi @ P @ Hi.T + Ri
-                S = 0.5 * (S + S.T)
-                try:
-                    cf = cho_factor(S, lower=True)
-                except np.linalg.LinAlgError:
-                    cf = None
-                    break
-                nis = float(nu @ cho_solve(cf, nu))
-                if attempt == 1:
-                    break
-                nis_first = nis          # the recorded NIS: the innovation against the P before any reset
-                # gate recovery: after gate[7] consecutive rejections, admit that the measured states
-                # (position, velocity: z[r] measures state r) may be off by their innovation, P[r, r] +=
-                # nu_r^2, and use the fix; attitude and biases keep their covariance (scaling all of P
-                # throws the position jump into them through the correlations)
-                # (closed loop only: the open loop's reference INS is never corrected, so its growing
-                # innovations are the honest result and the gate keeps them out)
-                if not (feedback and nis > gate[m] and gate[7] > 0
-                        and consecutive_rejections(inn_ok, inn_nis, j, int(gate[7])) >= gate[7]):
-                    break
-                forced = True
-                if ck_every:
-                    # a smoother's forward pass (store): the fix is used with its prior P; the inflation
-                    # below is no process noise of a linear-Gaussian model (docs/rts.md)
-                    break
-                # and the attitude, whose error is what usually drives the INS off: its rows and
-                # columns scaled by sqrt(NIS/gate) (a congruence, P stays positive definite)
-                d = np.ones(15)
-                d[6:9] = math.sqrt(nis / gate[m])
-                P = P * d[:, None] * d[None, :]
-                rows = np.flatnonzero(use)
-                P[rows, rows] += nu ** 2
+            S = Hi @ P @ Hi.T + Ri
+            S = 0.5 * (S + S.T)
+            try:
+                cf = cho_factor(S, lower=True)
+            except np.linalg.LinAlgError:
+                j += 1
+                continue
+            nis = nis_first = float(nu @ cho_solve(cf, nu))   # recorded: against P before any re-anchoring
+            inn_nu[j, use] = nu
+            inn_s[j, use] = np.diag(S)
+            if feedback and nis > gate[m] and gate[7] > 0:
+                kind = reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate)
+                if kind and ck_every:
+                    # a smoother's forward pass (store): the fix is used with its prior P; an inflation
+                    # is no process noise of a linear-Gaussian model (docs/rts.md)
+                    inn_re[j] = kind
+                    forced = True
+                elif kind:
+                    # re-anchor: scale the rows/columns of the states that drifted (position, velocity,
+                    # attitude; position alone after a GNSS jump) by sqrt(NIS/m), the innovation test
+                    # ratio, until the NIS is its expected value m (a congruence: P stays positive
+                    # definite and keeps its correlations, so velocity and attitude are corrected
+                    # as the drift's covariance says); closed loop only: the open loop's reference
+                    # INS is never corrected, so its growing innovations are the honest result
+                    inn_re[j] = kind
+                    hi = 9 if kind == 1 else 3
+                    for _ in range(30):
+                        if nis <= m:
+                            break
+                        prev_nis = nis
+                        d = np.ones(15)
+                        d[:hi] = math.sqrt(nis / m)
+                        P = P * d[:, None] * d[None, :]
+                        S = Hi @ P @ Hi.T + Ri
+                        S = 0.5 * (S + S.T)
+                        try:
+                            cf = cho_factor(S, lower=True)
+                        except np.linalg.LinAlgError:
+                            cf = None
+                            break
+                        nis = float(nu @ cho_solve(cf, nu))
+                        if nis > 0.9 * prev_nis:     # what is left is not in the scaled states
+                            break
+                    forced = True
             if cf is None:
                 j += 1
                 continue
-            inn_nu[j, use] = nu
             inn_s[j, use] = np.diag(S)
             inn_nis[j] = nis_first
             inn_dof[j] = m
@@ -463,7 +552,7 @@ def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_
                      s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
                      o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
                      inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-                     o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"])
+                     o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
         k = k_end
         if progress is not None and k < n:
             progress(k, n)
