@@ -841,3 +841,37 @@ def test_reference_streams_bad_data_line(tmp_path):
     mp.write_text(mp.read_text().replace("[truth]\n", '[truth]\nunits = { lat = "rad" }\n'))
     with pytest.raises(LogError, match=r"truth\.csv \(line 2\): \[truth\] latitude/longitude out of range"):
         read_reference_streams(tmp_path, mp)
+
+
+def test_numeric_block_equals_float_of_each_field(tmp_path):
+    """The vectorised block parse gives float() of every field (any spacing, tabs, CRLF, blank
+    lines, commas with blanks, shortest/17-digit/exponent forms), with the file's line numbers;
+    anything but plain numbers is left to the per-line path (None)."""
+    from insgps_cli.io import text_common as tc
+
+    pytest.importorskip("pyarrow")
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(300, 7)) * 10.0 ** rng.integers(-12, 12, size=(300, 7))
+    forms = [repr, lambda v: f"{v:.17g}", lambda v: f"{v:.9f}", lambda v: f"{v:+.16e}", lambda v: f"{v:E}"]
+    for k, (seps, eol) in enumerate([(" ", "\n"), ("   ", "\r\n"), ("\t", "\n"), (" \t ", "\n"), (",", "\n"),
+                                     (" , ", "\r\n")]):
+        rows, want, lines = [], [], []
+        for i, r in enumerate(x.tolist()):
+            f = forms[(i + k) % len(forms)]
+            txt = [f(v) for v in r]
+            rows.append(("  " if i % 7 == 0 and "," not in seps else "") + seps.join(txt) + (" " if i % 5 == 0 and
+                        "," not in seps else ""))
+            want.append([float(t) for t in txt])
+            if i % 11 == 3:
+                rows.append("")                   # blank lines are skipped, line numbers keep counting
+        p = tmp_path / f"f{k}.txt"
+        p.write_bytes(eol.join(rows).encode() + (eol.encode() if k % 2 else b""))
+        data, ln = tc.numeric_block(p)
+        np.testing.assert_array_equal(data, np.array(want))
+        text_lines = [j + 1 for j, r in enumerate(rows) if r.strip()]
+        np.testing.assert_array_equal(ln, text_lines)
+    for bad in (b"1 2 3\n4 5\n", b"1 2 x\n", b"1 2 3\n# note\n", b"1 NA 3\n", b"1 1_0 3\n", b"1,,3\n", b"\n \n",
+                b'"1" 2 3\n', b"1 2 3\n4 5 6 7\n", "1 2 \u00b5\n".encode()):
+        p = tmp_path / "bad.txt"
+        p.write_bytes(bad)
+        assert tc.numeric_block(p) is None, bad

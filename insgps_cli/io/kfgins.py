@@ -42,6 +42,14 @@ def _rows(path, lines=None):
 
 def _table(path, ncols_allowed: tuple[int, ...], what: str, use: int | None = None):
     """Numeric table of a whitespace/comma text file: (data (n, use), line numbers, ncols)."""
+    block = tc.numeric_block(path)       # the whole file in one vectorised parse, when it is plain numbers
+    if block is not None and block[0].shape[1] in ncols_allowed:
+        data, lines = block
+        ncols = data.shape[1]
+        data = data[:, :ncols if use is None else use]
+        bad = ~np.isfinite(data).all(axis=1)
+        if not bad.any():
+            return data, lines, ncols
     rows, delim = _rows(path)
     if not rows:
         raise LogError(path, None, f"no data lines in this {what} file")

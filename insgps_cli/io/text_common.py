@@ -4,6 +4,9 @@
   :class:`LogError`, undecodable bytes become U+FFFD so that the error names the line.
 * :func:`parse_numeric`: selected columns of delimited lines as float64, with a fast numpy path and
   a per-line fallback that finds the first bad line (or drops bad lines, when asked).
+* :func:`numeric_block`: a whole file of numbers only, parsed in one vectorised block (pyarrow's
+  CSV parser over the bytes with the blanks normalised by numpy), or None when the file holds
+  anything else; the caller's per-line path then reads it and names the bad line.
 * covariance helpers: RTKLIB's signed square roots, ENU -> NED, ECEF -> NED.
 * :func:`check_time`: time must be finite and never go backwards; exact duplicates are dropped.
 * :func:`stream_entry`: one ``Log.meta["streams"]`` record (see COMMON contract).
@@ -103,6 +106,84 @@ def parse_numeric(path, rows: list[tuple[int, str]], delim, usecols: list[int], 
                 first_reason = f"line {lineno}: {reason}"
     lines = np.fromiter((n for n, _l in rows), dtype=np.int64, count=len(rows))
     return out[keep], lines[keep], dropped, first_reason
+
+
+def numeric_block(path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(data (n, ncols) float64, 1-based line numbers (n,)) of a file whose non-blank lines all hold
+    the same number of plain decimal numbers, separated by blanks (spaces, tabs, runs of them) or by
+    commas. None when pyarrow is missing or the file holds anything else (comments, quotes, a word,
+    an empty field, ragged lines, non-ASCII bytes, nothing): the per-line path then reads it and
+    reports the line. Same numbers as ``float()`` of each field (pyarrow parses correctly rounded).
+
+    The bytes go to pyarrow's CSV reader in one call as they are (one space between fields, LF or
+    CRLF: KF-GINS's own files); when that fails, the blanks are normalised once as a numpy byte
+    array (tabs -> spaces, runs -> one space, none at line ends; with commas: every blank dropped)
+    and the reader is tried again. Figures: bench/bench_kfgins_hour.py."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+    except ImportError:
+        return None
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError:
+        return None
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    end = raw.find(b"\n")
+    comma = b"," in raw[:end if end >= 0 else len(raw)]
+    got = None if comma else _arrow_numbers(pa, pacsv, raw, " ")
+    if got is None:
+        u8 = np.frombuffer(raw, np.uint8)
+        blank = (u8 == 32) | (u8 == 9) | (u8 == 13)
+        if comma:
+            u8 = u8[~blank]
+        else:
+            u = u8.copy()
+            u[blank] = 32
+            sep = blank | (u8 == 10)
+            # a blank after a blank, a newline or the start goes; then a blank before a newline or the end
+            u = u[~(blank & np.concatenate(([True], sep[:-1])))]
+            u8 = u[~((u == 32) & np.concatenate(((u == 10)[1:], [True])))]
+        raw = u8.tobytes()
+        got = _arrow_numbers(pa, pacsv, raw, "," if comma else " ")
+        if got is None:
+            return None
+    n_lines = raw.count(b"\n") + (0 if raw.endswith(b"\n") else 1)
+    if len(got) == n_lines:
+        return got, np.arange(1, n_lines + 1, dtype=np.int64)
+    u8 = np.frombuffer(raw, np.uint8)                                # blank lines: find the others
+    nl = np.flatnonzero(u8 == 10)
+    ends, starts = np.append(nl, len(u8)), np.concatenate(([0], nl + 1))
+    cr = np.zeros(len(ends), bool)
+    has = ends > starts
+    cr[has] = u8[ends[has] - 1] == 13
+    lines = np.flatnonzero(ends - starts - cr > 0).astype(np.int64) + 1
+    return (got, lines) if len(lines) == len(got) else None
+
+
+def _arrow_numbers(pa, pacsv, raw: bytes, delim: str) -> np.ndarray | None:
+    """Every field of ``raw`` as float64 (n, ncols), ncols from the first line; None if any field
+    is not a number or a line has another count (quotes are not special, nothing is null)."""
+    first = raw[:raw.find(b"\n")] if b"\n" in raw else raw
+    first = first.rstrip(b"\r")
+    if not first:
+        return None
+    names = [f"c{i}" for i in range(first.count(delim.encode()) + 1)]
+    try:
+        tbl = pacsv.read_csv(pa.py_buffer(raw), pacsv.ReadOptions(column_names=names, block_size=1 << 22),
+                             pacsv.ParseOptions(delimiter=delim, quote_char=False),
+                             pacsv.ConvertOptions(column_types={c: pa.float64() for c in names}, null_values=[],
+                                                  strings_can_be_null=False))
+    except Exception:       # ArrowInvalid & co.: ragged or not a number
+        return None
+    if not tbl.num_rows:
+        return None
+    data = np.empty((tbl.num_rows, len(names)))
+    for j in range(len(names)):
+        data[:, j] = tbl.column(j).to_numpy()
+    return data
 
 
 # --- covariance ---------------------------------------------------------------------------------
