@@ -323,9 +323,10 @@ Tuning keys and presets: formats/config.md."""
               help="Decimate plotted series to at most this rate [Hz]; 0 = full rate. Statistics use all samples.")
 @click.option("--export", "export_dir", type=click.Path(file_okay=False), default=None,
               help="Write each estimator's solution (time, position, velocity, attitude, their sigmas, biases) "
-              "to DIR/ESTIMATOR.csv (formats/export.md).")
-@click.option("--export-format", type=click.Choice(["csv", "parquet", "both"]), default="csv", show_default=True,
-              help="File format of --export.")
+              "to DIR/ESTIMATOR.parquet (or .csv, see --export-format; formats/export.md).")
+@click.option("--export-format", type=click.Choice(["csv", "parquet", "both"]), default="parquet", show_default=True,
+              help="File format of --export: Parquet (binary float64 columns, lossless; about 13x faster to "
+              "write than the CSV of 1 h at 200 Hz) or CSV (shortest round-trip decimals, ~550 MB per hour at 200 Hz).")
 @reader_options
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,

@@ -120,12 +120,33 @@ def time_ns(t, t0_ns: int) -> np.ndarray:
 
 def ns_to_decimal(ns) -> list[str]:
     """Exact decimal seconds of integer nanoseconds (trailing zeros trimmed, at least one decimal)."""
-    out = []
-    for n in np.asarray(ns, dtype=np.int64).tolist():
-        a = -n if n < 0 else n
-        s = f"{'-' if n < 0 else ''}{a // NS}.{a % NS:09d}".rstrip("0")
-        out.append(s + "0" if s.endswith(".") else s)
-    return out
+    try:
+        return _ns_to_decimal_arrow(ns).to_pylist()
+    except ImportError:     # a build without pyarrow
+        out = []
+        for n in np.asarray(ns, dtype=np.int64).tolist():
+            a = -n if n < 0 else n
+            s = f"{'-' if n < 0 else ''}{a // NS}.{a % NS:09d}".rstrip("0")
+            out.append(s + "0" if s.endswith(".") else s)
+        return out
+
+
+def _ns_to_decimal_arrow(ns):
+    """:func:`ns_to_decimal` as a pyarrow string array, built by vectorised string kernels (1 h at
+    200 Hz: 0.1 s against 1.5 s for a Python loop of f-strings, load average 12 on 2 cores)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    ns = np.asarray(ns, dtype=np.int64)
+    neg = ns < 0
+    a = np.abs(ns)          # |int64 min| is not representable, but no epoch is 292 years before 1970
+    whole = pc.cast(pa.array(a // NS), pa.string())
+    frac = pc.utf8_rtrim(pc.utf8_lpad(pc.cast(pa.array(a % NS), pa.string()), 9, "0"), "0")
+    frac = pc.if_else(pc.equal(frac, ""), "0", frac)
+    txt = pc.binary_join_element_wise(whole, frac, ".")
+    if neg.any():
+        txt = pc.if_else(pa.array(neg), pc.binary_join_element_wise("-", txt, ""), txt)
+    return txt
 
 
 def ns_to_seconds(ns) -> np.ndarray:
@@ -224,7 +245,6 @@ def write_csv_file(path, md: dict, ns: np.ndarray, cols: dict, force: bool = Fal
 
     path = Path(path)
     header = ["time", *cols]
-    time_txt = ns_to_decimal(ns)
     with atomic_output(path, force=force) as tmp:
         with open(tmp, "wb") as f:
             f.write(("\n".join(header_lines(md)) + "\n").encode("utf-8"))
@@ -232,10 +252,10 @@ def write_csv_file(path, md: dict, ns: np.ndarray, cols: dict, force: bool = Fal
                 import pyarrow as pa
                 import pyarrow.csv as pacsv
             except ImportError:     # a build without pyarrow: Python's repr, same text
-                f.write(_csv_bytes_numpy(header, time_txt, cols).encode("utf-8"))
+                f.write(_csv_bytes_numpy(header, ns_to_decimal(ns), cols).encode("utf-8"))
             else:
                 f.write((",".join(header) + "\n").encode("utf-8"))
-                table = pa.table({"time": pa.array(time_txt, pa.string()),
+                table = pa.table({"time": _ns_to_decimal_arrow(ns),
                                   **{k: pa.array(v, pa.float64()) for k, v in cols.items()}})
                 pacsv.write_csv(table, f, pacsv.WriteOptions(include_header=False, quoting_style="none"))
     return path
@@ -253,7 +273,10 @@ def write_parquet_file(path, md: dict, ns: np.ndarray, cols: dict, force: bool =
                       **{k: pa.array(v, pa.float64()) for k, v in cols.items()}})
     table = table.replace_schema_metadata({PARQUET_META_KEY: json.dumps(md, sort_keys=True).encode("utf-8")})
     with atomic_output(path, force=force) as tmp:
-        pq.write_table(table, str(tmp), compression="zstd")
+        # float64 columns of a solution have next to no repeated values: no dictionary pages, and
+        # LZ4 instead of zstd (35 x 720 001 columns: 0.8 s against 3.3 s with the defaults and
+        # zstd, the same size within 5 %, load average 12 on 2 cores; bench/bench_kfgins_hour.py)
+        pq.write_table(table, str(tmp), compression="lz4", use_dictionary=False)
     return path
 
 

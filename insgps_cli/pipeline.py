@@ -35,7 +35,7 @@ class ReplayJob:
     mechanization: str | None = None
     max_plot_rate: float = 50.0            # 0 = full rate
     export_dir: str | None = None
-    export_format: str = "csv"
+    export_format: str = "parquet"
     force: bool = False
     read: dict = field(default_factory=dict)   # read_log keyword options
     command_line: str = ""                 # recorded in the recording's properties

@@ -171,6 +171,16 @@ def test_time_decimal_exact():
     assert ex.ns_to_decimal(ns) == ["0.0", "0.000000001", "-0.000000001", "1.0", "-1.5", "1700000000.123456789",
                                     "0.02"]
     assert ex.ns_to_seconds(ns).tolist() == [float(s) for s in ex.ns_to_decimal(ns)]
+    # random instants against Python's exact decimals: the same value, trailing zeros trimmed
+    from decimal import Decimal
+
+    rng = np.random.default_rng(3)
+    ns = np.concatenate([rng.integers(-2 ** 62, 2 ** 62, 3000), rng.integers(-10 ** 10, 10 ** 10, 3000),
+                         rng.integers(0, 10 ** 6, 3000) * 10 ** 3])
+    for n, txt in zip(ns.tolist(), ex.ns_to_decimal(ns)):
+        assert Decimal(txt) == Decimal(n).scaleb(-9), (n, txt)
+        frac = txt.split(".")[1]
+        assert 1 <= len(frac) <= 9 and (frac == "0" or not frac.endswith("0")), txt
 
 
 def test_float_text_lossless(tmp_path):
