@@ -31,7 +31,14 @@ def run(*args, cwd) -> tuple[int, str, str]:
     env.pop("INSGPS_PROGRESS", None)
     p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", *map(str, args)], cwd=cwd,
                        capture_output=True, text=True, timeout=180, env=env)
-    return p.returncode, p.stdout, p.stderr
+    return p.returncode, p.stdout, drop_compile_notice(p.stderr)
+
+
+def drop_compile_notice(err: str) -> str:
+    """stderr without the line a replay prints when numba compiles (a cold cache: a fresh machine or
+    an edited kernel); tests/test_first_run.py checks that line, the others count the rest."""
+    from insgps_cli.cli import COMPILE_NOTICE
+    return "".join(ln for ln in err.splitlines(keepends=True) if ln.rstrip("\n") != COMPILE_NOTICE)
 
 
 def run_many(calls) -> list[tuple[int, str, str]]:

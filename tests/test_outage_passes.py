@@ -24,7 +24,7 @@ def passes_run(tmp_path_factory):
     p = _insgps("generate", "circle", "--duration", "200", "--imu-rate", "50", "--seed", "4", "-o", "c.mcap", cwd=d)
     assert p.returncode == 0, p.stderr
     p = _insgps("replay", "c.mcap", "-e", "ekf-closed", "-e", "ins", "--gnss-outage", "40:15:45", "--outage-passes", "3",
-                "--export", "out", "--summary-json", "s.json", "-o", "c.rrd", cwd=d)
+                "--export", "out", "--export-format", "csv", "--summary-json", "s.json", "-o", "c.rrd", cwd=d)
     assert p.returncode == 0, p.stderr
     # the second pass on its own: --gnss-outage with the start shifted by PERIOD / 3
     q = _insgps("replay", "c.mcap", "-e", "ekf-closed", "--gnss-outage", "55:15:45", "--no-recording",
