@@ -324,9 +324,11 @@ Tuning keys and presets: formats/config.md."""
 @click.option("--export", "export_dir", type=click.Path(file_okay=False), default=None,
               help="Write each estimator's solution (time, position, velocity, attitude, their sigmas, biases) "
               "to DIR/ESTIMATOR.parquet (or .csv, see --export-format; formats/export.md).")
-@click.option("--export-format", type=click.Choice(["csv", "parquet", "both"]), default="parquet", show_default=True,
-              help="File format of --export: Parquet (binary float64 columns, lossless; about 13x faster to "
-              "write than the CSV of 1 h at 200 Hz) or CSV (shortest round-trip decimals, ~550 MB per hour at 200 Hz).")
+@click.option("--export-format", default="parquet", show_default=True, metavar="FORMAT[,FORMAT...]",
+              help="File formats of --export, comma separated: parquet (binary float64 columns, lossless; about "
+              "13x faster to write than the CSV of 1 h at 200 Hz), csv (shortest round-trip decimals, ~550 MB per "
+              "hour at 200 Hz), both (csv,parquet), and tracks for other tools at most 10 epochs a second: kml "
+              "(Google Earth), gpx, pos (RTKLIB, for rtkplot). E.g. parquet,kml,gpx,pos.")
 @reader_options
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,

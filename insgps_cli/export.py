@@ -30,7 +30,10 @@ FORMAT_NAME = "insgps-export"
 FORMAT_VERSION = 1
 HEADER_PREFIX = "# insgps export: "
 PARQUET_META_KEY = b"insgps_export"
-EXTENSIONS = {"csv": (".csv",), "parquet": (".parquet",), "both": (".csv", ".parquet")}
+EXTENSIONS = {"csv": (".csv",), "parquet": (".parquet",), "both": (".csv", ".parquet"),
+              "kml": (".kml",), "gpx": (".gpx",), "pos": (".pos",)}
+#: what --export-format accepts, comma separated (e.g. "parquet,kml,gpx,pos")
+FORMAT_WORDS = tuple(EXTENSIONS)
 #: deg/h per rad/s
 DEGPH = math.degrees(1.0) * 3600.0
 
@@ -75,8 +78,21 @@ def required_groups() -> list[str]:
     return g
 
 
+def extensions(export_format: str) -> tuple[str, ...]:
+    """The file extensions of an --export-format value: one word or a comma-separated list of
+    csv, parquet, both (= csv,parquet), kml, gpx, pos (UsageError for anything else)."""
+    out: list[str] = []
+    words = [w.strip().lower() for w in str(export_format).split(",")]
+    for w in words:
+        if w not in EXTENSIONS:
+            raise UsageError(f"--export-format: {w!r} is not one of {', '.join(FORMAT_WORDS)} "
+                             "(a comma-separated list is accepted, e.g. parquet,kml,gpx,pos)")
+        out += [e for e in EXTENSIONS[w] if e not in out]
+    return tuple(out)
+
+
 def _want_parquet(export_format: str) -> bool:
-    return export_format in ("parquet", "both")
+    return ".parquet" in extensions(export_format)
 
 
 def _check_pyarrow(what: str):
@@ -90,8 +106,7 @@ def _check_pyarrow(what: str):
 def check_export_dir(export_dir, names, export_format: str = "csv", force: bool = False) -> list[Path]:
     """Before a run: DIR's parent must exist and no target file may exist without ``force``;
     DIR is created when missing. Returns the paths that will be written."""
-    if export_format not in EXTENSIONS:
-        raise UsageError(f"--export-format: {export_format!r} is not one of csv, parquet, both")
+    exts = extensions(export_format)
     d = Path(export_dir)
     parent = os.path.dirname(os.path.abspath(d))
     if not os.path.isdir(parent):
@@ -100,7 +115,7 @@ def check_export_dir(export_dir, names, export_format: str = "csv", force: bool 
         raise OutputError(f"{export_dir} exists and is not a folder")
     if _want_parquet(export_format):
         _check_pyarrow("--export-format parquet")
-    targets = [d / f"{n}{ext}" for n in names for ext in EXTENSIONS[export_format]]
+    targets = [d / f"{n}{ext}" for n in names for ext in exts]
     if not force:
         for p in targets:
             if p.exists() or p.is_symlink():
@@ -281,16 +296,24 @@ def write_parquet_file(path, md: dict, ns: np.ndarray, cols: dict, force: bool =
 
 
 def export_result(res, log, export_dir, export_format: str = "csv", force: bool = False) -> list[Path]:
-    """Write ``res`` (with its sigma and cov_att still present) to DIR/NAME.csv and/or .parquet;
-    returns the paths written."""
-    ns, cols = solution_columns(res, log)
-    md = header_meta(res, log)
+    """Write ``res`` (with its sigma and cov_att still present) to DIR/NAME.csv and/or .parquet, and
+    the map tracks .kml/.gpx/.pos (insgps_cli.export_geo) when asked; returns the paths written."""
+    exts = extensions(export_format)
     out = []
     d = Path(export_dir)
-    for ext in EXTENSIONS[export_format]:
-        p = d / f"{res.name}{ext}"
-        if ext == ".csv":
-            out.append(write_csv_file(p, md, ns, cols, force=force))
-        else:
-            out.append(write_parquet_file(p, md, ns, cols, force=force))
+    if ".csv" in exts or ".parquet" in exts:
+        ns, cols = solution_columns(res, log)
+        md = header_meta(res, log)
+        for ext in exts:
+            p = d / f"{res.name}{ext}"
+            if ext == ".csv":
+                out.append(write_csv_file(p, md, ns, cols, force=force))
+            elif ext == ".parquet":
+                out.append(write_parquet_file(p, md, ns, cols, force=force))
+    geo = [e[1:] for e in exts if e in (".kml", ".gpx", ".pos")]
+    if geo:
+        from .export_geo import write_geo
+
+        for fmt in geo:
+            out.append(write_geo(res, log, d, fmt, force=force))
     return out
