@@ -216,27 +216,22 @@ def _parse_outage_schedule(ctx, param, value):
     return tuple(nums)
 
 
-class _Progress:
-    """A progress line on stderr for runs longer than ~1.5 s (only on a terminal)."""
+def _Progress(label, mode=None, unit=""):
+    """A progress(k, n) callback on stderr (insgps_cli.progress: a bar on a terminal, periodic
+    lines elsewhere, per --progress)."""
+    from .progress import Progress
 
-    def __init__(self, label):
-        self.label, self.t0, self.shown = label, time.monotonic(), False
-        self.enabled = sys.stderr.isatty() or os.environ.get("INSGPS_PROGRESS") == "1"
+    return Progress(label, mode, unit=unit)
 
-    def __call__(self, k, n):
-        if not self.enabled:
-            return
-        el = time.monotonic() - self.t0
-        if el < 1.5 and k < n:
-            return
-        if k >= n and not self.shown:
-            return
-        frac = k / max(n, 1)
-        bar = "#" * int(30 * frac)
-        eta = el / frac - el if frac > 0 else 0
-        click.echo(f"\r{self.label:>11} [{bar:<30}] {100 * frac:5.1f}%  {el:5.1f} s  eta {eta:5.1f} s", err=True,
-                   nl=k >= n)
-        self.shown = True
+
+PROGRESS_HELP = ("Progress on stderr: auto = a bar on a terminal and a line every 10 s elsewhere (a pipe, CI, "
+                 "nohup) for work longer than that; always = from the start (lines every 2 s); never = none. "
+                 "Default: auto, or INSGPS_PROGRESS (1 = always, 0 = never).")
+
+
+def progress_option(f):
+    return click.option("--progress", "progress_mode", type=click.Choice(["auto", "always", "never"]), default=None,
+                        help=PROGRESS_HELP)(f)
 
 
 def reader_options(f):
@@ -330,9 +325,11 @@ Tuning keys and presets: formats/config.md."""
               "hour at 200 Hz), both (csv,parquet), and tracks for other tools at most 10 epochs a second: kml "
               "(Google Earth), gpx, pos (RTKLIB, for rtkplot). E.g. parquet,kml,gpx,pos.")
 @reader_options
+@progress_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           outage_passes, mechanization, summary_json, max_plot_rate, export_dir, export_format, force, **reader_values):
+           outage_passes, mechanization, summary_json, max_plot_rate, export_dir, export_format, force, progress_mode,
+           **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
     LOG is any log the readers know: MCAP (ours, ROS 2 / rosbag2, Foxglove), our CSV folder, a
@@ -372,7 +369,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     from .estimators.ekf import on_first_compile
 
     on_first_compile(lambda: click.echo(COMPILE_NOTICE, err=True))
-    summary = run_replay(job, _EchoReport())
+    summary = run_replay(job, _EchoReport(progress_mode))
     if summary is not None and summary_json:
         write_summary_json(summary_json, summary)
 
@@ -384,9 +381,12 @@ COMPILE_NOTICE = ("insgps: compiling the numba kernels for this machine (first r
 
 
 class _EchoReport:
-    """The pipeline's report on stdout (warnings on stderr), progress lines on a terminal."""
+    """The pipeline's report on stdout (warnings on stderr), progress on stderr (--progress)."""
 
     line = staticmethod(click.echo)
+
+    def __init__(self, progress_mode=None):
+        self.progress_mode = progress_mode
 
     def warning(self, text):
         click.echo(f"insgps: warning: {text}", err=True)
@@ -401,7 +401,7 @@ class _EchoReport:
         _print_pooled(passes)
 
     def progress(self, name):
-        return _Progress(name)
+        return _Progress(name, self.progress_mode, unit=" epochs")
 
 
 def write_summary_json(path, summary: dict) -> None:

@@ -11,7 +11,8 @@ import sys
 
 import click
 
-from .cli import SCENARIO_HELP, _check_output, _parse_triple, _parse_windows, _positive, _Progress, write_summary_json
+from .cli import (SCENARIO_HELP, _check_output, _parse_triple, _parse_windows, _positive, _Progress, progress_option,
+                  write_summary_json)
 
 EPILOG = """Each run i generates SCENARIO with seed BASE_SEED + i (the options of `insgps generate`), runs the
 estimators (tuning: the physical preset derived from the sensor model unless --tuning-preset/--config say
@@ -81,11 +82,12 @@ installed). Every executor gives the same numbers for the same seeds. """ + SCEN
               "connects to an existing cluster. Default: a local process pool.")
 @click.option("--inject-fault", "faults", multiple=True, hidden=True, metavar="SEED:KIND",
               help="Test hook: corrupt run SEED (KIND nan: a NaN IMU sample; raise: an exception).")
+@progress_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, thesis_bias_mode, no_scale_misalignment,
                gps_preset, gps_sigma_pos, gps_sigma_vel, lever_arm, outages, duration, imu_rate, gps_rate, imu_sampling,
                mag_noise, lat, lon, height, heading, speed, config_path, tuning_preset, init_method, init_error,
-               base_seed, grid_rate, divergence_m, output, summary_json, workers, scheduler, faults, force):
+               base_seed, grid_rate, divergence_m, output, summary_json, workers, scheduler, faults, progress_mode, force):
     """Run a Monte-Carlo campaign of SCENARIO and judge each estimator's consistency (NEES, NIS, RMS
     error against the filter's σ)."""
     from . import __version__
@@ -144,7 +146,8 @@ def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, t
                f"tuning {tuning_preset or 'physical'}{' + ' + config_path if config_path else ''}; init {init_method}"
                f"{' + initial error drawn from P0' if init_method == 'truth' and init_error == 'sample' else ''}")
     info = {}
-    results = run_campaign(spec, runs, workers=workers, scheduler=scheduler, progress=_Progress("runs"), info=info)
+    results = run_campaign(spec, runs, workers=workers, scheduler=scheduler, progress=_Progress("runs", progress_mode, unit=" runs"),
+                           info=info)
     summary, series = aggregate(spec, results)
     summary.update({"insgps": __version__, "scenario": setup.traj.name, "duration_s": dur, "imu_rate_hz": imu_rate,
                     "imu_preset": setup.preset_label, "gps_preset": setup.gps_preset,
