@@ -300,9 +300,12 @@ Tuning keys and presets: formats/config.md."""
               help="Tuning preset under the config file. Default: physical when the log carries its sensor "
               "model (logs from insgps generate), else default.")
 @click.option("--print-config", is_flag=True, help="Print the resolved configuration as TOML and exit.")
-@click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps"]), default=None,
-              help="Initialisation: from the log's truth, by coarse alignment over a static start, or from GPS "
-              "position and GPS-velocity heading. Default: truth when the log has it, else gps when moving, else align.")
+@click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps", "config"]), default=None,
+              help="Initialisation: from the log's truth, by coarse alignment over a static start (the heading "
+              "from the GPS course once moving when nothing else gives it), from GPS position and course (GPS "
+              "velocity, or the course over ground of the fixes), or the state [init] gives. Default: config when "
+              "[init] (or a KF-GINS YAML) gives a position, else truth when the log has it, else gps when moving, "
+              "else align.")
 @click.option("--gnss-outage", callback=_parse_outage_schedule, default=None, metavar="START:LENGTH[:PERIOD]",
               help="Remove GPS fixes in windows [START, START+LENGTH) (repeated every PERIOD s); the summary "
               "reports the drift in each window and the KF-GINS Table 2 statistic.")

@@ -51,6 +51,13 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
                     "magnetometer (not set by default)"),
         "heading_sigma": ("num", "deg", "sigma of a heading from [init] heading or the magnetometer"),
         "declination": ("num", "deg", "magnetic declination added to the magnetometer heading (east positive)"),
+        "latitude": ("num", "deg", "explicit initial state (--init config, the default when given): latitude of the "
+                     "IMU (not set by default; latitude, longitude and height go together)"),
+        "longitude": ("num", "deg", "explicit initial state: longitude of the IMU"),
+        "height": ("num", "m", "explicit initial state: ellipsoidal height of the IMU"),
+        "velocity": ("vec", "m/s", "explicit initial state: velocity (N, E, D)"),
+        "attitude": ("vec", "deg", "explicit initial state: roll, pitch, yaw (ZYX Euler angles, body FRD -> NED)"),
+        "time": ("num", "s", "explicit initial state: its time on the log's clock (not set: the first IMU sample)"),
     },
     "gps": {
         "sigma_pos": ("vec", "m", "fix position sigma (N, E, D) when the receiver gives none"),
@@ -219,6 +226,12 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be >= 0 (0 = every IMU sample), not {v}")
         if key == "init.align_duration" and not v > 0:
             raise ConfigError(path, key, f"must be positive, not {v}")
+        if key == "init.latitude" and not -90.0 <= v <= 90.0:
+            raise ConfigError(path, key, f"must be within [-90, 90] deg, not {v}")
+        if key == "init.longitude" and not -360.0 <= v <= 360.0:
+            raise ConfigError(path, key, f"must be within [-360, 360] deg, not {v}")
+        if key in ("init.height", "init.time") and not math.isfinite(v):
+            raise ConfigError(path, key, f"must be finite, not {v}")
         return v
     # vec
     if isinstance(val, list):
@@ -228,7 +241,7 @@ def _check_value(path, key, kind, val, unit=""):
     else:
         v = num(val)
     vals = v if isinstance(v, list) else [v]
-    signed = key.endswith(("_init", "lever_arm", "attitude_error"))
+    signed = key.endswith(("_init", "lever_arm", "attitude_error", "init.velocity", "init.attitude"))
     if not signed and any(x < 0 for x in vals):
         raise ConfigError(path, key, f"must not be negative ({val!r})")
     if key.endswith("_tau") and any(x <= 0 for x in vals):
@@ -363,6 +376,10 @@ class FilterConfig:
     init_heading: float = float("nan")      # rad, nan = not given
     init_heading_sigma: float = 0.08726646259971647  # rad
     declination: float = 0.0                # rad
+    init_position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))   # lat, lon [rad], h [m]
+    init_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))          # m/s NED
+    init_attitude: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))   # roll, pitch, yaw [rad]
+    init_time: float = float("nan")         # s on the log's clock, nan = the first IMU sample
     gate_reset_after: int = 2
     reanchor_timeout: float = 5.0           # s, 0 = never
     min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -397,7 +414,20 @@ def to_si(doc: dict) -> FilterConfig:
         raise ConfigError(None, ["init.sigma_pos", "init.sigma_vel", "init.sigma_att", "imu.accel_turn_on_bias",
                                  "imu.gyro_turn_on_bias"][i // 3],
                           "initial sigmas must be positive (P0 must be positive definite)")
+    keys = [k for k in ("latitude", "longitude", "height") if k in ini]
+    if keys and len(keys) < 3:
+        missing = [k for k in ("latitude", "longitude", "height") if k not in ini]
+        raise ConfigError(None, f"init.{missing[0]}", "the explicit initial position needs latitude, longitude and "
+                          f"height together ({', '.join('init.' + k for k in keys)} given)")
+    if keys and "attitude" not in ini:
+        raise ConfigError(None, "init.attitude", "the explicit initial state needs the attitude (roll, pitch, yaw) "
+                          "as well as the position")
+    pos0 = (np.array([float(ini["latitude"]) * DEG, float(ini["longitude"]) * DEG, float(ini["height"])]) if keys
+            else np.full(3, np.nan))
     return FilterConfig(
+        init_position=pos0, init_velocity=_v3(ini.get("velocity", 0.0)),
+        init_attitude=_v3(ini["attitude"]) * DEG if "attitude" in ini else np.full(3, np.nan),
+        init_time=float(ini.get("time", float("nan"))),
         q_accel=q_accel, q_gyro=q_gyro, tau_accel=tau_a, tau_gyro=tau_g, q_bias_accel=q_ba, q_bias_gyro=q_bg,
         bias_accel0=_v3(imu["accel_bias_init"]) * MG, bias_gyro0=_v3(imu["gyro_bias_init"]) * DEG_H,
         sigma0=sigma0, attitude_error0=_v3(ini["attitude_error"]) * DEG, align_duration=float(ini["align_duration"]),

@@ -104,6 +104,10 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     from .sim.generate import physical_tuning
 
     user = cfgmod.load_toml(config_path) if config_path else {}
+    log_tuning = log.meta.get("tuning") or {}
+    if log_tuning:
+        # the tuning the log states (a KF-GINS YAML's initial state and IMU noise): under the user's file
+        user = {sec: {**log_tuning.get(sec, {}), **user.get(sec, {})} for sec in {*log_tuning, *user}}
     if mechanization:
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
     physical = physical_tuning(log.meta, log.imu)
@@ -116,6 +120,8 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         if la != [float(x) for x in doc["gps"]["lever_arm"]]:
             doc["gps"]["lever_arm"] = la
             lever_note = f"; lever arm {la} m (F, R, D) from the log"
+    if log_tuning:
+        lever_note += f"; initial state and IMU noise from {log.meta.get('tuning_source', 'the log')}"
     toml_text = cfgmod.to_toml(doc, header=f"insgps {__version__} resolved configuration: preset {preset_name}"
                                + (f" + {config_path}" if config_path else ""))
     if print_config:

@@ -875,3 +875,70 @@ def test_numeric_block_equals_float_of_each_field(tmp_path):
         p = tmp_path / "bad.txt"
         p.write_bytes(bad)
         assert tc.numeric_block(p) is None, bad
+
+
+def test_kfgins_yaml_initial_state_and_imu_noise_are_read(tmp_path, sim_log):
+    """A KF-GINS YAML's initpos/initvel/initatt, their std and imunoise become the replay's tuning
+    ([init] explicit state = the default initialisation, [imu] noise), not the truth (issue 16 §3)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from insgps_cli import rotation
+    from insgps_cli.cli import main
+
+    root = tmp_path / "KF-GINS"
+    write_kfgins(root / "dataset", sim_log)
+    tr = sim_log.truth
+    k = int(np.searchsorted(tr.t, 5.0 - 1e-9))
+    lat, lon = math.degrees(tr.lat[k]) + 1e-5, math.degrees(tr.lon[k]) - 2e-5     # ~1 m and ~2 m off the truth
+    r, p, yw = (float(x) for x in np.degrees(rotation.quat_to_euler(tr.quat[k])))
+    lat, lon = float(lat), float(lon)
+    y = root / "dataset" / "kf-gins.yaml"
+    y.write_text("imupath: \"./dataset/IMU-A15.txt\"\ngnsspath: \"./dataset/GNSS-RTK.txt\"\n"
+                 f"starttime: {SOW0 + 5.0}\nendtime: -1\n"
+                 f"initpos: [ {lat!r}, {lon!r}, {float(tr.h[k]) + 0.5!r} ]\n"
+                 f"initvel: [ {float(tr.vel[k][0])!r}, {float(tr.vel[k][1])!r}, {float(tr.vel[k][2])!r} ]\n"
+                 f"initatt: [ {r!r}, {p!r}, {yw + 0.3!r} ]\n"
+                 "initgyrbias: [ 1, 2, 3 ]    # [deg/h]\ninitaccbias: [ 100, 0, 0 ]  # [mGal]\n"
+                 "initposstd: [ 0.5, 0.6, 0.7 ]\ninitvelstd: [ 0.05, 0.05, 0.06 ]\ninitattstd: [ 0.2, 0.2, 0.5 ]\n"
+                 "#initbgstd: [ 1, 1, 1 ]\ninitbastd: [ 50, 50, 50 ]       # [mGal]\n"
+                 "imunoise:\n  arw: [0.003, 0.003, 0.004]          # [deg/sqrt(hr)]\n  vrw: [0.03, 0.03, 0.05]\n"
+                 "  gbstd: [0.027, 0.027, 0.027]        # [deg/hr]\n  abstd: [15.0, 15.0, 15.0]     # [mGal]\n"
+                 "  gsstd: [300.0, 300.0, 300.0]\n  corrtime: 4.0                    # [hr]\n"
+                 "antlever:  [ 0.136, -0.301, -0.184 ]\n")
+    log = read_log(y)
+    t = log.meta["tuning"]
+    assert t["init"]["latitude"] == lat and t["init"]["attitude"][2] == yw + 0.3
+    assert t["init"]["sigma_pos"] == [0.5, 0.6, 0.7]
+    assert t["imu"]["arw"] == [0.003, 0.003, 0.004] and t["imu"]["vrw"] == [0.03, 0.03, 0.05]
+    assert t["imu"]["accel_bias_instability"] == pytest.approx([0.015] * 3)     # 15 mGal = 0.015 mg
+    assert t["imu"]["gyro_bias_tau"] == 4 * 3600.0
+    # P0 of the bias: hypot(turn-on, instability) = initbastd (50 mGal); initbgstd absent -> gbstd
+    assert math.hypot(t["imu"]["accel_turn_on_bias"][0], 0.015) == pytest.approx(0.05)
+    assert t["imu"]["gyro_turn_on_bias"] == [0.0, 0.0, 0.0]
+    assert t["imu"]["accel_bias_init"] == pytest.approx([0.1, 0.0, 0.0]) and t["imu"]["gyro_bias_init"] == [1, 2, 3]
+    cfg_out = tmp_path / "cfg.toml"
+    r1 = CliRunner().invoke(main, ["replay", str(y), "--print-config"], catch_exceptions=False)
+    assert r1.exit_code == 0, r1.output
+    cfg_out.write_text(r1.stdout)
+    import tomllib
+
+    doc = tomllib.loads(r1.stdout)
+    assert doc["imu"]["arw"] == [0.003, 0.003, 0.004] and doc["init"]["height"] == tr.h[k] + 0.5
+    sj = tmp_path / "s.json"
+    r2 = CliRunner().invoke(main, ["replay", str(y), "-e", "ins", "--no-recording", "--summary-json", str(sj)],
+                            catch_exceptions=False)
+    assert r2.exit_code == 0, r2.output
+    s = json.loads(sj.read_text())
+    assert s["init"] == "config", s["init_note"]
+    assert "kf-gins.yaml" in r2.output and "initpos" in r2.output
+    # the INS starts at the YAML's state, not the truth's: its first position error is the offset given
+    assert f"lat {lat:.7f}" in s["init_note"] and f"h {float(tr.h[k]) + 0.5:.3f} m" in s["init_note"]
+    assert "sigma position [0.5, 0.6, 0.7] m" in s["init_note"]
+    # a --config file overrides the YAML key by key
+    (tmp_path / "over.toml").write_text("[init]\nsigma_pos = [2.0, 2.0, 2.0]\n")
+    r3 = CliRunner().invoke(main, ["replay", str(y), "--config", str(tmp_path / "over.toml"), "--print-config"],
+                            catch_exceptions=False)
+    doc3 = tomllib.loads(r3.stdout)
+    assert doc3["init"]["sigma_pos"] == [2.0, 2.0, 2.0] and doc3["init"]["latitude"] == lat

@@ -278,37 +278,135 @@ def _pick(kind, paths, folder, hints):
 
 
 def parse_yaml(path) -> dict:
-    """The top-level scalar and flow-list ``key: value`` entries of a KF-GINS YAML file."""
+    """The top-level scalar and flow-list ``key: value`` entries of a KF-GINS YAML file, and one level
+    of nested blocks (``imunoise:`` followed by indented ``key: value`` lines) as a dict."""
     out = {}
+    block = None
     for lineno, ln in tc.read_lines(path):
-        if not ln or ln[0] in " \t#-":
+        if not ln or ln[0] in "#-":
             continue
-        m = re.match(r"^([A-Za-z_][\w-]*)\s*:\s*(.*)$", ln)
+        nested = ln[0] in " \t"
+        if nested and block is None:
+            continue
+        m = re.match(r"^\s*([A-Za-z_][\w-]*)\s*:\s*(.*)$", ln)
         if not m:
             continue
         key, val = m.group(1), m.group(2)
-        val = re.sub(r"\s+#.*$", "", val).strip()
+        val = re.sub(r"(^|\s+)#.*$", "", val).strip()
+        if not nested:
+            block = None
         if val == "":
+            if not nested:
+                block = out.setdefault(key, {})
             continue
         if val[0] in "\"'":
             q = val[0]
             end = val.find(q, 1)
             if end < 0:
                 raise LogError(path, f"line {lineno}", f"{key}: unterminated quoted string")
-            out[key] = val[1:end]
+            v = val[1:end]
         elif val.startswith("["):
             if not val.endswith("]"):
                 raise LogError(path, f"line {lineno}", f"{key}: a list must be written [a, b, c] on one line")
             try:
-                out[key] = [float(x) for x in val[1:-1].split(",") if x.strip()]
+                v = [float(x) for x in val[1:-1].split(",") if x.strip()]
             except ValueError:
                 raise LogError(path, f"line {lineno}", f"{key}: not a list of numbers") from None
         else:
             try:
-                out[key] = float(val)
+                v = float(val)
             except ValueError:
-                out[key] = val
+                v = val
+        (block if nested else out)[key] = v
     return out
+
+
+MGAL = 1e-3     # mg per mGal (1 mGal = 1e-5 m/s^2)
+
+
+def yaml_tuning(path, y: dict) -> tuple[dict, list]:
+    """The insgps tuning tables ([init], [imu]) a KF-GINS YAML states: initpos/initvel/initatt and
+    their std (initposstd, initvelstd, initattstd), initgyrbias/initaccbias, initbgstd/initbastd and
+    imunoise (arw, vrw, gbstd, abstd, corrtime), in insgps's key units. KF-GINS's bias model is a
+    first-order Gauss-Markov process of sigma gbstd/abstd and correlation time corrtime [h], its
+    initial bias sigma initbgstd/initbastd (default: gbstd/abstd): insgps's P0 of a bias is
+    hypot(turn_on_bias, bias_instability), so turn_on_bias = sqrt(initstd^2 - std^2). Scale factors
+    (gsstd, asstd, init*scale) have no state in the 15-state filter and are not used. Returns
+    (tables, the keys used, warnings)."""
+
+    def vec(key, n=3):
+        v = y.get(key)
+        if v is None:
+            return None
+        if not (isinstance(v, list) and len(v) == n and all(np.isfinite(v))):
+            raise LogError(path, key, f"must be a list of {n} numbers")
+        return [float(x) for x in v]
+
+    init, imu, used, warns = {}, {}, [], []
+    pos, att = vec("initpos"), vec("initatt")
+    if pos is not None and att is None:
+        warns.append(f"{path.name}: initpos is given without initatt (roll, pitch, yaw): the YAML's initial state "
+                     "is not used")
+    elif pos is not None:
+        init.update(latitude=pos[0], longitude=pos[1], height=pos[2], attitude=att)
+        used += ["initpos", "initatt"]
+        vel = vec("initvel")
+        if vel is not None:
+            init["velocity"] = vel
+            used.append("initvel")
+    for key, dst in (("initposstd", "sigma_pos"), ("initvelstd", "sigma_vel"), ("initattstd", "sigma_att")):
+        v = vec(key)
+        if v is not None:
+            if any(x <= 0 for x in v):
+                raise LogError(path, key, "must be positive")
+            init[dst] = v
+            used.append(key)
+    noise = y.get("imunoise") if isinstance(y.get("imunoise"), dict) else {}
+
+    def nvec(key):
+        v = noise.get(key)
+        if v is None:
+            return None
+        v = [v] * 3 if isinstance(v, float) else v
+        if not (isinstance(v, list) and len(v) == 3 and all(np.isfinite(v)) and all(x >= 0 for x in v)):
+            raise LogError(path, f"imunoise.{key}", "must be 3 non-negative numbers")
+        used.append(f"imunoise.{key}")
+        return [float(x) for x in v]
+
+    for key, dst, scale in (("arw", "arw", 1.0), ("vrw", "vrw", 1.0)):
+        v = nvec(key)
+        if v is not None:
+            imu[dst] = [x * scale for x in v]
+    gb, ab = nvec("gbstd"), nvec("abstd")
+    if gb is not None:
+        imu["gyro_bias_instability"] = gb
+    if ab is not None:
+        imu["accel_bias_instability"] = [x * MGAL for x in ab]
+    ct = noise.get("corrtime")
+    if ct is not None:
+        if not (isinstance(ct, float) and ct > 0):
+            raise LogError(path, "imunoise.corrtime", "must be a positive number of hours")
+        imu["gyro_bias_tau"] = imu["accel_bias_tau"] = ct * 3600.0
+        used.append("imunoise.corrtime")
+    for key, inst, dst, scale in (("initbgstd", gb, "gyro_turn_on_bias", 1.0),
+                                  ("initbastd", ab, "accel_turn_on_bias", MGAL)):
+        v = vec(key)
+        base = [x * scale for x in inst] if inst is not None else None
+        if v is None:
+            if base is not None:      # KF-GINS: the initial bias std defaults to the process's std
+                imu[dst] = [0.0, 0.0, 0.0]
+            continue
+        v = [x * scale for x in v]
+        base = base or [0.0, 0.0, 0.0]
+        imu[dst] = [float(np.sqrt(max(a * a - b * b, 0.0))) for a, b in zip(v, base)]
+        used.append(key)
+    for key, dst, scale in (("initgyrbias", "gyro_bias_init", 1.0), ("initaccbias", "accel_bias_init", MGAL)):
+        v = vec(key)
+        if v is not None:
+            imu[dst] = [x * scale for x in v]
+            used.append(key)
+    tables = {k: v for k, v in (("init", init), ("imu", imu)) if v}
+    return tables, used, warns
 
 
 def resolve_path(yaml_path: Path, key: str, rel: str) -> tuple[Path, str]:
@@ -411,7 +509,14 @@ def read(path, **_options) -> Log:
                         et if isinstance(et, float) and et >= 0 else np.inf)
         navs = [p for p in _candidates(imu_p.parent)[0]["nav"]]
         nav_p = _pick("truth .nav", navs, imu_p.parent, ("truth", "ref", "gt")) if navs else None
-        meta["kfgins_yaml"] = {k: v for k, v in y.items() if isinstance(v, (str, float, list))}
+        meta["kfgins_yaml"] = {k: v for k, v in y.items() if isinstance(v, (str, float, list, dict))}
+        tuning, used, w = yaml_tuning(path, y)
+        warnings += w
+        if tuning:
+            # the replay's tuning starts from these (a --config file overrides them key by key)
+            meta["tuning"] = tuning
+            meta["tuning_source"] = f"{path.name} ({', '.join(used)})"
+            conversions.append(f"KF-GINS YAML: {', '.join(used)} -> tuning [init]/[imu] (mGal -> mg, corrtime h -> s)")
     else:
         if not path.is_dir():
             raise LogError(path, None, "no such file or folder")
