@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from ._jit import njit   # numba.njit, cache keyed on every source imported
 
 from .earth import A, E2
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .._jit import njit   # numba.njit, cache keyed on every source imported
 
 from .. import earth as _earth
 from .. import rotation as _rotation

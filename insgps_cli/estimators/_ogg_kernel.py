@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from .._jit import njit   # numba.njit, cache keyed on every source imported
 
 from .. import rotation as _rotation
 from .ogg import K1_DT_MAX, LAMBDA_DT_MAX, MAX_SUBSTEPS, SIGMA_DT_MAX
