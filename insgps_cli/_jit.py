@@ -68,13 +68,38 @@ def kernel(fn):
     return fn
 
 
+class _Entry:
+    """An entry point: compiled with numba at its first call (numba is imported then, not when the
+    module defining it is imported); ``py_func`` is the plain function, ``stats`` numba's counts."""
+
+    def __init__(self, fn, opts):
+        self.py_func = fn
+        self._opts = opts
+        self._disp = None
+        functools.update_wrapper(self, fn)
+
+    def dispatcher(self):
+        """The numba dispatcher (created on first use), or the plain function without numba."""
+        if self._disp is None:
+            nb = _load_numba()
+            self._disp = nb.njit(cache=True, **OPTIONS, **self._opts)(self.py_func) if nb else self.py_func
+        return self._disp
+
+    def __call__(self, *args):
+        d = self._disp
+        return (d if d is not None else self.dispatcher())(*args)
+
+    @property
+    def stats(self):
+        """numba's compile statistics (cache hits and misses); None before the first call."""
+        return getattr(self._disp, "stats", None)
+
+
 def entry(fn=None, **opts):
-    """An entry point called from Python: compiled (and cached) with numba when it is importable."""
+    """An entry point called from Python: compiled (and cached) with numba when it is importable,
+    at its first call."""
     def wrap(f):
-        nb = _load_numba()
-        if not nb:
-            return f
-        return nb.njit(cache=True, **OPTIONS, **opts)(f)
+        return _Entry(f, opts)
     return wrap if fn is None else wrap(fn)
 
 
@@ -89,6 +114,11 @@ def njit(*args, **opts):
 def pure(fn):
     """The plain Python function of an entry point (itself when it was not compiled)."""
     return getattr(fn, "py_func", fn)
+
+
+def kernel_compiler_available() -> bool:
+    """True when numba is importable (it is then loaded, with the cache locator installed)."""
+    return bool(_load_numba())
 
 
 def disabled() -> bool:

@@ -1,12 +1,12 @@
-"""The full-rate error series of :func:`.metrics.error_series` in one compiled pass (private).
+"""The full-rate error series of :func:`.metrics.error_series` and the reductions of
+:func:`.metrics.summarize`, one pass each (private).
 
 Per sample: the NED position error (SPEC §5.1), the velocity error, the wrapped roll/pitch/yaw
-errors, the φ-angle attitude error and the Euler-angle σ (sqrt diag M P_φφ Mᵀ, SPEC §5.8). The
-numpy functions of :mod:`.rotation`, :mod:`.earth` and :mod:`.metrics` are the reference: each
-line below transcribes one of them in the same order of operations, and tests/test_metrics.py
-checks the two paths agree. One pass instead of about forty (N, 3, 3) and (N, 3) temporaries:
-on one hour at 200 Hz, about 0.3 s against 1.3 s per estimator (profiled). Imports numba at import time;
-:mod:`.metrics` imports it lazily.
+errors, the φ-angle attitude error and the Euler-angle σ (sqrt diag M P_φφ Mᵀ, SPEC §5.8). One pass
+instead of about forty (N, 3, 3) and (N, 3) temporaries: on one hour at 200 Hz, about 0.3 s against
+1.3 s per estimator (profiled). Written once (:mod:`._jit`): compiled by numba at the first call of
+each entry point, or run as plain Python (``INSGPS_NO_JIT=1``); tests/test_metrics_kernel.py checks
+them against vectorised numpy and scipy references.
 """
 
 from __future__ import annotations
@@ -14,23 +14,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from ._jit import njit   # numba.njit, cache keyed on every source imported
-
-from .earth import A, E2
+from ._jit import entry, kernel
+from .earth import radii_s
 
 _TWO_PI = 2.0 * math.pi
 _SING = 1.0 - 1e-9       # rotation.dcm_to_euler's singular_tol
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel
 def _wrap(a):
-    # rotation.wrap_angle: pi - mod(pi - a, 2 pi), Python/numpy modulo (sign of the divisor)
+    # wrap to (-pi, pi]: pi - mod(pi - a, 2 pi), Python/numpy modulo (sign of the divisor)
     return math.pi - ((math.pi - a) % _TWO_PI)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@kernel
 def _euler(q0, q1, q2, q3):
-    # rotation.quat_to_dcm then rotation.dcm_to_euler (KF-GINS handling of pitch = ±90°)
+    # ZYX Euler angles of C(q), with the KF-GINS handling of pitch = ±90° (roll := 0)
     c11 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
     c12 = 2 * (q1 * q2 - q0 * q3)
     c13 = 2 * (q1 * q3 + q0 * q2)
@@ -53,20 +52,16 @@ def _euler(q0, q1, q2, q3):
     return roll, pitch, yaw
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def error_rows(lat, lon, h, vel, quat, tlat, tlon, th, tvel, tquat, cov_att, pos, dvel, att, phi, sig_att):
     """Rows i of the inputs (estimate, truth at the same epochs) -> pos, dvel, att, phi (N, 3);
     sig_att (N, 3) when cov_att has N rows (else untouched)."""
     n = len(lat)
     with_cov = cov_att.shape[0] == n
     for i in range(n):
-        # metrics.position_error_ned with earth.radii at the truth's latitude
+        # D_R (p_est - p_ref) with the radii at the truth's latitude (SPEC §5.1)
         lr = tlat[i]
-        s = math.sin(lr)
-        w = 1.0 - E2 * (s * s)
-        sw = math.sqrt(w)
-        rn = A / sw
-        rm = A * (1.0 - E2) / (w * sw)
+        rm, rn = radii_s(lr)
         hr = th[i]
         pos[i, 0] = (lat[i] - lr) * (rm + hr)
         pos[i, 1] = _wrap(lon[i] - tlon[i]) * (rn + hr) * math.cos(lr)
@@ -80,7 +75,7 @@ def error_rows(lat, lon, h, vel, quat, tlat, tlon, th, tvel, tquat, cov_att, pos
         att[i, 0] = _wrap(re - rt)
         att[i, 1] = _wrap(pe - pt)
         att[i, 2] = _wrap(ye - yt)
-        # rotation.attitude_error_phi: -Log(q_est ⊗ conj(q_true)), canonical (scalar >= 0)
+        # phi = -Log(q_est ⊗ conj(q_true)), canonical (scalar >= 0) (SPEC §5.1)
         d0 = e0 * t0 - e1 * t1 - e2 * t2 - e3 * t3
         d1 = e0 * t1 + e1 * t0 + e2 * t3 - e3 * t2
         d2 = e0 * t2 - e1 * t3 + e2 * t0 + e3 * t1
@@ -96,7 +91,7 @@ def error_rows(lat, lon, h, vel, quat, tlat, tlon, th, tvel, tquat, cov_att, pos
         phi[i, 1] = -(kk * d2)
         phi[i, 2] = -(kk * d3)
         if with_cov:
-            # sqrt(diag(M P M^T)), M of rotation.phi_to_euler_error_matrix (its sign drops out)
+            # sqrt(diag(M P M^T)), M of SPEC §5.8 (rotation.phi_to_euler_error_matrix; its sign drops out)
             cy, sy, cp, tp = math.cos(ye), math.sin(ye), math.cos(pe), math.tan(pe)
             m00, m01 = cy / cp, sy / cp
             m10, m11 = -sy, cy
@@ -122,9 +117,9 @@ def warm() -> None:
                z3.copy(), z3.copy())
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def euler_rows(quat, out):
-    """rotation.quat_to_euler of every row of quat (N, 4) into out (N, 3) [rad]; yaw wrapped."""
+    """Roll, pitch, yaw of every row of quat (N, 4) into out (N, 3) [rad]; yaw wrapped."""
     for i in range(quat.shape[0]):
         r, p, y = _euler(quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3])
         out[i, 0] = r
@@ -133,16 +128,16 @@ def euler_rows(quat, out):
 
 
 # ------------------------------------------------------------------------------------------------
-# Reductions of metrics.summarize (reference: metrics._stats, metrics._rms_ratio)
+# Reductions of metrics.summarize
 # Sums run in blocks of _BLOCK rows added together at the end (a two-level sum: its rounding error
 # stays near that of numpy's pairwise sum instead of growing with N).
 _BLOCK = 4096
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def abs_stats(x, scale, out):
     """Per column j of x (N, k), over the finite values v = x[i, j] * scale: out[j] = (sum of v²,
-    max |v|, count) (metrics._stats of x[:, j] * scale). Row by row (one pass over memory)."""
+    max |v|, count) (as metrics._stats of x[:, j] * scale). Row by row (one pass over memory)."""
     n, k = x.shape
     total = np.zeros(k)
     part = np.zeros(k)
@@ -166,7 +161,7 @@ def abs_stats(x, scale, out):
         out[j, 2] = cnt[j]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def norm_stats(pos, out):
     """The horizontal (hypot of columns 0, 1) and 3-D (sqrt of the sum of squares, in
     np.linalg.norm's order) norms of pos (N, 3): out[0], out[1] as in :func:`abs_stats`."""
@@ -204,10 +199,10 @@ def norm_stats(pos, out):
     out[1, 2] = c3
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def ratio_stats(e, s, out):
     """Per column j of e, s (N, k), over the ratios r = e/s that are not NaN (inf kept, 0/0
-    dropped): out[j] = (sum of r², count) (metrics._rms_ratio). Row by row (one pass over memory)."""
+    dropped): out[j] = (sum of r², count) (sqrt(nanmean((e/s)^2)) with inf kept). Row by row (one pass over memory)."""
     n, k = e.shape
     total = np.zeros(k)
     part = np.zeros(k)

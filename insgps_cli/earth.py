@@ -2,7 +2,8 @@
 
 Plain functions over numpy arrays (scalars broadcast). Latitude/longitude in radians, height in
 metres above the WGS-84 ellipsoid, vectors in NED. Scalar variants (suffix ``_s``) take and return
-Python floats: the per-sample loops of the mechanization and the filters call those.
+Python floats: they are the kernels (:func:`insgps_cli._jit.kernel`) that the compiled
+per-sample loops of the mechanization and the filters call.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from ._jit import kernel
 
 # --- WGS-84 constants (SPEC §1.2) -----------------------------------------------------------
 A = 6378137.0                      # semi-major axis [m]
@@ -38,6 +41,7 @@ def radii(lat):
     return rm, rn
 
 
+@kernel
 def radii_s(lat: float):
     s = math.sin(lat)
     w = 1.0 - E2 * s * s
@@ -61,6 +65,7 @@ def gravity(lat, h):
     return g_pos
 
 
+@kernel
 def gravity_s(lat: float, h: float) -> float:
     s = math.sin(lat)
     s2 = s * s
@@ -91,6 +96,7 @@ def transport_rate_ned(lat, h, v_ned):
     return np.stack([v[..., 1] / (rn + h), -v[..., 0] / (rm + h), -v[..., 1] * np.tan(lat) / (rn + h)], axis=-1)
 
 
+@kernel
 def rates_s(lat: float, h: float, vn: float, ve: float):
     """Scalar earth rate and transport rate: (wie_n, wie_d, wen_n, wen_e, wen_d); wie_e = 0."""
     rm, rn = radii_s(lat)

@@ -77,57 +77,29 @@ def position_error_ned(lat, lon, h, lat_ref, lon_ref, h_ref):
 
 
 def _kernels(jit: bool | None = None):
-    """:mod:`._metrics_kernel` (the compiled passes of the error series and of :func:`summarize`),
-    or None for the numpy reference. ``jit``: None = compiled when available (numba importable,
-    INSGPS_NO_JIT not set, see :func:`.estimators.ekf.use_jit`), False = numpy, True = compiled
-    (fails without numba)."""
+    """The passes of :mod:`._metrics_kernel` (error series, summary reductions) as a namespace:
+    compiled (``jit`` None = when numba is available and INSGPS_NO_JIT is not set, see
+    :func:`.estimators.ekf.use_jit`; True = compiled, fails without numba) or the same functions as
+    plain Python (``jit`` False)."""
     if jit is None:
         from .estimators.ekf import use_jit
 
         jit = use_jit()
-    if not jit:
-        return None
-    from . import _metrics_kernel
+    from types import SimpleNamespace
 
-    return _metrics_kernel
+    from . import _jit, _metrics_kernel as K
 
-
-def _error_kernel():
-    """The compiled pass of :mod:`._metrics_kernel`, or None (no numba, or INSGPS_NO_JIT set)."""
-    K = _kernels()
-    return None if K is None else K.error_rows
+    names = ("error_rows", "abs_stats", "norm_stats", "ratio_stats", "euler_rows")
+    return SimpleNamespace(compiled=bool(jit), **{n: getattr(K, n) if jit else _jit.pure(getattr(K, n)) for n in names})
 
 
 def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSeries | None:
     """Errors of ``res`` against ``truth`` at every epoch of ``res`` inside the truth's span.
-    ``jit``: None = the compiled pass when numba is available, False = the numpy reference."""
+    ``jit``: None = the compiled pass when numba is available, False = the same pass as plain Python."""
     m, tr = truth_at(truth, res.t)
     if not np.any(m):
         return None
-    K = _kernels(jit)
-    if K is not None:
-        return _error_series_compiled(K.error_rows, res, m, tr)
-    pos = position_error_ned(res.lat[m], res.lon[m], res.h[m], tr["lat"], tr["lon"], tr["h"])
-    vel = res.vel[m] - tr["vel"]
-    r_e, p_e, y_e = rotation.quat_to_euler(res.quat[m])
-    r_t, p_t, y_t = rotation.quat_to_euler(tr["quat"])
-    att = np.stack([rotation.wrap_angle(r_e - r_t), rotation.wrap_angle(p_e - p_t), rotation.wrap_angle(y_e - y_t)], -1)
-    phi = rotation.attitude_error_phi(res.quat[m], tr["quat"])
-    es = ErrorSeries(t=res.t[m], pos=pos, vel=vel, att=att, phi=phi)
-    if res.sigma is not None:
-        sig = res.sigma if m.all() else res.sigma[m]
-        es.sigma_pos, es.sigma_vel = sig[:, 0:3], sig[:, 3:6]          # views: no full-rate copies
-        es.sigma_bias_accel, es.sigma_bias_gyro = sig[:, 9:12], sig[:, 12:15]
-        del sig
-        if res.cov_att is not None:
-            es.sigma_att = _sigma_euler(p_e, y_e, res.cov_att, m)
-    if res.bias_accel is not None and tr["bias_accel"] is not None:
-        es.bias_accel = res.bias_accel[m] - tr["bias_accel"]
-    if res.bias_gyro is not None and tr["bias_gyro"] is not None:
-        es.bias_gyro = res.bias_gyro[m] - tr["bias_gyro"]
-    if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
-        _nees(es, res)
-    return es
+    return _error_series_compiled(_kernels(jit).error_rows, res, m, tr)
 
 
 #: rows below which the compiled pass runs in the calling thread only
@@ -154,7 +126,7 @@ def _rows_in_threads(kernel, n, args):
 
 
 def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
-    """error_series through the compiled pass (the same numbers as the numpy lines above)."""
+    """error_series through the pass of :mod:`._metrics_kernel` (``kernel``: error_rows, compiled or not)."""
     allm = bool(m.all())
     sel = (lambda a: a) if allm else (lambda a: a[m])   # noqa: E731
     n = int(m.sum())
@@ -188,7 +160,7 @@ SIGMA_BLOCK = 1 << 15
 
 
 def _sigma_euler(pitch, yaw, cov_att, m):
-    """sqrt(diag(M P_phiphi M^T)) of the rows ``m`` of ``cov_att``, block by block (each row on its
+    """(For the export, vectorised.) sqrt(diag(M P_phiphi M^T)) of the rows ``m`` of ``cov_att``, block by block (each row on its
     own: the same numbers as one full-size product)."""
     idx = np.flatnonzero(m)
     n = len(idx)
@@ -310,6 +282,7 @@ def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: Error
 
 
 def _stats(x):
+    """RMS and max |x| over the finite values of a 1-D array (score's tables; vectorised)."""
     x = np.ascontiguousarray(x, dtype=float)
     fin = np.isfinite(x)
     if not fin.all():
@@ -317,21 +290,6 @@ def _stats(x):
     if not len(x):
         return {"rms": float("nan"), "max": float("nan")}
     return {"rms": float(np.sqrt(np.dot(x, x) / len(x))), "max": float(max(x.max(), -x.min()))}
-
-
-def _rms_ratio(e, s):
-    """sqrt(nanmean((e / s)^2, axis=0)) of (N, k) errors over sigmas (one temporary, no NaN copy
-    when every ratio is finite)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.divide(e, s)
-    np.multiply(r, r, out=r)
-    if np.isfinite(r).all():
-        return np.sqrt(r.mean(axis=0))
-    import warnings
-
-    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)      # an axis without any ratio: NaN, said once
-        return np.sqrt(np.nanmean(r, axis=0))      # NaN ignored, inf kept (as nanmean((e/s)**2))
 
 
 def _moments(acc) -> dict:
@@ -345,25 +303,18 @@ def _moments(acc) -> dict:
 def _error_stats(es: ErrorSeries, jit: bool | None = None) -> dict:
     """The "errors" table of :func:`summarize`: RMS and max |e| per axis of position, velocity and
     attitude (deg), and of the horizontal and 3-D position error, over the finite values.
-    ``jit``: None = compiled when available, False = the numpy reference (``_stats``)."""
+    ``jit``: None = compiled when available, False = the same reductions as plain Python."""
     K = _kernels(jit)
     comp = {}
     for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
                                    ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
-        if K is None:
-            comp[key] = {n: _stats(arr[:, i] * scale) for i, n in enumerate(names)}
-        else:
-            acc = np.zeros((arr.shape[1], 3))
-            K.abs_stats(arr, float(scale), acc)
-            comp[key] = {n: _moments(acc[i]) for i, n in enumerate(names)}
-    if K is None:
-        comp["position_m"]["horizontal"] = _stats(np.hypot(es.pos[:, 0], es.pos[:, 1]))
-        comp["position_m"]["3d"] = _stats(np.linalg.norm(es.pos, axis=1))
-    else:
-        acc = np.zeros((2, 3))
-        K.norm_stats(es.pos, acc)
-        comp["position_m"]["horizontal"] = _moments(acc[0])
-        comp["position_m"]["3d"] = _moments(acc[1])
+        acc = np.zeros((arr.shape[1], 3))
+        K.abs_stats(arr, float(scale), acc)
+        comp[key] = {n: _moments(acc[i]) for i, n in enumerate(names)}
+    acc = np.zeros((2, 3))
+    K.norm_stats(es.pos, acc)
+    comp["position_m"]["horizontal"] = _moments(acc[0])
+    comp["position_m"]["3d"] = _moments(acc[1])
     return comp
 
 
@@ -377,10 +328,8 @@ def _sigma_ratios(es: ErrorSeries, jit: bool | None = None) -> dict:
                       ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
         if e is None or s is None:
             continue
-        if K is None or e.shape != s.shape or e.ndim != 2:
-            with np.errstate(all="ignore"):
-                z[key] = _rms_ratio(e, s).round(4).tolist()
-            continue
+        if e.shape != s.shape or e.ndim != 2:
+            raise ValueError(f"{key}: errors {e.shape} and sigmas {s.shape} differ")
         acc = np.zeros((e.shape[1], 2))
         K.ratio_stats(e, s, acc)
         with np.errstate(all="ignore"):

@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from ._jit import kernel
+
 
 def skew(u):
     """[u x]: skew matrices of shape (..., 3, 3)."""
@@ -220,7 +222,8 @@ def phi_to_euler_error_matrix(pitch, yaw):
     return -m
 
 
-# --- scalar helpers for per-sample loops -----------------------------------------------------
+# --- scalar kernels of the per-sample loops (compiled into them, see insgps_cli._jit) -------------
+@kernel
 def quat_mul_s(a0, a1, a2, a3, b0, b1, b2, b3):
     return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
             a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
@@ -228,6 +231,7 @@ def quat_mul_s(a0, a1, a2, a3, b0, b1, b2, b3):
             a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
 
 
+@kernel
 def rotvec_to_quat_s(x, y, z):
     a = math.sqrt(x * x + y * y + z * z)
     if a < 1e-12:
@@ -237,6 +241,7 @@ def rotvec_to_quat_s(x, y, z):
     return math.cos(0.5 * a), k * x, k * y, k * z
 
 
+@kernel
 def quat_to_dcm_s(q0, q1, q2, q3):
     """C_b^n as a flat 9-tuple, row-major."""
     return (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),

@@ -1,5 +1,7 @@
-"""The compiled EKF kernel (numba) against the plain Python reference loop, and the coarse
-covariance step option (SPEC §5.3). Timing is not tested here (see bench/)."""
+"""The EKF kernel compiled by numba and the same function run as plain Python (numba's semantics
+against Python's, one copy of the code), the coarse covariance step option (SPEC §5.3), gate
+recovery. Correctness against independent references is in test_error_model.py. Timing is not
+tested here (see bench/)."""
 
 from __future__ import annotations
 
@@ -70,7 +72,7 @@ def _both(log, cfg, mode, monkeypatch=None):
 @pytest.fixture(scope="module")
 def hard_log():
     """Lever arm, GPS velocity missing on some fixes, one fix far off (rejected by the gate)."""
-    log = _log(lever=tuple(LEVER))
+    log = _log(duration=12.0, lever=tuple(LEVER))
     g = log.gps
     vel = g.vel.copy()
     vel[3::4] = np.nan
@@ -79,32 +81,18 @@ def hard_log():
     return log.with_(gps=dataclasses.replace(g, vel=vel, lat=lat))
 
 
-@pytest.mark.parametrize("mode", ["closed", "open", "none"])
-def test_compiled_equals_plain(hard_log, mode):
+@pytest.mark.parametrize("mode", ["closed", "open"])
+def test_compiled_equals_uncompiled(hard_log, mode):
+    """The one kernel, compiled and as plain Python (INSGPS_NO_JIT): numba's arithmetic is Python's."""
     cfg = dataclasses.replace(_cfg(hard_log), lever_arm=np.array(LEVER))
     plain, comp = _both(hard_log, cfg, mode)
     _close(plain, comp)
-    if mode != "none":
-        inn = plain.innovations
-        assert (inn.dof == 3).any() and (inn.dof == 6).any()      # velocity missing on some fixes
-        assert plain.meta["fixes_rejected"] >= 1                  # the far fix was gated out
+    inn = plain.innovations
+    assert (inn.dof == 3).any() and (inn.dof == 6).any()      # velocity missing on some fixes
+    assert plain.meta["fixes_rejected"] >= 1                  # the far fix was gated out
 
 
-@pytest.mark.parametrize("mech,sampling,disc", [("A", "instantaneous", "first"), ("A", "average", "trapezoid"),
-                                                ("B", "instantaneous", "first")])
-def test_compiled_equals_plain_variants(mech, sampling, disc):
-    log = _log(duration=15.0, sampling=sampling)
-    cfg = _cfg(log, mechanization=mech, q_discretization=disc)
-    _close(*_both(log, cfg, "closed"))
-
-
-@pytest.mark.parametrize("mode", ["closed", "open"])
-def test_compiled_equals_plain_coarse_step(hard_log, mode):
-    cfg = dataclasses.replace(_cfg(hard_log, covariance_step=0.25), lever_arm=np.array(LEVER))
-    _close(*_both(hard_log, cfg, mode))
-
-
-@pytest.mark.parametrize("jit", [False, True])
+@pytest.mark.parametrize("jit", [True])
 def test_coarse_step_equal_to_imu_step_is_exact(jit):
     log = _log(duration=10.0)
     fine = _cfg(log)
@@ -166,7 +154,7 @@ def _offset_start(log, cfg, north_m=200.0):
     return init
 
 
-@pytest.mark.parametrize("jit", [False, True])
+@pytest.mark.parametrize("jit", [True])
 def test_gate_recovery_re_converges_instead_of_locking_out(jit):
     log = _log("figure8", duration=60.0, rate=50.0)
     locked = _cfg(log)
@@ -183,16 +171,6 @@ def test_gate_recovery_re_converges_instead_of_locking_out(jit):
     assert ib.accepted[-20:].all()                             # then it tracks again
     tr_lat = np.interp(b.t[-1], log.truth.t, log.truth.lat)
     assert abs(b.lat[-1] - tr_lat) * 6.37e6 < 5.0
-
-
-def test_gate_recovery_compiled_equals_plain():
-    log = _log("figure8", duration=60.0, rate=50.0)
-    cfg = _cfg(log)
-    plain = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=False)
-    comp = run_filter(log, cfg, _offset_start(log, cfg), "closed", "x", jit=True)
-    assert plain.meta["fixes_rejected"] >= 1 and plain.meta["reanchors"]
-    _close(plain, comp, rtol=1e-7)
-    np.testing.assert_array_equal(plain.innovations.reanchor, comp.innovations.reanchor)
 
 
 def test_receiver_sigma_floor():

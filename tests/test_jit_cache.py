@@ -22,15 +22,16 @@ from insgps_cli import _jit  # noqa: E402
 
 PKG = Path(insgps_cli.__file__).resolve().parent
 
-# one strapdown step of the EKF's kernel from a state at 40 deg N moving north; prints the new
+# one strapdown step (the compiled loop of mechanization.mechanize, whose kernels live in
+# mechanization.py, earth.py and rotation.py) from a state at 40 deg N moving north; prints the new
 # latitude (which goes through the meridian radius of earth.py) and the dispatcher's cache counts
 PROGRAM = r"""
 import json, numpy as np
-from insgps_cli.estimators import _ekf_kernel as k
-s = np.array([0.7, 0.1, 100.0, 10.0, 5.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-k.step_b(s, 0.0, 0.0, 0.0, 0.0, 0.0, -0.098, 0.0, 0.0, 0.0, 0.0, 0.0, -0.098, 0.01)
-st = k.step_b.stats
-print(json.dumps({"lat": float(s[0]), "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}))
+from insgps_cli import mechanization as m
+out = m.mechanize([0.7, 0.1, 100.0, 10.0, 5.0, 0.0, 1.0, 0.0, 0.0, 0.0], np.array([0.01]),
+                  dtheta=np.zeros((1, 3)), dv=np.array([[0.0, 0.0, -0.098]]))
+st = m._mechanize.stats
+print(json.dumps({"lat": float(out[0, 0]), "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}))
 """
 
 RADIUS = "return A * (1.0 - E2) / (w * sw), A / sw"

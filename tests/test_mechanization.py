@@ -153,9 +153,9 @@ def test_step_b_at_rest_with_earth_rate_increments():
     dth = (cbn.T @ earth.earth_rate_ned(lat) * dt).tolist()
     dv = (cbn.T @ np.array([0.0, 0.0, -g]) * dt).tolist()
     s0 = (lat, 0.2, h, 0.0, 0.0, 0.0, *q.tolist())
-    s = s0
+    s = np.array(s0)
     for _ in range(100):
-        s = mech.step_b(s, dth, dv, dth, dv, dt)
+        mech.step_b(s, *dth, *dv, *dth, *dv, dt)      # in place
     np.testing.assert_allclose(s[:2], s0[:2], rtol=0, atol=1e-15)
     assert s[2] == pytest.approx(h, abs=1e-9)
     np.testing.assert_allclose(s[3:6], 0.0, atol=1e-12)
@@ -168,10 +168,10 @@ def test_step_b_free_fall_without_increments():
     inertial space, so it turns relative to NED at -omega_ie."""
     lat, h, dt = 0.6, 1000.0, 0.01
     q = np.array([1.0, 0.0, 0.0, 0.0])
-    s = (lat, 0.0, h, 0.0, 0.0, 0.0, *q.tolist())
+    s = np.array((lat, 0.0, h, 0.0, 0.0, 0.0, *q.tolist()))
     z = [0.0, 0.0, 0.0]
     for _ in range(100):
-        s = mech.step_b(s, z, z, z, z, dt)
+        mech.step_b(s, *z, *z, *z, *z, dt)            # in place
     g = earth.gravity(lat, h)
     assert s[5] == pytest.approx(g * 1.0, rel=1e-5)
     assert s[2] == pytest.approx(h - 0.5 * g * 1.0, abs=1e-3)

@@ -1,4 +1,6 @@
-"""The compiled error series (insgps_cli/_metrics_kernel.py) against the numpy reference."""
+"""The error series and summary passes (insgps_cli/_metrics_kernel.py, written once) against
+vectorised numpy references built here from rotation.py / earth.py (tested against scipy and
+tables in their own tests)."""
 
 from __future__ import annotations
 
@@ -42,6 +44,23 @@ def _random_case(n, rng, t_res=None):
     return res, truth
 
 
+def _numpy_reference(res, truth):
+    """The error series by whole-array numpy operations (an independent implementation)."""
+    m, tr = metrics.truth_at(truth, res.t)
+    pos = metrics.position_error_ned(res.lat[m], res.lon[m], res.h[m], tr["lat"], tr["lon"], tr["h"])
+    r_e, p_e, y_e = rotation.quat_to_euler(res.quat[m])
+    r_t, p_t, y_t = rotation.quat_to_euler(tr["quat"])
+    w = rotation.wrap_angle
+    att = np.stack([w(r_e - r_t), w(p_e - p_t), w(y_e - y_t)], -1)
+    sig = res.sigma[m]
+    return metrics.ErrorSeries(
+        t=res.t[m], pos=pos, vel=res.vel[m] - tr["vel"], att=att,
+        phi=rotation.attitude_error_phi(res.quat[m], tr["quat"]), sigma_pos=sig[:, 0:3], sigma_vel=sig[:, 3:6],
+        sigma_att=None if res.cov_att is None else metrics._sigma_euler(p_e, y_e, res.cov_att, m),
+        bias_accel=res.bias_accel[m] - tr["bias_accel"], bias_gyro=res.bias_gyro[m] - tr["bias_gyro"],
+        sigma_bias_accel=sig[:, 9:12], sigma_bias_gyro=sig[:, 12:15])
+
+
 def _compare(a, b):
     for f in ("t", "pos", "vel", "att", "phi", "sigma_pos", "sigma_vel", "sigma_att", "bias_accel", "bias_gyro",
               "sigma_bias_accel", "sigma_bias_gyro"):
@@ -56,8 +75,9 @@ def test_compiled_error_series_equals_numpy():
     rng = np.random.default_rng(5)
     res, truth = _random_case(4000, rng)
     fast = metrics.error_series(res, truth, jit=True)
-    ref = metrics.error_series(res, truth, jit=False)
+    ref = _numpy_reference(res, truth)
     _compare(fast, ref)
+    _compare(metrics.error_series(res, truth, jit=False), ref)      # the same pass as plain Python
     # the singular-pitch rows and the sign flips really were exercised, with finite output
     assert np.isfinite(fast.att).all() and np.isfinite(fast.phi).all() and np.isfinite(fast.sigma_att[6:]).all()
     assert np.array_equal(fast.sigma_att[1], [0.0, 0.0, 0.0])
@@ -72,16 +92,16 @@ def test_compiled_error_series_partial_span_and_interpolated_truth():
     # smooth truth, so that interpolation is meaningful
     truth = dataclasses.replace(truth, quat=rotation.euler_to_quat(np.linspace(0, 1, n), np.linspace(-0.5, 0.5, n), np.linspace(-3, 3, n)))
     fast = metrics.error_series(res, truth, jit=True)
-    ref = metrics.error_series(res, truth, jit=False)
+    ref = _numpy_reference(res, truth)
     assert len(fast.t) < n
     _compare(fast, ref)
 
 
 def test_default_follows_insgps_no_jit(monkeypatch):
     monkeypatch.setenv("INSGPS_NO_JIT", "1")
-    assert metrics._error_kernel() is None
+    assert not metrics._kernels().compiled
     monkeypatch.delenv("INSGPS_NO_JIT")
-    assert metrics._error_kernel() is not None
+    assert metrics._kernels().compiled
 
 
 def test_compiled_euler_rows_equal_numpy():
@@ -100,16 +120,6 @@ def test_compiled_euler_rows_equal_numpy():
 
 def test_summary_reductions_equal_their_definitions():
     rng = np.random.default_rng(2)
-    e = rng.standard_normal((1000, 3))
-    s = np.abs(rng.standard_normal((1000, 3)))
-    ref = np.sqrt(np.nanmean((e / s) ** 2, axis=0))
-    np.testing.assert_allclose(metrics._rms_ratio(e, s), ref, rtol=1e-13)
-    e[5, 0], s[7, 1], e[9, 2], s[9, 2] = np.nan, 0.0, 0.0, 0.0      # NaN ignored, inf kept, 0/0 ignored
-    with np.errstate(all="ignore"):
-        ref = np.sqrt(np.nanmean((e / s) ** 2, axis=0))
-        got = metrics._rms_ratio(e, s)
-    assert np.isinf(got[1]) and np.isinf(ref[1])
-    np.testing.assert_allclose(got[[0, 2]], ref[[0, 2]], rtol=1e-13)
     x = rng.standard_normal(999) * 5
     x[[3, 50]] = [np.nan, np.inf]
     fin = x[np.isfinite(x)]
@@ -151,6 +161,25 @@ def _assert_same_tables(a, b, path=""):
         assert a == b, path
 
 
+def _numpy_tables(es):
+    """summarize's "errors" and "rms_error_over_sigma" tables by whole-array numpy."""
+    errors = {}
+    for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
+                                   ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
+        errors[key] = {n: metrics._stats(arr[:, i] * scale) for i, n in enumerate(names)}
+    errors["position_m"]["horizontal"] = metrics._stats(np.hypot(es.pos[:, 0], es.pos[:, 1]))
+    errors["position_m"]["3d"] = metrics._stats(np.linalg.norm(es.pos, axis=1))
+    ratios = {}
+    import warnings
+    for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
+                      ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
+                      ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ratios[key] = np.sqrt(np.nanmean((e / s) ** 2, axis=0)).round(4).tolist()
+    return {"errors": errors, "rms_error_over_sigma": ratios}
+
+
 @pytest.mark.parametrize("damage", [False, True])
 def test_compiled_summary_reductions_equal_numpy(damage):
     """summarize's compiled reductions (errors table, rms error over sigma) against the numpy ones,
@@ -169,8 +198,8 @@ def test_compiled_summary_reductions_equal_numpy(damage):
         es.bias_accel[10] = np.nan
         es.sigma_att[[11, 12], 2] = np.nan
     fast = metrics.summarize(res, es, jit=True)
-    ref = metrics.summarize(res, es, jit=False)
-    _assert_same_tables(fast, ref)
+    ref = _numpy_tables(es)
+    _assert_same_tables({k: fast[k] for k in ref}, ref)
     if damage:
         assert np.isnan(fast["errors"]["velocity_mps"]["D"]["rms"]) and np.isnan(fast["errors"]["velocity_mps"]["D"]["max"])
         assert np.isinf(fast["rms_error_over_sigma"]["velocity"][1])
@@ -183,6 +212,6 @@ def test_compiled_summary_reductions_equal_numpy(damage):
 
 def test_summary_follows_insgps_no_jit(monkeypatch):
     monkeypatch.setenv("INSGPS_NO_JIT", "1")
-    assert metrics._kernels() is None
+    assert not metrics._kernels().compiled
     monkeypatch.delenv("INSGPS_NO_JIT")
-    assert metrics._kernels() is not None
+    assert metrics._kernels().compiled

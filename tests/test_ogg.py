@@ -226,7 +226,7 @@ def test_cli_replay_ogg_and_ekf(tmp_path):
 @pytest.mark.parametrize("earth_model", ["paper", "ned"])
 @pytest.mark.parametrize("normalization", ["unit", "none"])
 def test_compiled_equals_plain(earth_model, normalization):
-    """The numba loop (_ogg_kernel) against the plain reference loop, with sub-steps forced by [T]'s
+    """The one loop (_ogg_kernel) compiled and as plain Python (numba's arithmetic is Python's), with sub-steps forced by [T]'s
     v̂(0) = [0, 1, 0] (and, for "none", by the stiff v̂ equation) and, in one case, saturation."""
     pytest.importorskip("numba")
     log = _log("thesis", 20.0, 50.0, seed=1, sigma_vel=None)
@@ -253,12 +253,12 @@ def test_compiled_equals_plain(earth_model, normalization):
         assert np.all(err <= 1e-9), f"{name}: relative difference {err.max():.2e}"
 
 
-def test_no_jit_env_and_variants_run_plain(monkeypatch):
+def test_no_jit_env_runs_plain(monkeypatch):
     pytest.importorskip("numba")
     log = _log("ideal", 3.0, 50.0)
     cfg, init = _cfg(log)
     assert run_ogg(log, cfg, init, "ogg").meta["kernel"] == "numba"
-    assert run_ogg(log, cfg, init, "ogg", _variant="flipped_sigma").meta["kernel"] == "python"
+    assert run_ogg(log, cfg, init, "ogg", _variant="flipped_sigma").meta["kernel"] == "numba"   # an argument of the loop
     monkeypatch.setenv("INSGPS_NO_JIT", "1")
     assert run_ogg(log, cfg, init, "ogg").meta["kernel"] == "python"
 

@@ -1,5 +1,5 @@
 """Recovery of the closed-loop EKF after GNSS outages and jumps (issue 16 §2): the re-anchoring of
-[gps] gate_reset_after / reanchor_timeout (estimators/ekf.reanchor_kind), measured against the
+[gps] gate_reset_after / reanchor_timeout (estimators/_ekf_kernel._reanchor_kind), measured against the
 generator's truth on RTK-grade simulated fixes."""
 
 from __future__ import annotations

@@ -1,15 +1,14 @@
-"""The error-state EKF's per-sample loop compiled with numba (private; see :mod:`.ekf`).
+"""The error-state EKF's per-sample loop (private; see :mod:`.ekf`), compiled by numba.
 
-One ``@njit(cache=True, error_model="numpy")`` function runs a chunk of IMU samples: strapdown (Algorithm B or A), the
-covariance propagation with the block structure of F exploited, the GPS update (Joseph form,
-Cholesky, chi-square gate), the closed-loop reset and the open-loop dx propagation. It works only on
+One entry point, :func:`run_chunk`, runs a chunk of IMU samples: strapdown (Algorithm B or A, the
+kernels of :mod:`insgps_cli.mechanization`), the covariance propagation with the block structure of F
+exploited (F and G Qc G^T from :mod:`.error_model`), the GPS update (Joseph form, Cholesky,
+chi-square gate), the closed-loop reset and the open-loop dx propagation. It works only on
 preallocated arrays: the filter state lives in small arrays carried from one chunk to the next (so
 the caller can report progress between chunks), the outputs in the caller's (N, ...) arrays.
 
-The scalar helpers are transcriptions of :mod:`insgps_cli.earth`, :mod:`insgps_cli.rotation`,
-:mod:`insgps_cli.mechanization` and :mod:`.error_model` (same formulas, same operation order where
-it matters), which stay the reference: ``tests/test_jit.py`` runs both paths and compares them.
-This module imports numba at import time; :mod:`.ekf` imports it lazily.
+Each kernel is written once (:mod:`insgps_cli._jit`): ``run_chunk`` is compiled by numba at its first
+call with every kernel it calls, or run as plain Python (``_jit.pure``, ``INSGPS_NO_JIT=1``).
 """
 
 from __future__ import annotations
@@ -17,18 +16,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .._jit import njit   # numba.njit, cache keyed on every source imported
 
-from .. import earth as _earth
-from .. import rotation as _rotation
+from .._jit import entry, kernel
+from ..earth import radii_s
+from ..mechanization import step_a, step_b
+from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
 from ._ekf_codegen import F_ROWS as _F_ROWS
 from ._ekf_unrolled import accumulate_phi, propagate
-
-OMEGA_IE = _earth.OMEGA_IE
-GA1, GA2, GA3, GA4, GA5, GA6 = _earth.GA1, _earth.GA2, _earth.GA3, _earth.GA4, _earth.GA5, _earth.GA6
+from .error_model import fill_noise, fill_system_matrix, gps_model
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
-JUMP_ACCEL = 9.80665   # m/s^2: ekf.JUMP_ACCEL
+#: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
+#: tilt error of 90 deg, or an accelerometer off by 1 g); a fix further from the solution than
+#: 3 sigma_h + JUMP_ACCEL dt^2 / 2, dt after the last accepted fix, is a GNSS jump, not INS drift
+JUMP_ACCEL = 9.80665
 ALG_B, ALG_A_INST, ALG_A_AVG = 0, 1, 2
 
 # F's sparsity pattern in CSR form (for the loop kernels; the unrolled ones are generated from it)
@@ -40,213 +41,8 @@ I_J, I_HAVE_PREV, I_NACC = 0, 1, 2
 X_ACC_T, X_DT1 = 0, 1
 
 
-# --- earth and rotation ------------------------------------------------------------------------
-# The leaf kernels are the reference functions of earth.py / rotation.py themselves, compiled; the
-# two that call another kernel are transcribed (numba cannot call an uncompiled Python function).
-radii = njit(cache=True, error_model="numpy")(_earth.radii_s)
-quat_mul = njit(cache=True, error_model="numpy")(_rotation.quat_mul_s)
-rotvec_to_quat = njit(cache=True, error_model="numpy")(_rotation.rotvec_to_quat_s)
-quat_to_dcm = njit(cache=True, error_model="numpy")(_rotation.quat_to_dcm_s)
-
-
-@njit(cache=True, error_model="numpy")
-def gravity(lat, h):
-    s = math.sin(lat)
-    s2 = s * s
-    g0 = GA1 * (1.0 + GA2 * s2 + GA3 * s2 * s2)
-    if h < 0.0:
-        rm, rn = radii(lat)
-        return g0 * (1.0 + h / math.sqrt(rm * rn))
-    return g0 + (GA4 + GA5 * s2) * h + GA6 * h * h
-
-
-@njit(cache=True, error_model="numpy")
-def rates(lat, h, vn, ve):
-    rm, rn = radii(lat)
-    s, c = math.sin(lat), math.cos(lat)
-    return (OMEGA_IE * c, -OMEGA_IE * s, ve / (rn + h), -vn / (rm + h), -ve * s / c / (rn + h))
-
-
-@njit(cache=True, error_model="numpy")
-def _cross(a0, a1, a2, b0, b1, b2):
-    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-
-
-# --- strapdown (transcribed from mechanization.py) ----------------------------------------------
-@njit(cache=True, error_model="numpy")
-def _frame_terms(lat, h, vn, ve, vd, dt):
-    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
-    g = gravity(lat, h)
-    z0, z1, z2 = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
-    c0, c1, c2 = _cross(2.0 * wie_n + wen_n, wen_e, 2.0 * wie_d + wen_d, vn, ve, vd)
-    return z0, z1, z2, -c0 * dt, -c1 * dt, (g - c2) * dt
-
-
-@njit(cache=True, error_model="numpy")
-def _dv_f(c, z0, z1, z2, d0, d1, d2):
-    x = c[0] * d0 + c[1] * d1 + c[2] * d2
-    y = c[3] * d0 + c[4] * d1 + c[5] * d2
-    z = c[6] * d0 + c[7] * d1 + c[8] * d2
-    k0, k1, k2 = _cross(z0, z1, z2, x, y, z)
-    return x - 0.5 * k0, y - 0.5 * k1, z - 0.5 * k2
-
-
-@njit(cache=True, error_model="numpy")
-def step_b(s, t0, t1, t2, v0, v1, v2, pt0, pt1, pt2, pv0, pv1, pv2, dt):
-    """mechanization.step_b on the state array `s` (10,), in place."""
-    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9]
-    r0, r1, r2 = _cross(t0, t1, t2, v0, v1, v2)
-    a0, a1, a2 = _cross(pt0, pt1, pt2, v0, v1, v2)
-    b0, b1, b2 = _cross(pv0, pv1, pv2, t0, t1, t2)
-    d0 = v0 + 0.5 * r0 + (a0 + b0) / 12.0
-    d1 = v1 + 0.5 * r1 + (a1 + b1) / 12.0
-    d2 = v2 + 0.5 * r2 + (a2 + b2) / 12.0
-    c = quat_to_dcm(q0, q1, q2, q3)
-    z0, z1, z2, g0, g1, g2 = _frame_terms(lat, h, vn, ve, vd, dt)
-    f0, f1, f2 = _dv_f(c, z0, z1, z2, d0, d1, d2)
-    hn, he, hd = vn + 0.5 * (f0 + g0), ve + 0.5 * (f1 + g1), vd + 0.5 * (f2 + g2)
-    rm, rn = radii(lat)
-    lat_h = lat + 0.5 * hn * dt / (rm + h)
-    h_h = h - 0.5 * hd * dt
-    z0, z1, z2, g0, g1, g2 = _frame_terms(lat_h, h_h, hn, he, hd, dt)
-    f0, f1, f2 = _dv_f(c, z0, z1, z2, d0, d1, d2)
-    vn1, ve1, vd1 = vn + f0 + g0, ve + f1 + g1, vd + f2 + g2
-    mn, me, md = 0.5 * (vn + vn1), 0.5 * (ve + ve1), 0.5 * (vd + vd1)
-    h1 = h - md * dt
-    hb = 0.5 * (h + h1)
-    rm, _ = radii(lat)
-    lat_mid = lat + 0.5 * mn * dt / (rm + hb)
-    rm, _ = radii(lat_mid)
-    lat1 = lat + mn * dt / (rm + hb)
-    latb = 0.5 * (lat + lat1)
-    _, rn = radii(latb)
-    lon1 = lon + me * dt / ((rn + hb) * math.cos(latb))
-    wie_n, wie_d, wen_n, wen_e, wen_d = rates(latb, hb, mn, me)
-    y0, y1, y2 = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
-    c0, c1, c2 = _cross(pt0, pt1, pt2, t0, t1, t2)
-    qb = rotvec_to_quat(t0 + c0 / 12.0, t1 + c1 / 12.0, t2 + c2 / 12.0)
-    qn = rotvec_to_quat(-y0, -y1, -y2)
-    p = quat_mul(q0, q1, q2, q3, qb[0], qb[1], qb[2], qb[3])
-    p = quat_mul(qn[0], qn[1], qn[2], qn[3], p[0], p[1], p[2], p[3])
-    nq = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
-    s[0], s[1], s[2], s[3], s[4], s[5] = lat1, lon1, h1, vn1, ve1, vd1
-    s[6], s[7], s[8], s[9] = p[0] / nq, p[1] / nq, p[2] / nq, p[3] / nq
-
-
-@njit(cache=True, error_model="numpy")
-def step_a(s, w0, w1, w2, a0, a1, a2, dt):
-    """mechanization.step_a on the state array `s` (10,), in place."""
-    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9]
-    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
-    i0, i1, i2 = wie_n + wen_n, wen_e, wie_d + wen_d
-    c = quat_to_dcm(q0, q1, q2, q3)
-    wb0 = w0 - (c[0] * i0 + c[3] * i1 + c[6] * i2)
-    wb1 = w1 - (c[1] * i0 + c[4] * i1 + c[7] * i2)
-    wb2 = w2 - (c[2] * i0 + c[5] * i1 + c[8] * i2)
-    fn = c[0] * a0 + c[1] * a1 + c[2] * a2
-    fe = c[3] * a0 + c[4] * a1 + c[5] * a2
-    fd = c[6] * a0 + c[7] * a1 + c[8] * a2
-    k0, k1, k2 = _cross(2.0 * wie_n + wen_n, wen_e, 2.0 * wie_d + wen_d, vn, ve, vd)
-    g = gravity(lat, h)
-    vn1, ve1, vd1 = vn + (fn - k0) * dt, ve + (fe - k1) * dt, vd + (fd - k2 + g) * dt
-    mn, me, md = 0.5 * (vn + vn1), 0.5 * (ve + ve1), 0.5 * (vd + vd1)
-    h1 = h - md * dt
-    hb = 0.5 * (h + h1)
-    rm, _ = radii(lat)
-    lat1 = lat + mn * dt / (rm + hb)
-    latb = 0.5 * (lat + lat1)
-    _, rn = radii(latb)
-    lon1 = lon + me * dt / ((rn + hb) * math.cos(latb))
-    dq = rotvec_to_quat(wb0 * dt, wb1 * dt, wb2 * dt)
-    p = quat_mul(q0, q1, q2, q3, dq[0], dq[1], dq[2], dq[3])
-    nq = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
-    s[0], s[1], s[2], s[3], s[4], s[5] = lat1, lon1, h1, vn1, ve1, vd1
-    s[6], s[7], s[8], s[9] = p[0] / nq, p[1] / nq, p[2] / nq, p[3] / nq
-
-
-# --- error model (transcribed from error_model.py) -----------------------------------------------
-@njit(cache=True, error_model="numpy")
-def fill_system_matrix(F, lat, h, vn, ve, vd, c, fn0, fn1, fn2, fa, fg):
-    """error_model.system_matrix into F (15x15, zero outside the pattern); c = C_b^n flat (9,)."""
-    rm, rn = radii(lat)
-    rm += h
-    rn += h
-    w = OMEGA_IE
-    s, co = math.sin(lat), math.cos(lat)
-    t = s / co
-    g = gravity(lat, h)
-    rm0, rn0 = rm - h, rn - h
-    F[0, 0] = -vd / rm
-    F[0, 2] = vn / rm
-    F[1, 0] = ve * t / rn
-    F[1, 1] = -(vd + vn * t) / rn
-    F[1, 2] = ve / rn
-    F[0, 3] = 1.0
-    F[1, 4] = 1.0
-    F[2, 5] = 1.0
-    F[3, 0] = -2 * ve * w * co / rm - ve * ve / (rm * rn * co * co)
-    F[3, 2] = vn * vd / (rm * rm) - ve * ve * t / (rn * rn)
-    F[4, 0] = 2 * w * (vn * co - vd * s) / rm + vn * ve / (rm * rn * co * co)
-    F[4, 2] = (ve * vd + vn * ve * t) / (rn * rn)
-    F[5, 0] = 2 * w * ve * s / rm
-    F[5, 2] = -ve * ve / (rn * rn) - vn * vn / (rm * rm) + 2 * g / (math.sqrt(rm0 * rn0) + h)
-    F[3, 3] = vd / rm
-    F[3, 4] = -2 * (w * s + ve * t / rn)
-    F[3, 5] = vn / rm
-    F[4, 3] = 2 * w * s + ve * t / rn
-    F[4, 4] = (vd + vn * t) / rn
-    F[4, 5] = 2 * w * co + ve / rn
-    F[5, 3] = -2 * vn / rm
-    F[5, 4] = -2 * (w * co + ve / rn)
-    # [f^n x]
-    F[3, 7] = -fn2
-    F[3, 8] = fn1
-    F[4, 6] = fn2
-    F[4, 8] = -fn0
-    F[5, 6] = -fn1
-    F[5, 7] = fn0
-    for i in range(3):
-        for j in range(3):
-            F[3 + i, 9 + j] = c[3 * i + j]
-            F[6 + i, 12 + j] = -c[3 * i + j]
-    F[6, 0] = -w * s / rm
-    F[6, 2] = ve / (rn * rn)
-    F[7, 2] = -vn / (rm * rm)
-    F[8, 0] = -w * co / rm - ve / (rm * rn * co * co)
-    F[8, 2] = -ve * t / (rn * rn)
-    F[6, 4] = 1.0 / rn
-    F[7, 3] = -1.0 / rm
-    F[8, 4] = -t / rn
-    # -[w_in x]
-    x0, x1, x2 = w * co + ve / rn, -vn / rm, -w * s - ve * t / rn
-    F[6, 7] = x2
-    F[6, 8] = -x1
-    F[7, 6] = -x2
-    F[7, 8] = x0
-    F[8, 6] = x1
-    F[8, 7] = -x0
-    for i in range(3):
-        F[9 + i, 9 + i] = fa[i]
-        F[12 + i, 12 + i] = fg[i]
-
-
-@njit(cache=True, error_model="numpy")
-def fill_noise(Sg, c, qa, qg, qba, qbg, dt):
-    """G Q_c G^T dt (SPEC §5.2) into Sg (zero outside its blocks)."""
-    for i in range(3):
-        for k in range(3):
-            va = 0.0
-            vg = 0.0
-            for j in range(3):
-                va += c[3 * i + j] * qa[j] * c[3 * k + j]
-                vg += c[3 * i + j] * qg[j] * c[3 * k + j]
-            Sg[3 + i, 3 + k] = va * dt
-            Sg[6 + i, 6 + k] = vg * dt
-        Sg[9 + i, 9 + i] = qba[i] * dt
-        Sg[12 + i, 12 + i] = qbg[i] * dt
-
-
-@njit(cache=True, error_model="numpy")
+# --- covariance kernels --------------------------------------------------------------------------
+@kernel
 def _add_noise(P, Sg, a):
     """P += a * Sg over Sg's non-zero blocks."""
     for i in range(3):
@@ -257,7 +53,7 @@ def _add_noise(P, Sg, a):
         P[12 + i, 12 + i] += a * Sg[12 + i, 12 + i]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def propagate_sparse(P, F, dt, Sg, trap, M, fptr, fcol):
     """P <- Phi P Phi^T + Q_d with Phi = I + F dt, Q_d from Sg = G Qc G^T dt (first order, or trapezoidal:
     Phi (P + Sg/2) Phi^T + Sg/2, which is 1/2 (Phi Sg Phi^T + Sg) + Phi P Phi^T), as
@@ -286,7 +82,7 @@ def propagate_sparse(P, F, dt, Sg, trap, M, fptr, fcol):
     _add_noise(P, Sg, 0.5 if trap else 1.0)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def propagate_dense(P, Phi, Sg, trap, M):
     """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition)."""
     if trap:
@@ -307,7 +103,7 @@ def propagate_dense(P, Phi, Sg, trap, M):
     _add_noise(P, Sg, 0.5 if trap else 1.0)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _phi_vec(x, F, dt, fptr, fcol, tmp):
     """x <- (I + F dt) x."""
     for i in range(15):
@@ -319,7 +115,7 @@ def _phi_vec(x, F, dt, fptr, fcol, tmp):
         x[i] += dt * tmp[i]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _accumulate_phi(Phi, F, dt, M, fptr, fcol):
     """Phi <- (I + F dt) Phi."""
     for i in range(15):
@@ -336,7 +132,7 @@ def _accumulate_phi(Phi, F, dt, M, fptr, fcol):
 
 
 # --- GPS update ---------------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy")
+@kernel
 def _cholesky(S, L, m):
     """Lower Cholesky factor of S[:m, :m] into L; False if not positive definite (as LAPACK potrf)."""
     for j in range(m):
@@ -357,7 +153,7 @@ def _cholesky(S, L, m):
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _chol_solve(L, m, b):
     """Solve (L L^T) x = b in place (b of length >= m)."""
     for i in range(m):
@@ -372,15 +168,15 @@ def _chol_solve(L, m, b):
         b[i] = v / L[i, i]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _feedback(s, ba, bg, dx):
     lat, lon, h = s[0], s[1], s[2]
-    rm, rn = radii(lat)
+    rm, rn = radii_s(lat)
     lat_new = lat - dx[0] / (rm + h)
     lon_new = lon - dx[1] / ((rn + h) * math.cos(lat))
     h_new = h + dx[2]
-    dq = rotvec_to_quat(dx[6], dx[7], dx[8])
-    q = quat_mul(dq[0], dq[1], dq[2], dq[3], s[6], s[7], s[8], s[9])
+    dq = rotvec_to_quat_s(dx[6], dx[7], dx[8])
+    q = quat_mul_s(dq[0], dq[1], dq[2], dq[3], s[6], s[7], s[8], s[9])
     nq = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     s[0], s[1], s[2] = lat_new, lon_new, h_new
     s[3], s[4], s[5] = s[3] - dx[3], s[4] - dx[4], s[5] - dx[5]
@@ -392,7 +188,7 @@ def _feedback(s, ba, bg, dx):
         dx[i] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _put_cov(R, off, c):
     """R[off:off+3, off:off+3] = c when every entry of the receiver covariance c is finite."""
     for a in range(3):
@@ -404,9 +200,10 @@ def _put_cov(R, off, c):
             R[off + a, off + b] = c[a, b]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _consecutive_rejections(inn_ok, inn_nis, j, limit):
-    """ekf.consecutive_rejections."""
+    """Fixes rejected by the gate immediately before fix j (counting back at most ``limit``; a fix not
+    considered, NaN NIS, ends the run)."""
     n = 0
     i = j - 1
     while i >= 0 and n < limit and not inn_ok[i] and inn_nis[i] == inn_nis[i]:
@@ -415,7 +212,7 @@ def _consecutive_rejections(inn_ok, inn_nis, j, limit):
     return n
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _nis(nu, L, m, y):
     """nu^T S^-1 nu with L = chol(S); y is work space."""
     for a in range(m):
@@ -427,10 +224,14 @@ def _nis(nu, L, m, y):
     return nis
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate):
-    """ekf.reanchor_kind: 0 = keep rejecting fix j, 1 = re-anchor (the INS drifted), 2 = re-anchor
-    on a GNSS jump (more than the INS can drift since the last accepted fix)."""
+    """Whether the gate-rejected fix j re-anchors the filter: 0 = no (still rejected), 1 = yes, the
+    INS drifted, 2 = yes, on a GNSS jump (further from the solution than the INS can have drifted
+    since the last accepted fix). It re-anchors when it ends a run of gate[7] consecutive rejected
+    fixes whose innovations agree pairwise (componentwise chi-square of their difference against
+    S_a + S_b, at the gate): the fixes agree with each other and the filter is what is off; or when
+    the rejections have lasted gate[8] s (fixes that keep disagreeing: the filter gives way anyway)."""
     n_prev = _consecutive_rejections(inn_ok, inn_nis, j, 1 << 30)
     need = int(gate[7])
     kind = 0
@@ -462,7 +263,7 @@ def _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate):
     return kind
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _innovation_cov(P, H, idx, m, R, W, S, L):
     """W = P H^T (15 x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
     for i in range(15):
@@ -485,64 +286,16 @@ def _innovation_cov(P, H, idx, m, R, W, S, L):
     return _cholesky(S, L, m)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re):
-    """One fix (error_model.gps_model + the update of ekf.run_filter). Work arrays: H (6,15),
+    """One fix: the innovation and H of error_model.gps_model, the gate and the update. Work arrays: H (6,15),
     W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped).
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
-    (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P (ekf.run_filter)."""
-    lat, lon, h, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
-    c = quat_to_dcm(s[6], s[7], s[8], s[9])
-    wie_n, wie_d, wen_n, wen_e, wen_d = rates(lat, h, vn, ve)
-    wn0, wn1, wn2 = wie_n + wen_n, wen_e, wie_d + wen_d
-    wb0, wb1, wb2 = cth0 / dt, cth1 / dt, cth2 / dt
-    l0, l1, l2 = lever[0], lever[1], lever[2]
-    rm, rn = radii(lat)
-    cl0 = c[0] * l0 + c[1] * l1 + c[2] * l2
-    cl1 = c[3] * l0 + c[4] * l1 + c[5] * l2
-    cl2 = c[6] * l0 + c[7] * l1 + c[8] * l2
-    x0, x1, x2 = _cross(wb0, wb1, wb2, l0, l1, l2)
-    y0, y1, y2 = _cross(wn0, wn1, wn2, cl0, cl1, cl2)
-    va0 = vn + (c[0] * x0 + c[1] * x1 + c[2] * x2) - y0
-    va1 = ve + (c[3] * x0 + c[4] * x1 + c[5] * x2) - y1
-    va2 = vd + (c[6] * x0 + c[7] * x1 + c[8] * x2) - y2
+    (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P."""
     z = np.empty(6)
-    z[0] = (lat - g_lat) * (rm + h) + cl0
-    z[1] = (lon - g_lon) * (rn + h) * math.cos(lat) + cl1
-    z[2] = -(h - g_h) + cl2
-    z[0] -= va0 * dt_align
-    z[1] -= va1 * dt_align
-    z[2] -= va2 * dt_align
-    z[3] = va0 - g_vel[0]
-    z[4] = va1 - g_vel[1]
-    z[5] = va2 - g_vel[2]
-    for r in range(6):
-        for q in range(15):
-            H[r, q] = 0.0
-        H[r, r] = 1.0
-    if l0 != 0.0 or l1 != 0.0 or l2 != 0.0:
-        # H_r,phi = [cl x]
-        H[0, 7], H[0, 8], H[1, 6], H[1, 8], H[2, 6], H[2, 7] = -cl2, cl1, cl2, -cl0, -cl1, cl0
-        # -[w_in x][cl x] - [(C (l x w_ib)) x]
-        u0, u1, u2 = _cross(l0, l1, l2, wb0, wb1, wb2)
-        e0 = c[0] * u0 + c[1] * u1 + c[2] * u2
-        e1 = c[3] * u0 + c[4] * u1 + c[5] * u2
-        e2 = c[6] * u0 + c[7] * u1 + c[8] * u2
-        sw = ((0.0, -wn2, wn1), (wn2, 0.0, -wn0), (-wn1, wn0, 0.0))
-        sc = ((0.0, -cl2, cl1), (cl2, 0.0, -cl0), (-cl1, cl0, 0.0))
-        se = ((0.0, -e2, e1), (e2, 0.0, -e0), (-e1, e0, 0.0))
-        sl = ((0.0, -l2, l1), (l2, 0.0, -l0), (-l1, l0, 0.0))
-        for a in range(3):
-            for b in range(3):
-                acc = 0.0
-                acc2 = 0.0
-                for q in range(3):
-                    acc += sw[a][q] * sc[q][b]
-                    acc2 += c[3 * a + q] * sl[q][b]
-                H[3 + a, 6 + b] = -acc - se[a][b]
-                H[3 + a, 12 + b] = -acc2
+    gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H)
     # R (6x6) and the components present
     R = np.zeros((6, 6))
     for r in range(6):
@@ -577,14 +330,17 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     if feedback and nis > gate[m] and gate[7] > 0:
         kind = _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate)
         if kind > 0 and store:
-            # a smoother's forward pass: the fix is used with its prior P, no inflation (ekf.run_filter)
+            # a smoother's forward pass (store): the fix is used with its prior P; an inflation is no
+            # process noise of a linear-Gaussian model (docs/rts.md)
             inn_re[j] = kind
             forced = True
         elif kind > 0:
-            # re-anchor (ekf.run_filter): the rows/columns of the states that drifted (position,
-            # velocity and attitude; position alone after a GNSS jump) scaled by sqrt(NIS/m), the
-            # innovation test ratio, until the NIS is its expected value m (a congruence: P stays
-            # positive definite and keeps its correlations)
+            # re-anchor: the rows/columns of the states that drifted (position, velocity and attitude;
+            # position alone after a GNSS jump) scaled by sqrt(NIS/m), the innovation test ratio, until
+            # the NIS is its expected value m (a congruence: P stays positive definite and keeps its
+            # correlations, so velocity and attitude are corrected as the drift's covariance says);
+            # closed loop only: the open loop's reference INS is never corrected, so its growing
+            # innovations are the honest result and the gate keeps them out
             inn_re[j] = kind
             hi = 9 if kind == 1 else 3
             for _ in range(30):
@@ -674,7 +430,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
 
 
 # --- the loop -----------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, error_model="numpy")
+@entry(nogil=True)
 def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
               qa, qg, qba, qbg, fa, fg, trap, cov_step,
@@ -735,7 +491,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         prev[0], prev[1], prev[2], prev[3], prev[4], prev[5] = c0, c1, c2, d0, d1, d2
         # --- covariance propagation with F at the start of the step
         vn, ve, vd = sp[3], sp[4], sp[5]
-        cb = quat_to_dcm(sp[6], sp[7], sp[8], sp[9])
+        cb = quat_to_dcm_s(sp[6], sp[7], sp[8], sp[9])
         if openl:
             vn, ve, vd = vn - dx[3], ve - dx[4], vd - dx[5]
             e0, e1, e2 = dx[6], dx[7], dx[8]

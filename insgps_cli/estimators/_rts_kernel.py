@@ -1,4 +1,5 @@
-"""The backward pass of the RTS smoother (private; see :mod:`.rts` and docs/rts.md), compiled with numba.
+"""The backward pass of the RTS smoother (private; see :mod:`.rts` and docs/rts.md), compiled by numba
+(one entry point, :func:`smooth`, with the kernels it calls; see :mod:`insgps_cli._jit`).
 
 One function, :func:`smooth`, runs the whole backward pass over what the closed-loop forward pass
 stored: the forward nominal trajectory (its output rows), P every ``L`` epochs (checkpoints), and per
@@ -25,22 +26,20 @@ import math
 
 import numpy as np
 
-from numba import njit
-
-from ._ekf_kernel import (_cholesky, _chol_solve, _feedback, fill_noise, fill_system_matrix, quat_mul,
-                          quat_to_dcm, rotvec_to_quat)
+from .._jit import entry, kernel
+from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
+from ._ekf_kernel import _cholesky, _chol_solve, _feedback
 from ._ekf_unrolled import propagate
+from .error_model import fill_noise, fill_system_matrix
 
-_jit = njit(cache=True, error_model="numpy")
 
-
-@_jit
+@kernel
 def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
     """F_k and G Q G^T dt_k of the forward step k-1 -> k (closed loop: from output row k-1); returns dt_k."""
     dt = t[k] - t[k - 1]
     if not dt > 0:
         return dt
-    cb = quat_to_dcm(quat[k - 1, 0], quat[k - 1, 1], quat[k - 1, 2], quat[k - 1, 3])
+    cb = quat_to_dcm_s(quat[k - 1, 0], quat[k - 1, 1], quat[k - 1, 2], quat[k - 1, 3])
     d0, d1, d2 = dv[k, 0] - ba[k - 1, 0] * dt, dv[k, 1] - ba[k - 1, 1] * dt, dv[k, 2] - ba[k - 1, 2] * dt
     fb0, fb1, fb2 = d0 / dt, d1 / dt, d2 / dt
     fn0 = cb[0] * fb0 + cb[1] * fb1 + cb[2] * fb2
@@ -51,7 +50,7 @@ def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
     return dt
 
 
-@_jit
+@kernel
 def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all):
     """F_k and G Q G^T dt_k: from the nominal (:func:`_fill_f`), or given (F_all, Sg_all (N, 15, 15) when
     len(F_all) > 1: the linear-Gaussian test)."""
@@ -63,7 +62,7 @@ def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_a
     return _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg)
 
 
-@_jit
+@kernel
 def _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp):
     """lambda <- Phi^T lambda, Lambda <- Phi^T Lambda Phi with Phi = I + F dt, over the non-zeros of F."""
     for c in range(15):
@@ -93,7 +92,7 @@ def _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp):
             Lam[k, i] = v
 
 
-@_jit
+@kernel
 def _smoothed_cov(P, Lam, A, Ps, full):
     """Ps = P + P Lambda P: in full, or only its diagonal and attitude block (the rest left stale)."""
     for i in range(15):
@@ -125,7 +124,7 @@ def _smoothed_cov(P, Lam, A, Ps, full):
                 Ps[a, b] = P[a, b] + acc
 
 
-@_jit
+@kernel
 def _solve_sym(Pm, d, L, S, v):
     """v <- Pm^-1 v with the Cholesky factor L of D Pm D (D = diag(d), d = diag(Pm)^-1/2, see _factor)."""
     for i in range(15):
@@ -135,7 +134,7 @@ def _solve_sym(Pm, d, L, S, v):
         v[i] *= d[i]
 
 
-@_jit
+@kernel
 def _factor(Pm, d, L, S):
     """Cholesky of the diagonally scaled prior; False when it is not positive definite."""
     for i in range(15):
@@ -148,7 +147,7 @@ def _factor(Pm, d, L, S):
     return _cholesky(S, L, 15)
 
 
-@_jit
+@kernel
 def _rotvec_of(q0, q1, q2, q3):
     """Log map of a unit quaternion (rotation vector, angle in [0, pi])."""
     if q0 < 0.0:
@@ -161,7 +160,7 @@ def _rotvec_of(q0, q1, q2, q3):
     return k * q1, k * q2, k * q3
 
 
-@_jit
+@kernel
 def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
     """Back through one accepted fix: from (e, Ps) w.r.t. the nominal after its reset to (lambda, Lambda) of
     its prior. e <- e (+) dx: NED position, velocity and biases add; attitude composes on SO(3) (so3),
@@ -169,9 +168,9 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
     for i in range(15):
         v[i] = e[i] + dx[i]
     if so3:
-        qa = rotvec_to_quat(e[6], e[7], e[8])
-        qb = rotvec_to_quat(dx[6], dx[7], dx[8])
-        q = quat_mul(qa[0], qa[1], qa[2], qa[3], qb[0], qb[1], qb[2], qb[3])
+        qa = rotvec_to_quat_s(e[6], e[7], e[8])
+        qb = rotvec_to_quat_s(dx[6], dx[7], dx[8])
+        q = quat_mul_s(qa[0], qa[1], qa[2], qa[3], qb[0], qb[1], qb[2], qb[3])
         v[6], v[7], v[8] = _rotvec_of(q[0], q[1], q[2], q[3])
     if not _factor(Pm, d, L, S):
         return False
@@ -199,7 +198,7 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
     return True
 
 
-@_jit
+@entry
 def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, qbg, fa, fg, trap, fptr, fcol,
            ev_k, ev_j, p_upd, r_pm, r_dx, pk_k,
            s_lat, s_lon, s_h, s_vel, s_quat, s_ba, s_bg, s_sig, s_catt, s_pk, ratio_max, Pbuf, Fbuf, dtbuf,

@@ -7,10 +7,9 @@
 * ``none``: free strapdown navigation with the covariance propagated (the ``ins`` estimator): its
   sigma envelopes show how fast a free INS of this grade drifts.
 
-Per-sample work runs in one loop over preallocated arrays, in two implementations with the same
-results: the compiled kernel of :mod:`._ekf_kernel` (numba, imported lazily; the default when numba
-is importable) and the plain Python loop here with the float kernels of :mod:`..mechanization` and
-:mod:`.error_model` (the reference, and the fallback; ``INSGPS_NO_JIT=1`` forces it). The covariance
+Per-sample work runs in one loop over preallocated arrays, :func:`._ekf_kernel.run_chunk`, written
+once: compiled by numba (imported lazily) by default, or the same function run as plain Python
+(``INSGPS_NO_JIT=1`` or ``jit=False``; slow, for debugging). The covariance
 is propagated at every IMU step, or with ``[filter] covariance_step`` > 0 once per step of that length
 (and always before an update) with the accumulated transition Phi = Phi_k ... Phi_1 and the summed
 noise S = sum G Qc G^T dt.
@@ -21,18 +20,13 @@ from __future__ import annotations
 import math
 import os
 import sys
-import time
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from .. import chisq, earth, rotation
 from ..config import FilterConfig
 from ..log import Log
-from ..mechanization import step_a, step_b
 from .base import Innovations, InitialState, Result
-from ..rotation import quat_to_dcm_s
-from .error_model import _DIAG, discretize, gps_model, noise_gqg, skew3, system_matrix
 
 MODES = ("closed", "open", "none")
 
@@ -94,7 +88,7 @@ def on_first_compile(callback) -> None:
 def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name: str, progress=None,
                jit: bool | None = None, store: dict | None = None) -> Result:
     """Run the filter over the log. ``jit``: None = compiled when numba is available (see :func:`use_jit`),
-    False = the plain Python loop (the reference), True = compiled (fails without numba).
+    False = the same kernel run as plain Python (slow; debugging), True = compiled (fails without numba).
     ``store`` (closed loop, for the RTS smoother of :mod:`.rts`): a dict with ``ck_every`` (> 0) and
     ``alloc(shape)`` (returns a float64 array, in memory or in a temporary file); receives ``ck_p``
     (N // ck_every + 1, 15, 15) = P every ck_every epochs, ``r_pm`` (M, 15, 15) and ``r_dx`` (M, 15) =
@@ -161,10 +155,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
     kernel = "numba" if jit else "python"
-    if jit:
-        _run_compiled(*args)
-    else:
-        _run_plain(*args)
+    _run(*args, jit)
     if progress is not None:
         progress(n, n)
     if store is not None:
@@ -196,11 +187,13 @@ def reanchor_events(inn: Innovations) -> list[dict]:
     """The fixes that re-anchored the filter: time, kind ("drift": the INS had drifted; "jump": the
     GNSS jumped further than the INS can drift), the fixes rejected just before, the time since the
     last accepted fix, and the horizontal innovation (solution - fix) [m]."""
+    from ._ekf_kernel import _consecutive_rejections
+
     out = []
     if inn.reanchor is None:
         return out
     for j in np.flatnonzero(inn.reanchor):
-        n = consecutive_rejections(inn.accepted, inn.nis, int(j), 1 << 30)
+        n = _consecutive_rejections(inn.accepted, inn.nis, int(j), 1 << 30)
         i = int(j) - n - 1
         while i >= 0 and not inn.accepted[i]:
             i -= 1
@@ -248,274 +241,23 @@ def _gates(cfg):
     """chi-square gate per number of components used (index 0..6), then [7] = the number of consecutive
     agreeing rejected fixes that re-anchor the filter (0 = never; gps.gate_reset_after) and [8] = the
     time [s] after which a run of rejections re-anchors it even when they disagree (0 = never;
-    gps.reanchor_timeout); see :func:`reanchor_kind`."""
+    gps.reanchor_timeout); see :func:`._ekf_kernel._reanchor_kind`."""
     g = [chisq.ppf(cfg.gate_probability, m) if (cfg.gate_probability > 0 and m > 0) else np.inf for m in range(7)]
     return np.array(g + [float(getattr(cfg, "gate_reset_after", 0) or 0),
                          float(getattr(cfg, "reanchor_timeout", 0.0) or 0.0)])
 
 
-def consecutive_rejections(inn_ok, inn_nis, j, limit):
-    """Fixes rejected by the gate immediately before fix j (counting back at most ``limit``; a fix not
-    considered, NaN NIS, ends the run)."""
-    n = 0
-    i = j - 1
-    while i >= 0 and n < limit and not inn_ok[i] and inn_nis[i] == inn_nis[i]:
-        n += 1
-        i -= 1
-    return n
-
-
-#: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
-#: tilt error of 90 deg, or an accelerometer off by 1 g); a fix further from the solution than
-#: 3 sigma_h + JUMP_ACCEL dt^2 / 2, dt after the last accepted fix, is a GNSS jump, not INS drift
-JUMP_ACCEL = 9.80665
-
-
-def reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate) -> int:
-    """Whether the gate-rejected fix j re-anchors the filter: 0 = no (still rejected), 1 = yes, the
-    INS drifted, 2 = yes, on a GNSS jump (further from the solution than the INS can have drifted
-    since the last accepted fix). It re-anchors when it ends a run of gate[7] consecutive rejected
-    fixes whose innovations agree pairwise (componentwise chi-square of their difference against
-    S_a + S_b, at the gate): the fixes agree with each other and the filter is what is off; or when
-    the rejections have lasted gate[8] s (fixes that keep disagreeing: the filter gives way anyway)."""
-    n_prev = consecutive_rejections(inn_ok, inn_nis, j, 1 << 30)
-    need = int(gate[7])
-    kind = 0
-    if n_prev + 1 >= need:
-        kind = 1
-        for q in range(need - 1):
-            a, b = j - q, j - q - 1
-            both = np.isfinite(inn_nu[a]) & np.isfinite(inn_nu[b])
-            c = int(both.sum())
-            chi = float(np.sum((inn_nu[a, both] - inn_nu[b, both]) ** 2 / (inn_s[a, both] + inn_s[b, both])))
-            if c > 0 and chi > gate[c]:
-                kind = 0
-                break
-    if kind == 0 and n_prev >= 1 and gate[8] > 0 and tk - g_t[j - n_prev] >= gate[8]:
-        kind = 1
-    if kind == 1 and np.all(np.isfinite(inn_nu[j, :2])):
-        i = j - n_prev - 1
-        while i >= 0 and not inn_ok[i]:
-            i -= 1
-        gap = tk - g_t[i] if i >= 0 else math.inf
-        bound = 3.0 * math.sqrt(max(P[0, 0] + P[1, 1], 0.0)) + 0.5 * JUMP_ACCEL * gap * gap
-        if math.hypot(inn_nu[j, 0], inn_nu[j, 1]) > bound:
-            kind = 2
-    return kind
-
-
-def _run_plain(t, th, vv, imu, k0, s, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
-    """The reference loop: plain Python with the float kernels of mechanization / error_model."""
-    n = len(t)
-    o_lat, o_lon, o_h, o_vel, o_quat = o["lat"], o["lon"], o["h"], o["vel"], o["quat"]
-    sig, catt, ba_hist, bg_hist, dx_hist = o["sig"], o["catt"], o["ba"], o["bg"], o["dx"]
-    ck_every, ck_p, r_pm, r_dx = o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"]
-    g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov = (fx[k] for k in ("t", "lat", "lon", "h", "vel", "pcov", "vcov"))
-    inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, inn_re = (
-        inn[k] for k in ("nu", "s", "nis", "dof", "ok", "p", "pt", "re"))
-    m_fix = len(g_t)
-    dx = np.zeros(15)
-    r_default = np.concatenate([cfg.gps_sigma_pos, cfg.gps_sigma_vel]) ** 2
-    gate = _gates(cfg)
-    lever = np.asarray(cfg.lever_arm, dtype=float)
-    j = 0
-    q_a, q_g, q_ba, q_bg = cfg.q_accel, cfg.q_gyro, cfg.q_bias_accel, cfg.q_bias_gyro
-    tau_a, tau_g = cfg.tau_accel, cfg.tau_gyro
-    disc = cfg.q_discretization
-    feedback = mode == "closed"
-    eye15 = np.eye(15)
-    eye3 = np.eye(3)
-    coarse = cov_step > 0
-    n_acc, acc_t, phi_acc, s_acc, phi1, qd1 = 0, 0.0, None, None, None, None
-
-    alg_b = cfg.mechanization == "B"
-    inst = imu.sampling == "instantaneous"
-    if not alg_b and inst:
-        gy_l = imu.gyro[k0:].tolist()
-        ac_l = imu.accel[k0:].tolist()
-    th_l = th.tolist()
-    vv_l = vv.tolist()
-    dts_l = np.diff(t).tolist()
-    last_report = time.monotonic()
-    prev_th = prev_dv = None
-    for k in range(1, n):
-        dt = dts_l[k - 1]
-        if not dt > 0:
-            o_lat[k], o_lon[k], o_h[k], o_vel[k], o_quat[k] = s[0], s[1], s[2], s[3:6], s[6:10]
-            sig[k], catt[k] = sig[k - 1], catt[k - 1]
-            ba_hist[k], bg_hist[k] = ba, bg
-            if dx_hist is not None:
-                dx_hist[k] = dx
-            if ck_every and k % ck_every == 0:
-                ck_p[k // ck_every] = P
-            continue
-        a = th_l[k]
-        b = vv_l[k]
-        cth = (a[0] - bg[0] * dt, a[1] - bg[1] * dt, a[2] - bg[2] * dt)
-        cdv = (b[0] - ba[0] * dt, b[1] - ba[1] * dt, b[2] - ba[2] * dt)
-        if prev_th is None:
-            prev_th, prev_dv = cth, cdv
-        s_prev = s
-        if alg_b:
-            s = step_b(s, cth, cdv, prev_th, prev_dv, dt)
-        elif inst:   # Algorithm A on instantaneous rates: hold the sample at t[k-1] over the step
-            g, f = gy_l[k - 1], ac_l[k - 1]
-            s = step_a(s, (g[0] - bg[0], g[1] - bg[1], g[2] - bg[2]), (f[0] - ba[0], f[1] - ba[1], f[2] - ba[2]), dt)
-        else:        # Algorithm A on interval-average rates
-            s = step_a(s, (cth[0] / dt, cth[1] / dt, cth[2] / dt), (cdv[0] / dt, cdv[1] / dt, cdv[2] / dt), dt)
-        prev_th, prev_dv = cth, cdv
-        # --- covariance propagation with F at the start of the step (on the corrected solution in open loop)
-        lat, _, h, vn, ve, vd = s_prev[:6]
-        cbn = np.array(quat_to_dcm_s(*s_prev[6:10])).reshape(3, 3)
-        if mode == "open":
-            vn, ve, vd = vn - dx[3], ve - dx[4], vd - dx[5]
-            cbn = (eye3 + skew3(dx[6], dx[7], dx[8])) @ cbn
-        f_b = np.array(cdv) / dt
-        f_n = cbn @ f_b
-        F = system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g)
-        gqg = noise_gqg(cbn, q_a, q_g, q_ba, q_bg)
-        tk = t[k]
-        if not coarse:
-            phi, qd = discretize(F, gqg, dt, disc)
-            P = phi @ P @ phi.T + qd
-            if mode == "open":
-                dx = phi @ dx
-        else:
-            # accumulate Phi = Phi_k ... Phi_1 and S = sum G Qc G^T dt over the step; propagate once per step
-            # (and before any update): P = Phi P Phi^T + S (first) or Phi (P + S/2) Phi^T + S/2 (trapezoid)
-            phi = F * dt
-            phi[_DIAG, _DIAG] += 1.0
-            if n_acc == 0:
-                phi1, qd1 = discretize(F, gqg, dt, disc)
-                phi_acc, s_acc, acc_t = phi, gqg * dt, dt
-            else:
-                phi_acc = phi @ phi_acc
-                s_acc = s_acc + gqg * dt
-                acc_t += dt
-            n_acc += 1
-            if acc_t >= cov_step * (1.0 - 1e-9) or k == n - 1 or (j < m_fix and g_t[j] <= tk + 1e-6):
-                if n_acc == 1:
-                    P = phi1 @ P @ phi1.T + qd1
-                elif disc == "first":
-                    P = phi_acc @ P @ phi_acc.T + s_acc
-                else:
-                    P = phi_acc @ (P + 0.5 * s_acc) @ phi_acc.T + 0.5 * s_acc
-                if mode == "open":
-                    dx = (phi1 if n_acc == 1 else phi_acc) @ dx
-                n_acc = 0
-        # --- GPS updates due by this epoch
-        while j < m_fix and g_t[j] <= tk + 1e-6:
-            if g_t[j] < t[k - 1] - 1e-6:      # older than the previous epoch: too late to use well
-                j += 1
-                continue
-            lat, lon, h, vn, ve, vd = s[:6]
-            cbn = np.array(quat_to_dcm_s(*s[6:10])).reshape(3, 3)
-            vel = np.array([vn, ve, vd])
-            wie_n, wie_d, wen_n, wen_e, wen_d = earth.rates_s(lat, h, vn, ve)
-            w_in = np.array([wie_n + wen_n, wen_e, wie_d + wen_d])
-            w_ib = np.array(cth) / dt
-            z, H = gps_model(lat, lon, h, vel, cbn, w_ib, w_in, lever, g_lat[j], g_lon[j], g_h[j], g_vel[j],
-                             dt_align=tk - g_t[j])
-            rdiag = r_default.copy()
-            R = np.diag(rdiag)
-            if g_pcov is not None and np.all(np.isfinite(g_pcov[j])):
-                R[:3, :3] = g_pcov[j]
-            if g_vcov is not None and np.all(np.isfinite(g_vcov[j])):
-                R[3:, 3:] = g_vcov[j]
-            use = np.isfinite(z)
-            zi, Hi, Ri = z[use], H[use], R[np.ix_(use, use)]
-            nu = zi - Hi @ dx
-            m = int(use.sum())
-            forced = False
-            S = Hi @ P @ Hi.T + Ri
-            S = 0.5 * (S + S.T)
-            try:
-                cf = cho_factor(S, lower=True)
-            except np.linalg.LinAlgError:
-                j += 1
-                continue
-            nis = nis_first = float(nu @ cho_solve(cf, nu))   # recorded: against P before any re-anchoring
-            inn_nu[j, use] = nu
-            inn_s[j, use] = np.diag(S)
-            if feedback and nis > gate[m] and gate[7] > 0:
-                kind = reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate)
-                if kind and ck_every:
-                    # a smoother's forward pass (store): the fix is used with its prior P; an inflation
-                    # is no process noise of a linear-Gaussian model (docs/rts.md)
-                    inn_re[j] = kind
-                    forced = True
-                elif kind:
-                    # re-anchor: scale the rows/columns of the states that drifted (position, velocity,
-                    # attitude; position alone after a GNSS jump) by sqrt(NIS/m), the innovation test
-                    # ratio, until the NIS is its expected value m (a congruence: P stays positive
-                    # definite and keeps its correlations, so velocity and attitude are corrected
-                    # as the drift's covariance says); closed loop only: the open loop's reference
-                    # INS is never corrected, so its growing innovations are the honest result
-                    inn_re[j] = kind
-                    hi = 9 if kind == 1 else 3
-                    for _ in range(30):
-                        if nis <= m:
-                            break
-                        prev_nis = nis
-                        d = np.ones(15)
-                        d[:hi] = math.sqrt(nis / m)
-                        P = P * d[:, None] * d[None, :]
-                        S = Hi @ P @ Hi.T + Ri
-                        S = 0.5 * (S + S.T)
-                        try:
-                            cf = cho_factor(S, lower=True)
-                        except np.linalg.LinAlgError:
-                            cf = None
-                            break
-                        nis = float(nu @ cho_solve(cf, nu))
-                        if nis > 0.9 * prev_nis:     # what is left is not in the scaled states
-                            break
-                    forced = True
-            if cf is None:
-                j += 1
-                continue
-            inn_s[j, use] = np.diag(S)
-            inn_nis[j] = nis_first
-            inn_dof[j] = m
-            if nis <= gate[m] or forced:
-                inn_ok[j] = True
-                if ck_every:
-                    r_pm[j] = P                       # the prior the smoother needs (after any inflation)
-                K = cho_solve(cf, Hi @ P).T           # P H^T S^-1
-                dx = dx + K @ nu
-                if ck_every:
-                    r_dx[j] = dx
-                ikh = eye15 - K @ Hi
-                P = ikh @ P @ ikh.T + K @ Ri @ K.T
-                P = 0.5 * (P + P.T)
-                if feedback:
-                    s, ba, bg = _feedback(s, ba, bg, dx)
-                    dx = np.zeros(15)
-            p_upd[j] = P
-            p_upd_t[j] = tk
-            j += 1
-        o_lat[k], o_lon[k], o_h[k], o_vel[k], o_quat[k] = s[0], s[1], s[2], s[3:6], s[6:10]
-        d = np.diag(P)
-        sig[k] = np.sqrt(np.maximum(d, 0.0))
-        catt[k] = P[6:9, 6:9]
-        ba_hist[k], bg_hist[k] = ba, bg
-        if dx_hist is not None:
-            dx_hist[k] = dx
-        if ck_every and k % ck_every == 0:
-            ck_p[k // ck_every] = P
-        if progress is not None and (k & 1023) == 0:
-            now = time.monotonic()
-            if now - last_report > 0.2:
-                progress(k, n)
-                last_report = now
-
-
 _CHUNK = 1 << 16
 
 
-def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress):
-    """The same loop through the numba kernel (:mod:`._ekf_kernel`), in chunks (progress between them)."""
+def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, jit):
+    """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python."""
+    from .. import _jit
     from . import _ekf_kernel as kn
+
+    if jit and not _jit.kernel_compiler_available():
+        raise RuntimeError("jit=True but numba is not importable")
+    run_chunk = kn.run_chunk if jit else _jit.pure(kn.run_chunk)
 
     n = len(t)
     m_fix = len(fx["t"])
@@ -544,7 +286,7 @@ def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_
     k = 1
     while k < n:
         k_end = min(n, k + _CHUNK)
-        kn.run_chunk(k, k_end, mode_i, alg, t, th, vv, gy, ac,
+        run_chunk(k, k_end, mode_i, alg, t, th, vv, gy, ac,
                      c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
                      c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
                      v3(cfg.lever_arm), v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro),
@@ -556,20 +298,6 @@ def _run_compiled(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_
         k = k_end
         if progress is not None and k < n:
             progress(k, n)
-
-
-def _feedback(s, ba, bg, dx):
-    """Closed-loop reset (SPEC §5.6)."""
-    lat, lon, h, vn, ve, vd, q0, q1, q2, q3 = s
-    rm, rn = earth.radii_s(lat)
-    lat_new = lat - dx[0] / (rm + h)
-    lon_new = lon - dx[1] / ((rn + h) * math.cos(lat))
-    h_new = h + dx[2]
-    dq = rotation.rotvec_to_quat_s(dx[6], dx[7], dx[8])
-    q = rotation.quat_mul_s(dq[0], dq[1], dq[2], dq[3], q0, q1, q2, q3)
-    nq = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-    s_new = (lat_new, lon_new, h_new, vn - dx[3], ve - dx[4], vd - dx[5], q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq)
-    return s_new, ba + dx[9:12], bg + dx[12:15]
 
 
 def correct_open_loop(lat, lon, h, vel, quat, dx):

@@ -28,21 +28,22 @@ estimates NO position; NaN before the first fix, held after the last; ``meta["po
 is False), ``extra`` = {"v_tilde", "r2_hat", "sigma_norm", "substeps"} and, with truth, "q_tilde" =
 Q_true (x) Q_hat^-1 with its scalar part eta~ >= 0 (q and -q are the same rotation).
 
-The kernels below work on Python floats and tuples only (numba-compatible style). They and the loop of
-:func:`_run_plain` are the reference and the fallback; :mod:`._ogg_kernel` is their numba transcription,
-used by default when numba is importable (``INSGPS_NO_JIT=1`` forces the plain loop; the test-only
-``_variant`` switches always run it). ``meta["kernel"]`` says which one ran.
+The kernels below work on floats and tuples only and are written once (:mod:`insgps_cli._jit`): the
+loop of :mod:`._ogg_kernel` calls them, compiled by numba with it by default or run as plain Python
+(``INSGPS_NO_JIT=1``, ``jit=False``; the test-only ``_variant`` switches are arguments of the same
+loop). ``meta["kernel"]`` says which one ran.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
 from .. import earth, rotation
+from .._jit import kernel
 from ..errors import LogError, UsageError
+from ..mechanization import cross
 from ..log import Log
 from .base import InitialState, Result
 
@@ -61,14 +62,13 @@ VARIANTS = {None: 0, "correct": 0, "flipped_sigma": 1, "printed_k1_vhat": 2}   #
 
 
 # --- kernels ----------------------------------------------------------------------------------
+@kernel
 def _cbn(q):
     """C_b^n = C(Q) as a flat row-major 9-tuple; R_hat = C^T."""
-    q0, q1, q2, q3 = q
-    return (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
-            2 * (q1 * q2 + q0 * q3), q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3, 2 * (q2 * q3 - q0 * q1),
-            2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3)
+    return rotation.quat_to_dcm_s(q[0], q[1], q[2], q[3])
 
 
+@kernel
 def _rt(c, x):
     """R_hat x = C^T x (NED -> body)."""
     return (c[0] * x[0] + c[3] * x[1] + c[6] * x[2],
@@ -76,6 +76,7 @@ def _rt(c, x):
             c[2] * x[0] + c[5] * x[1] + c[8] * x[2])
 
 
+@kernel
 def _r(c, y):
     """R_hat^T y = C y (body -> NED)."""
     return (c[0] * y[0] + c[1] * y[1] + c[2] * y[2],
@@ -83,10 +84,12 @@ def _r(c, y):
             c[6] * y[0] + c[7] * y[1] + c[8] * y[2])
 
 
+@kernel
 def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return cross(a[0], a[1], a[2], b[0], b[1], b[2])
 
 
+@kernel
 def saturate(k1, vt, a_max):
     """u = k1 v~, with |u| <= a_max when a_max > 0 (SPEC §6.6 step 3)."""
     u = (k1 * vt[0], k1 * vt[1], k1 * vt[2])
@@ -98,6 +101,7 @@ def saturate(k1, vt, a_max):
     return u
 
 
+@kernel
 def ogg_sigma(c, b1, r1, f, u, g, k1, gam1, gam2, unit):
     """Correction rate sigma (rad/s) of SPEC §6.3 / §6.4; u = k1 v~ (saturated)."""
     e1 = _cross(b1, _rt(c, r1))
@@ -111,6 +115,7 @@ def ogg_sigma(c, b1, r1, f, u, g, k1, gam1, gam2, unit):
     return (gam1 * e1[0] + s2 * e2[0], gam1 * e1[1] + s2 * e2[1], gam1 * e1[2] + s2 * e2[2])
 
 
+@kernel
 def ogg_substep(q, vh, w, f, b1, r1, v, ge, w_in, g, dt, k1, gam1, gam2, unit, a_max, variant):
     """One explicit step of length dt (SPEC §6.6 steps 2-5). Returns (q, v_hat, |sigma|)."""
     c = _cbn(q)
@@ -138,6 +143,7 @@ def ogg_substep(q, vh, w, f, b1, r1, v, ge, w_in, g, dt, k1, gam1, gam2, unit, a
     return qn, vn, math.sqrt(sg[0] * sg[0] + sg[1] * sg[1] + sg[2] * sg[2])
 
 
+@kernel
 def ogg_step(q, vh, w, f, b1, r1, v, ge, w_in, g, dt, k1, gam1, gam2, unit, a_max, variant):
     """One IMU step, split into n equal sub-steps when |sigma| dt > 0.05 or k1 dt > 0.1 (SPEC §6.6) or
     lambda dt > 0.25 (the v_hat stiffness, see LAMBDA_DT_MAX); inputs held. Returns (q, v_hat, n)."""
@@ -158,6 +164,7 @@ def ogg_step(q, vh, w, f, b1, r1, v, ge, w_in, g, dt, k1, gam1, gam2, unit, a_ma
     return q, vh, n
 
 
+@kernel
 def ogg_outputs(q, vh, f, v, k1, a_max):
     """(v~, r2_hat = k1 v~ + R_hat^T b2, |sigma| is computed by the caller) at one epoch."""
     c = _cbn(q)
@@ -221,10 +228,10 @@ def error_quaternion(q_true, q_hat):
 def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _variant=None,
             jit: bool | None = None) -> Result:
     """Run the observer over ``log``. ``_variant`` ("flipped_sigma" | "printed_k1_vhat") is for tests
-    only: it deliberately breaks the observer the way SPEC §6.1(c) says makes it diverge (it always
-    runs the plain loop). ``jit``: None = the compiled loop of :mod:`._ogg_kernel` when numba is
-    available (see :func:`.ekf.use_jit`: ``INSGPS_NO_JIT=1`` forces the plain loop), False = the plain
-    Python loop (the reference), True = compiled (fails without numba)."""
+    only: it deliberately breaks the observer the way SPEC §6.1(c) says makes it diverge. ``jit``:
+    None = the loop of :mod:`._ogg_kernel` compiled when numba is available (see :func:`.ekf.use_jit`:
+    ``INSGPS_NO_JIT=1`` runs it as plain Python), False = the same loop as plain Python (slow;
+    debugging), True = compiled (fails without numba)."""
     oc = cfg.ogg
     src = log.name
     if _variant not in VARIANTS:
@@ -308,18 +315,12 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     nsub = np.ones(n, dtype=np.int64)
     k1, g1, g2, a_max = oc.k1, oc.gamma1, oc.gamma2, oc.saturation
     unit = oc.normalization == "unit"
-    if variant != 0:
-        jit = False
-    elif jit is None:
+    if jit is None:
         from .ekf import use_jit
 
         jit = use_jit()
-    if jit:
-        diverged_at = _run_compiled(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
-                                    a_max, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress)
-    else:
-        diverged_at = _run_plain(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
-                                 a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress)
+    diverged_at = _run(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
+                       a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress, jit)
     if progress is not None:
         progress(n, n)
     del w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, lat_e, h_e   # before the truth comparison below
@@ -350,71 +351,31 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     return Result(name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, extra=extra, meta=meta)
 
 
-def _run_plain(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max, variant,
-               q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress):
-    """The reference loop: plain Python with the float kernels above. Writes the outputs in place and
-    returns the time of the first non-finite step (None if none)."""
-    n = len(t)
-    w_l, f_l, b1_l, v_l = w_rate.tolist(), f_rate.tolist(), b1.tolist(), v_gps.tolist()
-    ge_l, wi_l, g_l, dt_l = g_eff.tolist(), w_in.tolist(), gmag.tolist(), dts.tolist()
-
-    def record(k):
-        quat[k] = q
-        vel[k] = vh
-        vt, r2 = ogg_outputs(q, vh, tuple(f_l[k]), tuple(v_l[k]), k1, a_max)
-        vt_out[k] = vt
-        r2_out[k] = r2
-        c = _cbn(q)
-        sig_out[k] = math.sqrt(sum(x * x for x in ogg_sigma(c, tuple(b1_l[k]), r1, tuple(f_l[k]),
-                                                              saturate(k1, vt, a_max), g_l[k], k1, g1, g2, unit)))
-
-    record(0)
-    last_report = time.monotonic()
-    diverged_at = None
-    for k in range(1, n):
-        dt = dt_l[k]
-        if dt > 0 and diverged_at is None:
-            j = k - 1
-            q, vh, m = ogg_step(q, vh, tuple(w_l[k]), tuple(f_l[k]), tuple(b1_l[j]), r1, tuple(v_l[j]),
-                                tuple(ge_l[j]), tuple(wi_l[j]), g_l[j], dt, k1, g1, g2, unit, a_max, variant)
-            nsub[k] = m
-            if not all(math.isfinite(x) for x in q + vh):
-                diverged_at = float(t[k])
-        if diverged_at is not None:
-            quat[k:] = np.nan
-            vel[k:] = np.nan
-            vt_out[k:] = np.nan
-            r2_out[k:] = np.nan
-            sig_out[k:] = np.nan
-            break
-        record(k)
-        if progress is not None and (k & 1023) == 0:
-            now = time.monotonic()
-            if now - last_report > 0.2:
-                progress(k, n)
-                last_report = now
-    return diverged_at
-
-
 _CHUNK = 1 << 16
 
 
-def _run_compiled(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max,
-                  q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress):
-    """The same loop through the numba kernel (:mod:`._ogg_kernel`), in chunks (progress between them)."""
+def _run(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max, variant,
+         q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress, jit):
+    """The loop of :mod:`._ogg_kernel` in chunks (progress between them), compiled or as plain Python.
+    Writes the outputs in place and returns the time of the first non-finite step (None if none)."""
+    from .. import _jit
     from . import _ogg_kernel as kn
+
+    if jit and not _jit.kernel_compiler_available():
+        raise RuntimeError("jit=True but numba is not importable")
+    run_chunk = kn.run_chunk if jit else _jit.pure(kn.run_chunk)
 
     n = len(t)
     c = np.ascontiguousarray
     args = (c(w_rate, dtype=float), c(f_rate, dtype=float), c(b1, dtype=float), c(v_gps, dtype=float),
             c(g_eff, dtype=float), c(w_in, dtype=float), c(gmag, dtype=float), c(dts, dtype=float),
-            np.array(r1, dtype=float), float(k1), float(g1), float(g2), bool(unit), float(a_max))
+            np.array(r1, dtype=float), float(k1), float(g1), float(g2), bool(unit), float(a_max), int(variant))
     qs = np.array(q, dtype=float)
     vs = np.array(vh, dtype=float)
     k = 0
     while k < n:
         k_end = min(n, k + _CHUNK)
-        bad = kn.run_chunk(k, k_end, *args, qs, vs, quat, vel, vt_out, r2_out, sig_out, nsub)
+        bad = run_chunk(k, k_end, *args, qs, vs, quat, vel, vt_out, r2_out, sig_out, nsub)
         if bad >= 0:
             for a in (quat, vel, vt_out, r2_out, sig_out):
                 a[bad:] = np.nan
