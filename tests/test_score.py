@@ -369,6 +369,8 @@ def test_errors(roundtrip, tmp_path):
     fails(EXIT_USAGE, "score", sol, "-r", d / "out" / "ekf-closed.csv", "--gps-quality", "1",
           needles=("--gps-quality does not apply",))
     fails(EXIT_DATA, "score", tmp_path / "missing.csv", "-r", d / "log.mcap", needles=("missing.csv", "no such file"))
+    # the folder replay --export wrote (one file per estimator) is named, with its files
+    fails(EXIT_DATA, "score", d / "out", "-r", d / "log.mcap", needles=("a folder of replay exports", "ekf-closed.parquet"))
     # unknown column
     bad = _export_copy(sol, tmp_path / "badcol.csv",
                        lambda ls: ls[:3] + [ls[3].replace("v_E", "v_east")] + ls[4:])

@@ -161,6 +161,8 @@ def read_reference(path, format: str | None = None, mapping=None, gps_quality=No
         kind = "log"
     else:
         kind = sniff(p)
+    if kind == "log" and p.is_dir():
+        _refuse_export_folder(p)
     if kind == "export-csv":
         _no_options(p, "insgps export files", opts)
         ref = read_export_csv(p)
@@ -180,6 +182,16 @@ def read_reference(path, format: str | None = None, mapping=None, gps_quality=No
     else:
         ref = _read_log(p, format, opts)
     return check_time(ref)
+
+
+def _refuse_export_folder(p: Path) -> None:
+    """A folder written by ``replay --export DIR`` (one export per estimator) is not a log: name its files."""
+    if any(p.glob("imu*")) or any(p.glob("*.mcap")):
+        return
+    exports = sorted(f.name for f in p.iterdir() if f.is_file() and sniff(f) in ("export-parquet", "export-csv"))
+    if exports:
+        raise LogError(p, None, f"a folder of replay exports ({', '.join(exports)}): give one of them, "
+                                f"e.g. {p / exports[0]}")
 
 
 # ------------------------------------------------------------------------------------------------
