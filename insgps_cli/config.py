@@ -82,6 +82,32 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "covariance_step": ("num", "s", "covariance propagation step: 0 = every IMU sample (default, as KF-GINS); "
                             "> 0 = accumulate Phi and Q over steps of this length (always propagated before an update)"),
     },
+    "aiding": {
+        "sources": ("str", "", "aiding sources beside the GNSS, comma-separated: nhc, zupt, zaru, odometer (\"\" = "
+                    "none; --aiding overrides)"),
+        "mounting": ("vec", "deg", "IMU body axes in the vehicle frame (roll, pitch, yaw): C_b^v = Rz(yaw) Ry(pitch) "
+                     "Rx(roll); the vehicle frame is FRD with x along the car"),
+        "gate_probability": ("num", "", "chi-square gate probability of every aiding update (0 = no gating)"),
+        "nhc_rate": ("num", "Hz", "rate of the non-holonomic constraint updates"),
+        "nhc_sigma_lateral": ("num", "m/s", "NHC noise sigma of the vehicle's lateral velocity"),
+        "nhc_sigma_vertical": ("num", "m/s", "NHC noise sigma of the vehicle's vertical velocity"),
+        "nhc_lever_arm": ("vec", "m", "IMU -> the vehicle point without sideslip (rear axle centre), body FRD"),
+        "nhc_min_speed": ("num", "m/s", "NHC only while the estimated speed is above this (0 = always)"),
+        "zupt_rate": ("num", "Hz", "rate of the ZUPT / ZARU updates while still"),
+        "zupt_sigma": ("num", "m/s", "ZUPT noise sigma per NED axis"),
+        "zaru_sigma": ("num", "deg/s", "ZARU noise sigma per body axis (the gyro mean over still_window)"),
+        "still_window": ("num", "s", "standstill detector window (centred)"),
+        "still_accel_std": ("num", "m/s^2", "still when the specific-force norm's std over the window is below this"),
+        "still_gyro": ("num", "deg/s", "... and the norm of the window's mean gyro rate below this"),
+        "still_gnss_speed": ("num", "m/s", "... and a GNSS speed within 0.5 s, when there is one, below this"),
+        "still_odometer_speed": ("num", "m/s", "... and the mean odometer speed over the window, when the log has one, below "
+                                 "this"),
+        "odometer_sigma": ("num", "m/s", "odometer speed noise sigma"),
+        "odometer_lever_arm": ("vec", "m", "IMU -> the point whose forward speed the odometer measures, body FRD"),
+        "odometer_scale_init": ("num", "%", "initial odometer scale-factor estimate s (measured = (1 + s) true)"),
+        "odometer_scale_sigma": ("num", "%", "initial scale-factor sigma"),
+        "odometer_scale_rw": ("num", "%/sqrt(h)", "scale-factor random walk"),
+    },
     "ogg": {
         "earth_model": ("str", "", "paper (flat non-rotating Earth, as in the thesis; default, for fidelity) or ned "
                         "(earth rate, transport rate and Coriolis removed; recommended for real use, SPEC 6.7)"),
@@ -119,6 +145,12 @@ _BASE = {
             "reanchor_timeout": 5.0,
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0},
+    "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
+               "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
+               "nhc_min_speed": 0.0, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
+               "still_window": 1.0, "still_accel_std": 0.15, "still_gyro": 0.5, "still_gnss_speed": 0.2,
+               "still_odometer_speed": 0.05, "odometer_sigma": 0.05, "odometer_lever_arm": [0.0, 0.0, 0.0], "odometer_scale_init": 0.0,
+               "odometer_scale_sigma": 1.0, "odometer_scale_rw": 0.0},
     "ogg": {"earth_model": "paper", "normalization": "unit", "k1": 1.0, "gamma1": 10.0, "gamma2": 10.0,
             "initial_attitude_error": [30.0, -20.0, 120.0], "initial_velocity": "gps", "saturation": 0.0,
             "velocity_interpolation": "linear", "mag_reference": list(THESIS_MAG_REFERENCE_T)},
@@ -198,6 +230,13 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be one of {', '.join(Q_DISCRETIZATIONS)}, not {val!r}")
         if key == "filter.mechanization" and val not in MECHANIZATIONS:
             raise ConfigError(path, key, f"must be one of {', '.join(MECHANIZATIONS)}, not {val!r}")
+        if key == "aiding.sources":
+            from .aiding import parse_list
+
+            try:
+                parse_list(val)
+            except UsageError as e:
+                raise ConfigError(path, key, str(e).replace(" in --aiding", "")) from None
         if key in OGG_CHOICES and val not in OGG_CHOICES[key]:
             raise ConfigError(path, key, f"must be one of {', '.join(OGG_CHOICES[key])}, not {val!r}")
         return val
@@ -224,6 +263,15 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be >= 0 s (0 = never), not {v}")
         if key == "filter.covariance_step" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 (0 = every IMU sample), not {v}")
+        if key == "aiding.gate_probability" and not 0.0 <= v < 1.0:
+            raise ConfigError(path, key, f"must be in [0, 1), not {v}")
+        if key in ("aiding.nhc_rate", "aiding.zupt_rate", "aiding.still_window", "aiding.nhc_sigma_lateral",
+                   "aiding.nhc_sigma_vertical", "aiding.zupt_sigma", "aiding.zaru_sigma", "aiding.odometer_sigma",
+                   "aiding.still_accel_std", "aiding.still_gyro") and not (v > 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be a positive number, not {v}")
+        if key in ("aiding.nhc_min_speed", "aiding.still_gnss_speed", "aiding.still_odometer_speed", "aiding.odometer_scale_sigma",
+                   "aiding.odometer_scale_rw") and not (v >= 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be >= 0, not {v}")
         if key == "init.align_duration" and not v > 0:
             raise ConfigError(path, key, f"must be positive, not {v}")
         if key == "init.latitude" and not -90.0 <= v <= 90.0:
@@ -241,7 +289,7 @@ def _check_value(path, key, kind, val, unit=""):
     else:
         v = num(val)
     vals = v if isinstance(v, list) else [v]
-    signed = key.endswith(("_init", "lever_arm", "attitude_error", "init.velocity", "init.attitude"))
+    signed = key.endswith(("_init", "lever_arm", "attitude_error", "init.velocity", "init.attitude", "mounting"))
     if not signed and any(x < 0 for x in vals):
         raise ConfigError(path, key, f"must not be negative ({val!r})")
     if key.endswith("_tau") and any(x <= 0 for x in vals):
@@ -350,6 +398,55 @@ def ogg_to_si(tab: dict | None) -> OggConfig:
 
 
 @dataclass(frozen=True)
+class AidingConfig:
+    """The [aiding] section in SI (insgps_cli.aiding)."""
+
+    sources: tuple = ()
+    c_bv: np.ndarray = field(default_factory=lambda: np.eye(3))   # C_b^v from mounting
+    mounting: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad roll, pitch, yaw
+    gate_probability: float = 0.9999
+    nhc_rate: float = 10.0                 # Hz
+    nhc_sigma: np.ndarray = field(default_factory=lambda: np.array([0.1, 0.1]))   # m/s lateral, vertical
+    nhc_lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    nhc_min_speed: float = 0.0
+    zupt_rate: float = 10.0
+    zupt_sigma: float = 0.02               # m/s
+    zaru_sigma: float = 0.05 * DEG         # rad/s
+    still_window: float = 1.0
+    still_accel_std: float = 0.15          # m/s^2
+    still_gyro: float = 0.5 * DEG          # rad/s
+    still_gnss_speed: float = 0.2          # m/s
+    still_odometer_speed: float = 0.05     # m/s
+    odometer_sigma: float = 0.05           # m/s
+    odometer_lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    odometer_scale_init: float = 0.0       # fraction
+    odometer_scale_sigma: float = 0.01     # fraction
+    odometer_scale_rw: float = 0.0         # fraction / sqrt(s)
+
+
+def aiding_to_si(tab: dict | None, sources=None) -> AidingConfig:
+    """[aiding] -> AidingConfig; ``sources`` (from --aiding) replaces the table's sources."""
+    from .aiding import parse_list
+    from .rotation import euler_to_dcm
+
+    t = {**_BASE["aiding"], **(tab or {})}
+    m = _v3(t["mounting"]) * DEG
+    return AidingConfig(
+        sources=parse_list(t["sources"] if sources is None else sources), c_bv=euler_to_dcm(*m), mounting=m,
+        gate_probability=float(t["gate_probability"]), nhc_rate=float(t["nhc_rate"]),
+        nhc_sigma=np.array([float(t["nhc_sigma_lateral"]), float(t["nhc_sigma_vertical"])]),
+        nhc_lever_arm=_v3(t["nhc_lever_arm"]), nhc_min_speed=float(t["nhc_min_speed"]),
+        zupt_rate=float(t["zupt_rate"]), zupt_sigma=float(t["zupt_sigma"]), zaru_sigma=float(t["zaru_sigma"]) * DEG,
+        still_window=float(t["still_window"]), still_accel_std=float(t["still_accel_std"]),
+        still_gyro=float(t["still_gyro"]) * DEG, still_gnss_speed=float(t["still_gnss_speed"]),
+        still_odometer_speed=float(t["still_odometer_speed"]),
+        odometer_sigma=float(t["odometer_sigma"]), odometer_lever_arm=_v3(t["odometer_lever_arm"]),
+        odometer_scale_init=float(t["odometer_scale_init"]) / 100.0,
+        odometer_scale_sigma=float(t["odometer_scale_sigma"]) / 100.0,
+        odometer_scale_rw=float(t["odometer_scale_rw"]) / 100.0 / 60.0)
+
+
+@dataclass(frozen=True)
 class FilterConfig:
     """The configuration in SI, per axis."""
 
@@ -385,6 +482,7 @@ class FilterConfig:
     min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ogg: OggConfig = field(default_factory=OggConfig)
+    aiding: AidingConfig = field(default_factory=AidingConfig)
 
 
 def _v3(x):
@@ -441,4 +539,4 @@ def to_si(doc: dict) -> FilterConfig:
         min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
-        ogg=ogg_to_si(doc.get("ogg")))
+        ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")))

@@ -80,6 +80,19 @@ class Mag:
 
 
 @dataclass(frozen=True)
+class Odometer:
+    """Wheel odometry: the vehicle's speed along its forward axis (body/vehicle x) [m/s], as the
+    odometer measures it (its scale-factor error included). A ROS twist in the body frame gives
+    ``speed`` = twist.linear.x."""
+
+    t: np.ndarray          # (K,) s
+    speed: np.ndarray      # (K,) m/s, forward positive
+
+    def __len__(self):
+        return len(self.t)
+
+
+@dataclass(frozen=True)
 class Truth:
     t: np.ndarray                       # (L,) s
     lat: np.ndarray                     # rad
@@ -104,6 +117,7 @@ class Log:
     time_base: str = "relative"
     meta: dict[str, Any] = field(default_factory=dict)
     path: str = ""           # the file or folder it was read from (set by io.read_log; not written)
+    odometer: Odometer | None = None
 
     def with_(self, **kw) -> "Log":
         return replace(self, **kw)

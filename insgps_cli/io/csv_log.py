@@ -1,4 +1,4 @@
-"""CSV folder log: ``imu.csv`` (+ ``gps.csv``, ``mag.csv``, ``truth.csv``) and ``meta.json``.
+"""CSV folder log: ``imu.csv`` (+ ``gps.csv``, ``mag.csv``, ``truth.csv``, ``odometer.csv``) and ``meta.json``.
 
 Columns, units and frames are specified in ``formats/csv/*.json`` and ``meta.json`` by
 ``formats/jsonschema/insgps.CsvMeta.json``; frames are ours (NED/FRD), lat/lon in degrees, time
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LogError
-from ..log import Gps, Imu, Log, Mag, Truth
+from ..log import Gps, Imu, Log, Mag, Odometer, Truth
 from ..timebase import TIME_BASES
 from .atomic import atomic_output
 from .formats import csv_columns
@@ -66,6 +66,9 @@ def log_to_tables(log: Log) -> dict[str, str]:
             h += hh
             c += cc
         out["gps.csv"] = _rows_text(h, c)
+    od = log.odometer
+    if od is not None:
+        out["odometer.csv"] = _rows_text(["t", "speed"], [od.t, od.speed])
     m = log.mag
     if m is not None:
         out["mag.csv"] = _rows_text(["t", "mag_x", "mag_y", "mag_z"], [m.t, *np.asarray(m.field, float).T])
@@ -230,6 +233,11 @@ def read_csv(folder, **_options) -> Log:
     if p.is_file():
         c = _parse_table(p, "mag")
         mag = Mag(t=c["t"], field=_group(c, p, ["mag_x", "mag_y", "mag_z"], "mag"))
+    odo = None
+    p = folder / "odometer.csv"
+    if p.is_file():
+        c = _parse_table(p, "odometer")
+        odo = Odometer(t=c["t"], speed=c["speed"])
     p = folder / "truth.csv"
     if p.is_file():
         c = _parse_table(p, "truth")
@@ -249,8 +257,8 @@ def read_csv(folder, **_options) -> Log:
         if k in meta:
             meta[f"source_{k}"] = meta.pop(k)
     meta["format"] = "csv"
-    meta["streams"] = _streams(folder, imu, gps, mag, truth)
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta)
+    meta["streams"] = _streams(folder, imu, gps, mag, truth, odo)
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta, odometer=odo)
 
 
 def _span(t):
@@ -259,7 +267,7 @@ def _span(t):
     return (float(t.min()), float(t.max())) if len(t) else (None, None)
 
 
-def _streams(folder: Path, imu, gps, mag, truth) -> list[dict]:
+def _streams(folder: Path, imu, gps, mag, truth, odo=None) -> list[dict]:
     """meta["streams"]: one entry per file (the reader metadata contract of insgps inspect)."""
     out = []
 
@@ -281,8 +289,10 @@ def _streams(folder: Path, imu, gps, mag, truth) -> list[dict]:
         add("mag.csv", mag, "mag", "FRD", "T")
     if truth is not None:
         add("truth.csv", truth, "truth", "NED, q_b^n FRD->NED", "lat/lon deg, h m, vel m/s")
+    if odo is not None:
+        add("odometer.csv", odo, "odometer", "vehicle x (forward)", "m/s")
     for extra in sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".csv"
-                        and p.name not in ("imu.csv", "gps.csv", "mag.csv", "truth.csv")):
+                        and p.name not in ("imu.csv", "gps.csv", "mag.csv", "truth.csv", "odometer.csv")):
         out.append({"source": extra, "schema": None, "count": None, "role": None, "frame": None, "units": None,
                     "t_first": None, "t_last": None, "note": "not an insgps CSV table: ignored"})
     return out

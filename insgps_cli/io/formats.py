@@ -39,7 +39,7 @@ ROS2_MSGDEFS = {
 JSON_SCHEMAS = ("foxglove.LocationFix", "insgps.CsvMeta", "insgps.Truth")
 
 #: column specs below ``formats/csv`` (``export`` is the solution export, :mod:`insgps_cli.export`)
-CSV_SPECS = ("imu", "gps", "mag", "truth", "export")
+CSV_SPECS = ("imu", "gps", "mag", "truth", "odometer", "export")
 
 
 def resource_files() -> list[str]:

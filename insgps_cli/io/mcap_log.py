@@ -13,6 +13,9 @@ topic              schema (encoding)                               content
 ``/gps/vel``       ``geometry_msgs/msg/TwistWithCovarianceStamped``linear = ENU velocity m/s,
                                                                    cov 6x6, ENU 3x3 block
 ``/imu/mag``       ``sensor_msgs/msg/MagneticField``               FLU, tesla
+``/vehicle/odom    ``geometry_msgs/msg/TwistStamped``              wheel odometer: linear.x = forward
+eter``                                                             speed m/s, frame_id ``base_link``,
+                                                                   channel metadata role=odometer
 ``/insgps/truth``  ``insgps_msgs/msg/Truth`` (ros2msg / cdr)       NED/FRD, lat/lon deg, float64
                                                                    (``truth_encoding="json"``: the
                                                                    older ``insgps.Truth`` JSON)
@@ -75,6 +78,7 @@ SCHEMA_IMU = "sensor_msgs/msg/Imu"
 SCHEMA_FIX = "sensor_msgs/msg/NavSatFix"
 SCHEMA_VEL = "geometry_msgs/msg/TwistWithCovarianceStamped"
 SCHEMA_MAG = "sensor_msgs/msg/MagneticField"
+SCHEMA_ODOM = "geometry_msgs/msg/TwistStamped"   # the wheel odometer (channel metadata role = odometer)
 SCHEMA_TRUTH = "insgps.Truth"                 # JSON (written before 2026-12; still read)
 SCHEMA_TRUTH_CDR = "insgps_msgs/msg/Truth"    # CDR (written by default)
 
@@ -83,6 +87,7 @@ TOPIC_FIX, FRAME_FIX = "/gps/fix", "gps"
 TOPIC_VEL, FRAME_VEL = "/gps/vel", "enu"
 TOPIC_MAG, FRAME_MAG = "/imu/mag", "imu_link"
 TOPIC_TRUTH, FRAME_TRUTH = "/insgps/truth", "ned"
+TOPIC_ODOM, FRAME_ODOM = "/vehicle/odometer", "base_link"
 
 CHUNK_SIZE = 1024 * 1024
 ZSTD_LEVEL = 3
@@ -125,6 +130,10 @@ BODIES: dict[str, tuple] = {
         ("linear", "<f8", 3),
         ("angular", "<f8", 3),
         ("covariance", "<f8", 36),
+    ),
+    "geometry_msgs/msg/TwistStamped": (
+        ("linear", "<f8", 3),
+        ("angular", "<f8", 3),
     ),
     "sensor_msgs/msg/MagneticField": (
         ("magnetic_field", "<f8", 3),
@@ -567,6 +576,14 @@ def encode_log(log: Log, truth_encoding: str = "cdr"):
         rec = new_payloads(SCHEMA_MAG, FRAME_MAG, len(mag.t), ns)
         rec["magnetic_field"] = np.asarray(mag.field, float) * _FLIP
         add(SCHEMA_MAG, "ros2msg", ros2_msgdef(SCHEMA_MAG).encode(), TOPIC_MAG, "cdr", {"frame": "FLU"}, ns, rec)
+
+    od = log.odometer
+    if od is not None and len(od.t):
+        ns = _stamps(od.t, t0, "odometer")
+        rec = new_payloads(SCHEMA_ODOM, FRAME_ODOM, len(od.t), ns)
+        rec["linear"][:, 0] = np.asarray(od.speed, float)
+        add(SCHEMA_ODOM, "ros2msg", ros2_msgdef(SCHEMA_ODOM).encode(), TOPIC_ODOM, "cdr",
+            {"role": "odometer", "frame": "FLU"}, ns, rec)
 
     tr = log.truth
     if tr is not None and len(tr.t):

@@ -9,16 +9,40 @@ import numpy as np
 
 from .. import __version__
 from ..errors import UsageError
-from ..log import Imu, Log, Truth
+from ..log import Imu, Log, Odometer, Truth
 from . import gnss, sensors
 from .trajectory import Trajectory, TrajectoryModel, ideal_imu_from_state
 
 IMU_SAMPLINGS = ("average", "instantaneous")
 
 
+@dataclasses.dataclass(frozen=True)
+class OdometerSpec:
+    """Simulated wheel odometer: the forward speed of the vehicle at the IMU (body x; the car
+    scenario has no sideslip), measured = (1 + s) true + white noise, s drawn once per seed from
+    N(scale_mean, scale_sigma^2)."""
+
+    rate: float = 10.0            # Hz
+    sigma: float = 0.05           # m/s white noise
+    scale_mean: float = 0.0       # fraction
+    scale_sigma: float = 0.01     # fraction (1 %)
+
+
+def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Generator):
+    """(Odometer, drawn scale factor) at the epochs t from the true velocity and attitude."""
+    from ..rotation import quat_to_dcm
+
+    cnb = np.swapaxes(quat_to_dcm(quat), -1, -2)
+    u = np.einsum("nij,nj->ni", cnb, vel_ned)[:, 0]
+    s = float(spec.scale_mean + spec.scale_sigma * rng.standard_normal())
+    return Odometer(t=np.asarray(t, dtype=float), speed=(1.0 + s) * u + spec.sigma * rng.standard_normal(len(t))), s
+
+
 def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec, preset_name: str,
              gps_spec: gnss.GpsSpec, gps_preset: str, mag_spec: gnss.MagSpec | None, seed: int = 0,
-             imu_sampling="average", truth_rate=None, t0_ns=0) -> Log:
+             imu_sampling="average", truth_rate=None, t0_ns=0, odometer_spec: OdometerSpec | None = None) -> Log:
+    """The log of ``traj``; an odometer stream when ``odometer_spec`` is given or the scenario asks for
+    one (the car)."""
     if not imu_rate > 0:
         raise UsageError(f"--imu-rate must be positive, not {imu_rate}")
     if imu_sampling not in IMU_SAMPLINGS:
@@ -35,7 +59,7 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     f_b, w_b = ideal_imu_from_state(state["lat"], state["h"], state["vel"], state["acc"], state["quat"],
                                     state["omega_nb_b"])
     seq = np.random.SeedSequence(seed)
-    rng_imu, rng_gps, rng_mag = (np.random.default_rng(s) for s in seq.spawn(3))
+    rng_imu, rng_gps, rng_mag, rng_odo = (np.random.default_rng(s) for s in seq.spawn(4))
     err = sensors.apply_imu_errors(t, w_b, f_b, dth, dv, imu_spec.to_si(), rng_imu, dt0=dt)
     if imu_sampling == "average":
         imu = Imu(t=t, gyro=err.dtheta / dt, accel=err.dv / dt, sampling="average", dtheta=err.dtheta, dv=err.dv)
@@ -48,6 +72,12 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     if mag_spec is not None:
         mi = gnss.gps_epochs(t, mag_spec.rate)
         mag = gnss.simulate_mag(t[mi], state["quat"][mi], mag_spec, rng_mag)
+    odo, odo_scale = None, None
+    if odometer_spec is None and traj.params.get("odometer"):
+        odometer_spec = OdometerSpec()
+    if odometer_spec is not None:
+        oi = gnss.gps_epochs(t, odometer_spec.rate)
+        odo, odo_scale = simulate_odometer(t[oi], state["vel"][oi], state["quat"][oi], odometer_spec, rng_odo)
     ti = np.arange(n + 1) if truth_rate is None else gnss.gps_epochs(t, truth_rate)
     # the truth "bias" is the total systematic error of each output, b(t) + (S + M) x(t): the additive
     # bias plus the scale-factor and misalignment terms on the true rate / specific force. That is
@@ -72,7 +102,11 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
         "misalign_gyro": err.misalign_gyro.tolist(), "misalign_accel": err.misalign_accel.tolist(),
         "conversions": [],
     }
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta)
+    if odo is not None:
+        meta["odometer_spec"] = _jsonable(dataclasses.asdict(odometer_spec))
+        meta["odometer_scale"] = odo_scale
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta,
+               odometer=odo)
 
 
 def _jsonable(x):

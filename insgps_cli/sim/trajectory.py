@@ -62,7 +62,7 @@ CIRCLE_SPEED = 300.0
 CIRCLE_PERIOD = 300.0 * math.pi
 DEFAULT_START = (36.5 * DEG, 2.9 * DEG, 3000.0)  # SPEC §7.1 (near Blida)
 
-SCENARIOS = ("circle", "straight", "figure8", "static", "profile")
+SCENARIOS = ("circle", "straight", "figure8", "static", "car", "profile")
 
 
 def scenario(name: str, *, lat=None, lon=None, h=None, heading=None, speed=None, duration=None,
@@ -107,11 +107,39 @@ def scenario(name: str, *, lat=None, lon=None, h=None, heading=None, speed=None,
             sign = -sign
         return Trajectory(lat, lon, h, heading, v, tuple(segs), name=name,
                           params={"speed": v, "loop_period": loop, "duration": T})
+    if name == "car":
+        v = CAR_SPEED if speed is None else speed
+        T = 600.0 if duration is None else duration
+        return Trajectory(lat, lon, h, heading, 0.0, car_segments(v, T), name=name,
+                          params={"speed": v, "duration": T, "odometer": True, "block_s": CAR_BLOCK})
     if name == "static":
         T = 600.0 if duration is None else duration
         return Trajectory(lat, lon, h, heading, 0.0 if speed is None else speed, (Segment(T),), name=name,
                           params={"duration": T})
     raise UsageError(f"unknown scenario '{name}' (choose from: {', '.join(SCENARIOS)})")
+
+
+CAR_SPEED = 15.0     # m/s, the car scenario's cruise speed
+CAR_BLOCK = 120.0    # s, one block of the car's drive (repeated)
+
+
+def car_segments(v: float, T: float) -> tuple:
+    """A car on flat ground, body yaw = track (no sideslip, no roll or pitch): 30 s parked, then
+    blocks of CAR_BLOCK s (start in 10 s, cruise, a 90 deg right turn, cruise, stop for 10 s, start,
+    a 90 deg left turn, cruise, brake to a stop), cut at T (a cut block leaves the car moving)."""
+    a = v / 10.0
+    block = [Segment(10.0, accel=a), Segment(20.0), Segment(10.0, turn_rate=math.pi / 2 / 10.0), Segment(15.0),
+             Segment(10.0, accel=-a), Segment(10.0), Segment(10.0, accel=a),
+             Segment(12.0, turn_rate=-math.pi / 2 / 12.0), Segment(13.0), Segment(10.0, accel=-a)]
+    segs, t = [Segment(min(30.0, T))], min(30.0, T)
+    while t < T - 1e-9:
+        for s in block:
+            d = min(s.duration, T - t)
+            if d <= 1e-9:
+                break
+            segs.append(Segment(d, accel=s.accel, turn_rate=s.turn_rate))
+            t += d
+    return tuple(segs)
 
 
 def _fill(segs, T):

@@ -12,13 +12,14 @@ from typing import Any
 import numpy as np
 
 from ...errors import InsgpsError, LogError, UsageError
-from ...log import Gps, Imu, Log, Mag, Truth
+from ...log import Gps, Imu, Log, Mag, Odometer, Truth
 from .channels import _DecodedChannels, make_decoder, _RawChannels
 from .container import _read_summary, _Scan, _Summary
 from .decoder import _concat, _Decoder, _Irregular
 from .frames import cov_ned_to_enu, ned_to_enu
 from .records import Channel, _MAGIC, _OP_CHUNK, Schema
-from .roles import CDR_SCHEMAS, ROLE_FLAG, ROLE_NAME, ROLE_OF, ROLES, S_IMU, S_LOCFIX, S_TRUTH, S_TRUTH_CDR
+from .roles import (CDR_SCHEMAS, ODOM_SCHEMAS, ROLE_FLAG, ROLE_NAME, ROLE_OF, ROLES, S_IMU, S_LOCFIX, S_TRUTH,
+                    S_TRUTH_CDR)
 
 
 # =================================================================================================
@@ -53,6 +54,8 @@ def classify(ch: Channel, sc: Schema | None) -> _Info:
         return _Info(ch.id, ch.topic, None, None, None, False, why)
     name = canonical_name(sc.name, ch.message_encoding)
     role = ROLE_OF.get(name)
+    if name in ODOM_SCHEMAS and (getattr(ch, "metadata", None) or {}).get("role") == "odometer":
+        role = "odom"
     info = _Info(ch.id, ch.topic, sc.name, name, role, False, None)
     if role is None:
         return info
@@ -100,6 +103,7 @@ def select(path, infos: dict[int, _Info], topics: dict[str, str]) -> tuple[dict[
     chosen: dict[str, list[int]] = {}
     notes: dict[int, str] = {}
     allinfo = sorted(infos.values(), key=lambda i: i.cid)
+    named = {t for t in topics.values() if t.lower() != "none"}
     for role in ROLES:
         flag = ROLE_FLAG[role]
         want = topics.get(role)
@@ -110,9 +114,9 @@ def select(path, infos: dict[int, _Info], topics: dict[str, str]) -> tuple[dict[
             hits = [i for i in allinfo if i.topic == want]
             if not hits:
                 raise UsageError(f"{path}: {flag} {want}: no such topic; topics: {_listing(allinfo)}")
-            good = [i for i in hits if i.role == role]
+            good = [i for i in hits if (i.name in ODOM_SCHEMAS if role == "odom" else i.role == role)]
             if not good:
-                acc = ", ".join(s for s, r in ROLE_OF.items() if r == role)
+                acc = ", ".join(ODOM_SCHEMAS) if role == "odom" else ", ".join(s for s, r in ROLE_OF.items() if r == role)
                 raise UsageError(f"{path}: {flag} {want}: its schema is {hits[0].schema or 'none'}, not one of "
                                  f"{acc}; topics: {_listing(allinfo)}")
             dec = [i for i in good if i.decodable]
@@ -120,7 +124,8 @@ def select(path, infos: dict[int, _Info], topics: dict[str, str]) -> tuple[dict[
                 raise LogError(path, f"topic {want}", f"cannot be decoded: {good[0].why}")
             chosen[role] = [i.cid for i in dec]
             continue
-        cands = [i for i in allinfo if i.role == role and i.count != 0]
+        # a topic named for another role (--odom-topic /odom) is not also taken automatically here
+        cands = [i for i in allinfo if i.role == role and i.count != 0 and i.topic not in named]
         usable = []
         for i in cands:
             if not i.decodable:
@@ -571,6 +576,20 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
         for c in tr_ids:
             stream_info[c] = sinfo
 
+    # ---- odometer ----
+    odo = None
+    od_ids, ocols, _od = columns("odom")
+    if od_ids and len(ocols.get("log_time", ())):
+        topic = infos[od_ids[0]].topic
+        record = scan.record = f"topic {topic}"
+        ot, ocols, _c = timed("odom", ocols, topic)
+        odo = Odometer(t=rel(ot), speed=np.asarray(ocols["linear"], float)[:, 0].copy())
+        conversions.append(f"odometer {topic} ({infos[od_ids[0]].schema}): speed = twist linear.x (body frame, "
+                           "x forward in FLU and FRD)")
+        overlap_check("odom", ot, topic)
+        for c in od_ids:
+            stream_info[c] = {"role": "odom", "frame": "body x (forward)", "units": "m/s", "t": ot}
+
     conversions.append("time: MCAP log time (--time log)" if use_log else
                        "time: header.stamp (MCAP log time where the stamp is 0)")
     # ---- streams ----
@@ -606,7 +625,7 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
     meta["streams"] = streams
     if warnings:
         meta["warnings"] = warnings
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0, time_base=time_base, meta=meta)
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0, time_base=time_base, meta=meta, odometer=odo)
 
 
 def _fix_covariance(cov9: np.ndarray, ctype: np.ndarray) -> tuple[np.ndarray | None, str | None]:

@@ -1,0 +1,199 @@
+"""The aiding updates inside the EKF's loop: which IMU epochs get which update, and the updates.
+
+The filter (estimators/ekf.py) runs its compiled kernel up to each epoch of :attr:`Schedule.epochs`
+and then calls :meth:`Schedule.apply` with its state arrays (navigation state s, bias estimates,
+P, dx), which it updates in place: every source due at that epoch, each a measurement model of its
+own module (z, H, R), gated and applied in Joseph form (:mod:`.update`), then the closed-loop reset.
+P may be larger than 15 x 15: the models fill only their columns.
+
+Per source the schedule keeps one row per update considered: time, innovation, diag S, NIS,
+degrees of freedom, accepted by the gate (``records()``), and the standstill detector's decisions
+at the IMU epochs (``still``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import earth, rotation
+from .base import NavPoint
+from .update import gate_threshold, kalman_update
+
+class _Records:
+    def __init__(self, name, components):
+        self.name, self.components = name, components
+        self.t, self.nu, self.s, self.nis, self.ok = [], [], [], [], []
+
+    def add(self, t, nu, s, nis, ok):
+        self.t.append(t)
+        self.nu.append(nu)
+        self.s.append(s)
+        self.nis.append(nis)
+        self.ok.append(ok)
+
+    def arrays(self):
+        m = len(self.components)
+        return {"t": np.array(self.t, dtype=float), "nu": np.array(self.nu, dtype=float).reshape(-1, m),
+                "s": np.array(self.s, dtype=float).reshape(-1, m), "nis": np.array(self.nis, dtype=float),
+                "accepted": np.array(self.ok, dtype=bool), "dof": m, "components": list(self.components)}
+
+
+class Schedule:
+    """Aiding for one run: ``t`` = the filter's IMU epochs (the log's from index ``k0``)."""
+
+    def __init__(self, log, acfg, t, k0, feedback, reset, gps_sigma_vel=(0.1, 0.1, 0.1)):
+        from . import nhc, odometer, stillness, zupt
+
+        self.cfg, self.t, self.feedback, self.reset = acfg, t, feedback, reset
+        self.nhc, self.odo_mod, self.zupt = nhc, odometer, zupt
+        src = set(acfg.sources)
+        n = len(t)
+        dt = float(np.median(np.diff(t))) if n > 1 else 0.01
+        self.rec = {}
+        due = {}
+        self.still = None
+        imu = log.imu
+        if src & {"zupt", "zaru"}:
+            gps = log.gps
+            odo = log.odometer
+            still, gmean = stillness.detect(
+                imu.t, imu.gyro, imu.accel, window=acfg.still_window, accel_std=acfg.still_accel_std,
+                gyro_rate=acfg.still_gyro, gps_t=None if gps is None else gps.t,
+                gps_vel=None if gps is None else gps.vel, gnss_speed=acfg.still_gnss_speed,
+                odo_t=None if odo is None else odo.t, odo_speed=None if odo is None else odo.speed,
+                odo_speed_max=acfg.still_odometer_speed)
+            self.still, self.gyro_mean = still[k0:k0 + n], gmean[k0:k0 + n]
+            step = max(int(round(1.0 / (acfg.zupt_rate * dt))), 1)
+            grid = np.zeros(n, dtype=bool)
+            grid[step::step] = True
+            for name in ("zupt", "zaru"):
+                if name in src:
+                    due[name] = grid & self.still
+                    self.rec[name] = _Records(name, zupt.COMPONENTS if name == "zupt" else zupt.ZARU_COMPONENTS)
+        if "nhc" in src:
+            step = max(int(round(1.0 / (acfg.nhc_rate * dt))), 1)
+            grid = np.zeros(n, dtype=bool)
+            grid[step::step] = True
+            if "zupt" in src:
+                grid &= ~self.still          # the ZUPT holds the whole velocity then
+            due["nhc"] = grid
+            self.rec["nhc"] = _Records("nhc", nhc.COMPONENTS)
+        self.odo_at = {}
+        if "odometer" in src:
+            odo = log.odometer
+            if odo is not None and len(odo.t):
+                k = np.searchsorted(t, odo.t - 1e-9)
+                ok = (k >= 1) & (k < n)
+                ok[ok] &= (t[k[ok]] - odo.t[ok]) < dt + 1e-9
+                grid = np.zeros(n, dtype=bool)
+                for kk, v in zip(k[ok], odo.speed[ok]):   # the last sample wins when two fall on one epoch
+                    self.odo_at[int(kk)] = float(v)
+                    grid[kk] = True
+                due["odometer"] = grid
+            self.rec["odometer"] = _Records("odometer", odometer.COMPONENTS)
+            gps = log.gps
+            if gps is not None and gps.vel is not None and len(gps.t):
+                vel = np.asarray(gps.vel, dtype=float)
+                sig2 = np.asarray(gps_sigma_vel, dtype=float) ** 2
+                if gps.vel_cov is not None:
+                    d = np.diagonal(gps.vel_cov, axis1=1, axis2=2)
+                    d = np.where(np.isfinite(d), d, sig2)
+                else:
+                    d = np.broadcast_to(sig2, vel.shape)
+                sp2 = np.maximum(np.sum(np.where(np.isfinite(vel), vel, 0.0) ** 2, axis=1), 1e-12)
+                var = np.sum(np.where(np.isfinite(vel), vel, 0.0) ** 2 * d, axis=1) / sp2   # along the velocity
+                self.scale_t, self.scale_s, self.scale_sig = odometer.scale_history(
+                    odo.t, odo.speed, gps.t, vel, var, acfg.odometer_scale_init, acfg.odometer_scale_sigma,
+                    acfg.odometer_scale_rw ** 2, acfg.odometer_sigma)
+            else:
+                self.scale_t = self.scale_s = self.scale_sig = np.empty(0)
+            self.scale_hist = []
+        self.due = due
+        anyd = np.zeros(n, dtype=bool)
+        for d in due.values():
+            anyd |= d
+        self.epochs = np.flatnonzero(anyd)
+        self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}
+
+    def _scale_at(self, tk):
+        """(s, variance) of the odometer scale factor from the GNSS up to tk (the random walk grown
+        since the last learning epoch)."""
+        acfg = self.cfg
+        j = int(np.searchsorted(self.scale_t, tk + 1e-9, side="right")) - 1
+        if j < 0:
+            return acfg.odometer_scale_init, acfg.odometer_scale_sigma ** 2
+        return float(self.scale_s[j]), float(self.scale_sig[j]) ** 2 + acfg.odometer_scale_rw ** 2 * (tk - self.scale_t[j])
+
+    def _nav(self, s, bg, w_ib, n):
+        lat, lon, h = float(s[0]), float(s[1]), float(s[2])
+        vel = np.array(s[3:6], dtype=float)
+        cbn = np.array(rotation.quat_to_dcm_s(*map(float, s[6:10]))).reshape(3, 3)
+        wie_n, wie_d, wen_n, wen_e, wen_d = earth.rates_s(lat, h, vel[0], vel[1])
+        w_in = np.array([wie_n + wen_n, wen_e, wie_d + wen_d])
+        return NavPoint(lat, lon, h, vel, cbn, np.asarray(w_ib, dtype=float), w_in, np.array(bg, dtype=float), n)
+
+    def apply(self, k, s, ba, bg, P, dx, w_ib):
+        """The updates due at epoch k (index into t), on the filter's arrays in place. Closed loop:
+        the measurement predicted at the navigation state (dx = 0 after each reset). Open loop: at
+        the corrected solution (INS - dx; SPEC §5.5: H on the corrected solution), so that
+        nu = h(corrected) - y, entered as z = nu + H dx."""
+        acfg, tk, n = self.cfg, float(self.t[k]), P.shape[0]
+        for name in ("zupt", "zaru", "nhc", "odometer"):
+            d = self.due.get(name)
+            if d is None or not d[k]:
+                continue
+            if self.feedback or not np.any(dx):
+                nav = self._nav(s, bg, w_ib, n)
+            else:
+                sc, bac, bgc, dxc = s.copy(), ba.copy(), bg.copy(), dx[:15].copy()
+                self.reset(sc, bac, bgc, dxc)
+                nav = self._nav(sc, bgc, np.asarray(w_ib) - dx[12:15], n)
+            extra = None
+            if name == "zupt":
+                z, H, R = self.zupt.zupt_measurement(nav, acfg.zupt_sigma)
+            elif name == "zaru":
+                z, H, R = self.zupt.zaru_measurement(nav, self.gyro_mean[k], acfg.zaru_sigma)
+            elif name == "nhc":
+                if acfg.nhc_min_speed > 0 and math.sqrt(float(nav.vel @ nav.vel)) < acfg.nhc_min_speed:
+                    continue
+                z, H, R = self.nhc.measurement(nav, acfg.c_bv, acfg.nhc_lever_arm, acfg.nhc_sigma)
+            else:
+                sc, sv = self._scale_at(tk)
+                z, H, R, u = self.odo_mod.measurement(nav, self.odo_at[k], acfg.c_bv, acfg.odometer_lever_arm,
+                                                      acfg.odometer_sigma, scale=sc, scale_var=sv)
+                extra = (sc, math.sqrt(sv))
+            if not self.feedback:
+                z = z + H @ dx
+            nu, sd, nis, ok = kalman_update(P, dx, z, H, R, self.gate[name])
+            self.rec[name].add(tk, nu, sd, nis, ok)
+            if extra is not None:
+                self.scale_hist.append((tk, extra[0], extra[1]))
+            if ok and self.feedback:
+                self.reset(s, ba, bg, dx)
+
+    def records(self) -> dict:
+        out = {name: r.arrays() for name, r in self.rec.items()}
+        if "odometer" in out and self.scale_hist:
+            h = np.array(self.scale_hist)
+            out["odometer"]["scale"] = {"t": h[:, 0], "value": h[:, 1], "sigma": h[:, 2]}
+        return out
+
+
+def summary(records: dict, still=None, t=None) -> dict:
+    """Per source: updates considered / accepted / rejected by the gate, mean NIS of the accepted
+    ones against its dof; the detector's share of still epochs; the odometer scale factor."""
+    out = {}
+    for name, r in records.items():
+        ok = r["accepted"]
+        nis = r["nis"][ok & np.isfinite(r["nis"])]
+        e = {"updates": int(len(r["t"])), "accepted": int(ok.sum()), "rejected": int((~ok).sum()), "dof": int(r["dof"]),
+             "mean_nis": float(nis.mean()) if len(nis) else None}
+        if "scale" in r:
+            e["scale_factor"] = float(r["scale"]["value"][-1])
+            e["scale_factor_sigma"] = float(r["scale"]["sigma"][-1])
+        out[name] = e
+    if still is not None:
+        out["still"] = {"epochs": int(still.sum()), "fraction": float(still.mean()) if len(still) else 0.0}
+    return out

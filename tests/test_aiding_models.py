@@ -1,0 +1,157 @@
+"""Aiding measurement models: each H against central finite differences of the nonlinear
+measurement function, with the true state built from the estimate by the error definitions of
+SPEC §5.1 (position: estimate minus truth in NED metres; v = v_hat - dv; C_b^n = Exp(phi) C_hat;
+b_g = b_hat_g + dbg so the true rate is w_hat - dbg; odometer scale s = s_hat + ds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from insgps_cli import earth, rotation
+from insgps_cli.aiding import nhc, odometer, zupt
+from insgps_cli.aiding.base import NavPoint
+from insgps_cli.aiding.update import gate_threshold, kalman_update
+
+
+def _w_in(lat, h, v):
+    return earth.earth_rate_ned(lat) + earth.transport_rate_ned(lat, h, v)
+
+
+def _estimate(rng, n=15):
+    lat, lon, h = np.radians(40.0 + rng.uniform(-30, 30)), np.radians(rng.uniform(-180, 180)), rng.uniform(0, 3000)
+    v = rng.normal(0, 10, 3)
+    cbn = rotation.euler_to_dcm(*np.radians(rng.uniform([-30, -30, -180], [30, 30, 180])))
+    w_hat = rng.normal(0, 0.3, 3)        # compensated body rate
+    bg = rng.normal(0, 1e-3, 3)
+    return dict(lat=lat, lon=lon, h=h, v=v, cbn=cbn, w_hat=w_hat, bg=bg, n=n)
+
+
+def _nav(e, dx):
+    """The state whose error relative to the estimate e is dx (dx = 0: the estimate itself)."""
+    rm, rn = earth.radii(e["lat"])
+    lat = e["lat"] - dx[0] / (rm + e["h"])
+    lon = e["lon"] - dx[1] / ((rn + e["h"]) * np.cos(e["lat"]))
+    h = e["h"] + dx[2]
+    v = e["v"] - dx[3:6]
+    cbn = rotation.rotvec_to_dcm(dx[6:9]) @ e["cbn"]
+    bg = e["bg"] + dx[12:15]
+    w = e["w_hat"] - dx[12:15]
+    return NavPoint(lat=float(lat), lon=float(lon), h=float(h), vel=v, cbn=cbn, w_ib=w, w_in=_w_in(lat, h, v),
+                    bias_gyro=bg, n=e["n"])
+
+
+def _fd(fun, e, eps):
+    """H by central differences of z(x_hat) - z(x_hat (-) dx) = H dx."""
+    n = e["n"]
+    z0 = fun(_nav(e, np.zeros(n)), np.zeros(n))
+    H = np.zeros((len(z0), n))
+    for i in range(n):
+        d = np.zeros(n)
+        d[i] = eps[i]
+        zp = fun(_nav(e, d), d)
+        zm = fun(_nav(e, -d), -d)
+        H[:, i] = -(zp - zm) / (2 * eps[i])
+    return H
+
+
+EPS = np.array([1.0] * 3 + [1e-3] * 3 + [1e-6] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-5])
+
+
+def _compare(H, Hfd, scale):
+    err = np.abs(H - Hfd)
+    assert np.all(err <= 1e-6 * scale + 1e-6 * np.abs(Hfd)), (np.max(err), np.unravel_index(np.argmax(err), err.shape))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_nhc_jacobian(seed):
+    rng = np.random.default_rng(seed)
+    e = _estimate(rng)
+    c_bv = rotation.euler_to_dcm(*np.radians(rng.normal(0, 5, 3)))
+    lever = rng.normal(0, 1.5, 3)
+    sig = np.array([0.1, 0.2])
+    z, H, R = nhc.measurement(_nav(e, np.zeros(15)), c_bv, lever, sig)
+    Hfd = _fd(lambda nav, d: nhc.measurement(nav, c_bv, lever, sig)[0], e, EPS)
+    _compare(H, Hfd, np.abs(Hfd).max())
+    assert np.allclose(R, np.diag(sig ** 2))
+    # the constraint itself: a vehicle moving along its own x axis gives z = 0
+    nav = _nav(e, np.zeros(15))
+    u_v = np.array([7.0, 0.0, 0.0])
+    v_n = nav.cbn @ c_bv.T @ u_v
+    still = NavPoint(nav.lat, nav.lon, nav.h, v_n, nav.cbn, nav.cbn.T @ nav.w_in, nav.w_in, nav.bias_gyro)
+    assert np.allclose(nhc.measurement(still, c_bv, lever, sig)[0], 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_odometer_jacobian_with_scale_state(seed):
+    rng = np.random.default_rng(100 + seed)
+    e = _estimate(rng, n=16)
+    c_bv = rotation.euler_to_dcm(*np.radians(rng.normal(0, 5, 3)))
+    lever = rng.normal(0, 1.5, 3)
+    s_hat, y = 0.013, 9.0
+
+    def fun(nav, d):
+        return odometer.measurement(nav, y, c_bv, lever, 0.05, scale=s_hat + d[15], scale_index=15)[0]
+
+    z, H, R, u = odometer.measurement(_nav(e, np.zeros(16)), y, c_bv, lever, 0.05, scale=s_hat, scale_index=15)
+    Hfd = _fd(fun, e, EPS)
+    _compare(H, Hfd, np.abs(Hfd).max())
+    # without the scale state: its variance enters R as (u sigma_s)^2
+    e15 = dict(e, n=15)
+    z2, H2, R2, u2 = odometer.measurement(_nav(e15, np.zeros(15)), y, c_bv, lever, 0.05, scale=s_hat, scale_var=1e-4)
+    assert np.allclose(H2, H[:, :15]) and np.isclose(R2[0, 0], 0.05 ** 2 + u2 ** 2 * 1e-4)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_zupt_zaru_jacobians(seed):
+    rng = np.random.default_rng(200 + seed)
+    e = _estimate(rng)
+    z, H, R = zupt.zupt_measurement(_nav(e, np.zeros(15)), 0.02)
+    _compare(H, _fd(lambda nav, d: zupt.zupt_measurement(nav, 0.02)[0], e, EPS), 1.0)
+    g = rng.normal(0, 1e-3, 3)
+    z, H, R = zupt.zaru_measurement(_nav(e, np.zeros(15)), g, 1e-3)
+    Hfd = _fd(lambda nav, d: zupt.zaru_measurement(nav, g, 1e-3)[0], e, EPS)
+    _compare(H, Hfd, 1.0)
+    assert np.abs(H[:, 6:9]).max() > 1e-6     # the Earth-rate term is there (not only the bias)
+
+
+def test_zaru_at_rest_is_zero_for_the_truth():
+    rng = np.random.default_rng(7)
+    e = _estimate(rng)
+    nav = _nav(e, np.zeros(15))
+    gyro = nav.cbn.T @ earth.earth_rate_ned(nav.lat) + nav.bias_gyro   # what a still gyro reads
+    assert np.allclose(zupt.zaru_measurement(nav, gyro, 1e-3)[0], 0.0, atol=1e-15)
+
+
+def test_kalman_update_matches_the_information_form_and_gates():
+    rng = np.random.default_rng(3)
+    n = 16
+    A = rng.normal(size=(n, n))
+    P0 = A @ A.T + n * np.eye(n)
+    H = rng.normal(size=(2, n))
+    R = np.diag([0.3, 0.5])
+    z = rng.normal(size=2)
+    P, dx = P0.copy(), np.zeros(n)
+    nu, s, nis, ok = kalman_update(P, dx, z, H, R, gate_threshold(0.9999, 2))
+    assert ok
+    # the posterior from the information form (independent of the Joseph form used)
+    Pi = np.linalg.inv(np.linalg.inv(P0) + H.T @ np.linalg.inv(R) @ H)
+    assert np.allclose(P, Pi, rtol=1e-9, atol=1e-9)
+    assert np.allclose(dx, Pi @ H.T @ np.linalg.inv(R) @ z, rtol=1e-9, atol=1e-12)
+    S = H @ P0 @ H.T + R
+    assert np.isclose(nis, z @ np.linalg.solve(S, z))
+    # outside the gate: nothing changes
+    P, dx = P0.copy(), np.zeros(n)
+    nu, s, nis, ok = kalman_update(P, dx, 1e3 * z, H, R, gate_threshold(0.9999, 2))
+    assert not ok and np.array_equal(P, P0) and not dx.any()
+
+
+def test_scale_factor_filter_converges():
+    rng = np.random.default_rng(5)
+    sf = odometer.ScaleFactor(0.0, 0.02, 0.0)
+    s_true = 0.012
+    for k in range(2000):
+        u = 5 + 10 * rng.random()
+        sf.predict(0.1 * k)
+        sf.update((1 + s_true) * u + rng.normal(0, 0.05), u + rng.normal(0, 0.02), 0.02 ** 2, 0.05)
+    assert abs(sf.s - s_true) < 4 * sf.sigma and sf.sigma < 1e-3
