@@ -248,6 +248,10 @@ def reader_options(f):
         click.option("--vel-topic", default=None, help="MCAP topic of the GNSS velocity (Twist[WithCovariance]Stamped)."),
         click.option("--mag-topic", default=None, help="MCAP topic of the magnetometer."),
         click.option("--truth-topic", default=None, help="MCAP topic of the reference (truth) trajectory."),
+        click.option("--odom-topic", default=None,
+                     help="MCAP topic of a wheel odometer: nav_msgs/Odometry or geometry_msgs/TwistStamped "
+                     "(TwistWithCovarianceStamped) with the twist in the body frame; its linear.x is the speed "
+                     "for --aiding odometer (our own logs mark theirs; default: none)."),
         click.option("--time", "time_source", type=click.Choice(["header", "log"]), default=None,
                      help="MCAP message time: header.stamp (default) or the log time."),
         click.option("--gps-quality", default=None, metavar="Q[,Q...]",
@@ -259,12 +263,12 @@ def reader_options(f):
 
 
 def reader_kwargs(log_format=None, mapping=None, imu_frame=None, imu_topic=None, gps_topic=None, vel_topic=None,
-                  mag_topic=None, truth_topic=None, time_source=None, gps_quality=None) -> dict:
+                  mag_topic=None, truth_topic=None, odom_topic=None, time_source=None, gps_quality=None) -> dict:
     """The read_log keyword options from the values of :func:`reader_options` (None = not given)."""
     from .errors import UsageError
 
     topics = {k: v for k, v in (("imu", imu_topic), ("gps", gps_topic), ("vel", vel_topic), ("mag", mag_topic),
-                                ("truth", truth_topic)) if v}
+                                ("truth", truth_topic), ("odom", odom_topic)) if v}
     q = None
     if gps_quality:
         try:
@@ -276,7 +280,7 @@ def reader_kwargs(log_format=None, mapping=None, imu_frame=None, imu_topic=None,
 
 
 READER_KEYS = ("log_format", "mapping", "imu_frame", "imu_topic", "gps_topic", "vel_topic", "mag_topic",
-               "truth_topic", "time_source", "gps_quality")
+               "truth_topic", "odom_topic", "time_source", "gps_quality")
 
 
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
@@ -316,6 +320,10 @@ Tuning keys and presets: formats/config.md."""
 @click.option("--mechanization", type=click.Choice(["B", "A"], case_sensitive=False), default=None,
               help="Strapdown algorithm for every estimator: B (increments with coning/sculling, the default) or "
               "A (first order on rates, the thesis's); overrides [filter] mechanization.")
+@click.option("--aiding", default=None, metavar="SOURCES",
+              help="Aiding beside the GNSS for the EKFs, comma-separated: nhc (non-holonomic constraint), zupt "
+              "(zero velocity while still), zaru (zero angular rate while still), odometer (the log's wheel speed); "
+              "'none' = off. Overrides [aiding] sources; tuned in [aiding] (formats/config.md).")
 @click.option("--summary-json", type=click.Path(), default=None, help="Write the summary numbers as JSON.")
 @click.option("--max-plot-rate", type=float, default=50.0, show_default=True,
               help="Decimate plotted series to at most this rate [Hz]; 0 = full rate. Statistics use all samples.")
@@ -331,7 +339,8 @@ Tuning keys and presets: formats/config.md."""
 @progress_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           outage_passes, mechanization, summary_json, max_plot_rate, export_dir, export_format, force, progress_mode,
+           outage_passes, mechanization, aiding, summary_json, max_plot_rate, export_dir, export_format, force,
+           progress_mode,
            **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
@@ -348,6 +357,10 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         if n not in est.names():
             raise UsageError(f"unknown estimator '{n}' (choose from: {', '.join(est.names())})")
     names = list(dict.fromkeys(names))
+    if aiding is not None:
+        from .aiding import parse_list
+
+        aiding = ",".join(parse_list(aiding))
     if outage_passes > 1 and (gnss_outage is None or len(gnss_outage) != 3):
         raise UsageError("--outage-passes needs --gnss-outage START:LENGTH:PERIOD (the passes shift the starts by "
                          "PERIOD / passes)")
@@ -366,7 +379,7 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force)
     job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
                     init_method=init_method, gnss_outage=gnss_outage, outage_passes=outage_passes,
-                    mechanization=mechanization,
+                    mechanization=mechanization, aiding=aiding,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
                     read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
     from .estimators.ekf import on_first_compile
@@ -490,6 +503,15 @@ def _print_summary(summaries):
                        f"{'inside' if nis['inside'] else 'OUTSIDE'})"
                        + (f"; the {ex} outside it (rejected or re-anchoring) have mean NIS {nis['excluded_mean']:.4g}"
                           if ex else ""))
+        for src, a in (s.get("aiding") or {}).items():
+            if src == "still":
+                click.echo(f"   standstill detector: still at {a['epochs']} IMU epochs ({100 * a['fraction']:.1f} %)")
+                continue
+            mn = a.get("mean_nis")
+            click.echo(f"   aiding {src}: {a['accepted']} updates used, {a['rejected']} rejected by the χ² gate, of "
+                       f"{a['updates']}; mean NIS {'-' if mn is None else f'{mn:.2f}'} (dof {a['dof']})"
+                       + (f"; scale factor {100 * a['scale_factor']:+.3f} % (σ {100 * a['scale_factor_sigma']:.3f} %)"
+                          if "scale_factor" in a else ""))
         nees = s.get("nees")
         if nees:
             click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof; band for the mean [{nees['band_time_mean'][0]:.2f}, "

@@ -33,6 +33,7 @@ class ReplayJob:
     gnss_outage: tuple | None = None       # (START, LENGTH[, PERIOD]) [s]
     outage_passes: int = 1                 # passes of the schedule, starts shifted by PERIOD / passes
     mechanization: str | None = None
+    aiding: str | None = None              # --aiding: "nhc,zupt" ("" = none), None = the tuning's [aiding] sources
     max_plot_rate: float = 50.0            # 0 = full rate
     export_dir: str | None = None
     export_format: str = "parquet"
@@ -112,6 +113,8 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
     physical = physical_tuning(log.meta, log.imu)
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
+    if job.aiding is not None:
+        doc["aiding"]["sources"] = job.aiding
     lever_note = ""
     if log.meta.get("lever_arm") is not None and "lever_arm" not in user.get("gps", {}):
         # the log states where its antenna is (a mapping, a KF-GINS config, our generator): use it
@@ -255,6 +258,8 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
             res.cov_att = None
         s = metrics.summarize(res, es)
+        if (res.meta.get("aiding") or {}).get("summary"):
+            s["aiding"] = res.meta["aiding"]["summary"]
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
         if windows:
             if log.truth is not None:

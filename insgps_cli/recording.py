@@ -20,6 +20,8 @@ line.
 * ``/innovation/<est>/{pos_n,pos_e,pos_d,vel_n,vel_e,vel_d}``: ``[ν, +3√S, −3√S]`` at the fixes
   where the component exists; ``/innovation/<est>/nis``: ``[NIS, χ²(2.5 %, dof), χ²(97.5 %, dof)]``;
   ``/innovation/<est>/rejected``: NIS of the fixes the gate rejected (points);
+* ``/aiding/<est>/<source>/{component,nis,rejected}`` for every aiding source (nhc, zupt, zaru,
+  odometer; :func:`_write_aiding`), ``/aiding/<est>/odometer/scale``, ``/aiding/<est>/still``;
 * ``/nees/<est>``: ``[NEES, lower, upper]`` (or NEES alone without bounds);
 * ``/attitude_error/{roll,pitch,yaw}``: the Euler-angle error of every estimator (deg), one series
   each, grouped like the value plots (an estimator on other stamps: ``/attitude_error/<angle>/<est>``),
@@ -485,6 +487,9 @@ def _write_all(w: _Writer, log, results, errors, colors):
         inn = getattr(r, "innovations", None)
         if inn is not None and len(getattr(inn, "t", ())):
             _write_innovations(w, en, r.name, c, inn)
+        aid = (getattr(r, "meta", None) or {}).get("aiding")
+        if aid:
+            _write_aiding(w, en, c, r.t, aid)
 
     _emit_values(w)
     w.flush()
@@ -689,9 +694,73 @@ def _track_zoom(log, results):
     return 15.0
 
 
+def aiding_sources(res) -> list:
+    """The aiding sources an estimator result recorded (meta["aiding"]), in order."""
+    aid = (getattr(res, "meta", None) or {}).get("aiding") or {}
+    return [k for k, r in (aid.get("records") or {}).items() if len(r["t"])]
+
+
+def _write_aiding(w, en, color, t_res, aid):
+    """Per aiding source: ``/aiding/<est>/<source>/<component>`` = [nu, +3 sqrt S, -3 sqrt S],
+    ``.../nis`` = [NIS, chi2 2.5 %, 97.5 %], ``.../rejected`` (points); the odometer's scale factor
+    ``/aiding/<est>/odometer/scale`` = [s, +3 sigma, -3 sigma] in %; the standstill detector's
+    decisions ``/aiding/<est>/still`` (1 = still) at the estimator's epochs."""
+    from . import chisq
+
+    for src, r in (aid.get("records") or {}).items():
+        t = np.asarray(r["t"], float)
+        if not len(t):
+            continue
+        s = _stride(t, w.max_rate_hz)
+        idx = np.arange(len(t))[::s]
+        for j, comp in enumerate(r["components"]):
+            v = r["nu"][idx, j]
+            ok = np.isfinite(v)
+            if not ok.any():
+                continue
+            bound = 3.0 * np.sqrt(np.clip(r["s"][idx, j], 0.0, None))
+            path = f"/aiding/{en}/{src}/{comp}"
+            w.lines(path, ["innovation", "+3√S", "−3√S"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
+            w.scalars_(path, _ns(t[idx][ok]), np.column_stack([v[ok], bound[ok], -bound[ok]]))
+        nis = r["nis"][idx]
+        ok = np.isfinite(nis)
+        if ok.any():
+            dof = int(r["dof"])
+            path = f"/aiding/{en}/{src}/nis"
+            w.lines(path, ["NIS", "χ² 2.5%", "χ² 97.5%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
+            w.scalars_(path, _ns(t[idx][ok]), np.column_stack([nis[ok], np.full(ok.sum(), chisq.ppf(0.025, dof)),
+                                                               np.full(ok.sum(), chisq.ppf(0.975, dof))]))
+            rej = ok & ~np.asarray(r["accepted"], bool)[idx]
+            if rej.any():
+                path = f"/aiding/{en}/{src}/rejected"
+                w.points(path, ["rejected"], [REJECT_COLOR], markers="cross", sizes=6.0)
+                w.scalars_(path, _ns(t[idx][rej]), nis[rej])
+        sc = r.get("scale")
+        if sc is not None and len(sc["t"]):
+            k = _stride(sc["t"], w.max_rate_hz)
+            path = f"/aiding/{en}/{src}/scale"
+            w.lines(path, ["scale factor", "+3σ", "−3σ"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
+            v, sg = 100.0 * sc["value"][::k], 300.0 * sc["sigma"][::k]
+            w.scalars_(path, _ns(sc["t"][::k]), np.column_stack([v, v + sg, v - sg]))
+    still = aid.get("still")             # intervals (K, 2) [start, end] s
+    if still is not None and len(t_res):
+        t0, t1 = float(t_res[0]), float(t_res[-1])
+        tt, vv = [t0], [0.0]
+        for a, b in np.asarray(still, float).reshape(-1, 2):
+            tt += [a - 1e-6, a, b, b + 1e-6]
+            vv += [0.0, 1.0, 1.0, 0.0]
+        tt.append(t1)
+        vv.append(0.0)
+        tt, vv = np.array(tt), np.array(vv)
+        keep = np.concatenate([[True], np.diff(tt) > 0])
+        path = f"/aiding/{en}/still"
+        w.lines(path, ["still"], [color])
+        w.scalars_(path, _ns(tt[keep]), vv[keep])
+
+
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
                    error_sigma=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
-                   observer_truth=()):
+                   observer_truth=(), aiding=None):
     """The default blueprint: one tab per topic, every time-series view showing the whole run.
 
     The error and observer entities of one estimator hold three axes (× [error, ±3σ]); each view
@@ -764,6 +833,25 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                      contents=["$origin/nis", "$origin/rejected"])
             per.append(rrb.Vertical(grid, nis, row_shares=[2, 1], name=n))
         tabs.append(rrb.Tabs(*per, name="Innovations") if len(per) > 1 else rrb.Vertical(*per, name="Innovations"))
+    if aiding:
+        per = []
+        for n, srcs in aiding.items():
+            en = entity_name(n)
+            rows = []
+            for src, comps in srcs.items():
+                unit = "rad/s" if src == "zaru" else "m/s"
+                views = [ts(f"/aiding/{en}/{src}/{c}", f"{n}: {src} {c} innovation [{unit}] ±3√S", legend_on=False)
+                         for c in comps]
+                views.append(ts(f"/aiding/{en}/{src}", f"{n}: {src} NIS [-], 95% χ² bounds, rejected ×",
+                                contents=[f"$origin/nis", f"$origin/rejected"]))
+                if src == "odometer":
+                    views.append(ts(f"/aiding/{en}/odometer/scale", f"{n}: odometer scale factor [%] ±3σ",
+                                    legend_on=False))
+                if src in ("zupt", "zaru"):
+                    views.append(ts(f"/aiding/{en}/still", f"{n}: standstill detector (1 = still)", legend_on=False))
+                rows.append(rrb.Horizontal(*views, name=src))
+            per.append(rrb.Vertical(*rows, name=n))
+        tabs.append(rrb.Tabs(*per, name="Aiding") if len(per) > 1 else rrb.Vertical(*per, name="Aiding"))
     if compare_names:
         tabs.append(rrb.Vertical(*[ts(f"/attitude_error/{ax}", f"{ax} error [deg], every estimator")
                                    for ax in ATT_AXES], name="Attitude comparison"))
@@ -853,6 +941,8 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
         compare_names=[n for n, es in errors.items() if es is not None and _get(es, "att") is not None],
         observer_names=[r.name for r in results if getattr(r, "extra", None)],
         observer_truth=[r.name for r in results if (getattr(r, "extra", None) or {}).get("q_tilde") is not None],
+        aiding={r.name: {k: r.meta["aiding"]["records"][k]["components"] for k in aiding_sources(r)}
+                for r in results if aiding_sources(r)},
     )
 
     prev_strict = rr.strict_mode()

@@ -123,7 +123,8 @@ def test_zaru_at_rest_is_zero_for_the_truth():
     assert np.allclose(zupt.zaru_measurement(nav, gyro, 1e-3)[0], 0.0, atol=1e-15)
 
 
-def test_kalman_update_matches_the_information_form_and_gates():
+@pytest.mark.parametrize("jit", [True, False])
+def test_kalman_update_matches_the_information_form_and_gates(jit):
     rng = np.random.default_rng(3)
     n = 16
     A = rng.normal(size=(n, n))
@@ -132,7 +133,7 @@ def test_kalman_update_matches_the_information_form_and_gates():
     R = np.diag([0.3, 0.5])
     z = rng.normal(size=2)
     P, dx = P0.copy(), np.zeros(n)
-    nu, s, nis, ok = kalman_update(P, dx, z, H, R, gate_threshold(0.9999, 2))
+    nu, s, nis, ok = kalman_update(P, dx, z, H, R, gate_threshold(0.9999, 2), jit=jit)
     assert ok
     # the posterior from the information form (independent of the Joseph form used)
     Pi = np.linalg.inv(np.linalg.inv(P0) + H.T @ np.linalg.inv(R) @ H)
@@ -142,7 +143,7 @@ def test_kalman_update_matches_the_information_form_and_gates():
     assert np.isclose(nis, z @ np.linalg.solve(S, z))
     # outside the gate: nothing changes
     P, dx = P0.copy(), np.zeros(n)
-    nu, s, nis, ok = kalman_update(P, dx, 1e3 * z, H, R, gate_threshold(0.9999, 2))
+    nu, s, nis, ok = kalman_update(P, dx, 1e3 * z, H, R, gate_threshold(0.9999, 2), jit=jit)
     assert not ok and np.array_equal(P, P0) and not dx.any()
 
 

@@ -76,9 +76,9 @@ def body_velocity_at(nav: NavPoint, c_bv: np.ndarray, lever: np.ndarray):
     C_b^n = Exp(phi) C_hat, w_ib = w_hat - dbg): u_hat - u ~= J dx."""
     cnb = nav.cbn.T
     w_nb = nav.w_ib - cnb @ nav.w_in
-    u = c_bv @ (cnb @ nav.vel + np.cross(w_nb, lever))
-    J = np.zeros((3, nav.n))
     sl = skew(lever)
+    u = c_bv @ (cnb @ nav.vel - sl @ w_nb)          # omega x l = -[l x] omega
+    J = np.zeros((3, nav.n))
     J[:, 3:6] = c_bv @ cnb
     J[:, 6:9] = -c_bv @ (cnb @ skew(nav.vel) + sl @ cnb @ skew(nav.w_in))
     J[:, 12:15] = -c_bv @ sl

@@ -5,7 +5,6 @@ on acceptance the Joseph-form update of SPEC §5.4 (P and dx in place)."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from .. import chisq
 
@@ -15,24 +14,19 @@ def gate_threshold(probability: float, dof: int) -> float:
     return chisq.ppf(probability, dof) if probability > 0 else np.inf
 
 
-def kalman_update(P: np.ndarray, dx: np.ndarray, z, H, R, gate: float):
+def kalman_update(P: np.ndarray, dx: np.ndarray, z, H, R, gate: float, jit: bool | None = None):
     """Returns (nu (m,), diag S (m,), nis, accepted); P (n, n) and dx (n,) updated in place when the
-    NIS is inside the gate. A non positive definite S gives nis = NaN and nothing is changed."""
-    nu = np.asarray(z, dtype=float) - H @ dx
-    PHt = P @ H.T
-    S = H @ PHt + R
-    S = 0.5 * (S + S.T)
-    try:
-        cf = cho_factor(S, lower=True)
-    except np.linalg.LinAlgError:
-        return nu, np.diag(S).copy(), float("nan"), False
-    nis = float(nu @ cho_solve(cf, nu))
-    if not nis <= gate:
-        return nu, np.diag(S).copy(), nis, False
-    K = cho_solve(cf, PHt.T).T
-    dx += K @ nu
-    ikh = -K @ H
-    ikh[np.diag_indices_from(ikh)] += 1.0
-    Pn = ikh @ P @ ikh.T + K @ R @ K.T
-    P[:, :] = 0.5 * (Pn + Pn.T)
-    return nu, np.diag(S).copy(), nis, True
+    NIS is inside the gate. A non positive definite S gives nis = NaN and nothing is changed.
+    ``jit``: None = compiled unless INSGPS_NO_JIT is set; False = the same kernel as plain Python."""
+    from .. import _jit
+    from ._update_kernel import joseph_update
+
+    if jit is None:
+        jit = not _jit.disabled() and _jit.kernel_compiler_available()
+    fn = joseph_update if jit else _jit.pure(joseph_update)
+    z = np.ascontiguousarray(z, dtype=float)
+    nu = np.empty(len(z))
+    sd = np.empty(len(z))
+    nis, ok = fn(P, dx, z, np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(R, dtype=float), float(gate),
+                 nu, sd)
+    return nu, sd, float(nis), bool(ok)

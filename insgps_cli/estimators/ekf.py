@@ -153,9 +153,10 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
            "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan), "re": np.zeros(m_fix, dtype=np.int64)}
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
+    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store)
     args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
     kernel = "numba" if jit else "python"
-    _run(*args, jit)
+    _run(*args, jit, aid=aid)
     if progress is not None:
         progress(n, n)
     if store is not None:
@@ -170,6 +171,14 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         o["dx"] = dx_hist = None
     inn_ok, inn_nis = inn["ok"], inn["nis"]
     fixes_used = int(inn_ok.sum())
+    aid_meta = None
+    if aid is not None:
+        from ..aiding.runner import summary as aiding_summary
+
+        aid_rec = aid.records()
+        aid_meta = {"sources": list(cfg.aiding.sources), "records": aid_rec,
+                    "still": None if aid.still is None else still_intervals(t, aid.still),
+                    "summary": aiding_summary(aid_rec, aid.still)}
     innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok,
                               reanchor=inn["re"])
     considered = ~np.isnan(inn_nis)
@@ -180,7 +189,35 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
-              "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations)})
+              "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations),
+              "aiding": aid_meta})
+
+
+def still_intervals(t, still) -> np.ndarray:
+    """The standstill detector's decisions as intervals (K, 2) [start, end] of the epochs t."""
+    d = np.diff(np.concatenate([[0], np.asarray(still, dtype=np.int8), [0]]))
+    a, b = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    return np.column_stack([t[a], t[b]]) if len(a) else np.empty((0, 2))
+
+
+def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store):
+    """The aiding schedule of this run (insgps_cli.aiding.runner), None without aiding sources or
+    for the free INS."""
+    acfg = getattr(cfg, "aiding", None)
+    if acfg is None or not acfg.sources or mode == "none":
+        return None
+    from ..errors import UsageError
+
+    if store is not None:
+        raise UsageError("--aiding: the RTS smoother (ekf-rts) does not take aiding updates yet; run ekf-closed")
+    if cov_step > 0:
+        raise UsageError("--aiding needs [filter] covariance_step = 0 (P propagated at every IMU sample)")
+    if "odometer" in acfg.sources and (log.odometer is None or not len(log.odometer.t)):
+        raise UsageError(f"{log.name}: --aiding odometer, but the log has no odometer stream")
+    from ..aiding.runner import Schedule
+    from . import _ekf_kernel as kn
+
+    return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, gps_sigma_vel=cfg.gps_sigma_vel)
 
 
 def reanchor_events(inn: Innovations) -> list[dict]:
@@ -250,8 +287,10 @@ def _gates(cfg):
 _CHUNK = 1 << 16
 
 
-def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, jit):
-    """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python."""
+def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, jit, aid=None):
+    """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python.
+    With ``aid`` (an aiding schedule, insgps_cli.aiding.runner) a chunk also ends at each aiding
+    epoch, where the aiding updates are applied to the state arrays and the epoch's outputs rewritten."""
     from .. import _jit
     from . import _ekf_kernel as kn
 
@@ -283,21 +322,47 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     Phi, S_acc, F1, F, Sg, M = (np.zeros((15, 15)) for _ in range(6))
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, 15))
+    fixed = (mode_i, alg, t, th, vv, gy, ac,
+             c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
+             c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
+             v3(cfg.lever_arm), v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro),
+             fa, fg, cfg.q_discretization != "first", cov_step,
+             s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
+             o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
+             inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
+             o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
     k = 1
+    epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
+    ei = int(np.searchsorted(epochs, 1))
+    last_report = time.monotonic()
     while k < n:
         k_end = min(n, k + _CHUNK)
-        run_chunk(k, k_end, mode_i, alg, t, th, vv, gy, ac,
-                     c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
-                     c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
-                     v3(cfg.lever_arm), v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro),
-                     fa, fg, cfg.q_discretization != "first", cov_step,
-                     s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
-                     o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
-                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-                     o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
+        at = -1
+        if ei < len(epochs) and epochs[ei] < k_end:
+            at = int(epochs[ei])
+            k_end = at + 1
+            ei += 1
+        run_chunk(k, k_end, *fixed)
+        if at >= 0:
+            dt = t[at] - t[at - 1]
+            if dt > 0:
+                aid.apply(at, s, ba, bg, P, dx, prev[0:3] / dt)
+                _write_epoch(o, at, s, ba, bg, P, dx)
         k = k_end
-        if progress is not None and k < n:
+        if progress is not None and k < n and (at < 0 or time.monotonic() - last_report > 0.2):
             progress(k, n)
+            last_report = time.monotonic()
+
+
+def _write_epoch(o, k, s, ba, bg, P, dx):
+    """Row k of the outputs from the state arrays (after an aiding update at that epoch)."""
+    o["lat"][k], o["lon"][k], o["h"][k] = s[0], s[1], s[2]
+    o["vel"][k], o["quat"][k] = s[3:6], s[6:10]
+    o["ba"][k], o["bg"][k] = ba, bg
+    o["sig"][k] = np.sqrt(np.maximum(np.diag(P)[:15], 0.0))
+    o["catt"][k] = P[6:9, 6:9]
+    if o["dx"] is not None:
+        o["dx"][k] = dx[:15]
 
 
 def correct_open_loop(lat, lon, h, vel, quat, dx):

@@ -1,0 +1,112 @@
+"""Aiding in the EKF's loop, against the generator's truth: the simulated car (consumer IMU,
+odometer with a drawn scale factor) through 60 s GNSS outages, with and without NHC + odometer;
+ZUPT at the car's stops; the recorded innovations and the summary's counts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from insgps_cli import config as C
+from insgps_cli import metrics
+from insgps_cli.errors import UsageError
+from insgps_cli.estimators.ekf import run_filter
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.outages import outage_windows, remove_gps
+from insgps_cli.sim.generate import physical_tuning
+from insgps_cli.sim.setup import build_generation
+
+
+@pytest.fixture(scope="module")
+def car():
+    log = build_generation("car", preset="consumer").generate(1)        # 600 s
+    win = outage_windows(90.0, 60.0, 120.0, float(log.imu.t[-1]))
+    cut, _ = remove_gps(log, win)
+    doc, _ = C.resolve(None, {}, None, physical_tuning(log.meta, log.imu))
+    return log, cut, win, doc
+
+
+def _run(car, sources, mode="closed", **aiding):
+    log, cut, win, doc = car
+    doc = {k: dict(v) for k, v in doc.items()}
+    doc["aiding"].update(sources=sources, **aiding)
+    cfg = C.to_si(doc)
+    res = run_filter(cut, cfg, initial_state(cut, cfg, None), mode, "ekf")
+    od = metrics.outage_drift(res, win, log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
+    return res, od["kfgins_table2"]["rms_max_3d_norm_m"]
+
+
+def test_nhc_odometer_shrinks_the_outage_drift(car):
+    _, free = _run(car, "")
+    res, aided = _run(car, "nhc,odometer")
+    assert free / aided >= 5.0, (free, aided)
+    s = res.meta["aiding"]["summary"]
+    assert s["nhc"]["updates"] == s["nhc"]["accepted"] > 5900          # 10 Hz over 600 s
+    assert s["odometer"]["updates"] > 5900
+    # the odometer's innovations are consistent with its S (1 dof), and its scale factor found
+    assert 0.7 < s["odometer"]["mean_nis"] < 1.3
+    true_scale = car[0].meta["odometer_scale"]
+    assert abs(s["odometer"]["scale_factor"] - true_scale) < 3 * s["odometer"]["scale_factor_sigma"] + 2e-4
+    rec = res.meta["aiding"]["records"]["odometer"]
+    assert rec["nu"].shape == (s["odometer"]["updates"], 1) and np.all(rec["s"] > 0)
+
+
+def test_zupt_holds_the_velocity_at_the_stops(car):
+    log = car[0]
+    res, _ = _run(car, "zupt,zaru")
+    s = res.meta["aiding"]["summary"]
+    assert s["zupt"]["accepted"] > 100 and s["still"]["epochs"] > 1000
+    iv = res.meta["aiding"]["still"]                                  # intervals [start, end]
+    still = np.zeros(len(res.t), dtype=bool)
+    for a, b in iv:
+        still |= (res.t >= a) & (res.t <= b)
+    assert still.sum() == s["still"]["epochs"]
+    tv = np.column_stack([np.interp(res.t, log.truth.t, log.truth.vel[:, i]) for i in range(3)])
+    assert np.abs(np.linalg.norm(tv[still], axis=1)).max() < 0.05      # the detector's still epochs are stops
+    err = np.abs(res.vel[still] - tv[still])
+    assert np.percentile(err, 99) < 0.03 and err.max() < 0.2          # (the first ZUPT after an outage corrects)
+
+
+def test_open_loop_aiding_agrees_with_the_closed_loop_on_a_good_imu():
+    """Open loop (aiding predicted at the corrected solution) and closed loop are the same filter
+    while the errors stay small (SPEC §5.5): on a tactical IMU their aided solutions agree."""
+    log = build_generation("car", preset="tactical", duration=300.0).generate(3)
+    win = outage_windows(120.0, 60.0, 120.0, float(log.imu.t[-1]))
+    cut, _ = remove_gps(log, win)
+    doc, _ = C.resolve(None, {}, None, physical_tuning(log.meta, log.imu))
+    tac = (log, cut, win, doc)
+    rc, dc = _run(tac, "nhc,odometer")
+    ro, do = _run(tac, "nhc,odometer", mode="open")
+    _, free = _run(tac, "", mode="open")
+    assert do < 0.5 * free and abs(do - dc) < 0.1 * dc, (dc, do, free)
+    assert np.abs(ro.vel - rc.vel).max() < 0.05
+
+
+def test_aiding_errors(car):
+    log, cut, win, doc = car
+    d = {k: dict(v) for k, v in doc.items()}
+    d["aiding"]["sources"] = "odometer"
+    cfg = C.to_si(d)
+    with pytest.raises(UsageError, match="no odometer"):
+        run_filter(cut.with_(odometer=None), cfg, initial_state(cut, cfg, None), "closed", "ekf")
+
+
+def test_recording_has_every_aiding_source(car, tmp_path):
+    pytest.importorskip("rerun")
+    from insgps_cli import recording
+
+    res, _ = _run(car, "nhc,zupt,odometer")
+    p = tmp_path / "aid.rrd"
+    recording.write_recording(p, car[1], [recording.decimate_result(res, 20.0)], errors={}, props={}, max_rate_hz=20.0)
+    series = recording.read_scalar_series(p)
+    want = ["/aiding/ekf/nhc/v_lateral", "/aiding/ekf/nhc/v_vertical", "/aiding/ekf/nhc/nis", "/aiding/ekf/zupt/v_n",
+            "/aiding/ekf/zupt/nis", "/aiding/ekf/odometer/speed", "/aiding/ekf/odometer/nis",
+            "/aiding/ekf/odometer/scale", "/aiding/ekf/still"]
+    missing = [e for e in want if e not in series]
+    assert not missing, missing
+    rec = res.meta["aiding"]["records"]["odometer"]
+    t_ns, vals = series["/aiding/ekf/odometer/speed"]            # 10 Hz records under 20 Hz: all of them
+    np.testing.assert_allclose(vals[:, 0], rec["nu"][:, 0])
+    np.testing.assert_allclose(vals[:, 1], 3 * np.sqrt(rec["s"][:, 0]))
+    t_ns, still = series["/aiding/ekf/still"]
+    assert set(np.unique(still[:, 0])) == {0.0, 1.0}
