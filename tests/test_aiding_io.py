@@ -131,3 +131,41 @@ def test_stillness_detector():
     det3, _ = stillness.detect(t, smooth_gyr, smooth_acc, window=1.0, accel_std=0.15, gyro_rate=0.01,
                                gps_t=t[::25], gps_vel=gv)
     assert det3[still_true & far].all() and not det3[moving & far].any()
+
+
+def test_mapped_csv_odometer_column(tmp_path):
+    from test_io_text import body_signals
+    from test_io_text import write_csv as write_text_csv
+
+    n = 200
+    t = 100.0 + 0.01 * np.arange(n)
+    f, w = body_signals(n)
+    write_text_csv(tmp_path / "imu.csv", [t, f, w], header=["t", "fx", "fy", "fz", "wx", "wy", "wz"])
+    to = 100.0 + 0.1 * np.arange(20)
+    kmh = 36.0 + np.arange(20)
+    write_text_csv(tmp_path / "wheel.csv", [to, kmh], header=["time", "v_kmh"])
+    mapping = """
+version = 1
+[imu]
+file = "imu.csv"
+frame = "FRD"
+columns = { accel = ["fx", "fy", "fz"], gyro = ["wx", "wy", "wz"] }
+units = { accel = "m/s^2", gyro = "rad/s" }
+time = { column = "t", base = "relative" }
+[odometer]
+file = "wheel.csv"
+columns = { speed = "v_kmh" }
+units = { speed = "km/h" }
+time = { column = "time", base = "relative" }
+"""
+    (tmp_path / "m.toml").write_text(mapping)
+    log = read_log(tmp_path, mapping=tmp_path / "m.toml")
+    np.testing.assert_allclose(log.odometer.speed, kmh / 3.6)
+    np.testing.assert_allclose(log.odometer.t, to - 100.0, atol=1e-9)
+    assert any(s["role"] == "odometer" for s in log.meta["streams"])
+    (tmp_path / "m.toml").write_text(mapping.replace('columns = { speed = "v_kmh" }', 'columns = { rpm = "v_kmh" }'))
+    with pytest.raises(ConfigError, match="odometer.columns"):
+        read_log(tmp_path, mapping=tmp_path / "m.toml")
+    (tmp_path / "m.toml").write_text(mapping.replace('units = { speed = "km/h" }', 'units = { speed = "deg" }'))
+    with pytest.raises(ConfigError, match="odometer.units.speed"):
+        read_log(tmp_path, mapping=tmp_path / "m.toml")

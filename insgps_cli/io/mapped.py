@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, LogError, UsageError
-from ..log import Gps, Imu, Log, Mag, Truth
+from ..log import Gps, Imu, Log, Mag, Odometer, Truth
 from ..timebase import GPS_EPOCH_UNIX_S, NS, WEEK_S, common_base, convert_t0
 from . import text_common as tc
 
@@ -57,6 +57,7 @@ _QUANT = {
             "ecef": ((3,), "length", "m"), "vel": ((3,), "vel", "m/s"), "sigma_pos": ((1, 2, 3), "length", "m"),
             "sigma_vel": ((1, 3), "vel", "m/s"), "quality": ((1,), "one", "1")},
     "mag": {"field": ((3,), "mag", None)},
+    "odometer": {"speed": ((1,), "vel", None), "scale": ((1,), "one", "1")},
     "truth": {"lat": ((1,), "angle", "deg"), "lon": ((1,), "angle", "deg"), "h": ((1,), "length", "m"),
               "vel": ((3,), "vel", "m/s"), "euler": ((3,), "angle", None), "quat": ((4,), "one", "1")},
 }
@@ -65,8 +66,9 @@ _COMMON = {"file", "format", "delimiter", "header", "skip_rows", "skip_footer", 
 _KEYS = {"imu": _COMMON | {"frame", "rotation", "sampling"},
          "gps": _COMMON | {"frame", "quality", "lever_arm"},
          "mag": _COMMON | {"frame", "rotation"},
+         "odometer": _COMMON | {"sign"},
          "truth": _COMMON | {"frame", "quat_order"}}
-_TOP = {"version", "name", "description", "imu", "gps", "mag", "truth"}
+_TOP = {"version", "name", "description", "imu", "gps", "mag", "truth", "odometer"}
 _TIME_KEYS = {"column", "unit", "base", "week", "cycle", "tag", "offset"}
 _TIME_BASES = ("unix", "gpst_1970", "gps", "gps_sow", "relative", "rtklib_tag")
 _ROT_KEYS = {"euler_deg", "convention", "matrix"}
@@ -149,7 +151,7 @@ class _Mapping:
         if "imu" not in doc and require_imu:
             raise ConfigError(mp, "imu", "missing: a mapping needs an [imu] table")
         self.streams: dict[str, Stream] = {}
-        for role in ("imu", "gps", "mag", "truth"):
+        for role in ("imu", "gps", "mag", "truth", "odometer"):
             if role in doc:
                 tab = doc[role]
                 if not isinstance(tab, dict):
@@ -333,6 +335,8 @@ class _Mapping:
                 raise ConfigError(mp, "truth.columns", "give euler or quat, not both")
         elif role == "mag" and "field" not in cols:
             raise ConfigError(mp, "mag.columns", "needs field (3 columns)")
+        elif role == "odometer" and "speed" not in cols:
+            raise ConfigError(mp, "odometer.columns", "needs speed (1 column: the forward wheel speed)")
 
     def _rotation(self, rot, key):
         mp = self.mp
@@ -1076,6 +1080,24 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         streams.append(dict(source=ms.file.name, schema=f"csv ({mp.name} [mag])", role="mag", frame=mframe,
                             units=f"{ms.unit_names['field']} -> T", count=len(fld), note=tnote))
 
+    # ---- wheel odometer: speed along the vehicle's forward axis (times an optional scale column,
+    # e.g. a wheel radius or a gear ratio; sign = -1 for an odometer counting backwards)
+    ods = m.streams.get("odometer")
+    if ods is not None:
+        _tbl, raw, lines, rd.timed["odometer"], tnote = rd.csv_stream(ods, ["speed"])
+        sign = ods.tab.get("sign", 1)
+        if sign not in (1, -1) or isinstance(sign, bool):
+            raise ConfigError(mp, "odometer.sign", f"must be 1 or -1, not {sign!r}")
+        sp = raw["speed"].reshape(-1) * ods.units["speed"] * float(sign)
+        if "scale" in raw:
+            sp = sp * raw["scale"].reshape(-1)
+        rd.data["odometer"] = sp
+        conversions.append(f"odometer {ods.unit_names['speed']} -> m/s (forward speed)"
+                           + (", times the scale column" if "scale" in raw else "") + (", sign flipped" if sign < 0 else ""))
+        streams.append(dict(source=ods.file.name, schema=f"csv ({mp.name} [odometer])", role="odometer",
+                            frame="vehicle x (forward)", units=f"{ods.unit_names['speed']} -> m/s", count=len(sp),
+                            note=tnote))
+
     # ---- truth
     trs = m.streams.get("truth")
     if trs is not None:
@@ -1103,10 +1125,13 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         mag = Mag(t=rel_to_t0("mag"), field=rd.data["mag"])
     if "truth" in rd.data:
         truth = Truth(t=rel_to_t0("truth"), **rd.data["truth"])
+    odo = Odometer(t=rel_to_t0("odometer"), speed=rd.data["odometer"]) if "odometer" in rd.data else None
     tmap = {"imu": imu.t, "gps": None if gps is None else gps.t, "mag": None if mag is None else mag.t,
             "truth": None if truth is None else truth.t}
+    if odo is not None:
+        tmap["odometer"] = odo.t
     rd.finish_meta(tmap)
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base=cb, meta=meta)
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base=cb, meta=meta, odometer=odo)
 
 
 def read_reference_streams(path, mapping, gps_quality=None):
