@@ -7,7 +7,11 @@ scale factor when the error state carries it (``scale_index``; s = s_hat + ds). 
 (the 15-state kernel), the scale factor is estimated apart by :func:`scale_history`: a scalar
 Kalman filter of the odometer speed against the GNSS speed (independent of the EKF, so the EKF's
 own odometer-aided speed cannot confirm a wrong scale), causal (at time t only the fixes up to t;
-none during an outage), and its uncertainty enters R as (u_x sigma_s)^2.
+none during an outage), and its uncertainty enters R as k (u_x sigma_s)^2 for the k-th update that
+uses the same estimate (the error is one constant for all of them: as white noise of a fixed
+variance, N updates would shrink it N-fold). Measured by Monte Carlo (car, consumer IMU, 10 runs,
+60 s outages, nhc + odometer): NEES 14.99 for 15 dof (89.6 % of epochs in the band), where a
+plain (u_x sigma_s)^2 gave 18.1 with the position block above its band (5.13 for 3).
 """
 
 from __future__ import annotations

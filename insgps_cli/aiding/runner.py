@@ -81,6 +81,7 @@ class Schedule:
             due["nhc"] = grid
             self.rec["nhc"] = _Records("nhc", nhc.COMPONENTS)
         self.odo_at = {}
+        self._scale_j, self._scale_uses = -2, 0
         if "odometer" in src:
             odo = log.odometer
             if odo is not None and len(odo.t):
@@ -118,13 +119,18 @@ class Schedule:
         self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}
 
     def _scale_at(self, tk):
-        """(s, variance) of the odometer scale factor from the GNSS up to tk (the random walk grown
-        since the last learning epoch)."""
+        """(s, variance, uses) of the odometer scale factor from the GNSS up to tk (the random walk
+        grown since the last learning epoch); ``uses`` = the odometer updates that have used this
+        same estimate so far, this one included (see :meth:`apply`)."""
         acfg = self.cfg
         j = int(np.searchsorted(self.scale_t, tk + 1e-9, side="right")) - 1
+        if j != self._scale_j:
+            self._scale_j, self._scale_uses = j, 0
+        self._scale_uses += 1
         if j < 0:
-            return acfg.odometer_scale_init, acfg.odometer_scale_sigma ** 2
-        return float(self.scale_s[j]), float(self.scale_sig[j]) ** 2 + acfg.odometer_scale_rw ** 2 * (tk - self.scale_t[j])
+            return acfg.odometer_scale_init, acfg.odometer_scale_sigma ** 2, self._scale_uses
+        return (float(self.scale_s[j]), float(self.scale_sig[j]) ** 2 + acfg.odometer_scale_rw ** 2 * (tk - self.scale_t[j]),
+                self._scale_uses)
 
     def _nav(self, s, bg, w_ib, n):
         lat, lon, h = float(s[0]), float(s[1]), float(s[2])
@@ -160,9 +166,13 @@ class Schedule:
                     continue
                 z, H, R = self.nhc.measurement(nav, acfg.c_bv, acfg.nhc_lever_arm, acfg.nhc_sigma)
             else:
-                sc, sv = self._scale_at(tk)
+                sc, sv, uses = self._scale_at(tk)
+                # the scale error is one constant for every update that uses the same estimate: entered
+                # as white noise, N updates would shrink it N-fold; the k-th of them gets k times its
+                # variance, so that their information on the shared error stays that of one (the
+                # 15-state kernel has no column for s: docs in odometer.py)
                 z, H, R, u = self.odo_mod.measurement(nav, self.odo_at[k], acfg.c_bv, acfg.odometer_lever_arm,
-                                                      acfg.odometer_sigma, scale=sc, scale_var=sv)
+                                                      acfg.odometer_sigma, scale=sc, scale_var=sv * uses)
                 extra = (sc, math.sqrt(sv))
             if not self.feedback:
                 z = z + H @ dx
