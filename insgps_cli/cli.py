@@ -199,7 +199,9 @@ def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_m
     el = time.monotonic() - t_start
     click.echo(f"wrote {output}: {traj.name}, {log.imu.t[-1]:.1f} s, {len(log.imu.t)} IMU samples at {imu_rate:g} Hz, "
                f"{len(log.gps.t)} GPS fixes, {0 if log.mag is None else len(log.mag.t)} magnetometer samples, "
-               f"preset {preset_label}, seed {seed} ({el:.1f} s)")
+               + (f"{len(log.odometer.t)} odometer samples (scale factor {100 * log.meta['odometer_scale']:+.3f} %), "
+                  if log.odometer is not None else "")
+               + f"preset {preset_label}, seed {seed} ({el:.1f} s)")
 
 
 # --------------------------------------------------------------------------------------------

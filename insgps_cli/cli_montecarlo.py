@@ -60,6 +60,8 @@ installed). Every executor gives the same numbers for the same seeds. """ + SCEN
 @click.option("--heading", type=float, help="Start heading [deg].")
 @click.option("--speed", type=float, help="Start ground speed [m/s].")
 @click.option("--config", "config_path", type=click.Path(), default=None, help="Tuning TOML (formats/config.md).")
+@click.option("--aiding", default=None, metavar="SOURCES",
+              help="Aiding sources for the EKFs (nhc, zupt, zaru, odometer, comma-separated); overrides [aiding] sources.")
 @click.option("--tuning-preset", type=click.Choice(["default", "thesis", "physical"]), default=None,
               help="Tuning preset under the config file (default: physical, from the generated sensor model).")
 @click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps"]), default="truth", show_default=True,
@@ -86,7 +88,7 @@ installed). Every executor gives the same numbers for the same seeds. """ + SCEN
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, thesis_bias_mode, no_scale_misalignment,
                gps_preset, gps_sigma_pos, gps_sigma_vel, lever_arm, outages, duration, imu_rate, gps_rate, imu_sampling,
-               mag_noise, lat, lon, height, heading, speed, config_path, tuning_preset, init_method, init_error,
+               mag_noise, lat, lon, height, heading, speed, config_path, aiding, tuning_preset, init_method, init_error,
                base_seed, grid_rate, divergence_m, output, summary_json, workers, scheduler, faults, progress_mode, force):
     """Run a Monte-Carlo campaign of SCENARIO and judge each estimator's consistency (NEES, NIS, RMS
     error against the filter's σ)."""
@@ -134,6 +136,10 @@ def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, t
         no_mag="ogg" not in names, imu_sampling=imu_sampling, lat=lat, lon=lon, height=height, heading=heading,
         speed=speed)
     user = cfgmod.load_toml(config_path) if config_path else {}
+    if aiding is not None:
+        from .aiding import parse_list
+
+        user = {**user, "aiding": {**user.get("aiding", {}), "sources": ",".join(parse_list(aiding))}}
     cfgmod.validate(user, config_path)        # a bad key is an error now, not N failed runs
     spec = CampaignSpec(setup=setup, estimators=tuple(names), tuning_preset=tuning_preset, user_config=user,
                         config_path=config_path, init_method=init_method, base_seed=base_seed, grid_rate=grid_rate,

@@ -28,7 +28,8 @@ from .log import Log
 from .sanity import SanityReport, reader_warnings, run_checks
 from .timebase import GPS_EPOCH_UNIX_S, NS, WEEK_S, gps_to_unix_ns, unix_to_gps_ns
 
-ROLE_LABEL = {"imu": "IMU", "gps": "GPS", "vel": "GPS velocity", "mag": "magnetometer", "truth": "truth"}
+ROLE_LABEL = {"imu": "IMU", "gps": "GPS", "vel": "GPS velocity", "mag": "magnetometer", "truth": "truth",
+              "odometer": "odometer"}
 
 
 def inspect_log(path, **reader_values) -> dict:
@@ -219,6 +220,11 @@ def replay_view(clean: Log, streams: list[dict]) -> dict:
         out["mag"] = r
     else:
         out["mag"] = None
+    odo = getattr(clean, "odometer", None)
+    if odo is not None and len(odo.t):
+        r = common("odometer", odo.t)
+        r.update(frame="vehicle x (forward)", units="m/s")
+        out["odometer"] = r
     if clean.truth is not None and len(clean.truth.t):
         r = common("truth", clean.truth.t)
         r.update(frame="NED, q_b^n", units="rad, m, m/s", biases=clean.truth.bias_accel is not None)
@@ -378,6 +384,9 @@ def render_text(r: dict) -> str:
     mg = rp.get("mag")
     rows.append(["magnetometer", f"{mg['count']} samples at {_rate_txt(mg['rate_hz'])}{src(mg)}" if mg
                  else "none (-e ogg needs one)"])
+    od = rp.get("odometer")
+    if od:
+        rows.append(["odometer", f"{od['count']} samples at {_rate_txt(od['rate_hz'])}{src(od)} (for --aiding odometer)"])
     tr = rp.get("truth")
     rows.append(["truth", f"{tr['count']} rows at {_rate_txt(tr['rate_hz'])}{src(tr)}: position, velocity, attitude"
                  + (", biases" if tr["biases"] else "") if tr else "none: no error statistics; --init gps or align"])

@@ -57,7 +57,7 @@ def test_odometer_round_trips_through_mcap_and_csv(car, tmp_path):
     np.testing.assert_array_equal(back.odometer.speed, car.odometer.speed)
     np.testing.assert_allclose(back.odometer.t, car.odometer.t, atol=1e-9)
     assert back.gps.vel is not None                  # the odometer is not taken for the GNSS velocity
-    assert any(s["role"] == "odom" for s in back.meta["streams"])
+    assert any(s["role"] == "odometer" for s in back.meta["streams"])
     d = tmp_path / "car_csv"
     write_csv(car, d)
     back = read_log(d)

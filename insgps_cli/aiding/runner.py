@@ -85,6 +85,9 @@ class Schedule:
         if "odometer" in src:
             odo = log.odometer
             if odo is not None and len(odo.t):
+                good = np.isfinite(odo.t) & np.isfinite(odo.speed)
+                order = np.argsort(odo.t[good], kind="stable")
+                odo = type(odo)(t=odo.t[good][order], speed=odo.speed[good][order])
                 k = np.searchsorted(t, odo.t - 1e-9)
                 ok = (k >= 1) & (k < n)
                 ok[ok] &= (t[k[ok]] - odo.t[ok]) < dt + 1e-9

@@ -44,7 +44,7 @@ def use_jit() -> bool:
 
 #: the modules of the compiled kernels (their numba dispatchers count cache misses)
 KERNEL_MODULES = ("insgps_cli.estimators._ekf_kernel", "insgps_cli.estimators._rts_kernel", "insgps_cli.estimators._ogg_kernel",
-                  "insgps_cli._metrics_kernel")
+                  "insgps_cli._metrics_kernel", "insgps_cli.aiding._update_kernel")
 
 
 def jit_compiled_here() -> bool:

@@ -588,7 +588,7 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
                            "x forward in FLU and FRD)")
         overlap_check("odom", ot, topic)
         for c in od_ids:
-            stream_info[c] = {"role": "odom", "frame": "body x (forward)", "units": "m/s", "t": ot}
+            stream_info[c] = {"role": "odometer", "frame": "body x (forward)", "units": "m/s", "t": ot}
 
     conversions.append("time: MCAP log time (--time log)" if use_log else
                        "time: header.stamp (MCAP log time where the stamp is 0)")
