@@ -360,10 +360,11 @@ def _write_epoch(o, k, s, ba, bg, P, dx):
     o["lat"][k], o["lon"][k], o["h"][k] = s[0], s[1], s[2]
     o["vel"][k], o["quat"][k] = s[3:6], s[6:10]
     o["ba"][k], o["bg"][k] = ba, bg
-    o["sig"][k] = np.sqrt(np.maximum(np.diag(P)[:15], 0.0))
+    m = o["sig"].shape[1]
+    o["sig"][k] = np.sqrt(np.maximum(np.diag(P)[:m], 0.0))
     o["catt"][k] = P[6:9, 6:9]
     if o["dx"] is not None:
-        o["dx"][k] = dx[:15]
+        o["dx"][k] = dx[:o["dx"].shape[1]]
 
 
 def correct_open_loop(lat, lon, h, vel, quat, dx):
