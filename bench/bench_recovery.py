@@ -54,7 +54,8 @@ def _replay(data, schedule, src, workdir, tag):
     env = {"NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", "") + ("-" + tag if src else "")} \
         if os.environ.get("NUMBA_CACHE_DIR") else None
     run_insgps(["replay", data, "--mapping", MAPPING, "--config", TUNING, "-e", "ekf-closed",
-                "--gnss-outage", schedule, "--no-recording", "--export", out, "--summary-json", summ],
+                "--gnss-outage", schedule, "--no-recording", "--export", out, "--export-format", "csv",
+                "--summary-json", summ],
                env=env, cwd=src)
     with open(summ) as f:
         summary = json.load(f)
