@@ -312,6 +312,10 @@ Tuning keys and presets: formats/config.md."""
               "velocity, or the course over ground of the fixes), or the state [init] gives. Default: config when "
               "[init] (or a KF-GINS YAML) gives a position, else truth when the log has it, else gps when moving, "
               "else align.")
+@click.option("--init-error", type=click.Choice(["sample", "none"]), default=None,
+              help="With --init truth: draw the initial position/velocity/attitude error from the filter's P0 with "
+              "the log's seed (sample; the default on simulated logs, which carry their seed) or start exactly at "
+              "the truth (none; the default on other logs). The summary says which.")
 @click.option("--gnss-outage", callback=_parse_outage_schedule, default=None, metavar="START:LENGTH[:PERIOD]",
               help="Remove GPS fixes in windows [START, START+LENGTH) (repeated every PERIOD s); the summary "
               "reports the drift in each window and the KF-GINS Table 2 statistic.")
@@ -340,9 +344,9 @@ Tuning keys and presets: formats/config.md."""
 @reader_options
 @progress_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
-def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, gnss_outage,
-           outage_passes, mechanization, aiding, summary_json, max_plot_rate, export_dir, export_format, force,
-           progress_mode,
+def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, init_error,
+           gnss_outage, outage_passes, mechanization, aiding, summary_json, max_plot_rate, export_dir, export_format,
+           force, progress_mode,
            **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
@@ -380,8 +384,8 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
 
         check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force)
     job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
-                    init_method=init_method, gnss_outage=gnss_outage, outage_passes=outage_passes,
-                    mechanization=mechanization, aiding=aiding,
+                    init_method=init_method, init_error=init_error, gnss_outage=gnss_outage,
+                    outage_passes=outage_passes, mechanization=mechanization, aiding=aiding,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
                     read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
     from .estimators.ekf import on_first_compile
@@ -516,9 +520,13 @@ def _print_summary(summaries):
                           if "scale_factor" in a else ""))
         nees = s.get("nees")
         if nees:
-            click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof; band for the mean [{nees['band_time_mean'][0]:.2f}, "
-                       f"{nees['band_time_mean'][1]:.2f}]; {100 * nees['fraction_in_single_epoch_band']:.0f}% of "
-                       "update epochs inside the single-epoch band)")
+            ne = nees.get("effective_samples")
+            click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof, 95% band for the mean [{nees['band_time_mean'][0]:.2f}, "
+                       f"{nees['band_time_mean'][1]:.2f}]"
+                       + (f" from {ne:.0f} effective samples of {nees['epochs']} correlated epochs: "
+                          f"{'inside' if nees['inside'] else 'OUTSIDE'}" if ne is not None else "")
+                       + f"); {100 * nees['fraction_in_single_epoch_band']:.0f}% of update epochs inside the "
+                       "single-epoch band")
         o = s.get("outages")
         if o and o.get("windows"):
             click.echo(f"   GNSS outages (drift against {o['reference']}):")
@@ -546,7 +554,8 @@ def print_outage_table(rows, table2, indent="     "):
     for w in rows:
         click.echo(f"{indent}{w['start']:>8.1f} – {w['end']:<8.1f}" + "".join(
             _fmt(w.get(k), 9) for k in ("max_north", "max_east", "max_horizontal", "max_height", "max_3d"))
-            + ("".join(_fmt(w.get(k), 9, 4) for k in ("max_roll", "max_pitch", "max_yaw")) if att else ""))
+            + ("".join(_fmt(w.get(k), 9, 4) for k in ("max_roll", "max_pitch", "max_yaw")) if att else "")
+            + ("   cut short by the end of the log: not in the RMS" if w.get("cut_short") else ""))
     t = table2
     if t.get("outages"):
         click.echo(f"{indent}KF-GINS Table 2 (RMS over {t['outages']} outages of each outage's max): horizontal "

@@ -213,6 +213,10 @@ def print_campaign(summary):
                 click.echo(f"   {label:<18}{st['dof']:>4.0f}{_num(st['time_mean'], 11, 2)}   {band:<22}"
                            f"{100 * st['fraction_inside']:>7.1f}%{100 * st['fraction_above']:>7.1f}%"
                            f"{100 * st['fraction_below']:>7.1f}%")
+        own = s.get("nees_runs_inside_own_band")
+        if own:
+            click.echo(f"   single-run NEES test (replay's, band from each run's effective sample size): "
+                       f"{own['inside']} of {own['runs']} runs inside")
         comps = s.get("components") or {}
         if comps:
             click.echo(f"   {'component':<22}{'RMS error':>11}{'mean σ':>11}{'RMS/σ':>8}   (grid epochs, time mean)")

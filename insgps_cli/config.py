@@ -117,7 +117,8 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "gamma1": ("num", "rad/s", "gain of the magnetometer (r1) correction"),
         "gamma2": ("num", "rad/s", "gain of the apparent-acceleration (r2) correction (s^3/m^2 with normalization none)"),
         "initial_attitude_error": ("vec", "deg", "error (roll, pitch, yaw) added to the --init attitude for the "
-                                   "observer's Q(0) (the thesis test: 30, -20, 120 = a 128 deg rotation)"),
+                                   "observer's Q(0) (0 by default; --preset thesis: the thesis test 30, -20, 120 = a "
+                                   "128 deg rotation)"),
         "initial_velocity": ("str", "", "v_hat(0): gps (the GPS velocity at the start; default) or thesis ([0, 1, 0] m/s)"),
         "saturation": ("num", "m/s^2", "bound a_max on the norm of k1 v~ (0 = off)"),
         "velocity_interpolation": ("str", "", "GPS velocity and magnetometer at the IMU epochs: linear (offline "
@@ -152,7 +153,7 @@ _BASE = {
                "still_odometer_speed": 0.05, "odometer_sigma": 0.05, "odometer_lever_arm": [0.0, 0.0, 0.0], "odometer_scale_init": 0.0,
                "odometer_scale_sigma": 1.0, "odometer_scale_rw": 0.0},
     "ogg": {"earth_model": "paper", "normalization": "unit", "k1": 1.0, "gamma1": 10.0, "gamma2": 10.0,
-            "initial_attitude_error": [30.0, -20.0, 120.0], "initial_velocity": "gps", "saturation": 0.0,
+            "initial_attitude_error": [0.0, 0.0, 0.0], "initial_velocity": "gps", "saturation": 0.0,
             "velocity_interpolation": "linear", "mag_reference": list(THESIS_MAG_REFERENCE_T)},
 }
 
@@ -171,6 +172,8 @@ THESIS = {
     "gps": {"sigma_pos": [0.1, 0.1, 0.1], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": False,
             # no gate recovery: keeps the open loop's divergence with [T]'s biases visible (SPEC §5.5)
             "gate_reset_after": 0},
+    # the thesis's observer test (SPEC §6.5): Q(0) 128 deg away from the --init attitude
+    "ogg": {"initial_attitude_error": [30.0, -20.0, 120.0]},
 }
 
 PRESETS = ("default", "thesis", "physical")
@@ -379,7 +382,7 @@ class OggConfig:
     k1: float = 1.0
     gamma1: float = 10.0
     gamma2: float = 10.0
-    initial_attitude_error: np.ndarray = field(default_factory=lambda: np.radians([30.0, -20.0, 120.0]))  # rad
+    initial_attitude_error: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad (thesis: 30, -20, 120 deg)
     initial_velocity: str = "gps"
     saturation: float = 0.0            # m/s^2, 0 = off
     velocity_interpolation: str = "linear"

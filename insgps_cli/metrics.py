@@ -198,6 +198,53 @@ def _nees(es: ErrorSeries, res: Result):
     es.nees_bounds = chi2_band(15, 1)
 
 
+def effective_sample_size(x, mean=None) -> float:
+    """Effective number of independent samples of the time average of the series ``x`` (finite
+    values in time order): N / tau, tau = 1 + 2 sum_k rho_k the integrated autocorrelation time,
+    estimated by Geyer's initial monotone sequence (pairs rho_2k + rho_2k+1 summed while positive,
+    made non-increasing; Geyer 1992, the estimator of MCMC effective sample sizes). The
+    autocovariance is taken about ``mean`` when given (a known mean), else about the sample mean.
+    Between 1 and N."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n < 4:
+        return float(n)
+    d = x - (x.mean() if mean is None else float(mean))
+    if not np.dot(d, d) > 0:
+        return float(n)
+    m = 1 << int(np.ceil(np.log2(2 * n)))
+    f = np.fft.rfft(d, m)
+    acov = np.fft.irfft(f * np.conj(f), m)[:n]
+    rho = acov / acov[0]
+    npair = n // 2
+    g = rho[0:2 * npair:2] + rho[1:2 * npair:2]
+    neg = np.flatnonzero(g <= 0)
+    g = np.minimum.accumulate(g[:int(neg[0]) if len(neg) else npair])
+    tau = max(-1.0 + 2.0 * float(np.sum(g)), 1.0 / n)
+    return float(min(max(n / tau, 1.0), n))
+
+
+def time_mean_band(x, dof, p=0.95):
+    """(low, high, n_eff): the two-sided band of the time average of one run's chi-square(dof)
+    statistic (NEES) whose epochs are correlated. The average of N epochs carries the information
+    of n_eff independent ones, so its band is that of an average of n_eff independent
+    chi-square(dof) variables: chi2.ppf(., dof n_eff) / n_eff (mean dof, variance 2 dof / n_eff).
+
+    n_eff = :func:`effective_sample_size` of the deviations from ``dof``, the mean under the
+    hypothesis tested (a consistent filter). About the run's own mean instead, the error components
+    slower than the run (bias and heading errors: nearly constant over a few minutes) look like
+    noise: single-run estimates of 5-23 where the spread of a consistent campaign's per-run means
+    says 1.6, and 14 of its 25 runs outside. About dof, a persistent deviation lengthens tau, so the
+    band is valid (coverage 94.5 % over AR(1) runs) at a cost in power: a filter 1.5 times
+    optimistic on such a run stays inside 62 % of the time, 2 times: 0 %. The campaign verdict
+    (insgps montecarlo) is the powerful test. Counting every epoch as independent (n_eff = N, the
+    old band) held 8 of 50 runs of a consistent campaign."""
+    ne = effective_sample_size(x, mean=dof)
+    lo, hi = chi2_band(dof, ne, p)
+    return lo, hi, ne
+
+
 def chi2_band(dof, n_avg=1, p=0.95):
     """Two-sided band of an average of n_avg chi-square(dof) variables (SPEC §8)."""
     a = (1.0 - p) / 2.0
@@ -210,15 +257,19 @@ TABLE2_AXES = (("north_m", "max_north"), ("east_m", "max_east"), ("horizontal_m"
                ("yaw_deg", "max_yaw"))
 
 
-def window_drift(t, pos_err, windows, att_err=None) -> list[dict]:
+def window_drift(t, pos_err, windows, att_err=None, t_end=None) -> list[dict]:
     """Per outage window [a, b): the largest error of the coasting solution at the epochs
     ``a <= t < b`` (the fixes of [a, b) are removed; the one at b is the first returning fix).
+    A window that reaches ``t_end`` (the end of the solution; default the last ``t``) was cut short
+    by the end of the log: its row says ``cut_short`` and :func:`kfgins_table2` leaves it out.
 
     ``pos_err`` (N, 3) NED [m], ``att_err`` (N, 3) roll/pitch/yaw [rad] or None. Each row: start, end,
     epochs, max |N|, |E|, horizontal, |D| (height), 3-D norm [m], the horizontal error at the last
     epoch, and with attitude max |roll|, |pitch|, |yaw| [deg]. Non-finite epochs are left out; a
     window without a finite epoch gives no row."""
     t = np.asarray(t, dtype=float)
+    if t_end is None:
+        t_end = float(t[-1]) if len(t) else -np.inf
     rows = []
     for (a, b) in windows:
         i0, i1 = np.searchsorted(t, a, "left"), np.searchsorted(t, b, "left")
@@ -231,7 +282,8 @@ def window_drift(t, pos_err, windows, att_err=None) -> list[dict]:
         r = {"start": float(a), "end": float(b), "epochs": int(ok.sum()),
              "max_north": float(np.abs(e[:, 0]).max()), "max_east": float(np.abs(e[:, 1]).max()),
              "max_horizontal": float(hor.max()), "max_height": float(np.abs(e[:, 2]).max()),
-             "max_3d": float(np.sqrt(np.einsum("ij,ij->i", e, e)).max()), "final_horizontal": float(hor[-1])}
+             "max_3d": float(np.sqrt(np.einsum("ij,ij->i", e, e)).max()), "final_horizontal": float(hor[-1]),
+             "cut_short": bool(b >= t_end - 1e-9)}
         if att_err is not None:
             d = np.abs(np.degrees(np.asarray(att_err[i0:i1], dtype=float)[ok]))
             fin = np.isfinite(d)
@@ -247,8 +299,11 @@ def kfgins_table2(rows) -> dict:
     horizontal, height [m], roll, pitch, yaw [deg] (None when no row has the axis), and
     ``3d_m`` = hypot(horizontal RMS, height RMS) as the paper's 3D column (0.647 and 0.587 give
     0.874). ``rms_max_3d_norm_m`` is a different number: the RMS over the outages of the maximum
-    of the 3-D error norm (never above ``3d_m``)."""
-    out = {"outages": len(rows)}
+    of the 3-D error norm (never above ``3d_m``). Windows cut short by the end of the log
+    (``cut_short``) are left out of every RMS and counted in ``cut_short``."""
+    short = sum(1 for r in rows if r.get("cut_short"))
+    rows = [r for r in rows if not r.get("cut_short")]
+    out = {"outages": len(rows), "cut_short": short}
     if not rows:
         return out
 
@@ -263,21 +318,40 @@ def kfgins_table2(rows) -> dict:
     return out
 
 
-def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: ErrorSeries | None = None):
+def antenna_position(res: Result, t, lever_arm):
+    """(lat, lon, h) at times ``t`` of the point ``lever_arm`` (F, R, D body metres) away from the
+    solution's IMU: p + C_b^n l, the attitude of the nearest epoch (a rotation within half an IMU
+    step moves a 1 m arm by well under a millimetre)."""
+    t = np.asarray(t, dtype=float)
+    lat, lon, h = np.interp(t, res.t, res.lat), np.interp(t, res.t, res.lon), np.interp(t, res.t, res.h)
+    la = np.asarray(lever_arm, dtype=float)
+    if not np.any(la):
+        return lat, lon, h
+    k = np.clip(np.searchsorted(res.t, t), 0, len(res.t) - 1)
+    km = np.clip(k - 1, 0, len(res.t) - 1)
+    k = np.where(np.abs(res.t[km] - t) < np.abs(res.t[k] - t), km, k)
+    d = np.einsum("nij,j->ni", rotation.quat_to_dcm(res.quat[k]), la)     # NED offset of the antenna
+    rm, rn = earth.radii(lat)
+    return lat + d[:, 0] / (rm + h), lon + d[:, 1] / ((rn + h) * np.cos(lat)), h - d[:, 2]
+
+
+def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: ErrorSeries | None = None,
+                 lever_arm=None):
     """Drift in each outage window (:func:`window_drift`) and the KF-GINS Table 2 statistic over them
     (:func:`kfgins_table2`). With an error series against truth (``es``) the errors are those at the
     estimator's epochs, attitude included; else the solution is interpolated to the reference
-    points (the held-back fixes) inside each window, position only."""
+    points (the held-back fixes) inside each window, position only, at the point those fixes
+    measure: the antenna, ``lever_arm`` (F, R, D) from the IMU (:func:`antenna_position`)."""
     if es is not None:
-        rows = window_drift(es.t, es.pos, windows, es.att)
+        rows = window_drift(es.t, es.pos, windows, es.att, t_end=float(res.t[-1]))
     else:
         ref_t = np.asarray(ref_t, dtype=float)
         inside = (ref_t >= res.t[0]) & (ref_t <= res.t[-1])
         tt = ref_t[inside]
-        e = position_error_ned(np.interp(tt, res.t, res.lat), np.interp(tt, res.t, res.lon),
-                               np.interp(tt, res.t, res.h), np.asarray(ref_lat)[inside], np.asarray(ref_lon)[inside],
+        lat, lon, h = antenna_position(res, tt, np.zeros(3) if lever_arm is None else lever_arm)
+        e = position_error_ned(lat, lon, h, np.asarray(ref_lat)[inside], np.asarray(ref_lon)[inside],
                                np.asarray(ref_h)[inside])
-        rows = window_drift(tt, e, windows)
+        rows = window_drift(tt, e, windows, t_end=float(res.t[-1]))
     return {"windows": rows, "kfgins_table2": kfgins_table2(rows)}
 
 
@@ -388,8 +462,10 @@ def summarize(res: Result, es: ErrorSeries | None, jit: bool | None = None) -> d
                 "gyro_sigma_degph": None if es.sigma_bias_gyro is None else
                 np.degrees(es.sigma_bias_gyro[-1] * 3600).tolist()}
         if es.nees is not None and len(es.nees):
-            band = chi2_band(15, len(es.nees))
-            out["nees"] = {"mean": float(np.mean(es.nees)), "band_time_mean": band, "epochs": int(len(es.nees)),
+            lo, hi, ne = time_mean_band(es.nees, 15)
+            mean = float(np.mean(es.nees))
+            out["nees"] = {"mean": mean, "band_time_mean": (lo, hi), "effective_samples": round(ne, 1),
+                           "inside": bool(lo <= mean <= hi), "epochs": int(len(es.nees)),
                            "fraction_in_single_epoch_band": float(np.mean((es.nees >= es.nees_bounds[0]) &
                                                                           (es.nees <= es.nees_bounds[1]))),
                            "blocks_mean": {k: float(np.mean(v)) for k, v in es.nees_blocks.items()}}

@@ -121,28 +121,7 @@ def _inject(log, kind, seed):
 
 
 INIT_ERRORS = ("sample", "none")
-
-
-def perturb_initial_state(init, seed: int):
-    """``init`` with a position, velocity and attitude error drawn from N(0, diag(init.sigma[:9]²)) in
-    the error-state convention of SPEC §5.1 (δr = D_R(p̂ − p), δv = v̂ − v, Ĉ = Exp(−φ) C). The stream
-    is the 4th child of SeedSequence(seed): independent of the generator's IMU, GPS and magnetometer
-    streams (children 0-2), so the sensor data of a seed are the same with or without it."""
-    from . import earth, rotation
-
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(4)[3])
-    d = rng.standard_normal(9) * np.asarray(init.sigma[:9], dtype=float)
-    rm, rn = earth.radii(init.lat)
-    lat = init.lat + d[0] / (rm + init.h)
-    lon = init.lon + d[1] / ((rn + init.h) * math.cos(init.lat))
-    h = init.h - d[2]
-    q = rotation.quat_normalize(rotation.quat_multiply(rotation.rotvec_to_quat(-d[6:9]), np.asarray(init.quat)))
-    note = (init.note + "; initial error drawn from P0: " +
-            f"pos {np.round(d[0:3], 3).tolist()} m, vel {np.round(d[3:6], 4).tolist()} m/s, "
-            f"att {np.round(np.degrees(d[6:9]), 4).tolist()} deg")
-    return dataclasses.replace(init, lat=float(lat), lon=float(lon), h=float(h),
-                               vel=np.asarray(init.vel, dtype=float) + d[3:6], quat=np.asarray(q, dtype=float),
-                               note=note)
+from .estimators.init import perturb_initial_state  # noqa: E402,F401 - moved there; the name stays here
 
 
 def _first_bad_time(t, *arrays):
@@ -653,8 +632,20 @@ def aggregate(spec: CampaignSpec, results: list[dict], keep_runs: int = 5) -> tu
             from .metrics import kfgins_table2
 
             s["outages"] = kfgins_table2([w for e in items for w in e["outages"]])
+        from .metrics import time_mean_band
+
+        per_run_band = {run: time_mean_band(e["nees"]["total"], 15) for run, _, e in ok
+                        if "nees" in e and len(e["nees"]["total"])}
+        inside = [bool(b[0] <= float(np.mean(e["nees"]["total"])) <= b[1]) for run, _, e in ok
+                  if (b := per_run_band.get(run)) is not None]
+        if inside:
+            # each run's own single-run test (replay's NEES line): a consistent campaign's runs mostly pass it
+            s["nees_runs_inside_own_band"] = {"inside": int(sum(inside)), "runs": len(inside)}
         s["per_run"] = [{"run": run, "seed": seed,
                          "nees_mean": _f(np.mean(e["nees"]["total"])) if "nees" in e else None,
+                         "nees_band": [_f(x) for x in per_run_band[run][:2]] if run in per_run_band else None,
+                         "nees_effective_samples": _f(per_run_band[run][2]) if run in per_run_band else None,
+                         "nees_epochs": int(len(e["nees"]["total"])) if "nees" in e else None,
                          "nis_mean": _f(np.mean(e["nis"])) if "nis" in e and len(e["nis"]) else None,
                          "position_rms_3d_m": _f(math.sqrt(float(np.sum(e["full"]["sum_e2"][:3]) /
                                                                  max(int(e["full"]["n"][0]), 1))))}

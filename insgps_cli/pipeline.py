@@ -30,6 +30,7 @@ class ReplayJob:
     preset: str | None = None
     print_config: bool = False
     init_method: str | None = None
+    init_error: str | None = None          # --init truth: "sample" (from P0, the log's seed), "none"; None = auto
     gnss_outage: tuple | None = None       # (START, LENGTH[, PERIOD]) [s]
     outage_passes: int = 1                 # passes of the schedule, starts shifted by PERIOD / passes
     mechanization: str | None = None
@@ -160,6 +161,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
                                  "; only -e ins can run")
         first = init is None
         init = initial_state(log, cfg, init_method)
+        init, init_error = _initial_error(init, full_log, job.init_error)
         if first:
             shown = full_log if passes > 1 else log
             report.line(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
@@ -176,7 +178,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     rec_preload = state["preload"]
     log = full_log if passes > 1 else log
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
-               "init_note": init.note, "estimators": summaries}
+               "init_note": init.note, "init_error": init_error, "estimators": summaries}
     if passes > 1:
         from .metrics import kfgins_table2
 
@@ -208,6 +210,32 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         report.line(f"wrote {rrd}  (open it with: rerun {rrd})")
     summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
     return summary
+
+
+def _initial_error(init, log, choice):
+    """(init, "sample" | "none" | None): a truth initialisation with an initial error drawn from P0
+    (the Monte-Carlo convention: the estimate's initial error is a random variable of covariance
+    P0; starting exactly at the truth while P0 claims otherwise makes the filter look conservative),
+    with the log's seed, by default on simulated logs (they carry their seed); ``choice`` "none":
+    exactly at the truth. Other initialisations: unchanged, None."""
+    if init.method != "truth":
+        if choice == "sample":
+            from .errors import UsageError
+
+            raise UsageError(f"--init-error sample applies to --init truth, not --init {init.method}")
+        return init, None
+    seed = log.meta.get("seed")
+    if choice is None:
+        choice = "sample" if seed is not None else "none"
+    if choice == "none":
+        init.note += "; exactly at the truth (--init-error none)"
+        return init, "none"
+    from .estimators.init import perturb_initial_state
+
+    st = perturb_initial_state(init, 0 if seed is None else int(seed))
+    st.note = st.note.replace("initial error drawn from P0:", f"initial error drawn from P0 with seed "
+                              f"{0 if seed is None else int(seed)}{' (the log has none)' if seed is None else ''}:")
+    return st, "sample"
 
 
 def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs, summaries,
@@ -269,7 +297,7 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             else:
                 ref = None
             if ref is not None:
-                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es)
+                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es, lever_arm=cfg.lever_arm)
                 s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
                 pooled[n] += s["outages"]["windows"]
         if passes > 1:

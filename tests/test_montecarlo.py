@@ -219,6 +219,14 @@ def test_tactical_campaign_closed_loop_is_consistent():
     assert 12.93 <= nees["time_mean"] <= 17.22 and 4.72 <= nis["time_mean"] <= 7.43
     for c in ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d"):
         assert 0.7 < s["components"][c]["ratio"] < 1.3, c
+    # each run's own single-run NEES test (replay's, band from the effective sample size of its
+    # correlated epochs): a consistent campaign's runs mostly pass it; the band that counted every
+    # epoch as independent held 8 of 50 runs of such a campaign (issue 16 §4)
+    own = s["nees_runs_inside_own_band"]
+    assert own["runs"] == 25 and own["inside"] >= 20, own
+    naive = sum(chi2.ppf(0.025, 15 * r["nees_epochs"]) / r["nees_epochs"] <= r["nees_mean"] <= chi2.ppf(0.975, 15 * r["nees_epochs"]) / r["nees_epochs"]
+                for r in s["per_run"])
+    assert naive < own["inside"] - 5, (naive, own)
     ser = series["estimators"]["ekf-closed"]
     assert ser["runs"].shape[0] == 5 and ser["rms"].shape == (len(series["grid_t"]), 15)
 

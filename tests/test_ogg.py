@@ -35,6 +35,9 @@ def _log(preset="ideal", duration=90.0, rate=100.0, seed=1, sigma_vel=0.0, mag=T
                     gps_spec=g, gps_preset="thesis", mag_spec=m, seed=seed)
 
 
+THESIS_TEST = [30.0, -20.0, 120.0]     # deg: --preset thesis's [ogg] initial_attitude_error (128 deg)
+
+
 def _cfg(log, user=None):
     doc, _ = config.resolve(None, user or {}, None, physical_tuning(log.meta, log.imu))
     cfg = config.to_si(doc)
@@ -42,6 +45,7 @@ def _cfg(log, user=None):
 
 
 def _ogg(log, variant=None, **ogg):
+    ogg.setdefault("initial_attitude_error", THESIS_TEST)      # the thesis's observer test (SPEC §6.5)
     cfg, init = _cfg(log, {"ogg": ogg})
     r = run_ogg(log, cfg, init, "ogg", _variant=variant)
     return r, attitude_error_deg(r)
@@ -61,11 +65,13 @@ def test_registered_and_defaults():
     assert "ogg" in names()
     oc = config.to_si(config.resolve(None, {}, None, None)[0]).ogg
     assert (oc.earth_model, oc.normalization, oc.k1, oc.gamma1, oc.gamma2) == ("paper", "unit", 1.0, 10.0, 10.0)
-    assert np.allclose(np.degrees(oc.initial_attitude_error), [30, -20, 120])
+    assert np.all(oc.initial_attitude_error == 0.0)      # real logs: start from the --init attitude
     assert np.allclose(oc.mag_reference, [18e-6, 0, 45e-6])
-    # the default initial error is the 128 deg rotation of SPEC §6.5
+    # --preset thesis's initial error is the 128 deg rotation of SPEC §6.5
     from insgps_cli import rotation
-    q = rotation.euler_to_quat(*oc.initial_attitude_error)
+    th = config.to_si(config.resolve("thesis", {}, None, None)[0]).ogg
+    assert np.allclose(np.degrees(th.initial_attitude_error), THESIS_TEST)
+    q = rotation.euler_to_quat(*th.initial_attitude_error)
     assert math.degrees(2 * math.acos(q[0])) == pytest.approx(128.0, abs=0.5)
 
 
@@ -230,7 +236,8 @@ def test_compiled_equals_plain(earth_model, normalization):
     v̂(0) = [0, 1, 0] (and, for "none", by the stiff v̂ equation) and, in one case, saturation."""
     pytest.importorskip("numba")
     log = _log("thesis", 20.0, 50.0, seed=1, sigma_vel=None)
-    user = {"earth_model": earth_model, "normalization": normalization, "initial_velocity": "thesis"}
+    user = {"earth_model": earth_model, "normalization": normalization, "initial_velocity": "thesis",
+            "initial_attitude_error": THESIS_TEST}
     if normalization == "unit" and earth_model == "ned":
         user["saturation"] = 20.0
     cfg, init = _cfg(log, {"ogg": user})

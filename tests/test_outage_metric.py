@@ -81,7 +81,7 @@ def test_the_published_3d_column():
 def test_empty_and_skipped_windows():
     t, pos, att = _series()
     assert window_drift(t, pos, [(20.0, 25.0)], att) == []      # no epoch inside
-    assert kfgins_table2([]) == {"outages": 0}
+    assert kfgins_table2([]) == {"outages": 0, "cut_short": 0}
     pos2 = pos.copy()
     pos2[2:5] = np.nan
     rows = window_drift(t, pos2, [(2.0, 5.0), (7.0, 10.0)])

@@ -53,7 +53,10 @@ def test_pooled_statistic_is_over_every_outage_of_every_pass(passes_run):
         rows = [w for e in s["estimators"] if e["estimator"].startswith(n + ".") for w in e["outages"]["windows"]]
         assert len(rows) == 4 + 4 + 3
         t = s["outage_passes"]["pooled"][n]
-        assert t["outages"] == 11
+        # the window that reaches the end of the log is cut short: flagged and left out of the RMS
+        assert [r["start"] for r in rows if r["cut_short"]] == [190.0]
+        assert t["outages"] == 10 and t["cut_short"] == 1
+        rows = [r for r in rows if not r["cut_short"]]
         rms = {k: math.sqrt(sum(r[k] ** 2 for r in rows) / len(rows))
                for k in ("max_north", "max_east", "max_horizontal", "max_height", "max_yaw")}
         assert t["north_m"] == pytest.approx(rms["max_north"], rel=1e-12)

@@ -105,7 +105,10 @@ def test_roundtrip_windows_and_outages(roundtrip, tmp_path):
     # the KF-GINS Table 2 statistic: RMS over the windows of each one's max, 3D = hypot(horizontal, height)
     t2 = o["outages"]["kfgins_table2"]
     rows = o["outages"]["windows"]
-    assert t2["outages"] == 3
+    # [110, 120) reaches the end of the log: cut short, flagged and left out of the RMS
+    assert [r["cut_short"] for r in rows] == [False, False, True]
+    assert t2["outages"] == 2 and t2["cut_short"] == 1
+    rows = rows[:2]
     assert t2["horizontal_m"] == pytest.approx(float(np.sqrt(np.mean([r["max_horizontal"] ** 2 for r in rows]))))
     assert t2["3d_m"] == pytest.approx(float(np.hypot(t2["horizontal_m"], t2["height_m"])))
     assert "GNSS outage windows" in res.stdout and "KF-GINS Table 2" in res.stdout

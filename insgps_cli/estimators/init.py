@@ -3,6 +3,7 @@ in the configuration ([init] latitude/longitude/height/velocity/attitude)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -445,6 +446,26 @@ def _from_config(log: Log, cfg: FilterConfig) -> InitialState:
                         f"{np.round(np.degrees(att), 3).tolist()} deg; sigma position "
                         f"{np.round(sigma[0:3], 3).tolist()} m, velocity {np.round(sigma[3:6], 3).tolist()} m/s, "
                         f"attitude {np.round(np.degrees(sigma[6:9]), 3).tolist()} deg")
+
+
+def perturb_initial_state(init, seed: int):
+    """``init`` with a position, velocity and attitude error drawn from N(0, diag(init.sigma[:9]²)) in
+    the error-state convention of SPEC §5.1 (δr = D_R(p̂ − p), δv = v̂ − v, Ĉ = Exp(−φ) C). The stream
+    is the 4th child of SeedSequence(seed): independent of the generator's IMU, GPS and magnetometer
+    streams (children 0-2), so the sensor data of a seed are the same with or without it."""
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(4)[3])
+    d = rng.standard_normal(9) * np.asarray(init.sigma[:9], dtype=float)
+    rm, rn = earth.radii(init.lat)
+    lat = init.lat + d[0] / (rm + init.h)
+    lon = init.lon + d[1] / ((rn + init.h) * math.cos(init.lat))
+    h = init.h - d[2]
+    q = rotation.quat_normalize(rotation.quat_multiply(rotation.rotvec_to_quat(-d[6:9]), np.asarray(init.quat)))
+    note = (init.note + "; initial error drawn from P0: " +
+            f"pos {np.round(d[0:3], 3).tolist()} m, vel {np.round(d[3:6], 4).tolist()} m/s, "
+            f"att {np.round(np.degrees(d[6:9]), 4).tolist()} deg")
+    return dataclasses.replace(init, lat=float(lat), lon=float(lon), h=float(h),
+                               vel=np.asarray(init.vel, dtype=float) + d[3:6], quat=np.asarray(q, dtype=float),
+                               note=note)
 
 
 def magnetic_heading(b_frd, roll, pitch) -> float:

@@ -188,7 +188,7 @@ def _to_epochs(ts, x, t, mode):
 
 
 def _gps_position(gps, t):
-    """GPS position at the IMU epochs: linear between fixes, NaN before the first fix, held after the last."""
+    """GPS position at the IMU epochs: linear between fixes, NaN before the first fix and after the last."""
     ok = np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.h)
     ts = gps.t[ok]
     if not len(ts):
@@ -196,7 +196,7 @@ def _gps_position(gps, t):
     lat = np.interp(t, ts, gps.lat[ok])
     lon = np.interp(t, ts, np.unwrap(gps.lon[ok]))
     h = np.interp(t, ts, gps.h[ok])
-    before = t < ts[0] - 1e-9
+    before = (t < ts[0] - 1e-9) | (t > ts[-1] + 1e-9)
     lat[before] = lon[before] = h[before] = np.nan
     return lat, lon, h
 
@@ -258,14 +258,21 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
     imu = log.imu
     dth_all, dv_all = imu.increments()
     k0 = int(np.searchsorted(imu.t, init.t - 1e-9))
-    t = imu.t[k0:]
+    # the solution ends at the last GPS fix (with a velocity): beyond it the aiding and the
+    # position would only be held (145 m of "error" in the last 0.47 s of the circle)
+    t_last = float(gps.t[vok][-1])
+    pok = np.isfinite(gps.lat) & np.isfinite(gps.lon)
+    if pok.any():
+        t_last = min(t_last, float(gps.t[pok][-1]))
+    k1 = max(int(np.searchsorted(imu.t, t_last + 1e-9)), k0 + 1)
+    t = imu.t[k0:k1]
     n = len(t)
     dts = np.diff(t, prepend=t[0] - imu.dt_nominal)
     own = imu.dtheta is not None and imu.dv is not None      # increments() returned the log's arrays
     bad = ~(dts > 0)
     rates = []
     for inc in (dth_all, dv_all):
-        x = inc[k0:]
+        x = inc[k0:k1]
         # rate = increment / dt (0 where dt <= 0), into the temporary increments when they are ours:
         # no (N, 3) temporaries beside them (1 h: the observer's peak 822 -> 798 MB, measured)
         out = np.empty_like(x) if own else x
@@ -347,7 +354,8 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
             "position_estimated": False,
             "position_source": "GPS position interpolated to the IMU epochs (the observer estimates attitude only)",
             "velocity_source": "v_hat, the observer's auxiliary velocity (it tracks the GPS velocity)",
-            "biases_estimated": False, "kernel": "numba" if jit else "python"}
+            "biases_estimated": False, "kernel": "numba" if jit else "python",
+            "ends_at_last_fix_s": float(t[-1])}
     return Result(name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, extra=extra, meta=meta)
 
 
