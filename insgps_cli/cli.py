@@ -285,6 +285,14 @@ READER_KEYS = ("log_format", "mapping", "imu_frame", "imu_topic", "gps_topic", "
                "truth_topic", "odom_topic", "time_source", "gps_quality")
 
 
+def accept_option(f):
+    """--accept CHECK (repeatable): run on past that one check's error (insgps_cli.validate)."""
+    return click.option("--accept", "accept", multiple=True, metavar="CHECK",
+                        help="Go on past the error of this one load-time check (its id, e.g. accel-units, "
+                        "gps-cov-invalid; repeatable; list: formats/README.md \"Load-time checks\"). Declaring "
+                        "the truth (the unit or frame in a --mapping file, --imu-frame) is the better fix.")(f)
+
+
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
 drift), ekf-closed (15-state error-state EKF, errors fed back after each fix), ekf-open (the same
 filter in open loop: the INS is never corrected and the output is INS minus the estimated error),
@@ -343,10 +351,11 @@ Tuning keys and presets: formats/config.md."""
               "(Google Earth), gpx, pos (RTKLIB, for rtkplot). E.g. parquet,kml,gpx,pos.")
 @reader_options
 @progress_option
-@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@accept_option
+@click.option("--force", is_flag=True, help="Overwrite existing outputs (never an input of the run).")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, init_error,
            gnss_outage, outage_passes, mechanization, aiding, summary_json, max_plot_rate, export_dir, export_format,
-           force, progress_mode,
+           force, progress_mode, accept,
            **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
@@ -371,23 +380,34 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
         raise UsageError("--outage-passes needs --gnss-outage START:LENGTH:PERIOD (the passes shift the starts by "
                          "PERIOD / passes)")
     if not os.path.exists(log_path):
-        raise UsageError(f"{log_path}: no such file or folder")
+        from .errors import LogError
+
+        raise LogError(log_path, None, "no such file or folder")     # as read_log says it in every command
+    from .validate import check_accept_ids
+
+    accept = check_accept_ids(accept)
+    inputs = input_files(log_path, config_path, reader_values.get("mapping"))
     rrd = None
     if not no_recording and not print_config:
         rrd = output or (os.path.splitext(os.path.basename(os.path.normpath(log_path)))[0] + ".rrd")
-        _check_output(rrd, force)
+        _check_output(rrd, force, inputs, "the recording (-o)")
     if summary_json and not print_config:
-        _check_output(summary_json, force)
+        _check_output(summary_json, force, inputs, "--summary-json")
 
     if export_dir and not print_config:
+        from .errors import OutputError
         from .export import check_export_dir
 
-        check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force)
+        if os.path.isdir(log_path) and os.path.realpath(export_dir) == os.path.realpath(log_path):
+            raise OutputError(f"{export_dir}: --export is the input log folder; refused even with --force "
+                              "(choose another folder)")
+        for p in check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force):
+            _check_output(p, True, inputs, "--export")
     job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
                     init_method=init_method, init_error=init_error, gnss_outage=gnss_outage,
                     outage_passes=outage_passes, mechanization=mechanization, aiding=aiding,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
-                    read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv))
+                    read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv), accept=accept)
     from .estimators.ekf import on_first_compile
 
     on_first_compile(lambda: click.echo(COMPILE_NOTICE, err=True))
@@ -437,9 +457,30 @@ def write_summary_json(path, summary: dict) -> None:
     click.echo(f"wrote {path}")
 
 
-def _check_output(path, force):
+def input_files(*paths) -> set[str]:
+    """The real paths of the input files of a run (a folder: every file in it and its sub-folders,
+    two levels deep), for :func:`_check_output`."""
+    out = set()
+    for p in paths:
+        if not p or not os.path.exists(p):
+            continue
+        out.add(os.path.realpath(p))
+        if os.path.isdir(p):
+            for root, dirs, files in os.walk(p):
+                if root.count(os.sep) - str(p).rstrip(os.sep).count(os.sep) >= 2:
+                    dirs[:] = []
+                out.update(os.path.realpath(os.path.join(root, f)) for f in files)
+    return out
+
+
+def _check_output(path, force, inputs=(), what=None):
+    """An output path: its folder must exist, an existing file needs --force, and an input of this
+    run (``inputs``: real paths, see :func:`input_files`) is refused even with --force."""
     from .errors import OutputError
 
+    if inputs and os.path.realpath(path) in inputs:
+        raise OutputError(f"{path}: {what or 'the output'} is an input of this run; refused even with --force "
+                          "(choose another path)")
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise OutputError(f"{path}: folder {parent} does not exist")
@@ -527,6 +568,14 @@ def _print_summary(summaries):
                           f"{'inside' if nees['inside'] else 'OUTSIDE'}" if ne is not None else "")
                        + f"); {100 * nees['fraction_in_single_epoch_band']:.0f}% of update epochs inside the "
                        "single-epoch band")
+        gaps = s.get("imu_gaps")
+        if gaps:
+            click.echo(f"   IMU gaps longer than [filter] max_imu_gap: {len(gaps)}, not integrated across:")
+            for g in gaps:
+                rt = g.get("restart_t")
+                click.echo(f"     {g['start']:8.1f}–{g['end']:8.1f} s ({g['length_s']:.2f} s): "
+                           + (f"restarted at the GPS fix of {rt:.1f} s" if rt is not None else
+                              "no GPS fix to restart from: no solution until the next gap"))
         o = s.get("outages")
         if o and o.get("windows"):
             click.echo(f"   GNSS outages (drift against {o['reference']}):")

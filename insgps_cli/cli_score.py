@@ -60,7 +60,7 @@ of |e|."""
 @click.option("--solution-gps-quality", default=None, metavar="Q[,Q...]",
               help="Accepted quality flags of an RTKLIB .pos SOLUTION.")
 @reader_options
-@click.option("--force", is_flag=True, help="Overwrite an existing --summary-json file.")
+@click.option("--force", is_flag=True, help="Overwrite an existing --summary-json file (never an input).")
 def score(solution, reference, time_offset, lever_arm, t_from, t_to, outages, at, max_gap, summary_json,
           solution_format, solution_mapping, solution_gps_quality, force, **reader_values):
     """Score the navigation SOLUTION against the reference REF: position, velocity and attitude
@@ -78,7 +78,10 @@ def score(solution, reference, time_offset, lever_arm, t_from, t_to, outages, at
     if not math.isfinite(time_offset):
         raise UsageError("--time-offset must be a finite number")
     if summary_json:
-        _check_output(summary_json, force)
+        from .cli import input_files
+
+        _check_output(summary_json, force, input_files(solution, reference, solution_mapping, reader_values.get("mapping")),
+                      "--summary-json")
     rk = reader_kwargs(**reader_values)
     ref = read_reference(reference, format=rk["format"], mapping=rk["mapping"], gps_quality=rk["gps_quality"],
                          imu_frame=rk["imu_frame"], topics=rk["topics"], time=rk["time"])

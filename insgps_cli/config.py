@@ -81,6 +81,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
                           "(first order on rates, the thesis's)"),
         "covariance_step": ("num", "s", "covariance propagation step: 0 = every IMU sample (default, as KF-GINS); "
                             "> 0 = accumulate Phi and Q over steps of this length (always propagated before an update)"),
+        "max_imu_gap": ("num", "s", "longest IMU gap integrated as one step; after a longer gap every estimator "
+                        "restarts from the next GPS fix (position and velocity from the fix, attitude and biases "
+                        "carried, P inflated) and the gap is marked in the summary and recording; 0 = never restart"),
     },
     "aiding": {
         "sources": ("str", "", "aiding sources beside the GNSS, comma-separated: nhc, zupt, zaru, odometer (\"\" = "
@@ -145,7 +148,7 @@ _BASE = {
             "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 2,
             "reanchor_timeout": 5.0,
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
-    "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0},
+    "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
                "nhc_min_speed": 0.0, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
@@ -275,6 +278,8 @@ def _check_value(path, key, kind, val, unit=""):
         if key in ("aiding.nhc_min_speed", "aiding.still_gnss_speed", "aiding.still_odometer_speed", "aiding.odometer_scale_sigma",
                    "aiding.odometer_scale_rw") and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0, not {v}")
+        if key == "filter.max_imu_gap" and not (v >= 0 and math.isfinite(v)):
+            raise ConfigError(path, key, f"must be >= 0 s (0 = never restart), not {v}")
         if key == "init.align_duration" and not v > 0:
             raise ConfigError(path, key, f"must be positive, not {v}")
         if key == "init.latitude" and not -90.0 <= v <= 90.0:
@@ -473,6 +478,7 @@ class FilterConfig:
     q_discretization: str
     mechanization: str = "B"
     covariance_step: float = 0.0   # s, 0 = propagate P at every IMU sample
+    max_imu_gap: float = 1.0       # s, longer IMU gaps: the estimators restart (0 = never)
     init_heading: float = float("nan")      # rad, nan = not given
     init_heading_sigma: float = 0.08726646259971647  # rad
     declination: float = 0.0                # rad
@@ -542,4 +548,5 @@ def to_si(doc: dict) -> FilterConfig:
         min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
+        max_imu_gap=float(flt.get("max_imu_gap", 1.0)),
         ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")))

@@ -25,21 +25,21 @@ import numpy as np
 
 from . import __version__
 from .log import Log
-from .sanity import SanityReport, reader_warnings, run_checks
+from .validate import SanityReport, reader_warnings, run_checks, validate  # noqa: F401
 from .timebase import GPS_EPOCH_UNIX_S, NS, WEEK_S, gps_to_unix_ns, unix_to_gps_ns
 
 ROLE_LABEL = {"imu": "IMU", "gps": "GPS", "vel": "GPS velocity", "mag": "magnetometer", "truth": "truth",
               "odometer": "odometer"}
 
 
-def inspect_log(path, **reader_values) -> dict:
+def inspect_log(path, accept=(), **reader_values) -> dict:
     """Read ``path`` with the reader options of the command line (see cli.reader_options) and
     build the report. Unreadable data raises LogError as for every command."""
     from .cli import reader_kwargs
     from .io import read_log
 
     log = read_log(path, **reader_kwargs(**reader_values))
-    return build_report(path, log, run_checks(log, path))
+    return build_report(path, log, validate(log, path, accept))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -126,7 +126,7 @@ def _rate(count, a, b):
 
 
 def _gaps_of(t) -> dict | None:
-    from .sanity import _gaps
+    from .validate import _gaps
 
     return _gaps(np.asarray(t, dtype=float)) if t is not None and len(t) > 2 else None
 
@@ -257,6 +257,7 @@ def build_report(path, log: Log, rep: SanityReport) -> dict:
         "warning_codes": [f.code for f in rep.warnings],
         "errors": [f.message for f in rep.errors],
         "error_codes": [f.code for f in rep.errors],
+        "check_status": rep.status(),
         "usable": not rep.errors,
     }
     return _jsonable(report)
@@ -438,4 +439,11 @@ def render_text(r: dict) -> str:
     lines.append("")
     lines.append(f"errors ({len(r['errors'])})" + (": replay would stop here" if r["errors"] else ""))
     lines += _bullets(r["errors"])
+    st = r.get("check_status") or {}
+    if st:
+        lines.append("")
+        ok = [k for k, v in st.items() if v == "ok"]
+        bad = [f"{k} ({v})" for k, v in st.items() if v != "ok"]
+        lines.append(f"checks ({len(st)} run: {len(ok)} ok" + (f"; {', '.join(bad)}" if bad else "") + ")")
+        lines += _bullets(["ok: " + ", ".join(ok)] if ok else [])
     return "\n".join(lines) + "\n"

@@ -41,6 +41,7 @@ class ReplayJob:
     force: bool = False
     read: dict = field(default_factory=dict)   # read_log keyword options
     command_line: str = ""                 # recorded in the recording's properties
+    accept: tuple = ()                     # check ids whose errors go on as warnings (--accept)
 
 
 class Report(Protocol):
@@ -70,14 +71,15 @@ def pass_starts(gnss_outage, passes: int) -> list:
     return [float(gnss_outage[0]) + k * float(gnss_outage[2]) / passes for k in range(passes)]
 
 
-def load_checked_log(log_path, read_kwargs: dict, warn: Callable[[str], None]):
-    """read_log + the load-time sanity checks (insgps_cli.sanity): each warning handed to ``warn``
-    (text prefixed by the file), an error (a result that would be meaningless) raised as LogError."""
+def load_checked_log(log_path, read_kwargs: dict, warn: Callable[[str], None], accept=()):
+    """read_log + the validation stage (insgps_cli.validate): each warning handed to ``warn``
+    (text prefixed by the file), an error (a result that would be meaningless) raised as LogError
+    unless ``accept`` names its check."""
     from .io import read_log
-    from .sanity import check_log
+    from .validate import check_log
 
     log = read_log(log_path, **read_kwargs)
-    log, findings = check_log(log, log_path)
+    log, findings = check_log(log, log_path, accept)
     for w in findings:
         warn(f"{log_path}: {w}")
     return log
@@ -95,7 +97,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     export_dir, export_format, force = job.export_dir, job.export_format, job.force
     preload = _InBackground(_preload_modules, names)
     t_read = time.monotonic()
-    log = load_checked_log(log_path, job.read, report.warning)
+    log = load_checked_log(log_path, job.read, report.warning, job.accept)
     preload.result()
     heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
@@ -289,6 +291,8 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
         if (res.meta.get("aiding") or {}).get("summary"):
             s["aiding"] = res.meta["aiding"]["summary"]
         s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
+        if res.meta.get("imu_gaps"):
+            s["imu_gaps"] = res.meta["imu_gaps"]       # where the run was split and restarted (estimators/gaps.py)
         if windows:
             if log.truth is not None:
                 ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)

@@ -387,6 +387,26 @@ def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
     return [j * per_axis <= i < (j + 1) * per_axis for i in range(n_series)]
 
 
+def _write_gap_events(w: _Writer, results):
+    """The IMU gaps the estimators restarted after (Result.meta["imu_gaps"], estimators/gaps.py):
+    one text event per gap and estimator at the gap's start on /events/imu_gaps."""
+    rows = []
+    for r in results:
+        for g in (getattr(r, "meta", None) or {}).get("imu_gaps") or ():
+            rt = g.get("restart_t")
+            rows.append((float(g["start"]), f"{r.name}: IMU gap {g['start']:.3f}-{g['end']:.3f} s "
+                         f"({g['length_s']:.3f} s, longer than [filter] max_imu_gap): "
+                         + (f"restarted at the GPS fix of t={rt:.3f} s" if rt is not None else
+                            "no fix to restart from in the next piece")))
+    if not rows:
+        return
+    rows.sort()
+    t_ns = np.array([round(t * 1e9) for t, _ in rows], dtype=np.int64)
+    w.rec.send_columns("/events/imu_gaps", indexes=[w.time_column(t_ns)],
+                       columns=w.rr.TextLog.columns(text=[x for _, x in rows], level=["WARN"] * len(rows)))
+    w.entities.add("/events/imu_gaps")
+
+
 def _write_all(w: _Writer, log, results, errors, colors):
     rr = w.rr
     ref = _reference(log, results)
@@ -963,6 +983,7 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
                     rec.send_property("insgps", rr.AnyValues(**p))
                 w = _Writer(rec, max_rate_hz)
                 _write_all(w, log, results, errors, colors)
+                _write_gap_events(w, results)
             finally:
                 rec.disconnect()
         size = os.path.getsize(path)

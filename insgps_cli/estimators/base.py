@@ -91,6 +91,20 @@ def names() -> list[str]:
 
 
 def get(name: str) -> Runner:
+    """The runner of ``name``, wrapped so that it never integrates across an IMU gap longer than
+    ``[filter] max_imu_gap`` (:func:`.gaps.run_segmented`: the run is split there and restarted)."""
+    runner = _REGISTRY[name][0]
+
+    def run(log, cfg, init, name_, progress=None):
+        from .gaps import run_segmented
+
+        return run_segmented(runner, log, cfg, init, name_, progress=progress)
+
+    return run
+
+
+def get_unsegmented(name: str) -> Runner:
+    """The registered runner itself (integrates across every gap; for tests and comparisons)."""
     return _REGISTRY[name][0]
 
 

@@ -141,7 +141,7 @@ def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
     spec = csv_columns(kind)
     known = {c["name"]: c for c in spec}
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")     # a UTF-8 BOM (spreadsheet exports) is not a column
     except (OSError, UnicodeDecodeError) as e:
         raise LogError(path, None, f"cannot read: {e}") from None
     lines = text.splitlines()
@@ -173,7 +173,9 @@ def _group(cols, path, names: list[str], label: str):
     return np.column_stack([cols[n] for n in names])
 
 
-def _cov(cols, path, prefix):
+def _cov(cols, path, prefix, warnings=None):
+    """The covariance columns as (n, 3, 3); a row of zeros is unknown (NaN), as the MCAP, RTKLIB,
+    KF-GINS and mapped readers read it (the configured sigma is used for those fixes)."""
     names = [f"{prefix}_{ij}" for ij, _i, _j in _COV_IJ]
     flat = _group(cols, path, names, f"{prefix} covariance")
     if flat is None:
@@ -182,6 +184,12 @@ def _cov(cols, path, prefix):
     for k, (_ij, i, j) in enumerate(_COV_IJ):
         cov[:, i, j] = flat[:, k]
         cov[:, j, i] = flat[:, k]
+    zero = np.all(flat == 0.0, axis=1)
+    if zero.any():
+        cov[zero] = np.nan
+        if warnings is not None:
+            warnings.append(f"{Path(path).name}: {int(zero.sum())} of {len(flat)} fixes with an all-zero {prefix} "
+                            "covariance: read as unknown (the configured [gps] sigma is used for them)")
     return cov
 
 
@@ -192,7 +200,7 @@ def read_csv(folder, **_options) -> Log:
     md: dict = {}
     if mp.exists():
         try:
-            md = json.loads(mp.read_text(encoding="utf-8"))
+            md = json.loads(mp.read_text(encoding="utf-8-sig"))
         except (OSError, ValueError, RecursionError) as e:
             raise LogError(mp, None, f"invalid JSON: {e}") from None
         if not isinstance(md, dict):
@@ -223,12 +231,13 @@ def read_csv(folder, **_options) -> Log:
               dtheta=_group(c, p, ["dtheta_x", "dtheta_y", "dtheta_z"], "dtheta"),
               dv=_group(c, p, ["dv_x", "dv_y", "dv_z"], "dv"))
     gps = mag = truth = None
+    reader_warn: list[str] = []
     p = folder / "gps.csv"
     if p.is_file():
         c = _parse_table(p, "gps")
         gps = Gps(t=c["t"], lat=np.radians(c["lat"]), lon=np.radians(c["lon"]), h=c["h"],
-                  pos_cov=_cov(c, p, "cov"), vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
-                  vel_cov=_cov(c, p, "vel_cov"))
+                  pos_cov=_cov(c, p, "cov", reader_warn), vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
+                  vel_cov=_cov(c, p, "vel_cov", reader_warn))
     p = folder / "mag.csv"
     if p.is_file():
         c = _parse_table(p, "mag")
@@ -258,6 +267,8 @@ def read_csv(folder, **_options) -> Log:
             meta[f"source_{k}"] = meta.pop(k)
     meta["format"] = "csv"
     meta["streams"] = _streams(folder, imu, gps, mag, truth, odo)
+    if reader_warn:
+        meta["warnings"] = reader_warn
     return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta, odometer=odo)
 
 

@@ -478,8 +478,33 @@ def _read_log(path, format, opts) -> Reference:
     log = read_log(path, format=format, **opts)
     fmt = log.meta.get("format") or format or _sniffed_reader(path)
     if log.truth is not None and len(log.truth.t):
-        return _from_truth(path, log.truth, log.t0_ns, log.time_base, f"truth of the {fmt} log")
+        ref = _from_truth(path, log.truth, log.t0_ns, log.time_base, f"truth of the {fmt} log")
+        w = log.meta.get("warnings") if isinstance(log.meta, dict) else None
+        ref.notes.extend(str(x) for x in (w if isinstance(w, (list, tuple)) else [w] if w else []))
+        return _unit_quaternions(ref)
     raise LogError(path, None, f"the {fmt} log has no truth channel to score against")
+
+
+def _unit_quaternions(ref: Reference) -> Reference:
+    """Zero or non-finite attitude quaternions made NaN (their rows are then dropped with a note),
+    others normalised (noted when they were not unit)."""
+    q = ref.quat
+    if q is None:
+        return ref
+    q = np.array(q, float)
+    n = np.linalg.norm(q, axis=1)
+    zero = ~(n > 1e-6)
+    if zero.any():
+        q[zero] = np.nan
+        ref.notes.append(f"{int(zero.sum())} of {len(q)} rows with a zero or non-finite attitude quaternion "
+                         "(no attitude): left out")
+    off = ~zero & (np.abs(n - 1) > 1e-3)
+    if off.any():
+        ref.notes.append(f"{int(off.sum())} of {len(q)} attitude quaternions not unit (norm {float(np.median(n[off])):.4g}): "
+                         "normalised")
+    q[~zero] /= n[~zero, None]
+    ref.quat = q
+    return ref
 
 
 def _read_mapped(path, mapping, gps_quality) -> Reference:

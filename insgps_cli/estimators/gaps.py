@@ -1,0 +1,232 @@
+"""Never integrate across a long IMU gap (issue 16 §1): split the run there and restart.
+
+A hole in the IMU record (samples lost by the logger, chunks of a damaged MCAP skipped by the
+reader) would otherwise be integrated as one strapdown step of the whole gap: 165 m to 9.7 km
+of error after a 30 s hole. :func:`run_segmented` wraps every estimator (EKF closed/open loop,
+free INS, the observer): the IMU record is cut at every interval longer than
+``[filter] max_imu_gap`` (``cfg.max_imu_gap``, seconds; 0 = never), the first piece runs from the
+run's initial state, and every later piece restarts at the first GPS fix at or after its first
+IMU sample:
+
+* position from the fix (the antenna, moved to the IMU by the lever arm with the attitude carried);
+* velocity from the fix's velocity, else from the displacement to the next fix (sigma 1 m/s), else
+  the velocity carried from before the gap (sigma 10 m/s, noted);
+* attitude: when the GPS has a velocity and the vehicle moves, as ``--init gps`` makes it on the
+  piece (heading from the course, roll and pitch from the specific force against the GPS
+  acceleration, its sigmas); else carried from the end of the previous piece with the larger of
+  its sigma there and the run's initial sigma;
+* bias estimates and their sigmas carried from the end of the previous piece (what the filter had
+  learnt about the sensor still holds);
+* position and velocity sigma from the fix's covariance, else the configured [gps] sigma.
+
+IMU samples between the end of the gap and that fix have no solution (the rows are absent from
+the Result, as the gap itself is); a piece with no fix after it is left out. The pieces' Results
+are concatenated, and ``Result.meta["imu_gaps"]`` lists every gap (start, end, length, restart
+time, the seconds without a solution), for the summary and the recording.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import earth, rotation
+from ..log import Log
+from .base import InitialState, Innovations, Result
+
+#: velocity sigma of a restart whose velocity comes from two fixes / from before the gap [m/s]
+SIGMA_VEL_FROM_FIXES = 1.0
+SIGMA_VEL_CARRIED = 10.0
+
+
+def find_gaps(t: np.ndarray, max_gap: float, t_start: float = -math.inf) -> np.ndarray:
+    """Indices k with t[k+1] - t[k] > max_gap and t[k+1] > t_start (gaps after the start)."""
+    if not max_gap or max_gap <= 0 or len(t) < 2:
+        return np.empty(0, dtype=np.int64)
+    d = np.diff(t)
+    return np.flatnonzero((d > max_gap) & (t[1:] > t_start)).astype(np.int64)
+
+
+def _slice_rows(obj, mask):
+    n = len(obj.t)
+    kw = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
+            kw[f.name] = v[mask]
+    return dataclasses.replace(obj, **kw)
+
+
+def _sub_log(log: Log, t_a: float, t_b: float, k_a: int, k_b: int) -> Log:
+    """IMU rows k_a..k_b-1; GPS and magnetometer within [t_a, t_b]; the truth kept whole."""
+    imu = _slice_rows(log.imu, slice(k_a, k_b))
+    gps = log.gps
+    if gps is not None and len(gps.t):
+        gps = _slice_rows(gps, (gps.t >= t_a - 1e-9) & (gps.t <= t_b + 1e-9))
+    mag = log.mag
+    if mag is not None and len(mag.t):
+        mag = _slice_rows(mag, (mag.t >= t_a - 1e-9) & (mag.t <= t_b + 1e-9))
+    return log.with_(imu=imu, gps=gps, mag=mag)
+
+
+def _restart_state(log: Log, cfg, prev: Result | None, init: InitialState, t_a: float, t_b: float,
+                   piece: Log | None = None):
+    """The initial state at the first GPS fix in [t_a, t_b], or None (no fix). ``prev``: the
+    previous piece's Result (None: nothing solved yet, the run's initial state is carried)."""
+    gps = log.gps
+    if gps is None or not len(gps.t):
+        return None
+    ok = (gps.t >= t_a - 1e-9) & (gps.t <= t_b) & np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.h)
+    idx = np.flatnonzero(ok)
+    if not len(idx):
+        return None
+    j = int(idx[0])
+    q = np.asarray(init.quat if prev is None else prev.quat[-1], float)
+    ba = np.asarray(prev.bias_accel[-1] if prev is not None and prev.bias_accel is not None else init.bias_accel, float)
+    bg = np.asarray(prev.bias_gyro[-1] if prev is not None and prev.bias_gyro is not None else init.bias_gyro, float)
+    lat, lon, h = float(gps.lat[j]), float(gps.lon[j]), float(gps.h[j])
+    lever = np.asarray(getattr(cfg, "lever_arm", np.zeros(3)), float)
+    if np.any(lever):                       # antenna -> IMU with the carried attitude
+        d_ned = rotation.quat_to_dcm(q) @ lever
+        rm, rn = earth.radii(lat)
+        lat -= d_ned[0] / (rm + h)
+        lon -= d_ned[1] / ((rn + h) * math.cos(lat))
+        h += d_ned[2]
+    sigma = np.array(init.sigma, float)
+    pc = None if gps.pos_cov is None else np.asarray(gps.pos_cov[j], float)
+    sp = np.sqrt(np.diag(pc)) if pc is not None and np.all(np.isfinite(pc)) else np.asarray(cfg.gps_sigma_pos, float)
+    sigma[0:3] = sp
+    how = "fix velocity"
+    vel = None
+    if gps.vel is not None and np.all(np.isfinite(gps.vel[j])):
+        vel = np.asarray(gps.vel[j], float)
+        vc = None if gps.vel_cov is None else np.asarray(gps.vel_cov[j], float)
+        sigma[3:6] = np.sqrt(np.diag(vc)) if vc is not None and np.all(np.isfinite(vc)) else \
+            np.asarray(cfg.gps_sigma_vel, float)
+    elif j + 1 < len(gps.t) and ok[j + 1] and 0 < gps.t[j + 1] - gps.t[j] <= 5.0:
+        rm, rn = earth.radii(gps.lat[j])
+        dt = float(gps.t[j + 1] - gps.t[j])
+        vel = np.array([(gps.lat[j + 1] - gps.lat[j]) * (rm + gps.h[j]) / dt,
+                        (gps.lon[j + 1] - gps.lon[j]) * (rn + gps.h[j]) * math.cos(gps.lat[j]) / dt,
+                        -(gps.h[j + 1] - gps.h[j]) / dt])
+        sigma[3:6] = SIGMA_VEL_FROM_FIXES
+        how = "velocity from the next fix"
+    else:
+        vel = np.asarray(init.vel if prev is None else prev.vel[-1], float)
+        sigma[3:6] = SIGMA_VEL_CARRIED
+        how = "velocity carried across the gap"
+    if prev is not None and prev.sigma is not None and np.all(np.isfinite(prev.sigma[-1])):
+        last = np.asarray(prev.sigma[-1], float)
+        sigma[6:9] = np.maximum(sigma[6:9], last[6:9])
+        sigma[9:15] = last[9:15]
+    st = InitialState(t=float(gps.t[j]), lat=lat, lon=lon, h=h, vel=vel, quat=q, bias_accel=ba, bias_gyro=bg,
+                      sigma=sigma, method="restart",
+                      note=f"restart after an IMU gap at the GPS fix of t={float(gps.t[j]):.3f} s ({how}; attitude "
+                           "and biases carried)")
+    # moving with a GPS velocity: the attitude from the course and the specific force against the GPS
+    # acceleration (the --init gps initialisation on the piece), unless that fix is much later
+    if gps.vel is not None:
+        from ..errors import LogError
+        from .init import initial_state
+
+        try:
+            g = initial_state(piece, cfg, "gps")
+        except (LogError, ValueError):
+            g = None
+        if g is not None and g.t <= st.t + 5.0:
+            sg = np.array(g.sigma, float)
+            sg[9:15] = sigma[9:15]
+            st = dataclasses.replace(g, bias_accel=ba, bias_gyro=bg, sigma=sg, method="restart",
+                                     note=f"restart after an IMU gap: {g.note}; biases carried")
+    return st
+
+
+def _restart_cfg(cfg):
+    """The configuration of a restarted piece: the observer's configured initial attitude error is a
+    test of the start of the run, not added again at a restart."""
+    ogg = getattr(cfg, "ogg", None)
+    if ogg is not None and hasattr(ogg, "initial_attitude_error"):
+        try:
+            return dataclasses.replace(cfg, ogg=dataclasses.replace(ogg, initial_attitude_error=np.zeros(3)))
+        except (TypeError, ValueError):
+            return cfg
+    return cfg
+
+
+def _concat(parts: list[Result], gaps: list[dict]) -> Result:
+    first = parts[0]
+    if len(parts) == 1:
+        first.meta["imu_gaps"] = gaps
+        return first
+
+    def cat(name):
+        vals = [getattr(p, name) for p in parts]
+        if any(v is None for v in vals):
+            return None
+        return np.concatenate(vals, axis=0)
+
+    inn = None
+    if all(p.innovations is not None for p in parts):
+        inn = Innovations(**{f.name: np.concatenate([getattr(p.innovations, f.name) for p in parts], axis=0)
+                             for f in dataclasses.fields(Innovations)})
+    extra = None
+    if all(p.extra is not None for p in parts):
+        keys = set(parts[0].extra)
+        for p in parts[1:]:
+            keys &= set(p.extra)
+        extra = {k: np.concatenate([p.extra[k] for p in parts], axis=0) for k in keys}
+    meta = dict(first.meta)
+    for k in ("fixes_used", "fixes_rejected", "fixes_available"):
+        if all(isinstance(p.meta.get(k), (int, np.integer)) for p in parts):
+            meta[k] = int(sum(int(p.meta[k]) for p in parts))
+    meta["imu_gaps"] = gaps
+    meta["segments"] = len(parts)
+    return Result(name=first.name, t=cat("t"), lat=cat("lat"), lon=cat("lon"), h=cat("h"), vel=cat("vel"),
+                  quat=cat("quat"), bias_accel=cat("bias_accel"), bias_gyro=cat("bias_gyro"), sigma=cat("sigma"),
+                  cov_att=cat("cov_att"), innovations=inn, p_update_t=cat("p_update_t"), p_update=cat("p_update"),
+                  extra=extra, meta=meta)
+
+
+def run_segmented(runner, log: Log, cfg, init: InitialState, name: str, progress=None) -> Result:
+    """``runner(log, cfg, init, name, progress=...)`` over the pieces of the log between IMU gaps
+    longer than ``cfg.max_imu_gap`` (see the module docstring). Without such a gap: one call."""
+    max_gap = float(getattr(cfg, "max_imu_gap", 0.0) or 0.0)
+    t = log.imu.t
+    ks = find_gaps(t, max_gap, init.t)
+    if not len(ks):
+        res = runner(log, cfg, init, name, progress=progress)
+        res.meta.setdefault("imu_gaps", [])
+        return res
+    bounds = [0] + [int(k) + 1 for k in ks] + [len(t)]
+    parts, gaps = [], []
+    cur_init, cur_cfg = init, cfg
+    for s in range(len(bounds) - 1):
+        k_a, k_b = bounds[s], bounds[s + 1]
+        t_a, t_b = float(t[k_a]), float(t[k_b - 1])
+        if s > 0:
+            gap = {"start": float(t[k_a - 1]), "end": t_a, "length_s": t_a - float(t[k_a - 1]),
+                   "restart_t": None, "unsolved_s": None}
+            gaps.append(gap)
+            piece = _sub_log(log, t_a, t_b, k_a, k_b)
+            st = _restart_state(log, cfg, parts[-1] if parts else None, init, t_a, t_b, piece)
+            if st is None:
+                gap["unsolved_s"] = t_b - t_a
+                gap["note"] = "no GPS fix after the gap in this piece: no solution until the next piece"
+                continue
+            cur_init, cur_cfg = st, _restart_cfg(cfg)
+            gap["restart_t"] = st.t
+            gap["unsolved_s"] = st.t - t_a
+        if cur_init.t > t_b:
+            continue
+        sub = _sub_log(log, t_a if s > 0 else -math.inf, t_b if s < len(bounds) - 2 else math.inf, k_a, k_b)
+        if len(sub.imu.t) - int(np.searchsorted(sub.imu.t, cur_init.t - 1e-9)) < 2:
+            continue
+        parts.append(runner(sub, cur_cfg, cur_init, name, progress=progress))
+    if not parts:
+        from ..errors import LogError
+
+        raise LogError(log.name, None, f"the IMU record is cut by {len(gaps)} gap(s) longer than [filter] "
+                       f"max_imu_gap = {max_gap:g} s and no piece between them has a GPS fix to restart from")
+    return _concat(parts, gaps)
