@@ -58,6 +58,10 @@ class _Group(click.Group):
                               standalone_mode=False, **extra)
         except click.exceptions.Exit as e:
             sys.exit(e.exit_code)
+        except click.exceptions.NoArgsIsHelpError as e:
+            # bare `insgps` (or a group without its command): the help, not an error
+            click.echo(e.ctx.get_help())
+            sys.exit(0)
         except click.ClickException as e:
             click.echo(f"insgps: error: {e.format_message()}", err=True)
             sys.exit(e.exit_code)
@@ -72,7 +76,9 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except InsgpsError as e:
-            click.echo(f"insgps: error: {e}", err=True)
+            from .errors import plain
+
+            click.echo(f"insgps: error: {plain(e)}", err=True)
             ctx.exit(e.exit_code)
         except KeyboardInterrupt:
             click.echo("insgps: interrupted", err=True)
@@ -431,7 +437,9 @@ class _EchoReport:
         self.progress_mode = progress_mode
 
     def warning(self, text):
-        click.echo(f"insgps: warning: {text}", err=True)
+        from .errors import plain
+
+        click.echo(f"insgps: warning: {plain(text)}", err=True)
 
     def config(self, toml_text):
         click.echo(toml_text, nl=False)

@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
-EXIT_USAGE = 2
-EXIT_DATA = 3
+import re
+
+EXIT_USAGE = 2      # a bad option, configuration, mapping or output path (the same in every command)
+EXIT_DATA = 3       # an input log that cannot be read or whose result would be meaningless
+
+_NUMPY_REPR = re.compile(r"np\.(?:float|int|uint|bool_?)\d*\(([^()]*)\)")
+
+
+def plain(text: str) -> str:
+    """A message with numpy scalar reprs (``np.float64(38.0)``, numpy >= 2) printed as plain numbers."""
+    return _NUMPY_REPR.sub(r"\1", str(text))
 
 
 class InsgpsError(Exception):

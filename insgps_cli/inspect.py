@@ -38,8 +38,64 @@ def inspect_log(path, accept=(), **reader_values) -> dict:
     from .cli import reader_kwargs
     from .io import read_log
 
-    log = read_log(path, **reader_kwargs(**reader_values))
+    from .errors import LogError
+
+    try:
+        log = read_log(path, **reader_kwargs(**reader_values))
+    except LogError as e:
+        # a well-formed MCAP that replay cannot use (no IMU channel, nothing decodable) is still
+        # described: its channels and what replay would need (exit 0); a damaged one is an error
+        report = mcap_without_log(path, e)
+        if report is None:
+            raise
+        return report
     return build_report(path, log, validate(log, path, accept))
+
+
+def mcap_without_log(path, error) -> dict | None:
+    """The report of an MCAP file the reader refused (``error``), from the file's own summary
+    (channels, schemas, message counts and times, by the mcap library); None when the file is not
+    a readable MCAP (then the reader's error stands)."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    try:
+        with open(p, "rb") as f:
+            if f.read(8) != b"\x89MCAP0\r\n":
+                return None
+            f.seek(0)
+            from mcap.reader import make_reader
+
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - not readable by the library either: the reader's error stands
+        return None
+    if summary is None:
+        return None
+    st = summary.statistics
+    counts = dict(st.channel_message_counts) if st is not None else {}
+    t0 = int(st.message_start_time) if st is not None and st.message_count else 0
+    span = ((int(st.message_end_time) - t0) / 1e9) if st is not None and st.message_count else None
+    streams = []
+    for cid, ch in sorted(summary.channels.items()):
+        sch = summary.schemas.get(ch.schema_id)
+        n = int(counts.get(cid, 0))
+        streams.append({"source": ch.topic, "schema": sch.name if sch is not None else None, "count": n,
+                        "rate_hz": (n - 1) / span if span and n > 1 else None, "t_first": None, "t_last": None,
+                        "gaps": None, "role": None, "frame": None, "units": None,
+                        "note": f"message encoding {ch.message_encoding or '-'}"})
+    msg = str(error)
+    need = ("replay needs an IMU: a sensor_msgs/msg/Imu channel (or --imu-topic naming one); GPS "
+            "(sensor_msgs/msg/NavSatFix or foxglove LocationFix) for every estimator but ins")
+    report = {
+        "insgps": __version__, "path": str(path), "format": "mcap",
+        "time": {"base": "unix" if t0 > 10 ** 17 else "relative", "t0_ns": t0, "t_first_s": 0.0,
+                 "t_last_s": span or 0.0, "duration_s": span or 0.0, "start_utc": None, "start_gpst": None,
+                 "gps_week": None, "gps_sow": None, "note": "message log times (the reader found no IMU)"},
+        "streams": streams, "streams_from": "file summary", "replay": None, "conversions": [],
+        "checks": {}, "warnings": [], "warning_codes": [], "errors": [msg], "error_codes": ["reader"],
+        "check_status": {}, "usable": False, "needs": need,
+    }
+    return _jsonable(report)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -293,9 +349,11 @@ def _wrapped(rows: list[list[str]], width: int = 100, indent: str = "  ") -> lis
 def _bullets(items: list[str], width: int = 100) -> list[str]:
     import textwrap
 
+    from .errors import plain
+
     out = []
     for it in items:
-        out += textwrap.wrap(it, width, initial_indent="  - ", subsequent_indent="    ")
+        out += textwrap.wrap(plain(it), width, initial_indent="  - ", subsequent_indent="    ")
     return out or ["  none"]
 
 
@@ -328,7 +386,8 @@ def render_text(r: dict) -> str:
     base = {"unix": "unix (UTC)", "gps": "gps (GPST since 1980-01-06)", "gps_sow": "gps_sow (GPS seconds of week)",
             "relative": "relative"}.get(t["base"], t["base"])
     kv = [["base", f"{base}, t0_ns = {t['t0_ns']}"],
-          ["span", f"{_num(t['t_first_s'])} .. {_num(t['t_last_s'])} s (IMU, {_num(t['duration_s'], '{:.1f}')} s)"]]
+          ["span", f"{_num(t['t_first_s'])} .. {_num(t['t_last_s'])} s ({'IMU' if r['replay'] is not None else 'messages'}, "
+                   f"{_num(t['duration_s'], '{:.1f}')} s)"]]
     if t.get("start_utc") or t.get("start_gpst"):
         s = " = ".join(x for x in (t.get("start_utc"), t.get("start_gpst")) if x)
         if t.get("gps_week") is not None:
@@ -342,6 +401,7 @@ def render_text(r: dict) -> str:
 
     lines.append("")
     lines.append("channels" + (" (from the reader)" if r["streams_from"] == "reader" else
+                               " (from the file's summary)" if r["streams_from"] == "file summary" else
                                " (the reader lists none: the canonical log's streams)"))
     rows = [["source", "schema", "count", "rate", "first [s]", "last [s]", "gaps", "role"]]
     for s in r["streams"]:
@@ -354,8 +414,12 @@ def render_text(r: dict) -> str:
     lines += notes
 
     lines.append("")
-    lines.append("replay uses (converted to NED / FRD, SI)")
     rp = r["replay"]
+    if rp is None:             # a file the reader could not make a log of (mcap_without_log)
+        lines.append("replay cannot use this file")
+        lines += _bullets([r.get("needs") or "", *r["errors"]])
+        return "\n".join(lines) + "\n"
+    lines.append("replay uses (converted to NED / FRD, SI)")
     vel_stream = next((s for s in r["streams"] if s.get("role") == "vel"), None)
 
     def frame_units(frame, units):

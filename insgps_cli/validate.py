@@ -44,8 +44,11 @@ Time base
 
 Rates and increments
     When a source gives both (gyro/accel and dtheta/dv), the increments are what the strapdown
-    integrates and the rates what the other checks judge: sum |dv| / sum |f dt| must be within
-    10 % of 1 and sum |dtheta| / sum |omega dt| within 30 % (57.3 says increments in degrees).
+    integrates and the rates what the other checks judge: over 1-s windows (sums, so that the
+    sampling noise of either averages out) the increments are fitted as r x rates x dt; when the
+    fit explains them (R^2 >= 0.9) r must be within 10 % of 1 for dv and 30 % for dtheta (57.3
+    says increments in degrees). Without rotation the gyro fit explains nothing and no conclusion
+    is drawn.
 
 GPS covariance
     A fix whose covariance is all zero has none (the configured sigma is used, warning; the
@@ -283,7 +286,7 @@ class ValidationError(LogError):
         self.finding = finding
         msg = finding.message
         if finding.code not in NOT_ACCEPTABLE:
-            msg += f" [check {finding.code}; if the data are right as they are: --accept {finding.code}]"
+            msg += f" [check {finding.code}; to run anyway: --accept {finding.code}]"
         super().__init__(path, finding.record, msg)
 
 
@@ -469,17 +472,17 @@ def _run_checks(log: Log, path) -> SanityReport:
     imu = log.imu
     n_imu = len(imu.t)
     req = ["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(imu, k) is not None]
-    rep.ran.update({"imu-nan", "imu-mostly-bad", "imu-too-short", "imu-unsorted", "imu-duplicates"})
+    rep.ran.update({"imu-nan", "imu-mostly-bad", "imu-too-short", "imu-unsorted", "imu-duplicates", "imu-impossible"})
     imu, nbad = _clean_stream(imu, req, "imu", lab["imu"], rep)
     if n_imu and nbad > 0.5 * n_imu:
         rep.findings.append(Finding("error", "imu", "imu-mostly-bad",
                                     f"{lab['imu']}: {nbad} of {n_imu} rows have NaN/Inf values; the IMU data is "
-                                    "unusable (check the columns/fields and units of the source)", "IMU"))
+                                    "unusable (check the columns/fields and units of the source)"))
         return rep
     imu = _drop_impossible_imu(imu, lab["imu"], rep)
     if len(imu.t) < 2:
         rep.findings.append(Finding("error", "imu", "imu-too-short",
-                                    f"{lab['imu']}: {len(imu.t)} usable samples; at least 2 are needed", "IMU"))
+                                    f"{lab['imu']}: {len(imu.t)} usable samples; at least 2 are needed"))
         return rep
 
     # ---- GPS range (on the rows as read, so that the row number is the reader's)
@@ -597,8 +600,8 @@ def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> Imu:
     if _fraction_error(nb, n):
         rep.findings.append(Finding("error", "imu", "imu-impossible",
                                     f"{label}: {ev}: more than {100 * IMPOSSIBLE_ERROR_FRACTION:g} % of the rows, a "
-                                    "wrong unit or a damaged file (check the units of the source; accepted, they are "
-                                    "dropped)", f"IMU row {k + 1}"))
+                                    "wrong unit or a damaged file (check the units of the source; they are "
+                                    "dropped with --accept imu-impossible)", f"IMU row {k + 1}"))
     else:
         rep.findings.append(Finding("warning", "imu", "imu-impossible", f"{label}: {ev}: dropped as damaged rows"))
     return _take(imu, ~bad)
@@ -631,7 +634,7 @@ def _drop_impossible_nav(obj, key: str, label: str, rep: SanityReport):
          f"first at row {k + 1}, {_fmt_t(obj.t[k])}"
     if _fraction_error(nb, n):
         rep.findings.append(Finding("error", key, f"{key}-impossible",
-                                    f"{label}: {ev}: a wrong unit or a damaged file (accepted, they are dropped)",
+                                    f"{label}: {ev}: a wrong unit or a damaged file (with --accept {key}-impossible they are dropped)",
                                     f"{key} row {k + 1}"))
     else:
         rep.findings.append(Finding("warning", key, f"{key}-impossible", f"{label}: {ev}: dropped as damaged rows"))
@@ -656,7 +659,7 @@ def _check_truth_quat(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
             "error", "truth", "truth-quat",
             f"{label}: {int(zero.sum())} of {n} rows have a zero quaternion (first at row {k + 1}, {_fmt_t(tr.t[k])}): "
             "no attitude, so the attitude errors and NEES would be undefined; fix the truth's qw, qx, qy, qz "
-            "columns (accepted, those rows are dropped)", f"truth row {k + 1}"))
+            "columns (with --accept truth-quat those rows are dropped)", f"truth row {k + 1}"))
         tr = _take(tr, ~zero)
         nq = nq[~zero]
         if not len(tr.t):
@@ -676,7 +679,7 @@ def _check_truth_quat(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
                 "error", "truth", "truth-quat",
                 f"{label}: quaternion norms vary from {float(nq.min()):.4g} to {float(nq.max()):.4g} ({int(off.sum())} "
                 f"of {len(nq)} rows not unit; first at row {k + 1}, {_fmt_t(tr.t[k])}): these columns do not hold a "
-                "unit quaternion (check the qw, qx, qy, qz order and content; accepted, they are normalised)",
+                "unit quaternion (check the qw, qx, qy, qz order and content; with --accept truth-quat they are normalised)",
                 f"truth row {k + 1}"))
         tr = dataclasses.replace(tr, quat=q[~zero] / nq[:, None] if zero.any() else q / nq[:, None])
     return tr
@@ -720,7 +723,7 @@ def _check_gps_cov_values(gps: Gps, label: str, rep: SanityReport) -> Gps:
                 f"{label}: {int(bad.sum())} of {len(c)} fixes have an invalid {what} covariance (first at fix {k + 1}, "
                 f"{_fmt_t(gps.t[k])}: {ev}, diagonal {', '.join(f'{float(x):.4g}' for x in dk)} m^2"
                 f"{'' if key == 'pos_cov' else '/s^2'}); check the covariance columns/fields and their units "
-                "(accepted, those fixes use the configured sigma)", f"GPS fix {k + 1}"))
+                "(with --accept gps-cov-invalid those fixes use the configured [gps] sigma)", f"GPS fix {k + 1}"))
             c[bad] = np.nan
         out[key] = c
     return dataclasses.replace(gps, **out) if out else gps
@@ -747,14 +750,13 @@ def _check_time_units(imu: Imu, gps: Gps | None, lab, rep: SanityReport) -> bool
                             f"time units and the {other} {min(span_i, span_g) if sign > 0 else max(span_i, span_g):.6g}"
                             f" (ratio {r if sign > 0 else 1 / r:.4g}, near 10^{p}): the {who} time looks like {unit} "
                             f"while the {other}'s is in seconds (declare the time unit, e.g. [imu.time] unit = "
-                            f"\"{unit}\" in a --mapping file, or convert)", "IMU"))
+                            f"\"{unit}\" in a --mapping file, or convert)"))
                         return sign < 0
     if step > IMU_STEP_MAX:
         rep.findings.append(Finding(
             "error", "imu", "imu-time-units",
             f"{lab['imu']}: median step {step:.4g} s ({1 / step:.3g} Hz): no IMU samples this slowly; the time is "
-            "probably in ms or another unit, not seconds (declare the time unit in a --mapping file, or convert)",
-            "IMU"))
+            "probably in ms or another unit, not seconds (declare the time unit in a --mapping file, or convert)"))
         return False
     return True
 
@@ -775,13 +777,23 @@ def _check_increments(imu: Imu, label: str, rep: SanityReport):
     med = float(np.median(dt))
     regular = (dt > 0) & (dt <= GAP_FACTOR * med)      # across a gap the rate x dt is no increment
     regular[0] = False
+    k = max(4, int(round(WINDOW_S / med))) if med > 0 else 4
+    nw = len(t) // k
+    if nw < 3:
+        return
     for name, inc, exp, tol in (("dv", imu.dv, ea, INCR_TOL_ACCEL), ("dtheta", imu.dtheta, eg, INCR_TOL_GYRO)):
-        si = float(np.linalg.norm(np.asarray(inc, float)[regular], axis=1).sum())
-        se = float(np.linalg.norm(exp[regular], axis=1).sum())
-        if not (se > 0 and si > 0):
+        # 1-s sums (the signal adds up, the sampling noise of rates and increments averages out),
+        # fit Y = r X over windows and axes; concluded only when the fit explains the increments
+        y = np.where(regular[:, None], np.asarray(inc, float), 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1).ravel()
+        x = np.where(regular[:, None], exp, 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1).ravel()
+        xx, yy = float(x @ x), float(y @ y)
+        if not (xx > 0 and yy > 0):
             continue
-        r = si / se
-        res[name] = r
+        r = float(x @ y) / xx
+        r2 = 1.0 - float((y - r * x) @ (y - r * x)) / yy
+        res[name] = {"ratio": r, "r2": r2}
+        if r2 < 0.9 or not r > 0:
+            continue
         if abs(math.log(r)) > math.log(1 + tol):
             hint = ""
             if name == "dtheta" and abs(r / R2D - 1) < 0.35:
@@ -794,10 +806,10 @@ def _check_increments(imu: Imu, label: str, rep: SanityReport):
             rep.findings.append(Finding(
                 "error", "imu", "imu-increments",
                 f"{label}: the {'angle' if name == 'dtheta' else 'velocity'} increments ({name}) are {r:.4g}x the "
-                f"{'gyro' if name == 'dtheta' else 'accelerometer'} rates x dt over the log (sum of |increment| "
-                f"against sum of |rate| x dt; they must agree within {100 * tol:g} %){hint or ': one of the two has the wrong unit or scale'}"
-                "; the strapdown integrates the increments (drop one of the two from the source, or fix its unit)",
-                "IMU"))
+                f"{'gyro' if name == 'dtheta' else 'accelerometer'} rates x dt (fit over {nw} windows of "
+                f"{k * med:.3g} s, R^2 {r2:.3f}; they must agree within {100 * tol:g} %)"
+                f"{hint or ': one of the two has the wrong unit or scale'}"
+                "; the strapdown integrates the increments (drop one of the two from the source, or fix its unit)"))
     rep.facts["increments_ratio"] = res
 
 
@@ -855,8 +867,7 @@ def _check_overlap(t, t_imu, key, label, rep, error):
                f"(offset {off:+.3f} s){hint}")
         if error:
             rep.findings.append(Finding("error", key, f"{key}-no-overlap",
-                                        msg + "; the GPS cannot aid this IMU (check the time bases, or --time)",
-                                        key.upper()))
+                                        msg + "; the GPS cannot aid this IMU (check the time bases, or --time)"))
         else:
             rep.findings.append(Finding("warning", key, f"{key}-no-overlap", msg + "; the stream is not used"))
         return
@@ -950,7 +961,7 @@ def _check_gps_truth(gps: Gps, truth: Truth | None, label: str, rep: SanityRepor
         rep.findings.append(Finding("error", "gps", "gps-latlon-swapped",
                                     f"{label}: the fixes are {d / 1000:.4g} km from the truth but {ds:.4g} m with "
                                     "latitude and longitude exchanged: the lat/lon columns are swapped (exchange them, e.g. in "
-                                    "the [gps.columns] of a --mapping file)", "GPS"))
+                                    "the [gps.columns] of a --mapping file)"))
     else:
         rep.findings.append(Finding("warning", "gps", "gps-truth-distance",
                                     f"{label}: the fixes are {d / 1000:.4g} km (median) from the truth trajectory: "
@@ -1002,18 +1013,18 @@ def _check_gps_vel_consistency(gps: Gps, label: str, rep: SanityReport):
             msg = ("the track's north follows the velocity's east and vice versa: latitude and longitude swapped, "
                    "or the velocity given in ENU order as NED")
             code = "gps-latlon-swapped"
-        rep.findings.append(Finding("error", "gps", code, f"{label}: {msg}", "GPS"))
+        rep.findings.append(Finding("error", "gps", code, f"{label}: {msg}"))
     elif 1 / 80 < ratio < 1 / 40:
         rep.findings.append(Finding("error", "gps", "gps-latlon-radians",
                                     f"{label}: the fixes move {1 / ratio:.3g}x slower than the GPS velocity says: "
                                     "latitude/longitude in radians read as degrees (declare [gps] units.lat/lon = "
-                                    "\"rad\" in a --mapping file, or convert)", "GPS"))
+                                    "\"rad\" in a --mapping file, or convert)"))
     else:
         rep.findings.append(Finding("error", "gps", "gps-vel-mismatch",
                                     f"{label}: the GPS velocity disagrees with the motion of the fixes (median "
                                     f"mismatch {100 * r0:.0f} % of the speed, speed ratio {ratio:.3g}): check the "
                                     "velocity frame (NED vs ENU) and units, or set [gps] use_velocity = false in "
-                                    "--config", "GPS"))
+                                    "--config"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1128,12 +1139,14 @@ def _check_gravity(imu: Imu, win: _Windows | None, lat, h, label: str, rep: Sani
         unit = "milli-g (or cm/s^2): declare it ([imu] units.accel = \"mg\" in a --mapping file) or convert"
     elif abs(ratio / 3.28084 - 1) < 0.1:
         unit = "ft/s^2: convert the accelerometer to m/s^2"
+    elif abs(ratio / 9.80665 - 1) < 0.15:
+        unit = ("9.81x too large: m/s^2 declared or converted as g (declare [imu] units.accel = \"m/s^2\" in the "
+                "--mapping file)")
     if unit is not None:
-        rep.findings.append(Finding("error", "imu", "accel-units", f"{base}: the accelerometer looks like {unit}", "IMU"))
+        rep.findings.append(Finding("error", "imu", "accel-units", f"{base}: the accelerometer looks like {unit}"))
     elif abs(ratio - 1) > tol:
         rep.findings.append(Finding("error" if abs(ratio - 1) > 2 * tol else "warning", "imu", "accel-gravity",
-                                    f"{base} ({100 * (ratio - 1):+.1f} %): check the accelerometer units and scale",
-                                    "IMU"))
+                                    f"{base} ({100 * (ratio - 1):+.1f} %): check the accelerometer units and scale"))
     # direction
     if np.isfinite(umean).all():
         if umean[2] > 0.7:
@@ -1142,7 +1155,7 @@ def _check_gravity(imu: Imu, win: _Windows | None, lat, h, label: str, rep: Sani
                                         "while a level FRD IMU at rest measures (0, 0, -g): the axes look like FLU/ENU "
                                         "(z up; use --imu-frame flu for MCAP, or [imu] frame = \"FLU\" in a --mapping file) or the "
                                         "accelerometer "
-                                        "sign is reversed", "IMU"))
+                                        "sign is reversed"))
         elif max(abs(umean[0]), abs(umean[1])) > 0.9:
             ax = "x" if abs(umean[0]) > abs(umean[1]) else "y"
             val = umean[0] if ax == "x" else umean[1]
@@ -1171,21 +1184,20 @@ def _check_gyro(imu: Imu, win: _Windows | None, vel_src, lat, label: str, rep: S
             return                           # rad/s and FRD confirmed by the turns
         if match["deg"]:
             rep.findings.append(Finding("error", "imu", "gyro-deg",
-                                        f"{base}: the gyro looks like deg/s, not rad/s: {GYRO_DEG_FIX}", "IMU"))
+                                        f"{base}: the gyro looks like deg/s, not rad/s: {GYRO_DEG_FIX}"))
             return
         if match["small"]:
             rep.findings.append(Finding("error", "imu", "gyro-scale",
                                         f"{base}: the rates are 57x too small: rad/s declared as deg/s? (declare "
-                                        "[imu] units.gyro = \"rad/s\" in the --mapping file)", "IMU"))
+                                        "[imu] units.gyro = \"rad/s\" in the --mapping file)"))
             return
         if match["sign"]:
             rep.findings.append(Finding("error", "imu", "gyro-sign",
                                         f"{base}: the gyro turns the wrong way: gyro and accelerometer axes in different "
-                                        "frames (one of them FLU?) or the gyro sign reversed", "IMU"))
+                                        "frames (one of them FLU?) or the gyro sign reversed"))
             return
         if not extra:
-            rep.findings.append(Finding("error", "imu", "gyro-scale", f"{base}: check the gyro units and scale",
-                                        "IMU"))
+            rep.findings.append(Finding("error", "imu", "gyro-scale", f"{base}: check the gyro units and scale"))
             return
     # --- 2. range
     wn = np.linalg.norm(gy, axis=1)
@@ -1194,7 +1206,7 @@ def _check_gyro(imu: Imu, win: _Windows | None, vel_src, lat, label: str, rep: S
         rep.findings.append(Finding("error", "imu", "gyro-deg",
                                     f"{label}: {nbig} gyro samples exceed {GYRO_FULL_SCALE:g} rad/s (2000 deg/s, beyond "
                                     f"the range of nearly every gyro; max {float(wn.max()):.4g}): the gyro looks like "
-                                    f"deg/s: {GYRO_DEG_FIX}", "IMU"))
+                                    f"deg/s: {GYRO_DEG_FIX}"))
         return
     if win is not None and len(win.w) >= 3:
         med = float(np.median(np.linalg.norm(win.w, axis=1)))
@@ -1202,8 +1214,7 @@ def _check_gyro(imu: Imu, win: _Windows | None, vel_src, lat, label: str, rep: S
         if med > 2 * math.pi:
             rep.findings.append(Finding("error", "imu", "gyro-deg",
                                         f"{label}: the median rate over {WINDOW_S:g}-s windows is {med:.3g} rad/s (more "
-                                        f"than a turn per second, sustained): the gyro looks like deg/s: {GYRO_DEG_FIX}",
-                                        "IMU"))
+                                        f"than a turn per second, sustained): the gyro looks like deg/s: {GYRO_DEG_FIX}"))
             return
     # --- 3. earth rate at rest
     st = _static_earth_rate(win, lat)

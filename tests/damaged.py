@@ -221,6 +221,28 @@ def case_kfgins(log, d, dtheta_scale=1.0, name="kfgins"):
     return folder
 
 
+def case_rosbag2(log, d, name, damage=None):
+    """A rosbag2 folder of 3 MCAP files (our writer), optionally with its second file removed or an
+    unlisted file added."""
+    from insgps_cli.io.rosbag2 import write_rosbag2
+
+    folder = write_rosbag2(log, d / name, 3, name=name, force=True)
+    if damage == "missing":
+        (folder / f"{name}_1.mcap").unlink()
+    elif damage == "extra":
+        shutil.copy(folder / f"{name}_0.mcap", folder / "stray.mcap")
+    return folder
+
+
+def export_of(insgps, base_dir, d):
+    """An ekf-closed export of the clean log (a score SOLUTION)."""
+    out = d / "export"
+    if not (out / "ekf-closed.csv").exists():
+        subprocess.run(insgps + ["replay", str(base_dir), "--no-recording", "-e", "ekf-closed", "--export", str(out),
+                                 "--force"], check=True, capture_output=True)
+    return out / "ekf-closed.csv"
+
+
 def victim(log, d, name):
     """A fresh copy of the log for a case that may overwrite its input."""
     return write(log, d / name)
@@ -297,6 +319,11 @@ def corpus(root: Path, insgps: list[str]) -> list[tuple[str, str, list[str]]]:
         ("missing file: inspect", "-", ["inspect", str(d / "nope.mcap")]),
         ("missing file: score", "-", ["score", str(d / "nope.csv"), "-r", str(d / "nope.mcap")]),
         ("bare insgps", "-", []),
+        ("rosbag2 split bag (3 files)", "rosbag2", rp + [str(case_rosbag2(log, d, "bag"))]),
+        ("rosbag2 bag with a file missing", "rosbag2", rp + [str(case_rosbag2(log, d, "bag_missing", "missing"))]),
+        ("rosbag2 bag with an extra file", "rosbag2", ["inspect", str(case_rosbag2(log, d, "bag_extra", "extra"))]),
+        ("score: reference reader's warnings", "mcap", ["score", str(export_of(insgps, base_dir, d)), "-r",
+                                                        str(case_mcap_lost_chunks(log, d))]),
     ]
     return out
 
@@ -306,12 +333,18 @@ def run(insgps: list[str], argv: list[str], cwd: Path, env=None) -> dict:
     err = [ln for ln in p.stderr.splitlines() if ln.strip()]
     first_err = next((ln for ln in err if "error:" in ln or "Traceback" in ln), "")
     warns = [ln for ln in err if "warning:" in ln]
-    hrms = None
+    hrms = nees = None
+    notes = [ln for ln in p.stdout.splitlines() if ln.startswith("note:")]
     for ln in p.stdout.splitlines():
         if "horizontal position RMS" in ln:
             hrms = ln.split("RMS")[1].split(",")[0].strip()
+        if "mean NEES" in ln:
+            nees = ln.split("mean NEES")[1].split("(")[0].strip()
+        if "IMU gaps longer" in ln:
+            warns = warns + [ln.strip()]
     tb = "Traceback" in p.stderr
-    return {"rc": p.returncode, "error": first_err, "warnings": warns, "h_rms": hrms, "traceback": tb,
+    return {"rc": p.returncode, "error": first_err, "warnings": warns, "h_rms": hrms, "nees": nees, "notes": notes,
+            "traceback": tb,
             "stdout_head": p.stdout.splitlines()[:1]}
 
 
@@ -342,8 +375,8 @@ def main():
         r.update({"class": cls, "kind": kind, "argv": argv})
         results.append(r)
         w = f"{len(r['warnings'])} warnings" + (f" (first: {r['warnings'][0][:160]})" if r["warnings"] else "")
-        print(f"[{cls} / {kind}] rc={r['rc']} hRMS={r['h_rms']} tb={r['traceback']}\n    {r['error'][:300]}\n    {w}",
-              flush=True)
+        print(f"[{cls} / {kind}] rc={r['rc']} hRMS={r['h_rms']} NEES={r['nees']} tb={r['traceback']}\n"
+              f"    {r['error'][:300]}\n    {w}" + "".join(f"\n    {x[:200]}" for x in r["notes"]), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1))
 

@@ -236,7 +236,7 @@ BAD = {
     "no-command-option": (None, ("--nosuch",), U, ("--nosuch",), []),
     "no-such-command": (None, ("nosuch",), U, ("nosuch",), []),
     # replay: logs
-    "replay-missing-log": (None, ("replay", "nosuch.mcap"), U, ("nosuch.mcap",), ["nosuch.rrd"]),
+    "replay-missing-log": (None, ("replay", "nosuch.mcap"), D, ("nosuch.mcap",), ["nosuch.rrd"]),   # as inspect, score
     "replay-not-mcap": (files(junk__mcap=bytes(range(256)) * 16), ("replay", "junk.mcap"), D, ("junk.mcap",),
                         ["junk.rrd"]),
     "replay-empty-mcap": (files(empty__mcap=b""), ("replay", "empty.mcap"), D, ("empty.mcap",), ["empty.rrd"]),
@@ -447,7 +447,7 @@ def test_console_entry_fast_exit_keeps_codes_and_output(tmp_path):
     p = run("--version")
     assert p.returncode == 0 and "insgps, version" in p.stdout
     p = run("replay", "missing.mcap")
-    assert p.returncode == 2 and p.stderr.startswith("insgps: error:") and "Traceback" not in p.stderr
+    assert p.returncode == 3 and p.stderr.startswith("insgps: error:") and "Traceback" not in p.stderr
     (tmp_path / "bad.mcap").write_bytes(b"not an mcap")
     p = run("replay", "bad.mcap", "-o", "bad.rrd")
     assert p.returncode == 3 and "bad.mcap" in p.stderr and not (tmp_path / "bad.rrd").exists()

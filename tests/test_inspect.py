@@ -99,20 +99,29 @@ def test_inspect_faulty_log_lists_errors_and_exits_0(tmp_path):
     r = run("inspect", folder, "--json")
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
-    assert rep["usable"] is False and rep["error_codes"] == ["gps-lat-range"]
-    assert "latitude 123 deg out of range" in rep["errors"][0]
-    assert {"imu-nan", "accel-units", "accel-z-up", "gps-no-cov"} <= set(rep["warning_codes"])
+    # confident diagnoses are errors (issue 16): units of g, z up, the latitude; the rest warnings
+    assert rep["usable"] is False and rep["error_codes"] == ["accel-units", "accel-z-up", "gps-lat-range"]
+    assert "latitude 123 deg out of range" in rep["errors"][2]
+    assert {"imu-nan", "gps-no-cov"} <= set(rep["warning_codes"])
+    assert rep["check_status"]["accel-units"] == "error" and rep["check_status"]["imu-nan"] == "warning"
+    assert rep["check_status"]["gps-jumps"] == "ok"
     t = rep["time"]
     assert t["base"] == "gps" and t["gps_week"] == 2314 and t["start_gpst"] == "2024-05-17 16:53:20.000 GPST"
     assert t["start_utc"] == "2024-05-17 16:53:02.000 UTC"           # GPST - UTC = 18 s in 2024
     r = run("inspect", folder)
     assert r.exit_code == 0
-    assert "errors (1): replay would stop here" in r.stdout and "units of g" in r.stdout
+    assert "errors (3): replay would stop here" in r.stdout and "units of g" in r.stdout
+    assert "accel-units (error)" in r.stdout
     assert "2024-05-17 16:53:02.000 UTC = 2024-05-17 16:53:20.000 GPST" in r.stdout
-    # replay stops at the same error, one line, exit 3
+    # replay stops at the first error, one line, exit 3; accepting the IMU checks reaches the GPS one
     r = run("replay", folder, "--no-recording", "-e", "ins")
     assert r.exit_code == 3
     lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"insgps: error: {folder}: IMU (imu.csv): mean |specific force|"), lines
+    assert "--accept accel-units]" in lines[0]
+    r = run("replay", folder, "--no-recording", "-e", "ins", "--accept", "accel-units", "--accept", "accel-z-up")
+    assert r.exit_code == 3
+    lines = [x for x in r.stderr.strip().splitlines() if "error:" in x]
     assert len(lines) == 1 and lines[0].startswith(f"insgps: error: {folder} (GPS fix 13, t = 12.000 s): GPS (gps.csv): "
                                                    "latitude 123 deg out of range"), lines
 

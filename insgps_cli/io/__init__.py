@@ -132,6 +132,20 @@ register_reader("mcap", _sniff_mcap, _read_mcap, ("imu_frame", "topics", "time")
 register_reader("csv", _sniff_csv, _read_csv)
 
 
+def _sniff_rosbag2(path: Path) -> bool:
+    from .rosbag2 import sniff
+    return sniff(path)
+
+
+def _read_rosbag2(path, **options):
+    from .rosbag2 import read
+    return read(path, **options)
+
+
+# a rosbag2 folder (metadata.yaml + NAME_k.mcap): one log of its MCAP files, read by the MCAP reader
+register_reader("rosbag2", _sniff_rosbag2, _read_rosbag2, ("imu_frame", "topics", "time"))
+
+
 def file_sha256(path) -> str:
     """SHA-256 of a log file, or of a log folder's files in name order (the recording's provenance)."""
     import hashlib

@@ -73,7 +73,7 @@ def _sow(path, sow, lines, what, rec="line"):
     bad = (sow < 0) | (sow > WEEK_S)
     if bad.any():
         raise LogError(path, f"{rec} {int(lines[int(np.flatnonzero(bad)[0])])}",
-                       f"column 1: {sow[bad][0]!r} is not GPS seconds of week (0 .. 604800)")
+                       f"column 1: {float(sow[bad][0])!r} is not GPS seconds of week (0 .. 604800)")
     sow, wraps = tc.unwrap_week(sow)
     keep, warnings = tc.check_time(path, sow, lines, what, rec)
     if wraps:

@@ -250,7 +250,7 @@ def check_time(path, t: np.ndarray, lines: np.ndarray, what: str, rec: str = "li
         if back.any():
             i = int(np.flatnonzero(back)[0]) + 1
             raise LogError(path, f"{rec} {int(lines[i])}",
-                           f"{what}: time goes backwards ({t[i - 1]!r} then {t[i]!r})")
+                           f"{what}: time goes backwards ({float(t[i - 1])!r} then {float(t[i])!r})")
         dup = d == 0
         if dup.any():
             keep[1:][dup] = False
