@@ -393,7 +393,7 @@ def test_rosbag2_replay_inspect_score_and_damage(bags, base):
     (sql / "metadata.yaml").write_text((sql / "metadata.yaml").read_text().replace("storage_identifier: mcap",
                                                                                    "storage_identifier: sqlite3"))
     export = d / "exp"
-    res = run_many([((*RP, "--summary-json", "b.json", "--export", export, bag), d),
+    res = run_many([((*RP, "--summary-json", "b.json", "--export", export, "--export-format", "csv", bag), d),
                     (("inspect", bag), d), ((*RP, miss), d), (("inspect", extra), d), (("inspect", order), d),
                     (("inspect", sql), d)])
     assert res[0][0] == 0, res[0][2]
@@ -414,7 +414,7 @@ def test_score_passes_on_the_reference_readers_warnings(base, tmp_path):
     root, log = base
     ref = D.case_mcap_lost_chunks(log, tmp_path)
     exp = tmp_path / "exp"
-    rc, _o, err = run(*RP, "--export", exp, root / "base", cwd=tmp_path)
+    rc, _o, err = run(*RP, "--export", exp, "--export-format", "csv", root / "base", cwd=tmp_path)
     assert rc == 0, err
     rc, out, err = run("score", exp / "ekf-closed.csv", "-r", ref, cwd=tmp_path)
     assert rc == 0, err
