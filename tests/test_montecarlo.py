@@ -238,6 +238,9 @@ def test_mistuned_gps_noise_is_caught(sigma_pos, expected, side):
     s, _ = _campaign(10, 60.0, {"gps": {"sigma_pos": list(sigma_pos), "use_receiver_covariance": False}})
     assert s["verdict"] == expected, s["verdict_reason"]
     assert s["nis"][f"fraction_{side}"] > 0.75
+    if expected == "optimistic":
+        # the single-run NEES test has the power to see a filter 3x too sure of its GPS (9 of 10 out)
+        assert s["nees_runs_inside_own_band"]["inside"] <= 3, s["nees_runs_inside_own_band"]
 
 
 def test_starting_exactly_at_the_truth_looks_conservative():
