@@ -133,6 +133,49 @@ def test_hold_is_worse_than_linear_with_1hz_gps(ideal):
     assert e_h[t >= 30].mean() > 1.0 > 0.05 > e_l[t >= 30].mean()
 
 
+@pytest.fixture(scope="module")
+def ideal_1khz():
+    return _log("ideal", 6.0, 1000.0)
+
+
+def _lyapunov_r1(log, variant=None):
+    """The observer with the r1 correction alone (gamma2 ~ 0, earth model "ned": the plant of SPEC §6.2
+    up to the known earth terms) from a large roll/pitch error; V = 1 - r1^T R~ r1 with R~ = R_hat^T R
+    from the generator's truth attitude, and SPEC §6.1(b)'s rate gamma1 |R~ r1 x r1|^2."""
+    from insgps_cli import rotation
+
+    cfg, init = _cfg(log, {"ogg": {"earth_model": "ned", "gamma2": 1e-9, "initial_attitude_error": [60.0, -40.0, 0.0]}})
+    r = run_ogg(log, cfg, init, "ogg", _variant=variant)
+    r1 = np.array(r.meta["mag_reference_ned"])
+    m, tr = metrics.truth_at(log.truth, r.t)
+    a = rotation.quat_to_dcm(r.quat[m]) @ np.swapaxes(rotation.quat_to_dcm(tr["quat"]), 1, 2) @ r1   # R~ r1
+    V = 1.0 - a @ r1
+    rate = cfg.ogg.gamma1 * np.sum(np.cross(a, r1) ** 2, axis=1)
+    return r.t[m], V, rate
+
+
+def test_r1_correction_decreases_its_lyapunov_function(ideal_1khz):
+    """SPEC §6.1(b): for the r1 term alone V = 1 - r1^T R~ r1 decreases at the rate gamma1 |R~ r1 x r1|^2,
+    judged against the generator's truth (not against our own numbers): at every step, and at that rate
+    (trapezoid of the rate over each step; the explicit step of §6.6 is first order, 0.5 % at 1 kHz)."""
+    t, V, rate = _lyapunov_r1(ideal_1khz)
+    assert V[0] > 0.4                                   # a large error in the direction r1 sees
+    assert np.diff(V).max() <= 1e-12                    # never increases
+    assert V[t.searchsorted(2.0)] < 1e-9
+    dV = np.diff(V) / np.diff(t)
+    mid = 0.5 * (rate[1:] + rate[:-1])
+    big = mid > 1e-3 * mid.max()
+    assert big.sum() > 100
+    np.testing.assert_allclose(-dV[big], mid[big], rtol=0.02)
+    # the wrong sign of sigma (SPEC §6.1(c)) makes the same function grow at the same rate
+    t, V, rate = _lyapunov_r1(ideal_1khz, "flipped_sigma")
+    dV = np.diff(V) / np.diff(t)
+    mid = 0.5 * (rate[1:] + rate[:-1])
+    big = mid > 1e-3 * mid.max()
+    np.testing.assert_allclose(dV[big], mid[big], rtol=0.02)
+    assert V[-1] > 1.99                                 # driven to the 180 deg error
+
+
 def test_wrong_sign_or_printed_k1_vhat_diverges():
     """SPEC §6.1(c): flipping σ or keeping [T]'s printed k1 v̂ makes the observer diverge (to 180° and
     ~124°); the corrected one converges on the same data."""

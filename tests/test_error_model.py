@@ -1,0 +1,252 @@
+"""The error-state model against independent references (SPEC §5.1-5.5): F and H by finite
+differences of the nonlinear model written here from SPEC §3.2 / §5.1 / §5.4 (the continuous NED
+equations, the exact error definitions, the exact antenna position via ECEF), the lever arm and the
+open loop judged against the generator's truth. Nothing here compares with goldens or with a
+second copy of the kernels."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from insgps_cli import config, earth, metrics, rotation
+from insgps_cli.estimators.ekf import run_filter
+from insgps_cli.estimators.error_model import gps_innovation, system_matrix
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate, physical_tuning
+from insgps_cli.sim.trajectory import scenario
+
+W = earth.OMEGA_IE
+
+
+# --- the nonlinear model, from SPEC §3.2 and §5.1 (numpy, no kernel code) ----------------------------
+def _xdot(x, f_b, w_b):
+    """Time derivative of the navigation state x = (lat, lon, h, v (3,), C (3, 3)) (SPEC §3.2)."""
+    lat, lon, h, v, C = x
+    rm, rn = earth.radii(lat)
+    w_ie = np.array([W * np.cos(lat), 0.0, -W * np.sin(lat)])
+    w_en = np.array([v[1] / (rn + h), -v[0] / (rm + h), -v[1] * np.tan(lat) / (rn + h)])
+    g = np.array([0.0, 0.0, float(earth.gravity(lat, h))])
+    vdot = C @ f_b - np.cross(2.0 * w_ie + w_en, v) + g
+    cdot = C @ rotation.skew(w_b) - rotation.skew(w_ie + w_en) @ C
+    return (v[0] / (rm + h), v[1] / ((rn + h) * np.cos(lat)), -v[2], vdot, cdot)
+
+
+def _advance(x, xd, tau):
+    return tuple(a + tau * b for a, b in zip(x, xd))
+
+
+def _error(xh, x):
+    """The 9 navigation error states of SPEC §5.1: estimate minus truth, D_R at the truth, phi-angle."""
+    lat, lon, h, v, C = x
+    lath, lonh, hh, vh, Ch = xh
+    rm, rn = earth.radii(lat)
+    dr = [(rm + h) * (lath - lat), (rn + h) * np.cos(lat) * (lonh - lon), -(hh - h)]
+    # phi = -Log(C_hat C^T); C_hat, C off SO(3) by O(tau^2) only (central differences cancel it)
+    u, _, vt = np.linalg.svd(Ch @ C.T)
+    phi = -rotation.dcm_to_rotvec(u @ vt)
+    return np.concatenate([dr, vh - v, phi])
+
+
+def _perturbed(x, dx):
+    """The estimate whose error (SPEC §5.1) against truth x is dx[:9]."""
+    lat, lon, h, v, C = x
+    rm, rn = earth.radii(lat)
+    return (lat + dx[0] / (rm + h), lon + dx[1] / ((rn + h) * np.cos(lat)), h - dx[2], v + dx[3:6],
+            rotation.rotvec_to_dcm(-dx[6:9]) @ C)
+
+
+def _error_rate(x, f_b, w_b, dx, tau):
+    """d/dt of the 9 navigation errors for the truth x and the estimate with error dx (15,), the estimate
+    driven by the IMU outputs with the residual biases f + db_a, w + db_g (SPEC §5.1), by a central
+    difference in time."""
+    xh = _perturbed(x, dx)
+    xd, xhd = _xdot(x, f_b, w_b), _xdot(xh, f_b + dx[9:12], w_b + dx[12:15])
+    return (_error(_advance(xh, xhd, tau), _advance(x, xd, tau))
+            - _error(_advance(xh, xhd, -tau), _advance(x, xd, -tau))) / (2.0 * tau)
+
+
+# perturbation per state (position, velocity, attitude, biases) for the central differences
+STEP = np.array([100.0] * 3 + [0.1] * 3 + [1e-5] * 3 + [1e-3] * 3 + [1e-6] * 3)
+
+
+def _f_numeric(x, f_b, w_b, tau=1e-2):
+    F = np.zeros((9, 15))
+    for j in range(15):
+        d = np.zeros(15)
+        d[j] = STEP[j]
+        F[:, j] = (_error_rate(x, f_b, w_b, d, tau) - _error_rate(x, f_b, w_b, -d, tau)) / (2.0 * STEP[j])
+    return F
+
+
+def _random_state(rng):
+    lat = rng.uniform(-1.3, 1.3)
+    v = rng.standard_normal(3) * np.array([150.0, 150.0, 10.0])
+    C = rotation.rotvec_to_dcm(rng.uniform(-2.0, 2.0, 3))
+    return (lat, rng.uniform(-3, 3), rng.uniform(0.0, 12_000.0), v, C)
+
+
+def _f_kernel(x, f_b, tau_a=np.inf, tau_g=np.inf):
+    lat, _, h, v, C = x
+    return system_matrix(lat, h, v[0], v[1], v[2], C, C @ f_b, np.full(3, tau_a), np.full(3, tau_g))
+
+
+# tolerances: 1e-4 of the largest entry of the entry's 3x3 block (the blocks F_rr .. F_phi,bg have
+# their own units and scales; the smallest entries of a block are where the SPEC's first-order
+# approximations live, e.g. F_rr neglects dR/dlat: ~2e-4 of -v_D/R_M itself), and the approximations
+# SPEC §5.2 documents (found by the same check there)
+ATOL = np.full((9, 15), 1e-13)
+ATOL[3, 0] = ATOL[4, 0] = 1e-10       # F_vr(1,1), F_vr(2,1): dR_N/dlat neglected in w_en (<= 2e-11 s^-2)
+ATOL[5, 0] = 3e-8                     # F_vr(3,1): the latitude gradient of gravity omitted (~8e-9 s^-2)
+RTOL = np.full((9, 15), 1e-4)
+RTOL[5, 2] = 1e-2                     # F_vr(3,3): the KF-GINS form 2 gamma / (sqrt(R_M R_N) + h), 0.35 %
+
+
+def _block_scale(F):
+    """Per entry, max |F| over its 3x3 block."""
+    b = np.abs(F).reshape(F.shape[0] // 3, 3, F.shape[1] // 3, 3).max(axis=(1, 3))
+    return np.repeat(np.repeat(b, 3, axis=0), 3, axis=1)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_f_equals_finite_differences_of_the_nonlinear_error_dynamics(seed):
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    f_b = rng.standard_normal(3) * 3.0 + x[4].T @ np.array([0.0, 0.0, -9.8])
+    w_b = rng.standard_normal(3) * 0.05
+    Fn = _f_numeric(x, f_b, w_b)
+    Fk = _f_kernel(x, f_b)
+    err = np.abs(Fk[:9] - Fn)
+    bad = err > ATOL + RTOL * np.maximum(np.abs(Fn), _block_scale(Fn))
+    assert not bad.any(), "F entries off: " + ", ".join(
+        f"[{i},{j}] kernel {Fk[i, j]:.6e} numeric {Fn[i, j]:.6e}" for i, j in zip(*np.nonzero(bad)))
+    # the pattern is used: every structural entry of F_rr..F_phi,bg that the numbers make non-zero is there
+    assert (np.abs(Fn) > 1e-9).sum() >= 50
+
+
+def test_f_bias_rows_are_the_gauss_markov_model():
+    rng = np.random.default_rng(3)
+    x = _random_state(rng)
+    F = _f_kernel(x, np.array([0.1, 0.2, -9.7]), tau_a=300.0, tau_g=np.inf)
+    np.testing.assert_array_equal(F[9:12], np.hstack([np.zeros((3, 9)), -np.eye(3) / 300.0, np.zeros((3, 3))]))
+    np.testing.assert_array_equal(F[12:15], 0.0)
+
+
+# --- H: the measurement z = INS - GPS of SPEC §5.4 with the exact antenna position --------------------
+def _antenna(x, w_b, lever):
+    """Antenna (lat, lon, h) exactly (via ECEF) and its NED velocity for the state x."""
+    lat, lon, h, v, C = x
+    rm, rn = earth.radii(lat)
+    w_in = np.array([W * np.cos(lat) + v[1] / (rn + h), -v[0] / (rm + h), -W * np.sin(lat) - v[1] * np.tan(lat) / (rn + h)])
+    la, lo, ha = earth.local_ned_to_geodetic(C @ lever, lat, lon, h)
+    return (float(la), float(lo), float(ha)), v + C @ np.cross(w_b, lever) - np.cross(w_in, C @ lever)
+
+
+def _z_exact(xh, x, w_b, w_bh, lever):
+    """INS - GPS in NED metres at the estimate's antenna (noise-free GPS at the true antenna)."""
+    (la, lo, ha), va = _antenna(x, w_b, lever)
+    (lah, loh, hah), vah = _antenna(xh, w_bh, lever)
+    zr = earth.geodetic_to_local_ned(lah, loh, hah, la, lo, ha)
+    return np.concatenate([zr, vah - va])
+
+
+def _nav(x):
+    lat, lon, h, v, C = x
+    return np.array([lat, lon, h, *v, *rotation.dcm_to_quat(C)])
+
+
+# H's steps relative to F's: position 1 m, attitude 1e-3 rad (the exact antenna positions go through
+# ECEF, whose rounding, ~1e-9 m, would be 5e-5 of a 1e-5 rad rotation of a 2 m lever arm)
+H_STEP = np.array([1e-2] * 3 + [1.0] * 3 + [100.0] * 3 + [1.0] * 6)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_h_equals_finite_differences_of_the_measurement(seed):
+    rng = np.random.default_rng(100 + seed)
+    x = _random_state(rng)
+    lever = rng.uniform(-2.0, 2.0, 3)
+    w_b = rng.standard_normal(3) * 0.3
+    (la, lo, ha), va = _antenna(x, w_b, lever)
+    z0, Hk = gps_innovation(_nav(x), w_b, lever, la, lo, ha, va)
+    np.testing.assert_allclose(z0, 0.0, atol=1e-6)           # at the truth the innovation vanishes
+    Hn = np.zeros((6, 15))
+    for j in range(15):
+        d = np.zeros(15)
+        d[j] = STEP[j] * H_STEP[j]
+        zp = _z_exact(_perturbed(x, d), x, w_b, w_b + d[12:15], lever)
+        zm = _z_exact(_perturbed(x, -d), x, w_b, w_b - d[12:15], lever)
+        Hn[:, j] = (zp - zm) / (2.0 * d[j])
+    np.testing.assert_allclose(Hk, Hn, rtol=1e-5, atol=3e-6)
+    # and the kernel's own innovation at a perturbed estimate is the exact one to first order
+    d = np.concatenate([[0.3, -0.2, 0.1], [0.02, -0.01, 0.03], [1e-4, -2e-4, 3e-4], np.zeros(6)])
+    xh = _perturbed(x, d)
+    zk, _ = gps_innovation(_nav(xh), w_b, lever, la, lo, ha, va)
+    np.testing.assert_allclose(zk, _z_exact(xh, x, w_b, w_b, lever), rtol=0, atol=2e-6)
+
+
+# --- runs against the generator's truth --------------------------------------------------------------
+def _log(lever=(0.0, 0.0, 0.0), duration=240.0, preset="tactical", seed=11, scen="figure8"):
+    gps = dataclasses.replace(gnss.get_gps_preset("realistic"), lever_arm=tuple(lever))
+    return generate(scenario(scen, duration=duration), imu_rate=100.0, imu_spec=sensors.get_preset(preset),
+                    preset_name=preset, gps_spec=gps, gps_preset="", mag_spec=None, seed=seed)
+
+
+def _cfg(log, lever):
+    doc, _ = config.resolve(None, {}, None, physical_tuning(log.meta, log.imu))
+    return dataclasses.replace(config.to_si(doc), lever_arm=np.asarray(lever, dtype=float))
+
+
+LEVER = np.array([1.2, -0.7, -1.5])
+
+
+@pytest.fixture(scope="module")
+def lever_log():
+    return _log(lever=LEVER)
+
+
+def _errors(log, cfg, mode):
+    res = run_filter(log, cfg, initial_state(log, cfg, None), mode, "x")
+    es = metrics.error_series(res, log.truth)
+    return res, es
+
+
+def test_lever_arm_against_truth(lever_log):
+    """The generator puts the antenna at a lever arm: with it the IMU position is consistent with truth
+    (errors explained by their sigma), without it the position carries the lever arm: in height by the
+    lever arm's down component in the true attitude (the figure-8's heading averages the horizontal
+    part only partly out)."""
+    res, es = _errors(lever_log, _cfg(lever_log, LEVER), "closed")
+    half = es.t >= es.t[0] + 60.0
+    for e, s in ((es.pos[half], es.sigma_pos[half]), (es.vel[half], es.sigma_vel[half])):
+        r = np.sqrt(np.mean((e / s) ** 2, axis=0))
+        assert np.all(r < 2.0), r
+    _, es0 = _errors(lever_log, _cfg(lever_log, np.zeros(3)), "closed")
+    hor = np.sqrt(np.mean(es.pos[half, 0] ** 2 + es.pos[half, 1] ** 2))
+    hor0 = np.sqrt(np.mean(es0.pos[half, 0] ** 2 + es0.pos[half, 1] ** 2))
+    assert hor0 > 1.5 * hor
+    assert np.max(np.sqrt(np.mean((es0.pos[half] / es0.sigma_pos[half]) ** 2, axis=0))) > 2.0
+    # the down error without the lever arm: the antenna's height offset (C_b^n l)_D from truth
+    m, tr = metrics.truth_at(lever_log.truth, es.t[half])
+    cl_down = np.mean((rotation.quat_to_dcm(tr["quat"]) @ LEVER)[:, 2])
+    assert cl_down == pytest.approx(-1.5, abs=0.1)                       # nearly level
+    shift = np.mean(es0.pos[half, 2]) - np.mean(es.pos[half, 2])
+    assert shift == pytest.approx(cl_down, abs=0.3), (shift, cl_down)
+
+
+def test_open_loop_is_consistent_against_truth():
+    """Open loop on a tactical IMU (small biases, SPEC §5.5): the corrected output's error against
+    truth is explained by P: mean NEES at the update epochs inside a two-sided band around 15."""
+    log = _log(duration=300.0, scen="circle", seed=4)
+    cfg = _cfg(log, np.zeros(3))
+    res, es = _errors(log, cfg, "open")
+    nees = es.nees[es.nees_t > es.t[0] + 30.0]
+    assert len(nees) > 200
+    assert 15.0 / 3.0 < np.mean(nees) < 15.0 * 2.0
+    assert np.mean(nees < metrics.chi2_band(15, 1, 0.99)[1]) > 0.8
+    # position and velocity errors against their sigmas
+    for e, s in ((es.pos, es.sigma_pos), (es.vel, es.sigma_vel)):
+        r = np.sqrt(np.mean((e / s) ** 2, axis=0))
+        assert np.all((r > 0.3) & (r < 2.0)), r
