@@ -563,7 +563,8 @@ def _print_summary(summaries):
                 click.echo(f"   standstill detector: still at {a['epochs']} IMU epochs ({100 * a['fraction']:.1f} %)")
                 continue
             mn = a.get("mean_nis")
-            click.echo(f"   aiding {src}: {a['accepted']} updates used, {a['rejected']} rejected by the χ² gate, of "
+            re = f" ({a['reanchors']} of them re-anchoring velocity and attitude after gate refusals)" if a.get("reanchors") else ""
+            click.echo(f"   aiding {src}: {a['accepted']} updates used{re}, {a['rejected']} rejected by the χ² gate, of "
                        f"{a['updates']}; mean NIS {'-' if mn is None else f'{mn:.2f}'} (dof {a['dof']})"
                        + (f"; scale factor {100 * a['scale_factor']:+.3f} % (σ {100 * a['scale_factor_sigma']:.3f} %)"
                           if "scale_factor" in a else ""))

@@ -110,3 +110,31 @@ def test_recording_has_every_aiding_source(car, tmp_path):
     np.testing.assert_allclose(vals[:, 1], 3 * np.sqrt(rec["s"][:, 0]))
     t_ns, still = series["/aiding/ekf/still"]
     assert set(np.unique(still[:, 0])) == {0.0, 1.0}
+
+
+def test_zupt_gives_way_when_the_velocity_drifted_beyond_p(car, monkeypatch):
+    """Parked, no GNSS for the first 30 s, the initial velocity 0.5 m/s off with a sigma of 1 mm/s:
+    the first ZUPTs put the error into the tilt, the velocity then drifts beyond P and the gate
+    refuses the ZUPTs; after ZUPT_REANCHOR_AFTER refusals the velocity and attitude covariance give
+    way and the standstill holds. Without that the velocity runs away (measured 4.1 m/s at 10 s)."""
+    from insgps_cli.aiding import runner
+
+    log, cut, win, doc = car
+    parked, _ = remove_gps(log, [(0.0, 30.0)])
+    d = {k: dict(v) for k, v in doc.items()}
+    d["aiding"]["sources"] = "zupt"
+    cfg = C.to_si(d)
+    init = initial_state(parked, cfg, "truth")
+    init.vel = np.asarray(init.vel, float) + np.array([0.5, 0.0, 0.0])
+    init.sigma = np.asarray(init.sigma, float).copy()
+    init.sigma[3:6] = 0.001
+
+    def run():
+        res = run_filter(parked, cfg, init, "closed", "ekf")
+        return res, np.abs(res.vel[np.searchsorted(res.t, 10.0)]).max(), res.meta["aiding"]["summary"]["zupt"]
+
+    res, err, s = run()
+    assert s["reanchors"] >= 1 and err < 0.01, (err, s)
+    monkeypatch.setattr(runner, "ZUPT_REANCHOR_AFTER", 1 << 40)
+    _, err_never, s_never = run()
+    assert s_never["reanchors"] == 0 and err_never > 1.0, (err_never, s_never)

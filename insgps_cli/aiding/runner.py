@@ -21,6 +21,10 @@ from .. import earth, rotation
 from .base import NavPoint
 from .update import gate_threshold, kalman_update
 
+#: consecutive gate-refused ZUPTs of one standstill after which the velocity covariance gives way
+ZUPT_REANCHOR_AFTER = 5
+
+
 class _Records:
     def __init__(self, name, components):
         self.name, self.components = name, components
@@ -66,6 +70,7 @@ class Schedule:
                 odo_speed_max=acfg.still_odometer_speed)
             self.still, self.gyro_mean = still[k0:k0 + n], gmean[k0:k0 + n]
             step = max(int(round(1.0 / (acfg.zupt_rate * dt))), 1)
+            self._zupt_step, self._zupt_rej, self._zupt_last, self.zupt_reanchors = step, 0, -(1 << 40), 0
             grid = np.zeros(n, dtype=bool)
             grid[step::step] = True
             for name in ("zupt", "zaru"):
@@ -180,14 +185,41 @@ class Schedule:
             if not self.feedback:
                 z = z + H @ dx
             nu, sd, nis, ok = kalman_update(P, dx, z, H, R, self.gate[name])
+            if name == "zupt":
+                nu, sd, ok = self._zupt_reanchor(k, P, dx, z, H, R, nu, sd, nis, ok)
             self.rec[name].add(tk, nu, sd, nis, ok)
             if extra is not None:
                 self.scale_hist.append((tk, extra[0], extra[1]))
             if ok and self.feedback:
                 self.reset(s, ba, bg, dx)
 
+    def _zupt_reanchor(self, k, P, dx, z, H, R, nu, sd, nis, ok):
+        """ZUPTs refused by the gate through ZUPT_REANCHOR_AFTER consecutive updates of one standstill:
+        the vehicle stands (the detector says so for that long) and the INS velocity drifted beyond
+        what P allows (after an outage): the velocity and attitude rows and columns of P are scaled
+        by sqrt(NIS / 3) (a congruence: P stays positive definite, its correlations kept) and the
+        update applied, as the GNSS gate recovery does (ekf gate_reset_after). A false detection on a
+        moving vehicle does not last that long."""
+        step = self._zupt_step
+        if ok or not np.isfinite(nis):
+            self._zupt_rej = 0
+        else:
+            self._zupt_rej = self._zupt_rej + 1 if k - self._zupt_last <= step else 1
+        self._zupt_last = k
+        if ok or self._zupt_rej < ZUPT_REANCHOR_AFTER:
+            return nu, sd, ok
+        d = np.ones(P.shape[0])
+        d[3:9] = math.sqrt(nis / 3.0)           # velocity and attitude: a tilt error drives the drift
+        P *= d[:, None] * d[None, :]
+        nu, sd, _, ok = kalman_update(P, dx, z, H, R, np.inf)
+        self._zupt_rej = 0
+        self.zupt_reanchors += 1
+        return nu, sd, ok
+
     def records(self) -> dict:
         out = {name: r.arrays() for name, r in self.rec.items()}
+        if "zupt" in out:
+            out["zupt"]["reanchors"] = self.zupt_reanchors
         if "odometer" in out and self.scale_hist:
             h = np.array(self.scale_hist)
             out["odometer"]["scale"] = {"t": h[:, 0], "value": h[:, 1], "sigma": h[:, 2]}
@@ -203,6 +235,8 @@ def summary(records: dict, still=None, t=None) -> dict:
         nis = r["nis"][ok & np.isfinite(r["nis"])]
         e = {"updates": int(len(r["t"])), "accepted": int(ok.sum()), "rejected": int((~ok).sum()), "dof": int(r["dof"]),
              "mean_nis": float(nis.mean()) if len(nis) else None}
+        if "reanchors" in r:
+            e["reanchors"] = int(r["reanchors"])
         if "scale" in r:
             e["scale_factor"] = float(r["scale"]["value"][-1])
             e["scale_factor_sigma"] = float(r["scale"]["sigma"][-1])

@@ -53,6 +53,9 @@ def detect(t, gyro, accel, *, window: float, accel_std: float, gyro_rate: float,
     if odo_t is not None and odo_speed is not None and len(odo_t):
         still &= _slow_over(t, np.asarray(odo_t, dtype=float), np.asarray(odo_speed, dtype=float), odo_speed_max,
                             0.5 * window)
+    # eroded by half a window: an epoch is still only when every epoch of its window is (the window
+    # statistics blur a start or a stop over +-half a window)
+    still = _window_mean(still.astype(float), half) > 1.0 - 1e-9
     return still, gm
 
 
