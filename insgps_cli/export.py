@@ -317,3 +317,82 @@ def export_result(res, log, export_dir, export_format: str = "csv", force: bool 
         for fmt in geo:
             out.append(write_geo(res, log, d, fmt, force=force))
     return out
+
+
+class SolutionWriter:
+    """One estimator's solution written chunk by chunk (the streaming replay): DIR/NAME.csv and/or
+    .parquet, each in a temporary file renamed by :meth:`close` (removed by :meth:`abort`). The
+    Parquet file gets one row group per chunk; the CSV the same text as :func:`export_result`.
+    ``log`` is anything with the log's ``t0_ns``, ``time_base`` and ``meta`` (a Log or a LogInfo)."""
+
+    def __init__(self, export_dir, name: str, export_format: str, log, force: bool = False):
+        import contextlib
+
+        self.dir, self.name, self.format, self.log, self.force = Path(export_dir), name, export_format, log, force
+        self.stack = contextlib.ExitStack()
+        self.paths: list[Path] = []
+        self.csv = self.parquet = None
+        self.opened = False
+
+    def _open(self, res, cols):
+        from .io.atomic import atomic_output
+
+        md = header_meta(res, self.log)
+        for ext in EXTENSIONS[self.format]:
+            p = self.dir / f"{self.name}{ext}"
+            tmp = self.stack.enter_context(atomic_output(p, force=self.force))
+            self.paths.append(p)
+            if ext == ".csv":
+                f = self.stack.enter_context(open(tmp, "wb"))
+                f.write(("\n".join(header_lines(md)) + "\n").encode("utf-8"))
+                f.write((",".join(["time", *cols]) + "\n").encode("utf-8"))
+                self.csv = f
+            else:
+                _check_pyarrow("a Parquet export")
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+
+                schema = pa.schema([("time", pa.float64())] + [(k, pa.float64()) for k in cols],
+                                   metadata={PARQUET_META_KEY: json.dumps(md, sort_keys=True).encode("utf-8")})
+                # no dictionary pages, LZ4 (see write_parquet_file)
+                self.parquet = self.stack.enter_context(pq.ParquetWriter(str(tmp), schema, compression="lz4",
+                                                                         use_dictionary=False))
+        self.opened = True
+
+    def write(self, res) -> None:
+        """The chunk's epochs (a Result with its sigma and cov_att)."""
+        if res is None or not len(res.t):
+            return
+        ns, cols = solution_columns(res, self.log)
+        if not self.opened:
+            self._open(res, cols)
+        if self.csv is not None:
+            try:
+                import pyarrow as pa
+                import pyarrow.csv as pacsv
+            except ImportError:
+                body = _csv_bytes_numpy(["time", *cols], ns_to_decimal(ns), cols)
+                self.csv.write(body.split("\n", 1)[1].encode("utf-8"))
+            else:
+                table = pa.table({"time": _ns_to_decimal_arrow(ns),
+                                  **{k: pa.array(v, pa.float64()) for k, v in cols.items()}})
+                pacsv.write_csv(table, self.csv, pacsv.WriteOptions(include_header=False, quoting_style="none"))
+        if self.parquet is not None:
+            import pyarrow as pa
+
+            self.parquet.write_table(pa.table({"time": pa.array(ns_to_seconds(ns), pa.float64()),
+                                               **{k: pa.array(v, pa.float64()) for k, v in cols.items()}}))
+
+    def close(self) -> list[Path]:
+        """Finish and rename the files; returns their paths."""
+        self.stack.close()
+        return self.paths
+
+    def abort(self) -> None:
+        """Remove the temporary files (an error stopped the run)."""
+        try:
+            raise RuntimeError("export aborted")
+        except RuntimeError:
+            import sys
+
+            self.stack.__exit__(*sys.exc_info())

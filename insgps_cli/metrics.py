@@ -336,14 +336,16 @@ def antenna_position(res: Result, t, lever_arm):
 
 
 def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: ErrorSeries | None = None,
-                 lever_arm=None):
+                 lever_arm=None, t_end=None):
     """Drift in each outage window (:func:`window_drift`) and the KF-GINS Table 2 statistic over them
     (:func:`kfgins_table2`). With an error series against truth (``es``) the errors are those at the
     estimator's epochs, attitude included; else the solution is interpolated to the reference
     points (the held-back fixes) inside each window, position only, at the point those fixes
-    measure: the antenna, ``lever_arm`` (F, R, D) from the IMU (:func:`antenna_position`)."""
+    measure: the antenna, ``lever_arm`` (F, R, D) from the IMU (:func:`antenna_position`). ``t_end``:
+    the end of the solution (default the last epoch of ``res``; a window reaching it is cut short)."""
+    t_end = float(res.t[-1]) if t_end is None else float(t_end)
     if es is not None:
-        rows = window_drift(es.t, es.pos, windows, es.att, t_end=float(res.t[-1]))
+        rows = window_drift(es.t, es.pos, windows, es.att, t_end=t_end)
     else:
         ref_t = np.asarray(ref_t, dtype=float)
         inside = (ref_t >= res.t[0]) & (ref_t <= res.t[-1])
@@ -351,7 +353,7 @@ def outage_drift(res: Result, windows, ref_t, ref_lat, ref_lon, ref_h, es: Error
         lat, lon, h = antenna_position(res, tt, np.zeros(3) if lever_arm is None else lever_arm)
         e = position_error_ned(lat, lon, h, np.asarray(ref_lat)[inside], np.asarray(ref_lon)[inside],
                                np.asarray(ref_h)[inside])
-        rows = window_drift(tt, e, windows, t_end=float(res.t[-1]))
+        rows = window_drift(tt, e, windows, t_end=t_end)
     return {"windows": rows, "kfgins_table2": kfgins_table2(rows)}
 
 
@@ -367,48 +369,11 @@ def _stats(x):
 
 
 def _moments(acc) -> dict:
-    """{"rms", "max"} from a row (sum of squares, max |x|, count) of the compiled reductions."""
+    """{"rms", "max"} from a row (sum of squares, max |x|, count) of the reductions."""
     ss, mx, cnt = (float(v) for v in acc)
     if not cnt:
         return {"rms": float("nan"), "max": float("nan")}
     return {"rms": float(np.sqrt(ss / cnt)), "max": mx}
-
-
-def _error_stats(es: ErrorSeries, jit: bool | None = None) -> dict:
-    """The "errors" table of :func:`summarize`: RMS and max |e| per axis of position, velocity and
-    attitude (deg), and of the horizontal and 3-D position error, over the finite values.
-    ``jit``: None = compiled when available, False = the same reductions as plain Python."""
-    K = _kernels(jit)
-    comp = {}
-    for key, arr, names, scale in (("position_m", es.pos, "NED", 1.0), ("velocity_mps", es.vel, "NED", 1.0),
-                                   ("attitude_deg", es.att, ("roll", "pitch", "yaw"), np.degrees(1.0))):
-        acc = np.zeros((arr.shape[1], 3))
-        K.abs_stats(arr, float(scale), acc)
-        comp[key] = {n: _moments(acc[i]) for i, n in enumerate(names)}
-    acc = np.zeros((2, 3))
-    K.norm_stats(es.pos, acc)
-    comp["position_m"]["horizontal"] = _moments(acc[0])
-    comp["position_m"]["3d"] = _moments(acc[1])
-    return comp
-
-
-def _sigma_ratios(es: ErrorSeries, jit: bool | None = None) -> dict:
-    """The "rms_error_over_sigma" table of :func:`summarize`: sqrt(mean((e/σ)²)) per axis of each
-    group with a σ (NaN ratios ignored, inf kept), rounded to 4 digits."""
-    K = _kernels(jit)
-    z = {}
-    for key, e, s in (("position", es.pos, es.sigma_pos), ("velocity", es.vel, es.sigma_vel),
-                      ("attitude", es.att, es.sigma_att), ("bias_accel", es.bias_accel, es.sigma_bias_accel),
-                      ("bias_gyro", es.bias_gyro, es.sigma_bias_gyro)):
-        if e is None or s is None:
-            continue
-        if e.shape != s.shape or e.ndim != 2:
-            raise ValueError(f"{key}: errors {e.shape} and sigmas {s.shape} differ")
-        acc = np.zeros((e.shape[1], 2))
-        K.ratio_stats(e, s, acc)
-        with np.errstate(all="ignore"):
-            z[key] = np.sqrt(acc[:, 0] / acc[:, 1]).round(4).tolist()
-    return z
 
 
 def _stays_below(t, x, thr):
@@ -443,51 +408,11 @@ def attitude_convergence(es: ErrorSeries, threshold_deg=1.0, steady_from=None) -
 
 
 def summarize(res: Result, es: ErrorSeries | None, jit: bool | None = None) -> dict:
-    """The numbers of the terminal table and of --summary-json for one estimator. ``jit``: None =
-    the compiled reductions of the full-rate errors when numba is available, False = numpy."""
-    out = {"estimator": res.name, "epochs": int(len(res.t)), "duration_s": float(res.t[-1] - res.t[0]),
-           "init": res.meta.get("init"), "init_note": res.meta.get("init_note")}
-    if res.meta.get("position_estimated") is False:   # e.g. the attitude observer: position = GPS, not estimated
-        out["position_estimated"] = False
-        out["note"] = (f"position is not estimated ({res.meta.get('position_source', 'taken from the GPS')}): its "
-                       "errors below are those of that source")
-    if es is not None:
-        out["errors"] = _error_stats(es, jit)
-        if es.sigma_pos is not None:
-            out["rms_error_over_sigma"] = _sigma_ratios(es, jit)
-        if es.bias_accel is not None:
-            out["final_bias_error"] = {
-                "accel_mps2": es.bias_accel[-1].tolist(), "gyro_degph": np.degrees(es.bias_gyro[-1] * 3600).tolist(),
-                "accel_sigma_mps2": None if es.sigma_bias_accel is None else es.sigma_bias_accel[-1].tolist(),
-                "gyro_sigma_degph": None if es.sigma_bias_gyro is None else
-                np.degrees(es.sigma_bias_gyro[-1] * 3600).tolist()}
-        if es.nees is not None and len(es.nees):
-            lo, hi, ne = time_mean_band(es.nees, 15)
-            mean = float(np.mean(es.nees))
-            out["nees"] = {"mean": mean, "band_time_mean": (lo, hi), "effective_samples": round(ne, 1),
-                           "inside": bool(lo <= mean <= hi), "epochs": int(len(es.nees)),
-                           "fraction_in_single_epoch_band": float(np.mean((es.nees >= es.nees_bounds[0]) &
-                                                                          (es.nees <= es.nees_bounds[1]))),
-                           "blocks_mean": {k: float(np.mean(v)) for k, v in es.nees_blocks.items()}}
-    inn = res.innovations
-    if inn is not None:
-        considered = ~np.isnan(inn.nis)
-        k = int(considered.sum())
-        re = inn.reanchor if inn.reanchor is not None else np.zeros(len(inn.t), dtype=np.int64)
-        passed = considered & inn.accepted & (re == 0)      # inside the gate: what the NIS test is about
-        outside = considered & ~passed                      # rejected, or used only by re-anchoring
-        events = res.meta.get("reanchors") or []
-        out["gps"] = {"available": int(res.meta.get("fixes_available", len(inn.t))),
-                      "used": int(inn.accepted.sum()), "rejected": int((considered & ~inn.accepted).sum()),
-                      "reanchored": int((re > 0).sum()), "jumps": int(sum(e["kind"] == "jump" for e in events)),
-                      "reanchors": events}
-        k = int(passed.sum())
-        if k:
-            dof = float(np.mean(inn.dof[passed]))
-            mean_nis = float(np.mean(inn.nis[passed]))
-            band = (float(chisq.ppf(0.025, dof * k) / k), float(chisq.ppf(0.975, dof * k) / k))
-            out["nis"] = {"mean": mean_nis, "dof": dof, "fixes": k, "band_time_mean": band,
-                          "inside": bool(band[0] <= mean_nis <= band[1]),
-                          "excluded": int(outside.sum()),
-                          "excluded_mean": float(np.mean(inn.nis[outside])) if outside.any() else None}
-    return out
+    """The numbers of the terminal table and of --summary-json for one estimator: its whole run fed
+    once to the running accumulators of :mod:`.statistics` (the streaming replay feeds them chunk by
+    chunk). ``jit``: None = the compiled reductions when numba is available, False = numpy."""
+    from .statistics import RunningSummary
+
+    acc = RunningSummary(res.name, jit=jit)
+    acc.add(res, es)
+    return acc.summary(res.meta, res.innovations)

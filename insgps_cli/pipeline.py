@@ -11,10 +11,11 @@ rate -> recording.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
+
+import numpy as np
 
 from . import __version__, heap
 
@@ -95,10 +96,8 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     config_path, preset, print_config, init_method = job.config_path, job.preset, job.print_config, job.init_method
     gnss_outage, mechanization, max_plot_rate = job.gnss_outage, job.mechanization, job.max_plot_rate
     export_dir, export_format, force = job.export_dir, job.export_format, job.force
-    preload = _InBackground(_preload_modules, names)
     t_read = time.monotonic()
     log = load_checked_log(log_path, job.read, report.warning, job.accept)
-    preload.result()
     heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
@@ -144,7 +143,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     full_log = log
     results, errs, summaries = [], {}, []
     pooled = {n: [] for n in names}
-    state = {"preload": None}      # the Rerun preload thread, started beside the last estimator
+    state = {}
     init = None
     for k in range(passes):
         held_back = None
@@ -177,7 +176,6 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
                         f"{log.meta.get('gnss_outage', {}).get('removed_fixes', 0)} fixes removed")
         _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs,
                   summaries, pooled, state)
-    rec_preload = state["preload"]
     log = full_log if passes > 1 else log
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "init_error": init_error, "estimators": summaries}
@@ -191,8 +189,6 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     if passes > 1:
         report.pooled(summary["outage_passes"])
     if rrd:
-        if rec_preload is not None:
-            rec_preload.result()
         from .recording import decimate_log, write_recording
 
         seed = log.meta.get("seed")
@@ -242,96 +238,263 @@ def _initial_error(init, log, choice):
 
 def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs, summaries,
               pooled, rrd_state):
-    """The estimators of one outage pass (all of them when there is no --outage-passes): run,
-    statistics, export, cut to the display rate."""
-    from . import estimators as est
-    from . import metrics
-    from .estimators.ekf import jit_compiled_here
+    """The estimators of one outage pass (all of them when there is no --outage-passes), streamed: the
+    log in chunks (insgps_cli.chunks) -> each estimator's run, its state carried from chunk to chunk
+    -> per chunk its error series against the truth (the estimator never sees it) -> the running
+    statistics (insgps_cli.statistics), the export writer and the display series (cut to the
+    recording's rate) -> at the end the summary and what the recording shows."""
+    from .chunks import iter_chunks, log_info
 
-    rrd, export_dir, export_format, force = job.rrd, job.export_dir, job.export_format, job.force
-    max_plot_rate = job.max_plot_rate
-    last = k == passes - 1
+    rrd, export_dir = job.rrd, job.export_dir
+    rate = None if job.max_plot_rate == 0 else job.max_plot_rate
+    info = log_info(log)
+    sensors = log.with_(truth=None)           # what the estimators get
+    stages = []
     for n in names:
         name = n if passes == 1 else f"{n}.pass{k + 1}"
-        if rrd and last and n == names[-1] and not jit_compiled_here():
-            # import Rerun beside the last estimator (its kernel releases the GIL); 1 h, 4 interleaved
-            # triples: 12.4-13.1 s against 13.1-14.2 s without, peak +50-70 MB (the observer's
-            # inputs are resident then). Not after a compile in this run, where LLVM already holds
-            # ~150 MB: then only beside the last statistics (no memory cost, 0.1-0.3 s gained).
-            rrd_state["preload"] = _InBackground(_preload_recording)
-        t1 = time.monotonic()
-        res = est.get(n)(log, cfg, init, name, progress=report.progress(name))
-        if rrd and last and n == names[-1] and rrd_state["preload"] is None:
-            rrd_state["preload"] = _InBackground(_preload_recording)
-        res.meta["wall_time_s"] = time.monotonic() - t1
-        timing["estimators_s"] += res.meta["wall_time_s"]
-        fwd_meta = res.forward.meta if getattr(res, "forward", None) is not None else {}
-        _report_reanchors(name, res.meta.get("reanchors") or fwd_meta.get("reanchors") or [], report.warning)
-        # a two-pass estimator's forward pass (ekf-rts): recorded beside it (cut to the display rate
-        # first, so that one full-rate error series is held at a time), else dropped
-        fwd, res.forward, fwd_shown = res.forward, None, None
-        if fwd is not None and rrd:
-            from .recording import decimate_errors, decimate_result
-
+        stages.append(_Stage(n, name, sensors, info, cfg, init, windows, job, report, rate))
+    try:
+        for chunk, truth in iter_chunks(sensors.with_(truth=log.truth)):
+            for st in stages:
+                st.feed(chunk, truth, log.truth, timing)
+        for st in stages:
             t1 = time.monotonic()
-            if log.truth is not None:
-                errs[fwd.name] = decimate_errors(metrics.error_series(fwd, log.truth),
-                                                 None if max_plot_rate == 0 else max_plot_rate)
-            fwd.sigma = fwd.cov_att = fwd.p_update = fwd.p_update_t = None
-            fwd_shown = decimate_result(fwd, None if max_plot_rate == 0 else max_plot_rate)
-            timing["display_s"] += time.monotonic() - t1
-        del fwd
-        t1 = time.monotonic()
-        es = metrics.error_series(res, log.truth) if log.truth is not None else None
-        if not export_dir:
-            # the attitude block of P is only read by the error series (its Euler sigma) and the
-            # export: freed here (1 h: the EKF statistics' peak 790 -> 741 MB)
-            res.cov_att = None
-        s = metrics.summarize(res, es)
-        if (res.meta.get("aiding") or {}).get("summary"):
-            s["aiding"] = res.meta["aiding"]["summary"]
-        s["wall_time_s"] = round(res.meta["wall_time_s"], 3)
-        if res.meta.get("imu_gaps"):
-            s["imu_gaps"] = res.meta["imu_gaps"]       # where the run was split and restarted (estimators/gaps.py)
-        if windows:
-            if log.truth is not None:
-                ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
-            elif held_back is not None and len(held_back.t):
-                ref = (held_back.t, held_back.lat, held_back.lon, held_back.h)
-            else:
-                ref = None
-            if ref is not None:
-                s["outages"] = metrics.outage_drift(res, windows, *ref, es=es, lever_arm=cfg.lever_arm)
-                s["outages"]["reference"] = "truth" if log.truth is not None else "held-back GPS fixes"
-                pooled[n] += s["outages"]["windows"]
-        if passes > 1:
-            s["pass"] = k + 1
-        summaries.append(s)
-        timing["statistics_s"] += time.monotonic() - t1
-        if export_dir:
-            from .export import export_result
-
-            t1 = time.monotonic()
-            for p in export_result(res, log, export_dir, export_format, force=force):
+            s, shown, es_shown, fwd = st.finish(log, held_back)
+            _report_reanchors(st.name, st.reanchors, report.warning)
+            if passes > 1:
+                s["pass"] = k + 1
+            if "outages" in s:
+                pooled[st.base] += s["outages"]["windows"]
+            summaries.append(s)
+            timing["statistics_s"] += time.monotonic() - t1
+            for p in st.close_export(timing):
                 report.line(f"wrote {p}")
-            timing["export_s"] += time.monotonic() - t1
-        # statistics done (full rate): keep only what the recording shows, so that memory holds
-        # one estimator's full-rate error series at a time
-        if rrd:
-            from .recording import decimate_errors, decimate_result
+            if rrd:
+                if fwd is not None and fwd[1] is not None:
+                    errs[fwd[0].name] = fwd[1]
+                results.append(shown)
+                if es_shown is not None:
+                    errs[st.name] = es_shown
+                if fwd is not None:
+                    results.append(fwd[0])
+    except BaseException:
+        for st in stages:
+            st.abort()
+        raise
+    heap.trim()
 
+
+class _Stage:
+    """One estimator of a pass: its run (chunked, or over the whole log for the estimators that are
+    not yet: the two-pass smoother, the observer, the EKF with --aiding or restarted after an IMU
+    gap), its running statistics, its export writer and its display series."""
+
+    def __init__(self, base, name, sensors, info, cfg, init, windows, job, report, rate):
+        from . import estimators as est
+        from .statistics import RunningSummary
+
+        self.base, self.name, self.sensors, self.job, self.rate = base, name, sensors, job, rate
+        self.progress = report.progress(name)
+        self.n_total = max(info.n_imu - int(np.searchsorted(sensors.imu.t, init.t - 1e-9)), 1)
+        mode = {"ins": "none", "ekf-closed": "closed", "ekf-open": "open"}.get(base)
+        aiding = getattr(getattr(cfg, "aiding", None), "sources", None)
+        from .estimators.gaps import find_gaps
+
+        gaps = len(find_gaps(sensors.imu.t, float(getattr(cfg, "max_imu_gap", 0.0) or 0.0), init.t))
+        if mode is not None and not (aiding and mode != "none") and not gaps:
+            from .estimators.ekf import FilterRun
+
+            self.run = FilterRun(info, cfg, init, mode, name)
+        else:
+            self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
+        self.acc = RunningSummary(name, windows)
+        self.windows = windows
+        self.lever_arm = cfg.lever_arm
+        self.wall = 0.0
+        self.meta: dict = {}
+        self.writer = None
+        if job.export_dir:
+            from .export import SolutionWriter
+
+            self.writer = SolutionWriter(job.export_dir, name, job.export_format, info, force=job.force)
+        self.stride = None
+        self.n_out = self.n_err = 0
+        self.shown, self.err_shown = [], []
+        self.held_rows = []        # without truth, in the outage windows: (t, lat, lon, h) for the drift
+        self.forward = None
+
+    def feed(self, chunk, truth_chunk, truth, timing):
+        from . import metrics
+
+        t1 = time.monotonic()
+        rc = self.run.feed(chunk)
+        dt = time.monotonic() - t1
+        self.wall += dt
+        timing["estimators_s"] += dt
+        if rc is None or not len(rc.t):
+            return
+        if self.progress is not None and not chunk.last:
+            self.progress(self.n_out + len(rc.t), self.n_total)
+        if getattr(rc, "forward", None) is not None:
+            self.forward = rc.forward
+        t1 = time.monotonic()
+        tr = truth_chunk if (truth_chunk is not None and len(truth_chunk.t) and truth_chunk.t[0] <= rc.t[0]) else truth
+        es = metrics.error_series(rc, tr) if tr is not None else None
+        if tr is not None and rc.extra is not None and "v_tilde" in rc.extra:
+            from .estimators.ogg import truth_error
+
+            rc = dataclasses_replace(rc, extra={**rc.extra, "q_tilde": truth_error(rc, tr)})
+        self.acc.add(rc, es)
+        if self.windows and es is None:
+            m = np.zeros(len(rc.t), dtype=bool)
+            for a, b in self.windows:
+                m |= (rc.t >= a - 1.0) & (rc.t <= b + 1.0)
+            if m.any():
+                self.held_rows.append((rc.t[m], rc.lat[m], rc.lon[m], rc.h[m], rc.quat[m]))
+        timing["statistics_s"] += time.monotonic() - t1
+        if self.writer is not None:
             t1 = time.monotonic()
-            if es is not None:
-                errs[name] = decimate_errors(es, None if max_plot_rate == 0 else max_plot_rate)
-            res.sigma = res.cov_att = res.p_update = res.p_update_t = None   # not plotted
-            if fwd_shown is not None:
-                res.innovations = None   # the forward pass's, shown with it
-            results.append(decimate_result(res, None if max_plot_rate == 0 else max_plot_rate))
-            if fwd_shown is not None:
-                results.append(fwd_shown)
+            self.writer.write(rc)
+            timing["export_s"] += time.monotonic() - t1
+        if self.job.rrd:
+            t1 = time.monotonic()
+            self._show(rc, es)
             timing["display_s"] += time.monotonic() - t1
-        del es, res
-        heap.trim()
+
+    def _show(self, rc, es):
+        """Keep what the recording shows of the chunk: every stride-th epoch of the run (counted from its
+        first epoch, as recording.decimate_result strides the whole run), no sigma / P."""
+        import dataclasses
+
+        if self.stride is None:
+            self.stride = self._run_stride(rc)
+        s = self.stride
+        a = (-self.n_out) % s
+        self.n_out += len(rc.t)
+        n = len(rc.t)
+
+        def st(v):
+            return np.ascontiguousarray(v[a::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n else v
+
+        self.shown.append(dataclasses.replace(
+            rc, t=st(rc.t), lat=st(rc.lat), lon=st(rc.lon), h=st(rc.h), vel=st(rc.vel), quat=st(rc.quat),
+            bias_accel=st(rc.bias_accel), bias_gyro=st(rc.bias_gyro), sigma=None, cov_att=None, p_update=None,
+            p_update_t=None, extra=None if rc.extra is None else {k: st(x) for k, x in rc.extra.items()},
+            forward=None))
+        if es is not None:
+            m = len(es.t)
+            b = (-self.n_err) % s
+            self.n_err += m
+            kw = {f.name: (np.ascontiguousarray(v[b::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == m
+                           else v)
+                  for f in dataclasses.fields(es) if not f.name.startswith(("nees", "display"))
+                  for v in [getattr(es, f.name)]}
+            self.err_shown.append(dataclasses.replace(es, **kw, display_strided=True))
+
+    def _run_stride(self, rc):
+        """The display stride of the whole run (recording._stride of its epochs: the IMU epochs from the
+        run's first one)."""
+        from .recording import _stride
+
+        t = self.sensors.imu.t
+        k0 = int(np.searchsorted(t, rc.t[0] - 1e-12))
+        return _stride(t[k0:], self.rate)
+
+    def finish(self, log, held_back):
+        """(summary, the display Result, the display ErrorSeries, (forward display Result, its errors) or None)."""
+        from . import metrics
+        from .chunks import concat
+        from .estimators.base import Result
+        from .metrics import ErrorSeries
+
+        inn, meta = self.run.finish()
+        self.meta = meta
+        fwd_meta = self.forward.meta if self.forward is not None else {}
+        self.reanchors = meta.get("reanchors") or fwd_meta.get("reanchors") or []
+        if self.progress is not None:
+            self.progress(self.n_total, self.n_total)
+        s = self.acc.summary(meta, inn)
+        if (meta.get("aiding") or {}).get("summary"):
+            s["aiding"] = meta["aiding"]["summary"]
+        s["wall_time_s"] = round(self.wall, 3)
+        if meta.get("imu_gaps"):
+            s["imu_gaps"] = meta["imu_gaps"]       # where the run was split and restarted (estimators/gaps.py)
+        if self.windows:
+            if log.truth is not None:
+                s["outages"] = self.acc.outages()
+                s["outages"]["reference"] = "truth"
+            elif held_back is not None and len(held_back.t) and self.held_rows:
+                t, lat, lon, h, quat = (np.concatenate(x) for x in zip(*self.held_rows))
+                near = Result(name=self.name, t=t, lat=lat, lon=lon, h=h, vel=None, quat=quat)
+                s["outages"] = metrics.outage_drift(near, self.windows, held_back.t, held_back.lat, held_back.lon,
+                                                    held_back.h, lever_arm=self.lever_arm, t_end=self.acc.t_last)
+                s["outages"]["reference"] = "held-back GPS fixes"
+        shown = es_shown = fwd = None
+        if self.job.rrd:
+            shown = concat(self.shown, Result)
+            shown = dataclasses_replace(shown, innovations=inn, meta={**shown.meta, **meta})
+            if self.forward is not None:
+                shown = dataclasses_replace(shown, innovations=None)   # the forward pass's, shown with it
+            es_shown = concat(self.err_shown, ErrorSeries)
+            fwd = self._forward_shown(log)
+        self.shown = self.err_shown = None
+        return s, shown, es_shown, fwd
+
+    def _forward_shown(self, log):
+        """A two-pass estimator's forward pass (ekf-rts), recorded beside it: cut to the display rate."""
+        from . import metrics
+        from .recording import decimate_errors, decimate_result
+
+        fwd = self.forward
+        self.forward = None
+        if fwd is None:
+            return None
+        e = decimate_errors(metrics.error_series(fwd, log.truth), self.rate) if log.truth is not None else None
+        import dataclasses
+
+        fwd = dataclasses.replace(fwd, sigma=None, cov_att=None, p_update=None, p_update_t=None)
+        return decimate_result(fwd, self.rate), e
+
+    def close_export(self, timing):
+        if self.writer is None:
+            return []
+        t1 = time.monotonic()
+        out = self.writer.close()
+        self.writer = None
+        timing["export_s"] += time.monotonic() - t1
+        return out
+
+    def abort(self):
+        if self.writer is not None:
+            self.writer.abort()
+            self.writer = None
+
+
+def dataclasses_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
+
+
+class _WholeLog:
+    """An estimator that runs over the whole log at once (its last chunk): the smoother's backward
+    pass needs the whole forward pass (it spills it to a temporary file), the observer interpolates
+    its aiding across chunks."""
+
+    def __init__(self, runner, log, cfg, init, name, progress):
+        self.runner, self.log, self.cfg, self.init, self.name, self.progress = runner, log, cfg, init, name, progress
+        self.res = None
+
+    def feed(self, chunk):
+        if not chunk.last:
+            return None
+        res = self.runner(self.log, self.cfg, self.init, self.name, progress=self.progress)
+        self.res = res
+        return res
+
+    def finish(self):
+        res, self.res = self.res, None
+        return res.innovations, res.meta
 
 
 #: re-anchorings after INS drift reported one by one up to this many (then counted); GNSS jumps always
@@ -349,45 +512,6 @@ def _report_reanchors(name, events, warn):
     if len(drift) > MAX_DRIFT_WARNINGS:
         warn(f"{name}: re-anchored on the GNSS after INS drift {len(drift) - MAX_DRIFT_WARNINGS} more times, at t="
              + ", ".join(f"{e['t']:.1f}" for e in drift[MAX_DRIFT_WARNINGS:]) + " s")
-
-
-def _preload_modules(names):
-    """Import what the estimators will need while the log is read (the reader spends much of its
-    time outside the GIL: decompression, the compiled JSON scan, numpy)."""
-    import importlib
-
-    mods = ["insgps_cli.estimators.init", "insgps_cli.metrics", "insgps_cli._metrics_kernel"]
-    if any(n.startswith("ekf") or n == "ins" for n in names):
-        mods += ["insgps_cli.estimators.ekf", "insgps_cli.estimators._ekf_kernel"]
-    if "ekf-rts" in names:
-        mods += ["insgps_cli.estimators.rts", "insgps_cli.estimators._rts_kernel"]
-    if "ogg" in names:
-        mods += ["insgps_cli.estimators.ogg", "insgps_cli.estimators._ogg_kernel"]
-    # not rerun: imported here it stays resident through the estimators, where the peak memory is
-    # (+30-45 MB measured on 1 h); it is imported after the results are cut to the display rate
-    for m in mods:
-        try:
-            importlib.import_module(m)
-        except Exception:  # noqa: BLE001 - the real import later reports it where it matters
-            return
-
-
-def _preload_recording():
-    """recording.preload in the background, beside the last estimator (whose kernels release the
-    GIL); any failure is left to the recording's own import, which reports it."""
-    si = sys.getswitchinterval()
-    # hand the GIL back within 0.2 ms instead of 5: with the default the estimator's own Python
-    # steps waited on the import (its phase 0.3-1.9 s slower in 4 interleaved pairs; with 0.2 ms,
-    # -0.5..+1.0 s)
-    sys.setswitchinterval(0.0002)
-    try:
-        from .recording import preload
-
-        preload()
-    except Exception:  # noqa: BLE001
-        pass
-    finally:
-        sys.setswitchinterval(si)
 
 
 def _file_sha256(path):

@@ -17,7 +17,7 @@ from insgps_cli import config, metrics
 from insgps_cli.errors import LogError
 from insgps_cli.estimators import get, names
 from insgps_cli.estimators.init import initial_state
-from insgps_cli.estimators.ogg import attitude_error_deg, run_ogg
+from insgps_cli.estimators.ogg import attitude_error_deg, run_ogg, truth_error
 from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
@@ -47,7 +47,8 @@ def _cfg(log, user=None):
 def _ogg(log, variant=None, **ogg):
     ogg.setdefault("initial_attitude_error", THESIS_TEST)      # the thesis's observer test (SPEC §6.5)
     cfg, init = _cfg(log, {"ogg": ogg})
-    r = run_ogg(log, cfg, init, "ogg", _variant=variant)
+    r = run_ogg(log.with_(truth=None), cfg, init, "ogg", _variant=variant)   # the observer never sees the truth
+    r.extra["q_tilde"] = truth_error(r, log.truth)
     return r, attitude_error_deg(r)
 
 
@@ -286,6 +287,8 @@ def test_compiled_equals_plain(earth_model, normalization):
     cfg, init = _cfg(log, {"ogg": user})
     plain = run_ogg(log, cfg, init, "ogg", jit=False)
     comp = run_ogg(log, cfg, init, "ogg", jit=True)
+    for r in (plain, comp):
+        r.extra["q_tilde"] = truth_error(r, log.truth)
     assert plain.meta["kernel"] == "python" and comp.meta["kernel"] == "numba"
     assert plain.meta["max_substeps"] > 5 and plain.meta["substepped_epochs"] > 1
     for k in plain.meta:

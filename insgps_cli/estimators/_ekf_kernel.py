@@ -436,8 +436,12 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               qa, qg, qba, qbg, fa, fg, trap, cov_step,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
-              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re):
-    """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. State arrays (in/out): s (10,), ba, bg (3,),
+              inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
+              k_last, k_off):
+    """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
+    last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
+    the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
+    there), ``k_off`` the log's epoch number of row 0 (for the RTS store's every-ck_every rows). State arrays (in/out): s (10,), ba, bg (3,),
     P (15,15), dx (15,), prev (6,) = previous compensated (dtheta, dv), Phi / S_acc / F1 (15,15) the
     coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float).
     What the RTS smoother needs (ck_every > 0 only, else ck_p, r_pm, r_dx may be dummies): P at every
@@ -471,8 +475,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             for a in range(3):
                 for b in range(3):
                     o_catt[k, a, b] = o_catt[k - 1, a, b]
-            if store and k % ck_every == 0:
-                ck_p[k // ck_every, :, :] = P
+            if store and (k + k_off) % ck_every == 0:
+                ck_p[(k + k_off) // ck_every, :, :] = P
             continue
         c0, c1, c2 = th[k, 0] - bg[0] * dt, th[k, 1] - bg[1] * dt, th[k, 2] - bg[2] * dt
         d0, d1, d2 = vv[k, 0] - ba[0] * dt, vv[k, 1] - ba[1] * dt, vv[k, 2] - ba[2] * dt
@@ -528,7 +532,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                 _add_noise(S_acc, Sg, 1.0)
                 xst[X_ACC_T] += dt
             ist[I_NACC] = nacc + 1
-            due = (xst[X_ACC_T] >= cov_step * (1.0 - 1e-9) or k == len(t) - 1
+            due = (xst[X_ACC_T] >= cov_step * (1.0 - 1e-9) or k == k_last
                    or (j < m_fix and g_t[j] <= tk + 1e-6))
             if due:
                 if ist[I_NACC] == 1:
@@ -570,6 +574,6 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         for a in range(3):
             for b in range(3):
                 o_catt[k, a, b] = P[6 + a, 6 + b]
-        if store and k % ck_every == 0:
-            ck_p[k // ck_every, :, :] = P
+        if store and (k + k_off) % ck_every == 0:
+            ck_p[(k + k_off) // ck_every, :, :] = P
     ist[I_J] = j

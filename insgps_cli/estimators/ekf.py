@@ -331,7 +331,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-             o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
+             o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"], n - 1, 0)
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ei = int(np.searchsorted(epochs, 1))
@@ -376,3 +376,240 @@ def correct_open_loop(lat, lon, h, vel, quat, dx):
     vel_c = vel - dx[:, 3:6]
     quat_c = rotation.quat_normalize(rotation.quat_multiply(rotation.rotvec_to_quat(dx[:, 6:9]), quat))
     return lat_c, lon_c, h_c, vel_c, quat_c
+
+
+class FilterRun:
+    """:func:`run_filter` over the log chunk by chunk (``insgps_cli.chunks``): the filter's state, the
+    fixes not yet due and the innovations of the last fixes (the gate recovery looks back to the last
+    accepted fix) are carried from one chunk to the next, so that the numbers are those of one
+    run_filter over the whole log while memory holds one chunk. :meth:`feed` returns the Result of the
+    chunk's epochs (its ``p_update`` the fixes used in it); :meth:`finish` the run's innovations and
+    meta. ``jit`` as for run_filter (None: compiled when numba is available)."""
+
+    def __init__(self, info, cfg: FilterConfig, init: InitialState, mode: str, name: str, jit: bool | None = None):
+        from .. import _jit
+        from . import _ekf_kernel as kn
+
+        if mode not in MODES:
+            raise ValueError(mode)
+        if jit is None:
+            jit = use_jit()
+        if jit and not _jit.kernel_compiler_available():
+            raise RuntimeError("jit=True but numba is not importable")
+        self.jit = bool(jit)
+        self.run_chunk = kn.run_chunk if jit else _jit.pure(kn.run_chunk)
+        self.kn, self.info, self.cfg, self.init, self.mode, self.name = kn, info, cfg, init, mode, name
+        self.alg = kn.ALG_B if cfg.mechanization == "B" else (
+            kn.ALG_A_INST if info.sampling == "instantaneous" else kn.ALG_A_AVG)
+        self.mode_i = {"closed": kn.MODE_CLOSED, "open": kn.MODE_OPEN, "none": kn.MODE_NONE}[mode]
+        self.cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
+        v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
+        self.consts = dict(
+            r_default=np.concatenate([cfg.gps_sigma_pos, cfg.gps_sigma_vel]).astype(float) ** 2, gate=_gates(cfg),
+            lever=v3(cfg.lever_arm), qa=v3(cfg.q_accel), qg=v3(cfg.q_gyro), qba=v3(cfg.q_bias_accel),
+            qbg=v3(cfg.q_bias_gyro), fa=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel]),
+            fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
+        self.s = np.array(init.nav_tuple(), dtype=float)
+        self.ba = np.array(init.bias_accel, dtype=float)
+        self.bg = np.array(init.bias_gyro, dtype=float)
+        self.P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
+        self.dx, self.prev = np.zeros(15), np.zeros(6)
+        self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((15, 15)) for _ in range(6))
+        self.ist, self.xst = np.zeros(3, dtype=np.int64), np.zeros(2)
+        self.row = None          # the last epoch of the chunk before: t, th, vv, gyro, accel and the outputs
+        self.imu_prev = None     # (t, gyro, accel) of the last IMU sample seen (increments)
+        self.k_seen = 0          # IMU samples seen
+        self.epochs = 0          # epochs output
+        # fixes: the pending ones (not yet due) and the recent history (innovations kept for the gate)
+        self.fx = None           # dict of arrays: t, lat, lon, h, vel, pcov, vcov (pending)
+        self.hist = None         # dict of innovation arrays of past fixes still needed
+        self.inn_parts = []      # the innovations of every fix considered or passed, in order
+        self.m_fix = 0
+
+    # -- fixes ------------------------------------------------------------------------------
+    def _take_fixes(self, gps):
+        cfg = self.cfg
+        if gps is None or self.mode == "none" or not len(gps.t):
+            return
+        gm = gps.t > self.init.t + 1e-9
+        if not gm.any():
+            return
+        k = int(gm.sum())
+        new = {"t": gps.t[gm], "lat": gps.lat[gm], "lon": gps.lon[gm], "h": gps.h[gm],
+               "vel": gps.vel[gm] if (gps.vel is not None and cfg.use_velocity) else np.full((k, 3), np.nan),
+               "pcov": (floor_covariance(gps.pos_cov[gm], getattr(cfg, "min_sigma_pos", None))
+                        if gps.pos_cov is not None and cfg.use_receiver_cov else None),
+               "vcov": (floor_covariance(gps.vel_cov[gm], getattr(cfg, "min_sigma_vel", None))
+                        if gps.vel_cov is not None and cfg.use_receiver_cov else None)}
+        self.m_fix += k
+        if self.fx is None:
+            self.fx = new
+            return
+        for key in ("t", "lat", "lon", "h", "vel"):
+            self.fx[key] = np.concatenate([self.fx[key], new[key]])
+        for key in ("pcov", "vcov"):
+            a, b = self.fx[key], new[key]
+            if a is None and b is None:
+                continue
+            na, nb = len(self.fx["t"]) - k, k
+            a = np.full((na, 3, 3), np.nan) if a is None else a
+            b = np.full((nb, 3, 3), np.nan) if b is None else b
+            self.fx[key] = np.concatenate([a, b])
+
+    def _fix_arrays(self, t_last, final):
+        """The fixes of the kernel call: the kept history (already processed) + the pending ones due by
+        t_last (all of them in the last chunk); returns (arrays, history rows, due rows)."""
+        fx = self.fx
+        n_pend = 0 if fx is None else len(fx["t"])
+        due = n_pend if final else (0 if fx is None else int(np.searchsorted(fx["t"], t_last + 1e-6, "right")))
+        h = self.hist
+        nh = 0 if h is None else len(h["t"])
+        m = nh + due
+        g = {}
+        for key in ("t", "lat", "lon", "h"):
+            parts = ([h[key]] if nh else []) + ([fx[key][:due]] if due else [])
+            g[key] = np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), dtype=float)
+        parts = ([h["vel"]] if nh else []) + ([fx["vel"][:due]] if due else [])
+        g["vel"] = np.ascontiguousarray(np.concatenate(parts) if parts else np.empty((0, 3)), dtype=float)
+        for key in ("pcov", "vcov"):
+            use = fx is not None and fx[key] is not None
+            g["use_" + key] = use
+            if use:
+                parts = ([h[key]] if nh else []) + ([fx[key][:due]] if due else [])
+                g[key] = np.ascontiguousarray(np.concatenate(parts), dtype=float)
+            else:
+                g[key] = np.zeros((m, 3, 3))
+        inn = {"nu": np.full((m, 6), np.nan), "s": np.full((m, 6), np.nan), "nis": np.full(m, np.nan),
+               "dof": np.zeros(m, dtype=np.int64), "ok": np.zeros(m, dtype=bool), "p": np.empty((m, 15, 15)),
+               "pt": np.full(m, np.nan), "re": np.zeros(m, dtype=np.int64)}
+        if nh:
+            for key in ("nu", "s", "nis", "dof", "ok", "re", "pt"):
+                inn[key][:nh] = h[key]
+        if due and fx is not None:
+            for key in ("t", "lat", "lon", "h", "vel", "pcov", "vcov"):
+                if fx[key] is not None:
+                    fx[key] = fx[key][due:]
+        return g, inn, nh, due
+
+    def _keep_history(self, g, inn, j):
+        """Keep the fixes from the last accepted one before the current run of rejections (what
+        _reanchor_kind and consecutive_rejections look back at; at least gate_reset_after fixes)."""
+        ok = inn["ok"][:j]
+        acc = np.flatnonzero(ok)
+        need = max(int(self._gate_need()), 1)
+        a = int(acc[-1]) if len(acc) else 0
+        a = max(0, min(a, j - need))
+        h = {k: g[k][a:j] for k in ("t", "lat", "lon", "h", "vel")}
+        for key in ("pcov", "vcov"):
+            h[key] = g[key][a:j] if g["use_" + key] else None
+        for key in ("nu", "s", "nis", "dof", "ok", "re", "pt"):
+            h[key] = inn[key][a:j].copy()
+        self.hist = h
+
+    def _gate_need(self):
+        return self.consts["gate"][7]
+
+    # -- chunks -----------------------------------------------------------------------------
+    def feed(self, chunk) -> Result | None:
+        """Run the chunk's epochs; the Result of those at or after the init time (None: none yet)."""
+        from ..chunks import increments
+
+        info, imu = self.info, chunk.imu
+        dth, dvv = increments(imu, self.imu_prev, info.dt_nominal)
+        self.imu_prev = (float(imu.t[-1]), imu.gyro[-1].copy(), imu.accel[-1].copy())
+        self.k_seen += len(imu.t)
+        a = int(np.searchsorted(imu.t, self.init.t - 1e-9)) if self.row is None else 0
+        self._take_fixes(chunk.gps)
+        if a >= len(imu.t):
+            return None
+        t_c, th_c, vv_c = imu.t[a:], dth[a:], dvv[a:]
+        inst = self.alg == self.kn.ALG_A_INST
+        first = self.row is None
+        L = len(t_c) + (0 if first else 1)
+        o = {"lat": np.empty(L), "lon": np.empty(L), "h": np.empty(L), "vel": np.empty((L, 3)),
+             "quat": np.empty((L, 4)), "sig": np.empty((L, 15)), "catt": np.empty((L, 3, 3)), "ba": np.empty((L, 3)),
+             "bg": np.empty((L, 3)), "dx": np.zeros((L, 15)) if self.mode == "open" else np.zeros((1, 15))}
+        if first:
+            t = np.ascontiguousarray(t_c, dtype=float)
+            th = np.ascontiguousarray(th_c, dtype=float)
+            vv = np.ascontiguousarray(vv_c, dtype=float)
+            gy = np.ascontiguousarray(imu.gyro[a:], dtype=float) if inst else np.zeros((1, 3))
+            ac = np.ascontiguousarray(imu.accel[a:], dtype=float) if inst else np.zeros((1, 3))
+            s0 = self.s
+            o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
+            o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
+            o["sig"][0] = np.sqrt(np.diag(self.P))
+            o["catt"][0] = self.P[6:9, 6:9]
+            o["ba"][0], o["bg"][0] = self.ba, self.bg
+        else:
+            r = self.row
+            t = np.concatenate([[r["t"]], t_c])
+            th = np.concatenate([r["th"][None], th_c])
+            vv = np.concatenate([r["vv"][None], vv_c])
+            gy = np.concatenate([r["gy"][None], imu.gyro]) if inst else np.zeros((1, 3))
+            ac = np.concatenate([r["ac"][None], imu.accel]) if inst else np.zeros((1, 3))
+            for key in o:
+                if key != "dx" or self.mode == "open":
+                    o[key][0] = r["o"][key]
+        final = chunk.last
+        g, inn, nh, due = self._fix_arrays(float(t[-1]), final)
+        self.ist[0] = nh
+        c = self.consts
+        kn = self.kn
+        self.run_chunk(1, len(t), self.mode_i, self.alg, t, th, vv, gy, ac,
+                     g["t"], g["lat"], g["lon"], g["h"], g["vel"], g["pcov"], g["vcov"], g["use_pcov"], g["use_vcov"],
+                     c["r_default"], c["gate"], c["lever"], c["qa"], c["qg"], c["qba"], c["qbg"], c["fa"], c["fg"],
+                     self.cfg.q_discretization != "first", self.cov_step,
+                     self.s, self.ba, self.bg, self.P, self.dx, self.prev, self.Phi, self.S_acc, self.F1, self.ist,
+                     self.xst, self.F, self.Sg, self.M, kn.F_PTR, kn.F_COL,
+                     o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o["dx"],
+                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
+                     0, np.zeros((1, 15, 15)), np.zeros((1, 15, 15)), np.zeros((1, 15)), inn["re"],
+                     len(t) - 1 if final else -1, 0)
+        # the fixes of this call that are new: their innovations, in order
+        new = slice(nh, nh + due)
+        self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
+                                                             ("nu", "s", "nis", "dof", "ok", "re")}})
+        self._keep_history(g, inn, nh + due)
+        considered = ~np.isnan(inn["nis"][new])
+        p_upd_t, p_upd = inn["pt"][new][considered], inn["p"][new][considered]
+        r = {"t": float(t[-1]), "th": th[-1].copy(), "vv": vv[-1].copy(),
+             "gy": gy[-1].copy() if inst else None, "ac": ac[-1].copy() if inst else None,
+             "o": {k: v[-1].copy() for k, v in o.items()}}
+        self.row = r
+        keep = slice(0, L) if first else slice(1, L)
+        lat, lon, h, vel, quat, ba_h, bg_h = (o[k][keep] for k in ("lat", "lon", "h", "vel", "quat", "ba", "bg"))
+        if self.mode == "open":
+            dx_h = o["dx"][keep]
+            lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_h)
+            ba_h = ba_h + dx_h[:, 9:12]
+            bg_h = bg_h + dx_h[:, 12:15]
+        tt = t[keep]
+        self.epochs += len(tt)
+        return Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
+                      bias_gyro=bg_h, sigma=o["sig"][keep], cov_att=o["catt"][keep], innovations=None,
+                      p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method})
+
+    def finish(self) -> tuple[Innovations | None, dict]:
+        """The innovations of the run (every fix after the init time; those never due, stamped after
+        the log's last epoch, not considered) and its meta (as run_filter's)."""
+        fx = self.fx
+        if fx is not None and len(fx["t"]):
+            k = len(fx["t"])
+            self.inn_parts.append({"t": fx["t"], "nu": np.full((k, 6), np.nan), "s": np.full((k, 6), np.nan),
+                                   "nis": np.full(k, np.nan), "dof": np.zeros(k, dtype=np.int64),
+                                   "ok": np.zeros(k, dtype=bool), "re": np.zeros(k, dtype=np.int64)})
+        parts = self.inn_parts
+        cat = (lambda key, empty: np.concatenate([p[key] for p in parts]) if parts else empty)  # noqa: E731
+        innovations = Innovations(t=cat("t", np.empty(0)), nu=cat("nu", np.empty((0, 6))),
+                                  s_diag=cat("s", np.empty((0, 6))), nis=cat("nis", np.empty(0)),
+                                  dof=cat("dof", np.zeros(0, dtype=np.int64)), accepted=cat("ok", np.zeros(0, bool)),
+                                  reanchor=cat("re", np.zeros(0, dtype=np.int64)))
+        considered = ~np.isnan(innovations.nis)
+        cfg = self.cfg
+        meta = {"mode": self.mode, "fixes_used": int(innovations.accepted.sum()),
+                "fixes_rejected": int((considered & ~innovations.accepted).sum()),
+                "fixes_available": self.m_fix, "init": self.init.method, "init_note": self.init.note,
+                "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
+                "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations)}
+        return (innovations if self.mode != "none" else None), meta

@@ -25,7 +25,8 @@ steady bias the flat-Earth model leaves on a rotating Earth.
 Outputs (Result): ``quat`` = Q_hat, ``vel`` = v_hat (the observer's auxiliary velocity; it tracks
 the GPS velocity), ``lat/lon/h`` = the GPS position interpolated to the IMU epochs (the observer
 estimates NO position; NaN before the first fix, held after the last; ``meta["position_estimated"]``
-is False), ``extra`` = {"v_tilde", "r2_hat", "sigma_norm", "substeps"} and, with truth, "q_tilde" =
+is False), ``extra`` = {"v_tilde", "r2_hat", "sigma_norm", "substeps"}. The observer never reads the
+log's truth: :func:`truth_error` (called by the replay's statistics stage) gives "q_tilde" =
 Q_true (x) Q_hat^-1 with its scalar part eta~ >= 0 (q and -q are the same rotation).
 
 The kernels below work on floats and tuples only and are written once (:mod:`insgps_cli._jit`): the
@@ -330,18 +331,9 @@ def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _varian
                        a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress, jit)
     if progress is not None:
         progress(n, n)
-    del w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, lat_e, h_e   # before the truth comparison below
+    del w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, lat_e, h_e
 
     extra = {"v_tilde": vt_out, "r2_hat": r2_out, "sigma_norm": sig_out, "substeps": nsub}
-    tr = log.truth
-    if tr is not None and len(tr):
-        from ..metrics import truth_at
-
-        m, tv = truth_at(tr, t)
-        qt = np.full((n, 4), np.nan)
-        if np.any(m):
-            qt[m] = error_quaternion(tv["quat"], quat[m])
-        extra["q_tilde"] = qt
     note = (f"{init.note}; observer Q(0) = that attitude + error (roll, pitch, yaw) "
             f"{np.round(np.degrees(ae), 3).tolist()} deg, v_hat(0) = "
             f"{'[0, 1, 0] m/s (thesis)' if oc.initial_velocity == 'thesis' else 'GPS velocity'}")
@@ -392,6 +384,18 @@ def _run(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, u
         if progress is not None and k < n:
             progress(k, n)
     return None
+
+
+def truth_error(res: Result, truth) -> np.ndarray:
+    """Q~ = Q_true (x) Q_hat^-1 (N, 4) at the observer's epochs against a truth (NaN outside its span):
+    computed by the statistics stage, never by the observer (which does not see the truth)."""
+    from ..metrics import truth_at
+
+    m, tv = truth_at(truth, res.t)
+    qt = np.full((len(res.t), 4), np.nan)
+    if np.any(m):
+        qt[m] = error_quaternion(tv["quat"], res.quat[m])
+    return qt
 
 
 def attitude_error_deg(res: Result) -> np.ndarray:
