@@ -321,9 +321,11 @@ def export_result(res, log, export_dir, export_format: str = "csv", force: bool 
 
 class SolutionWriter:
     """One estimator's solution written chunk by chunk (the streaming replay): DIR/NAME.csv and/or
-    .parquet, each in a temporary file renamed by :meth:`close` (removed by :meth:`abort`). The
-    Parquet file gets one row group per chunk; the CSV the same text as :func:`export_result`.
-    ``log`` is anything with the log's ``t0_ns``, ``time_base`` and ``meta`` (a Log or a LogInfo)."""
+    .parquet, each in a temporary file renamed by :meth:`close` (removed by :meth:`abort`), the same
+    files as :func:`export_result` of the whole run. The Parquet file gets one row group per chunk.
+    The map tracks (.kml, .gpx, .pos: at most export_geo.RATE_HZ epochs a second) keep the epochs
+    they show, chunk by chunk, and are written by :meth:`close`. ``log`` is anything with the log's
+    ``t0_ns``, ``time_base`` and ``meta`` (a Log or a LogInfo)."""
 
     def __init__(self, export_dir, name: str, export_format: str, log, force: bool = False):
         import contextlib
@@ -333,12 +335,16 @@ class SolutionWriter:
         self.paths: list[Path] = []
         self.csv = self.parquet = None
         self.opened = False
+        exts = extensions(export_format)
+        self.table_exts = [e for e in exts if e in (".csv", ".parquet")]
+        self.geo = [e[1:] for e in exts if e in (".kml", ".gpx", ".pos")]
+        self.track, self.track_bin, self.last_row = [], None, None
 
     def _open(self, res, cols):
         from .io.atomic import atomic_output
 
         md = header_meta(res, self.log)
-        for ext in EXTENSIONS[self.format]:
+        for ext in self.table_exts:
             p = self.dir / f"{self.name}{ext}"
             tmp = self.stack.enter_context(atomic_output(p, force=self.force))
             self.paths.append(p)
@@ -363,6 +369,10 @@ class SolutionWriter:
         """The chunk's epochs (a Result with its sigma and cov_att)."""
         if res is None or not len(res.t):
             return
+        if self.geo:
+            self._keep_track(res)
+        if not self.table_exts:
+            return
         ns, cols = solution_columns(res, self.log)
         if not self.opened:
             self._open(res, cols)
@@ -383,9 +393,36 @@ class SolutionWriter:
             self.parquet.write_table(pa.table({"time": pa.array(ns_to_seconds(ns), pa.float64()),
                                                **{k: pa.array(v, pa.float64()) for k, v in cols.items()}}))
 
+    def _keep_track(self, res):
+        """The epochs export_geo.epochs keeps of the whole run: the first of each 1/RATE_HZ s bin
+        (bins counted over the run, across chunks) and the last."""
+        import dataclasses
+
+        from .export_geo import RATE_HZ
+
+        b = np.floor(np.asarray(res.t, float) * RATE_HZ + 1e-9)
+        prev = b[0] - 1 if self.track_bin is None else self.track_bin
+        keep = np.flatnonzero(np.diff(b, prepend=prev) > 0)
+        self.track_bin = b[-1]
+        few = dataclasses.replace(res, cov_att=None, p_update=None, p_update_t=None, innovations=None, extra=None)
+        self.last_row = _rows(few, slice(len(res.t) - 1, len(res.t)))
+        if len(keep):
+            self.track.append(_rows(few, keep))
+            self.track_last_kept = True if keep[-1] == len(res.t) - 1 else False
+        else:
+            self.track_last_kept = False
+
     def close(self) -> list[Path]:
         """Finish and rename the files; returns their paths."""
         self.stack.close()
+        if self.geo and self.last_row is not None:
+            from .chunks import concat
+            from .export_geo import write_geo
+
+            parts = self.track + ([] if self.track_last_kept else [self.last_row])
+            track = concat(parts)
+            for fmt in self.geo:
+                self.paths.append(write_geo(track, self.log, self.dir, fmt, force=self.force))
         return self.paths
 
     def abort(self) -> None:
@@ -396,3 +433,13 @@ class SolutionWriter:
             import sys
 
             self.stack.__exit__(*sys.exc_info())
+
+
+def _rows(res, idx):
+    """A copy of Result ``res`` with its per-epoch arrays at ``idx``."""
+    import dataclasses
+
+    n = len(res.t)
+    kw = {f.name: np.ascontiguousarray(v[idx]) for f in dataclasses.fields(res)
+          for v in [getattr(res, f.name)] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n}
+    return dataclasses.replace(res, **kw)
