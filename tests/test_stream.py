@@ -1,0 +1,146 @@
+"""The streaming replay's pieces against their whole-log counterparts: an estimator run chunk by
+chunk gives the numbers of one run over the whole log (bit for bit), the running statistics those
+of metrics.summarize, the chunked export the same files."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from insgps_cli import config, metrics
+from insgps_cli.chunks import concat, iter_chunks, log_info
+from insgps_cli.estimators.base import Result
+from insgps_cli.estimators.ekf import FilterRun, run_filter
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.outages import outage_windows, remove_gps
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate, physical_tuning
+from insgps_cli.sim.trajectory import scenario
+from insgps_cli.statistics import RunningSummary
+
+
+@pytest.fixture(scope="module")
+def log():
+    lg = generate(scenario("figure8", duration=60.0), imu_rate=50.0, imu_spec=sensors.get_preset("consumer"),
+                  preset_name="consumer", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                  mag_spec=None, seed=4)
+    lg, _ = remove_gps(lg, outage_windows(20.0, 8.0, 25.0, float(lg.imu.t[-1])))
+    return lg
+
+
+def _cfg(log, **filt):
+    doc, _ = config.resolve(None, {"filter": filt} if filt else {}, None, physical_tuning(log.meta, log.imu))
+    cfg = config.to_si(doc)
+    return cfg, initial_state(log, cfg, None)
+
+
+def _chunked(log, cfg, init, mode, rows):
+    run = FilterRun(log_info(log), cfg, init, mode, "x")
+    parts = [run.feed(c) for c, _ in iter_chunks(log.with_(truth=None), rows)]
+    inn, meta = run.finish()
+    return concat(parts, Result), inn, meta
+
+
+RESULT_FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
+                 "p_update")
+
+
+@pytest.mark.parametrize("cov_step", [0.0, 0.1])
+@pytest.mark.parametrize("mode", ["closed", "open", "none"])
+def test_filter_run_in_chunks_is_run_filter(log, mode, cov_step):
+    cfg, init = _cfg(log, covariance_step=cov_step)
+    ref = run_filter(log, cfg, init, mode, "x")
+    for rows in (333, 1024, len(log.imu.t)):      # boundaries inside and around the outage, one chunk
+        r, inn, meta = _chunked(log, cfg, init, mode, rows)
+        for f in RESULT_FIELDS:
+            assert np.array_equal(getattr(ref, f), getattr(r, f)), (rows, f)
+        if mode == "none":
+            assert inn is None and ref.innovations is None
+        else:
+            for f in ("t", "nu", "s_diag", "nis", "dof", "accepted", "reanchor"):
+                assert np.array_equal(getattr(ref.innovations, f), getattr(inn, f), equal_nan=True), (rows, f)
+        assert meta == ref.meta
+
+
+def test_gate_recovery_across_a_chunk_boundary():
+    """The re-anchoring after an outage looks back at the rejected fixes and the last accepted one:
+    with a chunk boundary between the first returning fix and the one that re-anchors, the same."""
+    sig = (0.02, 0.02, 0.04)
+    lg = generate(scenario("figure8", duration=100.0), imu_rate=100.0, imu_spec=sensors.get_preset("consumer"),
+                  preset_name="consumer", gps_spec=gnss.GpsSpec(rate=4.0, sigma_pos=sig, sigma_vel=(0.02,) * 3),
+                  gps_preset="", mag_spec=None, seed=3)
+    lg, _ = remove_gps(lg, [(50.0, 80.0)])
+    phys = physical_tuning(lg.meta, lg.imu)
+    phys["gps"] = {**phys["gps"], "sigma_pos": list(sig), "sigma_vel": [0.02] * 3}
+    doc, _ = config.resolve(None, {}, None, phys)
+    for k in ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw"):
+        doc["imu"][k] *= 0.1
+    cfg = config.to_si(doc)
+    init = initial_state(lg, cfg, "truth")
+    ref = run_filter(lg, cfg, init, "closed", "ekf-closed")
+    assert ref.meta["reanchors"]
+    k80 = int(np.searchsorted(lg.imu.t, 80.1))          # between the first returning fixes
+    r, inn, meta = _chunked(lg, cfg, init, "closed", k80)
+    assert meta["reanchors"] == ref.meta["reanchors"]
+    for f in RESULT_FIELDS:
+        assert np.array_equal(getattr(ref, f), getattr(r, f)), f
+
+
+def _close(a, b, path=""):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-12, abs=1e-15), path
+    else:
+        assert a == b, path
+
+
+def test_running_statistics_are_summarize(log):
+    """Fed chunk by chunk (the error series of each chunk against its truth), the statistics are those
+    of metrics.summarize over the whole run, outage windows (metrics.outage_drift) included."""
+    cfg, init = _cfg(log)
+    ref = run_filter(log, cfg, init, "closed", "x")
+    es = metrics.error_series(ref, log.truth)
+    want = metrics.summarize(ref, es)
+    windows = outage_windows(20.0, 8.0, 25.0, float(log.imu.t[-1]))
+    want_out = metrics.outage_drift(ref, windows, None, None, None, None, es=es)
+    run = FilterRun(log_info(log), cfg, init, "closed", "x")
+    acc = RunningSummary("x", windows)
+    for chunk, truth in iter_chunks(log, 500):
+        rc = run.feed(chunk)
+        acc.add(rc, metrics.error_series(rc, truth))
+    inn, meta = run.finish()
+    got = acc.summary(meta, inn)
+    assert want["nees"]["epochs"] > 10 and len(want_out["windows"]) == 2
+    _close(want, got)
+    _close(want_out, acc.outages())
+
+
+def test_chunked_export_writes_the_same_files(log, tmp_path):
+    from insgps_cli.export import SolutionWriter, export_result
+
+    pq = pytest.importorskip("pyarrow.parquet")
+    cfg, init = _cfg(log)
+    ref = run_filter(log, cfg, init, "closed", "x")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    export_result(ref, log, tmp_path / "a", "csv,parquet,kml,gpx,pos")
+    w = SolutionWriter(tmp_path / "b", "x", "csv,parquet,kml,gpx,pos", log_info(log))
+    run = FilterRun(log_info(log), cfg, init, "closed", "x")
+    for chunk, _ in iter_chunks(log.with_(truth=None), 700):
+        w.write(dataclasses.replace(run.feed(chunk), meta=ref.meta))
+    paths = w.close()
+    assert sorted(p.name for p in paths) == sorted(p.name for p in (tmp_path / "a").iterdir())
+    for ext in ("csv", "kml", "gpx", "pos"):
+        assert (tmp_path / "a" / f"x.{ext}").read_text() == (tmp_path / "b" / f"x.{ext}").read_text(), ext
+    ta, tb = pq.read_table(tmp_path / "a" / "x.parquet"), pq.read_table(tmp_path / "b" / "x.parquet")
+    assert ta.equals(tb) and ta.schema.metadata == tb.schema.metadata
