@@ -611,5 +611,6 @@ class FilterRun:
                 "fixes_rejected": int((considered & ~innovations.accepted).sum()),
                 "fixes_available": self.m_fix, "init": self.init.method, "init_note": self.init.note,
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
-                "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations)}
+                "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
+                "aiding": None}
         return (innovations if self.mode != "none" else None), meta
