@@ -152,9 +152,10 @@ def test_thesis_observer_test_only_under_preset_thesis():
     assert np.allclose(np.degrees(thesis.initial_attitude_error), [30, -20, 120])
     log = _mag_log(20.0)
     cfg = config.to_si(config.resolve(None, {}, None, physical_tuning(log.meta, log.imu))[0])
-    r = get("ogg")(log, cfg, initial_state(log, cfg, "truth"), "ogg")
-    from insgps_cli.estimators.ogg import attitude_error_deg
+    r = get("ogg")(log.with_(truth=None), cfg, initial_state(log, cfg, "truth"), "ogg")
+    from insgps_cli.estimators.ogg import attitude_error_deg, truth_error
 
+    r.extra["q_tilde"] = truth_error(r, log.truth)     # the observer never sees the truth
     assert attitude_error_deg(r)[0] < 0.01          # starts at the --init attitude
 
 
