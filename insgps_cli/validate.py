@@ -544,12 +544,15 @@ def _run_checks(log: Log, path) -> SanityReport:
         _check_gps_cov(gps, lab["gps"], rep)
         _check_gps_jumps(gps, lab["gps"], rep)
         if truth is not None:
-            rep.ran.update({"gps-latlon-swapped", "gps-truth-distance"})
+            rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-truth-distance"})
         _check_gps_truth(gps, truth, lab["gps"], rep)
-        if "gps-latlon-swapped" not in rep.codes():
+        if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
             if gps.vel is not None:
                 rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-vel-enu", "gps-vel-mismatch"})
             _check_gps_vel_consistency(gps, lab["gps"], rep)
+        if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
+            rep.ran.add("gps-latlon-radians")
+            _check_radians_box(gps, lab["gps"], rep)
 
     # ---- IMU physics
     rep.ran.update({"imu-increments", "accel-units", "accel-gravity", "accel-z-up", "accel-tilted", "gyro-deg",
@@ -563,6 +566,9 @@ def _run_checks(log: Log, path) -> SanityReport:
         win = _windows(imu, vel_src)
         _check_gravity(imu, win, lat_ref, h_ref, lab["imu"], rep)
         _check_gyro(imu, win, vel_src, lat_ref, lab["imu"], rep)
+        if vel_src is None and gps is not None and not rep.errors:
+            rep.ran.add("gps-latlon-swapped")
+            _check_track_mirror(imu, gps, win, lab, rep)
 
     if mag is not None and len(mag.t):
         rep.ran.add("mag-units")
@@ -957,7 +963,15 @@ def _check_gps_truth(gps: Gps, truth: Truth | None, label: str, rep: SanityRepor
     if d <= 1000.0:
         return
     ds = float(np.median(_horizontal_distance(gps.lon[m], gps.lat[m], tl, tn)))
-    if ds < 1000.0:
+    # radians written where degrees belong: the values read as degrees are 57.3x too small
+    dr = float(np.median(_horizontal_distance(gps.lat[m] * R2D, gps.lon[m] * R2D, tl, tn))) \
+        if np.all(np.abs(gps.lat[m] * R2D) <= math.pi / 2) else math.inf
+    if dr < 1000.0:
+        rep.findings.append(Finding("error", "gps", "gps-latlon-radians",
+                                    f"{label}: the fixes are {d / 1000:.4g} km from the truth but {dr:.4g} m once "
+                                    "multiplied by 57.3: latitude/longitude in radians read as degrees (declare "
+                                    "[gps] units.lat/lon = \"rad\" in a --mapping file, or convert)"))
+    elif ds < 1000.0:
         rep.findings.append(Finding("error", "gps", "gps-latlon-swapped",
                                     f"{label}: the fixes are {d / 1000:.4g} km from the truth but {ds:.4g} m with "
                                     "latitude and longitude exchanged: the lat/lon columns are swapped (exchange them, e.g. in "
@@ -966,6 +980,80 @@ def _check_gps_truth(gps: Gps, truth: Truth | None, label: str, rep: SanityRepor
         rep.findings.append(Finding("warning", "gps", "gps-truth-distance",
                                     f"{label}: the fixes are {d / 1000:.4g} km (median) from the truth trajectory: "
                                     "a different datum, unit or recording?"))
+
+
+def _fix_velocity(gps: Gps):
+    """(t, NED velocity) from central differences of regularly spaced fixes, or None."""
+    if len(gps.t) < 12:
+        return None
+    d = _ned_delta(np.asarray(gps.lat, float), np.asarray(gps.lon, float), np.asarray(gps.h, float))
+    dt = np.diff(gps.t)
+    med = float(np.median(dt))
+    # over +-2 fixes (the course of 1-m noise over one fix period scatters by several degrees)
+    c = np.vstack([np.zeros(3), np.cumsum(d, axis=0)])
+    k = np.arange(2, len(gps.t) - 2)
+    span = gps.t[k + 2] - gps.t[k - 2]
+    reg = (span > 0) & (span <= 4 * 1.5 * med)
+    v = (c[k + 2] - c[k - 2]) / np.where(span > 0, span, 1.0)[:, None]
+    return (gps.t[k][reg], v[reg], "course of the fixes") if reg.sum() >= 12 else None
+
+
+def _check_track_mirror(imu: Imu, gps: Gps, win, lab, rep: SanityReport):
+    """No GPS velocity and no truth: the course of the fixes against the gyro. A track that turns the
+    other way (ratio near -1) while the accelerometer's centripetal force agrees with the gyro (f_y
+    = v omega_z in FRD: same sign) is mirrored: latitude and longitude swapped, or a sign (E/W, N/S)
+    wrong. When the accelerometer disagrees with the gyro instead, the IMU axes are at fault."""
+    src = _fix_velocity(gps)
+    if src is None:
+        return
+    turn = _turn_ratio(imu, src)
+    rep.facts["track_turn"] = turn
+    # the course of noisy fixes scatters (its fit is attenuated towards 0: 0.56 on a clean consumer
+    # drive): only the sign is judged here, on a fit that still explains a third of the rotation
+    if turn is None or "ratio" not in turn or turn.get("r2", 0.0) < 0.3 or turn["turned_deg"] < 90 \
+            or not turn["ratio"] < -0.3:
+        return
+    agree = None
+    if win is not None and len(win.w) >= 3:
+        wz, fy = win.w[:, 2], win.f[:, 1]
+        m = np.abs(wz) > 0.05          # turning windows (rad/s)
+        if m.sum() >= 5:
+            agree = float(np.mean(np.sign(fy[m]) == np.sign(wz[m])))
+    rep.facts["track_turn"]["centripetal_agreement"] = agree
+    base = (f"the course of the fixes turns against the gyro (rotation about the vertical {turn['ratio']:.3g}x the "
+            f"course change over {turn['intervals']} intervals, {turn['turned_deg']:.0f} deg of turns, R^2 "
+            f"{turn['r2']:.2f})")
+    if agree is not None and agree >= 0.8:
+        rep.findings.append(Finding(
+            "error", "gps", "gps-latlon-swapped",
+            f"{lab['gps']}: {base}, while the accelerometer's centripetal force agrees with the gyro in "
+            f"{100 * agree:.0f} % of the turning seconds: the track is mirrored: latitude and longitude swapped "
+            "(exchange them, e.g. in the [gps.columns] of a --mapping file) or the sign of the longitude (E/W) or "
+            "latitude (N/S) wrong"))
+    elif agree is not None and agree <= 0.2:
+        rep.findings.append(Finding(
+            "error", "imu", "gyro-sign",
+            f"{lab['imu']}: {base}, and the accelerometer's centripetal force disagrees with the gyro in "
+            f"{100 * (1 - agree):.0f} % of the turning seconds: gyro and accelerometer axes in different frames "
+            "(one of them FLU?) or the gyro sign reversed"))
+
+
+def _check_radians_box(gps: Gps, label: str, rep: SanityReport):
+    """Every fix within |lat| <= pi/2 deg and |lon| <= pi deg: radians read as degrees put any place
+    on earth there, and that box is open sea (the Gulf of Guinea, south of 4.5 N). Without a truth or
+    a velocity that confirms the track (checked before) this is a warning, not a diagnosis."""
+    lat_d, lon_d = np.degrees(np.asarray(gps.lat, float)), np.degrees(np.asarray(gps.lon, float))
+    if not len(lat_d) or not (np.all(np.abs(lat_d) <= math.pi / 2) and np.all(np.abs(lon_d) <= math.pi)):
+        return
+    if rep.facts.get("gps_truth_median_m", math.inf) <= 1000.0 or rep.facts.get("gps_vel_mismatch", 1.0) < 0.5:
+        return          # the truth or the GPS velocity agrees with the fixes as they are
+    rep.findings.append(Finding(
+        "warning", "gps", "gps-latlon-radians",
+        f"{label}: every fix lies within {math.pi / 2:.4g} deg of the equator and {math.pi:.4g} deg of Greenwich "
+        f"(median {float(np.median(lat_d)):.5g}, {float(np.median(lon_d)):.5g} deg: open sea in the Gulf of Guinea), "
+        f"where latitude/longitude in radians read as degrees would put them ({float(np.median(lat_d)) * R2D:.5g}, "
+        f"{float(np.median(lon_d)) * R2D:.5g} deg if so): if they are radians, declare [gps] units.lat/lon = "
+        "\"rad\" in a --mapping file, or convert"))
 
 
 def _check_gps_vel_consistency(gps: Gps, label: str, rep: SanityReport):

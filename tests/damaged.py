@@ -266,6 +266,162 @@ def mcap_without_imu(d):
     return p
 
 
+# ------------------------------------------------------------------------------------------------ any reader
+#: the readers a damaged log is written for (issue 16 §1: "in every reader where it can occur")
+KINDS = ("csv", "mapped", "kfgins", "mcap")
+
+
+def _rows_text(cols, fmt="%.17g", sep=","):
+    a = np.column_stack(cols)
+    return "\n".join(sep.join(fmt % x for x in r) for r in a) + "\n"
+
+
+def write_mapped(log, folder: Path, gyro="rad/s", accel="m/s^2", frame="FRD", latlon="deg", imu_time="s",
+                 swap_latlon_columns=False, bom_crlf=False):
+    """A foreign-looking text log read through a --mapping: imu.txt (t, rates), gps.txt (t, lat, lon,
+    h, velocity NED, position sigmas N/E/D; a negative variance written as a negative sigma), truth.txt
+    (t, lat, lon, h, velocity, quaternion wxyz), and m.toml declaring the given units / frame. The
+    data are written as they are in ``log`` (damage the log first for a damaged file; declare a wrong
+    unit here for a mis-declared one). Returns the mapping."""
+    folder.mkdir(parents=True, exist_ok=True)
+    i, g, tr = log.imu, log.gps, log.truth
+    files = {"imu.txt": "t,gx,gy,gz,ax,ay,az\n" + _rows_text([i.t, i.gyro, i.accel])}
+    var = np.stack([np.asarray(g.pos_cov, float)[:, k, k] for k in range(3)], axis=1)
+    sig = np.sign(var) * np.sqrt(np.abs(var))
+    lat, lon = np.degrees(g.lat), np.degrees(g.lon)
+    vvar = np.stack([np.asarray(g.vel_cov, float)[:, k, k] for k in range(3)], axis=1)
+    vsig = np.sign(vvar) * np.sqrt(np.abs(vvar))
+    files["gps.txt"] = "t,lat,lon,h,vn,ve,vd,sn,se,sd,svn,sve,svd\n" + _rows_text([g.t, lat, lon, g.h, g.vel, sig,
+                                                                                   vsig])
+    if tr is not None:
+        files["truth.txt"] = "t,lat,lon,h,vn,ve,vd,qw,qx,qy,qz\n" + _rows_text(
+            [tr.t, np.degrees(tr.lat), np.degrees(tr.lon), tr.h, tr.vel, tr.quat])
+    for name, text in files.items():
+        data = text.replace("\n", "\r\n").encode() if bom_crlf else text.encode()
+        (folder / name).write_bytes((b"\xef\xbb\xbf" if bom_crlf else b"") + data)
+    la, lo = ("lon", "lat") if swap_latlon_columns else ("lat", "lon")
+    m = ('[imu]\nfile = "imu.txt"\nframe = "%s"\nsampling = "%s"\n[imu.columns]\ngyro = ["gx", "gy", "gz"]\n'
+         'accel = ["ax", "ay", "az"]\n[imu.units]\ngyro = "%s"\naccel = "%s"\n[imu.time]\ncolumn = "t"\n'
+         'unit = "%s"\nbase = "relative"\n'
+         '[gps]\nfile = "gps.txt"\nframe = "NED"\n[gps.columns]\nlat = "%s"\nlon = "%s"\nh = "h"\n'
+         'vel = ["vn", "ve", "vd"]\nsigma_pos = ["sn", "se", "sd"]\nsigma_vel = ["svn", "sve", "svd"]\n[gps.units]\nlat = "%s"\nlon = "%s"\n'
+         '[gps.time]\ncolumn = "t"\nbase = "relative"\n'
+         % (frame, i.sampling or "average", gyro, accel, imu_time, la, lo, latlon, latlon))
+    if tr is not None:
+        m += ('[truth]\nfile = "truth.txt"\nframe = "NED"\nquat_order = "wxyz"\n[truth.columns]\nlat = "lat"\n'
+              'lon = "lon"\nh = "h"\nvel = ["vn", "ve", "vd"]\nquat = ["qw", "qx", "qy", "qz"]\n'
+              '[truth.time]\ncolumn = "t"\nbase = "relative"\n')
+    (folder / "m.toml").write_text(m)
+    return folder / "m.toml"
+
+
+def write_kfgins(log, folder: Path, truth=True, imu_time_scale=1.0, crlf=False):
+    """A KF-GINS folder: IMU.txt (GPS seconds of week, dtheta [rad], dv [m/s]), GNSS.txt (sow, lat,
+    lon [deg], h, sigmas N/E/D [m]; a negative variance as a negative sigma), truth.nav (week, sow,
+    lat, lon, h, velocity NED, roll pitch yaw [deg]) unless ``truth`` is False."""
+    from scipy.spatial.transform import Rotation
+
+    folder.mkdir(parents=True, exist_ok=True)
+    sow0 = 456300.0
+    i, g = log.imu, log.gps
+    files = {"IMU.txt": _rows_text([(sow0 + i.t) * imu_time_scale, i.dtheta, i.dv], sep=" ")}
+    var = np.stack([np.asarray(g.pos_cov, float)[:, k, k] for k in range(3)], axis=1)
+    sig = np.sign(var) * np.sqrt(np.abs(var))
+    files["GNSS.txt"] = _rows_text([sow0 + g.t, np.degrees(g.lat), np.degrees(g.lon), g.h, sig], sep="  ")
+    tr = log.truth
+    if truth and tr is not None:
+        q = np.asarray(tr.quat, float)
+        rpy = Rotation.from_quat(np.column_stack([q[:, 1:], q[:, :1]])).as_euler("ZYX", degrees=True)[:, ::-1]
+        files["truth.nav"] = _rows_text([np.full(len(tr.t), 2200), sow0 + tr.t, np.degrees(tr.lat),
+                                         np.degrees(tr.lon), tr.h, tr.vel, rpy], sep=" ")
+    for name, text in files.items():
+        (folder / name).write_bytes((text.replace("\n", "\r\n") if crlf else text).encode())
+    return folder
+
+
+def write_kind(log, d: Path, name: str, kind: str, **mapped):
+    """``log`` written for the reader ``kind`` (KINDS) under d; returns what to give the command."""
+    if kind == "csv":
+        return write(log, d / name)
+    if kind == "mcap":
+        return write(log, d / f"{name}.mcap")
+    if kind == "mapped":
+        return write_mapped(log, d / f"{name}_mapped", **mapped)
+    if kind == "kfgins":
+        return write_kfgins(log, d / f"{name}_kfgins", **mapped)
+    raise ValueError(kind)
+
+
+# damage on the canonical log (every reader then writes it in its own way)
+def dmg_accel_g(log):
+    i = log.imu
+    return imu_with(log, accel=i.accel / G0, dv=None if i.dv is None else i.dv / G0)
+
+
+def dmg_gyro_deg(log):
+    i = log.imu
+    return imu_with(log, gyro=i.gyro * R2D, dtheta=None if i.dtheta is None else i.dtheta * R2D)
+
+
+def dmg_flu(log):
+    i = log.imu
+    return imu_with(log, accel=i.accel * FLU, gyro=i.gyro * FLU, dv=None if i.dv is None else i.dv * FLU,
+                    dtheta=None if i.dtheta is None else i.dtheta * FLU)
+
+
+def dmg_swapped(log):
+    return gps_with(log, lat=log.gps.lon, lon=log.gps.lat)
+
+
+def dmg_radians(log):
+    """What a reader sees when radians are written where degrees belong."""
+    return gps_with(log, lat=np.radians(log.gps.lat), lon=np.radians(log.gps.lon))
+
+
+def dmg_imu_ms(log):
+    return imu_with(log, t=log.imu.t * 1000.0)
+
+
+def dmg_impossible(log, every=20):
+    i = log.imu
+    a, dv = i.accel.copy(), None if i.dv is None else i.dv.copy()
+    a[100::every] = 1e30
+    if dv is not None:
+        dv[100::every] = 1e30
+    return imu_with(log, accel=a, dv=dv)
+
+
+def dmg_cov(log, how):
+    c = np.array(log.gps.pos_cov, float)
+    if how == "zero":
+        c[:] = 0.0
+    elif how == "negative":
+        c[5:, 0, 0] = -4.0
+    elif how == "not-pd":
+        s = np.sqrt(c[:, 0, 0] * c[:, 1, 1])
+        c[:, 0, 1] = c[:, 1, 0] = 3.0 * s
+    return gps_with(log, pos_cov=c)
+
+
+def dmg_quat(log, how):
+    q = np.array(log.truth.quat, float)
+    if how == "zero":
+        q[100:110] = 0.0
+    elif how == "vary":
+        q *= np.linspace(0.5, 1.5, len(q))[:, None]
+    elif how == "scaled":
+        q *= 2.0
+    return truth_with(log, quat=q)
+
+
+def dmg_gap(log, start=60.0, length=30.0):
+    t = log.imu.t
+    keep = ~((t >= start) & (t < start + length))
+    i = log.imu
+    return imu_with(log, **{k: getattr(i, k)[keep] for k in ("t", "gyro", "accel", "dtheta", "dv")
+                            if getattr(i, k) is not None})
+
+
 # ------------------------------------------------------------------------------------------------ corpus
 def corpus(root: Path, insgps: list[str]) -> list[tuple[str, str, list[str]]]:
     """(class, case name, argv after the insgps command) for the whole corpus, built under root."""

@@ -227,8 +227,8 @@ def gap_runs(base):
     gap = D.case_imu_gap(log, d)
     chunks = D.case_mcap_lost_chunks(log, d)
     (d / "never.toml").write_text("[filter]\nmax_imu_gap = 0\n")
-    calls = [(("replay", "--no-recording", "-e", "ekf-closed", "-e", "ins", "-e", "ogg", "--summary-json", "g.json",
-               gap), d),
+    calls = [(("replay", "--no-recording", "-e", "ekf-closed", "-e", "ins", "-e", "ogg", "-e", "ekf-rts", "-e",
+               "ekf-open", "--summary-json", "g.json", gap), d),
              ((*RP, "--config", d / "never.toml", "--summary-json", "n.json", gap), d),
              (("replay", "-e", "ekf-closed", "--summary-json", "c.json", "-o", "c.rrd", "--max-plot-rate", "10",
                chunks), d)]
@@ -287,12 +287,22 @@ def test_every_estimator_respects_the_gap_in_process(base):
     g = D.imu_with(log, **{k: getattr(log.imu, k)[keep] for k in ("t", "gyro", "accel", "dtheta", "dv")})
     cfg = config.to_si(config.resolve(None, {}, None, physical_tuning(g.meta, g.imu))[0])
     init = initial_state(g, cfg, "truth")
-    for name in ("ekf-closed", "ekf-open", "ins", "ogg"):
+    for name in ("ekf-closed", "ekf-open", "ins", "ogg", "ekf-rts"):
         r = get(name)(g, cfg, init, name)
         assert not np.any((r.t > 60.0) & (r.t < 90.0)), name
         gaps = r.meta["imu_gaps"]
         assert len(gaps) == 1 and gaps[0]["restart_t"] >= 90.0 - 1e-6, name
         assert r.t[np.searchsorted(r.t, 89.0)] == pytest.approx(gaps[0]["restart_t"], abs=0.011), name
+        assert r.meta.get("segments") == 2, name
+        if name == "ekf-rts":           # its forward pass is split and joined the same way
+            assert r.forward is not None and len(r.forward.t) == len(r.t)
+            np.testing.assert_array_equal(r.forward.t, r.t)
+        if name.startswith("ekf"):
+            assert isinstance(r.meta["reanchors"], list)
+            # after the restart the solution is near the truth again (the hole is not integrated)
+            k = np.searchsorted(r.t, 100.0)
+            tl = np.interp(r.t[k], g.truth.t, g.truth.lat)
+            assert abs(r.lat[k] - tl) * 6.37e6 < 10.0, name
     r = get_unsegmented("ekf-closed")(g, cfg, init, "ekf-closed")
     assert "imu_gaps" not in r.meta and len(r.t) == keep.sum()
 

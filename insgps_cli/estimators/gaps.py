@@ -68,6 +68,10 @@ def _sub_log(log: Log, t_a: float, t_b: float, k_a: int, k_b: int) -> Log:
     mag = log.mag
     if mag is not None and len(mag.t):
         mag = _slice_rows(mag, (mag.t >= t_a - 1e-9) & (mag.t <= t_b + 1e-9))
+    odo = getattr(log, "odometer", None)
+    if odo is not None and len(odo.t):
+        odo = _slice_rows(odo, (odo.t >= t_a - 1e-9) & (odo.t <= t_b + 1e-9))
+        return log.with_(imu=imu, gps=gps, mag=mag, odometer=odo)
     return log.with_(imu=imu, gps=gps, mag=mag)
 
 
@@ -125,15 +129,16 @@ def _restart_state(log: Log, cfg, prev: Result | None, init: InitialState, t_a: 
                       sigma=sigma, method="restart",
                       note=f"restart after an IMU gap at the GPS fix of t={float(gps.t[j]):.3f} s ({how}; attitude "
                            "and biases carried)")
-    # moving with a GPS velocity: the attitude from the course and the specific force against the GPS
-    # acceleration (the --init gps initialisation on the piece), unless that fix is much later
-    if gps.vel is not None:
-        from ..errors import LogError
+    # moving: the attitude from the course (of the GPS velocity, else of the fixes) and the specific
+    # force against the GPS acceleration (the --init gps initialisation on the piece), unless that
+    # fix is much later
+    if piece is not None:
+        from ..errors import InsgpsError
         from .init import initial_state
 
         try:
             g = initial_state(piece, cfg, "gps")
-        except (LogError, ValueError):
+        except (InsgpsError, ValueError):
             g = None
         if g is not None and g.t <= st.t + 5.0:
             sg = np.array(g.sigma, float)
@@ -169,8 +174,11 @@ def _concat(parts: list[Result], gaps: list[dict]) -> Result:
 
     inn = None
     if all(p.innovations is not None for p in parts):
-        inn = Innovations(**{f.name: np.concatenate([getattr(p.innovations, f.name) for p in parts], axis=0)
-                             for f in dataclasses.fields(Innovations)})
+        kw = {}
+        for f in dataclasses.fields(Innovations):
+            vals = [getattr(p.innovations, f.name) for p in parts]
+            kw[f.name] = None if any(v is None for v in vals) else np.concatenate(vals, axis=0)
+        inn = Innovations(**kw)
     extra = None
     if all(p.extra is not None for p in parts):
         keys = set(parts[0].extra)
@@ -181,12 +189,20 @@ def _concat(parts: list[Result], gaps: list[dict]) -> Result:
     for k in ("fixes_used", "fixes_rejected", "fixes_available"):
         if all(isinstance(p.meta.get(k), (int, np.integer)) for p in parts):
             meta[k] = int(sum(int(p.meta[k]) for p in parts))
+    # events of every piece (the EKF's gate re-anchorings), and the smoother's largest sigma ratio
+    if all(isinstance(p.meta.get("reanchors"), list) for p in parts):
+        meta["reanchors"] = [e for p in parts for e in p.meta["reanchors"]]
+    if all(p.meta.get("sigma_ratio_max") is not None for p in parts):
+        meta["sigma_ratio_max"] = np.max([np.asarray(p.meta["sigma_ratio_max"], float) for p in parts],
+                                         axis=0).tolist()
     meta["imu_gaps"] = gaps
     meta["segments"] = len(parts)
+    # a two-pass estimator (ekf-rts): its forward passes joined the same way, recorded beside it
+    forward = _concat([p.forward for p in parts], gaps) if all(p.forward is not None for p in parts) else None
     return Result(name=first.name, t=cat("t"), lat=cat("lat"), lon=cat("lon"), h=cat("h"), vel=cat("vel"),
                   quat=cat("quat"), bias_accel=cat("bias_accel"), bias_gyro=cat("bias_gyro"), sigma=cat("sigma"),
                   cov_att=cat("cov_att"), innovations=inn, p_update_t=cat("p_update_t"), p_update=cat("p_update"),
-                  extra=extra, meta=meta)
+                  extra=extra, meta=meta, forward=forward)
 
 
 def run_segmented(runner, log: Log, cfg, init: InitialState, name: str, progress=None) -> Result:

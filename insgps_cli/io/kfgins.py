@@ -69,11 +69,22 @@ def _table(path, ncols_allowed: tuple[int, ...], what: str, use: int | None = No
     return data, lines, ncols
 
 
+def _clock_hint(v: float) -> str:
+    """What clock a time outside a GPS week may be on."""
+    for unit, k in (("ms", 1e3), ("us", 1e6), ("ns", 1e9)):
+        if 0 <= v / k <= WEEK_S:
+            return f"; in {unit}? (divided by {k:g} it would be {v / k:.10g} s of week: convert the column to seconds)"
+    if 3e8 < v < 3e9:
+        return "; Unix or full GPS seconds? (KF-GINS files hold seconds of the GPS week)"
+    return ""
+
+
 def _sow(path, sow, lines, what, rec="line"):
     bad = (sow < 0) | (sow > WEEK_S)
     if bad.any():
         raise LogError(path, f"{rec} {int(lines[int(np.flatnonzero(bad)[0])])}",
-                       f"column 1: {float(sow[bad][0])!r} is not GPS seconds of week (0 .. 604800)")
+                       f"column 1: {float(sow[bad][0])!r} is not GPS seconds of week (0 .. 604800)"
+                       + _clock_hint(float(sow[bad][0])))
     sow, wraps = tc.unwrap_week(sow)
     keep, warnings = tc.check_time(path, sow, lines, what, rec)
     if wraps:
@@ -232,8 +243,12 @@ def _classify(path: Path) -> str | None:
     if nc not in (7, 8, 13):
         return None
     sow = a[:, 0]
-    if not (0 <= sow[0] <= WEEK_S) or not np.all(np.diff(sow) > 0):
+    if not np.all(np.diff(sow) > 0):
         return None
+    if not (0 <= sow[0] <= WEEK_S):
+        # increments of a KF-GINS IMU file on another clock (ms, Unix seconds): reported by the reader
+        # with the value, when the folder also holds a KF-GINS GNSS file
+        return "imu_badtime" if nc in (7, 8) and np.all(np.abs(a[:, 1:7]) < 10) else None
     dt = float(np.median(np.diff(sow)))
     if nc in (7, 8) and dt <= 0.05 and np.all(np.abs(a[:, 1:7]) < 10):
         return "imu"
@@ -248,7 +263,7 @@ def _is_output(p: Path) -> bool:
 
 
 def _candidates(folder: Path):
-    found = {"imu": [], "gnss": [], "nav": []}
+    found = {"imu": [], "gnss": [], "nav": [], "imu_badtime": []}
     skipped = []
     try:
         files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _SUFFIXES)
@@ -459,7 +474,7 @@ def sniff(path: Path) -> bool:
     if not path.is_dir() or (path / "imu.csv").is_file():
         return False
     found, _s = _candidates(path)
-    return (bool(found["imu"]) and bool(found["gnss"])) or bool(folder_yamls(path))
+    return (bool(found["imu"] or found["imu_badtime"]) and bool(found["gnss"])) or bool(folder_yamls(path))
 
 
 def read(path, **_options) -> Log:
@@ -521,6 +536,8 @@ def read(path, **_options) -> Log:
         if not path.is_dir():
             raise LogError(path, None, "no such file or folder")
         found, skipped = _candidates(path)
+        if not found["imu"] and len(found["imu_badtime"]) == 1:
+            read_imu_file(found["imu_badtime"][0])      # raises: its time column is not GPS seconds of week
         imu_p = _pick("IMU", found["imu"], path, ("imu",))
         gnss_p = _pick("GNSS", found["gnss"], path, ("gnss", "gps", "rtk"))
         if imu_p is None or gnss_p is None:

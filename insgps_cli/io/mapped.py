@@ -634,7 +634,9 @@ def _diag_cov(sig, frame_m, lat, lon):
         s3 = sig
     cov = np.zeros((m, 3, 3))
     for i in range(3):
-        cov[:, i, i] = s3[:, i] ** 2
+        # a negative sigma stays a negative variance: the validation stage refuses it (gps-cov-invalid)
+        # instead of squaring it into a plausible one
+        cov[:, i, i] = np.sign(s3[:, i]) * s3[:, i] ** 2
     if isinstance(frame_m, str):
         return tc.ecef_cov_to_ned(cov, lat, lon)
     return np.einsum("ij,mjk,lk->mil", frame_m, cov, frame_m)
@@ -927,7 +929,8 @@ class _Reader:
             qq = raw["quat"]
             quat = qq if trs.tab["quat_order"] == "wxyz" else qq[:, [3, 0, 1, 2]]
             nq = np.linalg.norm(quat, axis=1, keepdims=True)
-            quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.nan)
+            # a zero quaternion stays zero: the validation stage refuses it (truth-quat), as for every reader
+            quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.where(np.isfinite(nq), 0.0, np.nan))
         else:
             quat = np.full((n_t, 4), np.nan)
             warnings.append(f"{trs.file.name}: the truth has no attitude columns (NaN)")

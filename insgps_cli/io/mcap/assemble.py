@@ -639,14 +639,16 @@ def _fix_covariance(cov9: np.ndarray, ctype: np.ndarray) -> tuple[np.ndarray | N
         d = np.diagonal(pc[diag], axis1=1, axis2=2)
         pc[diag] = d[:, :, None] * np.eye(3)
     known = (ctype >= 1) & (ctype <= 3)
-    valid = np.isfinite(pc).all(axis=(1, 2)) & (np.diagonal(pc, axis1=1, axis2=2) > 0).all(axis=1)
+    # all zero (or NaN) with a type: unknown; a negative variance or a matrix that is not positive
+    # definite is kept for the validation stage to refuse (gps-cov-invalid), not read as unknown
+    valid = np.isfinite(pc).all(axis=(1, 2)) & ~(pc == 0).all(axis=(1, 2))
     badk = known & ~valid
     odd = (ctype > 3)
     pc[~(known & valid)] = np.nan
     notes = []
     if badk.any():
         notes.append(f"{int(badk.sum())} fixes with a covariance type but no usable covariance (NaN or "
-                     f"non-positive variances): treated as unknown")
+                     f"all zero): treated as unknown")
     if odd.any():
         notes.append(f"{int(odd.sum())} fixes with an unknown position_covariance_type: treated as unknown")
     note = "; ".join(notes) or None
