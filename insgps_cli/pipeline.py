@@ -96,8 +96,10 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     config_path, preset, print_config, init_method = job.config_path, job.preset, job.print_config, job.init_method
     gnss_outage, mechanization, max_plot_rate = job.gnss_outage, job.mechanization, job.max_plot_rate
     export_dir, export_format, force = job.export_dir, job.export_format, job.force
+    warming = _InBackground(_warm_kernels, names)
     t_read = time.monotonic()
     log = load_checked_log(log_path, job.read, report.warning, job.accept)
+    warming.result()
     heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
@@ -512,6 +514,28 @@ def _report_reanchors(name, events, warn):
     if len(drift) > MAX_DRIFT_WARNINGS:
         warn(f"{name}: re-anchored on the GNSS after INS drift {len(drift) - MAX_DRIFT_WARNINGS} more times, at t="
              + ", ".join(f"{e['t']:.1f}" for e in drift[MAX_DRIFT_WARNINGS:]) + " s")
+
+
+def _warm_kernels(names):
+    """Compile the numba kernels the estimators and statistics will call (or load them from numba's
+    cache) in a thread beside the read: on the first run after an install the compilation overlaps
+    the read instead of following it (bench/bench_coldstart.py). Nothing without numba or with
+    INSGPS_NO_JIT."""
+    from .estimators.ekf import use_jit
+
+    if not use_jit():
+        return
+    try:
+        if any(n.startswith("ekf") or n == "ins" for n in names):
+            from .estimators.ekf import warm
+
+            warm()
+        from ._metrics_kernel import warm as warm_errors, warm_summary
+
+        warm_errors()
+        warm_summary()
+    except Exception:  # noqa: BLE001 - the real call later reports it where it matters
+        return
 
 
 def _file_sha256(path):

@@ -221,6 +221,22 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store):
     return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, gps_sigma_vel=cfg.gps_sigma_vel)
 
 
+def warm() -> None:
+    """Compile the filter loop for the argument types :func:`run_filter` passes (or load it from numba's
+    cache), on a 3-sample log: a replay calls it in a thread beside the read of the log
+    (pipeline._preload_modules), so that the first run after an install compiles while it reads."""
+    from .. import config as cfgmod
+    from ..log import Gps, Imu, Log
+
+    cfg = cfgmod.to_si(cfgmod.resolve(None)[0])
+    t = np.array([0.0, 0.01, 0.02])
+    imu = Imu(t=t, gyro=np.zeros((3, 3)), accel=np.tile([0.0, 0.0, -9.8], (3, 1)))
+    gps = Gps(t=np.array([0.01]), lat=np.array([0.7]), lon=np.array([0.1]), h=np.array([10.0]), vel=np.zeros((1, 3)))
+    init = InitialState(t=0.0, lat=0.7, lon=0.1, h=10.0, vel=np.zeros(3), quat=np.array([1.0, 0.0, 0.0, 0.0]),
+                        bias_accel=np.zeros(3), bias_gyro=np.zeros(3), sigma=np.ones(15), method="warm")
+    run_filter(Log(imu=imu, gps=gps), cfg, init, "closed", "warm")
+
+
 def reanchor_events(inn: Innovations) -> list[dict]:
     """The fixes that re-anchored the filter: time, kind ("drift": the INS had drifted; "jump": the
     GNSS jumped further than the INS can drift), the fixes rejected just before, the time since the
