@@ -29,6 +29,7 @@ _LAZY = {
     "score": "insgps_cli.cli_score:score",
     "montecarlo": "insgps_cli.cli_montecarlo:montecarlo",
     "datasheet": "insgps_cli.cli_datasheet:datasheet",
+    "allan": "insgps_cli.cli_allan:allan",
 }
 
 
