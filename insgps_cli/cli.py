@@ -30,6 +30,7 @@ _LAZY = {
     "montecarlo": "insgps_cli.cli_montecarlo:montecarlo",
     "datasheet": "insgps_cli.cli_datasheet:datasheet",
     "allan": "insgps_cli.cli_allan:allan",
+    "tune": "insgps_cli.cli_tune:tune",
 }
 
 
