@@ -25,7 +25,7 @@ OUT`. Deterministic. The method and its limits: insgps_cli/tune.py, formats/conf
 @click.option("--config", "config_path", type=click.Path(), default=None, help="Base tuning TOML (formats/config.md).")
 @click.option("--preset", type=click.Choice(["default", "thesis", "physical"]), default="default", show_default=True,
               help="Base preset under --config.")
-@click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps"]), default=None,
+@click.option("--init", "init_method", type=click.Choice(["truth", "align", "gps", "config"]), default=None,
               help="Initial state (as replay's --init).")
 @click.option("--max-evals", type=click.IntRange(2, 2000), default=80, show_default=True,
               help="Filter runs of the likelihood search at most.")
