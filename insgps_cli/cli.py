@@ -239,6 +239,11 @@ PROGRESS_HELP = ("Progress on stderr: auto = a bar on a terminal and a line ever
                  "Default: auto, or INSGPS_PROGRESS (1 = always, 0 = never).")
 
 
+REPORT_HELP = ("Write a static report DIR/index.html (self-contained: figures embedded; the PNGs also in DIR): "
+               "track, errors with ±3σ, NIS with the gate, outage drift, biases, summary table, provenance. "
+               "Drawn headless with matplotlib; no viewer needed.")
+
+
 def progress_option(f):
     return click.option("--progress", "progress_mode", type=click.Choice(["auto", "always", "never"]), default=None,
                         help=PROGRESS_HELP)(f)
@@ -357,13 +362,15 @@ Tuning keys and presets: formats/config.md."""
               "13x faster to write than the CSV of 1 h at 200 Hz), csv (shortest round-trip decimals, ~550 MB per "
               "hour at 200 Hz), both (csv,parquet), and tracks for other tools at most 10 epochs a second: kml "
               "(Google Earth), gpx, pos (RTKLIB, for rtkplot). E.g. parquet,kml,gpx,pos.")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help=REPORT_HELP)
 @reader_options
 @progress_option
 @accept_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs (never an input of the run).")
 def replay(log_path, estimators, output, no_recording, config_path, preset, print_config, init_method, init_error,
            gnss_outage, outage_passes, mechanization, aiding, summary_json, max_plot_rate, export_dir, export_format,
-           force, progress_mode, accept,
+           report_dir, force, progress_mode, accept,
            **reader_values):
     """Run estimators over LOG offline and write a Rerun recording and an error summary.
 
@@ -411,10 +418,20 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
                               "(choose another folder)")
         for p in check_export_dir(export_dir, pass_names(names, outage_passes), export_format, force):
             _check_output(p, True, inputs, "--export")
+    if report_dir and not print_config:
+        from .errors import OutputError
+        from .report_html import check_report_dir
+
+        if os.path.isdir(log_path) and os.path.realpath(report_dir) == os.path.realpath(log_path):
+            raise OutputError(f"{report_dir}: --report is the input log folder; refused even with --force "
+                              "(choose another folder)")
+        check_report_dir(report_dir, force)
+        _check_output(os.path.join(report_dir, "index.html"), True, inputs, "--report")
     job = ReplayJob(log_path, names, rrd, config_path=config_path, preset=preset, print_config=print_config,
                     init_method=init_method, init_error=init_error, gnss_outage=gnss_outage,
                     outage_passes=outage_passes, mechanization=mechanization, aiding=aiding,
                     max_plot_rate=max_plot_rate, export_dir=export_dir, export_format=export_format, force=force,
+                    report_dir=report_dir,
                     read=reader_kwargs(**reader_values), command_line=" ".join(sys.argv), accept=accept)
     from .estimators.ekf import on_first_compile
 

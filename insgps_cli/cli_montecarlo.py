@@ -11,7 +11,7 @@ import sys
 
 import click
 
-from .cli import (SCENARIO_HELP, _check_output, _parse_triple, _parse_windows, _positive, _Progress, progress_option,
+from .cli import (REPORT_HELP, SCENARIO_HELP, _check_output, _parse_triple, _parse_windows, _positive, _Progress, progress_option,
                   write_summary_json)
 
 EPILOG = """Each run i generates SCENARIO with seed BASE_SEED + i (the options of `insgps generate`), runs the
@@ -84,12 +84,16 @@ installed). Every executor gives the same numbers for the same seeds. """ + SCEN
               "connects to an existing cluster. Default: a local process pool.")
 @click.option("--inject-fault", "faults", multiple=True, hidden=True, metavar="SEED:KIND",
               help="Test hook: corrupt run SEED (KIND nan: a NaN IMU sample; raise: an exception).")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help=REPORT_HELP.replace("track, errors with ±3σ, NIS with the gate, outage drift, biases, summary table",
+                                       "verdicts, run-averaged NEES/NIS with their bands, RMS error against the mean σ"))
 @progress_option
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, thesis_bias_mode, no_scale_misalignment,
                gps_preset, gps_sigma_pos, gps_sigma_vel, lever_arm, outages, duration, imu_rate, gps_rate, imu_sampling,
                mag_noise, lat, lon, height, heading, speed, config_path, aiding, tuning_preset, init_method, init_error,
-               base_seed, grid_rate, divergence_m, output, summary_json, workers, scheduler, faults, progress_mode, force):
+               base_seed, grid_rate, divergence_m, output, summary_json, workers, scheduler, faults, report_dir,
+               progress_mode, force):
     """Run a Monte-Carlo campaign of SCENARIO and judge each estimator's consistency (NEES, NIS, RMS
     error against the filter's σ)."""
     from . import __version__
@@ -119,6 +123,10 @@ def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, t
         _check_output(output, force)
     if summary_json:
         _check_output(summary_json, force)
+    if report_dir:
+        from .report_html import check_report_dir
+
+        check_report_dir(report_dir, force)
 
     from . import config as cfgmod
     from .montecarlo import CampaignSpec, FAULT_KINDS, aggregate, run_campaign
@@ -174,6 +182,13 @@ def montecarlo(scenario, profile_file, runs, estimators, preset, sensors_path, t
                  **{f"verdict_{e['estimator']}": e["verdict"] for e in summary["estimators"]}}
         write_campaign_recording(output, summary, series, props=props)
         click.echo(f"wrote {output}  (open it with: rerun {output})")
+    if report_dir:
+        from .report_html import write_campaign_report
+
+        props = {"tool_version": __version__, "command_line": " ".join(sys.argv), "runs": runs,
+                 "seed": f"{base_seed}..{base_seed + runs - 1}", "scenario": setup.traj.name,
+                 "preset": tuning_preset or "physical", "init": init_method}
+        click.echo(f"wrote {write_campaign_report(report_dir, summary, series, props=props)}")
     if summary_json:
         write_summary_json(summary_json, summary)
 

@@ -39,6 +39,7 @@ class ReplayJob:
     max_plot_rate: float = 50.0            # 0 = full rate
     export_dir: str | None = None
     export_format: str = "parquet"
+    report_dir: str | None = None          # --report: DIR/index.html and its figures (insgps_cli.report_html)
     force: bool = False
     read: dict = field(default_factory=dict)   # read_log keyword options
     command_line: str = ""                 # recorded in the recording's properties
@@ -103,7 +104,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
-    input_hash = _InBackground(_file_sha256, log_path) if rrd else None
+    input_hash = _InBackground(_file_sha256, log_path) if (rrd or job.report_dir) else None
     timing = {"read_s": time.monotonic() - t_read, "estimators_s": 0.0, "statistics_s": 0.0, "export_s": 0.0,
               "display_s": 0.0, "recording_s": 0.0}
     from .sim.generate import physical_tuning
@@ -146,6 +147,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     results, errs, summaries = [], {}, []
     pooled = {n: [] for n in names}
     state = {}
+    report_passes = []             # recording, --report: each pass's estimators, outage windows, held-back fixes
     init = None
     for k in range(passes):
         held_back = None
@@ -178,6 +180,9 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
                         f"{log.meta.get('gnss_outage', {}).get('removed_fixes', 0)} fixes removed")
         _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs,
                   summaries, pooled, state)
+        if (rrd or job.report_dir) and gnss_outage is not None:
+            report_passes.append({"names": [n if passes == 1 else f"{n}.pass{k + 1}" for n in names],
+                                  "windows": [(float(a), float(b)) for a, b in windows], "held_back": held_back})
     log = full_log if passes > 1 else log
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "init_error": init_error, "estimators": summaries}
@@ -190,8 +195,8 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     report.summaries(summaries)
     if passes > 1:
         report.pooled(summary["outage_passes"])
-    if rrd:
-        from .recording import decimate_log, write_recording
+    if rrd or job.report_dir:
+        from .recording import decimate_log
 
         seed = log.meta.get("seed")
         t1 = time.monotonic()
@@ -203,6 +208,17 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
                  "preset": preset_name, "init": init.method}
         if seed is not None:
             props["seed"] = int(seed)
+    if job.report_dir:
+        from .report_html import write_replay_report
+
+        t1 = time.monotonic()
+        p = write_replay_report(job.report_dir, log, results, errors=errs, summaries=summaries, props=props,
+                                passes=report_passes, gate_probability=float(getattr(cfg, "gate_probability", 0)))
+        timing["report_s"] = time.monotonic() - t1
+        report.line(f"wrote {p}")
+    if rrd:
+        from .recording import write_recording
+
         t1 = time.monotonic()
         write_recording(rrd, log, results, errors=errs, props=props,
                         max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
@@ -271,7 +287,7 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             timing["statistics_s"] += time.monotonic() - t1
             for p in st.close_export(timing):
                 report.line(f"wrote {p}")
-            if rrd:
+            if rrd or job.report_dir:
                 if fwd is not None and fwd[1] is not None:
                     errs[fwd[0].name] = fwd[1]
                 results.append(shown)
@@ -358,7 +374,7 @@ class _Stage:
             t1 = time.monotonic()
             self.writer.write(rc)
             timing["export_s"] += time.monotonic() - t1
-        if self.job.rrd:
+        if self.job.rrd or self.job.report_dir:
             t1 = time.monotonic()
             self._show(rc, es)
             timing["display_s"] += time.monotonic() - t1
@@ -380,7 +396,7 @@ class _Stage:
 
         self.shown.append(dataclasses.replace(
             rc, t=st(rc.t), lat=st(rc.lat), lon=st(rc.lon), h=st(rc.h), vel=st(rc.vel), quat=st(rc.quat),
-            bias_accel=st(rc.bias_accel), bias_gyro=st(rc.bias_gyro), sigma=None, cov_att=None, p_update=None,
+            bias_accel=st(rc.bias_accel), bias_gyro=st(rc.bias_gyro), sigma=st(rc.sigma), cov_att=None, p_update=None,
             p_update_t=None, extra=None if rc.extra is None else {k: st(x) for k, x in rc.extra.items()},
             forward=None))
         if es is not None:
@@ -432,7 +448,7 @@ class _Stage:
                                                     held_back.h, lever_arm=self.lever_arm, t_end=self.acc.t_last)
                 s["outages"]["reference"] = "held-back GPS fixes"
         shown = es_shown = fwd = None
-        if self.job.rrd:
+        if self.job.rrd or self.job.report_dir:
             shown = concat(self.shown, Result)
             shown = dataclasses_replace(shown, innovations=inn, meta={**shown.meta, **meta})
             if self.forward is not None:
