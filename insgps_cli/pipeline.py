@@ -220,10 +220,11 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         from .recording import write_recording
 
         t1 = time.monotonic()
-        write_recording(rrd, log, results, errors=errs, props=props,
-                        max_rate_hz=None if max_plot_rate == 0 else max_plot_rate)
+        stats = write_recording(rrd, log, results, errors=errs, props=props,
+                                max_rate_hz=None if max_plot_rate == 0 else max_plot_rate, outages=report_passes)
         timing["recording_s"] = time.monotonic() - t1
-        report.line(f"wrote {rrd}  (open it with: rerun {rrd})")
+        report.line(f"wrote {rrd}  ({recording_size_note(stats.get('bytes', 0), max_plot_rate)}; "
+                    f"open it with: rerun {rrd})")
     summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
     return summary
 
@@ -252,6 +253,16 @@ def _initial_error(init, log, choice):
     st.note = st.note.replace("initial error drawn from P0:", f"initial error drawn from P0 with seed "
                               f"{0 if seed is None else int(seed)}{' (the log has none)' if seed is None else ''}:")
     return st, "sample"
+
+
+def recording_size_note(nbytes: int, max_plot_rate: float) -> str:
+    """'123.4 MB, plots at <= 50 Hz: --max-plot-rate 10 makes it smaller': the option that shrinks it
+    (300 s tactical circle, ekf-closed + ins: 26.7 MB at 50 Hz, 7.1 MB at 10 Hz)."""
+    mb = nbytes / 1e6
+    if max_plot_rate == 0:
+        return f"{mb:.1f} MB, plots at the full rate: --max-plot-rate 50 makes it smaller"
+    smaller = 10 if max_plot_rate > 10 else max(max_plot_rate / 5, 0.1)
+    return f"{mb:.1f} MB, plots at <= {max_plot_rate:g} Hz: --max-plot-rate {smaller:g} makes it smaller"
 
 
 def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs, summaries,

@@ -36,6 +36,17 @@ line.
   quaternion xyzw of C_b^n) with ``/world/<est>/body/{box,axes}`` static. The two moving markers
   (``/map/<est>/marker``, ``/world/<est>/body``) are written at <= min(10 Hz, max_rate_hz).
 
+* ``/held_back/position/{north,east,down}``, ``/map/held_back``, ``/world/held_back``: the GPS fixes
+  ``--gnss-outage`` held back (points), shown in the position, map and 3-D views;
+  ``/outage/<est>/{horizontal,height}``: the estimator's error in each outage window against the
+  truth (or, without one, against the held-back fixes), points at the epochs inside the windows;
+* ``/bias_sigma/{accel,gyro}/{x,y,z}/<est>``: ``[estimate + 3σ, estimate − 3σ]`` of each bias
+  estimate, shown in the bias views;
+* ``/legend``: a Markdown TextDocument naming the colours of the map and 3-D views.
+
+Display only: yaw in ``/attitude/yaw`` is unwrapped (continuous across ±180 deg, each source
+shifted by whole turns to start within 180 deg of the first source); the errors stay wrapped.
+
 Grouping by plot, not by source, keeps each plot's legend to one entry per source; a view that
 hides series of an entity still lists them (dimmed) in its legend, so that is used only where the
 legend is off (errors, observer).
@@ -65,6 +76,10 @@ GPS_COLOR = [0, 170, 0]
 SIGMA_COLOR = [255, 90, 90, 150]      # ±3σ / ±3√S lines: semi-transparent red
 BOUND_COLOR = [255, 200, 40, 170]     # χ² bounds: semi-transparent amber
 REJECT_COLOR = [255, 40, 40]
+HELD_COLOR = [255, 50, 50]            # fixes held back by --gnss-outage (red: not the palette's orange)
+#: what the legend calls the palette colours (plain words: the viewer's only font, Inter, has no
+#: emoji, and a glyph it lacks makes the viewer panic, "No glyph for U+1F7E9", seen headless)
+PALETTE_NAMES = ["blue", "orange", "magenta", "cyan", "violet", "yellow", "brown", "pink"]
 PALETTE = [
     [30, 120, 255],    # blue
     [255, 150, 30],    # orange
@@ -84,6 +99,8 @@ MARKER_RATE_HZ = 10.0                 # moving map marker and 3D body pose (disp
 #: faster; on 1 h (180k display rows per entity) 16k-row blocks wrote the same file in 2.7-3.0 s
 #: against 3.1-3.3 s for one call per entity (4 interleaved runs each; 32k: 2.6-3.5 s, 4k: 3.1 s)
 SEND_ROWS = 16384
+#: marker size of the GPS fixes in the value plots: small, so that the lines stay visible under them
+GPS_MARKER = 1.5
 INNOV_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")
 
 
@@ -354,6 +371,8 @@ def _emit_values(w):
     estimator on other stamps) is its own entity ``<plot>/<source>``. Non-finite values of a
     points source are left out per axis."""
     for group, srcs in w.pending.items():
+        if group == "attitude":
+            srcs = _unwrap_yaw(srcs)
         lines = [x for x in srcs if not x[4]]
         base = lines[0][5] if lines else None
         shared = [x for x in lines if x[5] is base or np.array_equal(x[5], base)]
@@ -373,12 +392,31 @@ def _emit_values(w):
                     ok = np.isfinite(col)
                     if not ok.any():
                         continue
-                    w.points(path, [label], [color])
+                    w.points(path, [label], [color], sizes=GPS_MARKER)
                     w.scalars_(path, t_ns[ok], col[ok])
                 else:
                     w.lines(path, [label], [color], [width])
                     w.scalars_(path, t_ns, col)
     w.pending.clear()
+
+
+def _unwrap_yaw(srcs):
+    """The attitude sources with yaw (column 2, deg) unwrapped for display: continuous across ±180,
+    each source shifted by whole turns so that it starts within 180 deg of the first source."""
+    out, first = [], None
+    for src, label, color, width, points, t_ns, v3 in srcs:
+        v = np.array(v3, dtype=float)
+        y = v[:, 2]
+        ok = np.isfinite(y)
+        if ok.any():
+            y[ok] = np.degrees(np.unwrap(np.radians(y[ok])))
+            y0 = float(y[ok][0])
+            if first is None:
+                first = y0
+            else:
+                y[ok] -= 360.0 * round((y0 - first) / 360.0)
+        out.append((src, label, color, width, points, t_ns, v))
+    return out
 
 
 def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
@@ -407,7 +445,7 @@ def _write_gap_events(w: _Writer, results):
     w.entities.add("/events/imu_gaps")
 
 
-def _write_all(w: _Writer, log, results, errors, colors):
+def _write_all(w: _Writer, log, results, errors, colors, outages=None):
     rr = w.rr
     ref = _reference(log, results)
     truth = getattr(log, "truth", None)
@@ -439,7 +477,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
     if gps is not None and len(gps.t):
         t_ns, lat, lon, h = w.decimate(gps.t, gps.lat, gps.lon, gps.h)
         ned = _ned(lat, lon, h, ref)
-        _values(w, "position", "gps", "GPS", GPS_COLOR, t_ns, ned, points=True)
+        _values(w, "position", "gps", "GPS", GPS_COLOR, t_ns, ned, points=True)   # small markers (GPS_MARKER)
         gv = _arr(getattr(gps, "vel", None), 3)
         if gv is not None:
             gv = gv[:: _stride(gps.t, w.max_rate_hz)]
@@ -449,7 +487,7 @@ def _write_all(w: _Writer, log, results, errors, colors):
                                           radii=rr.Radius.ui_points(1.5), colors=[GPS_COLOR]))
         ned_all = _ned(gps.lat[::k], gps.lon[::k], gps.h[::k], ref)
         w.static("/world/gps", rr.Points3D(ned_all.astype(np.float32), colors=[GPS_COLOR],
-                                           radii=rr.Radius.ui_points(2.5)))
+                                           radii=rr.Radius.ui_points(1.5)))
 
     # ---- estimators ----------------------------------------------------------------------------
     w.static("/world", rr.ViewCoordinates.FRD)
@@ -469,11 +507,20 @@ def _write_all(w: _Writer, log, results, errors, colors):
         _values(w, "velocity", en, r.name, c, t_ns, vel)
         _values(w, "attitude", en, r.name, c, t_ns, _euler_deg(q))
         s = _stride(r.t, w.max_rate_hz)
-        for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
+        sig = _arr(getattr(r, "sigma", None))
+        for (kind, field, scale), sl in zip((("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)),
+                                            (slice(9, 12), slice(12, 15))):
             b = _arr(getattr(r, field, None), 3)
             if b is None:
                 continue
-            _values(w, f"bias/{kind}", en, r.name, c, t_ns, b[::s] * scale)
+            bs = b[::s] * scale
+            _values(w, f"bias/{kind}", en, r.name, c, t_ns, bs)
+            if sig is not None and sig.ndim == 2 and sig.shape[1] >= 15 and len(sig) == len(r.t):
+                sg = sig[::s, sl] * (3.0 * scale)
+                for j, ax in enumerate(XYZ):
+                    path = f"/bias_sigma/{kind}/{ax}/{en}"
+                    w.lines(path, [f"{r.name} +3σ", f"{r.name} −3σ"], [c + [110], c + [110]], [0.75, 0.75])
+                    w.scalars_(path, t_ns, np.column_stack([bs[:, j] + sg[:, j], bs[:, j] - sg[:, j]]))
         # map: static track + moving marker
         k = _track_stride(len(r.t))
         w.static(f"/map/{en}", rr.GeoLineStrings(lat_lon=[_latlon_deg(r.lat[::k], r.lon[::k])],
@@ -513,6 +560,9 @@ def _write_all(w: _Writer, log, results, errors, colors):
 
     _emit_values(w)
     w.flush()
+    extent = _write_outages(w, log, results, errors, outages or [], colors, ref)
+    _write_legend(w, log, results, colors, ref, max(ned_extent, extent), bool(extent))
+    w.flush()
 
     # ---- observer series (ṽ, r̂₂, |σ|, Q̃) -----------------------------------------------------
     for en, r in est:
@@ -538,6 +588,116 @@ def _write_all(w: _Writer, log, results, errors, colors):
             e = _wrapped(att[::s]) * RAD2DEG
             _values(w, "attitude_error", entity_name(name), name, colors.get(name, PALETTE[0]), t_ns, e)
         _emit_values(w)
+
+
+def _held_back(outages):
+    """The fixes held back by every pass, once each, in time order (t, lat, lon, h) or None."""
+    hs = [o["held_back"] for o in outages if o.get("held_back") is not None and len(o["held_back"].t)]
+    if not hs:
+        return None
+    t = np.concatenate([np.asarray(h.t, float) for h in hs])
+    t, idx = np.unique(t, return_index=True)
+    cat = [np.concatenate([np.asarray(getattr(h, f), float) for h in hs])[idx] for f in ("lat", "lon", "h")]
+    return (t, *cat)
+
+
+def _in_windows(t, windows):
+    m = np.zeros(len(t), dtype=bool)
+    for a, b in windows:
+        m |= (t >= a) & (t < b)
+    return m
+
+
+def _write_outages(w, log, results, errors, outages, colors, ref) -> float:
+    """The held-back fixes (position plots, map, 3-D) and each estimator's drift in its outage
+    windows (``/outage/<est>/{horizontal,height}``). Returns the NED extent of the held-back fixes."""
+    rr = w.rr
+    hb = _held_back(outages)
+    extent = 0.0
+    if hb is not None:
+        t, lat, lon, h = hb
+        ned = _ned(lat, lon, h, ref)
+        extent = float(np.max(np.ptp(ned, axis=0))) if len(ned) > 1 else 0.0
+        for j, (ax, _) in enumerate(NED_AXES):
+            path = f"/held_back/position/{ax}"
+            w.points(path, ["held-back GPS"], [HELD_COLOR], markers="cross", sizes=3.0)
+            w.scalars_(path, _ns(t), ned[:, j])
+        w.static("/map/held_back", rr.GeoPoints(lat_lon=_latlon_deg(lat, lon), radii=rr.Radius.ui_points(2.5),
+                                                colors=[HELD_COLOR]))
+        w.static("/world/held_back", rr.Points3D(ned.astype(np.float32), colors=[HELD_COLOR],
+                                                 radii=rr.Radius.ui_points(2.0)))
+    by_name = {r.name: r for r in results}
+    for o in outages:
+        windows = o.get("windows") or []
+        if not windows:
+            continue
+        for name in o.get("names", ()):
+            r = by_name.get(name)
+            if r is None or not len(r.t):
+                continue
+            es = (errors or {}).get(name)
+            if es is not None and _get(es, "pos") is not None:
+                st = _err_stride(es, w.max_rate_hz)
+                t = np.asarray(es.t, float)[::st]
+                pos = np.asarray(es.pos, float)[::st]
+                m = _in_windows(t, windows)
+                t, d = t[m], pos[m]
+            else:
+                held = o.get("held_back")
+                if held is None or not len(held.t):
+                    continue
+                ht = np.asarray(held.t, float)
+                m = _in_windows(ht, windows)
+                if not m.any():
+                    continue
+                t = ht[m]
+                rt = np.asarray(r.t, float)
+                est = _ned(np.interp(t, rt, r.lat), np.interp(t, rt, r.lon), np.interp(t, rt, r.h), ref)
+                d = est - _ned(np.asarray(held.lat)[m], np.asarray(held.lon)[m], np.asarray(held.h)[m], ref)
+            if not len(t):
+                continue
+            en, c = entity_name(name), colors.get(name, PALETTE[0])
+            tn = _ns(t)
+            w.points(f"/outage/{en}/horizontal", [f"{name} horizontal"], [c], markers="circle", sizes=2.0)
+            w.scalars_(f"/outage/{en}/horizontal", tn, np.hypot(d[:, 0], d[:, 1]))
+            w.points(f"/outage/{en}/height", [f"{name} |height|"], [c], markers="circle", sizes=2.0)
+            w.scalars_(f"/outage/{en}/height", tn, np.abs(d[:, 2]))
+    return extent
+
+
+def _scale_length(extent_m: float) -> float:
+    """A round length (1, 2 or 5 x 10^k m) near a fifth of the extent, for the 3-D scale bar."""
+    x = max(float(extent_m) / 5.0, 1.0)
+    k = 10.0 ** math.floor(math.log10(x))
+    return float(max(m * k for m in (1.0, 2.0, 5.0) if m * k <= x))
+
+
+def _write_legend(w, log, results, colors, ref, extent, held):
+    """``/legend``: what the colours of the map and the 3-D view are; a scale bar in the 3-D view."""
+    rr = w.rr
+    lines = ["**Legend** (map and 3-D view)", ""]
+    if getattr(log, "truth", None) is not None:
+        lines.append("- grey line: truth")
+    if getattr(log, "gps", None) is not None and len(log.gps.t):
+        lines.append("- green dots: GPS fixes")
+    if held:
+        lines.append("- red dots: GPS fixes held back by --gnss-outage")
+    for r in results:
+        c = colors.get(r.name, PALETTE[0])
+        i = next((k for k, p in enumerate(PALETTE) if list(p[:3]) == list(c[:3])), None)
+        cname = PALETTE_NAMES[i] if i is not None else f"rgb{tuple(c[:3])}"
+        lines.append(f"- {cname} line: {r.name}")
+    lines += ["", "3-D view: North-East-Down metres from the reference point "
+              f"({math.degrees(ref[0]):.6f}°, {math.degrees(ref[1]):.6f}°, {ref[2]:.1f} m); "
+              "box and arrows: body attitude (x forward red, y right green, z down blue)."]
+    if extent > 0:
+        L = _scale_length(extent)
+        txt = f"{L / 1000:g} km" if L >= 1000 else f"{L:g} m"
+        lines.append(f"White bar at the origin: {txt} along North (scale).")
+        w.static("/world/scale", rr.LineStrips3D([np.array([[0, 0, 0], [L, 0, 0]], np.float32)],
+                                                 colors=[[255, 255, 255]], radii=rr.Radius.ui_points(2.5),
+                                                 labels=[txt], show_labels=True))
+    w.static("/legend", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
 
 
 OBSERVER_VECTORS = (("v_tilde", "ṽ"), ("r2_hat", "r̂₂"))
@@ -780,13 +940,19 @@ def _write_aiding(w, en, color, t_res, aid):
 
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
                    error_sigma=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
-                   observer_truth=(), aiding=None):
+                   observer_truth=(), aiding=None, outage_names=(), has_held_back=False, bias_sigma=False,
+                   error_ranges=None, innov_ranges=None):
     """The default blueprint: one tab per topic, every time-series view showing the whole run.
 
     The error and observer entities of one estimator hold three axes (× [error, ±3σ]); each view
     shows one axis of them through a ``visible_series`` override. ``error_sigma``:
     {estimator: {error group: has ±3σ}} (:func:`error_groups`); groups absent are not shown
     (the bias groups) and, when the argument is None, every group is assumed with its σ.
+
+    Opens on the tab that answers "how good is it": Errors when there is a truth, else
+    Innovations, else Position. Each estimator's errors are sub-tabs of three panels (position,
+    velocity, attitude, biases, NEES), readable at 1600x900; ``error_ranges`` {estimator: {group:
+    [half range of each axis]}} (:func:`error_view_ranges`) fixes their y axes to ±L.
     """
     import rerun as rr
     import rerun.blueprint as rrb
@@ -795,23 +961,43 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                                                 end=rrb.TimeRangeBoundary.infinite()))
     legend = rrb.PlotLegend(corner="RightTop", visible=True)
 
-    def ts(origin, name, contents="$origin/**", legend_on=True, show=None):
-        """``show``: {entity: visible_series} of SeriesLines entities."""
+    def ts(origin, name, contents="$origin/**", legend_on=True, show=None, half_range=None):
+        """``show``: {entity: visible_series} of SeriesLines entities; ``half_range``: y axis ±L."""
         over = {e: rr.SeriesLines.from_fields(visible_series=m) for e, m in show.items()} if show else None
+        kw = {}
+        if half_range is not None and math.isfinite(half_range) and half_range > 0:
+            # 4 % beyond ±L so that the ±L tick labels are drawn inside the panel
+            kw["axis_y"] = rrb.ScalarAxis(range=(-1.04 * float(half_range), 1.04 * float(half_range)), zoom_lock=False)
         return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, axis_x=full,
                                   plot_legend=legend if legend_on else rrb.PlotLegend(visible=False),
-                                  overrides=over)
+                                  overrides=over, **kw)
+
+    def legend_view():
+        return rrb.TextDocumentView(origin="/legend", name="Legend")
+
+    def with_extra(origin, extra):
+        return ["$origin/**", *extra] if extra else "$origin/**"
 
     tabs = [
-        rrb.MapView(origin="/map", name="Map", zoom=zoom),
-        rrb.Spatial3DView(origin="/world", name="3D (NED)"),
-        rrb.Vertical(*[ts(f"/position/{ax}", f"{ax.capitalize()} [m]") for ax, _ in NED_AXES], name="Position"),
+        rrb.Horizontal(rrb.MapView(origin="/map", name="Map", zoom=zoom), legend_view(), column_shares=[4, 1],
+                       name="Map"),
+        rrb.Horizontal(rrb.Spatial3DView(origin="/world", name="3D (NED)"), legend_view(), column_shares=[4, 1],
+                       name="3D (NED)"),
+        rrb.Vertical(*[ts(f"/position/{ax}", f"{ax.capitalize()} [m]",
+                          contents=with_extra(None, [f"/held_back/position/{ax}"] if has_held_back else []))
+                       for ax, _ in NED_AXES], name="Position"),
         rrb.Vertical(*[ts(f"/velocity/{ax}", f"v {ax} [m/s]") for ax, _ in NED_AXES], name="Velocity"),
-        rrb.Vertical(*[ts(f"/attitude/{ax}", f"{ax.capitalize()} [deg]") for ax in ATT_AXES], name="Attitude"),
+        rrb.Vertical(*[ts(f"/attitude/{ax}", f"{ax.capitalize()} [deg]" + (" (unwrapped)" if ax == "yaw" else ""))
+                       for ax in ATT_AXES], name="Attitude"),
     ]
     if has_biases:
-        tabs.append(rrb.Grid(*[ts(f"/bias/accel/{ax}", f"accel bias {ax} [m/s²]") for ax in XYZ],
-                             *[ts(f"/bias/gyro/{ax}", f"gyro bias {ax} [deg/h]") for ax in XYZ],
+        env = " ±3σ" if bias_sigma else ""
+        tabs.append(rrb.Grid(*[ts(f"/bias/accel/{ax}", f"accel bias {ax} [m/s²]{env}",
+                                  contents=with_extra(None, [f"/bias_sigma/accel/{ax}/**"] if bias_sigma else []))
+                               for ax in XYZ],
+                             *[ts(f"/bias/gyro/{ax}", f"gyro bias {ax} [deg/h]{env}",
+                                  contents=with_extra(None, [f"/bias_sigma/gyro/{ax}/**"] if bias_sigma else []))
+                               for ax in XYZ],
                              grid_columns=3, name="Biases"))
     titles = {"position": ("{a} error [m] ±3σ", "N", "E", "D"), "velocity": ("v{a} error [m/s] ±3σ", "N", "E", "D"),
               "attitude": ("{a} error [deg] ±3σ",) + ATT_AXES,
@@ -823,31 +1009,38 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
             en = entity_name(n)
             groups = (error_sigma.get(n) or {}) if error_sigma is not None else \
                 {"position": True, "velocity": True, "attitude": True}
-            views = []
+            sub = []
+            bias_views = []
             for group in ("position", "velocity", "attitude", "bias/accel", "bias/gyro"):
                 if group not in groups:
                     continue
                 sig = groups[group]
                 fmt, *axes = titles[group]
                 path = f"/error/{en}/{group}"
+                views = []
+                hr = ((error_ranges or {}).get(n) or {}).get(group)
                 for j, a in enumerate(axes):
                     mask = series_mask(9, j, 3) if sig else series_mask(3, j)
                     title = f"{n}: " + (fmt if sig else fmt.removesuffix(" ±3σ")).format(a=a)
-                    views.append(ts(path, title, legend_on=False, show={path: mask}))
-            grid = rrb.Grid(*views, grid_columns=3, name=f"{n} errors")
+                    views.append(ts(path, title, legend_on=False, show={path: mask},
+                                    half_range=None if hr is None else hr[j]))
+                if group.startswith("bias/"):
+                    bias_views += views
+                else:
+                    sub.append(rrb.Vertical(*views, name=group.capitalize()))
+            if bias_views:
+                sub.append(rrb.Grid(*bias_views, grid_columns=3, name="Biases"))
             if n in nees_names:
-                nrows = len(views) // 3
-                per.append(rrb.Vertical(grid, ts(f"/nees/{en}", f"{n}: NEES [-] with 95% bounds"),
-                                        row_shares=[nrows, 1], name=n))
-            else:
-                per.append(rrb.Vertical(grid, name=n))
+                sub.append(rrb.Vertical(ts(f"/nees/{en}", f"{n}: NEES [-] with 95% bounds"), name="NEES"))
+            per.append(rrb.Tabs(*sub, name=n))
         tabs.append(rrb.Tabs(*per, name="Errors") if len(per) > 1 else rrb.Vertical(*per, name="Errors"))
     if innov_names:
         per = []
         for n in innov_names:
             en = entity_name(n)
+            ir = (innov_ranges or {}).get(n) or {}
             views = [ts(f"/innovation/{en}/{c}", f"{n}: {c} innovation [{'m' if c.startswith('pos') else 'm/s'}] ±3√S",
-                        legend_on=False) for c in INNOV_NAMES]
+                        legend_on=False, half_range=ir.get(c)) for c in INNOV_NAMES]
             grid = rrb.Grid(*views, grid_columns=3)
             nis = ts(f"/innovation/{en}", f"{n}: NIS [-] with 95% χ² bounds, rejected fixes ×",
                      contents=["$origin/nis", "$origin/rejected"])
@@ -872,6 +1065,11 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                 rows.append(rrb.Horizontal(*views, name=src))
             per.append(rrb.Vertical(*rows, name=n))
         tabs.append(rrb.Tabs(*per, name="Aiding") if len(per) > 1 else rrb.Vertical(*per, name="Aiding"))
+    if outage_names:
+        per = [rrb.Vertical(ts(f"/outage/{entity_name(n)}/horizontal", f"{n}: horizontal error in the GNSS outages [m]"),
+                            ts(f"/outage/{entity_name(n)}/height", f"{n}: |height error| in the GNSS outages [m]"),
+                            name=n) for n in outage_names]
+        tabs.append(rrb.Tabs(*per, name="Outages") if len(per) > 1 else rrb.Vertical(*per, name="Outages"))
     if compare_names:
         tabs.append(rrb.Vertical(*[ts(f"/attitude_error/{ax}", f"{ax} error [deg], every estimator")
                                    for ax in ATT_AXES], name="Attitude comparison"))
@@ -891,8 +1089,72 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                 views.append(ts(f"/ogg/{en}/q_tilde", f"{n}: q̃ (vector part of Q̃) [-]"))
             per.append(rrb.Grid(*views, grid_columns=3, name=n))
         tabs.append(rrb.Tabs(*per, name="Observer") if len(per) > 1 else rrb.Vertical(*per, name="Observer"))
-    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=2),   # "Position" (by name only works for views)
+    # open on the answer to "how good is it" (by index: by name only works for views)
+    first = "Errors" if error_names else ("Innovations" if innov_names else "Position")
+    active = next((i for i, t in enumerate(tabs) if _container_name(t) == first), 2)
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed"), collapse_panels=False)
+
+
+def nice_half_range(x: float) -> float:
+    """The smallest of 1, 2, 5 x 10^k at or above x: a y range ±L over which the viewer's grid
+    (egui_plot: labelled ticks only at powers of ten, hidden when closer than ~20 px) labels 3 to
+    11 ticks in a third of a 900 px window. Measured in the headless viewer at 1600x900, three
+    panels stacked (~215 px each): ±5 labelled every 1, ±6 and ±8 showed only "0", as did the
+    ±6.5 m of an EKF position error with the viewer's own range."""
+    if not (x > 0 and math.isfinite(x)):
+        return float("nan")
+    k = math.floor(math.log10(x))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if m * 10.0 ** k >= x * (1 - 1e-12):
+            return m * 10.0 ** k
+    return 10.0 ** (k + 1)
+
+
+def innovation_view_ranges(inn, skip_fraction: float = 0.05) -> dict:
+    """{component: L} of the innovation views: ±L covers ±3√S and the innovation after the first
+    ``skip_fraction`` of the fixes' span, rounded up by :func:`nice_half_range`."""
+    t = np.asarray(getattr(inn, "t", ()), float)
+    nu, sd = _arr(getattr(inn, "nu", None), 6), _arr(getattr(inn, "s_diag", None), 6)
+    if len(t) < 2 or nu is None or sd is None:
+        return {}
+    m = t >= t[0] + skip_fraction * (t[-1] - t[0])
+    out = {}
+    with np.errstate(all="ignore"):
+        for j, c in enumerate(INNOV_NAMES):
+            v = np.concatenate([np.abs(nu[m, j]), 3.0 * np.sqrt(np.clip(sd[m, j], 0.0, None))])
+            v = v[np.isfinite(v)]
+            if len(v):
+                out[c] = nice_half_range(float(v.max()))
+    return out
+
+
+def error_view_ranges(es, skip_fraction: float = 0.05) -> dict:
+    """{group: [L per axis]} of the error views of ``es``: ±L covers the ±3σ envelope and the error
+    after the first ``skip_fraction`` of the run (the initial convergence, where σ is the prior's),
+    rounded up by :func:`nice_half_range`. Groups without σ are left to the viewer's auto range."""
+    t = _get(es, "t")
+    out = {}
+    if t is None or len(t) < 2:
+        return out
+    t = np.asarray(t, float)
+    m = t >= t[0] + skip_fraction * (t[-1] - t[0])
+    for group, field, sfield, scale in ERROR_GROUPS:
+        e, sg = _arr(_get(es, field), 3), _arr(_get(es, sfield), 3)
+        if e is None or sg is None or len(e) != len(t) or len(sg) != len(t):
+            continue
+        if field == "att":
+            e = _wrapped(e)
+        with np.errstate(all="ignore"):
+            lim = np.maximum(np.nanmax(3.0 * np.abs(sg[m]), axis=0), np.nanmax(np.abs(e[m]), axis=0)) * scale
+        out[group] = [nice_half_range(float(x)) for x in lim]
+    return out
+
+
+def _container_name(c):
+    """The name given to a blueprint container or view (a str in rerun-sdk 0.41)."""
+    v = getattr(c, "name", None)
+    return None if v is None else str(v)
 
 
 def _clean_props(props: dict) -> dict:
@@ -924,13 +1186,15 @@ def preload() -> None:
 
 
 def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.0,
-                    application_id="insgps", recording_id=None) -> dict[str, Any]:
+                    application_id="insgps", recording_id=None, outages=None) -> dict[str, Any]:
     """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically).
 
     ``errors``: optional {estimator name: metrics.ErrorSeries} (full rate, decimated here for display,
     or already strided by :func:`decimate_errors`).
     ``props``: recording properties (strings/numbers) stored under ``/__properties/insgps``.
     ``max_rate_hz``: display rate limit of the plotted series (index striding); None = full rate.
+    ``outages``: [{"names": [estimators of the pass], "windows": [(start, end)], "held_back": Gps}]
+    of --gnss-outage: the held-back fixes and the drift per outage are plotted.
     An existing file at ``path`` is replaced (the caller checks --force). Returns stats.
     """
     import rerun as rr
@@ -963,6 +1227,14 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
         observer_truth=[r.name for r in results if (getattr(r, "extra", None) or {}).get("q_tilde") is not None],
         aiding={r.name: {k: r.meta["aiding"]["records"][k]["components"] for k in aiding_sources(r)}
                 for r in results if aiding_sources(r)},
+        outage_names=[n for o in (outages or []) if o.get("windows") for n in o.get("names", ())
+                      if n in names and (n in errors or (o.get("held_back") is not None and len(o["held_back"].t)))],
+        has_held_back=_held_back(outages or []) is not None,
+        bias_sigma=any(getattr(r, "sigma", None) is not None and getattr(r, "bias_accel", None) is not None
+                       for r in results),
+        error_ranges={n: error_view_ranges(es) for n, es in errors.items() if es is not None},
+        innov_ranges={r.name: innovation_view_ranges(r.innovations) for r in results
+                      if getattr(r, "innovations", None) is not None},
     )
 
     prev_strict = rr.strict_mode()
@@ -982,7 +1254,7 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
                 if p:
                     rec.send_property("insgps", rr.AnyValues(**p))
                 w = _Writer(rec, max_rate_hz)
-                _write_all(w, log, results, errors, colors)
+                _write_all(w, log, results, errors, colors, outages)
                 _write_gap_events(w, results)
             finally:
                 rec.disconnect()
