@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from . import earth, heap, rotation
+from .local_frame import display_origin as _reference, to_local_ned as _ned
 
 __all__ = ["write_recording", "make_blueprint", "read_scalar_series", "read_component",
            "read_properties", "estimator_colors", "entity_name"]
@@ -295,24 +296,6 @@ def _err_stride(es, max_rate_hz) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-def _reference(log, results):
-    tr = getattr(log, "truth", None)
-    if tr is not None and len(tr.t):
-        return float(tr.lat[0]), float(tr.lon[0]), float(tr.h[0])
-    gps = getattr(log, "gps", None)
-    if gps is not None and len(gps.t):
-        return float(gps.lat[0]), float(gps.lon[0]), float(gps.h[0])
-    for r in results:
-        if len(r.t):
-            return float(r.lat[0]), float(r.lon[0]), float(r.h[0])
-    return 0.0, 0.0, 0.0
-
-
-def _ned(lat, lon, h, ref):
-    return earth.geodetic_to_local_ned(np.asarray(lat, float), np.asarray(lon, float),
-                                       np.asarray(h, float), *ref)
-
-
 def _euler_deg(q):
     q = np.ascontiguousarray(q, dtype=float)
     from .estimators.ekf import use_jit

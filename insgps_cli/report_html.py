@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .local_frame import display_origin as _reference, to_local_ned as _ned
 
 RAD2DEG = 180.0 / math.pi
 RADS2DEGH = RAD2DEG * 3600.0
@@ -131,26 +132,6 @@ td.l,th.l{text-align:left}pre{background:#f6f6f6;padding:0.6em;overflow:auto;fon
 
 
 # ------------------------------------------------------------------------------------------------
-# small helpers
-def _reference(log, results):
-    tr = getattr(log, "truth", None)
-    if tr is not None and len(tr.t):
-        return float(tr.lat[0]), float(tr.lon[0]), float(tr.h[0])
-    gps = getattr(log, "gps", None)
-    if gps is not None and len(gps.t):
-        return float(gps.lat[0]), float(gps.lon[0]), float(gps.h[0])
-    for r in results:
-        if len(r.t):
-            return float(r.lat[0]), float(r.lon[0]), float(r.h[0])
-    return 0.0, 0.0, 0.0
-
-
-def _ned(lat, lon, h, ref):
-    from .earth import geodetic_to_local_ned
-
-    return geodetic_to_local_ned(np.asarray(lat, float), np.asarray(lon, float), np.asarray(h, float), *ref)
-
-
 def _shade(ax, windows, label=True):
     for i, (a, b) in enumerate(windows or ()):
         ax.axvspan(a, b, color=OUTAGE, alpha=0.25, lw=0, label="GNSS outage" if label and i == 0 else None)
