@@ -8,7 +8,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .._jit import entry, kernel
+from .._jit import entry
+from ..estimators._ekf_kernel import _chol_solve, _cholesky
 
 
 @entry
@@ -43,21 +44,10 @@ def joseph_update(P, dx, z, H, R, gate, nu, sd):
             S[b, a] = v
         sd[a] = S[a, a]
     L = np.zeros((m, m))
-    for j in range(m):
-        d = S[j, j]
-        for p in range(j):
-            d -= L[j, p] * L[j, p]
-        if not d > 0.0:
-            return math.nan, False
-        d = math.sqrt(d)
-        L[j, j] = d
-        for i in range(j + 1, m):
-            v = S[i, j]
-            for p in range(j):
-                v -= L[i, p] * L[j, p]
-            L[i, j] = v / d
-    y = np.empty(m)
-    _solve(L, nu, y)
+    if not _cholesky(S, L, m):
+        return math.nan, False
+    y = nu.copy()
+    _chol_solve(L, m, y)
     nis = 0.0
     for a in range(m):
         nis += nu[a] * y[a]
@@ -65,13 +55,12 @@ def joseph_update(P, dx, z, H, R, gate, nu, sd):
         return nis, False
     K = np.empty((n, m))
     row = np.empty(m)
-    out = np.empty(m)
     for i in range(n):
         for a in range(m):
             row[a] = W[i, a]
-        _solve(L, row, out)
+        _chol_solve(L, m, row)
         for a in range(m):
-            K[i, a] = out[a]
+            K[i, a] = row[a]
     for i in range(n):
         acc = 0.0
         for a in range(m):
@@ -111,19 +100,3 @@ def joseph_update(P, dx, z, H, R, gate, nu, sd):
         for q in range(i + 1, n):
             P[q, i] = P[i, q]
     return nis, True
-
-
-@kernel
-def _solve(L, b, x):
-    """x = (L L^T)^-1 b."""
-    m = L.shape[0]
-    for i in range(m):
-        v = b[i]
-        for p in range(i):
-            v -= L[i, p] * x[p]
-        x[i] = v / L[i, i]
-    for i in range(m - 1, -1, -1):
-        v = x[i]
-        for p in range(i + 1, m):
-            v -= L[p, i] * x[p]
-        x[i] = v / L[i, i]
