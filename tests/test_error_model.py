@@ -13,6 +13,7 @@ import pytest
 
 from insgps_cli import config, earth, metrics, rotation
 from insgps_cli.estimators.ekf import run_filter
+from insgps_cli.estimators import error_model
 from insgps_cli.estimators.error_model import gps_innovation, system_matrix
 from insgps_cli.estimators.init import initial_state
 from insgps_cli.sim import gnss, sensors
@@ -59,26 +60,60 @@ def _perturbed(x, dx):
             rotation.rotvec_to_dcm(-dx[6:9]) @ C)
 
 
-def _error_rate(x, f_b, w_b, dx, tau):
-    """d/dt of the 9 navigation errors for the truth x and the estimate with error dx (15,), the estimate
-    driven by the IMU outputs with the residual biases f + db_a, w + db_g (SPEC §5.1), by a central
+# --- the IMU outputs the estimate integrates: the sensor model of sim/sensors.py, compensated exactly --
+MIS = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))     # the 27-state model's M_g entries, in order
+
+
+def _mis_matrix(m6):
+    M = np.zeros((3, 3))
+    for k, (i, j) in enumerate(MIS):
+        M[i, j] = m6[k]
+    return M
+
+
+def _compensated(x_true, dx, sensor):
+    """What the estimate integrates: (I + S^ + M^)^-1 (x~ - b^) for the true rate / specific force
+    x_true, the measured x~ = (I + S + M) x_true + b of the sensor (truth S, M, b: ``sensor``), and the
+    estimate's S^, M^, b^ whose errors truth - estimate are dx[9:] (SPEC §5.1 and error_model's layout).
+    Returns (f^, w^)."""
+    f_b, w_b = x_true
+    n = len(dx)
+    Sa, Sg, Mg, Ma, ba, bg = (sensor[k] for k in ("Sa", "Sg", "Mg", "Ma", "ba", "bg"))
+    dsg = dx[15:18] if n >= 21 else np.zeros(3)
+    dsa = dx[18:21] if n >= 21 else np.zeros(3)
+    dmg = _mis_matrix(dx[21:27]) if n >= 27 else np.zeros((3, 3))
+    f_meas = (np.eye(3) + np.diag(Sa) + Ma) @ f_b + ba
+    w_meas = (np.eye(3) + np.diag(Sg) + Mg) @ w_b + bg
+    f_hat = np.linalg.solve(np.eye(3) + np.diag(Sa - dsa) + Ma, f_meas - (ba - dx[9:12]))
+    w_hat = np.linalg.solve(np.eye(3) + np.diag(Sg - dsg) + (Mg - dmg), w_meas - (bg - dx[12:15]))
+    return f_hat, w_hat
+
+
+NO_SENSOR_ERRORS = {"Sa": np.zeros(3), "Sg": np.zeros(3), "Mg": np.zeros((3, 3)), "Ma": np.zeros((3, 3)),
+                    "ba": np.zeros(3), "bg": np.zeros(3)}
+
+
+def _error_rate(x, f_b, w_b, dx, tau, sensor=NO_SENSOR_ERRORS):
+    """d/dt of the 9 navigation errors for the truth x and the estimate with error dx (15, 21 or 27,),
+    the estimate driven by the compensated IMU outputs of :func:`_compensated` (SPEC §5.1), by a central
     difference in time."""
     xh = _perturbed(x, dx)
-    xd, xhd = _xdot(x, f_b, w_b), _xdot(xh, f_b + dx[9:12], w_b + dx[12:15])
+    fh, wh = _compensated((f_b, w_b), dx, sensor)
+    xd, xhd = _xdot(x, f_b, w_b), _xdot(xh, fh, wh)
     return (_error(_advance(xh, xhd, tau), _advance(x, xd, tau))
             - _error(_advance(xh, xhd, -tau), _advance(x, xd, -tau))) / (2.0 * tau)
 
 
-# perturbation per state (position, velocity, attitude, biases) for the central differences
-STEP = np.array([100.0] * 3 + [0.1] * 3 + [1e-5] * 3 + [1e-3] * 3 + [1e-6] * 3)
+# perturbation per state (position, velocity, attitude, biases, scale factors, misalignments)
+STEP = np.array([100.0] * 3 + [0.1] * 3 + [1e-5] * 3 + [1e-3] * 3 + [1e-6] * 3 + [1e-4] * 12)
 
 
-def _f_numeric(x, f_b, w_b, tau=1e-2):
-    F = np.zeros((9, 15))
-    for j in range(15):
-        d = np.zeros(15)
+def _f_numeric(x, f_b, w_b, tau=1e-2, n=15, sensor=NO_SENSOR_ERRORS):
+    F = np.zeros((9, n))
+    for j in range(n):
+        d = np.zeros(n)
         d[j] = STEP[j]
-        F[:, j] = (_error_rate(x, f_b, w_b, d, tau) - _error_rate(x, f_b, w_b, -d, tau)) / (2.0 * STEP[j])
+        F[:, j] = (_error_rate(x, f_b, w_b, d, tau, sensor) - _error_rate(x, f_b, w_b, -d, tau, sensor)) / (2.0 * STEP[j])
     return F
 
 
@@ -89,20 +124,23 @@ def _random_state(rng):
     return (lat, rng.uniform(-3, 3), rng.uniform(0.0, 12_000.0), v, C)
 
 
-def _f_kernel(x, f_b, tau_a=np.inf, tau_g=np.inf):
+def _f_kernel(x, f_b, tau_a=np.inf, tau_g=np.inf, n=15, w_b=None, tau_x=None):
     lat, _, h, v, C = x
-    return system_matrix(lat, h, v[0], v[1], v[2], C, C @ f_b, np.full(3, tau_a), np.full(3, tau_g))
+    return system_matrix(lat, h, v[0], v[1], v[2], C, C @ f_b, np.full(3, tau_a), np.full(3, tau_g), n_imu=n,
+                         f_b=f_b, w_b=w_b, tau_x=tau_x)
 
 
 # tolerances: 1e-4 of the largest entry of the entry's 3x3 block (the blocks F_rr .. F_phi,bg have
 # their own units and scales; the smallest entries of a block are where the SPEC's first-order
 # approximations live, e.g. F_rr neglects dR/dlat: ~2e-4 of -v_D/R_M itself), and the approximations
 # SPEC §5.2 documents (found by the same check there)
-ATOL = np.full((9, 15), 1e-13)
-ATOL[3, 0] = ATOL[4, 0] = 1e-10       # F_vr(1,1), F_vr(2,1): dR_N/dlat neglected in w_en (<= 2e-11 s^-2)
-ATOL[5, 0] = 3e-8                     # F_vr(3,1): the latitude gradient of gravity omitted (~8e-9 s^-2)
-RTOL = np.full((9, 15), 1e-4)
-RTOL[5, 2] = 1e-2                     # F_vr(3,3): the KF-GINS form 2 gamma / (sqrt(R_M R_N) + h), 0.35 %
+def _tolerances(n):
+    atol = np.full((9, n), 1e-13)
+    atol[3, 0] = atol[4, 0] = 1e-10       # F_vr(1,1), F_vr(2,1): dR_N/dlat neglected in w_en (<= 2e-11 s^-2)
+    atol[5, 0] = 3e-8                     # F_vr(3,1): the latitude gradient of gravity omitted (~8e-9 s^-2)
+    rtol = np.full((9, n), 1e-4)
+    rtol[5, 2] = 1e-2                     # F_vr(3,3): the KF-GINS form 2 gamma / (sqrt(R_M R_N) + h), 0.35 %
+    return atol, rtol
 
 
 def _block_scale(F):
@@ -111,20 +149,63 @@ def _block_scale(F):
     return np.repeat(np.repeat(b, 3, axis=0), 3, axis=1)
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_f_equals_finite_differences_of_the_nonlinear_error_dynamics(seed):
-    rng = np.random.default_rng(seed)
-    x = _random_state(rng)
-    f_b = rng.standard_normal(3) * 3.0 + x[4].T @ np.array([0.0, 0.0, -9.8])
-    w_b = rng.standard_normal(3) * 0.05
-    Fn = _f_numeric(x, f_b, w_b)
-    Fk = _f_kernel(x, f_b)
+def _check_f(Fk, Fn, rtol_extra=0.0):
+    atol, rtol = _tolerances(Fn.shape[1])
     err = np.abs(Fk[:9] - Fn)
-    bad = err > ATOL + RTOL * np.maximum(np.abs(Fn), _block_scale(Fn))
+    bad = err > atol + (rtol + rtol_extra) * np.maximum(np.abs(Fn), _block_scale(Fn))
     assert not bad.any(), "F entries off: " + ", ".join(
         f"[{i},{j}] kernel {Fk[i, j]:.6e} numeric {Fn[i, j]:.6e}" for i, j in zip(*np.nonzero(bad)))
+
+
+def _imu_sample(rng, x):
+    f_b = rng.standard_normal(3) * 3.0 + x[4].T @ np.array([0.0, 0.0, -9.8])
+    w_b = rng.standard_normal(3) * 0.05
+    return f_b, w_b
+
+
+@pytest.mark.parametrize("n", [15, 21, 27])
+@pytest.mark.parametrize("seed", range(6))
+def test_f_equals_finite_differences_of_the_nonlinear_error_dynamics(seed, n):
+    """F (15, 21, 27 states) against central differences of the nonlinear error dynamics, the estimate
+    integrating the exactly compensated outputs of the sensor model (scale factor, misalignment)."""
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    f_b, w_b = _imu_sample(rng, x)
+    Fn = _f_numeric(x, f_b, w_b, n=n)
+    Fk = _f_kernel(x, f_b, n=n, w_b=w_b)
+    assert Fk.shape == (n, n)
+    _check_f(Fk, Fn)
     # the pattern is used: every structural entry of F_rr..F_phi,bg that the numbers make non-zero is there
-    assert (np.abs(Fn) > 1e-9).sum() >= 50
+    assert (np.abs(Fn) > 1e-9).sum() >= {15: 50, 21: 68, 27: 86}[n]
+    # every non-zero the kernel writes is in the declared sparsity pattern (the covariance kernels
+    # touch only those), and every entry of the 9 navigation rows that is numerically non-zero (above
+    # the differences' own noise, the tolerance of _check_f) too
+    pat = error_model.f_pattern(n)
+    mask = np.zeros((n, n), dtype=bool)
+    for i, row in enumerate(pat):
+        mask[i, list(row)] = True
+    assert not (np.abs(Fk) > 0)[~mask].any()
+    atol, rtol = _tolerances(n)
+    assert not (np.abs(Fn) > atol + rtol * _block_scale(Fn))[~mask[:9]].any()
+
+
+@pytest.mark.parametrize("n", [21, 27])
+def test_f_with_scale_factor_and_misalignment_present(n):
+    """At a truth with consumer-grade S and M (2000 ppm, 2 mrad) the kernel's F, which takes the
+    compensated outputs as the rates that the errors multiply, differs from the exact derivative
+    (I + S^ + M^)^-1 e_i w^_i only at the order of |S + M| (documented first-order approximation)."""
+    rng = np.random.default_rng(40 + n)
+    x = _random_state(rng)
+    f_b, w_b = _imu_sample(rng, x)
+    sensor = {"Sa": rng.standard_normal(3) * 2e-3, "Sg": rng.standard_normal(3) * 2e-3,
+              "Mg": _mis_matrix(rng.standard_normal(6) * 2e-3), "Ma": _mis_matrix(rng.standard_normal(6) * 2e-3),
+              "ba": rng.standard_normal(3) * 0.05, "bg": rng.standard_normal(3) * 1e-3}
+    Fn = _f_numeric(x, f_b, w_b, n=n, sensor=sensor)
+    _check_f(_f_kernel(x, f_b, n=n, w_b=w_b), Fn, rtol_extra=2e-2)
+    with pytest.raises(AssertionError):          # and the check is sharp enough to see a wrong sign
+        Fw = _f_kernel(x, f_b, n=n, w_b=w_b)
+        Fw[6:9, 15:18] *= -1.0
+        _check_f(Fw, Fn, rtol_extra=2e-2)
 
 
 def test_f_bias_rows_are_the_gauss_markov_model():
@@ -133,6 +214,45 @@ def test_f_bias_rows_are_the_gauss_markov_model():
     F = _f_kernel(x, np.array([0.1, 0.2, -9.7]), tau_a=300.0, tau_g=np.inf)
     np.testing.assert_array_equal(F[9:12], np.hstack([np.zeros((3, 9)), -np.eye(3) / 300.0, np.zeros((3, 3))]))
     np.testing.assert_array_equal(F[12:15], 0.0)
+    tau_x = np.concatenate([np.full(6, 1000.0), np.full(6, np.inf)])
+    F = _f_kernel(x, np.array([0.1, 0.2, -9.7]), n=27, w_b=np.array([0.01, 0.02, 0.3]), tau_x=tau_x)
+    np.testing.assert_array_equal(F[15:27], np.hstack([np.zeros((12, 15)), np.diag(
+        np.concatenate([np.full(6, -1e-3), np.zeros(6)]))]))
+
+
+def _g_spec(C, n):
+    """G (n x (12 + n - 15)) of SPEC §5.2 extended by identity driving noises of the extra states."""
+    G = np.zeros((n, 12 + n - 15))
+    G[3:6, 0:3] = C
+    G[6:9, 3:6] = -C
+    G[9:15, 6:12] = np.eye(6)
+    G[15:, 12:] = np.eye(n - 15)
+    return G
+
+
+@pytest.mark.parametrize("n", [15, 21, 27])
+def test_noise_is_g_qc_gt(n):
+    rng = np.random.default_rng(7)
+    C = rotation.rotvec_to_dcm(rng.uniform(-2, 2, 3))
+    q = [rng.uniform(0.1, 2.0, 3) * 1e-6 for _ in range(4)]
+    qx = rng.uniform(0.1, 2.0, n - 15) * 1e-12
+    G = _g_spec(C, n)
+    Qc = np.diag(np.concatenate(q + [qx]))
+    np.testing.assert_allclose(error_model.noise_gqg(C, *q, n_imu=n, q_x=qx), G @ Qc @ G.T, rtol=1e-12, atol=1e-25)
+    # and its non-zeros are in the declared pattern
+    Q = error_model.noise_gqg(C, *q, n_imu=n, q_x=qx)
+    mask = np.zeros((n, n), dtype=bool)
+    for i, k in error_model.noise_pattern(n):
+        mask[i, k] = True
+    assert not (Q != 0)[~mask].any()
+
+
+def test_compensation_is_the_inverse_gain():
+    rng = np.random.default_rng(9)
+    s, m = rng.standard_normal(3) * 0.01, rng.standard_normal(6) * 0.01
+    np.testing.assert_allclose(error_model.compensation(s, m), np.linalg.inv(np.eye(3) + np.diag(s) + _mis_matrix(m)),
+                               rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(error_model.compensation(s), np.diag(1.0 / (1.0 + s)), rtol=1e-14)
 
 
 # --- H: the measurement z = INS - GPS of SPEC §5.4 with the exact antenna position --------------------
@@ -159,27 +279,37 @@ def _nav(x):
 
 
 # H's steps relative to F's: position 1 m, attitude 1e-3 rad (the exact antenna positions go through
-# ECEF, whose rounding, ~1e-9 m, would be 5e-5 of a 1e-5 rad rotation of a 2 m lever arm)
-H_STEP = np.array([1e-2] * 3 + [1.0] * 3 + [100.0] * 3 + [1.0] * 6)
+# ECEF, whose rounding, ~1e-9 m, would be 5e-5 of a 1e-5 rad rotation of a 2 m lever arm); the scale
+# factors and misalignments 1e-3 (their effect is the rate times the lever arm)
+H_STEP = np.array([1e-2] * 3 + [1.0] * 3 + [100.0] * 3 + [1.0] * 6 + [10.0] * 12)
 
 
+@pytest.mark.parametrize("n", [15, 21, 27])
 @pytest.mark.parametrize("seed", range(4))
-def test_h_equals_finite_differences_of_the_measurement(seed):
+def test_h_equals_finite_differences_of_the_measurement(seed, n):
     rng = np.random.default_rng(100 + seed)
     x = _random_state(rng)
     lever = rng.uniform(-2.0, 2.0, 3)
     w_b = rng.standard_normal(3) * 0.3
+    f_b = x[4].T @ np.array([0.0, 0.0, -9.8])
     (la, lo, ha), va = _antenna(x, w_b, lever)
-    z0, Hk = gps_innovation(_nav(x), w_b, lever, la, lo, ha, va)
+    z0, Hk = gps_innovation(_nav(x), w_b, lever, la, lo, ha, va, n_imu=n, n_states=n + 1)
+    assert Hk.shape == (6, n + 1)
+    np.testing.assert_array_equal(Hk[:, n], 0.0)             # an aiding state after the IMU states
+    Hk = Hk[:, :n]
     np.testing.assert_allclose(z0, 0.0, atol=1e-6)           # at the truth the innovation vanishes
-    Hn = np.zeros((6, 15))
-    for j in range(15):
-        d = np.zeros(15)
+    Hn = np.zeros((6, n))
+    for j in range(n):
+        d = np.zeros(n)
         d[j] = STEP[j] * H_STEP[j]
-        zp = _z_exact(_perturbed(x, d), x, w_b, w_b + d[12:15], lever)
-        zm = _z_exact(_perturbed(x, -d), x, w_b, w_b - d[12:15], lever)
+        wp = _compensated((f_b, w_b), d, NO_SENSOR_ERRORS)[1]
+        wm = _compensated((f_b, w_b), -d, NO_SENSOR_ERRORS)[1]
+        zp = _z_exact(_perturbed(x, d), x, w_b, wp, lever)
+        zm = _z_exact(_perturbed(x, -d), x, w_b, wm, lever)
         Hn[:, j] = (zp - zm) / (2.0 * d[j])
     np.testing.assert_allclose(Hk, Hn, rtol=1e-5, atol=3e-6)
+    if n > 15:
+        assert np.abs(Hn[3:6, 15:18]).max() > 1e-2          # the scale-factor columns are exercised
     # and the kernel's own innovation at a perturbed estimate is the exact one to first order
     d = np.concatenate([[0.3, -0.2, 0.1], [0.02, -0.01, 0.03], [1e-4, -2e-4, 3e-4], np.zeros(6)])
     xh = _perturbed(x, d)

@@ -295,7 +295,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
     (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P."""
     z = np.empty(6)
-    gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H)
+    gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, H.shape[1])
     # R (6x6) and the components present
     R = np.zeros((6, 6))
     for r in range(6):

@@ -1,9 +1,28 @@
-"""The 15-state error model of SPEC §5.2-5.4 as kernels (F, G Qc G^T, GPS innovation and H).
+"""The error model of SPEC §5.2-5.4 as kernels (F, G Qc G^T, GPS innovation and H), with 15, 21 or
+27 IMU error states ([filter] states; docs in formats/config.md).
 
-State order: dr^n (NED m), dv^n, phi (attitude error in the true n frame), db_a, db_g;
-estimate minus truth; C_est = (I - [phi x]) C_true. The kernels are written once and compiled into
-the filter's loop (:mod:`._ekf_kernel`, see :mod:`insgps_cli._jit`); :func:`system_matrix`,
-:func:`noise_gqg` and :func:`gps_innovation` call them from Python (tests, analysis).
+State order (``n_imu`` = 15, 21 or 27 IMU states; aiding states, e.g. an odometer scale factor, follow
+at index n_imu):
+
+* 0-2 dr^n (NED m), 3-5 dv^n, 6-8 phi (attitude error in the true n frame), estimate minus truth,
+  C_est = (I - [phi x]) C_true;
+* 9-11 db_a, 12-14 db_g: the residual additive biases (truth minus estimate);
+* 15-17 ds_g, 18-20 ds_a (n_imu >= 21): the residual gyro / accelerometer scale-factor errors;
+* 21-26 dM_g (n_imu = 27): the residual gyro misalignment / non-orthogonality, the six off-diagonal
+  entries of M_g in the order (0,1), (0,2), (1,0), (1,2), (2,0), (2,1) (:data:`MISALIGN_ENTRIES`;
+  row = sensing axis, column = axis of the true rate that leaks into it).
+
+Sensor model (sim/sensors.py): w~ = (I + S_g + M_g) w + b_g + n_g, f~ = (I + S_a + M_a) f + b_a + n_a.
+The filter compensates w^ = (I + S^_g + M^_g)^-1 (w~ - b^_g) (and f^ with S^_a), so the residual
+errors of the compensated outputs are, to first order,
+d w = w^ - w = db_g + diag(w) ds_g + dM_g w,  d f = db_a + diag(f) ds_a,
+with every d = truth minus estimate (so the feedback is s^ <- s^ + ds^, as for the biases), which adds
+to F (SPEC §5.2): dv' += C_b^n diag(f) ds_a, phi' -= C_b^n (diag(w) ds_g + [w-terms] dM_g).
+The new states are first-order Markov / random constants (F = -1/tau or 0, random-walk PSDs in Q).
+
+The kernels are written once and compiled into the filter's loop (:mod:`._ekf_kernel`, see
+:mod:`insgps_cli._jit`); :func:`system_matrix`, :func:`noise_gqg` and :func:`gps_innovation` call them
+from Python (tests, analysis).
 """
 
 from __future__ import annotations
@@ -101,12 +120,110 @@ def fill_noise(Sg, c, qa, qg, qba, qbg, dt):
         Sg[12 + i, 12 + i] = qbg[i] * dt
 
 
+#: IMU error-state counts ([filter] states) and the blocks beyond the 15 of SPEC §5.1
+N_IMU_STATES = (15, 21, 27)
+I_SG, I_SA, I_MG = 15, 18, 21
+#: the entries (row, column) of M_g that the 27-state model estimates, in state order 21..26
+MISALIGN_ENTRIES = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
+_MIS_ROW = tuple(r for r, _ in MISALIGN_ENTRIES)
+_MIS_COL = tuple(c for _, c in MISALIGN_ENTRIES)
+
+# F's sparsity pattern of the 15 states (SPEC §5.2) by row: the columns that can be non-zero
+_F_ROWS_15 = (
+    (0, 2, 3), (0, 1, 2, 4), (5,),
+    (0, 2, 3, 4, 5, 7, 8, 9, 10, 11), (0, 2, 3, 4, 5, 6, 8, 9, 10, 11), (0, 2, 3, 4, 6, 7, 9, 10, 11),
+    (0, 2, 4, 7, 8, 12, 13, 14), (2, 3, 6, 8, 12, 13, 14), (0, 2, 4, 6, 7, 12, 13, 14),
+    (9,), (10,), (11,), (12,), (13,), (14,),
+)
+
+
+def f_pattern(n_imu: int, n_states: int | None = None) -> tuple:
+    """F's sparsity pattern by row (the columns that can be non-zero) for ``n_imu`` IMU states (15, 21,
+    27), padded with empty rows up to ``n_states`` (aiding states, whose rows their owner adds)."""
+    if n_imu not in N_IMU_STATES:
+        raise ValueError(f"n_imu must be one of {N_IMU_STATES}, got {n_imu}")
+    rows = [list(r) for r in _F_ROWS_15]
+    if n_imu >= 21:
+        for i in range(3, 6):
+            rows[i] += [I_SA, I_SA + 1, I_SA + 2]
+        for i in range(6, 9):
+            rows[i] += [I_SG, I_SG + 1, I_SG + 2]
+    if n_imu >= 27:
+        for i in range(6, 9):
+            rows[i] += list(range(I_MG, I_MG + 6))
+    rows += [[i] for i in range(15, n_imu)]
+    n_states = n_imu if n_states is None else n_states
+    rows += [[] for _ in range(n_imu, n_states)]
+    return tuple(tuple(sorted(r)) for r in rows)
+
+
+def noise_pattern(n_imu: int) -> tuple:
+    """The non-zeros (i, k) of G Qc G^T dt for ``n_imu`` IMU states (the velocity and attitude 3x3
+    blocks, the diagonal of every IMU error state from 9 on)."""
+    return tuple((i, k) for b in (3, 6) for i in range(b, b + 3) for k in range(b, b + 3)) + tuple(
+        (i, i) for i in range(9, n_imu))
+
+
 @kernel
-def gps_model(s, wb0, wb1, wb2, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H):
-    """Innovation z (6,) = INS - GPS [NED m, m/s] and H (6x15) with the lever arm (SPEC §5.4), for the
+def fill_imu_states(F, Sg, c, fb0, fb1, fb2, wb0, wb1, wb2, n_imu, fx, qx, dt):
+    """The states beyond the 15 (n_imu = 21 or 27) into F and Sg = G Qc G^T dt: the columns of the
+    scale factors (and the gyro misalignment) in the velocity and attitude rows, evaluated with the
+    compensated body specific force fb* and rate wb*, and their own rows: F[i, i] = fx[i - 15]
+    (-1/tau, 0 for a random constant / walk), Sg[i, i] = qx[i - 15] dt (random-walk PSD). c = C_b^n
+    flat (9,). Nothing is written for n_imu = 15."""
+    if n_imu <= 15:
+        return
+    for i in range(3):
+        for j in range(3):
+            cij = c[3 * i + j]
+            fj = fb0 if j == 0 else (fb1 if j == 1 else fb2)
+            wj = wb0 if j == 0 else (wb1 if j == 1 else wb2)
+            F[3 + i, I_SA + j] = cij * fj          # dv' = C diag(f) ds_a
+            F[6 + i, I_SG + j] = -cij * wj         # phi' = -C diag(w) ds_g
+    if n_imu >= 27:
+        for i in range(3):
+            for k in range(6):
+                col = _MIS_COL[k]
+                wc = wb0 if col == 0 else (wb1 if col == 1 else wb2)
+                F[6 + i, I_MG + k] = -c[3 * i + _MIS_ROW[k]] * wc    # phi' = -C dM_g w
+    for i in range(15, n_imu):
+        F[i, i] = fx[i - 15]
+        Sg[i, i] = qx[i - 15] * dt
+
+
+@kernel
+def gain_inverse(out, s, m, use_m):
+    """out (9,) = (I + diag(s) + M)^-1 flat (row-major): the compensation of one triad for the scale
+    factors s (3,) and, when use_m, the misalignment M with the entries m (6,) in MISALIGN_ENTRIES
+    order (else M = 0). The exact 3x3 inverse by cofactors."""
+    a = np.zeros(9)
+    a[0], a[4], a[8] = 1.0 + s[0], 1.0 + s[1], 1.0 + s[2]
+    if use_m:
+        for k in range(6):
+            a[3 * _MIS_ROW[k] + _MIS_COL[k]] = m[k]
+    c00 = a[4] * a[8] - a[5] * a[7]
+    c01 = a[5] * a[6] - a[3] * a[8]
+    c02 = a[3] * a[7] - a[4] * a[6]
+    det = a[0] * c00 + a[1] * c01 + a[2] * c02
+    out[0] = c00 / det
+    out[1] = (a[2] * a[7] - a[1] * a[8]) / det
+    out[2] = (a[1] * a[5] - a[2] * a[4]) / det
+    out[3] = c01 / det
+    out[4] = (a[0] * a[8] - a[2] * a[6]) / det
+    out[5] = (a[2] * a[3] - a[0] * a[5]) / det
+    out[6] = c02 / det
+    out[7] = (a[1] * a[6] - a[0] * a[7]) / det
+    out[8] = (a[0] * a[4] - a[1] * a[3]) / det
+
+
+@kernel
+def gps_model(s, wb0, wb1, wb2, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, n_imu):
+    """Innovation z (6,) = INS - GPS [NED m, m/s] and H (6 x N, zero beyond the 15th column) with the lever arm (SPEC §5.4), for the
     navigation state s (10,) and the body rate w_ib^b = (wb0, wb1, wb2). Components of z are NaN where
     the fix lacks them (velocity). dt_align: the fix is that many seconds older than the INS state; the
-    predicted antenna position is moved back along its velocity (first-order time alignment)."""
+    predicted antenna position is moved back along its velocity (first-order time alignment). n_imu:
+    the IMU error states (15, 21, 27): the antenna velocity's gyro columns (bias, and scale factor and
+    misalignment through the compensated rate) are filled for those present."""
     lat, lon, h, vn, ve, vd = s[0], s[1], s[2], s[3], s[4], s[5]
     c = quat_to_dcm_s(s[6], s[7], s[8], s[9])
     wie_n, wie_d, wen_n, wen_e, wen_d = rates_s(lat, h, vn, ve)
@@ -131,7 +248,7 @@ def gps_model(s, wb0, wb1, wb2, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H)
     z[4] = va1 - g_vel[1]
     z[5] = va2 - g_vel[2]
     for r in range(6):
-        for q in range(15):
+        for q in range(H.shape[1]):
             H[r, q] = 0.0
         H[r, r] = 1.0
     if l0 != 0.0 or l1 != 0.0 or l2 != 0.0:
@@ -155,31 +272,67 @@ def gps_model(s, wb0, wb1, wb2, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H)
                     acc2 += c[3 * a + q] * sl[q][b]
                 H[3 + a, 6 + b] = -acc - se[a][b]
                 H[3 + a, 12 + b] = -acc2
+        # the compensated rate's other error states: d w = diag(w) ds_g + dM_g w
+        wb = (wb0, wb1, wb2)
+        if n_imu >= 21:
+            for a in range(3):
+                for b in range(3):
+                    H[3 + a, I_SG + b] = H[3 + a, 12 + b] * wb[b]
+        if n_imu >= 27:
+            for a in range(3):
+                for k in range(6):
+                    H[3 + a, I_MG + k] = H[3 + a, 12 + _MIS_ROW[k]] * wb[_MIS_COL[k]]
 
 
 # --- from Python (tests, analysis): the same kernels on new arrays ---------------------------------
-def system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g):
-    """F (15x15) of :func:`fill_system_matrix`; cbn (3x3) C_b^n, f_n (3,), tau_* (3,) (inf ok)."""
-    F = np.zeros((15, 15))
-    rate = lambda tau: np.array([0.0 if math.isinf(x) else -1.0 / x for x in tau])  # noqa: E731
-    fill_system_matrix(F, lat, h, vn, ve, vd, np.ascontiguousarray(cbn, dtype=float).reshape(9),
-                       float(f_n[0]), float(f_n[1]), float(f_n[2]), rate(tau_a), rate(tau_g))
+def _rates(tau):
+    return np.array([0.0 if math.isinf(x) else -1.0 / x for x in np.ravel(tau)], dtype=float)
+
+
+def system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g, n_imu=15, f_b=None, w_b=None, tau_x=None):
+    """F (n_imu x n_imu) of :func:`fill_system_matrix` and :func:`fill_imu_states`; cbn (3x3) C_b^n,
+    f_n (3,) the specific force in NED, tau_* (3,) (inf ok); for n_imu > 15 also the compensated body
+    specific force f_b and rate w_b (3,) and tau_x (n_imu - 15,) of the extra states (default inf)."""
+    F = np.zeros((n_imu, n_imu))
+    c = np.ascontiguousarray(cbn, dtype=float).reshape(9)
+    fill_system_matrix(F, lat, h, vn, ve, vd, c, float(f_n[0]), float(f_n[1]), float(f_n[2]), _rates(tau_a),
+                       _rates(tau_g))
+    if n_imu > 15:
+        f_b = np.asarray(f_b, dtype=float)
+        w_b = np.asarray(w_b, dtype=float)
+        fx = _rates(np.full(n_imu - 15, np.inf) if tau_x is None else tau_x)
+        fill_imu_states(F, np.zeros((n_imu, n_imu)), c, float(f_b[0]), float(f_b[1]), float(f_b[2]),
+                        float(w_b[0]), float(w_b[1]), float(w_b[2]), n_imu, fx, np.zeros(n_imu - 15), 1.0)
     return F
 
 
-def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro):
-    """G Q_c G^T (15x15) of :func:`fill_noise` (per second) for the white-noise PSDs (3,) each."""
-    Q = np.zeros((15, 15))
+def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro, n_imu=15, q_x=None):
+    """G Q_c G^T (n_imu x n_imu) of :func:`fill_noise` / :func:`fill_imu_states` (per second) for the
+    white-noise PSDs (3,) each and q_x (n_imu - 15,) the random-walk PSDs of the extra states."""
+    Q = np.zeros((n_imu, n_imu))
     f = lambda x: np.ascontiguousarray(x, dtype=float).reshape(3)  # noqa: E731
-    fill_noise(Q, np.ascontiguousarray(cbn, dtype=float).reshape(9), f(q_accel), f(q_gyro), f(q_bias_accel),
-               f(q_bias_gyro), 1.0)
+    c = np.ascontiguousarray(cbn, dtype=float).reshape(9)
+    fill_noise(Q, c, f(q_accel), f(q_gyro), f(q_bias_accel), f(q_bias_gyro), 1.0)
+    if n_imu > 15:
+        qx = np.zeros(n_imu - 15) if q_x is None else np.ascontiguousarray(q_x, dtype=float)
+        fill_imu_states(np.zeros((n_imu, n_imu)), Q, c, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_imu, np.zeros(n_imu - 15),
+                        qx, 1.0)
     return Q
 
 
-def gps_innovation(s, omega_ib_b, lever, gps_lat, gps_lon, gps_h, gps_vel, dt_align=0.0):
-    """(z (6,), H (6x15)) of :func:`gps_model` for the state s (10,)."""
-    z, H = np.empty(6), np.empty((6, 15))
+def gps_innovation(s, omega_ib_b, lever, gps_lat, gps_lon, gps_h, gps_vel, dt_align=0.0, n_imu=15, n_states=None):
+    """(z (6,), H (6 x n_states)) of :func:`gps_model` for the state s (10,), n_imu IMU error states
+    (n_states >= n_imu: aiding states after them, zero columns here)."""
+    z, H = np.empty(6), np.empty((6, n_imu if n_states is None else n_states))
     w = np.asarray(omega_ib_b, dtype=float)
     gps_model(np.asarray(s, dtype=float), float(w[0]), float(w[1]), float(w[2]), np.asarray(lever, dtype=float),
-              gps_lat, gps_lon, gps_h, np.asarray(gps_vel, dtype=float), dt_align, z, H)
+              gps_lat, gps_lon, gps_h, np.asarray(gps_vel, dtype=float), dt_align, z, H, n_imu)
     return z, H
+
+
+def compensation(s, m=None):
+    """(I + diag(s) + M)^-1 (3x3) of :func:`gain_inverse`; m (6,) in MISALIGN_ENTRIES order or None."""
+    out = np.empty(9)
+    gain_inverse(out, np.ascontiguousarray(s, dtype=float), np.zeros(6) if m is None else np.ascontiguousarray(
+        m, dtype=float), m is not None)
+    return out.reshape(3, 3)
