@@ -334,6 +334,10 @@ class _Stage:
             from .estimators.ekf import FilterRun
 
             self.run = FilterRun(info, cfg, init, mode, name)
+        elif base == "ogg" and not gaps:
+            from .estimators.ogg import ObserverRun
+
+            self.run = ObserverRun(info, cfg, init, name, sensors.gps, sensors.mag, sensors.name)
         else:
             self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
         self.acc = RunningSummary(name, windows)
@@ -351,6 +355,7 @@ class _Stage:
         self.shown, self.err_shown = [], []
         self.held_rows = []        # without truth, in the outage windows: (t, lat, lon, h) for the drift
         self.forward = None
+        self.truth_prev = None
 
     def feed(self, chunk, truth_chunk, truth, timing):
         from . import metrics
@@ -367,7 +372,7 @@ class _Stage:
         if getattr(rc, "forward", None) is not None:
             self.forward = rc.forward
         t1 = time.monotonic()
-        tr = truth_chunk if (truth_chunk is not None and len(truth_chunk.t) and truth_chunk.t[0] <= rc.t[0]) else truth
+        tr = self._truth_for(rc, truth_chunk, truth)
         es = metrics.error_series(rc, tr) if tr is not None else None
         if tr is not None and rc.extra is not None and "v_tilde" in rc.extra:
             from .estimators.ogg import truth_error
@@ -389,6 +394,23 @@ class _Stage:
             t1 = time.monotonic()
             self._show(rc, es)
             timing["display_s"] += time.monotonic() - t1
+
+    def _truth_for(self, rc, truth_chunk, truth):
+        """The truth around the epochs of ``rc``: the chunk's, with the previous chunk's before it for an
+        estimator whose epochs lag the chunk (the observer waits for the samples after an epoch), else
+        the whole log's."""
+        prev, self.truth_prev = self.truth_prev, truth_chunk
+        if truth_chunk is None or not len(truth_chunk.t):
+            return truth
+        if truth_chunk.t[0] <= rc.t[0]:
+            return truth_chunk
+        if prev is not None and len(prev.t) and prev.t[0] <= rc.t[0]:
+            from .chunks import _sl, concat
+            from .log import Truth
+
+            k = int(np.searchsorted(prev.t, truth_chunk.t[0], "left"))
+            return concat([_sl(prev, 0, k), truth_chunk], Truth)
+        return truth
 
     def _show(self, rc, es):
         """Keep what the recording shows of the chunk: every stride-th epoch of the run (counted from its

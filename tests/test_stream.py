@@ -144,3 +144,67 @@ def test_chunked_export_writes_the_same_files(log, tmp_path):
         assert (tmp_path / "a" / f"x.{ext}").read_text() == (tmp_path / "b" / f"x.{ext}").read_text(), ext
     ta, tb = pq.read_table(tmp_path / "a" / "x.parquet"), pq.read_table(tmp_path / "b" / "x.parquet")
     assert ta.equals(tb) and ta.schema.metadata == tb.schema.metadata
+
+
+@pytest.fixture(scope="module")
+def mag_log():
+    """A log with a magnetometer at a fifth of the IMU rate (its samples interpolated across the chunk
+    boundaries) and GPS outages; one gyro sample infinite near the end in a copy (the divergence)."""
+    lg = generate(scenario("figure8", duration=60.0), imu_rate=50.0, imu_spec=sensors.get_preset("consumer"),
+                  preset_name="consumer", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                  mag_spec=gnss.MagSpec(rate=10.0, noise=(1e-7,) * 3), seed=4)
+    lg, _ = remove_gps(lg, outage_windows(20.0, 8.0, 25.0, float(lg.imu.t[-1])))
+    return lg
+
+
+@pytest.mark.parametrize("diverge", [False, True])
+@pytest.mark.parametrize("earth_model,interp", [("paper", "linear"), ("ned", "hold"), ("ned", "linear")])
+def test_observer_run_in_chunks_is_one_run(mag_log, earth_model, interp, diverge):
+    """ObserverRun (ogg) chunk by chunk: the numbers of one run over the whole log (run_ogg: one
+    chunk here) bit for bit, at chunk boundaries between magnetometer samples and fixes and inside
+    an outage; after a divergence (an infinite gyro sample) NaN from there on, in every chunking."""
+    from insgps_cli.estimators.ogg import ObserverRun, run_ogg
+
+    lg = mag_log
+    if diverge:
+        kw = {}
+        for f in ("gyro", "dtheta"):
+            if getattr(lg.imu, f) is not None:
+                kw[f] = getattr(lg.imu, f).copy()
+                kw[f][2500, 1] = np.inf
+        lg = lg.with_(imu=dataclasses.replace(lg.imu, **kw))
+    doc, _ = config.resolve(None, {"ogg": {"earth_model": earth_model, "velocity_interpolation": interp}}, None,
+                            physical_tuning(lg.meta, lg.imu))
+    cfg = config.to_si(doc)
+    init = initial_state(lg, cfg, None)
+    ref = run_ogg(lg.with_(truth=None), cfg, init, "o")
+    assert (ref.meta["diverged_at"] is not None) == diverge
+    if diverge:
+        assert np.isnan(ref.quat[-1]).all() and np.isfinite(ref.quat[0]).all()
+    for rows in (333, 1024, 2999):
+        run = ObserverRun(log_info(lg), cfg, init, "o", lg.gps, lg.mag)
+        parts = [run.feed(c) for c, _ in iter_chunks(lg.with_(truth=None), rows)]
+        assert parts[0] is not None and len(parts[0].t) < rows          # the epochs after the last sample wait
+        _, meta = run.finish()
+        r = concat(parts, Result)
+        for f in ("t", "lat", "lon", "h", "vel", "quat"):
+            assert np.array_equal(getattr(ref, f), getattr(r, f), equal_nan=True), (rows, f)
+        for k in ("v_tilde", "r2_hat", "sigma_norm", "substeps"):
+            assert np.array_equal(ref.extra[k], r.extra[k], equal_nan=True), (rows, k)
+        assert meta == ref.meta
+
+
+def test_unwrap_continued_across_chunks():
+    """The GPS longitude unwrapped chunk by chunk (ObserverRun's position across the antimeridian):
+    np.unwrap of the whole sequence, bit for bit."""
+    from insgps_cli.estimators.ogg import _unwrap_from
+
+    rng = np.random.default_rng(5)
+    lon = np.angle(np.exp(1j * np.cumsum(rng.normal(0.4, 1.5, 500))))     # wraps many times
+    ref = np.unwrap(lon)
+    for cut in (1, 7, 100):
+        carry, parts = None, []
+        for a in range(0, len(lon), cut):
+            up, carry = _unwrap_from(lon[a:a + cut], carry)
+            parts.append(up)
+        assert np.array_equal(np.concatenate(parts), ref), cut

@@ -37,7 +37,9 @@ loop). ``meta["kernel"]`` says which one ran.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -228,162 +230,330 @@ def error_quaternion(q_true, q_hat):
 # --- runner -----------------------------------------------------------------------------------
 def run_ogg(log: Log, cfg, init: InitialState, name: str, progress=None, _variant=None,
             jit: bool | None = None) -> Result:
-    """Run the observer over ``log``. ``_variant`` ("flipped_sigma" | "printed_k1_vhat") is for tests
-    only: it deliberately breaks the observer the way SPEC §6.1(c) says makes it diverge. ``jit``:
-    None = the loop of :mod:`._ogg_kernel` compiled when numba is available (see :func:`.ekf.use_jit`:
-    ``INSGPS_NO_JIT=1`` runs it as plain Python), False = the same loop as plain Python (slow;
-    debugging), True = compiled (fails without numba)."""
-    oc = cfg.ogg
-    src = log.name
-    if _variant not in VARIANTS:
-        raise ValueError(f"unknown observer variant {_variant!r}")
-    variant = VARIANTS[_variant]
-    if log.mag is None or not len(log.mag.t):
-        raise LogError(src, None, "the observer 'ogg' needs a magnetometer (its reference vector r1 is the magnetic "
-                       "field) and this log has none; generate the log with a magnetometer (without --no-mag) "
-                       "or run another estimator")
-    gps = log.gps
-    vok = None if gps is None or gps.vel is None else np.all(np.isfinite(gps.vel), axis=1)
-    if vok is None or not np.any(vok):
-        raise LogError(src, None, "the observer 'ogg' needs GPS velocity (it is the aiding signal of v_hat) and "
-                       "this log has none; use a log with GPS velocity or run another estimator")
-    mok = np.all(np.isfinite(log.mag.field), axis=1) & (np.linalg.norm(np.nan_to_num(log.mag.field), axis=1) > 0)
-    if not np.any(mok):
-        raise LogError(src, None, "the observer 'ogg' needs a magnetometer: every sample is empty or NaN")
-    r1 = mag_reference(oc.mag_reference, log)
-    r1n = float(np.linalg.norm(r1))
-    if not r1n > 0:
-        raise UsageError("[ogg] mag_reference must be a non-zero vector")
-    r1 = tuple(float(x) for x in r1 / r1n)
+    """Run the observer over ``log``: :class:`ObserverRun` fed the whole log in chunks (progress between
+    them). ``_variant`` ("flipped_sigma" | "printed_k1_vhat") is for tests only: it deliberately
+    breaks the observer the way SPEC §6.1(c) says makes it diverge. ``jit``: None = the loop of
+    :mod:`._ogg_kernel` compiled when numba is available (see :func:`.ekf.use_jit`: ``INSGPS_NO_JIT=1``
+    runs it as plain Python), False = the same loop as plain Python (slow; debugging), True = compiled
+    (fails without numba)."""
+    from ..chunks import concat, iter_chunks, log_info
 
-    imu = log.imu
-    dth_all, dv_all = imu.increments()
-    k0 = int(np.searchsorted(imu.t, init.t - 1e-9))
-    # the solution ends at the last GPS fix (with a velocity): beyond it the aiding and the
-    # position would only be held (145 m of "error" in the last 0.47 s of the circle)
-    t_last = float(gps.t[vok][-1])
-    pok = np.isfinite(gps.lat) & np.isfinite(gps.lon)
-    if pok.any():
-        t_last = min(t_last, float(gps.t[pok][-1]))
-    k1 = max(int(np.searchsorted(imu.t, t_last + 1e-9)), k0 + 1)
-    t = imu.t[k0:k1]
-    n = len(t)
-    dts = np.diff(t, prepend=t[0] - imu.dt_nominal)
-    own = imu.dtheta is not None and imu.dv is not None      # increments() returned the log's arrays
-    bad = ~(dts > 0)
-    rates = []
-    for inc in (dth_all, dv_all):
-        x = inc[k0:k1]
-        # rate = increment / dt (0 where dt <= 0), into the temporary increments when they are ours:
-        # no (N, 3) temporaries beside them (1 h: the observer's peak 822 -> 798 MB, measured)
-        out = np.empty_like(x) if own else x
-        with np.errstate(invalid="ignore", divide="ignore"):
-            np.divide(x, dts[:, None], out=out)
-        out[bad] = 0.0
-        rates.append(out)
-    w_rate, f_rate = rates
-    del dth_all, dv_all, rates, inc, x, out
-
-    interp = oc.velocity_interpolation
-    v_gps = _to_epochs(gps.t[vok], gps.vel[vok], t, interp)
-    b1 = _unit_rows(_to_epochs(log.mag.t[mok], log.mag.field[mok], t, interp))
-    lat, lon, h = _gps_position(gps, t)
-    # earth quantities along the GPS track (before the first fix: the first fix's)
-    first = np.flatnonzero(np.isfinite(lat))
-    lat0, h0 = (float(lat[first[0]]), float(h[first[0]])) if len(first) else (init.lat, init.h)
-    lat_e = np.where(np.isfinite(lat), lat, lat0)
-    h_e = np.where(np.isfinite(h), h, h0)
-    gmag = earth.gravity(lat_e, h_e)
-    ned = oc.earth_model == "ned"
-    if ned:
-        wie = earth.earth_rate_ned(lat_e)
-        wen = earth.transport_rate_ned(lat_e, h_e, v_gps)
-        w_in = wie + wen
-        g_eff = earth.gravity_ned(lat_e, h_e) - np.cross(2.0 * wie + wen, v_gps)
-        del wie, wen
-    else:
-        w_in = np.zeros((n, 3))
-        g_eff = np.zeros((n, 3))
-        g_eff[:, 2] = gmag
-
-    # initial state: the --init attitude with the configured error (Euler angles added), v_hat(0)
-    r0, p0, y0 = rotation.quat_to_euler(np.asarray(init.quat, float))
-    ae = oc.initial_attitude_error
-    q = tuple(float(x) for x in rotation.euler_to_quat(r0 + ae[0], p0 + ae[1], y0 + ae[2]))
-    if oc.initial_velocity == "thesis":
-        vh = (0.0, 1.0, 0.0)
-    else:
-        vh = tuple(float(x) for x in v_gps[0])
-
-    quat = np.empty((n, 4))
-    vel = np.empty((n, 3))
-    vt_out = np.empty((n, 3))
-    r2_out = np.empty((n, 3))
-    sig_out = np.zeros(n)
-    nsub = np.ones(n, dtype=np.int64)
-    k1, g1, g2, a_max = oc.k1, oc.gamma1, oc.gamma2, oc.saturation
-    unit = oc.normalization == "unit"
-    if jit is None:
-        from .ekf import use_jit
-
-        jit = use_jit()
-    diverged_at = _run(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit,
-                       a_max, variant, q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress, jit)
+    run = ObserverRun(log_info(log), cfg, init, name, log.gps, log.mag, log.name, _variant=_variant, jit=jit)
+    parts = []
+    for chunk, _ in iter_chunks(log.with_(truth=None)):
+        r = run.feed(chunk)
+        if r is not None:
+            parts.append(r)
+        if progress is not None and not chunk.last and parts:
+            progress(run.epochs, max(run.n_run, run.epochs))
+    _, meta = run.finish()
     if progress is not None:
-        progress(n, n)
-    del w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, lat_e, h_e
-
-    extra = {"v_tilde": vt_out, "r2_hat": r2_out, "sigma_norm": sig_out, "substeps": nsub}
-    note = (f"{init.note}; observer Q(0) = that attitude + error (roll, pitch, yaw) "
-            f"{np.round(np.degrees(ae), 3).tolist()} deg, v_hat(0) = "
-            f"{'[0, 1, 0] m/s (thesis)' if oc.initial_velocity == 'thesis' else 'GPS velocity'}")
-    meta = {"init": init.method, "init_note": note, "earth_model": oc.earth_model, "normalization": oc.normalization,
-            "k1": k1, "gamma1": g1, "gamma2": g2, "saturation": a_max, "velocity_interpolation": interp,
-            "mag_reference_ned": [float(x) for x in r1], "initial_velocity": oc.initial_velocity,
-            "initial_attitude_error_deg": np.degrees(ae).tolist(),
-            "max_substeps": int(nsub.max()), "substepped_epochs": int((nsub > 1).sum()),
-            "diverged_at": diverged_at, "variant": _variant or "correct",
-            "position_estimated": False,
-            "position_source": "GPS position interpolated to the IMU epochs (the observer estimates attitude only)",
-            "velocity_source": "v_hat, the observer's auxiliary velocity (it tracks the GPS velocity)",
-            "biases_estimated": False, "kernel": "numba" if jit else "python",
-            "ends_at_last_fix_s": float(t[-1])}
-    return Result(name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, extra=extra, meta=meta)
+        progress(run.epochs, run.epochs)
+    res = concat(parts, Result)
+    return dataclasses.replace(res, meta={**res.meta, **meta})
 
 
-_CHUNK = 1 << 16
+def _unwrap_from(p, carry):
+    """np.unwrap of a sequence continued from ``carry`` = (last raw value, the correction added to it)
+    or None (its start): the same numbers as np.unwrap over the whole sequence (the corrections are
+    accumulated in the same order). Returns (unwrapped, carry)."""
+    p = np.asarray(p, dtype=float)
+    if not len(p):
+        return p, carry
+    if carry is None:
+        up = np.unwrap(p)
+        return up, (float(p[-1]), float(up[-1] - p[-1]) if len(p) > 1 else 0.0)
+    # np.unwrap's own steps on [last raw, p...]: its corrections, accumulated after the carried one
+    q = np.concatenate([[carry[0]], p])
+    dd = np.diff(q)
+    ddmod = np.mod(dd + np.pi, 2 * np.pi) - np.pi
+    np.copyto(ddmod, np.pi, where=(ddmod == -np.pi) & (dd > 0))
+    ph = ddmod - dd
+    np.copyto(ph, 0, where=np.abs(dd) < np.pi)
+    corr = np.cumsum(np.concatenate([[carry[1]], ph]))[1:]
+    up = p + corr
+    return up, (float(p[-1]), float(corr[-1]))
 
 
-def _run(t, w_rate, f_rate, b1, v_gps, g_eff, w_in, gmag, dts, r1, k1, g1, g2, unit, a_max, variant,
-         q, vh, quat, vel, vt_out, r2_out, sig_out, nsub, progress, jit):
-    """The loop of :mod:`._ogg_kernel` in chunks (progress between them), compiled or as plain Python.
-    Writes the outputs in place and returns the time of the first non-finite step (None if none)."""
-    from .. import _jit
-    from . import _ogg_kernel as kn
+class _Samples:
+    """A time-ordered rolling window of samples (t and value arrays) of one aiding source: appended
+    chunk by chunk, trimmed to the last sample at or before the next epoch still to be computed
+    (what an interpolation or a hold at later epochs can need)."""
 
-    if jit and not _jit.kernel_compiler_available():
-        raise RuntimeError("jit=True but numba is not importable")
-    run_chunk = kn.run_chunk if jit else _jit.pure(kn.run_chunk)
+    def __init__(self):
+        self.t = np.empty(0)
+        self.x: dict = {}
+        self.seen = 0
 
-    n = len(t)
-    c = np.ascontiguousarray
-    args = (c(w_rate, dtype=float), c(f_rate, dtype=float), c(b1, dtype=float), c(v_gps, dtype=float),
-            c(g_eff, dtype=float), c(w_in, dtype=float), c(gmag, dtype=float), c(dts, dtype=float),
-            np.array(r1, dtype=float), float(k1), float(g1), float(g2), bool(unit), float(a_max), int(variant))
-    qs = np.array(q, dtype=float)
-    vs = np.array(vh, dtype=float)
-    k = 0
-    while k < n:
-        k_end = min(n, k + _CHUNK)
-        bad = run_chunk(k, k_end, *args, qs, vs, quat, vel, vt_out, r2_out, sig_out, nsub)
+    def add(self, t, **cols):
+        if not len(t):
+            return
+        self.seen += len(t)
+        self.t = np.concatenate([self.t, t])
+        for k, v in cols.items():
+            v = np.asarray(v, dtype=float)
+            self.x[k] = np.concatenate([self.x[k], v]) if k in self.x else v
+
+    @property
+    def last(self):
+        return float(self.t[-1]) if len(self.t) else -math.inf
+
+    def trim(self, t_next):
+        i = max(int(np.searchsorted(self.t, t_next - 1e-3, "right")) - 1, 0)
+        if i:
+            self.t = self.t[i:]
+            self.x = {k: v[i:] for k, v in self.x.items()}
+
+
+class ObserverRun:
+    """The observer over the log chunk by chunk (``insgps_cli.chunks``), with the numbers of one run
+    over the whole log: an epoch's inputs are the GPS velocity, the magnetometer and the GPS position
+    interpolated (or held) there, so an epoch is computed once the samples after it have arrived (or
+    at the last chunk); the epochs before are held (at most until the next chunk, or until the
+    first GPS position fix). Carried from chunk to chunk: Q_hat, v_hat, the inputs of the last epoch
+    (step k-1 -> k uses them), the samples still needed for the interpolation, the longitude's
+    unwrapping. ``gps``, ``mag``: the log's (the checks and the run's last epoch, the last fix, need
+    the whole record); the chunks' own samples drive the run. :meth:`feed` returns the Result of the
+    epochs done (None: none yet), :meth:`finish` (None, meta)."""
+
+    def __init__(self, info, cfg, init: InitialState, name: str, gps, mag, src: str = "log", _variant=None,
+                 jit: bool | None = None):
+        oc = cfg.ogg
+        if _variant not in VARIANTS:
+            raise ValueError(f"unknown observer variant {_variant!r}")
+        self.variant, self._variant = VARIANTS[_variant], _variant
+        if mag is None or not len(mag.t):
+            raise LogError(src, None, "the observer 'ogg' needs a magnetometer (its reference vector r1 is the magnetic "
+                           "field) and this log has none; generate the log with a magnetometer (without --no-mag) "
+                           "or run another estimator")
+        vok = None if gps is None or gps.vel is None else np.all(np.isfinite(gps.vel), axis=1)
+        if vok is None or not np.any(vok):
+            raise LogError(src, None, "the observer 'ogg' needs GPS velocity (it is the aiding signal of v_hat) and "
+                           "this log has none; use a log with GPS velocity or run another estimator")
+        if not np.any(self._mag_ok(mag.field)):
+            raise LogError(src, None, "the observer 'ogg' needs a magnetometer: every sample is empty or NaN")
+        r1 = mag_reference(oc.mag_reference, _MetaOnly(info.meta, src))
+        r1n = float(np.linalg.norm(r1))
+        if not r1n > 0:
+            raise UsageError("[ogg] mag_reference must be a non-zero vector")
+        self.r1 = tuple(float(x) for x in r1 / r1n)
+        # the solution ends at the last GPS fix (with a velocity): beyond it the aiding and the
+        # position would only be held (145 m of "error" in the last 0.47 s of the circle)
+        t_last = float(gps.t[vok][-1])
+        pok = np.isfinite(gps.lat) & np.isfinite(gps.lon)
+        if pok.any():
+            t_last = min(t_last, float(gps.t[pok][-1]))
+        self.t_last = t_last
+        self.info, self.oc, self.init, self.name = info, oc, init, name
+        if jit is None:
+            from .ekf import use_jit
+
+            jit = use_jit()
+        from .. import _jit
+        from . import _ogg_kernel as kn
+
+        if jit and not _jit.kernel_compiler_available():
+            raise RuntimeError("jit=True but numba is not importable")
+        self.jit = bool(jit)
+        self.run_chunk = kn.run_chunk if jit else _jit.pure(kn.run_chunk)
+        self.unit = oc.normalization == "unit"
+        self.ned = oc.earth_model == "ned"
+        self.interp = oc.velocity_interpolation
+        # the initial state: the --init attitude with the configured error (Euler angles added)
+        r0, p0, y0 = rotation.quat_to_euler(np.asarray(init.quat, float))
+        ae = oc.initial_attitude_error
+        self.qs = np.array(rotation.euler_to_quat(r0 + ae[0], p0 + ae[1], y0 + ae[2]), dtype=float)
+        self.vs = None                  # v_hat: the GPS velocity at the first epoch, or the thesis' value
+        self.vel_fix, self.pos_fix, self.mag_s = _Samples(), _Samples(), _Samples()
+        self.lon_carry = None
+        self.t_first_pos = None         # the first GPS position fix (NaN position before it)
+        self.lat0 = None                # (lat, h) of the earth quantities before the first fix
+        self.pend = None                # epochs not yet computed: t, w, f, dts
+        self.prev_in = None             # the inputs of the last epoch computed (row 0 of the next call)
+        self.imu_prev = None            # (t, gyro, accel) of the last IMU sample seen (increments)
+        self.t_prev = None              # the last epoch taken into the run (its step's dt)
+        self.started = self.done = False
+        self.epochs = 0
+        self.n_run = max(info.n_imu - 1, 1)
+        self.max_sub, self.n_subbed = 1, 0
+        self.diverged_at = None
+        self.t_end = None
+
+    @staticmethod
+    def _mag_ok(field):
+        return np.all(np.isfinite(field), axis=1) & (np.linalg.norm(np.nan_to_num(field), axis=1) > 0)
+
+    def _take(self, chunk):
+        gps, mag = chunk.gps, chunk.mag
+        if gps is not None and len(gps.t):
+            if gps.vel is not None:
+                vok = np.all(np.isfinite(gps.vel), axis=1)
+                self.vel_fix.add(gps.t[vok], vel=gps.vel[vok])
+            ok = np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.h)
+            if ok.any():
+                lon, self.lon_carry = _unwrap_from(gps.lon[ok], self.lon_carry)
+                if self.t_first_pos is None:
+                    self.t_first_pos = float(gps.t[ok][0])
+                self.pos_fix.add(gps.t[ok], lat=gps.lat[ok], lon=lon, h=gps.h[ok])
+        if mag is not None and len(mag.t):
+            mok = self._mag_ok(mag.field)
+            self.mag_s.add(mag.t[mok], field=mag.field[mok])
+
+    def feed(self, chunk) -> Result | None:
+        from ..chunks import increments
+
+        imu = chunk.imu
+        self._take(chunk)
+        if self.done:                    # past the last fix: the held epochs only
+            return self._compute(final=chunk.last)
+        own = imu.dtheta is not None and imu.dv is not None
+        dth, dvv = increments(imu, self.imu_prev, self.info.dt_nominal)
+        self.imu_prev = (float(imu.t[-1]), imu.gyro[-1].copy(), imu.accel[-1].copy())
+        a = 0 if self.started else int(np.searchsorted(imu.t, self.init.t - 1e-9))
+        b = int(np.searchsorted(imu.t, self.t_last + 1e-9))
+        if not self.started and a < len(imu.t):
+            b = max(b, a + 1)            # the run has at least its first epoch
+        if b > a:
+            t = imu.t[a:b]
+            t0 = (t[0] - self.info.dt_nominal) if self.t_prev is None else self.t_prev
+            dts = np.diff(t, prepend=t0)
+            bad = ~(dts > 0)
+            rates = []
+            for inc in (dth[a:b], dvv[a:b]):
+                # rate = increment / dt (0 where dt <= 0)
+                out = np.empty_like(inc) if own else inc
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    np.divide(inc, dts[:, None], out=out)
+                out[bad] = 0.0
+                rates.append(out)
+            self.started = True
+            self.t_prev = float(t[-1])
+            new = {"t": np.asarray(t, dtype=float), "w": rates[0], "f": rates[1], "dts": dts}
+            self.pend = new if self.pend is None else {k: np.concatenate([self.pend[k], v]) for k, v in new.items()}
+        if self.started and b < len(imu.t):
+            self.done = True             # past the last fix: no epoch after this chunk's
+        return self._compute(final=chunk.last)
+
+    def _ready(self, final):
+        """How many of the pending epochs can be computed now."""
+        pend = self.pend
+        if pend is None or not len(pend["t"]):
+            return 0
+        if final:
+            return len(pend["t"])
+        lim = min(self.vel_fix.last, self.mag_s.last, self.pos_fix.last) - 1e-6
+        p = int(np.searchsorted(pend["t"], lim, "left"))
+        if p and self.lat0 is None:
+            # the earth quantities before the first fix use the position at the first epoch after it
+            if self.t_first_pos is None or not np.any(pend["t"][:p] >= self.t_first_pos - 1e-9):
+                return 0
+        return p
+
+    def _compute(self, final):
+        p = self._ready(final)
+        if not p:
+            return None
+        pend = self.pend
+        t, w_rate, f_rate, dts = (pend[k][:p] for k in ("t", "w", "f", "dts"))
+        self.pend = {k: v[p:] for k, v in pend.items()}
+        n = len(t)
+        interp = self.interp
+        vf, ms, pf = self.vel_fix, self.mag_s, self.pos_fix
+        v_gps = _to_epochs(vf.t, vf.x["vel"], t, interp)
+        b1 = _unit_rows(_to_epochs(ms.t, ms.x["field"], t, interp))
+        if len(pf.t):
+            lat = np.interp(t, pf.t, pf.x["lat"])
+            lon = np.interp(t, pf.t, pf.x["lon"])
+            h = np.interp(t, pf.t, pf.x["h"])
+            out = (t < self.t_first_pos - 1e-9) | (t > pf.last + 1e-9)
+            lat[out] = lon[out] = h[out] = np.nan
+        else:
+            lat, lon, h = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+        if self.lat0 is None:
+            first = np.flatnonzero(np.isfinite(lat))
+            self.lat0 = (float(lat[first[0]]), float(h[first[0]])) if len(first) else (self.init.lat, self.init.h)
+        lat0, h0 = self.lat0
+        lat_e = np.where(np.isfinite(lat), lat, lat0)
+        h_e = np.where(np.isfinite(h), h, h0)
+        gmag = earth.gravity(lat_e, h_e)
+        if self.ned:
+            wie = earth.earth_rate_ned(lat_e)
+            wen = earth.transport_rate_ned(lat_e, h_e, v_gps)
+            w_in = wie + wen
+            g_eff = earth.gravity_ned(lat_e, h_e) - np.cross(2.0 * wie + wen, v_gps)
+        else:
+            w_in = np.zeros((n, 3))
+            g_eff = np.zeros((n, 3))
+            g_eff[:, 2] = gmag
+        oc = self.oc
+        if self.vs is None:
+            self.vs = np.array((0.0, 1.0, 0.0) if oc.initial_velocity == "thesis" else v_gps[0], dtype=float)
+        inputs = {"w": w_rate, "f": f_rate, "b1": b1, "v": v_gps, "ge": g_eff, "wi": w_in, "gm": gmag, "dts": dts}
+        first = self.prev_in is None
+        if not first:
+            inputs = {k: np.concatenate([self.prev_in[k], v]) for k, v in inputs.items()}
+        self.prev_in = {k: v[-1:].copy() for k, v in inputs.items()}
+        L = n + (0 if first else 1)
+        quat, vel, vt_out, r2_out = (np.empty((L, 4)), np.empty((L, 3)), np.empty((L, 3)), np.empty((L, 3)))
+        sig_out = np.zeros(L)
+        nsub = np.ones(L, dtype=np.int64)
+        k_beg = 0 if first else 1
+        if self.diverged_at is None:
+            c = np.ascontiguousarray
+            bad = self.run_chunk(k_beg, L, *(c(inputs[k], dtype=float) for k in ("w", "f", "b1", "v", "ge", "wi",
+                                                                                  "gm", "dts")),
+                                 np.array(self.r1, dtype=float), float(oc.k1), float(oc.gamma1), float(oc.gamma2),
+                                 bool(self.unit), float(oc.saturation), int(self.variant), self.qs, self.vs,
+                                 quat, vel, vt_out, r2_out, sig_out, nsub)
+        else:
+            bad = k_beg
         if bad >= 0:
-            for a in (quat, vel, vt_out, r2_out, sig_out):
-                a[bad:] = np.nan
-            return float(t[bad])
-        k = k_end
-        if progress is not None and k < n:
-            progress(k, n)
-    return None
+            for x in (quat, vel, vt_out, r2_out, sig_out):
+                x[bad:] = np.nan
+            if self.diverged_at is None:
+                self.diverged_at = float(t[bad - k_beg])
+        keep = slice(k_beg, L)
+        nsub = nsub[keep]
+        self.max_sub = max(self.max_sub, int(nsub.max()))
+        self.n_subbed += int((nsub > 1).sum())
+        self.epochs += n
+        self.t_end = float(t[-1])
+        for s in (vf, ms, pf):
+            s.trim(float(self.pend["t"][0]) if len(self.pend["t"]) else self.t_end)
+        extra = {"v_tilde": vt_out[keep], "r2_hat": r2_out[keep], "sigma_norm": sig_out[keep], "substeps": nsub}
+        return Result(name=self.name, t=t, lat=lat, lon=lon, h=h, vel=vel[keep], quat=quat[keep], extra=extra,
+                      meta={"init": self.init.method})
+
+    def finish(self):
+        """(None, meta): the observer has no innovations."""
+        if self.pend is not None and len(self.pend["t"]):
+            raise RuntimeError("ObserverRun.finish before the last chunk")
+        oc, init = self.oc, self.init
+        ae = oc.initial_attitude_error
+        note = (f"{init.note}; observer Q(0) = that attitude + error (roll, pitch, yaw) "
+                f"{np.round(np.degrees(ae), 3).tolist()} deg, v_hat(0) = "
+                f"{'[0, 1, 0] m/s (thesis)' if oc.initial_velocity == 'thesis' else 'GPS velocity'}")
+        meta = {"init": init.method, "init_note": note, "earth_model": oc.earth_model,
+                "normalization": oc.normalization, "k1": oc.k1, "gamma1": oc.gamma1, "gamma2": oc.gamma2,
+                "saturation": oc.saturation, "velocity_interpolation": self.interp,
+                "mag_reference_ned": [float(x) for x in self.r1], "initial_velocity": oc.initial_velocity,
+                "initial_attitude_error_deg": np.degrees(ae).tolist(),
+                "max_substeps": self.max_sub, "substepped_epochs": self.n_subbed,
+                "diverged_at": self.diverged_at, "variant": self._variant or "correct",
+                "position_estimated": False,
+                "position_source": "GPS position interpolated to the IMU epochs (the observer estimates attitude only)",
+                "velocity_source": "v_hat, the observer's auxiliary velocity (it tracks the GPS velocity)",
+                "biases_estimated": False, "kernel": "numba" if self.jit else "python",
+                "ends_at_last_fix_s": self.t_end}
+        return None, meta
+
+
+@dataclass(frozen=True)
+class _MetaOnly:
+    """What mag_reference reads of a log: its metadata and name."""
+
+    meta: dict
+    name: str
 
 
 def truth_error(res: Result, truth) -> np.ndarray:
