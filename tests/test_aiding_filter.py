@@ -138,3 +138,115 @@ def test_zupt_gives_way_when_the_velocity_drifted_beyond_p(car, monkeypatch):
     monkeypatch.setattr(runner, "ZUPT_REANCHOR_AFTER", 1 << 40)
     _, err_never, s_never = run()
     assert s_never["reanchors"] == 0 and err_never > 1.0, (err_never, s_never)
+
+
+def _all_aiding_epochs(res, accepted_only=False):
+    rec = res.meta["aiding"]["records"]
+    ts = [r["t"][r["accepted"]] if accepted_only else r["t"] for r in rec.values()]
+    return np.searchsorted(res.t, np.unique(np.concatenate(ts)))
+
+
+@pytest.mark.parametrize("sources", ["nhc,odometer", "zupt,zaru"])
+def test_coarse_covariance_step_propagates_before_each_aiding_update(car, sources):
+    """[filter] covariance_step > 0: P is propagated with the accumulated transition once per step and
+    before every update, the aiding ones included. At the aiding epochs its sigma then equals the
+    per-sample propagation's (covariance_step = 0, the reference) to the accumulated transition's
+    second-order difference; a step of 0.3 s is no multiple of the 0.1 s update interval (without the
+    propagation before the update: measured 0.1-0.3 relative)."""
+    log, cut, win, doc = car
+    res = {}
+    for cs in (0.0, 0.3):
+        d = {k: dict(v) for k, v in doc.items()}
+        d["aiding"]["sources"] = sources
+        d["filter"]["covariance_step"] = cs
+        cfg = C.to_si(d)
+        res[cs] = run_filter(cut, cfg, initial_state(cut, cfg, None), "closed", "ekf")
+    a, b = res[0.0], res[0.3]
+    ka = _all_aiding_epochs(a)
+    np.testing.assert_array_equal(ka, _all_aiding_epochs(b))
+    assert len(ka) > 300
+    np.testing.assert_allclose(b.sigma[ka], a.sigma[ka], rtol=1e-3)
+    for s in sources.split(","):
+        sa, sb = a.meta["aiding"]["summary"][s], b.meta["aiding"]["summary"][s]
+        assert sa["accepted"] == sb["accepted"] and abs(sa["mean_nis"] - sb["mean_nis"]) < 1e-3 * sa["mean_nis"]
+    assert np.abs(b.lat - a.lat).max() * 6.4e6 < 0.01
+
+
+def test_rts_smoother_takes_the_aiding_updates(car):
+    """ekf-rts with --aiding: the backward pass goes through each epoch's aiding updates as it goes
+    through the fixes (docs/rts.md). Against the generator's truth: the smoothed solution through the
+    60 s outages drifts less than the aided forward filter and than the smoother without aiding, its
+    sigma is never above the forward sigma, its errors lie within it."""
+    from insgps_cli.estimators.rts import run_rts
+
+    log, cut, win, doc = car
+    ref = (log.truth.t, log.truth.lat, log.truth.lon, log.truth.h)
+    out = {}
+    for src in ("", "nhc,odometer"):
+        d = {k: dict(v) for k, v in doc.items()}
+        d["aiding"]["sources"] = src
+        cfg = C.to_si(d)
+        init = initial_state(cut, cfg, None)
+        sm = run_rts(cut, cfg, init, "ekf-rts")
+        fwd = run_filter(cut, cfg, init, "closed", "ekf")
+        out[src] = (sm, fwd, metrics.outage_drift(sm, win, *ref)["kfgins_table2"]["rms_max_3d_norm_m"],
+                    metrics.outage_drift(fwd, win, *ref)["kfgins_table2"]["rms_max_3d_norm_m"])
+    sm, fwd, d_s, d_f = out["nhc,odometer"]
+    d_s_free = out[""][2]
+    # no gate recovery on this log: the smoother's forward pass is the aided ekf-closed, bit for bit
+    np.testing.assert_array_equal(sm.forward.lat, fwd.lat)
+    assert sm.meta["aiding"]["summary"] == fwd.meta["aiding"]["summary"]
+    assert np.all(sm.sigma <= sm.forward.sigma * (1 + 1e-9) + 1e-15)
+    np.testing.assert_allclose(sm.sigma[-1], sm.forward.sigma[-1], rtol=1e-12)
+    assert d_s < 0.75 * d_f and d_s < 0.85 * d_s_free, (d_s, d_f, d_s_free)
+    es = metrics.error_series(sm, log.truth)
+    z = es.pos / es.sigma_pos
+    assert 0.3 < np.sqrt(np.mean(z ** 2)) < 2.0
+    # the smoothed velocity between the aiding epochs inside an outage: the aiding information reached
+    # them (the smoothed sigma well below the forward one there, not only at the fixes)
+    t0, t1 = win[0]
+    inside = (sm.t > t0 + 5) & (sm.t < t1 - 5)
+    assert np.median(sm.sigma[inside, 4] / sm.forward.sigma[inside, 4]) < 0.9
+
+
+def test_compose_reset_is_the_sequence_of_resets():
+    """Two closed-loop resets with dx1 then dx2 (SPEC §5.6: C <- Exp(phi) C, the rest additive) equal one
+    with the composed correction; against scipy's rotation composition."""
+    from scipy.spatial.transform import Rotation
+
+    from insgps_cli.aiding.runner import _compose_reset
+
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        d1, d2 = rng.normal(0, 0.05, 16), rng.normal(0, 0.05, 16)
+        acc = np.zeros(16)
+        _compose_reset(acc, d1)
+        _compose_reset(acc, d2)
+        want = (Rotation.from_rotvec(d2[6:9]) * Rotation.from_rotvec(d1[6:9])).as_rotvec()
+        np.testing.assert_allclose(acc[6:9], want, atol=1e-12)
+        keep = np.r_[0:6, 9:16]
+        np.testing.assert_allclose(acc[keep], (d1 + d2)[keep], atol=1e-15)
+
+
+def test_rts_smoother_with_a_zupt_re_anchoring(car):
+    """The parked start of test_zupt_gives_way_when_the_velocity_drifted_beyond_p under ekf-rts: in the
+    smoother's forward pass the re-anchoring ZUPT is used with its prior P (no inflation: the model stays
+    linear-Gaussian, docs/rts.md), the backward pass goes through, and the smoothed velocity at the
+    stop is right."""
+    from insgps_cli.estimators.rts import run_rts
+
+    log, cut, win, doc = car
+    parked, _ = remove_gps(log, [(0.0, 30.0)])
+    d = {k: dict(v) for k, v in doc.items()}
+    d["aiding"]["sources"] = "zupt"
+    cfg = C.to_si(d)
+    init = initial_state(parked, cfg, "truth")
+    init.vel = np.asarray(init.vel, float) + np.array([0.5, 0.0, 0.0])
+    init.sigma = np.asarray(init.sigma, float).copy()
+    init.sigma[3:6] = 0.001
+    sm = run_rts(parked, cfg, init, "ekf-rts")
+    s = sm.meta["aiding"]["summary"]["zupt"]
+    assert s["reanchors"] >= 1
+    assert np.all(sm.sigma <= sm.forward.sigma * (1 + 1e-9) + 1e-15)
+    k = np.searchsorted(sm.t, 10.0)
+    assert np.abs(sm.vel[k]).max() < 0.01

@@ -219,3 +219,122 @@ def test_covariance_step_refused(circle_run):
     cfg = dataclasses.replace(cfg, covariance_step=1.0)
     with pytest.raises(UsageError, match="covariance_step"):
         get("ekf-rts")(log, cfg, initial_state(log, cfg, "truth"), "ekf-rts")
+
+
+def test_backward_pass_through_aiding_events_equals_batch_least_squares():
+    """The aiding updates of one epoch enter the backward pass as one event (aiding.runner keep_events):
+    the prior P before the first, the sum of their corrections (the composed reset; additive in this
+    linear model) and the P after the last, beside the epoch's fix (taken first). Against the batch
+    least-squares solution with every measurement a row block of its own."""
+    from insgps_cli.aiding.update import kalman_update
+
+    rng = np.random.default_rng(11)
+    n, dt, L = 64, 0.1, 8
+    t = np.arange(n) * dt
+    F_all, Sg_all = _linear_model(n, dt, rng)
+    Hg = np.zeros((6, 15))
+    Hg[:, :6] = np.eye(6)
+    Rg = np.diag([0.5, 0.6, 0.8, 0.05, 0.05, 0.08]) ** 2
+    fix_k = [k for k in range(6, n, 6) if not 20 <= k <= 45]
+    # aiding: NHC-like (2 rows on velocity and attitude), odometer-like (1 row), ZUPT-like (3 rows); one to
+    # three of them at an epoch, on epochs with and without a fix, in the outage, on a block boundary
+    aid_k = sorted(set(list(range(3, n, 4)) + [16, 24, 48]))
+    meas = {}          # epoch -> list of (kind, H, R, y), in the forward filter's order (fix first)
+    for i, k in enumerate(fix_k):
+        meas.setdefault(k, []).append(("fix", Hg, Rg, rng.normal(0, 3.0, 6)))
+    for k in aid_k:
+        for q in range(1 + k % 3):
+            m = (2, 1, 3)[(k + q) % 3]
+            H = rng.normal(0, 1.0, (m, 15)) * (np.arange(15) >= 3)    # no position columns, as the models
+            R = np.diag(rng.uniform(0.02, 0.2, m)) ** 2
+            meas.setdefault(k, []).append(("aid", H, R, rng.normal(0, 0.5, m)))
+    P0 = np.diag(np.r_[np.full(3, 2.0), np.full(3, 0.3), np.full(3, 0.01), np.full(3, 0.05), np.full(3, 1e-4)]) ** 2
+
+    nom = np.zeros((n, 15))
+    x = np.zeros(15)
+    P = P0.copy()
+    ck = np.zeros((n // L + 1, 15, 15))
+    ck[0] = P
+    r_pm, r_dx, p_upd, ev_k = [], [], [], []
+    for k in range(1, n):
+        P, phi, _ = _prop(P, F_all[k], dt, Sg_all[k])
+        x = phi @ x
+        ev = None
+        for kind, H, R, y in meas.get(k, []):
+            if kind == "fix":
+                S = H @ P @ H.T + R
+                K = P @ H.T @ np.linalg.inv(S)
+                dx = K @ (H @ x - y)
+                r_pm.append(P.copy())
+                r_dx.append(dx)
+                ikh = np.eye(15) - K @ H
+                P = ikh @ P @ ikh.T + K @ R @ K.T
+                p_upd.append(P.copy())
+                ev_k.append(k)
+            else:                      # the aiding update kernel itself (dx = 0 before: closed loop)
+                if ev is None:
+                    ev = [P.copy(), np.zeros(15)]
+                dx = np.zeros(15)
+                _, _, _, ok = kalman_update(P, dx, H @ x - y, H, R, np.inf)
+                assert ok
+                ev[1] += dx
+            x = x - dx
+        if ev is not None:
+            r_pm.append(ev[0])
+            r_dx.append(ev[1])
+            p_upd.append(P.copy())
+            ev_k.append(k)
+        nom[k] = x
+        if k % L == 0:
+            ck[k // L] = P
+    m = len(ev_k)
+    quat = np.tile([1.0, 0, 0, 0], (n, 1))
+    zeros = np.zeros(n)
+    out = {k: np.zeros(s) for k, s in (("lat", n), ("lon", n), ("h", n), ("vel", (n, 3)), ("quat", (n, 4)),
+                                        ("ba", (n, 3)), ("bg", (n, 3)), ("sig", (n, 15)), ("catt", (n, 3, 3)))}
+    pk_k = np.array(sorted(set(ev_k)), dtype=np.int64)
+    s_pk = np.zeros((len(pk_k), 15, 15))
+    s_err = np.zeros((n, 15))
+    bad = kn.smooth(L, ck, zeros, zeros, zeros, np.zeros((n, 3)), quat, np.zeros((n, 3)), np.zeros((n, 3)),
+                    np.zeros((n, 15)), t, np.zeros((n, 3)), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
+                    np.zeros(3), np.zeros(3), True, F_PTR, F_COL, np.array(ev_k, dtype=np.int64),
+                    np.arange(m, dtype=np.int64), np.array(p_upd), np.array(r_pm), np.array(r_dx), pk_k,
+                    out["lat"], out["lon"], out["h"], out["vel"], out["quat"], out["ba"], out["bg"], out["sig"],
+                    out["catt"], s_pk, np.zeros(15), np.zeros((L, 15, 15)), np.zeros((L, 15, 15)), np.zeros(L),
+                    F_all, Sg_all, s_err)
+    assert bad == -1
+
+    Gs = [None]
+    for k in range(1, n):
+        _, _, Q = _prop(np.zeros((15, 15)), F_all[k], dt, Sg_all[k])
+        w, V = np.linalg.eigh(Q)
+        keep = w > 1e-12 * w.max()
+        Gs.append(V[:, keep] * np.sqrt(w[keep]))
+    dims = [15] + [g.shape[1] for g in Gs[1:]]
+    off = np.cumsum([0] + dims)
+    T = [np.zeros((15, off[-1]))]
+    T[0][:, :15] = np.eye(15)
+    for k in range(1, n):
+        Tk = (np.eye(15) + F_all[k] * dt) @ T[-1]
+        Tk[:, off[k]:off[k + 1]] += Gs[k]
+        T.append(Tk)
+    rows = [np.linalg.inv(np.linalg.cholesky(P0)) @ T[0], np.hstack([np.zeros((off[-1] - 15, 15)),
+                                                                     np.eye(off[-1] - 15)])]
+    rhs = [np.zeros(15), np.zeros(off[-1] - 15)]
+    for k, lst in meas.items():
+        for _, H, R, y in lst:
+            w = np.linalg.inv(np.linalg.cholesky(R))
+            rows.append(w @ H @ T[k])
+            rhs.append(w @ y)
+    A = np.vstack(rows)
+    theta, *_ = sla.lstsq(A, np.concatenate(rhs))
+    cov_theta = sla.inv(A.T @ A)
+    for k in range(n):
+        xs = T[k] @ theta
+        cs = T[k] @ cov_theta @ T[k].T
+        sig = np.sqrt(np.diag(cs))
+        np.testing.assert_allclose(s_err[k] / sig, (nom[k] - xs) / sig, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(out["sig"][k], sig, rtol=1e-6)
+        if k in pk_k:
+            ps = s_pk[int(np.searchsorted(pk_k, k))]
+            np.testing.assert_allclose(ps, cs, rtol=1e-6, atol=1e-9 * np.sqrt(np.outer(np.diag(cs), np.diag(cs))).max())

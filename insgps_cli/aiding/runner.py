@@ -47,10 +47,14 @@ class _Records:
 class Schedule:
     """Aiding for one run: ``t`` = the filter's IMU epochs (the log's from index ``k0``)."""
 
-    def __init__(self, log, acfg, t, k0, feedback, reset, gps_sigma_vel=(0.1, 0.1, 0.1)):
+    def __init__(self, log, acfg, t, k0, feedback, reset, gps_sigma_vel=(0.1, 0.1, 0.1), smoother=False):
         from . import nhc, odometer, stillness, zupt
 
         self.cfg, self.t, self.feedback, self.reset = acfg, t, feedback, reset
+        # the RTS smoother's forward pass (closed loop): each epoch's accepted updates kept as one event
+        # (see keep_events); no covariance inflation (the ZUPT re-anchor uses the update with its prior P)
+        self.smoother = bool(smoother)
+        self.ev = None
         self.nhc, self.odo_mod, self.zupt = nhc, odometer, zupt
         src = set(acfg.sources)
         n = len(t)
@@ -154,6 +158,9 @@ class Schedule:
         the corrected solution (INS - dx; SPEC §5.5: H on the corrected solution), so that
         nu = h(corrected) - y, entered as z = nu + H dx."""
         acfg, tk, n = self.cfg, float(self.t[k]), P.shape[0]
+        ev = self.ev
+        if ev is not None:
+            p_prior, dx_sum, n_acc = P.copy(), np.zeros(n), 0
         for name in ("zupt", "zaru", "nhc", "odometer"):
             d = self.due.get(name)
             if d is None or not d[k]:
@@ -186,12 +193,41 @@ class Schedule:
                 z = z + H @ dx
             nu, sd, nis, ok = kalman_update(P, dx, z, H, R, self.gate[name])
             if name == "zupt":
+                self._zupt_q = None
                 nu, sd, ok = self._zupt_reanchor(k, P, dx, z, H, R, nu, sd, nis, ok)
+                if self._zupt_q is not None and ev is not None:
+                    # the re-anchoring's noise came before this update (the first of the epoch: the ZUPT
+                    # goes first, a refused update changes nothing): the event's prior carries it
+                    assert n_acc == 0
+                    p_prior[3:9, 3:9] += np.diag(self._zupt_q)
+
             self.rec[name].add(tk, nu, sd, nis, ok)
             if extra is not None:
                 self.scale_hist.append((tk, extra[0], extra[1]))
+            if ok and ev is not None:
+                _compose_reset(dx_sum, dx)
+                n_acc += 1
             if ok and self.feedback:
                 self.reset(s, ba, bg, dx)
+        if ev is not None and n_acc:
+            i = ev["n"]
+            ev["prior"][i], ev["dx"][i], ev["post"][i] = p_prior, dx_sum, P
+            ev["k"][i] = k
+            ev["n"] = i + 1
+
+    def keep_events(self, prior, dx, post):
+        """For the RTS smoother (closed loop): the accepted aiding updates of each epoch kept as one event,
+        the prior P before the first (prior[i]), the composed correction of all of them (dx[i]: the reset
+        that takes the nominal before them to the one after, attitude composed on SO(3)) and the P after
+        the last (post[i]); arrays of len(self.epochs) rows, filled in order (``events()``). With the
+        closed-loop reset between them (P unchanged by it, G = I), successive updates at one epoch are one
+        update with their measurements stacked: the backward pass goes through them as one (docs/rts.md)."""
+        self.ev = {"prior": prior, "dx": dx, "post": post, "k": np.zeros(len(self.epochs), dtype=np.int64), "n": 0}
+
+    def events(self):
+        """(epochs (E,), rows used E) of the events kept (keep_events)."""
+        ev = self.ev
+        return (ev["k"][:ev["n"]], ev["n"]) if ev is not None else (np.empty(0, dtype=np.int64), 0)
 
     def _zupt_reanchor(self, k, P, dx, z, H, R, nu, sd, nis, ok):
         """ZUPTs refused by the gate through ZUPT_REANCHOR_AFTER consecutive updates of one standstill:
@@ -208,9 +244,18 @@ class Schedule:
         self._zupt_last = k
         if ok or self._zupt_rej < ZUPT_REANCHOR_AFTER:
             return nu, sd, ok
-        d = np.ones(P.shape[0])
-        d[3:9] = math.sqrt(nis / 3.0)           # velocity and attitude: a tilt error drives the drift
-        P *= d[:, None] * d[None, :]
+        if self.smoother:
+            # the smoother's model must stay linear-Gaussian: the congruence D P D - P is no process noise
+            # (indefinite where attitude and position correlate; docs/rts.md); a diagonal white noise of
+            # the same variances, (NIS/3 - 1) P_ii on velocity and attitude, is (positive semi-definite),
+            # and the event's stored prior then carries it (apply)
+            q = max(nis / 3.0 - 1.0, 0.0) * np.diag(P)[3:9]
+            P[3:9, 3:9] += np.diag(q)
+            self._zupt_q = q
+        else:
+            d = np.ones(P.shape[0])
+            d[3:9] = math.sqrt(nis / 3.0)           # velocity and attitude: a tilt error drives the drift
+            P *= d[:, None] * d[None, :]
         nu, sd, _, ok = kalman_update(P, dx, z, H, R, np.inf)
         self._zupt_rej = 0
         self.zupt_reanchors += 1
@@ -224,6 +269,17 @@ class Schedule:
             h = np.array(self.scale_hist)
             out["odometer"]["scale"] = {"t": h[:, 0], "value": h[:, 1], "sigma": h[:, 2]}
         return out
+
+
+def _compose_reset(acc, dx):
+    """acc <- the correction equivalent to the reset with acc followed by the reset with dx (SPEC §5.6):
+    position, velocity and biases add (the radii at latitudes metres apart: < 1e-9 relative); the
+    attitude composes, Exp(acc') = Exp(dx) Exp(acc) (each reset is C <- Exp(phi) C)."""
+    m = min(len(acc), len(dx))
+    att = rotation.quat_to_rotvec(rotation.quat_multiply(rotation.rotvec_to_quat(np.asarray(dx[6:9], dtype=float)),
+                                                         rotation.rotvec_to_quat(acc[6:9])))
+    acc[:m] += dx[:m]
+    acc[6:9] = att
 
 
 def summary(records: dict, still=None, t=None) -> dict:

@@ -142,19 +142,28 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         fx["t"] = fx["lat"] = fx["lon"] = fx["h"] = np.empty(0)
         fx["vel"] = np.empty((0, 3))
     m_fix = len(fx["t"])
+    cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
+    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store)
+    p_upd = None
     if store is not None:
         if mode != "closed" or not store["ck_every"] > 0:
             raise ValueError("store: closed loop and ck_every > 0 only")
         every = o["ck_every"] = int(store["ck_every"])
         o["ck_p"] = store["ck_p"] = store["alloc"]((n // every + 1, 15, 15))
-        o["r_pm"] = store["r_pm"] = store["alloc"]((max(m_fix, 1), 15, 15))
-        o["r_dx"] = store["r_dx"] = store["alloc"]((max(m_fix, 1), 15))
+        # rows m_fix.. : the aiding events (at most one per aiding epoch; aiding.runner keep_events)
+        n_ev = len(aid.epochs) if aid is not None else 0
+        o["r_pm"] = store["r_pm"] = store["alloc"]((max(m_fix + n_ev, 1), 15, 15))
+        o["r_dx"] = store["r_dx"] = store["alloc"]((max(m_fix + n_ev, 1), 15))
         o["ck_p"][0] = P
+        if aid is not None:
+            store["p_all"] = store["alloc"]((max(m_fix + n_ev, 1), 15, 15))
+            p_upd = store["p_all"][:m_fix]
+            aid.keep_events(o["r_pm"][m_fix:m_fix + n_ev], o["r_dx"][m_fix:m_fix + n_ev],
+                            store["p_all"][m_fix:m_fix + n_ev])
     inn = {"nu": np.full((m_fix, 6), np.nan), "s": np.full((m_fix, 6), np.nan), "nis": np.full(m_fix, np.nan),
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
-           "p": np.empty((m_fix, 15, 15)), "pt": np.full(m_fix, np.nan), "re": np.zeros(m_fix, dtype=np.int64)}
-    cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
-    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store)
+           "p": np.empty((m_fix, 15, 15)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
+           "re": np.zeros(m_fix, dtype=np.int64)}
     args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
     kernel = "numba" if jit else "python"
     _run(*args, jit, aid=aid)
@@ -162,6 +171,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         progress(n, n)
     if store is not None:
         store.update(p_upd=inn["p"], p_upd_t=inn["pt"], ok=inn["ok"], t=t, dv=vv, k0=k0)
+        if aid is not None:
+            store["aid_k"], store["aid_n"] = aid.events()
 
     lat, lon, h, vel, quat, ba_hist, bg_hist = o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["ba"], o["bg"]
     if mode == "open":
@@ -209,16 +220,13 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store):
         return None
     from ..errors import UsageError
 
-    if store is not None:
-        raise UsageError("--aiding: the RTS smoother (ekf-rts) does not take aiding updates yet; run ekf-closed")
-    if cov_step > 0:
-        raise UsageError("--aiding needs [filter] covariance_step = 0 (P propagated at every IMU sample)")
     if "odometer" in acfg.sources and (log.odometer is None or not len(log.odometer.t)):
         raise UsageError(f"{log.name}: --aiding odometer, but the log has no odometer stream")
     from ..aiding.runner import Schedule
     from . import _ekf_kernel as kn
 
-    return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, gps_sigma_vel=cfg.gps_sigma_vel)
+    return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, gps_sigma_vel=cfg.gps_sigma_vel,
+                    smoother=store is not None)
 
 
 def warm() -> None:
@@ -347,7 +355,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-             o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"], n - 1, 0)
+             o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ei = int(np.searchsorted(epochs, 1))
@@ -359,12 +367,17 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
             at = int(epochs[ei])
             k_end = at + 1
             ei += 1
-        run_chunk(k, k_end, *fixed)
+        # k_last: the epoch where the coarse covariance step (covariance_step > 0) propagates P whatever
+        # time it has accumulated: the log's last, or an aiding epoch (P is propagated before an update)
+        run_chunk(k, k_end, *fixed, at if at >= 0 else n - 1, 0)
         if at >= 0:
             dt = t[at] - t[at - 1]
             if dt > 0:
                 aid.apply(at, s, ba, bg, P, dx, prev[0:3] / dt)
                 _write_epoch(o, at, s, ba, bg, P, dx)
+                every = o["ck_every"]
+                if every > 0 and at % every == 0:     # the smoother's checkpoint: P after the epoch's updates
+                    o["ck_p"][at // every] = P
         k = k_end
         if progress is not None and k < n and (at < 0 or time.monotonic() - last_report > 0.2):
             progress(k, n)

@@ -83,10 +83,23 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
         pt = store["p_upd_t"]
         ev_j = np.flatnonzero(ok).astype(np.int64)
         ev_k = np.searchsorted(t, pt[ev_j]).astype(np.int64)
+        p_all = store["p_upd"]
+        if "aid_k" in store:
+            # the aiding updates: one event per epoch (rows m_fix.. of r_pm, r_dx, p_all), after the epoch's
+            # fixes (the kernel applies the fixes, the aiding schedule its updates after them)
+            m_fix = len(ok)
+            a_k = np.asarray(store["aid_k"], dtype=np.int64)
+            a_j = m_fix + np.arange(len(a_k), dtype=np.int64)
+            ev_k = np.concatenate([ev_k, a_k])
+            ev_j = np.concatenate([ev_j, a_j])
+            order = np.lexsort((ev_j, ev_k))
+            ev_k, ev_j = ev_k[order], ev_j[order]
+            p_all = store["p_all"]
         considered = np.isfinite(pt)
         pk_t = pt[considered]
         pk_k = np.unique(np.searchsorted(t, pk_t)).astype(np.int64)
-        if len(ev_k) and (ev_k.max() >= n or np.any(t[ev_k] != pt[ev_j])):
+        g = ev_j < len(ok)
+        if len(ev_k) and (ev_k.max() >= n or np.any(t[ev_k[g]] != pt[ev_j[g]])):
             raise RuntimeError("ekf-rts: a fix epoch is not an IMU epoch of the forward pass")
 
         s = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)),
@@ -98,7 +111,7 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
         v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
         fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
         fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
-        p_upd = store["p_upd"] if len(store["p_upd"]) else np.zeros((1, 15, 15))
+        p_upd = p_all if len(p_all) else np.zeros((1, 15, 15))
         bad = kn.smooth(L, np.asarray(store["ck_p"]), fwd.lat, fwd.lon, fwd.h, fwd.vel, fwd.quat, fwd.bias_accel,
                         fwd.bias_gyro, fwd.sigma, t, store["dv"], v3(cfg.q_accel), v3(cfg.q_gyro),
                         v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro), fa, fg, cfg.q_discretization != "first",
@@ -111,7 +124,8 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
         store.clear()
         store_mem.close()
     if bad >= 0:
-        raise RuntimeError(f"ekf-rts: the prior P of fix {bad} is not positive definite")
+        raise RuntimeError(f"ekf-rts: the prior P of {'fix' if bad < len(ok) else 'aiding event'} "
+                           f"{bad if bad < len(ok) else bad - len(ok)} is not positive definite")
     # the smoothed P at each considered fix's epoch (as the forward result keeps P at those epochs)
     row = np.searchsorted(pk_k, np.searchsorted(t, pk_t))
     meta = dict(fwd.meta)
