@@ -95,7 +95,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "nhc_sigma_lateral": ("num", "m/s", "NHC noise sigma of the vehicle's lateral velocity"),
         "nhc_sigma_vertical": ("num", "m/s", "NHC noise sigma of the vehicle's vertical velocity"),
         "nhc_lever_arm": ("vec", "m", "IMU -> the vehicle point without sideslip (rear axle centre), body FRD"),
-        "nhc_min_speed": ("num", "m/s", "NHC only while the estimated speed is above this (0 = always)"),
+        "nhc_min_speed": ("num", "m/s", "NHC only while the estimated speed is above this (0 = always; at a "
+                          "standstill its attitude Jacobian, taken at a velocity estimate that is noise, would make "
+                          "the yaw look observable)"),
         "zupt_rate": ("num", "Hz", "rate of the ZUPT / ZARU updates while still"),
         "zupt_sigma": ("num", "m/s", "ZUPT noise sigma per NED axis"),
         "zaru_sigma": ("num", "deg/s", "ZARU noise sigma per body axis (the gyro mean over still_window)"),
@@ -151,7 +153,7 @@ _BASE = {
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
-               "nhc_min_speed": 0.0, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
+               "nhc_min_speed": 0.5, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
                "still_window": 1.0, "still_accel_std": 0.15, "still_gyro": 0.5, "still_gnss_speed": 0.2,
                "still_odometer_speed": 0.05, "odometer_sigma": 0.05, "odometer_lever_arm": [0.0, 0.0, 0.0], "odometer_scale_init": 0.0,
                "odometer_scale_sigma": 1.0, "odometer_scale_rw": 0.0},
@@ -416,7 +418,7 @@ class AidingConfig:
     nhc_rate: float = 10.0                 # Hz
     nhc_sigma: np.ndarray = field(default_factory=lambda: np.array([0.1, 0.1]))   # m/s lateral, vertical
     nhc_lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    nhc_min_speed: float = 0.0
+    nhc_min_speed: float = 0.5             # m/s
     zupt_rate: float = 10.0
     zupt_sigma: float = 0.02               # m/s
     zaru_sigma: float = 0.05 * DEG         # rad/s

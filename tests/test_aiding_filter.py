@@ -41,7 +41,8 @@ def test_nhc_odometer_shrinks_the_outage_drift(car):
     res, aided = _run(car, "nhc,odometer")
     assert free / aided >= 5.0, (free, aided)
     s = res.meta["aiding"]["summary"]
-    assert s["nhc"]["updates"] == s["nhc"]["accepted"] > 5900          # 10 Hz over 600 s
+    # 10 Hz over 600 s while the car moves (above nhc_min_speed): parked 30 s, stops of 10 s per 120 s block
+    assert s["nhc"]["updates"] == s["nhc"]["accepted"] > 4500
     assert s["odometer"]["updates"] > 5900
     # the odometer's innovations against its S (1 dof), and its scale factor found
     assert 0.5 < s["odometer"]["mean_nis"] < 1.2       # below 1: R carries the shared scale error conservatively
@@ -250,3 +251,22 @@ def test_rts_smoother_with_a_zupt_re_anchoring(car):
     assert np.all(sm.sigma <= sm.forward.sigma * (1 + 1e-9) + 1e-15)
     k = np.searchsorted(sm.t, 10.0)
     assert np.abs(sm.vel[k]).max() < 0.01
+
+
+def test_nhc_gives_no_yaw_at_a_standstill(car):
+    """Parked (the first 30 s of the car, GNSS on), the yaw is unobservable: no measurement may shrink its
+    sigma below the free growth (gyro bias and ARW). The NHC's attitude Jacobian -C^T [v_hat x] is taken
+    at the estimated velocity, which at a standstill is noise: applied there (nhc_min_speed = 0) it
+    pretends to see the yaw. Measured by Monte Carlo (car, 10 runs, NHC sigma 5 mm/s): yaw RMS/sigma at
+    the stops 1.93 (consumer) and 1.81 (tactical) with it, 1.14 and 1.06 above 0.5 m/s only."""
+    log, cut, win, doc = car
+    k = int(np.searchsorted(log.imu.t, 29.0))
+    sig = {}
+    for src, ms in (("", 0.5), ("nhc", 0.5), ("nhc", 0.0)):
+        d = {k_: dict(v) for k_, v in doc.items()}
+        d["aiding"].update(sources=src, nhc_min_speed=ms, nhc_sigma_lateral=0.005, nhc_sigma_vertical=0.005)
+        cfg = C.to_si(d)
+        res = run_filter(log, cfg, initial_state(log, cfg, None), "closed", "ekf")
+        sig[(src, ms)] = res.sigma[np.searchsorted(res.t, log.imu.t[k]), 8]
+    assert abs(sig[("nhc", 0.5)] / sig[("", 0.5)] - 1) < 1e-9
+    assert sig[("nhc", 0.0)] < 0.97 * sig[("", 0.5)], sig
