@@ -330,14 +330,23 @@ class _Stage:
         from .estimators.gaps import find_gaps
 
         gaps = len(find_gaps(sensors.imu.t, float(getattr(cfg, "max_imu_gap", 0.0) or 0.0), init.t))
-        if mode is not None and not (aiding and mode != "none") and not gaps:
+        make = None
+        if mode is not None and not (aiding and mode != "none"):
             from .estimators.ekf import FilterRun
 
-            self.run = FilterRun(info, cfg, init, mode, name)
-        elif base == "ogg" and not gaps:
+            def make(info_, cfg_, init_, gps, mag):
+                return FilterRun(info_, cfg_, init_, mode, name)
+        elif base == "ogg":
             from .estimators.ogg import ObserverRun
 
-            self.run = ObserverRun(info, cfg, init, name, sensors.gps, sensors.mag, sensors.name)
+            def make(info_, cfg_, init_, gps, mag):
+                return ObserverRun(info_, cfg_, init_, name, gps, mag, sensors.name)
+        if make is not None and gaps:
+            from .estimators.gaps import SegmentedRun
+
+            self.run = SegmentedRun(make, sensors, cfg, init, name)   # restarted after each IMU gap
+        elif make is not None:
+            self.run = make(info, cfg, init, sensors.gps, sensors.mag)
         else:
             self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
         self.acc = RunningSummary(name, windows)

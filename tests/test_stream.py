@@ -208,3 +208,52 @@ def test_unwrap_continued_across_chunks():
             up, carry = _unwrap_from(lon[a:a + cut], carry)
             parts.append(up)
         assert np.array_equal(np.concatenate(parts), ref), cut
+
+
+def _gap_log(log):
+    """``log`` with two holes in the IMU record (4 s and 2.5 s, longer than max_imu_gap = 1 s); the fixes go
+    on through them."""
+    t = log.imu.t
+    keep = ~(((t > 21.0) & (t < 25.0)) | ((t > 40.3) & (t < 42.8)))
+    imu = dataclasses.replace(log.imu, **{f.name: getattr(log.imu, f.name)[keep] for f in dataclasses.fields(log.imu)
+                                           if isinstance(getattr(log.imu, f.name), np.ndarray)})
+    return log.with_(imu=imu)
+
+
+@pytest.mark.parametrize("base", ["ekf-closed", "ins", "ogg"])
+def test_segmented_run_in_chunks_is_run_segmented(mag_log, base):
+    """The estimators restarted after IMU gaps (estimators/gaps.py), chunk by chunk: the numbers of
+    run_segmented over the whole log bit for bit, with chunk boundaries before, inside and after
+    the pieces (and a chunk holding a whole piece)."""
+    from insgps_cli.estimators import get
+    from insgps_cli.estimators.gaps import SegmentedRun
+    from insgps_cli.estimators.ogg import ObserverRun
+
+    lg = _gap_log(mag_log)
+    cfg, init = _cfg(lg)
+    ref = get(base)(lg.with_(truth=None), cfg, init, "x")
+    assert len(ref.meta["imu_gaps"]) == 2 and ref.meta.get("segments", 1) >= 2
+    mode = {"ins": "none", "ekf-closed": "closed"}.get(base)
+
+    def make(info, c, i, gps, mag):
+        if mode is None:
+            return ObserverRun(info, c, i, "x", gps, mag)
+        return FilterRun(info, c, i, mode, "x")
+
+    for rows in (97, 700, len(lg.imu.t)):
+        run = SegmentedRun(make, lg.with_(truth=None), cfg, init, "x")
+        parts = [run.feed(c) for c, _ in iter_chunks(lg.with_(truth=None), rows)]
+        inn, meta = run.finish()
+        r = concat([p for p in parts if p is not None], Result)
+        fields = RESULT_FIELDS if mode else ("t", "lat", "lon", "h", "vel", "quat")
+        for f in fields:
+            assert np.array_equal(getattr(ref, f), getattr(r, f), equal_nan=True), (rows, f)
+        if mode is None:
+            for k in ref.extra:
+                assert np.array_equal(ref.extra[k], r.extra[k], equal_nan=True), (rows, k)
+        if mode == "closed":
+            for f in ("t", "nu", "s_diag", "nis", "dof", "accepted", "reanchor"):
+                assert np.array_equal(getattr(ref.innovations, f), getattr(inn, f), equal_nan=True), (rows, f)
+        else:
+            assert inn is None
+        assert meta == ref.meta, rows

@@ -246,3 +246,138 @@ def run_segmented(runner, log: Log, cfg, init: InitialState, name: str, progress
         raise LogError(log.name, None, f"the IMU record is cut by {len(gaps)} gap(s) longer than [filter] "
                        f"max_imu_gap = {max_gap:g} s and no piece between them has a GPS fix to restart from")
     return _concat(parts, gaps)
+
+
+class SegmentedRun:
+    """:func:`run_segmented` chunk by chunk: the log's pieces between IMU gaps, each one a chunked run
+    (``make_run(info, cfg, init, gps, mag)``: an ``ekf.FilterRun`` or ``ogg.ObserverRun``) started
+    at its restart state when the chunks reach it, fed the part of each chunk inside it (the fixes
+    and magnetometer samples of its time span, as :func:`_sub_log` gives them), finished at its
+    last sample; the numbers of run_segmented over the whole log. The restart state needs the last
+    epoch of the previous piece and the GPS of the piece (``log``: its IMU times and GPS, for the
+    pieces' bounds and the restarts; the chunks drive the runs). :meth:`feed` returns the Result of
+    the epochs done, :meth:`finish` (innovations, meta) as run_segmented's Result has them."""
+
+    def __init__(self, make_run, log: Log, cfg, init: InitialState, name: str):
+        self.make_run, self.log, self.cfg, self.init, self.name = make_run, log, cfg, init, name
+        self.max_gap = float(getattr(cfg, "max_imu_gap", 0.0) or 0.0)
+        t = log.imu.t
+        ks = find_gaps(t, self.max_gap, init.t)
+        bounds = [0] + [int(k) + 1 for k in ks] + [len(t)]
+        self.pieces = [(bounds[s], bounds[s + 1]) for s in range(len(bounds) - 1)]
+        self.s = -1                  # the piece being run
+        self.run = None              # its run (None: the piece has no solution)
+        self.last = None             # the last epoch (a 1-row Result) of the last piece solved
+        self.gaps: list[dict] = []
+        self.done: list[tuple] = []  # (innovations, meta) of every piece solved
+
+    def _window(self, s):
+        """The time span [lo, hi] of piece s's fixes and magnetometer samples (_sub_log's)."""
+        t = self.log.imu.t
+        k_a, k_b = self.pieces[s]
+        lo = float(t[k_a]) if s > 0 else -math.inf
+        hi = float(t[k_b - 1]) if s < len(self.pieces) - 1 else math.inf
+        return lo, hi
+
+    def _start(self, s):
+        """Piece s's run (or None), as run_segmented starts it."""
+        from ..chunks import LogInfo
+
+        log, cfg, t = self.log, self.cfg, self.log.imu.t
+        k_a, k_b = self.pieces[s]
+        t_a, t_b = float(t[k_a]), float(t[k_b - 1])
+        cur_init, cur_cfg = self.init, cfg
+        if s > 0:
+            gap = {"start": float(t[k_a - 1]), "end": t_a, "length_s": t_a - float(t[k_a - 1]),
+                   "restart_t": None, "unsolved_s": None}
+            self.gaps.append(gap)
+            piece = _sub_log(log, t_a, t_b, k_a, k_b)
+            st = _restart_state(log, cfg, self.last, self.init, t_a, t_b, piece)
+            if st is None:
+                gap["unsolved_s"] = t_b - t_a
+                gap["note"] = "no GPS fix after the gap in this piece: no solution until the next piece"
+                return None
+            cur_init, cur_cfg = st, _restart_cfg(cfg)
+            gap["restart_t"] = st.t
+            gap["unsolved_s"] = st.t - t_a
+        if cur_init.t > t_b:
+            return None
+        tp = t[k_a:k_b]
+        if len(tp) - int(np.searchsorted(tp, cur_init.t - 1e-9)) < 2:
+            return None
+        lo, hi = self._window(s)
+        sub = _sub_log(log, lo, hi, k_a, k_b)
+        meta = log.meta
+        info = LogInfo(name=log.name, meta=meta, sampling=log.imu.sampling, dt_nominal=sub.imu.dt_nominal,
+                       n_imu=k_b - k_a, t_first=t_a, t_last=t_b, has_gps=sub.gps is not None and len(sub.gps.t) > 0,
+                       has_mag=sub.mag is not None and len(sub.mag.t) > 0, has_truth=False, t0_ns=log.t0_ns,
+                       time_base=log.time_base)
+        return self.make_run(info, cur_cfg, cur_init, sub.gps, sub.mag)
+
+    @staticmethod
+    def _in(obj, lo, hi):
+        if obj is None or not len(obj.t):
+            return obj
+        return _slice_rows(obj, (obj.t >= lo - 1e-9) & (obj.t <= hi + 1e-9))
+
+    def feed(self, chunk):
+        from ..chunks import LogChunk, _sl, concat
+
+        out = []
+        n = len(chunk.imu.t)
+        a = 0
+        while a < n:
+            g = chunk.start + a
+            while self.s + 1 < len(self.pieces) and self.pieces[self.s + 1][0] <= g:
+                self.s += 1
+                self.run = self._start(self.s)
+            k_a, k_b = self.pieces[self.s]
+            b = min(n, k_b - chunk.start)
+            if self.run is not None:
+                lo, hi = self._window(self.s)
+                end = k_b <= chunk.start + n
+                part = LogChunk(index=chunk.index, start=g - k_a, imu=_sl(chunk.imu, a, b),
+                                gps=self._in(chunk.gps, lo, hi), mag=self._in(chunk.mag, lo, hi), last=end)
+                r = self.run.feed(part)
+                if r is not None and len(r.t):
+                    out.append(r)
+                    self.last = _sl(r, len(r.t) - 1, len(r.t))
+                if end:
+                    self.done.append(self.run.finish())
+                    self.run = None
+            a = b
+        if not out:
+            return None
+        from .base import Result
+
+        return concat(out, Result)
+
+    def finish(self):
+        if not self.done:
+            from ..errors import LogError
+
+            raise LogError(self.log.name, None, f"the IMU record is cut by {len(self.gaps)} gap(s) longer than "
+                           f"[filter] max_imu_gap = {self.max_gap:g} s and no piece between them has a GPS fix to "
+                           "restart from")
+        inns = [x[0] for x in self.done]
+        metas = [x[1] for x in self.done]
+        meta = dict(metas[0])
+        if len(metas) > 1:
+            for k in ("fixes_used", "fixes_rejected", "fixes_available"):
+                if all(isinstance(m.get(k), (int, np.integer)) for m in metas):
+                    meta[k] = int(sum(int(m[k]) for m in metas))
+            if all(isinstance(m.get("reanchors"), list) for m in metas):
+                meta["reanchors"] = [e for m in metas for e in m["reanchors"]]
+            meta["segments"] = len(metas)
+        meta["imu_gaps"] = self.gaps
+        inn = None
+        if all(i is not None for i in inns):
+            if len(inns) == 1:
+                inn = inns[0]
+            else:
+                kw = {}
+                for f in dataclasses.fields(Innovations):
+                    vals = [getattr(i, f.name) for i in inns]
+                    kw[f.name] = None if any(v is None for v in vals) else np.concatenate(vals, axis=0)
+                inn = Innovations(**kw)
+        return inn, meta
