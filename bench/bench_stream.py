@@ -39,7 +39,8 @@ def main():
     names = ["ins", "ekf-closed", "ogg"]
     print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, tactical; estimators: {', '.join(names)}, "
           "with the recording")
-    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s")
+    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
+          f"{os.getloadavg()[0]:.1f} (wall times are comparable only within one run; peak RSS does not depend on it)")
     d = os.environ.get("INSGPS_BENCH_DIR") or tempfile.mkdtemp(prefix="insgps-bench-")
     os.makedirs(d, exist_ok=True)
     out = tempfile.mkdtemp(prefix="insgps-bench-out-")
@@ -68,7 +69,7 @@ def main():
             w, m = run(["replay", log, *est, "-o", rrd, "--force"], cwd=cwd)
             rows[(label, dur)] = (w, m)
             print(f"{label:>5} replay {dur / 3600:5.2f} h: {w:6.1f} s wall, peak RSS {m:6.0f} MB, "
-                  f".rrd {os.path.getsize(rrd) / 1e6:.0f} MB", flush=True)
+                  f".rrd {os.path.getsize(rrd) / 1e6:.0f} MB  (load average {os.getloadavg()[0]:.1f})", flush=True)
             os.remove(rrd)
         if made and dur > 14400 and not keep:
             os.remove(log)

@@ -146,7 +146,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     full_log = log
     results, errs, summaries = [], {}, []
     pooled = {n: [] for n in names}
-    state = {}
+    state = {"writer": _open_recording(job, full_log, names, passes) if rrd else None}
     report_passes = []             # recording, --report: each pass's estimators, outage windows, held-back fixes
     init = None
     for k in range(passes):
@@ -196,33 +196,26 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     if passes > 1:
         report.pooled(summary["outage_passes"])
     if rrd or job.report_dir:
-        from .recording import decimate_log
-
         seed = log.meta.get("seed")
-        t1 = time.monotonic()
-        log = decimate_log(log, None if max_plot_rate == 0 else max_plot_rate)   # frees the full-rate arrays
-        timing["display_s"] += time.monotonic() - t1
-        heap.trim()
         props = {"tool_version": __version__, "command_line": job.command_line, "config_toml": toml_text,
                  "input_file": os.path.abspath(log_path), "input_sha256": input_hash.result(),
                  "preset": preset_name, "init": init.method}
         if seed is not None:
             props["seed"] = int(seed)
     if job.report_dir:
+        from .recording import decimate_log
         from .report_html import write_replay_report
 
         t1 = time.monotonic()
-        p = write_replay_report(job.report_dir, log, results, errors=errs, summaries=summaries, props=props,
+        p = write_replay_report(job.report_dir, decimate_log(log, None if max_plot_rate == 0 else max_plot_rate),
+                                results, errors=errs, summaries=summaries, props=props,
                                 passes=report_passes, gate_probability=float(getattr(cfg, "gate_probability", 0)))
         timing["report_s"] = time.monotonic() - t1
         report.line(f"wrote {p}")
     if rrd:
-        from .recording import write_recording
-
         t1 = time.monotonic()
-        stats = write_recording(rrd, log, results, errors=errs, props=props,
-                                max_rate_hz=None if max_plot_rate == 0 else max_plot_rate, outages=report_passes)
-        timing["recording_s"] = time.monotonic() - t1
+        stats = state["writer"].close(log.gps, props=props)
+        timing["recording_s"] += time.monotonic() - t1
         report.line(f"wrote {rrd}  ({recording_size_note(stats.get('bytes', 0), max_plot_rate)}; "
                     f"open it with: rerun {rrd})")
     summary["timing"] = {k: round(v, 3) for k, v in timing.items()}
@@ -278,12 +271,26 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
     rate = None if job.max_plot_rate == 0 else job.max_plot_rate
     info = log_info(log)
     sensors = log.with_(truth=None)           # what the estimators get
+    writer = rrd_state.get("writer")
+    if writer is not None and windows:
+        writer.outages.append({"names": pass_names(names, passes)[k * len(names):(k + 1) * len(names)] if passes > 1
+                               else list(names), "windows": [(float(a), float(b)) for a, b in windows],
+                               "held_back": held_back})
+    truth_stride = None
+    if writer is not None and k == 0 and log.truth is not None and len(log.truth.t):
+        from .recording import _stride
+
+        truth_stride = _stride(log.truth.t, rate)
     stages = []
     for n in names:
         name = n if passes == 1 else f"{n}.pass{k + 1}"
-        stages.append(_Stage(n, name, sensors, info, cfg, init, windows, job, report, rate))
+        stages.append(_Stage(n, name, sensors, info, cfg, init, windows, job, report, rate, writer))
     try:
         for chunk, truth in iter_chunks(sensors.with_(truth=log.truth)):
+            if truth_stride is not None and truth is not None:
+                t1 = time.monotonic()
+                writer.truth(truth, stride=truth_stride)
+                timing["recording_s"] += time.monotonic() - t1
             for st in stages:
                 st.feed(chunk, truth, log.truth, timing)
         for st in stages:
@@ -298,7 +305,7 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             timing["statistics_s"] += time.monotonic() - t1
             for p in st.close_export(timing):
                 report.line(f"wrote {p}")
-            if rrd or job.report_dir:
+            if job.report_dir:
                 if fwd is not None and fwd[1] is not None:
                     errs[fwd[0].name] = fwd[1]
                 results.append(shown)
@@ -309,6 +316,9 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
     except BaseException:
         for st in stages:
             st.abort()
+        if writer is not None:
+            writer.abort()
+            rrd_state["writer"] = None
         raise
     heap.trim()
 
@@ -318,7 +328,7 @@ class _Stage:
     not yet: the two-pass smoother, the observer, the EKF with --aiding or restarted after an IMU
     gap), its running statistics, its export writer and its display series."""
 
-    def __init__(self, base, name, sensors, info, cfg, init, windows, job, report, rate):
+    def __init__(self, base, name, sensors, info, cfg, init, windows, job, report, rate, writer=None):
         from . import estimators as est
         from .statistics import RunningSummary
 
@@ -359,7 +369,25 @@ class _Stage:
             from .export import SolutionWriter
 
             self.writer = SolutionWriter(job.export_dir, name, job.export_format, info, force=job.force)
+        self.writer_rrd = writer
         self.stride = None
+        if writer is not None:
+            from .recording import _stride
+
+            t = sensors.imu.t
+            k0 = int(np.searchsorted(t, init.t - 1e-9))
+            self.stride = _stride(t[k0:], rate)
+            end = len(t)
+            if isinstance(self.run, _WholeLog) and gaps or type(self.run).__name__ == "SegmentedRun":
+                clock = ("pieces", name)            # restarted after IMU gaps: its own stamps
+            else:
+                if hasattr(self.run, "t_last"):     # the observer ends at the last fix
+                    end = max(int(np.searchsorted(t, self.run.t_last + 1e-9)), k0 + 1)
+                clock = ("imu", k0, end, self.stride)
+            biases = base != "ogg"
+            writer.declare(name, clock, biases)
+            if base == "ekf-rts":
+                writer.declare(f"{name}.forward", clock, True)
         self.n_out = self.n_err = 0
         self.shown, self.err_shown = [], []
         self.held_rows = []        # without truth, in the outage windows: (t, lat, lon, h) for the drift
@@ -399,7 +427,15 @@ class _Stage:
             t1 = time.monotonic()
             self.writer.write(rc)
             timing["export_s"] += time.monotonic() - t1
-        if self.job.rrd or self.job.report_dir:
+        if self.writer_rrd is not None:
+            t1 = time.monotonic()
+            if self.stride is None:
+                self.stride = self._run_stride(rc)
+            self.writer_rrd.estimate(rc, stride=self.stride)
+            if es is not None:
+                self.writer_rrd.errors(self.name, es, stride=self.stride)
+            timing["recording_s"] += time.monotonic() - t1
+        if self.job.report_dir:
             t1 = time.monotonic()
             self._show(rc, es)
             timing["display_s"] += time.monotonic() - t1
@@ -489,8 +525,10 @@ class _Stage:
                 s["outages"] = metrics.outage_drift(near, self.windows, held_back.t, held_back.lat, held_back.lon,
                                                     held_back.h, lever_arm=self.lever_arm, t_end=self.acc.t_last)
                 s["outages"]["reference"] = "held-back GPS fixes"
+        if self.writer_rrd is not None:
+            self._record_end(log, inn, meta)
         shown = es_shown = fwd = None
-        if self.job.rrd or self.job.report_dir:
+        if self.job.report_dir:
             shown = concat(self.shown, Result)
             shown = dataclasses_replace(shown, innovations=inn, meta={**shown.meta, **meta})
             if self.forward is not None:
@@ -499,6 +537,21 @@ class _Stage:
             fwd = self._forward_shown(log)
         self.shown = self.err_shown = None
         return s, shown, es_shown, fwd
+
+    def _record_end(self, log, inn, meta):
+        """The recording at the run's end: its innovations and meta; a two-pass estimator's forward pass
+        (ekf-rts), recorded beside it with its innovations (the smoother has none of its own)."""
+        from . import metrics
+
+        w, fwd = self.writer_rrd, self.forward
+        if fwd is not None:
+            w.estimate(fwd)
+            if log.truth is not None:
+                w.errors(fwd.name, metrics.error_series(fwd, log.truth))
+            w.finish_estimator(self.name, None, meta)
+            w.finish_estimator(fwd.name, fwd.innovations, fwd.meta)
+        else:
+            w.finish_estimator(self.name, inn, meta)
 
     def _forward_shown(self, log):
         """A two-pass estimator's forward pass (ekf-rts), recorded beside it: cut to the display rate."""
@@ -528,6 +581,36 @@ class _Stage:
         if self.writer is not None:
             self.writer.abort()
             self.writer = None
+
+
+def _open_recording(job, log, names, passes):
+    """The recording writer (insgps_cli.recording.RecordingWriter) of the replay, opened before the first
+    chunk: every estimator (a smoother's forward pass beside it) in order, the clock of each source's
+    display stamps (sources on the same clock share the value plots' entities), the log's span."""
+    from .local_frame import display_origin
+    from .recording import RecordingWriter
+
+    rate = None if job.max_plot_rate == 0 else job.max_plot_rate
+    order = []
+    for n in pass_names(names, passes):
+        order.append(n)
+        if n.split(".pass")[0] == "ekf-rts":
+            order.append(f"{n}.forward")
+    t = log.imu.t
+    sources = {}
+    truth = log.truth
+    if truth is not None and len(truth.t):
+        k = int(np.searchsorted(t, truth.t[0]))
+        same = len(truth.t) == len(t) - k and np.array_equal(truth.t, t[k:])
+        from .recording import _stride
+
+        sources["truth"] = {"clock": ("imu", k, len(t), _stride(truth.t, rate)) if same else ("truth",),
+                            "biases": truth.bias_accel is not None or truth.bias_gyro is not None}
+    ref = display_origin(log, []) if (truth is not None and len(truth.t)) or (log.gps is not None and len(log.gps.t)) \
+        else None
+    return RecordingWriter(job.rrd, order, ref=ref, sources=sources, max_rate_hz=rate,
+                           source=(log.meta or {}).get("source"), time_base=log.time_base, t0_ns=int(log.t0_ns or 0),
+                           span=(float(t[0]), float(t[-1])), error_names=order if truth is not None else [])
 
 
 def dataclasses_replace(obj, **kw):

@@ -10,8 +10,9 @@ line.
   point: first truth sample, else first GPS fix, else the first epoch of the first estimator; m/s),
   ``/attitude/{roll,pitch,yaw}`` (deg, yaw wrapped to (-180, 180]), ``/bias/accel/{x,y,z}`` (m/s^2)
   and ``/bias/gyro/{x,y,z}`` (deg/h): one series per source, in the order truth, then the
-  estimators, for every source on the same time stamps as the first (truth when there is one);
-  a source on other stamps is its own entity ``<plot>/<source>`` (GPS fixes always:
+  estimators, for every source on the same display clock as the first (truth when there is one:
+  the same epochs and stride; an estimator that ends earlier, the observer at the last fix, has
+  NaN there); a source on other stamps is its own entity ``<plot>/<source>`` (GPS fixes always:
   ``/position/north/gps`` ..., as points, the fixes without that component left out);
 * ``/error/<est>/{position,velocity,attitude,bias/accel,bias/gyro}``: one entity per estimator and
   group; for axis j the series 3j, 3j+1, 3j+2 are ``[error, +3σ, −3σ]`` (m, m/s, deg, m/s^2,
@@ -43,6 +44,9 @@ line.
 * ``/bias_sigma/{accel,gyro}/{x,y,z}/<est>``: ``[estimate + 3σ, estimate − 3σ]`` of each bias
   estimate, shown in the bias views;
 * ``/legend``: a Markdown TextDocument naming the colours of the map and 3-D views.
+
+Written chunk by chunk (:class:`RecordingWriter`: the replay feeds it each chunk's series and
+closes it at the end; :func:`write_recording` feeds it whole series), the blueprint last.
 
 Display only: yaw in ``/attitude/yaw`` is unwrapped (continuous across ±180 deg, each source
 shifted by whole turns to start within 180 deg of the first source); the errors stay wrapped.
@@ -156,7 +160,6 @@ class _Writer:
         self.scalars = 0
         self.series: dict[str, int] = {}
         self._time_columns: dict = {}
-        self.pending: dict[str, list] = {}
 
     # -- static ------------------------------------------------------------------------------
     def static(self, path, *archetypes):
@@ -210,15 +213,6 @@ class _Writer:
         200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
         self.rec.flush()
         heap.trim()
-
-    def decimate(self, t, *arrays):
-        """(t_ns, *arrays) strided for display; arrays may be None."""
-        s = _stride(t, self.max_rate_hz)
-        t = np.asarray(t, dtype=float)
-        out = [_ns(t[::s])]
-        for a in arrays:
-            out.append(None if a is None else np.asarray(a)[::s])
-        return out
 
 
 def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
@@ -291,10 +285,6 @@ def decimate_log(log, max_rate_hz):
     return log.with_(imu=None, mag=None, truth=truth)
 
 
-def _err_stride(es, max_rate_hz) -> int:
-    return 1 if getattr(es, "display_strided", False) else _stride(es.t, max_rate_hz)
-
-
 # --------------------------------------------------------------------------------------------
 def _euler_deg(q):
     q = np.ascontiguousarray(q, dtype=float)
@@ -342,66 +332,6 @@ AXIS_PATHS = {"position": tuple(a for a, _ in NED_AXES), "velocity": tuple(a for
               "attitude": ATT_AXES, "bias/accel": XYZ, "bias/gyro": XYZ, "attitude_error": ATT_AXES}
 
 
-def _values(w, group, src, label, color, t_ns, v3, width=1.5, points=False):
-    """Queue one source's three axes of a value group for :func:`_emit_values`."""
-    w.pending.setdefault(group, []).append((src, label, color, width, points, t_ns, np.asarray(v3, float)))
-
-
-def _emit_values(w):
-    """One plot per group and axis (``/position/north``, ...). The sources on the same time stamps
-    as the first line source (truth when there is one) are one entity at the plot's path with one
-    series per source, in the order queued; every other source (GPS, always as points; an
-    estimator on other stamps) is its own entity ``<plot>/<source>``. Non-finite values of a
-    points source are left out per axis."""
-    for group, srcs in w.pending.items():
-        if group == "attitude":
-            srcs = _unwrap_yaw(srcs)
-        lines = [x for x in srcs if not x[4]]
-        base = lines[0][5] if lines else None
-        shared = [x for x in lines if x[5] is base or np.array_equal(x[5], base)]
-        alone = [x for x in srcs if not any(x is y for y in shared)]
-        for j, ax in enumerate(AXIS_PATHS[group]):
-            plot = f"/{group}/{ax}"
-            if shared:
-                w.lines(plot, [x[1] for x in shared], [x[2] for x in shared], [x[3] for x in shared])
-                v = np.empty((len(base), len(shared)))
-                for i, x in enumerate(shared):
-                    v[:, i] = x[6][:, j]
-                w.scalars_(plot, base, v)
-            for src, label, color, width, points, t_ns, v3 in alone:
-                path = f"{plot}/{src}"
-                col = v3[:, j]
-                if points:
-                    ok = np.isfinite(col)
-                    if not ok.any():
-                        continue
-                    w.points(path, [label], [color], sizes=GPS_MARKER)
-                    w.scalars_(path, t_ns[ok], col[ok])
-                else:
-                    w.lines(path, [label], [color], [width])
-                    w.scalars_(path, t_ns, col)
-    w.pending.clear()
-
-
-def _unwrap_yaw(srcs):
-    """The attitude sources with yaw (column 2, deg) unwrapped for display: continuous across ±180,
-    each source shifted by whole turns so that it starts within 180 deg of the first source."""
-    out, first = [], None
-    for src, label, color, width, points, t_ns, v3 in srcs:
-        v = np.array(v3, dtype=float)
-        y = v[:, 2]
-        ok = np.isfinite(y)
-        if ok.any():
-            y[ok] = np.degrees(np.unwrap(np.radians(y[ok])))
-            y0 = float(y[ok][0])
-            if first is None:
-                first = y0
-            else:
-                y[ok] -= 360.0 * round((y0 - first) / 360.0)
-        out.append((src, label, color, width, points, t_ns, v))
-    return out
-
-
 def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
     """visible_series of a grouped entity in the view of axis ``j``: the ``per_axis`` series
     j*per_axis ... (j+1)*per_axis - 1 (values: 1 of 3; error with ±3σ: 3 of 9)."""
@@ -428,151 +358,6 @@ def _write_gap_events(w: _Writer, results):
     w.entities.add("/events/imu_gaps")
 
 
-def _write_all(w: _Writer, log, results, errors, colors, outages=None):
-    rr = w.rr
-    ref = _reference(log, results)
-    truth = getattr(log, "truth", None)
-    gps = getattr(log, "gps", None)
-    est = [(entity_name(r.name), r) for r in results]
-
-    # ---- truth ---------------------------------------------------------------------------------
-    if truth is not None and len(truth.t):
-        t_ns, lat, lon, h, vel, q = w.decimate(truth.t, truth.lat, truth.lon, truth.h, truth.vel, truth.quat)
-        ned = _ned(lat, lon, h, ref)
-        _values(w, "position", "truth", "truth", TRUTH_COLOR, t_ns, ned, 1.0)
-        _values(w, "velocity", "truth", "truth", TRUTH_COLOR, t_ns, vel, 1.0)
-        _values(w, "attitude", "truth", "truth", TRUTH_COLOR, t_ns, _euler_deg(q), 1.0)
-        for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
-            b = _arr(getattr(truth, field, None), 3)
-            if b is None:
-                continue
-            b = b[:: _stride(truth.t, w.max_rate_hz)] * scale
-            _values(w, f"bias/{kind}", "truth", "truth", TRUTH_COLOR, t_ns, b, 1.0)
-        # map + 3D (static, decimated to a bounded vertex count)
-        k = _track_stride(len(truth.t))
-        w.static("/map/truth", rr.GeoLineStrings(lat_lon=[_latlon_deg(truth.lat[::k], truth.lon[::k])],
-                                                 radii=rr.Radius.ui_points(1.5), colors=[TRUTH_COLOR]))
-        ned_full = _ned(truth.lat[::k], truth.lon[::k], truth.h[::k], ref)
-        w.static("/world/truth_path", rr.LineStrips3D([ned_full.astype(np.float32)], colors=[TRUTH_COLOR],
-                                                      radii=rr.Radius.ui_points(1.0)))
-
-    # ---- GPS -------------------------------------------------------------------------------------
-    if gps is not None and len(gps.t):
-        t_ns, lat, lon, h = w.decimate(gps.t, gps.lat, gps.lon, gps.h)
-        ned = _ned(lat, lon, h, ref)
-        _values(w, "position", "gps", "GPS", GPS_COLOR, t_ns, ned, points=True)   # small markers (GPS_MARKER)
-        gv = _arr(getattr(gps, "vel", None), 3)
-        if gv is not None:
-            gv = gv[:: _stride(gps.t, w.max_rate_hz)]
-            _values(w, "velocity", "gps", "GPS", GPS_COLOR, t_ns, gv, points=True)
-        k = _track_stride(len(gps.t), 20000)
-        w.static("/map/gps", rr.GeoPoints(lat_lon=_latlon_deg(gps.lat[::k], gps.lon[::k]),
-                                          radii=rr.Radius.ui_points(1.5), colors=[GPS_COLOR]))
-        ned_all = _ned(gps.lat[::k], gps.lon[::k], gps.h[::k], ref)
-        w.static("/world/gps", rr.Points3D(ned_all.astype(np.float32), colors=[GPS_COLOR],
-                                           radii=rr.Radius.ui_points(1.5)))
-
-    # ---- estimators ----------------------------------------------------------------------------
-    w.static("/world", rr.ViewCoordinates.FRD)
-    ned_extent = 0.0
-    for r in results:
-        if len(r.t):
-            k = _track_stride(len(r.t), 500)
-            e = _ned(r.lat[::k], r.lon[::k], r.h[::k], ref)
-            ned_extent = max(ned_extent, float(np.max(np.ptp(e, axis=0))))
-    for en, r in est:
-        c = colors[r.name]
-        if len(r.t) == 0:
-            continue
-        t_ns, lat, lon, h, vel, q = w.decimate(r.t, r.lat, r.lon, r.h, r.vel, r.quat)
-        ned = _ned(lat, lon, h, ref)
-        _values(w, "position", en, r.name, c, t_ns, ned)
-        _values(w, "velocity", en, r.name, c, t_ns, vel)
-        _values(w, "attitude", en, r.name, c, t_ns, _euler_deg(q))
-        s = _stride(r.t, w.max_rate_hz)
-        sig = _arr(getattr(r, "sigma", None))
-        for (kind, field, scale), sl in zip((("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)),
-                                            (slice(9, 12), slice(12, 15))):
-            b = _arr(getattr(r, field, None), 3)
-            if b is None:
-                continue
-            bs = b[::s] * scale
-            _values(w, f"bias/{kind}", en, r.name, c, t_ns, bs)
-            if sig is not None and sig.ndim == 2 and sig.shape[1] >= 15 and len(sig) == len(r.t):
-                sg = sig[::s, sl] * (3.0 * scale)
-                for j, ax in enumerate(XYZ):
-                    path = f"/bias_sigma/{kind}/{ax}/{en}"
-                    w.lines(path, [f"{r.name} +3σ", f"{r.name} −3σ"], [c + [110], c + [110]], [0.75, 0.75])
-                    w.scalars_(path, t_ns, np.column_stack([bs[:, j] + sg[:, j], bs[:, j] - sg[:, j]]))
-        # map: static track + moving marker
-        k = _track_stride(len(r.t))
-        w.static(f"/map/{en}", rr.GeoLineStrings(lat_lon=[_latlon_deg(r.lat[::k], r.lon[::k])],
-                                                 radii=rr.Radius.ui_points(2.0), colors=[c]))
-        # moving markers (map, 3D body) at <= MARKER_RATE_HZ: they only follow the time cursor
-        mrate = MARKER_RATE_HZ if w.max_rate_hz is None else min(MARKER_RATE_HZ, w.max_rate_hz)
-        ms = _stride(r.t, mrate)
-        tm_ns = _ns(np.asarray(r.t, float)[::ms])
-        ll = _latlon_deg(r.lat[::ms], r.lon[::ms])
-        w.rec.send_columns(f"/map/{en}/marker", indexes=[w.time_column(tm_ns)],
-                           columns=rr.GeoPoints.columns(positions=ll, radii=np.full(len(ll), -5.0, np.float32),
-                                                        colors=np.tile(np.asarray(c, np.uint8), (len(ll), 1))))
-        w.entities.add(f"/map/{en}/marker")
-        w.rows += len(ll)
-        # 3D: static path + moving body
-        w.static(f"/world/{en}/path", rr.LineStrips3D([_ned(r.lat[::k], r.lon[::k], r.h[::k], ref).astype(np.float32)],
-                                                      colors=[c], radii=rr.Radius.ui_points(1.0)))
-        qn = rotation.quat_normalize(np.asarray(r.quat, float)[::ms])
-        ned_m = _ned(r.lat[::ms], r.lon[::ms], r.h[::ms], ref)
-        w.rec.send_columns(f"/world/{en}/body", indexes=[w.time_column(tm_ns)],
-                           columns=rr.Transform3D.columns(translation=ned_m.astype(np.float32),
-                                                          quaternion=rotation.quat_to_xyzw(qn).astype(np.float32)))
-        w.entities.add(f"/world/{en}/body")
-        w.rows += len(tm_ns)
-        hs = _body_scale(ned_extent) * np.array([2.0, 1.0, 0.5])
-        w.static(f"/world/{en}/body/box", rr.Boxes3D(half_sizes=[hs], colors=[c + [140]], fill_mode="solid"))
-        w.static(f"/world/{en}/body/axes", rr.Arrows3D(vectors=np.diag([2.0 * hs[0]] * 3),
-                                                       colors=[[255, 0, 0], [0, 255, 0], [0, 0, 255]]))
-
-        # ---- innovations ----------------------------------------------------------------------
-        inn = getattr(r, "innovations", None)
-        if inn is not None and len(getattr(inn, "t", ())):
-            _write_innovations(w, en, r.name, c, inn)
-        aid = (getattr(r, "meta", None) or {}).get("aiding")
-        if aid:
-            _write_aiding(w, en, c, r.t, aid)
-
-    _emit_values(w)
-    w.flush()
-    extent = _write_outages(w, log, results, errors, outages or [], colors, ref)
-    _write_legend(w, log, results, colors, ref, max(ned_extent, extent), bool(extent))
-    w.flush()
-
-    # ---- observer series (ṽ, r̂₂, |σ|, Q̃) -----------------------------------------------------
-    for en, r in est:
-        ex = getattr(r, "extra", None)
-        if ex and len(r.t):
-            _write_observer(w, en, r.name, colors[r.name], r.t, ex)
-
-    # ---- errors vs truth (computed by metrics at full rate) ----------------------------------
-    if errors:
-        for name, es in errors.items():
-            if es is None:
-                continue
-            c = colors.get(name, PALETTE[0])
-            _write_errors(w, entity_name(name), name, c, es)
-            w.flush()
-        # the Euler-angle errors of every estimator, for the "Attitude comparison" tab
-        for name, es in errors.items():
-            att = None if es is None else _arr(_get(es, "att"), 3)
-            if att is None or _get(es, "t") is None or len(att) != len(es.t) or not len(es.t):
-                continue
-            s = _err_stride(es, w.max_rate_hz)
-            t_ns = _ns(np.asarray(es.t, float)[::s])
-            e = _wrapped(att[::s]) * RAD2DEG
-            _values(w, "attitude_error", entity_name(name), name, colors.get(name, PALETTE[0]), t_ns, e)
-        _emit_values(w)
-
-
 def _held_back(outages):
     """The fixes held back by every pass, once each, in time order (t, lat, lon, h) or None."""
     hs = [o["held_back"] for o in outages if o.get("held_back") is not None and len(o["held_back"].t)]
@@ -589,63 +374,6 @@ def _in_windows(t, windows):
     for a, b in windows:
         m |= (t >= a) & (t < b)
     return m
-
-
-def _write_outages(w, log, results, errors, outages, colors, ref) -> float:
-    """The held-back fixes (position plots, map, 3-D) and each estimator's drift in its outage
-    windows (``/outage/<est>/{horizontal,height}``). Returns the NED extent of the held-back fixes."""
-    rr = w.rr
-    hb = _held_back(outages)
-    extent = 0.0
-    if hb is not None:
-        t, lat, lon, h = hb
-        ned = _ned(lat, lon, h, ref)
-        extent = float(np.max(np.ptp(ned, axis=0))) if len(ned) > 1 else 0.0
-        for j, (ax, _) in enumerate(NED_AXES):
-            path = f"/held_back/position/{ax}"
-            w.points(path, ["held-back GPS"], [HELD_COLOR], markers="cross", sizes=3.0)
-            w.scalars_(path, _ns(t), ned[:, j])
-        w.static("/map/held_back", rr.GeoPoints(lat_lon=_latlon_deg(lat, lon), radii=rr.Radius.ui_points(2.5),
-                                                colors=[HELD_COLOR]))
-        w.static("/world/held_back", rr.Points3D(ned.astype(np.float32), colors=[HELD_COLOR],
-                                                 radii=rr.Radius.ui_points(2.0)))
-    by_name = {r.name: r for r in results}
-    for o in outages:
-        windows = o.get("windows") or []
-        if not windows:
-            continue
-        for name in o.get("names", ()):
-            r = by_name.get(name)
-            if r is None or not len(r.t):
-                continue
-            es = (errors or {}).get(name)
-            if es is not None and _get(es, "pos") is not None:
-                st = _err_stride(es, w.max_rate_hz)
-                t = np.asarray(es.t, float)[::st]
-                pos = np.asarray(es.pos, float)[::st]
-                m = _in_windows(t, windows)
-                t, d = t[m], pos[m]
-            else:
-                held = o.get("held_back")
-                if held is None or not len(held.t):
-                    continue
-                ht = np.asarray(held.t, float)
-                m = _in_windows(ht, windows)
-                if not m.any():
-                    continue
-                t = ht[m]
-                rt = np.asarray(r.t, float)
-                est = _ned(np.interp(t, rt, r.lat), np.interp(t, rt, r.lon), np.interp(t, rt, r.h), ref)
-                d = est - _ned(np.asarray(held.lat)[m], np.asarray(held.lon)[m], np.asarray(held.h)[m], ref)
-            if not len(t):
-                continue
-            en, c = entity_name(name), colors.get(name, PALETTE[0])
-            tn = _ns(t)
-            w.points(f"/outage/{en}/horizontal", [f"{name} horizontal"], [c], markers="circle", sizes=2.0)
-            w.scalars_(f"/outage/{en}/horizontal", tn, np.hypot(d[:, 0], d[:, 1]))
-            w.points(f"/outage/{en}/height", [f"{name} |height|"], [c], markers="circle", sizes=2.0)
-            w.scalars_(f"/outage/{en}/height", tn, np.abs(d[:, 2]))
-    return extent
 
 
 def _scale_length(extent_m: float) -> float:
@@ -742,7 +470,7 @@ ERROR_GROUPS = (("position", "pos", "sigma_pos", 1.0), ("velocity", "vel", "sigm
 
 
 def error_groups(es) -> dict[str, bool]:
-    """{group: has ±3σ} of the error entities :func:`_write_errors` writes for ``es``."""
+    """{group: has ±3σ} of the error entities :meth:`RecordingWriter.errors` writes for ``es``."""
     t = _get(es, "t")
     out = {}
     if t is None or len(t) == 0:
@@ -754,37 +482,6 @@ def error_groups(es) -> dict[str, bool]:
         sg = _arr(_get(es, sfield), 3)
         out[group] = sg is not None and len(sg) == len(t)
     return out
-
-
-def _write_errors(w, en, name, color, es):
-    t = _get(es, "t")
-    if t is None or len(t) == 0:
-        return
-    s = _err_stride(es, w.max_rate_hz)
-    t_ns = _ns(np.asarray(t, float)[::s])
-    present = error_groups(es)          # the same groups (and σ) the blueprint was built for
-    for group, field, sfield, scale in ERROR_GROUPS:
-        if group not in present:
-            continue
-        e = _arr(_get(es, field), 3)[::s] * scale
-        if field == "att":
-            e = _wrapped(e / RAD2DEG) * RAD2DEG
-        sg = _arr(_get(es, sfield), 3)[::s] * scale if present[group] else None
-        _envelope(w, f"/error/{en}/{group}", f"{name} error", color, t_ns, e, sg, AXIS_LABELS[group])
-
-    nees, nt = _get(es, "nees"), _get(es, "nees_t")
-    if nees is not None and nt is not None and len(nees) == len(nt) and len(nt):
-        s = _stride(nt, w.max_rate_hz)
-        tn = _ns(np.asarray(nt, float)[::s])
-        v = np.asarray(nees, float)[::s]
-        b = _get(es, "nees_bounds")
-        path = f"/nees/{en}"
-        if b is not None and len(b) == 2:
-            w.lines(path, ["NEES", "lower 95%", "upper 95%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
-            w.scalars_(path, tn, np.column_stack([v, np.full_like(v, float(b[0])), np.full_like(v, float(b[1]))]))
-        else:
-            w.lines(path, ["NEES"], [color])
-            w.scalars_(path, tn, v)
 
 
 def _write_innovations(w, en, name, color, inn):
@@ -843,18 +540,6 @@ def map_zoom(lat, lon, view_px=1000.0):
     lat, lon = np.degrees(lat[ok]), np.degrees(lon[ok])
     span = max(float(np.ptp(lat)), float(np.ptp(lon)) * math.cos(math.radians(float(np.mean(lat)))), 1e-6)
     return float(np.clip(math.log2(360.0 * view_px / (256.0 * 1.5 * span)), 1.0, 18.0))
-
-
-def _track_zoom(log, results):
-    truth = getattr(log, "truth", None)
-    if truth is not None and len(truth.t):
-        return map_zoom(truth.lat, truth.lon)
-    gps = getattr(log, "gps", None)
-    if gps is not None and len(gps.t):
-        return map_zoom(gps.lat, gps.lon)
-    if results:
-        return map_zoom(results[0].lat, results[0].lon)
-    return 15.0
 
 
 def aiding_sources(res) -> list:
@@ -1170,7 +855,8 @@ def preload() -> None:
 
 def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.0,
                     application_id="insgps", recording_id=None, outages=None) -> dict[str, Any]:
-    """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically).
+    """Write the .rrd for ``log`` and the estimator ``results`` to ``path`` (atomically): a
+    :class:`RecordingWriter` fed each series whole.
 
     ``errors``: optional {estimator name: metrics.ErrorSeries} (full rate, decimated here for display,
     or already strided by :func:`decimate_errors`).
@@ -1180,73 +866,800 @@ def write_recording(path, log, results, errors=None, props=None, max_rate_hz=50.
     of --gnss-outage: the held-back fixes and the drift per outage are plotted.
     An existing file at ``path`` is replaced (the caller checks --force). Returns stats.
     """
-    import rerun as rr
-    from .io.atomic import atomic_output
-
-    t_start = _time.perf_counter()
-    results = list(results or [])
-    errors = dict(errors or {})
-    names = [r.name for r in results]
-    colors = estimator_colors(names)
-    for n in errors:
-        colors.setdefault(n, PALETTE[len(colors) % len(PALETTE)])
-
-    error_sigma = {n: error_groups(es) for n, es in errors.items() if es is not None}
+    results = [r for r in (results or [])]
+    errors = {n: es for n, es in dict(errors or {}).items() if es is not None}
     truth = getattr(log, "truth", None)
-    has_biases = any(getattr(r, "bias_accel", None) is not None or getattr(r, "bias_gyro", None) is not None
-                     for r in results) or (truth is not None and (truth.bias_accel is not None
-                                                                  or truth.bias_gyro is not None))
-    bp = make_blueprint(
-        names, has_truth=truth is not None, has_gps=getattr(log, "gps", None) is not None,
-        has_biases=has_biases,
-        error_names=[n for n, es in errors.items() if es is not None and _get(es, "t") is not None],
-        innov_names=[r.name for r in results if getattr(r, "innovations", None) is not None
-                     and len(r.innovations.t)],
-        error_sigma=error_sigma,
-        nees_names=[n for n, es in errors.items() if es is not None and _get(es, "nees") is not None],
-        zoom=_track_zoom(log, results),
-        compare_names=[n for n, es in errors.items() if es is not None and _get(es, "att") is not None],
-        observer_names=[r.name for r in results if getattr(r, "extra", None)],
-        observer_truth=[r.name for r in results if (getattr(r, "extra", None) or {}).get("q_tilde") is not None],
-        aiding={r.name: {k: r.meta["aiding"]["records"][k]["components"] for k in aiding_sources(r)}
-                for r in results if aiding_sources(r)},
-        outage_names=[n for o in (outages or []) if o.get("windows") for n in o.get("names", ())
-                      if n in names and (n in errors or (o.get("held_back") is not None and len(o["held_back"].t)))],
-        has_held_back=_held_back(outages or []) is not None,
-        bias_sigma=any(getattr(r, "sigma", None) is not None and getattr(r, "bias_accel", None) is not None
-                       for r in results),
-        error_ranges={n: error_view_ranges(es) for n, es in errors.items() if es is not None},
-        innov_ranges={r.name: innovation_view_ranges(r.innovations) for r in results
-                      if getattr(r, "innovations", None) is not None},
-    )
 
-    prev_strict = rr.strict_mode()
-    rr.set_strict_mode(True)
+    def clock(t, strided=False):
+        t = np.asarray(t, float)
+        return _ns(t[:: (1 if strided else _stride(t, max_rate_hz))]).tobytes() if len(t) else None
+
+    sources = {}
+    if truth is not None and len(truth.t):
+        sources["truth"] = {"clock": clock(truth.t),
+                            "biases": truth.bias_accel is not None or truth.bias_gyro is not None}
+    for r in results:
+        if not len(r.t):
+            continue
+        sources[r.name] = {"clock": clock(r.t), "biases": r.bias_accel is not None or r.bias_gyro is not None}
+    for n, es in errors.items():
+        if _get(es, "t") is not None and len(es.t):
+            sources.setdefault(n, {})
+            sources[n]["errors"] = _arr(_get(es, "att"), 3) is not None
+            sources[n]["error_clock"] = clock(es.t, getattr(es, "display_strided", False))
+    src = (getattr(log, "meta", None) or {}).get("source")
+    wr = RecordingWriter(path, [r.name for r in results if len(r.t)], ref=_reference(log, results), sources=sources,
+                         max_rate_hz=max_rate_hz, props=props, source=src,
+                         time_base=getattr(log, "time_base", "relative"), t0_ns=int(getattr(log, "t0_ns", 0) or 0),
+                         outages=outages, error_names=list(errors), application_id=application_id,
+                         recording_id=recording_id)
     try:
-        with atomic_output(path, force=True) as tmp:
+        if truth is not None and len(truth.t):
+            wr.truth(truth)
+        for r in results:
+            wr.estimate(r)
+        for n, es in errors.items():
+            wr.errors(n, es, stride=1 if getattr(es, "display_strided", False) else None)
+        for r in results:
+            wr.finish_estimator(r.name, getattr(r, "innovations", None), getattr(r, "meta", None))
+        wr.error_ranges = {n: error_view_ranges(es) for n, es in errors.items()}   # the whole series: exact
+    except BaseException:
+        wr.abort()
+        raise
+    return wr.close(getattr(log, "gps", None))
+
+
+# --------------------------------------------------------------------------------------------
+# the writer, fed chunk by chunk
+class _Track:
+    """A static track (map, 3-D path) of a whole run with a bounded number of vertices: every k-th
+    sample counted over the run, k doubled (every other vertex dropped) whenever more than
+    2 x ``max_vertices`` are kept; the run's last sample is added at the end."""
+
+    def __init__(self, max_vertices=5000):
+        self.max, self.k, self.n, self.parts, self.kept, self.last = int(max_vertices), 1, 0, [], 0, None
+
+    def add(self, lat, lon, h):
+        n = len(lat)
+        if not n:
+            return
+        a = (-self.n) % self.k
+        self.parts.append(np.column_stack([np.asarray(x, float)[a::self.k] for x in (lat, lon, h)]))
+        self.kept += len(self.parts[-1])
+        self.n += n
+        self.last = (float(lat[-1]), float(lon[-1]), float(h[-1]), (self.n - 1) % self.k == 0)
+        while self.kept > 2 * self.max:
+            v = np.concatenate(self.parts)          # samples 0, k, 2k, ... -> 0, 2k, 4k, ...
+            self.parts = [v[::2]]
+            self.kept = len(self.parts[0])
+            self.k *= 2
+            self.last = (*self.last[:3], (self.n - 1) % self.k == 0)
+
+    def vertices(self):
+        if not self.parts:
+            return np.empty(0), np.empty(0), np.empty(0)
+        v = np.concatenate(self.parts)
+        if self.last is not None and not self.last[3]:
+            v = np.vstack([v, np.array(self.last[:3])[None]])
+        return v[:, 0], v[:, 1], v[:, 2]
+
+
+class _Stride:
+    """The samples of ``x[::s]`` of a whole series delivered in parts (counted from its first
+    sample); ``s`` given, or that of the first part with two samples (:func:`_stride`)."""
+
+    def __init__(self, max_rate_hz, s=None):
+        self.rate, self.s, self.n = max_rate_hz, s, 0
+
+    def idx(self, t):
+        n = len(t)
+        if self.s is None:
+            if n < 2:
+                self.n += n
+                return np.arange(n) if self.n == n else np.arange(0)
+            self.s = _stride(t, self.rate)
+        a = (-self.n) % self.s
+        self.n += n
+        return np.arange(a, n, self.s)
+
+
+class _Plot:
+    """The sources of one value group (``position`` ...) in their order. The first is the base; the
+    sources declared on its display clock share the plot's entity (one series each, NaN where one
+    has no value), sent as far as every one of them has delivered; any other source is its own
+    entity ``<plot>/<source>``, sent as it comes."""
+
+    def __init__(self, group):
+        self.group, self.members, self.yaw_first, self.declared = group, [], None, set()
+
+    def add_member(self, src, label, color, width, clock, points=False):
+        m = {"src": src, "label": label, "color": color, "width": width, "clock": clock, "points": points,
+             "parts": [], "last": None, "yaw": None, "offset": None, "done": False}
+        self.members.append(m)
+        if len(self.members) > 1 and not points:
+            base = next(x for x in self.members if not x["points"])
+            m["shared"] = m is not base and clock is not None and clock == base["clock"]
+        else:
+            m["shared"] = False
+        return m
+
+    def get(self, src):
+        return next((m for m in self.members if m["src"] == src), None)
+
+    def reclock(self):
+        base = self.base()
+        for m in self.members:
+            m["shared"] = (not m["points"] and m is not base and m["clock"] is not None
+                           and m["clock"] == base["clock"])
+
+    def base(self):
+        return next((m for m in self.members if not m["points"]), None)
+
+
+class RecordingWriter:
+    """The .rrd written as the replay goes. :meth:`truth`, :meth:`estimate` and :meth:`errors` take
+    each chunk's full-rate series, stride them for display (counted across chunks: the samples of
+    ``x[::stride]`` of the whole run), send what can be sent (a shared value plot once every one of
+    its sources has delivered the rows) and keep what the end needs: bounded tracks for the map and
+    3-D views, extents, the error views' range bins, the last rows. :meth:`close` writes the
+    innovations, the aiding records, the GPS fixes, the outage series, the legend and the
+    blueprint, and renames the file into place; :meth:`abort` removes it.
+
+    ``sources``: {name: {"clock": c, "biases": bool}} of the estimators in order, and "truth" when
+    there is one; a source whose clock equals the first one's (display stamps the same) shares
+    the value plots' entities with it. ``span``: (t_first, t_last) of the run [s] (the bins of the
+    error views' ranges)."""
+
+    def __init__(self, path, names, *, ref, sources, max_rate_hz=50.0, props=None, source=None,
+                 time_base="relative", t0_ns=0, span=None, outages=None, error_names=None,
+                 application_id="insgps", recording_id=None):
+        import contextlib
+        import sys
+
+        import rerun as rr
+        from .io.atomic import atomic_output
+
+        self.rr, self.path, self.names, self.ref, self.rate = rr, path, list(names), ref, max_rate_hz
+        self.colors = estimator_colors(self.names)
+        self.span, self.outages = span, list(outages or [])
+        self.t_start = _time.perf_counter()
+        self.prev_strict = rr.strict_mode()
+        rr.set_strict_mode(True)
+        self.stack = contextlib.ExitStack()
+        try:
+            tmp = self.stack.enter_context(atomic_output(path, force=True))
             rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
-            try:
-                rec.set_log_time_enabled(False)
-                rec.save(str(tmp), default_blueprint=bp)
-                src = (getattr(log, "meta", None) or {}).get("source")
-                label = ", ".join(names) if names else "log"
-                rec.send_recording_name(f"{label} on {Path(str(src)).name}" if src else label)
-                if getattr(log, "time_base", "relative") == "unix" and int(getattr(log, "t0_ns", 0) or 0) > 0:
-                    rec.send_recording_start_time_nanos(int(log.t0_ns))
-                p = _clean_props(props)
-                if p:
-                    rec.send_property("insgps", rr.AnyValues(**p))
-                w = _Writer(rec, max_rate_hz)
-                _write_all(w, log, results, errors, colors, outages)
-                _write_gap_events(w, results)
-            finally:
-                rec.disconnect()
-        size = os.path.getsize(path)
-    finally:
-        rr.set_strict_mode(prev_strict)
-    return {"path": str(path), "entities": len(w.entities), "rows": int(w.rows), "scalars": int(w.scalars),
-            "bytes": int(size), "seconds": round(_time.perf_counter() - t_start, 3),
-            "max_rate_hz": max_rate_hz}
+            self.stack.callback(rec.disconnect)
+            rec.set_log_time_enabled(False)
+            rec.save(str(tmp))
+            label = ", ".join(self.names) if self.names else "log"
+            rec.send_recording_name(f"{label} on {Path(str(source)).name}" if source else label)
+            if time_base == "unix" and int(t0_ns or 0) > 0:
+                rec.send_recording_start_time_nanos(int(t0_ns))
+            p = _clean_props(props)
+            if p:
+                rec.send_property("insgps", rr.AnyValues(**p))
+        except BaseException:
+            self._exit(*sys.exc_info())
+            raise
+        self.rec, self.w = rec, _Writer(rec, None)     # the series arrive strided here: no second stride
+        self.w.static("/world", rr.ViewCoordinates.FRD)
+        self.plots = {g: _Plot(g) for g in AXIS_PATHS}
+        self.sources = dict(sources)
+        tr = self.sources.get("truth")
+        self.has_truth = tr is not None
+        for g in ("position", "velocity", "attitude", "bias/accel", "bias/gyro"):
+            if tr is not None and (not g.startswith("bias") or tr.get("biases")):
+                self.plots[g].add_member("truth", "truth", TRUTH_COLOR, 1.0, tr.get("clock"))
+            for n in self.names:
+                s = self.sources.get(n, {})
+                if not g.startswith("bias") or s.get("biases", True):
+                    self.plots[g].add_member(entity_name(n), n, self.colors[n], 1.5, s.get("clock"))
+        for n in error_names if error_names is not None else self.names:
+            s = self.sources.get(n, {})
+            self.colors.setdefault(n, PALETTE[len(self.colors) % len(PALETTE)])
+            if s.get("errors", error_names is not None):
+                self.plots["attitude_error"].add_member(entity_name(n), n, self.colors[n], 1.5,
+                                                        s.get("error_clock", s.get("clock")))
+        self.state: dict = {}
+        self.truth_last_t = -math.inf
+        self.zoom = None                 # [lat min, lat max, lon min, lon max, lat sum, count] (rad)
+        self.tracks = {"truth": _Track()}
+        self.extent_tracks = {}
+        self.err: dict = {}              # per estimator: what the blueprint needs of its errors
+        self.metas: dict = {}
+        self.innovations: dict = {}
+        self.has_biases = False
+        self.bias_sigma = False
+        self.observer_names, self.observer_truth = [], []
+        self.plots_declared: set = set()
+        self.error_ranges = None          # exact ranges, when the caller has the whole series
+        self.outage_names: set = set()
+
+    def declare(self, name, clock, biases=True):
+        """An estimator's display clock (before its first part; equal clocks share the value plots'
+        entities) and whether it estimates biases (else it has no place in the bias plots)."""
+        en = entity_name(name)
+        for g, p in self.plots.items():
+            m = p.get(en)
+            if m is None:
+                continue
+            if g.startswith("bias") and not biases:
+                p.members.remove(m)
+            else:
+                m["clock"] = clock
+            p.reclock()
+
+    # -- plumbing -----------------------------------------------------------------------------
+    def _exit(self, *exc):
+        try:
+            self.stack.__exit__(*exc)
+        finally:
+            self.rr.set_strict_mode(self.prev_strict)
+
+    def _st(self, key, stride=None):
+        s = self.state.get(key)
+        if s is None:
+            s = self.state[key] = {"stride": _Stride(self.rate, stride)}
+        return s
+
+    def _queue(self, group, src, t_ns, v3):
+        p = self.plots[group]
+        m = p.get(src)
+        if m is None or not len(t_ns):
+            return
+        v3 = np.asarray(v3, float)
+        if group == "attitude":
+            v3 = self._unwrap_yaw(p, m, v3)
+        m["parts"].append((np.asarray(t_ns, np.int64), v3))
+        m["last"] = int(t_ns[-1])
+        self._emit(p)
+
+    @staticmethod
+    def _unwrap_yaw(p, m, v3):
+        """Yaw [deg] continuous across ±180 (the unwrapping carried from part to part), each source
+        shifted by whole turns to start within 180 deg of the first source's first yaw."""
+        from .estimators.ogg import _unwrap_from
+
+        v = np.array(v3, dtype=float)
+        y = v[:, 2]
+        ok = np.isfinite(y)
+        if ok.any():
+            up, m["yaw"] = _unwrap_from(np.radians(y[ok]), m["yaw"])
+            y[ok] = np.degrees(up)
+            if m["offset"] is None:
+                y0 = float(y[ok][0])
+                if p.yaw_first is None:
+                    p.yaw_first, m["offset"] = y0, 0.0
+                else:
+                    m["offset"] = 360.0 * round((y0 - p.yaw_first) / 360.0)
+            if m["offset"]:
+                y[ok] -= m["offset"]
+        return v
+
+    def _declare(self, path, kind, *args, **kw):
+        if path in self.plots_declared:
+            return
+        self.plots_declared.add(path)
+        (self.w.points if kind == "points" else self.w.lines)(path, *args, **kw)
+
+    def _emit(self, p, final=False):
+        base = p.base()
+        for m in p.members:
+            if m is not base and not m["shared"] and m["parts"]:
+                self._emit_alone(p, m)
+        if base is None or not base["parts"]:
+            return
+        shared = [base] + [m for m in p.members if m["shared"]]
+        lim = None
+        if not final:
+            lasts = [m["last"] for m in shared if not m["done"]]
+            if any(x is None for x in lasts):
+                return
+            lim = min(lasts) if lasts else None
+        bt = np.concatenate([x[0] for x in base["parts"]])
+        n = len(bt) if lim is None else int(np.searchsorted(bt, lim, "right"))
+        if not n:
+            return
+        tb = bt[:n]
+        cols = []
+        for m in shared:
+            if not m["parts"]:
+                cols.append((None, None))
+                continue
+            mt = np.concatenate([x[0] for x in m["parts"]])
+            mv = np.concatenate([x[1] for x in m["parts"]])
+            k = np.minimum(np.searchsorted(mt, tb), len(mt) - 1)
+            hit = mt[k] == tb
+            cols.append((hit, mv[k[hit]]))
+            rest = int(np.searchsorted(mt, tb[-1], "right"))
+            m["parts"] = [(mt[rest:], mv[rest:])] if rest < len(mt) else []
+        for j, ax in enumerate(AXIS_PATHS[p.group]):
+            plot = f"/{p.group}/{ax}"
+            v = np.full((n, len(shared)), np.nan)
+            for i, (hit, vals) in enumerate(cols):
+                if hit is not None:
+                    v[hit, i] = vals[:, j]
+            self._declare(plot, "lines", [m["label"] for m in shared], [m["color"] for m in shared],
+                          [m["width"] for m in shared])
+            self.w.scalars_(plot, tb, v)
+
+    def _emit_alone(self, p, m):
+        for tn, v3 in m["parts"]:
+            for j, ax in enumerate(AXIS_PATHS[p.group]):
+                path = f"/{p.group}/{ax}/{m['src']}"
+                col = v3[:, j]
+                if m["points"]:
+                    ok = np.isfinite(col)
+                    if not ok.any():
+                        continue
+                    self._declare(path, "points", [m["label"]], [m["color"]], sizes=GPS_MARKER)
+                    self.w.scalars_(path, tn[ok], col[ok])
+                else:
+                    self._declare(path, "lines", [m["label"]], [m["color"]], [m["width"]])
+                    self.w.scalars_(path, tn, col)
+        m["parts"] = []
+
+    # -- the series ---------------------------------------------------------------------------
+    def truth(self, tr, stride=None):
+        """A part of the truth (samples after the last one taken; the parts may overlap)."""
+        if tr is None or not len(tr.t):
+            return
+        k0 = int(np.searchsorted(tr.t, self.truth_last_t, "right"))
+        if k0 >= len(tr.t):
+            return
+        self.truth_last_t = float(tr.t[-1])
+        t = np.asarray(tr.t[k0:], float)
+        lat, lon, h = tr.lat[k0:], tr.lon[k0:], tr.h[k0:]
+        zl, zo = np.degrees(lat), np.degrees(lon)
+        ok = np.isfinite(zl) & np.isfinite(zo)
+        if ok.any():
+            z = [float(zl[ok].min()), float(zl[ok].max()), float(zo[ok].min()), float(zo[ok].max()),
+                 float(zl[ok].sum()), int(ok.sum())]
+            self.zoom = z if self.zoom is None else [min(self.zoom[0], z[0]), max(self.zoom[1], z[1]),
+                                                     min(self.zoom[2], z[2]), max(self.zoom[3], z[3]),
+                                                     self.zoom[4] + z[4], self.zoom[5] + z[5]]
+        self.tracks["truth"].add(lat, lon, h)
+        i = self._st("truth", stride)["stride"].idx(t)
+        if not len(i):
+            return
+        t_ns = _ns(t[i])
+        self._queue("position", "truth", t_ns, _ned(lat[i], lon[i], h[i], self.ref))
+        self._queue("velocity", "truth", t_ns, np.asarray(tr.vel[k0:], float)[i])
+        self._queue("attitude", "truth", t_ns, _euler_deg(np.asarray(tr.quat[k0:], float)[i]))
+        for kind, field, scale in (("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)):
+            b = _arr(getattr(tr, field, None), 3)
+            if b is not None:
+                self.has_biases = True
+                self._queue(f"bias/{kind}", "truth", t_ns, b[k0:][i] * scale)
+
+    def estimate(self, r, stride=None):
+        """A part of an estimator's Result (its epochs in order, chunk after chunk)."""
+        if r is None or not len(r.t):
+            return
+        name, en = r.name, entity_name(r.name)
+        if self.ref is None:                       # neither truth nor GPS: the first estimate
+            self.ref = (float(r.lat[0]), float(r.lon[0]), float(r.h[0]))
+        c = self.colors[name]
+        st = self._st(name, stride)
+        if "track" not in st:
+            st["track"] = _Track()
+            st["extent"] = _Track(500)
+            mrate = MARKER_RATE_HZ if self.rate is None else min(MARKER_RATE_HZ, self.rate)
+            st["marker"] = _Stride(mrate)
+        st["track"].add(r.lat, r.lon, r.h)
+        st["extent"].add(r.lat, r.lon, r.h)
+        i = st["stride"].idx(r.t)
+        if not len(i):
+            return
+        t = np.asarray(r.t, float)[i]
+        t_ns = _ns(t)
+        st.setdefault("t_first", float(t[0]))
+        st["t_last"] = float(t[-1])
+        lat, lon, h = r.lat[i], r.lon[i], r.h[i]
+        self._queue("position", en, t_ns, _ned(lat, lon, h, self.ref))
+        self._queue("velocity", en, t_ns, np.asarray(r.vel, float)[i])
+        self._queue("attitude", en, t_ns, _euler_deg(np.asarray(r.quat, float)[i]))
+        sig = _arr(getattr(r, "sigma", None))
+        for (kind, field, scale), sl in zip((("accel", "bias_accel", 1.0), ("gyro", "bias_gyro", RADS2DEGH)),
+                                            (slice(9, 12), slice(12, 15))):
+            b = _arr(getattr(r, field, None), 3)
+            if b is None:
+                continue
+            self.has_biases = True
+            bs = b[i] * scale
+            self._queue(f"bias/{kind}", en, t_ns, bs)
+            if sig is not None and sig.ndim == 2 and sig.shape[1] >= 15 and len(sig) == len(r.t):
+                self.bias_sigma = True
+                sg = sig[i, sl] * (3.0 * scale)
+                for j, ax in enumerate(XYZ):
+                    path = f"/bias_sigma/{kind}/{ax}/{en}"
+                    self._declare(path, "lines", [f"{name} +3σ", f"{name} −3σ"], [c + [110], c + [110]], [0.75, 0.75])
+                    self.w.scalars_(path, t_ns, np.column_stack([bs[:, j] + sg[:, j], bs[:, j] - sg[:, j]]))
+        # moving markers (map, 3-D body) at <= MARKER_RATE_HZ of the run's epochs
+        ms = st["marker"].idx(r.t)
+        if len(ms):
+            rr = self.rr
+            tm_ns = _ns(np.asarray(r.t, float)[ms])
+            ll = _latlon_deg(r.lat[ms], r.lon[ms])
+            self.rec.send_columns(f"/map/{en}/marker", indexes=[self.w.time_column(tm_ns)],
+                                  columns=rr.GeoPoints.columns(positions=ll, radii=np.full(len(ll), -5.0, np.float32),
+                                                               colors=np.tile(np.asarray(c, np.uint8), (len(ll), 1))))
+            self.w.entities.add(f"/map/{en}/marker")
+            qn = rotation.quat_normalize(np.asarray(r.quat, float)[ms])
+            ned_m = _ned(r.lat[ms], r.lon[ms], r.h[ms], self.ref)
+            self.rec.send_columns(f"/world/{en}/body", indexes=[self.w.time_column(tm_ns)],
+                                  columns=rr.Transform3D.columns(translation=ned_m.astype(np.float32),
+                                                                 quaternion=rotation.quat_to_xyzw(qn).astype(np.float32)))
+            self.w.entities.add(f"/world/{en}/body")
+            self.w.rows += 2 * len(tm_ns)
+        ex = getattr(r, "extra", None)
+        if ex:
+            if name not in self.observer_names:
+                self.observer_names.append(name)
+            if ex.get("q_tilde") is not None and name not in self.observer_truth:
+                self.observer_truth.append(name)
+            _write_observer(self.w, en, name, c, t, {k: np.asarray(v)[i] for k, v in ex.items()
+                                                      if isinstance(v, np.ndarray) and len(v) == len(r.t)})
+        self._held_back_drift(name, t, lat, lon, h)
+        self.w.flush()
+
+    def errors(self, name, es, stride=None):
+        """A part of an estimator's error series (metrics.ErrorSeries) against the truth."""
+        if es is None or _get(es, "t") is None or not len(es.t):
+            return
+        self.colors.setdefault(name, PALETTE[len(self.colors) % len(PALETTE)])
+        en, c = entity_name(name), self.colors[name]
+        e = self.err.setdefault(name, {"groups": {}, "bins": {}, "nees": False, "att": False,
+                                       "nees_stride": _Stride(self.rate)})
+        present = error_groups(es)
+        for g, has in present.items():
+            e["groups"][g] = e["groups"].get(g, False) or has
+        st = self._st(("errors", name), stride)
+        i = st["stride"].idx(es.t)
+        self._range_bins(e, es, present)
+        if len(i):
+            t = np.asarray(es.t, float)[i]
+            t_ns = _ns(t)
+            for group, field, sfield, scale in ERROR_GROUPS:
+                if group not in present:
+                    continue
+                x = _arr(_get(es, field), 3)[i] * scale
+                if field == "att":
+                    x = _wrapped(x / RAD2DEG) * RAD2DEG
+                sg = _arr(_get(es, sfield), 3)[i] * scale if present[group] else None
+                path = f"/error/{en}/{group}"
+                if path not in self.plots_declared:
+                    self.plots_declared.add(path)
+                    _envelope(self.w, path, f"{name} error", c, t_ns, x, sg, AXIS_LABELS[group])
+                else:
+                    self._envelope_rows(path, t_ns, x, sg)
+            att = _arr(_get(es, "att"), 3)
+            if att is not None and len(att) == len(es.t):
+                e["att"] = True
+                self._queue("attitude_error", en, t_ns, _wrapped(att[i]) * RAD2DEG)
+            self._outage_rows(name, t, _arr(_get(es, "pos"), 3), i)
+        nees, nt = _get(es, "nees"), _get(es, "nees_t")
+        if nees is not None and nt is not None and len(nees) == len(nt) and len(nt):
+            e["nees"] = True
+            k = e["nees_stride"].idx(nt)
+            if len(k):
+                tn = _ns(np.asarray(nt, float)[k])
+                v = np.asarray(nees, float)[k]
+                b = _get(es, "nees_bounds")
+                path = f"/nees/{en}"
+                if b is not None and len(b) == 2:
+                    self._declare(path, "lines", ["NEES", "lower 95%", "upper 95%"], [c, BOUND_COLOR, BOUND_COLOR],
+                                  [1.5, 1.0, 1.0])
+                    self.w.scalars_(path, tn, np.column_stack([v, np.full_like(v, float(b[0])),
+                                                               np.full_like(v, float(b[1]))]))
+                else:
+                    self._declare(path, "lines", ["NEES"], [c])
+                    self.w.scalars_(path, tn, v)
+        self.w.flush()
+
+    def _envelope_rows(self, path, t_ns, err, sig):
+        if sig is not None:
+            v = np.empty((len(err), 9))
+            v[:, 0::3] = err
+            np.multiply(sig, 3.0, out=v[:, 1::3])
+            np.multiply(sig, -3.0, out=v[:, 2::3])
+            self.w.scalars_(path, t_ns, v)
+        else:
+            self.w.scalars_(path, t_ns, err)
+
+    #: bins of the error views' ranges over the run's span
+    RANGE_BINS = 2000
+
+    def _range_bins(self, e, es, present):
+        """Per error group with σ, per bin of the run's span, the largest of 3σ and |error| per axis:
+        the ranges of :func:`error_view_ranges` at the end, counting the bin that holds its cut (the
+        first 5 % of the run) after it."""
+        t = np.asarray(es.t, float)
+        t0, t1 = self.span if self.span is not None else (float(t[0]), float(t[-1]))
+        width = max((t1 - t0) / self.RANGE_BINS, 1e-9)
+        b = np.clip(((t - t0) / width).astype(np.int64), 0, self.RANGE_BINS)
+        for group, field, sfield, scale in ERROR_GROUPS:
+            if not present.get(group):
+                continue
+            x, sg = _arr(_get(es, field), 3), _arr(_get(es, sfield), 3)
+            if field == "att":
+                x = _wrapped(x)
+            with np.errstate(all="ignore"):
+                lim = np.fmax(3.0 * np.abs(sg), np.abs(x)) * scale
+            bins = e["bins"].setdefault(group, {})
+            starts = np.flatnonzero(np.concatenate([[True], b[1:] != b[:-1]]))   # t in order: runs of a bin
+            mx = np.fmax.reduceat(lim, starts, axis=0)
+            for k, row in zip(b[starts].tolist(), mx):
+                old = bins.get(k)
+                bins[k] = row if old is None else np.fmax(old, row)
+        e.setdefault("t_first", float(t[0]))
+        e["t_last"] = float(t[-1])
+
+    def _error_ranges(self, e):
+        t0, t1 = e.get("t_first"), e.get("t_last")
+        if t0 is None or t1 is None or not t1 > t0:
+            return {}
+        s0, s1 = self.span if self.span is not None else (t0, t1)
+        width = max((s1 - s0) / self.RANGE_BINS, 1e-9)
+        cut_bin = int(np.clip(((t0 + 0.05 * (t1 - t0)) - s0) // width, 0, self.RANGE_BINS))
+        out = {}
+        for group, bins in e["bins"].items():
+            vals = [v for k, v in bins.items() if k >= cut_bin]
+            if not vals:
+                continue
+            with np.errstate(all="ignore"):
+                lim = np.nanmax(np.vstack(vals), axis=0)
+            out[group] = [nice_half_range(float(x)) for x in lim]
+        return out
+
+    def _windows_of(self, name):
+        return [(o.get("windows") or [], o.get("held_back")) for o in self.outages if name in o.get("names", ())]
+
+    def _outage_rows(self, name, t, pos, i):
+        """The error in each outage window against the truth (``/outage/<est>/...``), as it comes."""
+        if pos is None:
+            return
+        for windows, _ in self._windows_of(name):
+            if not windows:
+                continue
+            m = _in_windows(t, windows)
+            if m.any():
+                d = np.asarray(pos, float)[i][m]
+                self._outage_send(name, t[m], d)
+
+    def _outage_send(self, name, t, d):
+        en, c = entity_name(name), self.colors.get(name, PALETTE[0])
+        tn = _ns(t)
+        self._declare(f"/outage/{en}/horizontal", "points", [f"{name} horizontal"], [c], markers="circle", sizes=2.0)
+        self.w.scalars_(f"/outage/{en}/horizontal", tn, np.hypot(d[:, 0], d[:, 1]))
+        self._declare(f"/outage/{en}/height", "points", [f"{name} |height|"], [c], markers="circle", sizes=2.0)
+        self.w.scalars_(f"/outage/{en}/height", tn, np.abs(d[:, 2]))
+        self.outage_names.add(name)
+
+    def _held_back_drift(self, name, t, lat, lon, h):
+        """Without a truth: the estimate at the held-back fixes inside the windows (interpolated
+        between the display epochs, the last one of the part before included) against them."""
+        if self.has_truth:
+            return
+        st = self.state[name]
+        prev = st.get("held_prev")
+        st["held_prev"] = (t[-1:], lat[-1:], lon[-1:], h[-1:])
+        for windows, held in self._windows_of(name):
+            if not windows or held is None or not len(held.t):
+                continue
+            ht = np.asarray(held.t, float)
+            lo = prev[0][0] if prev is not None else -math.inf
+            m = _in_windows(ht, windows) & (ht > lo) & (ht <= t[-1])
+            if not m.any():
+                continue
+            if prev is not None:
+                tt, la, lo_, hh = (np.concatenate([a, b]) for a, b in zip(prev, (t, lat, lon, h)))
+            else:
+                tt, la, lo_, hh = t, lat, lon, h
+            self._held_pending(name, ht[m], tt, la, lo_, hh, held, m)
+
+    def _held_pending(self, name, ht, tt, la, lo_, hh, held, m):
+        est = _ned(np.interp(ht, tt, la), np.interp(ht, tt, lo_), np.interp(ht, tt, hh), self.ref)
+        d = est - _ned(np.asarray(held.lat)[m], np.asarray(held.lon)[m], np.asarray(held.h)[m], self.ref)
+        self._outage_send(name, ht, d)
+
+    # -- the end ------------------------------------------------------------------------------
+    def finish_estimator(self, name, innovations=None, meta=None):
+        """What the estimator's run gives at its end: its innovations and meta (aiding records, IMU gaps)."""
+        self.innovations[name] = innovations
+        self.metas[name] = meta or {}
+        for p in self.plots.values():
+            m = p.get(entity_name(name))
+            if m is not None:
+                m["done"] = True
+                self._emit(p)
+
+    def close(self, gps=None, props=None):
+        """The rest (see the class) and the file renamed into place; ``props``: recording properties
+        known only at the end (the input's hash). Returns the stats."""
+        import sys
+
+        rr, w = self.rr, self.w
+        try:
+            p = _clean_props(props)
+            if p:
+                self.rec.send_property("insgps", rr.AnyValues(**p))
+            for p in self.plots.values():
+                for m in p.members:
+                    m["done"] = True
+            # GPS fixes: points on their own entities
+            if gps is not None and len(gps.t):
+                gs = _stride(gps.t, self.rate)
+                t_ns = _ns(np.asarray(gps.t, float)[::gs])
+                ned = _ned(gps.lat[::gs], gps.lon[::gs], gps.h[::gs], self.ref)
+                for g, v in (("position", ned), ("velocity", _arr(getattr(gps, "vel", None), 3))):
+                    if v is None:
+                        continue
+                    p = self.plots[g]
+                    m = p.add_member("gps", "GPS", GPS_COLOR, 1.5, None, points=True)
+                    m["parts"].append((t_ns, v if g == "position" else v[::gs]))
+                k = _track_stride(len(gps.t), 20000)
+                w.static("/map/gps", rr.GeoPoints(lat_lon=_latlon_deg(gps.lat[::k], gps.lon[::k]),
+                                                  radii=rr.Radius.ui_points(1.5), colors=[GPS_COLOR]))
+                w.static("/world/gps", rr.Points3D(_ned(gps.lat[::k], gps.lon[::k], gps.h[::k], self.ref)
+                                                   .astype(np.float32), colors=[GPS_COLOR],
+                                                   radii=rr.Radius.ui_points(1.5)))
+            for p in self.plots.values():
+                self._emit(p, final=True)
+            w.flush()
+            # static tracks
+            if self.has_truth and self.tracks["truth"].n:
+                lat, lon, h = self.tracks["truth"].vertices()
+                w.static("/map/truth", rr.GeoLineStrings(lat_lon=[_latlon_deg(lat, lon)],
+                                                         radii=rr.Radius.ui_points(1.5), colors=[TRUTH_COLOR]))
+                w.static("/world/truth_path", rr.LineStrips3D([_ned(lat, lon, h, self.ref).astype(np.float32)],
+                                                              colors=[TRUTH_COLOR], radii=rr.Radius.ui_points(1.0)))
+            extent = 0.0
+            for n in self.names:
+                st = self.state.get(n)
+                if st and "extent" in st and st["extent"].n:
+                    e = _ned(*st["extent"].vertices(), self.ref)
+                    extent = max(extent, float(np.max(np.ptp(e, axis=0))))
+            for n in self.names:
+                st = self.state.get(n)
+                if not st or "track" not in st or not st["track"].n:
+                    continue
+                en, c = entity_name(n), self.colors[n]
+                lat, lon, h = st["track"].vertices()
+                w.static(f"/map/{en}", rr.GeoLineStrings(lat_lon=[_latlon_deg(lat, lon)], radii=rr.Radius.ui_points(2.0),
+                                                         colors=[c]))
+                w.static(f"/world/{en}/path", rr.LineStrips3D([_ned(lat, lon, h, self.ref).astype(np.float32)],
+                                                              colors=[c], radii=rr.Radius.ui_points(1.0)))
+                hs = _body_scale(extent) * np.array([2.0, 1.0, 0.5])
+                w.static(f"/world/{en}/body/box", rr.Boxes3D(half_sizes=[hs], colors=[c + [140]], fill_mode="solid"))
+                w.static(f"/world/{en}/body/axes", rr.Arrows3D(vectors=np.diag([2.0 * hs[0]] * 3),
+                                                               colors=[[255, 0, 0], [0, 255, 0], [0, 0, 255]]))
+            # innovations, aiding, the held-back fixes, the legend
+            w.max_rate_hz = self.rate
+            for n in self.names:
+                inn = self.innovations.get(n)
+                en, c = entity_name(n), self.colors[n]
+                if inn is not None and len(getattr(inn, "t", ())):
+                    _write_innovations(w, en, n, c, inn)
+                aid = (self.metas.get(n) or {}).get("aiding")
+                if aid:
+                    st = self.state.get(n, {})
+                    t_res = np.array([st["t_first"], st["t_last"]]) if "t_first" in st else np.empty(0)
+                    _write_aiding(w, en, c, t_res, aid)
+            self._held_back_tail()
+            held_extent = self._write_held_back()
+            results = [SimpleResult(n) for n in self.names if self.state.get(n, {}).get("track") is not None]
+            _write_legend(w, _Presence(self.has_truth, gps), results, self.colors, self.ref,
+                          max(extent, held_extent), bool(held_extent))
+            _write_gap_events(w, [SimpleResult(n, self.metas.get(n) or {}) for n in self.names])
+            w.flush()
+            self.rec.send_blueprint(self._blueprint(gps), make_active=False, make_default=True)
+        except BaseException:
+            self._exit(*sys.exc_info())
+            raise
+        self._exit(None, None, None)
+        size = os.path.getsize(self.path)
+        return {"path": str(self.path), "entities": len(w.entities), "rows": int(w.rows), "scalars": int(w.scalars),
+                "bytes": int(size), "seconds": round(_time.perf_counter() - self.t_start, 3),
+                "max_rate_hz": self.rate}
+
+    def abort(self):
+        import sys
+
+        try:
+            raise RuntimeError("recording aborted")
+        except RuntimeError:
+            self._exit(*sys.exc_info())
+
+    def _held_back_tail(self):
+        """Without a truth: held-back fixes after an estimator's last display epoch (held at it)."""
+        if self.has_truth:
+            return
+        for n in self.names:
+            st = self.state.get(n) or {}
+            prev = st.get("held_prev")
+            if prev is None:
+                continue
+            for windows, held in self._windows_of(n):
+                if not windows or held is None or not len(held.t):
+                    continue
+                ht = np.asarray(held.t, float)
+                m = _in_windows(ht, windows) & (ht > prev[0][0])
+                if m.any():
+                    self._held_pending(n, ht[m], *prev, held, m)
+
+    def _write_held_back(self) -> float:
+        rr, w = self.rr, self.w
+        hb = _held_back(self.outages)
+        if hb is None:
+            return 0.0
+        t, lat, lon, h = hb
+        ned = _ned(lat, lon, h, self.ref)
+        extent = float(np.max(np.ptp(ned, axis=0))) if len(ned) > 1 else 0.0
+        for j, (ax, _) in enumerate(NED_AXES):
+            path = f"/held_back/position/{ax}"
+            w.points(path, ["held-back GPS"], [HELD_COLOR], markers="cross", sizes=3.0)
+            w.scalars_(path, _ns(t), ned[:, j])
+        w.static("/map/held_back", rr.GeoPoints(lat_lon=_latlon_deg(lat, lon), radii=rr.Radius.ui_points(2.5),
+                                                colors=[HELD_COLOR]))
+        w.static("/world/held_back", rr.Points3D(ned.astype(np.float32), colors=[HELD_COLOR],
+                                                 radii=rr.Radius.ui_points(2.0)))
+        return extent
+
+    def _blueprint(self, gps):
+        names = [n for n in self.names if self.state.get(n, {}).get("track") is not None]
+        errs = {n: e for n, e in self.err.items()}
+        if self.zoom is not None:
+            z = self.zoom
+            zoom = _zoom_of(z[0], z[1], z[2], z[3], z[4] / z[5])
+        elif gps is not None and len(gps.t):
+            zoom = map_zoom(gps.lat, gps.lon)
+        elif names:
+            zoom = map_zoom(*self.state[names[0]]["track"].vertices()[:2])
+        else:
+            zoom = 15.0
+        aiding = {}
+        for n in names:
+            r = SimpleResult(n, self.metas.get(n) or {})
+            if aiding_sources(r):
+                aiding[n] = {k: r.meta["aiding"]["records"][k]["components"] for k in aiding_sources(r)}
+        return make_blueprint(
+            names, has_truth=self.has_truth, has_gps=gps is not None, has_biases=self.has_biases,
+            error_names=list(errs), innov_names=[n for n in names if self.innovations.get(n) is not None
+                                                 and len(self.innovations[n].t)],
+            error_sigma={n: e["groups"] for n, e in errs.items()},
+            nees_names=[n for n, e in errs.items() if e["nees"]], zoom=zoom,
+            compare_names=[n for n, e in errs.items() if e["att"]], observer_names=self.observer_names,
+            observer_truth=self.observer_truth, aiding=aiding,
+            outage_names=[n for o in self.outages if o.get("windows") for n in o.get("names", ())
+                          if n in names and (n in errs or (o.get("held_back") is not None and len(o["held_back"].t)))],
+            has_held_back=_held_back(self.outages) is not None, bias_sigma=self.bias_sigma,
+            error_ranges=self.error_ranges if self.error_ranges is not None else
+            {n: self._error_ranges(e) for n, e in errs.items()},
+            innov_ranges={n: innovation_view_ranges(self.innovations[n]) for n in names
+                          if self.innovations.get(n) is not None})
+
+
+def _zoom_of(lat_min, lat_max, lon_min, lon_max, lat_mean, view_px=1000.0):
+    """:func:`map_zoom` from the extremes and the mean latitude of a track [deg]."""
+    span = max(lat_max - lat_min, (lon_max - lon_min) * math.cos(math.radians(lat_mean)), 1e-6)
+    return float(np.clip(math.log2(360.0 * view_px / (256.0 * 1.5 * span)), 1.0, 18.0))
+
+
+class SimpleResult:
+    """An estimator's name and meta, for the legend and the gap events at the end."""
+
+    def __init__(self, name, meta=None):
+        self.name, self.meta = name, meta or {}
+
+
+class _Presence:
+    """What the legend asks of the log."""
+
+    def __init__(self, has_truth, gps):
+        self.truth = True if has_truth else None
+        self.gps = gps
 
 
 # --------------------------------------------------------------------------------------------

@@ -115,16 +115,20 @@ def test_bias_sigma_envelope_is_the_exports(run):
 
 
 def test_yaw_unwrapped_for_display():
-    """A heading through ±180 deg: continuous in the display, equal to the wrapped one mod 360."""
+    """A heading through ±180 deg: continuous in the display, equal to the wrapped one mod 360; the
+    recording writer unwraps it chunk by chunk (the unwrapping carried across the parts)."""
     y = np.linspace(150.0, 560.0, 200)
     wrapped = (y + 180.0) % 360.0 - 180.0
     other = wrapped + 0.5 - 360.0 * (wrapped > 170)          # a second source starting a turn away
-    t = np.arange(200, dtype=np.int64)
-    srcs = [(n, n, [0, 0, 0], 1.0, False, t, np.column_stack([np.zeros(200), np.zeros(200), v]))
-            for n, v in (("truth", wrapped), ("est", other))]
-    out = recording._unwrap_yaw(srcs)
-    np.testing.assert_allclose(out[0][6][:, 2], y, atol=1e-9)
-    np.testing.assert_allclose(out[1][6][:, 2], y + 0.5, atol=1e-9)
+    plot = recording._Plot("attitude")
+    out = {}
+    for n, v in (("truth", wrapped), ("est", other)):
+        m = plot.add_member(n, n, [0, 0, 0], 1.0, None)
+        v3 = np.column_stack([np.zeros(200), np.zeros(200), v])
+        out[n] = np.concatenate([recording.RecordingWriter._unwrap_yaw(plot, m, v3[a:a + 37])[:, 2]
+                                 for a in range(0, 200, 37)])
+    np.testing.assert_allclose(out["truth"], y, atol=1e-9)
+    np.testing.assert_allclose(out["est"], y + 0.5, atol=1e-9)
 
 
 def test_opens_on_the_answer():

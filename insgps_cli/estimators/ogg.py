@@ -190,20 +190,6 @@ def _to_epochs(ts, x, t, mode):
     return x[i]
 
 
-def _gps_position(gps, t):
-    """GPS position at the IMU epochs: linear between fixes, NaN before the first fix and after the last."""
-    ok = np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.h)
-    ts = gps.t[ok]
-    if not len(ts):
-        return np.full(len(t), np.nan), np.full(len(t), np.nan), np.full(len(t), np.nan)
-    lat = np.interp(t, ts, gps.lat[ok])
-    lon = np.interp(t, ts, np.unwrap(gps.lon[ok]))
-    h = np.interp(t, ts, gps.h[ok])
-    before = (t < ts[0] - 1e-9) | (t > ts[-1] + 1e-9)
-    lat[before] = lon[before] = h[before] = np.nan
-    return lat, lon, h
-
-
 def mag_reference(cfg_ref, log: Log):
     """r1 (3,) in tesla from the config: 3 numbers, or "log" = the log's metadata."""
     if isinstance(cfg_ref, str):
