@@ -12,7 +12,7 @@ numba compiles (``math``, loops, tuples; no objects). Two decorators say how it 
   callee a :func:`kernel`, it runs as plain Python from top to bottom. There is no second copy.
 
 Numba's cache is keyed by default on the source file of the compiled function only, so an edit to
-a module it calls into (earth.py, rotation.py, the generated _ekf_unrolled.py) left the cache
+a module it calls into (earth.py, rotation.py, error_model.py) left the cache
 returning the old numbers. :class:`ProjectSourcesLocator` (put first in numba's list of cache
 locators when this module loads numba) stamps the cache of every function defined in this package
 with a digest of its module's source and of every module of this package that module imports at

@@ -138,13 +138,6 @@ def test_covariance_step_config_key():
     assert config.to_si(doc).covariance_step == 0.5
 
 
-def test_unrolled_module_is_generated():
-    from insgps_cli.estimators import _ekf_codegen
-
-    assert _ekf_codegen.TARGET.read_text() == _ekf_codegen.source(), \
-        "run: python -m insgps_cli.estimators._ekf_codegen"
-
-
 # --- gate recovery and receiver-sigma floors ([gps] gate_reset_after, min_sigma_pos/vel) -----------
 def _offset_start(log, cfg, north_m=200.0):
     """A start 200 m off with a 0.5 m position sigma: every fix fails the gate at first."""

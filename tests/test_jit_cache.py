@@ -70,7 +70,7 @@ def test_edit_of_a_dependency_invalidates_the_cache(tmp_path):
 
 def test_source_closure_follows_top_level_imports():
     files = {p.relative_to(PKG).as_posix() for p in _jit.source_closure(PKG / "estimators" / "_ekf_kernel.py")}
-    assert {"earth.py", "rotation.py", "estimators/_ekf_kernel.py", "estimators/_ekf_unrolled.py",
+    assert {"earth.py", "rotation.py", "estimators/_ekf_kernel.py", "estimators/error_model.py",
             "estimators/__init__.py", "__init__.py"} <= files
     assert "cli.py" not in files                                    # not imported by the kernel
     d0 = _jit.sources_digest(PKG / "estimators" / "_ekf_kernel.py")

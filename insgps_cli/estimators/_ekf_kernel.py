@@ -1,11 +1,19 @@
 """The error-state EKF's per-sample loop (private; see :mod:`.ekf`), compiled by numba.
 
 One entry point, :func:`run_chunk`, runs a chunk of IMU samples: strapdown (Algorithm B or A, the
-kernels of :mod:`insgps_cli.mechanization`), the covariance propagation with the block structure of F
-exploited (F and G Qc G^T from :mod:`.error_model`), the GPS update (Joseph form, Cholesky,
-chi-square gate), the closed-loop reset and the open-loop dx propagation. It works only on
-preallocated arrays: the filter state lives in small arrays carried from one chunk to the next (so
-the caller can report progress between chunks), the outputs in the caller's (N, ...) arrays.
+kernels of :mod:`insgps_cli.mechanization`), the covariance propagation over the non-zeros of F
+(F and G Qc G^T from :mod:`.error_model`), the GPS update (Joseph form, Cholesky, chi-square gate),
+the closed-loop reset and the open-loop dx propagation. It works only on preallocated arrays: the
+filter state lives in small arrays carried from one chunk to the next (so the caller can report
+progress between chunks), the outputs in the caller's (N, ...) arrays.
+
+The covariance kernels (:func:`propagate`, :func:`propagate_dense`, :func:`accumulate_phi`,
+:func:`phi_vec`, :func:`add_scaled`) and the update (:func:`_gps_update`) are generic in the number of
+error states n = P.shape[0]: the 15 core states of SPEC §5 first, then any extra sensor-error states
+(scale factors, misalignment, an aiding sensor's scale factor). F's sparsity pattern is data, CSR arrays
+from :func:`csr_pattern` (:data:`F_PTR`, :data:`F_COL` for the 15 core states). They are loops, not
+code written out per entry: one compiled copy serves every n (a generated, unrolled 15-state version
+took ~9 s of the first run's compile time for the same arithmetic).
 
 Each kernel is written once (:mod:`insgps_cli._jit`): ``run_chunk`` is compiled by numba at its first
 call with every kernel it calls, or run as plain Python (``_jit.pure``, ``INSGPS_NO_JIT=1``).
@@ -21,9 +29,7 @@ from .._jit import entry, kernel
 from ..earth import radii_s
 from ..mechanization import step_a, step_b
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
-from ._ekf_codegen import F_ROWS as _F_ROWS
-from ._ekf_unrolled import accumulate_phi, propagate
-from .error_model import fill_noise, fill_system_matrix, gps_model
+from .error_model import f_pattern, fill_noise, fill_system_matrix, gps_model
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
 #: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
@@ -31,104 +37,171 @@ MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
 #: 3 sigma_h + JUMP_ACCEL dt^2 / 2, dt after the last accepted fix, is a GNSS jump, not INS drift
 JUMP_ACCEL = 9.80665
 ALG_B, ALG_A_INST, ALG_A_AVG = 0, 1, 2
+#: the core error states (dr, dv, phi, b_a, b_g); states n_core.. of an n-state filter are extra
+#: sensor-error states (scale factors, misalignment, an odometer scale factor, ...)
+N_CORE = 15
 
-# F's sparsity pattern in CSR form (for the loop kernels; the unrolled ones are generated from it)
-F_PTR = np.cumsum([0] + [len(r) for r in _F_ROWS]).astype(np.int64)
-F_COL = np.array([c for r in _F_ROWS for c in r], dtype=np.int64)
+#: sparsity pattern of the core F (SPEC §5.2, error_model.fill_system_matrix) by row: the columns that
+#: can be non-zero (error_model.f_pattern gives it for 21 and 27 IMU states and aiding states)
+F_ROWS = f_pattern(N_CORE)
+
+
+def csr_pattern(rows):
+    """F's sparsity pattern in CSR form for the covariance kernels: ``(fptr (n+1,), fcol)`` int64, row i's
+    possibly non-zero columns fcol[fptr[i]:fptr[i+1]] (ascending). ``rows``: one sequence of columns per
+    row (as :data:`F_ROWS`, extended by a caller's extra states), or an (n, n) boolean mask. A column left
+    out of the pattern is never read: the pattern must hold every entry the caller's F can have."""
+    if isinstance(rows, np.ndarray) and rows.ndim == 2:
+        rows = [np.flatnonzero(r) for r in rows]
+    cols = [sorted(int(c) for c in r) for r in rows]
+    n = len(cols)
+    if any(c < 0 or c >= n for r in cols for c in r):
+        raise ValueError(f"csr_pattern: a column outside 0..{n - 1}")
+    fptr = np.cumsum([0] + [len(r) for r in cols]).astype(np.int64)
+    fcol = np.array([c for r in cols for c in r], dtype=np.int64)
+    return fptr, fcol
+
+
+F_PTR, F_COL = csr_pattern(F_ROWS)
+
+
+def f_csr(n, n_imu=N_CORE):
+    """(fptr, fcol) of F for an n-state filter with n_imu IMU error states (error_model.f_pattern): rows
+    n_imu..n-1 empty (aiding states without modelled dynamics: random constants or random walks, their
+    noise in Sg). A model that couples such states into F gives its own rows (:func:`csr_pattern`)."""
+    if n == N_CORE and n_imu == N_CORE:
+        return F_PTR, F_COL
+    return csr_pattern(f_pattern(n_imu, n))
+
 
 # indices into the integer / float state arrays carried between chunks
 I_J, I_HAVE_PREV, I_NACC = 0, 1, 2
 X_ACC_T, X_DT1 = 0, 1
 
 
-# --- covariance kernels --------------------------------------------------------------------------
+# --- covariance kernels, generic in the state dimension n = P.shape[0] ----------------------------
+# Every matrix is a float64 (n, n) array; F's non-zeros are given by (fptr, fcol) (csr_pattern).
 @kernel
-def _add_noise(P, Sg, a):
-    """P += a * Sg over Sg's non-zero blocks."""
-    for i in range(3):
-        for k in range(3):
-            P[3 + i, 3 + k] += a * Sg[3 + i, 3 + k]
-            P[6 + i, 6 + k] += a * Sg[6 + i, 6 + k]
-        P[9 + i, 9 + i] += a * Sg[9 + i, 9 + i]
-        P[12 + i, 12 + i] += a * Sg[12 + i, 12 + i]
+def add_scaled(P, Sg, a):
+    """P += a * Sg (n x n; the zeros of Sg add nothing)."""
+    n = P.shape[0]
+    for i in range(n):
+        for k in range(n):
+            P[i, k] += a * Sg[i, k]
 
 
 @kernel
-def propagate_sparse(P, F, dt, Sg, trap, M, fptr, fcol):
-    """P <- Phi P Phi^T + Q_d with Phi = I + F dt, Q_d from Sg = G Qc G^T dt (first order, or trapezoidal:
-    Phi (P + Sg/2) Phi^T + Sg/2, which is 1/2 (Phi Sg Phi^T + Sg) + Phi P Phi^T), as
-    A + dt (F A + (F A)^T) + dt^2 (F A) F^T over the non-zeros of F. M is a (15, 15) work array."""
-    if trap:
-        _add_noise(P, Sg, 0.5)
-    # M = F A
-    for i in range(15):
-        for c in range(15):
+def propagate(P, F, dt, Sg, trap, fptr, fcol, work):
+    """P <- Phi P Phi^T + Q_d with Phi = I + F dt and Sg = G Qc G^T dt: first order (Q_d = Sg) or
+    trapezoidal (Phi (P + Sg/2) Phi^T + Sg/2), as A + dt (F A + (F A)^T) + dt^2 F A F^T over the
+    non-zeros of F (fptr, fcol). n = P.shape[0]; work is a (4, n, n) work array (A, M = F A, M^T and
+    F M^T). Only the upper triangles of P and Sg are read; P is written exactly symmetric."""
+    n = P.shape[0]
+    A = work[0]
+    M = work[1]
+    MT = work[2]
+    Q = work[3]
+    a = 0.5 if trap else 0.0
+    b = 0.5 if trap else 1.0
+    # A = P + a Sg from the upper triangle, mirrored (exactly symmetric)
+    for i in range(n):
+        for k in range(i, n):
+            A[i, k] = P[i, k] + a * Sg[i, k]
+        for k in range(i):
+            A[i, k] = A[k, i]
+    # M = F A, row by row over the non-zeros of F (contiguous rows)
+    for i in range(n):
+        for c in range(n):
             M[i, c] = 0.0
         for p in range(fptr[i], fptr[i + 1]):
             j = fcol[p]
             f = F[i, j]
-            for c in range(15):
-                M[i, c] += f * P[j, c]
+            for c in range(n):
+                M[i, c] += f * A[j, c]
+    for c in range(n):
+        for i in range(n):
+            MT[c, i] = M[i, c]
+    # Q[k, :k+1] = (F M^T)[k, :k+1] = (F A F^T)[k, :k+1], then row k of the result
     dt2 = dt * dt
-    for i in range(15):
-        for k in range(i, 15):
-            acc = 0.0
-            for p in range(fptr[k], fptr[k + 1]):
-                j = fcol[p]
-                acc += M[i, j] * F[k, j]
-            v = P[i, k] + dt * (M[i, k] + M[k, i]) + dt2 * acc
+    for k in range(n):
+        for i in range(k + 1):
+            Q[k, i] = 0.0
+        for p in range(fptr[k], fptr[k + 1]):
+            j = fcol[p]
+            f = F[k, j]
+            for i in range(k + 1):
+                Q[k, i] += MT[j, i] * f
+        for i in range(k + 1):
+            v = A[k, i] + dt * (MT[k, i] + M[k, i]) + dt2 * Q[k, i] + b * Sg[i, k]
             P[i, k] = v
             P[k, i] = v
-    _add_noise(P, Sg, 0.5 if trap else 1.0)
+
+
+def cov_work(n):
+    """The work array of :func:`propagate` for n states."""
+    return np.zeros((4, n, n))
 
 
 @kernel
 def propagate_dense(P, Phi, Sg, trap, M):
-    """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition)."""
+    """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition); n = P.shape[0]."""
+    n = P.shape[0]
     if trap:
-        _add_noise(P, Sg, 0.5)
-    for i in range(15):
-        for c in range(15):
+        add_scaled(P, Sg, 0.5)
+    for i in range(n):
+        for c in range(n):
             acc = 0.0
-            for j in range(15):
+            for j in range(n):
                 acc += Phi[i, j] * P[j, c]
             M[i, c] = acc
-    for i in range(15):
-        for k in range(i, 15):
+    b = 0.5 if trap else 1.0
+    for i in range(n):
+        for k in range(i, n):
             acc = 0.0
-            for j in range(15):
+            for j in range(n):
                 acc += M[i, j] * Phi[k, j]
-            P[i, k] = acc
-            P[k, i] = acc
-    _add_noise(P, Sg, 0.5 if trap else 1.0)
+            v = acc + b * Sg[i, k]
+            P[i, k] = v
+            P[k, i] = v
 
 
 @kernel
-def _phi_vec(x, F, dt, fptr, fcol, tmp):
-    """x <- (I + F dt) x."""
-    for i in range(15):
+def phi_vec(x, F, dt, fptr, fcol, tmp):
+    """x <- (I + F dt) x over the non-zeros of F; tmp (n,) work."""
+    n = x.shape[0]
+    for i in range(n):
         acc = 0.0
         for p in range(fptr[i], fptr[i + 1]):
             acc += F[i, fcol[p]] * x[fcol[p]]
         tmp[i] = acc
-    for i in range(15):
+    for i in range(n):
         x[i] += dt * tmp[i]
 
 
 @kernel
-def _accumulate_phi(Phi, F, dt, M, fptr, fcol):
-    """Phi <- (I + F dt) Phi."""
-    for i in range(15):
-        for c in range(15):
+def accumulate_phi(Phi, F, dt, M, fptr, fcol):
+    """Phi <- (I + F dt) Phi over the non-zeros of F; M (n, n) work."""
+    n = Phi.shape[0]
+    for i in range(n):
+        for c in range(n):
             M[i, c] = 0.0
         for p in range(fptr[i], fptr[i + 1]):
             j = fcol[p]
             f = F[i, j]
-            for c in range(15):
+            for c in range(n):
                 M[i, c] += f * Phi[j, c]
-    for i in range(15):
-        for c in range(15):
+    for i in range(n):
+        for c in range(n):
             Phi[i, c] += dt * M[i, c]
+
+
+@kernel
+def copy_into(dst, src):
+    """dst[:, :] = src for (n, n) arrays, as a loop (a slice assignment compiles numba's shape check and
+    its formatted error message into the caller)."""
+    for i in range(src.shape[0]):
+        for k in range(src.shape[1]):
+            dst[i, k] = src[i, k]
 
 
 # --- GPS update ---------------------------------------------------------------------------------
@@ -170,6 +243,9 @@ def _chol_solve(L, m, b):
 
 @kernel
 def _feedback(s, ba, bg, dx):
+    """The closed-loop reset: the nominal state s (10 + n - 15,) = (lat, lon, h, v^n, q, extra states),
+    ba, bg (3,) corrected by the error estimate dx (n,), then dx = 0. Extra states (dx[15:]) are
+    sensor-error states like the biases: s[10 + i] += dx[15 + i]."""
     lat, lon, h = s[0], s[1], s[2]
     rm, rn = radii_s(lat)
     lat_new = lat - dx[0] / (rm + h)
@@ -184,7 +260,9 @@ def _feedback(s, ba, bg, dx):
     for i in range(3):
         ba[i] = ba[i] + dx[9 + i]
         bg[i] = bg[i] + dx[12 + i]
-    for i in range(15):
+    for i in range(s.shape[0] - 10):
+        s[10 + i] += dx[N_CORE + i]
+    for i in range(dx.shape[0]):
         dx[i] = 0.0
 
 
@@ -265,17 +343,18 @@ def _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate):
 
 @kernel
 def _innovation_cov(P, H, idx, m, R, W, S, L):
-    """W = P H^T (15 x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
-    for i in range(15):
+    """W = P H^T (n x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
+    n = P.shape[0]
+    for i in range(n):
         for a in range(m):
             acc = 0.0
-            for q in range(15):
+            for q in range(n):
                 acc += P[i, q] * H[idx[a], q]
             W[i, a] = acc
     for a in range(m):
         for b in range(m):
             acc = 0.0
-            for q in range(15):
+            for q in range(n):
                 acc += H[idx[a], q] * W[q, b]
             S[a, b] = acc + R[idx[a], idx[b]]
     for a in range(m):
@@ -290,10 +369,13 @@ def _innovation_cov(P, H, idx, m, R, W, S, L):
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re):
-    """One fix: the innovation and H of error_model.gps_model, the gate and the update. Work arrays: H (6,15),
-    W (15,6), L (6,6), M, N (15,15). Returns False when S is not positive definite (fix skipped).
+    """One fix: the innovation and H of error_model.gps_model, the gate and the update, for an n-state
+    filter (n = P.shape[0]; H's columns 15.. stay as the caller set them, zero: the fix does not see the
+    extra states directly). Work arrays: H (6,n), W (n,6), L (6,6), M, N (n,n). Returns False when S is
+    not positive definite (fix skipped).
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
     (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P."""
+    n = P.shape[0]
     z = np.empty(6)
     gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, H.shape[1])
     # R (6x6) and the components present
@@ -310,11 +392,11 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
         if math.isfinite(z[r]):
             idx[m] = r
             m += 1
-    # nu = z - H dx; W = P H^T (15 x m); S = H W + R
+    # nu = z - H dx; W = P H^T (n x m); S = H W + R
     nu = np.empty(6)
     for a in range(m):
         acc = 0.0
-        for q in range(15):
+        for q in range(n):
             acc += H[idx[a], q] * dx[q]
         nu[a] = z[idx[a]] - acc
     S = np.empty((6, 6))
@@ -348,8 +430,8 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                     break
                 prev_nis = nis
                 sq = math.sqrt(nis / m)
-                for a in range(15):
-                    for b in range(15):
+                for a in range(n):
+                    for b in range(n):
                         fa = sq if a < hi else 1.0
                         fb = sq if b < hi else 1.0
                         P[a, b] *= fa * fb
@@ -366,70 +448,91 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     if nis <= gate[m] or forced:
         inn_ok[j] = True
         if store:
-            for a in range(15):
-                for b in range(15):
+            for a in range(n):
+                for b in range(n):
                     r_pm[j, a, b] = P[a, b]
-        # K = W S^-1 (15 x m), row by row: solve S k_i = w_i
-        K = np.empty((15, 6))
+        # K = W S^-1 (n x m), row by row: solve S k_i = w_i
+        K = np.empty((n, 6))
         row = np.empty(6)
-        for i in range(15):
+        for i in range(n):
             for a in range(m):
                 row[a] = W[i, a]
             _chol_solve(L, m, row)
             for a in range(m):
                 K[i, a] = row[a]
-        for i in range(15):
+        for i in range(n):
             acc = 0.0
             for a in range(m):
                 acc += K[i, a] * nu[a]
             dx[i] = dx[i] + acc
         if store:
-            for i in range(15):
+            for i in range(n):
                 r_dx[j, i] = dx[i]
         # I - K H into N; M = (I - K H) P; P = M (I - K H)^T + K R K^T
-        for i in range(15):
-            for q in range(15):
+        for i in range(n):
+            for q in range(n):
                 acc = 0.0
                 for a in range(m):
                     acc += K[i, a] * H[idx[a], q]
                 N[i, q] = (1.0 if i == q else 0.0) - acc
-        for i in range(15):
-            for q in range(15):
+        for i in range(n):
+            for q in range(n):
                 acc = 0.0
-                for p in range(15):
+                for p in range(n):
                     acc += N[i, p] * P[p, q]
                 M[i, q] = acc
-        KR = np.empty((15, 6))
-        for i in range(15):
+        KR = np.empty((n, 6))
+        for i in range(n):
             for b in range(m):
                 acc = 0.0
                 for a in range(m):
                     acc += K[i, a] * R[idx[a], idx[b]]
                 KR[i, b] = acc
-        for i in range(15):
-            for q in range(15):
+        for i in range(n):
+            for q in range(n):
                 acc = 0.0
-                for p in range(15):
+                for p in range(n):
                     acc += M[i, p] * N[q, p]
                 acc2 = 0.0
                 for b in range(m):
                     acc2 += KR[i, b] * K[q, b]
                 P[i, q] = acc + acc2
-        for i in range(15):
-            for q in range(i + 1, 15):
+        for i in range(n):
+            for q in range(i + 1, n):
                 v = 0.5 * (P[i, q] + P[q, i])
                 P[i, q] = v
                 P[q, i] = v
         if feedback:
             _feedback(s, ba, bg, dx)
-    for a in range(15):
-        for b in range(15):
+    for a in range(n):
+        for b in range(n):
             p_upd[j, a, b] = P[a, b]
     p_upd_t[j] = tk
     return True
 
 
 # --- the loop -----------------------------------------------------------------------------------
+@kernel
+def _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
+                   o_dx, sig_from_p):
+    """Row k of the outputs from the state (sigma: sqrt diag P, or row k-1's when not sig_from_p)."""
+    o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
+    for i in range(3):
+        o_vel[k, i] = s[3 + i]
+        o_ba[k, i] = ba[i]
+        o_bg[k, i] = bg[i]
+    for i in range(4):
+        o_quat[k, i] = s[6 + i]
+    for i in range(o_sig.shape[1]):
+        o_sig[k, i] = math.sqrt(max(P[i, i], 0.0)) if sig_from_p else o_sig[k - 1, i]
+    if openl:
+        for i in range(o_dx.shape[1]):
+            o_dx[k, i] = dx[i]
+    for a in range(3):
+        for b in range(3):
+            o_catt[k, a, b] = P[6 + a, 6 + b] if sig_from_p else o_catt[k - 1, a, b]
+
+
 @entry(nogil=True)
 def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               g_t, g_lat, g_lon, g_h, g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
@@ -441,42 +544,36 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
-    there), ``k_off`` the log's epoch number of row 0 (for the RTS store's every-ck_every rows). State arrays (in/out): s (10,), ba, bg (3,),
-    P (15,15), dx (15,), prev (6,) = previous compensated (dtheta, dv), Phi / S_acc / F1 (15,15) the
-    coarse-step accumulators, ist = [j, have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float).
+    there), ``k_off`` the log's epoch number of row 0 (for the RTS store's every-ck_every rows).
+    The error state has n = P.shape[0] >= 15 components (15 core, then extra sensor-error states, see
+    _feedback). State arrays (in/out): s (10 + n - 15,), ba, bg (3,), P (n,n), dx (n,), prev (6,) =
+    previous compensated (dtheta, dv), Phi / S_acc / F1 (n,n) the coarse-step accumulators, ist = [j,
+    have_prev, n_acc] (int64), xst = [acc_time, dt_first] (float); F, Sg, M (n,n) work (F and Sg zero
+    outside what fill_system_matrix / fill_noise write), (fptr, fcol) F's pattern (csr_pattern). Outputs:
+    o_sig (N, k <= n) the first k sigmas, o_dx (N, k <= n) (open loop), p_upd (M, n, n).
     What the RTS smoother needs (ck_every > 0 only, else ck_p, r_pm, r_dx may be dummies): P at every
     epoch k with k % ck_every == 0 into ck_p[k // ck_every], and per accepted fix (see _gps_update)."""
+    n = P.shape[0]
     store = ck_every > 0
     m_fix = len(g_t)
     feedback = mode == MODE_CLOSED
     openl = mode == MODE_OPEN
     coarse = cov_step > 0.0
-    H = np.zeros((6, 15))
-    W = np.zeros((15, 6))
+    H = np.zeros((6, n))
+    W = np.zeros((n, 6))
     L = np.zeros((6, 6))
-    N = np.zeros((15, 15))
-    tmp = np.zeros(15)
+    N = np.zeros((n, n))
+    tmp = np.zeros(n)
+    work = np.zeros((4, n, n))
     sp = np.empty(10)
     j = ist[I_J]
     for k in range(k_beg, k_end):
         dt = t[k] - t[k - 1]
         if not dt > 0:
-            o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
-            for i in range(3):
-                o_vel[k, i] = s[3 + i]
-                o_ba[k, i] = ba[i]
-                o_bg[k, i] = bg[i]
-            for i in range(4):
-                o_quat[k, i] = s[6 + i]
-            for i in range(15):
-                o_sig[k, i] = o_sig[k - 1, i]
-                if openl:
-                    o_dx[k, i] = dx[i]
-            for a in range(3):
-                for b in range(3):
-                    o_catt[k, a, b] = o_catt[k - 1, a, b]
+            _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
+                           o_dx, False)
             if store and (k + k_off) % ck_every == 0:
-                ck_p[(k + k_off) // ck_every, :, :] = P
+                copy_into(ck_p[(k + k_off) // ck_every], P)
             continue
         c0, c1, c2 = th[k, 0] - bg[0] * dt, th[k, 1] - bg[1] * dt, th[k, 2] - bg[2] * dt
         d0, d1, d2 = vv[k, 0] - ba[0] * dt, vv[k, 1] - ba[1] * dt, vv[k, 2] - ba[2] * dt
@@ -511,43 +608,41 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
         tk = t[k]
         if not coarse:
-            propagate(P, F, dt, Sg, trap)
+            propagate(P, F, dt, Sg, trap, fptr, fcol, work)
             if openl:
-                _phi_vec(dx, F, dt, fptr, fcol, tmp)
+                phi_vec(dx, F, dt, fptr, fcol, tmp)
         else:
             nacc = ist[I_NACC]
             if nacc == 0:
-                for a in range(15):
-                    for b in range(15):
-                        F1[a, b] = F[a, b]
-                        S_acc[a, b] = Sg[a, b]     # (Sg is zero outside its blocks)
+                copy_into(F1, F)
+                copy_into(S_acc, Sg)
                 xst[X_DT1] = dt
                 xst[X_ACC_T] = dt
             else:
                 if nacc == 1:   # Phi = I + F1 dt1
-                    for a in range(15):
-                        for b in range(15):
+                    for a in range(n):
+                        for b in range(n):
                             Phi[a, b] = F1[a, b] * xst[X_DT1] + (1.0 if a == b else 0.0)
-                accumulate_phi(Phi, F, dt)
-                _add_noise(S_acc, Sg, 1.0)
+                accumulate_phi(Phi, F, dt, M, fptr, fcol)
+                add_scaled(S_acc, Sg, 1.0)
                 xst[X_ACC_T] += dt
             ist[I_NACC] = nacc + 1
             due = (xst[X_ACC_T] >= cov_step * (1.0 - 1e-9) or k == k_last
                    or (j < m_fix and g_t[j] <= tk + 1e-6))
             if due:
                 if ist[I_NACC] == 1:
-                    propagate(P, F1, xst[X_DT1], S_acc, trap)
+                    propagate(P, F1, xst[X_DT1], S_acc, trap, fptr, fcol, work)
                     if openl:
-                        _phi_vec(dx, F1, xst[X_DT1], fptr, fcol, tmp)
+                        phi_vec(dx, F1, xst[X_DT1], fptr, fcol, tmp)
                 else:
                     propagate_dense(P, Phi, S_acc, trap, M)
                     if openl:
-                        for a in range(15):
+                        for a in range(n):
                             acc = 0.0
-                            for b in range(15):
+                            for b in range(n):
                                 acc += Phi[a, b] * dx[b]
                             tmp[a] = acc
-                        for a in range(15):
+                        for a in range(n):
                             dx[a] = tmp[a]
                 ist[I_NACC] = 0
         # --- GPS updates due by this epoch
@@ -560,20 +655,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
                         H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re)
             j += 1
-        o_lat[k], o_lon[k], o_h[k] = s[0], s[1], s[2]
-        for i in range(3):
-            o_vel[k, i] = s[3 + i]
-            o_ba[k, i] = ba[i]
-            o_bg[k, i] = bg[i]
-        for i in range(4):
-            o_quat[k, i] = s[6 + i]
-        for i in range(15):
-            o_sig[k, i] = math.sqrt(max(P[i, i], 0.0))
-            if openl:
-                o_dx[k, i] = dx[i]
-        for a in range(3):
-            for b in range(3):
-                o_catt[k, a, b] = P[6 + a, 6 + b]
+        _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
+                       o_dx, True)
         if store and (k + k_off) % ck_every == 0:
-            ck_p[(k + k_off) // ck_every, :, :] = P
+            copy_into(ck_p[(k + k_off) // ck_every], P)
     ist[I_J] = j

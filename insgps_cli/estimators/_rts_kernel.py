@@ -28,8 +28,7 @@ import numpy as np
 
 from .._jit import entry, kernel
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
-from ._ekf_kernel import _cholesky, _chol_solve, _feedback
-from ._ekf_unrolled import propagate
+from ._ekf_kernel import _cholesky, _chol_solve, _feedback, copy_into, propagate
 from .error_model import fill_noise, fill_system_matrix
 
 
@@ -52,12 +51,12 @@ def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
 
 @kernel
 def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all):
-    """F_k and G Q G^T dt_k: from the nominal (:func:`_fill_f`), or given (F_all, Sg_all (N, 15, 15) when
+    """F_k and G Q G^T dt_k: from the nominal (:func:`_fill_f`), or given (F_all, Sg_all (N, n, n) when
     len(F_all) > 1: the linear-Gaussian test)."""
     if len(F_all) > 1:
         dt = t[k] - t[k - 1]
-        F[:, :] = F_all[k]
-        Sg[:, :] = Sg_all[k]
+        copy_into(F, F_all[k])
+        copy_into(Sg, Sg_all[k])
         return dt
     return _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg)
 
@@ -65,28 +64,29 @@ def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_a
 @kernel
 def _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp):
     """lambda <- Phi^T lambda, Lambda <- Phi^T Lambda Phi with Phi = I + F dt, over the non-zeros of F."""
-    for c in range(15):
+    n = lam.shape[0]
+    for c in range(n):
         tmp[c] = 0.0
-        for i in range(15):
+        for i in range(n):
             M[i, c] = 0.0
             N[i, c] = 0.0
-    for j in range(15):
+    for j in range(n):
         for p in range(fptr[j], fptr[j + 1]):
             c = fcol[p]
             f = F[j, c]
             tmp[c] += f * lam[j]
-            for i in range(15):
+            for i in range(n):
                 M[i, c] += Lam[i, j] * f          # M = Lambda F
-    for j in range(15):
+    for j in range(n):
         for p in range(fptr[j], fptr[j + 1]):
             a = fcol[p]
             f = F[j, a]
-            for b in range(15):
+            for b in range(n):
                 N[a, b] += f * M[j, b]            # N = F^T Lambda F
     dt2 = dt * dt
-    for i in range(15):
+    for i in range(n):
         lam[i] += dt * tmp[i]
-        for k in range(i, 15):
+        for k in range(i, n):
             v = Lam[i, k] + dt * (M[i, k] + M[k, i]) + dt2 * N[i, k]
             Lam[i, k] = v
             Lam[k, i] = v
@@ -95,31 +95,32 @@ def _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp):
 @kernel
 def _smoothed_cov(P, Lam, A, Ps, full):
     """Ps = P + P Lambda P: in full, or only its diagonal and attitude block (the rest left stale)."""
-    for i in range(15):
-        for c in range(15):
+    n = P.shape[0]
+    for i in range(n):
+        for c in range(n):
             acc = 0.0
-            for j in range(15):
+            for j in range(n):
                 acc += P[i, j] * Lam[j, c]
             A[i, c] = acc
     if full:
-        for i in range(15):
-            for c in range(i, 15):
+        for i in range(n):
+            for c in range(i, n):
                 acc = 0.0
-                for j in range(15):
+                for j in range(n):
                     acc += A[i, j] * P[j, c]
                 v = P[i, c] + acc
                 Ps[i, c] = v
                 Ps[c, i] = v
     else:
-        for i in range(15):
+        for i in range(n):
             acc = 0.0
-            for j in range(15):
+            for j in range(n):
                 acc += A[i, j] * P[j, i]
             Ps[i, i] = P[i, i] + acc
         for a in range(6, 9):
             for b in range(6, 9):
                 acc = 0.0
-                for j in range(15):
+                for j in range(n):
                     acc += A[a, j] * P[j, b]
                 Ps[a, b] = P[a, b] + acc
 
@@ -127,24 +128,26 @@ def _smoothed_cov(P, Lam, A, Ps, full):
 @kernel
 def _solve_sym(Pm, d, L, S, v):
     """v <- Pm^-1 v with the Cholesky factor L of D Pm D (D = diag(d), d = diag(Pm)^-1/2, see _factor)."""
-    for i in range(15):
+    n = Pm.shape[0]
+    for i in range(n):
         v[i] *= d[i]
-    _chol_solve(L, 15, v)
-    for i in range(15):
+    _chol_solve(L, n, v)
+    for i in range(n):
         v[i] *= d[i]
 
 
 @kernel
 def _factor(Pm, d, L, S):
     """Cholesky of the diagonally scaled prior; False when it is not positive definite."""
-    for i in range(15):
+    n = Pm.shape[0]
+    for i in range(n):
         if not Pm[i, i] > 0.0:
             return False
         d[i] = 1.0 / math.sqrt(Pm[i, i])
-    for i in range(15):
-        for c in range(15):
+    for i in range(n):
+        for c in range(n):
             S[i, c] = Pm[i, c] * d[i] * d[c]
-    return _cholesky(S, L, 15)
+    return _cholesky(S, L, n)
 
 
 @kernel
@@ -165,7 +168,8 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
     """Back through one accepted fix: from (e, Ps) w.r.t. the nominal after its reset to (lambda, Lambda) of
     its prior. e <- e (+) dx: NED position, velocity and biases add; attitude composes on SO(3) (so3),
     exp(e-) = exp(e) exp(dx) (the reset was q+ = exp(dx) q-). Returns False if the prior is not PD."""
-    for i in range(15):
+    n = lam.shape[0]
+    for i in range(n):
         v[i] = e[i] + dx[i]
     if so3:
         qa = rotvec_to_quat_s(e[6], e[7], e[8])
@@ -175,23 +179,23 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
     if not _factor(Pm, d, L, S):
         return False
     _solve_sym(Pm, d, L, S, v)
-    for i in range(15):
+    for i in range(n):
         lam[i] = v[i]
     # X = Pm^-1 (Ps - Pm), then Lambda = Pm^-1 X^T (symmetric: both factors are)
-    for c in range(15):
-        for i in range(15):
+    for c in range(n):
+        for i in range(n):
             v[i] = Ps[i, c] - Pm[i, c]
         _solve_sym(Pm, d, L, S, v)
-        for i in range(15):
+        for i in range(n):
             X[i, c] = v[i]
-    for c in range(15):
-        for i in range(15):
+    for c in range(n):
+        for i in range(n):
             v[i] = X[c, i]
         _solve_sym(Pm, d, L, S, v)
-        for i in range(15):
+        for i in range(n):
             Lam[i, c] = v[i]
-    for i in range(15):
-        for c in range(i + 1, 15):
+    for i in range(n):
+        for c in range(i + 1, n):
             w = 0.5 * (Lam[i, c] + Lam[c, i])
             Lam[i, c] = w
             Lam[c, i] = w
@@ -205,33 +209,37 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
            F_all, Sg_all, s_err):
     """The backward pass (see the module docstring). Forward rows lat .. sig (N, ...); events = accepted fixes
     (ev_k epoch, ev_j fix index into p_upd / r_pm / r_dx), ascending; pk_k: ascending epochs whose full smoothed
-    P goes to s_pk. Outputs s_* (N, ...); ratio_max (15,) = max over epochs of smoothed / forward sigma.
-    Pbuf, Fbuf (L, 15, 15), dtbuf (L,) are work arrays. The linear-Gaussian test gives F_all, Sg_all (N, 15, 15)
-    (else (1, 15, 15) dummies: F from the nominal) and s_err (N, 15) for e_k itself (else (1, 15)); the attitude
-    then composes additively. Returns -1, or the fix index whose prior P was not positive definite."""
+    P goes to s_pk. Outputs s_* (N, ...); ratio_max (k,) = max over epochs of smoothed / forward sigma
+    (s_sig, sig (N, k)). The error state has ns = ck_p.shape[1] components (15 core, then extra states: their
+    F, Sg come from F_all/Sg_all, _fill_f writes the core block). Pbuf, Fbuf (L, ns, ns), dtbuf (L,) are
+    work arrays. The linear-Gaussian test gives F_all, Sg_all (N, ns, ns) (else (1, ns, ns) dummies: F from
+    the nominal) and s_err (N, ns) for e_k itself (else (1, ns)); the attitude then composes additively. Returns -1, or the fix index whose prior P was not positive definite."""
     linear = len(F_all) > 1
     want_err = len(s_err) > 1
     n = len(t)
-    lam = np.zeros(15)
-    Lam = np.zeros((15, 15))
-    F = np.zeros((15, 15))
-    Sg = np.zeros((15, 15))
-    A = np.zeros((15, 15))
-    M = np.zeros((15, 15))
-    N = np.zeros((15, 15))
-    Ps = np.zeros((15, 15))
-    X = np.zeros((15, 15))
-    Lc = np.zeros((15, 15))
-    Sc = np.zeros((15, 15))
-    d = np.zeros(15)
-    v = np.zeros(15)
-    e = np.zeros(15)
-    e2 = np.zeros(15)
-    tmp = np.zeros(15)
-    st = np.empty(10)
+    ns = ck_p.shape[1]
+    nsig = s_sig.shape[1]
+    lam = np.zeros(ns)
+    Lam = np.zeros((ns, ns))
+    F = np.zeros((ns, ns))
+    Sg = np.zeros((ns, ns))
+    A = np.zeros((ns, ns))
+    M = np.zeros((ns, ns))
+    N = np.zeros((ns, ns))
+    work = np.zeros((4, ns, ns))
+    Ps = np.zeros((ns, ns))
+    X = np.zeros((ns, ns))
+    Lc = np.zeros((ns, ns))
+    Sc = np.zeros((ns, ns))
+    d = np.zeros(ns)
+    v = np.zeros(ns)
+    e = np.zeros(ns)
+    e2 = np.zeros(ns)
+    tmp = np.zeros(ns)
+    st = np.zeros(10 + ns - 15)     # the extra states' nominal: not kept (their reset is not output)
     b3a = np.empty(3)
     b3g = np.empty(3)
-    for i in range(15):
+    for i in range(nsig):
         ratio_max[i] = 0.0
     ie = len(ev_k) - 1           # last event not yet passed (backward)
     ip = len(pk_k) - 1
@@ -240,7 +248,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
         k0 = b * L_ck
         k1 = min(n, k0 + L_ck)
         # --- forward: P_k of the block from its checkpoint (the forward filter's own arithmetic)
-        Pbuf[0, :, :] = ck_p[b]
+        copy_into(Pbuf[0], ck_p[b])
         je = ie
         while je >= 0 and ev_k[je] > k1 - 1:
             je -= 1
@@ -253,39 +261,35 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
             r = k - k0
             dt = _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
             dtbuf[r] = dt
-            for a in range(15):
-                for c in range(15):
-                    Pbuf[r, a, c] = Pbuf[r - 1, a, c]
+            copy_into(Pbuf[r], Pbuf[r - 1])
             if not dt > 0:
                 continue
-            for a in range(15):
-                for c in range(15):
-                    Fbuf[r, a, c] = F[a, c]
-            propagate(Pbuf[r], F, dt, Sg, trap)
+            copy_into(Fbuf[r], F)
+            propagate(Pbuf[r], F, dt, Sg, trap, fptr, fcol, work)
             # the posterior of the last accepted fix at this epoch replaces the prediction
             last = -1
             while jf <= je and ev_k[jf] == k:
                 last = ev_j[jf]
                 jf += 1
             if last >= 0:
-                Pbuf[r, :, :] = p_upd[last]
+                copy_into(Pbuf[r], p_upd[last])
         # --- backward sweep over the block
         for k in range(k1 - 1, k0 - 1, -1):
             r = k - k0
             P = Pbuf[r]
             has_ev = ie >= 0 and ev_k[ie] == k
             want = ip >= 0 and pk_k[ip] == k
-            for i in range(15):
+            for i in range(ns):
                 acc = 0.0
-                for c in range(15):
+                for c in range(ns):
                     acc += P[i, c] * lam[c]
                 e[i] = acc
             _smoothed_cov(P, Lam, A, Ps, has_ev or want)
             if want:
-                s_pk[ip, :, :] = Ps
+                copy_into(s_pk[ip], Ps)
                 ip -= 1
             if want_err:
-                for i in range(15):
+                for i in range(ns):
                     s_err[k, i] = e[i]
             # the smoothed state: the forward nominal of row k corrected by e (the closed-loop reset)
             st[0], st[1], st[2] = lat[k], lon[k], h[k]
@@ -295,7 +299,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                 b3g[i] = bg[k, i]
             for i in range(4):
                 st[6 + i] = quat[k, i]
-            for i in range(15):
+            for i in range(ns):
                 e2[i] = e[i]
             _feedback(st, b3a, b3g, e2)
             s_lat[k], s_lon[k], s_h[k] = st[0], st[1], st[2]
@@ -305,7 +309,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                 s_bg[k, i] = b3g[i]
             for i in range(4):
                 s_quat[k, i] = st[6 + i]
-            for i in range(15):
+            for i in range(nsig):
                 sv = math.sqrt(max(Ps[i, i], 0.0))
                 s_sig[k, i] = sv
                 if sig[k, i] > 0.0:
@@ -321,9 +325,9 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                 j = ev_j[ie]
                 if not first:     # (e, Ps) w.r.t. the nominal after this fix: from its posterior
                     Pp = p_upd[j]
-                    for i in range(15):
+                    for i in range(ns):
                         acc = 0.0
-                        for c in range(15):
+                        for c in range(ns):
                             acc += Pp[i, c] * lam[c]
                         e[i] = acc
                     _smoothed_cov(Pp, Lam, A, Ps, True)

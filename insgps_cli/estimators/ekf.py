@@ -111,11 +111,12 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     th = np.ascontiguousarray(dth_all[k0:], dtype=float)
     vv = np.ascontiguousarray(dv_all[k0:], dtype=float)
 
+    ns = len(init.sigma)            # error states: 15 core, then extra ones (_ekf_kernel._feedback)
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
-         "sig": np.empty((n, 15)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
-         "dx": np.zeros((n, 15)) if mode == "open" else None,
-         "ck_every": 0, "ck_p": np.zeros((1, 15, 15)), "r_pm": np.zeros((1, 15, 15)), "r_dx": np.zeros((1, 15))}
+         "sig": np.empty((n, ns)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
+         "dx": np.zeros((n, ns)) if mode == "open" else None,
+         "ck_every": 0, "ck_p": np.zeros((1, ns, ns)), "r_pm": np.zeros((1, ns, ns)), "r_dx": np.zeros((1, ns))}
 
     s0 = init.nav_tuple()
     ba = np.array(init.bias_accel, dtype=float)
@@ -149,20 +150,20 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         if mode != "closed" or not store["ck_every"] > 0:
             raise ValueError("store: closed loop and ck_every > 0 only")
         every = o["ck_every"] = int(store["ck_every"])
-        o["ck_p"] = store["ck_p"] = store["alloc"]((n // every + 1, 15, 15))
+        o["ck_p"] = store["ck_p"] = store["alloc"]((n // every + 1, ns, ns))
         # rows m_fix.. : the aiding events (at most one per aiding epoch; aiding.runner keep_events)
         n_ev = len(aid.epochs) if aid is not None else 0
-        o["r_pm"] = store["r_pm"] = store["alloc"]((max(m_fix + n_ev, 1), 15, 15))
-        o["r_dx"] = store["r_dx"] = store["alloc"]((max(m_fix + n_ev, 1), 15))
+        o["r_pm"] = store["r_pm"] = store["alloc"]((max(m_fix + n_ev, 1), ns, ns))
+        o["r_dx"] = store["r_dx"] = store["alloc"]((max(m_fix + n_ev, 1), ns))
         o["ck_p"][0] = P
         if aid is not None:
-            store["p_all"] = store["alloc"]((max(m_fix + n_ev, 1), 15, 15))
+            store["p_all"] = store["alloc"]((max(m_fix + n_ev, 1), ns, ns))
             p_upd = store["p_all"][:m_fix]
             aid.keep_events(o["r_pm"][m_fix:m_fix + n_ev], o["r_dx"][m_fix:m_fix + n_ev],
                             store["p_all"][m_fix:m_fix + n_ev])
     inn = {"nu": np.full((m_fix, 6), np.nan), "s": np.full((m_fix, 6), np.nan), "nis": np.full(m_fix, np.nan),
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
-           "p": np.empty((m_fix, 15, 15)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
+           "p": np.empty((m_fix, ns, ns)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
            "re": np.zeros(m_fix, dtype=np.int64)}
     args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
     kernel = "numba" if jit else "python"
@@ -341,18 +342,20 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
     v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
     mode_i = {"closed": kn.MODE_CLOSED, "open": kn.MODE_OPEN, "none": kn.MODE_NONE}[mode]
-    s = np.array(s0, dtype=float)
+    ns = P.shape[0]
+    s = np.concatenate([np.asarray(s0, dtype=float), np.zeros(ns - kn.N_CORE)])   # extra states' nominal: 0
     ba, bg, P = ba.copy(), bg.copy(), c(P, dtype=float).copy()
-    dx, prev = np.zeros(15), np.zeros(6)
-    Phi, S_acc, F1, F, Sg, M = (np.zeros((15, 15)) for _ in range(6))
+    dx, prev = np.zeros(ns), np.zeros(6)
+    Phi, S_acc, F1, F, Sg, M = (np.zeros((ns, ns)) for _ in range(6))
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
-    o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, 15))
+    o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
+    fptr, fcol = kn.f_csr(ns)
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
              c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
              v3(cfg.lever_arm), v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro),
              fa, fg, cfg.q_discretization != "first", cov_step,
-             s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, kn.F_PTR, kn.F_COL,
+             s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
@@ -438,12 +441,14 @@ class FilterRun:
             lever=v3(cfg.lever_arm), qa=v3(cfg.q_accel), qg=v3(cfg.q_gyro), qba=v3(cfg.q_bias_accel),
             qbg=v3(cfg.q_bias_gyro), fa=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel]),
             fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
-        self.s = np.array(init.nav_tuple(), dtype=float)
+        ns = self.ns = len(init.sigma)     # error states: 15 core, then extra ones (_ekf_kernel._feedback)
+        self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), np.zeros(ns - kn.N_CORE)])
         self.ba = np.array(init.bias_accel, dtype=float)
         self.bg = np.array(init.bias_gyro, dtype=float)
         self.P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
-        self.dx, self.prev = np.zeros(15), np.zeros(6)
-        self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((15, 15)) for _ in range(6))
+        self.fptr, self.fcol = kn.f_csr(ns)
+        self.dx, self.prev = np.zeros(ns), np.zeros(6)
+        self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((ns, ns)) for _ in range(6))
         self.ist, self.xst = np.zeros(3, dtype=np.int64), np.zeros(2)
         self.row = None          # the last epoch of the chunk before: t, th, vv, gyro, accel and the outputs
         self.imu_prev = None     # (t, gyro, accel) of the last IMU sample seen (increments)
@@ -509,7 +514,7 @@ class FilterRun:
             else:
                 g[key] = np.zeros((m, 3, 3))
         inn = {"nu": np.full((m, 6), np.nan), "s": np.full((m, 6), np.nan), "nis": np.full(m, np.nan),
-               "dof": np.zeros(m, dtype=np.int64), "ok": np.zeros(m, dtype=bool), "p": np.empty((m, 15, 15)),
+               "dof": np.zeros(m, dtype=np.int64), "ok": np.zeros(m, dtype=bool), "p": np.empty((m, self.ns, self.ns)),
                "pt": np.full(m, np.nan), "re": np.zeros(m, dtype=np.int64)}
         if nh:
             for key in ("nu", "s", "nis", "dof", "ok", "re", "pt"):
@@ -556,8 +561,9 @@ class FilterRun:
         first = self.row is None
         L = len(t_c) + (0 if first else 1)
         o = {"lat": np.empty(L), "lon": np.empty(L), "h": np.empty(L), "vel": np.empty((L, 3)),
-             "quat": np.empty((L, 4)), "sig": np.empty((L, 15)), "catt": np.empty((L, 3, 3)), "ba": np.empty((L, 3)),
-             "bg": np.empty((L, 3)), "dx": np.zeros((L, 15)) if self.mode == "open" else np.zeros((1, 15))}
+             "quat": np.empty((L, 4)), "sig": np.empty((L, self.ns)), "catt": np.empty((L, 3, 3)),
+             "ba": np.empty((L, 3)), "bg": np.empty((L, 3)),
+             "dx": np.zeros((L, self.ns)) if self.mode == "open" else np.zeros((1, self.ns))}
         if first:
             t = np.ascontiguousarray(t_c, dtype=float)
             th = np.ascontiguousarray(th_c, dtype=float)
@@ -590,10 +596,11 @@ class FilterRun:
                      c["r_default"], c["gate"], c["lever"], c["qa"], c["qg"], c["qba"], c["qbg"], c["fa"], c["fg"],
                      self.cfg.q_discretization != "first", self.cov_step,
                      self.s, self.ba, self.bg, self.P, self.dx, self.prev, self.Phi, self.S_acc, self.F1, self.ist,
-                     self.xst, self.F, self.Sg, self.M, kn.F_PTR, kn.F_COL,
+                     self.xst, self.F, self.Sg, self.M, self.fptr, self.fcol,
                      o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o["dx"],
                      inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-                     0, np.zeros((1, 15, 15)), np.zeros((1, 15, 15)), np.zeros((1, 15)), inn["re"],
+                     0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns)),
+                     inn["re"],
                      len(t) - 1 if final else -1, 0)
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)

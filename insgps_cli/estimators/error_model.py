@@ -40,7 +40,7 @@ from ..rotation import quat_to_dcm_s
 @kernel
 def fill_system_matrix(F, lat, h, vn, ve, vd, c, fn0, fn1, fn2, fa, fg):
     """Continuous-time F (SPEC §5.2) at the current best estimate into F (15x15; entries outside the
-    pattern of _ekf_codegen.F_ROWS are left untouched, zero in the caller's array). c = C_b^n flat (9,),
+    pattern of f_pattern(15) are left untouched, zero in the caller's array). c = C_b^n flat (9,),
     fn* the specific force in NED, fa/fg (3,) the bias rates -1/tau (0 for tau = inf)."""
     rm, rn = radii_s(lat)
     rm += h

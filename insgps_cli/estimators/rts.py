@@ -67,7 +67,7 @@ class _Store:
 
 def run_rts(log, cfg, init, name, progress=None) -> Result:
     from . import _rts_kernel as kn
-    from ._ekf_kernel import F_COL, F_PTR
+    from ._ekf_kernel import f_csr
     from .ekf import run_filter
 
     if float(getattr(cfg, "covariance_step", 0.0) or 0.0) > 0:
@@ -102,23 +102,25 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
         if len(ev_k) and (ev_k.max() >= n or np.any(t[ev_k[g]] != pt[ev_j[g]])):
             raise RuntimeError("ekf-rts: a fix epoch is not an IMU epoch of the forward pass")
 
+        ns = store["ck_p"].shape[1]          # error states (15 core, then extra ones)
         s = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)),
-             "quat": np.empty((n, 4)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)), "sig": np.empty((n, 15)),
+             "quat": np.empty((n, 4)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)), "sig": np.empty((n, ns)),
              "catt": np.empty((n, 3, 3))}
-        s_pk = np.empty((max(len(pk_k), 1), 15, 15))
-        ratio = np.zeros(15)
+        s_pk = np.empty((max(len(pk_k), 1), ns, ns))
+        ratio = np.zeros(ns)
+        fptr, fcol = f_csr(ns)
         L = CHECKPOINT_EVERY
         v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
         fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
         fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
-        p_upd = p_all if len(p_all) else np.zeros((1, 15, 15))
+        p_upd = p_all if len(p_all) else np.zeros((1, ns, ns))
         bad = kn.smooth(L, np.asarray(store["ck_p"]), fwd.lat, fwd.lon, fwd.h, fwd.vel, fwd.quat, fwd.bias_accel,
                         fwd.bias_gyro, fwd.sigma, t, store["dv"], v3(cfg.q_accel), v3(cfg.q_gyro),
                         v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro), fa, fg, cfg.q_discretization != "first",
-                        F_PTR, F_COL, ev_k, ev_j, p_upd, np.asarray(store["r_pm"]), np.asarray(store["r_dx"]), pk_k,
+                        fptr, fcol, ev_k, ev_j, p_upd, np.asarray(store["r_pm"]), np.asarray(store["r_dx"]), pk_k,
                         s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
-                        s_pk, ratio, np.empty((L, 15, 15)), np.empty((L, 15, 15)), np.empty(L),
-                        np.zeros((1, 15, 15)), np.zeros((1, 15, 15)), np.zeros((1, 15)))
+                        s_pk, ratio, np.empty((L, ns, ns)), np.empty((L, ns, ns)), np.empty(L),
+                        np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)))
         spilled = store_mem.spilled
     finally:
         store.clear()
