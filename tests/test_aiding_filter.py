@@ -270,3 +270,16 @@ def test_nhc_gives_no_yaw_at_a_standstill(car):
         sig[(src, ms)] = res.sigma[np.searchsorted(res.t, log.imu.t[k]), 8]
     assert abs(sig[("nhc", 0.5)] / sig[("", 0.5)] - 1) < 1e-9
     assert sig[("nhc", 0.0)] < 0.97 * sig[("", 0.5)], sig
+
+
+def test_nees_covariance_at_a_fix_epoch_is_after_its_aiding_updates(car):
+    """At a fix epoch that also has aiding updates (NHC and odometer at 10 Hz fall on the 1 Hz fixes) the
+    output is the state after all of them, so the P the NEES takes there (p_update) is P after them: its
+    diagonal is the output sigma of that epoch (with P after the fix alone it was larger: the NEES of
+    the aided filter looked conservative)."""
+    res, _ = _run(car, "nhc,odometer")
+    k = np.searchsorted(res.t, res.p_update_t)
+    assert np.all(res.t[k] == res.p_update_t)
+    aided = np.isin(k, _all_aiding_epochs(res, accepted_only=True))
+    assert aided.sum() > 200
+    np.testing.assert_allclose(np.sqrt(np.diagonal(res.p_update, axis1=1, axis2=2))[:, :15], res.sigma[k], rtol=1e-12)

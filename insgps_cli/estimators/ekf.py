@@ -198,12 +198,26 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     return Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
         sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
-        p_update_t=inn["pt"][considered], p_update=inn["p"][considered],
+        p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered),
         meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
               "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations),
               "aiding": aid_meta})
+
+
+def _p_after_aiding(inn, considered):
+    """P of each fix considered (for the NEES against the epoch's output), that after the epoch's aiding
+    updates where the aiding schedule updated the state at the fix's epoch after the fix (the output
+    row of that epoch is the state after them; ``inn["p_post"]``, from :func:`_run`)."""
+    p = inn["p"][considered]
+    post = inn.get("p_post")
+    if post:
+        row = np.cumsum(considered) - 1
+        for j, pj in post.items():
+            if considered[j]:
+                p[row[j]] = pj
+    return p
 
 
 def still_intervals(t, still) -> np.ndarray:
@@ -378,6 +392,13 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
             if dt > 0:
                 aid.apply(at, s, ba, bg, P, dx, prev[0:3] / dt)
                 _write_epoch(o, at, s, ba, bg, P, dx)
+                # the fixes of this epoch: their NEES compares the epoch's output (after the aiding
+                # updates) with P, so P after them (the fix's own posterior stays in inn["p"]: the
+                # smoother's backward pass goes through the fix and the aiding event apart)
+                j = int(ist[0]) - 1
+                while j >= 0 and inn["pt"][j] == t[at]:
+                    inn.setdefault("p_post", {})[j] = P.copy()
+                    j -= 1
                 every = o["ck_every"]
                 if every > 0 and at % every == 0:     # the smoother's checkpoint: P after the epoch's updates
                     o["ck_p"][at // every] = P
