@@ -14,7 +14,7 @@ import time
 
 import click
 
-from . import __version__, heap
+from . import __version__
 from .errors import InsgpsError
 
 SCENARIO_HELP = """Scenarios: circle (the thesis's level circle: 300 m/s, period 300π s, 36.5°N 2.9°E 3000 m),
@@ -54,7 +54,6 @@ class _Group(click.Group):
         return cmd
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        heap.fixed_mmap_threshold()
         try:
             rv = super().main(args=args, prog_name=prog_name or "insgps", complete_var=complete_var,
                               standalone_mode=False, **extra)
@@ -647,11 +646,15 @@ def print_outage_table(rows, table2, indent="     "):
 def entry():
     """The ``insgps`` console script: :func:`main`, then a fast exit.
 
-    After a replay the interpreter's own finalization (tearing down numba's LLVM and Rerun's
-    runtime, freeing every module) took 0.5-0.6 s, measured after the last atexit handler. By the
-    time main returns, every output is written, closed and renamed, so the standard streams are
-    flushed, the atexit handlers run, and the process ends with os._exit. In-process callers
-    (tests, CliRunner) use ``main`` and are unaffected."""
+    The interpreter's own finalization after a replay (tearing down numba's LLVM and Rerun's
+    runtime, freeing every module) costs about a second: bench/bench_exit.py, 60 s log with three
+    estimators and the recording, 3 interleaved rounds at load 8.9: 1.065 s after main returned with
+    the normal exit against 0.055 s with this one (0.5-0.6 s on a quiet machine). By the time main
+    returns every output is written, closed and renamed, so the standard streams are flushed, the
+    atexit handlers run, and the process ends with os._exit. The only process-level trick left:
+    the allocator settings and heap trims that were here cost more than they saved on a long log
+    (bench_stream.py: 1 h 579 vs 634 MB, 4 h 1702 vs 1625 MB peak RSS with them vs without).
+    In-process callers (tests, CliRunner) use ``main`` and are unaffected."""
     import atexit
 
     try:

@@ -17,7 +17,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from . import __version__, heap
+from . import __version__
 
 
 @dataclass
@@ -101,7 +101,6 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     t_read = time.monotonic()
     log = load_checked_log(log_path, job.read, report.warning, job.accept)
     warming.result()
-    heap.trim()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
     input_hash = _InBackground(_file_sha256, log_path) if (rrd or job.report_dir) else None
@@ -320,7 +319,6 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
             writer.abort()
             rrd_state["writer"] = None
         raise
-    heap.trim()
 
 
 class _Stage:

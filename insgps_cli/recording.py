@@ -67,7 +67,7 @@ from typing import Any
 
 import numpy as np
 
-from . import earth, heap, rotation
+from . import earth, rotation
 from .local_frame import display_origin as _reference, to_local_ned as _ned
 
 __all__ = ["write_recording", "make_blueprint", "read_scalar_series", "read_component",
@@ -212,7 +212,6 @@ class _Writer:
         """Wait until what was sent is encoded and written: bounds the SDK's queue (on 1 h at
         200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
         self.rec.flush()
-        heap.trim()
 
 
 def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
