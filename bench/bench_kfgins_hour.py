@@ -10,10 +10,15 @@ Prints, with the host speed:
    ``--export-format csv``, and (``--base SRC``) another checkout with its default, e.g. a worktree
    of the revision before (``git worktree add /tmp/base REV``); wall time, peak RSS and the read /
    estimator / export phases of the summary; ratios of the medians;
-3. KF-GINS's own figures from that README (13.0 s quiet, 14.8 s at load ~2.5 on this machine class;
-   not rerun here) for the end-to-end target (at most half of KF-GINS's time).
+3. KF-GINS's own figures from that README (13.0 s quiet, 14.8 s at load ~2.5 on this machine class)
+   for the end-to-end target (at most half of KF-GINS's time), and with ``--kfgins BIN`` KF-GINS
+   itself run in the same rounds (a Release build of github.com/i2Nav-WHU/KF-GINS, built outside
+   this checkout: ``cmake -DCMAKE_BUILD_TYPE=Release .. && make KF-GINS``), on a YAML written here
+   from meta.json (its initial state and sigmas; ARW/VRW 0.1, bias sigmas 20 deg/h / 100 mGal, scale
+   factors 1 ppm: the dataset has constant biases and no scale factor), its accuracy checked by
+   the dataset's eval_nav.py when that is beside the data or given by ``--eval``.
 
-Usage: python bench/bench_kfgins_hour.py DATASET_DIR [--base SRC] [--rounds N]
+Usage: python bench/bench_kfgins_hour.py DATASET_DIR [--base SRC] [--rounds N] [--kfgins BIN] [--eval EVAL_NAV]
 """
 
 from __future__ import annotations
@@ -53,6 +58,42 @@ def make_run_folder(dataset: str, out: str) -> str:
     return out
 
 
+def kfgins_yaml(dataset: str, out_dir: str, path: str) -> str:
+    """A KF-GINS configuration for the hour (see the module docstring)."""
+    meta = json.load(open(os.path.join(dataset, "meta.json")))
+    st = meta["initial_state"]
+    p, v, a = st["pos_deg_deg_m"], st["vel_ned"], st["att_rpy_deg"]
+    sp, sv, sa = st["std_pos_ned_m"], st["std_vel_ned"], st["std_att_rpy_deg"]
+    f = lambda x: ", ".join(repr(float(y)) for y in x)  # noqa: E731
+    text = (f'imupath: "{os.path.abspath(os.path.join(dataset, "imu.txt"))}"\n'
+            f'gnsspath: "{os.path.abspath(os.path.join(dataset, "gnss.txt"))}"\n'
+            f'outputpath: "{out_dir}"\nimudatalen: 7\nimudatarate: {meta["imu_rate_hz"]}\n'
+            f"starttime: {st['time']}\nendtime: -1\n"
+            f"initpos: [ {f(p)} ]\ninitvel: [ {f(v)} ]\ninitatt: [ {f(a)} ]\n"
+            "initgyrbias: [ 0, 0, 0 ]\ninitaccbias: [ 0, 0, 0 ]\ninitgyrscale: [ 0, 0, 0 ]\ninitaccscale: [ 0, 0, 0 ]\n"
+            f"initposstd: [ {f(sp)} ]\ninitvelstd: [ {f(sv)} ]\ninitattstd: [ {f(sa)} ]\n"
+            "initbgstd: [ 20, 20, 20 ]\ninitbastd: [ 100, 100, 100 ]\ninitsgstd: [ 1, 1, 1 ]\ninitsastd: [ 1, 1, 1 ]\n"
+            "imunoise:\n  arw: [0.1, 0.1, 0.1]\n  vrw: [0.1, 0.1, 0.1]\n  gbstd: [0.1, 0.1, 0.1]\n"
+            "  abstd: [1.0, 1.0, 1.0]\n  gsstd: [1.0, 1.0, 1.0]\n  asstd: [1.0, 1.0, 1.0]\n  corrtime: 1.0\n"
+            "antlever: [ 0.0, 0.0, 0.0 ]\n")
+    with open(path, "w") as fh:
+        fh.write(text)
+    return path
+
+
+def run_kfgins(binary: str, yaml_path: str):
+    """(wall [s], peak RSS [MB]) of one KF-GINS run in a fresh wrapper process."""
+    import subprocess
+
+    from _measure import _WRAP
+
+    p = subprocess.run([sys.executable, "-c", _WRAP, binary, yaml_path], capture_output=True, text=True)
+    rc, wall, peak = p.stdout.split()[-3:]
+    if int(rc):
+        sys.exit(f"KF-GINS failed: {p.stderr}")
+    return float(wall), int(peak) / 1024.0
+
+
 def bench_read(folder: str, rounds: int) -> None:
     import numpy as np
 
@@ -85,6 +126,8 @@ def main():
     ap.add_argument("dataset")
     ap.add_argument("--base", default=None, help="another checkout (its insgps_cli is imported from there)")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--kfgins", default=None, help="a KF-GINS binary, run in the same rounds")
+    ap.add_argument("--eval", default=None, help="the dataset's eval_nav.py (default: beside the data)")
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores; host speed now: a pure-Python loop of 2e7 additions takes "
           f"{host_speed():.2f} s; load average {os.getloadavg()[0]:.1f}")
@@ -96,7 +139,16 @@ def main():
         configs.insert(0, ("base, its default export", os.path.abspath(a.base), []))
     res: dict[str, list] = {c[0]: [] for c in configs}
     sj = os.path.join(tmp.name, "s.json")
+    kf_out = os.path.join(tmp.name, "kfgins")
+    if a.kfgins:
+        os.makedirs(kf_out, exist_ok=True)
+        kf_yaml = kfgins_yaml(a.dataset, kf_out, os.path.join(tmp.name, "kfgins.yaml"))
+        res["KF-GINS"] = []
     for _ in range(a.rounds):
+        if a.kfgins:
+            w, m = run_kfgins(a.kfgins, kf_yaml)
+            res["KF-GINS"].append(w)
+            print(f"KF-GINS: {w:.1f} s wall, peak RSS {m:.1f} MB (load average {os.getloadavg()[0]:.1f})")
         for label, src, extra in configs:
             out = os.path.join(tmp.name, "out")
             args = ["replay", folder, "-e", "ekf-closed", "--init", "truth", "--no-recording", "--export", out,
@@ -105,7 +157,8 @@ def main():
             ph = json.load(open(sj)).get("timing", {})
             size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out)) / 1e6
             res[label].append(w)
-            print(f"{label}: {w:.1f} s wall, peak RSS {m:.0f} MB, export {size:.0f} MB; phases [s]: "
+            print(f"{label}: {w:.1f} s wall, peak RSS {m:.0f} MB, export {size:.0f} MB (load average "
+                  f"{os.getloadavg()[0]:.1f}); phases [s]: "
                   + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in ph.items() if v))
             for f in os.listdir(out):
                 os.remove(os.path.join(out, f))
@@ -113,6 +166,22 @@ def main():
     best = statistics.median(res[configs[-2][0]])
     if a.base:
         print(f"base / this (default export): {statistics.median(res[configs[0][0]]) / best:.2f}x")
+    if a.kfgins:
+        kf = statistics.median(res["KF-GINS"])
+        print(f"this (default export) / KF-GINS, same rounds: {best / kf:.2f} of its time (target <= 0.5)")
+        ev = a.eval or os.path.join(os.path.dirname(os.path.abspath(a.dataset)), "eval_nav.py")
+        nav = os.path.join(kf_out, "KF_GINS_Navresult.nav")
+        if os.path.exists(ev) and os.path.exists(nav):
+            import subprocess
+
+            p = subprocess.run([sys.executable, ev, nav, "--truth", os.path.join(a.dataset, "truth.nav")],
+                               capture_output=True, text=True)
+            try:
+                r = json.loads(p.stdout)["skip_0s"]
+                print(f"KF-GINS accuracy (eval_nav.py): horizontal {r['horiz_rms_m']:.3f} m, vertical "
+                      f"{r['vert_rms_m']:.3f} m, velocity {r['vel_rms_mps']:.4f} m/s, heading {r['heading_rms_deg']:.3f} deg")
+            except (ValueError, KeyError):
+                print(f"eval_nav.py: {p.stdout[-300:]} {p.stderr[-300:]}")
     for k, v in KFGINS_S.items():
         print(f"against KF-GINS's {v:.1f} s ({k}, its README; not rerun here): {best / v:.2f} of its time")
 
