@@ -387,3 +387,75 @@ def test_decimated_log_gives_the_same_series(scenario, tmp_path):
     for k in out[0]:
         np.testing.assert_array_equal(out[0][k][0], out[1][k][0], err_msg=k)
         np.testing.assert_array_equal(out[0][k][1], out[1][k][1], err_msg=k)
+
+
+def _cut(obj, a, b, n):
+    """A copy of a Result / error series with every per-epoch array cut to rows [a, b) (the NEES series
+    to the fixes stamped in those epochs), for feeding a RecordingWriter in chunks."""
+    import dataclasses
+
+    kw = {k: (v[a:b] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n else v)
+          for k, v in (vars(obj).items() if not dataclasses.is_dataclass(obj)
+                       else ((f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)))}
+    if getattr(obj, "nees_t", None) is not None:
+        t = obj.t
+        lo = t[a]
+        hi = t[b] if b < n else np.inf
+        m = (obj.nees_t >= lo) & (obj.nees_t < hi)
+        kw["nees_t"], kw["nees"] = obj.nees_t[m], obj.nees[m]
+    if dataclasses.is_dataclass(obj):
+        if "innovations" in kw:
+            kw["innovations"] = None           # given at the end (finish_estimator)
+        return dataclasses.replace(obj, **kw)
+    return SimpleNamespace(**kw)
+
+
+def test_written_chunk_by_chunk_is_written_whole(scenario, tmp_path):
+    """RecordingWriter fed the series in chunks (a boundary every 333 samples, the truth's parts
+    overlapping by a sample at each end as chunks.iter_chunks cuts them, the second estimator and
+    its errors a chunk late as the observer's are): every scalar series, times and values, equals
+    that of write_recording over the whole series (shared entities, display strides counted across
+    chunks, the yaw unwrapping carried across a crossing of ±180 deg, NEES at its own stride)."""
+    from insgps_cli.local_frame import display_origin
+
+    import dataclasses
+
+    log, results, errors = scenario
+    # every attitude turned about the down axis by 140 + t deg: the heading crosses ±180 at 10 s
+    tq = log.truth.t
+    turn = rotation.euler_to_quat(np.zeros(len(tq)), np.zeros(len(tq)), np.radians(140.0 + tq))
+    log = log.with_(truth=dataclasses.replace(log.truth, quat=rotation.quat_multiply(turn, log.truth.quat)))
+    results = [dataclasses.replace(r, quat=rotation.quat_multiply(turn, r.quat)) for r in results]
+    whole = tmp_path / "whole.rrd"
+    recording.write_recording(whole, log, results, errors=errors, max_rate_hz=30.0)
+    tr, n, rows = log.truth, len(log.truth.t), 333
+    names = [r.name for r in results]
+    w = recording.RecordingWriter(tmp_path / "chunks.rrd", names, ref=display_origin(log, results),
+                                  sources={"truth": {"clock": "c", "biases": True}}, max_rate_hz=30.0,
+                                  source=log.meta["source"], time_base=log.time_base, t0_ns=log.t0_ns,
+                                  span=(float(tr.t[0]), float(tr.t[-1])), error_names=names)
+    for nm in names:
+        w.declare(nm, "c", True)
+    s = recording._stride(tr.t, 30.0)
+    late = []
+    for a in range(0, n, rows):
+        b = min(n, a + rows)
+        w.truth(_cut(tr, max(a - 1, 0), min(b + 1, n), n), stride=s)
+        w.estimate(_cut(results[0], a, b, n), stride=s)
+        w.errors(names[0], _cut(errors[names[0]], a, b, n), stride=s)
+        late.append((_cut(results[1], a, b, n), _cut(errors[names[1]], a, b, n)))
+        if len(late) > 1:
+            r1, e1 = late.pop(0)
+            w.estimate(r1, stride=s)
+            w.errors(names[1], e1, stride=s)
+    for r1, e1 in late:
+        w.estimate(r1, stride=s)
+        w.errors(names[1], e1, stride=s)
+    for r in results:
+        w.finish_estimator(r.name, r.innovations, r.meta)
+    w.close(log.gps)
+    a_, b_ = recording.read_scalar_series(whole), recording.read_scalar_series(tmp_path / "chunks.rrd")
+    assert a_.keys() == b_.keys() and len(a_) > 40
+    for k in a_:
+        np.testing.assert_array_equal(a_[k][0], b_[k][0], err_msg=k)
+        np.testing.assert_array_equal(a_[k][1], b_[k][1], err_msg=k)
