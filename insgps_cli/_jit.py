@@ -34,6 +34,10 @@ _PKG_DIR = Path(__file__).resolve().parent
 _PKG = __name__.rpartition(".")[0]
 #: jit options of every kernel and entry point
 OPTIONS = {"error_model": "numpy"}
+#: and of the kernels only: numba compiles each kernel on its own before linking it into its callers,
+#: by default with the wrappers that let Python (CPython wrapper) and C (cfunc wrapper) call it; a
+#: kernel is only ever called from compiled code, so neither is built (part of the first run's compile)
+KERNEL_OPTIONS = {**OPTIONS, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 
 _pending: list = []        # kernels defined before numba was loaded
 _numba = None              # the numba module once loaded (None: not yet, False: not importable)
@@ -50,7 +54,7 @@ def _load_numba():
             return _numba
         _install_locator()
         for fn in _pending:
-            register_jitable(**OPTIONS)(fn)
+            register_jitable(**KERNEL_OPTIONS)(fn)
         _pending.clear()
         _numba = numba
     return _numba
@@ -61,7 +65,7 @@ def kernel(fn):
     if _numba:
         from numba.extending import register_jitable
 
-        register_jitable(**OPTIONS)(fn)
+        register_jitable(**KERNEL_OPTIONS)(fn)
     else:
         _pending.append(fn)
     fn._insgps_kernel = True
@@ -82,7 +86,8 @@ class _Entry:
         """The numba dispatcher (created on first use), or the plain function without numba."""
         if self._disp is None:
             nb = _load_numba()
-            self._disp = nb.njit(cache=True, **OPTIONS, **self._opts)(self.py_func) if nb else self.py_func
+            self._disp = nb.njit(cache=True, no_cfunc_wrapper=True, **OPTIONS, **self._opts)(self.py_func) if nb \
+                else self.py_func
         return self._disp
 
     def __call__(self, *args):

@@ -1,12 +1,12 @@
-"""The full-rate error series of :func:`.metrics.error_series` and the reductions of
-:func:`.metrics.summarize`, one pass each (private).
+"""The full-rate error series of :func:`.metrics.error_series` (one compiled pass) and the reductions
+of :func:`.metrics.summarize` (vectorised numpy) (private).
 
 Per sample: the NED position error (SPEC §5.1), the velocity error, the wrapped roll/pitch/yaw
 errors, the φ-angle attitude error and the Euler-angle σ (sqrt diag M P_φφ Mᵀ, SPEC §5.8). One pass
 instead of about forty (N, 3, 3) and (N, 3) temporaries: on one hour at 200 Hz, about 0.3 s against
-1.3 s per estimator (profiled). Written once (:mod:`._jit`): compiled by numba at the first call of
-each entry point, or run as plain Python (``INSGPS_NO_JIT=1``); tests/test_metrics_kernel.py checks
-them against vectorised numpy and scipy references.
+1.3 s per estimator (profiled). Written once (:mod:`._jit`): compiled by numba at its first call, or
+run as plain Python (``INSGPS_NO_JIT=1``); tests/test_metrics_kernel.py checks it against vectorised
+numpy and scipy references.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from . import rotation
 from ._jit import entry, kernel
 from .earth import radii_s
 
@@ -117,116 +118,46 @@ def warm() -> None:
                z3.copy(), z3.copy())
 
 
-@entry(nogil=True)
 def euler_rows(quat, out):
-    """Roll, pitch, yaw of every row of quat (N, 4) into out (N, 3) [rad]; yaw wrapped."""
-    for i in range(quat.shape[0]):
-        r, p, y = _euler(quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3])
-        out[i, 0] = r
-        out[i, 1] = p
-        out[i, 2] = _wrap(y)
+    """Roll, pitch, yaw of every row of quat (N, 4) into out (N, 3) [rad]; yaw wrapped. Vectorised numpy
+    (rotation.quat_to_euler): called on the recording's display rows, where compiling it cost more
+    than it saved."""
+    r, p, y = rotation.quat_to_euler(quat)
+    out[:, 0] = r
+    out[:, 1] = p
+    out[:, 2] = rotation.wrap_angle(y)
 
 
 # ------------------------------------------------------------------------------------------------
-# Reductions of metrics.summarize
-# Sums run in blocks of _BLOCK rows added together at the end (a two-level sum: its rounding error
-# stays near that of numpy's pairwise sum instead of growing with N).
-_BLOCK = 4096
-
-
-@entry(nogil=True)
+# Reductions of metrics.summarize, vectorised numpy over one chunk of rows at a time (the running
+# statistics merge the chunks): a handful of passes over (N, 3) arrays, cheaper than compiling them on
+# the first run (about 1 s of the cold start); numpy's pairwise sums keep the rounding error small.
 def abs_stats(x, scale, out):
     """Per column j of x (N, k), over the finite values v = x[i, j] * scale: out[j] = (sum of v²,
-    max |v|, count) (as metrics._stats of x[:, j] * scale). Row by row (one pass over memory)."""
-    n, k = x.shape
-    total = np.zeros(k)
-    part = np.zeros(k)
-    mx = np.zeros(k)
-    cnt = np.zeros(k, np.int64)
-    for a in range(0, n, _BLOCK):
-        part[:] = 0.0
-        for i in range(a, min(n, a + _BLOCK)):
-            for j in range(k):
-                v = x[i, j] * scale
-                if math.isfinite(v):
-                    part[j] += v * v
-                    av = abs(v)
-                    if av > mx[j]:
-                        mx[j] = av
-                    cnt[j] += 1
-        total += part
-    for j in range(k):
-        out[j, 0] = total[j]
-        out[j, 1] = mx[j]
-        out[j, 2] = cnt[j]
+    max |v| (0 when none), count) (as metrics._stats of x[:, j] * scale)."""
+    v = np.ascontiguousarray(np.asarray(x, dtype=float).T) * scale      # columns contiguous: pairwise sums
+    fin = np.isfinite(v)
+    v = np.where(fin, v, 0.0)
+    out[:, 0] = (v * v).sum(axis=1)
+    out[:, 1] = np.abs(v).max(axis=1) if v.shape[1] else 0.0
+    out[:, 2] = fin.sum(axis=1)
 
 
-@entry(nogil=True)
 def norm_stats(pos, out):
     """The horizontal (hypot of columns 0, 1) and 3-D (sqrt of the sum of squares, in
     np.linalg.norm's order) norms of pos (N, 3): out[0], out[1] as in :func:`abs_stats`."""
-    n = pos.shape[0]
-    th = 0.0
-    t3 = 0.0
-    mh = 0.0
-    m3 = 0.0
-    ch = 0
-    c3 = 0
-    for a in range(0, n, _BLOCK):
-        ph = 0.0
-        p3 = 0.0
-        for i in range(a, min(n, a + _BLOCK)):
-            x0, x1, x2 = pos[i, 0], pos[i, 1], pos[i, 2]
-            hv = math.hypot(x0, x1)
-            dv = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            if math.isfinite(hv):
-                ph += hv * hv
-                if hv > mh:
-                    mh = hv
-                ch += 1
-            if math.isfinite(dv):
-                p3 += dv * dv
-                if dv > m3:
-                    m3 = dv
-                c3 += 1
-        th += ph
-        t3 += p3
-    out[0, 0] = th
-    out[0, 1] = mh
-    out[0, 2] = ch
-    out[1, 0] = t3
-    out[1, 1] = m3
-    out[1, 2] = c3
+    pos = np.asarray(pos, dtype=float)
+    x0, x1, x2 = pos[:, 0], pos[:, 1], pos[:, 2]
+    norms = np.column_stack([np.hypot(x0, x1), np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)])
+    abs_stats(norms, 1.0, out)
 
 
-@entry(nogil=True)
 def ratio_stats(e, s, out):
     """Per column j of e, s (N, k), over the ratios r = e/s that are not NaN (inf kept, 0/0
-    dropped): out[j] = (sum of r², count) (sqrt(nanmean((e/s)^2)) with inf kept). Row by row (one pass over memory)."""
-    n, k = e.shape
-    total = np.zeros(k)
-    part = np.zeros(k)
-    cnt = np.zeros(k, np.int64)
-    for a in range(0, n, _BLOCK):
-        part[:] = 0.0
-        for i in range(a, min(n, a + _BLOCK)):
-            for j in range(k):
-                r = e[i, j] / s[i, j]
-                if r == r:
-                    part[j] += r * r
-                    cnt[j] += 1
-        total += part
-    for j in range(k):
-        out[j, 0] = total[j]
-        out[j, 1] = cnt[j]
-
-
-def warm_summary() -> None:
-    """Compile (or load from the cache) the reductions for the layouts summarize passes: C-contiguous
-    (N, 3) errors and column slices of the (N, 15) sigma."""
-    z3 = np.zeros((2, 3))
-    sig = np.ones((2, 15))
-    abs_stats(z3, 1.0, np.zeros((3, 3)))
-    norm_stats(z3, np.zeros((2, 3)))
-    ratio_stats(z3, z3 + 1.0, np.zeros((3, 2)))
-    ratio_stats(z3, sig[:, 0:3], np.zeros((3, 2)))
+    dropped): out[j] = (sum of r², count) (sqrt(nanmean((e/s)^2)) with inf kept)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.ascontiguousarray((np.asarray(e, dtype=float) / np.asarray(s, dtype=float)).T)
+    keep = ~np.isnan(r)
+    r = np.where(keep, r, 0.0)
+    out[:, 0] = (r * r).sum(axis=1)
+    out[:, 1] = keep.sum(axis=1)

@@ -669,10 +669,9 @@ def _warm_kernels(names):
             from .estimators.ekf import warm
 
             warm()
-        from ._metrics_kernel import warm as warm_errors, warm_summary
+        from ._metrics_kernel import warm as warm_errors
 
         warm_errors()
-        warm_summary()
     except Exception:  # noqa: BLE001 - the real call later reports it where it matters
         return
 

@@ -86,7 +86,7 @@ def test_propagate_is_phi_p_phi_t_plus_q(n, trap):
     kn.accumulate_phi(Phi_acc, F, 2 * dt, np.zeros((n, n)), fptr, fcol)
     np.testing.assert_allclose(Phi_acc, (np.eye(n) + 2 * dt * F) @ Phi, rtol=1e-13, atol=1e-15)
     P = P0.copy()
-    kn.propagate_dense(P, Phi_acc, Sg, trap, np.zeros((n, n)))
+    kn.propagate_dense(P, Phi_acc, Sg, trap, kn.cov_work(n))
     ref = Phi_acc @ (P0 + Sg / 2) @ Phi_acc.T + Sg / 2 if trap else Phi_acc @ P0 @ Phi_acc.T + Sg
     np.testing.assert_allclose(P, ref, rtol=1e-12, atol=1e-14 * np.abs(ref).max())
     x = rng.normal(size=n)
@@ -112,9 +112,10 @@ def _update_args(n, P, dx, rng):
         r_default=np.array([1.0, 1.0, 4.0, 0.01, 0.01, 0.04]), gate=gate, lever=np.zeros(3),
         inn_nu=np.full((m, 6), np.nan), inn_s=np.full((m, 6), np.nan), inn_nis=np.full(m, np.nan),
         inn_dof=np.zeros(m, dtype=np.int64), inn_ok=np.zeros(m, dtype=bool), p_upd=np.zeros((m, n, n)),
-        p_upd_t=np.zeros(m), H=np.zeros((6, n)), W=np.zeros((n, 6)), L=np.zeros((6, 6)), M=np.zeros((n, n)),
-        N=np.zeros((n, n)), store=False, r_pm=np.zeros((1, n, n)), r_dx=np.zeros((1, n)), g_t=np.array([1.0]),
-        inn_re=np.zeros(m, dtype=np.int64))
+        p_upd_t=np.zeros(m), store=False, r_pm=np.zeros((1, n, n)), r_dx=np.zeros((1, n)), g_t=np.array([1.0]),
+        inn_re=np.zeros(m, dtype=np.int64), H=np.zeros((6, n)), Hc=np.zeros((6, n)), W=np.zeros((n, 6)),
+        K=np.zeros((n, 6)), M=np.zeros((n, n)), N=np.zeros((n, n)), X=np.zeros((n, n)), m6=np.zeros((4, 6, 6)), v6=np.zeros((4, 6)),
+        idx=np.zeros(6, dtype=np.int64))
 
 
 @pytest.mark.parametrize("n", [16, 21])

@@ -23,7 +23,7 @@ from insgps_cli import _metrics_kernel, cli, pipeline
 from insgps_cli.estimators import _ekf_kernel
 
 entries = {"run_chunk": _ekf_kernel.run_chunk,
-           **{n: getattr(_metrics_kernel, n) for n in ("error_rows", "abs_stats", "norm_stats", "ratio_stats")}}
+           "error_rows": _metrics_kernel.error_rows}
 sigs = lambda: {n: [str(s) for s in e.dispatcher().signatures] for n, e in entries.items()}
 log = sys.argv[1]
 r = CliRunner()

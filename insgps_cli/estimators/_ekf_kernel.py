@@ -91,6 +91,23 @@ def add_scaled(P, Sg, a):
 
 
 @kernel
+def matmul(C, A, B, n1, n2, n3, tb):
+    """C[:n1, :n3] = A[:n1, :n2] B[:n2, :n3], or A B^T with B[:n3, :n2] when tb; each entry summed over
+    the inner index from 0 up. One compiled copy serves every dense product of the filter (each loop
+    nest written out costs ~0.2 s of the first run's compile)."""
+    for i in range(n1):
+        for c in range(n3):
+            acc = 0.0
+            if tb:
+                for k in range(n2):
+                    acc += A[i, k] * B[c, k]
+            else:
+                for k in range(n2):
+                    acc += A[i, k] * B[k, c]
+            C[i, c] = acc
+
+
+@kernel
 def propagate(P, F, dt, Sg, trap, fptr, fcol, work):
     """P <- Phi P Phi^T + Q_d with Phi = I + F dt and Sg = G Qc G^T dt: first order (Q_d = Sg) or
     trapezoidal (Phi (P + Sg/2) Phi^T + Sg/2), as A + dt (F A + (F A)^T) + dt^2 F A F^T over the
@@ -143,24 +160,20 @@ def cov_work(n):
 
 
 @kernel
-def propagate_dense(P, Phi, Sg, trap, M):
-    """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition); n = P.shape[0]."""
+def propagate_dense(P, Phi, Sg, trap, work):
+    """P <- Phi (P [+ Sg/2]) Phi^T + Sg [/2] with a dense Phi (the accumulated transition); n = P.shape[0],
+    work (>= 2, n, n) as for :func:`propagate`."""
     n = P.shape[0]
+    M = work[0]
+    X = work[1]
     if trap:
         add_scaled(P, Sg, 0.5)
-    for i in range(n):
-        for c in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += Phi[i, j] * P[j, c]
-            M[i, c] = acc
     b = 0.5 if trap else 1.0
+    matmul(M, Phi, P, n, n, n, False)
+    matmul(X, M, Phi, n, n, n, True)
     for i in range(n):
         for k in range(i, n):
-            acc = 0.0
-            for j in range(n):
-                acc += M[i, j] * Phi[k, j]
-            v = acc + b * Sg[i, k]
+            v = X[i, k] + b * Sg[i, k]
             P[i, k] = v
             P[k, i] = v
 
@@ -253,7 +266,7 @@ def _feedback(s, ba, bg, dx):
     h_new = h + dx[2]
     dq = rotvec_to_quat_s(dx[6], dx[7], dx[8])
     q = quat_mul_s(dq[0], dq[1], dq[2], dq[3], s[6], s[7], s[8], s[9])
-    nq = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     s[0], s[1], s[2] = lat_new, lon_new, h_new
     s[3], s[4], s[5] = s[3] - dx[3], s[4] - dx[4], s[5] - dx[5]
     s[6], s[7], s[8], s[9] = q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq
@@ -342,21 +355,15 @@ def _reanchor_kind(j, tk, g_t, inn_nu, inn_s, inn_ok, inn_nis, P, gate):
 
 
 @kernel
-def _innovation_cov(P, H, idx, m, R, W, S, L):
-    """W = P H^T (n x m), S = H W + R (symmetrised), L = chol(S); False when S is not positive definite."""
+def _innovation_cov(P, Hc, m, Rc, W, S, L):
+    """W = P Hc^T (n x m), S = Hc W + Rc (symmetrised), L = chol(S); False when S is not positive definite.
+    Hc (6, n), Rc (6, 6): the m rows / entries of the components present."""
     n = P.shape[0]
-    for i in range(n):
-        for a in range(m):
-            acc = 0.0
-            for q in range(n):
-                acc += P[i, q] * H[idx[a], q]
-            W[i, a] = acc
+    matmul(W, P, Hc, n, n, m, True)
+    matmul(S, Hc, W, m, n, m, False)
     for a in range(m):
         for b in range(m):
-            acc = 0.0
-            for q in range(n):
-                acc += H[idx[a], q] * W[q, b]
-            S[a, b] = acc + R[idx[a], idx[b]]
+            S[a, b] += Rc[a, b]
     for a in range(m):
         for b in range(a + 1, m):
             v = 0.5 * (S[a, b] + S[b, a])
@@ -366,42 +373,87 @@ def _innovation_cov(P, H, idx, m, R, W, S, L):
 
 
 @kernel
+def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
+    """The update with the gain K = W S^-1 (L = chol S, row by row: S k_i = w_i): dx += K nu and the
+    Joseph form P = (I - K Hc) P (I - K Hc)^T + K Rc K^T, symmetrised. W is overwritten (K Rc); K (n, 6),
+    N, M, X (n, n), row (6,) work."""
+    n = P.shape[0]
+    for i in range(n):
+        for a in range(m):
+            row[a] = W[i, a]
+        _chol_solve(L, m, row)
+        for a in range(m):
+            K[i, a] = row[a]
+    for i in range(n):
+        acc = 0.0
+        for a in range(m):
+            acc += K[i, a] * nu[a]
+        dx[i] = dx[i] + acc
+    # N = I - K H; M = N P; X = M N^T; W = K R; N = W K^T; P = X + N
+    matmul(N, K, Hc, n, m, n, False)
+    for i in range(n):
+        for q in range(n):
+            N[i, q] = (1.0 if i == q else 0.0) - N[i, q]
+    matmul(M, N, P, n, n, n, False)
+    matmul(X, M, N, n, n, n, True)
+    matmul(W, K, Rc, n, m, m, False)
+    matmul(N, W, K, n, m, n, True)
+    for i in range(n):
+        for q in range(n):
+            P[i, q] = X[i, q] + N[i, q]
+    for i in range(n):
+        for q in range(i + 1, n):
+            v = 0.5 * (P[i, q] + P[q, i])
+            P[i, q] = v
+            P[q, i] = v
+
+
+@kernel
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
-                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re):
+                inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, store, r_pm, r_dx, g_t, inn_re,
+                H, Hc, W, K, M, N, X, m6, v6, idx):
     """One fix: the innovation and H of error_model.gps_model, the gate and the update, for an n-state
-    filter (n = P.shape[0]; H's columns 15.. stay as the caller set them, zero: the fix does not see the
-    extra states directly). Work arrays: H (6,n), W (n,6), L (6,6), M, N (n,n). Returns False when S is
-    not positive definite (fix skipped).
+    filter (n = P.shape[0]; H's columns past what gps_model writes stay zero). Work arrays: H, Hc (6, n),
+    W, K (n, 6), M, N, X (n, n), m6 (4, 6, 6) (R, the present components' R, S, chol S), v6 (4, 6)
+    (z, nu, y, row), idx (6,) int64. Returns False when S is not positive definite (fix skipped).
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
     (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P."""
     n = P.shape[0]
-    z = np.empty(6)
+    R = m6[0]
+    Rc = m6[1]
+    S = m6[2]
+    L = m6[3]
+    z = v6[0]
+    nu = v6[1]
+    y = v6[2]
     gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, H.shape[1])
-    # R (6x6) and the components present
-    R = np.zeros((6, 6))
+    # R (6x6) and the components present (their rows of H and entries of R compressed to the first m)
     for r in range(6):
+        for c in range(6):
+            R[r, c] = 0.0
         R[r, r] = r_default[r]
     if use_pcov:
         _put_cov(R, 0, g_pcov)
     if use_vcov:
         _put_cov(R, 3, g_vcov)
-    idx = np.empty(6, dtype=np.int64)
     m = 0
     for r in range(6):
         if math.isfinite(z[r]):
             idx[m] = r
             m += 1
-    # nu = z - H dx; W = P H^T (n x m); S = H W + R
-    nu = np.empty(6)
+    for a in range(m):
+        for q in range(n):
+            Hc[a, q] = H[idx[a], q]
+        for b in range(m):
+            Rc[a, b] = R[idx[a], idx[b]]
+    # nu = z - H dx
     for a in range(m):
         acc = 0.0
         for q in range(n):
-            acc += H[idx[a], q] * dx[q]
+            acc += Hc[a, q] * dx[q]
         nu[a] = z[idx[a]] - acc
-    S = np.empty((6, 6))
-    y = np.empty(6)
-    if not _innovation_cov(P, H, idx, m, R, W, S, L):
+    if not _innovation_cov(P, Hc, m, Rc, W, S, L):
         return False
     nis = _nis(nu, L, m, y)
     nis_first = nis                  # the recorded NIS: the innovation against P before any re-anchoring
@@ -435,7 +487,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                         fa = sq if a < hi else 1.0
                         fb = sq if b < hi else 1.0
                         P[a, b] *= fa * fb
-                if not _innovation_cov(P, H, idx, m, R, W, S, L):
+                if not _innovation_cov(P, Hc, m, Rc, W, S, L):
                     return False
                 nis = _nis(nu, L, m, y)
                 if nis > 0.9 * prev_nis:     # what is left is not in the scaled states
@@ -448,65 +500,14 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     if nis <= gate[m] or forced:
         inn_ok[j] = True
         if store:
-            for a in range(n):
-                for b in range(n):
-                    r_pm[j, a, b] = P[a, b]
-        # K = W S^-1 (n x m), row by row: solve S k_i = w_i
-        K = np.empty((n, 6))
-        row = np.empty(6)
-        for i in range(n):
-            for a in range(m):
-                row[a] = W[i, a]
-            _chol_solve(L, m, row)
-            for a in range(m):
-                K[i, a] = row[a]
-        for i in range(n):
-            acc = 0.0
-            for a in range(m):
-                acc += K[i, a] * nu[a]
-            dx[i] = dx[i] + acc
+            copy_into(r_pm[j], P)
+        _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, v6[3])
         if store:
             for i in range(n):
                 r_dx[j, i] = dx[i]
-        # I - K H into N; M = (I - K H) P; P = M (I - K H)^T + K R K^T
-        for i in range(n):
-            for q in range(n):
-                acc = 0.0
-                for a in range(m):
-                    acc += K[i, a] * H[idx[a], q]
-                N[i, q] = (1.0 if i == q else 0.0) - acc
-        for i in range(n):
-            for q in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += N[i, p] * P[p, q]
-                M[i, q] = acc
-        KR = np.empty((n, 6))
-        for i in range(n):
-            for b in range(m):
-                acc = 0.0
-                for a in range(m):
-                    acc += K[i, a] * R[idx[a], idx[b]]
-                KR[i, b] = acc
-        for i in range(n):
-            for q in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += M[i, p] * N[q, p]
-                acc2 = 0.0
-                for b in range(m):
-                    acc2 += KR[i, b] * K[q, b]
-                P[i, q] = acc + acc2
-        for i in range(n):
-            for q in range(i + 1, n):
-                v = 0.5 * (P[i, q] + P[q, i])
-                P[i, q] = v
-                P[q, i] = v
         if feedback:
             _feedback(s, ba, bg, dx)
-    for a in range(n):
-        for b in range(n):
-            p_upd[j, a, b] = P[a, b]
+    copy_into(p_upd[j], P)
     p_upd_t[j] = tk
     return True
 
@@ -559,13 +560,19 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     feedback = mode == MODE_CLOSED
     openl = mode == MODE_OPEN
     coarse = cov_step > 0.0
+    # work arrays (every one a float64 2-D/3-D array or a row of one: one np.zeros signature each)
     H = np.zeros((6, n))
+    Hc = np.zeros((6, n))
     W = np.zeros((n, 6))
-    L = np.zeros((6, 6))
+    K = np.zeros((n, 6))
     N = np.zeros((n, n))
-    tmp = np.zeros(n)
+    m6 = np.zeros((4, 6, 6))
+    v6 = np.zeros((4, 6))
+    vn_ = np.zeros((2, n + 10))
+    tmp = vn_[0]
+    sp = vn_[1]
+    idx = np.zeros(6, dtype=np.int64)
     work = np.zeros((4, n, n))
-    sp = np.empty(10)
     j = ist[I_J]
     for k in range(k_beg, k_end):
         dt = t[k] - t[k - 1]
@@ -635,7 +642,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                     if openl:
                         phi_vec(dx, F1, xst[X_DT1], fptr, fcol, tmp)
                 else:
-                    propagate_dense(P, Phi, S_acc, trap, M)
+                    propagate_dense(P, Phi, S_acc, trap, work)
                     if openl:
                         for a in range(n):
                             acc = 0.0
@@ -653,7 +660,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
-                        H, W, L, M, N, store, r_pm, r_dx, g_t, inn_re)
+                        store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx)
             j += 1
         _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
                        o_dx, True)

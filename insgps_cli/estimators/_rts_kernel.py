@@ -219,26 +219,16 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
     n = len(t)
     ns = ck_p.shape[1]
     nsig = s_sig.shape[1]
-    lam = np.zeros(ns)
-    Lam = np.zeros((ns, ns))
-    F = np.zeros((ns, ns))
-    Sg = np.zeros((ns, ns))
-    A = np.zeros((ns, ns))
-    M = np.zeros((ns, ns))
-    N = np.zeros((ns, ns))
+    # work arrays: rows of 2-D / 3-D float64 arrays (one np.zeros signature each)
+    vec = np.zeros((7, ns))
+    lam, d, v, e, e2, tmp = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5]
+    b3 = np.zeros((2, 3))
+    b3a, b3g = b3[0], b3[1]
+    mats = np.zeros((11, ns, ns))
+    Lam, F, Sg, A, M, N, Ps, X, Lc, Sc = mats[0], mats[1], mats[2], mats[3], mats[4], mats[5], mats[6], mats[7], \
+        mats[8], mats[9]
+    st = np.zeros((1, 10 + ns - 15))[0]     # the extra states' nominal: not kept (their reset is not output)
     work = np.zeros((4, ns, ns))
-    Ps = np.zeros((ns, ns))
-    X = np.zeros((ns, ns))
-    Lc = np.zeros((ns, ns))
-    Sc = np.zeros((ns, ns))
-    d = np.zeros(ns)
-    v = np.zeros(ns)
-    e = np.zeros(ns)
-    e2 = np.zeros(ns)
-    tmp = np.zeros(ns)
-    st = np.zeros(10 + ns - 15)     # the extra states' nominal: not kept (their reset is not output)
-    b3a = np.empty(3)
-    b3g = np.empty(3)
     for i in range(nsig):
         ratio_max[i] = 0.0
     ie = len(ev_k) - 1           # last event not yet passed (backward)
