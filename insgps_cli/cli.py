@@ -585,7 +585,9 @@ def _print_summary(summaries):
             click.echo(f"   aiding {src}: {a['accepted']} updates used{re}, {a['rejected']} rejected by the χ² gate, of "
                        f"{a['updates']}; mean NIS {'-' if mn is None else f'{mn:.2f}'} (dof {a['dof']})"
                        + (f"; scale factor {100 * a['scale_factor']:+.3f} % (σ {100 * a['scale_factor_sigma']:.3f} %)"
-                          if "scale_factor" in a else ""))
+                          if "scale_factor" in a else "")
+                       + (f", truth {100 * a['scale_factor_truth']:+.3f} % ({a['scale_factor_error_sigmas']:+.1f} σ)"
+                          if "scale_factor_error_sigmas" in a else ""))
         nees = s.get("nees")
         if nees:
             ne = nees.get("effective_samples")

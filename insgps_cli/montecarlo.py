@@ -134,25 +134,42 @@ def _first_bad_time(t, *arrays):
     return float(t[np.argmax(bad)]) if bad.any() else None
 
 
-def _nees_blocks(es, res):
-    """NEES per block at the update epochs, P after the update/reset (SPEC §8): {block: (M,)}, t (M,)."""
+def _nees_blocks(es, res, log=None):
+    """NEES per block at the update epochs, P after the update/reset (SPEC §8): {block: (M,)}, t (M,),
+    {block: dof}. With ``log``, an aiding state whose truth the generated log carries (the odometer
+    scale factor, ``log.meta["odometer_scale"]``, estimated in ``res.extra``) joins the total and has a
+    block of its own."""
     if res.p_update is None or not len(res.p_update) or es.bias_accel is None or es.bias_gyro is None:
-        return None, None
+        return None, None, None
     idx = np.searchsorted(es.t, res.p_update_t - 1e-9)
     ok = idx < len(es.t)
     idx, pt, P = idx[ok], res.p_update_t[ok], res.p_update[ok]
     ok2 = np.abs(es.t[idx] - pt) < 1e-6
     idx, P = idx[ok2], P[ok2]
     e = np.concatenate([es.pos[idx], es.vel[idx], es.phi[idx], -es.bias_accel[idx], -es.bias_gyro[idx]], axis=1)
+    cols = list(range(15))
+    blocks = {name: list(range(a, b)) for name, (a, b) in NEES_BLOCKS.items()}
+    states = ((res.meta or {}).get("aiding") or {}).get("states") or {}
+    for name, col in states.items():
+        truth = None if log is None else (log.meta or {}).get(name)
+        est = (res.extra or {}).get(name)
+        if truth is None or est is None or col >= P.shape[1]:
+            continue
+        ke = np.searchsorted(res.t, es.t[idx] - 1e-9)
+        e = np.concatenate([e, (float(truth) - est[ke])[:, None]], axis=1)     # truth - estimate (s = s_hat + ds)
+        blocks[name] = [len(cols)]
+        cols.append(int(col))
+        blocks["total"] = list(range(len(cols)))
+    P = P[:, cols][:, :, cols]
     out = {}
-    for name, (a, b) in NEES_BLOCKS.items():
-        eb = e[:, a:b]
+    for name, bc in blocks.items():
+        eb = e[:, bc]
         with np.errstate(all="ignore"):
             try:
-                out[name] = np.einsum("ni,ni->n", eb, np.linalg.solve(P[:, a:b, a:b], eb[..., None])[..., 0])
+                out[name] = np.einsum("ni,ni->n", eb, np.linalg.solve(P[:, bc][:, :, bc], eb[..., None])[..., 0])
             except np.linalg.LinAlgError:
                 out[name] = np.full(len(eb), np.nan)
-    return es.t[idx].copy(), out
+    return es.t[idx].copy(), out, {name: len(bc) for name, bc in blocks.items()}
 
 
 def _on_grid(t_grid, t, arr):
@@ -199,7 +216,7 @@ def _run_estimator(spec, name, log, cfg, init, t_grid):
     nan3 = np.full((n, 3), np.nan)
     sig = np.concatenate([x if x is not None else nan3 for x in (es.sigma_pos, es.sigma_vel, es.sigma_att,
                                                                  es.sigma_bias_accel, es.sigma_bias_gyro)], axis=1)
-    nees_t, nees = _nees_blocks(es, res)
+    nees_t, nees, nees_dof = _nees_blocks(es, res, log)
     if nees is not None and not np.all(np.isfinite(nees["total"])):
         k = int(np.argmax(~np.isfinite(nees["total"])))
         return {"ok": False, "reason": f"NaN/inf NEES from t = {nees_t[k]:.3f} s (covariance not positive definite)"}
@@ -213,6 +230,7 @@ def _run_estimator(spec, name, log, cfg, init, t_grid):
     if nees is not None:
         out["nees_t"] = nees_t
         out["nees"] = nees
+        out["nees_dof"] = nees_dof
     inn = res.innovations
     if inn is not None and len(inn.t):
         considered = np.isfinite(inn.nis)
@@ -558,9 +576,10 @@ def aggregate(spec: CampaignSpec, results: list[dict], keep_runs: int = 5) -> tu
         nees_stats = {}
         if all("nees" in e for e in items):
             ser["nees"] = {}
-            for b, (a, c) in NEES_BLOCKS.items():
+            dof = items[0].get("nees_dof") or {b: c - a for b, (a, c) in NEES_BLOCKS.items()}
+            for b in [b for b in dof if all(b in e["nees"] for e in items)]:
                 t, v = _stack_on_times(items, "nees_t", lambda e, b=b: e["nees"][b])
-                st, keep, arr = _consistency(v, c - a)
+                st, keep, arr = _consistency(v, dof[b])
                 if st is not None:
                     nees_stats[b] = st
                     ser["nees"][b] = (t[keep], *arr)
@@ -633,7 +652,7 @@ def aggregate(spec: CampaignSpec, results: list[dict], keep_runs: int = 5) -> tu
             s["outages"] = kfgins_table2([w for e in items for w in e["outages"]])
         from .metrics import time_mean_band
 
-        per_run_band = {run: time_mean_band(e["nees"]["total"], 15) for run, _, e in ok
+        per_run_band = {run: time_mean_band(e["nees"]["total"], (e.get("nees_dof") or {}).get("total", 15)) for run, _, e in ok
                         if "nees" in e and len(e["nees"]["total"])}
         inside = [bool(b[0] <= float(np.mean(e["nees"]["total"])) <= b[1]) for run, _, e in ok
                   if (b := per_run_band.get(run)) is not None]

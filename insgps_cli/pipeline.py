@@ -509,7 +509,9 @@ class _Stage:
             self.progress(self.n_total, self.n_total)
         s = self.acc.summary(meta, inn)
         if (meta.get("aiding") or {}).get("summary"):
-            s["aiding"] = meta["aiding"]["summary"]
+            from .aiding.runner import against_truth
+
+            s["aiding"] = against_truth(meta["aiding"]["summary"], log.meta)
         s["wall_time_s"] = round(self.wall, 3)
         if meta.get("imu_gaps"):
             s["imu_gaps"] = meta["imu_gaps"]       # where the run was split and restarted (estimators/gaps.py)

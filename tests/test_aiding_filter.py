@@ -44,10 +44,15 @@ def test_nhc_odometer_shrinks_the_outage_drift(car):
     # 10 Hz over 600 s while the car moves (above nhc_min_speed): parked 30 s, stops of 10 s per 120 s block
     assert s["nhc"]["updates"] == s["nhc"]["accepted"] > 4500
     assert s["odometer"]["updates"] > 5900
-    # the odometer's innovations against its S (1 dof), and its scale factor found
-    assert 0.5 < s["odometer"]["mean_nis"] < 1.2       # below 1: R carries the shared scale error conservatively
+    # the odometer's innovations against its S (1 dof), and its scale factor found; this IMU has scale-factor
+    # and misalignment errors the 15 IMU states do not model: the forward accelerometer's scale error makes
+    # the INS speed look scaled and the odometer scale state takes it (measured -2.322 % against -2.230 %,
+    # 7 sigma; test_odometer_scale_state_against_truth is the consistency check, on an IMU without them)
+    assert 0.8 < s["odometer"]["mean_nis"] < 1.2
     true_scale = car[0].meta["odometer_scale"]
-    assert abs(s["odometer"]["scale_factor"] - true_scale) < 3 * s["odometer"]["scale_factor_sigma"] + 2e-4
+    assert abs(s["odometer"]["scale_factor"] - true_scale) < 1.5e-3
+    i = res.meta["aiding"]["states"]["odometer_scale"]
+    assert i == 15 and res.sigma.shape[1] == 16 and res.p_update.shape[1:] == (16, 16)
     rec = res.meta["aiding"]["records"]["odometer"]
     assert rec["nu"].shape == (s["odometer"]["updates"], 1) and np.all(rec["s"] > 0)
 
@@ -282,4 +287,35 @@ def test_nees_covariance_at_a_fix_epoch_is_after_its_aiding_updates(car):
     assert np.all(res.t[k] == res.p_update_t)
     aided = np.isin(k, _all_aiding_epochs(res, accepted_only=True))
     assert aided.sum() > 200
-    np.testing.assert_allclose(np.sqrt(np.diagonal(res.p_update, axis1=1, axis2=2))[:, :15], res.sigma[k], rtol=1e-12)
+    np.testing.assert_allclose(np.sqrt(np.diagonal(res.p_update, axis1=1, axis2=2)), res.sigma[k], rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_odometer_scale_state_against_truth(seed):
+    """The odometer scale factor as an error state (index 15), against the generator's drawn one, on a car
+    whose IMU errors are those the 15 IMU states model (no scale factor / misalignment): the estimate
+    within 3 sigma at the end and over the run (its error normalised by its sigma, RMS over the epochs
+    after the first minute, near 1; measured 0.5-1.5 over seeds 1-6), sigma well below the drawn 1 %."""
+    log = build_generation("car", preset="consumer", no_scale_misalignment=True).generate(seed)
+    win = outage_windows(90.0, 60.0, 120.0, float(log.imu.t[-1]))
+    cut, _ = remove_gps(log, win)
+    doc, _ = C.resolve(None, {}, None, physical_tuning(log.meta, log.imu))
+    res, _ = _run((log, cut, win, doc), "nhc,odometer")
+    truth = log.meta["odometer_scale"]
+    est = res.extra["odometer_scale"]
+    sig = res.sigma[:, res.meta["aiding"]["states"]["odometer_scale"]]
+    assert abs(est[-1] - truth) < 3 * sig[-1] and sig[-1] < 5e-4
+    late = res.t > 60.0
+    assert np.sqrt(np.mean(((est[late] - truth) / sig[late]) ** 2)) < 2.0
+    s = res.meta["aiding"]["summary"]["odometer"]
+    assert s["scale_factor"] == est[-1] and abs(s["scale_factor_sigma"] - sig[-1]) < 1e-12
+
+
+def test_odometer_scale_random_walk(car):
+    """[aiding] odometer_scale_rw: the scale factor's variance grows by rw^2 dt between its updates (added
+    before each odometer update): its sigma after the outages' first update is larger than without it,
+    and the final sigma no smaller."""
+    a, _ = _run(car, "nhc,odometer")
+    b, _ = _run(car, "nhc,odometer", odometer_scale_rw=0.1)      # %/sqrt(h)
+    i = a.meta["aiding"]["states"]["odometer_scale"]
+    assert b.sigma[-1, i] > 1.5 * a.sigma[-1, i], (a.sigma[-1, i], b.sigma[-1, i])

@@ -96,10 +96,7 @@ def test_odometer_jacobian_with_scale_state(seed):
     z, H, R, u = odometer.measurement(_nav(e, np.zeros(16)), y, c_bv, lever, 0.05, scale=s_hat, scale_index=15)
     Hfd = _fd(fun, e, EPS)
     _compare(H, Hfd, np.abs(Hfd).max())
-    # without the scale state: its variance enters R as (u sigma_s)^2
-    e15 = dict(e, n=15)
-    z2, H2, R2, u2 = odometer.measurement(_nav(e15, np.zeros(15)), y, c_bv, lever, 0.05, scale=s_hat, scale_var=1e-4)
-    assert np.allclose(H2, H[:, :15]) and np.isclose(R2[0, 0], 0.05 ** 2 + u2 ** 2 * 1e-4)
+    assert np.isclose(H[0, 15], -u) and abs(u) > 0.1 and np.isclose(R[0, 0], 0.05 ** 2)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -145,14 +142,3 @@ def test_kalman_update_matches_the_information_form_and_gates(jit):
     P, dx = P0.copy(), np.zeros(n)
     nu, s, nis, ok = kalman_update(P, dx, 1e3 * z, H, R, gate_threshold(0.9999, 2), jit=jit)
     assert not ok and np.array_equal(P, P0) and not dx.any()
-
-
-def test_scale_factor_filter_converges():
-    rng = np.random.default_rng(5)
-    sf = odometer.ScaleFactor(0.0, 0.02, 0.0)
-    s_true = 0.012
-    for k in range(2000):
-        u = 5 + 10 * rng.random()
-        sf.predict(0.1 * k)
-        sf.update((1 + s_true) * u + rng.normal(0, 0.05), u + rng.normal(0, 0.02), 0.02 ** 2, 0.05)
-    assert abs(sf.s - s_true) < 4 * sf.sigma and sf.sigma < 1e-3

@@ -14,12 +14,21 @@ at the IMU epochs (``still``).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from .. import earth, rotation
 from .base import NavPoint
 from .update import gate_threshold, kalman_update
+
+
+class State(NamedTuple):
+    """An aiding error state appended after the IMU ones."""
+
+    name: str
+    init: float         # initial estimate
+    sigma: float        # initial 1-sigma
 
 #: consecutive gate-refused ZUPTs of one standstill after which the velocity covariance gives way
 ZUPT_REANCHOR_AFTER = 5
@@ -47,8 +56,13 @@ class _Records:
 class Schedule:
     """Aiding for one run: ``t`` = the filter's IMU epochs (the log's from index ``k0``)."""
 
-    def __init__(self, log, acfg, t, k0, feedback, reset, gps_sigma_vel=(0.1, 0.1, 0.1), smoother=False):
+    def __init__(self, log, acfg, t, k0, feedback, reset, n_imu=15, smoother=False):
         from . import nhc, odometer, stillness, zupt
+
+        #: the error states of the aiding sources, appended after the n_imu IMU error states in this
+        #: order (the odometer scale factor: index n_imu); no dynamics (F rows empty), their random walk
+        #: added to P before each update that uses them (nothing depends on them in between)
+        self.n_imu, self.states = int(n_imu), []
 
         self.cfg, self.t, self.feedback, self.reset = acfg, t, feedback, reset
         # the RTS smoother's forward pass (closed loop): each epoch's accepted updates kept as one event
@@ -90,7 +104,6 @@ class Schedule:
             due["nhc"] = grid
             self.rec["nhc"] = _Records("nhc", nhc.COMPONENTS)
         self.odo_at = {}
-        self._scale_j, self._scale_uses = -2, 0
         if "odometer" in src:
             odo = log.odometer
             if odo is not None and len(odo.t):
@@ -106,43 +119,16 @@ class Schedule:
                     grid[kk] = True
                 due["odometer"] = grid
             self.rec["odometer"] = _Records("odometer", odometer.COMPONENTS)
-            gps = log.gps
-            if gps is not None and gps.vel is not None and len(gps.t):
-                vel = np.asarray(gps.vel, dtype=float)
-                sig2 = np.asarray(gps_sigma_vel, dtype=float) ** 2
-                if gps.vel_cov is not None:
-                    d = np.diagonal(gps.vel_cov, axis1=1, axis2=2)
-                    d = np.where(np.isfinite(d), d, sig2)
-                else:
-                    d = np.broadcast_to(sig2, vel.shape)
-                sp2 = np.maximum(np.sum(np.where(np.isfinite(vel), vel, 0.0) ** 2, axis=1), 1e-12)
-                var = np.sum(np.where(np.isfinite(vel), vel, 0.0) ** 2 * d, axis=1) / sp2   # along the velocity
-                self.scale_t, self.scale_s, self.scale_sig = odometer.scale_history(
-                    odo.t, odo.speed, gps.t, vel, var, acfg.odometer_scale_init, acfg.odometer_scale_sigma,
-                    acfg.odometer_scale_rw ** 2, acfg.odometer_sigma)
-            else:
-                self.scale_t = self.scale_s = self.scale_sig = np.empty(0)
             self.scale_hist = []
+            self.scale_index = n_imu
+            self.states.append(State("odometer_scale", float(acfg.odometer_scale_init), float(acfg.odometer_scale_sigma)))
+            self._scale_t = float(t[0]) if n else 0.0
         self.due = due
         anyd = np.zeros(n, dtype=bool)
         for d in due.values():
             anyd |= d
         self.epochs = np.flatnonzero(anyd)
         self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}
-
-    def _scale_at(self, tk):
-        """(s, variance, uses) of the odometer scale factor from the GNSS up to tk (the random walk
-        grown since the last learning epoch); ``uses`` = the odometer updates that have used this
-        same estimate so far, this one included (see :meth:`apply`)."""
-        acfg = self.cfg
-        j = int(np.searchsorted(self.scale_t, tk + 1e-9, side="right")) - 1
-        if j != self._scale_j:
-            self._scale_j, self._scale_uses = j, 0
-        self._scale_uses += 1
-        if j < 0:
-            return acfg.odometer_scale_init, acfg.odometer_scale_sigma ** 2, self._scale_uses
-        return (float(self.scale_s[j]), float(self.scale_sig[j]) ** 2 + acfg.odometer_scale_rw ** 2 * (tk - self.scale_t[j]),
-                self._scale_uses)
 
     def _nav(self, s, bg, w_ib, n):
         lat, lon, h = float(s[0]), float(s[1]), float(s[2])
@@ -159,6 +145,12 @@ class Schedule:
         nu = h(corrected) - y, entered as z = nu + H dx."""
         acfg, tk, n = self.cfg, float(self.t[k]), P.shape[0]
         ev = self.ev
+        d = self.due.get("odometer")
+        if d is not None and d[k]:
+            # the scale factor's random walk since its last update (before the event's prior is taken)
+            i = self.scale_index
+            P[i, i] += acfg.odometer_scale_rw ** 2 * max(tk - self._scale_t, 0.0)
+            self._scale_t = tk
         if ev is not None:
             p_prior, dx_sum, n_acc = P.copy(), np.zeros(n), 0
         for name in ("zupt", "zaru", "nhc", "odometer"):
@@ -168,7 +160,7 @@ class Schedule:
             if self.feedback or not np.any(dx):
                 nav = self._nav(s, bg, w_ib, n)
             else:
-                sc, bac, bgc, dxc = s.copy(), ba.copy(), bg.copy(), dx[:15].copy()
+                sc, bac, bgc, dxc = s.copy(), ba.copy(), bg.copy(), dx.copy()
                 self.reset(sc, bac, bgc, dxc)
                 nav = self._nav(sc, bgc, np.asarray(w_ib) - dx[12:15], n)
             extra = None
@@ -181,14 +173,11 @@ class Schedule:
                     continue
                 z, H, R = self.nhc.measurement(nav, acfg.c_bv, acfg.nhc_lever_arm, acfg.nhc_sigma)
             else:
-                sc, sv, uses = self._scale_at(tk)
-                # the scale error is one constant for every update that uses the same estimate: entered
-                # as white noise, N updates would shrink it N-fold; the k-th of them gets k times its
-                # variance, so that their information on the shared error stays that of one (the
-                # 15-state kernel has no column for s: docs in odometer.py)
+                i = self.scale_index
+                sc = self._scale(s, dx)
                 z, H, R, u = self.odo_mod.measurement(nav, self.odo_at[k], acfg.c_bv, acfg.odometer_lever_arm,
-                                                      acfg.odometer_sigma, scale=sc, scale_var=sv * uses)
-                extra = (sc, math.sqrt(sv))
+                                                      acfg.odometer_sigma, scale=sc, scale_index=i)
+                extra = True
             if not self.feedback:
                 z = z + H @ dx
             nu, sd, nis, ok = kalman_update(P, dx, z, H, R, self.gate[name])
@@ -202,18 +191,23 @@ class Schedule:
                     p_prior[3:9, 3:9] += np.diag(self._zupt_q)
 
             self.rec[name].add(tk, nu, sd, nis, ok)
-            if extra is not None:
-                self.scale_hist.append((tk, extra[0], extra[1]))
             if ok and ev is not None:
                 _compose_reset(dx_sum, dx)
                 n_acc += 1
             if ok and self.feedback:
                 self.reset(s, ba, bg, dx)
+            if extra is not None:           # the scale factor after the update
+                self.scale_hist.append((tk, self._scale(s, dx), math.sqrt(max(P[i, i], 0.0))))
         if ev is not None and n_acc:
             i = ev["n"]
             ev["prior"][i], ev["dx"][i], ev["post"][i] = p_prior, dx_sum, P
             ev["k"][i] = k
             ev["n"] = i + 1
+
+    def _scale(self, s, dx):
+        """The odometer scale factor's estimate: the nominal (closed loop), corrected by dx (open loop)."""
+        i = self.scale_index
+        return float(s[10 + i - 15]) + (0.0 if self.feedback else float(dx[i]))
 
     def keep_events(self, prior, dx, post):
         """For the RTS smoother (closed loop): the accepted aiding updates of each epoch kept as one event,
@@ -300,3 +294,16 @@ def summary(records: dict, still=None, t=None) -> dict:
     if still is not None:
         out["still"] = {"epochs": int(still.sum()), "fraction": float(still.mean()) if len(still) else 0.0}
     return out
+
+
+def against_truth(summary: dict, meta: dict | None) -> dict:
+    """The summary with the odometer scale factor's error against the generator's drawn one
+    (``meta["odometer_scale"]``, a generated log) in sigmas, when both are there."""
+    o = summary.get("odometer")
+    truth = (meta or {}).get("odometer_scale")
+    if o is None or truth is None or o.get("scale_factor") is None:
+        return summary
+    o = dict(o, scale_factor_truth=float(truth))
+    if o.get("scale_factor_sigma"):
+        o["scale_factor_error_sigmas"] = (o["scale_factor"] - float(truth)) / o["scale_factor_sigma"]
+    return {**summary, "odometer": o}

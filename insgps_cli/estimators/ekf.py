@@ -17,6 +17,7 @@ noise S = sum G Qc G^T dt.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -111,6 +112,15 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     th = np.ascontiguousarray(dth_all[k0:], dtype=float)
     vv = np.ascontiguousarray(dv_all[k0:], dtype=float)
 
+    cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
+    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(init.sigma))
+    s_extra = ()
+    if aid is not None and aid.states:
+        # the aiding sources' own error states (the odometer scale factor) after the IMU ones, their
+        # nominal values in s after the navigation state (_ekf_kernel._feedback: s[10 + i] += dx[15 + i])
+        init = dataclasses.replace(init, sigma=np.concatenate([np.asarray(init.sigma, dtype=float),
+                                                               [st.sigma for st in aid.states]]))
+        s_extra = (0.0,) * (aid.n_imu - 15) + tuple(st.init for st in aid.states)
     ns = len(init.sigma)            # error states: 15 core, then extra ones (_ekf_kernel._feedback)
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
@@ -118,7 +128,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
          "dx": np.zeros((n, ns)) if mode == "open" else None,
          "ck_every": 0, "ck_p": np.zeros((1, ns, ns)), "r_pm": np.zeros((1, ns, ns)), "r_dx": np.zeros((1, ns))}
 
-    s0 = init.nav_tuple()
+    s0 = init.nav_tuple() + s_extra
     ba = np.array(init.bias_accel, dtype=float)
     bg = np.array(init.bias_gyro, dtype=float)
     P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
@@ -143,8 +153,6 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         fx["t"] = fx["lat"] = fx["lon"] = fx["h"] = np.empty(0)
         fx["vel"] = np.empty((0, 3))
     m_fix = len(fx["t"])
-    cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
-    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store)
     p_upd = None
     if store is not None:
         if mode != "closed" or not store["ck_every"] > 0:
@@ -185,20 +193,24 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     inn_ok, inn_nis = inn["ok"], inn["nis"]
     fixes_used = int(inn_ok.sum())
     aid_meta = None
+    extra = None
     if aid is not None:
         from ..aiding.runner import summary as aiding_summary
 
         aid_rec = aid.records()
         aid_meta = {"sources": list(cfg.aiding.sources), "records": aid_rec,
                     "still": None if aid.still is None else still_intervals(t, aid.still),
-                    "summary": aiding_summary(aid_rec, aid.still)}
+                    "summary": aiding_summary(aid_rec, aid.still),
+                    "states": {st.name: aid.n_imu + i for i, st in enumerate(aid.states)}}
+        if "ext" in o:
+            extra = {st.name: o["ext"][:, aid.n_imu - 15 + i].copy() for i, st in enumerate(aid.states)}
     innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok,
                               reanchor=inn["re"])
     considered = ~np.isnan(inn_nis)
     return Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
         sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
-        p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered),
+        p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered), extra=extra,
         meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
@@ -227,7 +239,7 @@ def still_intervals(t, still) -> np.ndarray:
     return np.column_stack([t[a], t[b]]) if len(a) else np.empty((0, 2))
 
 
-def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store):
+def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15):
     """The aiding schedule of this run (insgps_cli.aiding.runner), None without aiding sources or
     for the free INS."""
     acfg = getattr(cfg, "aiding", None)
@@ -240,7 +252,7 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store):
     from ..aiding.runner import Schedule
     from . import _ekf_kernel as kn
 
-    return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, gps_sigma_vel=cfg.gps_sigma_vel,
+    return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu,
                     smoother=store is not None)
 
 
@@ -357,13 +369,15 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
     mode_i = {"closed": kn.MODE_CLOSED, "open": kn.MODE_OPEN, "none": kn.MODE_NONE}[mode]
     ns = P.shape[0]
-    s = np.concatenate([np.asarray(s0, dtype=float), np.zeros(ns - kn.N_CORE)])   # extra states' nominal: 0
+    s0 = np.asarray(s0, dtype=float)            # extra states' nominal after the navigation state (0 if not given)
+    s = np.concatenate([s0, np.zeros(10 + ns - kn.N_CORE - len(s0))])
     ba, bg, P = ba.copy(), bg.copy(), c(P, dtype=float).copy()
     dx, prev = np.zeros(ns), np.zeros(6)
     Phi, S_acc, F1, F, Sg, M = (np.zeros((ns, ns)) for _ in range(6))
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
-    fptr, fcol = kn.f_csr(ns)
+    n_aid = len(aid.states) if aid is not None else 0
+    fptr, fcol = kn.f_csr(ns, ns - n_aid)      # the aiding states' rows: no dynamics (aiding.runner)
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
              c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
@@ -375,6 +389,15 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
+    ext = None
+    if n_aid:
+        # the extra states' estimates change only at updates (no dynamics; closed loop: in s at each reset,
+        # open loop: s + dx): a chunk also ends at each fix's epoch, and the history is kept as steps
+        due = np.zeros(n, dtype=bool)
+        due[epochs] = True
+        k_fix = np.searchsorted(t, np.asarray(fx["t"], dtype=float) - 1e-6)
+        epochs = np.union1d(epochs, k_fix[(k_fix >= 1) & (k_fix < n)]).astype(np.int64)
+        ext = {"k": [0], "v": [s[10:].copy()]}
     ei = int(np.searchsorted(epochs, 1))
     last_report = time.monotonic()
     while k < n:
@@ -387,7 +410,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
         # k_last: the epoch where the coarse covariance step (covariance_step > 0) propagates P whatever
         # time it has accumulated: the log's last, or an aiding epoch (P is propagated before an update)
         run_chunk(k, k_end, *fixed, at if at >= 0 else n - 1, 0)
-        if at >= 0:
+        if at >= 0 and (ext is None or due[at]):
             dt = t[at] - t[at - 1]
             if dt > 0:
                 aid.apply(at, s, ba, bg, P, dx, prev[0:3] / dt)
@@ -402,10 +425,17 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
                 every = o["ck_every"]
                 if every > 0 and at % every == 0:     # the smoother's checkpoint: P after the epoch's updates
                     o["ck_p"][at // every] = P
+        if ext is not None and at >= 0:
+            ext["k"].append(at)
+            ext["v"].append(s[10:] + (dx[kn.N_CORE:] if mode_i == kn.MODE_OPEN else 0.0))
         k = k_end
         if progress is not None and k < n and (at < 0 or time.monotonic() - last_report > 0.2):
             progress(k, n)
             last_report = time.monotonic()
+    if ext is not None:
+        # (n, ns - 15): row k = the estimate after epoch k's updates
+        kk, vv_ = np.asarray(ext["k"]), np.asarray(ext["v"])
+        o["ext"] = vv_[np.searchsorted(kk, np.arange(n), side="right") - 1]
 
 
 def _write_epoch(o, k, s, ba, bg, P, dx):
