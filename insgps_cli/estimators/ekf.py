@@ -377,7 +377,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
     n_aid = len(aid.states) if aid is not None else 0
-    fptr, fcol = kn.f_csr(ns, ns - n_aid)      # the aiding states' rows: no dynamics (aiding.runner)
+    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns)   # the aiding states' rows: no dynamics
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
              c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
