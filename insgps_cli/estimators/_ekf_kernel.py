@@ -126,28 +126,49 @@ def propagate(P, F, dt, Sg, trap, fptr, fcol, work):
             A[i, k] = P[i, k] + a * Sg[i, k]
         for k in range(i):
             A[i, k] = A[k, i]
-    # M = F A, row by row over the non-zeros of F (contiguous rows)
+    # M = F A, row by row over the non-zeros of F (contiguous rows), two of them per pass over the row
+    # (half the loads and stores of M; the same sums in the same order)
     for i in range(n):
+        p = fptr[i]
+        e = fptr[i + 1]
         for c in range(n):
             M[i, c] = 0.0
-        for p in range(fptr[i], fptr[i + 1]):
-            j = fcol[p]
-            f = F[i, j]
+        while e - p >= 2:
+            j0 = fcol[p]
+            j1 = fcol[p + 1]
+            f0 = F[i, j0]
+            f1 = F[i, j1]
             for c in range(n):
-                M[i, c] += f * A[j, c]
+                M[i, c] = M[i, c] + f0 * A[j0, c] + f1 * A[j1, c]
+            p += 2
+        if e > p:
+            j0 = fcol[p]
+            f0 = F[i, j0]
+            for c in range(n):
+                M[i, c] += f0 * A[j0, c]
     for c in range(n):
         for i in range(n):
             MT[c, i] = M[i, c]
     # Q[k, :k+1] = (F M^T)[k, :k+1] = (F A F^T)[k, :k+1], then row k of the result
     dt2 = dt * dt
     for k in range(n):
+        p = fptr[k]
+        e = fptr[k + 1]
         for i in range(k + 1):
             Q[k, i] = 0.0
-        for p in range(fptr[k], fptr[k + 1]):
-            j = fcol[p]
-            f = F[k, j]
+        while e - p >= 2:
+            j0 = fcol[p]
+            j1 = fcol[p + 1]
+            f0 = F[k, j0]
+            f1 = F[k, j1]
             for i in range(k + 1):
-                Q[k, i] += MT[j, i] * f
+                Q[k, i] = Q[k, i] + MT[j0, i] * f0 + MT[j1, i] * f1
+            p += 2
+        if e > p:
+            j0 = fcol[p]
+            f0 = F[k, j0]
+            for i in range(k + 1):
+                Q[k, i] += MT[j0, i] * f0
         for i in range(k + 1):
             v = A[k, i] + dt * (MT[k, i] + M[k, i]) + dt2 * Q[k, i] + b * Sg[i, k]
             P[i, k] = v
@@ -196,13 +217,23 @@ def accumulate_phi(Phi, F, dt, M, fptr, fcol):
     """Phi <- (I + F dt) Phi over the non-zeros of F; M (n, n) work."""
     n = Phi.shape[0]
     for i in range(n):
+        p = fptr[i]
+        e = fptr[i + 1]
         for c in range(n):
             M[i, c] = 0.0
-        for p in range(fptr[i], fptr[i + 1]):
-            j = fcol[p]
-            f = F[i, j]
+        while e - p >= 2:          # two non-zeros per pass (as in propagate)
+            j0 = fcol[p]
+            j1 = fcol[p + 1]
+            f0 = F[i, j0]
+            f1 = F[i, j1]
             for c in range(n):
-                M[i, c] += f * Phi[j, c]
+                M[i, c] = M[i, c] + f0 * Phi[j0, c] + f1 * Phi[j1, c]
+            p += 2
+        if e > p:
+            j0 = fcol[p]
+            f0 = F[i, j0]
+            for c in range(n):
+                M[i, c] += f0 * Phi[j0, c]
     for i in range(n):
         for c in range(n):
             Phi[i, c] += dt * M[i, c]
