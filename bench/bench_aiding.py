@@ -61,7 +61,9 @@ def _table(label, args, tmp, variants, base=None):
         for src, a in (r["aiding"] or {}).items():
             if src != "still":
                 print(f"      {src}: {a['accepted']}/{a['updates']} used, mean NIS {a['mean_nis']} (dof {a['dof']})"
-                      + (f", scale {100 * a['scale_factor']:+.3f} %" if "scale_factor" in a else ""))
+                      + (f", scale {100 * a['scale_factor']:+.3f} %" if "scale_factor" in a else "")
+                      + (f" (truth {100 * a['scale_factor_truth']:+.3f} %, {a['scale_factor_error_sigmas']:+.1f} sigma)"
+                         if "scale_factor_error_sigmas" in a else ""))
     if base is not None:
         b = rows[base[0]]["rms3d"]
         for v in base[1:]:
