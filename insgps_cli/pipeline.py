@@ -88,7 +88,19 @@ def load_checked_log(log_path, read_kwargs: dict, warn: Callable[[str], None], a
 
 
 def run_replay(job: ReplayJob, report: Report) -> dict | None:
-    """Run ``job``; returns the summary (what --summary-json writes), None after --print-config."""
+    """Run ``job``; returns the summary (what --summary-json writes), None after --print-config. On any
+    error the recording being written (opened before the first chunk) is removed: no partial file."""
+    state: dict = {}
+    try:
+        return _run_replay(job, report, state)
+    except BaseException:
+        w = state.pop("writer", None)
+        if w is not None:
+            w.abort()
+        raise
+
+
+def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
     from . import config as cfgmod
     from . import estimators as est
     from .errors import UsageError
@@ -145,7 +157,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
     full_log = log
     results, errs, summaries = [], {}, []
     pooled = {n: [] for n in names}
-    state = {"writer": _open_recording(job, full_log, names, passes) if rrd else None}
+    state["writer"] = _open_recording(job, full_log, names, passes) if rrd else None
     report_passes = []             # recording, --report: each pass's estimators, outage windows, held-back fixes
     init = None
     for k in range(passes):
@@ -213,7 +225,7 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         report.line(f"wrote {p}")
     if rrd:
         t1 = time.monotonic()
-        stats = state["writer"].close(log.gps, props=props)
+        stats = state.pop("writer").close(log.gps, props=props)
         timing["recording_s"] += time.monotonic() - t1
         report.line(f"wrote {rrd}  ({recording_size_note(stats.get('bytes', 0), max_plot_rate)}; "
                     f"open it with: rerun {rrd})")
