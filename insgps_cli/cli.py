@@ -563,6 +563,17 @@ def _print_summary(summaries):
                        + ", ".join(f"{x:.1e}" for x in fb["accel_sigma_mps2"]) + "); gyro "
                        + ", ".join(f"{x:+.3f}" for x in fb["gyro_degph"]) + " deg/h (σ "
                        + ", ".join(f"{x:.3f}" for x in fb["gyro_sigma_degph"]) + ")")
+        ie = s.get("imu_errors")
+        if ie:
+            groups = {}
+            for key, v in ie.items():
+                groups.setdefault(key.rsplit("/", 1)[0], []).append((key.rsplit("/", 1)[1], v))
+            for grp, items in groups.items():
+                unit = items[0][1]["unit"]
+                p = 1 if unit == "ppm" else 3
+                click.echo(f"   {grp.replace('/', ' ').replace('_', '-')} [{unit}]: " + ", ".join(
+                    f"{ax} {v['estimate']:+.{p}f}" + (f" ± {v['sigma']:.{p}f}" if v["sigma"] is not None else "")
+                    + (f" (error {v['error']:+.{p}f})" if v["error"] is not None else "") for ax, v in items))
         g = s.get("gps")
         if g:
             re = g.get("reanchored", 0)
@@ -591,7 +602,7 @@ def _print_summary(summaries):
         nees = s.get("nees")
         if nees:
             ne = nees.get("effective_samples")
-            click.echo(f"   mean NEES {nees['mean']:.2f} (15 dof, 95% band for the mean [{nees['band_time_mean'][0]:.2f}, "
+            click.echo(f"   mean NEES {nees['mean']:.2f} ({nees.get('dof', 15)} dof, 95% band for the mean [{nees['band_time_mean'][0]:.2f}, "
                        f"{nees['band_time_mean'][1]:.2f}]"
                        + (f" from {ne:.0f} effective samples of {nees['epochs']} correlated epochs: "
                           f"{'inside' if nees['inside'] else 'OUTSIDE'}" if ne is not None else "")

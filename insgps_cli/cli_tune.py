@@ -47,7 +47,8 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, force, p
     _check_output(output, force)
     log = load_checked_log(log_path, reader_kwargs(**reader_values), lambda w: click.echo(f"warning: {w}", err=True))
     user = cfgmod.load_toml(config_path) if config_path else {}
-    base, name = cfgmod.resolve(preset, user, config_path, physical_tuning(log.meta, log.imu))
+    base, name = cfgmod.resolve(preset, user, config_path,
+                               lambda states: physical_tuning(log.meta, log.imu, states=states))
     if log.meta.get("lever_arm") is not None and "lever_arm" not in user.get("gps", {}):
         base["gps"]["lever_arm"] = [float(x) for x in log.meta["lever_arm"]]
     mode = resolve_mode(progress_mode)

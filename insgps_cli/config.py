@@ -39,6 +39,19 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "accel_psd": ("vec", "m^2/s^3", "SI override of vrw: accelerometer white-noise PSD q_a"),
         "gyro_bias_psd": ("vec", "rad^2/s^3", "SI override: gyro bias driving-noise PSD q_bg"),
         "accel_bias_psd": ("vec", "m^2/s^5", "SI override: accelerometer bias driving-noise PSD q_ba"),
+        "gyro_scale_factor": ("vec", "ppm", "initial gyro scale-factor error sigma (states >= 21; P0 of states 15-17)"),
+        "accel_scale_factor": ("vec", "ppm", "initial accelerometer scale-factor error sigma (states >= 21; P0 of "
+                               "states 18-20)"),
+        "gyro_misalignment": ("vec", "mrad", "initial gyro misalignment sigma per sensing axis x, y, z (states = 27: "
+                              "P0 of the estimated entries of M_g in that row)"),
+        "accel_misalignment": ("vec", "mrad", "initial accelerometer misalignment sigma per sensing axis (states = 27: "
+                               "P0 of the estimated entries of M_a in that row)"),
+        "gyro_scale_factor_rw": ("vec", "ppm/sqrt(h)", "gyro scale-factor random walk (states >= 21; 0 = random "
+                                 "constant)"),
+        "accel_scale_factor_rw": ("vec", "ppm/sqrt(h)", "accelerometer scale-factor random walk (states >= 21)"),
+        "gyro_misalignment_rw": ("vec", "mrad/sqrt(h)", "gyro misalignment random walk per sensing axis (states = 27)"),
+        "accel_misalignment_rw": ("vec", "mrad/sqrt(h)", "accelerometer misalignment random walk per sensing axis "
+                                  "(states = 27)"),
     },
     "init": {
         "sigma_pos": ("vec", "m", "initial position sigma (N, E, D)"),
@@ -81,6 +94,12 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
                           "(first order on rates, the thesis's)"),
         "covariance_step": ("num", "s", "covariance propagation step: 0 = every IMU sample (default, as KF-GINS); "
                             "> 0 = accumulate Phi and Q over steps of this length (always propagated before an update)"),
+        "reset_jacobian": ("bool", "", "closed loop: after each feedback P <- G P G^T with the attitude reset's "
+                           "Jacobian G = I + [phi^ x]/2 (true; more consistent after large corrections, e.g. a "
+                           "consumer IMU's turn-on bias) or P unchanged (false, default, as KF-GINS)"),
+        "states": ("num", "", "IMU error states of the EKFs: 15 (biases; scale factors and misalignments folded into "
+                   "them), 21 (+ gyro and accelerometer scale factors, as KF-GINS) or 27 (+ the six off-diagonal gyro "
+                   "misalignment / non-orthogonality entries); formats/config.md"),
         "max_imu_gap": ("num", "s", "longest IMU gap integrated as one step; after a longer gap every estimator "
                         "restarts from the next GPS fix (position and velocity from the fix, attitude and biases "
                         "carried, P inflated) and the gap is marked in the summary and recording; 0 = never restart"),
@@ -133,6 +152,7 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
     },
 }
 Q_DISCRETIZATIONS = ("first", "trapezoid")
+STATES = (15, 21, 27)     # [filter] states (estimators/error_model.py)
 MECHANIZATIONS = ("B", "A")
 OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
                "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
@@ -142,7 +162,10 @@ _BASE = {
     "imu": {"arw": 0.2, "vrw": 0.1, "gyro_bias_instability": 10.0, "gyro_bias_tau": 1000.0, "gyro_bias_rw": 0.0,
             "accel_bias_instability": 0.5, "accel_bias_tau": 1000.0, "accel_bias_rw": 0.0,
             "gyro_turn_on_bias": 100.0, "accel_turn_on_bias": 10.0,
-            "gyro_bias_init": [0.0, 0.0, 0.0], "accel_bias_init": [0.0, 0.0, 0.0]},
+            "gyro_bias_init": [0.0, 0.0, 0.0], "accel_bias_init": [0.0, 0.0, 0.0],
+            "gyro_scale_factor": 1000.0, "accel_scale_factor": 1000.0, "gyro_misalignment": 1.0,
+            "accel_misalignment": 1.0, "gyro_scale_factor_rw": 0.0, "accel_scale_factor_rw": 0.0,
+            "gyro_misalignment_rw": 0.0, "accel_misalignment_rw": 0.0},
     "init": {"sigma_pos": [1.0, 1.0, 1.0], "sigma_vel": [0.1, 0.1, 0.1], "sigma_att": [1.0, 1.0, 1.0],
              "attitude_error": [0.0, 0.0, 0.0], "align_duration": 60.0,
              "heading_sigma": 5.0, "declination": 0.0},     # init.heading: not set by default
@@ -150,7 +173,8 @@ _BASE = {
             "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 2,
             "reanchor_timeout": 5.0,
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
-    "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0},
+    "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0,
+               "states": 15, "reset_jacobian": False},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
                "nhc_min_speed": 0.5, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
@@ -280,6 +304,8 @@ def _check_value(path, key, kind, val, unit=""):
         if key in ("aiding.nhc_min_speed", "aiding.still_gnss_speed", "aiding.still_odometer_speed", "aiding.odometer_scale_sigma",
                    "aiding.odometer_scale_rw") and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0, not {v}")
+        if key == "filter.states" and v not in STATES:
+            raise ConfigError(path, key, f"must be one of {', '.join(map(str, STATES))} (IMU error states), not {val!r}")
         if key == "filter.max_imu_gap" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 s (0 = never restart), not {v}")
         if key == "init.align_duration" and not v > 0:
@@ -323,8 +349,11 @@ def load_toml(path) -> dict:
 
 def resolve(preset: str | None, user: dict | None = None, user_path=None, physical: dict | None = None):
     """Merge: base <- preset <- user file. Returns (doc, preset_name). `physical` is the table derived
-    from the log's sensor model (None when the log has none)."""
+    from the log's sensor model (None when the log has none), or a function of the IMU error states
+    ([filter] states of the user's table, else 15) that returns it."""
     user = validate(user or {}, user_path)
+    if callable(physical):      # the physical table depends on the IMU error states the user chose
+        physical = physical(int(user.get("filter", {}).get("states", _BASE["filter"]["states"])))
     name = preset or (physical is not None and "physical") or "default"
     if name not in PRESETS:
         raise UsageError(f"unknown tuning preset '{name}' (choose from: {', '.join(PRESETS)})")
@@ -494,6 +523,12 @@ class FilterConfig:
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ogg: OggConfig = field(default_factory=OggConfig)
     aiding: AidingConfig = field(default_factory=AidingConfig)
+    reset_jacobian: bool = False   # closed-loop reset: P <- G P G^T (attitude Jacobian)
+    states: int = 15               # IMU error states (15, 21, 27; estimators/error_model.py)
+    # the states beyond 15, in error_model's order (gyro scale factors, accelerometer scale factors, the
+    # misalignment entries MISALIGN_ENTRIES): initial sigma [-] and random-walk PSD [1/s]
+    sigma_imu0: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    q_imu: np.ndarray = field(default_factory=lambda: np.zeros(12))
 
 
 def _v3(x):
@@ -523,6 +558,8 @@ def to_si(doc: dict) -> FilterConfig:
         raise ConfigError(None, ["init.sigma_pos", "init.sigma_vel", "init.sigma_att", "imu.accel_turn_on_bias",
                                  "imu.gyro_turn_on_bias"][i // 3],
                           "initial sigmas must be positive (P0 must be positive definite)")
+    states = int(flt.get("states", 15))
+    sigma_imu0, q_imu = _imu_error_states(imu, states)
     keys = [k for k in ("latitude", "longitude", "height") if k in ini]
     if keys and len(keys) < 3:
         missing = [k for k in ("latitude", "longitude", "height") if k not in ini]
@@ -551,4 +588,26 @@ def to_si(doc: dict) -> FilterConfig:
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),
-        ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")))
+        ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")),
+        states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, reset_jacobian=bool(flt.get("reset_jacobian", False)))
+
+
+def _imu_error_states(imu: dict, states: int):
+    """(sigma0 (12,), q (12,)) of the IMU error states beyond 15 in SI (ppm -> 1, mrad -> rad; random
+    walks x/sqrt(h) -> PSD (x/60)^2 per s). The sigmas of the states in use must be positive."""
+    from .estimators.error_model import MISALIGN_ENTRIES
+
+    sg = _v3(imu.get("gyro_scale_factor", 1000.0)) * 1e-6
+    sa = _v3(imu.get("accel_scale_factor", 1000.0)) * 1e-6
+    mis = (_v3(imu.get("gyro_misalignment", 1.0)) * 1e-3, _v3(imu.get("accel_misalignment", 1.0)) * 1e-3)
+    rw = lambda k, f: (_v3(imu.get(k, 0.0)) * f / 60.0) ** 2  # noqa: E731
+    mis_q = (rw("gyro_misalignment_rw", 1e-3), rw("accel_misalignment_rw", 1e-3))
+    q = np.concatenate([rw("gyro_scale_factor_rw", 1e-6), rw("accel_scale_factor_rw", 1e-6),
+                        [mis_q[sen][row] for sen, row, _ in MISALIGN_ENTRIES]])
+    sigma = np.concatenate([sg, sa, [mis[sen][row] for sen, row, _ in MISALIGN_ENTRIES]])
+    for key, sl, need in (("imu.gyro_scale_factor", slice(0, 3), 21), ("imu.accel_scale_factor", slice(3, 6), 21),
+                          ("imu.gyro_misalignment / imu.accel_misalignment", slice(6, 12), 27)):
+        if states >= need and np.any(sigma[sl] <= 0):
+            raise ConfigError(None, key, f"must be positive with [filter] states = {states} (P0 of its states must "
+                              "be positive definite)")
+    return sigma, q

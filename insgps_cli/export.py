@@ -212,6 +212,18 @@ def solution_columns(res, log) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     if sig is not None and res.bias_gyro is not None:
         for i, a in enumerate("xyz"):
             cols[f"sigma_bias_gyro_{a}"] = sig[:, 12 + i] * DEGPH
+    # the 21/27-state filters' scale factors (ppm) and misalignments (mrad), states 15.. (error_model)
+    x = (getattr(res, "extra", None) or {}).get("imu_errors")
+    if x is not None:
+        x = np.asarray(x, float)
+        names = [f"scale_{k}_{a}" for k in ("gyro", "accel") for a in "xyz"] + [
+            f"misalign_{k}_{a}" for k, a in (("gyro", "xy"), ("gyro", "xz"), ("gyro", "yz"), ("accel", "yx"),
+                                             ("accel", "zx"), ("accel", "zy"))]
+        for j in range(min(x.shape[1], 12)):
+            f = 1e6 if j < 6 else 1e3
+            cols[names[j]] = x[:, j] * f
+            if sig is not None and sig.shape[1] > 15 + j:
+                cols["sigma_" + names[j]] = sig[:, 15 + j] * f
     # the writer must produce what the spec describes: known names, whole groups, spec order
     order = column_names()
     bad = [k for k in cols if k not in order]

@@ -102,6 +102,10 @@ class Truth:
     quat: np.ndarray                    # (L, 4) q_b^n, Hamilton, scalar first
     bias_accel: np.ndarray | None = None  # (L, 3) m/s^2, total injected accel bias
     bias_gyro: np.ndarray | None = None   # (L, 3) rad/s, total injected gyro bias
+    # the generator's drawn constant sensor errors (insgps generate; None elsewhere): "scale_gyro",
+    # "scale_accel" (3,) [-] and "misalign_gyro", "misalign_accel" (3, 3) [rad], the S and M of
+    # sim/sensors.py; the 21/27-state filters' NEES takes its truth from them
+    sensor_errors: dict | None = None
 
     def __len__(self):
         return len(self.t)

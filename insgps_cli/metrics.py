@@ -33,6 +33,11 @@ class ErrorSeries:
     nees: np.ndarray | None = None
     nees_blocks: dict | None = None
     nees_bounds: tuple | None = None
+    nees_dof: int = 15
+    # the 21/27-state filters' scale factors and misalignments (error_model layout from state 15):
+    # estimate - truth (None without the generator's truth of them) and their sigma
+    imu_errors: np.ndarray | None = None
+    sigma_imu_errors: np.ndarray | None = None
     # True for a copy whose full-rate series were already strided for display
     # (recording.decimate_errors); the statistics are always computed on the full-rate series
     display_strided: bool = False
@@ -99,7 +104,50 @@ def error_series(res: Result, truth: Truth, jit: bool | None = None) -> ErrorSer
     m, tr = truth_at(truth, res.t)
     if not np.any(m):
         return None
+    tr["sensor_errors"] = getattr(truth, "sensor_errors", None)
     return _error_series_compiled(_kernels(jit).error_rows, res, m, tr)
+
+
+def n_imu_states(res: Result) -> int:
+    """The IMU error states of an EKF result (15, 21, 27; 15 for every other estimator)."""
+    return int((res.meta or {}).get("states", 15) or 15)
+
+
+def imu_state_truth(sensor: dict, n_imu: int) -> np.ndarray:
+    """The generator's values of the states 15 .. n_imu-1 (error_model's layout): gyro scale factors,
+    accelerometer scale factors, the misalignment entries MISALIGN_ENTRIES."""
+    from .estimators.error_model import MISALIGN_ENTRIES
+
+    mis = (np.asarray(sensor["misalign_gyro"], dtype=float), np.asarray(sensor["misalign_accel"], dtype=float))
+    v = np.concatenate([np.asarray(sensor["scale_gyro"], float), np.asarray(sensor["scale_accel"], float),
+                        [mis[k][i, j] for k, i, j in MISALIGN_ENTRIES]])
+    return v[:n_imu - 15]
+
+
+def _state_biases(res: Result, sel, tr, n_imu):
+    """For a 21/27-state result with the generator's truth: (truth of the additive bias states (accel,
+    gyro) at the epochs, imu_errors estimate - truth). The truth's bias is the total systematic error
+    b + (S + M) x of each output; the filter's bias states exclude what it estimates as scale factor
+    (and misalignment): b_state = total - diag(x) S - M^ x, M^ the estimated entries of M, x the compensated rate / specific force
+    (= the true one to first order; the filter's per-epoch "imu_rates"). None when they are missing."""
+    sensor = tr.get("sensor_errors")
+    extra = res.extra or {}
+    if sensor is None or "imu_errors" not in extra or "imu_rates" not in extra or tr["bias_accel"] is None:
+        return None
+    from .estimators.error_model import MISALIGN_ENTRIES
+
+    u = sel(extra["imu_rates"])
+    w, f = u[:, 0:3], u[:, 3:6]
+    truth_x = imu_state_truth(sensor, n_imu)
+    bg = tr["bias_gyro"] - w * truth_x[0:3]
+    ba = tr["bias_accel"] - f * truth_x[3:6]
+    if n_imu >= 27:
+        mis = np.zeros((2, 3, 3))
+        for k, (sen, i, j) in enumerate(MISALIGN_ENTRIES):
+            mis[sen, i, j] = truth_x[6 + k]
+        bg = bg - w @ mis[0].T
+        ba = ba - f @ mis[1].T
+    return ba, bg, sel(extra["imu_errors"]) - truth_x
 
 
 #: rows below which the compiled pass runs in the calling thread only
@@ -146,10 +194,19 @@ def _error_series_compiled(kernel, res: Result, m, tr) -> ErrorSeries:
         del sig
         if with_cov:
             es.sigma_att = sig_att
-    if res.bias_accel is not None and tr["bias_accel"] is not None:
-        es.bias_accel = sel(res.bias_accel) - tr["bias_accel"]
-    if res.bias_gyro is not None and tr["bias_gyro"] is not None:
-        es.bias_gyro = sel(res.bias_gyro) - tr["bias_gyro"]
+    n_imu = n_imu_states(res)
+    sb = _state_biases(res, sel, tr, n_imu) if n_imu > 15 else None
+    if sb is not None:
+        es.bias_accel = sel(res.bias_accel) - sb[0]
+        es.bias_gyro = sel(res.bias_gyro) - sb[1]
+        es.imu_errors = sb[2]
+    else:
+        if res.bias_accel is not None and tr["bias_accel"] is not None:
+            es.bias_accel = sel(res.bias_accel) - tr["bias_accel"]
+        if res.bias_gyro is not None and tr["bias_gyro"] is not None:
+            es.bias_gyro = sel(res.bias_gyro) - tr["bias_gyro"]
+    if n_imu > 15 and res.sigma is not None and res.sigma.shape[1] >= n_imu:
+        es.sigma_imu_errors = sel(res.sigma)[:, 15:n_imu]
     if res.p_update is not None and len(res.p_update) and es.bias_accel is not None and es.bias_gyro is not None:
         _nees(es, res)
     return es
@@ -175,27 +232,65 @@ def _sigma_euler(pitch, yaw, cov_att, m):
     return out
 
 
-def _nees(es: ErrorSeries, res: Result):
-    """NEES at the update epochs with P after the update/reset (SPEC §8)."""
+def nees_dof(es: ErrorSeries, res: Result) -> int:
+    """The NEES's degrees of freedom: every IMU error state of the filter when the truth of its scale
+    factors / misalignments is known (es.imu_errors), else the 15 of SPEC §5.1 (a 21/27-state filter
+    without that truth: the 9 navigation states)."""
+    n_imu = n_imu_states(res)
+    if n_imu == 15:
+        return 15
+    return n_imu if es.imu_errors is not None else 9
+
+
+def state_errors(es: ErrorSeries, res: Result, full_p: bool = False):
+    """(t, idx of es rows, e (M, dof), P (M, dof, dof)) at the update epochs, P after the update/reset:
+    the true error in the state's own convention (SPEC §8: dr, dv, phi, b - b^ and, for 21/27 states,
+    the scale factors and misalignments truth - estimate); None when there is none. ``full_p``: P of
+    every state (aiding states after the IMU ones), not only those of e."""
+    if res.p_update_t is None or res.p_update is None or not len(res.p_update):
+        return None
     idx = np.searchsorted(es.t, res.p_update_t - 1e-9)
     ok = (idx < len(es.t))
     idx = idx[ok]
     ok2 = np.abs(es.t[idx] - res.p_update_t[ok]) < 1e-6
     idx = idx[ok2]
     P = res.p_update[ok][ok2]
-    # error in the state's own convention: dr, dv, phi, b - b_hat
-    e = np.concatenate([es.pos[idx], es.vel[idx], es.phi[idx], -es.bias_accel[idx], -es.bias_gyro[idx]], axis=1)
-    blocks = {"total": slice(0, 15), "position": slice(0, 3), "velocity": slice(3, 6), "attitude": slice(6, 9),
-              "biases": slice(9, 15)}
+    dof = nees_dof(es, res)
+    if dof == 9:
+        e = np.concatenate([es.pos[idx], es.vel[idx], es.phi[idx]], axis=1)
+    else:
+        parts = [es.pos[idx], es.vel[idx], es.phi[idx], -es.bias_accel[idx], -es.bias_gyro[idx]]
+        if dof > 15:
+            parts.append(-es.imu_errors[idx])
+        e = np.concatenate(parts, axis=1)
+    return es.t[idx], idx, e, (P if full_p else P[:, :dof, :dof])
+
+
+#: NEES blocks beyond the navigation states (index ranges in the state layout, SPEC §5.1, error_model)
+IMU_BLOCKS = (("biases", 9, 15), ("scale_factors", 15, 21), ("misalignment", 21, 27))
+
+
+def _nees(es: ErrorSeries, res: Result):
+    """NEES at the update epochs with P after the update/reset (SPEC §8)."""
+    se = state_errors(es, res)
+    if se is None:
+        return
+    t, idx, e, P = se
+    dof = e.shape[1]
+    blocks = {"total": slice(0, dof), "position": slice(0, 3), "velocity": slice(3, 6), "attitude": slice(6, 9)}
+    for name, a, b in IMU_BLOCKS:
+        if b <= dof:
+            blocks[name] = slice(a, b)
     out = {}
     for name, sl in blocks.items():
         Pb = P[:, sl, sl]
         eb = e[:, sl]
         out[name] = np.einsum("ni,ni->n", eb, np.linalg.solve(Pb, eb[..., None])[..., 0])
-    es.nees_t = es.t[idx]
+    es.nees_t = t
     es.nees = out["total"]
     es.nees_blocks = out
-    es.nees_bounds = chi2_band(15, 1)
+    es.nees_bounds = chi2_band(dof, 1)
+    es.nees_dof = dof
 
 
 def effective_sample_size(x, mean=None) -> float:

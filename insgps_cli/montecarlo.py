@@ -48,9 +48,11 @@ GROUPS = (("position", "m", 1.0, ("n", "e", "d")), ("velocity", "m/s", 1.0, ("n"
 DISPLAY_UNIT = [g[1] for g in GROUPS for _ in range(3)]
 DISPLAY_SCALE = np.array([g[2] for g in GROUPS for _ in range(3)])
 
-#: NEES blocks (SPEC §8) in the error-state layout of SPEC §5.1
+#: NEES blocks (SPEC §8) in the error-state layout of SPEC §5.1 ("total": every state of the NEES;
+#: the 21/27-state filters add their scale-factor and misalignment blocks, estimators/error_model.py)
 NEES_BLOCKS = {"total": (0, 15), "position": (0, 3), "velocity": (3, 6), "attitude": (6, 9),
-               "accel_bias": (9, 12), "gyro_bias": (12, 15)}
+               "accel_bias": (9, 12), "gyro_bias": (12, 15), "gyro_scale": (15, 18), "accel_scale": (18, 21),
+               "misalignment": (21, 27)}
 #: a consistent filter: the time mean inside the N-run band and at least this fraction of epochs inside
 MIN_FRACTION_INSIDE = 0.90
 FAULT_KINDS = ("nan", "raise")
@@ -98,7 +100,7 @@ def resolve_config(spec: CampaignSpec, log):
     from . import config as cfgmod
     from .sim.generate import physical_tuning
 
-    physical = physical_tuning(log.meta, log.imu)
+    physical = lambda states: physical_tuning(log.meta, log.imu, states=states)  # noqa: E731
     doc, name = cfgmod.resolve(spec.tuning_preset, dict(spec.user_config), spec.config_path, physical)
     return cfgmod.to_si(doc), doc, name
 
@@ -135,27 +137,34 @@ def _first_bad_time(t, *arrays):
 
 
 def _nees_blocks(es, res, log=None):
-    """NEES per block at the update epochs, P after the update/reset (SPEC §8): {block: (M,)}, t (M,),
-    {block: dof}. With ``log``, an aiding state whose truth the generated log carries (the odometer
-    scale factor, ``log.meta["odometer_scale"]``, estimated in ``res.extra``) joins the total and has a
-    block of its own."""
+    """NEES per block at the update epochs, P after the update/reset (SPEC §8): ({block: (M,)}, t (M,),
+    {block: dof}); the total over every state whose truth is known (metrics.state_errors: 15, or 21/27
+    with the generator's scale factors and misalignments). With ``log``, an aiding state whose truth the
+    generated log carries (the odometer scale factor, ``log.meta["odometer_scale"]``, estimated in
+    ``res.extra``) joins the total and has a block of its own."""
+    from .metrics import state_errors
+
     if res.p_update is None or not len(res.p_update) or es.bias_accel is None or es.bias_gyro is None:
         return None, None, None
-    idx = np.searchsorted(es.t, res.p_update_t - 1e-9)
-    ok = idx < len(es.t)
-    idx, pt, P = idx[ok], res.p_update_t[ok], res.p_update[ok]
-    ok2 = np.abs(es.t[idx] - pt) < 1e-6
-    idx, P = idx[ok2], P[ok2]
-    e = np.concatenate([es.pos[idx], es.vel[idx], es.phi[idx], -es.bias_accel[idx], -es.bias_gyro[idx]], axis=1)
-    cols = list(range(15))
-    blocks = {name: list(range(a, b)) for name, (a, b) in NEES_BLOCKS.items()}
+    se = state_errors(es, res, full_p=True)
+    if se is None:
+        return None, None, None
+    t, _, e, P = se
+    dof = e.shape[1]
+    cols = list(range(dof))
+    blocks = {}
+    for name, (a, b) in NEES_BLOCKS.items():
+        if name == "total":
+            b = dof
+        if b <= dof:
+            blocks[name] = list(range(a, b))
     states = ((res.meta or {}).get("aiding") or {}).get("states") or {}
     for name, col in states.items():
         truth = None if log is None else (log.meta or {}).get(name)
         est = (res.extra or {}).get(name)
         if truth is None or est is None or col >= P.shape[1]:
             continue
-        ke = np.searchsorted(res.t, es.t[idx] - 1e-9)
+        ke = np.searchsorted(res.t, t - 1e-9)
         e = np.concatenate([e, (float(truth) - est[ke])[:, None]], axis=1)     # truth - estimate (s = s_hat + ds)
         blocks[name] = [len(cols)]
         cols.append(int(col))
@@ -169,7 +178,7 @@ def _nees_blocks(es, res, log=None):
                 out[name] = np.einsum("ni,ni->n", eb, np.linalg.solve(P[:, bc][:, :, bc], eb[..., None])[..., 0])
             except np.linalg.LinAlgError:
                 out[name] = np.full(len(eb), np.nan)
-    return es.t[idx].copy(), out, {name: len(bc) for name, bc in blocks.items()}
+    return t.copy(), out, {name: len(bc) for name, bc in blocks.items()}
 
 
 def _on_grid(t_grid, t, arr):

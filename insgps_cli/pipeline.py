@@ -127,7 +127,7 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
         user = {sec: {**log_tuning.get(sec, {}), **user.get(sec, {})} for sec in {*log_tuning, *user}}
     if mechanization:
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
-    physical = physical_tuning(log.meta, log.imu)
+    physical = lambda states: physical_tuning(log.meta, log.imu, states=states)  # noqa: E731
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
     if job.aiding is not None:
         doc["aiding"]["sources"] = job.aiding
@@ -269,6 +269,27 @@ def recording_size_note(nbytes: int, max_plot_rate: float) -> str:
     return f"{mb:.1f} MB, plots at <= {max_plot_rate:g} Hz: --max-plot-rate {smaller:g} makes it smaller"
 
 
+def with_sensor_truth(log):
+    """The log with its truth's drawn scale factors and misalignments (Truth.sensor_errors) taken from
+    the metadata of a generated log read back from a file (``insgps generate`` writes them there): the
+    21/27-state filters' NEES needs them. Unchanged otherwise."""
+    tr, meta = log.truth, log.meta or {}
+    keys = ("scale_gyro", "scale_accel", "misalign_gyro", "misalign_accel")
+    if tr is None or getattr(tr, "sensor_errors", None) is not None or not all(k in meta for k in keys):
+        return log
+    import dataclasses
+
+    import numpy as np
+
+    try:
+        se = {k: np.asarray(meta[k], dtype=float) for k in keys}
+    except (TypeError, ValueError):
+        return log
+    if any(se[k].shape != (3,) for k in keys[:2]) or any(se[k].shape != (3, 3) for k in keys[2:]):
+        return log
+    return log.with_(truth=dataclasses.replace(tr, sensor_errors=se))
+
+
 def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report, timing, results, errs, summaries,
               pooled, rrd_state):
     """The estimators of one outage pass (all of them when there is no --outage-passes), streamed: the
@@ -281,6 +302,7 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
     rrd, export_dir = job.rrd, job.export_dir
     rate = None if job.max_plot_rate == 0 else job.max_plot_rate
     info = log_info(log)
+    log = with_sensor_truth(log)
     sensors = log.with_(truth=None)           # what the estimators get
     writer = rrd_state.get("writer")
     if writer is not None and windows:

@@ -43,6 +43,9 @@ line.
   truth (or, without one, against the held-back fixes), points at the epochs inside the windows;
 * ``/bias_sigma/{accel,gyro}/{x,y,z}/<est>``: ``[estimate + 3σ, estimate − 3σ]`` of each bias
   estimate, shown in the bias views;
+* ``/scale_factor/{gyro,accel}/{x,y,z}/<est>`` (ppm) and ``/misalignment/gyro/{xy,xz,yz}/<est>``,
+  ``/misalignment/accel/{yx,zx,zy}/<est>`` (mrad): the 21/27-state filters' estimates, ``.../truth`` the
+  generator's drawn values, ``/imu_sigma/<group>/<axis>/<est>`` their ±3σ (tab "Scale factors");
 * ``/legend``: a Markdown TextDocument naming the colours of the map and 3-D views.
 
 Written chunk by chunk (:class:`RecordingWriter`: the replay feeds it each chunk's series and
@@ -331,6 +334,13 @@ AXIS_PATHS = {"position": tuple(a for a, _ in NED_AXES), "velocity": tuple(a for
               "attitude": ATT_AXES, "bias/accel": XYZ, "bias/gyro": XYZ, "attitude_error": ATT_AXES}
 
 
+#: the 21/27-state filters' IMU error groups (states 15.. in threes, estimators/error_model.py): (group,
+#: axis labels, unit, factor from SI); each estimator and the truth are entities /<group>/<axis>/<source>
+IMU_GROUPS = (("scale_factor/gyro", XYZ, "ppm", 1e6), ("scale_factor/accel", XYZ, "ppm", 1e6),
+              ("misalignment/gyro", ("xy", "xz", "yz"), "mrad", 1e3),
+              ("misalignment/accel", ("yx", "zx", "zy"), "mrad", 1e3))
+
+
 def series_mask(n_series: int, j: int, per_axis: int = 1) -> list[bool]:
     """visible_series of a grouped entity in the view of axis ``j``: the ``per_axis`` series
     j*per_axis ... (j+1)*per_axis - 1 (values: 1 of 3; error with ±3σ: 3 of 9)."""
@@ -608,7 +618,7 @@ def _write_aiding(w, en, color, t_res, aid):
 def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, error_names=(), innov_names=(),
                    error_sigma=None, nees_names=(), zoom=15.0, compare_names=(), observer_names=(),
                    observer_truth=(), aiding=None, outage_names=(), has_held_back=False, bias_sigma=False,
-                   error_ranges=None, innov_ranges=None):
+                   error_ranges=None, innov_ranges=None, imu_groups=()):
     """The default blueprint: one tab per topic, every time-series view showing the whole run.
 
     The error and observer entities of one estimator hold three axes (× [error, ±3σ]); each view
@@ -666,6 +676,11 @@ def make_blueprint(names, *, has_truth=True, has_gps=True, has_biases=True, erro
                                   contents=with_extra(None, [f"/bias_sigma/gyro/{ax}/**"] if bias_sigma else []))
                                for ax in XYZ],
                              grid_columns=3, name="Biases"))
+    if imu_groups:      # the 21/27-state filters' scale factors and misalignments, ±3σ
+        tabs.append(rrb.Grid(*[ts(f"/{g}/{ax}", f"{g.replace('/', ' ').replace('_', ' ')} {ax} [{unit}] ±3σ",
+                                  contents=with_extra(None, [f"/imu_sigma/{g}/{ax}/**"]))
+                               for g, axes, unit, _ in IMU_GROUPS if g in imu_groups for ax in axes],
+                             grid_columns=3, name="Scale factors"))
     titles = {"position": ("{a} error [m] ±3σ", "N", "E", "D"), "velocity": ("v{a} error [m/s] ±3σ", "N", "E", "D"),
               "attitude": ("{a} error [deg] ±3σ",) + ATT_AXES,
               "bias/accel": ("accel bias {a} error [m/s²] ±3σ",) + XYZ,
@@ -1071,6 +1086,9 @@ class RecordingWriter:
         self.has_biases = False
         self.bias_sigma = False
         self.observer_names, self.observer_truth = [], []
+        self.imu_groups: list = []        # the IMU error groups some estimator has (IMU_GROUPS)
+        self.imu_span = None              # (t first, t last) of those estimates [s]
+        self.sensor_truth = None          # the truth's drawn scale factors / misalignments
         self.plots_declared: set = set()
         self.error_ranges = None          # exact ranges, when the caller has the whole series
         self.outage_names: set = set()
@@ -1219,6 +1237,8 @@ class RecordingWriter:
                                                      min(self.zoom[2], z[2]), max(self.zoom[3], z[3]),
                                                      self.zoom[4] + z[4], self.zoom[5] + z[5]]
         self.tracks["truth"].add(lat, lon, h)
+        if getattr(tr, "sensor_errors", None) is not None:
+            self.sensor_truth = tr.sensor_errors
         i = self._st("truth", stride)["stride"].idx(t)
         if not len(i):
             return
@@ -1293,7 +1313,10 @@ class RecordingWriter:
             self.w.entities.add(f"/world/{en}/body")
             self.w.rows += 2 * len(tm_ns)
         ex = getattr(r, "extra", None)
-        if ex:
+        x = _arr((ex or {}).get("imu_errors"))
+        if x is not None and x.ndim == 2 and len(x) == len(r.t):
+            self._imu_errors(name, en, c, t, t_ns, x[i], None if sig is None or len(sig) != len(r.t) else sig[i])
+        if ex and "v_tilde" in ex:        # the observer's series (not a 21/27-state EKF's IMU errors)
             if name not in self.observer_names:
                 self.observer_names.append(name)
             if ex.get("q_tilde") is not None and name not in self.observer_truth:
@@ -1302,6 +1325,43 @@ class RecordingWriter:
                                                       if isinstance(v, np.ndarray) and len(v) == len(r.t)})
         self._held_back_drift(name, t, lat, lon, h)
         self.w.flush()
+
+    def _imu_errors(self, name, en, c, t, t_ns, x, sig):
+        """The 21/27-state filter's scale factors / misalignments (x: the strided rows, states 15..) and
+        their ±3σ (sig: the strided sigma rows, all states)."""
+        for j, (g, axes, _unit, f) in enumerate(IMU_GROUPS):
+            if x.shape[1] < 3 * (j + 1):
+                break
+            if g not in self.imu_groups:
+                self.imu_groups.append(g)
+            xs = x[:, 3 * j:3 * j + 3] * f
+            for a, ax in enumerate(axes):
+                path = f"/{g}/{ax}/{en}"
+                self._declare(path, "lines", [name], [c], [1.5])
+                self.w.scalars_(path, t_ns, xs[:, a])
+                if sig is not None and sig.ndim == 2 and sig.shape[1] >= 18 + 3 * j:
+                    sg = sig[:, 15 + 3 * j + a] * (3.0 * f)
+                    path = f"/imu_sigma/{g}/{ax}/{en}"
+                    self._declare(path, "lines", [f"{name} +3σ", f"{name} −3σ"], [c + [110], c + [110]], [0.75, 0.75])
+                    self.w.scalars_(path, t_ns, np.column_stack([xs[:, a] + sg, xs[:, a] - sg]))
+        a, b = float(t[0]), float(t[-1])
+        self.imu_span = (a, b) if self.imu_span is None else (min(self.imu_span[0], a), max(self.imu_span[1], b))
+
+    def _imu_truth(self):
+        """The generator's drawn scale factors / misalignments as constant lines over the estimates' span."""
+        if not self.imu_groups or self.sensor_truth is None or self.imu_span is None:
+            return
+        from .metrics import imu_state_truth
+
+        xt = imu_state_truth(self.sensor_truth, 27)
+        t_ns = _ns(np.array(self.imu_span, float))
+        for j, (g, axes, _unit, f) in enumerate(IMU_GROUPS):
+            if g not in self.imu_groups:
+                continue
+            for a, ax in enumerate(axes):
+                path = f"/{g}/{ax}/truth"
+                self._declare(path, "lines", ["truth"], [TRUTH_COLOR], [1.0])
+                self.w.scalars_(path, t_ns, np.full(2, xt[3 * j + a] * f))
 
     def errors(self, name, es, stride=None):
         """A part of an estimator's error series (metrics.ErrorSeries) against the truth."""
@@ -1487,6 +1547,7 @@ class RecordingWriter:
             for p in self.plots.values():
                 for m in p.members:
                     m["done"] = True
+            self._imu_truth()
             # GPS fixes: points on their own entities
             if gps is not None and len(gps.t):
                 gs = _stride(gps.t, self.rate)
@@ -1634,6 +1695,7 @@ class RecordingWriter:
             outage_names=[n for o in self.outages if o.get("windows") for n in o.get("names", ())
                           if n in names and (n in errs or (o.get("held_back") is not None and len(o["held_back"].t)))],
             has_held_back=_held_back(self.outages) is not None, bias_sigma=self.bias_sigma,
+            imu_groups=list(self.imu_groups),
             error_ranges=self.error_ranges if self.error_ranges is not None else
             {n: self._error_ranges(e) for n, e in errs.items()},
             innov_ranges={n: innovation_view_ranges(self.innovations[n]) for n in names

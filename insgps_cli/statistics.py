@@ -39,6 +39,7 @@ class RunningSummary:
         self.errors = None        # {group: (k, 3) moments}
         self.ratios = {}          # {group: (k, 2) sum of r^2, count}
         self.final_bias = None
+        self.final_imu = None     # the 21/27-state filters' last scale-factor / misalignment estimates
         self.nees = None          # {block: sum}, count, inside-single-band count
         self.windows = list(windows)
         self.win = [None] * len(self.windows)
@@ -57,6 +58,11 @@ class RunningSummary:
     def add(self, res_chunk, es) -> None:
         """One chunk: its Result (epochs) and its error series against truth (None: no truth)."""
         self.add_epochs(res_chunk.t)
+        x = (getattr(res_chunk, "extra", None) or {}).get("imu_errors")
+        if x is not None and len(res_chunk.t):
+            self.final_imu = _final_imu(x[-1], None if res_chunk.sigma is None else res_chunk.sigma[-1],
+                                        None if es is None or es.imu_errors is None or not len(es.t)
+                                        else es.imu_errors[-1])
         if es is None:
             return
         self.has_es = True
@@ -73,7 +79,8 @@ class RunningSummary:
             # the series at the update epochs is kept (one value per fix): the band of its time mean
             # needs its autocorrelation (metrics.time_mean_band)
             if self.nees is None:
-                self.nees = {"bounds": es.nees_bounds, "blocks": {k: [] for k in es.nees_blocks}}
+                self.nees = {"bounds": es.nees_bounds, "blocks": {k: [] for k in es.nees_blocks},
+                             "dof": int(getattr(es, "nees_dof", 15))}
             for k, v in es.nees_blocks.items():
                 self.nees["blocks"][k].append(np.asarray(v, dtype=float))
         if self.windows:
@@ -170,16 +177,32 @@ class RunningSummary:
             if self.nees is not None:
                 blocks = {k: np.concatenate(v) for k, v in self.nees["blocks"].items()}
                 nees = blocks["total"]
-                lo, hi, ne = M.time_mean_band(nees, 15)
+                lo, hi, ne = M.time_mean_band(nees, self.nees["dof"])
                 mean = float(np.mean(nees))
                 b0, b1 = self.nees["bounds"]
-                out["nees"] = {"mean": mean, "band_time_mean": (lo, hi), "effective_samples": round(ne, 1),
+                out["nees"] = {"dof": self.nees["dof"], "mean": mean, "band_time_mean": (lo, hi), "effective_samples": round(ne, 1),
                                "inside": bool(lo <= mean <= hi), "epochs": int(len(nees)),
                                "fraction_in_single_epoch_band": float(np.mean((nees >= b0) & (nees <= b1))),
                                "blocks_mean": {k: float(np.mean(v)) for k, v in blocks.items()}}
+        if self.final_imu is not None:
+            out["imu_errors"] = self.final_imu
         if innovations is not None:
             out.update(gps_summary(innovations, meta))
         return out
+
+
+def _final_imu(x, sig, err) -> dict:
+    """The last scale-factor / misalignment estimates of a 21/27-state filter in display units
+    (error_model.IMU_STATE_LABELS: ppm, mrad): {group/axis: {estimate, sigma, error (vs truth, when
+    known), unit}}."""
+    from .estimators.error_model import IMU_STATE_LABELS
+
+    out = {}
+    for j, (group, ax, unit, f) in enumerate(IMU_STATE_LABELS[:len(x)]):
+        out[f"{group}/{ax}"] = {"estimate": float(x[j] * f), "unit": unit,
+                                "sigma": None if sig is None or len(sig) <= 15 + j else float(sig[15 + j] * f),
+                                "error": None if err is None else float(err[j] * f)}
+    return out
 
 
 def gps_summary(inn, meta: dict) -> dict:

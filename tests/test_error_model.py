@@ -61,14 +61,22 @@ def _perturbed(x, dx):
 
 
 # --- the IMU outputs the estimate integrates: the sensor model of sim/sensors.py, compensated exactly --
-MIS = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))     # the 27-state model's M_g entries, in order
+# the 27-state model's misalignment entries (sensor 0 = gyro, 1 = accelerometer, row, column), in order
+MIS = ((0, 0, 1), (0, 0, 2), (0, 1, 2), (1, 1, 0), (1, 2, 0), (1, 2, 1))
 
 
-def _mis_matrix(m6):
+def _mis_matrix(m6, sensor=None):
+    """M (3x3) with the entries m6 at MIS (those of ``sensor`` only, when given)."""
     M = np.zeros((3, 3))
-    for k, (i, j) in enumerate(MIS):
-        M[i, j] = m6[k]
+    for k, (sen, i, j) in enumerate(MIS):
+        if sensor is None or sen == sensor:
+            M[i, j] = m6[k]
     return M
+
+
+def _full_mis(rng, sigma):
+    """A generator-like M: every off-diagonal entry drawn."""
+    return (rng.standard_normal((3, 3)) * sigma) * (1.0 - np.eye(3))
 
 
 def _compensated(x_true, dx, sensor):
@@ -81,10 +89,11 @@ def _compensated(x_true, dx, sensor):
     Sa, Sg, Mg, Ma, ba, bg = (sensor[k] for k in ("Sa", "Sg", "Mg", "Ma", "ba", "bg"))
     dsg = dx[15:18] if n >= 21 else np.zeros(3)
     dsa = dx[18:21] if n >= 21 else np.zeros(3)
-    dmg = _mis_matrix(dx[21:27]) if n >= 27 else np.zeros((3, 3))
+    dmg = _mis_matrix(dx[21:27], 0) if n >= 27 else np.zeros((3, 3))
+    dma = _mis_matrix(dx[21:27], 1) if n >= 27 else np.zeros((3, 3))
     f_meas = (np.eye(3) + np.diag(Sa) + Ma) @ f_b + ba
     w_meas = (np.eye(3) + np.diag(Sg) + Mg) @ w_b + bg
-    f_hat = np.linalg.solve(np.eye(3) + np.diag(Sa - dsa) + Ma, f_meas - (ba - dx[9:12]))
+    f_hat = np.linalg.solve(np.eye(3) + np.diag(Sa - dsa) + (Ma - dma), f_meas - (ba - dx[9:12]))
     w_hat = np.linalg.solve(np.eye(3) + np.diag(Sg - dsg) + (Mg - dmg), w_meas - (bg - dx[12:15]))
     return f_hat, w_hat
 
@@ -198,13 +207,13 @@ def test_f_with_scale_factor_and_misalignment_present(n):
     x = _random_state(rng)
     f_b, w_b = _imu_sample(rng, x)
     sensor = {"Sa": rng.standard_normal(3) * 2e-3, "Sg": rng.standard_normal(3) * 2e-3,
-              "Mg": _mis_matrix(rng.standard_normal(6) * 2e-3), "Ma": _mis_matrix(rng.standard_normal(6) * 2e-3),
+              "Mg": _full_mis(rng, 2e-3), "Ma": _full_mis(rng, 2e-3),
               "ba": rng.standard_normal(3) * 0.05, "bg": rng.standard_normal(3) * 1e-3}
     Fn = _f_numeric(x, f_b, w_b, n=n, sensor=sensor)
     _check_f(_f_kernel(x, f_b, n=n, w_b=w_b), Fn, rtol_extra=2e-2)
     with pytest.raises(AssertionError):          # and the check is sharp enough to see a wrong sign
         Fw = _f_kernel(x, f_b, n=n, w_b=w_b)
-        Fw[6:9, 15:18] *= -1.0
+        Fw[3:9, 15:] *= -1.0
         _check_f(Fw, Fn, rtol_extra=2e-2)
 
 
@@ -248,10 +257,12 @@ def test_noise_is_g_qc_gt(n):
 
 
 def test_compensation_is_the_inverse_gain():
+    assert error_model.MISALIGN_ENTRIES == MIS          # the layout these tests are written for
     rng = np.random.default_rng(9)
     s, m = rng.standard_normal(3) * 0.01, rng.standard_normal(6) * 0.01
-    np.testing.assert_allclose(error_model.compensation(s, m), np.linalg.inv(np.eye(3) + np.diag(s) + _mis_matrix(m)),
-                               rtol=1e-13, atol=1e-15)
+    for sensor in (0, 1):
+        np.testing.assert_allclose(error_model.compensation(s, m, sensor),
+                                   np.linalg.inv(np.eye(3) + np.diag(s) + _mis_matrix(m, sensor)), rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(error_model.compensation(s), np.diag(1.0 / (1.0 + s)), rtol=1e-14)
 
 
@@ -380,3 +391,35 @@ def test_open_loop_is_consistent_against_truth():
     for e, s in ((es.pos, es.sigma_pos), (es.vel, es.sigma_vel)):
         r = np.sqrt(np.mean((e / s) ** 2, axis=0))
         assert np.all((r > 0.3) & (r < 2.0)), r
+
+
+def test_reset_jacobian_is_the_derivative_of_the_exact_attitude_reset():
+    """The closed-loop reset C <- Exp(phi^) C^ changes the attitude error to phi' = f(phi); its
+    Jacobian at phi = phi^ (central differences of the exact rotations, scipy) is what
+    _reset_jacobian applies to P (P <- G P G^T, every other state untouched)."""
+    from scipy.spatial.transform import Rotation
+
+    from insgps_cli.estimators._ekf_kernel import _reset_jacobian
+
+    exp = lambda v: Rotation.from_rotvec(v).as_matrix()  # noqa: E731
+    rng = np.random.default_rng(21)
+    C = exp(rng.uniform(-2, 2, 3))
+    phi_hat = np.array([0.02, -0.03, 0.05])
+
+    def after(phi):            # SPEC §5.1: C^ = Exp(-phi) C; reset C^+ = Exp(phi^) C^; phi' = -Log(C^+ C^T)
+        return -Rotation.from_matrix(exp(phi_hat) @ exp(-phi) @ C @ C.T).as_rotvec()
+
+    G = np.eye(27)
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = 1e-6
+        G[6:9, 6 + j] = (after(phi_hat + d) - after(phi_hat - d)) / 2e-6
+    A = rng.standard_normal((27, 27))
+    P = A @ A.T
+    got = P.copy()
+    _reset_jacobian(got, phi_hat[0], phi_hat[1], phi_hat[2], np.zeros((27, 27)))
+    # second order in phi^: the exact Jacobian differs from I + [phi^ x]/2 by O(|phi^|^2) ~ 4e-3
+    np.testing.assert_allclose(got, G @ P @ G.T, rtol=0, atol=5e-3 * np.abs(P).max())
+    assert not np.allclose(got, P, rtol=0, atol=1e-2 * np.abs(P).max())       # and it does something
+    sel = np.r_[0:6, 9:27]
+    np.testing.assert_array_equal(got[np.ix_(sel, sel)], P[np.ix_(sel, sel)])

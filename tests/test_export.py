@@ -97,7 +97,9 @@ def test_csv_valid_against_spec_and_lossless(run_relative, tmp_path):
     assert all(c["name"] in header for c in spec if c["required"])
     for g, members in ex.groups().items():
         assert all(m in header for m in members) or not any(m in header for m in members), g
-    assert all(c["name"] in header for c in spec)      # the EKF has every group
+    # the (15-state) EKF has every group but those of the 21/27-state filters (tests/test_imu_states.py)
+    imu_groups = {"scale_factor", "sigma_scale_factor", "misalignment", "sigma_misalignment"}
+    assert all(c["name"] in header for c in spec if c["group"] not in imu_groups)
     assert len(rows) == len(res.t) and all(len(r) == len(header) for r in rows)
     # values: the float64 of each field is exactly the Result's number (lossless text)
     col = {h: np.array([float(r[j]) for r in rows]) for j, h in enumerate(header)}

@@ -29,7 +29,7 @@ from .._jit import entry, kernel
 from ..earth import radii_s
 from ..mechanization import step_a, step_b
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
-from .error_model import f_pattern, fill_noise, fill_system_matrix, gps_model
+from .error_model import f_pattern, fill_imu_states, fill_noise, fill_system_matrix, gain_inverse, gps_model
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
 #: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
@@ -311,6 +311,40 @@ def _feedback(s, ba, bg, dx):
 
 
 @kernel
+def _update_gains(s, kg, ka, n_imu):
+    """The compensation matrices (I + S^ + M^)^-1 of the gyro (kg) and the accelerometer (ka), flat (9,),
+    from the estimated IMU errors in the nominal state, s[10:] = gyro scale factors, accelerometer scale
+    factors, the misalignment entries (error_model's layout, states 15..n_imu-1); identity for 15."""
+    if n_imu <= N_CORE:
+        return
+    x = s[10:10 + n_imu - N_CORE]
+    gain_inverse(kg, x[0:3], x[6:], n_imu >= 27, 0)
+    gain_inverse(ka, x[3:6], x[6:], n_imu >= 27, 1)
+
+
+@kernel
+def _reset_jacobian(P, e0, e1, e2, M):
+    """P <- G P G^T with G the attitude reset's Jacobian: identity but G[6:9, 6:9] = I + 1/2 [phi^ x]
+    (the error after C <- Exp(phi^) C is phi' = (I + 1/2 [phi^ x]) (phi - phi^) to second order; the
+    covariance of the new error is G P G^T, [filter] reset_jacobian, formats/config.md). M: work array
+    with at least 3 rows and n columns."""
+    n = P.shape[0]
+    a = ((1.0, -0.5 * e2, 0.5 * e1), (0.5 * e2, 1.0, -0.5 * e0), (-0.5 * e1, 0.5 * e0, 1.0))
+    for c in range(n):
+        for i in range(3):
+            M[i, c] = a[i][0] * P[6, c] + a[i][1] * P[7, c] + a[i][2] * P[8, c]
+    for c in range(n):
+        for i in range(3):
+            P[6 + i, c] = M[i, c]
+    for r in range(n):
+        for i in range(3):
+            M[i, r] = P[r, 6] * a[i][0] + P[r, 7] * a[i][1] + P[r, 8] * a[i][2]
+    for r in range(n):
+        for i in range(3):
+            P[r, 6 + i] = M[i, r]
+
+
+@kernel
 def _put_cov(R, off, c):
     """R[off:off+3, off:off+3] = c when every entry of the receiver covariance c is finite."""
     for a in range(3):
@@ -443,7 +477,7 @@ def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, store, r_pm, r_dx, g_t, inn_re,
-                H, Hc, W, K, M, N, X, m6, v6, idx):
+                H, Hc, W, K, M, N, X, m6, v6, idx, kg, ka, n_imu, reset_jac):
     """One fix: the innovation and H of error_model.gps_model, the gate and the update, for an n-state
     filter (n = P.shape[0]; H's columns past what gps_model writes stay zero). Work arrays: H, Hc (6, n),
     W, K (n, 6), M, N, X (n, n), m6 (4, 6, 6) (R, the present components' R, S, chol S), v6 (4, 6)
@@ -458,7 +492,7 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     z = v6[0]
     nu = v6[1]
     y = v6[2]
-    gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, H.shape[1])
+    gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, n_imu)
     # R (6x6) and the components present (their rows of H and entries of R compressed to the first m)
     for r in range(6):
         for c in range(6):
@@ -537,7 +571,10 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
             for i in range(n):
                 r_dx[j, i] = dx[i]
         if feedback:
+            if reset_jac:
+                _reset_jacobian(P, dx[6], dx[7], dx[8], M)
             _feedback(s, ba, bg, dx)
+            _update_gains(s, kg, ka, n_imu)
     copy_into(p_upd[j], P)
     p_upd_t[j] = tk
     return True
@@ -572,7 +609,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
               inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
-              k_last, k_off):
+              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_jac):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
@@ -584,8 +621,16 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     outside what fill_system_matrix / fill_noise write), (fptr, fcol) F's pattern (csr_pattern). Outputs:
     o_sig (N, k <= n) the first k sigmas, o_dx (N, k <= n) (open loop), p_upd (M, n, n).
     What the RTS smoother needs (ck_every > 0 only, else ck_p, r_pm, r_dx may be dummies): P at every
-    epoch k with k % ck_every == 0 into ck_p[k // ck_every], and per accepted fix (see _gps_update)."""
+    epoch k with k % ck_every == 0 into ck_p[k // ck_every], and per accepted fix (see _gps_update).
+    IMU error states (error_model): the first n_imu (15, 21, 27) of the n; their estimates (scale factors,
+    misalignments) are the nominal s[10:10 + n_imu - 15]; kg / ka (9,) the compensation matrices
+    (I + S^ + M^)^-1 of the gyro / accelerometer increments (in/out, updated at each feedback), fx / qx
+    (12,) the F diagonal and random-walk PSDs of states 15..n_imu-1; outputs o_xs (N, 12) the estimates
+    and o_u (N, 6) the compensated rate and specific force at every epoch (n_imu > 15, else dummies; the
+    statistics map the generator's truth onto the states with them). reset_jac: the closed-loop reset
+    applies its attitude Jacobian to P (_reset_jacobian)."""
     n = P.shape[0]
+    extra = n_imu > N_CORE
     store = ck_every > 0
     m_fix = len(g_t)
     feedback = mode == MODE_CLOSED
@@ -610,11 +655,21 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         if not dt > 0:
             _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
                            o_dx, False)
+            if extra:
+                for i in range(n_imu - N_CORE):
+                    o_xs[k, i] = s[10 + i]
+                for i in range(6):
+                    o_u[k, i] = o_u[k - 1, i]
             if store and (k + k_off) % ck_every == 0:
                 copy_into(ck_p[(k + k_off) // ck_every], P)
             continue
         c0, c1, c2 = th[k, 0] - bg[0] * dt, th[k, 1] - bg[1] * dt, th[k, 2] - bg[2] * dt
         d0, d1, d2 = vv[k, 0] - ba[0] * dt, vv[k, 1] - ba[1] * dt, vv[k, 2] - ba[2] * dt
+        if extra:       # (I + S^ + M^)^-1 (x~ - b^ dt)
+            c0, c1, c2 = (kg[0] * c0 + kg[1] * c1 + kg[2] * c2, kg[3] * c0 + kg[4] * c1 + kg[5] * c2,
+                          kg[6] * c0 + kg[7] * c1 + kg[8] * c2)
+            d0, d1, d2 = (ka[0] * d0 + ka[1] * d1 + ka[2] * d2, ka[3] * d0 + ka[4] * d1 + ka[5] * d2,
+                          ka[6] * d0 + ka[7] * d1 + ka[8] * d2)
         if ist[I_HAVE_PREV] == 0:
             prev[0], prev[1], prev[2], prev[3], prev[4], prev[5] = c0, c1, c2, d0, d1, d2
             ist[I_HAVE_PREV] = 1
@@ -623,8 +678,14 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         if alg == ALG_B:
             step_b(s, c0, c1, c2, d0, d1, d2, prev[0], prev[1], prev[2], prev[3], prev[4], prev[5], dt)
         elif alg == ALG_A_INST:
-            step_a(s, gy[k - 1, 0] - bg[0], gy[k - 1, 1] - bg[1], gy[k - 1, 2] - bg[2],
-                   ac[k - 1, 0] - ba[0], ac[k - 1, 1] - ba[1], ac[k - 1, 2] - ba[2], dt)
+            w0, w1, w2 = gy[k - 1, 0] - bg[0], gy[k - 1, 1] - bg[1], gy[k - 1, 2] - bg[2]
+            a0, a1, a2 = ac[k - 1, 0] - ba[0], ac[k - 1, 1] - ba[1], ac[k - 1, 2] - ba[2]
+            if extra:
+                w0, w1, w2 = (kg[0] * w0 + kg[1] * w1 + kg[2] * w2, kg[3] * w0 + kg[4] * w1 + kg[5] * w2,
+                              kg[6] * w0 + kg[7] * w1 + kg[8] * w2)
+                a0, a1, a2 = (ka[0] * a0 + ka[1] * a1 + ka[2] * a2, ka[3] * a0 + ka[4] * a1 + ka[5] * a2,
+                              ka[6] * a0 + ka[7] * a1 + ka[8] * a2)
+            step_a(s, w0, w1, w2, a0, a1, a2, dt)
         else:
             step_a(s, c0 / dt, c1 / dt, c2 / dt, d0 / dt, d1 / dt, d2 / dt, dt)
         prev[0], prev[1], prev[2], prev[3], prev[4], prev[5] = c0, c1, c2, d0, d1, d2
@@ -644,6 +705,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         fn2 = cb[6] * fb0 + cb[7] * fb1 + cb[8] * fb2
         fill_system_matrix(F, sp[0], sp[2], vn, ve, vd, cb, fn0, fn1, fn2, fa, fg)
         fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
+        if extra:
+            fill_imu_states(F, Sg, cb, fb0, fb1, fb2, c0 / dt, c1 / dt, c2 / dt, n_imu, fx, qx, dt)
         tk = t[k]
         if not coarse:
             propagate(P, F, dt, Sg, trap, fptr, fcol, work)
@@ -691,10 +754,15 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
-                        store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx)
+                        store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx, kg, ka, n_imu, reset_jac)
             j += 1
         _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
                        o_dx, True)
+        if extra:
+            for i in range(n_imu - N_CORE):
+                o_xs[k, i] = s[10 + i]
+            o_u[k, 0], o_u[k, 1], o_u[k, 2] = c0 / dt, c1 / dt, c2 / dt
+            o_u[k, 3], o_u[k, 4], o_u[k, 5] = d0 / dt, d1 / dt, d2 / dt
         if store and (k + k_off) % ck_every == 0:
             copy_into(ck_p[(k + k_off) // ck_every], P)
     ist[I_J] = j

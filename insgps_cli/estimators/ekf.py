@@ -1,4 +1,5 @@
-"""Loosely coupled 15-state error-state EKF (SPEC §5) in three modes.
+"""Loosely coupled error-state EKF (SPEC §5) with 15, 21 or 27 IMU error states ([filter] states,
+:mod:`.error_model`) in three modes.
 
 * ``closed``: after each GPS update the estimated errors are fed back into the navigation state
   and the bias estimates, and reset (SPEC §5.6).
@@ -112,26 +113,40 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     th = np.ascontiguousarray(dth_all[k0:], dtype=float)
     vv = np.ascontiguousarray(dv_all[k0:], dtype=float)
 
+    n_imu = int(getattr(cfg, "states", 15) or 15)
+    if n_imu > 15:
+        from ..errors import UsageError
+
+        if store is not None:
+            raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
+                             "run ekf-closed / ekf-open, or states = 15")
+        acfg = getattr(cfg, "aiding", None)
+        if acfg is not None and acfg.sources and mode != "none":
+            raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
+                             "for now; use states = 15 with aiding")
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
-    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(init.sigma))
+    sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
+    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(sig0))
     s_extra = ()
     if aid is not None and aid.states:
         # the aiding sources' own error states (the odometer scale factor) after the IMU ones, their
         # nominal values in s after the navigation state (_ekf_kernel._feedback: s[10 + i] += dx[15 + i])
-        init = dataclasses.replace(init, sigma=np.concatenate([np.asarray(init.sigma, dtype=float),
-                                                               [st.sigma for st in aid.states]]))
+        sig0 = np.concatenate([sig0, [st.sigma for st in aid.states]])
+        init = dataclasses.replace(init, sigma=sig0)
         s_extra = (0.0,) * (aid.n_imu - 15) + tuple(st.init for st in aid.states)
-    ns = len(init.sigma)            # error states: 15 core, then extra ones (_ekf_kernel._feedback)
+    ns = len(sig0)                  # error states: 15 core, the IMU ones, then the aiding ones
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
          "sig": np.empty((n, ns)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
          "dx": np.zeros((n, ns)) if mode == "open" else None,
-         "ck_every": 0, "ck_p": np.zeros((1, ns, ns)), "r_pm": np.zeros((1, ns, ns)), "r_dx": np.zeros((1, ns))}
+         "ck_every": 0, "ck_p": np.zeros((1, ns, ns)), "r_pm": np.zeros((1, ns, ns)), "r_dx": np.zeros((1, ns)),
+         "xs": np.zeros((n, 12)) if n_imu > 15 else np.zeros((1, 12)),
+         "u": np.zeros((n, 6)) if n_imu > 15 else np.zeros((1, 6))}
 
     s0 = init.nav_tuple() + s_extra
     ba = np.array(init.bias_accel, dtype=float)
     bg = np.array(init.bias_gyro, dtype=float)
-    P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
+    P = np.diag(sig0 ** 2)
     o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
     o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
     o["sig"][0] = np.sqrt(np.diag(P))
@@ -173,7 +188,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
            "p": np.empty((m_fix, ns, ns)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
            "re": np.zeros(m_fix, dtype=np.int64)}
-    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress)
+    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu)
     kernel = "numba" if jit else "python"
     _run(*args, jit, aid=aid)
     if progress is not None:
@@ -189,6 +204,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_hist)
         ba_hist += dx_hist[:, 9:12]
         bg_hist += dx_hist[:, 12:15]
+        if n_imu > 15:
+            o["xs"][:, :n_imu - 15] += dx_hist[:, 15:n_imu]
         o["dx"] = dx_hist = None
     inn_ok, inn_nis = inn["ok"], inn["nis"]
     fixes_used = int(inn_ok.sum())
@@ -207,11 +224,14 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok,
                               reanchor=inn["re"])
     considered = ~np.isnan(inn_nis)
+    if n_imu > 15:
+        o["u"][0] = o["u"][1] if n > 1 else 0.0       # (row 0 is the initial state: no step yet)
+        extra = {**(extra or {}), "imu_errors": o["xs"][:, :n_imu - 15], "imu_rates": o["u"]}
     return Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
         sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
         p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered), extra=extra,
-        meta={"mode": mode, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
+        meta={"mode": mode, "states": n_imu, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
               "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations),
@@ -339,7 +359,24 @@ def _gates(cfg):
 _CHUNK = 1 << 16
 
 
-def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, jit, aid=None):
+def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
+    """The initial error-state sigma: the 15 core ones of ``init``, then (n_imu > 15) the IMU error
+    states' of the configuration ([imu] scale factor / misalignment sigmas), then any states of
+    ``init`` beyond its 15 (aiding)."""
+    sig = np.asarray(init.sigma, dtype=float)
+    if n_imu <= 15:
+        return sig
+    return np.concatenate([sig[:15], np.asarray(cfg.sigma_imu0, dtype=float)[:n_imu - 15], sig[15:]])
+
+
+def _imu_consts(cfg, n_imu):
+    """(kg, ka, fx, qx) of run_chunk: identity compensations, the extra states' F diagonal (random
+    constants / walks: 0) and their random-walk PSDs."""
+    return (np.eye(3).reshape(9).copy(), np.eye(3).reshape(9).copy(), np.zeros(12),
+            np.ascontiguousarray(getattr(cfg, "q_imu", np.zeros(12)), dtype=float).reshape(12))
+
+
+def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, jit, aid=None):
     """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python.
     With ``aid`` (an aiding schedule, insgps_cli.aiding.runner) a chunk also ends at each aiding
     epoch, where the aiding updates are applied to the state arrays and the epoch's outputs rewritten."""
@@ -377,7 +414,8 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
     n_aid = len(aid.states) if aid is not None else 0
-    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns)   # the aiding states' rows: no dynamics
+    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns, n_imu)   # the aiding states' rows: no dynamics
+    kg, ka, fxd, qx = _imu_consts(cfg, n_imu)
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
              c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
@@ -387,6 +425,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
+    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], bool(getattr(cfg, "reset_jacobian", False)))
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ext = None
@@ -409,7 +448,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
             ei += 1
         # k_last: the epoch where the coarse covariance step (covariance_step > 0) propagates P whatever
         # time it has accumulated: the log's last, or an aiding epoch (P is propagated before an update)
-        run_chunk(k, k_end, *fixed, at if at >= 0 else n - 1, 0)
+        run_chunk(k, k_end, *fixed, at if at >= 0 else n - 1, 0, *imu_args)
         if at >= 0 and (ext is None or due[at]):
             dt = t[at] - t[at - 1]
             if dt > 0:
@@ -492,12 +531,20 @@ class FilterRun:
             lever=v3(cfg.lever_arm), qa=v3(cfg.q_accel), qg=v3(cfg.q_gyro), qba=v3(cfg.q_bias_accel),
             qbg=v3(cfg.q_bias_gyro), fa=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel]),
             fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
-        ns = self.ns = len(init.sigma)     # error states: 15 core, then extra ones (_ekf_kernel._feedback)
+        self.n_imu = n_imu = int(getattr(cfg, "states", 15) or 15)
+        if n_imu > 15 and mode != "none" and getattr(cfg, "aiding", None) is not None and cfg.aiding.sources:
+            from ..errors import UsageError
+
+            raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
+                             "for now; use states = 15 with aiding")
+        sig0 = initial_sigma(init, cfg, n_imu)
+        ns = self.ns = len(sig0)     # error states: 15 core, the IMU ones (states), then aiding ones
         self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), np.zeros(ns - kn.N_CORE)])
         self.ba = np.array(init.bias_accel, dtype=float)
         self.bg = np.array(init.bias_gyro, dtype=float)
-        self.P = np.diag(np.asarray(init.sigma, dtype=float) ** 2)
-        self.fptr, self.fcol = kn.f_csr(ns)
+        self.P = np.diag(sig0 ** 2)
+        self.fptr, self.fcol = kn.f_csr(ns, n_imu)
+        self.kg, self.ka, self.fxd, self.qx = _imu_consts(cfg, n_imu)
         self.dx, self.prev = np.zeros(ns), np.zeros(6)
         self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((ns, ns)) for _ in range(6))
         self.ist, self.xst = np.zeros(3, dtype=np.int64), np.zeros(2)
@@ -614,7 +661,9 @@ class FilterRun:
         o = {"lat": np.empty(L), "lon": np.empty(L), "h": np.empty(L), "vel": np.empty((L, 3)),
              "quat": np.empty((L, 4)), "sig": np.empty((L, self.ns)), "catt": np.empty((L, 3, 3)),
              "ba": np.empty((L, 3)), "bg": np.empty((L, 3)),
-             "dx": np.zeros((L, self.ns)) if self.mode == "open" else np.zeros((1, self.ns))}
+             "dx": np.zeros((L, self.ns)) if self.mode == "open" else np.zeros((1, self.ns)),
+             "xs": np.zeros((L, 12)) if self.n_imu > 15 else np.zeros((1, 12)),
+             "u": np.zeros((L, 6)) if self.n_imu > 15 else np.zeros((1, 6))}
         if first:
             t = np.ascontiguousarray(t_c, dtype=float)
             th = np.ascontiguousarray(th_c, dtype=float)
@@ -627,6 +676,8 @@ class FilterRun:
             o["sig"][0] = np.sqrt(np.diag(self.P))
             o["catt"][0] = self.P[6:9, 6:9]
             o["ba"][0], o["bg"][0] = self.ba, self.bg
+            if self.n_imu > 15:
+                o["xs"][0, :self.n_imu - 15] = self.s[10:10 + self.n_imu - 15]
         else:
             r = self.row
             t = np.concatenate([[r["t"]], t_c])
@@ -635,7 +686,7 @@ class FilterRun:
             gy = np.concatenate([r["gy"][None], imu.gyro]) if inst else np.zeros((1, 3))
             ac = np.concatenate([r["ac"][None], imu.accel]) if inst else np.zeros((1, 3))
             for key in o:
-                if key != "dx" or self.mode == "open":
+                if (key != "dx" or self.mode == "open") and (key not in ("xs", "u") or self.n_imu > 15):
                     o[key][0] = r["o"][key]
         final = chunk.last
         g, inn, nh, due = self._fix_arrays(float(t[-1]), final)
@@ -652,7 +703,9 @@ class FilterRun:
                      inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
                      0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns)),
                      inn["re"],
-                     len(t) - 1 if final else -1, 0)
+                     len(t) - 1 if final else -1, 0,
+                     self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"],
+                     bool(getattr(self.cfg, "reset_jacobian", False)))
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
         self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
@@ -671,11 +724,19 @@ class FilterRun:
             lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_h)
             ba_h = ba_h + dx_h[:, 9:12]
             bg_h = bg_h + dx_h[:, 12:15]
+        xs_h = None
+        if self.n_imu > 15:
+            if first and L > 1:
+                o["u"][0] = o["u"][1]       # (row 0 is the initial state: no step yet)
+            xs_h = o["xs"][keep][:, :self.n_imu - 15].copy()
+            if self.mode == "open":
+                xs_h += o["dx"][keep][:, 15:self.n_imu]
         tt = t[keep]
         self.epochs += len(tt)
         return Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
                       bias_gyro=bg_h, sigma=o["sig"][keep], cov_att=o["catt"][keep], innovations=None,
-                      p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method})
+                      p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
+                      extra=None if xs_h is None else {"imu_errors": xs_h, "imu_rates": o["u"][keep].copy()})
 
     def finish(self) -> tuple[Innovations | None, dict]:
         """The innovations of the run (every fix after the init time; those never due, stamped after
@@ -699,5 +760,5 @@ class FilterRun:
                 "fixes_available": self.m_fix, "init": self.init.method, "init_note": self.init.note,
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
                 "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
-                "aiding": None}
+                "aiding": None, "states": self.n_imu}
         return (innovations if self.mode != "none" else None), meta

@@ -8,16 +8,24 @@ at index n_imu):
   C_est = (I - [phi x]) C_true;
 * 9-11 db_a, 12-14 db_g: the residual additive biases (truth minus estimate);
 * 15-17 ds_g, 18-20 ds_a (n_imu >= 21): the residual gyro / accelerometer scale-factor errors;
-* 21-26 dM_g (n_imu = 27): the residual gyro misalignment / non-orthogonality, the six off-diagonal
-  entries of M_g in the order (0,1), (0,2), (1,0), (1,2), (2,0), (2,1) (:data:`MISALIGN_ENTRIES`;
-  row = sensing axis, column = axis of the true rate that leaks into it).
+* 21-26 (n_imu = 27): six misalignment / non-orthogonality entries of the sensor models' M
+  (:data:`MISALIGN_ENTRIES`, (sensor, row, column); row = sensing axis, column = the axis of the true
+  rate / force that leaks into it): the gyro's upper triangle (0,1), (0,2), (1,2) and the
+  accelerometer's lower triangle (1,0), (2,0), (2,1). The accelerometer's is the classic 3-angle
+  non-orthogonality of a triad (its x axis and x-y plane define the body's); the gyro's are the
+  complementary entries, among them the leak of the yaw rate into the x and y gyros, which every
+  turn excites. The other six entries (gyro (1,0), (2,0), (2,1), accelerometer (0,1), (0,2), (1,2))
+  stay folded into the bias states. Measured on figure8 tactical (10 runs, bench/bench_models.py):
+  the gyro's six entries alone or the accelerometer's upper triangle leave the accelerometer-bias
+  NEES block at 4.7-4.9 (3 dof) after the turn reversal; this choice keeps it at 2.7.
 
 Sensor model (sim/sensors.py): w~ = (I + S_g + M_g) w + b_g + n_g, f~ = (I + S_a + M_a) f + b_a + n_a.
 The filter compensates w^ = (I + S^_g + M^_g)^-1 (w~ - b^_g) (and f^ with S^_a), so the residual
 errors of the compensated outputs are, to first order,
-d w = w^ - w = db_g + diag(w) ds_g + dM_g w,  d f = db_a + diag(f) ds_a,
-with every d = truth minus estimate (so the feedback is s^ <- s^ + ds^, as for the biases), which adds
-to F (SPEC §5.2): dv' += C_b^n diag(f) ds_a, phi' -= C_b^n (diag(w) ds_g + [w-terms] dM_g).
+d w = w^ - w = db_g + diag(w) ds_g + dM_g w,  d f = db_a + diag(f) ds_a + dM_a f
+(dM_* with the estimated entries only), with every d = truth minus estimate (so the feedback is
+s^ <- s^ + ds^, as for the biases), which adds to F (SPEC §5.2): dv' += C_b^n (diag(f) ds_a + dM_a f),
+phi' -= C_b^n (diag(w) ds_g + dM_g w).
 The new states are first-order Markov / random constants (F = -1/tau or 0, random-walk PSDs in Q).
 
 The kernels are written once and compiled into the filter's loop (:mod:`._ekf_kernel`, see
@@ -123,10 +131,20 @@ def fill_noise(Sg, c, qa, qg, qba, qbg, dt):
 #: IMU error-state counts ([filter] states) and the blocks beyond the 15 of SPEC §5.1
 N_IMU_STATES = (15, 21, 27)
 I_SG, I_SA, I_MG = 15, 18, 21
-#: the entries (row, column) of M_g that the 27-state model estimates, in state order 21..26
-MISALIGN_ENTRIES = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
-_MIS_ROW = tuple(r for r, _ in MISALIGN_ENTRIES)
-_MIS_COL = tuple(c for _, c in MISALIGN_ENTRIES)
+#: the misalignment entries (sensor 0 = gyro / 1 = accelerometer, row, column) of M that the 27-state
+#: model estimates, in state order 21..26
+MISALIGN_ENTRIES = ((0, 0, 1), (0, 0, 2), (0, 1, 2), (1, 1, 0), (1, 2, 0), (1, 2, 1))
+_MIS_SEN = tuple(e[0] for e in MISALIGN_ENTRIES)
+_MIS_ROW = tuple(e[1] for e in MISALIGN_ENTRIES)
+_MIS_COL = tuple(e[2] for e in MISALIGN_ENTRIES)
+
+#: the IMU error states 15..26 for display, export and the summary: (group, axis label, unit, factor
+#: from SI) in state order; groups: scale_factor/gyro, scale_factor/accel (ppm), misalignment/gyro,
+#: misalignment/accel (mrad; axis "xy" = the x sensing axis's sensitivity to the y axis)
+IMU_STATE_LABELS = tuple([("scale_factor/gyro", a, "ppm", 1e6) for a in "xyz"]
+                         + [("scale_factor/accel", a, "ppm", 1e6) for a in "xyz"]
+                         + [(("misalignment/gyro", "misalignment/accel")[sen], "xyz"[r] + "xyz"[c], "mrad", 1e3)
+                            for sen, r, c in MISALIGN_ENTRIES])
 
 # F's sparsity pattern of the 15 states (SPEC §5.2) by row: the columns that can be non-zero
 _F_ROWS_15 = (
@@ -149,8 +167,9 @@ def f_pattern(n_imu: int, n_states: int | None = None) -> tuple:
         for i in range(6, 9):
             rows[i] += [I_SG, I_SG + 1, I_SG + 2]
     if n_imu >= 27:
-        for i in range(6, 9):
-            rows[i] += list(range(I_MG, I_MG + 6))
+        for k, (sen, _, _) in enumerate(MISALIGN_ENTRIES):
+            for i in ((6, 7, 8) if sen == 0 else (3, 4, 5)):
+                rows[i].append(I_MG + k)
     rows += [[i] for i in range(15, n_imu)]
     n_states = n_imu if n_states is None else n_states
     rows += [[] for _ in range(n_imu, n_states)]
@@ -184,23 +203,29 @@ def fill_imu_states(F, Sg, c, fb0, fb1, fb2, wb0, wb1, wb2, n_imu, fx, qx, dt):
         for i in range(3):
             for k in range(6):
                 col = _MIS_COL[k]
-                wc = wb0 if col == 0 else (wb1 if col == 1 else wb2)
-                F[6 + i, I_MG + k] = -c[3 * i + _MIS_ROW[k]] * wc    # phi' = -C dM_g w
+                if _MIS_SEN[k] == 0:
+                    wc = wb0 if col == 0 else (wb1 if col == 1 else wb2)
+                    F[6 + i, I_MG + k] = -c[3 * i + _MIS_ROW[k]] * wc    # phi' = -C dM_g w
+                else:
+                    fc = fb0 if col == 0 else (fb1 if col == 1 else fb2)
+                    F[3 + i, I_MG + k] = c[3 * i + _MIS_ROW[k]] * fc     # dv' = C dM_a f
     for i in range(15, n_imu):
         F[i, i] = fx[i - 15]
         Sg[i, i] = qx[i - 15] * dt
 
 
 @kernel
-def gain_inverse(out, s, m, use_m):
-    """out (9,) = (I + diag(s) + M)^-1 flat (row-major): the compensation of one triad for the scale
-    factors s (3,) and, when use_m, the misalignment M with the entries m (6,) in MISALIGN_ENTRIES
-    order (else M = 0). The exact 3x3 inverse by cofactors."""
+def gain_inverse(out, s, m, use_m, sensor):
+    """out (9,) = (I + diag(s) + M)^-1 flat (row-major): the compensation of one triad (``sensor`` 0 =
+    gyro, 1 = accelerometer) for the scale factors s (3,) and, when use_m, the misalignment M with
+    that sensor's entries of m (6,) (MISALIGN_ENTRIES order; else M = 0). The exact 3x3 inverse by
+    cofactors."""
     a = np.zeros(9)
     a[0], a[4], a[8] = 1.0 + s[0], 1.0 + s[1], 1.0 + s[2]
     if use_m:
         for k in range(6):
-            a[3 * _MIS_ROW[k] + _MIS_COL[k]] = m[k]
+            if _MIS_SEN[k] == sensor:
+                a[3 * _MIS_ROW[k] + _MIS_COL[k]] = m[k]
     c00 = a[4] * a[8] - a[5] * a[7]
     c01 = a[5] * a[6] - a[3] * a[8]
     c02 = a[3] * a[7] - a[4] * a[6]
@@ -281,7 +306,8 @@ def gps_model(s, wb0, wb1, wb2, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H,
         if n_imu >= 27:
             for a in range(3):
                 for k in range(6):
-                    H[3 + a, I_MG + k] = H[3 + a, 12 + _MIS_ROW[k]] * wb[_MIS_COL[k]]
+                    if _MIS_SEN[k] == 0:
+                        H[3 + a, I_MG + k] = H[3 + a, 12 + _MIS_ROW[k]] * wb[_MIS_COL[k]]
 
 
 # --- from Python (tests, analysis): the same kernels on new arrays ---------------------------------
@@ -330,9 +356,9 @@ def gps_innovation(s, omega_ib_b, lever, gps_lat, gps_lon, gps_h, gps_vel, dt_al
     return z, H
 
 
-def compensation(s, m=None):
+def compensation(s, m=None, sensor=0):
     """(I + diag(s) + M)^-1 (3x3) of :func:`gain_inverse`; m (6,) in MISALIGN_ENTRIES order or None."""
     out = np.empty(9)
     gain_inverse(out, np.ascontiguousarray(s, dtype=float), np.zeros(6) if m is None else np.ascontiguousarray(
-        m, dtype=float), m is not None)
+        m, dtype=float), m is not None, sensor)
     return out.reshape(3, 3)

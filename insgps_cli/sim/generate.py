@@ -86,7 +86,9 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     bias_a = err.bias_accel + f_b @ (err.gain_accel - eye).T
     bias_g = err.bias_gyro + w_b @ (err.gain_gyro - eye).T
     truth = Truth(t=t[ti], lat=state["lat"][ti], lon=state["lon"][ti], h=state["h"][ti], vel=state["vel"][ti],
-                  quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti])
+                  quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti],
+                  sensor_errors={"scale_gyro": err.scale_gyro.copy(), "scale_accel": err.scale_accel.copy(),
+                                 "misalign_gyro": err.misalign_gyro.copy(), "misalign_accel": err.misalign_accel.copy()})
     meta = {
         "source": "insgps generate", "generator": f"insgps {__version__}", "scenario": traj.name,
         "scenario_params": _jsonable(traj.params), "preset": preset_name, "gps_preset": gps_preset, "seed": int(seed),
@@ -124,11 +126,16 @@ def _jsonable(x):
     return x
 
 
-def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms: float | None = None) -> dict | None:
+def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms: float | None = None,
+                    states: int = 15) -> dict | None:
     """The 'physical' filter tuning (config tables, datasheet units) derived from a generated log's
     sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5).
     ``f_rms`` [m/s^2], ``w_rms`` [rad/s]: the RMS specific force and rate of the scale-factor terms
-    (default: those of ``imu_data``, else g and 0.1 rad/s); `insgps datasheet` uses the same conversion."""
+    (default: those of ``imu_data``, else g and 0.1 rad/s); `insgps datasheet` uses the same conversion.
+    ``states`` ([filter] states): the scale factors (21, 27) and the gyro misalignment (27) that the
+    filter estimates get their own P0 (the generator's sigmas; random constants) instead of being
+    folded into the bias sigmas; what the filter does not estimate (the accelerometer misalignment,
+    and with 15 states everything) is folded as before."""
     spec = meta.get("imu_error_spec")
     if not isinstance(spec, dict):
         return None
@@ -168,8 +175,29 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
             w0 = float(np.sqrt(np.mean(np.sum(imu_data.gyro ** 2, axis=1))))
         f_rms = f0 if f_rms is None else f_rms
         w_rms = w0 if w_rms is None else w_rms
-    sf_a = np.hypot(np.asarray(f("accel_scale_factor")) * 1e-6, np.asarray(f("accel_misalignment")) * 1e-3) * f_rms
-    sf_g = np.hypot(np.asarray(f("gyro_scale_factor")) * 1e-6, np.asarray(f("gyro_misalignment")) * 1e-3) * w_rms
+    from ..estimators.error_model import MISALIGN_ENTRIES
+
+    zero = np.zeros(3)
+    s_a = zero if states >= 21 else np.asarray(f("accel_scale_factor")) * 1e-6
+    s_g = zero if states >= 21 else np.asarray(f("gyro_scale_factor")) * 1e-6
+    # the misalignment entries not estimated (all with states < 27): of the two off-diagonal entries
+    # of each row, the fraction left out, folded into the bias as the whole row's sigma times its root
+    m_g = np.asarray(f("gyro_misalignment")) * 1e-3
+    m_a = np.asarray(f("accel_misalignment")) * 1e-3
+    if states >= 27:
+        left = np.full((2, 3), 2.0)
+        for sen, row, _ in MISALIGN_ENTRIES:
+            left[sen, row] -= 1.0
+        m_g = m_g * np.sqrt(left[0] / 2.0)
+        m_a = m_a * np.sqrt(left[1] / 2.0)
+    sf_a = np.hypot(s_a, m_a) * f_rms
+    sf_g = np.hypot(s_g, m_g) * w_rms
+    if states >= 21:        # sigmas of the estimated states (a floor keeps P0 positive definite)
+        for key, floor in (("gyro_scale_factor", 1.0), ("accel_scale_factor", 1.0)):
+            imu[key] = np.maximum(np.asarray(f(key), dtype=float), floor).tolist()
+    if states >= 27:
+        for key in ("gyro_misalignment", "accel_misalignment"):
+            imu[key] = np.maximum(np.asarray(f(key), dtype=float), 1e-3).tolist()
     imu["accel_turn_on_bias"] = np.hypot(np.asarray(imu["accel_turn_on_bias"]), sf_a / sensors.MG).tolist()
     imu["gyro_turn_on_bias"] = np.hypot(np.asarray(imu["gyro_turn_on_bias"]), sf_g / sensors.DEG_PER_H).tolist()
     # P0 needs positive bias sigmas even for ideal sensors
