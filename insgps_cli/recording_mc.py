@@ -3,7 +3,8 @@
 Entity layout (time index ``time`` = int64 ns since the log start; series sent with ``send_columns``,
 styles static):
 
-* ``/nees/<est>/<block>`` (block: total, position, velocity, attitude, accel_bias, gyro_bias):
+* ``/nees/<est>/<block>`` (block: total, position, velocity, attitude, accel_bias, gyro_bias, and with more
+  states gyro_scale, accel_scale, misalignment, odometer_scale; the view titles give each block's dof):
   ``[run-averaged NEES, 2.5 % bound, 97.5 % bound]`` at the update epochs, the bounds of the N-run
   average (chi2.ppf(p, N·dof)/N);
 * ``/nis/<est>``: ``[run-averaged NIS, 2.5 % bound, 97.5 % bound]`` at the fixes;
@@ -31,7 +32,14 @@ def _ns(t):
     return np.round(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
 
 
-def make_campaign_blueprint(names, has_nees, has_nis):
+def _dof_label(dof):
+    return "" if dof is None else f" ({dof:g} dof)"
+
+
+def make_campaign_blueprint(names, has_nees, has_nis, nees_blocks=None):
+    """``nees_blocks``: per estimator {block: dof} of the NEES blocks the campaign has (15, 16 with an
+    odometer scale-factor state, 21 or 27 states: the dof are the campaign's, not assumed)."""
+    nees_blocks = nees_blocks or {}
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -47,13 +55,14 @@ def make_campaign_blueprint(names, has_nees, has_nis):
     for n in names:
         en = entity_name(n)
         views = []
+        blocks = nees_blocks.get(n) or {b: c - a for b, (a, c) in NEES_BLOCKS.items() if c <= 15}
         if n in has_nees:
-            views.append(ts(f"/nees/{en}/total", f"{n}: NEES (15 dof), N-run mean and 95% band"))
+            views.append(ts(f"/nees/{en}/total", f"{n}: NEES{_dof_label(blocks.get('total'))}, N-run mean and 95% band"))
         if n in has_nis:
             views.append(ts(f"/nis/{en}", f"{n}: NIS, N-run mean and 95% band"))
         if n in has_nees:
-            views += [ts(f"/nees/{en}/{b}", f"{n}: NEES {b.replace('_', ' ')} (3 dof)", legend=False)
-                      for b in NEES_BLOCKS if b != "total"]
+            views += [ts(f"/nees/{en}/{b}", f"{n}: NEES {b.replace('_', ' ')}{_dof_label(d)}", legend=False)
+                      for b, d in blocks.items() if b != "total"]
         if views:
             cons.append(rrb.Grid(*views, grid_columns=2, name=n))
     if cons:
@@ -83,7 +92,9 @@ def write_campaign_recording(path, summary: dict, series: dict, props: dict | No
     sers = series["estimators"]
     has_nees = [n for n in names if sers.get(n, {}).get("nees")]
     has_nis = [n for n in names if sers.get(n, {}).get("nis") is not None]
-    bp = make_campaign_blueprint([n for n in names if sers.get(n)], has_nees, has_nis)
+    nees_blocks = {e["estimator"]: {b: st.get("dof") for b, st in (e.get("nees") or {}).items()}
+                   for e in summary["estimators"]}
+    bp = make_campaign_blueprint([n for n in names if sers.get(n)], has_nees, has_nis, nees_blocks)
     rows = [0]
     entities = set()
 

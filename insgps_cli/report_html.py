@@ -528,8 +528,8 @@ def write_campaign_report(out_dir, summary: dict, series: dict, props=None) -> P
     for n in names:
         s = sers.get(n) or {}
         if s.get("nees") or s.get("nis") is not None:
-            page.figure(f"consistency_{_slug(n)}.png", _consistency_figure(n, s, colors[n]),
-                        f"{n}: run-averaged NEES (15 dof) and NIS with their N-run 95 % bands",
+            page.figure(f"consistency_{_slug(n)}.png", _consistency_figure(n, s, colors[n], _nees_dof(summary, n)),
+                        f"{n}: run-averaged NEES{_nees_dof(summary, n)} and NIS with their N-run 95 % bands",
                         heading=f"{n}: consistency")
         if s.get("rms") is not None:
             page.figure(f"rms_sigma_{_slug(n)}.png", _rms_figure(n, s, grid_t, colors[n], GROUPS),
@@ -575,13 +575,22 @@ def _campaign_table(summary) -> str:
     return out
 
 
-def _consistency_figure(n, s, color):
+def _nees_dof(summary, name):
+    """' (D dof)' of the campaign's total NEES for estimator ``name`` (15, 16, 21, 27, ...), '' if unknown."""
+    for e in summary.get("estimators", []):
+        if e.get("estimator") == name:
+            d = ((e.get("nees") or {}).get("total") or {}).get("dof")
+            return "" if d is None else f" ({d:g} dof)"
+    return ""
+
+
+def _consistency_figure(n, s, color, dof_label=""):
     nees = s.get("nees") or {}
     k = (1 if nees.get("total") is not None else 0) + (1 if s.get("nis") is not None else 0)
     fig = _figure(15, 3.6 * max(k, 1))
     axs = np.atleast_1d(fig.subplots(max(k, 1), 1))
     i = 0
-    for label, item in (("NEES (15 dof)", nees.get("total")), ("NIS", s.get("nis"))):
+    for label, item in ((f"NEES{dof_label}", nees.get("total")), ("NIS", s.get("nis"))):
         if item is None:
             continue
         t, avg, lo, hi = (np.asarray(x, float) for x in item)

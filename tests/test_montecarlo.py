@@ -304,3 +304,27 @@ def test_cli_montecarlo_usage_errors(tmp_path):
     p = _insgps("montecarlo", "circle", "--runs", "1", "--scheduler", "tcp://127.0.0.1:9", "--duration", "5",
                 cwd=tmp_path, env={"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"})
     assert p.returncode == 2 and "cannot connect" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_campaign_views_name_the_campaigns_own_dof():
+    """The Consistency views are titled with each NEES block's dof as the campaign computed it (16 with an
+    odometer scale-factor state, 27 with the misalignment states), and list exactly the blocks it has."""
+    from insgps_cli.recording_mc import make_campaign_blueprint
+    from insgps_cli.report_html import _nees_dof
+
+    def views(x):
+        if type(x).__name__ == "TimeSeriesView":
+            yield x.name
+        for c in getattr(x, "contents", None) or []:
+            if not isinstance(c, str):
+                yield from views(c)
+
+    blocks = {"total": 16.0, "position": 3.0, "velocity": 3.0, "odometer_scale": 1.0}
+    names = list(views(make_campaign_blueprint(["ekf-closed"], ["ekf-closed"], [], {"ekf-closed": blocks})
+                       .root_container))
+    nees = [v for v in names if "NEES" in v]
+    assert nees[0] == "ekf-closed: NEES (16 dof), N-run mean and 95% band"
+    assert nees[1:] == ["ekf-closed: NEES position (3 dof)", "ekf-closed: NEES velocity (3 dof)",
+                        "ekf-closed: NEES odometer scale (1 dof)"]
+    summary = {"estimators": [{"estimator": "ekf-closed", "nees": {"total": {"dof": 27.0}}}, {"estimator": "ins"}]}
+    assert _nees_dof(summary, "ekf-closed") == " (27 dof)" and _nees_dof(summary, "ins") == ""
