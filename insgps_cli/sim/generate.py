@@ -28,6 +28,25 @@ class OdometerSpec:
     scale_sigma: float = 0.01     # fraction (1 %)
 
 
+@dataclasses.dataclass(frozen=True)
+class VehicleMotionSpec:
+    """The car's small motion off its path: a lateral (sideslip) and vertical (suspension) velocity
+    of the vehicle at the IMU with these sigmas while it drives (faded out below ``fade_speed``: a
+    parked car stands still), band-limited white up to ``bandwidth`` (white at 2 x bandwidth, the
+    NHC rate), drawn per seed (:class:`insgps_cli.sim.trajectory.Wander`). Zero sigmas: the
+    non-holonomic constraint holds exactly."""
+
+    sigma_lateral: float = 0.0    # m/s
+    sigma_vertical: float = 0.0   # m/s
+    bandwidth: float = 5.0        # Hz
+    components: int = 16          # sinusoids per axis
+    fade_speed: float = 0.5       # m/s
+
+    @property
+    def active(self) -> bool:
+        return self.sigma_lateral > 0 or self.sigma_vertical > 0
+
+
 def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Generator):
     """(Odometer, drawn scale factor) at the epochs t from the true velocity and attitude."""
     from ..rotation import quat_to_dcm
@@ -40,9 +59,10 @@ def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Gener
 
 def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec, preset_name: str,
              gps_spec: gnss.GpsSpec, gps_preset: str, mag_spec: gnss.MagSpec | None, seed: int = 0,
-             imu_sampling="average", truth_rate=None, t0_ns=0, odometer_spec: OdometerSpec | None = None) -> Log:
+             imu_sampling="average", truth_rate=None, t0_ns=0, odometer_spec: OdometerSpec | None = None,
+             motion_spec: VehicleMotionSpec | None = None) -> Log:
     """The log of ``traj``; an odometer stream when ``odometer_spec`` is given or the scenario asks for
-    one (the car)."""
+    one (the car); ``motion_spec``: the vehicle's sideslip / suspension motion off the path."""
     if not imu_rate > 0:
         raise UsageError(f"--imu-rate must be positive, not {imu_rate}")
     if imu_sampling not in IMU_SAMPLINGS:
@@ -52,14 +72,20 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     if n < 2:
         raise UsageError(f"duration {traj.duration} s gives fewer than 2 IMU samples at {imu_rate} Hz")
     t = np.arange(n + 1) * dt
-    model = TrajectoryModel(traj)
+    seq = np.random.SeedSequence(seed)
+    rng_imu, rng_gps, rng_mag, rng_odo, rng_motion = (np.random.default_rng(s) for s in seq.spawn(5))
+    wander = None
+    if motion_spec is not None and motion_spec.active:
+        from .trajectory import Wander
+
+        wander = Wander.draw(motion_spec.sigma_lateral, motion_spec.sigma_vertical, motion_spec.bandwidth,
+                             motion_spec.components, motion_spec.fade_speed, rng_motion)
+    model = TrajectoryModel(traj, wander)
     # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
     dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
     state = model.state(t)
     f_b, w_b = ideal_imu_from_state(state["lat"], state["h"], state["vel"], state["acc"], state["quat"],
                                     state["omega_nb_b"])
-    seq = np.random.SeedSequence(seed)
-    rng_imu, rng_gps, rng_mag, rng_odo = (np.random.default_rng(s) for s in seq.spawn(4))
     err = sensors.apply_imu_errors(t, w_b, f_b, dth, dv, imu_spec.to_si(), rng_imu, dt0=dt)
     if imu_sampling == "average":
         imu = Imu(t=t, gyro=err.dtheta / dt, accel=err.dv / dt, sampling="average", dtheta=err.dtheta, dv=err.dv)
@@ -107,6 +133,8 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
     if odo is not None:
         meta["odometer_spec"] = _jsonable(dataclasses.asdict(odometer_spec))
         meta["odometer_scale"] = odo_scale
+    if wander is not None:
+        meta["vehicle_motion_spec"] = _jsonable(dataclasses.asdict(motion_spec))
     return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta,
                odometer=odo)
 
@@ -233,4 +261,20 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
     for k, floor in (("arw", 0.5 if no_noise else 1e-4), ("vrw", 0.1 if no_noise else 1e-4)):
         v = np.maximum(np.asarray(imu[k], dtype=float), floor)
         imu[k] = v.tolist() if v.ndim else float(v)
-    return {"imu": imu, "gps": gps}
+    out = {"imu": imu, "gps": gps}
+    # the aiding sources' noise is what the generator put in: the odometer's white noise and scale
+    # factor (a random constant: no random walk), the vehicle's lateral / vertical velocity for the NHC
+    # (only when the log has such motion: an exact constraint keeps the [aiding] default)
+    aiding = {}
+    o = meta.get("odometer_spec")
+    if isinstance(o, dict):
+        aiding.update(odometer_sigma=float(o["sigma"]), odometer_scale_init=100.0 * float(o["scale_mean"]),
+                      odometer_scale_sigma=100.0 * float(o["scale_sigma"]), odometer_scale_rw=0.0)
+    m = meta.get("vehicle_motion_spec")
+    if isinstance(m, dict):
+        for axis in ("lateral", "vertical"):
+            if float(m[f"sigma_{axis}"]) > 0:
+                aiding[f"nhc_sigma_{axis}"] = float(m[f"sigma_{axis}"])
+    if aiding:
+        out["aiding"] = aiding
+    return out

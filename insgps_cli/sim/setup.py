@@ -30,6 +30,8 @@ class GenerationSetup:
     imu_rate: float = 100.0
     imu_sampling: str = "average"
     truth_rate: float | None = None
+    odometer_spec: object | None = None   # generate.OdometerSpec (None: the scenario's default)
+    motion_spec: object | None = None     # generate.VehicleMotionSpec (None: on the path exactly)
 
     def generate(self, seed: int):
         """The log of this setup for ``seed`` (same seed -> same data)."""
@@ -37,7 +39,38 @@ class GenerationSetup:
 
         return generate(self.traj, imu_rate=self.imu_rate, imu_spec=self.imu_spec, preset_name=self.preset_label,
                         gps_spec=self.gps_spec, gps_preset=self.gps_preset, mag_spec=self.mag_spec, seed=int(seed),
-                        imu_sampling=self.imu_sampling, truth_rate=self.truth_rate)
+                        imu_sampling=self.imu_sampling, truth_rate=self.truth_rate, odometer_spec=self.odometer_spec,
+                        motion_spec=self.motion_spec)
+
+
+#: [odometer] and [vehicle] keys of the --sensors file: (field, unit factor to SI, lower bound, bound included)
+_ODOMETER_KEYS = {"rate": ("rate", 1.0, 0.0, False), "sigma": ("sigma", 1.0, 0.0, True),
+                  "scale_mean": ("scale_mean", 0.01, -math.inf, True), "scale_sigma": ("scale_sigma", 0.01, 0.0, True)}
+_VEHICLE_KEYS = {"sigma_lateral": ("sigma_lateral", 1.0, 0.0, True), "sigma_vertical": ("sigma_vertical", 1.0, 0.0, True),
+                 "bandwidth": ("bandwidth", 1.0, 0.0, False), "components": ("components", 1.0, 1.0, True),
+                 "fade_speed": ("fade_speed", 1.0, 0.0, False)}
+
+
+def _small_table(path, name, table, keys, cls):
+    from ..errors import ConfigError
+
+    if not isinstance(table, dict):
+        raise ConfigError(path, name, "must be a table")
+    kw = {}
+    for k, v in table.items():
+        if k not in keys:
+            raise ConfigError(path, f"{name}.{k}", f"unknown key (known: {', '.join(keys)})")
+        fld, factor, lo, incl = keys[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or (v < lo if incl else v <= lo):
+            raise ConfigError(path, f"{name}.{k}", f"must be a number {'>=' if incl else '>'} {lo}, not {v!r}")
+        if fld == "components":
+            if int(v) != v:
+                raise ConfigError(path, f"{name}.{k}", f"must be a whole number, not {v!r}")
+            kw[fld] = int(v)
+        else:
+            kw[fld] = float(v) * factor
+    return cls(**kw)
 
 
 def build_generation(scenario: str, profile_file=None, *, preset: str = "tactical", sensors_path=None,
@@ -67,8 +100,8 @@ def build_generation(scenario: str, profile_file=None, *, preset: str = "tactica
 
         tables = load_toml(sensors_path)
         for k in tables:
-            if k not in ("imu", "gps", "mag"):
-                raise ConfigError(sensors_path, k, "unknown table (expected [imu], [gps], [mag])")
+            if k not in ("imu", "gps", "mag", "odometer", "vehicle"):
+                raise ConfigError(sensors_path, k, "unknown table (expected [imu], [gps], [mag], [odometer], [vehicle])")
         if "imu" in tables:
             spec = sensors.spec_from_mapping({"preset": preset, **tables["imu"]}, sensors_path, section="imu")
             preset_label = f"{tables['imu'].get('preset', preset)}+{os.path.basename(sensors_path)}"
@@ -105,6 +138,12 @@ def build_generation(scenario: str, profile_file=None, *, preset: str = "tactica
         if mag_noise is not None:
             mover["noise"] = (mag_noise * 1e-6,) * 3
         mspec = dataclasses.replace(mspec, **mover)
+    from .generate import OdometerSpec, VehicleMotionSpec
+
+    ospec = _small_table(sensors_path, "odometer", tables["odometer"], _ODOMETER_KEYS, OdometerSpec) \
+        if "odometer" in tables else None
+    vspec = _small_table(sensors_path, "vehicle", tables["vehicle"], _VEHICLE_KEYS, VehicleMotionSpec) \
+        if "vehicle" in tables else None
     return GenerationSetup(traj=traj, imu_spec=spec, preset_label=preset_label, gps_spec=gspec, gps_preset=gps_name,
                            mag_spec=mspec, imu_rate=float(imu_rate), imu_sampling=imu_sampling,
-                           truth_rate=truth_rate)
+                           truth_rate=truth_rate, odometer_spec=ospec, motion_spec=vspec)

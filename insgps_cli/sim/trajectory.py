@@ -300,11 +300,59 @@ def _omega_nb_b(k):
                      -pd * np.sin(r) + yd * np.cos(r) * np.cos(p)], axis=-1)
 
 
-class TrajectoryModel:
-    """Continuous truth of a :class:`Trajectory`: position by ODE, everything else analytic."""
+class Wander:
+    """A drawn realisation of a vehicle's small motion off its path (sideslip, suspension): a
+    position offset in NED, ``dr_j(t) = e(V) sum_k a_jk / w_jk sin(w_jk t + phi_jk)``, whose rate
+    ``sum_k a_jk cos(...)`` is a sum of sinusoids of random phase with ``sum_k a_jk^2 / 2 = sigma_j^2``
+    (j = N, E, D; sigma_N = sigma_E = the lateral sigma, so any horizontal body axis sees it), and
+    ``e(V) = 1 - exp(-(V / v0)^2)`` fades it out as the path's ground speed V goes to zero (a parked
+    car stands still). Velocity and acceleration are its exact first and second time derivatives,
+    so the IMU data stay exact for the trajectory actually driven. Frequencies are stratified over
+    (0, bandwidth]: the expected autocorrelation of the rate is sigma^2 sinc(2 bandwidth tau), zero
+    at multiples of 1 / (2 bandwidth) (white at that sampling rate)."""
 
-    def __init__(self, traj: Trajectory):
+    def __init__(self, omega, amp, phase, v0):
+        self.omega = np.asarray(omega, dtype=float)    # (3, K) rad/s
+        self.amp = np.asarray(amp, dtype=float)        # (3, K) m/s
+        self.phase = np.asarray(phase, dtype=float)    # (3, K) rad
+        self.v0 = float(v0)
+
+    @classmethod
+    def draw(cls, sigma_lateral, sigma_vertical, bandwidth, components, v0, rng):
+        k = int(components)
+        u = rng.uniform(0.25, 0.75, (3, k))
+        omega = 2.0 * math.pi * bandwidth * (np.arange(k)[None, :] + u) / k
+        sig = np.array([sigma_lateral, sigma_lateral, sigma_vertical], dtype=float)
+        amp = np.broadcast_to(sig[:, None] * math.sqrt(2.0 / k), (3, k)).copy()
+        return cls(omega, amp, rng.uniform(0.0, 2.0 * math.pi, (3, k)), v0)
+
+    def __call__(self, t, V, Vd):
+        """(dr, dv, da) in NED (..., 3) at times t with path speed V and its rate Vd (Vd' = 0 within a segment)."""
+        t = np.asarray(t, dtype=float)
+        p = np.zeros(t.shape + (3,))
+        pd = np.zeros_like(p)
+        pdd = np.zeros_like(p)
+        for j in range(3):
+            for w, a, ph in zip(self.omega[j], self.amp[j], self.phase[j]):
+                arg = w * t + ph
+                sn, cs = np.sin(arg), np.cos(arg)
+                p[..., j] += (a / w) * sn
+                pd[..., j] += a * cs
+                pdd[..., j] -= (a * w) * sn
+        x = np.exp(-(V / self.v0) ** 2)
+        e = (1.0 - x)[..., None]
+        e1 = (2.0 * V * Vd / self.v0 ** 2 * x)[..., None]
+        e2 = (2.0 * Vd ** 2 / self.v0 ** 2 * x * (1.0 - 2.0 * V ** 2 / self.v0 ** 2))[..., None]
+        return e * p, e1 * p + e * pd, e2 * p + 2.0 * e1 * pd + e * pdd
+
+
+class TrajectoryModel:
+    """Continuous truth of a :class:`Trajectory`: position by ODE, everything else analytic;
+    ``wander`` (a :class:`Wander`) adds the vehicle's small motion off the path analytically."""
+
+    def __init__(self, traj: Trajectory, wander: Wander | None = None):
         self.traj = traj
+        self.wander = wander
         self.kin = _Kinematics(traj)
         edges = np.concatenate([[0.0], self.kin.breakpoints[(self.kin.breakpoints > 0)
                                                             & (self.kin.breakpoints < traj.duration)],
@@ -329,21 +377,38 @@ class TrajectoryModel:
         rm, rn = earth.radii_s(lat)
         return [v[0, 0] / (rm + h), v[0, 1] / ((rn + h) * math.cos(lat)), -v[0, 2]]
 
-    def position(self, t):
+    def position(self, t, k=None):
         t = np.asarray(t, dtype=float)
         piece = np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0, len(self.sols) - 1)
         out = np.empty((3,) + t.shape)
         for j in np.unique(piece):
             m = piece == j
             out[:, m] = self.sols[j](t[m])
+        if self.wander is not None:
+            # the offset in metres onto the path's geodetic position (the radii at the path's point:
+            # the neglected terms, offset x its own rate / R^2, are ~1e-20 rad/s)
+            k = self.kin(t) if k is None else k
+            dr = self.wander(t, k["V"], k["Vd"])[0]
+            rm, rn = earth.radii(out[0])
+            lat0, h0 = out[0].copy(), out[2].copy()
+            out[0] = lat0 + dr[..., 0] / (rm + h0)
+            out[1] = out[1] + dr[..., 1] / ((rn + h0) * np.cos(lat0))
+            out[2] = h0 - dr[..., 2]
         return out[0], out[1], out[2]
+
+    def _vel_acc(self, k, t):
+        v, a = _vel_acc(k)
+        if self.wander is not None:
+            _, dv, da = self.wander(t, k["V"], k["Vd"])
+            v, a = v + dv, a + da
+        return v, a
 
     def state(self, t):
         """Truth at times t: dict with lat, lon, h, vel (…,3), acc (…,3), quat (…,4), omega_nb_b."""
         t = np.asarray(t, dtype=float)
         k = self.kin(t)
-        lat, lon, h = self.position(t)
-        v, a = _vel_acc(k)
+        lat, lon, h = self.position(t, k)
+        v, a = self._vel_acc(k, t)
         q = rotation.euler_to_quat(k["r"], k["p"], k["psi"])
         return {"lat": lat, "lon": lon, "h": h, "vel": v, "acc": a, "quat": q, "omega_nb_b": _omega_nb_b(k),
                 "roll": k["r"], "pitch": k["p"], "yaw": k["psi"]}
@@ -402,7 +467,7 @@ class TrajectoryModel:
             lat = la[:, None] + (lb - la)[:, None] * frac
             h = ha[:, None] + (hb - ha)[:, None] * frac
             k = self.kin(tn)
-            v, acc = _vel_acc(k)
+            v, acc = self._vel_acc(k, tn)
             cbn = rotation.euler_to_dcm(k["r"], k["p"], k["psi"])
             f, w = ideal_imu_from_dcm(lat, h, v, acc, cbn, _omega_nb_b(k))
         return (np.einsum("j,mjk->mk", wg, f) * half[:, None],
