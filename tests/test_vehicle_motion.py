@@ -70,10 +70,19 @@ def test_offsets_rates_are_their_derivatives():
     assert np.abs(v).max() > 0.01
     r0, v0, a0 = w(t, np.zeros_like(t), np.zeros_like(t))
     assert not np.any(r0) and not np.any(v0) and not np.any(a0)
+    # with the standstill jitter (weight 1 - e(V)) through the same fade-out
+    ws = tr.Wander.draw(0.02, 0.01, 5.0, 16, 0.5, np.random.default_rng(7), sigma_still=0.01)
+    r_p, v_p, _ = ws(t + h, V + 0.7 * h, Vd)
+    r_m, v_m, _ = ws(t - h, V - 0.7 * h, Vd)
+    _, v, a = ws(t, V, Vd)
+    np.testing.assert_allclose((r_p - r_m) / (2 * h), v, atol=1e-9)
+    np.testing.assert_allclose((v_p - v_m) / (2 * h), a, atol=1e-7)
+    _, v0, _ = ws(t, np.zeros_like(t), np.zeros_like(t))
+    assert np.abs(v0).max() > 0.005
 
 
 def test_imu_data_integrate_to_the_truth_with_the_motion():
-    w = tr.Wander.draw(0.02, 0.01, 5.0, 16, 0.5, np.random.default_rng(3))
+    w = tr.Wander.draw(0.02, 0.01, 5.0, 16, 0.5, np.random.default_rng(3), sigma_still=0.005)
     traj = tr.scenario("car", duration=150.0)
     errs = []
     for wander in (None, w):
@@ -114,9 +123,46 @@ def test_odometer_table_and_physical_tuning(car):
     assert name == "physical" and doc["aiding"]["nhc_sigma_lateral"] == 0.02
 
 
+def test_standstill_jitter_against_the_truth_and_the_detector(tmp_path):
+    from insgps_cli.aiding import stillness
+    from insgps_cli.config import AidingConfig
+
+    p = tmp_path / "s.toml"
+    p.write_text('[imu]\npreset = "consumer"\n[vehicle]\nsigma_lateral = 0.005\nsigma_vertical = 0.005\n'
+                 'sigma_standstill = 0.005\n')
+    log = build_generation("car", preset="consumer", duration=300.0, sensors_path=str(p)).generate(4)
+    path = build_generation("car", preset="consumer", duration=300.0).generate(4).truth
+    parked = np.linalg.norm(path.vel, axis=1) == 0.0          # the path's stops
+    assert parked.mean() > 0.1
+    v = log.truth.vel[parked]
+    # parked: a jitter of the configured sigma on every NED axis (measured 4.99 / 5.01 / 5.00 mm/s),
+    # zero mean, white at the ZUPT's 10 Hz
+    np.testing.assert_allclose(v.std(axis=0), 0.005, rtol=0.05)
+    assert np.abs(v.mean(axis=0)).max() < 0.1 * 0.005
+    both = parked[:-10] & parked[10:]
+    assert abs(np.corrcoef(log.truth.vel[:-10, 0][both], log.truth.vel[10:, 0][both])[0, 1]) < 0.1
+    # the physical tuning gives the ZUPT this noise
+    assert physical_tuning(log.meta, log.imu)["aiding"]["zupt_sigma"] == 0.005
+    # the detector still sees the stops: the IMU criterion on every parked epoch (accel norm std
+    # 0.09 m/s^2 < 0.15), no false standstill while driving with the GNSS and odometer checks
+    a = AidingConfig()
+    imu, gps, odo = log.imu, log.gps, log.odometer
+    ip = np.interp(imu.t, path.t, parked.astype(float)) > 0.5
+    kw = dict(window=a.still_window, accel_std=a.still_accel_std, gyro_rate=a.still_gyro)
+    st, _ = stillness.detect(imu.t, imu.gyro, imu.accel, **kw)
+    assert st[ip].mean() > 0.99
+    st, _ = stillness.detect(imu.t, imu.gyro, imu.accel, **kw, gps_t=gps.t, gps_vel=gps.vel,
+                             gnss_speed=a.still_gnss_speed, odo_t=odo.t, odo_speed=odo.speed,
+                             odo_speed_max=a.still_odometer_speed)
+    # measured: 25.5 % of the parked epochs (30.2 % without the jitter: the noisy odometer's mean
+    # |speed| criterion limits both), none while moving
+    assert st[ip].mean() > 0.2 and not np.any(st & ~ip)
+
+
 @pytest.mark.parametrize("text,key", [
     ("[vehicle]\nsigma_lateral = -1\n", "vehicle.sigma_lateral"),
     ("[vehicle]\nbandwidth = 0\n", "vehicle.bandwidth"),
+    ("[vehicle]\nsigma_standstill = -0.1\n", "vehicle.sigma_standstill"),
     ("[vehicle]\ncomponents = 2.5\n", "vehicle.components"),
     ("[vehicle]\nsideslip = 1\n", "vehicle.sideslip"),
     ("[odometer]\nrate = 0\n", "odometer.rate"),

@@ -34,17 +34,20 @@ class VehicleMotionSpec:
     of the vehicle at the IMU with these sigmas while it drives (faded out below ``fade_speed``: a
     parked car stands still), band-limited white up to ``bandwidth`` (white at 2 x bandwidth, the
     NHC rate), drawn per seed (:class:`insgps_cli.sim.trajectory.Wander`). Zero sigmas: the
-    non-holonomic constraint holds exactly."""
+    non-holonomic constraint holds exactly. ``sigma_standstill``: a velocity jitter on every NED
+    axis while parked (engine idle; the same band-limited white, faded in below ``fade_speed``),
+    the ZUPT's noise; 0: a parked car stands exactly still."""
 
     sigma_lateral: float = 0.0    # m/s
     sigma_vertical: float = 0.0   # m/s
     bandwidth: float = 5.0        # Hz
     components: int = 16          # sinusoids per axis
     fade_speed: float = 0.5       # m/s
+    sigma_standstill: float = 0.0  # m/s per NED axis while parked (engine idle; 0: a parked car is still)
 
     @property
     def active(self) -> bool:
-        return self.sigma_lateral > 0 or self.sigma_vertical > 0
+        return self.sigma_lateral > 0 or self.sigma_vertical > 0 or self.sigma_standstill > 0
 
 
 def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Generator):
@@ -79,7 +82,8 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
         from .trajectory import Wander
 
         wander = Wander.draw(motion_spec.sigma_lateral, motion_spec.sigma_vertical, motion_spec.bandwidth,
-                             motion_spec.components, motion_spec.fade_speed, rng_motion)
+                             motion_spec.components, motion_spec.fade_speed, rng_motion,
+                             sigma_still=motion_spec.sigma_standstill)
     model = TrajectoryModel(traj, wander)
     # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
     dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
@@ -264,7 +268,8 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
     out = {"imu": imu, "gps": gps}
     # the aiding sources' noise is what the generator put in: the odometer's white noise and scale
     # factor (a random constant: no random walk), the vehicle's lateral / vertical velocity for the NHC
-    # (only when the log has such motion: an exact constraint keeps the [aiding] default)
+    # and the parked car's idle jitter for the ZUPT (only when the log has such motion: an exact
+    # constraint keeps the [aiding] default)
     aiding = {}
     o = meta.get("odometer_spec")
     if isinstance(o, dict):
@@ -275,6 +280,8 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
         for axis in ("lateral", "vertical"):
             if float(m[f"sigma_{axis}"]) > 0:
                 aiding[f"nhc_sigma_{axis}"] = float(m[f"sigma_{axis}"])
+        if float(m.get("sigma_standstill", 0.0)) > 0:       # the parked car's jitter: the ZUPT's noise
+            aiding["zupt_sigma"] = float(m["sigma_standstill"])
     if aiding:
         out["aiding"] = aiding
     return out

@@ -48,7 +48,8 @@ _ODOMETER_KEYS = {"rate": ("rate", 1.0, 0.0, False), "sigma": ("sigma", 1.0, 0.0
                   "scale_mean": ("scale_mean", 0.01, -math.inf, True), "scale_sigma": ("scale_sigma", 0.01, 0.0, True)}
 _VEHICLE_KEYS = {"sigma_lateral": ("sigma_lateral", 1.0, 0.0, True), "sigma_vertical": ("sigma_vertical", 1.0, 0.0, True),
                  "bandwidth": ("bandwidth", 1.0, 0.0, False), "components": ("components", 1.0, 1.0, True),
-                 "fade_speed": ("fade_speed", 1.0, 0.0, False)}
+                 "fade_speed": ("fade_speed", 1.0, 0.0, False),
+                 "sigma_standstill": ("sigma_standstill", 1.0, 0.0, True)}
 
 
 def _small_table(path, name, table, keys, cls):

@@ -309,41 +309,57 @@ class Wander:
     car stands still). Velocity and acceleration are its exact first and second time derivatives,
     so the IMU data stay exact for the trajectory actually driven. Frequencies are stratified over
     (0, bandwidth]: the expected autocorrelation of the rate is sigma^2 sinc(2 bandwidth tau), zero
-    at multiples of 1 / (2 bandwidth) (white at that sampling rate)."""
+    at multiples of 1 / (2 bandwidth) (white at that sampling rate).
 
-    def __init__(self, omega, amp, phase, v0):
+    ``still_amp`` (optional, (3, K)): the standstill jitter (engine idle), the same sinusoids with
+    these amplitudes weighted by ``1 - e(V)`` instead (sigma_still on every NED axis while parked,
+    blending into the driving motion through the fade-out)."""
+
+    def __init__(self, omega, amp, phase, v0, still_amp=None):
         self.omega = np.asarray(omega, dtype=float)    # (3, K) rad/s
         self.amp = np.asarray(amp, dtype=float)        # (3, K) m/s
         self.phase = np.asarray(phase, dtype=float)    # (3, K) rad
         self.v0 = float(v0)
+        self.still_amp = None if still_amp is None else np.asarray(still_amp, dtype=float)
 
     @classmethod
-    def draw(cls, sigma_lateral, sigma_vertical, bandwidth, components, v0, rng):
+    def draw(cls, sigma_lateral, sigma_vertical, bandwidth, components, v0, rng, sigma_still=0.0):
         k = int(components)
         u = rng.uniform(0.25, 0.75, (3, k))
         omega = 2.0 * math.pi * bandwidth * (np.arange(k)[None, :] + u) / k
         sig = np.array([sigma_lateral, sigma_lateral, sigma_vertical], dtype=float)
         amp = np.broadcast_to(sig[:, None] * math.sqrt(2.0 / k), (3, k)).copy()
-        return cls(omega, amp, rng.uniform(0.0, 2.0 * math.pi, (3, k)), v0)
+        still = np.full((3, k), float(sigma_still) * math.sqrt(2.0 / k)) if sigma_still > 0 else None
+        return cls(omega, amp, rng.uniform(0.0, 2.0 * math.pi, (3, k)), v0, still)
 
-    def __call__(self, t, V, Vd):
-        """(dr, dv, da) in NED (..., 3) at times t with path speed V and its rate Vd (Vd' = 0 within a segment)."""
-        t = np.asarray(t, dtype=float)
+    def _sum(self, t, amp):
         p = np.zeros(t.shape + (3,))
         pd = np.zeros_like(p)
         pdd = np.zeros_like(p)
         for j in range(3):
-            for w, a, ph in zip(self.omega[j], self.amp[j], self.phase[j]):
+            for w, a, ph in zip(self.omega[j], amp[j], self.phase[j]):
                 arg = w * t + ph
                 sn, cs = np.sin(arg), np.cos(arg)
                 p[..., j] += (a / w) * sn
                 pd[..., j] += a * cs
                 pdd[..., j] -= (a * w) * sn
+        return p, pd, pdd
+
+    def __call__(self, t, V, Vd):
+        """(dr, dv, da) in NED (..., 3) at times t with path speed V and its rate Vd (Vd' = 0 within a segment)."""
+        t = np.asarray(t, dtype=float)
+        p, pd, pdd = self._sum(t, self.amp)
         x = np.exp(-(V / self.v0) ** 2)
         e = (1.0 - x)[..., None]
         e1 = (2.0 * V * Vd / self.v0 ** 2 * x)[..., None]
         e2 = (2.0 * Vd ** 2 / self.v0 ** 2 * x * (1.0 - 2.0 * V ** 2 / self.v0 ** 2))[..., None]
-        return e * p, e1 * p + e * pd, e2 * p + 2.0 * e1 * pd + e * pdd
+        r, v, a = e * p, e1 * p + e * pd, e2 * p + 2.0 * e1 * pd + e * pdd
+        if self.still_amp is not None:     # weight 1 - e: its derivatives are -e1, -e2
+            q, qd, qdd = self._sum(t, self.still_amp)
+            r = r + (1.0 - e) * q
+            v = v - e1 * q + (1.0 - e) * qd
+            a = a - e2 * q - 2.0 * e1 * qd + (1.0 - e) * qdd
+        return r, v, a
 
 
 class TrajectoryModel:
