@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 from .._jit import entry
-from ..estimators._ekf_kernel import _chol_solve, _cholesky
+from ..estimators._ekf_kernel import _chol_solve, _cholesky, gain_correct
 
 
 @entry
@@ -54,18 +54,7 @@ def joseph_update(P, dx, z, H, R, gate, nu, sd):
     if not nis <= gate:
         return nis, False
     K = np.empty((n, m))
-    row = np.empty(m)
-    for i in range(n):
-        for a in range(m):
-            row[a] = W[i, a]
-        _chol_solve(L, m, row)
-        for a in range(m):
-            K[i, a] = row[a]
-    for i in range(n):
-        acc = 0.0
-        for a in range(m):
-            acc += K[i, a] * nu[a]
-        dx[i] += acc
+    gain_correct(W, L, m, nu, K, np.empty(m), dx)
     A = np.empty((n, n))                      # I - K H
     for i in range(n):
         for q in range(n):

@@ -438,22 +438,29 @@ def _innovation_cov(P, Hc, m, Rc, W, S, L):
 
 
 @kernel
-def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
-    """The update with the gain K = W S^-1 (L = chol S, row by row: S k_i = w_i): dx += K nu and the
-    Joseph form P = (I - K Hc) P (I - K Hc)^T + K Rc K^T, symmetrised. W is overwritten (K Rc); K (n, 6),
-    N, M, X (n, n), row (6,) work."""
-    n = P.shape[0]
-    for i in range(n):
+def gain_correct(W, L, m, nu, K, row, dx):
+    """K = W S^-1 row by row (L = chol S: S k_i = w_i; row (m,) work) and dx += K nu, over the first m
+    columns: the gain and state correction of the EKF's fix update and of every aiding update."""
+    for i in range(dx.shape[0]):
         for a in range(m):
             row[a] = W[i, a]
         _chol_solve(L, m, row)
         for a in range(m):
             K[i, a] = row[a]
-    for i in range(n):
+    for i in range(dx.shape[0]):
         acc = 0.0
         for a in range(m):
             acc += K[i, a] * nu[a]
         dx[i] = dx[i] + acc
+
+
+@kernel
+def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
+    """The update with the gain K = W S^-1 (L = chol S, row by row: S k_i = w_i): dx += K nu and the
+    Joseph form P = (I - K Hc) P (I - K Hc)^T + K Rc K^T, symmetrised. W is overwritten (K Rc); K (n, 6),
+    N, M, X (n, n), row (6,) work."""
+    n = P.shape[0]
+    gain_correct(W, L, m, nu, K, row, dx)
     # N = I - K H; M = N P; X = M N^T; W = K R; N = W K^T; P = X + N
     matmul(N, K, Hc, n, m, n, False)
     for i in range(n):
