@@ -6,6 +6,7 @@ code run from the unpacked wheel outside the checkout finds its specs through im
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -40,13 +41,14 @@ def wheel(tmp_path_factory):
     for d in ("insgps_cli", "formats"):
         shutil.copytree(ROOT / d, src / d, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation",
-                        "--no-index", "-q", "-w", str(tmp / "dist")], capture_output=True, text=True)
+                        "--no-index", "-v", "-w", str(tmp / "dist")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     (whl,) = (tmp / "dist").glob("insgps-*.whl")
-    return whl
+    return whl, r.stdout + r.stderr
 
 
 def test_wheel_ships_every_module_and_format_file(wheel):
+    wheel, _ = wheel
     names = set(zipfile.ZipFile(wheel).namelist())
     code = {f"insgps_cli/{f}" for f in _tree_files(ROOT / "insgps_cli")}
     missing = sorted(code - names)
@@ -71,7 +73,17 @@ print("ok", root)
 """
 
 
+def test_build_lists_every_importable_folder(wheel):
+    """setuptools warns ("Package 'insgps_cli.formats.csv' is absent from the `packages` configuration")
+    for a folder Python can import that pyproject.toml does not list, and says a future release will
+    leave its files out: a new folder of formats/ must be added to [tool.setuptools] packages."""
+    _, out = wheel
+    absent = sorted(set(re.findall(r"Package '([\w.]+)' is absent from the `packages` configuration", out)))
+    assert not absent, f"folders missing from [tool.setuptools] packages in pyproject.toml: {absent}"
+
+
 def test_unpacked_wheel_loads_its_specs_outside_the_checkout(wheel, tmp_path):
+    wheel, _ = wheel
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
     run = tmp_path / "run"
