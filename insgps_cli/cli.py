@@ -186,10 +186,12 @@ def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_m
 
     The ideal IMU follows SPEC §7.2 (earth rate, transport rate, normal gravity), integrated to
     increments with Gauss-Legendre quadrature; sensor errors (bias, Gauss-Markov instability,
-    ARW/VRW, rate random walk, scale factor, misalignment) are seeded by --seed.
+    ARW/VRW, rate random walk, scale factor, misalignment) are seeded by --seed. The log is
+    generated and written in time chunks: memory does not grow with --duration (10 h at 200 Hz
+    fits in a few hundred MB).
     """
-    from .io import write_log
     from .sim.setup import build_generation
+    from .sim.stream import write_stream
 
     src = click.get_current_context().get_parameter_source("gps_rate")
     setup = build_generation(
@@ -201,13 +203,14 @@ def generate(scenario, profile_file, output, preset, sensors_path, thesis_bias_m
         height=height, heading=heading, speed=speed)
     traj, preset_label = setup.traj, setup.preset_label
     t_start = time.monotonic()
-    log = setup.generate(seed)
-    write_log(log, output, force=force)
+    gen = setup.stream(seed)       # generated and written in time chunks: memory O(chunk)
+    write_stream(gen, output, force=force)
     el = time.monotonic() - t_start
-    click.echo(f"wrote {output}: {traj.name}, {log.imu.t[-1]:.1f} s, {len(log.imu.t)} IMU samples at {imu_rate:g} Hz, "
-               f"{len(log.gps.t)} GPS fixes, {0 if log.mag is None else len(log.mag.t)} magnetometer samples, "
-               + (f"{len(log.odometer.t)} odometer samples (scale factor {100 * log.meta['odometer_scale']:+.3f} %), "
-                  if log.odometer is not None else "")
+    n = gen.counts
+    click.echo(f"wrote {output}: {traj.name}, {gen.t_end:.1f} s, {n['imu']} IMU samples at {imu_rate:g} Hz, "
+               f"{n['gps']} GPS fixes, {n['mag'] or 0} magnetometer samples, "
+               + (f"{n['odometer']} odometer samples (scale factor {100 * gen.meta['odometer_scale']:+.3f} %), "
+                  if n["odometer"] is not None else "")
                + f"preset {preset_label}, seed {seed} ({el:.1f} s)")
 
 

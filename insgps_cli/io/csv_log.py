@@ -30,18 +30,22 @@ CONVERSION = "CSV: lat/lon deg -> rad"
 
 
 def _rows_text(header: list[str], cols: list[np.ndarray]) -> str:
+    return ",".join(header) + "\n" + _rows_body(cols)
+
+
+def _rows_body(cols: list[np.ndarray]) -> str:
+    """One line per row (each ending in a newline), values as their shortest round-trip repr."""
     arr = np.column_stack([np.asarray(c, dtype=np.float64) for c in cols])
-    lines = [",".join(header)]
-    lines += [",".join(map(repr, r)) for r in arr.tolist()]
-    return "\n".join(lines) + "\n"
+    return "".join(",".join(map(repr, r)) + "\n" for r in arr.tolist())
 
 
 def _cov_cols(prefix: str, cov: np.ndarray) -> tuple[list[str], list[np.ndarray]]:
     return [f"{prefix}_{ij}" for ij, _i, _j in _COV_IJ], [cov[:, i, j] for _ij, i, j in _COV_IJ]
 
 
-def log_to_tables(log: Log) -> dict[str, str]:
-    """{file name: CSV text} for the log (lat/lon written in degrees)."""
+def log_columns(log: Log) -> dict[str, tuple[list[str], list[np.ndarray]]]:
+    """{file name: (header, columns)} of the log's tables (lat/lon in degrees), checked against
+    formats/csv/*.json."""
     out = {}
     imu = log.imu
     h = ["t", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
@@ -49,7 +53,7 @@ def log_to_tables(log: Log) -> dict[str, str]:
     if imu.dtheta is not None and imu.dv is not None:
         h += ["dtheta_x", "dtheta_y", "dtheta_z", "dv_x", "dv_y", "dv_z"]
         c += [*np.asarray(imu.dtheta, float).T, *np.asarray(imu.dv, float).T]
-    out["imu.csv"] = _rows_text(h, c)
+    out["imu.csv"] = (h, c)
     g = log.gps
     if g is not None:
         h = ["t", "lat", "lon", "h"]
@@ -65,13 +69,13 @@ def log_to_tables(log: Log) -> dict[str, str]:
             hh, cc = _cov_cols("vel_cov", np.asarray(g.vel_cov, float))
             h += hh
             c += cc
-        out["gps.csv"] = _rows_text(h, c)
+        out["gps.csv"] = (h, c)
     od = log.odometer
     if od is not None:
-        out["odometer.csv"] = _rows_text(["t", "speed"], [od.t, od.speed])
+        out["odometer.csv"] = (["t", "speed"], [od.t, od.speed])
     m = log.mag
     if m is not None:
-        out["mag.csv"] = _rows_text(["t", "mag_x", "mag_y", "mag_z"], [m.t, *np.asarray(m.field, float).T])
+        out["mag.csv"] = (["t", "mag_x", "mag_y", "mag_z"], [m.t, *np.asarray(m.field, float).T])
     tr = log.truth
     if tr is not None:
         h = ["t", "lat", "lon", "h", "vel_n", "vel_e", "vel_d", "qw", "qx", "qy", "qz"]
@@ -83,16 +87,26 @@ def log_to_tables(log: Log) -> dict[str, str]:
         if tr.bias_gyro is not None:
             h += ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"]
             c += [*np.asarray(tr.bias_gyro, float).T]
-        out["truth.csv"] = _rows_text(h, c)
-    for name, text in out.items():     # the writer must produce what the spec describes
+        out["truth.csv"] = (h, c)
+    for name, (header, _c) in out.items():     # the writer must produce what the spec describes
         kind = name[:-4]
         known = {col["name"] for col in csv_columns(kind)}
-        bad = [x for x in text.split("\n", 1)[0].split(",") if x not in known]
+        bad = [x for x in header if x not in known]
         if bad:
             raise AssertionError(f"{name}: columns {bad} not in formats/csv/{kind}.json")
+    return out
+
+
+def _meta_text(log: Log) -> str:
     meta = {"format": "insgps-csv", "version": 1, "t0_ns": int(log.t0_ns), "time_base": log.time_base,
-            "imu_sampling": imu.sampling, "meta": log.meta}
-    out["meta.json"] = json.dumps(meta, indent=2, sort_keys=True, default=_jsonable) + "\n"
+            "imu_sampling": log.imu.sampling, "meta": log.meta}
+    return json.dumps(meta, indent=2, sort_keys=True, default=_jsonable) + "\n"
+
+
+def log_to_tables(log: Log) -> dict[str, str]:
+    """{file name: CSV text} for the log (lat/lon written in degrees)."""
+    out = {name: _rows_text(h, c) for name, (h, c) in log_columns(log).items()}
+    out["meta.json"] = _meta_text(log)
     return out
 
 
@@ -103,6 +117,34 @@ def write_csv(log: Log, folder, force: bool = False) -> Path:
     with atomic_output(folder, force, directory=True) as tmp:
         for name, text in tables.items():
             (tmp / name).write_text(text, encoding="utf-8")
+    return folder
+
+
+def write_csv_stream(pieces, folder, force: bool = False) -> Path:
+    """Write a log given as consecutive :class:`Log` pieces (the first one's meta, t0_ns, time_base
+    and IMU sampling are the log's; every piece has the streams the log has, possibly without rows)
+    as :func:`write_csv` writes the whole log, the rows appended piece by piece (memory O(piece))."""
+    folder = Path(folder)
+    it = iter(pieces)
+    first = next(it)
+    with atomic_output(folder, force, directory=True) as tmp:
+        (tmp / "meta.json").write_text(_meta_text(first), encoding="utf-8")
+        files = {}
+        try:
+            for name, (h, c) in log_columns(first).items():
+                files[name] = open(tmp / name, "w", encoding="utf-8")
+                files[name].write(",".join(h) + "\n" + _rows_body(c))
+            del first
+            for piece in it:
+                cols = log_columns(piece)
+                if cols.keys() != files.keys():
+                    raise ValueError(f"CSV pieces must have the same tables ({', '.join(files)}), not "
+                                     f"{', '.join(cols)}")
+                for name, (_h, c) in cols.items():
+                    files[name].write(_rows_body(c))
+        finally:
+            for fh in files.values():
+                fh.close()
     return folder
 
 

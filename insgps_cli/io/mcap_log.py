@@ -312,146 +312,205 @@ def _write_container(f, schemas: list[tuple[str, str, bytes]],
     order); publish_time = log_time; sequence = index within the channel. Schema, channel and
     metadata records precede the first chunk, so a truncated file still has them.
     """
-    out = [_MAGIC, _rec(_OP_HEADER, _s(PROFILE) + _s(LIBRARY))]
-    for sid, (name, enc, data) in enumerate(schemas, 1):
-        out.append(_schema_rec(sid, name, enc, data))
-    for cid, (sid, topic, enc, meta) in enumerate(channels, 1):
-        out.append(_channel_rec(cid, sid, topic, enc, meta))
-    pos = sum(len(b) for b in out)
-    meta_idx = []
-    for name, d in metadata:
-        r = _rec(_OP_METADATA, _s(name) + _map(d))
-        meta_idx.append((pos, len(r), name))
-        out.append(r)
-        pos += len(r)
-    head = b"".join(out)
-    f.write(head)
-    crc = zlib.crc32(head)
+    w = _ContainerWriter(f, schemas, channels, metadata, chunk_size=chunk_size, workers=workers)
+    w.add(streams)
+    w.finish()
 
-    # ---- per-channel record blobs, merged order ----
-    lens, logs, chans, seqs = [], [], [], []
-    parts: list[bytes] = []
-    for cid, (lt, pay) in enumerate(streams, 1):
-        n = len(lt)
-        if n == 0:
-            continue
-        p = pay.shape[1]
-        rec = np.empty(n, dtype=np.dtype([("h", _MSG_HDR), ("d", "u1", (p,))]))
-        rec["h"]["op"] = _OP_MESSAGE
-        rec["h"]["len"] = 22 + p
-        rec["h"]["ch"] = cid
-        rec["h"]["seq"] = np.arange(n) % (1 << 32)
-        rec["h"]["log"] = lt
-        rec["h"]["pub"] = lt
-        rec["d"] = pay
-        blob = rec.tobytes()
-        r = 31 + p
-        parts.extend([blob[i:i + r] for i in range(0, n * r, r)])
-        lens.append(np.full(n, r, np.int64))
-        logs.append(np.asarray(lt, np.int64))
-        chans.append(np.full(n, cid, np.int64))
-        seqs.append(np.arange(n))
-    if parts:
+
+class _ContainerWriter:
+    """The MCAP container of :func:`_write_container`, written piece by piece: :meth:`add` takes each
+    channel's next messages (a piece whose messages all come after the previous piece's in log time),
+    writes every chunk that is complete and keeps the rest for the next piece; :meth:`finish` writes
+    the last chunk, the summary and the footer. Chunks close where the whole-file writer closes them
+    (once their size exceeds ``chunk_size``), so the bytes are those of one :meth:`add` with all the
+    messages. Memory: one piece plus a batch of chunks being compressed."""
+
+    def __init__(self, f, schemas, channels, metadata, chunk_size: int = CHUNK_SIZE, workers: int | None = None):
+        self.f, self.schemas, self.channels, self.metadata = f, schemas, channels, metadata
+        self.chunk_size = chunk_size
+        out = [_MAGIC, _rec(_OP_HEADER, _s(PROFILE) + _s(LIBRARY))]
+        for sid, (name, enc, data) in enumerate(schemas, 1):
+            out.append(_schema_rec(sid, name, enc, data))
+        for cid, (sid, topic, enc, meta) in enumerate(channels, 1):
+            out.append(_channel_rec(cid, sid, topic, enc, meta))
+        pos = sum(len(b) for b in out)
+        self.meta_idx = []
+        for name, d in metadata:
+            r = _rec(_OP_METADATA, _s(name) + _map(d))
+            self.meta_idx.append((pos, len(r), name))
+            out.append(r)
+            pos += len(r)
+        head = b"".join(out)
+        f.write(head)
+        self.crc = zlib.crc32(head)
+        self.pos = pos
+        self.counts = {cid: 0 for cid in range(1, len(channels) + 1)}
+        self.chunk_indexes: list = []
+        self.t_min = self.t_max = None
+        # messages not yet in a chunk: record bytes and (length, log_time, channel) of each
+        self.parts: list[bytes] = []
+        self.lens = np.zeros(0, np.int64)
+        self.logs = np.zeros(0, np.int64)
+        self.chans = np.zeros(0, np.int64)
+        self.todo: list = []        # complete chunks waiting for compression
+        self.workers = workers or min(4, os.cpu_count() or 1)
+        self.batch = max(2 * self.workers, 8)
+        self.pool = ThreadPoolExecutor(max_workers=self.workers)
+
+    def add(self, streams: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """The next messages of each channel (``streams[i]`` for channel i+1, as in
+        :func:`_write_container`); ValueError if one sorts before a message of an earlier piece."""
+        lens, logs, chans, seqs = [], [], [], []
+        parts: list[bytes] = []
+        for cid, (lt, pay) in enumerate(streams, 1):
+            n = len(lt)
+            if n == 0:
+                continue
+            p = pay.shape[1]
+            seq0 = self.counts[cid]
+            rec = np.empty(n, dtype=np.dtype([("h", _MSG_HDR), ("d", "u1", (p,))]))
+            rec["h"]["op"] = _OP_MESSAGE
+            rec["h"]["len"] = 22 + p
+            rec["h"]["ch"] = cid
+            rec["h"]["seq"] = (seq0 + np.arange(n)) % (1 << 32)
+            rec["h"]["log"] = lt
+            rec["h"]["pub"] = lt
+            rec["d"] = pay
+            blob = rec.tobytes()
+            del rec
+            r = 31 + p
+            parts.extend([blob[i:i + r] for i in range(0, n * r, r)])
+            del blob
+            lens.append(np.full(n, r, np.int64))
+            logs.append(np.asarray(lt, np.int64))
+            chans.append(np.full(n, cid, np.int64))
+            seqs.append(np.arange(n))
+            self.counts[cid] += n
+        if not parts:
+            return
         lens_a, logs_a, chans_a = np.concatenate(lens), np.concatenate(logs), np.concatenate(chans)
+        lo, hi = int(logs_a.min()), int(logs_a.max())
+        if self.t_max is not None and lo <= self.t_max:
+            raise ValueError("MCAP pieces must follow each other in log time")
+        self.t_min = lo if self.t_min is None else self.t_min
+        self.t_max = hi
         order = np.lexsort((np.concatenate(seqs), chans_a, logs_a))
         if len(order) > 1:
             from operator import itemgetter
             parts = list(itemgetter(*order.tolist())(parts))
-        lens_a, logs_a, chans_a = lens_a[order], logs_a[order], chans_a[order]
-        cum = np.cumsum(lens_a)
-    else:
-        cum = np.zeros(0, np.int64)
-    # greedy chunks: close a chunk once its size exceeds chunk_size (as mcap.writer.Writer)
-    bounds, s, total = [], 0, len(cum)
-    while s < total:
-        base = cum[s - 1] if s else 0
-        e = int(np.searchsorted(cum, base + chunk_size, side="right")) + 1
-        e = min(max(e, s + 1), total)
-        bounds.append((s, e))
-        s = e
+        self.parts.extend(parts)
+        del parts
+        self.lens = np.concatenate([self.lens, lens_a[order]])
+        self.logs = np.concatenate([self.logs, logs_a[order]])
+        self.chans = np.concatenate([self.chans, chans_a[order]])
+        self._cut(final=False)
 
-    chunk_indexes = []
-    stats_counts = {cid: 0 for cid in range(1, len(channels) + 1)}
-    for cid, (lt, _p) in enumerate(streams, 1):
-        stats_counts[cid] = len(lt)
-    workers = workers or min(4, os.cpu_count() or 1)
-    batch = max(2 * workers, 8)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for b0 in range(0, len(bounds), batch):
-            bb = bounds[b0:b0 + batch]
-            raws = [b"".join(parts[s:e]) for s, e in bb]
-            comps = list(pool.map(_compress, raws))
-            for (s, e), raw, comp in zip(bb, raws, comps):
-                t0, t1 = int(logs_a[s:e].min()), int(logs_a[s:e].max())
-                body = (struct.pack("<QQQI", t0, t1, len(raw), zlib.crc32(raw)) + _s("zstd")
-                        + struct.pack("<Q", len(comp)))
-                chunk = struct.pack("<BQ", _OP_CHUNK, len(body) + len(comp)) + body
-                chunk_start = pos
-                f.write(chunk)
-                f.write(comp)
-                crc = zlib.crc32(comp, zlib.crc32(chunk, crc))
-                chunk_len = len(chunk) + len(comp)
-                pos += chunk_len
-                # message indexes, one per channel present in the chunk (ascending channel id)
-                off = cum[s:e] - lens_a[s:e] - (cum[s - 1] if s else 0)
-                ch = chans_a[s:e]
-                lt = logs_a[s:e]
-                mi_offsets, mi = {}, []
-                mi_pos = pos
-                for cid in np.unique(ch).tolist():
-                    sel = ch == cid
-                    pairs = np.empty((int(sel.sum()), 2), "<u8")
-                    pairs[:, 0] = lt[sel]
-                    pairs[:, 1] = off[sel]
-                    pb = pairs.tobytes()
-                    r = _rec(_OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(pb)) + pb)
-                    mi_offsets[cid] = mi_pos
-                    mi_pos += len(r)
-                    mi.append(r)
-                mib = b"".join(mi)
-                f.write(mib)
-                crc = zlib.crc32(mib, crc)
-                pos += len(mib)
-                chunk_indexes.append((t0, t1, chunk_start, chunk_len, mi_offsets, len(mib), len(comp), len(raw)))
-            del raws, comps
+    def _cut(self, final: bool) -> None:
+        """Close the chunks that are complete (greedy: a chunk ends with the message that takes it past
+        chunk_size, as mcap.writer.Writer); with ``final`` the rest is the last chunk."""
+        cum = np.cumsum(self.lens)
+        s, total = 0, len(cum)
+        while s < total:
+            base = cum[s - 1] if s else 0
+            i = int(np.searchsorted(cum, base + self.chunk_size, side="right"))
+            if i >= total and not final:
+                break
+            e = min(i + 1, total)
+            off = cum[s:e] - self.lens[s:e] - base
+            self.todo.append((b"".join(self.parts[s:e]), off, self.logs[s:e], self.chans[s:e]))
+            s = e
+            if len(self.todo) >= self.batch:
+                self._flush()
+        if s:
+            del self.parts[:s]
+            self.lens, self.logs, self.chans = self.lens[s:], self.logs[s:], self.chans[s:]
+        if final:
+            self._flush()
 
-    # ---- data end, summary, footer ----
-    de = _rec(_OP_DATA_END, struct.pack("<I", crc))
-    f.write(de)
-    pos += len(de)
-    summary_start = pos
-    groups = []
-    g = [_schema_rec(sid, n, e, d) for sid, (n, e, d) in enumerate(schemas, 1)]
-    groups.append((_OP_SCHEMA, b"".join(g)))
-    g = [_channel_rec(cid, sid, t, e, m) for cid, (sid, t, e, m) in enumerate(channels, 1)]
-    groups.append((_OP_CHANNEL, b"".join(g)))
-    n_msgs = int(total)
-    cmc = b"".join(struct.pack("<HQ", cid, c) for cid, c in stats_counts.items())
-    st = struct.pack("<QHIIII", n_msgs, len(schemas), len(channels), 0, len(metadata), len(bounds))
-    st += struct.pack("<QQ", int(logs_a.min()) if n_msgs else 0, int(logs_a.max()) if n_msgs else 0)
-    st += struct.pack("<I", len(cmc)) + cmc
-    groups.append((_OP_STATISTICS, _rec(_OP_STATISTICS, st)))
-    g = []
-    for t0, t1, cs, cl, mio, mil, csz, usz in chunk_indexes:
-        mo = b"".join(struct.pack("<HQ", c, o) for c, o in mio.items())
-        g.append(_rec(_OP_CHUNK_INDEX, struct.pack("<QQQQ", t0, t1, cs, cl) + struct.pack("<I", len(mo)) + mo
-                      + struct.pack("<Q", mil) + _s("zstd") + struct.pack("<QQ", csz, usz)))
-    groups.append((_OP_CHUNK_INDEX, b"".join(g)))
-    g = [_rec(_OP_METADATA_INDEX, struct.pack("<QQ", o, ln) + _s(name)) for o, ln, name in meta_idx]
-    groups.append((_OP_METADATA_INDEX, b"".join(g)))
-    summary, offsets = b"", b""
-    for op, data in groups:
-        if not data:
-            continue
-        offsets += _rec(_OP_SUMMARY_OFFSET, struct.pack("<BQQ", op, summary_start + len(summary), len(data)))
-        summary += data
-    summary_offset_start = summary_start + len(summary)
-    summary += offsets
-    footer_head = struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, summary_offset_start)
-    summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
-    f.write(summary)
-    f.write(footer_head + struct.pack("<I", summary_crc))
-    f.write(_MAGIC)
+    def _flush(self) -> None:
+        """Compress the waiting chunks (in the thread pool) and write them with their message indexes."""
+        if not self.todo:
+            return
+        f = self.f
+        comps = list(self.pool.map(_compress, [raw for raw, _o, _l, _c in self.todo]))
+        for (raw, off, lt, ch), comp in zip(self.todo, comps):
+            t0, t1 = int(lt.min()), int(lt.max())
+            body = (struct.pack("<QQQI", t0, t1, len(raw), zlib.crc32(raw)) + _s("zstd")
+                    + struct.pack("<Q", len(comp)))
+            chunk = struct.pack("<BQ", _OP_CHUNK, len(body) + len(comp)) + body
+            chunk_start = self.pos
+            f.write(chunk)
+            f.write(comp)
+            self.crc = zlib.crc32(comp, zlib.crc32(chunk, self.crc))
+            chunk_len = len(chunk) + len(comp)
+            self.pos += chunk_len
+            # message indexes, one per channel present in the chunk (ascending channel id)
+            mi_offsets, mi = {}, []
+            mi_pos = self.pos
+            for cid in np.unique(ch).tolist():
+                sel = ch == cid
+                pairs = np.empty((int(sel.sum()), 2), "<u8")
+                pairs[:, 0] = lt[sel]
+                pairs[:, 1] = off[sel]
+                pb = pairs.tobytes()
+                r = _rec(_OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(pb)) + pb)
+                mi_offsets[cid] = mi_pos
+                mi_pos += len(r)
+                mi.append(r)
+            mib = b"".join(mi)
+            f.write(mib)
+            self.crc = zlib.crc32(mib, self.crc)
+            self.pos += len(mib)
+            self.chunk_indexes.append((t0, t1, chunk_start, chunk_len, mi_offsets, len(mib), len(comp), len(raw)))
+        self.todo = []
+
+    def close(self) -> None:
+        """Stop the compression threads (also when the file is abandoned)."""
+        self.pool.shutdown()
+
+    def finish(self) -> None:
+        """The last chunk, data end, summary (schemas, channels, statistics, chunk and metadata
+        indexes, summary offsets) and footer."""
+        self._cut(final=True)
+        self.close()
+        f, pos, schemas, channels = self.f, self.pos, self.schemas, self.channels
+        de = _rec(_OP_DATA_END, struct.pack("<I", self.crc))
+        f.write(de)
+        pos += len(de)
+        summary_start = pos
+        groups = []
+        g = [_schema_rec(sid, n, e, d) for sid, (n, e, d) in enumerate(schemas, 1)]
+        groups.append((_OP_SCHEMA, b"".join(g)))
+        g = [_channel_rec(cid, sid, t, e, m) for cid, (sid, t, e, m) in enumerate(channels, 1)]
+        groups.append((_OP_CHANNEL, b"".join(g)))
+        n_msgs = sum(self.counts.values())
+        cmc = b"".join(struct.pack("<HQ", cid, c) for cid, c in self.counts.items())
+        st = struct.pack("<QHIIII", n_msgs, len(schemas), len(channels), 0, len(self.metadata),
+                         len(self.chunk_indexes))
+        st += struct.pack("<QQ", self.t_min if n_msgs else 0, self.t_max if n_msgs else 0)
+        st += struct.pack("<I", len(cmc)) + cmc
+        groups.append((_OP_STATISTICS, _rec(_OP_STATISTICS, st)))
+        g = []
+        for t0, t1, cs, cl, mio, mil, csz, usz in self.chunk_indexes:
+            mo = b"".join(struct.pack("<HQ", c, o) for c, o in mio.items())
+            g.append(_rec(_OP_CHUNK_INDEX, struct.pack("<QQQQ", t0, t1, cs, cl) + struct.pack("<I", len(mo)) + mo
+                          + struct.pack("<Q", mil) + _s("zstd") + struct.pack("<QQ", csz, usz)))
+        groups.append((_OP_CHUNK_INDEX, b"".join(g)))
+        g = [_rec(_OP_METADATA_INDEX, struct.pack("<QQ", o, ln) + _s(name)) for o, ln, name in self.meta_idx]
+        groups.append((_OP_METADATA_INDEX, b"".join(g)))
+        summary, offsets = b"", b""
+        for op, data in groups:
+            if not data:
+                continue
+            offsets += _rec(_OP_SUMMARY_OFFSET, struct.pack("<BQQ", op, summary_start + len(summary), len(data)))
+            summary += data
+        summary_offset_start = summary_start + len(summary)
+        summary += offsets
+        footer_head = struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, summary_offset_start)
+        summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        f.write(summary)
+        f.write(footer_head + struct.pack("<I", summary_crc))
+        f.write(_MAGIC)
 
 
 def _write_container_mcap(f, schemas, channels, metadata, streams, chunk_size: int = CHUNK_SIZE) -> None:
@@ -512,101 +571,167 @@ def log_metadata(log: Log) -> dict[str, str]:
     return dict(sorted(d.items()))
 
 
-def encode_log(log: Log, truth_encoding: str = "cdr"):
-    """Log -> (schemas, channels, metadata, streams) for :func:`_write_container`.
+#: the channels of a log in the order they are written: key -> (schema, schema encoding, topic, message
+#: encoding, channel metadata); "imu"'s metadata gets the sampling, "truth" depends on truth_encoding
+CHANNEL_KEYS = ("imu", "fix", "vel", "mag", "odom", "truth")
+
+
+def log_channels(log: Log) -> list[str]:
+    """The channel keys (:data:`CHANNEL_KEYS`) that :func:`encode_log` writes for ``log``: the IMU, the
+    streams with messages (the GNSS velocity: with at least one finite row) and the truth."""
+    keys = ["imu"]
+    gps = log.gps
+    if gps is not None and len(gps.t):
+        keys.append("fix")
+        if gps.vel is not None and np.isfinite(np.asarray(gps.vel, float)).all(axis=1).any():
+            keys.append("vel")
+    if log.mag is not None and len(log.mag.t):
+        keys.append("mag")
+    if log.odometer is not None and len(log.odometer.t):
+        keys.append("odom")
+    if log.truth is not None and len(log.truth.t):
+        keys.append("truth")
+    return keys
+
+
+def channel_defs(keys, imu_sampling: str, truth_encoding: str = "cdr"):
+    """(schemas, channels) of :func:`_write_container` for these channel keys (one schema each)."""
+    schemas, channels = [], []
+    for key in keys:
+        if key == "imu":
+            d = (SCHEMA_IMU, "ros2msg", TOPIC_IMU, "cdr", {"sampling": imu_sampling, "frame": "FLU"})
+        elif key == "fix":
+            d = (SCHEMA_FIX, "ros2msg", TOPIC_FIX, "cdr", {})
+        elif key == "vel":
+            d = (SCHEMA_VEL, "ros2msg", TOPIC_VEL, "cdr", {})
+        elif key == "mag":
+            d = (SCHEMA_MAG, "ros2msg", TOPIC_MAG, "cdr", {"frame": "FLU"})
+        elif key == "odom":
+            d = (SCHEMA_ODOM, "ros2msg", TOPIC_ODOM, "cdr", {"role": "odometer", "frame": "FLU"})
+        elif truth_encoding == "json":
+            d = (SCHEMA_TRUTH, "jsonschema", TOPIC_TRUTH, "json", {"frame": "NED/FRD"})
+        elif truth_encoding == "cdr":
+            d = (SCHEMA_TRUTH_CDR, "ros2msg", TOPIC_TRUTH, "cdr", {"frame": "NED/FRD"})
+        else:
+            raise ValueError(f"unknown truth encoding {truth_encoding!r}")
+        name, enc, topic, msg_enc, meta = d
+        data = json_schema_text(name) if enc == "jsonschema" else ros2_msgdef(name)
+        schemas.append((name, enc, data.encode()))
+        channels.append((len(schemas), topic, msg_enc, meta))
+    return schemas, channels
+
+
+def encode_streams(log: Log, keys, truth_encoding: str = "cdr") -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (log_time, payloads) of each channel key for the messages of ``log`` (or of one piece of a
+    log: a stream it lacks gives no messages).
 
     Conversions: body FRD -> FLU (x, -y, -z); NED -> ENU (E, N, -D) for positions'
     covariances and velocities; lat/lon rad -> deg."""
-    schemas: list = []
-    channels: list = []
-    streams: list = []
-
-    def add(schema_name, encoding, schema_data, topic, msg_enc, ch_meta, lt, pay):
-        schemas.append((schema_name, encoding, schema_data))
-        channels.append((len(schemas), topic, msg_enc, ch_meta))
-        streams.append((lt, pay.view(np.uint8).reshape(len(lt), -1) if pay.dtype.names else pay))
-
     t0 = int(log.t0_ns)
-    imu = log.imu
-    n = len(imu.t)
-    ns = _stamps(imu.t, t0, "IMU")
-    rec = new_payloads(SCHEMA_IMU, FRAME_IMU, n, ns)
-    rec["orientation"][:, 3] = 1.0
-    rec["orientation_covariance"][:, 0] = -1.0       # REP-145: orientation not provided
-    rec["angular_velocity"] = np.asarray(imu.gyro, float) * _FLIP
-    rec["linear_acceleration"] = np.asarray(imu.accel, float) * _FLIP
-    add(SCHEMA_IMU, "ros2msg", ros2_msgdef(SCHEMA_IMU).encode(), TOPIC_IMU, "cdr",
-        {"sampling": imu.sampling, "frame": "FLU"}, ns, rec)
+    empty = (np.zeros(0, np.int64), np.zeros((0, 0), np.uint8))
 
-    gps = log.gps
-    if gps is not None and len(gps.t):
-        m = len(gps.t)
-        ns = _stamps(gps.t, t0, "GPS")
-        rec = new_payloads(SCHEMA_FIX, FRAME_FIX, m, ns)
-        rec["status"] = 0        # STATUS_FIX
-        rec["service"] = 1       # SERVICE_GPS
-        rec["latitude"] = np.degrees(gps.lat)
-        rec["longitude"] = np.degrees(gps.lon)
-        rec["altitude"] = gps.h
-        if gps.pos_cov is not None:
-            pc = cov_ned_to_enu(gps.pos_cov)
-            known = np.isfinite(pc).all(axis=(1, 2))
-            offd = (pc * (1.0 - np.eye(3)) != 0).any(axis=(1, 2))
-            rec["position_covariance"] = np.where(known[:, None], pc.reshape(m, 9), 0.0)
-            rec["position_covariance_type"] = np.where(known, np.where(offd, 3, 2), 0)
-        add(SCHEMA_FIX, "ros2msg", ros2_msgdef(SCHEMA_FIX).encode(), TOPIC_FIX, "cdr", {}, ns, rec)
-        if gps.vel is not None:
+    def u8(lt, pay):
+        return lt, (pay.view(np.uint8).reshape(len(lt), -1) if pay.dtype.names else pay)
+
+    out = []
+    for key in keys:
+        if key == "imu":
+            imu = log.imu
+            ns = _stamps(imu.t, t0, "IMU")
+            rec = new_payloads(SCHEMA_IMU, FRAME_IMU, len(imu.t), ns)
+            rec["orientation"][:, 3] = 1.0
+            rec["orientation_covariance"][:, 0] = -1.0       # REP-145: orientation not provided
+            rec["angular_velocity"] = np.asarray(imu.gyro, float) * _FLIP
+            rec["linear_acceleration"] = np.asarray(imu.accel, float) * _FLIP
+            out.append(u8(ns, rec))
+        elif key == "fix":
+            gps = log.gps
+            if gps is None or not len(gps.t):
+                out.append(empty)
+                continue
+            m = len(gps.t)
+            ns = _stamps(gps.t, t0, "GPS")
+            rec = new_payloads(SCHEMA_FIX, FRAME_FIX, m, ns)
+            rec["status"] = 0        # STATUS_FIX
+            rec["service"] = 1       # SERVICE_GPS
+            rec["latitude"] = np.degrees(gps.lat)
+            rec["longitude"] = np.degrees(gps.lon)
+            rec["altitude"] = gps.h
+            if gps.pos_cov is not None:
+                pc = cov_ned_to_enu(gps.pos_cov)
+                known = np.isfinite(pc).all(axis=(1, 2))
+                offd = (pc * (1.0 - np.eye(3)) != 0).any(axis=(1, 2))
+                rec["position_covariance"] = np.where(known[:, None], pc.reshape(m, 9), 0.0)
+                rec["position_covariance_type"] = np.where(known, np.where(offd, 3, 2), 0)
+            out.append(u8(ns, rec))
+        elif key == "vel":
+            gps = log.gps
+            if gps is None or not len(gps.t) or gps.vel is None:
+                out.append(empty)
+                continue
+            ns = _stamps(gps.t, t0, "GPS")
             vel = np.asarray(gps.vel, float)
             ok = np.isfinite(vel).all(axis=1)
             k = int(ok.sum())
-            if k:
-                rec = new_payloads(SCHEMA_VEL, FRAME_VEL, k, ns[ok])
-                rec["linear"] = ned_to_enu(vel[ok])
-                if gps.vel_cov is not None:
-                    vc = cov_ned_to_enu(np.asarray(gps.vel_cov, float)[ok])
-                    cov = np.zeros((k, 6, 6))
-                    cov[:, :3, :3] = np.where(np.isfinite(vc), vc, 0.0)
-                    rec["covariance"] = cov.reshape(k, 36)
-                add(SCHEMA_VEL, "ros2msg", ros2_msgdef(SCHEMA_VEL).encode(), TOPIC_VEL, "cdr", {},
-                    ns[ok], rec)
-
-    mag = log.mag
-    if mag is not None and len(mag.t):
-        ns = _stamps(mag.t, t0, "magnetometer")
-        rec = new_payloads(SCHEMA_MAG, FRAME_MAG, len(mag.t), ns)
-        rec["magnetic_field"] = np.asarray(mag.field, float) * _FLIP
-        add(SCHEMA_MAG, "ros2msg", ros2_msgdef(SCHEMA_MAG).encode(), TOPIC_MAG, "cdr", {"frame": "FLU"}, ns, rec)
-
-    od = log.odometer
-    if od is not None and len(od.t):
-        ns = _stamps(od.t, t0, "odometer")
-        rec = new_payloads(SCHEMA_ODOM, FRAME_ODOM, len(od.t), ns)
-        rec["linear"][:, 0] = np.asarray(od.speed, float)
-        add(SCHEMA_ODOM, "ros2msg", ros2_msgdef(SCHEMA_ODOM).encode(), TOPIC_ODOM, "cdr",
-            {"role": "odometer", "frame": "FLU"}, ns, rec)
-
-    tr = log.truth
-    if tr is not None and len(tr.t):
-        ns = _stamps(tr.t, t0, "truth")
-        if truth_encoding == "json":
-            pay = encode_truth_json(tr, ns)
-            add(SCHEMA_TRUTH, "jsonschema", json_schema_text(SCHEMA_TRUTH).encode(), TOPIC_TRUTH, "json",
-                {"frame": "NED/FRD"}, ns, pay)
-        elif truth_encoding == "cdr":
-            rec = new_payloads(SCHEMA_TRUTH_CDR, FRAME_TRUTH, len(tr.t), ns)
-            rec["latitude"] = np.degrees(tr.lat)
-            rec["longitude"] = np.degrees(tr.lon)
-            rec["altitude"] = tr.h
-            rec["velocity_ned"] = tr.vel
-            rec["orientation"] = tr.quat
-            for name in ("bias_accel", "bias_gyro"):
-                b = getattr(tr, name)
-                rec[name] = np.nan if b is None else b
-            add(SCHEMA_TRUTH_CDR, "ros2msg", ros2_msgdef(SCHEMA_TRUTH_CDR).encode(), TOPIC_TRUTH, "cdr",
-                {"frame": "NED/FRD"}, ns, rec)
+            if not k:
+                out.append(empty)
+                continue
+            rec = new_payloads(SCHEMA_VEL, FRAME_VEL, k, ns[ok])
+            rec["linear"] = ned_to_enu(vel[ok])
+            if gps.vel_cov is not None:
+                vc = cov_ned_to_enu(np.asarray(gps.vel_cov, float)[ok])
+                cov = np.zeros((k, 6, 6))
+                cov[:, :3, :3] = np.where(np.isfinite(vc), vc, 0.0)
+                rec["covariance"] = cov.reshape(k, 36)
+            out.append(u8(ns[ok], rec))
+        elif key == "mag":
+            mag = log.mag
+            if mag is None or not len(mag.t):
+                out.append(empty)
+                continue
+            ns = _stamps(mag.t, t0, "magnetometer")
+            rec = new_payloads(SCHEMA_MAG, FRAME_MAG, len(mag.t), ns)
+            rec["magnetic_field"] = np.asarray(mag.field, float) * _FLIP
+            out.append(u8(ns, rec))
+        elif key == "odom":
+            od = log.odometer
+            if od is None or not len(od.t):
+                out.append(empty)
+                continue
+            ns = _stamps(od.t, t0, "odometer")
+            rec = new_payloads(SCHEMA_ODOM, FRAME_ODOM, len(od.t), ns)
+            rec["linear"][:, 0] = np.asarray(od.speed, float)
+            out.append(u8(ns, rec))
         else:
-            raise ValueError(f"unknown truth encoding {truth_encoding!r}")
-    return schemas, channels, [("insgps", log_metadata(log))], streams
+            tr = log.truth
+            if tr is None or not len(tr.t):
+                out.append(empty)
+                continue
+            ns = _stamps(tr.t, t0, "truth")
+            if truth_encoding == "json":
+                out.append((ns, encode_truth_json(tr, ns)))
+            elif truth_encoding == "cdr":
+                rec = new_payloads(SCHEMA_TRUTH_CDR, FRAME_TRUTH, len(tr.t), ns)
+                rec["latitude"] = np.degrees(tr.lat)
+                rec["longitude"] = np.degrees(tr.lon)
+                rec["altitude"] = tr.h
+                rec["velocity_ned"] = tr.vel
+                rec["orientation"] = tr.quat
+                for name in ("bias_accel", "bias_gyro"):
+                    b = getattr(tr, name)
+                    rec[name] = np.nan if b is None else b
+                out.append(u8(ns, rec))
+            else:
+                raise ValueError(f"unknown truth encoding {truth_encoding!r}")
+    return out
+
+
+def encode_log(log: Log, truth_encoding: str = "cdr"):
+    """Log -> (schemas, channels, metadata, streams) for :func:`_write_container` (see
+    :func:`encode_streams` for the conversions)."""
+    keys = log_channels(log)
+    schemas, channels = channel_defs(keys, log.imu.sampling, truth_encoding)
+    return schemas, channels, [("insgps", log_metadata(log))], encode_streams(log, keys, truth_encoding)
 
 
 def write_mcap(log: Log, path, force: bool = False, *, engine: str = "fast",
@@ -625,6 +750,32 @@ def write_mcap(log: Log, path, force: bool = False, *, engine: str = "fast",
                 _write_container_mcap(f, *enc, chunk_size=chunk_size)
             else:
                 raise ValueError(f"unknown MCAP engine {engine!r}")
+    return path
+
+
+def write_mcap_stream(pieces, path, channels, force: bool = False, *, chunk_size: int = CHUNK_SIZE,
+                      truth_encoding: str = "cdr") -> Path:
+    """Write a log given as consecutive :class:`Log` pieces (each piece's messages after the previous
+    piece's; the first one's meta, t0_ns, time_base and IMU sampling are the log's) as
+    :func:`write_mcap` writes the whole log, chunk by chunk (memory O(piece)). ``channels``: the
+    channel keys of the whole log (:func:`log_channels` of it: known before the first piece, since
+    the schemas and channels precede the messages). Atomic as :func:`write_mcap`."""
+    path = Path(path)
+    keys = list(channels)
+    it = iter(pieces)
+    first = next(it)
+    schemas, chans = channel_defs(keys, first.imu.sampling, truth_encoding)
+    with atomic_output(path, force) as tmp:
+        with open(tmp, "wb") as f:
+            w = _ContainerWriter(f, schemas, chans, [("insgps", log_metadata(first))], chunk_size=chunk_size)
+            try:
+                w.add(encode_streams(first, keys, truth_encoding))
+                del first
+                for piece in it:
+                    w.add(encode_streams(piece, keys, truth_encoding))
+                w.finish()
+            finally:
+                w.close()
     return path
 
 

@@ -52,12 +52,17 @@ class VehicleMotionSpec:
 
 def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Generator):
     """(Odometer, drawn scale factor) at the epochs t from the true velocity and attitude."""
+    u = forward_speed(vel_ned, quat)
+    s = float(spec.scale_mean + spec.scale_sigma * rng.standard_normal())
+    return Odometer(t=np.asarray(t, dtype=float), speed=(1.0 + s) * u + spec.sigma * rng.standard_normal(len(t))), s
+
+
+def forward_speed(vel_ned, quat):
+    """The true speed along body x, (C_n^b v^n)_x, of each row."""
     from ..rotation import quat_to_dcm
 
     cnb = np.swapaxes(quat_to_dcm(quat), -1, -2)
-    u = np.einsum("nij,nj->ni", cnb, vel_ned)[:, 0]
-    s = float(spec.scale_mean + spec.scale_sigma * rng.standard_normal())
-    return Odometer(t=np.asarray(t, dtype=float), speed=(1.0 + s) * u + spec.sigma * rng.standard_normal(len(t))), s
+    return np.einsum("nij,nj->ni", cnb, vel_ned)[:, 0]
 
 
 def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec, preset_name: str,
@@ -66,24 +71,10 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
              motion_spec: VehicleMotionSpec | None = None) -> Log:
     """The log of ``traj``; an odometer stream when ``odometer_spec`` is given or the scenario asks for
     one (the car); ``motion_spec``: the vehicle's sideslip / suspension motion off the path."""
-    if not imu_rate > 0:
-        raise UsageError(f"--imu-rate must be positive, not {imu_rate}")
-    if imu_sampling not in IMU_SAMPLINGS:
-        raise UsageError(f"--imu-sampling must be one of {', '.join(IMU_SAMPLINGS)}")
-    dt = 1.0 / imu_rate
-    n = int(math.floor(traj.duration * imu_rate + 1e-9))
-    if n < 2:
-        raise UsageError(f"duration {traj.duration} s gives fewer than 2 IMU samples at {imu_rate} Hz")
+    dt, n = imu_grid(traj, imu_rate, imu_sampling)
     t = np.arange(n + 1) * dt
-    seq = np.random.SeedSequence(seed)
-    rng_imu, rng_gps, rng_mag, rng_odo, rng_motion = (np.random.default_rng(s) for s in seq.spawn(5))
-    wander = None
-    if motion_spec is not None and motion_spec.active:
-        from .trajectory import Wander
-
-        wander = Wander.draw(motion_spec.sigma_lateral, motion_spec.sigma_vertical, motion_spec.bandwidth,
-                             motion_spec.components, motion_spec.fade_speed, rng_motion,
-                             sigma_still=motion_spec.sigma_standstill)
+    rng_imu, rng_gps, rng_mag, rng_odo, rng_motion = streams(seed)
+    wander = draw_wander(motion_spec, rng_motion)
     model = TrajectoryModel(traj, wander)
     # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
     dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
@@ -103,8 +94,7 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
         mi = gnss.gps_epochs(t, mag_spec.rate)
         mag = gnss.simulate_mag(t[mi], state["quat"][mi], mag_spec, rng_mag)
     odo, odo_scale = None, None
-    if odometer_spec is None and traj.params.get("odometer"):
-        odometer_spec = OdometerSpec()
+    odometer_spec = odometer_of(traj, odometer_spec)
     if odometer_spec is not None:
         oi = gnss.gps_epochs(t, odometer_spec.rate)
         odo, odo_scale = simulate_odometer(t[oi], state["vel"][oi], state["quat"][oi], odometer_spec, rng_odo)
@@ -119,6 +109,55 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
                   quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti],
                   sensor_errors={"scale_gyro": err.scale_gyro.copy(), "scale_accel": err.scale_accel.copy(),
                                  "misalign_gyro": err.misalign_gyro.copy(), "misalign_accel": err.misalign_accel.copy()})
+    meta = log_meta(traj, imu_rate=imu_rate, imu_spec=imu_spec, preset_name=preset_name, gps_spec=gps_spec,
+                    gps_preset=gps_preset, mag_spec=mag_spec, seed=seed, imu_sampling=imu_sampling,
+                    sensor_errors=truth.sensor_errors, odometer_spec=odometer_spec if odo is not None else None,
+                    odo_scale=odo_scale, motion_spec=motion_spec if wander is not None else None)
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta,
+               odometer=odo)
+
+
+def imu_grid(traj: Trajectory, imu_rate, imu_sampling) -> tuple[float, int]:
+    """(dt, n): the IMU step and the number of steps (n + 1 samples at k dt, k = 0..n); UsageError
+    for a rate, sampling or duration that cannot make a log."""
+    if not imu_rate > 0:
+        raise UsageError(f"--imu-rate must be positive, not {imu_rate}")
+    if imu_sampling not in IMU_SAMPLINGS:
+        raise UsageError(f"--imu-sampling must be one of {', '.join(IMU_SAMPLINGS)}")
+    dt = 1.0 / imu_rate
+    n = int(math.floor(traj.duration * imu_rate + 1e-9))
+    if n < 2:
+        raise UsageError(f"duration {traj.duration} s gives fewer than 2 IMU samples at {imu_rate} Hz")
+    return dt, n
+
+
+def streams(seed: int):
+    """The five random streams of a seed: IMU errors, GPS, magnetometer, odometer, vehicle motion."""
+    seq = np.random.SeedSequence(seed)
+    return tuple(np.random.default_rng(s) for s in seq.spawn(5))
+
+
+def draw_wander(motion_spec: VehicleMotionSpec | None, rng):
+    """The vehicle's drawn motion off the path (None when ``motion_spec`` asks for none)."""
+    if motion_spec is None or not motion_spec.active:
+        return None
+    from .trajectory import Wander
+
+    return Wander.draw(motion_spec.sigma_lateral, motion_spec.sigma_vertical, motion_spec.bandwidth,
+                       motion_spec.components, motion_spec.fade_speed, rng, sigma_still=motion_spec.sigma_standstill)
+
+
+def odometer_of(traj: Trajectory, odometer_spec: OdometerSpec | None) -> OdometerSpec | None:
+    """The odometer to simulate: the given one, else the scenario's default (the car), else None."""
+    if odometer_spec is None and traj.params.get("odometer"):
+        return OdometerSpec()
+    return odometer_spec
+
+
+def log_meta(traj: Trajectory, *, imu_rate, imu_spec, preset_name, gps_spec, gps_preset, mag_spec, seed, imu_sampling,
+             sensor_errors: dict, odometer_spec=None, odo_scale=None, motion_spec=None) -> dict:
+    """Log.meta of a generated log (``odometer_spec`` / ``motion_spec`` only when the log has that
+    odometer / motion; ``sensor_errors``: the drawn S and M as in Truth.sensor_errors)."""
     meta = {
         "source": "insgps generate", "generator": f"insgps {__version__}", "scenario": traj.name,
         "scenario_params": _jsonable(traj.params), "preset": preset_name, "gps_preset": gps_preset, "seed": int(seed),
@@ -130,17 +169,17 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
         "mag_reference_ned": None if mag_spec is None else list(map(float, mag_spec.reference_ned)),
         "start": {"lat_deg": math.degrees(traj.lat0), "lon_deg": math.degrees(traj.lon0), "h_m": traj.h0,
                   "heading_deg": math.degrees(traj.heading0), "speed_mps": traj.speed0},
-        "scale_gyro": err.scale_gyro.tolist(), "scale_accel": err.scale_accel.tolist(),
-        "misalign_gyro": err.misalign_gyro.tolist(), "misalign_accel": err.misalign_accel.tolist(),
+        "scale_gyro": sensor_errors["scale_gyro"].tolist(), "scale_accel": sensor_errors["scale_accel"].tolist(),
+        "misalign_gyro": sensor_errors["misalign_gyro"].tolist(),
+        "misalign_accel": sensor_errors["misalign_accel"].tolist(),
         "conversions": [],
     }
-    if odo is not None:
+    if odometer_spec is not None:
         meta["odometer_spec"] = _jsonable(dataclasses.asdict(odometer_spec))
         meta["odometer_scale"] = odo_scale
-    if wander is not None:
+    if motion_spec is not None:
         meta["vehicle_motion_spec"] = _jsonable(dataclasses.asdict(motion_spec))
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta,
-               odometer=odo)
+    return meta
 
 
 def _jsonable(x):

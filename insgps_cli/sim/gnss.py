@@ -194,12 +194,19 @@ def gps_epochs(t_imu, rate: float) -> np.ndarray:
     1/rate (within 1e-6 of a step); index 0 if none is. UsageError if ``rate`` exceeds the IMU
     rate or does not divide it within 1e-9 (relative)."""
     t = np.asarray(t_imu, dtype=float)
-    rate = float(rate)
     if t.ndim != 1 or len(t) < 2:
         raise UsageError("need at least 2 IMU samples to place sensor epochs")
+    first, step = epoch_grid(float(np.median(np.diff(t))), rate, t)
+    return np.arange(first, len(t), step)
+
+
+def epoch_grid(dt: float, rate: float, t_head) -> tuple[int, int]:
+    """(first, step) of :func:`gps_epochs` (epochs first, first + step, ...) from the median IMU
+    step ``dt`` and the first samples' times ``t_head`` (at least ``step`` of them, or all; or a
+    function of ``step`` that returns them); the same checks and messages."""
+    rate = float(rate)
     if not (rate > 0 and math.isfinite(rate)):
         raise UsageError(f"sensor rate must be > 0 Hz, got {rate}")
-    dt = float(np.median(np.diff(t)))
     imu_rate = 1.0 / dt
     ratio = imu_rate / rate
     step = int(round(ratio))
@@ -208,10 +215,10 @@ def gps_epochs(t_imu, rate: float) -> np.ndarray:
     if abs(ratio - step) > 1e-9 * ratio:
         raise UsageError(f"sensor rate {rate:g} Hz does not divide the IMU rate {imu_rate:g} Hz "
                          f"(ratio {ratio:.12g} is not an integer)")
-    head = t[:step] * rate
+    head = (t_head(step) if callable(t_head) else np.asarray(t_head, dtype=float)[:step]) * rate
     ok = np.nonzero(np.abs(head - np.round(head)) < 1e-6 * step * dt * rate + 1e-12)[0]
     first = int(ok[0]) if len(ok) else 0
-    return np.arange(first, len(t), step)
+    return first, step
 
 
 def outage_mask(t, outages) -> np.ndarray:
@@ -224,13 +231,16 @@ def outage_mask(t, outages) -> np.ndarray:
 
 
 # --- GPS --------------------------------------------------------------------------------------
-def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: np.random.Generator) -> Gps:
+def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: np.random.Generator | None,
+                 normals=None) -> Gps:
     """GPS antenna fixes from the TRUE IMU-point trajectory sampled at the GPS epochs.
 
     t (M,) [s]; lat, lon [rad], h [m] (M,) WGS-84; ``vel_ned`` (M, 3) [m/s]; ``quat`` (M, 4) q_b^n
     (scalar first); ``omega_ib_b`` (M, 3) [rad/s] body FRD. Returns a :class:`~insgps_cli.log.Gps`
     with antenna position/velocity plus noise, diagonal ``pos_cov`` (σ_pos² [m²], NED) and
-    ``vel_cov`` (σ_vel² [(m/s)²]), the epochs inside ``spec.outages`` removed."""
+    ``vel_cov`` (σ_vel² [(m/s)²]), the epochs inside ``spec.outages`` removed. ``normals``: the
+    (position, velocity) standard normals, each (M, 3), instead of drawing them from ``rng`` (the
+    generator in time chunks draws each from its own copy of the stream)."""
     t = np.asarray(t, dtype=float)
     m = len(t)
     lat, lon, h = (np.broadcast_to(np.asarray(x, dtype=float), (m,)) for x in (lat, lon, h))
@@ -250,8 +260,9 @@ def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: 
 
     sp = np.asarray(spec.sigma_pos, dtype=float)
     sv = np.asarray(spec.sigma_vel, dtype=float)
-    n_p = rng.standard_normal((m, 3)) * sp
-    n_v = rng.standard_normal((m, 3)) * sv
+    z_p, z_v = (rng.standard_normal((m, 3)), None) if normals is None else normals
+    n_p = z_p * sp
+    n_v = (rng.standard_normal((m, 3)) if normals is None else z_v) * sv
     dlat, dlon, dh = earth.ned_increment_to_geodetic(lat_a, h_a, n_p)
     lat_g, lon_g, h_g = lat_a + dlat, lon_a + dlon, h_a + dh
     vel_g = vel_a + n_v

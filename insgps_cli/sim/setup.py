@@ -42,6 +42,17 @@ class GenerationSetup:
                         imu_sampling=self.imu_sampling, truth_rate=self.truth_rate, odometer_spec=self.odometer_spec,
                         motion_spec=self.motion_spec)
 
+    def stream(self, seed: int, chunk: int | None = None):
+        """The same log as :meth:`generate`, as a :class:`~insgps_cli.sim.stream.GeneratedLog` of
+        pieces of ``chunk`` IMU samples (memory O(chunk); ``insgps generate`` writes it so)."""
+        from .stream import CHUNK, generate_stream
+
+        return generate_stream(self.traj, imu_rate=self.imu_rate, imu_spec=self.imu_spec,
+                               preset_name=self.preset_label, gps_spec=self.gps_spec, gps_preset=self.gps_preset,
+                               mag_spec=self.mag_spec, seed=int(seed), imu_sampling=self.imu_sampling,
+                               truth_rate=self.truth_rate, odometer_spec=self.odometer_spec,
+                               motion_spec=self.motion_spec, chunk=CHUNK if chunk is None else int(chunk))
+
 
 #: [odometer] and [vehicle] keys of the --sensors file: (field, unit factor to SI, lower bound, bound included)
 _ODOMETER_KEYS = {"rate": ("rate", 1.0, 0.0, False), "sigma": ("sigma", 1.0, 0.0, True),

@@ -434,12 +434,14 @@ class TrajectoryModel:
         s = self.state(t)
         return ideal_imu_from_state(s["lat"], s["h"], s["vel"], s["acc"], s["quat"], s["omega_nb_b"])
 
-    def imu_increments(self, t_edges, chunk=65536, nodes=4):
+    def imu_increments(self, t_edges, chunk=65536, nodes=4, fast: bool | None = None):
         """Exact increments (dtheta, dv) over consecutive intervals (t_edges[k], t_edges[k+1]].
 
         Gauss-Legendre with `nodes` points per smooth piece: the integrands are smooth on the scale
         of one IMU step, so 4 nodes (exact for degree-7 polynomials) already agree with SPEC's 8 to
-        rounding (tests/test_trajectory.py checks it); 8 costs twice the time."""
+        rounding (tests/test_trajectory.py checks it); 8 costs twice the time. ``fast``: the choice
+        below made by the caller (None: from these edges); the generator in time chunks passes the
+        whole log's, so that every chunk integrates as the whole log would."""
         t_edges = np.asarray(t_edges, dtype=float)
         n = len(t_edges) - 1
         dth = np.empty((n, 3))
@@ -449,7 +451,9 @@ class TrajectoryModel:
         # the interval edges and interpolate linearly to the nodes (error ~ lat'' dt^2/8 ~ 1e-12 rad,
         # far below what the earth-rate and gravity terms can feel); everything else is analytic
         # (only for IMU-like steps of at most 0.05 s; longer intervals evaluate the ODE at every node)
-        fast = n > 0 and float(np.max(np.diff(t_edges))) <= 0.05
+        if fast is None:
+            fast = n > 0 and float(np.max(np.diff(t_edges))) <= 0.05
+        fast = bool(fast) and n > 0
         if fast:
             lat_e, _, h_e = self.position(t_edges)
         for s0 in range(0, n, chunk):
