@@ -319,6 +319,11 @@ def validate(log: Log, path=None, accept=()) -> Validation:
     return rep
 
 
+def _validate_whole(log: Log, path=None, accept=()) -> Validation:
+    """The whole-log validation (the reference the streamed :class:`Checker` is tested against)."""
+    return validate(log, path, accept)
+
+
 def check_log(log: Log, path, accept=()) -> tuple[Log, list[str]]:
     """(cleaned log, warning lines: the reader's then ours); raises :class:`ValidationError` (a
     LogError, exit 3) for the first error that was not accepted."""
@@ -1426,3 +1431,202 @@ def _check_mag(mag: Mag, label: str, rep: SanityReport):
             break
     rep.findings.append(Finding("warning", "mag", "mag-units",
                                 f"{label}: median |B| {b:.4g} T is far from the earth's 25-65 uT{guess}"))
+
+
+# ------------------------------------------------------------------------------------------------
+# The validation fed block by block (issue 22): a streamed reader hands the IMU and the truth in
+# consecutive blocks as read; the small streams (GPS, magnetometer, odometer) whole at the end.
+def _concat(blocks: list):
+    """One stream object from consecutive blocks (the array fields concatenated)."""
+    if not blocks:
+        return None
+    if len(blocks) == 1:
+        return blocks[0]
+    first = blocks[0]
+    out = {}
+    for k in _array_fields(first):
+        parts = [getattr(b, k) for b in blocks]
+        if any(p is None for p in parts):
+            continue
+        out[k] = np.concatenate([np.asarray(p) for p in parts])
+    return dataclasses.replace(first, **out)
+
+
+class _RowCleaner:
+    """The row cleaning of :func:`_clean_stream` for a sorted stream fed in blocks: rows with
+    NaN/Inf in a required field dropped, then rows whose stamp equals the previous (finite) row's
+    stamp dropped (the first row of each stamp kept). A stamp going backwards sets ``unsorted``
+    (the caller then validates the whole log, which sorts)."""
+
+    def __init__(self, required: list[str]):
+        self.required = required
+        self.n = 0                  # raw rows seen
+        self.nbad = 0               # rows with NaN/Inf
+        self.first_bad = None       # (raw row index, t)
+        self.last_t = None          # the last finite row's stamp
+        self.ndup = 0
+        self.first_dup_t = None
+        self.unsorted = False
+        self.n_clean = 0            # rows after the NaN and duplicate drops (the impossible check's numbering)
+
+    def __call__(self, obj):
+        """(kept rows of obj, their mask over obj's rows)."""
+        t = np.asarray(obj.t, dtype=float)
+        n = len(t)
+        ok = _finite_rows(t, *[getattr(obj, k) for k in self.required]) if n else np.ones(0, bool)
+        nb = int(n - ok.sum())
+        if nb:
+            if self.first_bad is None:
+                k = int(np.flatnonzero(~ok)[0])
+                self.first_bad = (self.n + k, float(t[k]))
+            self.nbad += nb
+        self.n += n
+        idx = np.flatnonzero(ok)
+        tt = t[idx]
+        if len(tt):
+            prev = np.concatenate([[self.last_t if self.last_t is not None else -np.inf], tt[:-1]])
+            d = tt - prev
+            if (d < 0).any():
+                self.unsorted = True
+            dup = d == 0
+            if dup.any():
+                if self.first_dup_t is None:
+                    self.first_dup_t = float(tt[dup][0])
+                self.ndup += int(dup.sum())
+                idx = idx[~dup]
+            self.last_t = float(tt[-1])
+        keep = np.zeros(n, bool)
+        keep[idx] = True
+        self.n_clean += len(idx)
+        return keep
+
+
+class Checker:
+    """The load-time validation fed the log block by block, in the order read (pass 1 of a
+    streamed read; see docs/pipeline.md).
+
+    ``imu(block)`` / ``truth(block)`` take consecutive raw rows as read (row numbers in messages
+    are counted across blocks) and return the rows to keep (NaN/Inf, impossible, duplicate-stamp
+    rows dropped; never reordered), or None when none is kept. ``unsorted`` tells that a stamp
+    went backwards (within or across blocks): the caller must then validate the whole log with
+    :func:`validate`, which sorts. ``finish(gps, mag, odometer)`` gives the :class:`Validation`
+    (the same findings as :func:`validate` on the same log, --accept applied); its log holds the
+    cleaned gps/mag/odometer and ``imu=None``, ``truth=None`` (the caller streams those). Never
+    raises for bad data.
+
+    This version keeps the raw blocks and runs the whole-log checks at finish (O(log) memory)."""
+
+    def __init__(self, path=None, labels: dict | None = None, accept=(), meta: dict | None = None):
+        self.path = path
+        self.meta = dict(meta or {})
+        self.accept = check_accept_ids(accept)
+        self._labels = labels
+        self._imu_raw: list[Imu] = []
+        self._truth_raw: list[Truth] = []
+        self._imu_rows: _RowCleaner | None = None
+        self._truth_rows: _RowCleaner | None = None
+        self._imu_step = _StepEstimate()
+        self._truth_off = False          # a truth quaternion norm off by more than QUAT_NORM_TOL seen
+        self._truth_dropped = False      # a latitude/longitude out of range: the truth is not used
+
+    # -- the streams fed in blocks
+    @property
+    def unsorted(self) -> bool:
+        return bool((self._imu_rows is not None and self._imu_rows.unsorted)
+                    or (self._truth_rows is not None and self._truth_rows.unsorted))
+
+    @property
+    def truth_dropped(self) -> bool:
+        """The truth has a latitude/longitude out of range (check truth-range): it is not used at all,
+        whatever blocks were returned before."""
+        return self._truth_dropped
+
+    def imu(self, block: Imu) -> Imu | None:
+        with np.errstate(all="ignore"):
+            self._imu_raw.append(block)
+            if self._imu_rows is None:
+                req = ["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(block, k) is not None]
+                self._imu_rows = _RowCleaner(req)
+            keep = self._imu_rows(block)
+            t = np.asarray(block.t, float)
+            self._imu_step.add(t[keep])
+            if block.dv is not None and block.dtheta is not None:
+                step = self._imu_step.median()
+            else:
+                step = None
+            keep &= ~_impossible_imu_rows(block, step)
+            return _take(dataclasses.replace(block, t=t), keep) if keep.any() else None
+
+    def truth(self, block: Truth) -> Truth | None:
+        with np.errstate(all="ignore"):
+            self._truth_raw.append(block)
+            if self._truth_rows is None:
+                self._truth_rows = _RowCleaner(["lat", "lon", "h", "vel", "quat"])
+            bad_range = (np.abs(np.asarray(block.lat, float)) > math.pi / 2 + 1e-12) | \
+                        (np.abs(np.asarray(block.lon, float)) > math.pi + 1e-12)
+            if bad_range.any():
+                self._truth_dropped = True
+            keep = self._truth_rows(block)
+            if self._truth_dropped:
+                return None
+            h = np.asarray(block.h, float)
+            keep &= ~((h < H_RANGE[0]) | (h > H_RANGE[1]))
+            keep &= ~(np.linalg.norm(np.asarray(block.vel, float), axis=1) > VEL_IMPOSSIBLE)
+            q = np.asarray(block.quat, float)
+            nq = np.linalg.norm(q, axis=1)
+            keep &= nq > 1e-6
+            if not keep.any():
+                return None
+            if (np.abs(nq[keep] - 1.0) > QUAT_NORM_TOL).any():
+                self._truth_off = True
+            out = _take(dataclasses.replace(block, t=np.asarray(block.t, float)), keep)
+            if self._truth_off:
+                out = dataclasses.replace(out, quat=q[keep] / nq[keep][:, None])
+            return out
+
+    def finish(self, gps: Gps | None = None, mag: Mag | None = None, odometer=None) -> Validation:
+        imu = _concat(self._imu_raw)
+        if imu is None:
+            imu = Imu(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+        meta = dict(self.meta)
+        if self._labels:
+            meta["streams"] = [{"role": r, "source": s} for r, s in self._labels.items()]
+        log = Log(imu=imu, gps=gps, mag=mag, truth=_concat(self._truth_raw), meta=meta, odometer=odometer)
+        rep = validate(log, self.path, self.accept)
+        rep.log = rep.log.with_(imu=None, truth=None)
+        return rep
+
+
+class _StepEstimate:
+    """The median IMU step so far (the impossible-increment limit is 10x the rate limits x step)."""
+
+    def __init__(self):
+        self.last = None
+        self.dts: list[np.ndarray] = []
+
+    def add(self, t: np.ndarray):
+        if not len(t):
+            return
+        if self.last is not None:
+            t = np.concatenate([[self.last], t])
+        if len(t) > 1:
+            self.dts.append(np.diff(t))
+        self.last = float(t[-1])
+
+    def median(self) -> float | None:
+        if not self.dts:
+            return None
+        return float(np.median(np.concatenate(self.dts)))
+
+
+def _impossible_imu_rows(imu: Imu, step: float | None) -> np.ndarray:
+    """Per row: values no IMU produces (rates; increments against the median step when known)."""
+    a = np.linalg.norm(np.asarray(imu.accel, float), axis=1)
+    w = np.linalg.norm(np.asarray(imu.gyro, float), axis=1)
+    bad = (a > ACCEL_IMPOSSIBLE) | (w > GYRO_IMPOSSIBLE)
+    if imu.dv is not None and imu.dtheta is not None and step is not None:
+        step = max(step, 0.0)
+        if step > 0:
+            bad |= (np.linalg.norm(np.asarray(imu.dv, float), axis=1) > ACCEL_IMPOSSIBLE * 10 * step)
+            bad |= (np.linalg.norm(np.asarray(imu.dtheta, float), axis=1) > GYRO_IMPOSSIBLE * 10 * step)
+    return bad
