@@ -304,8 +304,9 @@ def accept_option(f):
     """--accept CHECK (repeatable): run on past that one check's error (insgps_cli.validate)."""
     return click.option("--accept", "accept", multiple=True, metavar="CHECK",
                         help="Go on past the error of this one load-time check (its id, e.g. accel-units, "
-                        "gps-cov-invalid; repeatable; list: formats/README.md \"Load-time checks\"). Declaring "
-                        "the truth (the unit or frame in a --mapping file, --imu-frame) is the better fix.")(f)
+                        "gps-cov-invalid; repeatable; list: formats/README.md \"Load-time checks\"), or exit 0 "
+                        "after the result check estimator-diverged (replay). Declaring the truth (the unit or frame "
+                        "in a --mapping file, --imu-frame) is the better fix.")(f)
 
 
 REPLAY_EPILOG = """Estimators: ins (free strapdown with its covariance propagated: the ±3σ envelopes show the
@@ -438,9 +439,14 @@ def replay(log_path, estimators, output, no_recording, config_path, preset, prin
     from .estimators.ekf import on_first_compile
 
     on_first_compile(lambda: click.echo(COMPILE_NOTICE, err=True))
-    summary = run_replay(job, _EchoReport(progress_mode))
+    report = _EchoReport(progress_mode)
+    summary = run_replay(job, report)
     if summary is not None and summary_json:
         write_summary_json(summary_json, summary)
+    if summary is not None:
+        from .health import raise_diverged
+
+        raise_diverged(log_path, summary["diverged"], report.warning)   # exit 3 once every output is written
 
 
 #: said once on stderr when a replay compiles the numba kernels (a cache miss: first run after an

@@ -197,6 +197,9 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
     log = full_log if passes > 1 else log
     summary = {"insgps": __version__, "log": log_path, "preset": preset_name, "init": init.method,
                "init_note": init.note, "init_error": init_error, "estimators": summaries}
+    from .health import check_results
+
+    summary["diverged"] = check_results(summaries, job.accept, lambda m: report.warning(f"{log_path}: {m}"))
     if passes > 1:
         from .metrics import kfgins_table2
 

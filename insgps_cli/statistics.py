@@ -207,6 +207,8 @@ def _final_imu(x, sig, err) -> dict:
 
 def gps_summary(inn, meta: dict) -> dict:
     """The "gps" and "nis" blocks of the summary from a run's innovations."""
+    from .health import final_rejected_run
+
     out = {}
     considered = ~np.isnan(inn.nis)
     re = inn.reanchor if inn.reanchor is not None else np.zeros(len(inn.t), dtype=np.int64)
@@ -216,7 +218,7 @@ def gps_summary(inn, meta: dict) -> dict:
     out["gps"] = {"available": int(meta.get("fixes_available", len(inn.t))),
                   "used": int(inn.accepted.sum()), "rejected": int((considered & ~inn.accepted).sum()),
                   "reanchored": int((re > 0).sum()), "jumps": int(sum(e["kind"] == "jump" for e in events)),
-                  "reanchors": events}
+                  "reanchors": events, "final_rejected": final_rejected_run(inn)}
     k = int(passed.sum())
     if k:
         dof = float(np.mean(inn.dof[passed]))

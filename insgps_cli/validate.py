@@ -298,8 +298,10 @@ def check_accept_ids(accept) -> tuple[str, ...]:
             c = c.strip()
             if not c:
                 continue
-            if c not in CHECKS:
-                raise UsageError(f"--accept {c}: unknown check id (known: {', '.join(CHECKS)})")
+            from .health import RESULT_CHECKS
+
+            if c not in CHECKS and c not in RESULT_CHECKS:
+                raise UsageError(f"--accept {c}: unknown check id (known: {', '.join([*CHECKS, *RESULT_CHECKS])})")
             if c in NOT_ACCEPTABLE:
                 raise UsageError(f"--accept {c}: this check cannot be accepted (nothing can run without "
                                  f"what it found missing: {CHECKS[c][1]})")

@@ -86,8 +86,14 @@ def test_accept_names_one_check(error_runs, base, cid, check):
     path = error_runs[1][cid]
     other = "gps-jumps" if check != "gps-jumps" else "accel-units"
     ok, wrong = run_many([((*RP, "--accept", check, path), root), ((*RP, "--accept", other, path), root)])
-    assert ok[0] == 0, ok[2]
     assert f"(accepted with --accept {check})" in ok[2]
+    if check == "accel-units":
+        # run on an accelerometer in g the filter cannot follow the fixes: past the accepted input check,
+        # the result check (insgps_cli/health.py) says so once every output is written (exit 3, not 0)
+        assert ok[0] == EXIT_DATA and "ekf-closed diverged:" in ok[2] and "--accept estimator-diverged" in ok[2], ok[2]
+        assert ok[2].strip().splitlines()[-1].startswith("insgps: error:"), ok[2]
+    else:
+        assert ok[0] == 0, ok[2]
     assert wrong[0] == EXIT_DATA and f"--accept {check}" in wrong[2]
     if check == "truth-quat":          # the zero rows dropped: NEES is a number again
         assert "mean NEES nan" not in ok[1].lower() and "mean NEES" in ok[1]
