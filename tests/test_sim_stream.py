@@ -180,6 +180,23 @@ def test_generate_command_bad_rate_writes_nothing(tmp_path):
     assert not os.listdir(tmp_path)
 
 
+def test_existing_output_is_refused_before_generating(tmp_path):
+    """Without --force an existing output stops the command before the first piece is generated."""
+    from insgps_cli.errors import OutputError
+
+    def pieces():
+        raise AssertionError("generated although the output exists")
+        yield
+
+    (tmp_path / "x.mcap").write_bytes(b"mine")
+    (tmp_path / "csv").mkdir()
+    with pytest.raises(OutputError, match="exists"):
+        write_mcap_stream(pieces(), tmp_path / "x.mcap", ["imu"])
+    with pytest.raises(OutputError, match="exists"):
+        write_csv_stream(pieces(), tmp_path / "csv")
+    assert (tmp_path / "x.mcap").read_bytes() == b"mine"
+
+
 def test_imu_errors_in_chunks_on_a_non_uniform_grid():
     """The per-interval dt path of apply_imu_errors (steps that are not uniform), chunk by chunk."""
     r = np.random.default_rng(5)

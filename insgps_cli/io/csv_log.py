@@ -126,8 +126,8 @@ def write_csv_stream(pieces, folder, force: bool = False) -> Path:
     as :func:`write_csv` writes the whole log, the rows appended piece by piece (memory O(piece))."""
     folder = Path(folder)
     it = iter(pieces)
-    first = next(it)
-    with atomic_output(folder, force, directory=True) as tmp:
+    with atomic_output(folder, force, directory=True) as tmp:      # an existing output is refused first
+        first = next(it)
         (tmp / "meta.json").write_text(_meta_text(first), encoding="utf-8")
         files = {}
         try:

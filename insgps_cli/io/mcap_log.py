@@ -763,9 +763,9 @@ def write_mcap_stream(pieces, path, channels, force: bool = False, *, chunk_size
     path = Path(path)
     keys = list(channels)
     it = iter(pieces)
-    first = next(it)
-    schemas, chans = channel_defs(keys, first.imu.sampling, truth_encoding)
-    with atomic_output(path, force) as tmp:
+    with atomic_output(path, force) as tmp:      # an existing output is refused before any work
+        first = next(it)
+        schemas, chans = channel_defs(keys, first.imu.sampling, truth_encoding)
         with open(tmp, "wb") as f:
             w = _ContainerWriter(f, schemas, chans, [("insgps", log_metadata(first))], chunk_size=chunk_size)
             try:
