@@ -32,8 +32,8 @@ import numpy as np
 
 from ..log import Gps, Imu, Log, Mag, Odometer, Truth
 from . import gnss, sensors
-from .generate import (IMU_SAMPLINGS, OdometerSpec, VehicleMotionSpec, draw_wander, forward_speed, imu_grid,  # noqa: F401
-                       log_meta, odometer_of, streams)
+from .generate import (OdometerSpec, VehicleMotionSpec, draw_wander, forward_speed, imu_grid, log_meta, odometer_of,
+                       streams)
 from .trajectory import Trajectory, TrajectoryModel, ideal_imu_from_state
 
 CHUNK = 1 << 15          # IMU samples per piece (164 s at 200 Hz)
@@ -206,9 +206,9 @@ class _TriadErrors:
         self.white = stream(sensors._SRC_WHITE) if np.any(p["psd"] > 0) else None
         self.k = np.diag(self.scale) + self.mis
 
-    def chunk(self, rate, inc, dt, steps):
+    def chunk(self, rate, inc, dt):
         """(rate_meas, inc_meas, bias) of the chunk's rows; ``dt``: the whole log's scalar step or the
-        chunk's (m, 1) steps; ``steps`` (m,): the chunk's interval lengths."""
+        chunk's (m, 1) steps."""
         p, n = self.p, len(rate)
         white = None
         if self.thesis is not None:
@@ -306,8 +306,8 @@ class ImuErrorStream:
             z = np.zeros((len(gyro), 3))
             return gyro.copy(), accel.copy(), dtheta.copy(), dv.copy(), z, z.copy()
         dt_b = self.dt_mean if self.uniform else steps[:, None]
-        g = self.triads["gyro"].chunk(gyro, dtheta, dt_b, steps)
-        a = self.triads["accel"].chunk(accel, dv, dt_b, steps)
+        g = self.triads["gyro"].chunk(gyro, dtheta, dt_b)
+        a = self.triads["accel"].chunk(accel, dv, dt_b)
         return g[0], a[0], g[1], a[1], g[2], a[2]
 
 
@@ -391,8 +391,8 @@ class GeneratedLog:
         # the velocity noise follows the position noise of every epoch: move a copy past those
         gps_v = _copy_rng(rng_gps)
         m = len(range(self.plan.gps[0], self.plan.grid.size, self.plan.gps[1]))
-        for j in range(0, m, _GRID_BLOCK):
-            gps_v.standard_normal((min(m - j, _GRID_BLOCK), 3))
+        for j in range(0, m, 1 << 16):
+            gps_v.standard_normal((min(m - j, 1 << 16), 3))
         st["gps_v"] = gps_v
         if self.odometer_spec is not None:
             spec = self.odometer_spec
