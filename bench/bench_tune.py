@@ -5,20 +5,27 @@ Generated (tactical and consumer, circle and figure8, seed 1; base = the default
 data sheet's turn-on biases, i.e. not the log's physical preset): ratio tuned / injected of ARW,
 VRW, GNSS position and velocity sigma, and of the bias instability as the filter carries it (the
 tuned bias random walk against the physical preset's, which is sqrt(2 sigma^2 / Tc) of the
-generator's Gauss–Markov: the same ratio as the GM sigma at the generator's Tc).
+generator's Gauss–Markov: the same ratio as the GM sigma at the generator's Tc). Where the tuning
+reports them (``TuneResult.intervals``), the conditional 95 % likelihood interval of each bias
+random walk in the same ratio units ("<" / ">": the innovations do not bound it within the scan).
 
 Drive: `insgps tune` over the hand tuning (formats/examples/rtklibexplorer-drive-tuning.toml: its
 [init], lever arm and turn-on biases are the base, its noise keys the start), then both replayed
 with --gnss-outage 80:15:60: KF-GINS Table 2 horizontal RMS of the per-outage max drift, and the
-mean NIS against its band.
+mean NIS against its band. Extra `tune` options for the drive: --drive-args "...".
 
-Usage: python bench/bench_tune.py [MAX_EVALS [--no-drive]]   (default: 80)
+``--base SRC``: the same measurements with the code of another checkout first (e.g. an export of
+main: `git -C /work/main archive main | tar -x -C /tmp/base`), in the same run.
+
+Usage: python bench/bench_tune.py [MAX_EVALS] [--no-drive] [--no-generated] [--base SRC]
+                                  [--drive-args "ARGS"]
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -31,7 +38,7 @@ MAPPING = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive.toml")
 HAND = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive-tuning.toml")
 
 
-def generated(max_evals):
+def generated(max_evals, label):
     import numpy as np
 
     from insgps_cli import config as cfgmod
@@ -46,50 +53,96 @@ def generated(max_evals):
             user = {"imu": {k: phys["imu"][k] for k in ("gyro_turn_on_bias", "accel_turn_on_bias")}}
             base = cfgmod.resolve("default", user, None, phys)[0]
             t0 = time.perf_counter()
-            r = tune.tune(log, base, max_evals=max_evals)
+            if hasattr(tune, "tune_states"):      # [filter] states chosen by the likelihood, as `insgps tune` does
+                r = tune.tune_states(log, base, max_evals=max_evals)
+            else:
+                r = tune.tune(log, base, max_evals=max_evals)
             el = time.perf_counter() - t0
             spec, gps = log.meta["imu_error_spec"], log.meta["gps_spec"]
             imu, g = r.doc["imu"], r.doc["gps"]
             rat = lambda a, b: np.asarray(a, float) / np.asarray(b, float)  # noqa: E731
             f = lambda x: ", ".join(f"{v:.2f}" for v in np.ravel(x))  # noqa: E731
-            print(f"{preset} {scen} 600 s: ARW {f(rat(imu['arw'], spec['gyro_arw']))}; VRW {f(rat(imu['vrw'], spec['accel_vrw']))}; "
-                  f"GNSS pos {f(rat(g.get('sigma_pos', g.get('min_sigma_pos')), gps['sigma_pos']))}, vel "
+            bias = []
+            for kind in ("gyro", "accel"):
+                ratio = float(rat(imu[f"{kind}_bias_rw"], phys["imu"][f"{kind}_bias_rw"])[0] if np.ndim(
+                    imu[f"{kind}_bias_rw"]) else rat(imu[f"{kind}_bias_rw"], phys["imu"][f"{kind}_bias_rw"]))
+                txt = f"{kind} {ratio:.2f}"
+                iv = getattr(r, "intervals", None)
+                if iv is not None:
+                    lo, hi = iv[tune.PARAMS.index(f"{kind}_bias_rw")]
+                    span = tune.SCAN_STEP * tune.SCAN_STEPS
+                    lo_t = f"{ratio * lo:.2f}" if lo is not None else f"<{ratio * np.exp(-span):.2f}"
+                    hi_t = f"{ratio * hi:.2f}" if hi is not None else f">{ratio * np.exp(span):.2f}"
+                    txt += f" (95 % cond. {lo_t}..{hi_t})"
+                bias.append(txt)
+            print(f"[{label}] {preset} {scen} 600 s: ARW {f(rat(imu['arw'], spec['gyro_arw']))}; VRW "
+                  f"{f(rat(imu['vrw'], spec['accel_vrw']))}; GNSS pos "
+                  f"{f(rat(g.get('sigma_pos', g.get('min_sigma_pos')), gps['sigma_pos']))}, vel "
                   f"{f(rat(g.get('sigma_vel', g.get('min_sigma_vel')), gps['sigma_vel']))}; bias instability (as the "
-                  f"filter's random walk) gyro {f(rat(imu['gyro_bias_rw'], phys['imu']['gyro_bias_rw'])[:1])}, accel "
-                  f"{f(rat(imu['accel_bias_rw'], phys['imu']['accel_bias_rw'])[:1])}; -2 ln L {r.neg2ll_start:.1f} -> "
-                  f"{r.neg2ll:.1f}, mean NIS {r.nis:.2f}; {r.evals} runs, {el:.0f} s", flush=True)
+                  f"filter's random walk) {'; '.join(bias)}; -2 ln L {r.neg2ll_start:.1f} -> {r.neg2ll:.1f}, mean NIS "
+                  f"{r.nis:.2f}; states {getattr(r, 'states', 15)}"
+                  + (" (-2 ln L " + ", ".join(f"{k}: {v[0]:.1f}" for k, v in r.candidates.items()) + ")"
+                     if getattr(r, "candidates", None) else "")
+                  + f"; {r.evals} + {getattr(r, 'scan_runs', 0)} runs, {el:.0f} s", flush=True)
 
 
-def drive(max_evals):
-    env = {**os.environ, "PYTHONPATH": ROOT}
+def replay_score(cmd, env, config, d, extra=()):
+    js = os.path.join(d, "s.json")
+    p = subprocess.run(cmd + ["replay", DATA, "--mapping", MAPPING, "--config", config, "-e", "ekf-closed",
+                              "--gnss-outage", "80:15:60", "--no-recording", "--summary-json", js, "--force", *extra],
+                       capture_output=True, text=True, env=env)
+    if p.returncode:
+        sys.exit(p.stderr)
+    s = json.load(open(js))["estimators"][0]
+    t2, nis = s["outages"]["kfgins_table2"], s["nis"]
+    return (f"Table 2 horizontal {t2['horizontal_m']:.2f} m over {t2['outages']} outages; mean NIS {nis['mean']:.2f} "
+            f"over {nis['fixes']} fixes (band {nis['band_time_mean'][0]:.2f}..{nis['band_time_mean'][1]:.2f}: "
+            f"{'inside' if nis['inside'] else 'outside'})")
+
+
+def drive(max_evals, label, src, drive_args, hand_too):
+    env = {**os.environ, "PYTHONPATH": src}
     with tempfile.TemporaryDirectory() as d:
         tuned = os.path.join(d, "tuned.toml")
         cmd = [sys.executable, "-m", "insgps_cli.cli"]
+        t0 = time.perf_counter()
         p = subprocess.run(cmd + ["tune", DATA, "--mapping", MAPPING, "--config", HAND, "-o", tuned, "--max-evals",
-                                  str(max_evals), "--progress", "never"], capture_output=True, text=True, env=env)
+                                  str(max_evals), "--progress", "never", *drive_args], capture_output=True, text=True,
+                           env=env)
         if p.returncode:
             sys.exit(p.stderr)
-        print("drive tune:", " | ".join(p.stdout.strip().splitlines()[:3]))
-        for label, c in (("hand tuning", HAND), ("tuned", tuned)):
-            js = os.path.join(d, "s.json")
-            p = subprocess.run(cmd + ["replay", DATA, "--mapping", MAPPING, "--config", c, "-e", "ekf-closed",
-                                      "--gnss-outage", "80:15:60", "--no-recording", "--summary-json", js, "--force"],
-                               capture_output=True, text=True, env=env)
-            if p.returncode:
-                sys.exit(p.stderr)
-            s = json.load(open(js))["estimators"][0]
-            t2, nis = s["outages"]["kfgins_table2"], s["nis"]
-            print(f"drive, {label}: Table 2 horizontal {t2['horizontal_m']:.2f} m over {t2['outages']} outages; mean "
-                  f"NIS {nis['mean']:.2f} over {nis['fixes']} fixes (band {nis['band_time_mean'][0]:.2f}.."
-                  f"{nis['band_time_mean'][1]:.2f}: {'inside' if nis['inside'] else 'outside'})", flush=True)
+        print(f"[{label}] drive tune ({time.perf_counter() - t0:.0f} s):", " | ".join(p.stdout.strip().splitlines()[:-1]))
+        if hand_too:
+            print(f"[{label}] drive, hand tuning: {replay_score(cmd, env, HAND, d)}", flush=True)
+        print(f"[{label}] drive, tuned: {replay_score(cmd, env, tuned, d)}", flush=True)
 
 
 def main():
-    me = int(sys.argv[1]) if len(sys.argv) > 1 and sys.argv[1].isdigit() else 80
-    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; at most {me} filter runs per tuning")
-    generated(me)
-    if "--no-drive" not in sys.argv:
-        drive(me)
+    args = sys.argv[1:]
+    me = int(args[0]) if args and args[0].isdigit() else 80
+    if "--worker" in args:      # one checkout's measurements (PYTHONPATH names it)
+        label, src = args[args.index("--worker") + 1], args[args.index("--worker") + 2]
+        dargs = shlex.split(args[args.index("--drive-args") + 1]) if "--drive-args" in args else []
+        if "--no-generated" not in args:
+            generated(me, label)
+        if "--no-drive" not in args:
+            drive(me, label, src, dargs if label == "this" else [], hand_too=True)
+        return
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; at most {me} filter runs per "
+          f"tuning (+ the interval scan where the checkout has it)", flush=True)
+    srcs = []
+    if "--base" in args:
+        srcs.append(("base", os.path.abspath(args[args.index("--base") + 1])))
+    srcs.append(("this", ROOT))
+    rest = [a for a in args if a in ("--no-drive", "--no-generated")]
+    if "--drive-args" in args:
+        rest += ["--drive-args", args[args.index("--drive-args") + 1]]
+    for label, src in srcs:
+        env = {**os.environ, "PYTHONPATH": src}
+        p = subprocess.run([sys.executable, os.path.abspath(__file__), str(me), "--worker", label, src, *rest], env=env,
+                           cwd=src)
+        if p.returncode:
+            sys.exit(p.returncode)
 
 
 if __name__ == "__main__":

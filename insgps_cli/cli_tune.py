@@ -7,16 +7,39 @@ from __future__ import annotations
 
 import click
 
-from .cli import progress_option, reader_kwargs, reader_options
+from .cli import _parse_outage_schedule, progress_option, reader_kwargs, reader_options
 
 EPILOG = """Stage 1: ARW and VRW from the IMU samples (robust Hadamard variance at 1-8 sample clusters, where
 the motion is smooth). Stage 2: the closed-loop EKF's innovation log-likelihood over the fixes,
-maximised (Nelder-Mead, with log-normal priors: MAP) over scales of those white noises, of the bias
-random walks (gyro, accelerometer) and of the GNSS position and velocity sigmas; one filter run per
-evaluation. The base tuning (P0 from the turn-on biases, lever arm, gate) is --config over --preset
+maximised (Powell's method, with log-normal priors: MAP) over scales of those white noises (their prior as
+tight as stage 1's agreement across the cluster sizes), of the bias random walks (gyro,
+accelerometer) and of the GNSS position and velocity sigmas; one filter run per evaluation. Then
+(--scan) each scale's conditional 95 % likelihood interval: what the log can and cannot tell. The base tuning (P0 from the turn-on biases, lever arm, gate) is --config over --preset
 (default: the default preset, never the physical one: a generated log's physical preset is its
 truth). Writes the whole resolved configuration, tuned keys marked, for `insgps replay LOG --config
 OUT`. Deterministic. The method and its limits: insgps_cli/tune.py, formats/config.md."""
+
+
+def outage_spec_text(spec):
+    return ":".join(f"{float(x):g}" for x in spec)
+
+
+def interval_text(name, iv, prior_sigma):
+    """One scale's likelihood interval for the output: factors on its tuned value, or what the
+    innovations do not bound (tune.likelihood_interval)."""
+    import math
+
+    from .tune import SCAN_STEP, SCAN_STEPS
+
+    span = math.exp(SCAN_STEP * SCAN_STEPS)
+    lo, hi = iv
+    if lo is None and hi is None:
+        what = f"not bounded within x1/{span:.0f}..x{span:.0f} (the innovations do not see it"
+        what += f"; it stays at its prior, sigma x{math.exp(prior_sigma):.3g})" if prior_sigma < 0.5 else ")"
+        return f"{name} {what}"
+    lo_t = f"x{lo:.2f}" if lo is not None else f"below x1/{span:.0f} (unbounded)"
+    hi_t = f"x{hi:.2f}" if hi is not None else f"above x{span:.0f} (unbounded)"
+    return f"{name} {lo_t}..{hi_t}"
 
 
 @click.command(epilog=EPILOG)
@@ -29,10 +52,21 @@ OUT`. Deterministic. The method and its limits: insgps_cli/tune.py, formats/conf
               help="Initial state (as replay's --init).")
 @click.option("--max-evals", type=click.IntRange(2, 2000), default=80, show_default=True,
               help="Filter runs of the likelihood search at most.")
+@click.option("--states", "states_opt", type=click.Choice(["auto", "15", "21", "27"]), default=None,
+              help="[filter] states of the tuned filter; auto: tune 15, 21 and 27 and keep the largest likelihood "
+                   "[default: the --config's [filter] states if it sets them, else auto].")
+@click.option("--outages", "outage_spec", callback=_parse_outage_schedule, default=None,
+              metavar="START:LENGTH[:PERIOD]",
+              help="Simulated GNSS outages (replay's --gnss-outage syntax): the criterion adds the likelihood of the "
+                   "held-back fixes as the coasting filter predicts them (every 5 s of each outage), i.e. scores the "
+                   "drift. Place them apart from any outages you judge the result on.")
+@click.option("--scan/--no-scan", default=True, show_default=True,
+              help="After the search, scan each scale (4 filter runs each) for its likelihood interval.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @progress_option
 @reader_options
-def tune(log_path, output, config_path, preset, init_method, max_evals, force, progress_mode, **reader_values):
+def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, scan, force,
+         progress_mode, **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
     import math
@@ -42,7 +76,7 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, force, p
     from .pipeline import load_checked_log
     from .progress import Progress, resolve_mode
     from .sim.generate import physical_tuning
-    from .tune import PARAMS, tune as run_tune
+    from .tune import PARAMS, tune as run_tune, tune_states
 
     _check_output(output, force)
     log = load_checked_log(log_path, reader_kwargs(**reader_values), lambda w: click.echo(f"warning: {w}", err=True))
@@ -53,17 +87,37 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, force, p
         base["gps"]["lever_arm"] = [float(x) for x in log.meta["lever_arm"]]
     mode = resolve_mode(progress_mode)
     bar = Progress("tune", mode, unit=" runs")
-    best = [math.inf]
+    best, group, last = [math.inf], [None], [1]
 
     def progress(k, n, text):
         v = float(text.split("-2 ln L ", 1)[1].split(",", 1)[0])
-        if mode != "never" and (v < best[0] or k % 10 == 0 or k == 1):
+        head = text.split(":", 1)[0] if text.startswith("states ") else ""
+        if head != group[0]:        # the next state count: its own best
+            group[0], best[0] = head, math.inf
+            first = True
+        else:
+            first = k == 1
+        if mode != "never" and (v < best[0] or k % 10 == 0 or first):
             click.echo(f"tune: run {k}/{n}: {text}" + (" (best)" if v < best[0] else ""), err=True)
         best[0] = min(best[0], v)
+        last[0] = k
         bar(k, n)
 
-    res = run_tune(log, base, init_method=init_method, max_evals=max_evals, progress=progress)
-    bar(max_evals, max_evals)
+    if states_opt is None:
+        states_opt = str(user["filter"]["states"]) if "states" in user.get("filter", {}) else "auto"
+    windows = None
+    if outage_spec is not None:
+        from .outages import outage_windows
+
+        a, ln_, per = (list(outage_spec) + [None])[:3]
+        windows = outage_windows(float(a), float(ln_), None if per is None else float(per), float(log.imu.t[-1]))
+    kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows)
+    if states_opt == "auto":
+        res = tune_states(log, base, **kw)
+    else:
+        base.setdefault("filter", {})["states"] = int(states_opt)
+        res = run_tune(log, base, **kw)
+    bar(last[0], last[0])
     doc = {k: dict(v) for k, v in base.items()}
     for k in ("gyro_psd", "accel_psd", "gyro_bias_psd", "accel_bias_psd"):
         doc["imu"].pop(k, None)
@@ -73,12 +127,26 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, force, p
     g = lambda v: "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"  # noqa: E731
     lines = [f"insgps {__version__} tune {log_path}: base preset {name}" + (f" + {config_path}" if config_path else ""),
              f"stage 1 (IMU samples, Hadamard variance at 1-8 samples): arw {g(res.white[0])} deg/sqrt(h), "
-             f"vrw {g(res.white[1])} m/s/sqrt(h)",
-             f"stage 2 (innovation log-likelihood of ekf-closed over {res.fixes} fixes, MAP, {res.evals} filter runs, "
+             f"vrw {g(res.white[1])} m/s/sqrt(h); their prior sigma (the spread over the cluster sizes) "
+             f"x{math.exp(res.prior_sigma[0]):.3g}, x{math.exp(res.prior_sigma[1]):.3g}",
+             f"stage 2 (innovation log-likelihood of ekf-closed over {res.fixes} fixes"
+             + (f" + held-back fixes of {len(windows)} simulated outages ({outage_spec_text(outage_spec)})" if windows else "")
+             + f", MAP, {res.evals} filter runs, "
              f"{res.seconds:.0f} s): -2 ln L {res.neg2ll_start:.1f} -> {res.neg2ll:.1f}, mean NIS {res.nis_start:.2f} -> "
              f"{res.nis:.2f}",
+             (f"[filter] states {res.states}: " + ("chosen by the likelihood, -2 ln L at each optimum: " + ", ".join(
+                 f"{k} states {v[0]:.1f}" for k, v in res.candidates.items()) if res.candidates else "as given")
+              + ("; states > 15 refuse ekf-rts and --aiding (tune --states 15 for those)" if res.states > 15 else "")),
              "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(PARAMS, res.theta)),
+             ] + ([] if res.intervals is None else [
+             "identifiability (conditional 95 % likelihood interval of each scale on its tuned value, the others "
+             f"held; {res.scan_runs} filter runs):"] + [
+             "  " + interval_text(p, iv, ps) for p, iv, ps in zip(PARAMS, res.intervals, res.prior_sigma)]) + [
+             ] + ([] if not res.unconverged else [
+             f"NOT CONVERGED: the scan found {res.unconverged[0][0]} x{res.unconverged[0][1]:.3g} better by "
+             f"{res.unconverged[0][2]:.1f} in -2 ln(posterior); run again with a larger --max-evals"]) + [
              "tuned keys: imu." + ", imu.".join(res.doc["imu"]) + ", gps." + ", gps.".join(res.doc["gps"])
+             + (", filter.states" if "filter" in res.doc else "")
              + "; the rest is the base tuning",
              "use with: insgps replay LOG --config THIS.toml (the whole configuration: any preset under it is replaced)"]
     text = cfgmod.to_toml(doc, header="\n".join(lines))
@@ -87,6 +155,6 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, force, p
     with atomic_output(output, force=force) as tmp:
         with open(tmp, "w") as fh:
             fh.write(text)
-    for ln in lines[1:4]:
+    for ln in lines[1:-2]:
         click.echo(ln)
     click.echo(f"wrote {output}")

@@ -22,13 +22,28 @@ Two stages, both deterministic:
    one run of the filter. ln det S_k is taken as Σ ln S_ii (the Hadamard bound; the stored
    innovation keeps S's diagonal, and with R dominating S its correlations are small), and the
    NIS of a fix is capped at the 99.99 % χ² point of its dof (an outlier then costs a constant, not
-   the tuning). Each scale has a log-normal prior around its start (σ = ln 1.25 for the white
-   noise, which stage 1 measured to ~1 %, ln 10 for the others): the maximised function is the
+   the tuning). Each scale has a log-normal prior around its start: the maximised function is the
    posterior (MAP), so a scale the innovations cannot see stays where the measurement or the base
-   tuning put it instead of wandering along a flat likelihood (with σ = ln 2 a tactical 600 s
-   circle moved the VRW to 1.8 times the generator's for a likelihood gain of 5 in 5400), while
-   strong evidence still moves it (vibration on a car: the scale 2 costs 23 in −2 ln L). Nelder–Mead from θ = 0 with a fixed initial
-   simplex (steps ln 3), at most ``max_evals`` evaluations.
+   tuning put it instead of wandering along a flat likelihood. For the white noises the prior σ is
+   what stage 1 knows (:func:`white_prior_sigma`): ln 1.02 combined with the spread of the estimate
+   over the cluster sizes. On generated logs (white noise: the same q at 1 to 64 samples within
+   0.98-1.06) that keeps ARW/VRW within ~3 % of the generator; with the earlier fixed σ = ln 1.25 the
+   likelihood pulled them to 1.1-1.36 times the generator's, also on a log generated exactly as the
+   15-state model (no scale factor or misalignment: ARW 1.12, VRW 1.29 on the tactical circle), i.e.
+   a drift along a nearly flat likelihood, not a measurement. On a car (the rtklibexplorer drive:
+   q changes by 0.6-13 x between 1 and 64 samples: vibration, not white) the prior is loose and the
+   likelihood decides. The others: σ = ln 10. Powell's method from θ = 0 (initial directions the
+   log-scales, steps ln 3), at most ``max_evals`` evaluations.
+
+3. **What the log can tell** (``scan``): per scale, −2 ln L on a grid of ln 2 steps up to a factor 4
+   each way, the others held (:func:`likelihood_interval`): the conditional 95 % interval, or the side
+   on which the innovations do not bound it. Ten minutes of a tactical IMU bound its bias random walks
+   from above only (bench/bench_tune.py): their value is then the prior's, and the output says so.
+
+Options: ``[filter] states`` chosen by the likelihood among 15/21/27 (:func:`tune_states`); simulated
+outages (``outages``): the criterion then adds the likelihood of the held-back fixes as the coasting
+filter predicts them (:func:`held_neg2_loglik`), which scores the drift over an outage that the
+one-step innovations do not.
 
 The base tuning (what is not tuned: P0 from the turn-on biases, lever arm, gate...) is the
 ``default`` preset unless a preset or ``--config`` is given: a generated log's ``physical`` preset
@@ -49,16 +64,28 @@ from .allan import DEG_H
 WHITE_CLUSTERS = (1, 2, 4, 8)
 #: the tuned scales, in the order of theta
 PARAMS = ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw", "gnss_pos", "gnss_vel")
-#: prior standard deviation of each log-scale
-PRIOR_SIGMA = (math.log(1.25), math.log(1.25), math.log(10.0), math.log(10.0), math.log(10.0), math.log(10.0))
+#: prior standard deviation of each log-scale past the white noises (whose prior is measured:
+#: :func:`white_prior_sigma`)
+PRIOR_SIGMA = (math.log(10.0), math.log(10.0), math.log(10.0), math.log(10.0))
+#: the stage-1 estimate's own relative error on white noise (tests: within 2 % of the generator)
+WHITE_FLOOR = math.log(1.02)
 GATE_CAP = 0.9999
+CHI2_1_95 = 3.841458820694124         # scipy.stats.chi2.ppf(0.95, 1)
+#: the likelihood-interval scan: steps of ln 2 in each log-scale, at most 2 each way (a factor 4)
+SCAN_STEP = math.log(2.0)
+SCAN_STEPS = 2
+#: spacing of the held-back fixes scored in each simulated outage [s]
+HELD_STEP = 5.0
+#: the [filter] states tune_states chooses from, and the fall in -2 ln L a larger model must bring
+STATE_CANDIDATES = (15, 21, 27)
+EVIDENCE_MARGIN = 2.0
 CHI2_1_MEDIAN = 0.45493642311957305   # scipy.stats.chi2.ppf(0.5, 1)
 
 
-def hadamard_white_psd(inc: np.ndarray, tau0: float, clusters=WHITE_CLUSTERS) -> np.ndarray:
-    """White-noise PSD [u²/s] per column of the increments ``inc`` (N, k) from the overlapping
-    Hadamard variance at the given cluster sizes (see the module docstring): the median over the
-    clusters of HVAR(mτ0)·mτ0."""
+def hadamard_white_psd_clusters(inc: np.ndarray, tau0: float, clusters=WHITE_CLUSTERS) -> np.ndarray:
+    """White-noise PSD [u²/s] per cluster size and column of the increments ``inc`` (N, k): row j is
+    HVAR(m_j τ0)·m_j τ0 of the overlapping Hadamard variance, robustly (see the module docstring).
+    Clusters with 3 m >= N are left out."""
     x = np.asarray(inc, dtype=np.float64)
     x = x - x.mean(axis=0)
     n = x.shape[0]
@@ -75,16 +102,40 @@ def hadamard_white_psd(inc: np.ndarray, tau0: float, clusters=WHITE_CLUSTERS) ->
         qs.append(hvar * m * tau0)
     if not qs:
         raise ValueError(f"{n} samples are too few for the white-noise estimate")
-    return np.median(np.array(qs), axis=0)
+    return np.array(qs)
 
 
-def white_noise(log) -> tuple[np.ndarray, np.ndarray]:
-    """(ARW [deg/√h], VRW [m/s/√h]) per axis from the log's IMU increments (stage 1)."""
+def hadamard_white_psd(inc: np.ndarray, tau0: float, clusters=WHITE_CLUSTERS) -> np.ndarray:
+    """White-noise PSD [u²/s] per column of the increments ``inc`` (N, k) from the overlapping
+    Hadamard variance at the given cluster sizes (see the module docstring): the median over the
+    clusters of HVAR(mτ0)·mτ0."""
+    return np.median(hadamard_white_psd_clusters(inc, tau0, clusters), axis=0)
+
+
+def white_prior_sigma(q_clusters: np.ndarray) -> float:
+    """Prior σ of the log-scale of a white noise (ARW or VRW, i.e. √q) measured by stage 1 at several
+    cluster sizes: ``WHITE_FLOOR`` (the estimate's own error on white noise) combined with the spread of
+    ½ ln q over the cluster sizes (RMS over the axes). White noise gives the same q at every cluster
+    size, so a small spread says the samples are white and measured: the likelihood, which hardly sees
+    the white noise, may not move it; coloured noise (a car's vibration: q changes by a factor 0.6-13
+    between 1 and 64 samples on the rtklibexplorer drive) leaves the value to the likelihood."""
+    lq = 0.5 * np.log(np.maximum(np.asarray(q_clusters, dtype=float), 1e-300))
+    spread = float(np.sqrt(np.mean(np.var(lq, axis=0)))) if lq.shape[0] > 1 else 0.0
+    return math.hypot(WHITE_FLOOR, spread)
+
+
+def white_noise(log, with_prior: bool = False):
+    """(ARW [deg/√h], VRW [m/s/√h]) per axis from the log's IMU increments (stage 1); with
+    ``with_prior`` also the prior σ of their log-scales (:func:`white_prior_sigma`)."""
     dth, dv = log.imu.increments()
     tau0 = log.imu.dt_nominal
-    qg = hadamard_white_psd(dth, tau0)
-    qa = hadamard_white_psd(dv, tau0)
-    return np.sqrt(qg) / (math.pi / 180.0 / 60.0), np.sqrt(qa) * 60.0
+    qg = hadamard_white_psd_clusters(dth, tau0)
+    qa = hadamard_white_psd_clusters(dv, tau0)
+    arw = np.sqrt(np.median(qg, axis=0)) / (math.pi / 180.0 / 60.0)
+    vrw = np.sqrt(np.median(qa, axis=0)) * 60.0
+    if with_prior:
+        return arw, vrw, (white_prior_sigma(qg), white_prior_sigma(qa))
+    return arw, vrw
 
 
 def innovation_neg2_loglik(inn, cap: float = GATE_CAP) -> tuple[float, int, float]:
@@ -120,6 +171,14 @@ class TuneResult:
     white: tuple                      # stage 1 (ARW, VRW) per axis
     gnss_keys: tuple                  # which gps keys were tuned
     history: list = field(default_factory=list)
+    prior_sigma: list = field(default_factory=list)   # prior σ of each log-scale (PARAMS order)
+    intervals: list | None = None     # per PARAMS: (lo, hi) factors of the conditional 95 % interval, None = unbounded
+    scan_runs: int = 0                # filter runs of the interval scan
+    # the scan's best point when it beats the search's result by > 0.5 in the posterior's -2 ln:
+    # [(scale, factor on its tuned value, fall)] (the search had not converged: more max_evals), else None
+    unconverged: list | None = None
+    states: int = 15                  # [filter] states of the tuned filter
+    candidates: dict = field(default_factory=dict)   # states -> (-2 ln L at its optimum, mean NIS) when chosen
 
 
 def _rw_from(doc_imu, kind):
@@ -132,9 +191,108 @@ def _rw_from(doc_imu, kind):
     return np.hypot(rw, gm)
 
 
-def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None) -> TuneResult:
+def likelihood_interval(neg2ll, theta, i: int, at: float, step: float = SCAN_STEP, steps: int = SCAN_STEPS):
+    """The conditional 95 % likelihood interval of log-scale ``i`` around ``theta`` (the other scales
+    held): −2 ln L (``neg2ll(theta)``, prior not included; ``at`` its value at theta) on the grid
+    theta[i] + k·step, |k| <= steps; the interval is where it lies within χ²₁(0.95) = 3.84 of the
+    grid's minimum, its ends interpolated in the log-scale (as a parabola from the minimum in the
+    segment next to it, where a well-determined scale crosses; linearly further out), as factors (lo, hi) relative to
+    theta[i]; None on a side where the scan has not risen that much (the innovations do not bound
+    the scale there within a factor exp(steps·step)). Holding the other scales makes the interval
+    narrower than the profile one: a lower bound on the uncertainty."""
+    ks = range(-steps, steps + 1)
+    vals = {}
+    for k in ks:
+        th = np.array(theta, dtype=float)
+        th[i] += k * step
+        vals[k] = at if k == 0 else neg2ll(th)
+    ref = min(v for v in vals.values() if math.isfinite(v)) if any(math.isfinite(v) for v in vals.values()) else at
+    k0 = min(ks, key=lambda k: vals[k] if math.isfinite(vals[k]) else math.inf)
+    out = []
+    for sign in (-1, 1):
+        found = None
+        k = k0
+        while -steps <= k + sign <= steps:
+            nxt = k + sign
+            d, prev = vals[nxt] - ref, vals[k] - ref
+            if not math.isfinite(d) or d >= CHI2_1_95:
+                if not math.isfinite(d) or d <= prev:
+                    frac = 0.0
+                elif prev <= 0.0:   # a segment rising from the minimum: quadratic there (a likelihood's shape)
+                    frac = math.sqrt((CHI2_1_95 - prev) / (d - prev))
+                else:
+                    frac = (CHI2_1_95 - prev) / (d - prev)
+                found = math.exp((k + sign * frac) * step)
+                break
+            k = nxt
+        out.append(found)
+    return tuple(out)
+
+
+def held_points(held, windows, step: float = HELD_STEP):
+    """The held-back fixes scored by :func:`held_neg2_loglik`: in each outage window [a, b) the last
+    fix at or before a + k·step (k = 1, 2, ...) and the window's last fix, so that a window counts a
+    few nearly independent points (the drift of one outage is one smooth curve, not 4 Hz of
+    independent evidence)."""
+    if held is None or not len(held.t):
+        return None
+    pick = []
+    for a, b in windows:
+        idx = np.flatnonzero((held.t >= a) & (held.t < b))
+        if not len(idx):
+            continue
+        marks = [a + k * step for k in range(1, int((b - a) / step) + 1)] + [b]
+        for m in marks:
+            j = idx[held.t[idx] <= m + 1e-9]
+            if len(j):
+                pick.append(int(j[-1]))
+    pick = np.unique(np.asarray(pick, dtype=int))
+    from .outages import _subset
+
+    mask = np.zeros(len(held.t), dtype=bool)
+    mask[pick] = True
+    return _subset(held, mask)
+
+
+def held_neg2_loglik(res, held, cfg, cap: float = GATE_CAP) -> tuple[float, int]:
+    """(−2 ln L, points) of the held-back fixes ``held`` (position only) under the coasting
+    solution ``res``: per point e = antenna position − fix (NED), S = diag(σ_p² + r²) with σ_p the
+    filter's position sigma interpolated to the fix and r the fix's sigma as the filter would take it
+    (the receiver's, floored by ``gps.min_sigma_pos``, or ``gps.sigma_pos``);
+    Σ [eᵀS⁻¹e (capped like an innovation's NIS) + ln det S + 3 ln 2π]. The k-step prediction of the
+    drift over an outage and its uncertainty, which the one-step innovations do not score."""
+    from scipy.stats import chi2
+
+    from .estimators.ekf import floor_covariance
+    from .metrics import antenna_position, position_error_ned
+
+    t = held.t
+    inside = (t >= res.t[0]) & (t <= res.t[-1])
+    if not inside.any() or res.sigma is None:
+        return 0.0, 0
+    t = t[inside]
+    lat, lon, h = antenna_position(res, t, cfg.lever_arm)
+    e = position_error_ned(lat, lon, h, held.lat[inside], held.lon[inside], held.h[inside])
+    sp2 = np.stack([np.interp(t, res.t, res.sigma[:, i] ** 2) for i in range(3)], axis=1)
+    if cfg.use_receiver_cov and held.pos_cov is not None:
+        r2 = np.diagonal(floor_covariance(held.pos_cov[inside], cfg.min_sigma_pos), axis1=1, axis2=2)
+        r2 = np.where(np.isfinite(r2), r2, np.asarray(cfg.gps_sigma_pos, float) ** 2)
+    else:
+        r2 = np.broadcast_to(np.asarray(cfg.gps_sigma_pos, float) ** 2, e.shape)
+    s = sp2 + r2
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1)
+    nis = np.minimum(np.sum(e[ok] ** 2 / s[ok], axis=1), chi2.ppf(cap, 3))
+    return float(np.sum(nis + np.sum(np.log(s[ok]), axis=1) + 3 * math.log(2 * math.pi))), int(ok.sum())
+
+
+def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None, scan: bool = True,
+         outages=None) -> TuneResult:
     """Tune ``base_doc`` (a resolved configuration, datasheet units) on ``log`` (module docstring).
-    ``progress(k, n, text)`` is called after each filter run."""
+    ``progress(k, n, text)`` is called after each filter run. ``scan``: afterwards the conditional
+    likelihood interval of each scale (:func:`likelihood_interval`, up to 2·SCAN_STEPS runs each).
+    ``outages``: simulated GNSS outage windows [(a, b), ...]; the criterion is then the innovation
+    likelihood of the fixes outside them plus that of the held-back fixes inside them as predicted
+    by the coasting filter (:func:`held_neg2_loglik`, every HELD_STEP s of each window)."""
     from scipy.optimize import minimize
 
     from . import config as cfgmod
@@ -142,7 +300,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     from .estimators.init import initial_state
 
     t0 = time.monotonic()
-    arw, vrw = white_noise(log)
+    arw, vrw, white_sigma = white_noise(log, with_prior=True)
     imu0 = base_doc["imu"]
     start = {"arw": np.maximum(arw, 1e-4), "vrw": np.maximum(vrw, 1e-4),
              "gyro_bias_rw": np.maximum(_rw_from(imu0, "gyro"), 1e-3),
@@ -192,21 +350,31 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         return d
 
     cache, hist = {}, []
-    prior = np.asarray(PRIOR_SIGMA)
+    total = max_evals + (2 * SCAN_STEPS * len(PARAMS) if scan else 0)
+    prior = np.asarray(white_sigma + PRIOR_SIGMA)
+
+    run_log, held = log, None
+    if outages:
+        from .outages import remove_gps
+
+        run_log, held_all = remove_gps(log, outages)
+        held = held_points(held_all, outages)
 
     def run(theta):
         key = tuple(np.round(theta, 10))
         if key in cache:
             return cache[key]
         cfg = cfgmod.to_si(doc_of(theta))
-        init = initial_state(log, cfg, init_method)
-        res = run_filter(log, cfg, init, "closed", "tune")
+        init = initial_state(run_log, cfg, init_method)
+        res = run_filter(run_log, cfg, init, "closed", "tune")
         v, nfix, nis = innovation_neg2_loglik(res.innovations)
+        if held is not None and math.isfinite(v):
+            v += held_neg2_loglik(res, held, cfg)[0]
         out = (v, nfix, nis)
         cache[key] = out
         hist.append((np.array(theta), v, nis))
         if progress is not None:
-            progress(len(hist), max_evals, f"-2 ln L {v:.1f}, mean NIS {nis:.2f}, "
+            progress(len(hist), total, f"-2 ln L {v:.1f}, mean NIS {nis:.2f}, "
                      + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in zip(PARAMS, theta)))
         return out
 
@@ -216,16 +384,74 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
 
     x0 = np.zeros(len(PARAMS))
     first = run(x0)
-    simplex = np.vstack([x0] + [x0 + math.log(3.0) * np.eye(len(PARAMS))[i] for i in range(len(PARAMS))])
-    r = minimize(objective, x0, method="Nelder-Mead",
-                 options={"initial_simplex": simplex, "maxfev": max(max_evals - 1, 1), "xatol": 0.05, "fatol": 0.5})
+    # Powell's method: a line search along each log-scale in turn (both directions), then along the
+    # directions it has learnt. Measured on the tactical 600 s circle, 80 runs: -2 ln(posterior) 5412.5
+    # after 67 runs against 5423.6 for Nelder-Mead (steps ln 3 up from theta = 0) after 79, whose result
+    # the scan beat by 6.4 (the accelerometer bias random walk x1/4): the start is often far above the
+    # answer, and a simplex of upward steps is slow to turn round
+    r = minimize(objective, x0, method="Powell",
+                 options={"direc": math.log(3.0) * np.eye(len(PARAMS)), "maxfev": max(max_evals - 1, 1),
+                          "xtol": 0.05, "ftol": 1e-4})
     theta = np.asarray(r.x, dtype=float)
     best = run(theta)
+    better = []
+    if scan:
+        n_search = len(hist)
+        intervals = [likelihood_interval(lambda th: run(th)[0], theta, i, best[0]) for i in range(len(PARAMS))]
+        scan_runs = len(hist) - n_search
+        # a scan point with a better posterior than the search's result: the search had not converged
+        f0 = objective(theta)
+        for th, _, _ in hist[n_search:]:
+            d = f0 - objective(th)
+            i = int(np.argmax(np.abs(th - theta)))
+            if d > 0.5 and (not better or d > better[-1][2]):
+                better.append((PARAMS[i], math.exp(th[i] - theta[i]), d))
+    else:
+        intervals, scan_runs = None, 0
     tuned = tables(theta)
-    return TuneResult(doc=tuned, start={k: np.asarray(v).tolist() for k, v in start.items()}, theta=theta,
+    states = int(base_doc.get("filter", {}).get("states", 15))
+    return TuneResult(states=states, doc=tuned, start={k: np.asarray(v).tolist() for k, v in start.items()}, theta=theta,
                       neg2ll_start=first[0], neg2ll=best[0], nis_start=first[2], nis=best[2], fixes=best[1],
-                      evals=len(hist), seconds=time.monotonic() - t0, white=(arw.tolist(), vrw.tolist()),
-                      gnss_keys=keys, history=hist)
+                      evals=len(hist) - scan_runs, seconds=time.monotonic() - t0, white=(arw.tolist(), vrw.tolist()),
+                      gnss_keys=keys, history=hist, prior_sigma=prior.tolist(), intervals=intervals,
+                      scan_runs=scan_runs, unconverged=better[-1:] or None)
+
+
+def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=None, **kw) -> TuneResult:
+    """:func:`tune` with each of the ``candidates`` for ``[filter] states`` (15: biases; 21: + scale
+    factors; 27: + misalignment, their P0 / random walks from the base tuning's [imu] keys), and the
+    one whose tuned filter has the largest innovation likelihood (a larger model only if it lowers
+    -2 ln L by more than ``EVIDENCE_MARGIN`` below the best smaller one). The likelihood of a state-space
+    model is the evidence for it (the states are integrated out by the filter; each candidate has the
+    same six tuned scales), so a larger model only wins when the data show its errors: on a 600 s
+    consumer figure-eight (scale factor 2000 ppm, misalignment 2 mrad) -2 ln L 5610.9 with 15 states
+    against 5595.3 with 27; a tactical one keeps 15 (bench/bench_tune.py). The result's doc carries
+    ``[filter] states``; ``candidates`` maps each count to (-2 ln L, mean NIS)."""
+    results, done = {}, [0]
+    n_total = [None]
+
+    for s in candidates:
+        doc = {k: dict(v) for k, v in base_doc.items()}
+        doc.setdefault("filter", {})["states"] = int(s)
+
+        def prog(k, n, text, s=s):
+            if n_total[0] is None:
+                n_total[0] = n * len(candidates)
+            if progress is not None:
+                progress(done[0] + k, n_total[0], f"states {s}: {text}")
+
+        r = tune(log, doc, progress=prog, **kw)
+        done[0] += len(r.history)
+        results[int(s)] = r
+    best = min(results)
+    for s in sorted(results):       # a larger model needs positive evidence (Kass & Raftery: 2 ln B > 2)
+        if results[s].neg2ll < results[best].neg2ll - EVIDENCE_MARGIN:
+            best = s
+    r = results[best]
+    r.doc["filter"] = {"states": best}
+    r.candidates = {s: (results[s].neg2ll, results[s].nis) for s in results}
+    r.seconds = sum(x.seconds for x in results.values())
+    return r
 
 
 def bias_rw_deg_h(doc_imu) -> np.ndarray:
@@ -233,4 +459,5 @@ def bias_rw_deg_h(doc_imu) -> np.ndarray:
     return _rw_from(doc_imu, "gyro")
 
 
-__all__ = ["DEG_H", "hadamard_white_psd", "white_noise", "innovation_neg2_loglik", "tune", "TuneResult"]
+__all__ = ["DEG_H", "hadamard_white_psd", "hadamard_white_psd_clusters", "white_prior_sigma", "white_noise",
+           "innovation_neg2_loglik", "likelihood_interval", "tune", "tune_states", "TuneResult"]
