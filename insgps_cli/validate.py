@@ -314,16 +314,22 @@ def validate(log: Log, path=None, accept=()) -> Validation:
     Never raises for bad data."""
     acc = set(check_accept_ids(accept))
     rep = run_checks(log, path)
-    for f in rep.findings:
-        if f.level == "error" and f.code in acc:
-            f.level, f.accepted = "warning", True
-            f.message += f" (accepted with --accept {f.code})"
+    _apply_accept(rep, acc)
     return rep
 
 
 def _validate_whole(log: Log, path=None, accept=()) -> Validation:
-    """The whole-log validation (the reference the streamed :class:`Checker` is tested against)."""
-    return validate(log, path, accept)
+    """The whole-log validation (unsorted logs; the reference the :class:`Checker` is tested against)."""
+    rep = _run_checks_whole(log, path)
+    _apply_accept(rep, set(check_accept_ids(accept)))
+    return rep
+
+
+def _apply_accept(rep: Validation, acc: set):
+    for f in rep.findings:
+        if f.level == "error" and f.code in acc:
+            f.level, f.accepted = "warning", True
+            f.message += f" (accepted with --accept {f.code})"
 
 
 def check_log(log: Log, path, accept=()) -> tuple[Log, list[str]]:
@@ -396,10 +402,7 @@ def _clean_stream(obj, required: list[str], key: str, label: str, rep: SanityRep
     if nbad:
         first = int(np.flatnonzero(~ok)[0])
         what = ", ".join(k for k in ["t", *required] if getattr(obj, k) is not None)
-        rep.findings.append(Finding(
-            "warning", key, f"{key}-nan",
-            f"{label}: {nbad} of {n} rows with NaN/Inf in {what} dropped (first: row {first + 1}"
-            + (f", {_fmt_t(obj.t[first])})" if np.isfinite(obj.t[first]) else ")")))
+        rep.findings.append(_nan_finding(key, label, nbad, n, what, first, obj.t[first]))
         obj = _take(obj, ok)
     t = obj.t
     if len(t) > 1 and (np.diff(t) < 0).any():
@@ -415,12 +418,21 @@ def _clean_stream(obj, required: list[str], key: str, label: str, rep: SanityRep
     if len(t) > 1 and (np.diff(t) == 0).any():
         dup = np.concatenate([[False], np.diff(t) == 0])
         ndup = int(dup.sum())
-        rep.findings.append(Finding(
-            "warning", key, f"{key}-duplicates",
-            f"{label}: {ndup} rows with a duplicate time stamp dropped (first at {_fmt_t(t[dup][0])}; "
-            "the first row of each stamp kept)"))
+        rep.findings.append(_dup_finding(key, label, ndup, t[dup][0]))
         obj = _take(obj, ~dup)
     return obj, nbad
+
+
+def _nan_finding(key, label, nbad, n, what, first, t_first) -> Finding:
+    return Finding("warning", key, f"{key}-nan",
+                   f"{label}: {nbad} of {n} rows with NaN/Inf in {what} dropped (first: row {first + 1}"
+                   + (f", {_fmt_t(t_first)})" if np.isfinite(t_first) else ")"))
+
+
+def _dup_finding(key, label, ndup, t_first) -> Finding:
+    return Finding("warning", key, f"{key}-duplicates",
+                   f"{label}: {ndup} rows with a duplicate time stamp dropped (first at {_fmt_t(t_first)}; "
+                   "the first row of each stamp kept)")
 
 
 def _gaps(t: np.ndarray) -> dict | None:
@@ -465,7 +477,14 @@ def _horizontal_distance(lat1, lon1, lat2, lon2):
 
 # ------------------------------------------------------------------------------------------------
 def run_checks(log: Log, path=None) -> SanityReport:
-    """All checks; never raises for bad data (errors are findings of level "error")."""
+    """All checks; never raises for bad data (errors are findings of level "error"). A sorted log
+    goes through the :class:`Checker` fed in blocks (what a streamed read does: the same findings),
+    an unsorted one through the whole-log checks, which sort."""
+    rep = _validate_stream(log, path)
+    return rep if rep is not None else _run_checks_whole(log, path)
+
+
+def _run_checks_whole(log: Log, path=None) -> SanityReport:
     with np.errstate(all="ignore"):     # absurd values are findings, not numpy warnings on stderr
         return _run_checks(log, path)
 
@@ -606,18 +625,20 @@ def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> Imu:
     if not nb:
         return imu
     k = int(np.flatnonzero(bad)[0])
-    worst_a, worst_w = float(a[bad].max()), float(w[bad].max())
+    rep.findings.append(_impossible_imu_finding(label, nb, n, float(a[bad].max()), float(w[bad].max()), k, imu.t[k]))
+    return _take(imu, ~bad)
+
+
+def _impossible_imu_finding(label, nb, n, worst_a, worst_w, k, t_k) -> Finding:
     ev = (f"{nb} of {n} rows with values no IMU produces (|f| up to {worst_a:.4g} m/s^2, |omega| up to "
           f"{worst_w:.4g} rad/s, limits {ACCEL_IMPOSSIBLE:g} and {GYRO_IMPOSSIBLE:g}; first at row {k + 1}, "
-          f"{_fmt_t(imu.t[k])})")
+          f"{_fmt_t(t_k)})")
     if _fraction_error(nb, n):
-        rep.findings.append(Finding("error", "imu", "imu-impossible",
-                                    f"{label}: {ev}: more than {100 * IMPOSSIBLE_ERROR_FRACTION:g} % of the rows, a "
-                                    "wrong unit or a damaged file (check the units of the source; they are "
-                                    "dropped with --accept imu-impossible)", f"IMU row {k + 1}"))
-    else:
-        rep.findings.append(Finding("warning", "imu", "imu-impossible", f"{label}: {ev}: dropped as damaged rows"))
-    return _take(imu, ~bad)
+        return Finding("error", "imu", "imu-impossible",
+                       f"{label}: {ev}: more than {100 * IMPOSSIBLE_ERROR_FRACTION:g} % of the rows, a "
+                       "wrong unit or a damaged file (check the units of the source; they are "
+                       "dropped with --accept imu-impossible)", f"IMU row {k + 1}")
+    return Finding("warning", "imu", "imu-impossible", f"{label}: {ev}: dropped as damaged rows")
 
 
 def _drop_impossible_nav(obj, key: str, label: str, rep: SanityReport):
@@ -636,27 +657,31 @@ def _drop_impossible_nav(obj, key: str, label: str, rep: SanityReport):
     if not nb:
         return obj
     k = int(np.flatnonzero(bad_h | bad_v)[0])
-    what = "fixes" if key == "gps" else "rows"
-    parts = []
-    if bad_h.any():
-        parts.append(f"heights up to {float(np.abs(h[bad_h]).max()):.4g} m (range {H_RANGE[0]:g} .. {H_RANGE[1]:g})")
-    if bad_v.any():
-        parts.append(f"speeds up to {float(np.linalg.norm(obj.vel[bad_v], axis=1).max()):.4g} m/s "
-                     f"(limit {VEL_IMPOSSIBLE:g})")
-    ev = f"{nb} of {n} {what} with values no {'receiver' if key == 'gps' else 'vehicle'} reports: {', '.join(parts)}; " \
-         f"first at row {k + 1}, {_fmt_t(obj.t[k])}"
-    if _fraction_error(nb, n):
-        rep.findings.append(Finding("error", key, f"{key}-impossible",
-                                    f"{label}: {ev}: a wrong unit or a damaged file (with --accept {key}-impossible they are dropped)",
-                                    f"{key} row {k + 1}"))
-    else:
-        rep.findings.append(Finding("warning", key, f"{key}-impossible", f"{label}: {ev}: dropped as damaged rows"))
+    rep.findings.append(_impossible_nav_finding(
+        key, label, nb, n, k, obj.t[k], float(np.abs(h[bad_h]).max()) if bad_h.any() else None,
+        float(np.linalg.norm(obj.vel[bad_v], axis=1).max()) if bad_v.any() else None))
     if key == "gps" and obj.vel is not None:
         vel = np.array(obj.vel, float)
         vel[bad_v] = np.nan
         obj = dataclasses.replace(obj, vel=vel)
         return _take(obj, ~bad_h)
     return _take(obj, ~(bad_h | bad_v))
+
+
+def _impossible_nav_finding(key, label, nb, n, k, t_k, h_max, v_max) -> Finding:
+    what = "fixes" if key == "gps" else "rows"
+    parts = []
+    if h_max is not None:
+        parts.append(f"heights up to {h_max:.4g} m (range {H_RANGE[0]:g} .. {H_RANGE[1]:g})")
+    if v_max is not None:
+        parts.append(f"speeds up to {v_max:.4g} m/s (limit {VEL_IMPOSSIBLE:g})")
+    ev = f"{nb} of {n} {what} with values no {'receiver' if key == 'gps' else 'vehicle'} reports: {', '.join(parts)}; " \
+         f"first at row {k + 1}, {_fmt_t(t_k)}"
+    if _fraction_error(nb, n):
+        return Finding("error", key, f"{key}-impossible",
+                       f"{label}: {ev}: a wrong unit or a damaged file (with --accept {key}-impossible they are dropped)",
+                       f"{key} row {k + 1}")
+    return Finding("warning", key, f"{key}-impossible", f"{label}: {ev}: dropped as damaged rows")
 
 
 def _check_truth_quat(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
@@ -668,11 +693,7 @@ def _check_truth_quat(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
     zero = ~(nq > 1e-6)
     if zero.any():
         k = int(np.flatnonzero(zero)[0])
-        rep.findings.append(Finding(
-            "error", "truth", "truth-quat",
-            f"{label}: {int(zero.sum())} of {n} rows have a zero quaternion (first at row {k + 1}, {_fmt_t(tr.t[k])}): "
-            "no attitude, so the attitude errors and NEES would be undefined; fix the truth's qw, qx, qy, qz "
-            "columns (with --accept truth-quat those rows are dropped)", f"truth row {k + 1}"))
+        rep.findings.append(_quat_zero_finding(label, int(zero.sum()), n, k, tr.t[k]))
         tr = _take(tr, ~zero)
         nq = nq[~zero]
         if not len(tr.t):
@@ -681,21 +702,31 @@ def _check_truth_quat(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
     if off.any():
         med = float(np.median(nq))
         spread = float(np.max(np.abs(nq / med - 1.0)))
-        if spread <= QUAT_SCALE_SPREAD:
-            rep.findings.append(Finding(
-                "warning", "truth", "truth-quat",
-                f"{label}: the quaternions have norm {med:.4g} (not 1; {int(off.sum())} of {len(nq)} rows off by more "
-                f"than {QUAT_NORM_TOL:g}): normalised"))
-        else:
-            k = int(np.flatnonzero(off)[0])
-            rep.findings.append(Finding(
-                "error", "truth", "truth-quat",
-                f"{label}: quaternion norms vary from {float(nq.min()):.4g} to {float(nq.max()):.4g} ({int(off.sum())} "
-                f"of {len(nq)} rows not unit; first at row {k + 1}, {_fmt_t(tr.t[k])}): these columns do not hold a "
-                "unit quaternion (check the qw, qx, qy, qz order and content; with --accept truth-quat they are normalised)",
-                f"truth row {k + 1}"))
+        k = int(np.flatnonzero(off)[0])
+        rep.findings.append(_quat_off_finding(label, med, spread, int(off.sum()), len(nq), float(nq.min()),
+                                              float(nq.max()), k, tr.t[k]))
         tr = dataclasses.replace(tr, quat=q[~zero] / nq[:, None] if zero.any() else q / nq[:, None])
     return tr
+
+
+def _quat_zero_finding(label, nz, n, k, t_k) -> Finding:
+    return Finding("error", "truth", "truth-quat",
+                   f"{label}: {nz} of {n} rows have a zero quaternion (first at row {k + 1}, {_fmt_t(t_k)}): "
+                   "no attitude, so the attitude errors and NEES would be undefined; fix the truth's qw, qx, qy, qz "
+                   "columns (with --accept truth-quat those rows are dropped)", f"truth row {k + 1}")
+
+
+def _quat_off_finding(label, med, spread, noff, n, qmin, qmax, k, t_k) -> Finding:
+    """Norms off 1: one common factor (normalised, warning) or varying (error); k = the first off row."""
+    if spread <= QUAT_SCALE_SPREAD:
+        return Finding("warning", "truth", "truth-quat",
+                       f"{label}: the quaternions have norm {med:.4g} (not 1; {noff} of {n} rows off by more "
+                       f"than {QUAT_NORM_TOL:g}): normalised")
+    return Finding("error", "truth", "truth-quat",
+                   f"{label}: quaternion norms vary from {qmin:.4g} to {qmax:.4g} ({noff} "
+                   f"of {n} rows not unit; first at row {k + 1}, {_fmt_t(t_k)}): these columns do not hold a "
+                   "unit quaternion (check the qw, qx, qy, qz order and content; with --accept truth-quat they are normalised)",
+                   f"truth row {k + 1}")
 
 
 def _check_gps_cov_values(gps: Gps, label: str, rep: SanityReport) -> Gps:
@@ -746,8 +777,10 @@ def _check_time_units(imu: Imu, gps: Gps | None, lab, rep: SanityReport) -> bool
     """IMU step longer than a second, or IMU and GPS clocks 1e3/1e6/1e9 apart: error. False when the
     IMU time is not in seconds (the physics checks would judge nonsense)."""
     t = imu.t
-    step = float(np.median(np.diff(t)))
-    span_i = float(t[-1] - t[0])
+    return _check_time_units_from(float(np.median(np.diff(t))), float(t[-1] - t[0]), gps, lab, rep)
+
+
+def _check_time_units_from(step: float, span_i: float, gps: Gps | None, lab, rep: SanityReport) -> bool:
     rep.facts["imu_step_s"] = step
     if gps is not None and len(gps.t) >= 3 and span_i > 0:
         span_g = float(gps.t[-1] - gps.t[0])
@@ -786,7 +819,6 @@ def _check_increments(imu: Imu, label: str, rep: SanityReport):
         g = np.vstack([imu.gyro[:1], imu.gyro])
         a = np.vstack([imu.accel[:1], imu.accel])
         eg, ea = 0.5 * (g[1:] + g[:-1]) * dt[:, None], 0.5 * (a[1:] + a[:-1]) * dt[:, None]
-    res = {}
     med = float(np.median(dt))
     regular = (dt > 0) & (dt <= GAP_FACTOR * med)      # across a gap the rate x dt is no increment
     regular[0] = False
@@ -794,11 +826,21 @@ def _check_increments(imu: Imu, label: str, rep: SanityReport):
     nw = len(t) // k
     if nw < 3:
         return
-    for name, inc, exp, tol in (("dv", imu.dv, ea, INCR_TOL_ACCEL), ("dtheta", imu.dtheta, eg, INCR_TOL_GYRO)):
-        # 1-s sums (the signal adds up, the sampling noise of rates and increments averages out),
-        # fit Y = r X over windows and axes; concluded only when the fit explains the increments
-        y = np.where(regular[:, None], np.asarray(inc, float), 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1).ravel()
-        x = np.where(regular[:, None], exp, 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1).ravel()
+    sums = {}
+    for name, inc, exp in (("dv", imu.dv, ea), ("dtheta", imu.dtheta, eg)):
+        # 1-s sums (the signal adds up, the sampling noise of rates and increments averages out)
+        y = np.where(regular[:, None], np.asarray(inc, float), 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1)
+        x = np.where(regular[:, None], exp, 0.0)[: nw * k].reshape(nw, k, 3).sum(axis=1)
+        sums[name] = (x, y)
+    _increments_from(sums, nw, k, med, label, rep)
+
+
+def _increments_from(sums: dict, nw: int, k: int, med: float, label: str, rep: SanityReport):
+    """Fit Y = r X over the 1-s window sums (nw, 3) of the increments Y and the rates x dt X, over
+    windows and axes; concluded only when the fit explains the increments."""
+    res = {}
+    for name, tol in (("dv", INCR_TOL_ACCEL), ("dtheta", INCR_TOL_GYRO)):
+        x, y = (np.asarray(a, float).ravel() for a in sums[name])
         xx, yy = float(x @ x), float(y @ y)
         if not (xx > 0 and yy > 0):
             continue
@@ -856,19 +898,24 @@ def _check_gps_range(gps: Gps, label: str, rep: SanityReport) -> Gps | None:
 
 
 def _check_truth_range(tr: Truth, label: str, rep: SanityReport) -> Truth | None:
-    with np.errstate(invalid="ignore"):
-        bad = (np.abs(np.asarray(tr.lat, float)) > math.pi / 2 + 1e-12) | \
-              (np.abs(np.asarray(tr.lon, float)) > math.pi + 1e-12)
+    bad = _truth_range_bad(tr.lat, tr.lon)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        rep.findings.append(Finding(
-            "error", "truth", "truth-range",
-            f"{label}: latitude/longitude {math.degrees(tr.lat[k]):.6g}, {math.degrees(tr.lon[k]):.6g} deg out of "
-            f"range at row {k + 1} ({_fmt_t(tr.t[k])}; {int(bad.sum())} of {len(bad)} rows): swapped columns or "
-            "another unit?",
-            f"truth row {k + 1}"))
+        rep.findings.append(_truth_range_finding(label, tr.lat[k], tr.lon[k], k, tr.t[k], int(bad.sum()), len(bad)))
         return None
     return tr
+
+
+def _truth_range_bad(lat, lon) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return (np.abs(np.asarray(lat, float)) > math.pi / 2 + 1e-12) | (np.abs(np.asarray(lon, float)) > math.pi + 1e-12)
+
+
+def _truth_range_finding(label, lat_k, lon_k, k, t_k, nbad, n) -> Finding:
+    return Finding("error", "truth", "truth-range",
+                   f"{label}: latitude/longitude {math.degrees(lat_k):.6g}, {math.degrees(lon_k):.6g} deg out of "
+                   f"range at row {k + 1} ({_fmt_t(t_k)}; {nbad} of {n} rows): swapped columns or another unit?",
+                   f"truth row {k + 1}")
 
 
 def _check_overlap(t, t_imu, key, label, rep, error):
@@ -963,8 +1010,13 @@ def _check_gps_truth(gps: Gps, truth: Truth | None, label: str, rep: SanityRepor
     m = (gps.t >= truth.t[0]) & (gps.t <= truth.t[-1])
     if m.sum() < 3:
         return
-    tl = np.interp(gps.t[m], truth.t, truth.lat)
-    tn = np.interp(gps.t[m], truth.t, np.unwrap(truth.lon))
+    _check_gps_truth_from(gps, m, np.interp(gps.t[m], truth.t, truth.lat),
+                          np.interp(gps.t[m], truth.t, np.unwrap(truth.lon)), label, rep)
+
+
+def _check_gps_truth_from(gps: Gps, m, tl, tn, label: str, rep: SanityReport):
+    """The fixes gps[m] against the truth position (tl, tn: the truth's latitude and unwrapped
+    longitude interpolated at those fixes)."""
     d = float(np.median(_horizontal_distance(gps.lat[m], gps.lon[m], tl, tn)))
     rep.facts["gps_truth_median_m"] = d
     if d <= 1000.0:
@@ -1013,7 +1065,10 @@ def _check_track_mirror(imu: Imu, gps: Gps, win, lab, rep: SanityReport):
     src = _fix_velocity(gps)
     if src is None:
         return
-    turn = _turn_ratio(imu, src)
+    _check_track_mirror_from(_turn_ratio(imu, src), win, lab, rep)
+
+
+def _check_track_mirror_from(turn, win, lab, rep: SanityReport):
     rep.facts["track_turn"] = turn
     # the course of noisy fixes scatters (its fit is attenuated towards 0: 0.56 on a clean consumer
     # drive): only the sign is judged here, on a fit that still explains a third of the rotation
@@ -1164,23 +1219,29 @@ def _windows(imu: Imu, vel_src) -> _Windows | None:
     with np.errstate(invalid="ignore", divide="ignore"):
         steady = fs < ACCEL_STEADY * fn
     tm = t[: nw * k].reshape(nw, k).mean(axis=1)
-    speed = acc = None
-    if vel_src is not None:
-        tv, v, _ = vel_src
-        sp = np.linalg.norm(v, axis=1)
-        if len(tv) >= 3:
-            ac = np.full(len(tv), np.nan)
-            dtv = tv[2:] - tv[:-2]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                ac[1:-1] = np.linalg.norm(v[2:] - v[:-2], axis=1) / dtv
-            ac[0], ac[-1] = ac[1], ac[-2]
-            period = float(np.median(np.diff(tv)))
-            j = np.clip(np.searchsorted(tv, tm), 1, len(tv) - 1)
-            j = np.where(np.abs(tv[j - 1] - tm) < np.abs(tv[j] - tm), j - 1, j)
-            near = np.abs(tv[j] - tm) <= max(1.5 * period, WINDOW_S)
-            speed = np.where(near, sp[j], np.nan)
-            acc = np.where(near, ac[j], np.nan)
+    speed, acc = _window_speed(tm, vel_src)
     return _Windows(tm, fm, fn, g.mean(axis=1), steady, speed, acc, dt)
+
+
+def _window_speed(tm: np.ndarray, vel_src):
+    """(speed, kinematic acceleration) at the window times from the nearest velocity sample (NaN where
+    none is within 1.5 periods or a window length), or (None, None) without a velocity source."""
+    if vel_src is None:
+        return None, None
+    tv, v, _ = vel_src
+    sp = np.linalg.norm(v, axis=1)
+    if len(tv) < 3:
+        return None, None
+    ac = np.full(len(tv), np.nan)
+    dtv = tv[2:] - tv[:-2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ac[1:-1] = np.linalg.norm(v[2:] - v[:-2], axis=1) / dtv
+    ac[0], ac[-1] = ac[1], ac[-2]
+    period = float(np.median(np.diff(tv)))
+    j = np.clip(np.searchsorted(tv, tm), 1, len(tv) - 1)
+    j = np.where(np.abs(tv[j - 1] - tm) < np.abs(tv[j] - tm), j - 1, j)
+    near = np.abs(tv[j] - tm) <= max(1.5 * period, WINDOW_S)
+    return np.where(near, sp[j], np.nan), np.where(near, ac[j], np.nan)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -1261,10 +1322,16 @@ def _check_gravity(imu: Imu, win: _Windows | None, lat, h, label: str, rep: Sani
 
 
 def _check_gyro(imu: Imu, win: _Windows | None, vel_src, lat, label: str, rep: SanityReport):
-    gy = np.asarray(imu.gyro, float)
+    turn = _turn_ratio(imu, vel_src)
+    wn = np.linalg.norm(np.asarray(imu.gyro, float), axis=1)
+    _check_gyro_from(turn, int((wn > GYRO_FULL_SCALE).sum()), len(wn), float(wn.max()), win, lat, label, rep)
+
+
+def _check_gyro_from(turn, nbig: int, n: int, wmax: float, win: _Windows | None, lat, label: str, rep: SanityReport):
+    """The gyro unit rules from the turn fit (:func:`_turn_fit`), the count of samples above full
+    scale (nbig of n, the largest |omega| wmax) and the 1-s windows."""
     facts = rep.facts.setdefault("gyro", {})
     # --- 1. turns against the course
-    turn = _turn_ratio(imu, vel_src)
     facts["turn"] = turn
     if turn is not None and turn["used"]:
         r = turn["ratio"]
@@ -1295,12 +1362,10 @@ def _check_gyro(imu: Imu, win: _Windows | None, vel_src, lat, label: str, rep: S
             rep.findings.append(Finding("error", "imu", "gyro-scale", f"{base}: check the gyro units and scale"))
             return
     # --- 2. range
-    wn = np.linalg.norm(gy, axis=1)
-    nbig = int((wn > GYRO_FULL_SCALE).sum())
-    if nbig >= 3 and nbig > 1e-3 * len(wn):
+    if nbig >= 3 and nbig > 1e-3 * n:
         rep.findings.append(Finding("error", "imu", "gyro-deg",
                                     f"{label}: {nbig} gyro samples exceed {GYRO_FULL_SCALE:g} rad/s (2000 deg/s, beyond "
-                                    f"the range of nearly every gyro; max {float(wn.max()):.4g}): the gyro looks like "
+                                    f"the range of nearly every gyro; max {wmax:.4g}): the gyro looks like "
                                     f"deg/s: {GYRO_DEG_FIX}"))
         return
     if win is not None and len(win.w) >= 3:
@@ -1356,32 +1421,49 @@ def _turn_ratio(imu: Imu, vel_src) -> dict | None:
     ok &= fnorm > 0
     d = -fmean / np.maximum(fnorm, 1e-300)[:, None]
     dpsi = np.einsum("ij,ij->i", wsum, d)
-    x, y, tt = dchi[ok], dpsi[ok], dtv[ok]
-    turned = float(np.abs(x).sum())
-    out = {"used": False, "source": name, "intervals": int(ok.sum()), "turned_deg": math.degrees(turned)}
-    if len(x) < 10 or turned < math.radians(30):
+    return _turn_fit(name, _turn_sums(dchi[ok], dpsi[ok], dtv[ok]))
+
+
+#: the sums of the turn fit over the intervals used: x = course change, y = rotation about the
+#: vertical, t = interval length (every least-squares quantity of _turn_fit is one of them)
+TURN_SUMS = ("n", "abs_x", "x", "t", "tt", "xx", "xy", "tx", "ty", "yy")
+
+
+def _turn_sums(x, y, tt) -> np.ndarray:
+    return np.array([len(x), np.abs(x).sum(), x.sum(), tt.sum(), tt @ tt, x @ x, x @ y, tt @ x, tt @ y, y @ y],
+                    float)
+
+
+def _turn_fit(name: str, S) -> dict:
+    """The gyro's rotation about the vertical against the course change, from the sums
+    (:data:`TURN_SUMS`) over the usable intervals (normal equations: the 2-parameter fit's
+    least-squares solution, the same numbers as lstsq to rounding)."""
+    n, abs_x, sx, st, stt, sxx, sxy, stx, sty, syy = (float(v) for v in S)
+    turned = abs_x
+    out = {"used": False, "source": name, "intervals": int(n), "turned_deg": math.degrees(turned)}
+    if n < 10 or turned < math.radians(30):
         out["reason"] = "too little turning"
         return out
     # (A) dpsi = r dchi + b dt: needs a turn rate that varies (else turns and bias are confounded)
-    x_perp = x - tt * (float(tt @ x) / float(tt @ tt))
-    if float(x_perp @ x_perp) >= 0.1 * float(x @ x):
-        A = np.column_stack([x, tt])
-        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
-        res = y - A @ coef
-        b_only = y - tt * (float(tt @ y) / float(tt @ tt))
-        ss = float(b_only @ b_only)
-        r2 = 1.0 - float(res @ res) / ss if ss > 0 else 0.0
-        out.update(method="with bias", ratio=float(coef[0]), r2=r2)
+    perp = sxx - stx * stx / stt            # |x - t (t.x / t.t)|^2
+    if perp >= 0.1 * sxx:
+        det = sxx * stt - stx * stx
+        r = (sxy * stt - stx * sty) / det
+        b = (sxx * sty - stx * sxy) / det
+        rss = syy - 2 * (r * sxy + b * sty) + r * r * sxx + 2 * r * b * stx + b * b * stt
+        ss = syy - sty * sty / stt          # |y - t (t.y / t.t)|^2
+        r2 = 1.0 - max(rss, 0.0) / ss if ss > 0 else 0.0
+        out.update(method="with bias", ratio=float(r), r2=r2)
         if r2 >= 0.8:
             out["used"] = True
             return out
         out["reason"] = "poor fit (heading and course not coupled?)"
         return out
     # (B) steady turning: dpsi = r dchi (r = 1 + bias / turn rate), decisive only for a 57x ratio
-    rate = abs(float(x.sum())) / float(tt.sum())
-    r = float(x @ y) / float(x @ x)
-    res = y - r * x
-    r2 = 1.0 - float(res @ res) / float(y @ y) if float(y @ y) > 0 else 0.0
+    rate = abs(sx) / st
+    r = sxy / sxx
+    rss = syy - 2 * r * sxy + r * r * sxx
+    r2 = 1.0 - max(rss, 0.0) / syy if syy > 0 else 0.0
     out.update(method="steady turn", ratio=r, r2=r2, turn_rate=rate)
     if rate >= 2 * GYRO_BIAS_MAX and r2 >= 0.8:
         out["used"] = True
@@ -1435,46 +1517,137 @@ def _check_mag(mag: Mag, label: str, rep: SanityReport):
                                 f"{label}: median |B| {b:.4g} T is far from the earth's 25-65 uT{guess}"))
 
 
+
 # ------------------------------------------------------------------------------------------------
-# The validation fed block by block (issue 22): a streamed reader hands the IMU and the truth in
-# consecutive blocks as read; the small streams (GPS, magnetometer, odometer) whole at the end.
-def _concat(blocks: list):
-    """One stream object from consecutive blocks (the array fields concatenated)."""
-    if not blocks:
-        return None
-    if len(blocks) == 1:
-        return blocks[0]
-    first = blocks[0]
-    out = {}
-    for k in _array_fields(first):
-        parts = [getattr(b, k) for b in blocks]
-        if any(p is None for p in parts):
-            continue
-        out[k] = np.concatenate([np.asarray(p) for p in parts])
-    return dataclasses.replace(first, **out)
+# The validation fed block by block (issue 22). A streamed reader hands the IMU and the truth in
+# consecutive blocks as read, the small streams (GPS, magnetometer, odometer) whole at the end.
+# What the whole-log checks take from the IMU and the truth is reduced as the rows go by:
+#   - the row cleaning per row (NaN/Inf, a stamp equal to the previous one, impossible values),
+#     counts and first rows for the messages, the fraction errors decided at the end;
+#   - the steps between stamps as counts of their distinct values (_Distinct): the median step,
+#     the gaps (count, largest, time missing) and the time-unit check exactly;
+#   - the 1-s windows (means, stds; the increments' window sums) as rows of one per window;
+#   - the running sums of gyro x dt, accel and samples (what the turn fit takes between two
+#     velocity samples), looked up at each truth and GPS stamp as the IMU passes it;
+#   - the turn fit's least-squares sums per velocity-interval length, the window speeds from the
+#     nearest truth sample, the truth position at the GPS stamps.
+# Memory: O(block) + one row per window (~1 s of log) + one row per GPS fix + the distinct steps
+# (bounded: _DISTINCT_CAP). See Checker for what is exact and what is not.
+
+_DISTINCT_CAP = 1 << 15       # distinct keys of a _Distinct before its keys are rounded
+_N_START = 1000               # IMU rows buffered before the windows' length is fixed
+_SUB = 16384                  # rows processed at a time (the temporaries of a block: ~40 B/row each)
+
+
+class _Distinct:
+    """Values as (sorted distinct key, count[, per-key sums]): the median, counts and sums above a
+    threshold of all values added, exactly while there are at most ``cap`` distinct values (the
+    steps of a sampled clock: a handful). Beyond it the keys are rounded towards zero to fewer
+    mantissa bits until half the cap remain: then the median and thresholds are exact to a relative
+    2^-(52 - bits) (``rel_error``)."""
+
+    def __init__(self, nsum: int = 0, cap: int = _DISTINCT_CAP):
+        self.keys = np.zeros(0)
+        self.counts = np.zeros(0)
+        self.sums = np.zeros((0, nsum))
+        self.nsum, self.cap, self.bits = nsum, cap, 0
+
+    @property
+    def n(self) -> int:
+        return int(self.counts.sum())
+
+    @property
+    def rel_error(self) -> float:
+        return 0.0 if not self.bits else 2.0 ** -(52 - self.bits)
+
+    def _round(self, v: np.ndarray) -> np.ndarray:
+        if not self.bits:
+            return v
+        iv = np.ascontiguousarray(v, np.float64).view(np.int64) & np.int64(~((1 << self.bits) - 1))
+        return iv.view(np.float64)
+
+    def _merge(self, keys, counts, sums):
+        u, inv = np.unique(keys, return_inverse=True)
+        inv = inv.ravel()
+        self.keys = u
+        self.counts = np.bincount(inv, weights=counts, minlength=len(u))
+        self.sums = np.column_stack([np.bincount(inv, weights=sums[:, j], minlength=len(u))
+                                     for j in range(self.nsum)]) if self.nsum else np.zeros((len(u), 0))
+
+    def add(self, v, w=None):
+        v = self._round(np.asarray(v, float).ravel())
+        if not len(v):
+            return
+        if self.nsum:
+            order = np.argsort(v, kind="stable")
+            vs = v[order]
+            start = np.flatnonzero(np.concatenate([[True], vs[1:] != vs[:-1]]))
+            u, c = vs[start], np.diff(np.append(start, len(vs))).astype(float)
+            sm = np.add.reduceat(np.asarray(w, float).reshape(len(v), self.nsum)[order], start, axis=0)
+        else:
+            u, c = np.unique(v, return_counts=True)
+            c = c.astype(float)
+            sm = np.zeros((len(u), 0))
+        # merge the block's distinct values into the sorted keys
+        K = len(self.keys)
+        pos = np.searchsorted(self.keys, u)
+        hit = pos < K
+        hit[hit] = self.keys[pos[hit]] == u[hit]
+        if hit.any():
+            np.add.at(self.counts, pos[hit], c[hit])
+            if self.nsum:
+                np.add.at(self.sums, pos[hit], sm[hit])
+        new = ~hit
+        if new.any():
+            self.keys = np.insert(self.keys, pos[new], u[new])
+            self.counts = np.insert(self.counts, pos[new], c[new])
+            self.sums = np.insert(self.sums, pos[new], sm[new], axis=0)
+        if len(self.keys) > self.cap:
+            while len(self.keys) > self.cap // 2 and self.bits < 52:
+                self.bits = min(self.bits + 4, 52)
+                self._merge(self._round(self.keys), self.counts, self.sums)
+
+    def median(self) -> float | None:
+        """np.median of the values added (the mean of the two middle ones for an even count)."""
+        n = self.n
+        if not n:
+            return None
+        c = np.cumsum(self.counts)
+
+        def at(p):                       # the p-th smallest value, 0-based
+            return float(self.keys[int(np.searchsorted(c, p, side="right"))])
+
+        if n % 2:
+            return at(n // 2)
+        return float(np.mean(np.array([at(n // 2 - 1), at(n // 2)])))
+
+    def above(self, x: float) -> np.ndarray:
+        return self.keys > x
 
 
 class _RowCleaner:
     """The row cleaning of :func:`_clean_stream` for a sorted stream fed in blocks: rows with
     NaN/Inf in a required field dropped, then rows whose stamp equals the previous (finite) row's
-    stamp dropped (the first row of each stamp kept). A stamp going backwards sets ``unsorted``
-    (the caller then validates the whole log, which sorts)."""
+    stamp (the first row of each stamp kept). A stamp going backwards sets ``unsorted`` (the caller
+    then validates the whole log, which sorts)."""
 
     def __init__(self, required: list[str]):
         self.required = required
         self.n = 0                  # raw rows seen
         self.nbad = 0               # rows with NaN/Inf
         self.first_bad = None       # (raw row index, t)
+        self.what = None
         self.last_t = None          # the last finite row's stamp
         self.ndup = 0
         self.first_dup_t = None
         self.unsorted = False
-        self.n_clean = 0            # rows after the NaN and duplicate drops (the impossible check's numbering)
 
-    def __call__(self, obj):
-        """(kept rows of obj, their mask over obj's rows)."""
+    def __call__(self, obj) -> np.ndarray:
+        """The mask of obj's rows that survive."""
         t = np.asarray(obj.t, dtype=float)
         n = len(t)
+        if self.what is None:
+            self.what = ", ".join(k for k in ["t", *self.required] if getattr(obj, k) is not None)
         ok = _finite_rows(t, *[getattr(obj, k) for k in self.required]) if n else np.ones(0, bool)
         nb = int(n - ok.sum())
         if nb:
@@ -1499,136 +1672,987 @@ class _RowCleaner:
             self.last_t = float(tt[-1])
         keep = np.zeros(n, bool)
         keep[idx] = True
-        self.n_clean += len(idx)
         return keep
+
+    def findings(self, key: str, label: str) -> list[Finding]:
+        out = []
+        if self.nbad:
+            out.append(_nan_finding(key, label, self.nbad, self.n, self.what, *self.first_bad))
+        if self.unsorted:           # not validated here: the caller validates the whole log instead
+            out.append(Finding("warning", key, f"{key}-unsorted",
+                               f"{label}: time stamps go backwards; the rows must be sorted (validate the whole log)"))
+        if self.ndup:
+            out.append(_dup_finding(key, label, self.ndup, self.first_dup_t))
+        return out
+
+
+def _rows(parts: list[np.ndarray], width: int | None = None) -> np.ndarray:
+    if parts:
+        return np.concatenate(parts)
+    return np.zeros(0) if width is None else np.zeros((0, width))
+
+
+class _Cum:
+    """Running sums over the IMU rows (gyro x dt, accel, count), looked up at stamps: C(s) = the sums
+    over the rows with t <= s (the whole-log cumsum at searchsorted(t, s, "right")). The last two
+    blocks are kept for stamps that come after the IMU passed them; older ones are interpolated
+    between the sums at the first row of each second."""
+
+    W = 7
+
+    def __init__(self):
+        self.carry = np.zeros(self.W)     # the sums over every row so far
+        self.recent: list[tuple] = []     # the last blocks: (t, C after each row, C before, last t before)
+        self.keep_rows = 0                # rows kept in recent (2 blocks as fed)
+        self.t0 = None
+        self.t_last = None
+        self.coarse_t: list[float] = []
+        self.coarse_c: list[np.ndarray] = []
+
+    def feed(self, t, rot, a):
+        m = len(t)
+        rows = np.empty((m + 1, self.W))
+        rows[0] = self.carry
+        rows[1:, 0:3] = rot
+        rows[1:, 3:6] = a
+        rows[1:, 6] = 1.0
+        c = np.cumsum(rows, axis=0)[1:]          # sequential from the carry, as one cumsum over the log
+        if self.t0 is None:
+            self.t0 = float(t[0])
+        prev = self.t_last
+        first = np.flatnonzero(np.diff(np.concatenate([[np.floor(prev) if prev is not None else -np.inf],
+                                                       np.floor(t)])) > 0)
+        self.coarse_t.extend(t[first].tolist())
+        self.coarse_c.extend(c[first])
+        self.recent.append((np.asarray(t, float), c, self.carry.copy(), -np.inf if prev is None else prev))
+        while len(self.recent) > 1 and sum(len(r[0]) for r in self.recent[1:]) >= self.keep_rows:
+            self.recent.pop(0)
+        self.t_last = float(t[-1])
+        self.carry = c[-1].copy()
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(C at the stamps s <= t_last, mask of the exact ones)."""
+        s = np.asarray(s, float)
+        out = np.zeros((len(s), self.W))
+        exact = np.zeros(len(s), bool)
+        if self.t0 is None:
+            return out, exact
+        exact |= s < self.t0
+        for t, c, before, prev_end in reversed(self.recent):     # newest first: each covers s >= prev_end
+            m = ~exact & (s >= prev_end)
+            if m.any():
+                i = np.searchsorted(t, s[m], side="right")
+                out[m] = np.where((i > 0)[:, None], c[np.maximum(i - 1, 0)], before)
+                exact |= m
+        rest = ~exact
+        if rest.any() and self.coarse_t:
+            ct, cc = np.asarray(self.coarse_t), np.asarray(self.coarse_c)
+            for j in range(self.W):
+                out[rest, j] = np.interp(s[rest], ct, cc[:, j])
+        return out, exact
+
+
+def _turn_intervals(t, sp, chi, C):
+    """Per interval between consecutive velocity samples (t, horizontal speed, course, IMU sums C at
+    the samples): (length, ok before the median-step condition, usable, course change, rotation about
+    the vertical) as :func:`_turn_ratio` computes them."""
+    dtv = np.diff(t)
+    dchi = (np.diff(chi) + np.pi) % (2 * np.pi) - np.pi
+    ok1 = (sp[:-1] >= MIN_TURN_SPEED) & (sp[1:] >= MIN_TURN_SPEED) & (dtv > 0) & (np.abs(dchi) < math.pi / 2)
+    dC = C[1:] - C[:-1]
+    n = dC[:, 6]
+    wsum = dC[:, 0:3]
+    fmean = dC[:, 3:6] / np.maximum(n, 1)[:, None]
+    fnorm = np.linalg.norm(fmean, axis=1)
+    ok2 = ok1 & (n > 0) & (fnorm > 0)
+    d = -fmean / np.maximum(fnorm, 1e-300)[:, None]
+    dpsi = np.einsum("ij,ij->i", wsum, d)
+    return dtv, ok1, ok2, dchi, dpsi
+
+
+def _turn_weights(ok1, ok2, x, y, tt) -> np.ndarray:
+    """Per interval: [ok1, then the TURN_SUMS terms of the usable ones]."""
+    z = ok2.astype(float)
+    x, y, tt = np.where(ok2, x, 0.0), np.where(ok2, y, 0.0), np.where(ok2, tt, 0.0)
+    return np.column_stack([ok1.astype(float), z, np.abs(x), x, tt, tt * tt, x * x, x * y, tt * x, tt * y, y * y])
+
+
+def _turn_from_intervals(name: str, n_samples: int, dist: _Distinct) -> dict | None:
+    """:func:`_turn_ratio` from the per-interval-length sums (the median step known at the end)."""
+    if n_samples < 12:
+        return None
+    med = dist.median()
+    sel = (dist.keys <= 1.5 * med) & (dist.keys > 0)
+    S = dist.sums[sel].sum(axis=0)
+    if S[0] < 10:
+        return {"used": False, "source": name, "intervals": int(S[0]), "reason": "too little motion"}
+    return _turn_fit(name, S[1:])
 
 
 class Checker:
     """The load-time validation fed the log block by block, in the order read (pass 1 of a
-    streamed read; see docs/pipeline.md).
+    streamed read; docs/pipeline.md).
 
     ``imu(block)`` / ``truth(block)`` take consecutive raw rows as read (row numbers in messages
     are counted across blocks) and return the rows to keep (NaN/Inf, impossible, duplicate-stamp
-    rows dropped; never reordered), or None when none is kept. ``unsorted`` tells that a stamp
-    went backwards (within or across blocks): the caller must then validate the whole log with
-    :func:`validate`, which sorts. ``finish(gps, mag, odometer)`` gives the :class:`Validation`
-    (the same findings as :func:`validate` on the same log, --accept applied); its log holds the
-    cleaned gps/mag/odometer and ``imu=None``, ``truth=None`` (the caller streams those). Never
-    raises for bad data.
+    rows dropped; never reordered), or None when none is kept. ``unsorted`` tells that a stamp went
+    backwards (within or across blocks): the caller must then validate the whole log with
+    :func:`validate`, which sorts. ``gps(block)`` (optional) takes the GPS rows as read, any time
+    before finish: fed before the IMU and truth pass its stamps, the checks that compare the IMU and
+    the truth with the GPS stamps are exact (else interpolated, see below). ``finish(gps, mag,
+    odometer)`` gives the :class:`Validation`: the findings of :func:`validate` on the same log,
+    --accept applied; its log holds the cleaned gps/mag/odometer and ``imu=None``, ``truth=None``
+    (the caller streams those). ``truth_dropped``: the truth has a latitude/longitude out of range
+    (truth-range): it is not used at all, including the blocks returned before. A truth stream
+    without rows: call truth() once with the empty block (a truth was given: the checks against it
+    are listed as run, as the whole-log path lists them). Never raises for bad data.
 
-    This version keeps the raw blocks and runs the whole-log checks at finish (O(log) memory)."""
+    Memory: O(block) + one small row per 1-s window + one per GPS fix + bounded samples, when the
+    IMU and the truth are fed in step (interleaved by time, as a reader in log-time order does);
+    truth rows fed ahead of the IMU are held until the IMU catches up.
+
+    Exact (the same findings, facts and cleaned rows as the whole-log path; tests/test_validate_stream.py),
+    except, each recorded in ``facts["checker_inexact"]`` when it happens:
+      - the 1-s windows and the increments' regular steps use the median step of the first
+        1000 rows (and >= 3 windows); when the whole log's median gives another window length
+        or classifies a step differently (a rate that changes later in the log) the windows differ;
+      - the impossible-increment limit (10x the rate limits x the median step) uses the median of
+        the steps so far: when a row's verdict differs with the whole log's median it is recorded;
+      - a quaternion norm off 1 first seen after some blocks: the blocks before were returned
+        unnormalised (norms within 1e-3 of 1; the whole-log path normalises every row);
+      - more than _DISTINCT_CAP distinct steps (a jittery clock) or truth latitudes/heights: the
+        median step, the gap threshold, the turn fit's interval selection and the reference
+        latitude/height are exact to the rounding of _Distinct.rel_error (2^-21 after one
+        rounding: 0.5 ppm);
+      - GPS stamps not fed with gps() before the IMU / truth passed them: the IMU sums and the
+        truth position at those stamps are interpolated between once-per-second samples.
+    The float sums of the turn fit are accumulated in another order than the whole-log arrays
+    (facts equal to ~1e-12 relative)."""
 
     def __init__(self, path=None, labels: dict | None = None, accept=(), meta: dict | None = None):
         self.path = path
         self.meta = dict(meta or {})
         self.accept = check_accept_ids(accept)
-        self._labels = labels
-        self._imu_raw: list[Imu] = []
-        self._truth_raw: list[Truth] = []
-        self._imu_rows: _RowCleaner | None = None
-        self._truth_rows: _RowCleaner | None = None
-        self._imu_step = _StepEstimate()
-        self._truth_off = False          # a truth quaternion norm off by more than QUAT_NORM_TOL seen
-        self._truth_dropped = False      # a latitude/longitude out of range: the truth is not used
+        meta = dict(self.meta)
+        if labels:
+            meta["streams"] = [{"role": r, "source": s} for r, s in labels.items() if s]
+        self.lab = _labels(Log(imu=None, meta=meta))
+        self.inexact: list[str] = []
+        # IMU
+        self._irows: _RowCleaner | None = None
+        self._incr = None                 # the IMU has dtheta and dv
+        self._sampling = "average"
+        self._dt_clean = _Distinct()      # steps of the NaN/duplicate-cleaned rows (impossible-increment limit)
+        self._t_clean = None
+        self._n_clean = 0
+        self._imp = None                  # [count, first clean row, its t, worst |f|, worst |w|]
+        self._kept_dv = self._kept_dth = 0.0     # largest increments kept (judged with the step so far)
+        self._dropped_crit = math.inf            # smallest increment/limit-rate of rows dropped for increments only
+        self._unjudged = False
+        self._dt_fin = _Distinct()        # steps of the kept rows
+        self._n_fin = 0
+        self._t_first = self._t_last = None
+        self._largest = (-math.inf, None)   # (largest step, stamp before it)
+        self._nbig, self._wmax = 0, -math.inf
+        self._cum = _Cum()
+        self._start: list[tuple] = []     # kept rows until the window length is fixed
+        self._med_w = self._k = None
+        self._wrem = None                 # rows of the window in progress
+        self._prev_row = None             # (t, gyro, accel) of the last kept row
+        self._wins: dict[str, list] = {k: [] for k in ("tm", "fm", "fs", "wm", "xdv", "ydv", "xdth", "ydth")}
+        # truth
+        self._trows: _RowCleaner | None = None
+        self._truth_range = None          # [count, first raw row, lat, lon, t]
+        self._n_truth_raw = 0
+        self._timp = None                 # [count, first row, t, max |h|, max |v|]
+        self._t_n_clean = 0
+        self._quat = {"n": 0, "zero": 0, "zero_first": None, "n_nz": 0, "off": 0, "off_first": None,
+                      "min": math.inf, "max": -math.inf}
+        self._qnorm = _Distinct()
+        self._truth_off = False
+        self._truth_dropped = False
+        self._L = 0
+        self._tr_first = self._tr_last = None
+        self._dt_truth = _Distinct()
+        self._tr_prev_t = None
+        self._lat_med, self._h_med = _Distinct(), _Distinct()
+        self._tr_pending: list[np.ndarray] = []     # truth rows waiting for the IMU sums: (t, sp, chi)
+        self._tr_outside_before = 0
+        self._tr_prev = None              # (t, sp, chi, C) of the last truth sample in the IMU span
+        self._tr_span_n = 0
+        self._tr_turn = _Distinct(nsum=11)
+        self._tr_turn_inexact = False
+        self._tw_t: list[np.ndarray] = []  # truth rows held for the windows' nearest sample
+        self._tw_v: list[np.ndarray] = []
+        self._tw_base = 0
+        self._tw_pending: list[float] = []
+        self._tw_done = {"dist": [], "sp": [], "ac": []}
+        self._unwrap_carry = 0.0
+        self._lon_prev = None
+        self._tr_last_row = None          # (t, lat, lon unwrapped) of the last truth row
+        self._coarse_truth: list[tuple[float, float, float]] = []
+        # GPS stamps fed early
+        self._g_pending_imu = np.zeros(0)
+        self._g_pending_truth = np.zeros(0)
+        self._g_cum: dict[float, np.ndarray] = {}
+        self._g_truth: dict[float, tuple[float, float]] = {}
+        self._g_fed = False
 
-    # -- the streams fed in blocks
+    # ---------------------------------------------------------------------------------- properties
     @property
     def unsorted(self) -> bool:
-        return bool((self._imu_rows is not None and self._imu_rows.unsorted)
-                    or (self._truth_rows is not None and self._truth_rows.unsorted))
+        return bool((self._irows is not None and self._irows.unsorted)
+                    or (self._trows is not None and self._trows.unsorted))
 
     @property
     def truth_dropped(self) -> bool:
-        """The truth has a latitude/longitude out of range (check truth-range): it is not used at all,
-        whatever blocks were returned before."""
         return self._truth_dropped
 
-    def imu(self, block: Imu) -> Imu | None:
-        with np.errstate(all="ignore"):
-            self._imu_raw.append(block)
-            if self._imu_rows is None:
-                req = ["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(block, k) is not None]
-                self._imu_rows = _RowCleaner(req)
-            keep = self._imu_rows(block)
-            t = np.asarray(block.t, float)
-            self._imu_step.add(t[keep])
-            if block.dv is not None and block.dtheta is not None:
-                step = self._imu_step.median()
-            else:
-                step = None
-            keep &= ~_impossible_imu_rows(block, step)
-            return _take(dataclasses.replace(block, t=t), keep) if keep.any() else None
-
-    def truth(self, block: Truth) -> Truth | None:
-        with np.errstate(all="ignore"):
-            self._truth_raw.append(block)
-            if self._truth_rows is None:
-                self._truth_rows = _RowCleaner(["lat", "lon", "h", "vel", "quat"])
-            bad_range = (np.abs(np.asarray(block.lat, float)) > math.pi / 2 + 1e-12) | \
-                        (np.abs(np.asarray(block.lon, float)) > math.pi + 1e-12)
-            if bad_range.any():
-                self._truth_dropped = True
-            keep = self._truth_rows(block)
-            if self._truth_dropped:
-                return None
-            h = np.asarray(block.h, float)
-            keep &= ~((h < H_RANGE[0]) | (h > H_RANGE[1]))
-            keep &= ~(np.linalg.norm(np.asarray(block.vel, float), axis=1) > VEL_IMPOSSIBLE)
-            q = np.asarray(block.quat, float)
-            nq = np.linalg.norm(q, axis=1)
-            keep &= nq > 1e-6
-            if not keep.any():
-                return None
-            if (np.abs(nq[keep] - 1.0) > QUAT_NORM_TOL).any():
-                self._truth_off = True
-            out = _take(dataclasses.replace(block, t=np.asarray(block.t, float)), keep)
-            if self._truth_off:
-                out = dataclasses.replace(out, quat=q[keep] / nq[keep][:, None])
-            return out
-
-    def finish(self, gps: Gps | None = None, mag: Mag | None = None, odometer=None) -> Validation:
-        imu = _concat(self._imu_raw)
-        if imu is None:
-            imu = Imu(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
-        meta = dict(self.meta)
-        if self._labels:
-            meta["streams"] = [{"role": r, "source": s} for r, s in self._labels.items()]
-        log = Log(imu=imu, gps=gps, mag=mag, truth=_concat(self._truth_raw), meta=meta, odometer=odometer)
-        rep = validate(log, self.path, self.accept)
-        rep.log = rep.log.with_(imu=None, truth=None)
-        return rep
-
-
-class _StepEstimate:
-    """The median IMU step so far (the impossible-increment limit is 10x the rate limits x step)."""
-
-    def __init__(self):
-        self.last = None
-        self.dts: list[np.ndarray] = []
-
-    def add(self, t: np.ndarray):
+    # ---------------------------------------------------------------------------------- GPS stamps
+    def gps(self, block: Gps):
+        """The GPS rows as read (optional; see the class doc): their stamps are looked up in the IMU
+        sums and the truth as those pass them."""
+        t = np.asarray(block.t, float)
+        t = np.unique(t[np.isfinite(t)])
         if not len(t):
             return
-        if self.last is not None:
-            t = np.concatenate([[self.last], t])
+        self._g_fed = True
+        with np.errstate(all="ignore"):
+            late_i = t <= self._cum.t_last if self._cum.t_last is not None else np.zeros(len(t), bool)
+            if late_i.any():
+                self._gps_cum(t[late_i])
+            self._g_pending_imu = np.union1d(self._g_pending_imu, t[~late_i])
+            late_t = t <= self._tr_last_row[0] if self._tr_last_row is not None else np.zeros(len(t), bool)
+            if late_t.any():
+                self._gps_truth_fallback(t[late_t])
+            self._g_pending_truth = np.union1d(self._g_pending_truth, t[~late_t])
+
+    def _gps_cum(self, s):
+        c, ex = self._cum.at(s)
+        if not ex.all():
+            self._note("GPS stamps fed after the IMU passed them: the IMU sums there interpolated")
+        for v, row in zip(s.tolist(), c):
+            self._g_cum[v] = row
+
+    def _gps_truth_fallback(self, s):
+        if not self._coarse_truth:
+            return
+        self._note("GPS stamps fed after the truth passed them: the truth position there interpolated")
+        ct = np.asarray(self._coarse_truth + [self._tr_last_row])
+        first = self._tr_first
+        for v in s.tolist():
+            if v >= first:
+                self._g_truth[v] = (float(np.interp(v, ct[:, 0], ct[:, 1])), float(np.interp(v, ct[:, 0], ct[:, 2])))
+
+    def _note(self, what: str):
+        if what not in self.inexact:
+            self.inexact.append(what)
+
+    # ---------------------------------------------------------------------------------- IMU
+    def imu(self, block: Imu) -> Imu | None:
+        with np.errstate(all="ignore"):
+            n = len(block.t)
+            self._cum.keep_rows = max(self._cum.keep_rows, 2 * n)
+            masks = [self._imu(_take(block, slice(a, a + _SUB))) for a in range(0, n, _SUB)]
+            self.last_keep = keep = np.concatenate(masks) if masks else np.zeros(0, bool)
+            if not keep.any():
+                return None
+            out = block if keep.all() else _take(block, keep)
+            return dataclasses.replace(out, t=np.asarray(out.t, float))
+
+    def _imu(self, block: Imu) -> Imu | None:
+        if self._irows is None:
+            self._incr = block.dtheta is not None and block.dv is not None
+            self._sampling = block.sampling
+            self._irows = _RowCleaner(["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(block, k) is not None])
+        keep = self._irows(block)
+        t = np.asarray(block.t, float)
+        idx = np.flatnonzero(keep)
+        if not len(idx):
+            return keep
+        tc = t[idx]
+        self._dt_clean.add(np.diff(tc) if self._t_clean is None else np.diff(np.concatenate([[self._t_clean], tc])))
+        self._t_clean = float(tc[-1])
+        g = np.asarray(block.gyro, float)[idx]
+        a = np.asarray(block.accel, float)[idx]
+        an, wn = np.linalg.norm(a, axis=1), np.linalg.norm(g, axis=1)
+        bad = (an > ACCEL_IMPOSSIBLE) | (wn > GYRO_IMPOSSIBLE)
+        dth = dv = None
+        if self._incr:
+            dth = np.asarray(block.dtheta, float)[idx]
+            dv = np.asarray(block.dv, float)[idx]
+            dvn, dtn = np.linalg.norm(dv, axis=1), np.linalg.norm(dth, axis=1)
+            step = self._dt_clean.median()
+            step = None if step is None else max(step, 0.0)
+            if step is not None and step > 0:
+                binc = (dvn > ACCEL_IMPOSSIBLE * 10 * step) | (dtn > GYRO_IMPOSSIBLE * 10 * step)
+            else:
+                binc = np.zeros(len(idx), bool)
+                self._unjudged = True
+            only = binc & ~bad
+            if only.any():
+                crit = np.maximum(dvn[only] / (ACCEL_IMPOSSIBLE * 10), dtn[only] / (GYRO_IMPOSSIBLE * 10))
+                self._dropped_crit = min(self._dropped_crit, float(crit.min()))
+            kept = ~(bad | binc)
+            if kept.any():
+                self._kept_dv = max(self._kept_dv, float(dvn[kept].max()))
+                self._kept_dth = max(self._kept_dth, float(dtn[kept].max()))
+            bad = bad | binc
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            if self._imp is None:
+                self._imp = [0, self._n_clean + k, float(tc[k]), -math.inf, -math.inf]
+            self._imp[0] += int(bad.sum())
+            self._imp[3] = max(self._imp[3], float(an[bad].max()))
+            self._imp[4] = max(self._imp[4], float(wn[bad].max()))
+        self._n_clean += len(idx)
+        ok = ~bad
+        keep[idx[bad]] = False
+        if ok.any():
+            self._imu_final(tc[ok], g[ok], a[ok], None if dth is None else dth[ok], None if dv is None else dv[ok],
+                            wn[ok])
+        return keep
+
+    def _imu_final(self, t, g, a, dth, dv, wn):
+        m = len(t)
+        if self._t_first is None:
+            self._t_first = float(t[0])
+        d = np.diff(t) if self._t_last is None else np.diff(np.concatenate([[self._t_last], t]))
+        if len(d):
+            self._dt_fin.add(d)
+            j = int(np.argmax(d))
+            if d[j] > self._largest[0]:
+                self._largest = (float(d[j]), float(t[j] if self._t_last is None else np.concatenate([[self._t_last], t])[j]))
+        # the step before each row (the log's first row: none, 0 in the running sums)
+        dt_row = np.concatenate([[0.0], d]) if self._t_last is None else d
+        self._t_last = float(t[-1])
+        self._n_fin += m
+        self._nbig += int((wn > GYRO_FULL_SCALE).sum())
+        self._wmax = max(self._wmax, float(wn.max()))
+        # IMU sums at the stamps waiting for them (truth samples, GPS fixes)
+        self._cum.feed(t, g * dt_row[:, None], a)
+        self._resolve_truth_turn()
+        if len(self._g_pending_imu):
+            due = self._g_pending_imu <= self._t_last
+            if due.any():
+                self._gps_cum(self._g_pending_imu[due])
+                self._g_pending_imu = self._g_pending_imu[~due]
+        # windows
+        row = (t, g, a, dth, dv, dt_row)
+        if self._k is None:
+            self._start.append(row)
+            n = sum(len(r[0]) for r in self._start)
+            if n >= _N_START:
+                med = self._dt_fin.median()
+                if med is not None and med > 0:
+                    k = max(4, int(round(WINDOW_S / med)))
+                    if n >= 3 * k:
+                        self._begin_windows(med, k)
+        else:
+            self._window_rows(*row)
+
+    def _begin_windows(self, med, k):
+        self._med_w, self._k = med, k
+        rows, self._start = self._start, []
+        for r in rows:
+            self._window_rows(*r)
+
+    def _window_rows(self, t, g, a, dth, dv, dt_row):
+        """Rows into the 1-s windows (k rows from the first kept row on)."""
+        first_global = self._prev_row is None
+        if self._incr:
+            regular = (dt_row > 0) & (dt_row <= GAP_FACTOR * self._med_w)
+            if first_global:
+                regular[0] = False
+            dt = dt_row.copy()
+            if first_global:
+                dt[0] = self._med_w
+            if self._sampling == "average":
+                eg, ea = g * dt[:, None], a * dt[:, None]
+            else:
+                gp = np.vstack([g[:1] if first_global else self._prev_row[1][None], g])
+                ap = np.vstack([a[:1] if first_global else self._prev_row[2][None], a])
+                eg, ea = 0.5 * (gp[1:] + gp[:-1]) * dt[:, None], 0.5 * (ap[1:] + ap[:-1]) * dt[:, None]
+            cols = [np.where(regular[:, None], ea, 0.0), np.where(regular[:, None], dv, 0.0),
+                    np.where(regular[:, None], eg, 0.0), np.where(regular[:, None], dth, 0.0)]
+        else:
+            cols = []
+        self._prev_row = (float(t[-1]), g[-1].copy(), a[-1].copy())
+        cur = [t, g, a, *cols]
+        if self._wrem is not None:
+            cur = [np.concatenate([r, c]) for r, c in zip(self._wrem, cur)]
+        k = self._k
+        nw = len(cur[0]) // k
+        if nw:
+            self._emit_windows([c[: nw * k] for c in cur], nw, k)
+        self._wrem = [c[nw * k:] for c in cur]
+
+    def _emit_windows(self, cur, nw, k):
+        t, g, a = cur[0], cur[1], cur[2]
+        ar = a.reshape(nw, k, 3)
+        W = self._wins
+        tm = t.reshape(nw, k).mean(axis=1)
+        W["tm"].append(tm)
+        W["fm"].append(ar.mean(axis=1))
+        W["fs"].append(ar.std(axis=1).max(axis=1))
+        W["wm"].append(g.reshape(nw, k, 3).mean(axis=1))
+        if self._incr:
+            for name, c in zip(("xdv", "ydv", "xdth", "ydth"), cur[3:]):
+                W[name].append(c.reshape(nw, k, 3).sum(axis=1))
+        self._tw_pending.extend(tm.tolist())
+        self._resolve_windows(False)
+
+    # ---------------------------------------------------------------------------------- truth
+    def truth(self, block: Truth) -> Truth | None:
+        with np.errstate(all="ignore"):
+            n = len(block.t)
+            if self._trows is None:
+                self._trows = _RowCleaner(["lat", "lon", "h", "vel", "quat"])
+            parts = [self._truth(_take(block, slice(a, a + _SUB))) for a in range(0, n, _SUB)]
+            self.last_keep = keep = np.concatenate([m for m, _q in parts]) if parts else np.zeros(0, bool)
+            if not keep.any():
+                return None
+            out = block if keep.all() else _take(block, keep)
+            out = dataclasses.replace(out, t=np.asarray(out.t, float))
+            if self._truth_off:
+                out = dataclasses.replace(out, quat=np.concatenate([q for m, q in parts if m.any()]))
+            return out
+
+    def _truth(self, block: Truth) -> Truth | None:
+        if self._trows is None:
+            self._trows = _RowCleaner(["lat", "lon", "h", "vel", "quat"])
+        n = len(block.t)
+        bad = _truth_range_bad(block.lat, block.lon)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            if self._truth_range is None:
+                self._truth_range = [0, self._n_truth_raw + k, float(block.lat[k]), float(block.lon[k]),
+                                     float(block.t[k])]
+            self._truth_range[0] += int(bad.sum())
+            self._truth_dropped = True
+        self._n_truth_raw += n
+        keep = self._trows(block)
+        none = (np.zeros(n, bool), None)
+        if self._truth_dropped:
+            return none
+        idx = np.flatnonzero(keep)
+        if not len(idx):
+            return keep, None
+        t = np.asarray(block.t, float)[idx]
+        h = np.asarray(block.h, float)[idx]
+        vel = np.asarray(block.vel, float)[idx]
+        bad_h = (h < H_RANGE[0]) | (h > H_RANGE[1])
+        vn = np.linalg.norm(vel, axis=1)
+        bad_v = vn > VEL_IMPOSSIBLE
+        badn = bad_h | bad_v
+        if badn.any():
+            k = int(np.flatnonzero(badn)[0])
+            if self._timp is None:
+                self._timp = [0, self._t_n_clean + k, float(t[k]), None, None]
+            self._timp[0] += int(badn.sum())
+            if bad_h.any():
+                self._timp[3] = max(self._timp[3] or -math.inf, float(np.abs(h[bad_h]).max()))
+            if bad_v.any():
+                self._timp[4] = max(self._timp[4] or -math.inf, float(vn[bad_v].max()))
+        self._t_n_clean += len(idx)
+        keep[idx[badn]] = False
+        idx, t = idx[~badn], t[~badn]
+        if not len(idx):
+            return keep, None
+        q = np.asarray(block.quat, float)[idx]
+        nq = np.linalg.norm(q, axis=1)
+        Q = self._quat
+        zero = ~(nq > 1e-6)
+        if zero.any():
+            if Q["zero_first"] is None:
+                k = int(np.flatnonzero(zero)[0])
+                Q["zero_first"] = (Q["n"] + k, float(t[k]))
+            Q["zero"] += int(zero.sum())
+        Q["n"] += len(idx)
+        keep[idx[zero]] = False
+        idx, t, q, nq = idx[~zero], t[~zero], q[~zero], nq[~zero]
+        if not len(idx):
+            return keep, None
+        off = np.abs(nq - 1.0) > QUAT_NORM_TOL
+        if off.any():
+            if Q["off_first"] is None:
+                k = int(np.flatnonzero(off)[0])
+                Q["off_first"] = (Q["n_nz"] + k, float(t[k]))
+                if self._L:
+                    self._note("a truth quaternion norm off 1 first seen after some blocks: those were "
+                               "returned unnormalised")
+            Q["off"] += int(off.sum())
+            self._truth_off = True
+        Q["n_nz"] += len(idx)
+        Q["min"], Q["max"] = min(Q["min"], float(nq.min())), max(Q["max"], float(nq.max()))
+        self._qnorm.add(nq)
+        out = _take(dataclasses.replace(block, t=np.asarray(block.t, float)), idx)
+        self._truth_final(out)
+        return keep, (q / nq[:, None] if self._truth_off else q)
+
+    def _truth_final(self, tr: Truth):
+        t = tr.t
+        m = len(t)
+        if self._tr_first is None:
+            self._tr_first = float(t[0])
+        if self._tr_prev_t is not None:
+            self._dt_truth.add(np.diff(np.concatenate([[self._tr_prev_t], t])))
+        else:
+            self._dt_truth.add(np.diff(t))
+        self._tr_prev_t = self._tr_last = float(t[-1])
+        self._L += m
+        lat, lon = np.asarray(tr.lat, float), np.asarray(tr.lon, float)
+        vel = np.asarray(tr.vel, float)
+        self._lat_med.add(lat)
+        self._h_med.add(np.asarray(tr.h, float))
+        # longitude unwrapped as np.unwrap does over the whole truth, carried between blocks
+        p = lon if self._lon_prev is None else np.concatenate([[self._lon_prev], lon])
+        dd = np.diff(p)
+        ddmod = np.mod(dd + np.pi, 2 * np.pi) - np.pi
+        ddmod[(ddmod == -np.pi) & (dd > 0)] = np.pi
+        corr = ddmod - dd
+        corr[np.abs(dd) < np.pi] = 0
+        cum = np.cumsum(np.concatenate([[self._unwrap_carry], corr]))
+        if self._lon_prev is None:
+            lon_u = lon.copy()
+            lon_u[1:] = lon[1:] + cum[1:]
+        else:
+            lon_u = lon + cum[1:]
+        self._unwrap_carry = float(cum[-1])
+        self._lon_prev = float(lon[-1])
+        # the truth position at GPS stamps fed before (np.interp on the segment holding each)
+        if len(self._g_pending_truth):
+            due = self._g_pending_truth <= t[-1]
+            if due.any():
+                s = self._g_pending_truth[due]
+                self._g_pending_truth = self._g_pending_truth[~due]
+                if self._tr_last_row is not None:
+                    xt = np.concatenate([[self._tr_last_row[0]], t])
+                    xl = np.concatenate([[self._tr_last_row[1]], lat])
+                    xn = np.concatenate([[self._tr_last_row[2]], lon_u])
+                else:
+                    xt, xl, xn = t, lat, lon_u
+                s = s[s >= self._tr_first]
+                for v, a, b in zip(s.tolist(), np.interp(s, xt, xl).tolist(), np.interp(s, xt, xn).tolist()):
+                    self._g_truth[v] = (a, b)
+        sec = np.floor(t)
+        prev_sec = np.floor(self._tr_last_row[0]) if self._tr_last_row is not None else -np.inf
+        first = np.flatnonzero(np.diff(np.concatenate([[prev_sec], sec])) > 0)
+        self._coarse_truth.extend(zip(t[first].tolist(), lat[first].tolist(), lon_u[first].tolist()))
+        self._tr_last_row = (float(t[-1]), float(lat[-1]), float(lon_u[-1]))
+        # the turn fit against the truth velocity: waits for the IMU sums at each stamp
+        sp = np.hypot(vel[:, 0], vel[:, 1])
+        chi = np.arctan2(vel[:, 1], vel[:, 0])
+        self._tr_pending.append(np.column_stack([t, sp, chi]))
+        self._resolve_truth_turn()
+        # the windows' nearest truth sample
+        self._tw_t.append(t)
+        self._tw_v.append(vel)
+        self._resolve_windows(False)
+
+    def _resolve_truth_turn(self, final=False):
+        """Truth samples whose IMU sums are known (the IMU passed them) into the turn intervals."""
+        if not self._tr_pending or self._cum.t0 is None:
+            return
+        P = np.vstack(self._tr_pending)
+        due = P[:, 0] <= self._cum.t_last
+        if final:
+            self._tr_outside_after = int((~due).sum())
+        if not due.any():
+            self._tr_pending = [P]
+            return
+        D, self._tr_pending = P[due], ([P[~due]] if (~due).any() else [])
+        before = D[:, 0] <= self._cum.t0
+        self._tr_outside_before += int((D[:, 0] < self._cum.t0).sum())
+        D = D[~before]
+        if not len(D):
+            return
+        C, ex = self._cum.at(D[:, 0])
+        if not ex.all():
+            self._tr_turn_inexact = True
+        self._tr_span_n += len(D)
+        if self._tr_prev is not None:
+            t = np.concatenate([[self._tr_prev[0]], D[:, 0]])
+            sp = np.concatenate([[self._tr_prev[1]], D[:, 1]])
+            chi = np.concatenate([[self._tr_prev[2]], D[:, 2]])
+            C = np.vstack([self._tr_prev[3], C])
+        else:
+            t, sp, chi = D[:, 0], D[:, 1], D[:, 2]
         if len(t) > 1:
-            self.dts.append(np.diff(t))
-        self.last = float(t[-1])
+            dtv, ok1, ok2, x, y = _turn_intervals(t, sp, chi, C)
+            self._tr_turn.add(dtv, _turn_weights(ok1, ok2, x, y, dtv))
+        self._tr_prev = (float(t[-1]), float(sp[-1]), float(chi[-1]), C[-1].copy())
 
-    def median(self) -> float | None:
-        if not self.dts:
+    def _resolve_windows(self, final: bool):
+        """Window times whose nearest truth sample (and its neighbours) have been fed."""
+        if not self._tw_pending or not self._tw_t:
+            return
+        tb = np.concatenate(self._tw_t)
+        vb = np.concatenate(self._tw_v)
+        self._tw_t, self._tw_v = [tb], [vb]
+        base, Lb = self._tw_base, len(tb)
+        L = base + Lb                      # truth rows so far (all of them when final)
+        tm = np.asarray(self._tw_pending)
+        j = np.searchsorted(tb, tm)        # local index of the first sample >= tm
+        if final:
+            if L < 3:
+                return
+            n_ok = len(tm)
+        else:                              # j and the two samples after it fed (for ac at j - 1 .. j + 1)
+            wait = j + 2 >= Lb
+            n_ok = int(np.argmax(wait)) if wait.any() else len(tm)
+        if not n_ok:
+            return
+        tm, j = tm[:n_ok], j[:n_ok]
+        jg = np.clip(j + base, 1, L - 1)          # as _window_speed: the nearest of j - 1 and j
+        jl = jg - base
+        jl = np.where(np.abs(tb[jl - 1] - tm) < np.abs(tb[jl] - tm), jl - 1, jl)
+        jg = jl + base
+        ia = np.where(jg == 0, 1, np.where(jg == L - 1, L - 2, jg)) - base if final else \
+            np.where(jg == 0, 1, jg) - base
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ac = np.linalg.norm(vb[ia + 1] - vb[ia - 1], axis=1) / (tb[ia + 1] - tb[ia - 1])
+        self._tw_done["dist"].append(np.abs(tb[jl] - tm))
+        self._tw_done["sp"].append(np.linalg.norm(vb[jl], axis=1))
+        self._tw_done["ac"].append(ac)
+        self._tw_pending = self._tw_pending[n_ok:]
+        drop = max(0, int(jl[-1]) - 2)
+        if drop:
+            self._tw_t, self._tw_v = [tb[drop:]], [vb[drop:]]
+            self._tw_base += drop
+
+    # ---------------------------------------------------------------------------------- finish
+    def finish(self, gps: Gps | None = None, mag: Mag | None = None, odometer=None) -> Validation:
+        with np.errstate(all="ignore"):
+            rep = self._finish(gps, mag, odometer)
+        _apply_accept(rep, set(self.accept))
+        return rep
+
+    def _finish(self, gps, mag, odometer) -> Validation:
+        lab = self.lab
+        raw = Log(imu=None, gps=gps, mag=mag, truth=None, meta=self.meta, odometer=odometer)
+        rep = Validation(log=raw)
+        facts = rep.facts
+        rows = self._irows or _RowCleaner([])
+        rep.ran.update({"imu-nan", "imu-mostly-bad", "imu-too-short", "imu-unsorted", "imu-duplicates", "imu-impossible"})
+        rep.findings.extend(rows.findings("imu", lab["imu"]))
+        if rows.n and rows.nbad > 0.5 * rows.n:
+            rep.findings.append(Finding("error", "imu", "imu-mostly-bad",
+                                        f"{lab['imu']}: {rows.nbad} of {rows.n} rows have NaN/Inf values; the IMU data is "
+                                        "unusable (check the columns/fields and units of the source)"))
+            return rep
+        if self._imp is not None:
+            nb, k, tk, wa, ww = self._imp
+            rep.findings.append(_impossible_imu_finding(lab["imu"], nb, self._n_clean, wa, ww, k, tk))
+        if self._incr:
+            step = self._dt_clean.median()
+            step = 0.0 if step is None else max(step, 0.0)
+            if step > 0 and (self._kept_dv > ACCEL_IMPOSSIBLE * 10 * step or self._kept_dth > GYRO_IMPOSSIBLE * 10 * step
+                             or self._dropped_crit <= step):
+                self._note("an impossible-increment verdict judged with the median step so far differs with "
+                           "the whole log's")
+        if self._n_fin < 2:
+            rep.findings.append(Finding("error", "imu", "imu-too-short",
+                                        f"{lab['imu']}: {self._n_fin} usable samples; at least 2 are needed"))
+            return rep
+
+        # ---- GPS, magnetometer (whole), truth (reduced)
+        if gps is not None and len(gps.t):
+            rep.ran.update({"gps-lat-range", "gps-lon-range"})
+            gps = _check_gps_range(gps, lab["gps"], rep)
+        if gps is not None and len(gps.t):
+            rep.ran.update({"gps-nan", "gps-unsorted", "gps-duplicates", "gps-impossible"})
+            gps, _ = _clean_stream(gps, ["lat", "lon", "h"], "gps", lab["gps"], rep)
+            gps = _drop_impossible_nav(gps, "gps", lab["gps"], rep)
+        if mag is not None and len(mag.t):
+            rep.ran.update({"mag-nan", "mag-unsorted", "mag-duplicates"})
+            mag, _ = _clean_stream(mag, ["field"], "mag", lab["mag"], rep)
+        # the truth as the whole-log path has it after its cleaning: None (range error, every
+        # quaternion zero), else its rows (self._L, maybe 0)
+        truth_none = self._truth_none()
+        have_truth = not truth_none and self._L > 0
+        if self._trows is not None and self._trows.n:
+            rep.ran.update({"truth-range", "truth-nan", "truth-unsorted", "truth-duplicates", "truth-impossible",
+                            "truth-quat"})
+            if self._truth_range is not None:
+                nb, k, la, lo, tk = self._truth_range
+                rep.findings.append(_truth_range_finding(lab["truth"], la, lo, k, tk, nb, self._n_truth_raw))
+            else:
+                rep.findings.extend(self._trows.findings("truth", lab["truth"]))
+                if self._timp is not None:
+                    nb, k, tk, hm, vm = self._timp
+                    rep.findings.append(_impossible_nav_finding("truth", lab["truth"], nb, self._t_n_clean, k, tk, hm, vm))
+                Q = self._quat
+                if Q["zero"]:
+                    rep.findings.append(_quat_zero_finding(lab["truth"], Q["zero"], Q["n"], *Q["zero_first"]))
+                if Q["off"]:
+                    med = self._qnorm.median()
+                    spread = max(abs(Q["min"] / med - 1.0), abs(Q["max"] / med - 1.0))
+                    rep.findings.append(_quat_off_finding(lab["truth"], med, spread, Q["off"], Q["n_nz"], Q["min"],
+                                                          Q["max"], *Q["off_first"]))
+        if gps is not None and len(gps.t):
+            rep.ran.update({"gps-cov-zero", "gps-cov-invalid"})
+            gps = _check_gps_cov_values(gps, lab["gps"], rep)
+        rep.log = raw.with_(gps=gps, mag=mag)
+
+        # ---- time: base, gaps and overlap
+        rep.ran.update({"imu-gaps", "imu-time-units"})
+        med = self._dt_fin.median()
+        time_ok = _check_time_units_from(med, self._t_last - self._t_first, gps, lab, rep)
+        g = self._gaps(med)
+        facts["imu_gaps"] = g
+        if g and g["count"] and time_ok:
+            rep.findings.append(_gap_finding("imu", lab["imu"], g, "IMU step"))
+        t_imu = (self._t_first, self._t_last)
+        if gps is not None and len(gps.t):
+            rep.ran.update({"gps-gaps", "gps-no-overlap", "gps-partial-overlap"})
+            gg = _gaps(gps.t)
+            facts["gps_gaps"] = gg
+            if gg and gg["count"]:
+                rep.findings.append(_gap_finding("gps", lab["gps"], gg, "GPS period"))
+            _check_overlap(gps.t, t_imu, "gps", lab["gps"], rep, error=True)
+        if mag is not None and len(mag.t):
+            rep.ran.update({"mag-no-overlap", "mag-partial-overlap"})
+            _check_overlap(mag.t, t_imu, "mag", lab["mag"], rep, error=False)
+        if have_truth:
+            rep.ran.update({"truth-no-overlap", "truth-partial-overlap"})
+            self._truth_overlap(t_imu, lab["truth"], rep)
+
+        lat_ref, h_ref = None, None
+        if have_truth:
+            la, hh = self._lat_med.median(), self._h_med.median()
+            if math.isfinite(la) and abs(la) <= math.pi / 2 and math.isfinite(hh):
+                lat_ref, h_ref = la, hh
+                if not (self._lat_med.bits == 0 and self._h_med.bits == 0):
+                    self._note("more distinct truth latitudes/heights than _DISTINCT_CAP: the reference "
+                               f"position is their median to a relative {max(self._lat_med.rel_error, self._h_med.rel_error):.2g}")
+        if lat_ref is None and gps is not None and len(gps.t):
+            lat_ref, h_ref = _reference_position(Log(imu=None, gps=gps))
+        facts["reference_lat_deg"] = None if lat_ref is None else math.degrees(lat_ref)
+
+        # ---- GPS content
+        if gps is not None and len(gps.t):
+            rep.ran.update({"gps-no-cov", "gps-partial-cov", "gps-vel-no-cov", "gps-jumps"})
+            _check_gps_cov(gps, lab["gps"], rep)
+            _check_gps_jumps(gps, lab["gps"], rep)
+            if not truth_none:
+                rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-truth-distance"})
+                self._gps_truth(gps, lab["gps"], rep)
+            if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
+                if gps.vel is not None:
+                    rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-vel-enu", "gps-vel-mismatch"})
+                _check_gps_vel_consistency(gps, lab["gps"], rep)
+            if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
+                rep.ran.add("gps-latlon-radians")
+                _check_radians_box(gps, lab["gps"], rep)
+
+        # ---- IMU physics
+        rep.ran.update({"imu-increments", "accel-units", "accel-gravity", "accel-z-up", "accel-tilted", "gyro-deg",
+                        "gyro-scale", "gyro-sign"})
+        self._finish_windows(med)
+        if time_ok and self._incr and self._n_fin >= 3:
+            k = max(4, int(round(WINDOW_S / med))) if med > 0 else 4
+            nw = self._n_fin // k
+            if nw >= 3:
+                W = self._wins
+                _increments_from({"dv": (_rows(W["xdv"], 3), _rows(W["ydv"], 3)),
+                                  "dtheta": (_rows(W["xdth"], 3), _rows(W["ydth"], 3))}, nw, k, med, lab["imu"], rep)
+        suspect = {"gps-vel-enu", "gps-latlon-swapped", "gps-vel-mismatch", "gps-latlon-radians"} & rep.codes()
+        gvel = None if suspect else _velocity_source(gps, None)
+        truth_vel = have_truth and self._L >= 3
+        if time_ok:
+            win = self._windows_result(med, gvel, truth_vel)
+            _check_gravity(None, win, lat_ref, h_ref, lab["imu"], rep)
+            if gvel is not None:
+                turn = self._turn_at_gps(gvel)
+            elif truth_vel:
+                turn = _turn_from_intervals("truth velocity", self._tr_span_n, self._tr_turn)
+                if self._tr_turn_inexact:
+                    self._note("truth samples fed after the IMU passed them: the IMU sums there interpolated")
+                if not self._tr_turn.bits == 0:
+                    self._note("more distinct truth steps than _DISTINCT_CAP: the turn fit's interval selection "
+                               f"to a relative {self._tr_turn.rel_error:.2g}")
+            else:
+                turn = None
+            _check_gyro_from(turn, self._nbig, self._n_fin, self._wmax, win, lat_ref, lab["imu"], rep)
+            if gvel is None and not truth_vel and gps is not None and not rep.errors:
+                rep.ran.add("gps-latlon-swapped")
+                src = _fix_velocity(gps)
+                if src is not None:
+                    _check_track_mirror_from(self._turn_at_gps(src), win, lab, rep)
+
+        if mag is not None and len(mag.t):
+            rep.ran.add("mag-units")
+            _check_mag(mag, lab["mag"], rep)
+        if self.inexact:
+            facts["checker_inexact"] = list(self.inexact)
+        rank = {"log": 0, "imu": 1, "gps": 2, "mag": 3, "truth": 4}
+        rep.findings.sort(key=lambda f: (f.level != "error", rank.get(f.stream, 9)))
+        return rep
+
+    def _truth_none(self) -> bool:
+        return self._trows is None or self._truth_range is not None or \
+            (self._quat["zero"] > 0 and self._quat["n_nz"] == 0)
+
+    def _gaps(self, med) -> dict | None:
+        D = self._dt_fin
+        if self._n_fin < 3 or not med > 0:
             return None
-        return float(np.median(np.concatenate(self.dts)))
+        big = D.above(GAP_FACTOR * med)
+        cnt = int(D.counts[big].sum())
+        out = {"median_step_s": med, "count": cnt, "largest_s": None, "largest_at_s": None,
+               "missing_s": float(((D.keys[big] - med) * D.counts[big]).sum())}
+        if cnt:
+            out["largest_s"], out["largest_at_s"] = self._largest
+        if D.bits:
+            self._note(f"more distinct IMU steps than _DISTINCT_CAP: the median step and gaps to a relative "
+                       f"{D.rel_error:.2g}")
+        return out
+
+    def _truth_overlap(self, t_imu, label, rep):
+        a, b = self._tr_first, self._tr_last
+        if b < t_imu[0] or a > t_imu[1]:
+            _check_overlap(np.array([a, b]), t_imu, "truth", label, rep, error=False)
+            return
+        self._resolve_truth_turn(final=True)
+        outside = self._tr_outside_before + getattr(self, "_tr_outside_after", 0)
+        if outside > 0.1 * self._L:
+            rep.findings.append(Finding("warning", "truth", "truth-partial-overlap",
+                                        f"{label}: {outside} of {self._L} rows fall outside the IMU's time span "
+                                        f"{t_imu[0]:.3f} .. {t_imu[1]:.3f} s and are not used"))
+
+    def _gps_truth(self, gps, label, rep):
+        if self._L < 2:
+            return
+        m = (gps.t >= self._tr_first) & (gps.t <= self._tr_last)
+        if m.sum() < 3:
+            return
+        s = gps.t[m]
+        missing = [v for v in s.tolist() if v not in self._g_truth]
+        if missing:
+            self._note("GPS stamps not fed before the truth passed them: the truth position there interpolated")
+            if self._coarse_truth:
+                ct = np.asarray(self._coarse_truth + [self._tr_last_row])
+                for v in missing:
+                    self._g_truth[v] = (float(np.interp(v, ct[:, 0], ct[:, 1])),
+                                        float(np.interp(v, ct[:, 0], ct[:, 2])))
+        tl = np.array([self._g_truth[v][0] for v in s.tolist()])
+        tn = np.array([self._g_truth[v][1] for v in s.tolist()])
+        _check_gps_truth_from(gps, m, tl, tn, label, rep)
+
+    def _cum_at_gps(self, s):
+        missing = np.array([v for v in s.tolist() if v not in self._g_cum])
+        if len(missing):
+            self._note("GPS stamps not fed before the IMU passed them: the IMU sums there interpolated")
+            self._gps_cum(missing)
+        return np.array([self._g_cum[v] for v in s.tolist()]).reshape(len(s), _Cum.W)
+
+    def _turn_at_gps(self, src) -> dict | None:
+        """_turn_ratio against a velocity source known at the end (GPS velocity, course of the fixes)."""
+        tv, v, name = src
+        m = (tv > self._t_first) & (tv <= self._t_last)
+        tv, v = tv[m], v[m]
+        if len(tv) < 12:
+            return None
+        sp = np.hypot(v[:, 0], v[:, 1])
+        chi = np.arctan2(v[:, 1], v[:, 0])
+        dtv, ok1, ok2, x, y = _turn_intervals(tv, sp, chi, self._cum_at_gps(tv))
+        D = _Distinct(nsum=11)
+        D.add(dtv, _turn_weights(ok1, ok2, x, y, dtv))
+        return _turn_from_intervals(name, len(tv), D)
+
+    def _finish_windows(self, med):
+        """The windows still to form: the log was shorter than the start, or the last rows."""
+        if self._k is None and med is not None and med > 0:
+            k = max(4, int(round(WINDOW_S / med)))
+            n = self._n_fin
+            if n < k:                          # one window of every row (as _windows does)
+                rows, self._start = self._start, []
+                cols = [np.concatenate([r[i] for r in rows]) for i in range(3)]
+                self._emit_windows(cols, 1, n)
+                self._med_w, self._k = med, n
+                return
+            self._begin_windows(med, k)
+        elif self._k is not None and med is not None and med > 0:
+            k = max(4, int(round(WINDOW_S / med)))
+            lo, hi = sorted((GAP_FACTOR * self._med_w, GAP_FACTOR * med))
+            if k != self._k or (self._incr and lo != hi and
+                                self._dt_fin.counts[(self._dt_fin.keys > lo) & (self._dt_fin.keys <= hi)].sum()):
+                self._note(f"the 1-s windows use the median step of the first rows ({self._med_w:.6g} s, "
+                           f"{self._k} rows) while the whole log's is {med:.6g} s ({k} rows)")
+
+    def _windows_result(self, med, gvel, truth_vel) -> _Windows | None:
+        if not (med is not None and med > 0):
+            return None
+        W = self._wins
+        tm = _rows(W["tm"])
+        fm = _rows(W["fm"], 3)
+        fn = np.linalg.norm(fm, axis=1)
+        fs = _rows(W["fs"])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            steady = fs < ACCEL_STEADY * fn
+        if gvel is not None:
+            speed, acc = _window_speed(tm, gvel)
+        elif truth_vel:
+            self._resolve_windows(True)
+            period = self._dt_truth.median()
+            near = _rows(self._tw_done["dist"]) <= max(1.5 * period, WINDOW_S)
+            speed = np.where(near, _rows(self._tw_done["sp"]), np.nan)
+            acc = np.where(near, _rows(self._tw_done["ac"]), np.nan)
+        else:
+            speed = acc = None
+        return _Windows(tm, fm, fn, _rows(W["wm"], 3), steady, speed, acc, med)
 
 
-def _impossible_imu_rows(imu: Imu, step: float | None) -> np.ndarray:
-    """Per row: values no IMU produces (rates; increments against the median step when known)."""
-    a = np.linalg.norm(np.asarray(imu.accel, float), axis=1)
-    w = np.linalg.norm(np.asarray(imu.gyro, float), axis=1)
-    bad = (a > ACCEL_IMPOSSIBLE) | (w > GYRO_IMPOSSIBLE)
-    if imu.dv is not None and imu.dtheta is not None and step is not None:
-        step = max(step, 0.0)
-        if step > 0:
-            bad |= (np.linalg.norm(np.asarray(imu.dv, float), axis=1) > ACCEL_IMPOSSIBLE * 10 * step)
-            bad |= (np.linalg.norm(np.asarray(imu.dtheta, float), axis=1) > GYRO_IMPOSSIBLE * 10 * step)
-    return bad
+def _validate_stream(log: Log, path=None, accept=(), block: int = 65536) -> Validation | None:
+    """:func:`validate` through the :class:`Checker`, the IMU and truth fed in blocks of ``block`` rows
+    interleaved by time (the GPS stamps first); None when the log is not sorted (the caller then
+    validates it whole). The cleaned IMU/truth are the log's own arrays when no row is dropped, else
+    one copy of the kept rows (as the whole-log path)."""
+    ck = Checker(path, accept=accept, meta=log.meta if isinstance(log.meta, dict) else None)
+    if log.gps is not None and len(log.gps.t):
+        ck.gps(log.gps)
+    imu, tr = log.imu, log.truth
+    n, L = len(imu.t), 0 if tr is None else len(tr.t)
+    keep_i = np.zeros(n, bool)
+    keep_t = np.zeros(L, bool)
+    quats = []                            # the kept truth quaternions (normalised when the norms are off)
+    j = 0
+
+    def truth_block():
+        nonlocal j
+        b = min(j + block, L)
+        out = ck.truth(_take(tr, slice(j, b)))
+        keep_t[j:b] = ck.last_keep
+        if out is not None:
+            quats.append(out.quat)
+        j = b
+
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        ck.imu(_take(imu, slice(a, b)))
+        keep_i[a:b] = ck.last_keep
+        while j < L and (b >= n or tr.t[min(j + block, L) - 1] <= imu.t[b - 1]):
+            truth_block()
+        if ck.unsorted:
+            return None
+    while j < L:
+        truth_block()
+    if tr is not None and not L:
+        ck.truth(tr)                      # an empty truth is a truth (the whole-log path's checks that ran)
+    if ck.unsorted:
+        return None
+    rep = ck.finish(log.gps, log.mag, log.odometer)
+    if {"imu-mostly-bad", "imu-too-short"} & rep.codes():
+        rep.log = log
+        return rep
+    imu_c = imu if keep_i.all() else _take(imu, keep_i)
+    imu_c = dataclasses.replace(imu_c, t=np.asarray(imu_c.t, float))
+    truth_c = None
+    if tr is not None and not ck._truth_none():
+        truth_c = tr if keep_t.all() else _take(tr, keep_t)
+        truth_c = dataclasses.replace(truth_c, t=np.asarray(truth_c.t, float))
+        if ck._truth_off:
+            truth_c = dataclasses.replace(truth_c, quat=np.concatenate(quats))
+    rep.log = log.with_(imu=imu_c, truth=truth_c, gps=rep.log.gps, mag=rep.log.mag)
+    return rep

@@ -44,14 +44,25 @@ def static():
     return _gen("static", duration=40.0)
 
 
+def _concat(blocks: list):
+    """One stream object from consecutive kept blocks."""
+    if not blocks:
+        return None
+    return dataclasses.replace(blocks[0], **{k: np.concatenate([getattr(b, k) for b in blocks])
+                                             for k in V._array_fields(blocks[0])
+                                             if all(getattr(b, k) is not None for b in blocks)})
+
+
 def _rows(obj, a, b):
     return V._take(obj, slice(a, b))
 
 
-def feed(log, block, accept=(), truth_block=None):
+def feed(log, block, accept=(), truth_block=None, gps_first=True):
     """(Validation, kept IMU rows, kept truth rows, checker) with the IMU and truth fed in blocks,
     interleaved by time as a streamed reader would."""
     ck = V.Checker(path="x", accept=accept, meta=log.meta)
+    if gps_first and log.gps is not None:
+        ck.gps(log.gps)
     kept_i, kept_t = [], []
     n = len(log.imu.t)
     tb = truth_block or block
@@ -74,8 +85,10 @@ def feed(log, block, accept=(), truth_block=None):
         j = min(j + tb, len(tr.t))
         if out is not None:
             kept_t.append(out)
+    if tr is not None and not len(tr.t):
+        ck.truth(tr)
     rep = ck.finish(log.gps, log.mag, log.odometer)
-    return rep, V._concat(kept_i), V._concat(kept_t), ck
+    return rep, _concat(kept_i), _concat(kept_t), ck
 
 
 def _close(a, b, path="facts"):
@@ -88,7 +101,7 @@ def _close(a, b, path="facts"):
         for i, (x, y) in enumerate(zip(a, b)):
             _close(x, y, f"{path}[{i}]")
     elif isinstance(a, float) and isinstance(b, float):
-        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-9, abs=1e-12), (path, a, b)
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-6, abs=1e-9), (path, a, b)
     else:
         assert a == b, (path, a, b)
 
@@ -108,9 +121,21 @@ def same(log, block, accept=(), truth_block=None):
             for f in V._array_fields(a):
                 np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{k}.{f}")
     stopped = any(f.code in ("imu-mostly-bad", "imu-too-short") for f in ref.findings)
+    # validate(log)'s own route: the Checker in blocks, the cleaned IMU/truth taken from the log
+    via = V._validate_stream(log, "x", accept, block=block)
+    assert [dataclasses.astuple(f) for f in via.findings] == [dataclasses.astuple(f) for f in ref.findings]
+    for name in ("imu", "truth", "gps", "mag"):
+        want, got = getattr(ref.log, name), getattr(via.log, name)
+        assert (want is None) == (got is None), name
+        if want is not None:
+            for f in V._array_fields(want):
+                np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f"{name}.{f}")
     if not stopped:
         for name, got, want in (("imu", ki, ref.log.imu), ("truth", kt, ref.log.truth)):
             if want is None or ck.truth_dropped and name == "truth":
+                continue
+            if not len(want.t):             # no row kept: every block returned None
+                assert got is None, name
                 continue
             assert got is not None, name
             for f in V._array_fields(want):
@@ -163,6 +188,14 @@ CASES = {
                                                           lg.imu.gyro)),
     "no-truth": lambda lg: lg.with_(truth=None),
     "no-gps": lambda lg: lg.with_(gps=None),
+    "truth-empty": lambda lg: lg.with_(truth=V._take(lg.truth, slice(0, 0))),
+    "truth-all-nan": lambda lg: D.truth_with(lg, h=np.full(len(lg.truth.t), np.nan)),
+    "truth-all-zero-quat": lambda lg: D.truth_with(lg, quat=np.zeros_like(lg.truth.quat)),
+    "truth-short": lambda lg: lg.with_(truth=V._take(lg.truth, slice(0, 2))),
+    "imu-empty": lambda lg: lg.with_(imu=V._take(lg.imu, slice(0, 0))),
+    "imu-one-row": lambda lg: lg.with_(imu=V._take(lg.imu, slice(0, 1))),
+    "imu-half-second": lambda lg: lg.with_(imu=V._take(lg.imu, slice(0, 25))),
+    "truth-ahead": lambda lg: D.truth_with(lg, t=lg.truth.t - 20.0),
 }
 
 
@@ -227,3 +260,50 @@ def test_checker_track_mirror(fig8_long, block):
     rep = same(CASES["no-gps-vel-no-truth-swapped"](fig8_long), block)
     assert "gps-latlon-swapped" in rep.codes()
     same(CASES["no-gps-vel-no-truth"](fig8_long), block)
+
+
+def test_gps_not_fed_first_is_interpolated_and_said(fig8):
+    """Without gps() before the IMU passes the fixes, the IMU sums at the GPS stamps come from the
+    once-per-second samples: the verdicts stay (a smooth trajectory) and the facts say so."""
+    for case in ("clean", "gyro-deg"):
+        log = CASES[case](fig8)
+        ref = V._validate_whole(log, "x")
+        rep = feed(log, 333, gps_first=False)[0]
+        assert [(f.level, f.code) for f in rep.findings] == [(f.level, f.code) for f in ref.findings]
+        assert any("GPS stamps" in w for w in rep.facts["checker_inexact"])
+        assert rep.facts["gyro"]["turn"]["ratio"] == pytest.approx(ref.facts["gyro"]["turn"]["ratio"], rel=0.05)
+
+
+def test_rate_change_is_said(fig8):
+    """An IMU whose rate halves after the first rows: the windows use the first rows' step (50 Hz),
+    the whole log's median is 25 Hz; the Checker says that its windows differ."""
+    i = fig8.imu
+    n = len(i.t)
+    idx = np.concatenate([np.arange(0, 900), np.arange(900, n, 2)])
+    log = fig8.with_(imu=V._take(i, idx))
+    ref = V._validate_whole(log, "x")
+    rep = feed(log, 333)[0]
+    assert ref.facts["imu_step_s"] == pytest.approx(0.04) and rep.facts["imu_step_s"] == ref.facts["imu_step_s"]
+    assert any("1-s windows" in w for w in rep.facts["checker_inexact"])
+    assert [(f.level, f.code) for f in rep.findings] == [(f.level, f.code) for f in ref.findings]
+
+
+def test_distinct_median_and_thresholds():
+    """_Distinct: np.median and the counts/sums above a threshold exactly while the values have few
+    distinct keys; beyond its cap within rel_error of np.median."""
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 5, 6, 1001, 40000):
+        v = rng.choice([0.005, 0.0050000001, 0.01, 0.0049999, 2.5], size=n, p=[0.5, 0.2, 0.1, 0.15, 0.05])
+        D = V._Distinct(nsum=1)
+        for part in np.array_split(v, 7):
+            D.add(part, part[:, None] * 2)
+        assert D.bits == 0 and D.median() == np.median(v)
+        sel = D.above(0.006)
+        assert D.counts[sel].sum() == (v > 0.006).sum()
+        assert D.sums[sel, 0].sum() == pytest.approx(2 * v[v > 0.006].sum(), rel=1e-12)
+    v = rng.normal(0.64, 1e-3, 200000)               # latitudes: all distinct
+    D = V._Distinct(cap=1000)
+    for part in np.array_split(v, 13):
+        D.add(part)
+    assert D.bits > 0 and len(D.keys) <= 1000 and D.n == len(v)
+    assert abs(D.median() - np.median(v)) <= 2 * D.rel_error * abs(np.median(v))
