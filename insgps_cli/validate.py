@@ -129,6 +129,16 @@ GPS
 
 Magnetometer: a median |B| outside 2 uT..2 mT is not tesla (gauss, uT or nT are suggested; a
 warning: only the observer uses it).
+
+Streaming (issue 22)
+    :class:`Checker` runs these checks on the IMU and truth fed block by block (a streamed reader's
+    first pass), with memory O(block) + one row per 1-s window + one per GPS fix: the row cleaning
+    per row, the rest from running summaries (steps as counts of distinct values, window means,
+    running IMU sums looked up at the truth/GPS stamps, least-squares sums of the turn fit).
+    :func:`validate` / :func:`run_checks` feed a sorted log through it in 65 536-row blocks (so that
+    the whole-log and streamed results are one code path); an unsorted log gets the whole-log
+    checks, which sort. What the summaries cannot give exactly is listed in Checker's docstring and,
+    when it happens, in ``facts["checker_inexact"]``.
 """
 
 from __future__ import annotations
@@ -1503,7 +1513,11 @@ def _static_earth_rate(win: _Windows | None, lat) -> dict | None:
 
 
 def _check_mag(mag: Mag, label: str, rep: SanityReport):
-    b = float(np.median(np.linalg.norm(np.asarray(mag.field, float), axis=1)))
+    f = np.asarray(mag.field, float)
+    nb = np.empty(len(f))
+    for a in range(0, len(f), 65536):        # |B| in blocks: no (n, 3) temporaries (a 200 Hz magnetometer)
+        nb[a:a + 65536] = np.linalg.norm(f[a:a + 65536], axis=1)
+    b = float(np.median(nb, overwrite_input=True))
     rep.facts["mag_median_T"] = b
     if not math.isfinite(b) or 2e-6 <= b <= 2e-3:
         return
@@ -1692,6 +1706,54 @@ def _rows(parts: list[np.ndarray], width: int | None = None) -> np.ndarray:
     return np.zeros(0) if width is None else np.zeros((0, width))
 
 
+def _clean_in_blocks(obj, required, key, label, rep):
+    """:func:`_clean_stream` of a stream given whole (the magnetometer, at IMU rate in some logs)
+    without its whole-stream temporaries: the row cleaning in blocks, one copy of the kept rows; an
+    unsorted stream goes to _clean_stream (which sorts)."""
+    rc = _RowCleaner(required)
+    n = len(obj.t)
+    keep = np.concatenate([rc(_take(obj, slice(a, a + 65536))) for a in range(0, n, 65536)])
+    if rc.unsorted:
+        return _clean_stream(obj, required, key, label, rep)[0]
+    rep.findings.extend(rc.findings(key, label))
+    out = obj if keep.all() else _take(obj, keep)
+    return dataclasses.replace(out, t=np.asarray(out.t, dtype=float))
+
+
+class _Table:
+    """Rows keyed by a stamp, appended in pieces (numpy arrays, no Python object per row)."""
+
+    def __init__(self, width: int):
+        self.width = width
+        self.k: list[np.ndarray] = []
+        self.v: list[np.ndarray] = []
+        self.sorted = True
+
+    def add(self, keys, rows):
+        keys = np.asarray(keys, float).ravel()
+        if len(keys):
+            self.k.append(keys)
+            self.v.append(np.asarray(rows, float).reshape(len(keys), self.width))
+            self.sorted = False
+
+    def _arrays(self):
+        if not self.sorted:
+            K, V = np.concatenate(self.k), np.concatenate(self.v)
+            o = np.argsort(K, kind="stable")
+            self.k, self.v, self.sorted = [K[o]], [V[o]], True
+        return (self.k[0], self.v[0]) if self.k else (np.zeros(0), np.zeros((0, self.width)))
+
+    def get(self, s) -> tuple[np.ndarray, np.ndarray]:
+        """(rows at the stamps s, found mask)."""
+        K, V = self._arrays()
+        s = np.asarray(s, float)
+        if not len(K):
+            return np.zeros((len(s), self.width)), np.zeros(len(s), bool)
+        i = np.minimum(np.searchsorted(K, s), len(K) - 1)
+        found = K[i] == s
+        return np.where(found[:, None], V[i], 0.0), found
+
+
 class _Cum:
     """Running sums over the IMU rows (gyro x dt, accel, count), looked up at stamps: C(s) = the sums
     over the rows with t <= s (the whole-log cumsum at searchsorted(t, s, "right")). The last two
@@ -1706,8 +1768,7 @@ class _Cum:
         self.keep_rows = 0                # rows kept in recent (2 blocks as fed)
         self.t0 = None
         self.t_last = None
-        self.coarse_t: list[float] = []
-        self.coarse_c: list[np.ndarray] = []
+        self.coarse = _Table(self.W)       # C at the first row of each second
 
     def feed(self, t, rot, a):
         m = len(t)
@@ -1722,8 +1783,7 @@ class _Cum:
         prev = self.t_last
         first = np.flatnonzero(np.diff(np.concatenate([[np.floor(prev) if prev is not None else -np.inf],
                                                        np.floor(t)])) > 0)
-        self.coarse_t.extend(t[first].tolist())
-        self.coarse_c.extend(c[first])
+        self.coarse.add(t[first], c[first])
         self.recent.append((np.asarray(t, float), c, self.carry.copy(), -np.inf if prev is None else prev))
         while len(self.recent) > 1 and sum(len(r[0]) for r in self.recent[1:]) >= self.keep_rows:
             self.recent.pop(0)
@@ -1745,8 +1805,8 @@ class _Cum:
                 out[m] = np.where((i > 0)[:, None], c[np.maximum(i - 1, 0)], before)
                 exact |= m
         rest = ~exact
-        if rest.any() and self.coarse_t:
-            ct, cc = np.asarray(self.coarse_t), np.asarray(self.coarse_c)
+        ct, cc = self.coarse._arrays()
+        if rest.any() and len(ct):
             for j in range(self.W):
                 out[rest, j] = np.interp(s[rest], ct, cc[:, j])
         return out, exact
@@ -1885,17 +1945,17 @@ class Checker:
         self._tw_t: list[np.ndarray] = []  # truth rows held for the windows' nearest sample
         self._tw_v: list[np.ndarray] = []
         self._tw_base = 0
-        self._tw_pending: list[float] = []
+        self._tw_pending: list[np.ndarray] = []
         self._tw_done = {"dist": [], "sp": [], "ac": []}
         self._unwrap_carry = 0.0
         self._lon_prev = None
         self._tr_last_row = None          # (t, lat, lon unwrapped) of the last truth row
-        self._coarse_truth: list[tuple[float, float, float]] = []
+        self._coarse_truth = _Table(2)    # (lat, lon unwrapped) at the first row of each second
         # GPS stamps fed early
         self._g_pending_imu = np.zeros(0)
         self._g_pending_truth = np.zeros(0)
-        self._g_cum: dict[float, np.ndarray] = {}
-        self._g_truth: dict[float, tuple[float, float]] = {}
+        self._g_cum = _Table(_Cum.W)      # the IMU sums at the GPS stamps
+        self._g_truth = _Table(2)         # the truth's lat, lon (unwrapped) at the GPS stamps
         self._g_fed = False
 
     # ---------------------------------------------------------------------------------- properties
@@ -1931,18 +1991,19 @@ class Checker:
         c, ex = self._cum.at(s)
         if not ex.all():
             self._note("GPS stamps fed after the IMU passed them: the IMU sums there interpolated")
-        for v, row in zip(s.tolist(), c):
-            self._g_cum[v] = row
+        self._g_cum.add(s, c)
 
     def _gps_truth_fallback(self, s):
-        if not self._coarse_truth:
+        """The truth position at stamps the truth has passed: interpolated between once-per-second rows."""
+        s = s[s >= self._tr_first]
+        if not len(s):
             return
         self._note("GPS stamps fed after the truth passed them: the truth position there interpolated")
-        ct = np.asarray(self._coarse_truth + [self._tr_last_row])
-        first = self._tr_first
-        for v in s.tolist():
-            if v >= first:
-                self._g_truth[v] = (float(np.interp(v, ct[:, 0], ct[:, 1])), float(np.interp(v, ct[:, 0], ct[:, 2])))
+        K, V = self._coarse_truth._arrays()
+        ct = np.append(K, self._tr_last_row[0])
+        cl = np.append(V[:, 0], self._tr_last_row[1])
+        cn = np.append(V[:, 1], self._tr_last_row[2])
+        self._g_truth.add(s, np.column_stack([np.interp(s, ct, cl), np.interp(s, ct, cn)]))
 
     def _note(self, what: str):
         if what not in self.inexact:
@@ -2099,7 +2160,7 @@ class Checker:
         if self._incr:
             for name, c in zip(("xdv", "ydv", "xdth", "ydth"), cur[3:]):
                 W[name].append(c.reshape(nw, k, 3).sum(axis=1))
-        self._tw_pending.extend(tm.tolist())
+        self._tw_pending.append(tm)
         self._resolve_windows(False)
 
     # ---------------------------------------------------------------------------------- truth
@@ -2233,12 +2294,11 @@ class Checker:
                 else:
                     xt, xl, xn = t, lat, lon_u
                 s = s[s >= self._tr_first]
-                for v, a, b in zip(s.tolist(), np.interp(s, xt, xl).tolist(), np.interp(s, xt, xn).tolist()):
-                    self._g_truth[v] = (a, b)
+                self._g_truth.add(s, np.column_stack([np.interp(s, xt, xl), np.interp(s, xt, xn)]))
         sec = np.floor(t)
         prev_sec = np.floor(self._tr_last_row[0]) if self._tr_last_row is not None else -np.inf
         first = np.flatnonzero(np.diff(np.concatenate([[prev_sec], sec])) > 0)
-        self._coarse_truth.extend(zip(t[first].tolist(), lat[first].tolist(), lon_u[first].tolist()))
+        self._coarse_truth.add(t[first], np.column_stack([lat[first], lon_u[first]]))
         self._tr_last_row = (float(t[-1]), float(lat[-1]), float(lon_u[-1]))
         # the turn fit against the truth velocity: waits for the IMU sums at each stamp
         sp = np.hypot(vel[:, 0], vel[:, 1])
@@ -2287,12 +2347,14 @@ class Checker:
         """Window times whose nearest truth sample (and its neighbours) have been fed."""
         if not self._tw_pending or not self._tw_t:
             return
+        if len(self._tw_pending) > 1:
+            self._tw_pending = [np.concatenate(self._tw_pending)]
         tb = np.concatenate(self._tw_t)
         vb = np.concatenate(self._tw_v)
         self._tw_t, self._tw_v = [tb], [vb]
         base, Lb = self._tw_base, len(tb)
         L = base + Lb                      # truth rows so far (all of them when final)
-        tm = np.asarray(self._tw_pending)
+        tm = self._tw_pending[0]
         j = np.searchsorted(tb, tm)        # local index of the first sample >= tm
         if final:
             if L < 3:
@@ -2303,6 +2365,7 @@ class Checker:
             n_ok = int(np.argmax(wait)) if wait.any() else len(tm)
         if not n_ok:
             return
+        tm_all = tm
         tm, j = tm[:n_ok], j[:n_ok]
         jg = np.clip(j + base, 1, L - 1)          # as _window_speed: the nearest of j - 1 and j
         jl = jg - base
@@ -2315,7 +2378,7 @@ class Checker:
         self._tw_done["dist"].append(np.abs(tb[jl] - tm))
         self._tw_done["sp"].append(np.linalg.norm(vb[jl], axis=1))
         self._tw_done["ac"].append(ac)
-        self._tw_pending = self._tw_pending[n_ok:]
+        self._tw_pending = [tm_all[n_ok:]] if n_ok < len(tm_all) else []
         drop = max(0, int(jl[-1]) - 2)
         if drop:
             self._tw_t, self._tw_v = [tb[drop:]], [vb[drop:]]
@@ -2366,7 +2429,7 @@ class Checker:
             gps = _drop_impossible_nav(gps, "gps", lab["gps"], rep)
         if mag is not None and len(mag.t):
             rep.ran.update({"mag-nan", "mag-unsorted", "mag-duplicates"})
-            mag, _ = _clean_stream(mag, ["field"], "mag", lab["mag"], rep)
+            mag = _clean_in_blocks(mag, ["field"], "mag", lab["mag"], rep)
         # the truth as the whole-log path has it after its cleaning: None (range error, every
         # quaternion zero), else its rows (self._L, maybe 0)
         truth_none = self._truth_none()
@@ -2528,24 +2591,18 @@ class Checker:
         if m.sum() < 3:
             return
         s = gps.t[m]
-        missing = [v for v in s.tolist() if v not in self._g_truth]
-        if missing:
-            self._note("GPS stamps not fed before the truth passed them: the truth position there interpolated")
-            if self._coarse_truth:
-                ct = np.asarray(self._coarse_truth + [self._tr_last_row])
-                for v in missing:
-                    self._g_truth[v] = (float(np.interp(v, ct[:, 0], ct[:, 1])),
-                                        float(np.interp(v, ct[:, 0], ct[:, 2])))
-        tl = np.array([self._g_truth[v][0] for v in s.tolist()])
-        tn = np.array([self._g_truth[v][1] for v in s.tolist()])
-        _check_gps_truth_from(gps, m, tl, tn, label, rep)
+        _r, found = self._g_truth.get(s)
+        if not found.all():
+            self._gps_truth_fallback(s[~found])
+        rows, _f = self._g_truth.get(s)
+        _check_gps_truth_from(gps, m, rows[:, 0], rows[:, 1], label, rep)
 
     def _cum_at_gps(self, s):
-        missing = np.array([v for v in s.tolist() if v not in self._g_cum])
-        if len(missing):
+        _r, found = self._g_cum.get(s)
+        if not found.all():
             self._note("GPS stamps not fed before the IMU passed them: the IMU sums there interpolated")
-            self._gps_cum(missing)
-        return np.array([self._g_cum[v] for v in s.tolist()]).reshape(len(s), _Cum.W)
+            self._gps_cum(np.unique(s[~found]))
+        return self._g_cum.get(s)[0]
 
     def _turn_at_gps(self, src) -> dict | None:
         """_turn_ratio against a velocity source known at the end (GPS velocity, course of the fixes)."""

@@ -196,6 +196,12 @@ CASES = {
     "imu-one-row": lambda lg: lg.with_(imu=V._take(lg.imu, slice(0, 1))),
     "imu-half-second": lambda lg: lg.with_(imu=V._take(lg.imu, slice(0, 25))),
     "truth-ahead": lambda lg: D.truth_with(lg, t=lg.truth.t - 20.0),
+    "mag-nan-dup": lambda lg: lg.with_(mag=dataclasses.replace(
+        lg.mag, t=np.where(np.arange(len(lg.mag.t)) == 40, lg.mag.t[39], lg.mag.t),
+        field=np.where((np.arange(len(lg.mag.t)) == 7)[:, None], np.nan, lg.mag.field))),
+    "mag-gauss": lambda lg: lg.with_(mag=dataclasses.replace(lg.mag, field=lg.mag.field * 1e4)),
+    "no-increments": lambda lg: D.imu_with(lg, dtheta=None, dv=None),
+    "no-increments-gyro-deg": lambda lg: D.dmg_gyro_deg(D.imu_with(lg, dtheta=None, dv=None)),
 }
 
 
@@ -213,6 +219,16 @@ def test_checker_static_log(static, block):
     same(static, block)
     same(D.dmg_gyro_deg(static), block)
     same(D.dmg_flu(static), block)
+
+
+@pytest.mark.parametrize("block", [7, 333])
+def test_checker_instantaneous_rates(block):
+    """Instantaneous rates (the increments' trapezoid carried across blocks), a tactical IMU driving
+    straight; and its increments in degrees."""
+    log = _gen("straight", "tactical", duration=30.0, rate=100.0, sampling="instantaneous")
+    same(log, block)
+    rep = same(D.imu_with(log, dtheta=log.imu.dtheta * D.R2D), block)
+    assert "imu-increments" in rep.codes()
 
 
 def test_checker_accept(fig8):
@@ -247,7 +263,10 @@ def test_the_injected_faults_are_found(fig8):
             "swapped": {"gps-latlon-swapped"}, "radians": {"gps-latlon-radians"}, "gap": {"imu-gaps"},
             "impossible-5pct": {"imu-impossible"}, "quat-scaled": {"truth-quat"}, "increments-deg": {"imu-increments"},
             "gps-vel-enu": {"gps-vel-enu"},
-            "truth-range": {"truth-range"}, "mostly-nan": {"imu-mostly-bad"}, "cov-negative": {"gps-cov-invalid"}}
+            "truth-range": {"truth-range"}, "mostly-nan": {"imu-mostly-bad"}, "cov-negative": {"gps-cov-invalid"},
+            "mag-nan-dup": {"mag-nan", "mag-duplicates"}, "mag-gauss": {"mag-units"}, "truth-ahead": {"truth-partial-overlap"},
+            "truth-all-zero-quat": {"truth-quat"}, "imu-one-row": {"imu-too-short"},
+            "no-increments-gyro-deg": {"gyro-deg"}}
     for case, codes in want.items():
         rep = feed(CASES[case](fig8), 333)[0]
         assert codes <= rep.codes(), (case, rep.codes())
