@@ -58,9 +58,9 @@ def _call(r: Reader, path: Path, options: dict) -> Log:
     return r.read(path, **options).with_(path=str(path))     # Log.name: what later messages call it
 
 
-def read_log(path, **options) -> Log:
-    """Read any supported log. ``format=NAME`` forces a reader; options whose value is None are
-    dropped, and an option the chosen reader does not accept is a UsageError."""
+def choose_reader(path, options: dict) -> tuple[Reader, dict]:
+    """(the reader :func:`read_log` uses for ``path``, the options it passes it): the same errors
+    (no such file, unknown or unrecognised format, an option the reader does not accept)."""
     path = Path(path)
     options = {k: v for k, v in options.items() if v is not None}
     forced = options.pop("format", None)
@@ -68,20 +68,34 @@ def read_log(path, **options) -> Log:
         forced = "mapped"          # a column mapping names its own reader (formats/mapping.md)
     if not path.exists():
         raise LogError(path, None, "no such file or folder")
+    chosen = None
     if forced is not None:
+        chosen = next((r for r in _READERS if r.name == forced), None)
+        if chosen is None:
+            raise UsageError(f"unknown input format {forced!r} (known: {', '.join(r.name for r in _READERS)})")
+    else:
         for r in _READERS:
-            if r.name == forced:
-                return _call(r, path, options)
-        raise UsageError(f"unknown input format {forced!r} (known: {', '.join(r.name for r in _READERS)})")
-    for r in _READERS:
-        try:
-            ok = r.sniff(path)
-        except (OSError, ValueError, TypeError):
-            ok = False
-        if ok:
-            return _call(r, path, options)
-    raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)}); for a CSV "
-                   "or text log give --mapping FILE.toml (formats/mapping.md)")
+            try:
+                ok = r.sniff(path)
+            except (OSError, ValueError, TypeError):
+                ok = False
+            if ok:
+                chosen = r
+                break
+    if chosen is None:
+        raise LogError(path, None, f"unrecognised log format (known: {', '.join(r.name for r in _READERS)}); for a "
+                       "CSV or text log give --mapping FILE.toml (formats/mapping.md)")
+    for k in options:
+        if k not in chosen.options:
+            raise UsageError(f"{READER_OPTIONS.get(k, k)} does not apply to {chosen.name} logs ({path})")
+    return chosen, options
+
+
+def read_log(path, **options) -> Log:
+    """Read any supported log. ``format=NAME`` forces a reader; options whose value is None are
+    dropped, and an option the chosen reader does not accept is a UsageError."""
+    r, options = choose_reader(path, options)
+    return _call(r, Path(path), options)
 
 
 def output_kind(path) -> str:

@@ -101,7 +101,7 @@ class _DecodedChannels:
     def add_block(self, cid, u8, offs, lens, lts):
         if len(u8) > self.BATCH_BYTES:           # e.g. the whole file, for messages outside chunks
             self.flush()
-            self.parts.setdefault(cid, []).append(self.decoder(cid).decode(u8, offs, lens, lts))
+            self.put(cid, self.decoder(cid).decode(u8, offs, lens, lts))
             return
         self.decoder(cid)
         b = self._buffer_ids.get(id(u8))
@@ -132,7 +132,12 @@ class _DecodedChannels:
                 offs, lens, lts = blocks[0]
             else:
                 offs, lens, lts = (np.concatenate([x[i] for x in blocks]) for i in range(3))
-            self.parts.setdefault(cid, []).append(self.decoder(cid).decode(u8, offs, lens, lts))
+            self.put(cid, self.decoder(cid).decode(u8, offs, lens, lts))
+
+    def put(self, cid, cols: dict) -> None:
+        """Keep a decoded block of channel ``cid`` (in file order) for :meth:`result`; a streamed read
+        (insgps_cli.io.mcap.stream) hands it on instead."""
+        self.parts.setdefault(cid, []).append(cols)
 
     def discard(self) -> None:
         self._pending, self._buffers, self._buffer_ids, self._pending_bytes = [], [], {}, 0

@@ -1,0 +1,503 @@
+"""Where the replay gets its log from: a :class:`LogSource` (issue 22).
+
+A source gives the pipeline what it needs of the log without holding all of it: the metadata, the
+IMU stamps (8 bytes per sample: the display strides, the IMU gaps, the pieces of a restarted run),
+the GPS fixes, magnetometer and odometer whole (small next to the IMU), the first seconds of the
+log (:meth:`LogSource.head`: the initial state), the exact RMS specific force and rate (the
+physical tuning), and :meth:`LogSource.chunks`, the log as :class:`insgps_cli.chunks.LogChunk`
+slices, callable again (outage passes). :meth:`LogSource.whole` materialises the Log for what still
+needs all of it (the smoother, ``--aiding``, ``--report``, a run restarted after IMU gaps): O(log).
+
+* :class:`MemorySource`: a Log read whole (every reader; CSV, KF-GINS text, rosbag2, ..., and the
+  MCAP files the streamed read does not take); chunks are views (``chunks.iter_chunks``).
+* :class:`McapSource`: an MCAP file read in one streamed pass (``io.mcap.stream``): each IMU and
+  truth block converted, checked (``validate.Checker``) and written to a temporary file (rows of
+  float64, read back per chunk with plain file reads); the rest assembled whole. Its chunks hold
+  the numbers of ``iter_chunks(read_log + check_log)``, bit for bit (tests/test_source.py).
+
+:func:`open_source` chooses: the streamed MCAP read when the file is the plain case, else the
+whole read (``read_log`` + ``validate.check_log``) as before, with the same warnings and errors.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .chunks import FIX_TOLERANCE, LogChunk, LogInfo, _sl, iter_chunks, log_info
+from .log import Imu, Log, Truth
+
+#: seconds of log at the start that :meth:`LogSource.head` holds (the initial state looks there)
+HEAD_S = 900.0
+
+
+@dataclass(frozen=True)
+class HeadImu(Imu):
+    """The first samples of an IMU record with the nominal step of the whole record (so that the
+    increments of its first row are those of the whole record)."""
+
+    dt_whole: float = float("nan")
+
+    @property
+    def dt_nominal(self) -> float:
+        return self.dt_whole
+
+
+class LogSource:
+    """The log the replay runs on (see the module docstring). Attributes: ``name`` (what messages
+    call it), ``meta``, ``t0_ns``, ``time_base``, ``gps``, ``mag``, ``odometer``, ``imu_t`` (the IMU
+    stamps), ``truth_t`` (the truth stamps, None without truth), ``info`` (chunks.LogInfo),
+    ``truth_sensor_errors`` (attached to every truth chunk)."""
+
+    name: str
+    meta: dict
+    t0_ns: int
+    time_base: str
+    gps = mag = odometer = None
+    imu_t: np.ndarray
+    truth_t: np.ndarray | None = None
+    sampling: str
+    dt_nominal: float
+    truth_sensor_errors: dict | None = None
+    streamed = False
+
+    def with_(self, **kw) -> "LogSource":
+        """A copy with some attributes replaced (gps, meta: the outage passes); the data are shared."""
+        s = copy.copy(self)
+        for k, v in kw.items():
+            setattr(s, k, v)
+        return s
+
+    @property
+    def info(self) -> LogInfo:
+        t = self.imu_t
+        return LogInfo(name=self.name, meta=self.meta, sampling=self.sampling, dt_nominal=self.dt_nominal,
+                       n_imu=len(t), t_first=float(t[0]), t_last=float(t[-1]),
+                       has_gps=self.gps is not None and len(self.gps.t) > 0,
+                       has_mag=self.mag is not None and len(self.mag.t) > 0,
+                       has_truth=self.truth_t is not None and len(self.truth_t) > 0, t0_ns=self.t0_ns,
+                       time_base=self.time_base)
+
+    @property
+    def has_truth(self) -> bool:
+        return self.truth_t is not None
+
+    def chunks(self, rows: int | None = None) -> Iterator[tuple[LogChunk, Truth | None]]:
+        """(chunk, its truth) of ``rows`` IMU samples (default chunks.CHUNK_ROWS), as
+        chunks.iter_chunks cuts the whole log."""
+        raise NotImplementedError
+
+    def whole(self) -> Log:
+        raise NotImplementedError
+
+    def head(self, seconds: float = HEAD_S) -> Log:
+        raise NotImplementedError
+
+    def truth_first(self) -> tuple[float, float, float] | None:
+        """(lat, lon, h) of the first truth sample (the recording's display origin)."""
+        raise NotImplementedError
+
+    @property
+    def truth_biases(self) -> bool:
+        """The truth has the injected accelerometer or gyro biases."""
+        raise NotImplementedError
+
+    def whole_truth(self) -> Truth | None:
+        """The whole truth (O(log) for a streamed log; what an estimator run over the whole log is
+        compared with)."""
+        raise NotImplementedError
+
+    def imu_rms(self) -> tuple[float, float]:
+        """(RMS |f| [m/s^2], RMS |omega| [rad/s]) over the IMU record: the numbers of
+        ``sqrt(mean(sum(x ** 2, axis=1)))`` over the whole arrays (the physical tuning's)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class MemorySource(LogSource):
+    """A Log held whole (the readers that do not stream)."""
+
+    def __init__(self, log: Log):
+        self.log = log
+        self.name, self.meta, self.t0_ns, self.time_base = log.name, log.meta, log.t0_ns, log.time_base
+        self.gps, self.mag, self.odometer = log.gps, log.mag, log.odometer
+        self.imu_t = log.imu.t
+        self.truth_t = None if log.truth is None else log.truth.t
+        self.sampling = log.imu.sampling
+        self._dt = None
+
+    @property
+    def dt_nominal(self) -> float:          # computed once, when asked
+        if self._dt is None:
+            self._dt = self.log.imu.dt_nominal
+        return self._dt
+
+    @property
+    def info(self) -> LogInfo:
+        return log_info(self.whole())
+
+    def whole(self) -> Log:
+        log = self.log.with_(gps=self.gps, meta=self.meta, mag=self.mag, odometer=self.odometer)
+        se = self.truth_sensor_errors
+        if se is not None and log.truth is not None and log.truth.sensor_errors is None:
+            log = log.with_(truth=dataclasses.replace(log.truth, sensor_errors=se))
+        return log
+
+    def chunks(self, rows: int | None = None):
+        from . import chunks
+
+        return iter_chunks(self.whole(), rows or chunks.CHUNK_ROWS)
+
+    def head(self, seconds: float = HEAD_S) -> Log:
+        return self.whole()
+
+    @property
+    def truth_biases(self) -> bool:
+        tr = self.log.truth
+        return tr is not None and (tr.bias_accel is not None or tr.bias_gyro is not None)
+
+    def whole_truth(self):
+        return self.whole().truth
+
+    def truth_first(self):
+        tr = self.log.truth
+        if tr is None or not len(tr.t):
+            return None
+        return float(tr.lat[0]), float(tr.lon[0]), float(tr.h[0])
+
+    def imu_rms(self):
+        imu = self.log.imu
+        return (float(np.sqrt(np.mean(np.sum(imu.accel ** 2, axis=1)))),
+                float(np.sqrt(np.mean(np.sum(imu.gyro ** 2, axis=1)))))
+
+
+class _Spill:
+    """Rows of ``ncol`` float64 appended to an anonymous temporary file and read back by row range
+    with plain file reads (sequential binary; the file is deleted when closed)."""
+
+    def __init__(self, ncol: int):
+        self.ncol, self.n = ncol, 0
+        self.f = tempfile.TemporaryFile(prefix="insgps-spill-")
+
+    def append(self, *cols) -> None:
+        m = len(cols[0])
+        if not m:
+            return
+        a = np.empty((m, self.ncol))
+        j = 0
+        for c in cols:
+            c = np.asarray(c, float).reshape(m, -1)
+            a[:, j:j + c.shape[1]] = c
+            j += c.shape[1]
+        self.f.seek(self.n * self.ncol * 8)
+        self.f.write(a.data)
+        self.n += m
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        out = np.empty((max(b - a, 0), self.ncol))
+        if b > a:
+            self.f.seek(a * self.ncol * 8)
+            if self.f.readinto(out.data) != out.nbytes:
+                raise OSError("the spilled log is shorter than written")
+        return out
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class _SpilledRows:
+    """The rows of a spilled (n, k) array, read back when sliced (``x[a:b]`` -> ndarray): what a streamed
+    log holds in place of the magnetometer field (the observer checks it in blocks; every other user
+    gets the rows of its chunk)."""
+
+    def __init__(self, spill: _Spill, n: int):
+        self.spill, self.n = spill, n
+        self.shape = (n, spill.ncol)
+        self.ndim = 2
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, key):
+        if not isinstance(key, slice):
+            raise TypeError("the rows of a streamed log's stream are read by slices (source.whole() for more)")
+        a, b, step = key.indices(self.n)
+        if step != 1:
+            raise TypeError("the rows of a streamed log's stream are read by contiguous slices")
+        return self.spill.read(a, max(a, b))
+
+
+def _col(block, a, b=None):
+    return np.ascontiguousarray(block[:, a] if b is None else block[:, a:b])
+
+
+class McapSource(LogSource):
+    """An MCAP file read in one streamed pass (see the module docstring). Build it with
+    :meth:`open`; raises io.mcap.stream.NotStreamable when the file is not the plain case."""
+
+    streamed = True
+
+    @classmethod
+    def open(cls, path, read_kwargs: dict, accept=()) -> tuple["McapSource", list[str]]:
+        """(the source, the warning lines of read_log + check_log). Raises ValidationError as
+        check_log would, NotStreamable when the whole read must be used instead."""
+        from .io.mcap.stream import NotStreamable, stream_mcap
+        from .validate import Checker, ValidationError, _labels, reader_warnings
+
+        self = cls()
+        self._imu = _Spill(7)
+        self._truth = None
+        # the stamps kept (8 B a sample) go into arrays sized by the summary's counts: one allocation
+        # each, not blocks scattered over the heap between the decoder's temporaries (which kept ~75 MB
+        # of freed heap from being returned after a 4 h read)
+        st: dict = {"checker": None, "t": np.zeros(0), "n": 0, "tt": np.zeros(0), "nt": 0}
+
+        def on_start(topics, counts):
+            st["checker"] = Checker(str(path), labels=dict(topics), accept=accept, meta={})
+            st["t"], st["tt"] = np.empty(counts.get("imu", 0)), np.empty(counts.get("truth", 0))
+
+        def keep_stamps(key, t):
+            k, m = st["n" + key[1:]], len(t)
+            if k + m > len(st[key]):
+                raise NotStreamable("more messages than the summary counts")
+            st[key][k:k + m] = t
+            st["n" + key[1:]] = k + m
+
+        def on_imu(block):
+            kept = st["checker"].imu(block)
+            if st["checker"].unsorted:
+                raise NotStreamable("the checker found stamps going backwards")
+            if kept is not None and len(kept.t):
+                if kept.dtheta is not None or kept.dv is not None:
+                    raise NotStreamable("increments")
+                self._imu.append(kept.t, kept.gyro, kept.accel)
+                keep_stamps("t", kept.t)
+
+        def on_truth(block):
+            kept = st["checker"].truth(block)
+            if st["checker"].unsorted:
+                raise NotStreamable("the checker found stamps going backwards")
+            if kept is None or not len(kept.t):
+                return
+            biases = kept.bias_accel is not None, kept.bias_gyro is not None
+            if self._truth is None:
+                self._tbias = biases
+                self._truth = _Spill(11 + 3 * sum(biases))
+            elif biases != self._tbias:
+                raise NotStreamable("truth biases in some blocks only")
+            self._truth.append(kept.t, kept.lat, kept.lon, kept.h, kept.vel, kept.quat,
+                               *[x for x in (kept.bias_accel, kept.bias_gyro) if x is not None])
+            keep_stamps("tt", kept.t)
+
+        topics_used: dict = {}
+        try:
+            opts = dict(read_kwargs)
+            skel = stream_mcap(path, on_imu, on_truth, imu_frame=opts.pop("imu_frame", None),
+                               topics=opts.pop("topics", None), time=opts.pop("time", None), labels_out=topics_used,
+                               on_start=on_start)
+            if opts:
+                raise NotStreamable(f"options {sorted(opts)}")
+            checker = st["checker"]
+            mine = _labels(Log(imu=None, meta={"streams": [{"role": r, "source": t} for r, t in topics_used.items()]}))
+            if checker is None or checker.unsorted or mine != _labels(skel):
+                raise NotStreamable("labels or order")
+            rep = checker.finish(skel.gps, skel.mag, skel.odometer)
+            if rep.errors:
+                raise ValidationError(str(path), rep.errors[0])
+            if getattr(checker, "truth_dropped", False) and self._truth is not None:
+                self._truth.close()
+                self._truth, st["nt"] = None, 0
+        except BaseException:
+            self.close()
+            raise
+        self.name, self.meta, self.t0_ns, self.time_base = str(path), skel.meta, skel.t0_ns, skel.time_base
+        self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
+        self.sampling = skel.imu.sampling
+        self.imu_t = st["t"][:st["n"]]
+        self.truth_t = st["tt"][:st["nt"]] if self._truth is not None and st["nt"] else None
+        tt = self.truth_t
+        if tt is not None and len(tt):
+            k = int(np.searchsorted(self.imu_t, tt[0]))
+            if np.array_equal(tt, self.imu_t[k:k + len(tt)]):
+                self.truth_t = self.imu_t[k:k + len(tt)]     # the truth on the IMU's epochs: no copy
+        self.dt_nominal = float(np.median(np.diff(self.imu_t))) if len(self.imu_t) > 1 else float("nan")
+        mag = self.mag
+        if mag is not None and len(mag.t) and isinstance(mag.field, np.ndarray):
+            # checked whole (validate wants it so); from here on only its stamps are held, the field is
+            # read back per chunk (24 B a sample: 100 Hz in our logs, 35 MB over 4 h)
+            self._mag = _Spill(3)
+            self._mag.append(mag.field)
+            self.mag = dataclasses.replace(mag, field=_SpilledRows(self._mag, len(mag.t)))
+        return self, reader_warnings(skel) + [f.message for f in rep.warnings]
+
+    # ---- reading back
+    def _mag_rows(self, a, b):
+        """The magnetometer samples [a, b) (a Mag of arrays)."""
+        mag = self.mag
+        if isinstance(mag.field, _SpilledRows):
+            return dataclasses.replace(mag, t=mag.t[a:b], field=mag.field[a:b])
+        return _sl(mag, a, b)
+
+    def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
+        blk = self._imu.read(a, b)
+        return cls(t=self.imu_t[a:b], gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
+
+    def _truth_rows(self, a, b) -> Truth:
+        blk = self._truth.read(a, b)
+        ba, bg = self._tbias
+        j = 11
+        bias = {}
+        for k, has in (("bias_accel", ba), ("bias_gyro", bg)):
+            if has:
+                bias[k] = _col(blk, j, j + 3)
+                j += 3
+        return Truth(t=self.truth_t[a:b], lat=_col(blk, 1), lon=_col(blk, 2), h=_col(blk, 3), vel=_col(blk, 4, 7),
+                     quat=_col(blk, 7, 11), sensor_errors=self.truth_sensor_errors, **bias)
+
+    def chunks(self, rows: int | None = None):
+        from . import chunks
+
+        rows = rows or chunks.CHUNK_ROWS
+        t, gps, mag, tt = self.imu_t, self.gps, self.mag, self.truth_t
+        n = len(t)
+        g_prev = m_prev = 0
+        for i, a in enumerate(range(0, n, rows)):
+            b = min(n, a + rows)
+            last = b == n
+            t_end = float(t[b - 1])
+            gc = mc = None
+            if gps is not None:
+                g1 = len(gps.t) if last else int(np.searchsorted(gps.t, t_end + FIX_TOLERANCE, "right"))
+                gc = _sl(gps, g_prev, g1)
+                g_prev = g1
+            if mag is not None:
+                m1 = len(mag.t) if last else int(np.searchsorted(mag.t, t_end, "right"))
+                mc = self._mag_rows(m_prev, m1)
+                m_prev = m1
+            tc = None
+            if tt is not None:
+                r0 = max(0, int(np.searchsorted(tt, float(t[a]), "right")) - 1)
+                r1 = min(len(tt), int(np.searchsorted(tt, t_end, "left")) + 1)
+                tc = self._truth_rows(r0, r1)
+            yield LogChunk(index=i, start=a, imu=self._imu_rows(a, b), gps=gc, mag=mc, last=last), tc
+
+    def whole(self) -> Log:
+        """The whole Log (O(log)), as read_log + check_log give it."""
+        n = len(self.imu_t)
+        truth = None if self.truth_t is None else self._truth_rows(0, len(self.truth_t))
+        mag = None if self.mag is None else self._mag_rows(0, len(self.mag.t))
+        return Log(imu=self._imu_rows(0, n), gps=self.gps, mag=mag, truth=truth, t0_ns=self.t0_ns,
+                   time_base=self.time_base, meta=self.meta, path=self.name, odometer=self.odometer)
+
+    def head(self, seconds: float = HEAD_S) -> Log:
+        """The Log of the first ``seconds`` of IMU samples (their increments those of the whole record)
+        and of the truth up to then (at least its first sample); GPS, magnetometer, odometer whole."""
+        t = self.imu_t
+        k = int(np.searchsorted(t, float(t[0]) + seconds, "right"))
+        truth = None
+        if self.truth_t is not None:
+            tt = self.truth_t
+            kt = max(int(np.searchsorted(tt, float(t[min(k, len(t)) - 1]) + 1.0, "right")), 1)
+            truth = self._truth_rows(0, min(kt, len(tt)))
+        mag = None
+        if self.mag is not None:
+            mag = self._mag_rows(0, int(np.searchsorted(self.mag.t, float(t[min(k, len(t)) - 1]) + 1.0, "right")))
+        return Log(imu=self._imu_rows(0, k, HeadImu, dt_whole=self.dt_nominal), gps=self.gps, mag=mag,
+                   truth=truth, t0_ns=self.t0_ns, time_base=self.time_base, meta=self.meta, path=self.name,
+                   odometer=self.odometer)
+
+    def head_covers(self, log: Log, t: float) -> bool:
+        """True when ``log`` (a :meth:`head`) holds every IMU sample, or those up to ``t`` + 2 s."""
+        return len(log.imu.t) == len(self.imu_t) or t + 2.0 < float(log.imu.t[-1])
+
+    @property
+    def truth_biases(self) -> bool:
+        return self.truth_t is not None and any(self._tbias)
+
+    def whole_truth(self):
+        if self.truth_t is None:
+            return None
+        if getattr(self, "_all_truth", None) is None:
+            self._all_truth = self._truth_rows(0, len(self.truth_t))
+        tr = self._all_truth
+        if tr.sensor_errors is not self.truth_sensor_errors:
+            tr = dataclasses.replace(tr, sensor_errors=self.truth_sensor_errors)
+        return tr
+
+    def truth_first(self):
+        if self.truth_t is None or not len(self.truth_t):
+            return None
+        r = self._truth_rows(0, 1)
+        return float(r.lat[0]), float(r.lon[0]), float(r.h[0])
+
+    def imu_rms(self):
+        n = len(self.imu_t)
+        blk = {}
+
+        def values(a, b, j):
+            key = (a, b)
+            if key not in blk:
+                blk.clear()
+                x = self._imu.read(a, b)
+                blk[key] = (np.sum(_col(x, 4, 7) ** 2, axis=1), np.sum(_col(x, 1, 4) ** 2, axis=1))
+            return blk[key][j]
+
+        f = pairwise_sum(lambda a, b: values(a, b, 0), n)
+        w = pairwise_sum(lambda a, b: values(a, b, 1), n)
+        return float(np.sqrt(f / n)), float(np.sqrt(w / n))
+
+    def close(self) -> None:
+        for sp in (getattr(self, "_imu", None), getattr(self, "_truth", None), getattr(self, "_mag", None)):
+            if sp is not None:
+                sp.close()
+
+
+#: the largest node of the pairwise summation read at once (values)
+_PAIRWISE_LEAF = 1 << 18
+
+
+def pairwise_sum(values: Callable[[int, int], np.ndarray], n: int, lo: int = 0) -> np.float64:
+    """numpy's ``np.add.reduce`` of a float64 vector of ``n`` values, bit for bit, with the values read
+    by ranges (``values(a, b)`` -> the values [a, b)): numpy sums a contiguous vector pairwise,
+    splitting a node of m > 128 values at m/2 rounded down to a multiple of 8 (a node of <= 128 is
+    summed in 8 interleaved accumulators); every node is the sum numpy gives for that slice alone,
+    so nodes of up to _PAIRWISE_LEAF values are summed by numpy itself (checked against numpy in
+    tests/test_source.py)."""
+    if n <= max(_PAIRWISE_LEAF, 128):      # numpy sums a node of <= 128 values without splitting it
+        return np.add.reduce(values(lo, lo + n)) if n else np.float64(0.0)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return pairwise_sum(values, n2, lo) + pairwise_sum(values, n - n2, lo + n2)
+
+
+def open_source(path, read_kwargs: dict, warn: Callable[[str], None], accept=()) -> LogSource:
+    """The log at ``path`` as a source: streamed when it is an MCAP file of the plain case (see
+    io.mcap.stream), else read whole (read_log + check_log). Each warning handed to ``warn``
+    (prefixed by the file), as ``pipeline.load_checked_log`` does; the same errors. Set
+    INSGPS_READ_WHOLE=1 to read every log whole (the reference path)."""
+    from .io import choose_reader
+
+    reader, opts = choose_reader(path, read_kwargs)
+    if reader.name == "mcap" and not os.environ.get("INSGPS_READ_WHOLE"):
+        from .io.mcap.stream import NotStreamable
+
+        try:
+            src, warnings = McapSource.open(path, opts, accept)
+        except NotStreamable:
+            pass
+        else:
+            for w in warnings:
+                warn(f"{path}: {w}")
+            return src
+    from .pipeline import load_checked_log
+
+    return MemorySource(load_checked_log(path, read_kwargs, warn, accept))
+
