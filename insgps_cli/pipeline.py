@@ -3,9 +3,10 @@ its writers (export, recording). The CLI (``insgps replay``) parses the command 
 :class:`ReplayJob`, calls :func:`run_replay` and reports through a :class:`Report`; nothing here
 prints or knows about click.
 
-Stages, in order: ``load_checked_log`` (reader + load-time checks) -> configuration and initial
-state -> for each estimator: run, error series and summary (statistics), export, cut to the display
-rate -> recording.
+Stages, in order: ``source.open_source`` (the log as a LogSource: an MCAP file streamed, checked
+block by block, or any log read whole + load-time checks) -> configuration and initial state -> for
+each estimator, chunk by chunk: run, error series and summary (statistics), export, cut to the
+display rate -> recording.
 """
 
 from __future__ import annotations
@@ -98,6 +99,10 @@ def run_replay(job: ReplayJob, report: Report) -> dict | None:
         if w is not None:
             w.abort()
         raise
+    finally:
+        src = state.pop("source", None)
+        if src is not None:
+            src.close()              # a streamed log's temporary file
 
 
 def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
@@ -111,7 +116,9 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
     export_dir, export_format, force = job.export_dir, job.export_format, job.force
     warming = _InBackground(_warm_kernels, names)
     t_read = time.monotonic()
-    log = load_checked_log(log_path, job.read, report.warning, job.accept)
+    from .source import open_source
+
+    log = state["source"] = open_source(log_path, job.read, report.warning, job.accept)
     warming.result()
     # the provenance hash overlaps the estimators (one core is free beside their kernels; beside
     # the read, which keeps both busy, it cost 0.4-0.9 s on 1 h, measured)
@@ -127,7 +134,12 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
         user = {sec: {**log_tuning.get(sec, {}), **user.get(sec, {})} for sec in {*log_tuning, *user}}
     if mechanization:
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
-    physical = lambda states: physical_tuning(log.meta, log.imu, states=states)  # noqa: E731
+    rms = []
+
+    def physical(states):       # the RMS specific force and rate of the log, exactly (source.imu_rms)
+        rms[:] = rms or log.imu_rms()
+        return physical_tuning(log.meta, None, f_rms=rms[0], w_rms=rms[1], states=states)
+
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
     if job.aiding is not None:
         doc["aiding"]["sources"] = job.aiding
@@ -169,20 +181,20 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
 
             start = pass_starts(gnss_outage, passes)[k]
             windows = outage_windows(start, gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
-                                     float(log.imu.t[-1]))
+                                     float(log.imu_t[-1]))
             log, held_back = remove_gps(log, windows)
         if log.gps is None or not len(log.gps.t):
             if any(n != "ins" for n in names):
                 raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}"
                                  "; only -e ins can run")
         first = init is None
-        init = initial_state(log, cfg, init_method)
+        init = _initial_state(log, cfg, init_method)
         init, init_error = _initial_error(init, full_log, job.init_error)
         if first:
             shown = full_log if passes > 1 else log
-            report.line(f"log: {log_path}  ({len(log.imu.t)} IMU samples over {log.imu.t[-1] - log.imu.t[0]:.1f} s, "
+            report.line(f"log: {log_path}  ({len(log.imu_t)} IMU samples over {log.imu_t[-1] - log.imu_t[0]:.1f} s, "
                         f"{0 if shown.gps is None else len(shown.gps.t)} GPS fixes"
-                        f"{', truth' if log.truth is not None else ''})")
+                        f"{', truth' if log.has_truth else ''})")
             report.line(f"tuning: preset {preset_name}{' + ' + config_path if config_path else ''}{lever_note}; "
                         f"init: {init.method} ({init.note})")
         if passes > 1:
@@ -221,7 +233,7 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
         from .report_html import write_replay_report
 
         t1 = time.monotonic()
-        p = write_replay_report(job.report_dir, decimate_log(log, None if max_plot_rate == 0 else max_plot_rate),
+        p = write_replay_report(job.report_dir, decimate_log(log.whole(), None if max_plot_rate == 0 else max_plot_rate),
                                 results, errors=errs, summaries=summaries, props=props,
                                 passes=report_passes, gate_probability=float(getattr(cfg, "gate_probability", 0)))
         timing["report_s"] = time.monotonic() - t1
@@ -272,24 +284,54 @@ def recording_size_note(nbytes: int, max_plot_rate: float) -> str:
     return f"{mb:.1f} MB, plots at <= {max_plot_rate:g} Hz: --max-plot-rate {smaller:g} makes it smaller"
 
 
+def _initial_state(src, cfg, method):
+    """estimators.init.initial_state of the log: of the first seconds of a streamed log
+    (source.head) when the state found there lies well inside them (every method looks only at the
+    samples up to its initial epoch, and the GPS, which the head holds whole), else of the whole log."""
+    from .errors import InsgpsError
+    from .estimators.init import initial_state
+    from .source import HEAD_S
+
+    if not src.streamed:
+        return initial_state(src.whole(), cfg, method)
+    head = src.head(max(HEAD_S, 2.0 * float(getattr(cfg, "align_duration", 0.0) or 0.0) + 10.0))
+    try:
+        st = initial_state(head, cfg, method)
+        if src.head_covers(head, st.t):
+            return st
+    except InsgpsError:
+        pass
+    return initial_state(src.whole(), cfg, method)
+
+
+def sensor_errors_of(meta):
+    """The generator's drawn scale factors and misalignments from a log's metadata (see
+    with_sensor_truth), None when it has none."""
+    keys = ("scale_gyro", "scale_accel", "misalign_gyro", "misalign_accel")
+    meta = meta or {}
+    if not all(k in meta for k in keys):
+        return None
+    try:
+        se = {k: np.asarray(meta[k], dtype=float) for k in keys}
+    except (TypeError, ValueError):
+        return None
+    if any(se[k].shape != (3,) for k in keys[:2]) or any(se[k].shape != (3, 3) for k in keys[2:]):
+        return None
+    return se
+
+
 def with_sensor_truth(log):
     """The log with its truth's drawn scale factors and misalignments (Truth.sensor_errors) taken from
     the metadata of a generated log read back from a file (``insgps generate`` writes them there): the
     21/27-state filters' NEES needs them. Unchanged otherwise."""
-    tr, meta = log.truth, log.meta or {}
-    keys = ("scale_gyro", "scale_accel", "misalign_gyro", "misalign_accel")
-    if tr is None or getattr(tr, "sensor_errors", None) is not None or not all(k in meta for k in keys):
+    tr = log.truth
+    if tr is None or getattr(tr, "sensor_errors", None) is not None:
+        return log
+    se = sensor_errors_of(log.meta)
+    if se is None:
         return log
     import dataclasses
 
-    import numpy as np
-
-    try:
-        se = {k: np.asarray(meta[k], dtype=float) for k in keys}
-    except (TypeError, ValueError):
-        return log
-    if any(se[k].shape != (3,) for k in keys[:2]) or any(se[k].shape != (3, 3) for k in keys[2:]):
-        return log
     return log.with_(truth=dataclasses.replace(tr, sensor_errors=se))
 
 
@@ -300,35 +342,33 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
     -> per chunk its error series against the truth (the estimator never sees it) -> the running
     statistics (insgps_cli.statistics), the export writer and the display series (cut to the
     recording's rate) -> at the end the summary and what the recording shows."""
-    from .chunks import iter_chunks, log_info
-
     rrd, export_dir = job.rrd, job.export_dir
     rate = None if job.max_plot_rate == 0 else job.max_plot_rate
-    info = log_info(log)
-    log = with_sensor_truth(log)
-    sensors = log.with_(truth=None)           # what the estimators get
+    info = log.info
+    if log.has_truth:
+        log = log.with_(truth_sensor_errors=sensor_errors_of(log.meta))
     writer = rrd_state.get("writer")
     if writer is not None and windows:
         writer.outages.append({"names": pass_names(names, passes)[k * len(names):(k + 1) * len(names)] if passes > 1
                                else list(names), "windows": [(float(a), float(b)) for a, b in windows],
                                "held_back": held_back})
     truth_stride = None
-    if writer is not None and k == 0 and log.truth is not None and len(log.truth.t):
+    if writer is not None and k == 0 and log.has_truth and len(log.truth_t):
         from .recording import _stride
 
-        truth_stride = _stride(log.truth.t, rate)
+        truth_stride = _stride(log.truth_t, rate)
     stages = []
     for n in names:
         name = n if passes == 1 else f"{n}.pass{k + 1}"
-        stages.append(_Stage(n, name, sensors, info, cfg, init, windows, job, report, rate, writer))
+        stages.append(_Stage(n, name, log, info, cfg, init, windows, job, report, rate, writer))
     try:
-        for chunk, truth in iter_chunks(sensors.with_(truth=log.truth)):
+        for chunk, truth in log.chunks():
             if truth_stride is not None and truth is not None:
                 t1 = time.monotonic()
                 writer.truth(truth, stride=truth_stride)
                 timing["recording_s"] += time.monotonic() - t1
             for st in stages:
-                st.feed(chunk, truth, log.truth, timing)
+                st.feed(chunk, truth, log.whole_truth, timing)
         for st in stages:
             t1 = time.monotonic()
             s, shown, es_shown, fwd = st.finish(log, held_back)
@@ -363,18 +403,22 @@ class _Stage:
     not yet: the two-pass smoother, the observer, the EKF with --aiding or restarted after an IMU
     gap), its running statistics, its export writer and its display series."""
 
-    def __init__(self, base, name, sensors, info, cfg, init, windows, job, report, rate, writer=None):
+    def __init__(self, base, name, src, info, cfg, init, windows, job, report, rate, writer=None):
         from . import estimators as est
         from .statistics import RunningSummary
 
-        self.base, self.name, self.sensors, self.job, self.rate = base, name, sensors, job, rate
+        self.base, self.name, self.src, self.job, self.rate = base, name, src, job, rate
         self.progress = report.progress(name)
-        self.n_total = max(info.n_imu - int(np.searchsorted(sensors.imu.t, init.t - 1e-9)), 1)
+        self.n_total = max(info.n_imu - int(np.searchsorted(src.imu_t, init.t - 1e-9)), 1)
         mode = {"ins": "none", "ekf-closed": "closed", "ekf-open": "open"}.get(base)
         aiding = getattr(getattr(cfg, "aiding", None), "sources", None)
         from .estimators.gaps import find_gaps
 
-        gaps = len(find_gaps(sensors.imu.t, float(getattr(cfg, "max_imu_gap", 0.0) or 0.0), init.t))
+        gaps = len(find_gaps(src.imu_t, float(getattr(cfg, "max_imu_gap", 0.0) or 0.0), init.t))
+
+        def sensors():              # the whole log without its truth: O(log) for a streamed one
+            return src.whole().with_(truth=None)
+
         make = None
         if mode is not None and not (aiding and mode != "none"):
             from .estimators.ekf import FilterRun
@@ -385,13 +429,13 @@ class _Stage:
             from .estimators.ogg import ObserverRun
 
             def make(info_, cfg_, init_, gps, mag):
-                return ObserverRun(info_, cfg_, init_, name, gps, mag, sensors.name)
+                return ObserverRun(info_, cfg_, init_, name, gps, mag, src.name)
         if make is not None and gaps:
             from .estimators.gaps import SegmentedRun
 
-            self.run = SegmentedRun(make, sensors, cfg, init, name)   # restarted after each IMU gap
+            self.run = SegmentedRun(make, sensors(), cfg, init, name)   # restarted after each IMU gap
         elif make is not None:
-            self.run = make(info, cfg, init, sensors.gps, sensors.mag)
+            self.run = make(info, cfg, init, src.gps, src.mag)
         else:
             self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
         self.acc = RunningSummary(name, windows)
@@ -409,7 +453,7 @@ class _Stage:
         if writer is not None:
             from .recording import _stride
 
-            t = sensors.imu.t
+            t = src.imu_t
             k0 = int(np.searchsorted(t, init.t - 1e-9))
             self.stride = _stride(t[k0:], rate)
             end = len(t)
@@ -478,10 +522,10 @@ class _Stage:
     def _truth_for(self, rc, truth_chunk, truth):
         """The truth around the epochs of ``rc``: the chunk's, with the previous chunk's before it for an
         estimator whose epochs lag the chunk (the observer waits for the samples after an epoch), else
-        the whole log's."""
+        the whole log's (``truth()``)."""
         prev, self.truth_prev = self.truth_prev, truth_chunk
         if truth_chunk is None or not len(truth_chunk.t):
-            return truth
+            return truth()
         if truth_chunk.t[0] <= rc.t[0]:
             return truth_chunk
         if prev is not None and len(prev.t) and prev.t[0] <= rc.t[0]:
@@ -490,7 +534,7 @@ class _Stage:
 
             k = int(np.searchsorted(prev.t, truth_chunk.t[0], "left"))
             return concat([_sl(prev, 0, k), truth_chunk], Truth)
-        return truth
+        return truth()
 
     def _show(self, rc, es):
         """Keep what the recording shows of the chunk: every stride-th epoch of the run (counted from its
@@ -527,7 +571,7 @@ class _Stage:
         run's first one)."""
         from .recording import _stride
 
-        t = self.sensors.imu.t
+        t = self.src.imu_t
         k0 = int(np.searchsorted(t, rc.t[0] - 1e-12))
         return _stride(t[k0:], self.rate)
 
@@ -553,7 +597,7 @@ class _Stage:
         if meta.get("imu_gaps"):
             s["imu_gaps"] = meta["imu_gaps"]       # where the run was split and restarted (estimators/gaps.py)
         if self.windows:
-            if log.truth is not None:
+            if log.has_truth:
                 s["outages"] = self.acc.outages()
                 s["outages"]["reference"] = "truth"
             elif held_back is not None and len(held_back.t) and self.held_rows:
@@ -583,8 +627,8 @@ class _Stage:
         w, fwd = self.writer_rrd, self.forward
         if fwd is not None:
             w.estimate(fwd)
-            if log.truth is not None:
-                w.errors(fwd.name, metrics.error_series(fwd, log.truth))
+            if log.has_truth:
+                w.errors(fwd.name, metrics.error_series(fwd, log.whole_truth()))
             w.finish_estimator(self.name, None, meta)
             w.finish_estimator(fwd.name, fwd.innovations, fwd.meta)
         else:
@@ -599,7 +643,7 @@ class _Stage:
         self.forward = None
         if fwd is None:
             return None
-        e = decimate_errors(metrics.error_series(fwd, log.truth), self.rate) if log.truth is not None else None
+        e = decimate_errors(metrics.error_series(fwd, log.whole_truth()), self.rate) if log.has_truth else None
         import dataclasses
 
         fwd = dataclasses.replace(fwd, sigma=None, cov_att=None, p_update=None, p_update_t=None)
@@ -633,21 +677,24 @@ def _open_recording(job, log, names, passes):
         order.append(n)
         if n.split(".pass")[0] == "ekf-rts":
             order.append(f"{n}.forward")
-    t = log.imu.t
+    t = log.imu_t
     sources = {}
-    truth = log.truth
-    if truth is not None and len(truth.t):
-        k = int(np.searchsorted(t, truth.t[0]))
-        same = len(truth.t) == len(t) - k and np.array_equal(truth.t, t[k:])
+    tt = log.truth_t
+    if tt is not None and len(tt):
+        k = int(np.searchsorted(t, tt[0]))
+        same = len(tt) == len(t) - k and np.array_equal(tt, t[k:])
         from .recording import _stride
 
-        sources["truth"] = {"clock": ("imu", k, len(t), _stride(truth.t, rate)) if same else ("truth",),
-                            "biases": truth.bias_accel is not None or truth.bias_gyro is not None}
-    ref = display_origin(log, []) if (truth is not None and len(truth.t)) or (log.gps is not None and len(log.gps.t)) \
-        else None
+        sources["truth"] = {"clock": ("imu", k, len(t), _stride(tt, rate)) if same else ("truth",),
+                            "biases": log.truth_biases}
+    ref = None
+    if tt is not None and len(tt):
+        ref = log.truth_first()          # local_frame.display_origin: the first truth sample, else the first fix
+    elif log.gps is not None and len(log.gps.t):
+        ref = display_origin(log.with_(truth=None), [])
     return RecordingWriter(job.rrd, order, ref=ref, sources=sources, max_rate_hz=rate,
                            source=(log.meta or {}).get("source"), time_base=log.time_base, t0_ns=int(log.t0_ns or 0),
-                           span=(float(t[0]), float(t[-1])), error_names=order if truth is not None else [])
+                           span=(float(t[0]), float(t[-1])), error_names=order if log.has_truth else [])
 
 
 def dataclasses_replace(obj, **kw):
@@ -662,13 +709,14 @@ class _WholeLog:
     its aiding across chunks."""
 
     def __init__(self, runner, log, cfg, init, name, progress):
+        """``log()``: the whole log (without its truth), materialised at the last chunk."""
         self.runner, self.log, self.cfg, self.init, self.name, self.progress = runner, log, cfg, init, name, progress
         self.res = None
 
     def feed(self, chunk):
         if not chunk.last:
             return None
-        res = self.runner(self.log, self.cfg, self.init, self.name, progress=self.progress)
+        res = self.runner(self.log(), self.cfg, self.init, self.name, progress=self.progress)
         self.res = res
         return res
 

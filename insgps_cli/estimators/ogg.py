@@ -316,7 +316,8 @@ class ObserverRun:
         if vok is None or not np.any(vok):
             raise LogError(src, None, "the observer 'ogg' needs GPS velocity (it is the aiding signal of v_hat) and "
                            "this log has none; use a log with GPS velocity or run another estimator")
-        if not np.any(self._mag_ok(mag.field)):
+        # in blocks: the whole record's temporaries (a copy and three norms) would be O(log)
+        if not any(np.any(self._mag_ok(mag.field[a:a + 65536])) for a in range(0, len(mag.t), 65536)):
             raise LogError(src, None, "the observer 'ogg' needs a magnetometer: every sample is empty or NaN")
         r1 = mag_reference(oc.mag_reference, _MetaOnly(info.meta, src))
         r1n = float(np.linalg.norm(r1))
