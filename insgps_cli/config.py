@@ -94,9 +94,10 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
                           "(first order on rates, the thesis's)"),
         "covariance_step": ("num", "s", "covariance propagation step: 0 = every IMU sample (default, as KF-GINS); "
                             "> 0 = accumulate Phi and Q over steps of this length (always propagated before an update)"),
-        "reset_jacobian": ("bool", "", "closed loop: after each feedback P <- G P G^T with the attitude reset's "
-                           "Jacobian G = I + [phi^ x]/2 (true; more consistent after large corrections, e.g. a "
-                           "consumer IMU's turn-on bias) or P unchanged (false, default, as KF-GINS)"),
+        "attitude_reset": ("str", "", "closed loop: what each feedback C <- Exp(phi^) C does to P: rotate (default; "
+                           "P's attitude rows and columns rotated by Exp(phi^): the body-frame attitude error's "
+                           "covariance is kept, consistent with large corrections such as a consumer IMU's turn-on "
+                           "bias), jacobian (P <- G P G^T, G = I + [phi^ x]/2) or none (P unchanged, as KF-GINS)"),
         "states": ("num", "", "IMU error states of the EKFs: 15 (biases; scale factors and misalignments folded into "
                    "them), 21 (+ gyro and accelerometer scale factors, as KF-GINS) or 27 (+ the six off-diagonal gyro "
                    "misalignment / non-orthogonality entries); formats/config.md"),
@@ -154,6 +155,7 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
 Q_DISCRETIZATIONS = ("first", "trapezoid")
 STATES = (15, 21, 27)     # [filter] states (estimators/error_model.py)
 MECHANIZATIONS = ("B", "A")
+ATTITUDE_RESETS = ("rotate", "jacobian", "none")
 OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
                "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
 THESIS_MAG_REFERENCE_T = [18e-6, 0.0, 45e-6]   # [T] r1 = [0.18, 0, 0.45] G in NED (SPEC 6.5)
@@ -174,7 +176,7 @@ _BASE = {
             "reanchor_timeout": 5.0,
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0,
-               "states": 15, "reset_jacobian": False},
+               "states": 15, "attitude_reset": "rotate"},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
                "nhc_min_speed": 0.5, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
@@ -230,6 +232,9 @@ def validate(doc, path=None) -> dict:
         out[sec] = {}
         for key, val in tab.items():
             full = f"{sec}.{key}"
+            if full == "filter.reset_jacobian":
+                raise ConfigError(path, full, 'replaced by [filter] attitude_reset: "jacobian" (was true), "none" '
+                                  '(was false) or "rotate" (the default)')
             if key not in SCHEMA[sec]:
                 raise ConfigError(path, full, f"unknown key (known in [{sec}]: {', '.join(SCHEMA[sec])})")
             kind, unit, _ = SCHEMA[sec][key]
@@ -262,6 +267,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be one of {', '.join(Q_DISCRETIZATIONS)}, not {val!r}")
         if key == "filter.mechanization" and val not in MECHANIZATIONS:
             raise ConfigError(path, key, f"must be one of {', '.join(MECHANIZATIONS)}, not {val!r}")
+        if key == "filter.attitude_reset" and val not in ATTITUDE_RESETS:
+            raise ConfigError(path, key, f"must be one of {', '.join(ATTITUDE_RESETS)}, not {val!r}")
         if key == "aiding.sources":
             from .aiding import parse_list
 
@@ -523,7 +530,7 @@ class FilterConfig:
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ogg: OggConfig = field(default_factory=OggConfig)
     aiding: AidingConfig = field(default_factory=AidingConfig)
-    reset_jacobian: bool = False   # closed-loop reset: P <- G P G^T (attitude Jacobian)
+    attitude_reset: str = "rotate"  # closed-loop reset's effect on P: rotate | jacobian | none
     states: int = 15               # IMU error states (15, 21, 27; estimators/error_model.py)
     # the states beyond 15, in error_model's order (gyro scale factors, accelerometer scale factors, the
     # misalignment entries MISALIGN_ENTRIES): initial sigma [-] and random-walk PSD [1/s]
@@ -589,7 +596,7 @@ def to_si(doc: dict) -> FilterConfig:
         covariance_step=float(flt.get("covariance_step", 0.0)),
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),
         ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")),
-        states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, reset_jacobian=bool(flt.get("reset_jacobian", False)))
+        states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, attitude_reset=str(flt.get("attitude_reset", "rotate")))
 
 
 def _imu_error_states(imu: dict, states: int):

@@ -423,3 +423,39 @@ def test_reset_jacobian_is_the_derivative_of_the_exact_attitude_reset():
     assert not np.allclose(got, P, rtol=0, atol=1e-2 * np.abs(P).max())       # and it does something
     sel = np.r_[0:6, 9:27]
     np.testing.assert_array_equal(got[np.ix_(sel, sel)], P[np.ix_(sel, sel)])
+
+
+def test_reset_rotate_keeps_the_body_frame_attitude_covariance():
+    """[filter] attitude_reset = "rotate": with the nominal reset by the kernel's own _feedback
+    (C^+ = Exp(phi^) C^-), P's attitude rows and columns are rotated so that the covariance of the
+    body-frame attitude error C^T phi and its cross-covariances with every other state are the same
+    before and after; G[6:9, 6:9] is scipy's Exp(phi^); every other entry of P untouched."""
+    from scipy.spatial.transform import Rotation
+
+    from insgps_cli.estimators._ekf_kernel import _feedback, _reset_rotate
+
+    rng = np.random.default_rng(5)
+    q = Rotation.from_euler("xyz", [0.3, -0.2, 2.5]).as_quat()          # xyzw at the scipy edge
+    s = np.array([0.6, 0.1, 300.0, 20.0, -3.0, 0.5, q[3], q[0], q[1], q[2]] + [0.0] * 12)
+    dx = np.zeros(27)
+    dx[6:9] = [0.03, -0.05, 0.09]
+    A = rng.standard_normal((27, 27))
+    P = A @ A.T
+    got = P.copy()
+    _reset_rotate(got, dx[6], dx[7], dx[8], np.zeros((27, 27)))
+    dcm = lambda s: Rotation.from_quat([s[7], s[8], s[9], s[6]]).as_matrix()  # noqa: E731
+    c_before = dcm(s)
+    s2 = s.copy()
+    _feedback(s2, np.zeros(3), np.zeros(3), dx.copy())
+    c_after = dcm(s2)
+    np.testing.assert_allclose(c_after, Rotation.from_rotvec(dx[6:9]).as_matrix() @ c_before, atol=1e-12)
+    a = slice(6, 9)
+    np.testing.assert_allclose(c_after.T @ got[a, a] @ c_after, c_before.T @ P[a, a] @ c_before, atol=1e-10)
+    others = np.r_[0:6, 9:27]
+    np.testing.assert_allclose(c_after.T @ got[a][:, others], c_before.T @ P[a][:, others], atol=1e-10)
+    np.testing.assert_array_equal(got[np.ix_(others, others)], P[np.ix_(others, others)])
+    G = np.eye(27)
+    G[a, a] = Rotation.from_rotvec(dx[6:9]).as_matrix()
+    np.testing.assert_allclose(got, G @ P @ G.T, atol=1e-10)
+    assert not np.allclose(got[a, a], P[a, a], atol=1e-2)                   # and it does something
+    np.testing.assert_allclose(np.linalg.eigvalsh(got), np.linalg.eigvalsh(P), rtol=1e-10)   # orthogonal G

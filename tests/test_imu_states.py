@@ -180,16 +180,22 @@ def test_export_has_the_imu_states(f8, tmp_path):
     np.testing.assert_allclose(cols["sigma_misalign_accel_zy"], res.sigma[:, 26] * 1e3, rtol=1e-15)
 
 
-def test_reset_jacobian_key_changes_the_closed_loop_only(f8):
-    """[filter] reset_jacobian = true (default false) moves ekf-closed's covariance (the attitude reset's
-    Jacobian, checked against the exact rotations in test_error_model.py) and nothing of ekf-open."""
+def test_attitude_reset_key_changes_the_closed_loop_only(f8):
+    """[filter] attitude_reset = rotate (default) | jacobian | none moves ekf-closed's covariance (the
+    reset's effect on P, checked against scipy's rotations in test_error_model.py) and nothing of
+    ekf-open; the replaced key reset_jacobian says what replaces it; a bad value names the choices."""
     out = {}
-    for rj in (False, True):
-        doc, _ = config.resolve(None, {"filter": {"reset_jacobian": rj}}, None, physical_tuning(f8.meta, f8.imu))
+    for mode in ("rotate", "jacobian", "none"):
+        doc, _ = config.resolve(None, {"filter": {"attitude_reset": mode}}, None, physical_tuning(f8.meta, f8.imu))
         cfg = config.to_si(doc)
-        assert cfg.reset_jacobian is rj
+        assert cfg.attitude_reset == mode
         init = initial_state(f8, cfg, None)
-        out[rj] = [run_filter(f8, cfg, init, m, "x") for m in ("closed", "open")]
-    assert not np.array_equal(out[False][0].sigma, out[True][0].sigma)
-    assert np.array_equal(out[False][1].sigma, out[True][1].sigma)
-    assert config.to_si(config.resolve(None)[0]).reset_jacobian is False
+        out[mode] = [run_filter(f8, cfg, init, m, "x") for m in ("closed", "open")]
+    for a, b in (("rotate", "jacobian"), ("rotate", "none"), ("jacobian", "none")):
+        assert not np.array_equal(out[a][0].sigma, out[b][0].sigma)
+        assert np.array_equal(out[a][1].sigma, out[b][1].sigma)
+    assert config.to_si(config.resolve(None)[0]).attitude_reset == "rotate"
+    with pytest.raises(ConfigError, match='attitude_reset: "jacobian"'):
+        config.resolve(None, {"filter": {"reset_jacobian": True}}, None, None)
+    with pytest.raises(ConfigError, match="rotate, jacobian, none"):
+        config.resolve(None, {"filter": {"attitude_reset": "half"}}, None, None)

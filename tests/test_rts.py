@@ -37,7 +37,26 @@ def _prop(P, F, dt, Sg):
     return phi @ (P + 0.5 * Sg) @ phi.T + 0.5 * Sg, phi, 0.5 * (phi @ Sg @ phi.T + Sg)
 
 
-def test_backward_pass_equals_batch_least_squares():
+def _reset_g(dx, reset):
+    """What the forward reset does to the error coordinates ([filter] attitude_reset), from scipy's
+    rotations: the identity but the attitude block, Exp(dx[6:9]) (rotate) or I + [dx x]/2 (jacobian)."""
+    from scipy.spatial.transform import Rotation
+
+    G = np.eye(15)
+    a = dx[6:9]
+    if reset == "rotate":
+        G[6:9, 6:9] = Rotation.from_rotvec(a).as_matrix()
+    elif reset == "jacobian":
+        G[6:9, 6:9] += 0.5 * np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return G
+
+
+@pytest.mark.parametrize("reset", ["none", "rotate", "jacobian"])
+def test_backward_pass_equals_batch_least_squares(reset):
+    """Also when the forward reset transforms the error coordinates at each fix (P <- G P G^T, the
+    nominal's error G (e - dx): [filter] attitude_reset): the batch model then carries the same G."""
+    from insgps_cli.estimators import _ekf_kernel as ek
+
     rng = np.random.default_rng(7)
     n, dt, L = 70, 0.1, 8
     t = np.arange(n) * dt
@@ -58,7 +77,7 @@ def test_backward_pass_equals_batch_least_squares():
     P = P0.copy()
     ck = np.zeros((n // L + 1, 15, 15))
     ck[0] = P
-    r_pm, r_dx, p_upd, ev_k = [], [], [], []
+    r_pm, r_dx, p_upd, ev_k, gs = [], [], [], [], []
     for k in range(1, n):
         P, phi, _ = _prop(P, F_all[k], dt, Sg_all[k])
         x = phi @ x
@@ -72,13 +91,17 @@ def test_backward_pass_equals_batch_least_squares():
             r_dx.append(dx)
             ikh = np.eye(15) - K @ H
             P = ikh @ P @ ikh.T + K @ R @ K.T
+            G = _reset_g(dx, reset)
+            gs.append(G)
+            P = G @ P @ G.T
             p_upd.append(P.copy())
             ev_k.append(k)
-            x = x - dx
+            x = G @ (x - dx)
         nom[k] = x
         if k % L == 0:
             ck[k // L] = P
     m = len(ev_k)
+    assert reset == "none" or max(np.abs(g - np.eye(15)).max() for g in gs) > 0.05     # the resets matter
     sig_f = np.zeros((n, 15))   # (only for the ratio output)
     zeros = np.zeros(n)
     quat = np.tile([1.0, 0, 0, 0], (n, 1))
@@ -93,7 +116,8 @@ def test_backward_pass_equals_batch_least_squares():
                     np.array(p_upd), np.array(r_pm), np.array(r_dx), pk_k,
                     out["lat"], out["lon"], out["h"], out["vel"], out["quat"], out["ba"], out["bg"], out["sig"],
                     out["catt"], s_pk, np.zeros(15), np.zeros((L, 15, 15)), np.zeros((L, 15, 15)), np.zeros(L),
-                    F_all, Sg_all, s_err)
+                    F_all, Sg_all, s_err, m, {"none": ek.RESET_NONE, "rotate": ek.RESET_ROTATE,
+                                              "jacobian": ek.RESET_JACOBIAN}[reset])
     assert bad == -1
 
     # --- batch least squares over theta = [x_0, u_1 .. u_{n-1}], x_k = Phi_k x_{k-1} + G_k u_k, u ~ N(0, I)
@@ -106,13 +130,8 @@ def test_backward_pass_equals_batch_least_squares():
         Gs.append(V[:, keep] * np.sqrt(w[keep]))
     dims = [15] + [g.shape[1] for g in Gs[1:]]
     off = np.cumsum([0] + dims)
-    T = [np.zeros((15, off[-1]))]      # x_k = T_k theta
+    T = [np.zeros((15, off[-1]))]      # x_k = T_k theta (after the epoch's fixes and their resets)
     T[0][:, :15] = np.eye(15)
-    for k in range(1, n):
-        phi = np.eye(15) + F_all[k] * dt
-        Tk = phi @ T[-1]
-        Tk[:, off[k]:off[k + 1]] += Gs[k]
-        T.append(Tk)
     rows, rhs = [], []
     w0 = np.linalg.inv(np.linalg.cholesky(P0))
     rows.append(w0 @ T[0])
@@ -120,9 +139,18 @@ def test_backward_pass_equals_batch_least_squares():
     rows.append(np.hstack([np.zeros((off[-1] - 15, 15)), np.eye(off[-1] - 15)]))
     rhs.append(np.zeros(off[-1] - 15))
     wr = np.linalg.inv(np.linalg.cholesky(R))
-    for i, k in enumerate(fix_k):
-        rows.append(wr @ H @ T[k])
-        rhs.append(wr @ y[i])
+    ig = 0
+    for k in range(1, n):
+        phi = np.eye(15) + F_all[k] * dt
+        Tk = phi @ T[-1]
+        Tk[:, off[k]:off[k + 1]] += Gs[k]
+        for i, kk in enumerate(fix_k):
+            if kk == k:        # the fix measures the state in the coordinates before its reset
+                rows.append(wr @ H @ Tk)
+                rhs.append(wr @ y[i])
+                Tk = gs[ig] @ Tk
+                ig += 1
+        T.append(Tk)
     A = np.vstack(rows)
     b = np.concatenate(rhs)
     theta, *_ = sla.lstsq(A, b)
@@ -301,7 +329,7 @@ def test_backward_pass_through_aiding_events_equals_batch_least_squares():
                     np.arange(m, dtype=np.int64), np.array(p_upd), np.array(r_pm), np.array(r_dx), pk_k,
                     out["lat"], out["lon"], out["h"], out["vel"], out["quat"], out["ba"], out["bg"], out["sig"],
                     out["catt"], s_pk, np.zeros(15), np.zeros((L, 15, 15)), np.zeros((L, 15, 15)), np.zeros(L),
-                    F_all, Sg_all, s_err)
+                    F_all, Sg_all, s_err, m, 0)
     assert bad == -1
 
     Gs = [None]

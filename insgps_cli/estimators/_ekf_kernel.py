@@ -32,6 +32,10 @@ from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
 from .error_model import f_pattern, fill_imu_states, fill_noise, fill_system_matrix, gain_inverse, gps_model
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
+#: what the closed-loop reset C <- Exp(phi^) C does to P ([filter] attitude_reset): nothing (KF-GINS),
+#: the attitude error's Jacobian G = I + [phi^ x]/2 (_reset_jacobian), or the rotation of the attitude
+#: rows and columns by Exp(phi^) (_reset_rotate, the default)
+RESET_NONE, RESET_JACOBIAN, RESET_ROTATE = 0, 1, 2
 #: the largest acceleration error an INS that was following its fixes can carry [m/s^2] (one g: a
 #: tilt error of 90 deg, or an accelerometer off by 1 g); a fix further from the solution than
 #: 3 sigma_h + JUMP_ACCEL dt^2 / 2, dt after the last accepted fix, is a GNSS jump, not INS drift
@@ -323,25 +327,42 @@ def _update_gains(s, kg, ka, n_imu):
 
 
 @kernel
-def _reset_jacobian(P, e0, e1, e2, M):
-    """P <- G P G^T with G the attitude reset's Jacobian: identity but G[6:9, 6:9] = I + 1/2 [phi^ x]
-    (the error after C <- Exp(phi^) C is phi' = (I + 1/2 [phi^ x]) (phi - phi^) to second order; the
-    covariance of the new error is G P G^T, [filter] reset_jacobian, formats/config.md). M: work array
-    with at least 3 rows and n columns."""
+def attitude_congruence(P, c, M):
+    """P <- G P G^T with G the identity but G[6:9, 6:9] = c (a row-major 9-tuple): the attitude rows and
+    columns of an n-state covariance. M: work array with at least 3 rows and n columns."""
     n = P.shape[0]
-    a = ((1.0, -0.5 * e2, 0.5 * e1), (0.5 * e2, 1.0, -0.5 * e0), (-0.5 * e1, 0.5 * e0, 1.0))
-    for c in range(n):
+    for col in range(n):
         for i in range(3):
-            M[i, c] = a[i][0] * P[6, c] + a[i][1] * P[7, c] + a[i][2] * P[8, c]
-    for c in range(n):
+            M[i, col] = c[3 * i] * P[6, col] + c[3 * i + 1] * P[7, col] + c[3 * i + 2] * P[8, col]
+    for col in range(n):
         for i in range(3):
-            P[6 + i, c] = M[i, c]
+            P[6 + i, col] = M[i, col]
     for r in range(n):
         for i in range(3):
-            M[i, r] = P[r, 6] * a[i][0] + P[r, 7] * a[i][1] + P[r, 8] * a[i][2]
+            M[i, r] = P[r, 6] * c[3 * i] + P[r, 7] * c[3 * i + 1] + P[r, 8] * c[3 * i + 2]
     for r in range(n):
         for i in range(3):
             P[r, 6 + i] = M[i, r]
+
+
+@kernel
+def _reset_jacobian(P, e0, e1, e2, M):
+    """P <- G P G^T with G the attitude reset's Jacobian: identity but G[6:9, 6:9] = I + 1/2 [phi^ x]
+    (the error after C <- Exp(phi^) C is phi' = (I + 1/2 [phi^ x]) (phi - phi^) to second order; the
+    covariance of the new error is G P G^T, [filter] attitude_reset = "jacobian", formats/config.md). M: work
+    array with at least 3 rows and n columns."""
+    attitude_congruence(P, (1.0, -0.5 * e2, 0.5 * e1, 0.5 * e2, 1.0, -0.5 * e0, -0.5 * e1, 0.5 * e0, 1.0), M)
+
+
+@kernel
+def _reset_rotate(P, e0, e1, e2, M):
+    """P <- G P G^T with G the identity but G[6:9, 6:9] = Exp(phi^) (the rotation the reset C <- Exp(phi^) C
+    applies to the attitude): the covariance of the body-frame attitude error C^T phi, and its
+    cross-covariances with every other state, is the same before and after the reset ([filter]
+    attitude_reset = "rotate", formats/config.md). G is orthogonal: P's eigenvalues are unchanged. M: work
+    array with at least 3 rows and n columns."""
+    q = rotvec_to_quat_s(e0, e1, e2)
+    attitude_congruence(P, quat_to_dcm_s(q[0], q[1], q[2], q[3]), M)
 
 
 @kernel
@@ -484,7 +505,7 @@ def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, store, r_pm, r_dx, g_t, inn_re,
-                H, Hc, W, K, M, N, X, m6, v6, idx, kg, ka, n_imu, reset_jac):
+                H, Hc, W, K, M, N, X, m6, v6, idx, kg, ka, n_imu, reset_mode):
     """One fix: the innovation and H of error_model.gps_model, the gate and the update, for an n-state
     filter (n = P.shape[0]; H's columns past what gps_model writes stay zero). Work arrays: H, Hc (6, n),
     W, K (n, 6), M, N, X (n, n), m6 (4, 6, 6) (R, the present components' R, S, chol S), v6 (4, 6)
@@ -578,7 +599,9 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
             for i in range(n):
                 r_dx[j, i] = dx[i]
         if feedback:
-            if reset_jac:
+            if reset_mode == RESET_ROTATE:
+                _reset_rotate(P, dx[6], dx[7], dx[8], M)
+            elif reset_mode == RESET_JACOBIAN:
                 _reset_jacobian(P, dx[6], dx[7], dx[8], M)
             _feedback(s, ba, bg, dx)
             _update_gains(s, kg, ka, n_imu)
@@ -616,7 +639,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
               inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
-              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_jac):
+              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
@@ -634,8 +657,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     (I + S^ + M^)^-1 of the gyro / accelerometer increments (in/out, updated at each feedback), fx / qx
     (12,) the F diagonal and random-walk PSDs of states 15..n_imu-1; outputs o_xs (N, 12) the estimates
     and o_u (N, 6) the compensated rate and specific force at every epoch (n_imu > 15, else dummies; the
-    statistics map the generator's truth onto the states with them). reset_jac: the closed-loop reset
-    applies its attitude Jacobian to P (_reset_jacobian)."""
+    statistics map the generator's truth onto the states with them). reset_mode: what the closed-loop
+    reset does to P (RESET_NONE, RESET_JACOBIAN, RESET_ROTATE)."""
     n = P.shape[0]
     extra = n_imu > N_CORE
     store = ck_every > 0
@@ -761,7 +784,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
             _gps_update(j, tk, dt, c0, c1, c2, s, ba, bg, P, dx, feedback,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
-                        store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx, kg, ka, n_imu, reset_jac)
+                        store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx, kg, ka, n_imu,
+                        reset_mode)
             j += 1
         _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
                        o_dx, True)

@@ -28,7 +28,8 @@ import numpy as np
 
 from .._jit import entry, kernel
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
-from ._ekf_kernel import _cholesky, _chol_solve, _feedback, copy_into, propagate
+from ._ekf_kernel import (RESET_NONE, RESET_ROTATE, _cholesky, _chol_solve, _feedback, attitude_congruence,
+                          copy_into, propagate)
 from .error_model import fill_noise, fill_system_matrix
 
 
@@ -164,11 +165,39 @@ def _rotvec_of(q0, q1, q2, q3):
 
 
 @kernel
-def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
+def _inverse_reset(P, e, dx, mode, M, w, with_mean):
+    """Undo what the forward reset did to the covariance (ekf _gps_update, [filter] attitude_reset):
+    P <- G^-1 P G^-T with G the identity but its attitude block, Exp(dx[6:9]) (rotate; G^-1 = Exp(-dx)) or
+    I + [dx x]/2 (jacobian; (I + [a x])^-1 = (I - [a x] + a a^T) / (1 + |a|^2)), and, with_mean (the
+    linear-Gaussian test), e <- G^-1 e. Nothing for RESET_NONE. M (>= 3, n), w (>= 3) work."""
+    if mode == RESET_NONE:
+        return
+    if mode == RESET_ROTATE:
+        q = rotvec_to_quat_s(-dx[6], -dx[7], -dx[8])
+        c = quat_to_dcm_s(q[0], q[1], q[2], q[3])
+    else:
+        a0, a1, a2 = 0.5 * dx[6], 0.5 * dx[7], 0.5 * dx[8]
+        k = 1.0 / (1.0 + a0 * a0 + a1 * a1 + a2 * a2)
+        c = (k * (1.0 + a0 * a0), k * (a2 + a0 * a1), k * (-a1 + a0 * a2),
+             k * (-a2 + a1 * a0), k * (1.0 + a1 * a1), k * (a0 + a1 * a2),
+             k * (a1 + a2 * a0), k * (-a0 + a2 * a1), k * (1.0 + a2 * a2))
+    attitude_congruence(P, c, M)
+    if with_mean:
+        for i in range(3):
+            w[i] = c[3 * i] * e[6] + c[3 * i + 1] * e[7] + c[3 * i + 2] * e[8]
+        for i in range(3):
+            e[6 + i] = w[i]
+
+
+@kernel
+def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3, mode):
     """Back through one accepted fix: from (e, Ps) w.r.t. the nominal after its reset to (lambda, Lambda) of
-    its prior. e <- e (+) dx: NED position, velocity and biases add; attitude composes on SO(3) (so3),
-    exp(e-) = exp(e) exp(dx) (the reset was q+ = exp(dx) q-). Returns False if the prior is not PD."""
+    its prior. Ps <- G^-1 Ps G^-T, G what the forward reset did to P (``mode``, _inverse_reset);
+    e <- e (+) dx: NED position, velocity and biases add; attitude composes on SO(3) (so3),
+    exp(e-) = exp(e) exp(dx) (the reset was q+ = exp(dx) q-: the nominal's exact relation), or, in the
+    linear-Gaussian test (not so3), e- = G^-1 e + dx. Returns False if the prior is not PD."""
     n = lam.shape[0]
+    _inverse_reset(Ps, e, dx, mode, X, v, not so3)
     for i in range(n):
         v[i] = e[i] + dx[i]
     if so3:
@@ -206,14 +235,17 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3):
 def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, qbg, fa, fg, trap, fptr, fcol,
            ev_k, ev_j, p_upd, r_pm, r_dx, pk_k,
            s_lat, s_lon, s_h, s_vel, s_quat, s_ba, s_bg, s_sig, s_catt, s_pk, ratio_max, Pbuf, Fbuf, dtbuf,
-           F_all, Sg_all, s_err):
+           F_all, Sg_all, s_err, m_fix, reset_mode):
     """The backward pass (see the module docstring). Forward rows lat .. sig (N, ...); events = accepted fixes
     (ev_k epoch, ev_j fix index into p_upd / r_pm / r_dx), ascending; pk_k: ascending epochs whose full smoothed
     P goes to s_pk. Outputs s_* (N, ...); ratio_max (k,) = max over epochs of smoothed / forward sigma
     (s_sig, sig (N, k)). The error state has ns = ck_p.shape[1] components (15 core, then extra states: their
     F, Sg come from F_all/Sg_all, _fill_f writes the core block). Pbuf, Fbuf (L, ns, ns), dtbuf (L,) are
     work arrays. The linear-Gaussian test gives F_all, Sg_all (N, ns, ns) (else (1, ns, ns) dummies: F from
-    the nominal) and s_err (N, ns) for e_k itself (else (1, ns)); the attitude then composes additively. Returns -1, or the fix index whose prior P was not positive definite."""
+    the nominal) and s_err (N, ns) for e_k itself (else (1, ns)); the attitude then composes additively.
+    Events j < m_fix are GNSS fixes, whose reset transformed P as ``reset_mode`` says (_ekf_kernel.RESET_*,
+    [filter] attitude_reset), the others aiding events (P unchanged by their resets). Returns -1, or the
+    fix index whose prior P was not positive definite."""
     linear = len(F_all) > 1
     want_err = len(s_err) > 1
     n = len(t)
@@ -321,7 +353,9 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                             acc += Pp[i, c] * lam[c]
                         e[i] = acc
                     _smoothed_cov(Pp, Lam, A, Ps, True)
-                if not _through_fix(lam, Lam, r_pm[j], r_dx[j], e, Ps, d, Lc, Sc, X, v, not linear):
+                # the forward's reset transformed P at the GNSS fixes (j < m_fix), not at aiding events
+                if not _through_fix(lam, Lam, r_pm[j], r_dx[j], e, Ps, d, Lc, Sc, X, v, not linear,
+                                    reset_mode if j < m_fix else RESET_NONE):
                     return j
                 first = False
                 ie -= 1

@@ -369,6 +369,14 @@ def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
     return np.concatenate([sig[:15], np.asarray(cfg.sigma_imu0, dtype=float)[:n_imu - 15], sig[15:]])
 
 
+def reset_mode(cfg) -> int:
+    """The kernel's code (_ekf_kernel.RESET_*) of [filter] attitude_reset."""
+    from . import _ekf_kernel as kn
+
+    mode = getattr(cfg, "attitude_reset", "rotate")
+    return {"none": kn.RESET_NONE, "jacobian": kn.RESET_JACOBIAN, "rotate": kn.RESET_ROTATE}[mode]
+
+
 def _imu_consts(cfg, n_imu):
     """(kg, ka, fx, qx) of run_chunk: identity compensations, the extra states' F diagonal (random
     constants / walks: 0) and their random-walk PSDs."""
@@ -425,7 +433,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
-    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], bool(getattr(cfg, "reset_jacobian", False)))
+    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg))
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ext = None
@@ -705,7 +713,7 @@ class FilterRun:
                      inn["re"],
                      len(t) - 1 if final else -1, 0,
                      self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"],
-                     bool(getattr(self.cfg, "reset_jacobian", False)))
+                     reset_mode(self.cfg))
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
         self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in

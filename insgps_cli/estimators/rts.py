@@ -68,7 +68,7 @@ class _Store:
 def run_rts(log, cfg, init, name, progress=None) -> Result:
     from . import _rts_kernel as kn
     from ._ekf_kernel import f_csr
-    from .ekf import run_filter
+    from .ekf import reset_mode, run_filter
 
     if float(getattr(cfg, "covariance_step", 0.0) or 0.0) > 0:
         raise UsageError("ekf-rts needs [filter] covariance_step = 0 (P propagated at every IMU sample: the "
@@ -120,7 +120,7 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                         fptr, fcol, ev_k, ev_j, p_upd, np.asarray(store["r_pm"]), np.asarray(store["r_dx"]), pk_k,
                         s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
                         s_pk, ratio, np.empty((L, ns, ns)), np.empty((L, ns, ns)), np.empty(L),
-                        np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)))
+                        np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)), len(ok), reset_mode(cfg))
         spilled = store_mem.spilled
     finally:
         store.clear()
