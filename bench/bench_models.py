@@ -7,8 +7,8 @@ verdict, the time mean of the run-averaged NEES against its N-run band, the frac
 and the NEES per block:
 
 1. figure8 tactical with states = 15, 21 and 27 (target: consistent with 27);
-2. circle consumer with states = 15, with the default [filter] reset_jacobian = false and with true
-   (target: consistent);
+2. circle consumer with states = 15, with the default [filter] attitude_reset = "rotate" (target:
+   consistent) and with "jacobian" and "none" (the previous default) for comparison;
 3. circle tactical with states = 15 (target: still consistent).
 
 ``--hour DATASET`` (the KF-GINS-format synthetic hour of /work/shared/bench/kfgins-hour, made by its
@@ -36,7 +36,8 @@ EVAL = "/work/shared/bench/kfgins-hour/eval_nav.py"
 
 CAMPAIGNS = {
     "figure8": [("figure8", "tactical", 15, {}), ("figure8", "tactical", 21, {}), ("figure8", "tactical", 27, {})],
-    "consumer": [("circle", "consumer", 15, {}), ("circle", "consumer", 15, {"reset_jacobian": True})],
+    "consumer": [("circle", "consumer", 15, {}), ("circle", "consumer", 15, {"attitude_reset": "jacobian"}),
+                 ("circle", "consumer", 15, {"attitude_reset": "none"})],
     "tactical": [("circle", "tactical", 15, {})],
 }
 
