@@ -1,6 +1,8 @@
-"""The generator in time chunks (insgps_cli/sim/stream.py) against the whole-log generator
-(sim.generate.generate, run here as the reference): the same log to the last bit for every scenario
-and option, several chunk sizes, and the same MCAP / CSV bytes from the writers fed piece by piece."""
+"""The generator's carrying logic (insgps_cli/sim/stream.py, sensors.ImuErrorStream): the log in
+pieces of several chunk sizes is, to the last bit, the log in one piece (sim.generate.generate) for
+every scenario and option, and the writers fed piece by piece write the same MCAP / CSV bytes as the
+whole-log writers. The physics (ideal IMU against the truth, error statistics against the spec) is
+tested against independent references in test_sim_trajectory.py, test_sim_sensors.py, test_sim_gnss.py."""
 
 from __future__ import annotations
 
@@ -118,11 +120,11 @@ def assert_same(a, b, path="log"):
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_pieces_are_the_whole_generator_log(files, case):
+def test_pieces_do_not_depend_on_the_chunk_size(files, case):
     setup = build_generation(**_cases(files)[case])
-    ref = setup.generate(7)
+    ref = setup.generate(7)           # one piece of the whole length
     n = len(ref.imu.t)
-    for chunk in (7, 1000, 4097, n):
+    for chunk in (7, 1000, 4097, n - 1):      # n - 1: a last piece of one row
         gen = setup.stream(7, chunk=chunk)
         pieces = list(gen.pieces())
         assert len(pieces) == -(-n // chunk)
@@ -134,6 +136,8 @@ def test_pieces_are_the_whole_generator_log(files, case):
         assert gen.t_end == ref.imu.t[-1]
     # pieces() starts again from the seed
     assert_same(ref, gen.whole())
+    # generate() is the one piece, not a concatenation
+    assert_same(ref, setup.stream(7, chunk=n).whole())
 
 
 @pytest.mark.parametrize("case", ["car-consumer-sensors", "figure8-lever-outage-truth10", "car-no-gps",
@@ -155,7 +159,8 @@ def test_writers_fed_piece_by_piece_write_the_same_files(files, tmp_path, case):
     assert not mismatch and not errors
 
 
-def test_generate_command_writes_the_whole_generator_file(files, tmp_path):
+def test_generate_command_writes_the_file_of_the_whole_log(files, tmp_path):
+    """The command (pieces of CHUNK samples) == write_log(generate()) (one piece, whole-log writers)."""
     args = ["car", "--duration", "90", "--preset", "consumer", "--sensors", str(files / "sensors.toml"),
             "--imu-rate", "200", "--outage", "20:15", "--truth-rate", "50", "--seed", "4"]
     setup = build_generation("car", duration=90.0, preset="consumer", sensors_path=str(files / "sensors.toml"),
@@ -198,7 +203,8 @@ def test_existing_output_is_refused_before_generating(tmp_path):
 
 
 def test_imu_errors_in_chunks_on_a_non_uniform_grid():
-    """The per-interval dt path of apply_imu_errors (steps that are not uniform), chunk by chunk."""
+    """The per-interval dt path of the IMU errors (steps that are not uniform): chunks of 1 and 333
+    rows and a last chunk of one row == apply_imu_errors (one chunk of all rows)."""
     r = np.random.default_rng(5)
     n = 5000
     t = np.cumsum(r.uniform(0.004, 0.006, n))
@@ -209,8 +215,8 @@ def test_imu_errors_in_chunks_on_a_non_uniform_grid():
     ref = sensors.apply_imu_errors(t, gyro, accel, dth, dv, spec.to_si(), np.random.default_rng(9), dt0=0.005)
     steps = np.diff(t, prepend=t[0] - 0.005)
     assert not np.ptp(steps) <= sensors._UNIFORM_TOL * steps.mean()
-    for chunk in (1, 333, n):
-        es = stream.ImuErrorStream(spec.to_si(), np.random.default_rng(9), float(steps.mean()), uniform=False)
+    for chunk in (1, 333, n - 1):
+        es = sensors.ImuErrorStream(spec.to_si(), np.random.default_rng(9), float(steps.mean()), uniform=False)
         got = [es.chunk(gyro[k:k + chunk], accel[k:k + chunk], dth[k:k + chunk], dv[k:k + chunk], steps[k:k + chunk])
                for k in range(0, n, chunk)]
         for i, name in enumerate(("gyro", "accel", "dtheta", "dv", "bias_gyro", "bias_accel")):

@@ -1,4 +1,5 @@
-"""`insgps generate`: trajectory -> exact ideal IMU -> sensor errors -> GPS / magnetometer -> Log."""
+"""`insgps generate`'s specs (odometer, vehicle motion), setup steps and metadata, the whole-log entry point
+(:func:`generate`, one piece of :mod:`.stream`'s generator) and the physical filter tuning of a generated log."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ import numpy as np
 
 from .. import __version__
 from ..errors import UsageError
-from ..log import Imu, Log, Odometer, Truth
+from ..log import Log
 from . import gnss, sensors
-from .trajectory import Trajectory, TrajectoryModel, ideal_imu_from_state
+from .trajectory import Trajectory
 
 IMU_SAMPLINGS = ("average", "instantaneous")
 
@@ -50,13 +51,6 @@ class VehicleMotionSpec:
         return self.sigma_lateral > 0 or self.sigma_vertical > 0 or self.sigma_standstill > 0
 
 
-def simulate_odometer(t, vel_ned, quat, spec: OdometerSpec, rng: np.random.Generator):
-    """(Odometer, drawn scale factor) at the epochs t from the true velocity and attitude."""
-    u = forward_speed(vel_ned, quat)
-    s = float(spec.scale_mean + spec.scale_sigma * rng.standard_normal())
-    return Odometer(t=np.asarray(t, dtype=float), speed=(1.0 + s) * u + spec.sigma * rng.standard_normal(len(t))), s
-
-
 def forward_speed(vel_ned, quat):
     """The true speed along body x, (C_n^b v^n)_x, of each row."""
     from ..rotation import quat_to_dcm
@@ -69,52 +63,17 @@ def generate(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuErrorSpec
              gps_spec: gnss.GpsSpec, gps_preset: str, mag_spec: gnss.MagSpec | None, seed: int = 0,
              imu_sampling="average", truth_rate=None, t0_ns=0, odometer_spec: OdometerSpec | None = None,
              motion_spec: VehicleMotionSpec | None = None) -> Log:
-    """The log of ``traj``; an odometer stream when ``odometer_spec`` is given or the scenario asks for
-    one (the car); ``motion_spec``: the vehicle's sideslip / suspension motion off the path."""
-    dt, n = imu_grid(traj, imu_rate, imu_sampling)
-    t = np.arange(n + 1) * dt
-    rng_imu, rng_gps, rng_mag, rng_odo, rng_motion = streams(seed)
-    wander = draw_wander(motion_spec, rng_motion)
-    model = TrajectoryModel(traj, wander)
-    # increments over (t[k-1], t[k]]; row 0 covers (-dt, 0], extrapolating the first segment backwards
-    dth, dv = model.imu_increments(np.concatenate([[-dt], t]))
-    state = model.state(t)
-    f_b, w_b = ideal_imu_from_state(state["lat"], state["h"], state["vel"], state["acc"], state["quat"],
-                                    state["omega_nb_b"])
-    err = sensors.apply_imu_errors(t, w_b, f_b, dth, dv, imu_spec.to_si(), rng_imu, dt0=dt)
-    if imu_sampling == "average":
-        imu = Imu(t=t, gyro=err.dtheta / dt, accel=err.dv / dt, sampling="average", dtheta=err.dtheta, dv=err.dv)
-    else:
-        imu = Imu(t=t, gyro=err.gyro, accel=err.accel, sampling="instantaneous", dtheta=err.dtheta, dv=err.dv)
-    gi = gnss.gps_epochs(t, gps_spec.rate)
-    gps = gnss.simulate_gps(t[gi], state["lat"][gi], state["lon"][gi], state["h"][gi], state["vel"][gi],
-                            state["quat"][gi], w_b[gi], gps_spec, rng_gps)
-    mag = None
-    if mag_spec is not None:
-        mi = gnss.gps_epochs(t, mag_spec.rate)
-        mag = gnss.simulate_mag(t[mi], state["quat"][mi], mag_spec, rng_mag)
-    odo, odo_scale = None, None
-    odometer_spec = odometer_of(traj, odometer_spec)
-    if odometer_spec is not None:
-        oi = gnss.gps_epochs(t, odometer_spec.rate)
-        odo, odo_scale = simulate_odometer(t[oi], state["vel"][oi], state["quat"][oi], odometer_spec, rng_odo)
-    ti = np.arange(n + 1) if truth_rate is None else gnss.gps_epochs(t, truth_rate)
-    # the truth "bias" is the total systematic error of each output, b(t) + (S + M) x(t): the additive
-    # bias plus the scale-factor and misalignment terms on the true rate / specific force. That is
-    # what a 15-state filter's bias estimate converges to; the drawn S and M are in the metadata.
-    eye = np.eye(3)
-    bias_a = err.bias_accel + f_b @ (err.gain_accel - eye).T
-    bias_g = err.bias_gyro + w_b @ (err.gain_gyro - eye).T
-    truth = Truth(t=t[ti], lat=state["lat"][ti], lon=state["lon"][ti], h=state["h"][ti], vel=state["vel"][ti],
-                  quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti],
-                  sensor_errors={"scale_gyro": err.scale_gyro.copy(), "scale_accel": err.scale_accel.copy(),
-                                 "misalign_gyro": err.misalign_gyro.copy(), "misalign_accel": err.misalign_accel.copy()})
-    meta = log_meta(traj, imu_rate=imu_rate, imu_spec=imu_spec, preset_name=preset_name, gps_spec=gps_spec,
-                    gps_preset=gps_preset, mag_spec=mag_spec, seed=seed, imu_sampling=imu_sampling,
-                    sensor_errors=truth.sensor_errors, odometer_spec=odometer_spec if odo is not None else None,
-                    odo_scale=odo_scale, motion_spec=motion_spec if wander is not None else None)
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base="relative", meta=meta,
-               odometer=odo)
+    """The log of ``traj`` in memory; an odometer stream when ``odometer_spec`` is given or the scenario
+    asks for one (the car); ``motion_spec``: the vehicle's sideslip / suspension motion off the path.
+    It is :mod:`insgps_cli.sim.stream`'s generator run as one piece of the whole length (the one
+    implementation; ``insgps generate`` writes the same log in pieces)."""
+    from .stream import generate_stream
+
+    _dt, n = imu_grid(traj, imu_rate, imu_sampling)
+    return generate_stream(traj, imu_rate=imu_rate, imu_spec=imu_spec, preset_name=preset_name, gps_spec=gps_spec,
+                           gps_preset=gps_preset, mag_spec=mag_spec, seed=seed, imu_sampling=imu_sampling,
+                           truth_rate=truth_rate, t0_ns=t0_ns, odometer_spec=odometer_spec, motion_spec=motion_spec,
+                           chunk=n + 1).whole()
 
 
 def imu_grid(traj: Trajectory, imu_rate, imu_sampling) -> tuple[float, int]:

@@ -6,7 +6,8 @@ Two layers:
   m/s/√h ...), a scalar (same for the three axes) or a 3-sequence (body FRD x, y, z) per item;
 * :class:`ImuErrorModel` — the same numbers converted **once** to SI (rad/s, m/s², PSDs in rad²/s
   and m²/s³ ...) by :meth:`ImuErrorSpec.to_si`. Only the SI model is used by
-  :func:`apply_imu_errors`.
+  :class:`ImuErrorStream` (chunk by chunk, as the generator feeds it) and :func:`apply_imu_errors`
+  (one chunk of all rows).
 
 Measurement model (body FRD, per sample k, rates at t[k], increments over (t[k-1], t[k]])::
 
@@ -408,117 +409,220 @@ _UNIFORM_TOL = 1e-6   # relative spread of Δt under which the GM recursion uses
 _CHUNK_DECAY = 30.0   # max decay exponent per block in the non-uniform GM recursion
 
 
-def _gauss_markov(sigma: float, tau: float, dt, b0: float, nu: np.ndarray) -> np.ndarray:
-    """Exact discrete first-order GM at N+1 points (SPEC §5.2) separated by the N steps ``dt``.
-
-    b[0] = b0, b[k+1] = a_k b[k] + σ sqrt(1 − a_k²) ν_k with a_k = exp(−dt_k/τ). ``dt`` is a float
-    or an (N,) array; exact block-wise closed form, one numpy pass per block of at most 30 time
-    constants, no per-sample loop (and no scipy.signal, whose import alone costs ~1.4 s here)."""
-    n = len(nu)
-    if np.ndim(dt) == 0:
-        dt = np.full(n, float(dt))
-    u = sigma * np.sqrt(-np.expm1(-2.0 * dt / tau)) * nu
-    # b[k+1] = P_k (b_start + Σ_{j≤k} u_j / P_j), P_k = Π_{i≤k} a_i = exp(−e_k), in blocks of bounded e.
-    out = np.empty(n + 1)
-    out[0] = b0
-    cum = np.cumsum(dt) / tau
-    start, cur = 0, b0
-    while start < n:
-        base = cum[start - 1] if start > 0 else 0.0
-        end = max(int(np.searchsorted(cum, base + _CHUNK_DECAY, side="right")), start + 1)
-        e = cum[start:end] - base
-        out[start + 1:end + 1] = np.exp(-e) * (cur + np.cumsum(u[start:end] * np.exp(e)))
-        cur = out[end]
-        start = end
-    return out
-
-
 _OFF_DIAGONAL = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
 
 
-def _sensor_errors(rate, inc, dt, p: dict, mode, stream):
-    """Errors of one triad. ``dt`` is a float (uniform steps) or (N, 1) interval lengths.
+class _GaussMarkov:
+    """One axis of the exact discrete first-order GM (SPEC §5.2), fed the samples chunk by chunk.
 
-    Returns (rate_meas, inc_meas, bias (N,3), scale (3,), misalign (3,3))."""
-    n = len(rate)
-    scale = np.zeros(3)
-    mis = np.zeros((3, 3))
-    const = np.zeros(3)                 # constant part of the bias
-    var = None                          # time-varying bias at the N+1 interval ends, (N+1, 3)
-    white = None                        # zero-mean white error on the rates, (N, 3)
+    b[0] = b0, b[k+1] = a_k b[k] + σ sqrt(1 − a_k²) ν_k with a_k = exp(−dt_k/τ), in closed form:
+    b[k+1] = P_k (b_start + Σ_{j≤k} u_j / P_j), P_k = Π a_i = exp(−e_k) over blocks of at most
+    ``_CHUNK_DECAY`` time constants (bounded exponents), one numpy pass per block, no per-sample loop
+    (and no scipy.signal, whose import alone costs ~1.4 s). A block's start, running sum and the last
+    value are carried across chunks, so the blocks lie where one pass over all samples puts them
+    whatever the chunking (tests/test_sim_stream.py)."""
 
-    # fixed order of sources; each has its own child stream
-    if np.any(p["turn_on"] > 0):
-        const += p["turn_on"] * stream(_SRC_TURN_ON).standard_normal(3)
-    if np.any(p["scale"] > 0):
-        scale = p["scale"] * stream(_SRC_SCALE).standard_normal(3)
-    if np.any(p["misalign"] > 0):
-        z = stream(_SRC_MISALIGN).standard_normal(6)
-        for k, (i, j) in enumerate(_OFF_DIAGONAL):
-            mis[i, j] = p["misalign"][i] * z[k]
-    if mode is not None and p["bound"] > 0:
-        g = stream(_SRC_THESIS)
-        if mode == "constant":
-            const += p["bound"] * g.random(3)
-        else:  # per_sample: the mean bound/2 is bias, the zero-mean rest is white noise
-            white = g.random((n, 3))
+    def __init__(self, sigma: float, tau: float, b0):
+        self.sigma, self.tau = sigma, tau
+        self.cum_last, self.out_last = 0.0, b0     # cum and b at the sample before the next one
+        self.open, self.first = False, True
+        self.base = self.cur = self.total = None
+
+    def step(self, cum: np.ndarray, nu: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """b at the ends of the chunk's intervals, from their cumulative decay exponents ``cum``
+        (cumsum(dt) / tau, continued), normals ``nu`` and steps ``dt``."""
+        u = self.sigma * np.sqrt(-np.expm1(-2.0 * dt / self.tau)) * nu
+        m = len(cum)
+        out = np.empty(m)
+        pos = 0
+        while pos < m:
+            if not self.open:
+                self.base, self.cur, self.total = self.cum_last, self.out_last, None
+                self.open, self.first = True, True
+            end = pos + int(np.searchsorted(cum[pos:], self.base + _CHUNK_DECAY, side="right"))
+            if self.first:
+                end = max(end, pos + 1)
+            if end == pos:              # the block ended with the previous chunk
+                self.open = False
+                continue
+            e = cum[pos:end] - self.base
+            x = u[pos:end] * np.exp(e)
+            s = np.cumsum(x) if self.total is None else np.cumsum(np.concatenate([[self.total], x]))[1:]
+            out[pos:end] = np.exp(-e) * (self.cur + s)
+            self.total, self.first = s[-1], False
+            self.cum_last, self.out_last = cum[end - 1], out[end - 1]
+            if end < m:
+                self.open = False
+            pos = end
+        return out
+
+
+def _rows_at(x: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``x @ k.T`` for (m, 3) rows as the whole log's product computes each row: numpy sends a
+    single row to BLAS's matrix-vector product, whose sums differ in the last bit from the
+    matrix-matrix product of two or more rows (measured), so one row is multiplied as two."""
+    if len(x) == 1:
+        return (np.concatenate([x, x]) @ k.T)[:1]
+    return x @ k.T
+
+
+def _cumsum_from(carry, x: np.ndarray) -> np.ndarray:
+    """np.cumsum(x, axis=0) continuing a cumsum whose last row was ``carry`` (None: a new one)."""
+    if carry is None:
+        return np.cumsum(x, axis=0)
+    return np.cumsum(np.concatenate([carry[None], x]), axis=0)[1:]
+
+
+class _TriadErrors:
+    """The errors of one triad (see the module docstring), chunk by chunk: the constants (turn-on
+    bias, S, M, [T]'s constant bias) drawn at construction in a fixed order, each from its own child
+    stream; the processes (GM, random walk, white noise, [T]'s per-sample draws) drawn row by row per
+    chunk, their sums carried. ``dt_uniform``: the steps are uniform (one scalar step)."""
+
+    def __init__(self, p: dict, mode, stream, dt_uniform: bool):
+        self.p, self.scalar_dt = p, dt_uniform
+        self.scale = np.zeros(3)
+        self.mis = np.zeros((3, 3))
+        const = np.zeros(3)
+        self.thesis = None
+        if np.any(p["turn_on"] > 0):
+            const += p["turn_on"] * stream(_SRC_TURN_ON).standard_normal(3)
+        if np.any(p["scale"] > 0):
+            self.scale = p["scale"] * stream(_SRC_SCALE).standard_normal(3)
+        if np.any(p["misalign"] > 0):
+            z = stream(_SRC_MISALIGN).standard_normal(6)
+            for k, (i, j) in enumerate(_OFF_DIAGONAL):
+                self.mis[i, j] = p["misalign"][i] * z[k]
+        if mode is not None and p["bound"] > 0:
+            g = stream(_SRC_THESIS)
+            if mode == "constant":
+                const += p["bound"] * g.random(3)
+            else:
+                self.thesis = g
+                const += 0.5 * p["bound"]
+        self.const = const
+        self.gm = None
+        var0 = None
+        if np.any(p["gm_sigma"] > 0):
+            self.gm_rng = stream(_SRC_GM)
+            b0 = self.gm_rng.standard_normal(3)
+            self.gm = [_GaussMarkov(p["gm_sigma"][i], p["gm_tau"][i], p["gm_sigma"][i] * b0[i]) for i in range(3)]
+            self.cum_dt = None            # last value of cumsum(dt)
+            var0 = np.array([g.out_last for g in self.gm], dtype=float)
+        self.rw = stream(_SRC_RW) if np.any(p["rw_psd"] > 0) else None
+        self.rw_carry = None
+        if self.rw is not None and var0 is None:
+            var0 = np.zeros(3)
+        self.var_last = var0               # the time-varying bias at the chunk's start (None: none)
+        self.white = stream(_SRC_WHITE) if np.any(p["psd"] > 0) else None
+        self.k = np.diag(self.scale) + self.mis
+
+    def chunk(self, rate, inc, dt):
+        """(rate_meas, inc_meas, bias) of the chunk's rows; ``dt``: the whole log's scalar step or the
+        chunk's (m, 1) steps."""
+        p, n = self.p, len(rate)
+        white = None
+        if self.thesis is not None:
+            white = self.thesis.random((n, 3))
             white -= 0.5
             white *= p["bound"]
-            const += 0.5 * p["bound"]
-    if np.any(p["gm_sigma"] > 0):
-        g = stream(_SRC_GM)
-        b0 = g.standard_normal(3)
-        nu = g.standard_normal((n, 3))
-        dts = dt if np.ndim(dt) == 0 else dt[:, 0]
-        var = np.empty((n + 1, 3))
-        for i in range(3):
-            var[:, i] = _gauss_markov(p["gm_sigma"][i], p["gm_tau"][i], dts, p["gm_sigma"][i] * b0[i], nu[:, i])
-    if np.any(p["rw_psd"] > 0):
-        nu = stream(_SRC_RW).standard_normal((n, 3))
-        nu *= np.sqrt(p["rw_psd"] * dt)
-        if var is None:
-            var = np.zeros((n + 1, 3))
-            np.cumsum(nu, axis=0, out=var[1:])
+        var = None
+        if self.gm is not None:
+            nu = self.gm_rng.standard_normal((n, 3))
+            dts = np.full(n, float(dt)) if self.scalar_dt else dt[:, 0]
+            raw = _cumsum_from(None if self.cum_dt is None else np.asarray(self.cum_dt), dts)
+            self.cum_dt = raw[-1]
+            var = np.empty((n + 1, 3))
+            var[0] = self.var_last
+            for i, g in enumerate(self.gm):
+                var[1:, i] = g.step(raw / g.tau, nu[:, i], dts)
+        if self.rw is not None:
+            nu = self.rw.standard_normal((n, 3))
+            nu *= np.sqrt(p["rw_psd"] * dt)
+            cs = _cumsum_from(self.rw_carry, nu)
+            self.rw_carry = cs[-1]
+            if var is None:
+                var = np.empty((n + 1, 3))
+                var[0] = self.var_last
+                var[1:] = cs
+            else:
+                var[1:] += cs
+        if self.white is not None:
+            nu = self.white.standard_normal((n, 3))
+            nu *= np.sqrt(p["psd"] / dt)
+            if white is None:
+                white = nu
+            else:
+                white += nu
+        const = self.const
+        if var is not None:
+            self.var_last = var[-1].copy()
+            bias = var[1:] + const
+            avg = var[:-1] + var[1:]
+            avg *= 0.5
+            avg += const
         else:
-            var[1:] += np.cumsum(nu, axis=0)
-    if np.any(p["psd"] > 0):
-        nu = stream(_SRC_WHITE).standard_normal((n, 3))
-        nu *= np.sqrt(p["psd"] / dt)                    # rate σ = sqrt(q/Δt); increments get ·Δt
-        if white is None:
-            white = nu
-        else:
-            white += nu
+            bias = np.tile(const, (n, 1))
+            avg = bias
+        any_bias = var is not None or np.any(const != 0)
+        err_rate = err_inc = None
+        if any_bias or white is not None:
+            if white is None:
+                err_rate, err_inc = bias.copy(), avg * dt
+            else:
+                err_rate = white + bias if any_bias else white
+                err_inc = (white + avg) * dt if any_bias else white * dt
+        k = self.k
+        if np.any(k != 0):
+            sr, si = _rows_at(rate, k), _rows_at(inc, k)
+            if err_rate is None:
+                err_rate, err_inc = sr, si
+            else:
+                err_rate += sr
+                err_inc += si
+        rate_m = rate + err_rate if err_rate is not None else rate.copy()
+        inc_m = inc + err_inc if err_inc is not None else inc.copy()
+        return rate_m, inc_m, bias
 
-    # bias at the sample times (rates) and averaged over each interval (increments)
-    if var is not None:
-        bias = var[1:] + const
-        avg = var[:-1] + var[1:]
-        avg *= 0.5
-        avg += const
-    else:
-        bias = np.tile(const, (n, 1))
-        avg = bias
-    any_bias = var is not None or np.any(const != 0)
 
-    err_rate = err_inc = None
-    if any_bias or white is not None:
-        if white is None:
-            err_rate, err_inc = bias.copy(), avg * dt
-        else:
-            err_rate = white + bias if any_bias else white
-            err_inc = (white + avg) * dt if any_bias else white * dt
-    k = np.diag(scale) + mis
-    if np.any(k != 0):
-        sr, si = rate @ k.T, inc @ k.T
-        if err_rate is None:
-            err_rate, err_inc = sr, si
-        else:                           # err_* are temporaries owned here (never ``bias``)
-            err_rate += sr
-            err_inc += si
+class ImuErrorStream:
+    """The IMU error model applied to consecutive chunks of samples (the one implementation:
+    :func:`apply_imu_errors` is one chunk of all rows, the generator feeds its pieces). ``rng``
+    advances by exactly one draw (the root of the child streams); ``dt_mean``: the mean step of
+    the whole series, used when ``uniform`` (steps within ``_UNIFORM_TOL``), else each row's own."""
 
-    rate_m = rate + err_rate if err_rate is not None else rate.copy()
-    inc_m = inc + err_inc if err_inc is not None else inc.copy()
-    return rate_m, inc_m, bias, scale, mis
+    def __init__(self, model: ImuErrorModel, rng: np.random.Generator, dt_mean: float, uniform: bool):
+        self.dt_mean, self.uniform = dt_mean, uniform
+        root = int(rng.integers(0, 2 ** 63 - 1))
+        self.ideal = model.is_ideal
+        self.triads = {}
+        if not self.ideal:
+            for sensor in ("gyro", "accel"):
+                s_idx = _SENSOR_INDEX[sensor]
+
+                def stream(src, _s=s_idx):
+                    return np.random.default_rng([root, _s, src])
+
+                self.triads[sensor] = _TriadErrors(model._sensor(sensor), model.thesis_bias_mode, stream, uniform)
+
+    def constants(self) -> dict:
+        """The drawn S and M (Truth.sensor_errors)."""
+        z, zz = np.zeros(3), np.zeros((3, 3))
+        g, a = self.triads.get("gyro"), self.triads.get("accel")
+        return {"scale_gyro": (z if g is None else g.scale).copy(), "scale_accel": (z if a is None else a.scale).copy(),
+                "misalign_gyro": (zz if g is None else g.mis).copy(),
+                "misalign_accel": (zz if a is None else a.mis).copy()}
+
+    def chunk(self, gyro, accel, dtheta, dv, steps):
+        """(gyro, accel, dtheta, dv, bias_gyro, bias_accel) measured, for the chunk's rows (ideal
+        inputs, ``steps``: the rows' interval lengths)."""
+        if self.ideal:
+            z = np.zeros((len(gyro), 3))
+            return gyro.copy(), accel.copy(), dtheta.copy(), dv.copy(), z, z.copy()
+        dt_b = self.dt_mean if self.uniform else steps[:, None]
+        g = self.triads["gyro"].chunk(gyro, dtheta, dt_b)
+        a = self.triads["accel"].chunk(accel, dv, dt_b)
+        return g[0], a[0], g[1], a[1], g[2], a[2]
 
 
 def _check_triad(name: str, x, n: int) -> np.ndarray:
@@ -554,22 +658,11 @@ def apply_imu_errors(t, gyro, accel, dtheta, dv, model: ImuErrorModel, rng: np.r
     if n and not np.all(dt > 0):
         raise ValueError("t must be strictly increasing (and dt0 > 0)")
 
-    uniform = n > 0 and float(np.ptp(dt)) <= _UNIFORM_TOL * float(dt.mean())
-    dt_b = float(dt.mean()) if uniform else dt[:, None]     # scalar broadcasting on uniform steps
-    root = int(rng.integers(0, 2 ** 63 - 1))
-    if model.is_ideal:
-        z = np.zeros((n, 3))
-        return ImuErrorResult(gyro.copy(), accel.copy(), dtheta.copy(), dv.copy(), z, z.copy(),
-                              np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))
-
-    out = {}
-    for sensor, rate, inc in (("gyro", gyro, dtheta), ("accel", accel, dv)):
-        s_idx = _SENSOR_INDEX[sensor]
-
-        def stream(src, _s=s_idx):
-            return np.random.default_rng([root, _s, src])
-
-        out[sensor] = _sensor_errors(rate, inc, dt_b, model._sensor(sensor), model.thesis_bias_mode, stream)
-    g, a = out["gyro"], out["accel"]
-    return ImuErrorResult(gyro=g[0], accel=a[0], dtheta=g[1], dv=a[1], bias_gyro=g[2], bias_accel=a[2],
-                          scale_gyro=g[3], scale_accel=a[3], misalign_gyro=g[4], misalign_accel=a[4])
+    mean = float(dt.mean()) if n else 0.0
+    uniform = n > 0 and float(np.ptp(dt)) <= _UNIFORM_TOL * mean      # then one scalar step
+    errs = ImuErrorStream(model, rng, mean, uniform)
+    g, a, dth, dvm, b_g, b_a = errs.chunk(gyro, accel, dtheta, dv, dt)
+    c = errs.constants()
+    return ImuErrorResult(gyro=g, accel=a, dtheta=dth, dv=dvm, bias_gyro=b_g, bias_accel=b_a,
+                          scale_gyro=c["scale_gyro"], scale_accel=c["scale_accel"],
+                          misalign_gyro=c["misalign_gyro"], misalign_accel=c["misalign_accel"])

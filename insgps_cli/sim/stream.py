@@ -1,25 +1,30 @@
-"""`insgps generate` in time chunks: the log of :func:`insgps_cli.sim.generate.generate`, bit for bit,
-piece by piece, in memory O(chunk) instead of O(log).
+"""The generator: the log of a :class:`~insgps_cli.sim.setup.GenerationSetup` and seed, piece by
+piece, in memory O(chunk). It is the only implementation: :func:`insgps_cli.sim.generate.generate`
+(the whole log in memory: montecarlo, tests, benches) is one piece of the whole length, ``insgps
+generate`` writes pieces of :data:`CHUNK` samples as they come.
 
 :func:`generate_stream` returns a :class:`GeneratedLog`: the metadata, the counts of each stream and
 :meth:`GeneratedLog.pieces`, consecutive :class:`~insgps_cli.log.Log` pieces of ``chunk`` IMU samples
 (each with the GPS fixes, magnetometer and odometer samples and truth rows at its IMU samples) that
 the writers (:func:`insgps_cli.io.mcap_log.write_mcap_stream`, :func:`insgps_cli.io.csv_log.write_csv_stream`)
-append to the file as they come. Concatenated, the pieces are the whole generator's log exactly
-(tests/test_sim_stream.py compares them with it), because:
+append to the file as they come. The pieces do not depend on the chunk size, to the last bit
+(tests/test_sim_stream.py: every scenario and option at several chunk sizes against one piece), because:
 
 * the trajectory (position from the dense ODE solution, everything else analytic) and the ideal IMU
-  (Gauss-Legendre increments) are evaluated element by element, so per chunk as on the whole log;
-  the one whole-log choice of the increments (the fast path for steps <= 0.05 s) is made once;
+  (Gauss-Legendre increments) are evaluated element by element; the one whole-log choice of the
+  increments (the fast path for steps <= 0.05 s) is made once;
 * each random stream is drawn in the same order: every IMU error source has its own child stream
-  (:mod:`.sensors`) drawn sample by sample, so a chunk draws its rows; the GPS draws the position
-  noise of every epoch and then the velocity noise, so a second copy of its bit generator is moved
-  past the position draws once and then draws the velocity noise chunk by chunk;
+  (:class:`insgps_cli.sim.sensors.ImuErrorStream`) drawn sample by sample, so a chunk draws its rows;
+  the GPS draws the position noise of every epoch and then the velocity noise, so a second copy of
+  its bit generator is moved past the position draws once and then draws the velocity noise chunk
+  by chunk;
 * cumulative sums (random walk, the Gauss-Markov blocks' sums and time constants) carry their last
   value: a cumsum over (carry, x) is the whole cumsum's continuation to the last bit, and the
-  Gauss-Markov recursion keeps its blocks of <= 30 time constants where the whole pass has them;
+  Gauss-Markov recursion keeps its blocks of <= 30 time constants where one pass has them;
 * the few whole-log reductions (mean IMU step, by numpy's own pairwise summation; median step;
-  largest step) are computed once over the time grid, block by block, as the whole pass does.
+  largest step) are computed once over the time grid, block by block, as one pass over it gives them;
+* a one-row product is multiplied as two rows (numpy sends one row to BLAS gemv, whose sums differ
+  in the last bit from gemm's).
 """
 
 from __future__ import annotations
@@ -65,7 +70,7 @@ class TimeGrid:
 
     def steps(self, k0: int, k1: int) -> np.ndarray:
         """Rows k0..k1-1 of ``np.diff(t, prepend=t[0] - dt)`` (the intervals (t[k-1], t[k]], row 0 of
-        length dt), as :func:`insgps_cli.sim.sensors.apply_imu_errors` computes them."""
+        length dt), as :func:`insgps_cli.sim.sensors.apply_imu_errors` computes them for ``t``."""
         if k0 == 0:
             t = self.t(0, k1)
             return np.diff(t, prepend=t[0] - self.dt)
@@ -106,209 +111,6 @@ def _epochs(k0: int, k1: int, first: int, step: int) -> np.ndarray:
     """The sensor epochs first + j step that fall in [k0, k1)."""
     j0 = max(0, -(-(k0 - first) // step))
     return np.arange(first + j0 * step, k1, step)
-
-
-# --- IMU errors, chunk by chunk ---------------------------------------------------------------
-class _GaussMarkov:
-    """One axis of :func:`insgps_cli.sim.sensors._gauss_markov` continued chunk by chunk: the
-    blocks of at most ``_CHUNK_DECAY`` time constants, their running sums and starting values carried."""
-
-    def __init__(self, sigma: float, tau: float, b0):
-        self.sigma, self.tau = sigma, tau
-        self.cum_last, self.out_last = 0.0, b0     # cum and b at the sample before the next one
-        self.open, self.first = False, True
-        self.base = self.cur = self.total = None
-
-    def step(self, cum: np.ndarray, nu: np.ndarray, dt: np.ndarray) -> np.ndarray:
-        """b at the ends of the chunk's intervals, from their cumulative decay exponents ``cum``
-        (cumsum(dt) / tau, continued), normals ``nu`` and steps ``dt``."""
-        u = self.sigma * np.sqrt(-np.expm1(-2.0 * dt / self.tau)) * nu
-        m = len(cum)
-        out = np.empty(m)
-        pos = 0
-        while pos < m:
-            if not self.open:
-                self.base, self.cur, self.total = self.cum_last, self.out_last, None
-                self.open, self.first = True, True
-            end = pos + int(np.searchsorted(cum[pos:], self.base + sensors._CHUNK_DECAY, side="right"))
-            if self.first:
-                end = max(end, pos + 1)
-            if end == pos:              # the block ended with the previous chunk
-                self.open = False
-                continue
-            e = cum[pos:end] - self.base
-            x = u[pos:end] * np.exp(e)
-            s = np.cumsum(x) if self.total is None else np.cumsum(np.concatenate([[self.total], x]))[1:]
-            out[pos:end] = np.exp(-e) * (self.cur + s)
-            self.total, self.first = s[-1], False
-            self.cum_last, self.out_last = cum[end - 1], out[end - 1]
-            if end < m:
-                self.open = False
-            pos = end
-        return out
-
-
-def _rows_at(x: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """``x @ k.T`` for (m, 3) rows as the whole log's product computes each row: numpy sends a
-    single row to BLAS's matrix-vector product, whose sums differ in the last bit from the
-    matrix-matrix product of two or more rows (measured), so one row is multiplied as two."""
-    if len(x) == 1:
-        return (np.concatenate([x, x]) @ k.T)[:1]
-    return x @ k.T
-
-
-def _cumsum_from(carry, x: np.ndarray) -> np.ndarray:
-    """np.cumsum(x, axis=0) continuing a cumsum whose last row was ``carry`` (None: a new one)."""
-    if carry is None:
-        return np.cumsum(x, axis=0)
-    return np.cumsum(np.concatenate([carry[None], x]), axis=0)[1:]
-
-
-class _TriadErrors:
-    """:func:`insgps_cli.sim.sensors._sensor_errors` of one triad, chunk by chunk (same streams drawn
-    in the same order, same arithmetic)."""
-
-    def __init__(self, p: dict, mode, stream, dt_uniform: bool):
-        self.p, self.scalar_dt = p, dt_uniform
-        self.scale = np.zeros(3)
-        self.mis = np.zeros((3, 3))
-        const = np.zeros(3)
-        self.thesis = None
-        if np.any(p["turn_on"] > 0):
-            const += p["turn_on"] * stream(sensors._SRC_TURN_ON).standard_normal(3)
-        if np.any(p["scale"] > 0):
-            self.scale = p["scale"] * stream(sensors._SRC_SCALE).standard_normal(3)
-        if np.any(p["misalign"] > 0):
-            z = stream(sensors._SRC_MISALIGN).standard_normal(6)
-            for k, (i, j) in enumerate(sensors._OFF_DIAGONAL):
-                self.mis[i, j] = p["misalign"][i] * z[k]
-        if mode is not None and p["bound"] > 0:
-            g = stream(sensors._SRC_THESIS)
-            if mode == "constant":
-                const += p["bound"] * g.random(3)
-            else:
-                self.thesis = g
-                const += 0.5 * p["bound"]
-        self.const = const
-        self.gm = None
-        var0 = None
-        if np.any(p["gm_sigma"] > 0):
-            self.gm_rng = stream(sensors._SRC_GM)
-            b0 = self.gm_rng.standard_normal(3)
-            self.gm = [_GaussMarkov(p["gm_sigma"][i], p["gm_tau"][i], p["gm_sigma"][i] * b0[i]) for i in range(3)]
-            self.cum_dt = None            # last value of cumsum(dt)
-            var0 = np.array([g.out_last for g in self.gm], dtype=float)
-        self.rw = stream(sensors._SRC_RW) if np.any(p["rw_psd"] > 0) else None
-        self.rw_carry = None
-        if self.rw is not None and var0 is None:
-            var0 = np.zeros(3)
-        self.var_last = var0               # the time-varying bias at the chunk's start (None: none)
-        self.white = stream(sensors._SRC_WHITE) if np.any(p["psd"] > 0) else None
-        self.k = np.diag(self.scale) + self.mis
-
-    def chunk(self, rate, inc, dt):
-        """(rate_meas, inc_meas, bias) of the chunk's rows; ``dt``: the whole log's scalar step or the
-        chunk's (m, 1) steps."""
-        p, n = self.p, len(rate)
-        white = None
-        if self.thesis is not None:
-            white = self.thesis.random((n, 3))
-            white -= 0.5
-            white *= p["bound"]
-        var = None
-        if self.gm is not None:
-            nu = self.gm_rng.standard_normal((n, 3))
-            dts = np.full(n, float(dt)) if self.scalar_dt else dt[:, 0]
-            raw = _cumsum_from(None if self.cum_dt is None else np.asarray(self.cum_dt), dts)
-            self.cum_dt = raw[-1]
-            var = np.empty((n + 1, 3))
-            var[0] = self.var_last
-            for i, g in enumerate(self.gm):
-                var[1:, i] = g.step(raw / g.tau, nu[:, i], dts)
-        if self.rw is not None:
-            nu = self.rw.standard_normal((n, 3))
-            nu *= np.sqrt(p["rw_psd"] * dt)
-            cs = _cumsum_from(self.rw_carry, nu)
-            self.rw_carry = cs[-1]
-            if var is None:
-                var = np.empty((n + 1, 3))
-                var[0] = self.var_last
-                var[1:] = cs
-            else:
-                var[1:] += cs
-        if self.white is not None:
-            nu = self.white.standard_normal((n, 3))
-            nu *= np.sqrt(p["psd"] / dt)
-            if white is None:
-                white = nu
-            else:
-                white += nu
-        const = self.const
-        if var is not None:
-            self.var_last = var[-1].copy()
-            bias = var[1:] + const
-            avg = var[:-1] + var[1:]
-            avg *= 0.5
-            avg += const
-        else:
-            bias = np.tile(const, (n, 1))
-            avg = bias
-        any_bias = var is not None or np.any(const != 0)
-        err_rate = err_inc = None
-        if any_bias or white is not None:
-            if white is None:
-                err_rate, err_inc = bias.copy(), avg * dt
-            else:
-                err_rate = white + bias if any_bias else white
-                err_inc = (white + avg) * dt if any_bias else white * dt
-        k = self.k
-        if np.any(k != 0):
-            sr, si = _rows_at(rate, k), _rows_at(inc, k)
-            if err_rate is None:
-                err_rate, err_inc = sr, si
-            else:
-                err_rate += sr
-                err_inc += si
-        rate_m = rate + err_rate if err_rate is not None else rate.copy()
-        inc_m = inc + err_inc if err_inc is not None else inc.copy()
-        return rate_m, inc_m, bias
-
-
-class ImuErrorStream:
-    """:func:`insgps_cli.sim.sensors.apply_imu_errors` on a :class:`TimeGrid`, chunk by chunk: the
-    constants (turn-on bias, S, M) are drawn at construction, the processes per chunk."""
-
-    def __init__(self, model: sensors.ImuErrorModel, rng: np.random.Generator, dt_mean: float, uniform: bool):
-        self.dt_mean, self.uniform = dt_mean, uniform
-        root = int(rng.integers(0, 2 ** 63 - 1))
-        self.ideal = model.is_ideal
-        self.triads = {}
-        if not self.ideal:
-            for sensor in ("gyro", "accel"):
-                s_idx = sensors._SENSOR_INDEX[sensor]
-
-                def stream(src, _s=s_idx):
-                    return np.random.default_rng([root, _s, src])
-
-                self.triads[sensor] = _TriadErrors(model._sensor(sensor), model.thesis_bias_mode, stream, uniform)
-
-    def constants(self) -> dict:
-        """The drawn S and M (Truth.sensor_errors)."""
-        z, zz = np.zeros(3), np.zeros((3, 3))
-        g, a = self.triads.get("gyro"), self.triads.get("accel")
-        return {"scale_gyro": (z if g is None else g.scale).copy(), "scale_accel": (z if a is None else a.scale).copy(),
-                "misalign_gyro": (zz if g is None else g.mis).copy(),
-                "misalign_accel": (zz if a is None else a.mis).copy()}
-
-    def chunk(self, gyro, accel, dtheta, dv, steps):
-        """(gyro, accel, dtheta, dv, bias_gyro, bias_accel) measured, for the chunk's rows."""
-        if self.ideal:
-            z = np.zeros((len(gyro), 3))
-            return gyro.copy(), accel.copy(), dtheta.copy(), dv.copy(), z, z.copy()
-        dt_b = self.dt_mean if self.uniform else steps[:, None]
-        g = self.triads["gyro"].chunk(gyro, dtheta, dt_b)
-        a = self.triads["accel"].chunk(accel, dv, dt_b)
-        return g[0], a[0], g[1], a[1], g[2], a[2]
 
 
 # --- the generated log ------------------------------------------------------------------------
@@ -386,7 +188,7 @@ class GeneratedLog:
         """Fresh random state: the streams of the seed and what is drawn before the first sample
         (the trajectory model, with the vehicle motion of the seed's motion stream, is built once)."""
         rng_imu, rng_gps, rng_mag, rng_odo, _rng_motion = streams(self.seed)
-        st = {"imu": ImuErrorStream(self.imu_model, rng_imu, self.plan.dt_mean, self.plan.uniform),
+        st = {"imu": sensors.ImuErrorStream(self.imu_model, rng_imu, self.plan.dt_mean, self.plan.uniform),
               "gps_p": rng_gps, "mag": rng_mag}
         # the velocity noise follows the position noise of every epoch: move a copy past those
         gps_v = _copy_rng(rng_gps)
@@ -439,9 +241,10 @@ class GeneratedLog:
                 u = forward_speed(state["vel"][oi], state["quat"][oi])
                 odo = Odometer(t=np.asarray(t[oi], dtype=float),
                                speed=(1.0 + st["odo_scale"]) * u + spec.sigma * st["odo"].standard_normal(len(oi)))
-            ti = slice(None) if plan.truth is None else _epochs(k0, k1, *plan.truth) - k0
-            bias_a = bias_a0 + _rows_at(f_b, k_a)
-            bias_g = bias_g0 + _rows_at(w_b, k_g)
+            # rows picked by index (copies: the truth shares no array with the IMU or another piece)
+            ti = np.arange(k1 - k0) if plan.truth is None else _epochs(k0, k1, *plan.truth) - k0
+            bias_a = bias_a0 + sensors._rows_at(f_b, k_a)
+            bias_g = bias_g0 + sensors._rows_at(w_b, k_g)
             truth = Truth(t=t[ti], lat=state["lat"][ti], lon=state["lon"][ti], h=state["h"][ti],
                           vel=state["vel"][ti], quat=state["quat"][ti], bias_accel=bias_a[ti], bias_gyro=bias_g[ti],
                           sensor_errors={k: v.copy() for k, v in c.items()})
@@ -459,8 +262,10 @@ class GeneratedLog:
         return keys
 
     def whole(self) -> Log:
-        """All pieces concatenated into one Log (for tests and small logs)."""
-        return concat_pieces(list(self.pieces()))
+        """The whole log in memory: the one piece when ``chunk`` covers every sample (no copy), else
+        the pieces concatenated."""
+        pieces = list(self.pieces())
+        return pieces[0] if len(pieces) == 1 else concat_pieces(pieces)
 
 
 def concat_pieces(pieces: list[Log]) -> Log:
@@ -490,7 +295,8 @@ def generate_stream(traj: Trajectory, *, imu_rate=100.0, imu_spec: sensors.ImuEr
                     gps_spec: gnss.GpsSpec, gps_preset: str, mag_spec: gnss.MagSpec | None, seed: int = 0,
                     imu_sampling="average", truth_rate=None, t0_ns=0, odometer_spec: OdometerSpec | None = None,
                     motion_spec: VehicleMotionSpec | None = None, chunk: int = CHUNK) -> GeneratedLog:
-    """:func:`insgps_cli.sim.generate.generate`'s log (same arguments) as a :class:`GeneratedLog`."""
+    """The log of ``traj`` (arguments as :func:`insgps_cli.sim.generate.generate`) as a
+    :class:`GeneratedLog` of pieces of ``chunk`` IMU samples."""
     return GeneratedLog(traj, imu_rate=imu_rate, imu_spec=imu_spec, preset_name=preset_name, gps_spec=gps_spec,
                         gps_preset=gps_preset, mag_spec=mag_spec, seed=seed, imu_sampling=imu_sampling,
                         truth_rate=truth_rate, t0_ns=t0_ns, odometer_spec=odometer_spec, motion_spec=motion_spec,
