@@ -1772,12 +1772,12 @@ class _Cum:
 
     def feed(self, t, rot, a):
         m = len(t)
-        rows = np.empty((m + 1, self.W))
-        rows[0] = self.carry
-        rows[1:, 0:3] = rot
-        rows[1:, 3:6] = a
-        rows[1:, 6] = 1.0
-        c = np.cumsum(rows, axis=0)[1:]          # sequential from the carry, as one cumsum over the log
+        rows = np.empty((self.W, m + 1))         # one contiguous row per sum: a fast cumsum
+        rows[:, 0] = self.carry
+        rows[0:3, 1:] = rot.T
+        rows[3:6, 1:] = a.T
+        rows[6, 1:] = 1.0
+        c = np.cumsum(rows, axis=1)[:, 1:].T     # sequential from the carry, as one cumsum over the log
         if self.t0 is None:
             self.t0 = float(t[0])
         prev = self.t_last
@@ -1800,6 +1800,12 @@ class _Cum:
         exact |= s < self.t0
         for t, c, before, prev_end in reversed(self.recent):     # newest first: each covers s >= prev_end
             m = ~exact & (s >= prev_end)
+            if m.all():
+                i = np.searchsorted(t, s, side="right")
+                out = c[np.maximum(i - 1, 0)]
+                if (i == 0).any():
+                    out[i == 0] = before
+                return out, np.ones(len(s), bool)
             if m.any():
                 i = np.searchsorted(t, s[m], side="right")
                 out[m] = np.where((i > 0)[:, None], c[np.maximum(i - 1, 0)], before)
@@ -2247,12 +2253,12 @@ class Checker:
         Q["n_nz"] += len(idx)
         Q["min"], Q["max"] = min(Q["min"], float(nq.min())), max(Q["max"], float(nq.max()))
         self._qnorm.add(nq)
-        out = _take(dataclasses.replace(block, t=np.asarray(block.t, float)), idx)
-        self._truth_final(out)
+        self._truth_final(t, np.asarray(block.lat, float)[idx], np.asarray(block.lon, float)[idx],
+                          np.asarray(block.h, float)[idx], vel[~badn][~zero])
         return keep, (q / nq[:, None] if self._truth_off else q)
 
-    def _truth_final(self, tr: Truth):
-        t = tr.t
+    def _truth_final(self, t, lat, lon, h, vel):
+        """The kept truth rows (stamps, lat, lon, h, NED velocity)."""
         m = len(t)
         if self._tr_first is None:
             self._tr_first = float(t[0])
@@ -2262,10 +2268,8 @@ class Checker:
             self._dt_truth.add(np.diff(t))
         self._tr_prev_t = self._tr_last = float(t[-1])
         self._L += m
-        lat, lon = np.asarray(tr.lat, float), np.asarray(tr.lon, float)
-        vel = np.asarray(tr.vel, float)
         self._lat_med.add(lat)
-        self._h_med.add(np.asarray(tr.h, float))
+        self._h_med.add(h)
         # longitude unwrapped as np.unwrap does over the whole truth, carried between blocks
         p = lon if self._lon_prev is None else np.concatenate([[self._lon_prev], lon])
         dd = np.diff(p)
