@@ -1944,6 +1944,7 @@ class Checker:
         self._lat_med, self._h_med = _Distinct(), _Distinct()
         self._tr_pending: list[np.ndarray] = []     # truth rows waiting for the IMU sums: (t, sp, chi)
         self._tr_outside_before = 0
+        self._tr_outside_after = 0        # truth rows after the IMU's last stamp (counted at finish)
         self._tr_prev = None              # (t, sp, chi, C) of the last truth sample in the IMU span
         self._tr_span_n = 0
         self._tr_turn = _Distinct(nsum=11)
@@ -2582,7 +2583,7 @@ class Checker:
             _check_overlap(np.array([a, b]), t_imu, "truth", label, rep, error=False)
             return
         self._resolve_truth_turn(final=True)
-        outside = self._tr_outside_before + getattr(self, "_tr_outside_after", 0)
+        outside = self._tr_outside_before + self._tr_outside_after
         if outside > 0.1 * self._L:
             rep.findings.append(Finding("warning", "truth", "truth-partial-overlap",
                                         f"{label}: {outside} of {self._L} rows fall outside the IMU's time span "

@@ -14,7 +14,6 @@ import pytest
 
 import damaged as D
 from insgps_cli import validate as V
-from insgps_cli.log import Imu, Truth
 
 
 def _gen(sc="figure8", preset="consumer", duration=60.0, rate=50.0, sampling="average", seed=3):
