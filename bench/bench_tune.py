@@ -12,7 +12,9 @@ random walk in the same ratio units ("<" / ">": the innovations do not bound it 
 Drive: `insgps tune` over the hand tuning (formats/examples/rtklibexplorer-drive-tuning.toml: its
 [init], lever arm and turn-on biases are the base, its noise keys the start), then both replayed
 with --gnss-outage 80:15:60: KF-GINS Table 2 horizontal RMS of the per-outage max drift, and the
-mean NIS against its band. Extra `tune` options for the drive: --drive-args "...".
+mean NIS against its band. The tunings: the defaults (innovation likelihood), and (this checkout)
+`--outages 50:15:60 --criterion drift`, whose simulated outages lie between the judged ones
+(cross-validation in time). One more `tune` variant for the drive: --drive-args "...".
 
 ``--base SRC``: the same measurements with the code of another checkout first (e.g. an export of
 main: `git -C /work/main archive main | tar -x -C /tmp/base`), in the same run.
@@ -36,6 +38,8 @@ ROOT = os.path.dirname(HERE)
 DATA = "/work/shared/data/rtklibexplorer-gnss-imu/drive_0708"
 MAPPING = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive.toml")
 HAND = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive-tuning.toml")
+# the cross-validated drift tuning: its simulated outages (50, 110, ... s) are not the judged ones (80, 140, ... s)
+DRIVE_CV = ["--outages", "50:15:60", "--criterion", "drift"]
 
 
 def generated(max_evals, label):
@@ -100,21 +104,24 @@ def replay_score(cmd, env, config, d, extra=()):
             f"{'inside' if nis['inside'] else 'outside'})")
 
 
-def drive(max_evals, label, src, drive_args, hand_too):
+def drive(max_evals, label, src, variants, hand_too):
     env = {**os.environ, "PYTHONPATH": src}
     with tempfile.TemporaryDirectory() as d:
-        tuned = os.path.join(d, "tuned.toml")
         cmd = [sys.executable, "-m", "insgps_cli.cli"]
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd + ["tune", DATA, "--mapping", MAPPING, "--config", HAND, "-o", tuned, "--max-evals",
-                                  str(max_evals), "--progress", "never", *drive_args], capture_output=True, text=True,
-                           env=env)
-        if p.returncode:
-            sys.exit(p.stderr)
-        print(f"[{label}] drive tune ({time.perf_counter() - t0:.0f} s):", " | ".join(p.stdout.strip().splitlines()[:-1]))
         if hand_too:
             print(f"[{label}] drive, hand tuning: {replay_score(cmd, env, HAND, d)}", flush=True)
-        print(f"[{label}] drive, tuned: {replay_score(cmd, env, tuned, d)}", flush=True)
+        for args in variants:
+            tuned = os.path.join(d, "tuned.toml")
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd + ["tune", DATA, "--mapping", MAPPING, "--config", HAND, "-o", tuned, "--max-evals",
+                                      str(max_evals), "--progress", "never", "--force", *args], capture_output=True,
+                               text=True, env=env)
+            if p.returncode:
+                sys.exit(p.stderr)
+            what = " ".join(args) or "defaults"
+            print(f"[{label}] drive tune ({what}; {time.perf_counter() - t0:.0f} s):",
+                  " | ".join(p.stdout.strip().splitlines()[:-1]))
+            print(f"[{label}] drive, tuned ({what}): {replay_score(cmd, env, tuned, d)}", flush=True)
 
 
 def main():
@@ -126,7 +133,8 @@ def main():
         if "--no-generated" not in args:
             generated(me, label)
         if "--no-drive" not in args:
-            drive(me, label, src, dargs if label == "this" else [], hand_too=True)
+            variants = [[]] + ([DRIVE_CV] + ([dargs] if dargs else []) if label == "this" else [])
+            drive(me, label, src, variants, hand_too=True)
         return
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; at most {me} filter runs per "
           f"tuning (+ the interval scan where the checkout has it)", flush=True)

@@ -60,13 +60,17 @@ def interval_text(name, iv, prior_sigma):
               help="Simulated GNSS outages (replay's --gnss-outage syntax): the criterion adds the likelihood of the "
                    "held-back fixes as the coasting filter predicts them (every 5 s of each outage), i.e. scores the "
                    "drift. Place them apart from any outages you judge the result on.")
+@click.option("--criterion", type=click.Choice(["likelihood", "drift"]), default="likelihood", show_default=True,
+              help="drift (needs --outages): after the likelihood search, the IMU noise scales searched again for the "
+                   "smallest drift over the simulated outages (RMS of each outage's largest horizontal error); the "
+                   "GNSS sigmas stay the likelihood's.")
 @click.option("--scan/--no-scan", default=True, show_default=True,
               help="After the search, scan each scale (4 filter runs each) for its likelihood interval.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @progress_option
 @reader_options
-def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, scan, force,
-         progress_mode, **reader_values):
+def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion, scan,
+         force, progress_mode, **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
     import math
@@ -106,12 +110,17 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
     if states_opt is None:
         states_opt = str(user["filter"]["states"]) if "states" in user.get("filter", {}) else "auto"
     windows = None
+    if criterion == "drift" and outage_spec is None:
+        from .errors import UsageError
+
+        raise UsageError("--criterion drift needs --outages START:LENGTH[:PERIOD] (the simulated outages it scores)")
     if outage_spec is not None:
         from .outages import outage_windows
 
         a, ln_, per = (list(outage_spec) + [None])[:3]
         windows = outage_windows(float(a), float(ln_), None if per is None else float(per), float(log.imu.t[-1]))
-    kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows)
+    kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows,
+              criterion=criterion)
     if states_opt == "auto":
         res = tune_states(log, base, **kw)
     else:
@@ -137,10 +146,15 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
              (f"[filter] states {res.states}: " + ("chosen by the likelihood, -2 ln L at each optimum: " + ", ".join(
                  f"{k} states {v[0]:.1f}" for k, v in res.candidates.items()) if res.candidates else "as given")
               + ("; states > 15 refuse ekf-rts and --aiding (tune --states 15 for those)" if res.states > 15 else "")),
+             ] + ([] if not res.drift else [
+             f"drift criterion: the IMU scales searched again ({res.drift['runs']} filter runs) for the smallest drift over "
+             f"{res.drift['windows']} simulated outages: RMS of the per-outage max horizontal drift "
+             f"{res.drift['rms_ml']:.2f} m at the likelihood's optimum -> {res.drift['rms']:.2f} m; -2 ln L now "
+             f"{res.neg2ll:.1f} (the intervals below are the likelihood's, around its optimum)"]) + [
              "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(PARAMS, res.theta)),
              ] + ([] if res.intervals is None else [
-             "identifiability (conditional 95 % likelihood interval of each scale on its tuned value, the others "
-             f"held; {res.scan_runs} filter runs):"] + [
+             "identifiability (conditional 95 % likelihood interval of each scale on its value at the likelihood's "
+             f"optimum, the others held; {res.scan_runs} filter runs):"] + [
              "  " + interval_text(p, iv, ps) for p, iv, ps in zip(PARAMS, res.intervals, res.prior_sigma)]) + [
              ] + ([] if not res.unconverged else [
              f"NOT CONVERGED: the scan found {res.unconverged[0][0]} x{res.unconverged[0][1]:.3g} better by "

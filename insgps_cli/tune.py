@@ -43,7 +43,11 @@ Two stages, both deterministic:
 Options: ``[filter] states`` chosen by the likelihood among 15/21/27 (:func:`tune_states`); simulated
 outages (``outages``): the criterion then adds the likelihood of the held-back fixes as the coasting
 filter predicts them (:func:`held_neg2_loglik`), which scores the drift over an outage that the
-one-step innovations do not.
+one-step innovations do not; with ``criterion = "drift"`` the IMU scales are then searched again for
+the smallest drift over those outages (a likelihood rewards a covariance that covers the drift, not
+a small drift: on the rtklibexplorer drive, with outages 50:15:60, the held-out likelihood's optimum
+drifted 16.4 m RMS, the drift search's 8.1 m, and 7.0 m on the judged outages 80:15:60 against the
+hand tuning's 8.08 m).
 
 The base tuning (what is not tuned: P0 from the turn-on biases, lever arm, gate...) is the
 ``default`` preset unless a preset or ``--config`` is given: a generated log's ``physical`` preset
@@ -74,6 +78,8 @@ CHI2_1_95 = 3.841458820694124         # scipy.stats.chi2.ppf(0.95, 1)
 #: the likelihood-interval scan: steps of ln 2 in each log-scale, at most 2 each way (a factor 4)
 SCAN_STEP = math.log(2.0)
 SCAN_STEPS = 2
+#: the scales the drift criterion searches (the GNSS sigmas stay the likelihood's)
+IMU_PARAMS = ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw")
 #: spacing of the held-back fixes scored in each simulated outage [s]
 HELD_STEP = 5.0
 #: the [filter] states tune_states chooses from, and the fall in -2 ln L a larger model must bring
@@ -174,9 +180,12 @@ class TuneResult:
     prior_sigma: list = field(default_factory=list)   # prior σ of each log-scale (PARAMS order)
     intervals: list | None = None     # per PARAMS: (lo, hi) factors of the conditional 95 % interval, None = unbounded
     scan_runs: int = 0                # filter runs of the interval scan
-    # the scan's best point when it beats the search's result by > 0.5 in the posterior's -2 ln:
+    # the scan's best point when it beats the search's result by > 3.84 in the posterior's -2 ln:
     # [(scale, factor on its tuned value, fall)] (the search had not converged: more max_evals), else None
     unconverged: list | None = None
+    # criterion "drift": {windows, rms_ml (RMS of the per-outage max horizontal drift at the likelihood's
+    # optimum), rms (after the drift search), runs}
+    drift: dict | None = None
     states: int = 15                  # [filter] states of the tuned filter
     candidates: dict = field(default_factory=dict)   # states -> (-2 ln L at its optimum, mean NIS) when chosen
 
@@ -286,13 +295,18 @@ def held_neg2_loglik(res, held, cfg, cap: float = GATE_CAP) -> tuple[float, int]
 
 
 def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None, scan: bool = True,
-         outages=None) -> TuneResult:
+         outages=None, criterion: str = "likelihood") -> TuneResult:
     """Tune ``base_doc`` (a resolved configuration, datasheet units) on ``log`` (module docstring).
     ``progress(k, n, text)`` is called after each filter run. ``scan``: afterwards the conditional
     likelihood interval of each scale (:func:`likelihood_interval`, up to 2·SCAN_STEPS runs each).
     ``outages``: simulated GNSS outage windows [(a, b), ...]; the criterion is then the innovation
     likelihood of the fixes outside them plus that of the held-back fixes inside them as predicted
-    by the coasting filter (:func:`held_neg2_loglik`, every HELD_STEP s of each window)."""
+    by the coasting filter (:func:`held_neg2_loglik`, every HELD_STEP s of each window).
+    ``criterion`` "drift" (needs ``outages``): after that search, the IMU scales (IMU_PARAMS) searched
+    again, the GNSS sigmas held, for the smallest drift over the simulated outages: n ln(mean d_w²) +
+    the prior, d_w the largest horizontal error of outage w against its held-back fixes (as the
+    replay's outage statistic), i.e. the -2 ln L of the maxima as zero-mean normal with a free
+    variance. Cross-validation in time when the outages the result is judged on are others."""
     from scipy.optimize import minimize
 
     from . import config as cfgmod
@@ -350,7 +364,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         return d
 
     cache, hist = {}, []
-    total = max_evals + (2 * SCAN_STEPS * len(PARAMS) if scan else 0)
+    total = max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(PARAMS) if scan else 0)
     prior = np.asarray(white_sigma + PRIOR_SIGMA)
 
     run_log, held = log, None
@@ -358,6 +372,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         from .outages import remove_gps
 
         run_log, held_all = remove_gps(log, outages)
+        held_all = held_all if held_all is not None and len(held_all.t) else None
         held = held_points(held_all, outages)
 
     def run(theta):
@@ -404,17 +419,65 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         for th, _, _ in hist[n_search:]:
             d = f0 - objective(th)
             i = int(np.argmax(np.abs(th - theta)))
-            if d > 0.5 and (not better or d > better[-1][2]):
+            if d > CHI2_1_95 and (not better or d > better[-1][2]):
                 better.append((PARAMS[i], math.exp(th[i] - theta[i]), d))
     else:
         intervals, scan_runs = None, 0
+    drift = None
+    if criterion == "drift":
+        if not outages:
+            raise ValueError("criterion 'drift' needs simulated outages")
+        from .metrics import outage_drift
+
+        dcache = {}
+        imu_idx = [PARAMS.index(p) for p in IMU_PARAMS]
+        theta_l = np.array(theta, dtype=float)
+
+        def full(phi):
+            th = theta_l.copy()
+            th[imu_idx] = phi
+            return th
+
+        def drift_of(phi):
+            key = tuple(np.round(phi, 10))
+            if key not in dcache:
+                cfg = cfgmod.to_si(doc_of(full(phi)))
+                res = run_filter(run_log, cfg, initial_state(run_log, cfg, init_method), "closed", "tune")
+                rows = outage_drift(res, outages, held_all.t, held_all.lat, held_all.lon, held_all.h,
+                                    lever_arm=cfg.lever_arm)["windows"]
+                d = np.array([r["max_horizontal"] for r in rows if not r["cut_short"]])
+                dcache[key] = d
+                hist.append((full(phi), math.nan, math.nan))
+                if progress is not None:
+                    progress(len(hist), total, f"-2 ln L nan, drift RMS {float(np.sqrt(np.mean(d * d))):.2f} m over "
+                             f"{len(d)} outages, " + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in
+                                                                zip(IMU_PARAMS, phi)))
+            return dcache[key]
+
+        def drift_objective(phi):
+            d = drift_of(phi)
+            if not len(d):
+                return 1e300
+            pr = prior[imu_idx]
+            return len(d) * math.log(float(np.mean(d * d))) + float(np.sum((np.asarray(phi) / pr) ** 2))
+
+        phi0 = theta_l[imu_idx]
+        d_ml = drift_of(phi0)
+        r2 = minimize(drift_objective, phi0, method="Powell",
+                      options={"direc": math.log(3.0) * np.eye(len(imu_idx)), "maxfev": max(max_evals - 1, 1),
+                               "xtol": 0.05, "ftol": 1e-4})
+        d_end = drift_of(np.asarray(r2.x, float))
+        theta = full(np.asarray(r2.x, float))
+        best = run(theta)
+        drift = {"windows": len(d_end), "rms_ml": float(np.sqrt(np.mean(d_ml ** 2))),
+                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache)}
     tuned = tables(theta)
     states = int(base_doc.get("filter", {}).get("states", 15))
     return TuneResult(states=states, doc=tuned, start={k: np.asarray(v).tolist() for k, v in start.items()}, theta=theta,
                       neg2ll_start=first[0], neg2ll=best[0], nis_start=first[2], nis=best[2], fixes=best[1],
                       evals=len(hist) - scan_runs, seconds=time.monotonic() - t0, white=(arw.tolist(), vrw.tolist()),
                       gnss_keys=keys, history=hist, prior_sigma=prior.tolist(), intervals=intervals,
-                      scan_runs=scan_runs, unconverged=better[-1:] or None)
+                      scan_runs=scan_runs, unconverged=better[-1:] or None, drift=drift)
 
 
 def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=None, **kw) -> TuneResult:
@@ -426,8 +489,11 @@ def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=No
     same six tuned scales), so a larger model only wins when the data show its errors: on a 600 s
     consumer figure-eight (scale factor 2000 ppm, misalignment 2 mrad) -2 ln L 5610.9 with 15 states
     against 5595.3 with 27; a tactical one keeps 15 (bench/bench_tune.py). The result's doc carries
-    ``[filter] states``; ``candidates`` maps each count to (-2 ln L, mean NIS)."""
+    ``[filter] states``; ``candidates`` maps each count to (-2 ln L, mean NIS). With ``criterion``
+    "drift" the candidates are compared by their likelihood searches, and the chosen one is tuned
+    again with the drift criterion."""
     results, done = {}, [0]
+    drift = kw.get("criterion", "likelihood") == "drift"
     n_total = [None]
 
     for s in candidates:
@@ -440,7 +506,7 @@ def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=No
             if progress is not None:
                 progress(done[0] + k, n_total[0], f"states {s}: {text}")
 
-        r = tune(log, doc, progress=prog, **kw)
+        r = tune(log, doc, progress=prog, **(kw if not drift else {**kw, "criterion": "likelihood", "scan": False}))
         done[0] += len(r.history)
         results[int(s)] = r
     best = min(results)
@@ -448,8 +514,14 @@ def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=No
         if results[s].neg2ll < results[best].neg2ll - EVIDENCE_MARGIN:
             best = s
     r = results[best]
+    if drift:       # the state count by the evidence, then the drift search (and the scan) with it alone
+        doc = {k: dict(v) for k, v in base_doc.items()}
+        doc.setdefault("filter", {})["states"] = best
+        r = tune(log, doc, progress=(lambda k, n, text: progress(done[0] + k, done[0] + n, f"states {best}: {text}"))
+                 if progress is not None else None, **kw)
+        results = {**results, "final": r}
     r.doc["filter"] = {"states": best}
-    r.candidates = {s: (results[s].neg2ll, results[s].nis) for s in results}
+    r.candidates = {s: (results[s].neg2ll, results[s].nis) for s in results if s != "final"}
     r.seconds = sum(x.seconds for x in results.values())
     return r
 

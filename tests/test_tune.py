@@ -240,11 +240,12 @@ def test_held_points_take_a_few_fixes_per_outage():
 
 
 def test_tune_states_takes_a_larger_model_only_with_positive_evidence(monkeypatch):
-    calls = []
+    calls, kws = [], []
 
     def fake(log, doc, progress=None, **kw):
         s = doc["filter"]["states"]
         calls.append(s)
+        kws.append(kw)
         v = {15: 100.0, 21: 98.5, 27: 97.0}[s]        # 21 within the margin of 15; 27 beyond it
         return tune.TuneResult(doc={"imu": {}, "gps": {}}, start={}, theta=np.zeros(6), neg2ll_start=v, neg2ll=v,
                                nis_start=6.0, nis=6.0, fixes=10, evals=1, seconds=1.0, white=([], []), gnss_keys=(),
@@ -256,5 +257,45 @@ def test_tune_states_takes_a_larger_model_only_with_positive_evidence(monkeypatc
     assert calls == [15, 21, 27] and r.states == 27 and r.doc["filter"] == {"states": 27}
     assert r.candidates == {15: (100.0, 6.0), 21: (98.5, 6.0), 27: (97.0, 6.0)} and r.seconds == 3.0
     assert base["filter"]["states"] == 15            # the caller's table untouched
+    # the drift criterion: the candidates by their likelihood searches (no drift search, no scan), then
+    # the chosen count once more with the drift criterion
+    calls.clear()
+    kws.clear()
+    r = tune.tune_states(None, base, criterion="drift", outages=[(1.0, 2.0)])
+    assert calls == [15, 21, 27, 27] and r.states == 27
+    assert [k["criterion"] for k in kws] == ["likelihood"] * 3 + ["drift"] and kws[0]["scan"] is False
     monkeypatch.setattr(tune, "EVIDENCE_MARGIN", 5.0)
     assert tune.tune_states(None, base).states == 15
+
+
+def test_drift_criterion_minimises_the_replays_outage_statistic(tmp_path):
+    """The drift `tune --criterion drift` reports for its simulated outages is the replay's own KF-GINS
+    Table 2 horizontal figure for the same outages (a log without truth: both against the held-back
+    fixes), and the search does not end above where it started."""
+    import json
+
+    from insgps_cli.io import write_log
+
+    log = _log(150.0, "consumer", "figure8").with_(truth=None)
+    path = str(tmp_path / "f8")
+    write_log(log, path)
+    out = tmp_path / "tuned.toml"
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "tune", path, "-o", str(out), "--states", "15",
+                        "--max-evals", "12", "--no-scan", "--outages", "40:10:40", "--criterion", "drift",
+                        "--progress", "never"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("drift criterion"))
+    rms_ml, rms = (float(x.split(" m")[0]) for x in line.split("horizontal drift ")[1].split(" -> "))
+    assert rms <= rms_ml
+    js = tmp_path / "s.json"
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "replay", path, "--config", str(out), "-e",
+                        "ekf-closed", "--gnss-outage", "40:10:40", "--no-recording", "--summary-json", str(js)],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    t2 = json.loads(js.read_text())["estimators"][0]["outages"]["kfgins_table2"]
+    assert f"over {t2['outages']} simulated outages" in line, (line, t2)
+    assert t2["horizontal_m"] == pytest.approx(rms, abs=0.006), (line, t2)
+    # without outages the criterion has nothing to score: a one-line usage error
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "tune", path, "-o", str(tmp_path / "x.toml"),
+                        "--criterion", "drift"], capture_output=True, text=True)
+    assert p.returncode != 0 and "--criterion drift needs --outages" in p.stderr and "Traceback" not in p.stderr
