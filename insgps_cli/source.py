@@ -214,14 +214,14 @@ class _Spill:
 
 
 class _SpilledRows:
-    """The rows of a spilled (n, k) array, read back when sliced (``x[a:b]`` -> ndarray): what a streamed
-    log holds in place of the magnetometer field (the observer checks it in blocks; every other user
-    gets the rows of its chunk)."""
+    """Columns [j0, j1) of the rows of a spill, read back when sliced (``x[a:b]`` -> ndarray; j1 None:
+    the column j0 alone, 1-D): what a streamed log holds in place of the magnetometer's stamps and field
+    (the observer checks the field in blocks; every other user gets the rows of its chunk)."""
 
-    def __init__(self, spill: _Spill, n: int):
-        self.spill, self.n = spill, n
-        self.shape = (n, spill.ncol)
-        self.ndim = 2
+    def __init__(self, spill: _Spill, n: int, j0: int = 0, j1: int | None = None):
+        self.spill, self.n, self.j0, self.j1 = spill, n, j0, j1
+        self.shape = (n,) if j1 is None else (n, j1 - j0)
+        self.ndim = len(self.shape)
 
     def __len__(self):
         return self.n
@@ -232,7 +232,18 @@ class _SpilledRows:
         a, b, step = key.indices(self.n)
         if step != 1:
             raise TypeError("the rows of a streamed log's stream are read by contiguous slices")
-        return self.spill.read(a, max(a, b))
+        return _col(self.spill.read(a, max(a, b)), self.j0, self.j1)
+
+    def count_upto(self, t: float, start: int = 0) -> int:
+        """(1-D stamps) the number of values <= t (they increase), reading forward from ``start``."""
+        k = start
+        while k < self.n:
+            v = self[k:min(self.n, k + 65536)]
+            m = int(np.searchsorted(v, t, "right"))
+            k += m
+            if m < len(v):
+                break
+        return k
 
 
 def _col(block, a, b=None):
@@ -253,49 +264,29 @@ class McapSource(LogSource):
         from .validate import Checker, ValidationError, _labels, reader_warnings
 
         self = cls()
-        self._imu = _Spill(7)
-        self._truth = None
+        self._imu = self._truth = None
+        raw: dict = {"imu": _Spill(7), "truth": None, "tbias": None}
         # the stamps kept (8 B a sample) go into arrays sized by the summary's counts: one allocation
         # each, not blocks scattered over the heap between the decoder's temporaries (which kept ~75 MB
         # of freed heap from being returned after a 4 h read)
-        st: dict = {"checker": None, "t": np.zeros(0), "n": 0, "tt": np.zeros(0), "nt": 0}
+        st: dict = {"t": np.zeros(0), "n": 0, "tt": np.zeros(0), "nt": 0}
 
         def on_start(topics, counts):
-            st["checker"] = Checker(str(path), labels=dict(topics), accept=accept, meta={})
             st["t"], st["tt"] = np.empty(counts.get("imu", 0)), np.empty(counts.get("truth", 0))
 
-        def keep_stamps(key, t):
-            k, m = st["n" + key[1:]], len(t)
-            if k + m > len(st[key]):
-                raise NotStreamable("more messages than the summary counts")
-            st[key][k:k + m] = t
-            st["n" + key[1:]] = k + m
-
-        def on_imu(block):
-            kept = st["checker"].imu(block)
-            if st["checker"].unsorted:
-                raise NotStreamable("the checker found stamps going backwards")
-            if kept is not None and len(kept.t):
-                if kept.dtheta is not None or kept.dv is not None:
-                    raise NotStreamable("increments")
-                self._imu.append(kept.t, kept.gyro, kept.accel)
-                keep_stamps("t", kept.t)
+        def on_imu(block):          # the scan's blocks, raw (checked once the GPS is known: _check)
+            if block.dtheta is not None or block.dv is not None:
+                raise NotStreamable("increments")
+            raw["imu"].append(block.t, block.gyro, block.accel)
 
         def on_truth(block):
-            kept = st["checker"].truth(block)
-            if st["checker"].unsorted:
-                raise NotStreamable("the checker found stamps going backwards")
-            if kept is None or not len(kept.t):
-                return
-            biases = kept.bias_accel is not None, kept.bias_gyro is not None
-            if self._truth is None:
-                self._tbias = biases
-                self._truth = _Spill(11 + 3 * sum(biases))
-            elif biases != self._tbias:
+            biases = block.bias_accel is not None, block.bias_gyro is not None
+            if raw["truth"] is None:
+                raw["tbias"], raw["truth"] = biases, _Spill(11 + 3 * sum(biases))
+            elif biases != raw["tbias"]:
                 raise NotStreamable("truth biases in some blocks only")
-            self._truth.append(kept.t, kept.lat, kept.lon, kept.h, kept.vel, kept.quat,
-                               *[x for x in (kept.bias_accel, kept.bias_gyro) if x is not None])
-            keep_stamps("tt", kept.t)
+            raw["truth"].append(block.t, block.lat, block.lon, block.h, block.vel, block.quat,
+                                *[x for x in (block.bias_accel, block.bias_gyro) if x is not None])
 
         topics_used: dict = {}
         try:
@@ -305,10 +296,12 @@ class McapSource(LogSource):
                                on_start=on_start)
             if opts:
                 raise NotStreamable(f"options {sorted(opts)}")
-            checker = st["checker"]
             mine = _labels(Log(imu=None, meta={"streams": [{"role": r, "source": t} for r, t in topics_used.items()]}))
-            if checker is None or checker.unsorted or mine != _labels(skel):
-                raise NotStreamable("labels or order")
+            if mine != _labels(skel):
+                raise NotStreamable("labels")
+            self._tbias = raw["tbias"]
+            checker = Checker(str(path), labels=dict(topics_used), accept=accept, meta={})
+            self._check(checker, raw, st, skel)
             rep = checker.finish(skel.gps, skel.mag, skel.odometer)
             if rep.errors:
                 raise ValidationError(str(path), rep.errors[0])
@@ -318,8 +311,13 @@ class McapSource(LogSource):
         except BaseException:
             self.close()
             raise
+        finally:
+            for sp in (raw["imu"], raw["truth"]):
+                if sp is not None:
+                    sp.close()
         self.name, self.meta, self.t0_ns, self.time_base = str(path), skel.meta, skel.t0_ns, skel.time_base
         self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
+        self.facts = rep.facts             # the validation's facts (validate.Validation.facts)
         self.sampling = skel.imu.sampling
         self.imu_t = st["t"][:st["n"]]
         self.truth_t = st["tt"][:st["nt"]] if self._truth is not None and st["nt"] else None
@@ -331,36 +329,102 @@ class McapSource(LogSource):
         self.dt_nominal = float(np.median(np.diff(self.imu_t))) if len(self.imu_t) > 1 else float("nan")
         mag = self.mag
         if mag is not None and len(mag.t) and isinstance(mag.field, np.ndarray):
-            # checked whole (validate wants it so); from here on only its stamps are held, the field is
-            # read back per chunk (24 B a sample: 100 Hz in our logs, 35 MB over 4 h)
-            self._mag = _Spill(3)
-            self._mag.append(mag.field)
-            self.mag = dataclasses.replace(mag, field=_SpilledRows(self._mag, len(mag.t)))
+            # checked whole (validate wants it so); from here on it is read back per chunk (32 B a sample:
+            # 100 Hz in our logs, 46 MB over 4 h)
+            n = len(mag.t)
+            self._mag = _Spill(4)
+            self._mag.append(mag.t, mag.field)
+            self.mag = dataclasses.replace(mag, t=_SpilledRows(self._mag, n, 0), field=_SpilledRows(self._mag, n, 1, 4))
         return self, reader_warnings(skel) + [f.message for f in rep.warnings]
+
+    #: IMU rows per block fed to the Checker
+    CHECK_ROWS = 1 << 16
+
+    def _check(self, checker, raw, st, skel) -> None:
+        """Feed the raw IMU and truth rows spilled by the scan to ``checker`` (the GPS first: the turn
+        and truth checks look the IMU sums and the truth up at its stamps), in step (after each block
+        of IMU rows the truth rows up to its last stamp); the kept rows to the source's spills."""
+        from .io.mcap.stream import NotStreamable
+
+        if hasattr(checker, "gps") and skel.gps is not None and len(skel.gps.t):
+            checker.gps(skel.gps)
+        imu_raw, tr_raw = raw["imu"], raw["truth"]
+        self._imu = _Spill(7)
+        if tr_raw is not None:
+            self._truth = _Spill(tr_raw.ncol)
+
+        def keep(key, t):
+            k, m = st["n" + key[1:]], len(t)
+            if k + m > len(st[key]):
+                raise NotStreamable("more messages than the summary counts")
+            st[key][k:k + m] = t
+            st["n" + key[1:]] = k + m
+
+        def truth_until(j, t_end):
+            """Feed the truth rows from j up to t_end (None: all); returns the next row."""
+            while tr_raw is not None and j < tr_raw.n:
+                blk = tr_raw.read(j, min(tr_raw.n, j + self.CHECK_ROWS))
+                m = len(blk) if t_end is None else int(np.searchsorted(blk[:, 0], t_end, "right"))
+                if m == 0:
+                    break
+                kept = checker.truth(self._truth_block(blk[:m]))
+                if kept is not None and len(kept.t):
+                    self._truth.append(kept.t, kept.lat, kept.lon, kept.h, kept.vel, kept.quat,
+                                       *[x for x in (kept.bias_accel, kept.bias_gyro) if x is not None])
+                    keep("tt", kept.t)
+                j += m
+                if m < len(blk):
+                    break
+            return j
+
+        j = 0
+        for a in range(0, imu_raw.n, self.CHECK_ROWS):
+            blk = imu_raw.read(a, min(imu_raw.n, a + self.CHECK_ROWS))
+            kept = checker.imu(Imu(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7),
+                                   sampling=skel.imu.sampling))
+            if kept is not None and len(kept.t):
+                self._imu.append(kept.t, kept.gyro, kept.accel)
+                keep("t", kept.t)
+            j = truth_until(j, float(blk[-1, 0]))
+        truth_until(j, None)
+        if checker.unsorted:
+            raise NotStreamable("the checker found stamps going backwards")
+
+    def _truth_block(self, blk) -> Truth:
+        """A Truth of spilled rows (t, lat, lon, h, vel, quat, [bias_accel], [bias_gyro])."""
+        ba, bg = self._tbias
+        bias, j = {}, 11
+        for k, has in (("bias_accel", ba), ("bias_gyro", bg)):
+            if has:
+                bias[k] = _col(blk, j, j + 3)
+                j += 3
+        return Truth(t=_col(blk, 0), lat=_col(blk, 1), lon=_col(blk, 2), h=_col(blk, 3), vel=_col(blk, 4, 7),
+                     quat=_col(blk, 7, 11), **bias)
 
     # ---- reading back
     def _mag_rows(self, a, b):
+
         """The magnetometer samples [a, b) (a Mag of arrays)."""
         mag = self.mag
         if isinstance(mag.field, _SpilledRows):
-            return dataclasses.replace(mag, t=mag.t[a:b], field=mag.field[a:b])
+            blk = self._mag.read(a, b)
+            return dataclasses.replace(mag, t=_col(blk, 0), field=_col(blk, 1, 4))
         return _sl(mag, a, b)
+
+    def _mag_upto(self, t: float, start: int = 0) -> int:
+        """The number of magnetometer samples stamped <= t (searchsorted 'right')."""
+        mt = self.mag.t
+        if isinstance(mt, _SpilledRows):
+            return mt.count_upto(t, start)
+        return int(np.searchsorted(mt, t, "right"))
 
     def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
         blk = self._imu.read(a, b)
         return cls(t=self.imu_t[a:b], gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
 
     def _truth_rows(self, a, b) -> Truth:
-        blk = self._truth.read(a, b)
-        ba, bg = self._tbias
-        j = 11
-        bias = {}
-        for k, has in (("bias_accel", ba), ("bias_gyro", bg)):
-            if has:
-                bias[k] = _col(blk, j, j + 3)
-                j += 3
-        return Truth(t=self.truth_t[a:b], lat=_col(blk, 1), lon=_col(blk, 2), h=_col(blk, 3), vel=_col(blk, 4, 7),
-                     quat=_col(blk, 7, 11), sensor_errors=self.truth_sensor_errors, **bias)
+        tr = self._truth_block(self._truth.read(a, b))
+        return dataclasses.replace(tr, t=self.truth_t[a:b], sensor_errors=self.truth_sensor_errors)
 
     def chunks(self, rows: int | None = None):
         from . import chunks
@@ -379,7 +443,7 @@ class McapSource(LogSource):
                 gc = _sl(gps, g_prev, g1)
                 g_prev = g1
             if mag is not None:
-                m1 = len(mag.t) if last else int(np.searchsorted(mag.t, t_end, "right"))
+                m1 = len(mag.t) if last else self._mag_upto(t_end, m_prev)
                 mc = self._mag_rows(m_prev, m1)
                 m_prev = m1
             tc = None
@@ -409,7 +473,7 @@ class McapSource(LogSource):
             truth = self._truth_rows(0, min(kt, len(tt)))
         mag = None
         if self.mag is not None:
-            mag = self._mag_rows(0, int(np.searchsorted(self.mag.t, float(t[min(k, len(t)) - 1]) + 1.0, "right")))
+            mag = self._mag_rows(0, self._mag_upto(float(t[min(k, len(t)) - 1]) + 1.0))
         return Log(imu=self._imu_rows(0, k, HeadImu, dt_whole=self.dt_nominal), gps=self.gps, mag=mag,
                    truth=truth, t0_ns=self.t0_ns, time_base=self.time_base, meta=self.meta, path=self.name,
                    odometer=self.odometer)

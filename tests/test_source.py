@@ -198,6 +198,26 @@ def test_bad_rows_are_dropped_as_the_whole_read_drops_them(gen_log, tmp_path):
     assert len(log.imu.t) == len(gen_log.imu.t) - 3
 
 
+def test_the_checker_is_fed_the_gps_first(gen_mcap):
+    """The scan spills the raw rows; the Checker gets the GPS fixes before the IMU and truth (its turn
+    and truth checks look the IMU sums and the truth up at the fix stamps as they pass them): nothing
+    of the validation is interpolated (facts['checker_inexact'] empty), the facts are the whole read's."""
+    from insgps_cli.validate import validate
+    from insgps_cli.io import read_log
+
+    src = open_source(gen_mcap, {}, lambda w: None)
+    try:
+        assert isinstance(src, McapSource)
+        assert not src.facts.get("checker_inexact")
+        ref = validate(read_log(gen_mcap), str(gen_mcap)).facts
+        assert sorted(src.facts) == sorted(ref)
+        for k, v in ref.items():
+            if isinstance(v, float):
+                assert src.facts[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    finally:
+        src.close()
+
+
 def test_a_validation_error_is_the_whole_reads(gen_log, tmp_path):
     """An error of the load-time checks raised by the streamed read is the whole read's."""
     g = gen_log.imu.gyro.copy()
