@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -287,7 +288,9 @@ def _replay(path, out, whole, monkeypatch, **kw):
     for e in s["estimators"]:
         e.pop("wall_time_s", None)
     files = {f.name: f.read_bytes() for f in sorted((out / "exp").iterdir())}
-    lines = [x.replace(str(out), "OUT") for x in rep.lines]
+    # the .rrd's size varies by a few kB from run to run (rerun stores the recording id and wall-clock
+    # times): compared by its series below, not by the size in the 'wrote' line
+    lines = [re.sub(r"\(\d+\.\d MB", "(N MB", x.replace(str(out), "OUT")) for x in rep.lines]
     return s, files, lines, rep.warnings, read_scalar_series(str(out / "r.rrd"))
 
 
