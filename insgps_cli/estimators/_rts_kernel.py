@@ -235,7 +235,7 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3, mode):
 def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, qbg, fa, fg, trap, fptr, fcol,
            ev_k, ev_j, p_upd, r_pm, r_dx, pk_k,
            s_lat, s_lon, s_h, s_vel, s_quat, s_ba, s_bg, s_sig, s_catt, s_pk, ratio_max, Pbuf, Fbuf, dtbuf,
-           F_all, Sg_all, s_err, m_fix, reset_mode):
+           F_all, Sg_all, s_err, m_fix, reset_mode, off, n_all, b_lo, b_hi, lam, Lam):
     """The backward pass (see the module docstring). Forward rows lat .. sig (N, ...); events = accepted fixes
     (ev_k epoch, ev_j fix index into p_upd / r_pm / r_dx), ascending; pk_k: ascending epochs whose full smoothed
     P goes to s_pk. Outputs s_* (N, ...); ratio_max (k,) = max over epochs of smoothed / forward sigma
@@ -244,33 +244,36 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
     work arrays. The linear-Gaussian test gives F_all, Sg_all (N, ns, ns) (else (1, ns, ns) dummies: F from
     the nominal) and s_err (N, ns) for e_k itself (else (1, ns)); the attitude then composes additively.
     Events j < m_fix are GNSS fixes, whose reset transformed P as ``reset_mode`` says (_ekf_kernel.RESET_*,
-    [filter] attitude_reset), the others aiding events (P unchanged by their resets). Returns -1, or the
-    fix index whose prior P was not positive definite."""
+    [filter] attitude_reset), the others aiding events (P unchanged by their resets).
+    Per block (the chunked smoother, rts.RtsRun): only the checkpoint blocks b_hi down to b_lo of a log of
+    n_all epochs are run; row r of the forward rows lat .. sig, t, dv and of the outputs s_*, s_err is
+    epoch off + r (off <= b_lo * L_ck - 1 when b_lo > 0: the step back from the block's first epoch uses
+    the row before it), ck_p[0] is the checkpoint of block b_lo; the events and pk_k are those inside
+    the blocks (their epochs global); lam (ns,), Lam (ns, ns) the adjoint pair carried from the block after
+    (zeros at the log's end), updated in place; ratio_max is accumulated (the caller zeroes it). The whole
+    pass is one call with off = 0, b_lo = 0, b_hi = the last block. Returns -1, or the fix index whose
+    prior P was not positive definite."""
     linear = len(F_all) > 1
     want_err = len(s_err) > 1
-    n = len(t)
+    n = n_all
     ns = ck_p.shape[1]
     nsig = s_sig.shape[1]
     # work arrays: rows of 2-D / 3-D float64 arrays (one np.zeros signature each)
     vec = np.zeros((7, ns))
-    lam, d, v, e, e2, tmp = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5]
+    d, v, e, e2, tmp = vec[1], vec[2], vec[3], vec[4], vec[5]
     b3 = np.zeros((2, 3))
     b3a, b3g = b3[0], b3[1]
     mats = np.zeros((11, ns, ns))
-    Lam, F, Sg, A, M, N, Ps, X, Lc, Sc = mats[0], mats[1], mats[2], mats[3], mats[4], mats[5], mats[6], mats[7], \
-        mats[8], mats[9]
+    F, Sg, A, M, N, Ps, X, Lc, Sc = mats[1], mats[2], mats[3], mats[4], mats[5], mats[6], mats[7], mats[8], mats[9]
     st = np.zeros((1, 10 + ns - 15))[0]     # the extra states' nominal: not kept (their reset is not output)
     work = np.zeros((4, ns, ns))
-    for i in range(nsig):
-        ratio_max[i] = 0.0
     ie = len(ev_k) - 1           # last event not yet passed (backward)
     ip = len(pk_k) - 1
-    nb = (n - 1) // L_ck + 1
-    for b in range(nb - 1, -1, -1):
+    for b in range(b_hi, b_lo - 1, -1):
         k0 = b * L_ck
         k1 = min(n, k0 + L_ck)
         # --- forward: P_k of the block from its checkpoint (the forward filter's own arithmetic)
-        copy_into(Pbuf[0], ck_p[b])
+        copy_into(Pbuf[0], ck_p[b - b_lo])
         je = ie
         while je >= 0 and ev_k[je] > k1 - 1:
             je -= 1
@@ -281,7 +284,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
         jf += 1
         for k in range(k0 + 1, k1):
             r = k - k0
-            dt = _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
+            dt = _model(F, Sg, k - off, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
             dtbuf[r] = dt
             copy_into(Pbuf[r], Pbuf[r - 1])
             if not dt > 0:
@@ -298,6 +301,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
         # --- backward sweep over the block
         for k in range(k1 - 1, k0 - 1, -1):
             r = k - k0
+            q = k - off          # row of the forward / output arrays
             P = Pbuf[r]
             has_ev = ie >= 0 and ev_k[ie] == k
             want = ip >= 0 and pk_k[ip] == k
@@ -312,35 +316,35 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                 ip -= 1
             if want_err:
                 for i in range(ns):
-                    s_err[k, i] = e[i]
+                    s_err[q, i] = e[i]
             # the smoothed state: the forward nominal of row k corrected by e (the closed-loop reset)
-            st[0], st[1], st[2] = lat[k], lon[k], h[k]
+            st[0], st[1], st[2] = lat[q], lon[q], h[q]
             for i in range(3):
-                st[3 + i] = vel[k, i]
-                b3a[i] = ba[k, i]
-                b3g[i] = bg[k, i]
+                st[3 + i] = vel[q, i]
+                b3a[i] = ba[q, i]
+                b3g[i] = bg[q, i]
             for i in range(4):
-                st[6 + i] = quat[k, i]
+                st[6 + i] = quat[q, i]
             for i in range(ns):
                 e2[i] = e[i]
             _feedback(st, b3a, b3g, e2)
-            s_lat[k], s_lon[k], s_h[k] = st[0], st[1], st[2]
+            s_lat[q], s_lon[q], s_h[q] = st[0], st[1], st[2]
             for i in range(3):
-                s_vel[k, i] = st[3 + i]
-                s_ba[k, i] = b3a[i]
-                s_bg[k, i] = b3g[i]
+                s_vel[q, i] = st[3 + i]
+                s_ba[q, i] = b3a[i]
+                s_bg[q, i] = b3g[i]
             for i in range(4):
-                s_quat[k, i] = st[6 + i]
+                s_quat[q, i] = st[6 + i]
             for i in range(nsig):
                 sv = math.sqrt(max(Ps[i, i], 0.0))
-                s_sig[k, i] = sv
-                if sig[k, i] > 0.0:
-                    q = sv / sig[k, i]
-                    if q > ratio_max[i]:
-                        ratio_max[i] = q
+                s_sig[q, i] = sv
+                if sig[q, i] > 0.0:
+                    w = sv / sig[q, i]
+                    if w > ratio_max[i]:
+                        ratio_max[i] = w
             for a in range(3):
                 for c in range(3):
-                    s_catt[k, a, c] = Ps[6 + a, 6 + c]
+                    s_catt[q, a, c] = Ps[6 + a, 6 + c]
             # back through the accepted fixes of this epoch, last first
             first = True
             while ie >= 0 and ev_k[ie] == k:
@@ -366,7 +370,8 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                     if dt > 0:
                         _step_back(lam, Lam, Fbuf[r], dt, fptr, fcol, M, N, tmp)
                 else:
-                    dt = _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
+                    dt = _model(F, Sg, k - off, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all,
+                                Sg_all)
                     if dt > 0:
                         _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp)
     return -1

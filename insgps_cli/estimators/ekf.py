@@ -565,6 +565,9 @@ class FilterRun:
         self.hist = None         # dict of innovation arrays of past fixes still needed
         self.inn_parts = []      # the innovations of every fix considered or passed, in order
         self.m_fix = 0
+        # a smoother's forward pass (rts.RtsRun): keep(t, vv, k_off, nh, m) before each kernel call returns
+        # (ck_every, ck_p, r_pm, r_dx, k_off) for run_chunk's store (closed loop; see run_filter's store)
+        self.keep = None
 
     # -- fixes ------------------------------------------------------------------------------
     def _take_fixes(self, gps):
@@ -699,6 +702,11 @@ class FilterRun:
         final = chunk.last
         g, inn, nh, due = self._fix_arrays(float(t[-1]), final)
         self.ist[0] = nh
+        if self.keep is not None:
+            ck_every, ck_p, r_pm, r_dx, k_off = self.keep(t, vv, 0 if first else self.epochs - 1, nh, len(g["t"]))
+        else:
+            ck_every, ck_p, r_pm, r_dx, k_off = (0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)),
+                                                 np.zeros((1, self.ns)), 0)
         c = self.consts
         kn = self.kn
         self.run_chunk(1, len(t), self.mode_i, self.alg, t, th, vv, gy, ac,
@@ -709,9 +717,8 @@ class FilterRun:
                      self.xst, self.F, self.Sg, self.M, self.fptr, self.fcol,
                      o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o["dx"],
                      inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-                     0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns)),
-                     inn["re"],
-                     len(t) - 1 if final else -1, 0,
+                     ck_every, ck_p, r_pm, r_dx, inn["re"],
+                     len(t) - 1 if final else -1, k_off,
                      self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"],
                      reset_mode(self.cfg))
         # the fixes of this call that are new: their innovations, in order

@@ -120,7 +120,8 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                         fptr, fcol, ev_k, ev_j, p_upd, np.asarray(store["r_pm"]), np.asarray(store["r_dx"]), pk_k,
                         s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
                         s_pk, ratio, np.empty((L, ns, ns)), np.empty((L, ns, ns)), np.empty(L),
-                        np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)), len(ok), reset_mode(cfg))
+                        np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)), len(ok), reset_mode(cfg),
+                        0, n, 0, (n - 1) // L, np.zeros(ns), np.zeros((ns, ns)))
         spilled = store_mem.spilled
     finally:
         store.clear()
@@ -140,3 +141,266 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                  meta=meta)
     res.forward = fwd
     return res
+
+
+class _Spill:
+    """A temporary file of float64 rows of ``cols`` columns (anonymous: gone when closed): appended or
+    written at a row, read back by rows with file reads (nothing mapped)."""
+
+    def __init__(self, cols: int):
+        self.cols = int(cols)
+        self.f = tempfile.TemporaryFile(prefix="insgps-rts-")
+        self.rows = 0            # rows appended (or written up to)
+        self.nbytes = 0          # bytes written
+
+    def append(self, a):
+        self.write_at(self.rows, a)
+
+    def write_at(self, row: int, a):
+        a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, self.cols)
+        if not len(a):
+            return
+        self.f.seek(int(row) * self.cols * 8)
+        self.f.write(memoryview(a).cast("B"))
+        self.rows = max(self.rows, int(row) + len(a))
+        self.nbytes += a.nbytes
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        out = np.empty((max(int(b) - int(a), 0), self.cols))
+        if len(out):
+            self.f.seek(int(a) * self.cols * 8)
+            got = self.f.readinto(memoryview(out).cast("B"))
+            if got != out.nbytes:
+                raise OSError(f"ekf-rts: the temporary spill file ended early ({got} of {out.nbytes} bytes at row {a})")
+        return out
+
+    def close(self):
+        if self.f is not None:
+            self.f.close()
+            self.f = None
+
+
+def _col(a, i, j=None):
+    """Columns i:j of a spill block as a C-contiguous array (the kernel's signature)."""
+    return np.ascontiguousarray(a[:, i] if j is None else a[:, i:j])
+
+
+class RtsRun:
+    """``ekf-rts`` over the log chunk by chunk, memory O(chunk): the numbers of :func:`run_rts` bit for bit.
+
+    :meth:`feed` runs the forward pass (:class:`.ekf.FilterRun` in closed loop, asked to keep what the
+    backward pass needs, as run_filter's ``store``) and returns the chunk's forward rows (the Result named
+    ``NAME.forward``); it appends to temporary files the forward rows (nominal state, sigma, the IMU
+    velocity increment), the P checkpoints and per accepted fix its posterior P, prior P and correction.
+    After the last chunk :meth:`smoothed` runs the backward pass (:func:`._rts_kernel.smooth`) over
+    super-blocks of ``rows`` epochs (whole checkpoint blocks) from the end, the adjoint pair carried from
+    one to the one before, writes the smoothed rows to a third file and yields them in time order, ``rows``
+    epochs at a time (Results named NAME, ``p_update`` the smoothed P at the considered fixes in them).
+    :meth:`finish` gives the smoother's (innovations, meta) (the forward pass's innovations, as run_rts),
+    :meth:`forward_finish` the forward pass's. The IMU record must have no gap the pipeline restarts at
+    and no --aiding (FilterRun takes neither: those stay on run_rts over the whole log)."""
+
+    #: forward row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), dv (3), then sigma (ns)
+    _F = 20
+    #: smoothed row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), cov_att (9), then sigma (ns)
+    _S = 26
+
+    def __init__(self, info, cfg, init, name: str, jit: bool | None = None, rows: int | None = None):
+        from ..chunks import CHUNK_ROWS
+        from .ekf import FilterRun
+
+        if float(getattr(cfg, "covariance_step", 0.0) or 0.0) > 0:
+            raise UsageError("ekf-rts needs [filter] covariance_step = 0 (P propagated at every IMU sample: the "
+                             "backward pass re-propagates it with the same steps)")
+        n_imu = int(getattr(cfg, "states", 15) or 15)
+        if n_imu > 15:
+            raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
+                             "run ekf-closed / ekf-open, or states = 15")
+        self.fwd = FilterRun(info, cfg, init, "closed", f"{name}.forward", jit=jit)
+        self.fwd.keep = self._keep
+        self.name, self.cfg = name, cfg
+        self.L = CHECKPOINT_EVERY
+        self.rows = max(int(rows or CHUNK_ROWS) // self.L, 1) * self.L     # whole checkpoint blocks
+        ns = self.ns = self.fwd.ns
+        self.sp_fwd = _Spill(self._F + ns)
+        self.sp_ck = _Spill(ns * ns)
+        self.sp_ev = _Spill(2 * ns * ns + ns)          # per accepted fix: posterior P, prior P, dx
+        self.sp_out = self.sp_pk = None
+        self.sp_ck.append(self.fwd.P)                   # checkpoint 0: P at the first epoch
+        self.n = 0                                      # forward epochs
+        self.n_fix = 0                                  # fixes passed (considered or not) before this chunk
+        self.ev_k, self.ev_fix, self.pk_k, self.pk_t = [], [], [], []
+        self._call = None
+        self._fwd_end = None
+        self._ratio = None
+        self._spilled = 0
+
+    def _keep(self, t, vv, k_off, nh, m):
+        L, ns = self.L, self.ns
+        kl = k_off % L
+        ck = np.empty(((len(t) - 1 + kl) // L + 1, ns, ns))
+        r_pm, r_dx = np.empty((max(m, 1), ns, ns)), np.empty((max(m, 1), ns))
+        self._call = (vv, kl, nh, ck, r_pm, r_dx)
+        return L, ck, r_pm, r_dx, kl
+
+    def feed(self, chunk):
+        """The forward pass over the chunk; its Result (NAME.forward), None before the init time."""
+        rc = self.fwd.feed(chunk)
+        if rc is None or self._call is None:
+            return rc
+        vv, kl, nh, ck, r_pm, r_dx = self._call
+        self._call = None
+        ns, L, m = self.ns, self.L, len(rc.t)
+        first = self.n == 0
+        rows = np.empty((m, self._F + ns))
+        rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = rc.t, rc.lat, rc.lon, rc.h
+        rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], rows[:, 14:17] = rc.vel, rc.quat, rc.bias_accel, rc.bias_gyro
+        rows[:, 17:20] = vv if first else vv[1:]
+        rows[:, 20:] = rc.sigma
+        self.sp_fwd.append(rows)
+        # the checkpoints this call wrote: epochs k_off + 1 .. k_off + len(t) - 1 that are multiples of L
+        n_rows = m + (0 if first else 1)
+        a, b = (kl + L) // L, (n_rows - 1 + kl) // L
+        if b >= a:
+            self.sp_ck.append(ck[a:b + 1])
+        # the fixes of this call: the considered ones' epochs (the smoothed P goes there), the accepted ones
+        part = self.fwd.inn_parts[-1]
+        considered = ~np.isnan(part["nis"])
+        okc = part["ok"][considered]
+        pt = rc.p_update_t
+        kk = self.n + np.searchsorted(rc.t, pt)
+        acc = np.flatnonzero(part["ok"])
+        k_acc = kk[okc]
+        if len(k_acc) and (k_acc.max() >= self.n + m or np.any(rc.t[k_acc - self.n] != pt[okc])):
+            raise RuntimeError("ekf-rts: a fix epoch is not an IMU epoch of the forward pass")
+        if len(acc):
+            ev = np.empty((len(acc), 2 * ns * ns + ns))
+            ev[:, :ns * ns] = rc.p_update[okc].reshape(len(acc), -1)
+            ev[:, ns * ns:2 * ns * ns] = r_pm[nh + acc].reshape(len(acc), -1)
+            ev[:, 2 * ns * ns:] = r_dx[nh + acc]
+            self.sp_ev.append(ev)
+        self.ev_k.append(k_acc.astype(np.int64))
+        self.ev_fix.append((self.n_fix + acc).astype(np.int64))
+        self.pk_k.append(kk.astype(np.int64))
+        self.pk_t.append(np.asarray(pt, dtype=float))
+        self.n_fix += len(part["t"])
+        self.n += m
+        return rc
+
+    def _backward(self):
+        from . import _rts_kernel as kn
+        from ._ekf_kernel import f_csr
+        from .ekf import reset_mode
+
+        cfg, n, L, ns = self.cfg, self.n, self.L, self.ns
+        cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))  # noqa: E731
+        ev_k, ev_fix = cat(self.ev_k, np.int64), cat(self.ev_fix, np.int64)
+        self.pk_k, self.pk_t = cat(self.pk_k, np.int64), cat(self.pk_t, float)
+        self.pk_u = pk_u = np.unique(self.pk_k)
+        self.ev_k = self.ev_fix = None
+        self.sp_out = _Spill(self._S + ns)
+        self.sp_pk = _Spill(ns * ns)
+        ratio = np.zeros(ns)
+        self._ratio = ratio
+        if n == 0:
+            return
+        fptr, fcol = f_csr(ns)
+        v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
+        fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
+        fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
+        consts = (v3(cfg.q_accel), v3(cfg.q_gyro), v3(cfg.q_bias_accel), v3(cfg.q_bias_gyro), fa, fg,
+                  cfg.q_discretization != "first", fptr, fcol)
+        rmode = reset_mode(cfg)      # what the forward's reset did to P at each fix (every event is a GNSS fix)
+        lam, Lam = np.zeros(ns), np.zeros((ns, ns))
+        work = (np.empty((L, ns, ns)), np.empty((L, ns, ns)), np.empty(L),
+                np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)))
+        nb = (n - 1) // L + 1
+        B = self.rows // L
+        for sb in range((nb - 1) // B, -1, -1):
+            b_lo, b_hi = sb * B, min(nb - 1, sb * B + B - 1)
+            k0, k1 = b_lo * L, min(n, (b_hi + 1) * L)
+            off = k0 - 1 if k0 > 0 else 0
+            fw = self.sp_fwd.read(off, k1)
+            ck = self.sp_ck.read(b_lo, b_hi + 1).reshape(-1, ns, ns)
+            i0, i1 = (int(x) for x in np.searchsorted(ev_k, [k0, k1]))
+            ev = self.sp_ev.read(i0, i1)
+            if i1 > i0:
+                p_upd = np.ascontiguousarray(ev[:, :ns * ns].reshape(-1, ns, ns))
+                r_pm = np.ascontiguousarray(ev[:, ns * ns:2 * ns * ns].reshape(-1, ns, ns))
+                r_dx = _col(ev, 2 * ns * ns, 2 * ns * ns + ns)
+            else:
+                p_upd, r_pm, r_dx = np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns))
+            del ev
+            u0, u1 = (int(x) for x in np.searchsorted(pk_u, [k0, k1]))
+            nr = k1 - off
+            s = {"lat": np.empty(nr), "lon": np.empty(nr), "h": np.empty(nr), "vel": np.empty((nr, 3)),
+                 "quat": np.empty((nr, 4)), "ba": np.empty((nr, 3)), "bg": np.empty((nr, 3)), "sig": np.empty((nr, ns)),
+                 "catt": np.empty((nr, 3, 3))}
+            s_pk = np.empty((max(u1 - u0, 1), ns, ns))
+            bad = kn.smooth(L, ck, _col(fw, 1), _col(fw, 2), _col(fw, 3), _col(fw, 4, 7), _col(fw, 7, 11),
+                            _col(fw, 11, 14), _col(fw, 14, 17), _col(fw, 20, 20 + ns), _col(fw, 0), _col(fw, 17, 20),
+                            *consts, ev_k[i0:i1], np.arange(i1 - i0, dtype=np.int64), p_upd, r_pm, r_dx,
+                            np.ascontiguousarray(pk_u[u0:u1]),
+                            s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
+                            s_pk, ratio, *work, i1 - i0, rmode, off, n, b_lo, b_hi, lam, Lam)
+            if bad >= 0:
+                raise RuntimeError(f"ekf-rts: the prior P of fix {int(ev_fix[i0 + bad])} is not positive definite")
+            r = k0 - off
+            out = np.empty((k1 - k0, self._S + ns))
+            out[:, 0] = fw[r:, 0]
+            out[:, 1], out[:, 2], out[:, 3] = s["lat"][r:], s["lon"][r:], s["h"][r:]
+            out[:, 4:7], out[:, 7:11], out[:, 11:14], out[:, 14:17] = (s["vel"][r:], s["quat"][r:], s["ba"][r:],
+                                                                       s["bg"][r:])
+            out[:, 17:26] = s["catt"][r:].reshape(-1, 9)
+            out[:, 26:] = s["sig"][r:]
+            self.sp_out.write_at(k0, out)
+            if u1 > u0:
+                self.sp_pk.write_at(u0, s_pk[:u1 - u0])
+            del fw, ck, s, out, s_pk
+
+    def smoothed(self, rows: int | None = None):
+        """After the last chunk: the backward pass, then the smoothed rows in time order, ``rows`` epochs
+        (default the run's super-block) per Result."""
+        if self.sp_out is None:
+            self._backward()
+        rows = int(rows or self.rows)
+        ns, S = self.ns, self._S
+        meta = {"init": self.fwd.init.method, "states": 15}
+        for a in range(0, self.n, rows):
+            b = min(self.n, a + rows)
+            o = self.sp_out.read(a, b)
+            c0, c1 = (int(x) for x in np.searchsorted(self.pk_k, [a, b]))
+            u0, u1 = (int(x) for x in np.searchsorted(self.pk_u, [a, b]))
+            pk = self.sp_pk.read(u0, u1).reshape(-1, ns, ns)
+            row = np.searchsorted(self.pk_u, self.pk_k[c0:c1]) - u0
+            yield Result(name=self.name, t=_col(o, 0), lat=_col(o, 1), lon=_col(o, 2), h=_col(o, 3),
+                         vel=_col(o, 4, 7), quat=_col(o, 7, 11), bias_accel=_col(o, 11, 14),
+                         bias_gyro=_col(o, 14, 17), sigma=_col(o, S, S + ns),
+                         cov_att=np.ascontiguousarray(o[:, 17:26].reshape(-1, 3, 3)), innovations=None,
+                         p_update_t=self.pk_t[c0:c1].copy(), p_update=pk[row], meta=dict(meta))
+
+    def forward_finish(self):
+        """The forward pass's (innovations, meta), as FilterRun.finish (once, then kept)."""
+        if self._fwd_end is None:
+            self._fwd_end = self.fwd.finish()
+        return self._fwd_end
+
+    def finish(self):
+        """The smoother's (innovations, meta): those of run_rts (the forward pass's innovations); removes
+        the temporary files."""
+        if self.sp_out is None:
+            self._backward()
+        inn, fmeta = self.forward_finish()
+        spills = [self.sp_fwd, self.sp_ck, self.sp_ev, self.sp_out, self.sp_pk]
+        spilled = sum(sp.nbytes for sp in spills if sp is not None)
+        self.close()
+        meta = dict(fmeta)
+        meta.update({"smoother": "rts", "forward": self.fwd.name, "checkpoint_every": self.L,
+                     "spilled_bytes": int(spilled), "sigma_ratio_max": self._ratio.tolist(),
+                     "note": "innovations and NIS are the forward pass's"})
+        return inn, meta
+
+    def close(self):
+        for sp in (self.sp_fwd, self.sp_ck, self.sp_ev, self.sp_out, self.sp_pk):
+            if sp is not None:
+                sp.close()
