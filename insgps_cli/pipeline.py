@@ -398,6 +398,11 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
         raise
 
 
+#: ekf-rts chunk by chunk (rts.RtsRun); False: over the whole log at its last chunk (run_rts), the
+#: reference tests/test_rts_stream.py compares the streamed replay with
+STREAM_SMOOTHER = True
+
+
 class _Stage:
     """One estimator of a pass: its run (chunked, or over the whole log for the estimators that are
     not yet: the two-pass smoother, the observer, the EKF with --aiding or restarted after an IMU
@@ -420,7 +425,13 @@ class _Stage:
             return src.whole().with_(truth=None)
 
         make = None
-        if mode is not None and not (aiding and mode != "none"):
+        # rts.RtsRun: chunked, spilled (with --aiding or IMU gaps: run_rts / run_segmented over the whole log)
+        self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and not aiding and not gaps
+        if self.smoother:
+            from .estimators.rts import RtsRun
+
+            self.run = RtsRun(info, cfg, init, name)
+        elif mode is not None and not (aiding and mode != "none"):
             from .estimators.ekf import FilterRun
 
             def make(info_, cfg_, init_, gps, mag):
@@ -430,7 +441,9 @@ class _Stage:
 
             def make(info_, cfg_, init_, gps, mag):
                 return ObserverRun(info_, cfg_, init_, name, gps, mag, src.name)
-        if make is not None and gaps:
+        if self.smoother:
+            pass
+        elif make is not None and gaps:
             from .estimators.gaps import SegmentedRun
 
             self.run = SegmentedRun(make, sensors(), cfg, init, name)   # restarted after each IMU gap
@@ -464,7 +477,10 @@ class _Stage:
                     end = max(int(np.searchsorted(t, self.run.t_last + 1e-9)), k0 + 1)
                 clock = ("imu", k0, end, self.stride)
             biases = base != "ogg"
-            writer.declare(name, clock, biases)
+            # the chunked smoother delivers its rows after the last chunk: on a clock of its own, so that
+            # the value plots it would share do not hold the other sources' rows until then (its forward
+            # pass comes with the chunks and stays on the shared clock)
+            writer.declare(name, ("smoothed", name) if self.smoother else clock, biases)
             if base == "ekf-rts":
                 writer.declare(f"{name}.forward", clock, True)
         self.n_out = self.n_err = 0
@@ -472,23 +488,66 @@ class _Stage:
         self.held_rows = []        # without truth, in the outage windows: (t, lat, lon, h) for the drift
         self.forward = None
         self.truth_prev = None
+        self.fwd_shown = {"n_out": 0, "n_err": 0, "shown": [], "err_shown": []}   # the smoother's forward pass
 
     def feed(self, chunk, truth_chunk, truth, timing):
-        from . import metrics
-
         t1 = time.monotonic()
         rc = self.run.feed(chunk)
         dt = time.monotonic() - t1
         self.wall += dt
         timing["estimators_s"] += dt
+        if self.smoother:
+            # rc: the forward pass's rows of the chunk; the smoothed rows after the last chunk, in time order
+            if rc is not None and len(rc.t):
+                if self.progress is not None and not chunk.last:
+                    self.progress(self.run.n, self.n_total)
+                self._forward_rows(rc, self._truth_for(rc, truth_chunk, truth), timing)
+            if chunk.last:
+                parts = self.run.smoothed()
+                while True:
+                    t1 = time.monotonic()
+                    rs = next(parts, None)
+                    dt = time.monotonic() - t1
+                    self.wall += dt
+                    timing["estimators_s"] += dt
+                    if rs is None:
+                        break
+                    self._take(rs, _truth_around(self.src, truth, rs.t), timing)
+            return
         if rc is None or not len(rc.t):
             return
         if self.progress is not None and not chunk.last:
             self.progress(self.n_out + len(rc.t), self.n_total)
         if getattr(rc, "forward", None) is not None:
             self.forward = rc.forward
+        self._take(rc, self._truth_for(rc, truth_chunk, truth), timing)
+
+    def _forward_rows(self, rc, tr, timing):
+        """A chunk of the smoother's forward pass: to the recording (NAME.forward) and the report."""
+        from . import metrics
+
         t1 = time.monotonic()
-        tr = self._truth_for(rc, truth_chunk, truth)
+        es = metrics.error_series(rc, tr) if tr is not None else None
+        timing["statistics_s"] += time.monotonic() - t1
+        if self.writer_rrd is not None:
+            t1 = time.monotonic()
+            if self.stride is None:
+                self.stride = self._run_stride(rc)
+            self.writer_rrd.estimate(rc, stride=self.stride)
+            if es is not None:
+                self.writer_rrd.errors(rc.name, es, stride=self.stride)
+            timing["recording_s"] += time.monotonic() - t1
+        if self.job.report_dir:
+            t1 = time.monotonic()
+            self._show(rc, es, self.fwd_shown)
+            timing["display_s"] += time.monotonic() - t1
+
+    def _take(self, rc, tr, timing):
+        """One Result of the estimator's epochs (with the truth around them, or None): statistics, export,
+        recording, report."""
+        from . import metrics
+
+        t1 = time.monotonic()
         es = metrics.error_series(rc, tr) if tr is not None else None
         if tr is not None and rc.extra is not None and "v_tilde" in rc.extra:
             from .estimators.ogg import truth_error
@@ -536,35 +595,38 @@ class _Stage:
             return concat([_sl(prev, 0, k), truth_chunk], Truth)
         return truth()
 
-    def _show(self, rc, es):
+    def _show(self, rc, es, sink=None):
         """Keep what the recording shows of the chunk: every stride-th epoch of the run (counted from its
-        first epoch, as recording.decimate_result strides the whole run), no sigma / P."""
+        first epoch, as recording.decimate_result strides the whole run), no sigma / P. ``sink``: the
+        counters and lists to keep them in (the stage's own, or the smoother's forward pass's)."""
         import dataclasses
 
+        if sink is None:
+            sink = self.__dict__
         if self.stride is None:
             self.stride = self._run_stride(rc)
         s = self.stride
-        a = (-self.n_out) % s
-        self.n_out += len(rc.t)
+        a = (-sink["n_out"]) % s
+        sink["n_out"] += len(rc.t)
         n = len(rc.t)
 
         def st(v):
             return np.ascontiguousarray(v[a::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == n else v
 
-        self.shown.append(dataclasses.replace(
+        sink["shown"].append(dataclasses.replace(
             rc, t=st(rc.t), lat=st(rc.lat), lon=st(rc.lon), h=st(rc.h), vel=st(rc.vel), quat=st(rc.quat),
             bias_accel=st(rc.bias_accel), bias_gyro=st(rc.bias_gyro), sigma=st(rc.sigma), cov_att=None, p_update=None,
             p_update_t=None, extra=None if rc.extra is None else {k: st(x) for k, x in rc.extra.items()},
             forward=None))
         if es is not None:
             m = len(es.t)
-            b = (-self.n_err) % s
-            self.n_err += m
+            b = (-sink["n_err"]) % s
+            sink["n_err"] += m
             kw = {f.name: (np.ascontiguousarray(v[b::s]) if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == m
                            else v)
                   for f in dataclasses.fields(es) if not f.name.startswith(("nees", "display"))
                   for v in [getattr(es, f.name)]}
-            self.err_shown.append(dataclasses.replace(es, **kw, display_strided=True))
+            sink["err_shown"].append(dataclasses.replace(es, **kw, display_strided=True))
 
     def _run_stride(self, rc):
         """The display stride of the whole run (recording._stride of its epochs: the IMU epochs from the
@@ -582,9 +644,10 @@ class _Stage:
         from .estimators.base import Result
         from .metrics import ErrorSeries
 
+        fwd_end = self.run.forward_finish() if self.smoother else None     # (innovations, meta) of NAME.forward
         inn, meta = self.run.finish()
         self.meta = meta
-        fwd_meta = self.forward.meta if self.forward is not None else {}
+        fwd_meta = self.forward.meta if self.forward is not None else (fwd_end[1] if fwd_end else {})
         self.reanchors = meta.get("reanchors") or fwd_meta.get("reanchors") or []
         if self.progress is not None:
             self.progress(self.n_total, self.n_total)
@@ -607,15 +670,28 @@ class _Stage:
                                                     held_back.h, lever_arm=self.lever_arm, t_end=self.acc.t_last)
                 s["outages"]["reference"] = "held-back GPS fixes"
         if self.writer_rrd is not None:
-            self._record_end(log, inn, meta)
+            if fwd_end is not None:
+                self.writer_rrd.finish_estimator(self.name, None, meta)
+                self.writer_rrd.finish_estimator(f"{self.name}.forward", *fwd_end)
+            else:
+                self._record_end(log, inn, meta)
         shown = es_shown = fwd = None
         if self.job.report_dir:
             shown = concat(self.shown, Result)
             shown = dataclasses_replace(shown, innovations=inn, meta={**shown.meta, **meta})
-            if self.forward is not None:
+            if self.forward is not None or fwd_end is not None:
                 shown = dataclasses_replace(shown, innovations=None)   # the forward pass's, shown with it
             es_shown = concat(self.err_shown, ErrorSeries)
-            fwd = self._forward_shown(log)
+            if fwd_end is not None:
+                fs = self.fwd_shown
+                fwd = None
+                if fs["shown"]:
+                    fr = dataclasses_replace(concat(fs["shown"], Result), innovations=fwd_end[0],
+                                             meta={**fs["shown"][0].meta, **fwd_end[1]})
+                    fwd = (fr, concat(fs["err_shown"], ErrorSeries) if fs["err_shown"] else None)
+            else:
+                fwd = self._forward_shown(log)
+            self.fwd_shown = None
         self.shown = self.err_shown = None
         return s, shown, es_shown, fwd
 
@@ -659,6 +735,8 @@ class _Stage:
         return out
 
     def abort(self):
+        if self.smoother:
+            self.run.close()          # its temporary files
         if self.writer is not None:
             self.writer.abort()
             self.writer = None
@@ -701,6 +779,23 @@ def dataclasses_replace(obj, **kw):
     import dataclasses
 
     return dataclasses.replace(obj, **kw)
+
+
+def _truth_around(src, truth, t):
+    """The truth samples from the last one at or before t[0] to the first one at or after t[-1] (those
+    chunks() gives beside a chunk): for the smoother's rows, delivered after the last chunk. Read back
+    by rows from a streamed source (its truth spill), sliced from the truth in memory otherwise."""
+    tt = getattr(src, "truth_t", None)
+    if tt is None or not len(tt):
+        return None
+    r0 = max(0, int(np.searchsorted(tt, float(t[0]), "right")) - 1)
+    r1 = min(len(tt), int(np.searchsorted(tt, float(t[-1]), "left")) + 1)
+    rows = getattr(src, "_truth_rows", None)      # McapSource (source.py): rows of its truth spill
+    if rows is not None:
+        return rows(r0, r1)
+    from .chunks import _sl
+
+    return _sl(truth(), r0, r1)
 
 
 class _WholeLog:

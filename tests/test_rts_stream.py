@@ -127,3 +127,90 @@ def test_spill_files_are_removed(log):
     list(run.smoothed())
     run.finish()
     assert all(f.closed for f in files) and run.sp_out.f is None
+
+
+class _Report:
+    def __init__(self):
+        self.lines, self.warnings = [], []
+
+    def line(self, text):
+        self.lines.append(text)
+
+    def warning(self, text):
+        self.warnings.append(text)
+
+    def config(self, toml_text):
+        pass
+
+    def summaries(self, summaries):
+        self.s = summaries
+
+    def pooled(self, passes):
+        pass
+
+    def progress(self, name):
+        return None
+
+
+def _replay(monkeypatch, path, out, stream):
+    from insgps_cli import pipeline
+
+    monkeypatch.setattr(pipeline, "STREAM_SMOOTHER", stream)
+    monkeypatch.setattr("insgps_cli.chunks.CHUNK_ROWS", 700)        # several chunks on the 60 s log
+    (out / "exp").mkdir(parents=True)
+    (out / "rep").mkdir()
+    job = pipeline.ReplayJob(str(path), ["ekf-closed", "ekf-rts"], str(out / "r.rrd"), init_method="truth",
+                             gnss_outage=(20.0, 8.0, 25.0), export_dir=str(out / "exp"),
+                             export_format="parquet,csv", report_dir=str(out / "rep"))
+    rep = _Report()
+    summary = pipeline.run_replay(job, rep)
+    return summary, rep
+
+
+def _drop_times(x):
+    if isinstance(x, dict):
+        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
+    if isinstance(x, list):
+        return [_drop_times(v) for v in x]
+    return x
+
+
+def test_replay_streams_the_smoother_as_the_whole_log_run(log, tmp_path, monkeypatch):
+    """The replay with ekf-rts chunk by chunk (the forward pass recorded per chunk, the smoothed rows
+    after the last chunk) gives the summary (to the last bits of the running sums), the exported rows
+    and the report of the whole-log smoother (run_rts at the last chunk)."""
+    import math
+
+    from insgps_cli.io import write_log
+
+    pq = pytest.importorskip("pyarrow.parquet")
+    path = tmp_path / "log.mcap"
+    write_log(log, path)
+    ref, ref_rep = _replay(monkeypatch, path, tmp_path / "whole", False)
+    got, got_rep = _replay(monkeypatch, path, tmp_path / "stream", True)
+
+    def close(a, b, p=""):
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), p
+            for k in a:
+                close(a[k], b[k], f"{p}.{k}")
+        elif isinstance(a, list):
+            assert len(a) == len(b), p
+            for i, (x, y) in enumerate(zip(a, b)):
+                close(x, y, f"{p}[{i}]")
+        elif isinstance(a, float) and isinstance(b, float):
+            assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-12, abs=1e-15), p
+        else:
+            assert a == b, p
+
+    close(_drop_times(ref), _drop_times(got))
+    rts = [s for s in got["estimators"] if s["estimator"] == "ekf-rts"][0]
+    assert rts["outages"]["windows"] and rts["nees"]["epochs"] > 10
+    for name in ("ekf-rts", "ekf-closed"):
+        a = pq.read_table(tmp_path / "whole" / "exp" / f"{name}.parquet")
+        b = pq.read_table(tmp_path / "stream" / "exp" / f"{name}.parquet")
+        assert a.num_rows == len(log.imu.t) and a.equals(b), name
+        assert ((tmp_path / "whole" / "exp" / f"{name}.csv").read_text()
+                == (tmp_path / "stream" / "exp" / f"{name}.csv").read_text()), name
+    assert (tmp_path / "stream" / "r.rrd").stat().st_size > 0 and (tmp_path / "stream" / "rep" / "index.html").exists()
+    assert got_rep.warnings == ref_rep.warnings
