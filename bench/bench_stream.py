@@ -7,7 +7,8 @@ by a first short replay), and the ratios that the targets are about: peak RSS of
 that of 1 h, wall time of 1 h. With --base DIR the same runs are made with the checkout in DIR
 (``python -m insgps_cli.cli`` from there), interleaved, for a before/after in one run.
 
-Usage: python bench/bench_stream.py [--base DIR] [--keep] [DURATION_S ...]   (default 3600 14400)
+Usage: python bench/bench_stream.py [--base DIR] [--keep] [--estimators A,B] [DURATION_S ...]
+(default 3600 14400; estimators default ins,ekf-closed,ogg)
 Logs longer than 4 h are deleted after their run unless --keep (10 h at 200 Hz is ~2.4 GB).
 """
 
@@ -34,9 +35,13 @@ def main():
     if "--keep" in args:
         args.remove("--keep")
         keep = True
+    names = ["ins", "ekf-closed", "ogg"]
+    if "--estimators" in args:          # e.g. --estimators ekf-rts (the chunked smoother's figures)
+        i = args.index("--estimators")
+        names = args[i + 1].split(",")
+        del args[i:i + 2]
     durs = [float(x) for x in args] or [3600.0, 14400.0]
     rate = 200.0
-    names = ["ins", "ekf-closed", "ogg"]
     print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, tactical; estimators: {', '.join(names)}, "
           "with the recording")
     print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
