@@ -576,19 +576,8 @@ def _run_checks(log: Log, path) -> SanityReport:
 
     # ---- GPS content
     if gps is not None and len(gps.t):
-        rep.ran.update({"gps-no-cov", "gps-partial-cov", "gps-vel-no-cov", "gps-jumps"})
-        _check_gps_cov(gps, lab["gps"], rep)
-        _check_gps_jumps(gps, lab["gps"], rep)
-        if truth is not None:
-            rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-truth-distance"})
-        _check_gps_truth(gps, truth, lab["gps"], rep)
-        if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
-            if gps.vel is not None:
-                rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-vel-enu", "gps-vel-mismatch"})
-            _check_gps_vel_consistency(gps, lab["gps"], rep)
-        if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
-            rep.ran.add("gps-latlon-radians")
-            _check_radians_box(gps, lab["gps"], rep)
+        _check_gps_content(gps, lab["gps"], rep, None if truth is None else
+                           (lambda g, label, r: _check_gps_truth(g, truth, label, r)))
 
     # ---- IMU physics
     rep.ran.update({"imu-increments", "accel-units", "accel-gravity", "accel-z-up", "accel-tilted", "gyro-deg",
@@ -1012,6 +1001,26 @@ def _check_gps_jumps(gps: Gps, label: str, rep: SanityReport):
             f"{label}: {int(big.sum())} jumps between consecutive fixes imply more than {JUMP_SPEED:g} m/s "
             f"(largest {float(v[big].max()):.4g} m/s after {_fmt_t(gps.t[k])}): outliers, or wrong lat/lon units; "
             "the EKF's chi-square gate rejects such fixes"))
+
+
+def _check_gps_content(gps: Gps, label: str, rep: SanityReport, truth_check=None):
+    """The GPS content checks in their order, for the whole-log path and the Checker alike: receiver
+    covariance, jumps, against the truth (``truth_check(gps, label, rep)``; None when there is no
+    truth), the velocity against the track and the radians box (unless the truth already found the
+    fixes swapped or in radians)."""
+    rep.ran.update({"gps-no-cov", "gps-partial-cov", "gps-vel-no-cov", "gps-jumps"})
+    _check_gps_cov(gps, label, rep)
+    _check_gps_jumps(gps, label, rep)
+    if truth_check is not None:
+        rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-truth-distance"})
+        truth_check(gps, label, rep)
+    if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
+        if gps.vel is not None:
+            rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-vel-enu", "gps-vel-mismatch"})
+        _check_gps_vel_consistency(gps, label, rep)
+    if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
+        rep.ran.add("gps-latlon-radians")
+        _check_radians_box(gps, label, rep)
 
 
 def _check_gps_truth(gps: Gps, truth: Truth | None, label: str, rep: SanityReport):
@@ -2500,19 +2509,7 @@ class Checker:
 
         # ---- GPS content
         if gps is not None and len(gps.t):
-            rep.ran.update({"gps-no-cov", "gps-partial-cov", "gps-vel-no-cov", "gps-jumps"})
-            _check_gps_cov(gps, lab["gps"], rep)
-            _check_gps_jumps(gps, lab["gps"], rep)
-            if not truth_none:
-                rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-truth-distance"})
-                self._gps_truth(gps, lab["gps"], rep)
-            if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
-                if gps.vel is not None:
-                    rep.ran.update({"gps-latlon-swapped", "gps-latlon-radians", "gps-vel-enu", "gps-vel-mismatch"})
-                _check_gps_vel_consistency(gps, lab["gps"], rep)
-            if not {"gps-latlon-swapped", "gps-latlon-radians"} & rep.codes():
-                rep.ran.add("gps-latlon-radians")
-                _check_radians_box(gps, lab["gps"], rep)
+            _check_gps_content(gps, lab["gps"], rep, None if truth_none else self._gps_truth)
 
         # ---- IMU physics
         rep.ran.update({"imu-increments", "accel-units", "accel-gravity", "accel-z-up", "accel-tilted", "gyro-deg",
