@@ -458,9 +458,10 @@ class _GaussMarkov:
 
 
 def _rows_at(x: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """``x @ k.T`` for (m, 3) rows as the whole log's product computes each row: numpy sends a
-    single row to BLAS's matrix-vector product, whose sums differ in the last bit from the
-    matrix-matrix product of two or more rows (measured), so one row is multiplied as two."""
+    """``x @ k.T`` for (m, 3) rows, each row as a product of two or more rows computes it, so that a
+    row's value does not depend on the chunk it falls in: numpy sends a single row to BLAS's
+    matrix-vector product, whose sums differ in the last bit from the matrix-matrix product of two
+    or more rows (measured), so one row is multiplied as two."""
     if len(x) == 1:
         return (np.concatenate([x, x]) @ k.T)[:1]
     return x @ k.T
