@@ -344,9 +344,18 @@ def test_corrupted_chunk_is_skipped_and_reading_goes_on(tmp_path, log):
         assert (lost[0] == 0) == (k == 0)
 
 
-def test_damaged_chunk_with_wrong_length_stops_there(tmp_path, log):
-    """A damaged chunk whose record length is wrong too: where the next record starts is unknown,
-    so reading stops there and the chunks before it are kept (nothing after it is trusted)."""
+def _without_summary(data: bytearray) -> bytearray:
+    """The same file with its footer's summary offsets zeroed (a writer that wrote no summary)."""
+    fp = len(data) - 8 - 29
+    data[fp + 9:fp + 9 + 20] = bytes(20)
+    return data
+
+
+def test_damaged_chunk_with_wrong_length(tmp_path, log):
+    """A damaged chunk whose record length is wrong too: where the next record starts is unknown
+    from the chunk itself. With the summary's chunk index the reader goes on at the next chunk and
+    says which chunk it skipped and what it held; without a summary it stops there and keeps the
+    chunks before it (nothing after it is trusted)."""
     p = tmp_path / "ok.mcap"
     M.write_mcap(log, p, chunk_size=32 * 1024)
     with open(p, "rb") as f:
@@ -359,11 +368,50 @@ def test_damaged_chunk_with_wrong_length_stops_there(tmp_path, log):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     back = M.read_mcap(bad)
+    w = [x for x in back.meta["warnings"] if "skipped" in x]
+    assert len(w) == 1 and f"chunk {k + 1} at byte {c0}" in w[0] and "summary" in w[0], back.meta["warnings"]
+    keep = np.isin(log.imu.t, back.imu.t)
+    lost = np.flatnonzero(~keep)
+    assert len(lost) > 0 and np.all(np.diff(lost) == 1) and keep[-1]       # one hole, the end read
+    assert f"/imu/data {len(lost)}" in w[0]
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[keep])
+
+    bare = tmp_path / "bare.mcap"
+    bare.write_bytes(bytes(_without_summary(data)))
+    back = M.read_mcap(bare)
     assert any("damaged or truncated" in x for x in back.meta["warnings"]), back.meta["warnings"]
     assert not any("skipped" in x for x in back.meta["warnings"])
     n = len(back.imu.t)
     assert 0 < n < len(log.imu.t)
     np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
+
+
+@pytest.mark.parametrize("second", ["opcode", "length"])
+def test_two_adjacent_damaged_chunks_located_by_the_summary(tmp_path, log, second):
+    """A damaged chunk followed by one whose header is damaged too (its opcode or its length): the
+    first one's successor is not an intact record, so only the summary's chunk index says where
+    the chunks go on; both are skipped, every other message is read, the warning names both."""
+    p = tmp_path / "ok.mcap"
+    M.write_mcap(log, p, chunk_size=32 * 1024)
+    with open(p, "rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    k = len(cis) // 3
+    data = bytearray(p.read_bytes())
+    c0, c1 = cis[k].chunk_start_offset, cis[k + 1].chunk_start_offset
+    data[c0 + cis[k].chunk_length // 2] ^= 0xFF
+    data[c1 + (0 if second == "opcode" else 2)] ^= 0x10
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    back = M.read_mcap(bad)
+    w = [x for x in back.meta["warnings"] if "skipped" in x]
+    assert len(w) == 1 and "2 chunks skipped" in w[0], back.meta["warnings"]
+    assert f"{k + 1} at byte {c0}" in w[0] and f"{k + 2} at byte {c1}" in w[0]
+    keep = np.isin(log.imu.t, back.imu.t)
+    lost = np.flatnonzero(~keep)
+    assert len(lost) > 0 and np.all(np.diff(lost) == 1) and keep[-1]
+    assert f"/imu/data {len(lost)}" in w[0]
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[keep])
+    assert read_log(bad).meta["warnings"] == back.meta["warnings"]
 
 
 def test_not_mcap_and_empty(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import mmap
 import struct
 import zlib
@@ -12,7 +13,7 @@ import numpy as np
 
 from .inflate import _inflate, _MAX_CHUNK
 from .records import (_Bad, _BadChunk, Channel, _chunk_span, _Cur, _Damaged, _MAGIC, _message_index, _MSG_HDR,
-                      _OP_CHANNEL, _OP_CHUNK, _OP_DATA_END, _OP_FOOTER, _OP_HEADER, _OP_MESSAGE, _OP_MESSAGE_INDEX,
+                      _OP_CHANNEL, _OP_CHUNK, _OP_CHUNK_INDEX, _OP_DATA_END, _OP_FOOTER, _OP_HEADER, _OP_MESSAGE, _OP_MESSAGE_INDEX,
                       _OP_METADATA, _OP_SCHEMA, _OP_STATISTICS, _parse_channel, _parse_metadata, _parse_schema,
                       _parse_statistics, Schema)
 
@@ -26,6 +27,10 @@ class _Summary:
     channels: dict = field(default_factory=dict)
     counts: dict | None = None               # statistics.channel_message_counts
     n_messages: int | None = None
+    # chunk-index records: chunk record start -> (record length, message-index records' start and
+    # total length, log time of its first and last message [ns]); lets the scan go on after a
+    # damaged chunk whose own length field cannot be trusted (see _Scan._resume_after)
+    chunk_index: dict = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:
@@ -69,13 +74,33 @@ def _read_summary(mm, size: int) -> _Summary:
                 s.channels[ch.id] = ch
             elif op == _OP_STATISTICS:
                 s.n_messages, s.counts = _parse_statistics(mm[pos + 9:end])
+            elif op == _OP_CHUNK_INDEX:
+                _add_chunk_index(s.chunk_index, mm, pos + 9, end, fp)
             pos = end
     except (_Bad, struct.error) as e:
         s.problem = f"summary section unreadable ({e})"
-        s.schemas, s.channels, s.counts, s.n_messages = {}, {}, None, None
+        s.schemas, s.channels, s.counts, s.n_messages, s.chunk_index = {}, {}, None, None, {}
         return s
     s.present = True
     return s
+
+
+def _add_chunk_index(out: dict, mm, a: int, end: int, limit: int) -> None:
+    """One chunk-index record (fields: first/last message time, chunk start, chunk length, the
+    message-index offsets map, their total length, ...) into ``out``; an entry pointing outside the
+    data (before byte 8 or past ``limit``, the footer) is ignored."""
+    if a + 36 > end:
+        return
+    t0, t1, start, length, map_len = struct.unpack_from("<QQQQI", mm, a)
+    b = a + 36 + map_len
+    if map_len % 10 or b + 8 > end:
+        return
+    offs = [struct.unpack_from("<HQ", mm, a + 36 + 10 * i)[1] for i in range(map_len // 10)]
+    (mi_len,) = struct.unpack_from("<Q", mm, b)
+    if not (8 <= start and length >= 9 and start + length + mi_len <= limit):
+        return
+    mi_start = min(offs) if offs else start + length
+    out[int(start)] = (int(length), int(mi_start), int(mi_len), int(t0), int(t1))
 
 
 _PREFETCH = True     # inflate the next chunk in a worker thread (see _Scan._prefetch)
@@ -183,6 +208,10 @@ class _Scan:
         self.unchunked = 0
         self._pool = None                       # one thread inflating the next chunk (see _prefetch)
         self._ahead: dict[int, object] = {}     # chunk record position -> Future of its bytes
+        # the summary's chunk index (chunk start -> entry), trusted while every intact chunk read
+        # agrees with it: where to go on after a damaged chunk whose length field is wrong too
+        self._chunk_at: dict = dict(summary.chunk_index) if summary.problem is None else {}
+        self._starts = sorted(self._chunk_at)
 
     # ---- channels ----
     def wanted(self, cid: int) -> bool:
@@ -254,6 +283,12 @@ class _Scan:
                     break
                 op, ln = unpack("<BQ", mm, pos)
                 end = pos + 9 + ln
+                if self._chunk_at:
+                    ci = self._chunk_at.get(pos)
+                    if ci is not None and (op != _OP_CHUNK or 9 + ln != ci[0]) and not self._next_is_intact(pos):
+                        # the summary says a chunk of ci[0] bytes starts here; its header is damaged
+                        pos = self._skip_indexed(pos, "its opcode or length disagrees with the summary's chunk index")
+                        continue
                 if end > n:
                     st = {"kind": "truncated", "pos": pos, "op": op}
                     if op == _OP_CHUNK:
@@ -295,9 +330,12 @@ class _Scan:
                         self._chunk(pos, end, mis)
                     except _BadChunk as e:
                         if not self._next_is_intact(q):
-                            raise _Damaged(f"chunk {k_chunk} at byte {pos}: {e}") from None
+                            # its length field may be wrong too: the summary's chunk index, if any,
+                            # says where the next chunk starts
+                            pos = self._skip_indexed(pos, str(e), k_chunk)
+                            continue
                         # only this chunk is lost: its message indexes (outside it) tell what it held
-                        index = _message_index(mm, mis) or {}
+                        index = _message_index(mm, mis) or self._indexed_messages(pos) or {}
                         self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": str(e),
                                                 "lost": {k: len(v) for k, v in index.items()},
                                                 "t_span": _chunk_span(mm, pos, end)})
@@ -308,6 +346,8 @@ class _Scan:
                     except (_Bad, struct.error, ValueError, UnicodeError) as e:
                         raise _Damaged(f"chunk {k_chunk} at byte {pos}: bad record ({e})") from None
                     self.n_chunks += 1
+                    if self._chunk_at and self._chunk_at.get(pos, (None,))[0] != end - pos:
+                        self._chunk_at, self._starts = {}, []     # the index disagrees with an intact chunk
                     self.end_pos = pos = q
                     if pos - self._released > _RELEASE:
                         self._release(pos)
@@ -341,6 +381,46 @@ class _Scan:
         except (_Bad, struct.error, UnicodeError, ValueError) as e:
             self.stop = {"kind": "damaged", "pos": pos, "why": f"bad record at byte {pos} ({e})"}
         self._flush_top()            # the complete messages before a damaged or truncated record
+
+    def _skip_indexed(self, pos: int, why: str, k_chunk: int | None = None) -> int:
+        """A damaged chunk at ``pos`` whose end cannot be read from its own record: the chunk index
+        of an intact summary locates the next chunk (or, after the last one, the end of its message
+        indexes); the chunk is listed as skipped with what its message indexes say it held. No index
+        entry to go on with: stop there (_Damaged), as without a summary."""
+        k_chunk = k_chunk or self.n_chunks + len(self.bad_chunks) + 1
+        ci = self._chunk_at.get(pos)
+        nxt = None
+        if ci is not None:
+            i = bisect.bisect_right(self._starts, pos)
+            if i < len(self._starts):
+                nxt = self._starts[i]
+            else:
+                q = max(pos + ci[0], ci[1] + ci[2])
+                nxt = q if self._next_is_intact(q) else None
+        if nxt is None:
+            raise _Damaged(f"chunk {k_chunk} at byte {pos}: {why}")
+        index = self._indexed_messages(pos) or {}
+        span = (ci[4] - ci[3]) / 1e9 if 0 <= ci[4] - ci[3] < 10 ** 15 else None
+        self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": why + "; went on at the next chunk the summary "
+                                "lists", "lost": {k: len(v) for k, v in index.items()}, "t_span": span})
+        self._ahead.pop(pos, None)
+        self.end_pos = nxt
+        return nxt
+
+    def _indexed_messages(self, pos: int):
+        """The message indexes of the chunk at ``pos`` where the summary's chunk index puts them
+        (channel id -> rows, as _message_index), None when there are none or they are unreadable."""
+        ci = self._chunk_at.get(pos)
+        if ci is None:
+            return None
+        mm, q, end, mis = self.mm, ci[1], ci[1] + ci[2], []
+        while q + 9 <= end and mm[q] == _OP_MESSAGE_INDEX:
+            (l2,) = struct.unpack_from("<Q", mm, q + 1)
+            if q + 9 + l2 > end:
+                return None
+            mis.append((q, q + 9 + l2))
+            q += 9 + l2
+        return _message_index(mm, mis) if q == end else None
 
     def _next_is_intact(self, q: int) -> bool:
         """After a damaged chunk whose record ends at ``q`` (its message indexes included): True when
