@@ -523,13 +523,7 @@ def _run_checks(log: Log, path) -> SanityReport:
 
     # ---- GPS range (on the rows as read, so that the row number is the reader's)
     gps = log.gps
-    if gps is not None and len(gps.t):
-        rep.ran.update({"gps-lat-range", "gps-lon-range"})
-        gps = _check_gps_range(gps, lab["gps"], rep)
-    if gps is not None and len(gps.t):
-        rep.ran.update({"gps-nan", "gps-unsorted", "gps-duplicates", "gps-impossible"})
-        gps, _ = _clean_stream(gps, ["lat", "lon", "h"], "gps", lab["gps"], rep)
-        gps = _drop_impossible_nav(gps, "gps", lab["gps"], rep)
+    gps = _check_gps_rows(gps, lab, rep)
     mag = log.mag
     if mag is not None and len(mag.t):
         rep.ran.update({"mag-nan", "mag-unsorted", "mag-duplicates"})
@@ -557,16 +551,7 @@ def _run_checks(log: Log, path) -> SanityReport:
     if g and g["count"] and time_ok:
         rep.findings.append(_gap_finding("imu", lab["imu"], g, "IMU step"))
     t_imu = (float(imu.t[0]), float(imu.t[-1]))
-    if gps is not None and len(gps.t):
-        rep.ran.update({"gps-gaps", "gps-no-overlap", "gps-partial-overlap"})
-        g = _gaps(gps.t)
-        facts["gps_gaps"] = g
-        if g and g["count"]:
-            rep.findings.append(_gap_finding("gps", lab["gps"], g, "GPS period"))
-        _check_overlap(gps.t, t_imu, "gps", lab["gps"], rep, error=True)
-    if mag is not None and len(mag.t):
-        rep.ran.update({"mag-no-overlap", "mag-partial-overlap"})
-        _check_overlap(mag.t, t_imu, "mag", lab["mag"], rep, error=False)
+    _check_gps_mag_time(gps, mag, t_imu, lab, rep, facts)
     if truth is not None and len(truth.t):
         rep.ran.update({"truth-no-overlap", "truth-partial-overlap"})
         _check_overlap(truth.t, t_imu, "truth", lab["truth"], rep, error=False)
@@ -1001,6 +986,34 @@ def _check_gps_jumps(gps: Gps, label: str, rep: SanityReport):
             f"{label}: {int(big.sum())} jumps between consecutive fixes imply more than {JUMP_SPEED:g} m/s "
             f"(largest {float(v[big].max()):.4g} m/s after {_fmt_t(gps.t[k])}): outliers, or wrong lat/lon units; "
             "the EKF's chi-square gate rejects such fixes"))
+
+
+def _check_gps_rows(gps, lab, rep):
+    """The GPS rows' range, NaN, order, duplicate and impossible-value checks (on the rows as read, so
+    that the row numbers are the reader's); the cleaned GPS. One sequence for both paths."""
+    if gps is not None and len(gps.t):
+        rep.ran.update({"gps-lat-range", "gps-lon-range"})
+        gps = _check_gps_range(gps, lab["gps"], rep)
+    if gps is not None and len(gps.t):
+        rep.ran.update({"gps-nan", "gps-unsorted", "gps-duplicates", "gps-impossible"})
+        gps, _ = _clean_stream(gps, ["lat", "lon", "h"], "gps", lab["gps"], rep)
+        gps = _drop_impossible_nav(gps, "gps", lab["gps"], rep)
+    return gps
+
+
+def _check_gps_mag_time(gps, mag, t_imu, lab, rep, facts):
+    """The GPS gaps and the GPS / magnetometer overlap with the IMU's span ``t_imu`` (first, last
+    stamp): one sequence for the whole-log path and the Checker."""
+    if gps is not None and len(gps.t):
+        rep.ran.update({"gps-gaps", "gps-no-overlap", "gps-partial-overlap"})
+        g = _gaps(gps.t)
+        facts["gps_gaps"] = g
+        if g and g["count"]:
+            rep.findings.append(_gap_finding("gps", lab["gps"], g, "GPS period"))
+        _check_overlap(gps.t, t_imu, "gps", lab["gps"], rep, error=True)
+    if mag is not None and len(mag.t):
+        rep.ran.update({"mag-no-overlap", "mag-partial-overlap"})
+        _check_overlap(mag.t, t_imu, "mag", lab["mag"], rep, error=False)
 
 
 def _check_gps_content(gps: Gps, label: str, rep: SanityReport, truth_check=None):
@@ -2434,13 +2447,7 @@ class Checker:
             return rep
 
         # ---- GPS, magnetometer (whole), truth (reduced)
-        if gps is not None and len(gps.t):
-            rep.ran.update({"gps-lat-range", "gps-lon-range"})
-            gps = _check_gps_range(gps, lab["gps"], rep)
-        if gps is not None and len(gps.t):
-            rep.ran.update({"gps-nan", "gps-unsorted", "gps-duplicates", "gps-impossible"})
-            gps, _ = _clean_stream(gps, ["lat", "lon", "h"], "gps", lab["gps"], rep)
-            gps = _drop_impossible_nav(gps, "gps", lab["gps"], rep)
+        gps = _check_gps_rows(gps, lab, rep)
         if mag is not None and len(mag.t):
             rep.ran.update({"mag-nan", "mag-unsorted", "mag-duplicates"})
             mag = _clean_in_blocks(mag, ["field"], "mag", lab["mag"], rep)
@@ -2481,16 +2488,7 @@ class Checker:
         if g and g["count"] and time_ok:
             rep.findings.append(_gap_finding("imu", lab["imu"], g, "IMU step"))
         t_imu = (self._t_first, self._t_last)
-        if gps is not None and len(gps.t):
-            rep.ran.update({"gps-gaps", "gps-no-overlap", "gps-partial-overlap"})
-            gg = _gaps(gps.t)
-            facts["gps_gaps"] = gg
-            if gg and gg["count"]:
-                rep.findings.append(_gap_finding("gps", lab["gps"], gg, "GPS period"))
-            _check_overlap(gps.t, t_imu, "gps", lab["gps"], rep, error=True)
-        if mag is not None and len(mag.t):
-            rep.ran.update({"mag-no-overlap", "mag-partial-overlap"})
-            _check_overlap(mag.t, t_imu, "mag", lab["mag"], rep, error=False)
+        _check_gps_mag_time(gps, mag, t_imu, lab, rep, facts)
         if have_truth:
             rep.ran.update({"truth-no-overlap", "truth-partial-overlap"})
             self._truth_overlap(t_imu, lab["truth"], rep)

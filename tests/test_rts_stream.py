@@ -18,6 +18,8 @@ from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 
+from streamcases import gate_recovery_case
+
 FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
           "p_update")
 
@@ -87,22 +89,10 @@ def test_chunked_smoother_is_run_rts(log):
 def test_chunked_smoother_through_a_gate_recovery():
     """A run of rejected fixes after an outage and the re-anchoring (the smoother's forward pass takes the
     recovered fix with its prior P), with a chunk boundary between the returning fixes."""
-    sig = (0.02, 0.02, 0.04)
-    lg = generate(scenario("figure8", duration=100.0), imu_rate=100.0, imu_spec=sensors.get_preset("consumer"),
-                  preset_name="consumer", gps_spec=gnss.GpsSpec(rate=4.0, sigma_pos=sig, sigma_vel=(0.02,) * 3),
-                  gps_preset="", mag_spec=None, seed=3)
-    lg, _ = remove_gps(lg, [(50.0, 80.0)])
-    phys = physical_tuning(lg.meta, lg.imu)
-    phys["gps"] = {**phys["gps"], "sigma_pos": list(sig), "sigma_vel": [0.02] * 3}
-    doc, _ = config.resolve(None, {}, None, phys)
-    for k in ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw"):
-        doc["imu"][k] *= 0.1
-    cfg = config.to_si(doc)
-    init = initial_state(lg, cfg, "truth")
+    lg, cfg, init, k80 = gate_recovery_case()
     ref = run_rts(lg, cfg, init, "ekf-rts")
     inn = ref.innovations
     assert ref.meta["reanchors"] and np.any(~inn.accepted & np.isfinite(inn.nis))     # rejected, re-anchored
-    k80 = int(np.searchsorted(lg.imu.t, 80.1))
     for rows, block in ((k80, None), (k80, 4 * CHECKPOINT_EVERY)):
         _same(ref, lg, cfg, init, rows, block)
 

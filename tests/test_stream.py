@@ -5,7 +5,6 @@ of metrics.summarize, the chunked export the same files."""
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
@@ -20,6 +19,8 @@ from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 from insgps_cli.statistics import RunningSummary
+
+from streamcases import assert_close_tree, gate_recovery_case
 
 
 @pytest.fixture(scope="module")
@@ -68,40 +69,17 @@ def test_filter_run_in_chunks_is_run_filter(log, mode, cov_step):
 def test_gate_recovery_across_a_chunk_boundary():
     """The re-anchoring after an outage looks back at the rejected fixes and the last accepted one:
     with a chunk boundary between the first returning fix and the one that re-anchors, the same."""
-    sig = (0.02, 0.02, 0.04)
-    lg = generate(scenario("figure8", duration=100.0), imu_rate=100.0, imu_spec=sensors.get_preset("consumer"),
-                  preset_name="consumer", gps_spec=gnss.GpsSpec(rate=4.0, sigma_pos=sig, sigma_vel=(0.02,) * 3),
-                  gps_preset="", mag_spec=None, seed=3)
-    lg, _ = remove_gps(lg, [(50.0, 80.0)])
-    phys = physical_tuning(lg.meta, lg.imu)
-    phys["gps"] = {**phys["gps"], "sigma_pos": list(sig), "sigma_vel": [0.02] * 3}
-    doc, _ = config.resolve(None, {}, None, phys)
-    for k in ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw"):
-        doc["imu"][k] *= 0.1
-    cfg = config.to_si(doc)
-    init = initial_state(lg, cfg, "truth")
+    lg, cfg, init, k80 = gate_recovery_case()
     ref = run_filter(lg, cfg, init, "closed", "ekf-closed")
     assert ref.meta["reanchors"]
-    k80 = int(np.searchsorted(lg.imu.t, 80.1))          # between the first returning fixes
     r, inn, meta = _chunked(lg, cfg, init, "closed", k80)
     assert meta["reanchors"] == ref.meta["reanchors"]
     for f in RESULT_FIELDS:
         assert np.array_equal(getattr(ref, f), getattr(r, f)), f
 
 
-def _close(a, b, path=""):
-    if isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for k in a:
-            _close(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _close(x, y, f"{path}[{i}]")
-    elif isinstance(a, float) and isinstance(b, float):
-        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-12, abs=1e-15), path
-    else:
-        assert a == b, path
+def _close(a, b):
+    assert_close_tree(a, b, 1e-12, 1e-15)
 
 
 def test_running_statistics_are_summarize(log):

@@ -7,12 +7,12 @@ injected faults. The reference is the whole-log implementation (validate._valida
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
 
 import damaged as D
+from streamcases import assert_close_tree
 from insgps_cli import validate as V
 
 
@@ -91,18 +91,7 @@ def feed(log, block, accept=(), truth_block=None, gps_first=True):
 
 
 def _close(a, b, path="facts"):
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and set(a) == set(b), (path, a, b)
-        for k in a:
-            _close(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _close(x, y, f"{path}[{i}]")
-    elif isinstance(a, float) and isinstance(b, float):
-        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-6, abs=1e-9), (path, a, b)
-    else:
-        assert a == b, (path, a, b)
+    assert_close_tree(a, b, 1e-6, 1e-9, path)
 
 
 def same(log, block, accept=(), truth_block=None):

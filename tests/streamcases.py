@@ -1,0 +1,51 @@
+"""Cases and comparisons shared by the chunk-by-chunk tests (test_stream, test_rts_stream,
+test_validate_stream): one copy of the gate-recovery log and of the nested-value comparison."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from insgps_cli import config
+from insgps_cli.estimators.init import initial_state
+from insgps_cli.outages import remove_gps
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate, physical_tuning
+from insgps_cli.sim.trajectory import scenario
+
+
+def gate_recovery_case():
+    """(log, cfg, init, k80): a consumer figure-8 with 4 Hz cm-level fixes, an outage 50-80 s and a
+    deliberately overconfident IMU tuning (noise x0.1), so that the returning fixes are rejected and
+    the filter re-anchors; k80 is the IMU row between the first returning fixes (for a chunk boundary)."""
+    sig = (0.02, 0.02, 0.04)
+    lg = generate(scenario("figure8", duration=100.0), imu_rate=100.0, imu_spec=sensors.get_preset("consumer"),
+                  preset_name="consumer", gps_spec=gnss.GpsSpec(rate=4.0, sigma_pos=sig, sigma_vel=(0.02,) * 3),
+                  gps_preset="", mag_spec=None, seed=3)
+    lg, _ = remove_gps(lg, [(50.0, 80.0)])
+    phys = physical_tuning(lg.meta, lg.imu)
+    phys["gps"] = {**phys["gps"], "sigma_pos": list(sig), "sigma_vel": [0.02] * 3}
+    doc, _ = config.resolve(None, {}, None, phys)
+    for k in ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw"):
+        doc["imu"][k] *= 0.1
+    cfg = config.to_si(doc)
+    init = initial_state(lg, cfg, "truth")
+    return lg, cfg, init, int(np.searchsorted(lg.imu.t, 80.1))
+
+
+def assert_close_tree(a, b, rel, abs_, path=""):
+    """Nested dicts/lists equal, floats to rel/abs_ (NaN equals NaN), everything else exactly."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), (path, a, b)
+        for k in a:
+            assert_close_tree(a[k], b[k], rel, abs_, f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_close_tree(x, y, rel, abs_, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=rel, abs=abs_), (path, a, b)
+    else:
+        assert a == b, (path, a, b)
