@@ -87,6 +87,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "min_sigma_pos": ("vec", "m", "floor on the receiver's position sigma (N, E, D); 0 = none"),
         "min_sigma_vel": ("vec", "m/s", "floor on the receiver's velocity sigma (N, E, D); 0 = none"),
         "use_velocity": ("bool", "", "use the GPS velocity as well as the position"),
+        "velocity_delay": ("num", "s", "the receiver's velocity is valid this long before its fix's stamp (RTKLIB's "
+                           "mean over the epoch interval: half the step); each fix then gets the velocity at its stamp, "
+                           "interpolated between the rows (insgps_cli/gnss_model.py; insgps tune measures it); 0 = as is"),
     },
     "filter": {
         "q_discretization": ("str", "", "first (Q = G Qc G' dt) or trapezoid (KF-GINS)"),
@@ -174,7 +177,8 @@ _BASE = {
     "gps": {"sigma_pos": [2.0, 2.0, 4.0], "sigma_vel": [0.1, 0.1, 0.1], "use_receiver_covariance": True,
             "lever_arm": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "gate_reset_after": 2,
             "reanchor_timeout": 5.0,
-            "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True},
+            "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True,
+            "velocity_delay": 0.0},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0,
                "states": 15, "attitude_reset": "rotate"},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
@@ -298,6 +302,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be in [0, 1), not {v}")
         if key == "gps.gate_reset_after" and not (v >= 0 and v == int(v)):
             raise ConfigError(path, key, f"must be a whole number >= 0 (0 = never), not {v}")
+        if key == "gps.velocity_delay" and not (math.isfinite(v) and abs(v) <= 1.0):
+            raise ConfigError(path, key, f"must be within [-1, 1] s, not {v}")
         if key == "gps.reanchor_timeout" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 s (0 = never), not {v}")
         if key == "filter.covariance_step" and not (v >= 0 and math.isfinite(v)):
@@ -528,6 +534,7 @@ class FilterConfig:
     reanchor_timeout: float = 5.0           # s, 0 = never
     min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    velocity_delay: float = 0.0             # s: the GNSS velocity rows lag their stamps (gnss_model.py)
     ogg: OggConfig = field(default_factory=OggConfig)
     aiding: AidingConfig = field(default_factory=AidingConfig)
     attitude_reset: str = "rotate"  # closed-loop reset's effect on P: rotate | jacobian | none
@@ -591,7 +598,7 @@ def to_si(doc: dict) -> FilterConfig:
         init_heading_sigma=float(ini.get("heading_sigma", 5.0)) * DEG, declination=float(ini.get("declination", 0.0)) * DEG,
         gate_reset_after=int(gps.get("gate_reset_after", 2)),
         reanchor_timeout=float(gps.get("reanchor_timeout", 5.0)), min_sigma_pos=_v3(gps.get("min_sigma_pos", 0.0)),
-        min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)),
+        min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)), velocity_delay=float(gps.get("velocity_delay", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),

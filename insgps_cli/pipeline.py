@@ -183,6 +183,12 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
             windows = outage_windows(start, gnss_outage[1], gnss_outage[2] if len(gnss_outage) == 3 else None,
                                      float(log.imu_t[-1]))
             log, held_back = remove_gps(log, windows)
+        if cfg.velocity_delay and log.gps is not None:
+            # the receiver's velocity moved to its fixes' stamps ([gps] velocity_delay), after the outages
+            # are cut out (a fix before an outage does not take its velocity from a held-back one)
+            from .gnss_model import retime_velocity
+
+            log = log.with_(gps=retime_velocity(log.gps, cfg.velocity_delay))
         if log.gps is None or not len(log.gps.t):
             if any(n != "ins" for n in names):
                 raise UsageError(f"{log_path}: the log has no GPS fixes{' left after --gnss-outage' if held_back else ''}"
