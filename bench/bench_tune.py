@@ -19,7 +19,11 @@ mean NIS against its band. The tunings: the defaults (innovation likelihood), an
 ``--base SRC``: the same measurements with the code of another checkout first (e.g. an export of
 main: `git -C /work/main archive main | tar -x -C /tmp/base`), in the same run.
 
-Usage: python bench/bench_tune.py [MAX_EVALS] [--no-drive] [--no-generated] [--base SRC]
+``--aiding``: also the [aiding] sigmas tuned on a generated car with known sideslip, suspension,
+parked jitter and odometer noise (:func:`car_aiding`), and on the drive `tune --aiding nhc,zupt` replayed
+with its aiding against the hand tuning's (formats/examples/rtklibexplorer-drive-tuning.toml [aiding]).
+
+Usage: python bench/bench_tune.py [MAX_EVALS] [--no-drive] [--no-generated] [--aiding] [--base SRC]
                                   [--drive-args "ARGS"]
 """
 
@@ -40,6 +44,8 @@ MAPPING = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive.toml")
 HAND = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive-tuning.toml")
 # the cross-validated drift tuning: its simulated outages (50, 110, ... s) are not the judged ones (80, 140, ... s)
 DRIVE_CV = ["--outages", "50:15:60", "--criterion", "drift"]
+# the aiding the drive has what it needs for (a car: no odometer stream in the data)
+DRIVE_AIDING = "nhc,zupt"
 
 
 def generated(max_evals, label):
@@ -90,6 +96,50 @@ def generated(max_evals, label):
                   + f"; {r.evals} + {getattr(r, 'scan_runs', 0)} runs, {el:.0f} s", flush=True)
 
 
+def car_aiding(max_evals, label):
+    """The [aiding] sigmas tuned on a generated consumer car (600 s, seed 1) whose sideslip (0.05 m/s),
+    suspension (0.03 m/s), parked jitter (0.01 m/s) and odometer noise (0.05 m/s) are known; start 0.2 m/s
+    (ZUPT 0.1 m/s) each. Ratio tuned / generator's."""
+    import dataclasses
+
+    from insgps_cli import config as cfgmod
+    from insgps_cli import tune
+    from insgps_cli.sim.generate import VehicleMotionSpec, physical_tuning
+    from insgps_cli.sim.setup import build_generation
+
+    if not hasattr(tune, "aiding_params"):
+        print(f"[{label}] car aiding: this checkout does not tune aiding sigmas", flush=True)
+        return
+    setup = build_generation("car", preset="consumer", duration=600.0, no_mag=True)
+    setup = dataclasses.replace(setup, motion_spec=VehicleMotionSpec(sigma_lateral=0.05, sigma_vertical=0.03,
+                                                                     sigma_standstill=0.01))
+    log = setup.generate(1)
+    phys = physical_tuning(log.meta, log.imu)
+    start = {"nhc_sigma_lateral": 0.2, "nhc_sigma_vertical": 0.2, "zupt_sigma": 0.1, "odometer_sigma": 0.2}
+    user = {"imu": {k: phys["imu"][k] for k in ("gyro_turn_on_bias", "accel_turn_on_bias")},
+            "aiding": {"sources": "nhc,zupt,odometer", **start}}
+    base = cfgmod.resolve("default", user, None, phys)[0]
+    t0 = time.perf_counter()
+    r = tune.tune(log, base, max_evals=max_evals)
+    el = time.perf_counter() - t0
+    got = r.doc["aiding"]
+    parts = []
+    for k in start:
+        txt = f"{k} {got[k] / phys['aiding'][k]:.2f}"
+        if r.intervals is not None:
+            lo, hi = r.intervals[r.params.index(k)]
+            txt += f" ({'<' if lo is None else ''}{got[k] * (lo or 0.25) / phys['aiding'][k]:.2f}.." \
+                   f"{'>' if hi is None else ''}{got[k] * (hi or 4.0) / phys['aiding'][k]:.2f})"
+        parts.append(txt)
+    spec = log.meta["imu_error_spec"]
+    import numpy as np
+
+    print(f"[{label}] consumer car 600 s, --aiding nhc,zupt,odometer (start {start}): ratio tuned / generator "
+          + "; ".join(parts) + f"; ARW {np.mean(np.asarray(r.doc['imu']['arw']) / spec['gyro_arw']):.2f}, VRW "
+          f"{np.mean(np.asarray(r.doc['imu']['vrw']) / spec['accel_vrw']):.2f}; -2 ln L {r.neg2ll_start:.1f} -> "
+          f"{r.neg2ll:.1f}; {r.evals} + {r.scan_runs} runs, {el:.0f} s", flush=True)
+
+
 def replay_score(cmd, env, config, d, extra=()):
     js = os.path.join(d, "s.json")
     p = subprocess.run(cmd + ["replay", DATA, "--mapping", MAPPING, "--config", config, "-e", "ekf-closed",
@@ -104,12 +154,15 @@ def replay_score(cmd, env, config, d, extra=()):
             f"{'inside' if nis['inside'] else 'outside'})")
 
 
-def drive(max_evals, label, src, variants, hand_too):
+def drive(max_evals, label, src, variants, hand_too, aiding=False):
     env = {**os.environ, "PYTHONPATH": src}
     with tempfile.TemporaryDirectory() as d:
         cmd = [sys.executable, "-m", "insgps_cli.cli"]
         if hand_too:
             print(f"[{label}] drive, hand tuning: {replay_score(cmd, env, HAND, d)}", flush=True)
+            if aiding:
+                print(f"[{label}] drive, hand tuning --aiding {DRIVE_AIDING}: "
+                      f"{replay_score(cmd, env, HAND, d, ('--aiding', DRIVE_AIDING))}", flush=True)
         for args in variants:
             tuned = os.path.join(d, "tuned.toml")
             t0 = time.perf_counter()
@@ -132,9 +185,13 @@ def main():
         dargs = shlex.split(args[args.index("--drive-args") + 1]) if "--drive-args" in args else []
         if "--no-generated" not in args:
             generated(me, label)
+        if "--aiding" in args:
+            car_aiding(me, label)
         if "--no-drive" not in args:
             variants = [[]] + ([DRIVE_CV] + ([dargs] if dargs else []) if label == "this" else [])
-            drive(me, label, src, variants, hand_too=True)
+            if "--aiding" in args and label == "this":
+                variants.append(["--aiding", DRIVE_AIDING, "--states", "15"])
+            drive(me, label, src, variants, hand_too=True, aiding="--aiding" in args)
         return
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; at most {me} filter runs per "
           f"tuning (+ the interval scan where the checkout has it)", flush=True)
@@ -142,7 +199,7 @@ def main():
     if "--base" in args:
         srcs.append(("base", os.path.abspath(args[args.index("--base") + 1])))
     srcs.append(("this", ROOT))
-    rest = [a for a in args if a in ("--no-drive", "--no-generated")]
+    rest = [a for a in args if a in ("--no-drive", "--no-generated", "--aiding")]
     if "--drive-args" in args:
         rest += ["--drive-args", args[args.index("--drive-args") + 1]]
     for label, src in srcs:

@@ -42,6 +42,33 @@ def interval_text(name, iv, prior_sigma):
     return f"{name} {lo_t}..{hi_t}"
 
 
+def delay_text(res):
+    """The output line on [gps] velocity_delay."""
+    e = res.delay_estimate
+    if e is None:
+        return f"GNSS velocity delay {res.velocity_delay:g} s (as given)" if res.velocity_delay else \
+            "GNSS velocity delay 0 (as given, or no velocity to measure it from)"
+    f3 = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
+    what = (f"GNSS velocity delay {res.velocity_delay:.3f} s measured from the fixes alone (positions' central "
+            f"difference against the velocity rows: RMS N/E/D {f3(e.rms0)} m/s at 0 -> {f3(e.rms)} m/s, "
+            f"n ln(RSS0/RSS) = {e.statistic:.1f})")
+    if not res.velocity_delay:
+        what = (f"GNSS velocity delay 0: the fixes' best {e.best:+.3f} s is not significant (n ln(RSS0/RSS) = "
+                f"{e.statistic:.1f} <= 10.8)")
+    return what
+
+
+def nis_text(res):
+    """The output line on the replay's NIS statistic of the tuned filter's run."""
+    n = res.nis_replay
+    if not n:
+        return "NIS: no fixes inside the gate"
+    lo, hi = n["band_time_mean"]
+    return (f"NIS as the replay reports it (the {n['fixes']} fixes inside the gate of the tuned run"
+            + (", outside the simulated outages" if res.drift is not None or res.held_outages else "")
+            + f"): mean {n['mean']:.2f}, 95 % band {lo:.2f}..{hi:.2f}: {'inside' if n['inside'] else 'OUTSIDE'}")
+
+
 @click.command(epilog=EPILOG)
 @click.argument("log_path", metavar="LOG", type=click.Path())
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="Tuned configuration TOML to write.")
@@ -64,13 +91,24 @@ def interval_text(name, iv, prior_sigma):
               help="drift (needs --outages): after the likelihood search, the IMU noise scales searched again for the "
                    "smallest drift over the simulated outages (RMS of each outage's largest horizontal error); the "
                    "GNSS sigmas stay the likelihood's.")
+@click.option("--nis-band", is_flag=True,
+              help="With --criterion drift: the drift search keeps the tuned run's NIS (the statistic the replay "
+                   "reports: the mean over the fixes inside the gate) inside its 95 % band, as a constraint.")
+@click.option("--velocity-delay", "velocity_delay", default=None, metavar="auto|SECONDS",
+              help="[gps] velocity_delay of the tuned filter: the lag of the receiver's velocity behind its fix stamps; "
+                   "auto: measured from the fixes alone (positions' central difference against the velocity rows; 0 "
+                   "unless significant) [default: the --config's value if it sets one, else auto].")
+@click.option("--aiding", "aiding_opt", default=None, metavar="SOURCES",
+              help="Aiding sources of the tuned filter (replay's --aiding: nhc, zupt, zaru, odometer, comma-separated); "
+                   "their [aiding] sigmas are tuned too, by the likelihood of their updates [default: the --config's "
+                   "[aiding] sources]. The aiding updates take the 15-state model only: states auto means 15.")
 @click.option("--scan/--no-scan", default=True, show_default=True,
               help="After the search, scan each scale (4 filter runs each) for its likelihood interval.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @progress_option
 @reader_options
-def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion, scan,
-         force, progress_mode, **reader_values):
+def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion,
+         nis_band, velocity_delay, aiding_opt, scan, force, progress_mode, **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
     import math
@@ -80,7 +118,7 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
     from .pipeline import load_checked_log
     from .progress import Progress, resolve_mode
     from .sim.generate import physical_tuning
-    from .tune import PARAMS, tune as run_tune, tune_states
+    from .tune import tune as run_tune, tune_states
 
     _check_output(output, force)
     log = load_checked_log(log_path, reader_kwargs(**reader_values), lambda w: click.echo(f"warning: {w}", err=True))
@@ -107,20 +145,48 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
         last[0] = k
         bar(k, n)
 
+    if aiding_opt is not None:
+        from .aiding.base import parse_list
+
+        base["aiding"]["sources"] = ",".join(parse_list(aiding_opt))
     if states_opt is None:
         states_opt = str(user["filter"]["states"]) if "states" in user.get("filter", {}) else "auto"
+    from .tune import aiding_sources
+
+    if aiding_sources(base):
+        if states_opt not in ("auto", "15"):
+            from .errors import UsageError
+
+            raise UsageError(f"--states {states_opt}: the aiding updates take the 15-state model only (tune --states 15 "
+                             "with --aiding)")
+        states_opt = "15"
     windows = None
     if criterion == "drift" and outage_spec is None:
         from .errors import UsageError
 
         raise UsageError("--criterion drift needs --outages START:LENGTH[:PERIOD] (the simulated outages it scores)")
+    if nis_band and criterion != "drift":
+        from .errors import UsageError
+
+        raise UsageError("--nis-band constrains the drift search: it needs --criterion drift (and --outages)")
     if outage_spec is not None:
         from .outages import outage_windows
 
         a, ln_, per = (list(outage_spec) + [None])[:3]
         windows = outage_windows(float(a), float(ln_), None if per is None else float(per), float(log.imu.t[-1]))
+    if velocity_delay is None:
+        velocity_delay = user["gps"]["velocity_delay"] if "velocity_delay" in user.get("gps", {}) else "auto"
+    elif velocity_delay != "auto":
+        from .errors import UsageError
+
+        try:
+            velocity_delay = float(velocity_delay)
+        except ValueError:
+            raise UsageError(f"--velocity-delay must be auto or a number of seconds, not {velocity_delay!r}") from None
+        if not (math.isfinite(velocity_delay) and abs(velocity_delay) <= 1.0):
+            raise UsageError(f"--velocity-delay must be within [-1, 1] s, not {velocity_delay}")
     kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows,
-              criterion=criterion)
+              criterion=criterion, velocity_delay=velocity_delay, nis_band=nis_band)
     if states_opt == "auto":
         res = tune_states(log, base, **kw)
     else:
@@ -143,23 +209,28 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
              + f", MAP, {res.evals} filter runs, "
              f"{res.seconds:.0f} s): -2 ln L {res.neg2ll_start:.1f} -> {res.neg2ll:.1f}, mean NIS {res.nis_start:.2f} -> "
              f"{res.nis:.2f}",
+             delay_text(res),
+             nis_text(res),
              (f"[filter] states {res.states}: " + ("chosen by the likelihood, -2 ln L at each optimum: " + ", ".join(
                  f"{k} states {v[0]:.1f}" for k, v in res.candidates.items()) if res.candidates else "as given")
               + ("; states > 15 refuse ekf-rts and --aiding (tune --states 15 for those)" if res.states > 15 else "")),
              ] + ([] if not res.drift else [
              f"drift criterion: the IMU scales searched again ({res.drift['runs']} filter runs) for the smallest drift over "
              f"{res.drift['windows']} simulated outages: RMS of the per-outage max horizontal drift "
-             f"{res.drift['rms_ml']:.2f} m at the likelihood's optimum -> {res.drift['rms']:.2f} m; -2 ln L now "
+             f"{res.drift['rms_ml']:.2f} m at the likelihood's optimum -> {res.drift['rms']:.2f} m"
+             + (f" with the NIS kept in its band (NIS {res.drift['nis_ml']:.2f} at the likelihood's optimum)"
+                if res.drift.get("nis_band") and res.drift.get("nis_ml") is not None else "") + "; -2 ln L now "
              f"{res.neg2ll:.1f} (the intervals below are the likelihood's, around its optimum)"]) + [
-             "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(PARAMS, res.theta)),
+             "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(res.params, res.theta)),
              ] + ([] if res.intervals is None else [
              "identifiability (conditional 95 % likelihood interval of each scale on its value at the likelihood's "
              f"optimum, the others held; {res.scan_runs} filter runs):"] + [
-             "  " + interval_text(p, iv, ps) for p, iv, ps in zip(PARAMS, res.intervals, res.prior_sigma)]) + [
+             "  " + interval_text(p, iv, ps) for p, iv, ps in zip(res.params, res.intervals, res.prior_sigma)]) + [
              ] + ([] if not res.unconverged else [
              f"NOT CONVERGED: the scan found {res.unconverged[0][0]} x{res.unconverged[0][1]:.3g} better by "
              f"{res.unconverged[0][2]:.1f} in -2 ln(posterior); run again with a larger --max-evals"]) + [
              "tuned keys: imu." + ", imu.".join(res.doc["imu"]) + ", gps." + ", gps.".join(res.doc["gps"])
+             + "".join(", aiding." + k for k in res.doc.get("aiding", {}))
              + (", filter.states" if "filter" in res.doc else "")
              + "; the rest is the base tuning",
              "use with: insgps replay LOG --config THIS.toml (the whole configuration: any preset under it is replaced)"]

@@ -1,6 +1,13 @@
 """Process and measurement noise from the log itself (``insgps tune LOG -o tuned.toml``).
 
-Two stages, both deterministic:
+Deterministic stages:
+
+0. **The GNSS velocity's time of validity** ([gps] velocity_delay, insgps_cli/gnss_model.py): from the
+   fixes alone (the positions' central-difference velocity against the velocity rows), kept when
+   significant, else 0; every filter run below takes the velocity retimed to its stamps. On the
+   rtklibexplorer drive 0.132 s (RTKLIB's velocity is the mean over the 0.25 s epoch interval): the
+   velocity innovations' correlation with the acceleration (0.55) and their autocorrelation at 1-2 s
+   (0.6-0.8) go, and −2 ln L at the likelihood's optimum falls from about −45 950 to −57 800.
 
 1. **White noise (ARW, VRW) from the IMU samples.** The overlapping Hadamard variance of the gyro and
    accelerometer increments at the shortest clusters (m = 1, 2, 4, 8 samples: τ of a few hundredths of
@@ -40,6 +47,12 @@ Two stages, both deterministic:
    on which the innovations do not bound it. Ten minutes of a tactical IMU bound its bias random walks
    from above only (bench/bench_tune.py): their value is then the prior's, and the output says so.
 
+With aiding sources in the base tuning (``[aiding] sources``), their sigmas (AIDING_PARAMS) are scales
+of theta too, and −2 ln L of the aiding updates (:func:`aiding_neg2_loglik`) is added: on a generated
+consumer car (300 s) with sideslip 0.05 m/s, suspension 0.03 m/s and parked jitter 0.01 m/s, from starts
+of 0.1-0.2 m/s, NHC 0.0507 / 0.0311 and ZUPT 0.0101 m/s. The result also carries the NIS the replay would
+report for the tuned run (:func:`replay_nis`: the fixes inside the gate) and its band.
+
 Options: ``[filter] states`` chosen by the likelihood among 15/21/27 (:func:`tune_states`); simulated
 outages (``outages``): the criterion then adds the likelihood of the held-back fixes as the coasting
 filter predicts them (:func:`held_neg2_loglik`), which scores the drift over an outage that the
@@ -68,6 +81,17 @@ from .allan import DEG_H
 WHITE_CLUSTERS = (1, 2, 4, 8)
 #: the tuned scales, in the order of theta
 PARAMS = ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw", "gnss_pos", "gnss_vel")
+#: the [aiding] sigmas tuned with each aiding source (``[aiding] sources`` of the base tuning), appended
+#: to PARAMS in this order
+AIDING_PARAMS = {"nhc": ("nhc_sigma_lateral", "nhc_sigma_vertical"), "zupt": ("zupt_sigma",),
+                 "zaru": ("zaru_sigma",), "odometer": ("odometer_sigma",)}
+#: the refinement of each aiding scale after the search: a bounded Brent search this far each way
+#: (log-scale) in at most this many filter runs
+AID_REFINE_SPAN = math.log(8.0)
+AID_REFINE_RUNS = 14
+#: the drift criterion's NIS constraint: weight, and the part of the band it aims inside
+NIS_WEIGHT = 400.0
+NIS_INNER = 0.5
 #: prior standard deviation of each log-scale past the white noises (whose prior is measured:
 #: :func:`white_prior_sigma`)
 PRIOR_SIGMA = (math.log(10.0), math.log(10.0), math.log(10.0), math.log(10.0))
@@ -186,8 +210,61 @@ class TuneResult:
     # criterion "drift": {windows, rms_ml (RMS of the per-outage max horizontal drift at the likelihood's
     # optimum), rms (after the drift search), runs}
     drift: dict | None = None
+    # the replay's NIS statistic of the tuned filter's run (statistics.gps_summary: the fixes inside the
+    # gate): {mean, band_time_mean, inside, fixes}; None without fixes
+    nis_replay: dict | None = None
+    velocity_delay: float = 0.0       # s, [gps] velocity_delay of every run
+    held_outages: int = 0             # simulated outages in the criterion
+    params: tuple = PARAMS            # the tuned scales in theta's order: PARAMS + the aiding sigmas
+    delay_estimate: object = None     # gnss_model.DelayEstimate when measured ("auto")
     states: int = 15                  # [filter] states of the tuned filter
     candidates: dict = field(default_factory=dict)   # states -> (-2 ln L at its optimum, mean NIS) when chosen
+
+
+def aiding_sources(doc) -> tuple:
+    """The aiding sources a tuning runs with ([aiding] sources, checked)."""
+    from .aiding.base import parse_list
+
+    return parse_list((doc.get("aiding") or {}).get("sources", "") or "")
+
+
+def aiding_params(doc) -> tuple:
+    """The [aiding] sigma keys tuned with the base tuning ``doc``'s aiding sources (AIDING_PARAMS)."""
+    return tuple(k for src in aiding_sources(doc) for k in AIDING_PARAMS.get(src, ()))
+
+
+def aiding_neg2_loglik(records, cap: float = GATE_CAP) -> tuple[float, int]:
+    """(−2 ln L, updates) of the aiding updates of a run (``Result.meta["aiding"]["records"]``): per
+    update Σ over its components of ν²/S (the recorded S is the diagonal; the updates are one or two
+    components of nearly uncorrelated axes) + ln S + ln 2π, the NIS capped as the GNSS one's
+    (:func:`innovation_neg2_loglik`), over the updates the gate accepted and the refused ones alike (a
+    sigma that refuses everything must not look good)."""
+    from scipy.stats import chi2
+
+    total, n = 0.0, 0
+    for name in sorted(records or {}):
+        r = records[name]
+        nu, sd = np.asarray(r["nu"], float), np.asarray(r["s"], float)
+        if not len(nu):
+            continue
+        ok = np.all(np.isfinite(nu), axis=1) & np.all(np.isfinite(sd) & (sd > 0), axis=1)
+        if not ok.any():
+            continue
+        dof = nu.shape[1]
+        nis = np.minimum(np.sum(nu[ok] ** 2 / sd[ok], axis=1), chi2.ppf(cap, dof))
+        total += float(np.sum(nis + np.sum(np.log(sd[ok]), axis=1) + dof * math.log(2.0 * math.pi)))
+        n += int(ok.sum())
+    return total, n
+
+
+def replay_nis(inn) -> dict | None:
+    """The NIS block the replay's summary reports for these innovations (statistics.gps_summary: mean
+    over the fixes inside the gate, not re-anchoring ones, and its 95 % band), or None."""
+    from .statistics import gps_summary
+
+    if inn is None or not len(inn.t):
+        return None
+    return gps_summary(inn, {}).get("nis")
 
 
 def _rw_from(doc_imu, kind):
@@ -294,8 +371,23 @@ def held_neg2_loglik(res, held, cfg, cap: float = GATE_CAP) -> tuple[float, int]
     return float(np.sum(nis + np.sum(np.log(s[ok]), axis=1) + 3 * math.log(2 * math.pi))), int(ok.sum())
 
 
+def nis_penalty(nis: dict | None) -> float:
+    """The drift criterion's NIS constraint (``nis_band``): 0 while the run's replay NIS (:func:`replay_nis`)
+    lies in the inner half of its 95 % band (so that the same tuning judged on other outages, whose NIS
+    differs by a few hundredths, still lands inside it), else NIS_WEIGHT x (distance / half band)²: a
+    half band outside costs 100, against n ln(mean d²) changing by 1.9 for a 10 % change of the drift
+    over 9 outages."""
+    if not nis:
+        return NIS_WEIGHT
+    m, (lo, hi) = nis["dof"], nis["band_time_mean"]
+    lo_in, hi_in = m - NIS_INNER * (m - lo), m + NIS_INNER * (hi - m)
+    x = nis["mean"]
+    dist = (lo_in - x) / (m - lo) if x < lo_in else (x - hi_in) / (hi - m) if x > hi_in else 0.0
+    return NIS_WEIGHT * dist * dist
+
+
 def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None, scan: bool = True,
-         outages=None, criterion: str = "likelihood") -> TuneResult:
+         outages=None, criterion: str = "likelihood", velocity_delay="auto", nis_band: bool = False) -> TuneResult:
     """Tune ``base_doc`` (a resolved configuration, datasheet units) on ``log`` (module docstring).
     ``progress(k, n, text)`` is called after each filter run. ``scan``: afterwards the conditional
     likelihood interval of each scale (:func:`likelihood_interval`, up to 2·SCAN_STEPS runs each).
@@ -306,14 +398,26 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     again, the GNSS sigmas held, for the smallest drift over the simulated outages: n ln(mean d_w²) +
     the prior, d_w the largest horizontal error of outage w against its held-back fixes (as the
     replay's outage statistic), i.e. the -2 ln L of the maxima as zero-mean normal with a free
-    variance. Cross-validation in time when the outages the result is judged on are others."""
-    from scipy.optimize import minimize
+    variance. Cross-validation in time when the outages the result is judged on are others. ``nis_band``
+    (with "drift"): the drift search is constrained to keep the run's NIS, the replay's statistic, in its
+    band (:func:`nis_penalty`).
+    ``velocity_delay``: the GNSS velocity's lag behind its stamps ([gps] velocity_delay) in every run, a
+    number [s] or "auto": measured from the fixes alone first (gnss_model.estimate_velocity_delay; 0 unless
+    significant), and written to the result."""
+    from scipy.optimize import minimize, minimize_scalar
 
     from . import config as cfgmod
     from .estimators.ekf import run_filter
     from .estimators.init import initial_state
 
+    from .gnss_model import estimate_velocity_delay, retime_velocity
+
     t0 = time.monotonic()
+    delay_est = None
+    if velocity_delay == "auto":
+        delay_est = estimate_velocity_delay(log.gps)
+        velocity_delay = delay_est.delay if delay_est is not None else 0.0
+    velocity_delay = float(velocity_delay)
     arw, vrw, white_sigma = white_noise(log, with_prior=True)
     imu0 = base_doc["imu"]
     start = {"arw": np.maximum(arw, 1e-4), "vrw": np.maximum(vrw, 1e-4),
@@ -345,15 +449,23 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         start["gnss_pos"] = np.broadcast_to(np.asarray(gps0["sigma_pos"], float), (3,)).copy()
         start["gnss_vel"] = np.broadcast_to(np.asarray(gps0["sigma_vel"], float), (3,)).copy()
 
+    aid_keys = aiding_params(base_doc)
+    params = PARAMS + aid_keys
+    for k in aid_keys:
+        start[k] = np.asarray(float(base_doc["aiding"][k]))
+
     def tables(theta):
-        v = {p: (start[p] * math.exp(th)).tolist() for p, th in zip(PARAMS, theta)}
+        v = {p: (start[p] * math.exp(th)).tolist() for p, th in zip(params, theta)}
         imu = {"arw": v["arw"], "vrw": v["vrw"], "gyro_bias_instability": 0.0, "gyro_bias_tau": math.inf,
                "gyro_bias_rw": v["gyro_bias_rw"], "accel_bias_instability": 0.0, "accel_bias_tau": math.inf,
                "accel_bias_rw": v["accel_bias_rw"]}
-        gps = {keys[0]: v["gnss_pos"], keys[1]: v["gnss_vel"]}
+        gps = {keys[0]: v["gnss_pos"], keys[1]: v["gnss_vel"], "velocity_delay": velocity_delay}
         if const:
             gps["use_receiver_covariance"] = False
-        return {"imu": imu, "gps": gps}
+        out = {"imu": imu, "gps": gps}
+        if aid_keys:
+            out["aiding"] = {k: float(v[k]) for k in aid_keys}
+        return out
 
     def doc_of(theta):
         d = {k: dict(t) for k, t in base_doc.items()}
@@ -364,8 +476,9 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         return d
 
     cache, hist = {}, []
-    total = max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(PARAMS) if scan else 0)
-    prior = np.asarray(white_sigma + PRIOR_SIGMA)
+    total = (max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(params) if scan else 0)
+             + AID_REFINE_RUNS * len(aid_keys))
+    prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * len(aid_keys))
 
     run_log, held = log, None
     if outages:
@@ -374,6 +487,8 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         run_log, held_all = remove_gps(log, outages)
         held_all = held_all if held_all is not None and len(held_all.t) else None
         held = held_points(held_all, outages)
+    if velocity_delay:          # as the replay does: after the outages are cut out
+        run_log = run_log.with_(gps=retime_velocity(run_log.gps, velocity_delay))
 
     def run(theta):
         key = tuple(np.round(theta, 10))
@@ -385,19 +500,21 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         v, nfix, nis = innovation_neg2_loglik(res.innovations)
         if held is not None and math.isfinite(v):
             v += held_neg2_loglik(res, held, cfg)[0]
-        out = (v, nfix, nis)
+        if aid_keys and math.isfinite(v):
+            v += aiding_neg2_loglik(((res.meta or {}).get("aiding") or {}).get("records"))[0]
+        out = (v, nfix, nis, replay_nis(res.innovations))
         cache[key] = out
         hist.append((np.array(theta), v, nis))
         if progress is not None:
             progress(len(hist), total, f"-2 ln L {v:.1f}, mean NIS {nis:.2f}, "
-                     + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in zip(PARAMS, theta)))
+                     + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in zip(params, theta)))
         return out
 
     def objective(theta):
         v = run(theta)[0]
         return v + float(np.sum((np.asarray(theta) / prior) ** 2)) if math.isfinite(v) else 1e300
 
-    x0 = np.zeros(len(PARAMS))
+    x0 = np.zeros(len(params))
     first = run(x0)
     # Powell's method: a line search along each log-scale in turn (both directions), then along the
     # directions it has learnt. Measured on the tactical 600 s circle, 80 runs: -2 ln(posterior) 5412.5
@@ -405,14 +522,29 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     # the scan beat by 6.4 (the accelerometer bias random walk x1/4): the start is often far above the
     # answer, and a simplex of upward steps is slow to turn round
     r = minimize(objective, x0, method="Powell",
-                 options={"direc": math.log(3.0) * np.eye(len(PARAMS)), "maxfev": max(max_evals - 1, 1),
+                 options={"direc": math.log(3.0) * np.eye(len(params)), "maxfev": max(max_evals - 1, 1),
                           "xtol": 0.05, "ftol": 1e-4})
     theta = np.asarray(r.x, dtype=float)
+    if aid_keys:
+        # the aiding sigmas start far from their values (the defaults 0.02-0.1 m/s against a car's 0.01-0.05)
+        # and Powell's line searches stop at their bracket (scipy's Brent tolerance is 100 xtol): measured on a
+        # generated car, every aiding scale ended at exactly -1.618 ln 3 (x0.169) while the likelihood's minimum
+        # lay at the generator's value. So each is refined alone (bounded Brent, the others held), in turn
+        for i in range(len(PARAMS), len(params)):
+            def along(x, i=i):
+                th = np.array(theta, dtype=float)
+                th[i] = x
+                return objective(th)
+
+            ri = minimize_scalar(along, bounds=(theta[i] - AID_REFINE_SPAN, theta[i] + AID_REFINE_SPAN),
+                                 method="bounded", options={"xatol": 0.01, "maxiter": AID_REFINE_RUNS})
+            if ri.fun < objective(theta):
+                theta[i] = float(ri.x)
     best = run(theta)
     better = []
     if scan:
         n_search = len(hist)
-        intervals = [likelihood_interval(lambda th: run(th)[0], theta, i, best[0]) for i in range(len(PARAMS))]
+        intervals = [likelihood_interval(lambda th: run(th)[0], theta, i, best[0]) for i in range(len(params))]
         scan_runs = len(hist) - n_search
         # a scan point with a better posterior than the search's result: the search had not converged
         f0 = objective(theta)
@@ -420,7 +552,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
             d = f0 - objective(th)
             i = int(np.argmax(np.abs(th - theta)))
             if d > CHI2_1_95 and (not better or d > better[-1][2]):
-                better.append((PARAMS[i], math.exp(th[i] - theta[i]), d))
+                better.append((params[i], math.exp(th[i] - theta[i]), d))
     else:
         intervals, scan_runs = None, 0
     drift = None
@@ -429,8 +561,8 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
             raise ValueError("criterion 'drift' needs simulated outages")
         from .metrics import outage_drift
 
-        dcache = {}
-        imu_idx = [PARAMS.index(p) for p in IMU_PARAMS]
+        dcache, ncache = {}, {}
+        imu_idx = [params.index(p) for p in IMU_PARAMS]
         theta_l = np.array(theta, dtype=float)
 
         def full(phi):
@@ -447,11 +579,13 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
                                     lever_arm=cfg.lever_arm)["windows"]
                 d = np.array([r["max_horizontal"] for r in rows if not r["cut_short"]])
                 dcache[key] = d
+                ncache[key] = replay_nis(res.innovations)
                 hist.append((full(phi), math.nan, math.nan))
                 if progress is not None:
+                    n = ncache[key]
                     progress(len(hist), total, f"-2 ln L nan, drift RMS {float(np.sqrt(np.mean(d * d))):.2f} m over "
-                             f"{len(d)} outages, " + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in
-                                                                zip(IMU_PARAMS, phi)))
+                             f"{len(d)} outages" + (f", NIS {n['mean']:.2f}" if n else "") + ", "
+                             + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in zip(IMU_PARAMS, phi)))
             return dcache[key]
 
         def drift_objective(phi):
@@ -459,7 +593,10 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
             if not len(d):
                 return 1e300
             pr = prior[imu_idx]
-            return len(d) * math.log(float(np.mean(d * d))) + float(np.sum((np.asarray(phi) / pr) ** 2))
+            v = len(d) * math.log(float(np.mean(d * d))) + float(np.sum((np.asarray(phi) / pr) ** 2))
+            if nis_band:
+                v += nis_penalty(ncache[tuple(np.round(phi, 10))])
+            return v
 
         phi0 = theta_l[imu_idx]
         d_ml = drift_of(phi0)
@@ -470,14 +607,18 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         theta = full(np.asarray(r2.x, float))
         best = run(theta)
         drift = {"windows": len(d_end), "rms_ml": float(np.sqrt(np.mean(d_ml ** 2))),
-                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache)}
+                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache), "nis_band": bool(nis_band),
+                 "nis_ml": (ncache[tuple(np.round(phi0, 10))] or {}).get("mean")}
     tuned = tables(theta)
     states = int(base_doc.get("filter", {}).get("states", 15))
+    names = params
     return TuneResult(states=states, doc=tuned, start={k: np.asarray(v).tolist() for k, v in start.items()}, theta=theta,
                       neg2ll_start=first[0], neg2ll=best[0], nis_start=first[2], nis=best[2], fixes=best[1],
                       evals=len(hist) - scan_runs, seconds=time.monotonic() - t0, white=(arw.tolist(), vrw.tolist()),
                       gnss_keys=keys, history=hist, prior_sigma=prior.tolist(), intervals=intervals,
-                      scan_runs=scan_runs, unconverged=better[-1:] or None, drift=drift)
+                      scan_runs=scan_runs, unconverged=better[-1:] or None, drift=drift, nis_replay=best[3],
+                      velocity_delay=velocity_delay, delay_estimate=delay_est,
+                      held_outages=len(outages or ()), params=names)
 
 
 def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=None, **kw) -> TuneResult:

@@ -1,0 +1,54 @@
+"""The NIS `insgps tune` reports and constrains: the replay's own statistic (statistics.gps_summary) of the
+tuned run, and the drift criterion's penalty outside the inner half of its band."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from insgps_cli import tune
+from insgps_cli.estimators.base import Innovations
+from insgps_cli.statistics import gps_summary
+
+
+def test_replay_nis_is_the_replays_statistic():
+    rng = np.random.default_rng(5)
+    n = 400
+    nu = rng.standard_normal((n, 6))
+    nis = np.sum(nu ** 2, axis=1)
+    acc = nis < 20.0
+    re = np.zeros(n, dtype=np.int64)
+    re[:3] = 1                                 # re-anchoring fixes are left out, as the replay does
+    inn = Innovations(t=np.arange(n, dtype=float), nu=nu, s_diag=np.ones((n, 6)), nis=nis,
+                      dof=np.full(n, 6), accepted=acc | (re > 0), reanchor=re)
+    got = tune.replay_nis(inn)
+    assert got == gps_summary(inn, {})["nis"]
+    keep = acc & (re == 0)
+    assert got["mean"] == pytest.approx(nis[keep].mean()) and got["fixes"] == int(keep.sum())
+    assert tune.replay_nis(None) is None
+
+
+def test_nis_penalty_is_zero_in_the_inner_half_of_the_band():
+    band = {"dof": 6.0, "band_time_mean": (5.8, 6.2)}
+    for x in (5.9, 6.0, 6.1):
+        assert tune.nis_penalty({**band, "mean": x}) == 0.0
+    # one half band (0.2) below the inner part's edge 5.9: NIS_WEIGHT
+    assert tune.nis_penalty({**band, "mean": 5.7}) == pytest.approx(tune.NIS_WEIGHT)
+    assert tune.nis_penalty({**band, "mean": 6.5}) == pytest.approx(tune.NIS_WEIGHT * (0.4 / 0.2) ** 2)
+    assert tune.nis_penalty({**band, "mean": 3.0}) > tune.nis_penalty({**band, "mean": 5.0}) > 0
+    assert tune.nis_penalty(None) == tune.NIS_WEIGHT
+
+
+def test_nis_band_needs_the_drift_criterion(tmp_path):
+    from insgps_cli.io import write_log
+    from insgps_cli.sim.setup import build_generation
+
+    path = str(tmp_path / "c")
+    write_log(build_generation("circle", preset="tactical", duration=30.0, no_mag=True).generate(1), path)
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "tune", path, "-o", str(tmp_path / "x.toml"),
+                        "--nis-band"], capture_output=True, text=True)
+    assert p.returncode != 0 and "--nis-band" in p.stderr and "--criterion drift" in p.stderr
+    assert "Traceback" not in p.stderr
