@@ -46,8 +46,8 @@ def _car(duration):
 
 def test_tune_recovers_the_generated_cars_aiding_noise():
     """Sideslip 0.05 m/s and suspension 0.03 m/s (white at the NHC rate), odometer 0.05 m/s: from a start
-    of 0.2 / 0.2 / 0.2 m/s the tuned sigmas land within 25 % of them (measured on 300 s: see
-    bench/bench_tune.py --aiding)."""
+    of 0.2 / 0.2 / 0.2 m/s the tuned sigmas land within 25 % of them (measured on 120 s: 0.0497, 0.0300,
+    0.0495; the 600 s figures: bench/bench_tune.py --aiding)."""
     from insgps_cli.sim.generate import physical_tuning
 
     log = _car(120.0)
@@ -59,7 +59,6 @@ def test_tune_recovers_the_generated_cars_aiding_noise():
                        "odometer_sigma": 0.2}}
     base = cfgmod.resolve("default", user, None, phys)[0]
     res = tune.tune(log, base, max_evals=60, scan=False)
-    print(res.doc["aiding"], res.evals)
     got = res.doc["aiding"]
     assert res.params[-3:] == ("nhc_sigma_lateral", "nhc_sigma_vertical", "odometer_sigma")
     for k in ("nhc_sigma_lateral", "nhc_sigma_vertical", "odometer_sigma"):
