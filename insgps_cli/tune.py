@@ -48,10 +48,12 @@ Deterministic stages:
    from above only (bench/bench_tune.py): their value is then the prior's, and the output says so.
 
 With aiding sources in the base tuning (``[aiding] sources``), their sigmas (AIDING_PARAMS) are scales
-of theta too, and −2 ln L of the aiding updates (:func:`aiding_neg2_loglik`) is added: on a generated
-consumer car (300 s) with sideslip 0.05 m/s, suspension 0.03 m/s and parked jitter 0.01 m/s, from starts
-of 0.1-0.2 m/s, NHC 0.0507 / 0.0311 and ZUPT 0.0101 m/s. The result also carries the NIS the replay would
-report for the tuned run (:func:`replay_nis`: the fixes inside the gate) and its band.
+of theta too, and −2 ln L of the aiding updates (:func:`aiding_neg2_loglik`) is added, each aiding scale
+refined alone after the search (bounded Brent: Powell's line searches stop at their bracket). On a
+generated consumer car (120 s) with sideslip 0.05 m/s, suspension 0.03 m/s and odometer noise 0.05 m/s,
+from starts of 0.2 m/s: NHC 0.0497 / 0.0300, odometer 0.0495 m/s (tests/test_tune_aiding.py). The result
+also carries the NIS the replay would report for the tuned run (:func:`replay_nis`: the fixes inside the
+gate) and its band.
 
 Options: ``[filter] states`` chosen by the likelihood among 15/21/27 (:func:`tune_states`); simulated
 outages (``outages``): the criterion then adds the likelihood of the held-back fixes as the coasting
