@@ -91,6 +91,11 @@ def nis_text(res):
               help="drift (needs --outages): after the likelihood search, the IMU noise scales searched again for the "
                    "smallest drift over the simulated outages (RMS of each outage's largest horizontal error); the "
                    "GNSS sigmas stay the likelihood's.")
+@click.option("--drift-outages", "drift_specs", multiple=True, metavar="START:LENGTH[:PERIOD]",
+              callback=lambda ctx, param, value: tuple(_parse_outage_schedule(ctx, param, v) for v in value),
+              help="With --criterion drift: another schedule of simulated outages (repeatable) that the drift search "
+                   "pools with --outages, each in a run of its own (the drift over all their outages; with --nis-band "
+                   "the mean NIS of the runs): the NIS and the drift of a tuning change with where the outages fall.")
 @click.option("--nis-band", is_flag=True,
               help="With --criterion drift: the drift search keeps the tuned run's NIS (the statistic the replay "
                    "reports: the mean over the fixes inside the gate) inside its 95 % band, as a constraint.")
@@ -108,7 +113,7 @@ def nis_text(res):
 @progress_option
 @reader_options
 def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion,
-         nis_band, velocity_delay, aiding_opt, scan, force, progress_mode, **reader_values):
+         drift_specs, nis_band, velocity_delay, aiding_opt, scan, force, progress_mode, **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
     import math
@@ -174,6 +179,16 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
 
         a, ln_, per = (list(outage_spec) + [None])[:3]
         windows = outage_windows(float(a), float(ln_), None if per is None else float(per), float(log.imu.t[-1]))
+    if drift_specs and criterion != "drift":
+        from .errors import UsageError
+
+        raise UsageError("--drift-outages are pooled by the drift search: they need --criterion drift (and --outages)")
+    more = []
+    for spec in drift_specs:
+        from .outages import outage_windows
+
+        a, ln_, per = (list(spec) + [None])[:3]
+        more.append(outage_windows(float(a), float(ln_), None if per is None else float(per), float(log.imu.t[-1])))
     if velocity_delay is None:
         velocity_delay = user["gps"]["velocity_delay"] if "velocity_delay" in user.get("gps", {}) else "auto"
     elif velocity_delay != "auto":
@@ -186,7 +201,7 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
         if not (math.isfinite(velocity_delay) and abs(velocity_delay) <= 1.0):
             raise UsageError(f"--velocity-delay must be within [-1, 1] s, not {velocity_delay}")
     kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows,
-              criterion=criterion, velocity_delay=velocity_delay, nis_band=nis_band)
+              criterion=criterion, velocity_delay=velocity_delay, nis_band=nis_band, drift_outages=more)
     if states_opt == "auto":
         res = tune_states(log, base, **kw)
     else:
@@ -218,7 +233,11 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
              f"drift criterion: the IMU scales searched again ({res.drift['runs']} filter runs) for the smallest drift over "
              f"{res.drift['windows']} simulated outages: RMS of the per-outage max horizontal drift "
              f"{res.drift['rms_ml']:.2f} m at the likelihood's optimum -> {res.drift['rms']:.2f} m"
-             + (f" with the NIS kept in its band (NIS {res.drift['nis_ml']:.2f} at the likelihood's optimum)"
+             + (f" ({res.drift['schedules']} schedules of outages: {', '.join([outage_spec_text(outage_spec)] + [outage_spec_text(x) for x in drift_specs])})"
+                if res.drift.get("schedules", 1) > 1 else "")
+             + (f" with the NIS kept in its band (NIS {res.drift['nis_ml']:.2f} at the likelihood's optimum -> "
+                f"{res.drift['nis_mean']:.2f}" + (", per schedule " + ", ".join(f"{x:.2f}" for x in res.drift["nis_runs"])
+                                                  if len(res.drift.get("nis_runs") or []) > 1 else "") + ")"
                 if res.drift.get("nis_band") and res.drift.get("nis_ml") is not None else "") + "; -2 ln L now "
              f"{res.neg2ll:.1f} (the intervals below are the likelihood's, around its optimum)"]) + [
              "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(res.params, res.theta)),

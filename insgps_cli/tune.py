@@ -389,7 +389,8 @@ def nis_penalty(nis: dict | None) -> float:
 
 
 def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None, scan: bool = True,
-         outages=None, criterion: str = "likelihood", velocity_delay="auto", nis_band: bool = False) -> TuneResult:
+         outages=None, criterion: str = "likelihood", velocity_delay="auto", nis_band: bool = False,
+         drift_outages=()) -> TuneResult:
     """Tune ``base_doc`` (a resolved configuration, datasheet units) on ``log`` (module docstring).
     ``progress(k, n, text)`` is called after each filter run. ``scan``: afterwards the conditional
     likelihood interval of each scale (:func:`likelihood_interval`, up to 2·SCAN_STEPS runs each).
@@ -402,7 +403,11 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     replay's outage statistic), i.e. the -2 ln L of the maxima as zero-mean normal with a free
     variance. Cross-validation in time when the outages the result is judged on are others. ``nis_band``
     (with "drift"): the drift search is constrained to keep the run's NIS, the replay's statistic, in its
-    band (:func:`nis_penalty`).
+    band (:func:`nis_penalty`). ``drift_outages``: more schedules of simulated outages [[(a, b), ...], ...]
+    that the drift search pools with ``outages`` (each a run of its own: the drift over all their outages,
+    the NIS as the mean of the runs'): the NIS of a tuning changes with where the outages fall by more
+    than its band's width (the drive: 5.10 vs 6.01 for starts 80 and 50), so one schedule does not
+    constrain it for another.
     ``velocity_delay``: the GNSS velocity's lag behind its stamps ([gps] velocity_delay) in every run, a
     number [s] or "auto": measured from the fixes alone first (gnss_model.estimate_velocity_delay; 0 unless
     significant), and written to the result."""
@@ -483,13 +488,22 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * len(aid_keys))
 
     run_log, held = log, None
+    # more schedules of simulated outages (drift_outages): the drift search (and its NIS constraint) pools
+    # them; the likelihood search takes the first one (outages)
+    schedules = [list(outages)] + [list(w) for w in (drift_outages or ())] if outages else []
+    sched_logs = []
     if outages:
         from .outages import remove_gps
 
-        run_log, held_all = remove_gps(log, outages)
-        held_all = held_all if held_all is not None and len(held_all.t) else None
+        for k, wins in enumerate(schedules):
+            lg_k, held_k = remove_gps(log, wins)
+            held_k = held_k if held_k is not None and len(held_k.t) else None
+            if velocity_delay:          # as the replay does: after the outages are cut out
+                lg_k = lg_k.with_(gps=retime_velocity(lg_k.gps, velocity_delay))
+            sched_logs.append((lg_k, held_k, wins))
+        run_log, held_all = sched_logs[0][0], sched_logs[0][1]
         held = held_points(held_all, outages)
-    if velocity_delay:          # as the replay does: after the outages are cut out
+    elif velocity_delay:
         run_log = run_log.with_(gps=retime_velocity(run_log.gps, velocity_delay))
 
     def run(theta):
@@ -576,12 +590,20 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
             key = tuple(np.round(phi, 10))
             if key not in dcache:
                 cfg = cfgmod.to_si(doc_of(full(phi)))
-                res = run_filter(run_log, cfg, initial_state(run_log, cfg, init_method), "closed", "tune")
-                rows = outage_drift(res, outages, held_all.t, held_all.lat, held_all.lon, held_all.h,
-                                    lever_arm=cfg.lever_arm)["windows"]
-                d = np.array([r["max_horizontal"] for r in rows if not r["cut_short"]])
+                ds, ns = [], []
+                for lg_k, held_k, wins in sched_logs:
+                    res = run_filter(lg_k, cfg, initial_state(lg_k, cfg, init_method), "closed", "tune")
+                    if held_k is not None:
+                        rows = outage_drift(res, wins, held_k.t, held_k.lat, held_k.lon, held_k.h,
+                                            lever_arm=cfg.lever_arm)["windows"]
+                        ds += [r["max_horizontal"] for r in rows if not r["cut_short"]]
+                    ns.append(replay_nis(res.innovations))
+                d = np.array(ds)
                 dcache[key] = d
-                ncache[key] = replay_nis(res.innovations)
+                # the NIS of the schedules' runs: their mean, with the first run's band (each run is a replay)
+                ok_n = [n for n in ns if n]
+                ncache[key] = None if not ok_n else {**ok_n[0], "mean": float(np.mean([n["mean"] for n in ok_n])),
+                                                     "runs": [n["mean"] for n in ok_n]}
                 hist.append((full(phi), math.nan, math.nan))
                 if progress is not None:
                     n = ncache[key]
@@ -608,9 +630,11 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         d_end = drift_of(np.asarray(r2.x, float))
         theta = full(np.asarray(r2.x, float))
         best = run(theta)
+        n_end = ncache[tuple(np.round(np.asarray(r2.x, float), 10))] or {}
         drift = {"windows": len(d_end), "rms_ml": float(np.sqrt(np.mean(d_ml ** 2))),
-                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache), "nis_band": bool(nis_band),
-                 "nis_ml": (ncache[tuple(np.round(phi0, 10))] or {}).get("mean")}
+                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache) * len(sched_logs),
+                 "nis_band": bool(nis_band), "nis_ml": (ncache[tuple(np.round(phi0, 10))] or {}).get("mean"),
+                 "schedules": len(sched_logs), "nis_runs": n_end.get("runs"), "nis_mean": n_end.get("mean")}
     tuned = tables(theta)
     states = int(base_doc.get("filter", {}).get("states", 15))
     names = params

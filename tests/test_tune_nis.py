@@ -52,3 +52,42 @@ def test_nis_band_needs_the_drift_criterion(tmp_path):
                         "--nis-band"], capture_output=True, text=True)
     assert p.returncode != 0 and "--nis-band" in p.stderr and "--criterion drift" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_drift_search_pools_the_schedules_as_the_replays_do(tmp_path):
+    """--drift-outages: the drift the search reports is the RMS over every outage of both schedules, each the
+    replay's own Table 2 figure for its schedule (pooled: the RMS of the maxima of all windows), and the NIS it
+    reports is the mean of the two replays' NIS."""
+    import json
+    import math
+
+    from insgps_cli.io import write_log
+    from insgps_cli.sim.setup import build_generation
+
+    log = build_generation("figure8", preset="consumer", duration=150.0, no_mag=True).generate(1).with_(truth=None)
+    path = str(tmp_path / "f8")
+    write_log(log, path)
+    out = tmp_path / "tuned.toml"
+    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "tune", path, "-o", str(out), "--states", "15",
+                        "--max-evals", "6", "--no-scan", "--outages", "40:10:50", "--drift-outages", "65:10:50",
+                        "--criterion", "drift", "--nis-band", "--progress", "never"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("drift criterion"))
+    assert "2 schedules of outages: 40:10:50, 65:10:50" in line, line
+    rms = float(line.split(" -> ")[1].split(" m")[0])
+    nis_runs = [float(x) for x in line.split("per schedule ")[1].split(")")[0].split(", ")]
+    sq, n, nis = 0.0, 0, []
+    for sched in ("40:10:50", "65:10:50"):
+        js = tmp_path / f"s{sched.split(':')[0]}.json"
+        p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "replay", path, "--config", str(out), "-e",
+                            "ekf-closed", "--gnss-outage", sched, "--no-recording", "--summary-json", str(js)],
+                           capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        s = json.loads(js.read_text())["estimators"][0]
+        t2 = s["outages"]["kfgins_table2"]
+        sq += t2["horizontal_m"] ** 2 * t2["outages"]
+        n += t2["outages"]
+        nis.append(s["nis"]["mean"])
+    assert f"over {n} simulated outages" in line
+    assert rms == pytest.approx(math.sqrt(sq / n), abs=0.006)
+    assert nis_runs == pytest.approx(nis, abs=0.006)
