@@ -14,7 +14,8 @@ Drive: `insgps tune` over the hand tuning (formats/examples/rtklibexplorer-drive
 with --gnss-outage 80:15:60: KF-GINS Table 2 horizontal RMS of the per-outage max drift, and the
 mean NIS against its band. The tunings: the defaults (innovation likelihood), and (this checkout)
 `--outages 50:15:60 --criterion drift`, whose simulated outages lie between the judged ones
-(cross-validation in time). One more `tune` variant for the drive: --drive-args "...".
+(cross-validation in time), and the same with `--drift-outages 40:15:60 --drift-outages 60:15:60
+--nis-band` (the NIS kept in its band over three schedules of tuning outages). One more `tune` variant for the drive: --drive-args "...".
 
 ``--base SRC``: the same measurements with the code of another checkout first (e.g. an export of
 main: `git -C /work/main archive main | tar -x -C /tmp/base`), in the same run.
@@ -44,6 +45,9 @@ MAPPING = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive.toml")
 HAND = os.path.join(ROOT, "formats", "examples", "rtklibexplorer-drive-tuning.toml")
 # the cross-validated drift tuning: its simulated outages (50, 110, ... s) are not the judged ones (80, 140, ... s)
 DRIVE_CV = ["--outages", "50:15:60", "--criterion", "drift"]
+# the same with the NIS constraint, over three schedules of tuning outages (all apart from the judged ones): the
+# NIS of one tuning moves with the outages' placement by more than its band (sd 0.43 over starts 40..90 s)
+DRIVE_NIS = DRIVE_CV + ["--drift-outages", "40:15:60", "--drift-outages", "60:15:60", "--nis-band"]
 # the aiding the drive has what it needs for (a car: no odometer stream in the data)
 DRIVE_AIDING = "nhc,zupt"
 
@@ -188,7 +192,7 @@ def main():
         if "--aiding" in args:
             car_aiding(me, label)
         if "--no-drive" not in args:
-            variants = [[]] + ([DRIVE_CV] + ([dargs] if dargs else []) if label == "this" else [])
+            variants = [[]] + ([DRIVE_CV, DRIVE_NIS] + ([dargs] if dargs else []) if label == "this" else [])
             if "--aiding" in args and label == "this":
                 variants.append(["--aiding", DRIVE_AIDING, "--states", "15"])
             drive(me, label, src, variants, hand_too=True, aiding="--aiding" in args)
