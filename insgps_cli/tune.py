@@ -495,7 +495,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     if outages:
         from .outages import remove_gps
 
-        for k, wins in enumerate(schedules):
+        for wins in schedules:
             lg_k, held_k = remove_gps(log, wins)
             held_k = held_k if held_k is not None and len(held_k.t) else None
             if velocity_delay:          # as the replay does: after the outages are cut out
