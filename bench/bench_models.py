@@ -7,9 +7,12 @@ verdict, the time mean of the run-averaged NEES against its N-run band, the frac
 and the NEES per block:
 
 1. figure8 tactical with states = 15, 21 and 27 (target: consistent with 27);
-2. circle consumer with states = 15, with the default [filter] attitude_reset = "rotate" (target:
-   consistent) and with "jacobian" and "none" (the previous default) for comparison;
-3. circle tactical with states = 15 (target: still consistent).
+2. circle consumer with states = 15: [filter] bias_model = "markov" (the Gauss-Markov bias states;
+   target: consistent), the default single bias state with attitude_reset = "rotate" (conservative by
+   the epochs-inside criterion at 20 runs: the instability as a random walk) and with "jacobian" and
+   "none" (the previous default) for comparison;
+3. circle tactical with states = 15, single and markov (target: still consistent);
+4. figure8 tactical with states = 27 and bias_model = "markov" (in "figure8": still consistent).
 
 ``--hour DATASET`` (the KF-GINS-format synthetic hour of /work/shared/bench/kfgins-hour, made by its
 gen_synth.py) and ``--base SRC`` (another checkout, e.g. /work/main): `insgps replay -e ekf-closed
@@ -34,11 +37,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 EVAL = "/work/shared/bench/kfgins-hour/eval_nav.py"
 
+MARKOV = {"bias_model": "markov"}
 CAMPAIGNS = {
-    "figure8": [("figure8", "tactical", 15, {}), ("figure8", "tactical", 21, {}), ("figure8", "tactical", 27, {})],
-    "consumer": [("circle", "consumer", 15, {}), ("circle", "consumer", 15, {"attitude_reset": "jacobian"}),
+    "figure8": [("figure8", "tactical", 15, {}), ("figure8", "tactical", 21, {}), ("figure8", "tactical", 27, {}),
+                ("figure8", "tactical", 27, MARKOV)],
+    "consumer": [("circle", "consumer", 15, MARKOV), ("circle", "consumer", 15, {}),
+                 ("circle", "consumer", 15, {"attitude_reset": "jacobian"}),
                  ("circle", "consumer", 15, {"attitude_reset": "none"})],
-    "tactical": [("circle", "tactical", 15, {})],
+    "tactical": [("circle", "tactical", 15, {}), ("circle", "tactical", 15, MARKOV)],
 }
 
 

@@ -101,6 +101,12 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
                            "P's attitude rows and columns rotated by Exp(phi^): the body-frame attitude error's "
                            "covariance is kept, consistent with large corrections such as a consumer IMU's turn-on "
                            "bias), jacobian (P <- G P G^T, G = I + [phi^ x]/2) or none (P unchanged, as KF-GINS)"),
+        "bias_model": ("str", "", "bias states of the EKFs: single (one state per sensor axis, as KF-GINS: turn-on bias, "
+                       "instability and random walk in it, the instability a Gauss-Markov process with [imu] *_bias_tau "
+                       "on that state) or markov (a second state per axis: the total bias b = c + g of a turn-on part c "
+                       "(random constant, plus the random walk) and a first-order Gauss-Markov instability g of sigma "
+                       "*_bias_instability and tau *_bias_tau, 6 more states; exact for the generator's sensor model); "
+                       "formats/config.md"),
         "states": ("num", "", "IMU error states of the EKFs: 15 (biases; scale factors and misalignments folded into "
                    "them), 21 (+ gyro and accelerometer scale factors, as KF-GINS) or 27 (+ the six off-diagonal gyro "
                    "misalignment / non-orthogonality entries); formats/config.md"),
@@ -159,6 +165,7 @@ Q_DISCRETIZATIONS = ("first", "trapezoid")
 STATES = (15, 21, 27)     # [filter] states (estimators/error_model.py)
 MECHANIZATIONS = ("B", "A")
 ATTITUDE_RESETS = ("rotate", "jacobian", "none")
+BIAS_MODELS = ("single", "markov")
 OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
                "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
 THESIS_MAG_REFERENCE_T = [18e-6, 0.0, 45e-6]   # [T] r1 = [0.18, 0, 0.45] G in NED (SPEC 6.5)
@@ -180,7 +187,7 @@ _BASE = {
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True,
             "velocity_delay": 0.0},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0,
-               "states": 15, "attitude_reset": "rotate"},
+               "states": 15, "attitude_reset": "rotate", "bias_model": "single"},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
                "nhc_min_speed": 0.5, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
@@ -273,6 +280,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be one of {', '.join(MECHANIZATIONS)}, not {val!r}")
         if key == "filter.attitude_reset" and val not in ATTITUDE_RESETS:
             raise ConfigError(path, key, f"must be one of {', '.join(ATTITUDE_RESETS)}, not {val!r}")
+        if key == "filter.bias_model" and val not in BIAS_MODELS:
+            raise ConfigError(path, key, f"must be one of {', '.join(BIAS_MODELS)}, not {val!r}")
         if key == "aiding.sources":
             from .aiding import parse_list
 
@@ -363,10 +372,24 @@ def load_toml(path) -> dict:
 def resolve(preset: str | None, user: dict | None = None, user_path=None, physical: dict | None = None):
     """Merge: base <- preset <- user file. Returns (doc, preset_name). `physical` is the table derived
     from the log's sensor model (None when the log has none), or a function of the IMU error states
-    ([filter] states of the user's table, else 15) that returns it."""
+    ([filter] states of the user's table, else 15) that returns it, called with bias_model= too when
+    the user's [filter] bias_model is not the default "single"."""
     user = validate(user or {}, user_path)
     if callable(physical):      # the physical table depends on the IMU error states the user chose
-        physical = physical(int(user.get("filter", {}).get("states", _BASE["filter"]["states"])))
+        flt = user.get("filter", {})
+        states = int(flt.get("states", _BASE["filter"]["states"]))
+        bias_model = flt.get("bias_model", _BASE["filter"]["bias_model"])
+        # (a callable that knows one bias model only is asked only for the default one)
+        if bias_model == "single":
+            physical = physical(states)
+        else:
+            import inspect
+
+            params = inspect.signature(physical).parameters
+            if "bias_model" not in params and not any(p.kind == p.VAR_KEYWORD for p in params.values()):
+                raise UsageError(f'[filter] bias_model = "{bias_model}": this command\'s physical tuning knows the '
+                                 'single-state bias model only; give the [imu] keys in --config with --preset default')
+            physical = physical(states, bias_model=bias_model)
     name = preset or (physical is not None and "physical") or "default"
     if name not in PRESETS:
         raise UsageError(f"unknown tuning preset '{name}' (choose from: {', '.join(PRESETS)})")
@@ -543,6 +566,12 @@ class FilterConfig:
     # misalignment entries MISALIGN_ENTRIES): initial sigma [-] and random-walk PSD [1/s]
     sigma_imu0: np.ndarray = field(default_factory=lambda: np.zeros(12))
     q_imu: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    # [filter] bias_model = "markov" (error_model.fill_bias_markov): the turn-on parts' sigma (P0 of the
+    # six extra states and their covariance with the totals) and the random-walk PSDs driving them,
+    # accelerometer then gyro [m/s^2, rad/s; m^2/s^5, rad^2/s^3]
+    bias_model: str = "single"
+    sigma_turn_on: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    q_bias_rw: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 def _v3(x):
@@ -564,6 +593,10 @@ def to_si(doc: dict) -> FilterConfig:
         q_ba = _v3(imu["accel_bias_psd"])
     else:
         q_ba = np.where(np.isinf(tau_a), 0.0, 2 * bi_a ** 2 / tau_a) + (_v3(imu["accel_bias_rw"]) / 3600.0 / 60.0) ** 2
+    bias_model = str(flt.get("bias_model", "single"))
+    q_rw = np.concatenate([(_v3(imu["accel_bias_rw"]) / 3600.0 / 60.0) ** 2, (_v3(imu["gyro_bias_rw"]) * DEG_H / 60.0) ** 2])
+    if bias_model == "markov":
+        _check_markov(imu, tau_a, tau_g, bi_a, bi_g)
     sig_ba = np.hypot(_v3(imu["accel_turn_on_bias"]) * MG, bi_a)
     sig_bg = np.hypot(_v3(imu["gyro_turn_on_bias"]) * DEG_H, bi_g)
     sigma0 = np.concatenate([_v3(ini["sigma_pos"]), _v3(ini["sigma_vel"]), _v3(ini["sigma_att"]) * DEG, sig_ba, sig_bg])
@@ -603,7 +636,27 @@ def to_si(doc: dict) -> FilterConfig:
         covariance_step=float(flt.get("covariance_step", 0.0)),
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),
         ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")),
-        states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, attitude_reset=str(flt.get("attitude_reset", "rotate")))
+        states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, attitude_reset=str(flt.get("attitude_reset", "rotate")),
+        bias_model=bias_model, q_bias_rw=q_rw,
+        sigma_turn_on=np.concatenate([_v3(imu["accel_turn_on_bias"]) * MG, _v3(imu["gyro_turn_on_bias"]) * DEG_H]))
+
+
+def _check_markov(imu, tau_a, tau_g, bi_a, bi_g):
+    """[filter] bias_model = "markov" needs the instability's Gauss-Markov model on every axis (a finite
+    tau, a positive sigma; else the two states per axis are one, P0 singular) and the totals' PSDs from
+    it (an SI override of the single state's PSD has no split into instability and random walk)."""
+    for key in ("accel_bias_psd", "gyro_bias_psd"):
+        if key in imu:
+            raise ConfigError(None, f"imu.{key}", ("sets the single bias state's driving PSD; with [filter] bias_model = "
+                              '"markov" give *_bias_instability, *_bias_tau and *_bias_rw instead'))
+    for kind, tau, bi in (("accel", tau_a, bi_a), ("gyro", tau_g, bi_g)):
+        if not np.all(np.isfinite(tau)):
+            raise ConfigError(None, f"imu.{kind}_bias_tau", 'must be finite with [filter] bias_model = "markov" (the '
+                              "instability's Gauss-Markov correlation time; inf is a random constant: bias_model = "
+                              '"single")')
+        if not np.all(bi > 0):
+            raise ConfigError(None, f"imu.{kind}_bias_instability", ('must be positive with [filter] bias_model = '
+                              '"markov" (the Gauss-Markov state\'s sigma; 0: bias_model = "single")'))
 
 
 def _imu_error_states(imu: dict, states: int):

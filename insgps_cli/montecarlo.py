@@ -100,7 +100,7 @@ def resolve_config(spec: CampaignSpec, log):
     from . import config as cfgmod
     from .sim.generate import physical_tuning
 
-    physical = lambda states: physical_tuning(log.meta, log.imu, states=states)  # noqa: E731
+    physical = lambda states, **kw: physical_tuning(log.meta, log.imu, states=states, **kw)  # noqa: E731
     doc, name = cfgmod.resolve(spec.tuning_preset, dict(spec.user_config), spec.config_path, physical)
     return cfgmod.to_si(doc), doc, name
 

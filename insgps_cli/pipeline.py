@@ -136,9 +136,9 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
         user = {**user, "filter": {**user.get("filter", {}), "mechanization": mechanization.upper()}}
     rms = []
 
-    def physical(states):       # the RMS specific force and rate of the log, exactly (source.imu_rms)
+    def physical(states, bias_model="single"):       # the RMS specific force and rate of the log (source.imu_rms)
         rms[:] = rms or log.imu_rms()
-        return physical_tuning(log.meta, None, f_rms=rms[0], w_rms=rms[1], states=states)
+        return physical_tuning(log.meta, None, f_rms=rms[0], w_rms=rms[1], states=states, bias_model=bias_model)
 
     doc, preset_name = cfgmod.resolve(preset, user, config_path, physical)
     if job.aiding is not None:

@@ -29,7 +29,8 @@ from .._jit import entry, kernel
 from ..earth import radii_s
 from ..mechanization import step_a, step_b
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
-from .error_model import f_pattern, fill_imu_states, fill_noise, fill_system_matrix, gain_inverse, gps_model
+from .error_model import (f_pattern, fill_bias_markov, fill_imu_states, fill_noise, fill_system_matrix, gain_inverse,
+                          gps_model)
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
 #: what the closed-loop reset C <- Exp(phi^) C does to P ([filter] attitude_reset): nothing (KF-GINS),
@@ -69,13 +70,14 @@ def csr_pattern(rows):
 F_PTR, F_COL = csr_pattern(F_ROWS)
 
 
-def f_csr(n, n_imu=N_CORE):
-    """(fptr, fcol) of F for an n-state filter with n_imu IMU error states (error_model.f_pattern): rows
-    n_imu..n-1 empty (aiding states without modelled dynamics: random constants or random walks, their
-    noise in Sg). A model that couples such states into F gives its own rows (:func:`csr_pattern`)."""
-    if n == N_CORE and n_imu == N_CORE:
+def f_csr(n, n_imu=N_CORE, markov=False):
+    """(fptr, fcol) of F for an n-state filter with n_imu IMU error states and, with ``markov``, the six
+    Gauss-Markov turn-on states after them (error_model.f_pattern): the rows after those empty (aiding
+    states without modelled dynamics: random constants or random walks, their noise in Sg). A model
+    that couples such states into F gives its own rows (:func:`csr_pattern`)."""
+    if n == N_CORE and n_imu == N_CORE and not markov:
         return F_PTR, F_COL
-    return csr_pattern(f_pattern(n_imu, n))
+    return csr_pattern(f_pattern(n_imu, n, markov))
 
 
 # indices into the integer / float state arrays carried between chunks
@@ -639,7 +641,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
               inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
-              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode):
+              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode, i_c, qrw):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
@@ -658,7 +660,11 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     (12,) the F diagonal and random-walk PSDs of states 15..n_imu-1; outputs o_xs (N, 12) the estimates
     and o_u (N, 6) the compensated rate and specific force at every epoch (n_imu > 15, else dummies; the
     statistics map the generator's truth onto the states with them). reset_mode: what the closed-loop
-    reset does to P (RESET_NONE, RESET_JACOBIAN, RESET_ROTATE)."""
+    reset does to P (RESET_NONE, RESET_JACOBIAN, RESET_ROTATE). Gauss-Markov bias states ([filter]
+    bias_model = "markov", error_model.fill_bias_markov): i_c their first index (-1: none), their
+    nominal turn-on estimates s[10 + i_c - 15 ..] (accelerometer, gyro), qrw (6,) the random-walk
+    PSDs; the nominal total biases ba, bg then decay toward them, b^ <- c^ + (b^ - c^) exp(-dt/tau),
+    at each step."""
     n = P.shape[0]
     extra = n_imu > N_CORE
     store = ck_every > 0
@@ -737,6 +743,14 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
         if extra:
             fill_imu_states(F, Sg, cb, fb0, fb1, fb2, c0 / dt, c1 / dt, c2 / dt, n_imu, fx, qx, dt)
+        if i_c >= 0:
+            fill_bias_markov(F, Sg, i_c, fa, fg, qrw, dt)
+            # the nominal total biases follow the mean of the model: b^' = -(b^ - c^)/tau (exact over dt)
+            for i in range(3):
+                ca = s[10 + i_c - N_CORE + i]
+                cg = s[13 + i_c - N_CORE + i]
+                ba[i] = ca + (ba[i] - ca) * math.exp(fa[i] * dt)
+                bg[i] = cg + (bg[i] - cg) * math.exp(fg[i] * dt)
         tk = t[k]
         if not coarse:
             propagate(P, F, dt, Sg, trap, fptr, fcol, work)

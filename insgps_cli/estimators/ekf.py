@@ -30,6 +30,7 @@ from .. import chisq, earth, rotation
 from ..config import FilterConfig
 from ..log import Log
 from .base import Innovations, InitialState, Result
+from .error_model import N_MARKOV
 
 MODES = ("closed", "open", "none")
 
@@ -124,10 +125,11 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         if acfg is not None and acfg.sources and mode != "none":
             raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
                              "for now; use states = 15 with aiding")
+    i_c = markov_index(cfg, n_imu, smoother=store is not None, mode=mode)
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
     aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(sig0))
-    s_extra = ()
+    s_extra = markov_nominal(init, n_imu, i_c)      # the turn-on parts' estimates (bias_model = "markov")
     if aid is not None and aid.states:
         # the aiding sources' own error states (the odometer scale factor) after the IMU ones, their
         # nominal values in s after the navigation state (_ekf_kernel._feedback: s[10 + i] += dx[15 + i])
@@ -135,9 +137,10 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         init = dataclasses.replace(init, sigma=sig0)
         s_extra = (0.0,) * (aid.n_imu - 15) + tuple(st.init for st in aid.states)
     ns = len(sig0)                  # error states: 15 core, the IMU ones, then the aiding ones
+    n_sig = ns - (N_MARKOV if i_c >= 0 else 0)   # sigma output: not the Gauss-Markov turn-on states
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
-         "sig": np.empty((n, ns)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
+         "sig": np.empty((n, n_sig)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
          "dx": np.zeros((n, ns)) if mode == "open" else None,
          "ck_every": 0, "ck_p": np.zeros((1, ns, ns)), "r_pm": np.zeros((1, ns, ns)), "r_dx": np.zeros((1, ns)),
          "xs": np.zeros((n, 12)) if n_imu > 15 else np.zeros((1, 12)),
@@ -146,10 +149,10 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     s0 = init.nav_tuple() + s_extra
     ba = np.array(init.bias_accel, dtype=float)
     bg = np.array(init.bias_gyro, dtype=float)
-    P = np.diag(sig0 ** 2)
+    P = initial_covariance(sig0, cfg, i_c)
     o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
     o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
-    o["sig"][0] = np.sqrt(np.diag(P))
+    o["sig"][0] = np.sqrt(np.diag(P))[:n_sig]
     o["catt"][0] = P[6:9, 6:9]
     o["ba"][0], o["bg"][0] = ba, bg
 
@@ -188,7 +191,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
            "p": np.empty((m_fix, ns, ns)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
            "re": np.zeros(m_fix, dtype=np.int64)}
-    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu)
+    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c)
     kernel = "numba" if jit else "python"
     _run(*args, jit, aid=aid)
     if progress is not None:
@@ -231,7 +234,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
         sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
         p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered), extra=extra,
-        meta={"mode": mode, "states": n_imu, "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
+        meta={"mode": mode, "states": n_imu, **({"bias_model": "markov"} if i_c >= 0 else {}),
+              "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
               "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations),
@@ -361,12 +365,55 @@ _CHUNK = 1 << 16
 
 def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
     """The initial error-state sigma: the 15 core ones of ``init``, then (n_imu > 15) the IMU error
-    states' of the configuration ([imu] scale factor / misalignment sigmas), then any states of
-    ``init`` beyond its 15 (aiding)."""
+    states' of the configuration ([imu] scale factor / misalignment sigmas), then ([filter] bias_model
+    = "markov") the six turn-on parts' ([imu] *_turn_on_bias), then any states of ``init`` beyond its
+    15 (aiding)."""
     sig = np.asarray(init.sigma, dtype=float)
-    if n_imu <= 15:
+    markov = getattr(cfg, "bias_model", "single") == "markov"
+    if n_imu <= 15 and not markov:
         return sig
-    return np.concatenate([sig[:15], np.asarray(cfg.sigma_imu0, dtype=float)[:n_imu - 15], sig[15:]])
+    parts = [sig[:15], np.asarray(cfg.sigma_imu0, dtype=float)[:n_imu - 15]]
+    if markov:
+        parts.append(np.asarray(cfg.sigma_turn_on, dtype=float).reshape(N_MARKOV))
+    return np.concatenate(parts + [sig[15:]])
+
+
+def markov_index(cfg, n_imu: int, smoother: bool = False, mode: str = "closed") -> int:
+    """The first Gauss-Markov turn-on state's index ([filter] bias_model = "markov": after the n_imu IMU
+    error states), -1 for the single-state bias model. UsageError where the model is not built: the RTS
+    smoother (its backward pass rebuilds the 15-state F) and the aiding updates."""
+    if getattr(cfg, "bias_model", "single") != "markov":
+        return -1
+    from ..errors import UsageError
+
+    if smoother:
+        raise UsageError('[filter] bias_model = "markov": the RTS smoother (ekf-rts) has the single-state bias model '
+                         'only; run ekf-closed / ekf-open, or bias_model = "single"')
+    acfg = getattr(cfg, "aiding", None)
+    if acfg is not None and acfg.sources and mode != "none":
+        raise UsageError('[filter] bias_model = "markov": the aiding updates (--aiding) take the single-state bias '
+                         'model only for now; use bias_model = "single" with aiding')
+    return n_imu
+
+
+def markov_nominal(init: InitialState, n_imu: int, i_c: int) -> tuple:
+    """The nominal state's entries after the navigation state (s[10:]) up to the Gauss-Markov turn-on
+    states' estimates: zeros for the IMU error states (their nominal is set by the caller), then the
+    turn-on parts' initial estimates, the initial bias estimates (the instability's mean is 0); ()
+    without them."""
+    if i_c < 0:
+        return ()
+    return ((0.0,) * (n_imu - 15) + tuple(float(x) for x in init.bias_accel) + tuple(float(x) for x in init.bias_gyro))
+
+
+def initial_covariance(sig0, cfg, i_c: int) -> np.ndarray:
+    """P0 = diag(sig0^2) and, with the Gauss-Markov bias states at i_c (-1: none), the covariance of
+    each total bias error with its turn-on part's, var(turn-on) (b = c + g, c and g independent)."""
+    P = np.diag(np.asarray(sig0, dtype=float) ** 2)
+    if i_c >= 0:
+        for i in range(N_MARKOV):
+            P[9 + i, i_c + i] = P[i_c + i, 9 + i] = P[i_c + i, i_c + i]
+    return P
 
 
 def reset_mode(cfg) -> int:
@@ -384,7 +431,12 @@ def _imu_consts(cfg, n_imu):
             np.ascontiguousarray(getattr(cfg, "q_imu", np.zeros(12)), dtype=float).reshape(12))
 
 
-def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, jit, aid=None):
+def markov_q(cfg) -> np.ndarray:
+    """The random-walk PSDs (6,) that drive the Gauss-Markov turn-on states (accelerometer, gyro)."""
+    return np.ascontiguousarray(getattr(cfg, "q_bias_rw", np.zeros(6)), dtype=float).reshape(6)
+
+
+def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c, jit, aid=None):
     """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python.
     With ``aid`` (an aiding schedule, insgps_cli.aiding.runner) a chunk also ends at each aiding
     epoch, where the aiding updates are applied to the state arrays and the epoch's outputs rewritten."""
@@ -422,7 +474,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
     n_aid = len(aid.states) if aid is not None else 0
-    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns, n_imu)   # the aiding states' rows: no dynamics
+    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns, n_imu, i_c >= 0)   # aiding states' rows: no dynamics
     kg, ka, fxd, qx = _imu_consts(cfg, n_imu)
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
@@ -433,7 +485,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
-    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg))
+    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg), i_c, markov_q(cfg))
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ext = None
@@ -545,13 +597,16 @@ class FilterRun:
 
             raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
                              "for now; use states = 15 with aiding")
+        self.i_c = markov_index(cfg, n_imu, mode=mode)
         sig0 = initial_sigma(init, cfg, n_imu)
         ns = self.ns = len(sig0)     # error states: 15 core, the IMU ones (states), then aiding ones
-        self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), np.zeros(ns - kn.N_CORE)])
+        self.n_sig = ns - (N_MARKOV if self.i_c >= 0 else 0)     # sigma output: not the turn-on states
+        ext = markov_nominal(init, n_imu, self.i_c)
+        self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), ext, np.zeros(ns - kn.N_CORE - len(ext))])
         self.ba = np.array(init.bias_accel, dtype=float)
         self.bg = np.array(init.bias_gyro, dtype=float)
-        self.P = np.diag(sig0 ** 2)
-        self.fptr, self.fcol = kn.f_csr(ns, n_imu)
+        self.P = initial_covariance(sig0, cfg, self.i_c)
+        self.fptr, self.fcol = kn.f_csr(ns, n_imu, self.i_c >= 0)
         self.kg, self.ka, self.fxd, self.qx = _imu_consts(cfg, n_imu)
         self.dx, self.prev = np.zeros(ns), np.zeros(6)
         self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((ns, ns)) for _ in range(6))
@@ -670,7 +725,7 @@ class FilterRun:
         first = self.row is None
         L = len(t_c) + (0 if first else 1)
         o = {"lat": np.empty(L), "lon": np.empty(L), "h": np.empty(L), "vel": np.empty((L, 3)),
-             "quat": np.empty((L, 4)), "sig": np.empty((L, self.ns)), "catt": np.empty((L, 3, 3)),
+             "quat": np.empty((L, 4)), "sig": np.empty((L, self.n_sig)), "catt": np.empty((L, 3, 3)),
              "ba": np.empty((L, 3)), "bg": np.empty((L, 3)),
              "dx": np.zeros((L, self.ns)) if self.mode == "open" else np.zeros((1, self.ns)),
              "xs": np.zeros((L, 12)) if self.n_imu > 15 else np.zeros((1, 12)),
@@ -684,7 +739,7 @@ class FilterRun:
             s0 = self.s
             o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
             o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
-            o["sig"][0] = np.sqrt(np.diag(self.P))
+            o["sig"][0] = np.sqrt(np.diag(self.P))[:self.n_sig]
             o["catt"][0] = self.P[6:9, 6:9]
             o["ba"][0], o["bg"][0] = self.ba, self.bg
             if self.n_imu > 15:
@@ -720,7 +775,7 @@ class FilterRun:
                      ck_every, ck_p, r_pm, r_dx, inn["re"],
                      len(t) - 1 if final else -1, k_off,
                      self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"],
-                     reset_mode(self.cfg))
+                     reset_mode(self.cfg), self.i_c, markov_q(self.cfg))
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
         self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
@@ -775,5 +830,5 @@ class FilterRun:
                 "fixes_available": self.m_fix, "init": self.init.method, "init_note": self.init.note,
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
                 "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
-                "aiding": None, "states": self.n_imu}
+                "aiding": None, "states": self.n_imu, **({"bias_model": "markov"} if self.i_c >= 0 else {})}
         return (innovations if self.mode != "none" else None), meta

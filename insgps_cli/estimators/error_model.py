@@ -28,6 +28,19 @@ s^ <- s^ + ds^, as for the biases), which adds to F (SPEC §5.2): dv' += C_b^n (
 phi' -= C_b^n (diag(w) ds_g + dM_g w).
 The new states are first-order Markov / random constants (F = -1/tau or 0, random-walk PSDs in Q).
 
+Gauss-Markov bias states ([filter] bias_model = "markov", six more states after the n_imu IMU ones,
+at i_c = n_imu: c_a (3), c_g (3)): the sensor's bias b = c + g is a turn-on constant (plus any random
+walk) c and a first-order Gauss-Markov instability g (sigma, tau; the generator's model, sim/sensors.py).
+States 9-14 stay the TOTAL bias errors db = b - b^ (so every coupling into velocity, attitude and the
+GPS rows, the feedback and the outputs are those of the 15-state model); the new states are the
+turn-on parts' errors dc. With the nominal b^' = -(b^ - c^)/tau, c^' = 0 (the kernel's bias decay):
+db' = -(db - dc)/tau + w_gm + w_rw, dc' = w_rw, so F[9+i, 9+i] = -1/tau (as the single state),
+F[9+i, i_c+i] = +1/tau, and Q_bb = 2 sigma^2/tau + q_rw, Q_cc = Q_bc = q_rw (the random walk drives
+both, the instability the total only). P0: var(db) = turn_on^2 + sigma^2, var(dc) = cov(db, dc) =
+turn_on^2. Exact for the generator's b = turn-on + GM + RW, where one state per axis is not (a GM on
+the single state decays the turn-on part's P, a random walk standing in for the GM integrates to
+more than its variance along a mode the fixes do not observe).
+
 The kernels are written once and compiled into the filter's loop (:mod:`._ekf_kernel`, see
 :mod:`insgps_cli._jit`); :func:`system_matrix`, :func:`noise_gqg` and :func:`gps_innovation` call them
 from Python (tests, analysis).
@@ -128,6 +141,30 @@ def fill_noise(Sg, c, qa, qg, qba, qbg, dt):
         Sg[12 + i, 12 + i] = qbg[i] * dt
 
 
+@kernel
+def fill_bias_markov(F, Sg, i_c, fa, fg, qrw, dt):
+    """The Gauss-Markov bias states ([filter] bias_model = "markov") into F and Sg = G Qc G^T dt: the
+    total bias rows' coupling +1/tau to the turn-on states i_c.. (accelerometer i_c..i_c+2, gyro
+    i_c+3..i_c+5; fa/fg = -1/tau, 0 for tau = inf) and the random walk qrw (6,) (accelerometer, gyro;
+    PSDs) driving both the turn-on state and the total (Sg[9+i, 9+i], the total's, is fill_noise's:
+    the instability's 2 sigma^2/tau plus qrw)."""
+    for i in range(3):
+        F[9 + i, i_c + i] = -fa[i]
+        F[12 + i, i_c + 3 + i] = -fg[i]
+        qa = qrw[i] * dt
+        qg = qrw[3 + i] * dt
+        Sg[i_c + i, i_c + i] = qa
+        Sg[9 + i, i_c + i] = qa
+        Sg[i_c + i, 9 + i] = qa
+        Sg[i_c + 3 + i, i_c + 3 + i] = qg
+        Sg[12 + i, i_c + 3 + i] = qg
+        Sg[i_c + 3 + i, 12 + i] = qg
+
+
+#: the Gauss-Markov bias model's extra states (bias_model = "markov"): the turn-on parts of the
+#: accelerometer and gyro biases, after the n_imu IMU error states
+N_MARKOV = 6
+
 #: IMU error-state counts ([filter] states) and the blocks beyond the 15 of SPEC §5.1
 N_IMU_STATES = (15, 21, 27)
 I_SG, I_SA, I_MG = 15, 18, 21
@@ -155,9 +192,10 @@ _F_ROWS_15 = (
 )
 
 
-def f_pattern(n_imu: int, n_states: int | None = None) -> tuple:
+def f_pattern(n_imu: int, n_states: int | None = None, markov: bool = False) -> tuple:
     """F's sparsity pattern by row (the columns that can be non-zero) for ``n_imu`` IMU states (15, 21,
-    27), padded with empty rows up to ``n_states`` (aiding states, whose rows their owner adds)."""
+    27), ``markov``: then the six Gauss-Markov turn-on states (:func:`fill_bias_markov`), padded with
+    empty rows up to ``n_states`` (aiding states, whose rows their owner adds)."""
     if n_imu not in N_IMU_STATES:
         raise ValueError(f"n_imu must be one of {N_IMU_STATES}, got {n_imu}")
     rows = [list(r) for r in _F_ROWS_15]
@@ -171,16 +209,27 @@ def f_pattern(n_imu: int, n_states: int | None = None) -> tuple:
             for i in ((6, 7, 8) if sen == 0 else (3, 4, 5)):
                 rows[i].append(I_MG + k)
     rows += [[i] for i in range(15, n_imu)]
-    n_states = n_imu if n_states is None else n_states
-    rows += [[] for _ in range(n_imu, n_states)]
+    n_own = n_imu + (N_MARKOV if markov else 0)
+    if markov:
+        for i in range(6):
+            rows[9 + i].append(n_imu + i)
+        rows += [[] for _ in range(N_MARKOV)]
+    n_states = n_own if n_states is None else n_states
+    if n_states < n_own:
+        raise ValueError(f"n_states {n_states} < the {n_own} IMU error states")
+    rows += [[] for _ in range(n_own, n_states)]
     return tuple(tuple(sorted(r)) for r in rows)
 
 
-def noise_pattern(n_imu: int) -> tuple:
+def noise_pattern(n_imu: int, markov: bool = False) -> tuple:
     """The non-zeros (i, k) of G Qc G^T dt for ``n_imu`` IMU states (the velocity and attitude 3x3
-    blocks, the diagonal of every IMU error state from 9 on)."""
-    return tuple((i, k) for b in (3, 6) for i in range(b, b + 3) for k in range(b, b + 3)) + tuple(
+    blocks, the diagonal of every IMU error state from 9 on; ``markov``: the turn-on states' diagonal
+    and their cross terms with the total biases)."""
+    out = tuple((i, k) for b in (3, 6) for i in range(b, b + 3) for k in range(b, b + 3)) + tuple(
         (i, i) for i in range(9, n_imu))
+    if markov:
+        out += tuple(p for i in range(6) for p in ((9 + i, n_imu + i), (n_imu + i, 9 + i), (n_imu + i, n_imu + i)))
+    return out
 
 
 @kernel
@@ -315,11 +364,14 @@ def _rates(tau):
     return np.array([0.0 if math.isinf(x) else -1.0 / x for x in np.ravel(tau)], dtype=float)
 
 
-def system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g, n_imu=15, f_b=None, w_b=None, tau_x=None):
+def system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g, n_imu=15, f_b=None, w_b=None, tau_x=None,
+                  markov=False):
     """F (n_imu x n_imu) of :func:`fill_system_matrix` and :func:`fill_imu_states`; cbn (3x3) C_b^n,
     f_n (3,) the specific force in NED, tau_* (3,) (inf ok); for n_imu > 15 also the compensated body
-    specific force f_b and rate w_b (3,) and tau_x (n_imu - 15,) of the extra states (default inf)."""
-    F = np.zeros((n_imu, n_imu))
+    specific force f_b and rate w_b (3,) and tau_x (n_imu - 15,) of the extra states (default inf).
+    ``markov``: (n_imu + 6) square, with the Gauss-Markov turn-on states of :func:`fill_bias_markov`."""
+    nt = n_imu + (N_MARKOV if markov else 0)
+    F = np.zeros((nt, nt))
     c = np.ascontiguousarray(cbn, dtype=float).reshape(9)
     fill_system_matrix(F, lat, h, vn, ve, vd, c, float(f_n[0]), float(f_n[1]), float(f_n[2]), _rates(tau_a),
                        _rates(tau_g))
@@ -327,22 +379,30 @@ def system_matrix(lat, h, vn, ve, vd, cbn, f_n, tau_a, tau_g, n_imu=15, f_b=None
         f_b = np.asarray(f_b, dtype=float)
         w_b = np.asarray(w_b, dtype=float)
         fx = _rates(np.full(n_imu - 15, np.inf) if tau_x is None else tau_x)
-        fill_imu_states(F, np.zeros((n_imu, n_imu)), c, float(f_b[0]), float(f_b[1]), float(f_b[2]),
+        fill_imu_states(F, np.zeros((nt, nt)), c, float(f_b[0]), float(f_b[1]), float(f_b[2]),
                         float(w_b[0]), float(w_b[1]), float(w_b[2]), n_imu, fx, np.zeros(n_imu - 15), 1.0)
+    if markov:
+        fill_bias_markov(F, np.zeros((nt, nt)), n_imu, _rates(tau_a), _rates(tau_g), np.zeros(6), 1.0)
     return F
 
 
-def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro, n_imu=15, q_x=None):
+def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro, n_imu=15, q_x=None, q_rw=None):
     """G Q_c G^T (n_imu x n_imu) of :func:`fill_noise` / :func:`fill_imu_states` (per second) for the
-    white-noise PSDs (3,) each and q_x (n_imu - 15,) the random-walk PSDs of the extra states."""
-    Q = np.zeros((n_imu, n_imu))
+    white-noise PSDs (3,) each and q_x (n_imu - 15,) the random-walk PSDs of the extra states;
+    ``q_rw`` (6,) (accelerometer, gyro): with the Gauss-Markov turn-on states ((n_imu + 6) square,
+    :func:`fill_bias_markov`; q_bias_* are then the totals' PSDs, instability plus random walk)."""
+    nt = n_imu + (0 if q_rw is None else N_MARKOV)
+    Q = np.zeros((nt, nt))
     f = lambda x: np.ascontiguousarray(x, dtype=float).reshape(3)  # noqa: E731
     c = np.ascontiguousarray(cbn, dtype=float).reshape(9)
     fill_noise(Q, c, f(q_accel), f(q_gyro), f(q_bias_accel), f(q_bias_gyro), 1.0)
     if n_imu > 15:
         qx = np.zeros(n_imu - 15) if q_x is None else np.ascontiguousarray(q_x, dtype=float)
-        fill_imu_states(np.zeros((n_imu, n_imu)), Q, c, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_imu, np.zeros(n_imu - 15),
+        fill_imu_states(np.zeros((nt, nt)), Q, c, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_imu, np.zeros(n_imu - 15),
                         qx, 1.0)
+    if q_rw is not None:
+        fill_bias_markov(np.zeros((nt, nt)), Q, n_imu, np.zeros(3), np.zeros(3),
+                         np.ascontiguousarray(q_rw, dtype=float).reshape(6), 1.0)
     return Q
 
 

@@ -216,6 +216,9 @@ class RtsRun:
         if n_imu > 15:
             raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
                              "run ekf-closed / ekf-open, or states = 15")
+        from .ekf import markov_index
+
+        markov_index(cfg, n_imu, smoother=True)       # (UsageError with bias_model = "markov")
         self.fwd = FilterRun(info, cfg, init, "closed", f"{name}.forward", jit=jit)
         self.fwd.keep = self._keep
         self.name, self.cfg = name, cfg

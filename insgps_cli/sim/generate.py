@@ -157,7 +157,7 @@ def _jsonable(x):
 
 
 def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms: float | None = None,
-                    states: int = 15) -> dict | None:
+                    states: int = 15, bias_model: str = "single") -> dict | None:
     """The 'physical' filter tuning (config tables, datasheet units) derived from a generated log's
     sensor model: the noise the filter assumes is the noise that was injected (SPEC §7.5).
     ``f_rms`` [m/s^2], ``w_rms`` [rad/s]: the RMS specific force and rate of the scale-factor terms
@@ -165,7 +165,10 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
     ``states`` ([filter] states): the scale factors (21, 27) and the gyro misalignment (27) that the
     filter estimates get their own P0 (the generator's sigmas; random constants) instead of being
     folded into the bias sigmas; what the filter does not estimate (the accelerometer misalignment,
-    and with 15 states everything) is folded as before."""
+    and with 15 states everything) is folded as before. ``bias_model`` ([filter] bias_model): "single"
+    maps the Gauss-Markov instability onto a random walk of the one bias state per axis (below);
+    "markov" keeps it (sigma and tau) for the filter's Gauss-Markov states, exact (the table then says
+    bias_model = "markov"; UsageError when the log's model has no instability on some axis)."""
     spec = meta.get("imu_error_spec")
     if not isinstance(spec, dict):
         return None
@@ -240,7 +243,18 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
     # 600 s tactical: 80 % of the NEES epochs inside the band, the bias blocks rising late). So: tau =
     # inf (random constant + random walk) with the instability's PSD 2 BI^2 / tau as extra random walk,
     # exact for t << tau and conservative by at most 2.3x in the instability's variance at t = tau.
-    for kind, to_rw in (("gyro", math.sqrt(2.0) * 60.0), ("accel", math.sqrt(2.0) * 60.0 * 3600.0 * sensors.MG)):
+    # With bias_model = "markov" the filter carries the instability as a Gauss-Markov state of its own
+    # beside the turn-on part (error_model.fill_bias_markov): sigma and tau as the generator's.
+    if bias_model == "markov":
+        for kind in ("gyro", "accel"):
+            bi = np.broadcast_to(np.asarray(imu[f"{kind}_bias_instability"], dtype=float), (3,))
+            tau = np.broadcast_to(np.asarray(imu[f"{kind}_bias_tau"], dtype=float), (3,))
+            if not (np.all(bi > 0) and np.all(np.isfinite(tau))):
+                raise UsageError(f'[filter] bias_model = "markov": this log\'s sensor model has no Gauss-Markov {kind} '
+                                 f"bias instability on every axis (sigma {bi.tolist()}, tau {tau.tolist()} s); use "
+                                 'bias_model = "single"')
+    for kind, to_rw in (() if bias_model == "markov" else
+                        (("gyro", math.sqrt(2.0) * 60.0), ("accel", math.sqrt(2.0) * 60.0 * 3600.0 * sensors.MG))):
         bi = np.asarray(imu[f"{kind}_bias_instability"], dtype=float)
         tau = np.asarray(imu[f"{kind}_bias_tau"], dtype=float)
         finite = np.isfinite(tau) & (tau > 0)
@@ -264,6 +278,8 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
         v = np.maximum(np.asarray(imu[k], dtype=float), floor)
         imu[k] = v.tolist() if v.ndim else float(v)
     out = {"imu": imu, "gps": gps}
+    if bias_model != "single":
+        out["filter"] = {"bias_model": bias_model}
     # the aiding sources' noise is what the generator put in: the odometer's white noise and scale
     # factor (a random constant: no random walk), the vehicle's lateral / vertical velocity for the NHC
     # and the parked car's idle jitter for the ZUPT (only when the log has such motion: an exact
