@@ -36,6 +36,13 @@ that fell low); Tc by a grid over [10 τ0, 10 τ_max] (8 to the decade) refined 
 (deterministic); which terms take part is chosen by an information criterion (fit_noise_model). A GM whose Tc is beyond the longest cluster shows only its +1/2 rise: it is then
 indistinguishable from a random walk of PSD 2σ²/Tc (what the filter carries anyway) and the fit
 says so (``gm_resolved`` False).
+
+**Maximum likelihood** (``method="ml"``, the default of :func:`allan_analysis`): the curve fit's
+quantisation and white noise are kept and its bias terms seed the exact Gaussian likelihood of the
+data's bin means (insgps_cli/allan_ml.py), which chooses σ_GM, Tc, K and the structure: the long-τ
+points of the curve are few and strongly correlated, which the edf weights above ignore (20 seeds
+of the consumer 2 h log: spread of ln σ_GM 0.174 against the curve fit's 0.224 and the Cramér–Rao
+bound's 0.143; bench/bench_allan.py).
 """
 
 from __future__ import annotations
@@ -157,6 +164,7 @@ class FitResult:
     tc: float
     cost: float
     tau_max: float
+    method: str = "allan"           # "allan": the curve fit; "ml": insgps_cli/allan_ml.py
 
     @property
     def quantization(self) -> float:        # Q [u]
@@ -266,11 +274,25 @@ class AllanResult:
     duration: float
     n: int
     tau0: float
+    gyro_curve_fit: tuple = None    # the Allan-curve fits (the same as gyro_fit / accel_fit with method "curve")
+    accel_curve_fit: tuple = None
+    method: str = "ml"
 
 
-def allan_analysis(dtheta: np.ndarray, dv: np.ndarray, tau0: float, per_decade: int = 10) -> AllanResult:
+#: the fits allan_analysis can report
+METHODS = ("ml", "curve")
+
+
+def allan_analysis(dtheta: np.ndarray, dv: np.ndarray, tau0: float, per_decade: int = 10,
+                   method: str = "ml") -> AllanResult:
     """Allan deviation of uniformly spaced gyro and accelerometer increments (N, 3) and the noise
-    model fitted to each axis."""
+    model fitted to each axis: ``method`` "curve" the fit of the Allan curve (fit_noise_model), "ml"
+    (default) that fit refined by the exact likelihood of the data (insgps_cli/allan_ml.py: the
+    curve's quantisation and white noise kept, the bias terms and their structure by maximum
+    likelihood). Measured on generated 2 h consumer logs (bench/bench_allan.py, 20 seeds): see
+    allan_ml's docstring."""
+    if method not in METHODS:
+        raise ValueError(f"unknown fit method {method!r} (one of {', '.join(METHODS)})")
     n = len(dtheta)
     if n < 64:
         raise ValueError(f"{n} samples are too few for an Allan deviation (need at least 64)")
@@ -279,10 +301,17 @@ def allan_analysis(dtheta: np.ndarray, dv: np.ndarray, tau0: float, per_decade: 
     av_g = overlapping_avar(dtheta, m, tau0)
     av_a = overlapping_avar(dv, m, tau0)
     edf = edf_white(n, m)
-    gf = tuple(fit_noise_model(tau, av_g[:, i], edf) for i in range(3))
-    af = tuple(fit_noise_model(tau, av_a[:, i], edf) for i in range(3))
+    gc = tuple(fit_noise_model(tau, av_g[:, i], edf) for i in range(3))
+    ac = tuple(fit_noise_model(tau, av_a[:, i], edf) for i in range(3))
+    gf, af = gc, ac
+    if method == "ml":
+        from .allan_ml import fit_ml
+
+        gf = tuple(fit_ml(dtheta[:, i], tau0, gc[i], tau, av_g[:, i], edf) for i in range(3))
+        af = tuple(fit_ml(dv[:, i], tau0, ac[i], tau, av_a[:, i], edf) for i in range(3))
     return AllanResult(tau=tau, gyro_adev=np.sqrt(av_g), accel_adev=np.sqrt(av_a), edf=edf, gyro_fit=gf,
-                       accel_fit=af, duration=n * tau0, n=n, tau0=tau0)
+                       accel_fit=af, duration=n * tau0, n=n, tau0=tau0, gyro_curve_fit=gc, accel_curve_fit=ac,
+                       method=method)
 
 
 def uniform_increments(t: np.ndarray, dtheta: np.ndarray, dv: np.ndarray):
@@ -383,7 +412,7 @@ STATIC_ACCEL_DEV = 0.5
 STATIC_GNSS_SPEED = 0.5
 
 
-def analyse_log(log, start=None, end=None, allow_motion=False, per_decade=10):
+def analyse_log(log, start=None, end=None, allow_motion=False, per_decade=10, method="ml"):
     """(AllanResult, notes) of ``log``'s IMU between ``start`` and ``end`` [s, log time]. Raises
     LogError when the span is too short, not uniformly sampled enough or not static."""
     from .errors import LogError
@@ -412,7 +441,7 @@ def analyse_log(log, start=None, end=None, allow_motion=False, per_decade=10):
     if gaps[0]:
         notes.append(f"{gaps[0]} gaps in the IMU time axis (largest {gaps[1]:.3g} s): the integrals were resampled "
                      f"at the median step {tau0:.6g} s, each gap's increment spread over it")
-    res = allan_analysis(dth, dv, tau0, per_decade)
+    res = allan_analysis(dth, dv, tau0, per_decade, method)
     for sensor, fits in (("gyro", res.gyro_fit), ("accel", res.accel_fit)):
         unres = [a for a, f in zip("xyz", fits) if f.coef[2] > 0 and not f.gm_resolved]
         if unres:

@@ -170,7 +170,7 @@ def test_command_writes_keys_replay_takes_and_a_recording(tmp_path):
     log = _write(_static_log(900.0, preset="tactical"), tmp_path / "static")
     p = _insgps("allan", log, "-o", str(tmp_path / "imu.toml"), "-r", str(tmp_path / "allan.rrd"))
     assert p.returncode == 0, p.stderr
-    assert "gyro    x" in p.stdout and "wrote" in p.stdout
+    assert "gyro    x" in p.stdout and "wrote" in p.stdout and "maximum likelihood" in p.stdout
     doc = tomllib.loads((tmp_path / "imu.toml").read_text())
     config.validate(doc)
     assert doc["imu"]["arw"][0] == pytest.approx(0.1, rel=0.1)
