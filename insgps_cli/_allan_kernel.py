@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from ._jit import entry
 
 
@@ -72,8 +70,3 @@ def kalman_neg2ll(z, f, qd, h, r, x0, p0, work):
                 p[b, a] = v
     return acc
 
-
-def warm() -> None:
-    """Compile (or load from the cache) the kernel."""
-    d = 2
-    kalman_neg2ll(np.zeros(2), np.eye(d), np.eye(d), np.ones(d), 1.0, np.zeros(d), np.eye(d), np.zeros((3, d, d)))

@@ -226,24 +226,31 @@ def binned_autocov(t_bin, n, n2, q2, s2, tc):
     return g
 
 
-def fisher_information(duration, t_bin, n2, q2, s2, tc, params=("s2", "tc"), rel_step=1e-4):
+def fisher_information(duration, t_bin, n2, q2, s2, tc, params=("s2", "tc"), rel_step=1e-4, level_var=math.inf):
     """Fisher information matrix of the log-parameters ``params`` (of "n2", "q2", "s2", "tc") from
-    the bin means of ``duration`` s of data: ½ tr(Σ⁻¹ ∂_iΣ Σ⁻¹ ∂_jΣ) with Σ the exact Toeplitz
-    covariance (binned_autocov), ∂ by central differences in the log-parameter. The unknown mean
-    costs no information on covariance parameters (Gaussian: mean and covariance are orthogonal)."""
+    the bin means of ``duration`` s of data: ½ tr(Σ'⁻¹ ∂_iΣ Σ'⁻¹ ∂_jΣ) with Σ the exact Toeplitz
+    covariance (binned_autocov), ∂ by central differences in the log-parameter, and Σ' = Σ + v 1 1ᵀ:
+    the data also carry a random constant of variance v = ``level_var`` (a turn-on bias: the data's
+    own offset, which takes the level of a slow GM with it); v = inf (default) is the constant
+    unknown (the information of the data's contrasts, restricted likelihood); v = 0 a known zero
+    mean. Σ'⁻¹ by Sherman–Morrison on Σ's Cholesky factor."""
     from scipy.linalg import cho_factor, cho_solve, toeplitz
 
     n = int(round(duration / t_bin))
     base = {"n2": n2, "q2": q2, "s2": s2, "tc": tc}
-    sig = toeplitz(binned_autocov(t_bin, n, n2, q2, s2, tc))
-    cf = cho_factor(sig, lower=True)
+    cf = cho_factor(toeplitz(binned_autocov(t_bin, n, n2, q2, s2, tc)), lower=True)
+    u = cho_solve(cf, np.ones(n))                       # Σ⁻¹ 1
+    den = (1.0 / level_var if level_var > 0 else math.inf) + float(np.sum(u))
     ws = []
     for p in params:
         up, dn = dict(base), dict(base)
         up[p] = base[p] * math.exp(rel_step)
         dn[p] = base[p] * math.exp(-rel_step)
         dg = (binned_autocov(t_bin, n, **up) - binned_autocov(t_bin, n, **dn)) / (2.0 * rel_step)
-        ws.append(cho_solve(cf, toeplitz(dg)))
+        w = cho_solve(cf, toeplitz(dg))                 # Σ⁻¹ ∂Σ
+        if math.isfinite(den):
+            w = w - np.outer(u, (np.ones(n) @ w)) / den     # Σ'⁻¹ ∂Σ = Σ⁻¹∂Σ − Σ⁻¹1 (1ᵀΣ⁻¹∂Σ) / (1/v + 1ᵀΣ⁻¹1)
+        ws.append(w)
     k = len(params)
     fim = np.empty((k, k))
     for i in range(k):
