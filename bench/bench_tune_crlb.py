@@ -9,7 +9,8 @@ of logs needs that to be below ln 2 / 1.96 = 0.354 (an efficient, unbiased, norm
 within a factor 2 with probability 2Φ(ln 2 / s) − 1).
 
 A. **From the IMU errors themselves** (allan_ml.fisher_information: exact covariance of bin means of
-   the white noise + GM the generator injects; N known, and Tc known or not). This bounds every
+   the white noise + GM + turn-on bias the generator injects; N and the turn-on σ known, Tc known
+   or not). This bounds every
    method on any data of that duration: the GNSS fixes are the trajectory plus noise independent of
    θ, so knowing the true trajectory (which makes the IMU errors observed directly; a constant bias,
    scale factor and misalignment are then regressors on known inputs, which only lower the
@@ -48,15 +49,17 @@ def p_factor2(s):
     return 2.0 * _norm_cdf(LN2 / s) - 1.0 if s > 0 and math.isfinite(s) else 0.0
 
 
-def imu_bound(n_white, sigma, tc, duration, t_bin=None):
+def imu_bound(n_white, sigma, tc, duration, t_bin=None, level_var=0.0):
     """(std of ln q with Tc known, std of ln q with Tc unknown, std of ln σ with Tc unknown) from
-    ``duration`` s of direct IMU errors (N known), q = √(2σ²/Tc) the random-walk strength."""
+    ``duration`` s of direct IMU errors (N known), q = √(2σ²/Tc) the random-walk strength; the
+    errors also hold a random constant of variance ``level_var`` (the turn-on bias)."""
     import numpy as np
 
     from insgps_cli import allan_ml
 
     t_bin = t_bin or max(0.5, duration / 1200.0)
-    fim = allan_ml.fisher_information(duration, t_bin, n_white ** 2, 0.0, sigma ** 2, tc, params=("s2", "tc"))
+    fim = allan_ml.fisher_information(duration, t_bin, n_white ** 2, 0.0, sigma ** 2, tc, params=("s2", "tc"),
+                                      level_var=level_var)
     cov = np.linalg.inv(fim)
     g = np.array([0.5, -0.5])            # ln q = ½ ln σ² − ½ ln Tc + const
     return 0.5 / math.sqrt(fim[0, 0]), math.sqrt(float(g @ cov @ g)), 0.5 * math.sqrt(float(cov[0, 0]))
@@ -67,21 +70,27 @@ def part_a():
     from insgps_cli.sim.sensors import get_preset
 
     sp = get_preset("tactical")
-    sensors = {"gyro": (sp.gyro_arw * math.pi / 180.0 / 60.0, sp.gyro_bias_instability * DEG_H, sp.gyro_bias_tau),
-               "accel": (sp.accel_vrw / 60.0, sp.accel_bias_instability * MG, sp.accel_bias_tau)}
+    sensors = {"gyro": (sp.gyro_arw * math.pi / 180.0 / 60.0, sp.gyro_bias_instability * DEG_H, sp.gyro_bias_tau,
+                        (sp.gyro_turn_on_bias * DEG_H) ** 2),
+               "accel": (sp.accel_vrw / 60.0, sp.accel_bias_instability * MG, sp.accel_bias_tau,
+                         (sp.accel_turn_on_bias * MG) ** 2)}
     print("A. Cramer-Rao bound from the IMU errors observed directly (tactical preset: gyro ARW "
           f"{sp.gyro_arw} deg/sqrt(h), GM {sp.gyro_bias_instability} deg/h, Tc {sp.gyro_bias_tau:g} s; accel VRW "
-          f"{sp.accel_vrw} m/s/sqrt(h), GM {sp.accel_bias_instability} mg, Tc {sp.accel_bias_tau:g} s)", flush=True)
+          f"{sp.accel_vrw} m/s/sqrt(h), GM {sp.accel_bias_instability} mg, Tc {sp.accel_bias_tau:g} s; the turn-on biases "
+          f"{sp.gyro_turn_on_bias} deg/h, {sp.accel_turn_on_bias} mg as random constants, as generated)", flush=True)
     durs = [300, 600, 1200, 1800, 3600, 7200, 14400, 28800, 57600]
-    for name, (nw, sg, tc) in sensors.items():
+    for name, (nw, sg, tc, lv) in sensors.items():
         t0 = time.perf_counter()
-        a = imu_bound(nw, sg, tc, 600.0, 0.5)
-        a2 = imu_bound(nw, sg, tc, 600.0, 0.25)
+        a = imu_bound(nw, sg, tc, 600.0, 0.5, lv)
+        a2 = imu_bound(nw, sg, tc, 600.0, 0.25, lv)
+        a0 = imu_bound(nw, sg, tc, 600.0, 0.5, 0.0)
+        print(f"  {name}, 600 s, a known zero turn-on bias instead (the GM's level then informs): std ln q >= "
+              f"{a0[0]:.3f} (Tc known)", flush=True)
         print(f"  {name}, 600 s, bins 0.5 s / 0.25 s (convergence): std ln q >= {a[0]:.3f} / {a2[0]:.3f} (Tc known), "
               f"{a[1]:.3f} / {a2[1]:.3f} (Tc unknown)  [{time.perf_counter() - t0:.0f} s]", flush=True)
         rows = []
         for d in durs:
-            a = imu_bound(nw, sg, tc, float(d))
+            a = imu_bound(nw, sg, tc, float(d), None, lv)
             rows.append((d, *a))
             print(f"  {name} {d:6d} s: std ln q >= {a[0]:.3f} (Tc known; P(within x2) <= {p_factor2(a[0]):.1%}), "
                   f"{a[1]:.3f} (Tc unknown; {p_factor2(a[1]):.1%}); std ln sigma_GM >= {a[2]:.3f} (Tc unknown; "
