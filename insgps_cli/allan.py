@@ -42,7 +42,7 @@ quantisation and white noise are kept and its bias terms seed the exact Gaussian
 data's bin means (insgps_cli/allan_ml.py), which chooses σ_GM, Tc, K and the structure: the long-τ
 points of the curve are few and strongly correlated, which the edf weights above ignore (20 seeds
 of the consumer 2 h log: spread of ln σ_GM 0.174 against the curve fit's 0.224 and the Cramér–Rao
-bound's 0.143; bench/bench_allan.py).
+bound's 0.156; bench/bench_allan.py).
 """
 
 from __future__ import annotations
