@@ -542,6 +542,12 @@ def pairwise_sum(values: Callable[[int, int], np.ndarray], n: int, lo: int = 0) 
     return pairwise_sum(values, n2, lo) + pairwise_sum(values, n - n2, lo + n2)
 
 
+def _open_text(*args):
+    from .source_text import open_text
+
+    return open_text(*args)
+
+
 def open_source(path, read_kwargs: dict, warn: Callable[[str], None], accept=()) -> LogSource:
     """The log at ``path`` as a source: streamed when it is an MCAP file of the plain case (see
     io.mcap.stream), else read whole (read_log + check_log). Each warning handed to ``warn``
@@ -550,6 +556,8 @@ def open_source(path, read_kwargs: dict, warn: Callable[[str], None], accept=())
     from .io import choose_reader
 
     reader, opts = choose_reader(path, read_kwargs)
+    if not os.environ.get("INSGPS_READ_WHOLE") and (src := _open_text(reader.name, path, opts, accept, warn)):
+        return src                # a text log streamed (source_text.py), None when it must be read whole
     if reader.name == "mcap" and not os.environ.get("INSGPS_READ_WHOLE"):
         from .io.mcap.stream import NotStreamable
 

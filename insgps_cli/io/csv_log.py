@@ -180,16 +180,26 @@ def parse_numeric_rows(path, body: list[tuple[int, str]], header: list[str]) -> 
 
 def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
     """Parse ``path`` against ``formats/csv/<kind>.json``: {column: float64 array}."""
-    spec = csv_columns(kind)
-    known = {c["name"]: c for c in spec}
     try:
         text = path.read_text(encoding="utf-8-sig")     # a UTF-8 BOM (spreadsheet exports) is not a column
     except (OSError, UnicodeDecodeError) as e:
         raise LogError(path, None, f"cannot read: {e}") from None
     lines = text.splitlines()
-    if not lines or not lines[0].strip():
+    header = parse_header(path, kind, lines[0] if lines else "")
+    body = [(i + 2, ln) for i, ln in enumerate(lines[1:]) if ln.strip()]
+    data = parse_numeric_rows(path, body, header)
+    # Values are not judged here: NaN/Inf rows, unsorted and duplicate stamps are dropped,
+    # sorted and counted by the load-time checks (insgps_cli.sanity), as for every reader.
+    return {h: data[:, j] for j, h in enumerate(header)}
+
+
+def parse_header(path: Path, kind: str, line: str) -> list[str]:
+    """The column names of a table's first line, checked against ``formats/csv/<kind>.json``."""
+    spec = csv_columns(kind)
+    known = {c["name"]: c for c in spec}
+    if not line.strip():
         raise LogError(path, "line 1", "missing header row")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in line.split(",")]
     for h in header:
         if h not in known:
             raise LogError(path, "line 1", f"unknown column {h!r} (expected: {', '.join(known)})")
@@ -199,11 +209,7 @@ def _parse_table(path: Path, kind: str) -> dict[str, np.ndarray]:
     missing = [c["name"] for c in spec if c["required"] and c["name"] not in header]
     if missing:
         raise LogError(path, "line 1", f"missing required column(s) {', '.join(missing)}")
-    body = [(i + 2, ln) for i, ln in enumerate(lines[1:]) if ln.strip()]
-    data = parse_numeric_rows(path, body, header)
-    # Values are not judged here: NaN/Inf rows, unsorted and duplicate stamps are dropped,
-    # sorted and counted by the load-time checks (insgps_cli.sanity), as for every reader.
-    return {h: data[:, j] for j, h in enumerate(header)}
+    return header
 
 
 def _group(cols, path, names: list[str], label: str):
@@ -238,6 +244,21 @@ def _cov(cols, path, prefix, warnings=None):
 def read_csv(folder, **_options) -> Log:
     """Read a CSV folder log (see module docstring) into a :class:`Log` (lat/lon -> rad)."""
     folder = Path(folder)
+    t0_ns, time_base, sampling, meta = read_meta(folder)
+    p = folder / "imu.csv"
+    imu = imu_of(_parse_table(p, "imu"), p, sampling)
+    reader_warn: list[str] = []
+    gps, mag, odo = read_low_rate(folder, reader_warn)
+    truth = None
+    p = folder / "truth.csv"
+    if p.is_file():
+        truth = truth_of(_parse_table(p, "truth"), p)
+    meta = finish_meta(folder, meta, imu, gps, mag, truth, odo, reader_warn)
+    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta, odometer=odo)
+
+
+def read_meta(folder: Path) -> tuple[int, str, str, dict]:
+    """(t0_ns, time_base, IMU sampling, the stored meta) of ``meta.json``; the folder must hold imu.csv."""
     mp = folder / "meta.json"
     md: dict = {}
     if mp.exists():
@@ -263,17 +284,31 @@ def read_csv(folder, **_options) -> Log:
     meta = md.get("meta") or {}
     if not isinstance(meta, dict):
         raise LogError(mp, "key 'meta'", "must be a JSON object")
-    meta = dict(meta)
     if not (folder / "imu.csv").is_file():
         raise LogError(folder, None, "no imu.csv in the folder")
-    p = folder / "imu.csv"
-    c = _parse_table(p, "imu")
-    imu = Imu(t=c["t"], gyro=_group(c, p, ["gyro_x", "gyro_y", "gyro_z"], "gyro"),
-              accel=_group(c, p, ["accel_x", "accel_y", "accel_z"], "accel"), sampling=sampling,
-              dtheta=_group(c, p, ["dtheta_x", "dtheta_y", "dtheta_z"], "dtheta"),
-              dv=_group(c, p, ["dv_x", "dv_y", "dv_z"], "dv"))
-    gps = mag = truth = None
-    reader_warn: list[str] = []
+    return t0_ns, time_base, sampling, dict(meta)
+
+
+def imu_of(c: dict, p: Path, sampling: str) -> Imu:
+    """The Imu of imu.csv's columns (all rows, or a block of them: the streamed read)."""
+    return Imu(t=c["t"], gyro=_group(c, p, ["gyro_x", "gyro_y", "gyro_z"], "gyro"),
+               accel=_group(c, p, ["accel_x", "accel_y", "accel_z"], "accel"), sampling=sampling,
+               dtheta=_group(c, p, ["dtheta_x", "dtheta_y", "dtheta_z"], "dtheta"),
+               dv=_group(c, p, ["dv_x", "dv_y", "dv_z"], "dv"))
+
+
+def truth_of(c: dict, p: Path) -> Truth:
+    """The Truth of truth.csv's columns (lat/lon deg -> rad; all rows or a block of them)."""
+    return Truth(t=c["t"], lat=np.radians(c["lat"]), lon=np.radians(c["lon"]), h=c["h"],
+                 vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
+                 quat=_group(c, p, ["qw", "qx", "qy", "qz"], "quaternion"),
+                 bias_accel=_group(c, p, ["bias_accel_x", "bias_accel_y", "bias_accel_z"], "bias_accel"),
+                 bias_gyro=_group(c, p, ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"], "bias_gyro"))
+
+
+def read_low_rate(folder: Path, reader_warn: list):
+    """(gps, mag, odometer) of gps.csv, mag.csv, odometer.csv (None when absent), read whole."""
+    gps = mag = odo = None
     p = folder / "gps.csv"
     if p.is_file():
         c = _parse_table(p, "gps")
@@ -284,19 +319,16 @@ def read_csv(folder, **_options) -> Log:
     if p.is_file():
         c = _parse_table(p, "mag")
         mag = Mag(t=c["t"], field=_group(c, p, ["mag_x", "mag_y", "mag_z"], "mag"))
-    odo = None
     p = folder / "odometer.csv"
     if p.is_file():
         c = _parse_table(p, "odometer")
         odo = Odometer(t=c["t"], speed=c["speed"])
-    p = folder / "truth.csv"
-    if p.is_file():
-        c = _parse_table(p, "truth")
-        truth = Truth(t=c["t"], lat=np.radians(c["lat"]), lon=np.radians(c["lon"]), h=c["h"],
-                      vel=_group(c, p, ["vel_n", "vel_e", "vel_d"], "velocity"),
-                      quat=_group(c, p, ["qw", "qx", "qy", "qz"], "quaternion"),
-                      bias_accel=_group(c, p, ["bias_accel_x", "bias_accel_y", "bias_accel_z"], "bias_accel"),
-                      bias_gyro=_group(c, p, ["bias_gyro_x", "bias_gyro_y", "bias_gyro_z"], "bias_gyro"))
+    return gps, mag, odo
+
+
+def finish_meta(folder: Path, meta: dict, imu, gps, mag, truth, odo, reader_warn: list, spans=None) -> dict:
+    """The Log's meta: the stored one with this reader's conversions, format, streams and warnings
+    (``spans``: {file: (count, (first, last))} of tables not held whole, see _streams)."""
     conv = meta.get("conversions", [])
     conv = [str(c) for c in conv] if isinstance(conv, list) else []
     if CONVERSION not in conv:
@@ -308,10 +340,10 @@ def read_csv(folder, **_options) -> Log:
         if k in meta:
             meta[f"source_{k}"] = meta.pop(k)
     meta["format"] = "csv"
-    meta["streams"] = _streams(folder, imu, gps, mag, truth, odo)
+    meta["streams"] = _streams(folder, imu, gps, mag, truth, odo, spans)
     if reader_warn:
         meta["warnings"] = reader_warn
-    return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=t0_ns, time_base=time_base, meta=meta, odometer=odo)
+    return meta
 
 
 def _span(t):
@@ -320,13 +352,15 @@ def _span(t):
     return (float(t.min()), float(t.max())) if len(t) else (None, None)
 
 
-def _streams(folder: Path, imu, gps, mag, truth, odo=None) -> list[dict]:
-    """meta["streams"]: one entry per file (the reader metadata contract of insgps inspect)."""
+def _streams(folder: Path, imu, gps, mag, truth, odo=None, spans=None) -> list[dict]:
+    """meta["streams"]: one entry per file (the reader metadata contract of insgps inspect); the
+    count and the finite stamps' span of a table in ``spans`` ({file: (count, (min, max))}) are given
+    (a streamed table), the others' are those of their rows."""
     out = []
 
     def add(name, obj, role, frame, units, note=None):
-        a, b = _span(obj.t)
-        out.append({"source": name, "schema": f"insgps-csv {name[:-4]}", "count": int(len(obj.t)), "role": role,
+        count, (a, b) = (spans or {}).get(name) or (len(obj.t), _span(obj.t))
+        out.append({"source": name, "schema": f"insgps-csv {name[:-4]}", "count": int(count), "role": role,
                     "frame": frame, "units": units, "t_first": a, "t_last": b, "note": note})
 
     add("imu.csv", imu, "imu", "FRD", "rad/s, m/s^2" + ("; increments rad, m/s" if imu.dtheta is not None else ""),

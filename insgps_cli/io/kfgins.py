@@ -19,6 +19,7 @@ Times are GPS seconds of week: the Log's time base is "gps_sow".
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +114,7 @@ def read_imu_file(path):
     else:
         data, lines, ncols = _table(path, (7, 8), "IMU", use=7)
         if ncols == 8:
-            warnings.append(f"{path.name}: 8th column (odometer) ignored")
+            warnings.append(odometer_note(path))
         rec = "line"
     sow, keep, w = _sow(path, data[:, 0], lines, "IMU", rec)
     warnings += w
@@ -123,6 +124,10 @@ def read_imu_file(path):
         raise LogError(path, f"{rec} {int(lines[r])}", "increments larger than 10 rad or 10 m/s: not a KF-GINS IMU "
                        "file (increments in rad and m/s), or rates instead of increments")
     return sow[keep], data[keep, 1:4], data[keep, 4:7], warnings
+
+
+def odometer_note(path) -> str:
+    return f"{Path(path).name}: 8th column (odometer) ignored"
 
 
 def imu_from_increments(sow, dth, dv) -> Imu:
@@ -479,6 +484,95 @@ def sniff(path: Path) -> bool:
 
 def read(path, **_options) -> Log:
     """Read a KF-GINS dataset folder or configuration YAML into a Log (time base gps_sow)."""
+    p = plan(path)
+    sow, dth, dv, w = read_imu_file(p.imu)
+    p.warnings += w
+    if p.window is not None:
+        m = (sow >= p.window[0]) & (sow <= p.window[1])
+        if m.sum() < 2:
+            raise LogError(p.path, "starttime/endtime", "fewer than 2 IMU samples in the processing interval")
+        if not m.all():
+            p.conversions.append(window_note(int((~m).sum())))
+        sow, dth, dv = sow[m], dth[m], dv[m]
+    if len(sow) < 2:
+        raise LogError(p.imu, None, "fewer than 2 IMU samples")
+    imu = imu_from_increments(sow, dth, dv)
+    t0_ns = imu_stream(p, sow, len(imu.t), imu.t)
+    gps = gnss(p, float(sow[0]))
+    truth = None
+    if p.nav is not None:
+        tr, tr_t0, tr_base = read_nav(p.nav)
+        shift = nav_shift(tr_t0, tr_base, t0_ns)
+        truth = Truth(t=tr.t + shift, lat=tr.lat, lon=tr.lon, h=tr.h, vel=tr.vel, quat=tr.quat)
+        nav_stream(p, len(truth.t), truth.t, tr_base)
+    return Log(imu=imu, gps=gps, mag=None, truth=truth, t0_ns=t0_ns, time_base="gps_sow", meta=finish_meta(p))
+
+
+@dataclass
+class Plan:
+    """What :func:`read` reads (the files found from a folder or a YAML) and the metadata gathered so
+    far (the streamed read, insgps_cli/source_text.py, reads the same files from the same plan)."""
+
+    path: Path
+    imu: Path
+    gnss: Path
+    nav: Path | None
+    lever: list | None
+    window: tuple | None
+    meta: dict
+    conversions: list
+    warnings: list
+    streams: list
+
+
+def window_note(outside: int) -> str:
+    return f"KF-GINS YAML: IMU cut to starttime/endtime ({outside} samples outside)"
+
+
+def imu_stream(p: Plan, sow, n: int, t) -> int:
+    """The IMU's stream entry (``t``: its stamps, or the first and last); returns t0_ns."""
+    t0_ns = int(round(float(sow[0]) * 1e9))
+    p.streams.append(tc.stream_entry(p.imu.name, "kfgins-imu", n, "imu", frame="FRD", units="rad, m/s (increments)",
+                                     t=t))
+    return t0_ns
+
+
+def gnss(p: Plan, sow0: float) -> Gps:
+    """The GNSS file read whole, on the clock of the IMU's first stamp ``sow0`` (its stream entry added)."""
+    gs, glat, glon, gh, gcov, gvel, gvcov, w = read_gnss_file(p.gnss)
+    p.warnings += w
+    gps = Gps(t=gs - sow0, lat=glat, lon=glon, h=gh, pos_cov=gcov, vel=gvel, vel_cov=gvcov)
+    p.streams.append(tc.stream_entry(p.gnss.name, "kfgins-gnss", len(gps.t), "gps", frame="NED",
+                                     units="deg, m" + (", m/s" if gvel is not None else ""), t=gps.t))
+    return gps
+
+
+def nav_shift(tr_t0: int, tr_base: str, t0_ns: int) -> float:
+    """Seconds added to the .nav's own time (from its first row) to put it on the IMU's clock."""
+    sow_t0 = convert_t0(tr_t0, tr_base, "gps_sow")
+    shift = (sow_t0 - t0_ns) / 1e9
+    if shift < -WEEK_S / 2:
+        shift += WEEK_S
+    return shift
+
+
+def nav_stream(p: Plan, n: int, t, tr_base: str) -> None:
+    p.conversions.append("KF-GINS .nav: roll/pitch/yaw deg (ZYX, FRD -> NED) -> quaternion")
+    p.streams.append(tc.stream_entry(p.nav.name, "kfgins-nav", n, "truth", frame="NED / FRD", units="deg, m, m/s",
+                                     t=t, note=None if tr_base == "gps" else "week 0: seconds of week only"))
+
+
+def finish_meta(p: Plan) -> dict:
+    meta = p.meta
+    if p.lever is not None:
+        meta["lever_arm"] = p.lever
+        p.conversions.append("KF-GINS YAML: antlever -> lever_arm (IMU -> antenna, FRD)")
+    meta.update({"conversions": p.conversions, "warnings": p.warnings, "streams": p.streams})
+    return meta
+
+
+def plan(path) -> Plan:
+    """The files of a KF-GINS dataset folder or YAML and the metadata of finding them (see read)."""
     path = Path(path)
     conversions = ["KF-GINS: IMU increments (rad, m/s, FRD) kept; rates = increment / dt",
                    "KF-GINS: lat/lon deg -> rad"]
@@ -547,42 +641,5 @@ def read(path, **_options) -> Log:
         nav_p = _pick("truth .nav", found["nav"], path, ("truth", "ref", "gt"))
         for p in skipped:
             streams.append(tc.stream_entry(p.name, "kfgins-output", 0, None, note="KF-GINS output file, not read"))
-    sow, dth, dv, w = read_imu_file(imu_p)
-    warnings += w
-    if t_window is not None:
-        m = (sow >= t_window[0]) & (sow <= t_window[1])
-        if m.sum() < 2:
-            raise LogError(path, "starttime/endtime", "fewer than 2 IMU samples in the processing interval")
-        if not m.all():
-            conversions.append(f"KF-GINS YAML: IMU cut to starttime/endtime ({int((~m).sum())} samples outside)")
-        sow, dth, dv = sow[m], dth[m], dv[m]
-    if len(sow) < 2:
-        raise LogError(imu_p, None, "fewer than 2 IMU samples")
-    imu = imu_from_increments(sow, dth, dv)
-    sow0 = float(sow[0])
-    t0_ns = int(round(sow0 * 1e9))
-    streams.append(tc.stream_entry(imu_p.name, "kfgins-imu", len(imu.t), "imu", frame="FRD", units="rad, m/s (increments)",
-                                   t=imu.t))
-    g = read_gnss_file(gnss_p)
-    gs, glat, glon, gh, gcov, gvel, gvcov, w = g
-    warnings += w
-    gps = Gps(t=gs - sow0, lat=glat, lon=glon, h=gh, pos_cov=gcov, vel=gvel, vel_cov=gvcov)
-    streams.append(tc.stream_entry(gnss_p.name, "kfgins-gnss", len(gps.t), "gps", frame="NED",
-                                   units="deg, m" + (", m/s" if gvel is not None else ""), t=gps.t))
-    truth = None
-    if nav_p is not None:
-        tr, tr_t0, tr_base = read_nav(nav_p)
-        sow_t0 = convert_t0(tr_t0, tr_base, "gps_sow")
-        shift = (sow_t0 - t0_ns) / 1e9
-        if shift < -WEEK_S / 2:
-            shift += WEEK_S
-        truth = Truth(t=tr.t + shift, lat=tr.lat, lon=tr.lon, h=tr.h, vel=tr.vel, quat=tr.quat)
-        conversions.append("KF-GINS .nav: roll/pitch/yaw deg (ZYX, FRD -> NED) -> quaternion")
-        streams.append(tc.stream_entry(nav_p.name, "kfgins-nav", len(truth.t), "truth", frame="NED / FRD",
-                                       units="deg, m, m/s", t=truth.t,
-                                       note=None if tr_base == "gps" else "week 0: seconds of week only"))
-    if lever is not None:
-        meta["lever_arm"] = lever
-        conversions.append("KF-GINS YAML: antlever -> lever_arm (IMU -> antenna, FRD)")
-    meta.update({"conversions": conversions, "warnings": warnings, "streams": streams})
-    return Log(imu=imu, gps=gps, mag=None, truth=truth, t0_ns=t0_ns, time_base="gps_sow", meta=meta)
+    return Plan(path=path, imu=imu_p, gnss=gnss_p, nav=nav_p, lever=lever, window=t_window, meta=meta,
+                conversions=conversions, warnings=warnings, streams=streams)

@@ -133,7 +133,27 @@ def numeric_block(path) -> tuple[np.ndarray, np.ndarray] | None:
         raw = raw[3:]
     end = raw.find(b"\n")
     comma = b"," in raw[:end if end >= 0 else len(raw)]
-    got = None if comma else _arrow_numbers(pa, pacsv, raw, " ")
+    got, raw = _plain_numbers(pa, pacsv, raw, comma)
+    if got is None:
+        return None
+    n_lines = raw.count(b"\n") + (0 if raw.endswith(b"\n") else 1)
+    if len(got) == n_lines:
+        return got, np.arange(1, n_lines + 1, dtype=np.int64)
+    u8 = np.frombuffer(raw, np.uint8)                                # blank lines: find the others
+    nl = np.flatnonzero(u8 == 10)
+    ends, starts = np.append(nl, len(u8)), np.concatenate(([0], nl + 1))
+    cr = np.zeros(len(ends), bool)
+    has = ends > starts
+    cr[has] = u8[ends[has] - 1] == 13
+    lines = np.flatnonzero(ends - starts - cr > 0).astype(np.int64) + 1
+    return (got, lines) if len(lines) == len(got) else None
+
+
+def _plain_numbers(pa, pacsv, raw: bytes, comma: bool):
+    """(every field of ``raw`` as float64 (n, ncols) or None, the bytes parsed): ``raw`` as it is,
+    else with its blanks normalised once as a numpy byte array (tabs -> spaces, runs -> one space,
+    none at line ends; with commas: every blank dropped)."""
+    got = _arrow_numbers(pa, pacsv, raw, "," if comma else " ")
     if got is None:
         u8 = np.frombuffer(raw, np.uint8)
         blank = (u8 == 32) | (u8 == 9) | (u8 == 13)
@@ -148,19 +168,74 @@ def numeric_block(path) -> tuple[np.ndarray, np.ndarray] | None:
             u8 = u[~((u == 32) & np.concatenate(((u == 10)[1:], [True])))]
         raw = u8.tobytes()
         got = _arrow_numbers(pa, pacsv, raw, "," if comma else " ")
-        if got is None:
-            return None
-    n_lines = raw.count(b"\n") + (0 if raw.endswith(b"\n") else 1)
-    if len(got) == n_lines:
-        return got, np.arange(1, n_lines + 1, dtype=np.int64)
-    u8 = np.frombuffer(raw, np.uint8)                                # blank lines: find the others
-    nl = np.flatnonzero(u8 == 10)
-    ends, starts = np.append(nl, len(u8)), np.concatenate(([0], nl + 1))
-    cr = np.zeros(len(ends), bool)
-    has = ends > starts
-    cr[has] = u8[ends[has] - 1] == 13
-    lines = np.flatnonzero(ends - starts - cr > 0).astype(np.int64) + 1
-    return (got, lines) if len(lines) == len(got) else None
+    return got, raw
+
+
+class NotPlain(Exception):
+    """A block of a file is not plain numbers (see :func:`numeric_blocks`): read the file whole."""
+
+
+#: bytes of a text file parsed at once by :func:`numeric_blocks`
+BLOCK_BYTES = 1 << 23
+
+
+def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, comma: bool | None = None):
+    """The numbers of a file that :func:`numeric_block` would parse whole, as consecutive float64
+    blocks (m, ncols) of whole lines (the file read ``block_bytes`` at a time, cut after the last line
+    end of each read; memory O(block)). ``skip_lines`` lines at the start are skipped (a CSV header);
+    ``comma``: the separator (None: a comma on the first line read, as numeric_block decides). Blank
+    lines are skipped. Raises :class:`NotPlain` (possibly after some blocks) for anything else: a
+    comment, a word, an empty field, another column count than the first block's, pyarrow missing,
+    an unreadable file: the caller then reads the file whole, which reports the line."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+    except ImportError:
+        raise NotPlain("pyarrow is missing") from None
+    block_bytes = block_bytes or BLOCK_BYTES
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise NotPlain(str(e)) from None
+    with f:
+        rest, first, ncols = b"", True, None
+        while True:
+            try:
+                buf = f.read(block_bytes)
+            except OSError as e:
+                raise NotPlain(str(e)) from None
+            eof = not buf
+            data = rest + buf if rest else buf
+            if eof:
+                raw, rest = data, b""
+            else:
+                cut = data.rfind(b"\n")
+                if cut < 0:
+                    rest = data
+                    continue
+                raw, rest = data[:cut + 1], data[cut + 1:]
+            if first:
+                first = False
+                if raw.startswith(b"\xef\xbb\xbf"):
+                    raw = raw[3:]
+                for _ in range(skip_lines):
+                    k = raw.find(b"\n")
+                    raw = b"" if k < 0 else raw[k + 1:]
+                if comma is None:
+                    end = raw.find(b"\n")
+                    comma = b"," in raw[:end if end >= 0 else len(raw)]
+            raw = raw.lstrip(b" \t\r\n")     # blank lines between blocks (and leading blanks)
+            if raw:
+                got, _raw = _plain_numbers(pa, pacsv, raw, comma)
+                if got is None:
+                    raise NotPlain("not plain numbers")
+                if ncols is None:
+                    ncols = got.shape[1]
+                elif got.shape[1] != ncols:
+                    raise NotPlain("another number of columns")
+                yield got
+            if eof:
+                return
 
 
 def _arrow_numbers(pa, pacsv, raw: bytes, delim: str) -> np.ndarray | None:

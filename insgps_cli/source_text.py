@@ -1,0 +1,438 @@
+"""Text logs read streamed (issue 22): a KF-GINS dataset (io/kfgins.py) and our CSV folder
+(io/csv_log.py) as a :class:`TextSource`, the log source of the replay (source.py).
+
+The high-rate files (the KF-GINS IMU file and truth ``.nav``; ``imu.csv`` and ``truth.csv``) are
+parsed in byte blocks of whole lines (``text_common.numeric_blocks``: pyarrow's CSV parser, the
+parser of the whole read's ``numeric_block``), converted per block exactly as the whole read
+converts the arrays (the same element-wise operations, so the same floats) and written to anonymous
+temporary files (rows of float64, ``source._Spill``). The GNSS fixes, magnetometer and odometer
+(1-100 Hz) are read whole by the whole read's own functions. Then ``validate.Checker`` gets the
+GPS first and the IMU and truth rows in step, 65 536 rows at a time, as ``validate.check_log``
+feeds it for the whole log (so the findings, facts and kept rows are those of the whole read); the
+rows it keeps go to a second temporary file, read back chunk by chunk (``source.McapSource``'s
+reading side, inherited). Memory: O(block) + the IMU stamps (8 B a sample) + the low-rate streams.
+
+Only the plain case streams; anything else raises :class:`NotStreamable` and
+``source.open_source`` reads the log whole (``read_log`` + ``check_log``), which gives every error
+and warning as before (one line naming the file, the line and the problem): a comment, a word or
+an empty field, another column count, non-finite values or any value the reader refuses, stamps
+not strictly increasing (duplicates, backwards, a week rollover), a KF-GINS ``.bin`` IMU file, a
+Checker that finds stamps going backwards, fewer than 2 IMU samples, reader options. Reader errors
+are never reported from here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .log import Imu, Log, Truth
+from .source import McapSource, _col, _Spill, _SpilledRows
+
+#: the readers whose logs stream (io.choose_reader's names)
+READERS = ("kfgins", "csv")
+
+
+class NotStreamable(Exception):
+    """The log is not the plain case the streamed read handles: read it whole."""
+
+
+def open_text(reader: str, path, opts: dict, accept, warn):
+    """A :class:`TextSource` of the log at ``path`` (``reader``: io.choose_reader's name), its warnings
+    handed to ``warn`` prefixed by the file as the whole read's are; None when it must be read whole
+    (another reader, reader options, not the plain case). Raises ValidationError as check_log would."""
+    if reader not in READERS:
+        return None
+    try:
+        src, warnings = TextSource.open(reader, path, opts, accept)
+    except NotStreamable:
+        return None
+    for w in warnings:
+        warn(f"{path}: {w}")
+    return src
+
+
+class _Scan:
+    """What the scan of a text log gives: the converted IMU rows (t, gyro, accel[, dtheta, dv]) and
+    truth rows (t, lat, lon, h, vel, quat[, bias_accel][, bias_gyro]) in temporary files, and the Log
+    skeleton (gps, mag, odometer whole, meta, t0_ns, time_base; imu: an empty Imu of its kind)."""
+
+    def __init__(self):
+        self.imu: _Spill | None = None
+        self.truth: _Spill | None = None
+        self.tbias = (False, False)
+        self.incr = False
+        self.skel: Log | None = None
+
+    def close(self):
+        for sp in (self.imu, self.truth):
+            if sp is not None:
+                sp.close()
+
+
+def _stack(cols, ncol: int) -> np.ndarray:
+    """Columns (1-D or (m, k)) side by side as (m, ncol) float64 rows (what _Spill.append writes)."""
+    m = len(cols[0])
+    a = np.empty((m, ncol))
+    j = 0
+    for c in cols:
+        c = np.asarray(c, float).reshape(m, -1)
+        a[:, j:j + c.shape[1]] = c
+        j += c.shape[1]
+    return a
+
+
+class _Kept:
+    """The rows the Checker keeps of a scanned spill: the scanned file itself while every block comes
+    back whole and unchanged (the plain case: no second copy on disk), else a new file (the kept
+    rows before the first changed block copied into it first)."""
+
+    def __init__(self, raw: _Spill):
+        self.raw, self.out = raw, None
+
+    def put(self, a: int, blk: np.ndarray, cols) -> None:
+        rows = _stack(cols, self.raw.ncol) if cols is not None and len(cols[0]) else np.empty((0, self.raw.ncol))
+        if self.out is None:
+            if rows.shape == blk.shape and rows.tobytes() == blk.tobytes():
+                return
+            self.out = _Spill(self.raw.ncol)
+            for k in range(0, a, 1 << 16):
+                self.out.append(self.raw.read(k, min(a, k + (1 << 16))))
+        if len(rows):
+            self.out.append(rows)
+
+    def done(self, scan: "_Scan", key: str) -> _Spill:
+        """The kept rows' file (the scan then does not close the scanned one when it is that)."""
+        if self.out is None:
+            setattr(scan, key, None)
+            return self.raw
+        return self.out
+
+
+class TextSource(McapSource):
+    """A text log read in one streamed pass (see the module docstring); the reading side (chunks,
+    head, whole, the truth, the RMS of the physical tuning) is McapSource's."""
+
+    streamed = True
+
+    #: IMU rows per block fed to the Checker (validate._validate_stream's block)
+    CHECK_ROWS = 1 << 16
+
+    @classmethod
+    def open(cls, reader: str, path, opts: dict, accept=()) -> tuple["TextSource", list[str]]:
+        from .errors import LogError
+        from .validate import Checker, ValidationError, _apply_accept, check_accept_ids, reader_warnings
+
+        if opts:
+            raise NotStreamable(f"options {sorted(opts)}")
+        self = cls()
+        self._imu = self._truth = self._mag = None
+        scan = _Scan()
+        try:
+            try:
+                (_scan_kfgins if reader == "kfgins" else _scan_csv)(path, scan)
+            except LogError as e:           # the whole read reports it, with the whole read's context
+                raise NotStreamable(str(e)) from None
+            skel = scan.skel
+            self._incr, self._tbias, self.sampling = scan.incr, scan.tbias, skel.imu.sampling
+            # as validate.check_log: the Checker without --accept, then the overrides (validate._apply_accept)
+            checker = Checker(path, meta=skel.meta if isinstance(skel.meta, dict) else None)
+            kept_t, kept_tt = self._check(checker, scan, skel)
+            if checker.unsorted:
+                raise NotStreamable("the checker found stamps going backwards")
+            rep = checker.finish(skel.gps, skel.mag, skel.odometer)
+            _apply_accept(rep, set(check_accept_ids(accept)))
+            if {"imu-mostly-bad", "imu-too-short"} & rep.codes():
+                raise NotStreamable("no usable IMU record")
+            if rep.errors:
+                raise ValidationError(path, rep.errors[0])
+            if checker._truth_none() and self._truth is not None:
+                self._truth.close()
+                self._truth, kept_tt = None, None
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            scan.close()
+        self.name, self.meta, self.t0_ns, self.time_base = str(path), skel.meta, skel.t0_ns, skel.time_base
+        self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
+        self.facts = rep.facts
+        self.imu_t = kept_t
+        self.truth_t = kept_tt if kept_tt is not None and len(kept_tt) else None
+        tt = self.truth_t
+        if tt is not None:
+            k = int(np.searchsorted(self.imu_t, tt[0]))
+            if np.array_equal(tt, self.imu_t[k:k + len(tt)]):
+                self.truth_t = self.imu_t[k:k + len(tt)]     # the truth on the IMU's epochs: no copy
+        self.dt_nominal = float(np.median(np.diff(self.imu_t))) if len(self.imu_t) > 1 else float("nan")
+        mag = self.mag
+        if mag is not None and len(mag.t):
+            n = len(mag.t)                   # checked whole; read back per chunk (as McapSource)
+            self._mag = _Spill(4)
+            self._mag.append(mag.t, mag.field)
+            self.mag = dataclasses.replace(mag, t=_SpilledRows(self._mag, n, 0), field=_SpilledRows(self._mag, n, 1, 4))
+        return self, reader_warnings(skel) + [f.message for f in rep.warnings]
+
+    def _check(self, checker, scan: _Scan, skel: Log):
+        """Feed the scanned rows to ``checker`` as validate._validate_stream feeds a whole log (the GPS
+        first, then IMU blocks of CHECK_ROWS, after each the truth blocks of CHECK_ROWS whose last
+        stamp it has passed); the kept rows to the source's files. Returns the kept IMU and truth
+        stamps (None without truth)."""
+        if skel.gps is not None and len(skel.gps.t):
+            checker.gps(skel.gps)
+        B = self.CHECK_ROWS
+        imu_raw, tr_raw = scan.imu, scan.truth
+        n, L = imu_raw.n, 0 if tr_raw is None else tr_raw.n
+        imu_out, tr_out = _Kept(imu_raw), None if tr_raw is None else _Kept(tr_raw)
+        ts, tts = [], []
+        j = 0
+        pending = None                       # (j, the truth block at j), read to see its last stamp
+
+        def truth_block():
+            nonlocal j, pending
+            b = min(j + B, L)
+            blk = pending[1] if pending is not None and pending[0] == j else tr_raw.read(j, b)
+            pending = None
+            kept = checker.truth(self._truth_block(blk))
+            cols = None if kept is None else [kept.t, kept.lat, kept.lon, kept.h, kept.vel, kept.quat,
+                                              *[x for x in (kept.bias_accel, kept.bias_gyro) if x is not None]]
+            tr_out.put(j, blk, cols)
+            if kept is not None and len(kept.t):
+                tts.append(np.asarray(kept.t, float))
+            j = b
+
+        try:
+            for a in range(0, n, B):
+                b = min(a + B, n)
+                blk = imu_raw.read(a, b)
+                kept = checker.imu(self._imu_block(blk))
+                imu_out.put(a, blk, None if kept is None else
+                            [kept.t, kept.gyro, kept.accel, *([kept.dtheta, kept.dv] if self._incr else [])])
+                if kept is not None and len(kept.t):
+                    ts.append(np.asarray(kept.t, float))
+                while j < L:
+                    if b < n:
+                        if pending is None or pending[0] != j:
+                            pending = (j, tr_raw.read(j, min(j + B, L)))
+                        if pending[1][-1, 0] > blk[-1, 0]:
+                            break
+                    truth_block()
+                if checker.unsorted:
+                    return None, None
+            while j < L:
+                truth_block()
+            if tr_raw is not None and not L:
+                checker.truth(self._truth_block(np.empty((0, tr_raw.ncol))))
+        finally:
+            self._imu = imu_out.done(scan, "imu")
+            self._truth = None if tr_out is None else tr_out.done(scan, "truth")
+        cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0))
+        return cat(ts), (cat(tts) if tr_raw is not None else None)
+
+    def _imu_block(self, blk) -> Imu:
+        kw = dict(dtheta=_col(blk, 7, 10), dv=_col(blk, 10, 13)) if self._incr else {}
+        return Imu(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
+
+    def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
+        blk = self._imu.read(a, b)
+        if self._incr:
+            kw.update(dtheta=_col(blk, 7, 10), dv=_col(blk, 10, 13))
+        return cls(t=self.imu_t[a:b], gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
+
+
+# ------------------------------------------------------------------------------------------ KF-GINS
+def _strictly_after(t, prev) -> bool:
+    """t (a block of stamps) strictly increases, also from ``prev`` (the last stamp before it, or None)."""
+    d = np.diff(t) if prev is None else np.diff(t, prepend=prev)
+    return bool((d > 0).all())
+
+
+def _scan_kfgins(path, scan: _Scan) -> None:
+    """The KF-GINS dataset as kfgins.read reads it (kfgins.plan, read_imu_file + imu_from_increments,
+    read_gnss_file, read_nav): the IMU and the .nav in blocks."""
+    from .io import kfgins as kg
+    from .io import text_common as tc
+    from .rotation import euler_to_quat
+    from .timebase import NS, WEEK_S
+
+    p = kg.plan(path)
+    if p.imu.suffix.lower() == ".bin":
+        raise NotStreamable("binary IMU file")
+    # ---- IMU: sow, dtheta, dv (+ an ignored odometer column)
+    scan.incr = True
+    imu = scan.imu = _Spill(13)
+    sows, prev_all, prev, ncols, outside = [], None, None, None, 0
+    row0 = None
+    for d in _blocks(tc, p.imu):
+        if ncols is None:
+            ncols = d.shape[1]
+            if ncols not in (7, 8):
+                raise NotStreamable("IMU columns")
+        d = d[:, :7]
+        sow = d[:, 0]
+        if not (np.isfinite(d).all() and ((sow >= 0) & (sow <= WEEK_S)).all() and _strictly_after(sow, prev_all)
+                and not (np.abs(d[:, 1:7]) > 10.0).any()):
+            raise NotStreamable("IMU values")
+        prev_all = float(sow[-1])
+        if p.window is not None:
+            m = (sow >= p.window[0]) & (sow <= p.window[1])
+            outside += int((~m).sum())
+            d, sow = d[m], sow[m]
+        if not len(sow):
+            continue
+        if row0 is None:
+            row0 = d[0].copy()
+            sow0 = float(sow[0])
+        dt = np.diff(sow, prepend=np.nan if prev is None else prev)
+        prev = float(sow[-1])
+        dth, dv = d[:, 1:4], d[:, 4:7]
+        imu.append(sow - sow0, dth / dt[:, None], dv / dt[:, None], dth, dv)
+        sows.append(sow)
+    if imu.n < 2:
+        raise NotStreamable("fewer than 2 IMU samples")
+    sow_all = np.concatenate(sows)
+    del sows
+    nominal = float(np.median(np.diff(sow_all)))
+    r = imu.read(0, 1)                      # row 0's rates use the nominal step (imu_from_increments)
+    r[0, 1:4], r[0, 4:7] = row0[1:4] / nominal, row0[4:7] / nominal
+    imu.f.seek(0)
+    imu.f.write(r.data)
+    if ncols == 8:
+        p.warnings.append(kg.odometer_note(p.imu))
+    if outside:
+        p.conversions.append(kg.window_note(outside))
+    t_ends = np.array([0.0, float(sow_all[-1]) - sow0])
+    t0_ns = kg.imu_stream(p, sow_all, imu.n, t_ends)
+    del sow_all
+    gps = kg.gnss(p, sow0)
+    # ---- truth .nav: week sow lat lon h vN vE vD roll pitch yaw [deg]
+    if p.nav is not None:
+        tr = scan.truth = _Spill(11)
+        base = week0 = s0 = shift = None
+        prev_t = None
+        t_first = t_last = None
+        for d in _blocks(tc, p.nav):
+            if d.shape[1] != 11 or not np.isfinite(d).all():
+                raise NotStreamable("nav columns")
+            week, sow = d[:, 0], d[:, 1]
+            if (week != np.round(week)).any() or (week < 0).any() or (week > 9999).any() \
+                    or ((sow < 0) | (sow > WEEK_S)).any():
+                raise NotStreamable("nav week/sow")
+            week = week.astype(np.int64)
+            if base is None:
+                base = "gps_sow" if week[0] == 0 else "gps"
+                week0, s0 = week[0], sow[0]
+                tr_t0 = int(round(s0 * 1e9)) if base == "gps_sow" else int(week0) * WEEK_S * NS + int(round(s0 * 1e9))
+                shift = kg.nav_shift(tr_t0, base, t0_ns)
+            if ((week == 0) != (base == "gps_sow")).any():
+                raise NotStreamable("nav weeks")
+            t = sow - s0 if base == "gps_sow" else (week - week0) * float(WEEK_S) + (sow - s0)
+            if not _strictly_after(t, prev_t):
+                raise NotStreamable("nav stamps")
+            prev_t = float(t[-1])
+            lat, lon = d[:, 2], d[:, 3]
+            if ((np.abs(lat) > 90) | (np.abs(lon) > 360)).any():
+                raise NotStreamable("nav lat/lon")
+            q = euler_to_quat(np.radians(d[:, 8]), np.radians(d[:, 9]), np.radians(d[:, 10]))
+            tt = t + shift
+            tr.append(tt, np.radians(lat), np.radians(lon), d[:, 4], d[:, 5:8], q)
+            t_first = float(tt[0]) if t_first is None else t_first
+            t_last = float(tt[-1])
+        if not tr.n:
+            raise NotStreamable("empty .nav")
+        kg.nav_stream(p, tr.n, np.array([t_first, t_last]), base)
+    scan.skel = Log(imu=Imu(t=np.zeros(0), gyro=np.zeros((0, 3)), accel=np.zeros((0, 3)), sampling="average",
+                            dtheta=np.zeros((0, 3)), dv=np.zeros((0, 3))),
+                    gps=gps, mag=None, truth=None, t0_ns=t0_ns, time_base="gps_sow", meta=kg.finish_meta(p),
+                    path=str(path))
+
+
+def _blocks(tc, path, **kw):
+    """text_common.numeric_blocks, its NotPlain as NotStreamable."""
+    it = tc.numeric_blocks(path, **kw)
+    while True:
+        try:
+            d = next(it)
+        except StopIteration:
+            return
+        except tc.NotPlain as e:
+            raise NotStreamable(str(e)) from None
+        yield d
+
+
+# ------------------------------------------------------------------------------------------ CSV
+def _scan_csv(path, scan: _Scan) -> None:
+    """Our CSV folder as csv_log.read_csv reads it (read_meta, imu_of, read_low_rate, truth_of,
+    finish_meta): imu.csv and truth.csv in blocks."""
+    from pathlib import Path
+
+    from .io import csv_log as cl
+    from .io import text_common as tc
+
+    folder = Path(path)
+    t0_ns, time_base, sampling, meta = cl.read_meta(folder)
+    spans = {}
+
+    def table(name, kind, of, put):
+        p = folder / name
+        header = cl.parse_header(p, kind, _first_line(p))
+        n, lo, hi = 0, np.inf, -np.inf
+        for d in _blocks(tc, p, skip_lines=1, comma=True):
+            if d.shape[1] != len(header):
+                raise NotStreamable(f"{name}: columns")
+            x = of({h: d[:, j] for j, h in enumerate(header)}, p)
+            put(x)
+            n += len(x.t)
+            fin = x.t[np.isfinite(x.t)]
+            if len(fin):
+                lo, hi = min(lo, float(fin.min())), max(hi, float(fin.max()))
+        if not n:
+            raise NotStreamable(f"{name}: no rows")
+        spans[name] = (n, (lo, hi) if hi >= lo else (None, None))
+
+    def put_imu(x):
+        if x.gyro is None or x.accel is None or (x.dtheta is None) != (x.dv is None):
+            raise NotStreamable("imu.csv columns")
+        if scan.imu is None:
+            scan.incr = x.dtheta is not None
+            scan.imu = _Spill(13 if scan.incr else 7)
+        scan.imu.append(x.t, x.gyro, x.accel, *([x.dtheta, x.dv] if scan.incr else []))
+
+    table("imu.csv", "imu", lambda c, p: cl.imu_of(c, p, sampling), put_imu)
+    reader_warn: list[str] = []
+    gps, mag, odo = cl.read_low_rate(folder, reader_warn)
+
+    def put_truth(x):
+        biases = x.bias_accel is not None, x.bias_gyro is not None
+        if scan.truth is None:
+            scan.tbias, scan.truth = biases, _Spill(11 + 3 * sum(biases))
+        scan.truth.append(x.t, x.lat, x.lon, x.h, x.vel, x.quat,
+                          *[b for b in (x.bias_accel, x.bias_gyro) if b is not None])
+
+    if (folder / "truth.csv").is_file():
+        table("truth.csv", "truth", cl.truth_of, put_truth)
+    z3 = np.zeros((0, 3))
+    imu = Imu(t=np.zeros(0), gyro=z3, accel=z3, sampling=sampling, **(dict(dtheta=z3, dv=z3) if scan.incr else {}))
+    truth = None if scan.truth is None else Truth(t=np.zeros(0), lat=np.zeros(0), lon=np.zeros(0), h=np.zeros(0),
+                                                   vel=z3, quat=np.zeros((0, 4)))
+    meta = cl.finish_meta(folder, meta, imu, gps, mag, truth, odo, reader_warn, spans)
+    scan.skel = Log(imu=imu, gps=gps, mag=mag, truth=None, t0_ns=t0_ns, time_base=time_base, meta=meta,
+                    odometer=odo, path=str(path))
+
+
+def _first_line(p) -> str:
+    """The first line of a text file as the whole read sees it (UTF-8, a BOM dropped)."""
+    try:
+        with open(p, "rb") as f:
+            raw = f.readline(1 << 16)
+    except OSError as e:
+        raise NotStreamable(str(e)) from None
+    try:
+        line = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise NotStreamable("header encoding") from None
+    line = line.rstrip("\n").rstrip("\r")
+    if not line.strip() or len(line.splitlines()) != 1:
+        raise NotStreamable("header line")
+    return line
