@@ -61,12 +61,13 @@ def small_blocks(monkeypatch):
     monkeypatch.setattr(TextSource, "CHECK_ROWS", 1000)
 
 
-def _compare(path, rows_list=(333, 1000, 1 << 16), **kw):
+def _compare(path, rows_list=(333, 1000, 1 << 16), accept=(), **kw):
     w_stream, w_whole = [], []
-    src = open_source(path, kw, w_stream.append)
+    src = open_source(path, kw, w_stream.append, accept)
+    src._warnings = w_stream
     try:
         assert isinstance(src, TextSource)
-        log = load_checked_log(path, kw, w_whole.append)
+        log = load_checked_log(path, kw, w_whole.append, accept)
         assert w_stream == w_whole
         assert src.meta == log.meta and (src.t0_ns, src.time_base, src.name) == (log.t0_ns, log.time_base, log.name)
         assert np.array_equal(src.imu_t, log.imu.t) and src.dt_nominal == log.imu.dt_nominal
@@ -169,7 +170,8 @@ def _variant(kf_dir, dst, edit=None, files=None):
     return dst
 
 
-@pytest.mark.parametrize("how", ["tabs-runs-crlf", "comma", "8-columns", "week-0-nav", "no-nav", "yaml-window"])
+@pytest.mark.parametrize("how", ["tabs-runs-crlf", "comma", "8-columns", "week-0-nav", "nav-later", "no-nav",
+                                 "yaml-window"])
 def test_kfgins_variants_stream(kf_dir, tmp_path, small_blocks, how):
     if how == "tabs-runs-crlf":
         d = _variant(kf_dir, tmp_path / how, lambda n, b: b.replace(b" ", b" \t  ").replace(b"\n", b" \r\n"))
@@ -180,6 +182,8 @@ def test_kfgins_variants_stream(kf_dir, tmp_path, small_blocks, how):
     elif how == "week-0-nav":
         d = _variant(kf_dir, tmp_path / how, lambda n, b: b"\n".join(b"0" + ln[4:] if ln else ln
                                                                      for ln in b.split(b"\n")), files=("truth.nav",))
+    elif how == "nav-later":          # the truth from 3.37 s on: shifted onto the IMU's clock
+        d = _variant(kf_dir, tmp_path / how, lambda n, b: b"\n".join(b.split(b"\n")[337:]), files=("truth.nav",))
     elif how == "no-nav":
         d = _variant(kf_dir, tmp_path / how)
         (d / "truth.nav").unlink()
@@ -196,6 +200,8 @@ def test_kfgins_variants_stream(kf_dir, tmp_path, small_blocks, how):
         assert log.meta["lever_arm"] == [0.1, 0.2, -0.3] and "tuning" in log.meta
     if how == "week-0-nav":
         assert log.truth is not None
+    if how == "nav-later":
+        assert log.truth.t[0] == pytest.approx(3.37, abs=1e-6)
 
 
 def _edit_line(name, k, new):
@@ -242,22 +248,16 @@ def test_kfgins_bin_imu_falls_back(gen_log, tmp_path):
     _falls_back(d)
 
 
-def test_kfgins_validation_error_is_the_whole_reads(gen_log, tmp_path):
-    """A load-time check's error raised by the streamed read (here: a GPS fix 50 km off) is the whole read's."""
-    g = gen_log.gps
-    lat = g.lat.copy()
-    lat[len(lat) // 2] += 50e3 / 6.4e6
-    d = write_kfgins(tmp_path / "gpsjump", gen_log.with_(gps=dataclasses.replace(g, lat=lat)))
-    w1, w2 = [], []
-    try:
-        src = open_source(d, {}, w1.append)
-    except LogError as e:
-        assert str(e) == _whole_error(d)
-    else:
-        assert isinstance(src, TextSource)
-        load_checked_log(d, {}, w2.append)
-        assert w1 == w2 and w1
-        src.close()
+def test_kfgins_validation_error_and_accept_are_the_whole_reads(gen_log, tmp_path, small_blocks):
+    """A load-time check's error raised by the streamed read (the accelerometer in g) is the whole read's
+    one line; with --accept it is the whole read's warning and the log streams."""
+    imu = gen_log.imu
+    d = write_kfgins(tmp_path / "g", gen_log.with_(imu=dataclasses.replace(imu, dv=imu.dv / 9.80665)))
+    with pytest.raises(LogError) as e:
+        open_source(d, {}, lambda w: None)
+    assert e.value.finding.code == "accel-units" and str(e.value) == _whole_error(d)
+    src, log = _compare(d, (1000,), accept=("accel-units",))
+    assert any("accepted with --accept accel-units" in w for w in src._warnings)
 
 
 # ---------------------------------------------------------------------------------------- CSV
