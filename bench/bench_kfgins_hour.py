@@ -5,12 +5,17 @@ truth file holds 2 rows: the perturbed initial state of meta.json).
 
 Prints, with the host speed:
 1. the read of the dataset in this process: the block parse (text_common.numeric_block) against
-   the per-line path it replaced, interleaved, and that both give the same Log bit for bit;
-2. end to end, interleaved rounds: this checkout with the default export (Parquet) and with
-   ``--export-format csv``, and (``--base SRC``) another checkout with its default, e.g. a worktree
-   of the revision before (``git worktree add /tmp/base REV``); wall time, peak RSS and the read /
-   estimator / export phases of the summary; ratios of the medians;
-3. KF-GINS's own figures from that README (13.0 s quiet, 14.8 s at load ~2.5 on this machine class)
+   the per-line path it replaced (the reader of the issue's 4.3 s), interleaved, and that both give
+   the same Log bit for bit;
+2. the replay's read stage (read + load-time checks), each in a fresh process (wall, peak RSS):
+   the streamed text source (source.open_source: source_text.TextSource) against the whole read
+   (INSGPS_READ_WHOLE=1: read_log + check_log), interleaved;
+3. end to end, interleaved rounds: this checkout with the default export (Parquet), with
+   ``--export-format csv`` and with the whole read (INSGPS_READ_WHOLE=1), and (``--base SRC``)
+   another checkout with its default, e.g. a worktree of the revision before (``git worktree add
+   /tmp/base REV``); wall time, peak RSS and the read / estimator / export phases of the summary;
+   ratios of the medians;
+4. KF-GINS's own figures from that README (13.0 s quiet, 14.8 s at load ~2.5 on this machine class)
    for the end-to-end target (at most half of KF-GINS's time), and with ``--kfgins BIN`` KF-GINS
    itself run in the same rounds (a Release build of github.com/i2Nav-WHU/KF-GINS, built outside
    this checkout: ``cmake -DCMAKE_BUILD_TYPE=Release .. && make KF-GINS``), on a YAML written here
@@ -121,6 +126,36 @@ def bench_read(folder: str, rounds: int) -> None:
           f"median ratio {ml / mb:.1f}x; same Log: {same}")
 
 
+_READ_STAGE = ("import resource, sys, time; t = time.perf_counter(); from insgps_cli.source import open_source; "
+               "s = open_source(sys.argv[1], {}, lambda w: None); n = len(s.imu_t); s.close(); "
+               "print(type(s).__name__, n, time.perf_counter() - t, "
+               "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+
+
+def bench_read_stage(folder: str, rounds: int) -> None:
+    """The replay's read stage (source.open_source) streamed and whole, each in a fresh process."""
+    import subprocess
+
+    res: dict[str, list] = {"streamed": [], "whole": []}
+    for _ in range(rounds):
+        for label in ("whole", "streamed"):
+            env = {k: v for k, v in os.environ.items() if k != "INSGPS_READ_WHOLE"}
+            if label == "whole":
+                env["INSGPS_READ_WHOLE"] = "1"
+            p = subprocess.run([sys.executable, "-c", _READ_STAGE, folder], capture_output=True, text=True,
+                               env={**env, "PYTHONPATH": ROOT}, cwd=ROOT)
+            if p.returncode:
+                sys.exit(f"read stage failed: {p.stderr[-2000:]}")
+            kind, n, wall, peak = p.stdout.split()
+            res[label].append((float(wall), int(peak) / 1024.0, kind))
+    for label, v in res.items():
+        print(f"read stage ({label}, {v[0][2]}, read + load-time checks, fresh process): "
+              + ", ".join(f"{w:.2f} s / {m:.0f} MB" for w, m, _k in v))
+    med = {k: (statistics.median(w for w, _m, _k in v), statistics.median(m for _w, m, _k in v)) for k, v in res.items()}
+    print(f"read stage medians: streamed {med['streamed'][0]:.2f} s / {med['streamed'][1]:.0f} MB peak, whole "
+          f"{med['whole'][0]:.2f} s / {med['whole'][1]:.0f} MB peak (load average {os.getloadavg()[0]:.1f})")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("dataset")
@@ -134,9 +169,12 @@ def main():
     tmp = tempfile.TemporaryDirectory()
     folder = make_run_folder(a.dataset, os.path.join(tmp.name, "run"))
     bench_read(folder, a.rounds)
-    configs = [("this, default export (parquet)", ROOT, []), ("this, --export-format csv", ROOT, ["--export-format", "csv"])]
+    bench_read_stage(folder, a.rounds)
+    configs = [("this, whole read (INSGPS_READ_WHOLE=1)", ROOT, [], {"INSGPS_READ_WHOLE": "1"}),
+               ("this, --export-format csv", ROOT, ["--export-format", "csv"], {}),
+               ("this, default export (parquet)", ROOT, [], {})]
     if a.base:
-        configs.insert(0, ("base, its default export", os.path.abspath(a.base), []))
+        configs.insert(0, ("base, its default export", os.path.abspath(a.base), [], {}))
     res: dict[str, list] = {c[0]: [] for c in configs}
     sj = os.path.join(tmp.name, "s.json")
     kf_out = os.path.join(tmp.name, "kfgins")
@@ -149,11 +187,11 @@ def main():
             w, m = run_kfgins(a.kfgins, kf_yaml)
             res["KF-GINS"].append(w)
             print(f"KF-GINS: {w:.1f} s wall, peak RSS {m:.1f} MB (load average {os.getloadavg()[0]:.1f})")
-        for label, src, extra in configs:
+        for label, src, extra, env in configs:
             out = os.path.join(tmp.name, "out")
             args = ["replay", folder, "-e", "ekf-closed", "--init", "truth", "--no-recording", "--export", out,
                     "--summary-json", sj, "--force", *extra]
-            w, m = run_insgps(args, env={"PYTHONPATH": src}, cwd=src)
+            w, m = run_insgps(args, env={"PYTHONPATH": src, **env}, cwd=src)
             ph = json.load(open(sj)).get("timing", {})
             size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out)) / 1e6
             res[label].append(w)
@@ -163,9 +201,11 @@ def main():
             for f in os.listdir(out):
                 os.remove(os.path.join(out, f))
     print("medians [s]: " + ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in res.items()))
-    best = statistics.median(res[configs[-2][0]])
+    best = statistics.median(res[configs[-1][0]])
     if a.base:
         print(f"base / this (default export): {statistics.median(res[configs[0][0]]) / best:.2f}x")
+    csv = statistics.median(res["this, --export-format csv"])
+    print(f"CSV export on request: {csv:.1f} s end to end, {csv - best:+.1f} s against the default Parquet export")
     if a.kfgins:
         kf = statistics.median(res["KF-GINS"])
         print(f"this (default export) / KF-GINS, same rounds: {best / kf:.2f} of its time (target <= 0.5)")
