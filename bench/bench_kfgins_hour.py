@@ -39,7 +39,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
-from _measure import host_speed, run_insgps  # noqa: E402
+from _measure import _WRAP, host_speed, run_insgps  # noqa: E402
 
 KFGINS_S = {"quiet": 13.0, "load ~2.5": 14.8}     # /work/shared/bench/kfgins-hour/README.md
 
@@ -126,10 +126,9 @@ def bench_read(folder: str, rounds: int) -> None:
           f"median ratio {ml / mb:.1f}x; same Log: {same}")
 
 
-_READ_STAGE = ("import resource, sys, time; t = time.perf_counter(); from insgps_cli.source import open_source; "
+_READ_STAGE = ("import sys, time; t = time.perf_counter(); from insgps_cli.source import open_source; "
                "s = open_source(sys.argv[1], {}, lambda w: None); n = len(s.imu_t); s.close(); "
-               "print(type(s).__name__, n, time.perf_counter() - t, "
-               "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+               "print(type(s).__name__, n, time.perf_counter() - t, file=sys.stderr)")
 
 
 def bench_read_stage(folder: str, rounds: int) -> None:
@@ -142,11 +141,14 @@ def bench_read_stage(folder: str, rounds: int) -> None:
             env = {k: v for k, v in os.environ.items() if k != "INSGPS_READ_WHOLE"}
             if label == "whole":
                 env["INSGPS_READ_WHOLE"] = "1"
-            p = subprocess.run([sys.executable, "-c", _READ_STAGE, folder], capture_output=True, text=True,
-                               env={**env, "PYTHONPATH": ROOT}, cwd=ROOT)
-            if p.returncode:
-                sys.exit(f"read stage failed: {p.stderr[-2000:]}")
-            kind, n, wall, peak = p.stdout.split()
+            # through the wrapper (bench/_measure.py): a process forked from this one would inherit its
+            # peak RSS (Linux keeps ru_maxrss across exec), the wrapper's child starts small
+            p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-c", _READ_STAGE, folder],
+                               capture_output=True, text=True, env={**env, "PYTHONPATH": ROOT}, cwd=ROOT)
+            rc, _w, peak = p.stdout.split()[-3:]
+            kind, n, wall = p.stderr.split()[-3:]
+            if p.returncode or int(rc):
+                sys.exit(f"read stage failed: {p.stdout[-500:]} {p.stderr[-2000:]}")
             res[label].append((float(wall), int(peak) / 1024.0, kind))
     for label, v in res.items():
         print(f"read stage ({label}, {v[0][2]}, read + load-time checks, fresh process): "
