@@ -404,6 +404,10 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
         raise
 
 
+#: the EKF with --aiding chunk by chunk (ekf.FilterRun); False: over the whole log at its last chunk
+#: (run_filter), the reference tests/test_aiding_stream.py compares the streamed replay with
+STREAM_AIDING = True
+
 #: ekf-rts chunk by chunk (rts.RtsRun); False: over the whole log at its last chunk (run_rts), the
 #: reference tests/test_rts_stream.py compares the streamed replay with
 STREAM_SMOOTHER = True
@@ -431,17 +435,23 @@ class _Stage:
             return src.whole().with_(truth=None)
 
         make = None
+        # the EKF with --aiding: chunked (ekf.FilterRun with its aiding schedule), over the whole log (run_filter
+        # at the last chunk) when STREAM_AIDING is off or the IMU record has gaps
+        aided = bool(aiding) and mode is not None and mode != "none"
+        if aided and not STREAM_AIDING:
+            mode = None
         # rts.RtsRun: chunked, spilled (with --aiding or IMU gaps: run_rts / run_segmented over the whole log)
         self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and not aiding and not gaps
         if self.smoother:
             from .estimators.rts import RtsRun
 
             self.run = RtsRun(info, cfg, init, name)
-        elif mode is not None and not (aiding and mode != "none"):
+        elif mode is not None and not (aided and gaps):
             from .estimators.ekf import FilterRun
 
             def make(info_, cfg_, init_, gps, mag):
-                return FilterRun(info_, cfg_, init_, mode, name)
+                # --aiding: the run's GPS and odometer whole (the standstill detector, the odometer updates)
+                return FilterRun(info_, cfg_, init_, mode, name, aiding_input=(gps, src.odometer) if aided else None)
         elif base == "ogg":
             from .estimators.ogg import ObserverRun
 

@@ -34,101 +34,213 @@ class State(NamedTuple):
 ZUPT_REANCHOR_AFTER = 5
 
 
+class _Rows:
+    """Float rows appended one at a time, kept in an array that grows by doubling (a long log has
+    10^5-10^6 aiding updates: a Python list of small arrays or tuples would take ~5-10x the room)."""
+
+    def __init__(self, width):
+        self.n, self.buf = 0, np.empty((64, width))
+
+    def add(self, *parts):
+        if self.n == len(self.buf):
+            self.buf = np.concatenate([self.buf, np.empty_like(self.buf)])
+        self.buf[self.n] = np.concatenate([np.ravel(np.asarray(p, dtype=float)) for p in parts])
+        self.n += 1
+
+    def __len__(self):
+        return self.n
+
+    def array(self):
+        return self.buf[:self.n].copy()
+
+
 class _Records:
     def __init__(self, name, components):
         self.name, self.components = name, components
-        self.t, self.nu, self.s, self.nis, self.ok = [], [], [], [], []
+        self.rows = _Rows(3 + 2 * len(components))       # t, nu (m), s (m), nis, accepted
 
     def add(self, t, nu, s, nis, ok):
-        self.t.append(t)
-        self.nu.append(nu)
-        self.s.append(s)
-        self.nis.append(nis)
-        self.ok.append(ok)
+        self.rows.add(t, nu, s, nis, float(bool(ok)))
 
     def arrays(self):
-        m = len(self.components)
-        return {"t": np.array(self.t, dtype=float), "nu": np.array(self.nu, dtype=float).reshape(-1, m),
-                "s": np.array(self.s, dtype=float).reshape(-1, m), "nis": np.array(self.nis, dtype=float),
-                "accepted": np.array(self.ok, dtype=bool), "dof": m, "components": list(self.components)}
+        m, b = len(self.components), self.rows.array()
+        return {"t": b[:, 0], "nu": b[:, 1:1 + m].copy(), "s": b[:, 1 + m:1 + 2 * m].copy(),
+                "nis": b[:, 1 + 2 * m].copy(), "accepted": b[:, 2 + 2 * m] != 0.0, "dof": m,
+                "components": list(self.components)}
+
+
+class _StillIntervals:
+    """The standstill decisions of the filter's epochs, given block by block, as intervals [start, end]
+    (ekf.still_intervals of the whole series) and counts."""
+
+    def __init__(self):
+        self.done, self.open_t, self.last_t, self.count, self.total = [], None, None, 0, 0
+
+    def add(self, t, still):
+        still = np.asarray(still, dtype=bool)
+        self.count += int(still.sum())
+        self.total += len(still)
+        if not len(still):
+            return
+        d = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
+        starts, ends = list(np.flatnonzero(d == 1)), list(np.flatnonzero(d == -1) - 1)
+        prev, self.open_t = self.open_t, None
+        if prev is not None:
+            if still[0]:
+                starts[0] = None          # the run of the block before goes on
+            else:
+                self.done.append((prev, self.last_t))
+        for a, b in zip(starts, ends):
+            ta = prev if a is None else float(t[a])
+            if b == len(still) - 1:
+                self.open_t = ta          # may go on in the next block
+            else:
+                self.done.append((ta, float(t[b])))
+        self.last_t = float(t[-1])
+
+    def intervals(self):
+        rows = self.done + ([(self.open_t, self.last_t)] if self.open_t is not None else [])
+        return np.array(rows, dtype=float).reshape(-1, 2)
 
 
 class Schedule:
-    """Aiding for one run: ``t`` = the filter's IMU epochs (the log's from index ``k0``)."""
+    """Aiding for one run: ``t`` = the filter's IMU epochs (the log's from index ``k0``), the whole
+    run's at once. :meth:`streamed` builds the schedule of a run fed chunk by chunk (ekf.FilterRun):
+    its :attr:`detector` (a :class:`.stillness.StillStream`, None without ZUPT/ZARU) decides the
+    standstill epochs as the samples come, and :meth:`extend` schedules each block of epochs once
+    their decisions are known; the updates are those of the whole-run schedule, bit for bit."""
 
     def __init__(self, log, acfg, t, k0, feedback, reset, n_imu=15, smoother=False):
-        from . import nhc, odometer, stillness, zupt
+        from . import stillness
 
-        #: the error states of the aiding sources, appended after the n_imu IMU error states in this
-        #: order (the odometer scale factor: index n_imu); no dynamics (F rows empty), their random walk
-        #: added to P before each update that uses them (nothing depends on them in between)
-        self.n_imu, self.states = int(n_imu), []
-
-        self.cfg, self.t, self.feedback, self.reset = acfg, t, feedback, reset
-        # the RTS smoother's forward pass (closed loop): each epoch's accepted updates kept as one event
-        # (see keep_events); no covariance inflation (the ZUPT re-anchor uses the update with its prior P)
-        self.smoother = bool(smoother)
-        self.ev = None
-        self.nhc, self.odo_mod, self.zupt = nhc, odometer, zupt
-        src = set(acfg.sources)
-        n = len(t)
-        dt = float(np.median(np.diff(t))) if n > 1 else 0.01
-        self.rec = {}
-        due = {}
-        self.still = None
         imu = log.imu
-        if src & {"zupt", "zaru"}:
-            gps = log.gps
-            odo = log.odometer
+        dt = imu.dt_nominal if len(imu.t) > 1 else 0.01
+        self._setup(acfg, dt, log.gps, log.odometer, feedback, reset, n_imu, smoother, float(t[0]) if len(t) else 0.0)
+        still = gmean = None
+        if self.need_still:
+            gps, odo = log.gps, log.odometer
             still, gmean = stillness.detect(
                 imu.t, imu.gyro, imu.accel, window=acfg.still_window, accel_std=acfg.still_accel_std,
                 gyro_rate=acfg.still_gyro, gps_t=None if gps is None else gps.t,
                 gps_vel=None if gps is None else gps.vel, gnss_speed=acfg.still_gnss_speed,
                 odo_t=None if odo is None else odo.t, odo_speed=None if odo is None else odo.speed,
                 odo_speed_max=acfg.still_odometer_speed)
-            self.still, self.gyro_mean = still[k0:k0 + n], gmean[k0:k0 + n]
-            step = max(int(round(1.0 / (acfg.zupt_rate * dt))), 1)
-            self._zupt_step, self._zupt_rej, self._zupt_last, self.zupt_reanchors = step, 0, -(1 << 40), 0
-            grid = np.zeros(n, dtype=bool)
-            grid[step::step] = True
+            n = len(t)
+            still, gmean = still[k0:k0 + n], gmean[k0:k0 + n]
+            self.still = still
+        self.epochs = self.extend(0, t, still, gmean)
+
+    @classmethod
+    def streamed(cls, acfg, dt, gps, odometer, feedback, reset, n_imu=15, t0=0.0):
+        """The schedule of a chunked run (see the class); ``dt``: the IMU record's median step, ``gps``
+        and ``odometer`` the run's whole series (the detector's GNSS / odometer criteria)."""
+        from . import stillness
+
+        self = cls.__new__(cls)
+        self._setup(acfg, dt, gps, odometer, feedback, reset, n_imu, False, t0)
+        self.detector = None
+        if self.need_still:
+            self.detector = stillness.StillStream(
+                dt, window=acfg.still_window, accel_std=acfg.still_accel_std, gyro_rate=acfg.still_gyro,
+                gps_t=None if gps is None else gps.t, gps_vel=None if gps is None else gps.vel,
+                gnss_speed=acfg.still_gnss_speed, odo_t=None if odometer is None else odometer.t,
+                odo_speed=None if odometer is None else odometer.speed, odo_speed_max=acfg.still_odometer_speed)
+        return self
+
+    def _setup(self, acfg, dt, gps, odo, feedback, reset, n_imu, smoother, t0):
+        from . import nhc, odometer, zupt
+
+        #: the error states of the aiding sources, appended after the n_imu IMU error states in this
+        #: order (the odometer scale factor: index n_imu); no dynamics (F rows empty), their random walk
+        #: added to P before each update that uses them (nothing depends on them in between)
+        self.n_imu, self.states = int(n_imu), []
+        self.cfg, self.feedback, self.reset, self.dt = acfg, feedback, reset, float(dt)
+        # the RTS smoother's forward pass (closed loop): each epoch's accepted updates kept as one event
+        # (see keep_events); no covariance inflation (the ZUPT re-anchor uses the update with its prior P)
+        self.smoother = bool(smoother)
+        self.ev = None
+        self.nhc, self.odo_mod, self.zupt = nhc, odometer, zupt
+        src = self.src = set(acfg.sources)
+        self.rec = {}
+        self.still = None
+        self.still_iv = _StillIntervals()
+        self.need_still = bool(src & {"zupt", "zaru"})
+        if self.need_still:
+            self._zupt_step = max(int(round(1.0 / (acfg.zupt_rate * dt))), 1)
+            self._zupt_rej, self._zupt_last, self.zupt_reanchors = 0, -(1 << 40), 0
             for name in ("zupt", "zaru"):
                 if name in src:
-                    due[name] = grid & self.still
                     self.rec[name] = _Records(name, zupt.COMPONENTS if name == "zupt" else zupt.ZARU_COMPONENTS)
         if "nhc" in src:
-            step = max(int(round(1.0 / (acfg.nhc_rate * dt))), 1)
-            grid = np.zeros(n, dtype=bool)
-            grid[step::step] = True
-            if "zupt" in src:
-                grid &= ~self.still          # the ZUPT holds the whole velocity then
-            due["nhc"] = grid
+            self._nhc_step = max(int(round(1.0 / (acfg.nhc_rate * dt))), 1)
             self.rec["nhc"] = _Records("nhc", nhc.COMPONENTS)
-        self.odo_at = {}
+        self.odo = None
         if "odometer" in src:
-            odo = log.odometer
             if odo is not None and len(odo.t):
                 good = np.isfinite(odo.t) & np.isfinite(odo.speed)
                 order = np.argsort(odo.t[good], kind="stable")
-                odo = type(odo)(t=odo.t[good][order], speed=odo.speed[good][order])
-                k = np.searchsorted(t, odo.t - 1e-9)
-                ok = (k >= 1) & (k < n)
-                ok[ok] &= (t[k[ok]] - odo.t[ok]) < dt + 1e-9
-                grid = np.zeros(n, dtype=bool)
-                for kk, v in zip(k[ok], odo.speed[ok]):   # the last sample wins when two fall on one epoch
-                    self.odo_at[int(kk)] = float(v)
-                    grid[kk] = True
-                due["odometer"] = grid
+                self.odo = (odo.t[good][order], odo.speed[good][order])
+                self._odo_i = 0           # the next sample not yet given an epoch (extend)
             self.rec["odometer"] = _Records("odometer", odometer.COMPONENTS)
-            self.scale_hist = []
+            self.scale_hist = _Rows(3)    # t, estimate, sigma after each odometer update
             self.scale_index = n_imu
             self.states.append(State("odometer_scale", float(acfg.odometer_scale_init), float(acfg.odometer_scale_sigma)))
-            self._scale_t = float(t[0]) if n else 0.0
+            self._scale_t = t0
+        self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}
+        self.lo = 0                       # the epochs [lo, lo + len(t)) of the block scheduled last (extend)
+        self.t, self.due, self.gyro_mean, self.odo_at = np.empty(0), {}, None, {}
+
+    def extend(self, k_lo, t, still, gmean):
+        """Schedule the filter's epochs k_lo .. k_lo + len(t) - 1 (``t`` their stamps; ``still`` and
+        ``gmean`` the detector's decisions and gyro window means there, None without ZUPT/ZARU), the
+        block after the one scheduled before; returns the epochs (absolute indices) that get updates."""
+        acfg, n, src = self.cfg, len(t), self.src
+        t_prev = float(self.t[-1]) if (k_lo > 0 and len(self.t)) else -np.inf
+        self.lo, self.t, self.gyro_mean = int(k_lo), np.asarray(t, dtype=float), gmean
+        if k_lo == 0 and n and "odometer" in src:
+            self._scale_t = float(self.t[0])      # the scale factor's random walk counts from the first epoch
+        ks = np.arange(k_lo, k_lo + n)
+        due = {}
+        if still is not None:
+            self.still_iv.add(self.t, still)
+            grid = (ks > 0) & (ks % self._zupt_step == 0)
+            for name in ("zupt", "zaru"):
+                if name in src:
+                    due[name] = grid & still
+        if "nhc" in src:
+            grid = (ks > 0) & (ks % self._nhc_step == 0)
+            if "zupt" in src:
+                grid &= ~still          # the ZUPT holds the whole velocity then
+            due["nhc"] = grid
+        if "odometer" in src and self.odo is not None:
+            # a sample's epoch: the first at or after it (within one step), not the run's first
+            ot, osp = self.odo
+            x = ot - 1e-9
+            i0 = self._odo_i
+            i1 = int(np.searchsorted(x, self.t[-1], "right")) if n else i0
+            i0 = max(i0, int(np.searchsorted(x, t_prev, "right")))
+            self._odo_i = i1
+            k = np.searchsorted(self.t, x[i0:i1])
+            ok = (k + k_lo >= 1) & (k < n)
+            ok[ok] &= (self.t[k[ok]] - ot[i0:i1][ok]) < self.dt + 1e-9
+            grid = np.zeros(n, dtype=bool)
+            self.odo_at = {}
+            for kk, v in zip(k[ok], osp[i0:i1][ok]):   # the last sample wins when two fall on one epoch
+                self.odo_at[int(kk) + k_lo] = float(v)
+                grid[kk] = True
+            due["odometer"] = grid
         self.due = due
         anyd = np.zeros(n, dtype=bool)
         for d in due.values():
             anyd |= d
-        self.epochs = np.flatnonzero(anyd)
-        self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}
+        return np.flatnonzero(anyd) + k_lo
+
+    def still_meta(self):
+        """(intervals (K, 2), (still epochs, epochs)) of the epochs scheduled; None without a detector."""
+        if not self.need_still:
+            return None, None
+        iv = self.still_iv
+        return iv.intervals(), (iv.count, iv.total)
 
     def _nav(self, s, bg, w_ib, n):
         lat, lon, h = float(s[0]), float(s[1]), float(s[2])
@@ -143,10 +255,11 @@ class Schedule:
         the measurement predicted at the navigation state (dx = 0 after each reset). Open loop: at
         the corrected solution (INS - dx; SPEC §5.5: H on the corrected solution), so that
         nu = h(corrected) - y, entered as z = nu + H dx."""
-        acfg, tk, n = self.cfg, float(self.t[k]), P.shape[0]
+        acfg, n, r = self.cfg, P.shape[0], k - self.lo
+        tk = float(self.t[r])
         ev = self.ev
         d = self.due.get("odometer")
-        if d is not None and d[k]:
+        if d is not None and d[r]:
             # the scale factor's random walk since its last update (before the event's prior is taken)
             i = self.scale_index
             P[i, i] += acfg.odometer_scale_rw ** 2 * max(tk - self._scale_t, 0.0)
@@ -155,7 +268,7 @@ class Schedule:
             p_prior, dx_sum, n_acc = P.copy(), np.zeros(n), 0
         for name in ("zupt", "zaru", "nhc", "odometer"):
             d = self.due.get(name)
-            if d is None or not d[k]:
+            if d is None or not d[r]:
                 continue
             if self.feedback or not np.any(dx):
                 nav = self._nav(s, bg, w_ib, n)
@@ -167,7 +280,7 @@ class Schedule:
             if name == "zupt":
                 z, H, R = self.zupt.zupt_measurement(nav, acfg.zupt_sigma)
             elif name == "zaru":
-                z, H, R = self.zupt.zaru_measurement(nav, self.gyro_mean[k], acfg.zaru_sigma)
+                z, H, R = self.zupt.zaru_measurement(nav, self.gyro_mean[r], acfg.zaru_sigma)
             elif name == "nhc":
                 if acfg.nhc_min_speed > 0 and math.sqrt(float(nav.vel @ nav.vel)) < acfg.nhc_min_speed:
                     continue
@@ -197,7 +310,7 @@ class Schedule:
             if ok and self.feedback:
                 self.reset(s, ba, bg, dx)
             if extra is not None:           # the scale factor after the update
-                self.scale_hist.append((tk, self._scale(s, dx), math.sqrt(max(P[i, i], 0.0))))
+                self.scale_hist.add(tk, self._scale(s, dx), math.sqrt(max(P[i, i], 0.0)))
         if ev is not None and n_acc:
             i = ev["n"]
             ev["prior"][i], ev["dx"][i], ev["post"][i] = p_prior, dx_sum, P
@@ -259,8 +372,8 @@ class Schedule:
         out = {name: r.arrays() for name, r in self.rec.items()}
         if "zupt" in out:
             out["zupt"]["reanchors"] = self.zupt_reanchors
-        if "odometer" in out and self.scale_hist:
-            h = np.array(self.scale_hist)
+        if "odometer" in out and len(self.scale_hist):
+            h = self.scale_hist.array()
             out["odometer"]["scale"] = {"t": h[:, 0], "value": h[:, 1], "sigma": h[:, 2]}
         return out
 
@@ -291,7 +404,9 @@ def summary(records: dict, still=None, t=None) -> dict:
             e["scale_factor"] = float(r["scale"]["value"][-1])
             e["scale_factor_sigma"] = float(r["scale"]["sigma"][-1])
         out[name] = e
-    if still is not None:
+    if isinstance(still, tuple):        # (still epochs, epochs) of a chunked run (Schedule.still_meta)
+        out["still"] = {"epochs": int(still[0]), "fraction": still[0] / still[1] if still[1] else 0.0}
+    elif still is not None:
         out["still"] = {"epochs": int(still.sum()), "fraction": float(still.mean()) if len(still) else 0.0}
     return out
 

@@ -280,6 +280,26 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15):
                     smoother=store is not None)
 
 
+def _aiding_stream(info, cfg, mode, aiding_input, n_imu):
+    """The aiding schedule of a chunked run (FilterRun), None without aiding sources or for the free
+    INS; ``aiding_input`` = (gps, odometer) of the whole run."""
+    acfg = getattr(cfg, "aiding", None)
+    if acfg is None or not acfg.sources or mode == "none":
+        return None
+    from ..errors import UsageError
+
+    gps, odo = aiding_input if aiding_input is not None else (None, None)
+    if aiding_input is None:
+        raise ValueError("FilterRun with aiding sources needs aiding_input=(gps, odometer) of the whole run")
+    if "odometer" in acfg.sources and (odo is None or not len(odo.t)):
+        raise UsageError(f"{info.name}: --aiding odometer, but the log has no odometer stream")
+    from ..aiding.runner import Schedule
+    from . import _ekf_kernel as kn
+
+    dt = info.dt_nominal if info.n_imu > 1 else 0.01
+    return Schedule.streamed(acfg, dt, gps, odo, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu)
+
+
 def warm() -> None:
     """Compile the filter loop for the argument types :func:`run_filter` passes (or load it from numba's
     cache), on a 3-sample log: a replay calls it in a thread beside the read of the log
@@ -568,7 +588,8 @@ class FilterRun:
     chunk's epochs (its ``p_update`` the fixes used in it); :meth:`finish` the run's innovations and
     meta. ``jit`` as for run_filter (None: compiled when numba is available)."""
 
-    def __init__(self, info, cfg: FilterConfig, init: InitialState, mode: str, name: str, jit: bool | None = None):
+    def __init__(self, info, cfg: FilterConfig, init: InitialState, mode: str, name: str, jit: bool | None = None,
+                 aiding_input=None):
         from .. import _jit
         from . import _ekf_kernel as kn
 
@@ -599,10 +620,24 @@ class FilterRun:
                              "for now; use states = 15 with aiding")
         self.i_c = markov_index(cfg, n_imu, mode=mode)
         sig0 = initial_sigma(init, cfg, n_imu)
+        # --aiding: the schedule built as the chunks come (aiding.runner.Schedule.streamed); ``aiding_input``
+        # = (gps, odometer) of the whole run (the standstill detector's GNSS / odometer criteria, the
+        # odometer's samples)
+        self.aid = _aiding_stream(info, cfg, mode, aiding_input, len(sig0))
+        n_st = 0
+        if self.aid is not None and self.aid.states:
+            n_st = len(self.aid.states)
+            sig0 = np.concatenate([sig0, [st.sigma for st in self.aid.states]])
         ns = self.ns = len(sig0)     # error states: 15 core, the IMU ones (states), then aiding ones
         self.n_sig = ns - (N_MARKOV if self.i_c >= 0 else 0)     # sigma output: not the turn-on states
         ext = markov_nominal(init, n_imu, self.i_c)
         self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), ext, np.zeros(ns - kn.N_CORE - len(ext))])
+        if n_st:
+            self.s[10 + ns - kn.N_CORE - n_st:] = [st.init for st in self.aid.states]
+        self.ext_cur = self.s[10 + ns - kn.N_CORE - n_st:].copy()   # the aiding states' estimate (a step function)
+        self.k0 = None           # the IMU record's index of the run's first epoch (the init time)
+        self.pend = None         # --aiding: epochs read but not run yet (their standstill decisions wait)
+        self.pend_dec = None     # ... and the detector's decisions of the first of them (still, gyro mean)
         self.ba = np.array(init.bias_accel, dtype=float)
         self.bg = np.array(init.bias_gyro, dtype=float)
         self.P = initial_covariance(sig0, cfg, self.i_c)
@@ -674,7 +709,7 @@ class FilterRun:
             g["use_" + key] = use
             if use:
                 parts = ([h[key]] if nh else []) + ([fx[key][:due]] if due else [])
-                g[key] = np.ascontiguousarray(np.concatenate(parts), dtype=float)
+                g[key] = np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros((0, 3, 3)), dtype=float)
             else:
                 g[key] = np.zeros((m, 3, 3))
         inn = {"nu": np.full((m, 6), np.nan), "s": np.full((m, 6), np.nan), "nis": np.full(m, np.nan),
@@ -709,18 +744,60 @@ class FilterRun:
 
     # -- chunks -----------------------------------------------------------------------------
     def feed(self, chunk) -> Result | None:
-        """Run the chunk's epochs; the Result of those at or after the init time (None: none yet)."""
+        """Run the chunk's epochs; the Result of those at or after the init time (None: none yet). With
+        --aiding and a standstill detector the last epochs of a chunk wait for the next one (an epoch's
+        decision needs the samples a window after it): the Result then ends before the chunk's end."""
         from ..chunks import increments
 
         info, imu = self.info, chunk.imu
         dth, dvv = increments(imu, self.imu_prev, info.dt_nominal)
         self.imu_prev = (float(imu.t[-1]), imu.gyro[-1].copy(), imu.accel[-1].copy())
+        g0 = self.k_seen                # the record's index of the chunk's first sample
         self.k_seen += len(imu.t)
-        a = int(np.searchsorted(imu.t, self.init.t - 1e-9)) if self.row is None else 0
+        aid = self.aid
+        dec = None
+        if aid is not None and aid.detector is not None:
+            dec = aid.detector.push(imu.t, imu.gyro, imu.accel, chunk.last)
+        a = int(np.searchsorted(imu.t, self.init.t - 1e-9)) if self.k0 is None else 0
         self._take_fixes(chunk.gps)
         if a >= len(imu.t):
             return None
-        t_c, th_c, vv_c = imu.t[a:], dth[a:], dvv[a:]
+        if self.k0 is None:
+            self.k0 = g0 + a
+        if aid is None:
+            return self._block(imu.t[a:], dth[a:], dvv[a:], imu.gyro[a:], imu.accel[a:], chunk.last, None)
+        return self._aided(imu, a, dth, dvv, dec, chunk.last)
+
+    def _aided(self, imu, a, dth, dvv, dec, final):
+        """--aiding: the chunk's epochs joined to those waiting; those whose standstill decisions are known
+        scheduled (Schedule.extend) and run."""
+        new = [imu.t[a:], dth[a:], dvv[a:], imu.gyro[a:], imu.accel[a:]]
+        p = self.pend = new if self.pend is None else [np.concatenate([x, y]) for x, y in zip(self.pend, new)]
+        aid, k_lo = self.aid, self.epochs
+        if aid.detector is not None:
+            g_lo, still, gm = dec
+            skip = max(self.k0 - g_lo, 0)            # decisions of samples before the run's first epoch
+            still, gm = still[skip:], gm[skip:]
+            if self.pend_dec is not None:
+                still, gm = (np.concatenate([x, y]) for x, y in zip(self.pend_dec, (still, gm)))
+            m = len(still)
+        else:
+            still = gm = None
+            m = len(p[0])
+        if final:
+            assert m == len(p[0]), (m, len(p[0]))
+        if m == 0:
+            self.pend_dec = None if still is None else (still, gm)
+            return None
+        run = [x[:m] for x in p]
+        self.pend = [x[m:] for x in p] if m < len(p[0]) else None
+        self.pend_dec = None
+        epochs = aid.extend(k_lo, run[0], still, gm)
+        return self._block(*run, final, epochs)
+
+    def _block(self, t_c, th_c, vv_c, gy_c, ac_c, final, aid_epochs):
+        """Run epochs t_c (the next ones of the run; the raw rates gy_c, ac_c are used by ALG_A_INST
+        only); ``aid_epochs``: the run's epochs among them that get aiding updates (None: no aiding)."""
         inst = self.alg == self.kn.ALG_A_INST
         first = self.row is None
         L = len(t_c) + (0 if first else 1)
@@ -734,8 +811,8 @@ class FilterRun:
             t = np.ascontiguousarray(t_c, dtype=float)
             th = np.ascontiguousarray(th_c, dtype=float)
             vv = np.ascontiguousarray(vv_c, dtype=float)
-            gy = np.ascontiguousarray(imu.gyro[a:], dtype=float) if inst else np.zeros((1, 3))
-            ac = np.ascontiguousarray(imu.accel[a:], dtype=float) if inst else np.zeros((1, 3))
+            gy = np.ascontiguousarray(gy_c, dtype=float) if inst else np.zeros((1, 3))
+            ac = np.ascontiguousarray(ac_c, dtype=float) if inst else np.zeros((1, 3))
             s0 = self.s
             o["lat"][0], o["lon"][0], o["h"][0] = s0[0], s0[1], s0[2]
             o["vel"][0], o["quat"][0] = s0[3:6], s0[6:10]
@@ -749,33 +826,43 @@ class FilterRun:
             t = np.concatenate([[r["t"]], t_c])
             th = np.concatenate([r["th"][None], th_c])
             vv = np.concatenate([r["vv"][None], vv_c])
-            gy = np.concatenate([r["gy"][None], imu.gyro]) if inst else np.zeros((1, 3))
-            ac = np.concatenate([r["ac"][None], imu.accel]) if inst else np.zeros((1, 3))
+            gy = np.concatenate([r["gy"][None], gy_c]) if inst else np.zeros((1, 3))
+            ac = np.concatenate([r["ac"][None], ac_c]) if inst else np.zeros((1, 3))
             for key in o:
                 if (key != "dx" or self.mode == "open") and (key not in ("xs", "u") or self.n_imu > 15):
                     o[key][0] = r["o"][key]
-        final = chunk.last
         g, inn, nh, due = self._fix_arrays(float(t[-1]), final)
         self.ist[0] = nh
         if self.keep is not None:
+            if aid_epochs is not None:
+                raise ValueError("FilterRun: the smoother's store (keep) with aiding is not supported (run_rts)")
             ck_every, ck_p, r_pm, r_dx, k_off = self.keep(t, vv, 0 if first else self.epochs - 1, nh, len(g["t"]))
         else:
             ck_every, ck_p, r_pm, r_dx, k_off = (0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)),
                                                  np.zeros((1, self.ns)), 0)
         c = self.consts
         kn = self.kn
-        self.run_chunk(1, len(t), self.mode_i, self.alg, t, th, vv, gy, ac,
-                     g["t"], g["lat"], g["lon"], g["h"], g["vel"], g["pcov"], g["vcov"], g["use_pcov"], g["use_vcov"],
-                     c["r_default"], c["gate"], c["lever"], c["qa"], c["qg"], c["qba"], c["qbg"], c["fa"], c["fg"],
-                     self.cfg.q_discretization != "first", self.cov_step,
-                     self.s, self.ba, self.bg, self.P, self.dx, self.prev, self.Phi, self.S_acc, self.F1, self.ist,
-                     self.xst, self.F, self.Sg, self.M, self.fptr, self.fcol,
-                     o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o["dx"],
-                     inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
-                     ck_every, ck_p, r_pm, r_dx, inn["re"],
-                     len(t) - 1 if final else -1, k_off,
-                     self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"],
-                     reset_mode(self.cfg), self.i_c, markov_q(self.cfg))
+
+        def run(k_beg, k_end, k_last):
+            self.run_chunk(k_beg, k_end, self.mode_i, self.alg, t, th, vv, gy, ac,
+                           g["t"], g["lat"], g["lon"], g["h"], g["vel"], g["pcov"], g["vcov"], g["use_pcov"],
+                           g["use_vcov"], c["r_default"], c["gate"], c["lever"], c["qa"], c["qg"], c["qba"], c["qbg"],
+                           c["fa"], c["fg"], self.cfg.q_discretization != "first", self.cov_step,
+                           self.s, self.ba, self.bg, self.P, self.dx, self.prev, self.Phi, self.S_acc, self.F1,
+                           self.ist, self.xst, self.F, self.Sg, self.M, self.fptr, self.fcol,
+                           o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"],
+                           o["dx"], inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
+                           ck_every, ck_p, r_pm, r_dx, inn["re"], k_last, k_off,
+                           self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"], reset_mode(self.cfg),
+                           self.i_c, markov_q(self.cfg))
+
+        k_end_last = len(t) - 1 if final else -1
+        ext_h = None
+        if aid_epochs is None:
+            run(1, len(t), k_end_last)
+        else:
+            ext_h = self._run_aided(run, t, o, inn, g, nh, due, aid_epochs, 0 if first else self.epochs - 1,
+                                    k_end_last)
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
         self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
@@ -783,6 +870,12 @@ class FilterRun:
         self._keep_history(g, inn, nh + due)
         considered = ~np.isnan(inn["nis"][new])
         p_upd_t, p_upd = inn["pt"][new][considered], inn["p"][new][considered]
+        post = inn.get("p_post")
+        if post:        # the NEES at a fix epoch with aiding updates after the fix: P after them (_p_after_aiding)
+            row = np.cumsum(considered) - 1
+            for j, pj in post.items():
+                if nh <= j < nh + due and considered[j - nh]:
+                    p_upd[row[j - nh]] = pj
         r = {"t": float(t[-1]), "th": th[-1].copy(), "vv": vv[-1].copy(),
              "gy": gy[-1].copy() if inst else None, "ac": ac[-1].copy() if inst else None,
              "o": {k: v[-1].copy() for k, v in o.items()}}
@@ -803,10 +896,60 @@ class FilterRun:
                 xs_h += o["dx"][keep][:, 15:self.n_imu]
         tt = t[keep]
         self.epochs += len(tt)
+        extra = None if xs_h is None else {"imu_errors": xs_h, "imu_rates": o["u"][keep].copy()}
+        if ext_h is not None:
+            extra = {**(extra or {}), **{st.name: ext_h[keep, i].copy() for i, st in enumerate(self.aid.states)}}
         return Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
                       bias_gyro=bg_h, sigma=o["sig"][keep], cov_att=o["catt"][keep], innovations=None,
                       p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
-                      extra=None if xs_h is None else {"imu_errors": xs_h, "imu_rates": o["u"][keep].copy()})
+                      extra=extra)
+
+    def _run_aided(self, run, t, o, inn, g, nh, due, aid_epochs, k_base, k_end_last):
+        """The kernel over rows 1 .. len(t) - 1 stopping at each aiding epoch (the run's epochs
+        ``aid_epochs``, row = epoch - k_base), where the schedule's updates are applied to the state and
+        the row's outputs rewritten (as ekf._run over the whole log); with aiding states (the odometer
+        scale factor) also at each fix's epoch, their estimate kept per row (returned, else None)."""
+        kn, aid, L = self.kn, self.aid, len(t)
+        stops = np.asarray(aid_epochs, dtype=np.int64) - k_base
+        is_aid = None
+        ext_h = None
+        if aid.states:
+            k_fix = np.searchsorted(t, np.asarray(g["t"][nh:nh + due], dtype=float) - 1e-6)
+            is_aid = np.zeros(L, dtype=bool)
+            is_aid[stops] = True
+            stops = np.union1d(stops, k_fix[(k_fix >= 1) & (k_fix < L)]).astype(np.int64)
+            ext_h = np.empty((L, len(aid.states)))
+            ext_h[0] = self.ext_cur
+        n_st = len(aid.states)
+        oo = o if self.mode == "open" else {**o, "dx": None}
+        k = 1
+        for at in list(stops) + [-1]:
+            at = int(at)
+            k_end = at + 1 if at >= 0 else L
+            if k_end > k:
+                run(k, k_end, at if at >= 0 else k_end_last)
+                if ext_h is not None:
+                    ext_h[k:k_end] = self.ext_cur
+            k = max(k, k_end)
+            if at < 0:
+                break
+            if is_aid is None or is_aid[at]:
+                dt = t[at] - t[at - 1]
+                if dt > 0:
+                    aid.apply(k_base + at, self.s, self.ba, self.bg, self.P, self.dx, self.prev[0:3] / dt)
+                    _write_epoch(oo, at, self.s, self.ba, self.bg, self.P, self.dx)
+                    # the fixes of this epoch: P after the epoch's aiding updates for their NEES (_run)
+                    j = int(self.ist[0]) - 1
+                    while j >= 0 and inn["pt"][j] == t[at]:
+                        inn.setdefault("p_post", {})[j] = self.P.copy()
+                        j -= 1
+            if ext_h is not None:
+                x = self.s[10 + self.ns - kn.N_CORE - n_st:]
+                if self.mode_i == kn.MODE_OPEN:
+                    x = x + self.dx[self.ns - n_st:]
+                self.ext_cur = np.array(x, dtype=float)
+                ext_h[at] = self.ext_cur
+        return ext_h
 
     def finish(self) -> tuple[Innovations | None, dict]:
         """The innovations of the run (every fix after the init time; those never due, stamped after
@@ -831,4 +974,13 @@ class FilterRun:
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
                 "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
                 "aiding": None, "states": self.n_imu, **({"bias_model": "markov"} if self.i_c >= 0 else {})}
+        aid = self.aid
+        if aid is not None:
+            from ..aiding.runner import summary as aiding_summary
+
+            rec = aid.records()
+            still, counts = aid.still_meta()
+            meta["aiding"] = {"sources": list(cfg.aiding.sources), "records": rec, "still": still,
+                              "summary": aiding_summary(rec, counts),
+                              "states": {st.name: aid.n_imu + i for i, st in enumerate(aid.states)}}
         return (innovations if self.mode != "none" else None), meta
