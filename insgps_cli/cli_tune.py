@@ -228,7 +228,7 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
              nis_text(res),
              (f"[filter] states {res.states}: " + ("chosen by the likelihood, -2 ln L at each optimum: " + ", ".join(
                  f"{k} states {v[0]:.1f}" for k, v in res.candidates.items()) if res.candidates else "as given")
-              + ("; states > 15 refuse ekf-rts and --aiding (tune --states 15 for those)" if res.states > 15 else "")),
+              + ("; states > 15 refuse ekf-rts (tune --states 15 for it)" if res.states > 15 else "")),
              ] + ([] if not res.drift else [
              f"drift criterion: the IMU scales searched again ({res.drift['runs']} filter runs) for the smallest drift over "
              f"{res.drift['windows']} simulated outages: RMS of the per-outage max horizontal drift "

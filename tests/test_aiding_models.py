@@ -142,3 +142,93 @@ def test_kalman_update_matches_the_information_form_and_gates(jit):
     P, dx = P0.copy(), np.zeros(n)
     nu, s, nis, ok = kalman_update(P, dx, 1e3 * z, H, R, gate_threshold(0.9999, 2), jit=jit)
     assert not ok and np.array_equal(P, P0) and not dx.any()
+
+
+def _imu_nav(e, dx, n_imu, w_raw, x_hat):
+    """As _nav with the IMU error states (states 15..n_imu-1, estimators/error_model.py): the true
+    gyro errors are the estimated ones plus dx (truth minus estimate), the true rate the raw gyro
+    compensated exactly with them, (I + S + M)^-1 (w~ - b)."""
+    from insgps_cli.estimators.error_model import compensation
+
+    nav = _nav(e, dx)
+    x = x_hat + dx[15:n_imu]
+    m = x[6:12] if n_imu >= 27 else None
+    w = compensation(x[0:3], m, 0) @ (w_raw - nav.bias_gyro)
+    return NavPoint(nav.lat, nav.lon, nav.h, nav.vel, nav.cbn, w, nav.w_in, nav.bias_gyro, e["n"], n_imu, x)
+
+
+def _fd_imu(fun, e, n_imu, w_raw, x_hat):
+    n = e["n"]
+    eps = np.concatenate([EPS[:15], [1e-5] * (n_imu - 15), EPS[15:][:n - n_imu]])
+    z0 = fun(_imu_nav(e, np.zeros(n), n_imu, w_raw, x_hat))
+    H = np.zeros((len(z0), n))
+    for i in range(n):
+        d = np.zeros(n)
+        d[i] = eps[i]
+        H[:, i] = -(fun(_imu_nav(e, d, n_imu, w_raw, x_hat)) - fun(_imu_nav(e, -d, n_imu, w_raw, x_hat))) / (2 * eps[i])
+    return H
+
+
+@pytest.mark.parametrize("n_imu", [21, 27])
+@pytest.mark.parametrize("seed", range(4))
+def test_aiding_jacobians_with_scale_factor_and_misalignment_states(seed, n_imu):
+    """NHC, odometer (with its scale state after the IMU ones) and ZARU: the columns of the gyro's
+    scale factors and misalignments (through the compensated rate, and for ZARU the raw gyro's
+    prediction) against central differences of the measurement at the true sensor errors; the
+    accelerometer's columns zero (none of them sees the specific force)."""
+    from insgps_cli.estimators.error_model import I_MG, I_SA, MISALIGN_ENTRIES
+
+    rng = np.random.default_rng(300 + seed)
+    n = n_imu + 1
+    e = _estimate(rng, n=n)
+    w_raw = rng.normal(0, 0.3, 3)
+    x_hat = np.zeros(n_imu - 15)          # at zero estimates the first-order model is exact to O(dx^2)
+    nav = _imu_nav(e, np.zeros(n), n_imu, w_raw, x_hat)
+    c_bv = rotation.euler_to_dcm(*np.radians(rng.normal(0, 5, 3)))
+    lever = rng.normal(0, 1.5, 3)
+    sig = np.array([0.1, 0.2])
+    z, H, R = nhc.measurement(nav, c_bv, lever, sig)
+    Hfd = _fd_imu(lambda nv: nhc.measurement(nv, c_bv, lever, sig)[0], e, n_imu, w_raw, x_hat)
+    _compare(H, Hfd, np.abs(Hfd).max())
+    assert np.abs(H[:, 15:18]).max() > 1e-3              # the gyro scale factors are seen through the lever arm
+    gyro_mis = [I_MG + k for k, m in enumerate(MISALIGN_ENTRIES) if m[0] == 0]
+    acc = list(range(I_SA, I_SA + 3)) + [I_MG + k for k, m in enumerate(MISALIGN_ENTRIES) if m[0] == 1]
+    assert not np.any(H[:, [c for c in acc if c < n_imu]])
+    if n_imu >= 27:
+        assert np.abs(H[:, gyro_mis]).max() > 1e-3
+    s_hat, y = 0.013, 9.0
+    fun = lambda nv: odometer.measurement(nv, y, c_bv, lever, 0.05, scale=s_hat, scale_index=n_imu)[0]  # noqa: E731
+    z, H, R, u = odometer.measurement(nav, y, c_bv, lever, 0.05, scale=s_hat, scale_index=n_imu)
+    Hfd = _fd_imu(fun, e, n_imu, w_raw, x_hat)
+    Hfd[:, n_imu] = -u                     # (the scale state is the measurement's own parameter: checked above)
+    _compare(H, Hfd, np.abs(Hfd).max())
+    g = rng.normal(0, 1e-3, 3)
+    z, H, R = zupt.zaru_measurement(nav, g, 1e-3)
+
+    def zaru_truth(nv):
+        # what a still gyro with the true errors reads: (I + S + M) C_n^b w_ie + b, minus the measured mean
+        from insgps_cli.estimators.error_model import compensation
+
+        x = nv.imu_x
+        A = np.linalg.inv(compensation(x[0:3], x[6:12] if n_imu >= 27 else None, 0))
+        return A @ nv.cbn.T @ earth.earth_rate_ned(nv.lat) + nv.bias_gyro - g
+
+    Hfd = _fd_imu(zaru_truth, e, n_imu, w_raw, x_hat)
+    _compare(H, Hfd, 1.0)
+    assert np.abs(H[:, 15:18]).max() > 1e-6
+
+
+def test_zaru_prediction_with_estimated_scale_factors():
+    """With non-zero scale factor / misalignment estimates the ZARU predicts the raw gyro of a still IMU
+    with those errors: zero innovation for the truth."""
+    from insgps_cli.estimators.error_model import compensation
+
+    rng = np.random.default_rng(11)
+    e = _estimate(rng, n=27)
+    nav0 = _nav(e, np.zeros(27))
+    x = rng.normal(0, 3e-3, 12)
+    nav = NavPoint(nav0.lat, nav0.lon, nav0.h, nav0.vel, nav0.cbn, nav0.w_ib, nav0.w_in, nav0.bias_gyro, 27, 27, x)
+    A = np.linalg.inv(compensation(x[0:3], x[6:12], 0))
+    gyro = A @ nav.cbn.T @ earth.earth_rate_ned(nav.lat) + nav.bias_gyro
+    assert np.allclose(zupt.zaru_measurement(nav, gyro, 1e-3)[0], 0.0, atol=1e-18)
+    assert not np.allclose(zupt.zaru_measurement(nav0, gyro, 1e-3)[0], 0.0, atol=1e-12)

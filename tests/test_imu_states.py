@@ -157,14 +157,16 @@ def test_states_key_is_validated():
     assert "states = 27" in config.to_toml(doc)
 
 
-def test_smoother_and_aiding_refuse_more_states(f8):
+def test_smoother_refuses_more_states_aiding_takes_them(f8):
     cfg = _cfg(f8, 21)
     init = initial_state(f8, cfg, None)
     with pytest.raises(UsageError, match="states = 21"):
         run_filter(f8, cfg, init, "closed", "x", store={"ck_every": 10, "alloc": np.zeros})
-    acfg = dataclasses.replace(cfg.aiding, sources=("nhc",))
-    with pytest.raises(UsageError, match="aiding"):
-        run_filter(f8, dataclasses.replace(cfg, aiding=acfg), init, "closed", "x")
+    # the aiding updates take the scale-factor states (their H columns: tests/test_aiding_models.py)
+    acfg = dataclasses.replace(cfg.aiding, sources=("zupt",))
+    res = run_filter(f8, dataclasses.replace(cfg, aiding=acfg), init, "closed", "x")
+    assert res.meta["states"] == 21 and res.extra["imu_errors"].shape == (len(res.t), 6)
+    assert res.meta["aiding"]["summary"]["zupt"]["updates"] >= 0
 
 
 def test_export_has_the_imu_states(f8, tmp_path):

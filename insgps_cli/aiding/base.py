@@ -52,7 +52,9 @@ class NavPoint:
 
     ``w_ib``: the compensated body rate of the last IMU step (rad/s); ``w_in``: omega_in^n at the
     estimate; ``n``: the error-state dimension (15, or more when the filter carries extra states;
-    a model fills only its columns)."""
+    a model fills only its columns); ``n_imu``: the IMU error states among them (15, 21, 27:
+    estimators/error_model.py), ``imu_x`` their estimates (the scale factors and misalignments of
+    states 15..n_imu-1; None for 15)."""
 
     lat: float
     lon: float
@@ -63,6 +65,35 @@ class NavPoint:
     w_in: np.ndarray      # (3,)
     bias_gyro: np.ndarray  # (3,) estimate
     n: int = 15
+    n_imu: int = 15
+    imu_x: np.ndarray | None = None
+
+
+def gyro_error_columns(w, n: int, n_imu: int) -> np.ndarray:
+    """(3, n): the compensated rate's error w_hat - w as a function of the error state, to first order
+    (estimators/error_model.py): db_g (columns 12-14) + diag(w) ds_g (15-17, n_imu >= 21) + dM_g w
+    (the gyro's misalignment entries among 21-26, n_imu = 27); zero elsewhere."""
+    from ..estimators.error_model import I_MG, I_SG, MISALIGN_ENTRIES
+
+    D = np.zeros((3, n))
+    D[:, 12:15] = np.eye(3)
+    if n_imu >= 21:
+        D[:, I_SG:I_SG + 3] = np.diag(w)
+    if n_imu >= 27:
+        for k, (sensor, row, col) in enumerate(MISALIGN_ENTRIES):
+            if sensor == 0:
+                D[row, I_MG + k] = w[col]
+    return D
+
+
+def gyro_gain(nav: NavPoint) -> np.ndarray:
+    """(I + S^_g + M^_g) (3, 3) of the estimated gyro errors (identity for 15 states): raw = it @ rate + bias."""
+    from ..estimators.error_model import compensation
+
+    if nav.n_imu <= 15 or nav.imu_x is None:
+        return np.eye(3)
+    x = np.asarray(nav.imu_x, dtype=float)
+    return np.linalg.inv(compensation(x[0:3], x[6:12] if nav.n_imu >= 27 else None, 0))
 
 
 def skew(u) -> np.ndarray:
@@ -81,5 +112,7 @@ def body_velocity_at(nav: NavPoint, c_bv: np.ndarray, lever: np.ndarray):
     J = np.zeros((3, nav.n))
     J[:, 3:6] = c_bv @ cnb
     J[:, 6:9] = -c_bv @ (cnb @ skew(nav.vel) + sl @ cnb @ skew(nav.w_in))
-    J[:, 12:15] = -c_bv @ sl
+    # through the compensated rate: the gyro bias, and scale factor / misalignment when estimated
+    Dw = gyro_error_columns(nav.w_ib, nav.n, nav.n_imu)
+    J[:, 12:] = -c_bv @ sl @ Dw[:, 12:]
     return u, J

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import earth, rotation
-from .base import NavPoint
+from .base import NavPoint, gyro_error_columns
 from .update import gate_threshold, kalman_update
 
 
@@ -131,13 +131,13 @@ class Schedule:
         self.epochs = self.extend(0, t, still, gmean)
 
     @classmethod
-    def streamed(cls, acfg, dt, gps, odometer, feedback, reset, n_imu=15, t0=0.0):
+    def streamed(cls, acfg, dt, gps, odometer, feedback, reset, n_imu=15, t0=0.0, smoother=False):
         """The schedule of a chunked run (see the class); ``dt``: the IMU record's median step, ``gps``
         and ``odometer`` the run's whole series (the detector's GNSS / odometer criteria)."""
         from . import stillness
 
         self = cls.__new__(cls)
-        self._setup(acfg, dt, gps, odometer, feedback, reset, n_imu, False, t0)
+        self._setup(acfg, dt, gps, odometer, feedback, reset, n_imu, smoother, t0)
         self.detector = None
         if self.need_still:
             self.detector = stillness.StillStream(
@@ -159,6 +159,8 @@ class Schedule:
         # (see keep_events); no covariance inflation (the ZUPT re-anchor uses the update with its prior P)
         self.smoother = bool(smoother)
         self.ev = None
+        #: called with s after each closed-loop reset (the filter's compensation matrices, states > 15)
+        self.on_reset = None
         self.nhc, self.odo_mod, self.zupt = nhc, odometer, zupt
         src = self.src = set(acfg.sources)
         self.rec = {}
@@ -248,7 +250,10 @@ class Schedule:
         cbn = np.array(rotation.quat_to_dcm_s(*map(float, s[6:10]))).reshape(3, 3)
         wie_n, wie_d, wen_n, wen_e, wen_d = earth.rates_s(lat, h, vel[0], vel[1])
         w_in = np.array([wie_n + wen_n, wen_e, wie_d + wen_d])
-        return NavPoint(lat, lon, h, vel, cbn, np.asarray(w_ib, dtype=float), w_in, np.array(bg, dtype=float), n)
+        m = self.n_imu
+        x = np.array(s[10:10 + m - 15], dtype=float) if m > 15 else None
+        return NavPoint(lat, lon, h, vel, cbn, np.asarray(w_ib, dtype=float), w_in, np.array(bg, dtype=float), n,
+                        m, x)
 
     def apply(self, k, s, ba, bg, P, dx, w_ib):
         """The updates due at epoch k (index into t), on the filter's arrays in place. Closed loop:
@@ -275,7 +280,9 @@ class Schedule:
             else:
                 sc, bac, bgc, dxc = s.copy(), ba.copy(), bg.copy(), dx.copy()
                 self.reset(sc, bac, bgc, dxc)
-                nav = self._nav(sc, bgc, np.asarray(w_ib) - dx[12:15], n)
+                w_c = (np.asarray(w_ib) - dx[12:15] if self.n_imu <= 15
+                       else np.asarray(w_ib) - gyro_error_columns(np.asarray(w_ib, dtype=float), n, self.n_imu) @ dx)
+                nav = self._nav(sc, bgc, w_c, n)
             extra = None
             if name == "zupt":
                 z, H, R = self.zupt.zupt_measurement(nav, acfg.zupt_sigma)
@@ -309,6 +316,8 @@ class Schedule:
                 n_acc += 1
             if ok and self.feedback:
                 self.reset(s, ba, bg, dx)
+                if self.on_reset is not None:
+                    self.on_reset(s)        # the IMU compensation from the new scale / misalignment estimates
             if extra is not None:           # the scale factor after the update
                 self.scale_hist.add(tk, self._scale(s, dx), math.sqrt(max(P[i, i], 0.0)))
         if ev is not None and n_acc:
@@ -329,7 +338,7 @@ class Schedule:
         the last (post[i]); arrays of len(self.epochs) rows, filled in order (``events()``). With the
         closed-loop reset between them (P unchanged by it, G = I), successive updates at one epoch are one
         update with their measurements stacked: the backward pass goes through them as one (docs/rts.md)."""
-        self.ev = {"prior": prior, "dx": dx, "post": post, "k": np.zeros(len(self.epochs), dtype=np.int64), "n": 0}
+        self.ev = {"prior": prior, "dx": dx, "post": post, "k": np.zeros(len(prior), dtype=np.int64), "n": 0}
 
     def events(self):
         """(epochs (E,), rows used E) of the events kept (keep_events)."""

@@ -121,10 +121,6 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         if store is not None:
             raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
                              "run ekf-closed / ekf-open, or states = 15")
-        acfg = getattr(cfg, "aiding", None)
-        if acfg is not None and acfg.sources and mode != "none":
-            raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
-                             "for now; use states = 15 with aiding")
     i_c = markov_index(cfg, n_imu, smoother=store is not None, mode=mode)
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
@@ -280,7 +276,7 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15):
                     smoother=store is not None)
 
 
-def _aiding_stream(info, cfg, mode, aiding_input, n_imu):
+def _aiding_stream(info, cfg, mode, aiding_input, n_imu, smoother=False):
     """The aiding schedule of a chunked run (FilterRun), None without aiding sources or for the free
     INS; ``aiding_input`` = (gps, odometer) of the whole run."""
     acfg = getattr(cfg, "aiding", None)
@@ -297,7 +293,8 @@ def _aiding_stream(info, cfg, mode, aiding_input, n_imu):
     from . import _ekf_kernel as kn
 
     dt = info.dt_nominal if info.n_imu > 1 else 0.01
-    return Schedule.streamed(acfg, dt, gps, odo, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu)
+    return Schedule.streamed(acfg, dt, gps, odo, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu,
+                             smoother=smoother)
 
 
 def warm() -> None:
@@ -496,6 +493,9 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     n_aid = len(aid.states) if aid is not None else 0
     fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns, n_imu, i_c >= 0)   # aiding states' rows: no dynamics
     kg, ka, fxd, qx = _imu_consts(cfg, n_imu)
+    if aid is not None and n_imu > 15:
+        # the aiding's closed-loop resets change the scale factor / misalignment estimates: the compensation
+        aid.on_reset = lambda s_: kn._update_gains(s_, kg, ka, n_imu)
     fixed = (mode_i, alg, t, th, vv, gy, ac,
              c(fx["t"], dtype=float), c(fx["lat"], dtype=float), c(fx["lon"], dtype=float),
              c(fx["h"], dtype=float), g_vel, g_pcov, g_vcov, use_pcov, use_vcov, r_default, _gates(cfg),
@@ -533,7 +533,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
             dt = t[at] - t[at - 1]
             if dt > 0:
                 aid.apply(at, s, ba, bg, P, dx, prev[0:3] / dt)
-                _write_epoch(o, at, s, ba, bg, P, dx)
+                _write_epoch(o, at, s, ba, bg, P, dx, n_imu)
                 # the fixes of this epoch: their NEES compares the epoch's output (after the aiding
                 # updates) with P, so P after them (the fix's own posterior stays in inn["p"]: the
                 # smoother's backward pass goes through the fix and the aiding event apart)
@@ -557,8 +557,10 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
         o["ext"] = vv_[np.searchsorted(kk, np.arange(n), side="right") - 1]
 
 
-def _write_epoch(o, k, s, ba, bg, P, dx):
+def _write_epoch(o, k, s, ba, bg, P, dx, n_imu=15):
     """Row k of the outputs from the state arrays (after an aiding update at that epoch)."""
+    if n_imu > 15:
+        o["xs"][k, :n_imu - 15] = s[10:n_imu - 5]      # the IMU error states' estimates
     o["lat"][k], o["lon"][k], o["h"][k] = s[0], s[1], s[2]
     o["vel"][k], o["quat"][k] = s[3:6], s[6:10]
     o["ba"][k], o["bg"][k] = ba, bg
@@ -589,7 +591,7 @@ class FilterRun:
     meta. ``jit`` as for run_filter (None: compiled when numba is available)."""
 
     def __init__(self, info, cfg: FilterConfig, init: InitialState, mode: str, name: str, jit: bool | None = None,
-                 aiding_input=None):
+                 aiding_input=None, smoother: bool = False):
         from .. import _jit
         from . import _ekf_kernel as kn
 
@@ -613,17 +615,12 @@ class FilterRun:
             qbg=v3(cfg.q_bias_gyro), fa=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel]),
             fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
         self.n_imu = n_imu = int(getattr(cfg, "states", 15) or 15)
-        if n_imu > 15 and mode != "none" and getattr(cfg, "aiding", None) is not None and cfg.aiding.sources:
-            from ..errors import UsageError
-
-            raise UsageError(f"[filter] states = {n_imu}: the aiding updates (--aiding) take the 15-state model only "
-                             "for now; use states = 15 with aiding")
         self.i_c = markov_index(cfg, n_imu, mode=mode)
         sig0 = initial_sigma(init, cfg, n_imu)
         # --aiding: the schedule built as the chunks come (aiding.runner.Schedule.streamed); ``aiding_input``
         # = (gps, odometer) of the whole run (the standstill detector's GNSS / odometer criteria, the
         # odometer's samples)
-        self.aid = _aiding_stream(info, cfg, mode, aiding_input, len(sig0))
+        self.aid = _aiding_stream(info, cfg, mode, aiding_input, len(sig0), smoother)
         n_st = 0
         if self.aid is not None and self.aid.states:
             n_st = len(self.aid.states)
@@ -643,6 +640,9 @@ class FilterRun:
         self.P = initial_covariance(sig0, cfg, self.i_c)
         self.fptr, self.fcol = kn.f_csr(ns, n_imu, self.i_c >= 0)
         self.kg, self.ka, self.fxd, self.qx = _imu_consts(cfg, n_imu)
+        if self.aid is not None and n_imu > 15:
+            kg, ka = self.kg, self.ka
+            self.aid.on_reset = lambda s_: kn._update_gains(s_, kg, ka, n_imu)
         self.dx, self.prev = np.zeros(ns), np.zeros(6)
         self.Phi, self.S_acc, self.F1, self.F, self.Sg, self.M = (np.zeros((ns, ns)) for _ in range(6))
         self.ist, self.xst = np.zeros(3, dtype=np.int64), np.zeros(2)
@@ -833,15 +833,20 @@ class FilterRun:
                     o[key][0] = r["o"][key]
         g, inn, nh, due = self._fix_arrays(float(t[-1]), final)
         self.ist[0] = nh
+        self.kept_events = None
         if self.keep is not None:
-            if aid_epochs is not None:
-                raise ValueError("FilterRun: the smoother's store (keep) with aiding is not supported (run_rts)")
             ck_every, ck_p, r_pm, r_dx, k_off = self.keep(t, vv, 0 if first else self.epochs - 1, nh, len(g["t"]))
+            if aid_epochs is not None:
+                # the smoother's aiding events of this call (aiding.runner keep_events): one per aiding epoch
+                # at most, the prior P before its first update, the composed correction, P after the last
+                ne, ns = max(len(aid_epochs), 1), self.ns
+                ev = (np.empty((ne, ns, ns)), np.empty((ne, ns)), np.empty((ne, ns, ns)))
+                self.aid.keep_events(*ev)
+                self.kept_events = ev
         else:
             ck_every, ck_p, r_pm, r_dx, k_off = (0, np.zeros((1, self.ns, self.ns)), np.zeros((1, self.ns, self.ns)),
                                                  np.zeros((1, self.ns)), 0)
         c = self.consts
-        kn = self.kn
 
         def run(k_beg, k_end, k_last):
             self.run_chunk(k_beg, k_end, self.mode_i, self.alg, t, th, vv, gy, ac,
@@ -862,7 +867,10 @@ class FilterRun:
             run(1, len(t), k_end_last)
         else:
             ext_h = self._run_aided(run, t, o, inn, g, nh, due, aid_epochs, 0 if first else self.epochs - 1,
-                                    k_end_last)
+                                    k_end_last, (ck_every, ck_p, k_off))
+            if self.kept_events is not None:
+                k_ev, n_ev = self.aid.events()
+                self.kept_events = (k_ev.copy(),) + tuple(a[:n_ev] for a in self.kept_events)
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
         self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
@@ -870,9 +878,11 @@ class FilterRun:
         self._keep_history(g, inn, nh + due)
         considered = ~np.isnan(inn["nis"][new])
         p_upd_t, p_upd = inn["pt"][new][considered], inn["p"][new][considered]
+        self.p_fix = p_upd          # each considered fix's own posterior (the smoother's event), before the below
         post = inn.get("p_post")
         if post:        # the NEES at a fix epoch with aiding updates after the fix: P after them (_p_after_aiding)
             row = np.cumsum(considered) - 1
+            p_upd = p_upd.copy()
             for j, pj in post.items():
                 if nh <= j < nh + due and considered[j - nh]:
                     p_upd[row[j - nh]] = pj
@@ -904,7 +914,7 @@ class FilterRun:
                       p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
                       extra=extra)
 
-    def _run_aided(self, run, t, o, inn, g, nh, due, aid_epochs, k_base, k_end_last):
+    def _run_aided(self, run, t, o, inn, g, nh, due, aid_epochs, k_base, k_end_last, ck):
         """The kernel over rows 1 .. len(t) - 1 stopping at each aiding epoch (the run's epochs
         ``aid_epochs``, row = epoch - k_base), where the schedule's updates are applied to the state and
         the row's outputs rewritten (as ekf._run over the whole log); with aiding states (the odometer
@@ -937,12 +947,15 @@ class FilterRun:
                 dt = t[at] - t[at - 1]
                 if dt > 0:
                     aid.apply(k_base + at, self.s, self.ba, self.bg, self.P, self.dx, self.prev[0:3] / dt)
-                    _write_epoch(oo, at, self.s, self.ba, self.bg, self.P, self.dx)
+                    _write_epoch(oo, at, self.s, self.ba, self.bg, self.P, self.dx, self.n_imu)
                     # the fixes of this epoch: P after the epoch's aiding updates for their NEES (_run)
                     j = int(self.ist[0]) - 1
                     while j >= 0 and inn["pt"][j] == t[at]:
                         inn.setdefault("p_post", {})[j] = self.P.copy()
                         j -= 1
+                    every, ck_p, k_off = ck
+                    if every > 0 and (at + k_off) % every == 0:    # the smoother's checkpoint: P after the updates
+                        ck_p[(at + k_off) // every] = self.P
             if ext_h is not None:
                 x = self.s[10 + self.ns - kn.N_CORE - n_st:]
                 if self.mode_i == kn.MODE_OPEN:
