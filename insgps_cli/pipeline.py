@@ -440,12 +440,13 @@ class _Stage:
         aided = bool(aiding) and mode is not None and mode != "none"
         if aided and not STREAM_AIDING:
             mode = None
-        # rts.RtsRun: chunked, spilled (with --aiding or IMU gaps: run_rts / run_segmented over the whole log)
-        self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and not aiding and not gaps
+        # rts.RtsRun: chunked, spilled (with IMU gaps, or --aiding without STREAM_AIDING: run_rts / run_segmented
+        # over the whole log)
+        self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and not gaps and (not aiding or STREAM_AIDING)
         if self.smoother:
             from .estimators.rts import RtsRun
 
-            self.run = RtsRun(info, cfg, init, name)
+            self.run = RtsRun(info, cfg, init, name, aiding_input=(src.gps, src.odometer) if aiding else None)
         elif mode is not None and not (aided and gaps):
             from .estimators.ekf import FilterRun
 

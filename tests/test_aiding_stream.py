@@ -2,7 +2,8 @@
 the whole-log run (run_filter): the standstill detector fed in blocks gives the decisions of
 stillness.detect over the whole record, the chunked filter the numbers of run_filter bit for bit
 with chunk boundaries inside a ZUPT window, between odometer samples and inside a GNSS outage; the
-replay streams it with the summary and exports of the whole-log run."""
+smoother (rts.RtsRun) with the aiding events the numbers of run_rts; the replay streams both with
+the summary and exports of the whole-log run."""
 
 from __future__ import annotations
 
@@ -152,6 +153,63 @@ def test_without_a_detector_nothing_waits(car):
     _same_tree(ref.meta, meta)
 
 
+def _rts_chunked(log, cfg, init, rows, block):
+    from insgps_cli.estimators.rts import RtsRun
+
+    run = RtsRun(log_info(log), cfg, init, "x", rows=block, aiding_input=(log.gps, log.odometer))
+    fwd = [run.feed(c) for c, _ in iter_chunks(log.with_(truth=None), rows)]
+    sm = concat(list(run.smoothed()), Result)
+    inn, meta = run.finish()
+    return sm, concat([p for p in fwd if p is not None and len(p.t)], Result), inn, meta
+
+
+def _same_rts(ref, log, cfg, init, rows, block):
+    sm, fwd, inn, meta = _rts_chunked(log, cfg, init, rows, block)
+    for f in RESULT_FIELDS:
+        assert np.array_equal(getattr(ref, f), getattr(sm, f)), (rows, block, f)
+        assert np.array_equal(getattr(ref.forward, f), getattr(fwd, f)), (rows, block, "forward", f)
+    for f in ("t", "nu", "s_diag", "nis", "dof", "accepted", "reanchor"):
+        assert np.array_equal(getattr(ref.innovations, f), getattr(inn, f), equal_nan=True), (rows, f)
+    _same_tree({k: v for k, v in ref.meta.items() if k != "spilled_bytes"},
+               {k: v for k, v in meta.items() if k != "spilled_bytes"})
+
+
+def test_chunked_smoother_with_aiding_is_run_rts(car):
+    """ekf-rts with nhc,zupt,odometer chunk by chunk (forward pass = FilterRun with the smoother's
+    aiding events, spilled beside the fixes): smoothed and forward rows, P at the fixes, innovations
+    and meta of run_rts bit for bit, with boundaries inside a standstill and inside an outage and
+    super-blocks of 2 to many checkpoint blocks."""
+    from insgps_cli.estimators.rts import run_rts
+
+    log, win, doc = car
+    cfg = _cfg(doc, "nhc,zupt,odometer")
+    init = initial_state(log, cfg, "truth")
+    ref = run_rts(log, cfg, init, "x")
+    t = log.imu.t
+    still = ref.forward.meta["aiding"]["still"]
+    k_still = int(np.searchsorted(t, 0.5 * (still[0, 0] + still[0, 1])))
+    for rows, block in ((k_still, 512), (777, 2048), (len(t), None)):
+        _same_rts(ref, log, cfg, init, rows, block)
+
+
+def test_chunked_smoother_through_a_zupt_re_anchoring(car):
+    """Parked without GNSS for 30 s, the initial velocity 0.5 m/s off under a 1 mm/s sigma: the
+    forward pass's ZUPTs re-anchor (the smoother's diagonal noise, carried in the event's prior);
+    chunk boundaries inside that standstill give run_rts's numbers."""
+    from insgps_cli.estimators.rts import run_rts
+
+    log, _, doc = car
+    parked, _ = remove_gps(log, [(0.0, 30.0)])
+    cfg = _cfg(doc, "zupt")
+    init = initial_state(parked, cfg, "truth")
+    init.vel = np.asarray(init.vel, float) + np.array([0.5, 0.0, 0.0])
+    init.sigma = np.asarray(init.sigma, float).copy()
+    init.sigma[3:6] = 0.001
+    ref = run_rts(parked, cfg, init, "x")
+    assert ref.meta["aiding"]["summary"]["zupt"]["reanchors"] >= 1
+    _same_rts(ref, parked, cfg, init, 333, 1024)
+
+
 def test_filter_run_needs_the_aiding_input(car):
     log, _, doc = car
     cfg = _cfg(doc, "nhc")
@@ -185,10 +243,10 @@ class _Report:
 def _replay(monkeypatch, path, out, stream):
     from insgps_cli import pipeline
 
-    monkeypatch.setattr(pipeline, "STREAM_AIDING", stream)
+    monkeypatch.setattr(pipeline, "STREAM_AIDING", stream)      # (the smoother with --aiding follows it)
     monkeypatch.setattr("insgps_cli.chunks.CHUNK_ROWS", 3000)        # several chunks on the log
     (out / "exp").mkdir(parents=True)
-    job = pipeline.ReplayJob(str(path), ["ekf-closed", "ekf-open"], str(out / "r.rrd"), init_method="truth", gnss_outage=(60.0, 40.0, 100.0),
+    job = pipeline.ReplayJob(str(path), ["ekf-closed", "ekf-open", "ekf-rts"], str(out / "r.rrd"), init_method="truth", gnss_outage=(60.0, 40.0, 100.0),
                              aiding="nhc,zupt,odometer", export_dir=str(out / "exp"), export_format="parquet")
     rep = _Report()
     return pipeline.run_replay(job, rep), rep
@@ -196,7 +254,7 @@ def _replay(monkeypatch, path, out, stream):
 
 def _drop_times(x):
     if isinstance(x, dict):
-        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k == "timing")}
+        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
     if isinstance(x, list):
         return [_drop_times(v) for v in x]
     return x
@@ -231,7 +289,7 @@ def test_replay_streams_the_aided_filter_as_the_whole_log_run(tmp_path, monkeypa
     close(_drop_times(ref), _drop_times(got))
     for s in got["estimators"]:
         assert s["aiding"]["zupt"]["accepted"] > 10 and s["aiding"]["odometer"]["accepted"] > 100, s["aiding"]
-    for name in ("ekf-closed", "ekf-open"):
+    for name in ("ekf-closed", "ekf-open", "ekf-rts"):
         a = pq.read_table(tmp_path / "whole" / "exp" / f"{name}.parquet")
         b = pq.read_table(tmp_path / "stream" / "exp" / f"{name}.parquet")
         assert a.num_rows == len(log.imu.t) and a.equals(b), name

@@ -198,14 +198,18 @@ class RtsRun:
     epochs at a time (Results named NAME, ``p_update`` the smoothed P at the considered fixes in them).
     :meth:`finish` gives the smoother's (innovations, meta) (the forward pass's innovations, as run_rts),
     :meth:`forward_finish` the forward pass's. The IMU record must have no gap the pipeline restarts at
-    and no --aiding (FilterRun takes neither: those stay on run_rts over the whole log)."""
+    (FilterRun takes none: that stays on run_rts over the whole log). With --aiding (``aiding_input`` =
+    (gps, odometer) of the run, as FilterRun's) each aiding epoch's accepted updates are one more event
+    (prior P, composed correction, P after; aiding.runner keep_events), spilled beside the fixes' in
+    time order (a fix before the aiding event of its epoch, as run_rts orders them)."""
 
     #: forward row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), dv (3), then sigma (ns)
     _F = 20
     #: smoothed row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), cov_att (9), then sigma (ns)
     _S = 26
 
-    def __init__(self, info, cfg, init, name: str, jit: bool | None = None, rows: int | None = None):
+    def __init__(self, info, cfg, init, name: str, jit: bool | None = None, rows: int | None = None,
+                 aiding_input=None):
         from ..chunks import CHUNK_ROWS
         from .ekf import FilterRun
 
@@ -219,7 +223,8 @@ class RtsRun:
         from .ekf import markov_index
 
         markov_index(cfg, n_imu, smoother=True)       # (UsageError with bias_model = "markov")
-        self.fwd = FilterRun(info, cfg, init, "closed", f"{name}.forward", jit=jit)
+        self.fwd = FilterRun(info, cfg, init, "closed", f"{name}.forward", jit=jit, aiding_input=aiding_input,
+                             smoother=True)
         self.fwd.keep = self._keep
         self.name, self.cfg = name, cfg
         self.L = CHECKPOINT_EVERY
@@ -227,12 +232,12 @@ class RtsRun:
         ns = self.ns = self.fwd.ns
         self.sp_fwd = _Spill(self._F + ns)
         self.sp_ck = _Spill(ns * ns)
-        self.sp_ev = _Spill(2 * ns * ns + ns)          # per accepted fix: posterior P, prior P, dx
+        self.sp_ev = _Spill(2 * ns * ns + ns)          # per event (accepted fix, aiding epoch): posterior P, prior P, dx
         self.sp_out = self.sp_pk = None
         self.sp_ck.append(self.fwd.P)                   # checkpoint 0: P at the first epoch
         self.n = 0                                      # forward epochs
         self.n_fix = 0                                  # fixes passed (considered or not) before this chunk
-        self.ev_k, self.ev_fix, self.pk_k, self.pk_t = [], [], [], []
+        self.ev_k, self.ev_fix, self.pk_k, self.pk_t = [], [], [], []     # ev_fix: the fix's number, -1 - i: aiding
         self._call = None
         self._fwd_end = None
         self._ratio = None
@@ -276,14 +281,31 @@ class RtsRun:
         k_acc = kk[okc]
         if len(k_acc) and (k_acc.max() >= self.n + m or np.any(rc.t[k_acc - self.n] != pt[okc])):
             raise RuntimeError("ekf-rts: a fix epoch is not an IMU epoch of the forward pass")
-        if len(acc):
-            ev = np.empty((len(acc), 2 * ns * ns + ns))
-            ev[:, :ns * ns] = rc.p_update[okc].reshape(len(acc), -1)
-            ev[:, ns * ns:2 * ns * ns] = r_pm[nh + acc].reshape(len(acc), -1)
-            ev[:, 2 * ns * ns:] = r_dx[nh + acc]
+        ev_fix = (self.n_fix + acc).astype(np.int64)
+        ev = np.empty((len(acc), 2 * ns * ns + ns))
+        ev[:, :ns * ns] = self.fwd.p_fix[okc].reshape(len(acc), ns * ns)      # the fix's own posterior
+        ev[:, ns * ns:2 * ns * ns] = r_pm[nh + acc].reshape(len(acc), ns * ns)
+        ev[:, 2 * ns * ns:] = r_dx[nh + acc]
+        aev = self.fwd.kept_events
+        if aev is not None and len(aev[0]):
+            # the aiding events of the call: after the fixes of their epoch
+            a_k, prior, dx, post = aev
+            na = len(a_k)
+            ea = np.empty((na, 2 * ns * ns + ns))
+            ea[:, :ns * ns] = post.reshape(na, -1)
+            ea[:, ns * ns:2 * ns * ns] = prior.reshape(na, -1)
+            ea[:, 2 * ns * ns:] = dx
+            n_aid = sum(len(x) for x in self.ev_fix) - sum(int((x >= 0).sum()) for x in self.ev_fix)
+            k_all = np.concatenate([k_acc.astype(np.int64), a_k.astype(np.int64)])
+            kind = np.concatenate([np.zeros(len(acc), np.int64), np.ones(na, np.int64)])
+            order = np.lexsort((kind, k_all))
+            ev = np.concatenate([ev, ea])[order]
+            k_acc = k_all[order]
+            ev_fix = np.concatenate([ev_fix, -1 - (n_aid + np.arange(na, dtype=np.int64))])[order]
+        if len(ev):
             self.sp_ev.append(ev)
         self.ev_k.append(k_acc.astype(np.int64))
-        self.ev_fix.append((self.n_fix + acc).astype(np.int64))
+        self.ev_fix.append(ev_fix)
         self.pk_k.append(kk.astype(np.int64))
         self.pk_t.append(np.asarray(pt, dtype=float))
         self.n_fix += len(part["t"])
@@ -327,13 +349,21 @@ class RtsRun:
             ck = self.sp_ck.read(b_lo, b_hi + 1).reshape(-1, ns, ns)
             i0, i1 = (int(x) for x in np.searchsorted(ev_k, [k0, k1]))
             ev = self.sp_ev.read(i0, i1)
+            # the kernel's event rows: the fixes first, then the aiding events (j >= their count), each in time order
+            is_fix = ev_fix[i0:i1] >= 0
+            m_f = int(is_fix.sum())
+            rank = np.empty(i1 - i0, dtype=np.int64)
+            rank[is_fix] = np.arange(m_f)
+            rank[~is_fix] = m_f + np.arange(i1 - i0 - m_f)
+            ev_rows = np.empty_like(ev)
+            ev_rows[rank] = ev
             if i1 > i0:
-                p_upd = np.ascontiguousarray(ev[:, :ns * ns].reshape(-1, ns, ns))
-                r_pm = np.ascontiguousarray(ev[:, ns * ns:2 * ns * ns].reshape(-1, ns, ns))
-                r_dx = _col(ev, 2 * ns * ns, 2 * ns * ns + ns)
+                p_upd = np.ascontiguousarray(ev_rows[:, :ns * ns].reshape(-1, ns, ns))
+                r_pm = np.ascontiguousarray(ev_rows[:, ns * ns:2 * ns * ns].reshape(-1, ns, ns))
+                r_dx = _col(ev_rows, 2 * ns * ns, 2 * ns * ns + ns)
             else:
                 p_upd, r_pm, r_dx = np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns))
-            del ev
+            del ev, ev_rows
             u0, u1 = (int(x) for x in np.searchsorted(pk_u, [k0, k1]))
             nr = k1 - off
             s = {"lat": np.empty(nr), "lon": np.empty(nr), "h": np.empty(nr), "vel": np.empty((nr, 3)),
@@ -342,12 +372,14 @@ class RtsRun:
             s_pk = np.empty((max(u1 - u0, 1), ns, ns))
             bad = kn.smooth(L, ck, _col(fw, 1), _col(fw, 2), _col(fw, 3), _col(fw, 4, 7), _col(fw, 7, 11),
                             _col(fw, 11, 14), _col(fw, 14, 17), _col(fw, 20, 20 + ns), _col(fw, 0), _col(fw, 17, 20),
-                            *consts, ev_k[i0:i1], np.arange(i1 - i0, dtype=np.int64), p_upd, r_pm, r_dx,
+                            *consts, ev_k[i0:i1], rank, p_upd, r_pm, r_dx,
                             np.ascontiguousarray(pk_u[u0:u1]),
                             s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
-                            s_pk, ratio, *work, i1 - i0, rmode, off, n, b_lo, b_hi, lam, Lam)
+                            s_pk, ratio, *work, m_f, rmode, off, n, b_lo, b_hi, lam, Lam)
             if bad >= 0:
-                raise RuntimeError(f"ekf-rts: the prior P of fix {int(ev_fix[i0 + bad])} is not positive definite")
+                e = int(ev_fix[i0 + int(np.flatnonzero(rank == bad)[0])])
+                raise RuntimeError(f"ekf-rts: the prior P of {f'fix {e}' if e >= 0 else f'aiding event {-1 - e}'} "
+                                   "is not positive definite")
             r = k0 - off
             out = np.empty((k1 - k0, self._S + ns))
             out[:, 0] = fw[r:, 0]
