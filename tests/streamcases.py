@@ -1,5 +1,6 @@
 """Cases and comparisons shared by the chunk-by-chunk tests (test_stream, test_rts_stream,
-test_validate_stream): one copy of the gate-recovery log and of the nested-value comparison."""
+test_validate_stream, test_aiding_stream): one copy of the gate-recovery log, of the nested-value
+comparison and of the replay's report that keeps what it is told."""
 
 from __future__ import annotations
 
@@ -49,3 +50,28 @@ def assert_close_tree(a, b, rel, abs_, path=""):
         assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=rel, abs=abs_), (path, a, b)
     else:
         assert a == b, (path, a, b)
+
+
+class ListReport:
+    """A pipeline.Report keeping the lines, warnings and summaries (in-process replays)."""
+
+    def __init__(self):
+        self.lines, self.warnings = [], []
+
+    def line(self, text):
+        self.lines.append(text)
+
+    def warning(self, text):
+        self.warnings.append(text)
+
+    def config(self, toml_text):
+        pass
+
+    def summaries(self, summaries):
+        self.s = summaries
+
+    def pooled(self, passes):
+        pass
+
+    def progress(self, name):
+        return None

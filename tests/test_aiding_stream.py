@@ -22,6 +22,8 @@ from insgps_cli.outages import outage_windows, remove_gps
 from insgps_cli.sim.generate import physical_tuning
 from insgps_cli.sim.setup import build_generation
 
+from streamcases import ListReport, assert_close_tree
+
 RESULT_FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
                  "p_update")
 
@@ -217,29 +219,6 @@ def test_filter_run_needs_the_aiding_input(car):
         FilterRun(log_info(log), cfg, initial_state(log, cfg, None), "closed", "x")
 
 
-class _Report:
-    def __init__(self):
-        self.lines, self.warnings = [], []
-
-    def line(self, text):
-        self.lines.append(text)
-
-    def warning(self, text):
-        self.warnings.append(text)
-
-    def config(self, toml_text):
-        pass
-
-    def summaries(self, summaries):
-        self.s = summaries
-
-    def pooled(self, passes):
-        pass
-
-    def progress(self, name):
-        return None
-
-
 def _replay(monkeypatch, path, out, stream):
     from insgps_cli import pipeline
 
@@ -248,7 +227,7 @@ def _replay(monkeypatch, path, out, stream):
     (out / "exp").mkdir(parents=True)
     job = pipeline.ReplayJob(str(path), ["ekf-closed", "ekf-open", "ekf-rts"], str(out / "r.rrd"), init_method="truth", gnss_outage=(60.0, 40.0, 100.0),
                              aiding="nhc,zupt,odometer", export_dir=str(out / "exp"), export_format="parquet")
-    rep = _Report()
+    rep = ListReport()
     return pipeline.run_replay(job, rep), rep
 
 
@@ -272,21 +251,7 @@ def test_replay_streams_the_aided_filter_as_the_whole_log_run(tmp_path, monkeypa
     ref, ref_rep = _replay(monkeypatch, path, tmp_path / "whole", False)
     got, got_rep = _replay(monkeypatch, path, tmp_path / "stream", True)
 
-    def close(a, b, p=""):
-        if isinstance(a, dict):
-            assert a.keys() == b.keys(), p
-            for k in a:
-                close(a[k], b[k], f"{p}.{k}")
-        elif isinstance(a, list):
-            assert len(a) == len(b), p
-            for i, (x, y) in enumerate(zip(a, b)):
-                close(x, y, f"{p}[{i}]")
-        elif isinstance(a, float) and isinstance(b, float):
-            assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-12, abs=1e-15), p
-        else:
-            assert a == b, p
-
-    close(_drop_times(ref), _drop_times(got))
+    assert_close_tree(_drop_times(ref), _drop_times(got), 1e-12, 1e-15)
     for s in got["estimators"]:
         assert s["aiding"]["zupt"]["accepted"] > 10 and s["aiding"]["odometer"]["accepted"] > 100, s["aiding"]
     for name in ("ekf-closed", "ekf-open", "ekf-rts"):

@@ -18,7 +18,7 @@ from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 
-from streamcases import gate_recovery_case
+from streamcases import ListReport, gate_recovery_case
 
 FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
           "p_update")
@@ -119,29 +119,6 @@ def test_spill_files_are_removed(log):
     assert all(f.closed for f in files) and run.sp_out.f is None
 
 
-class _Report:
-    def __init__(self):
-        self.lines, self.warnings = [], []
-
-    def line(self, text):
-        self.lines.append(text)
-
-    def warning(self, text):
-        self.warnings.append(text)
-
-    def config(self, toml_text):
-        pass
-
-    def summaries(self, summaries):
-        self.s = summaries
-
-    def pooled(self, passes):
-        pass
-
-    def progress(self, name):
-        return None
-
-
 def _replay(monkeypatch, path, out, stream):
     from insgps_cli import pipeline
 
@@ -152,7 +129,7 @@ def _replay(monkeypatch, path, out, stream):
     job = pipeline.ReplayJob(str(path), ["ekf-closed", "ekf-rts"], str(out / "r.rrd"), init_method="truth",
                              gnss_outage=(20.0, 8.0, 25.0), export_dir=str(out / "exp"),
                              export_format="parquet,csv", report_dir=str(out / "rep"))
-    rep = _Report()
+    rep = ListReport()
     summary = pipeline.run_replay(job, rep)
     return summary, rep
 
