@@ -86,28 +86,41 @@ def iter_chunks(log: Log, rows: int = CHUNK_ROWS) -> Iterator[tuple[LogChunk, Tr
     """(chunk, its truth) over an in-memory log, as views (no copies). The truth of a chunk is the
     truth samples from the last one at or before the chunk's first IMU epoch to the first one at or
     after its last (so that a truth at other epochs is interpolated inside the chunk as in the whole)."""
-    imu, gps, mag, truth = log.imu, log.gps, log.mag, log.truth
-    n = len(imu.t)
+    imu, mag, truth = log.imu, log.mag, log.truth
+    return cut_chunks(imu.t, rows, log.gps, None if mag is None else mag.t, None if truth is None else truth.t,
+                      imu_rows=lambda a, b: _sl(imu, a, b), mag_rows=lambda a, b: _sl(mag, a, b),
+                      truth_rows=lambda a, b: _sl(truth, a, b),
+                      mag_upto=lambda t, start: int(np.searchsorted(mag.t, t, "right")))
+
+
+def cut_chunks(t, rows, gps, mag_t, truth_t, imu_rows, mag_rows, truth_rows, mag_upto):
+    """The rule every source cuts its chunks by (iter_chunks: views of a log in memory;
+    source.McapSource: rows read back): (chunk, its truth) of ``rows`` IMU samples of the stamps
+    ``t``, the fixes of ``gps`` stamped up to the chunk's last epoch + FIX_TOLERANCE, the magnetometer
+    samples (stamps ``mag_t``, None: none) up to it (``mag_upto(t, start)``: how many are <= t), the
+    truth samples (stamps ``truth_t``) around it; ``imu_rows(a, b)``, ``mag_rows``, ``truth_rows``: the
+    samples [a, b) of each."""
+    n = len(t)
     g_prev = m_prev = 0
     for i, a in enumerate(range(0, n, rows)):
         b = min(n, a + rows)
         last = b == n
-        t_end = float(imu.t[b - 1])
+        t_end = float(t[b - 1])
         gc = mc = None
         if gps is not None:
             g1 = len(gps.t) if last else int(np.searchsorted(gps.t, t_end + FIX_TOLERANCE, "right"))
             gc = _sl(gps, g_prev, g1)
             g_prev = g1
-        if mag is not None:
-            m1 = len(mag.t) if last else int(np.searchsorted(mag.t, t_end, "right"))
-            mc = _sl(mag, m_prev, m1)
+        if mag_t is not None:
+            m1 = len(mag_t) if last else mag_upto(t_end, m_prev)
+            mc = mag_rows(m_prev, m1)
             m_prev = m1
         tc = None
-        if truth is not None:
-            r0 = max(0, int(np.searchsorted(truth.t, float(imu.t[a]), "right")) - 1)
-            r1 = min(len(truth.t), int(np.searchsorted(truth.t, t_end, "left")) + 1)
-            tc = _sl(truth, r0, r1)
-        yield LogChunk(index=i, start=a, imu=_sl(imu, a, b), gps=gc, mag=mc, last=last), tc
+        if truth_t is not None:
+            r0 = max(0, int(np.searchsorted(truth_t, float(t[a]), "right")) - 1)
+            r1 = min(len(truth_t), int(np.searchsorted(truth_t, t_end, "left")) + 1)
+            tc = truth_rows(r0, r1)
+        yield LogChunk(index=i, start=a, imu=imu_rows(a, b), gps=gc, mag=mc, last=last), tc
 
 
 def increments(imu: Imu, prev: tuple | None, dt_nominal: float):

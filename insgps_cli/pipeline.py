@@ -483,9 +483,11 @@ class _Stage:
         if writer is not None:
             from .recording import _stride
 
+            from .stamps import view
+
             t = src.imu_t
             k0 = int(np.searchsorted(t, init.t - 1e-9))
-            self.stride = _stride(t[k0:], rate)
+            self.stride = _stride(view(t, k0), rate)
             end = len(t)
             if isinstance(self.run, _WholeLog) and gaps or type(self.run).__name__ == "SegmentedRun":
                 clock = ("pieces", name)            # restarted after IMU gaps: its own stamps
@@ -649,10 +651,11 @@ class _Stage:
         """The display stride of the whole run (recording._stride of its epochs: the IMU epochs from the
         run's first one)."""
         from .recording import _stride
+        from .stamps import view
 
         t = self.src.imu_t
         k0 = int(np.searchsorted(t, rc.t[0] - 1e-12))
-        return _stride(t[k0:], self.rate)
+        return _stride(view(t, k0), self.rate)
 
     def finish(self, log, held_back):
         """(summary, the display Result, the display ErrorSeries, (forward display Result, its errors) or None)."""
@@ -776,9 +779,11 @@ def _open_recording(job, log, names, passes):
     sources = {}
     tt = log.truth_t
     if tt is not None and len(tt):
-        k = int(np.searchsorted(t, tt[0]))
-        same = len(tt) == len(t) - k and np.array_equal(tt, t[k:])
         from .recording import _stride
+        from .stamps import same_from
+
+        k = int(np.searchsorted(t, tt[0]))
+        same = same_from(tt, t, k)
 
         sources["truth"] = {"clock": ("imu", k, len(t), _stride(tt, rate)) if same else ("truth",),
                             "biases": log.truth_biases}
@@ -807,7 +812,7 @@ def _truth_around(src, truth, t):
         return None
     r0 = max(0, int(np.searchsorted(tt, float(t[0]), "right")) - 1)
     r1 = min(len(tt), int(np.searchsorted(tt, float(t[-1]), "left")) + 1)
-    rows = getattr(src, "_truth_rows", None)      # McapSource (source.py): rows of its truth spill
+    rows = getattr(src, "truth_rows", None)       # McapSource (source.py): rows of its truth spill
     if rows is not None:
         return rows(r0, r1)
     from .chunks import _sl

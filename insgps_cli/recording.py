@@ -132,7 +132,9 @@ def _stride(t, max_rate_hz) -> int:
         return 1
     if max_rate_hz <= 0:
         raise ValueError(f"max_rate_hz must be positive, not {max_rate_hz}")
-    dt = float(np.median(np.diff(np.asarray(t, dtype=float))))
+    from .stamps import median_step        # a streamed log's stamps are not in memory
+
+    dt = median_step(t)
     if not np.isfinite(dt) or dt <= 0:
         return 1
     return max(1, int(math.ceil((1.0 / dt) / max_rate_hz - 1e-9)))

@@ -1,8 +1,9 @@
 """Where the replay gets its log from: a :class:`LogSource` (issue 22).
 
 A source gives the pipeline what it needs of the log without holding all of it: the metadata, the
-IMU stamps (8 bytes per sample: the display strides, the IMU gaps, the pieces of a restarted run),
-the GPS fixes, magnetometer and odometer whole (small next to the IMU), the first seconds of the
+IMU stamps (``imu_t``: an ndarray, or for a streamed log :class:`insgps_cli.stamps.Stamps`, read
+back from a temporary file with a small index: len, items, slices, searchsorted, the median step,
+the gaps; the display strides, the IMU gaps, the pieces of a restarted run), the GPS fixes, magnetometer and odometer whole (small next to the IMU), the first seconds of the
 log (:meth:`LogSource.head`: the initial state), the exact RMS specific force and rate (the
 physical tuning), and :meth:`LogSource.chunks`, the log as :class:`insgps_cli.chunks.LogChunk`
 slices, callable again (outage passes). :meth:`LogSource.whole` materialises the Log for what still
@@ -30,8 +31,9 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from .chunks import FIX_TOLERANCE, LogChunk, LogInfo, _sl, iter_chunks, log_info
+from .chunks import LogChunk, LogInfo, _sl, iter_chunks, log_info
 from .log import Imu, Log, Truth
+from .stamps import StampsWriter, median_step, same_from
 
 #: seconds of log at the start that :meth:`LogSource.head` holds (the initial state looks there)
 HEAD_S = 900.0
@@ -264,15 +266,11 @@ class McapSource(LogSource):
         from .validate import Checker, ValidationError, _labels, reader_warnings
 
         self = cls()
-        self._imu = self._truth = None
+        self._imu = self._truth = self._stamps = self._tstamps = None
         raw: dict = {"imu": _Spill(7), "truth": None, "tbias": None}
-        # the stamps kept (8 B a sample) go into arrays sized by the summary's counts: one allocation
-        # each, not blocks scattered over the heap between the decoder's temporaries (which kept ~75 MB
-        # of freed heap from being returned after a 4 h read)
-        st: dict = {"t": np.zeros(0), "n": 0, "tt": np.zeros(0), "nt": 0}
-
-        def on_start(topics, counts):
-            st["t"], st["tt"] = np.empty(counts.get("imu", 0)), np.empty(counts.get("truth", 0))
+        # the stamps kept: written to temporary files with a small index (insgps_cli.stamps; 8 B a
+        # sample in memory was 23 MB at 4 h)
+        st: dict = {"t": None, "tt": None}
 
         def on_imu(block):          # the scan's blocks, raw (checked once the GPS is known: _check)
             if block.dtheta is not None or block.dv is not None:
@@ -292,8 +290,7 @@ class McapSource(LogSource):
         try:
             opts = dict(read_kwargs)
             skel = stream_mcap(path, on_imu, on_truth, imu_frame=opts.pop("imu_frame", None),
-                               topics=opts.pop("topics", None), time=opts.pop("time", None), labels_out=topics_used,
-                               on_start=on_start)
+                               topics=opts.pop("topics", None), time=opts.pop("time", None), labels_out=topics_used)
             if opts:
                 raise NotStreamable(f"options {sorted(opts)}")
             mine = _labels(Log(imu=None, meta={"streams": [{"role": r, "source": t} for r, t in topics_used.items()]}))
@@ -307,7 +304,7 @@ class McapSource(LogSource):
                 raise ValidationError(str(path), rep.errors[0])
             if getattr(checker, "truth_dropped", False) and self._truth is not None:
                 self._truth.close()
-                self._truth, st["nt"] = None, 0
+                self._truth = None
         except BaseException:
             self.close()
             raise
@@ -319,14 +316,16 @@ class McapSource(LogSource):
         self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
         self.facts = rep.facts             # the validation's facts (validate.Validation.facts)
         self.sampling = skel.imu.sampling
-        self.imu_t = st["t"][:st["n"]]
-        self.truth_t = st["tt"][:st["nt"]] if self._truth is not None and st["nt"] else None
+        self.imu_t = st["t"].done()
+        self.truth_t = st["tt"].done() if self._truth is not None and st["tt"].n else None
         tt = self.truth_t
-        if tt is not None and len(tt):
-            k = int(np.searchsorted(self.imu_t, tt[0]))
-            if np.array_equal(tt, self.imu_t[k:k + len(tt)]):
-                self.truth_t = self.imu_t[k:k + len(tt)]     # the truth on the IMU's epochs: no copy
-        self.dt_nominal = float(np.median(np.diff(self.imu_t))) if len(self.imu_t) > 1 else float("nan")
+        if tt is not None:
+            k = int(self.imu_t.searchsorted(tt[0]))
+            if same_from(tt, self.imu_t.view(0, k + len(tt)), k):
+                self.truth_t = self.imu_t.view(k, k + len(tt))   # the truth on the IMU's epochs: one file
+                self._tstamps.close()
+                self._tstamps = None
+        self.dt_nominal = median_step(self.imu_t)
         mag = self.mag
         if mag is not None and len(mag.t) and isinstance(mag.field, np.ndarray):
             # checked whole (validate wants it so); from here on it is read back per chunk (32 B a sample:
@@ -353,12 +352,14 @@ class McapSource(LogSource):
         if tr_raw is not None:
             self._truth = _Spill(tr_raw.ncol)
 
+        self._stamps = _Spill(1)
+        st["t"] = StampsWriter(self._stamps)
+        if tr_raw is not None:
+            self._tstamps = _Spill(1)
+            st["tt"] = StampsWriter(self._tstamps)
+
         def keep(key, t):
-            k, m = st["n" + key[1:]], len(t)
-            if k + m > len(st[key]):
-                raise NotStreamable("more messages than the summary counts")
-            st[key][k:k + m] = t
-            st["n" + key[1:]] = k + m
+            st[key].append(t)
 
         def truth_until(j, t_end):
             """Feed the truth rows from j up to t_end (None: all); returns the next row."""
@@ -420,43 +421,24 @@ class McapSource(LogSource):
 
     def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
         blk = self._imu.read(a, b)
-        return cls(t=self.imu_t[a:b], gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
+        return cls(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
 
-    def _truth_rows(self, a, b) -> Truth:
+    def truth_rows(self, a, b) -> Truth:
+        """The truth samples [a, b) (read back from the truth's temporary file)."""
         tr = self._truth_block(self._truth.read(a, b))
-        return dataclasses.replace(tr, t=self.truth_t[a:b], sensor_errors=self.truth_sensor_errors)
+        return dataclasses.replace(tr, sensor_errors=self.truth_sensor_errors)
 
     def chunks(self, rows: int | None = None):
         from . import chunks
 
-        rows = rows or chunks.CHUNK_ROWS
-        t, gps, mag, tt = self.imu_t, self.gps, self.mag, self.truth_t
-        n = len(t)
-        g_prev = m_prev = 0
-        for i, a in enumerate(range(0, n, rows)):
-            b = min(n, a + rows)
-            last = b == n
-            t_end = float(t[b - 1])
-            gc = mc = None
-            if gps is not None:
-                g1 = len(gps.t) if last else int(np.searchsorted(gps.t, t_end + FIX_TOLERANCE, "right"))
-                gc = _sl(gps, g_prev, g1)
-                g_prev = g1
-            if mag is not None:
-                m1 = len(mag.t) if last else self._mag_upto(t_end, m_prev)
-                mc = self._mag_rows(m_prev, m1)
-                m_prev = m1
-            tc = None
-            if tt is not None:
-                r0 = max(0, int(np.searchsorted(tt, float(t[a]), "right")) - 1)
-                r1 = min(len(tt), int(np.searchsorted(tt, t_end, "left")) + 1)
-                tc = self._truth_rows(r0, r1)
-            yield LogChunk(index=i, start=a, imu=self._imu_rows(a, b), gps=gc, mag=mc, last=last), tc
+        return chunks.cut_chunks(self.imu_t, rows or chunks.CHUNK_ROWS, self.gps,
+                                 None if self.mag is None else self.mag.t, self.truth_t, imu_rows=self._imu_rows,
+                                 mag_rows=self._mag_rows, truth_rows=self.truth_rows, mag_upto=self._mag_upto)
 
     def whole(self) -> Log:
         """The whole Log (O(log)), as read_log + check_log give it."""
         n = len(self.imu_t)
-        truth = None if self.truth_t is None else self._truth_rows(0, len(self.truth_t))
+        truth = None if self.truth_t is None else self.truth_rows(0, len(self.truth_t))
         mag = None if self.mag is None else self._mag_rows(0, len(self.mag.t))
         return Log(imu=self._imu_rows(0, n), gps=self.gps, mag=mag, truth=truth, t0_ns=self.t0_ns,
                    time_base=self.time_base, meta=self.meta, path=self.name, odometer=self.odometer)
@@ -470,7 +452,7 @@ class McapSource(LogSource):
         if self.truth_t is not None:
             tt = self.truth_t
             kt = max(int(np.searchsorted(tt, float(t[min(k, len(t)) - 1]) + 1.0, "right")), 1)
-            truth = self._truth_rows(0, min(kt, len(tt)))
+            truth = self.truth_rows(0, min(kt, len(tt)))
         mag = None
         if self.mag is not None:
             mag = self._mag_rows(0, self._mag_upto(float(t[min(k, len(t)) - 1]) + 1.0))
@@ -490,7 +472,7 @@ class McapSource(LogSource):
         if self.truth_t is None:
             return None
         if getattr(self, "_all_truth", None) is None:
-            self._all_truth = self._truth_rows(0, len(self.truth_t))
+            self._all_truth = self.truth_rows(0, len(self.truth_t))
         tr = self._all_truth
         if tr.sensor_errors is not self.truth_sensor_errors:
             tr = dataclasses.replace(tr, sensor_errors=self.truth_sensor_errors)
@@ -499,7 +481,7 @@ class McapSource(LogSource):
     def truth_first(self):
         if self.truth_t is None or not len(self.truth_t):
             return None
-        r = self._truth_rows(0, 1)
+        r = self.truth_rows(0, 1)
         return float(r.lat[0]), float(r.lon[0]), float(r.h[0])
 
     def imu_rms(self):
@@ -519,7 +501,8 @@ class McapSource(LogSource):
         return float(np.sqrt(f / n)), float(np.sqrt(w / n))
 
     def close(self) -> None:
-        for sp in (getattr(self, "_imu", None), getattr(self, "_truth", None), getattr(self, "_mag", None)):
+        for sp in (getattr(self, "_imu", None), getattr(self, "_truth", None), getattr(self, "_mag", None),
+                   getattr(self, "_stamps", None), getattr(self, "_tstamps", None)):
             if sp is not None:
                 sp.close()
 

@@ -45,6 +45,8 @@ def find_gaps(t: np.ndarray, max_gap: float, t_start: float = -math.inf) -> np.n
     """Indices k with t[k+1] - t[k] > max_gap and t[k+1] > t_start (gaps after the start)."""
     if not max_gap or max_gap <= 0 or len(t) < 2:
         return np.empty(0, dtype=np.int64)
+    if hasattr(t, "gaps"):              # a streamed log's stamps (insgps_cli.stamps)
+        return t.gaps(max_gap, t_start)
     d = np.diff(t)
     return np.flatnonzero((d > max_gap) & (t[1:] > t_start)).astype(np.int64)
 
