@@ -235,12 +235,14 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
         if seed is not None:
             props["seed"] = int(seed)
     if job.report_dir:
-        from .recording import decimate_log
+        from .log import Log
         from .report_html import write_replay_report
 
         t1 = time.monotonic()
-        p = write_replay_report(job.report_dir, decimate_log(log.whole(), None if max_plot_rate == 0 else max_plot_rate),
-                                results, errors=errs, summaries=summaries, props=props,
+        rt = state.get("report_truth")       # the truth at the report's stride, gathered chunk by chunk
+        shown = Log(imu=None, gps=log.gps, truth=None if rt is None else rt.truth(), t0_ns=log.t0_ns,
+                    time_base=log.time_base, meta=log.meta, path=log.name, odometer=log.odometer)
+        p = write_replay_report(job.report_dir, shown, results, errors=errs, summaries=summaries, props=props,
                                 passes=report_passes, gate_probability=float(getattr(cfg, "gate_probability", 0)))
         timing["report_s"] = time.monotonic() - t1
         report.line(f"wrote {p}")
@@ -363,6 +365,13 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
         from .recording import _stride
 
         truth_stride = _stride(log.truth_t, rate)
+    report_truth = None
+    if job.report_dir and k == 0 and log.has_truth and len(log.truth_t):
+        from .recording import _stride
+        from .report_html import StridedTruth, report_stride
+
+        report_truth = rrd_state["report_truth"] = StridedTruth(report_stride(_stride(log.truth_t, rate),
+                                                                              len(log.truth_t)))
     stages = []
     for n in names:
         name = n if passes == 1 else f"{n}.pass{k + 1}"
@@ -373,6 +382,10 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
                 t1 = time.monotonic()
                 writer.truth(truth, stride=truth_stride)
                 timing["recording_s"] += time.monotonic() - t1
+            if report_truth is not None:
+                t1 = time.monotonic()
+                report_truth.add(truth)
+                timing["display_s"] += time.monotonic() - t1
             for st in stages:
                 st.feed(chunk, truth, log.whole_truth, timing)
         for st in stages:
@@ -463,7 +476,7 @@ class _Stage:
         elif make is not None and gaps:
             from .estimators.gaps import SegmentedRun
 
-            self.run = SegmentedRun(make, sensors(), cfg, init, name)   # restarted after each IMU gap
+            self.run = SegmentedRun(make, src, cfg, init, name)   # restarted after each IMU gap (O(chunk))
         elif make is not None:
             self.run = make(info, cfg, init, src.gps, src.mag)
         else:
@@ -480,6 +493,7 @@ class _Stage:
             self.writer = SolutionWriter(job.export_dir, name, job.export_format, info, force=job.force)
         self.writer_rrd = writer
         self.stride = None
+        self.show_stride = None            # the report's (_show)
         if writer is not None:
             from .recording import _stride
 
@@ -624,7 +638,11 @@ class _Stage:
             sink = self.__dict__
         if self.stride is None:
             self.stride = self._run_stride(rc)
-        s = self.stride
+        if self.show_stride is None:         # the report holds at most report_html.REPORT_ROWS rows a series
+            from .report_html import report_stride
+
+            self.show_stride = report_stride(self.stride, self.n_total)
+        s = self.show_stride
         a = (-sink["n_out"]) % s
         sink["n_out"] += len(rc.t)
         n = len(rc.t)

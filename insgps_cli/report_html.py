@@ -44,6 +44,53 @@ OUTAGE = "#ffb060"
 DPI = 100
 
 
+#: the rows of one series (an estimator's epochs, the truth) the report keeps at most: a figure is
+#: 1500 pixels wide, and the series are held until the end of the run (20 000 rows of an estimator
+#: with its errors are ~8 MB, whatever the log's length)
+REPORT_ROWS = 20_000
+
+
+def report_stride(stride: int, n: int) -> int:
+    """The stride of a series of ``n`` samples in the report: the display ``stride`` (the recording's),
+    times the factor that keeps it to at most REPORT_ROWS rows."""
+    stride = max(int(stride), 1)
+    rows = math.ceil(int(n) / stride)
+    return stride * max(1, math.ceil(rows / REPORT_ROWS))
+
+
+class StridedTruth:
+    """Every ``stride``-th truth sample from the first (the samples recording.decimate_log keeps of the
+    whole truth at that stride), gathered from the truth parts of the chunks (which may overlap)."""
+
+    def __init__(self, stride: int):
+        self.s, self.n, self.last_t, self.parts = max(int(stride), 1), 0, -math.inf, []
+
+    def add(self, tr) -> None:
+        if tr is None or not len(tr.t):
+            return
+        k0 = int(np.searchsorted(tr.t, self.last_t, "right"))
+        m = len(tr.t) - k0
+        if m <= 0:
+            return
+        import dataclasses
+
+        from .chunks import _sl
+        from .recording import _strided_copy
+
+        a = k0 + (-self.n) % self.s
+        if a < len(tr.t):
+            part = _sl(dataclasses.replace(tr, sensor_errors=None), a, len(tr.t))
+            self.parts.append(_strided_copy(part, self.s, len(part.t)))
+        self.n += m
+        self.last_t = float(tr.t[-1])
+
+    def truth(self):
+        from .chunks import concat
+        from .log import Truth
+
+        return concat(self.parts, Truth)
+
+
 # ------------------------------------------------------------------------------------------------
 # output checks and files
 def check_report_dir(report_dir, force: bool = False) -> Path:

@@ -6,8 +6,9 @@ back from a temporary file with a small index: len, items, slices, searchsorted,
 the gaps; the display strides, the IMU gaps, the pieces of a restarted run), the GPS fixes, magnetometer and odometer whole (small next to the IMU), the first seconds of the
 log (:meth:`LogSource.head`: the initial state), the exact RMS specific force and rate (the
 physical tuning), and :meth:`LogSource.chunks`, the log as :class:`insgps_cli.chunks.LogChunk`
-slices, callable again (outage passes). :meth:`LogSource.whole` materialises the Log for what still
-needs all of it (the smoother, ``--aiding``, ``--report``, a run restarted after IMU gaps): O(log).
+slices, callable again (outage passes), and rows by index range (:meth:`LogSource.imu_rows`,
+:meth:`LogSource.mag_range`: a run restarted after IMU gaps). :meth:`LogSource.whole` materialises
+the Log for what still needs all of it (``--aiding``, the smoother restarted after IMU gaps): O(log).
 
 * :class:`MemorySource`: a Log read whole (every reader; CSV, KF-GINS text, rosbag2, ..., and the
   MCAP files the streamed read does not take); chunks are views (``chunks.iter_chunks``).
@@ -98,6 +99,19 @@ class LogSource:
     def whole(self) -> Log:
         raise NotImplementedError
 
+    def imu_rows(self, a: int, b: int, cls=Imu, **kw) -> Imu:
+        """The IMU samples [a, b) (``cls``: Imu, or HeadImu with ``dt_whole``)."""
+        raise NotImplementedError
+
+    def mag_count(self, t: float) -> int:
+        """The number of magnetometer samples stamped <= t."""
+        return int(np.searchsorted(self.mag.t, t, "right"))
+
+    def mag_range(self, a: int, b: int):
+        """The magnetometer samples [a, b) as the source holds them (slices of a streamed log's read
+        back when asked)."""
+        return _sl(self.mag, a, b)
+
     def head(self, seconds: float = HEAD_S) -> Log:
         raise NotImplementedError
 
@@ -157,6 +171,12 @@ class MemorySource(LogSource):
         from . import chunks
 
         return iter_chunks(self.whole(), rows or chunks.CHUNK_ROWS)
+
+    def imu_rows(self, a, b, cls=Imu, **kw):
+        imu = _sl(self.log.imu, a, b)
+        if cls is Imu:
+            return imu
+        return cls(**{f.name: getattr(imu, f.name) for f in dataclasses.fields(Imu)}, **kw)
 
     def head(self, seconds: float = HEAD_S) -> Log:
         return self.whole()
@@ -220,8 +240,8 @@ class _SpilledRows:
     the column j0 alone, 1-D): what a streamed log holds in place of the magnetometer's stamps and field
     (the observer checks the field in blocks; every other user gets the rows of its chunk)."""
 
-    def __init__(self, spill: _Spill, n: int, j0: int = 0, j1: int | None = None):
-        self.spill, self.n, self.j0, self.j1 = spill, n, j0, j1
+    def __init__(self, spill: _Spill, n: int, j0: int = 0, j1: int | None = None, lo: int = 0):
+        self.spill, self.n, self.j0, self.j1, self.lo = spill, n, j0, j1, lo     # rows [lo, lo + n) of the spill
         self.shape = (n,) if j1 is None else (n, j1 - j0)
         self.ndim = len(self.shape)
 
@@ -234,7 +254,7 @@ class _SpilledRows:
         a, b, step = key.indices(self.n)
         if step != 1:
             raise TypeError("the rows of a streamed log's stream are read by contiguous slices")
-        return _col(self.spill.read(a, max(a, b)), self.j0, self.j1)
+        return _col(self.spill.read(self.lo + a, self.lo + max(a, b)), self.j0, self.j1)
 
     def count_upto(self, t: float, start: int = 0) -> int:
         """(1-D stamps) the number of values <= t (they increase), reading forward from ``start``."""
@@ -419,7 +439,17 @@ class McapSource(LogSource):
             return mt.count_upto(t, start)
         return int(np.searchsorted(mt, t, "right"))
 
-    def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
+    def mag_count(self, t: float) -> int:
+        return self._mag_upto(t)
+
+    def mag_range(self, a, b):
+        mag = self.mag
+        if isinstance(mag.field, _SpilledRows):
+            m = max(b - a, 0)
+            return dataclasses.replace(mag, t=_SpilledRows(self._mag, m, 0, lo=a), field=_SpilledRows(self._mag, m, 1, 4, lo=a))
+        return _sl(mag, a, b)
+
+    def imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
         blk = self._imu.read(a, b)
         return cls(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
 
@@ -432,7 +462,7 @@ class McapSource(LogSource):
         from . import chunks
 
         return chunks.cut_chunks(self.imu_t, rows or chunks.CHUNK_ROWS, self.gps,
-                                 None if self.mag is None else self.mag.t, self.truth_t, imu_rows=self._imu_rows,
+                                 None if self.mag is None else self.mag.t, self.truth_t, imu_rows=self.imu_rows,
                                  mag_rows=self._mag_rows, truth_rows=self.truth_rows, mag_upto=self._mag_upto)
 
     def whole(self) -> Log:
@@ -440,7 +470,7 @@ class McapSource(LogSource):
         n = len(self.imu_t)
         truth = None if self.truth_t is None else self.truth_rows(0, len(self.truth_t))
         mag = None if self.mag is None else self._mag_rows(0, len(self.mag.t))
-        return Log(imu=self._imu_rows(0, n), gps=self.gps, mag=mag, truth=truth, t0_ns=self.t0_ns,
+        return Log(imu=self.imu_rows(0, n), gps=self.gps, mag=mag, truth=truth, t0_ns=self.t0_ns,
                    time_base=self.time_base, meta=self.meta, path=self.name, odometer=self.odometer)
 
     def head(self, seconds: float = HEAD_S) -> Log:
@@ -456,7 +486,7 @@ class McapSource(LogSource):
         mag = None
         if self.mag is not None:
             mag = self._mag_rows(0, self._mag_upto(float(t[min(k, len(t)) - 1]) + 1.0))
-        return Log(imu=self._imu_rows(0, k, HeadImu, dt_whole=self.dt_nominal), gps=self.gps, mag=mag,
+        return Log(imu=self.imu_rows(0, k, HeadImu, dt_whole=self.dt_nominal), gps=self.gps, mag=mag,
                    truth=truth, t0_ns=self.t0_ns, time_base=self.time_base, meta=self.meta, path=self.name,
                    odometer=self.odometer)
 

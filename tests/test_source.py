@@ -313,3 +313,192 @@ def test_replay_streamed_is_the_whole_reads(gen_mcap, tmp_path, monkeypatch, kw)
     for k in sa:
         assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
         assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+
+
+@pytest.fixture(scope="module")
+def gap_mcap(gen_log, tmp_path_factory):
+    """gen_log with two holes in the IMU record (4 s and 2.5 s > max_imu_gap = 1 s; the fixes and the
+    magnetometer go on through them), written to MCAP."""
+    t = gen_log.imu.t
+    keep = ~(((t > 21.0) & (t < 25.0)) | ((t > 40.3) & (t < 42.8)))
+    imu = dataclasses.replace(gen_log.imu, **{f.name: getattr(gen_log.imu, f.name)[keep]
+                                              for f in dataclasses.fields(gen_log.imu)
+                                              if isinstance(getattr(gen_log.imu, f.name), np.ndarray)})
+    p = tmp_path_factory.mktemp("gap") / "gap.mcap"
+    write_log(gen_log.with_(imu=imu), p, force=True)
+    return p
+
+
+def _no_whole(monkeypatch):
+    """The streamed source's whole() raises: what is guarded is that the replay never materialises the log."""
+    def whole(self):
+        raise AssertionError("the replay read the whole log")
+
+    monkeypatch.setattr(McapSource, "whole", whole)
+
+
+@pytest.mark.parametrize("head_s", [60.0, 1.0])
+def test_replay_restarted_after_imu_gaps_streams(gap_mcap, tmp_path, monkeypatch, head_s):
+    """Runs restarted after IMU gaps (estimators/gaps.SegmentedRun) on a streamed log: the summary,
+    export and recording of the whole read (INSGPS_READ_WHOLE=1: the Log in memory), without the
+    whole log (whole() raises), with the chunk boundaries around the gaps and the restarts' attitude
+    from the first head_s seconds after the restart fix."""
+    from insgps_cli.estimators import gaps
+
+    monkeypatch.setattr(chunks_mod, "CHUNK_ROWS", 1000)
+    monkeypatch.setattr(source_mod, "HEAD_S", 25.0)
+    monkeypatch.setattr(gaps, "RESTART_HEAD_S", head_s)
+    kw = {"names": ["ins", "ekf-closed", "ogg"]}
+    b = _replay(gap_mcap, tmp_path / "b", True, monkeypatch, **kw)
+    _no_whole(monkeypatch)
+    a = _replay(gap_mcap, tmp_path / "a", False, monkeypatch, **kw)
+    for e in a[0]["estimators"]:
+        assert len(e["imu_gaps"]) == 2 and e["imu_gaps"][0]["restart_t"] is not None, e["estimator"]
+    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
+    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
+    sa, sb = a[4], b[4]
+    assert sorted(sa) == sorted(sb)
+    for k in sa:
+        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
+        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+
+
+def test_rows_by_range_are_the_whole_reads(gap_mcap):
+    """imu_rows, mag_count, mag_range of a streamed source and the pieces' magnetometer windows of a
+    restarted run (SegmentedRun._mag_in) are the slices and masks of the whole read's arrays."""
+    from insgps_cli.chunks import _sl
+    from insgps_cli.estimators.gaps import SegmentedRun
+
+    src = open_source(gap_mcap, {}, lambda w: None)
+    log = load_checked_log(gap_mcap, {}, lambda w: None)
+    try:
+        assert isinstance(src, McapSource)
+        n, mt = len(log.imu.t), log.mag.t
+        for a, b in ((0, 7), (4095, 4100), (n - 3, n), (5, 5)):
+            _same(src.imu_rows(a, b), _sl(log.imu, a, b), "imu")
+        for x in (mt[0], mt[17], mt[17] + 1e-6, mt[-1], -1.0):
+            assert src.mag_count(x) == np.searchsorted(mt, x, "right")
+        for a, b in ((0, 3), (17, 400), (len(mt) - 2, len(mt))):
+            m = src.mag_range(a, b)
+            assert np.array_equal(m.t[0:b - a], mt[a:b]) and np.array_equal(m.field[0:b - a], log.mag.field[a:b])
+            assert len(m.t) == b - a
+        seg = SegmentedRun(lambda *a: None, src, _gap_cfg(), _Init(), "x")
+        for lo, hi in ((mt[17], mt[40]), (mt[17] - 1e-10, mt[40] + 1e-10), (mt[17] + 5e-10, mt[40] - 5e-10), (-np.inf, mt[5]), (mt[-5], np.inf)):
+            w = seg._mag_in(lo, hi)
+            keep = (mt >= lo - 1e-9) & (mt <= hi + 1e-9)
+            assert np.array_equal(w.t[0:len(w.t)], mt[keep]) and np.array_equal(w.field[0:len(w.t)], log.mag.field[keep])
+    finally:
+        src.close()
+
+
+class _Init:
+    t = 0.0
+
+
+def _gap_cfg():
+    class C:
+        max_imu_gap = 1.0
+    return C()
+
+
+from insgps_cli.report_html import write_replay_report as _WRITE_REPORT  # noqa: E402
+
+
+def _report_args(path, out, whole, monkeypatch, **kw):
+    """The replay with --report: what it hands report_html.write_replay_report (and the page written)."""
+    from insgps_cli import report_html
+
+    got = {}
+    real = _WRITE_REPORT
+
+    def capture(out_dir, log, results, **k):
+        got.update(log=log, results=list(results), **k)
+        return real(out_dir, log, results, **k)
+
+    monkeypatch.setattr(report_html, "write_replay_report", capture)
+    if whole:
+        monkeypatch.setenv("INSGPS_READ_WHOLE", "1")
+    else:
+        monkeypatch.delenv("INSGPS_READ_WHOLE", raising=False)
+    out.mkdir(parents=True)
+    job = ReplayJob(log_path=str(path), report_dir=str(out), force=True, **kw)
+    run_replay(job, _Report())
+    assert (out / "index.html").exists()
+    return got
+
+
+def _strided(obj, s):
+    n = len(obj.t)
+    return {f.name: getattr(obj, f.name)[::s] for f in dataclasses.fields(obj)
+            if isinstance(getattr(obj, f.name), np.ndarray) and getattr(obj, f.name).shape[:1] == (n,)}
+
+
+@pytest.mark.parametrize("kw", [{"names": ["ins", "ekf-closed", "ogg"]},
+                                {"names": ["ekf-closed", "ins"], "gnss_outage": (20.0, 10.0, 25.0), "outage_passes": 2}],
+                         ids=["three", "outage-passes"])
+def test_report_streams(gen_mcap, tmp_path, monkeypatch, kw):
+    """--report on a streamed log: the truth, GPS, results and errors the report draws are those of the
+    whole read (INSGPS_READ_WHOLE=1), the truth is recording.decimate_log's of the whole truth, and the
+    log is never materialised (whole() raises); with a report bound of R rows a series every series is
+    the unbounded one strided by the factor that keeps it to <= R rows."""
+    from insgps_cli import report_html
+    from insgps_cli.recording import _stride, decimate_log
+
+    monkeypatch.setattr(chunks_mod, "CHUNK_ROWS", 1000)
+    monkeypatch.setattr(source_mod, "HEAD_S", 25.0)
+    b = _report_args(gen_mcap, tmp_path / "b", True, monkeypatch, **kw)
+    _no_whole(monkeypatch)
+    a = _report_args(gen_mcap, tmp_path / "a", False, monkeypatch, **kw)
+    ref_log = load_checked_log(gen_mcap, {}, lambda w: None)
+    ref_truth = decimate_log(ref_log, 50.0).truth
+    assert len(ref_truth.t) < len(ref_log.truth.t)
+    for x in (a, b):
+        _same(x["log"].truth, dataclasses.replace(ref_truth, sensor_errors=None), "truth")
+        _same(x["log"].gps, a["log"].gps, "gps")
+    assert [r.name for r in a["results"]] == [r.name for r in b["results"]]
+    for r1, r2 in zip(a["results"], b["results"], strict=True):
+        _same(dataclasses.replace(r1, meta={}, innovations=None), dataclasses.replace(r2, meta={}, innovations=None),
+              r1.name)
+        _same(r1.innovations, r2.innovations, r1.name)
+        assert json.dumps(r1.meta, sort_keys=True, default=str) == json.dumps(r2.meta, sort_keys=True, default=str)
+    assert sorted(a["errors"]) == sorted(b["errors"])
+    for k in a["errors"]:
+        _same(a["errors"][k], b["errors"][k], k)
+    # bounded: 300 rows a series
+    assert all(len(r.t) > 1000 for r in a["results"]), [len(r.t) for r in a["results"]]
+    monkeypatch.setattr(report_html, "REPORT_ROWS", 300)
+    c = _report_args(gen_mcap, tmp_path / "c", False, monkeypatch, **kw)
+    s_t = _stride(ref_log.truth.t, 50.0)
+    m = report_html.report_stride(s_t, len(ref_log.truth.t)) // s_t
+    assert m > 1 and len(c["log"].truth.t) <= 300
+    full = _strided(ref_log.truth, s_t * m)
+    for f, v in full.items():
+        assert np.array_equal(getattr(c["log"].truth, f), v), f
+    for r1, r2 in zip(c["results"], a["results"], strict=True):
+        assert 0 < len(r1.t) <= 300
+        k = round((r1.t[1] - r1.t[0]) / (r2.t[1] - r2.t[0]))
+        assert k > 1, (r1.name, r1.t[:3], r2.t[:3], len(r1.t), len(r2.t))
+        for f, v in _strided(r2, k).items():
+            if f != "innovations":
+                assert np.array_equal(getattr(r1, f), v, equal_nan=True), (r1.name, f)
+    for n in c["errors"]:
+        e1, e2 = c["errors"][n], a["errors"][n]
+        k = round((e1.t[1] - e1.t[0]) / (e2.t[1] - e2.t[0]))
+        for f, v in _strided(e2, k).items():
+            assert np.array_equal(getattr(e1, f), v, equal_nan=True), (n, f)
+
+
+@pytest.mark.parametrize("s", [1, 3, 7])
+def test_strided_truth_of_overlapping_parts(gen_log, s):
+    """report_html.StridedTruth of overlapping truth parts (a truth at its own epochs: each chunk's truth
+    begins at the last sample at or before the chunk) is every s-th sample of the whole truth."""
+    from insgps_cli.report_html import StridedTruth
+
+    tr = gen_log.truth
+    n = len(tr.t)
+    acc = StridedTruth(s)
+    for a in range(0, n, 997):
+        acc.add(chunks_mod._sl(tr, max(0, a - 2), min(n, a + 997 + 1)))
+    got = acc.truth()
+    for f, v in _strided(tr, s).items():
+        assert np.array_equal(getattr(got, f), v), (s, f)

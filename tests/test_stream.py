@@ -198,14 +198,19 @@ def _gap_log(log):
     return log.with_(imu=imu)
 
 
+@pytest.mark.parametrize("head_s", [60.0, 1.0])
 @pytest.mark.parametrize("base", ["ekf-closed", "ins", "ogg"])
-def test_segmented_run_in_chunks_is_run_segmented(mag_log, base):
+def test_segmented_run_in_chunks_is_run_segmented(mag_log, base, head_s, monkeypatch):
     """The estimators restarted after IMU gaps (estimators/gaps.py), chunk by chunk: the numbers of
     run_segmented over the whole log bit for bit, with chunk boundaries before, inside and after
-    the pieces (and a chunk holding a whole piece)."""
-    from insgps_cli.estimators import get
+    the pieces (and a chunk holding a whole piece); the restarts' attitude from the first head_s
+    seconds after the restart fix only (the whole piece in run_segmented; with 0 s the runs differ:
+    the restart takes its attitude from the piece)."""
+    from insgps_cli.estimators import gaps, get
     from insgps_cli.estimators.gaps import SegmentedRun
     from insgps_cli.estimators.ogg import ObserverRun
+
+    monkeypatch.setattr(gaps, "RESTART_HEAD_S", head_s)
 
     lg = _gap_log(mag_log)
     cfg, init = _cfg(lg)

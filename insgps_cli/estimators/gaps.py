@@ -134,6 +134,8 @@ def _restart_state(log: Log, cfg, prev: Result | None, init: InitialState, t_a: 
     # moving: the attitude from the course (of the GPS velocity, else of the fixes) and the specific
     # force against the GPS acceleration (the --init gps initialisation on the piece), unless that
     # fix is much later
+    if callable(piece):                 # SegmentedRun: the piece's first seconds after that fix
+        piece = piece(st.t)
     if piece is not None:
         from ..errors import InsgpsError
         from .init import initial_state
@@ -250,20 +252,32 @@ def run_segmented(runner, log: Log, cfg, init: InitialState, name: str, progress
     return _concat(parts, gaps)
 
 
+#: seconds of a piece after its restart fix that SegmentedRun reads for the restart's attitude
+#: (initial_state "gps" looks at the samples up to its epoch; it is used only when that epoch is
+#: within 5 s of the fix)
+RESTART_HEAD_S = 60.0
+
+
 class SegmentedRun:
     """:func:`run_segmented` chunk by chunk: the log's pieces between IMU gaps, each one a chunked run
     (``make_run(info, cfg, init, gps, mag)``: an ``ekf.FilterRun`` or ``ogg.ObserverRun``) started
     at its restart state when the chunks reach it, fed the part of each chunk inside it (the fixes
     and magnetometer samples of its time span, as :func:`_sub_log` gives them), finished at its
-    last sample; the numbers of run_segmented over the whole log. The restart state needs the last
-    epoch of the previous piece and the GPS of the piece (``log``: its IMU times and GPS, for the
-    pieces' bounds and the restarts; the chunks drive the runs). :meth:`feed` returns the Result of
-    the epochs done, :meth:`finish` (innovations, meta) as run_segmented's Result has them."""
+    last sample; the numbers of run_segmented over the whole log. ``src``: the log as a
+    source.LogSource (a Log is taken as a MemorySource): its IMU stamps (the pieces' bounds, gaps and
+    nominal steps), GPS (the restarts), magnetometer (each piece's) and, for a restart's attitude,
+    the IMU samples of the first RESTART_HEAD_S after the restart fix (read back: O(chunk)); the
+    chunks drive the runs. :meth:`feed` returns the Result of the epochs done, :meth:`finish`
+    (innovations, meta) as run_segmented's Result has them."""
 
-    def __init__(self, make_run, log: Log, cfg, init: InitialState, name: str):
-        self.make_run, self.log, self.cfg, self.init, self.name = make_run, log, cfg, init, name
+    def __init__(self, make_run, src, cfg, init: InitialState, name: str):
+        if isinstance(src, Log):
+            from ..source import MemorySource
+
+            src = MemorySource(src)
+        self.make_run, self.src, self.cfg, self.init, self.name = make_run, src, cfg, init, name
         self.max_gap = float(getattr(cfg, "max_imu_gap", 0.0) or 0.0)
-        t = log.imu.t
+        t = src.imu_t
         ks = find_gaps(t, self.max_gap, init.t)
         bounds = [0] + [int(k) + 1 for k in ks] + [len(t)]
         self.pieces = [(bounds[s], bounds[s + 1]) for s in range(len(bounds) - 1)]
@@ -275,26 +289,55 @@ class SegmentedRun:
 
     def _window(self, s):
         """The time span [lo, hi] of piece s's fixes and magnetometer samples (_sub_log's)."""
-        t = self.log.imu.t
+        t = self.src.imu_t
         k_a, k_b = self.pieces[s]
         lo = float(t[k_a]) if s > 0 else -math.inf
         hi = float(t[k_b - 1]) if s < len(self.pieces) - 1 else math.inf
         return lo, hi
 
+    def _piece_head(self, k_a, k_b, t_a, t_b, dt, t_fix):
+        """The Log of piece [k_a, k_b) from its first sample to RESTART_HEAD_S after ``t_fix`` (the IMU
+        samples read back, their increments those of the whole piece: nominal step ``dt``), with the
+        piece's GPS, magnetometer and odometer (_sub_log's)."""
+        from ..source import HeadImu
+
+        src = self.src
+        k_e = min(k_b, max(k_a + 1, int(np.searchsorted(src.imu_t, t_fix + RESTART_HEAD_S, "right"))))
+        imu = src.imu_rows(k_a, k_e, HeadImu, dt_whole=dt)
+        odo = getattr(src, "odometer", None)
+        if odo is not None and len(odo.t):
+            odo = self._in(odo, t_a, t_b)
+        return Log(imu=imu, gps=self._in(src.gps, t_a, t_b), mag=self._mag_in(t_a, t_b), meta=src.meta,
+                   t0_ns=src.t0_ns, time_base=src.time_base, path=src.name, odometer=odo)
+
+    def _mag_in(self, lo, hi):
+        """The magnetometer samples stamped in [lo - 1e-9, hi + 1e-9] (_sub_log's), as the source holds
+        them (a streamed log's read back by slices)."""
+        mag = self.src.mag
+        if mag is None or not len(mag.t):
+            return mag
+        if isinstance(mag.t, np.ndarray):
+            return self._in(mag, lo, hi)
+        i0 = 0 if lo == -math.inf else self.src.mag_count(np.nextafter(lo - 1e-9, -math.inf))
+        i1 = len(mag.t) if hi == math.inf else self.src.mag_count(hi + 1e-9)
+        return self.src.mag_range(i0, max(i0, i1))
+
     def _start(self, s):
         """Piece s's run (or None), as run_segmented starts it."""
         from ..chunks import LogInfo
+        from ..stamps import median_step, view
 
-        log, cfg, t = self.log, self.cfg, self.log.imu.t
+        src, cfg, t = self.src, self.cfg, self.src.imu_t
         k_a, k_b = self.pieces[s]
         t_a, t_b = float(t[k_a]), float(t[k_b - 1])
+        dt = median_step(view(t, k_a, k_b))
         cur_init, cur_cfg = self.init, cfg
         if s > 0:
-            gap = {"start": float(t[k_a - 1]), "end": t_a, "length_s": t_a - float(t[k_a - 1]),
-                   "restart_t": None, "unsolved_s": None}
+            t_prev = float(t[k_a - 1])
+            gap = {"start": t_prev, "end": t_a, "length_s": t_a - t_prev, "restart_t": None, "unsolved_s": None}
             self.gaps.append(gap)
-            piece = _sub_log(log, t_a, t_b, k_a, k_b)
-            st = _restart_state(log, cfg, self.last, self.init, t_a, t_b, piece)
+            st = _restart_state(src, cfg, self.last, self.init, t_a, t_b,
+                                lambda t_fix: self._piece_head(k_a, k_b, t_a, t_b, dt, t_fix))
             if st is None:
                 gap["unsolved_s"] = t_b - t_a
                 gap["note"] = "no GPS fix after the gap in this piece: no solution until the next piece"
@@ -304,17 +347,15 @@ class SegmentedRun:
             gap["unsolved_s"] = st.t - t_a
         if cur_init.t > t_b:
             return None
-        tp = t[k_a:k_b]
-        if len(tp) - int(np.searchsorted(tp, cur_init.t - 1e-9)) < 2:
+        if (k_b - k_a) - int(np.searchsorted(view(t, k_a, k_b), cur_init.t - 1e-9)) < 2:
             return None
         lo, hi = self._window(s)
-        sub = _sub_log(log, lo, hi, k_a, k_b)
-        meta = log.meta
-        info = LogInfo(name=log.name, meta=meta, sampling=log.imu.sampling, dt_nominal=sub.imu.dt_nominal,
-                       n_imu=k_b - k_a, t_first=t_a, t_last=t_b, has_gps=sub.gps is not None and len(sub.gps.t) > 0,
-                       has_mag=sub.mag is not None and len(sub.mag.t) > 0, has_truth=False, t0_ns=log.t0_ns,
-                       time_base=log.time_base)
-        return self.make_run(info, cur_cfg, cur_init, sub.gps, sub.mag)
+        gps, mag = self._in(src.gps, lo, hi), self._mag_in(lo, hi)
+        info = LogInfo(name=src.name, meta=src.meta, sampling=src.sampling, dt_nominal=dt,
+                       n_imu=k_b - k_a, t_first=t_a, t_last=t_b, has_gps=gps is not None and len(gps.t) > 0,
+                       has_mag=mag is not None and len(mag.t) > 0, has_truth=False, t0_ns=src.t0_ns,
+                       time_base=src.time_base)
+        return self.make_run(info, cur_cfg, cur_init, gps, mag)
 
     @staticmethod
     def _in(obj, lo, hi):
@@ -358,7 +399,7 @@ class SegmentedRun:
         if not self.done:
             from ..errors import LogError
 
-            raise LogError(self.log.name, None, f"the IMU record is cut by {len(self.gaps)} gap(s) longer than "
+            raise LogError(self.src.name, None, f"the IMU record is cut by {len(self.gaps)} gap(s) longer than "
                            f"[filter] max_imu_gap = {self.max_gap:g} s and no piece between them has a GPS fix to "
                            "restart from")
         inns = [x[0] for x in self.done]
