@@ -234,11 +234,12 @@ class TextSource(McapSource):
         kw = dict(dtheta=_col(blk, 7, 10), dv=_col(blk, 10, 13)) if self._incr else {}
         return Imu(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
 
-    def _imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
+    def imu_rows(self, a, b, cls=Imu, **kw) -> Imu:
+        """The IMU samples [a, b) with their increments when the log has them."""
         blk = self._imu.read(a, b)
         if self._incr:
             kw.update(dtheta=_col(blk, 7, 10), dv=_col(blk, 10, 13))
-        return cls(t=self.imu_t[a:b], gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
+        return cls(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=self.sampling, **kw)
 
 
 # ------------------------------------------------------------------------------------------ KF-GINS
