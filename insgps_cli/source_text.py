@@ -29,6 +29,7 @@ import numpy as np
 
 from .log import Imu, Log, Truth
 from .source import McapSource, _col, _Spill, _SpilledRows
+from .stamps import StampsWriter, median_step, same_from
 
 #: the readers whose logs stream (io.choose_reader's names)
 READERS = ("kfgins", "csv")
@@ -64,9 +65,10 @@ class _Scan:
         self.tbias = (False, False)
         self.incr = False
         self.skel: Log | None = None
+        self.sow: _Spill | None = None      # KF-GINS: the IMU's stamps while it is scanned
 
     def close(self):
-        for sp in (self.imu, self.truth):
+        for sp in (self.imu, self.truth, self.sow):
             if sp is not None:
                 sp.close()
 
@@ -127,7 +129,7 @@ class TextSource(McapSource):
         if opts:
             raise NotStreamable(f"options {sorted(opts)}")
         self = cls()
-        self._imu = self._truth = self._mag = None
+        self._imu = self._truth = self._mag = self._stamps = self._tstamps = None
         scan = _Scan()
         try:
             try:
@@ -150,6 +152,8 @@ class TextSource(McapSource):
             if checker._truth_none() and self._truth is not None:
                 self._truth.close()
                 self._truth, kept_tt = None, None
+                self._tstamps.close()
+                self._tstamps = None
         except BaseException:
             self.close()
             raise
@@ -162,10 +166,12 @@ class TextSource(McapSource):
         self.truth_t = kept_tt if kept_tt is not None and len(kept_tt) else None
         tt = self.truth_t
         if tt is not None:
-            k = int(np.searchsorted(self.imu_t, tt[0]))
-            if np.array_equal(tt, self.imu_t[k:k + len(tt)]):
-                self.truth_t = self.imu_t[k:k + len(tt)]     # the truth on the IMU's epochs: no copy
-        self.dt_nominal = float(np.median(np.diff(self.imu_t))) if len(self.imu_t) > 1 else float("nan")
+            k = int(self.imu_t.searchsorted(tt[0]))
+            if same_from(tt, self.imu_t.view(0, k + len(tt)), k):
+                self.truth_t = self.imu_t.view(k, k + len(tt))   # the truth on the IMU's epochs: one file
+                self._tstamps.close()
+                self._tstamps = None
+        self.dt_nominal = median_step(self.imu_t)
         mag = self.mag
         if mag is not None and len(mag.t):
             n = len(mag.t)                   # checked whole; read back per chunk (as McapSource)
@@ -185,7 +191,13 @@ class TextSource(McapSource):
         imu_raw, tr_raw = scan.imu, scan.truth
         n, L = imu_raw.n, 0 if tr_raw is None else tr_raw.n
         imu_out, tr_out = _Kept(imu_raw), None if tr_raw is None else _Kept(tr_raw)
-        ts, tts = [], []
+        # the kept stamps: temporary files with a small index (insgps_cli.stamps), as McapSource's
+        self._stamps = _Spill(1)
+        ts = StampsWriter(self._stamps)
+        tts = None
+        if tr_raw is not None:
+            self._tstamps = _Spill(1)
+            tts = StampsWriter(self._tstamps)
         j = 0
         pending = None                       # (j, the truth block at j), read to see its last stamp
 
@@ -227,8 +239,7 @@ class TextSource(McapSource):
         finally:
             self._imu = imu_out.done(scan, "imu")
             self._truth = None if tr_out is None else tr_out.done(scan, "truth")
-        cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0))
-        return cat(ts), (cat(tts) if tr_raw is not None else None)
+        return ts.done(), (tts.done() if tts is not None and tts.n else None)
 
     def _imu_block(self, blk) -> Imu:
         kw = dict(dtheta=_col(blk, 7, 10), dv=_col(blk, 10, 13)) if self._incr else {}
@@ -263,7 +274,9 @@ def _scan_kfgins(path, scan: _Scan) -> None:
     # ---- IMU: sow, dtheta, dv (+ an ignored odometer column)
     scan.incr = True
     imu = scan.imu = _Spill(13)
-    sows, prev_all, prev, ncols, outside = [], None, None, None, 0
+    sow_sp = scan.sow = _Spill(1)           # the stamps, for the whole record's median step (insgps_cli.stamps)
+    sows = StampsWriter(sow_sp)
+    prev_all, prev, ncols, outside = None, None, None, 0
     row0 = None
     for d in _blocks(tc, p.imu):
         if ncols is None:
@@ -292,9 +305,8 @@ def _scan_kfgins(path, scan: _Scan) -> None:
         sows.append(sow)
     if imu.n < 2:
         raise NotStreamable("fewer than 2 IMU samples")
-    sow_all = np.concatenate(sows)
-    del sows
-    nominal = float(np.median(np.diff(sow_all)))
+    sow_all = sows.done()
+    nominal = median_step(sow_all)
     r = imu.read(0, 1)                      # row 0's rates use the nominal step (imu_from_increments)
     r[0, 1:4], r[0, 4:7] = row0[1:4] / nominal, row0[4:7] / nominal
     imu.f.seek(0)
@@ -303,9 +315,8 @@ def _scan_kfgins(path, scan: _Scan) -> None:
         p.warnings.append(kg.odometer_note(p.imu))
     if outside:
         p.conversions.append(kg.window_note(outside))
-    t_ends = np.array([0.0, float(sow_all[-1]) - sow0])
-    t0_ns = kg.imu_stream(p, sow_all, imu.n, t_ends)
-    del sow_all
+    t_ends = np.array([0.0, float(sow_all[len(sow_all) - 1]) - sow0])
+    t0_ns = kg.imu_stream(p, np.array([sow0]), imu.n, t_ends)
     gps = kg.gnss(p, sow0)
     # ---- truth .nav: week sow lat lon h vN vE vD roll pitch yaw [deg]
     if p.nav is not None:
