@@ -85,6 +85,19 @@ def _stack(cols, ncol: int) -> np.ndarray:
     return a
 
 
+def _same_bits(cols, blk: np.ndarray) -> bool:
+    """The columns side by side are ``blk`` bit for bit (compared as 64-bit words, without a copy)."""
+    m, j = len(blk), 0
+    words = blk.view(np.uint64)
+    for c in cols:
+        c = np.asarray(c, float).reshape(m, -1)
+        k = c.shape[1]
+        if j + k > blk.shape[1] or not np.array_equal(c.view(np.uint64), words[:, j:j + k]):
+            return False
+        j += k
+    return j == blk.shape[1]
+
+
 class _Kept:
     """The rows the Checker keeps of a scanned spill: the scanned file itself while every block comes
     back whole and unchanged (the plain case: no second copy on disk), else a new file (the kept
@@ -94,10 +107,10 @@ class _Kept:
         self.raw, self.out = raw, None
 
     def put(self, a: int, blk: np.ndarray, cols) -> None:
+        if self.out is None and cols is not None and len(cols[0]) == len(blk) and _same_bits(cols, blk):
+            return
         rows = _stack(cols, self.raw.ncol) if cols is not None and len(cols[0]) else np.empty((0, self.raw.ncol))
         if self.out is None:
-            if rows.shape == blk.shape and rows.tobytes() == blk.tobytes():
-                return
             self.out = _Spill(self.raw.ncol)
             for k in range(0, a, 1 << 16):
                 self.out.append(self.raw.read(k, min(a, k + (1 << 16))))

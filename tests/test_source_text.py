@@ -296,6 +296,15 @@ def test_csv_bad_rows_are_dropped_as_the_whole_read_drops_them(gen_log, tmp_path
     assert len(log.imu.t) == len(imu.t) - 3
 
 
+def test_csv_truth_normalised_as_the_whole_read_normalises_it(gen_log, tmp_path, small_blocks):
+    """Truth quaternions 1 % off norm: the Checker returns every row, normalised (the same count, other
+    bits): the kept rows go to a second file, as check_log's."""
+    p = tmp_path / "qnorm"
+    write_log(gen_log.with_(truth=dataclasses.replace(gen_log.truth, quat=gen_log.truth.quat * 1.01)), p, force=True)
+    src, log = _compare(p, (1000,))
+    assert np.allclose(np.linalg.norm(log.truth.quat, axis=1), 1.0)
+
+
 @pytest.mark.parametrize("how", ["unsorted", "empty-field", "word", "ragged", "bad-header", "no-rows"])
 def test_csv_odd_files_fall_back(csv_dir, tmp_path, small_blocks, how):
     d = tmp_path / how

@@ -206,27 +206,26 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
                 raise NotPlain(str(e)) from None
             eof = not buf
             data = rest + buf if rest else buf
-            if eof:
-                raw, rest = data, b""
-            else:
-                cut = data.rfind(b"\n")
-                if cut < 0:
-                    rest = data
-                    continue
-                raw, rest = data[:cut + 1], data[cut + 1:]
+            end = len(data) if eof else data.rfind(b"\n") + 1
+            if not eof and end == 0:
+                rest = data
+                continue
+            rest = b"" if eof else data[end:]
+            start = 0
             if first:
                 first = False
-                if raw.startswith(b"\xef\xbb\xbf"):
-                    raw = raw[3:]
+                if data.startswith(b"\xef\xbb\xbf"):
+                    start = 3
                 for _ in range(skip_lines):
-                    k = raw.find(b"\n")
-                    raw = b"" if k < 0 else raw[k + 1:]
+                    k = data.find(b"\n", start, end)
+                    start = end if k < 0 else k + 1
                 if comma is None:
-                    end = raw.find(b"\n")
-                    comma = b"," in raw[:end if end >= 0 else len(raw)]
-            raw = raw.lstrip(b" \t\r\n")     # blank lines between blocks (and leading blanks)
-            if raw:
-                got, _raw = _plain_numbers(pa, pacsv, raw, comma)
+                    k = data.find(b"\n", start, end)
+                    comma = data.find(b",", start, end if k < 0 else k) >= 0
+            while start < end and data[start] in b" \t\r\n":     # blank lines between blocks (and leading blanks)
+                start += 1
+            if start < end:
+                got, _raw = _plain_numbers(pa, pacsv, memoryview(data)[start:end], comma)   # no copy of the block
                 if got is None:
                     raise NotPlain("not plain numbers")
                 if ncols is None:
@@ -241,7 +240,10 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
 def _arrow_numbers(pa, pacsv, raw: bytes, delim: str) -> np.ndarray | None:
     """Every field of ``raw`` as float64 (n, ncols), ncols from the first line; None if any field
     is not a number or a line has another count (quotes are not special, nothing is null)."""
-    first = raw[:raw.find(b"\n")] if b"\n" in raw else raw
+    head = bytes(raw[:1 << 16])          # raw: bytes or a memoryview of them
+    if b"\n" not in head and len(raw) > len(head):
+        head = bytes(raw)
+    first = head[:head.find(b"\n")] if b"\n" in head else head
     first = first.rstrip(b"\r")
     if not first:
         return None
