@@ -164,7 +164,15 @@ def _top_level(body):
 
 
 def _imported_files(path: Path) -> set[Path]:
-    """Files of this package imported at the top level of the module at ``path``."""
+    """Files of this package imported at the top level of the module at ``path`` (parsed once per
+    version of the file: every compiled entry point asks for the closure of its module when numba
+    loads its cache, and the modules share most of their imports)."""
+    st = path.stat()
+    return set(_imported_files_of(path, st.st_mtime_ns, st.st_size))
+
+
+@functools.lru_cache(maxsize=None)
+def _imported_files_of(path: Path, _mtime_ns: int, _size: int) -> frozenset[Path]:
     name = _module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = set()
@@ -188,7 +196,7 @@ def _imported_files(path: Path) -> set[Path]:
                 f = _module_file(".".join(parts[:i]))
                 if f is not None:
                     out.add(f)
-    return out
+    return frozenset(out)
 
 
 def source_closure(path) -> list[Path]:
