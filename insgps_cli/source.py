@@ -368,9 +368,25 @@ class McapSource(LogSource):
         if hasattr(checker, "gps") and skel.gps is not None and len(skel.gps.t):
             checker.gps(skel.gps)
         imu_raw, tr_raw = raw["imu"], raw["truth"]
-        self._imu = _Spill(7)
-        if tr_raw is not None:
-            self._truth = _Spill(tr_raw.ncol)
+        # the kept rows are the raw rows while the checker keeps every row of each block as it is (the
+        # plain case): the raw spill is then the source's, written once; at the first block it changes,
+        # the rows before it are copied to a spill of the kept rows, which goes on from there
+        self._imu, self._truth = imu_raw, tr_raw
+        raw["imu"] = raw["truth"] = None          # the source's now (closed by self.close())
+        own = set()
+
+        def put(key, a, inp, kept, fields, cols):
+            """Rows [a, a + len(inp.t)) of a raw spill checked: ``kept`` what the checker kept of them."""
+            if key not in own and not (kept is not None and all(getattr(kept, f) is getattr(inp, f) for f in fields)):
+                own.add(key)
+                raw_sp = getattr(self, key)
+                sp = _Spill(raw_sp.ncol)
+                for b in range(0, a, self.CHECK_ROWS):
+                    sp.append(raw_sp.read(b, min(a, b + self.CHECK_ROWS)))
+                setattr(self, key, sp)
+                raw[key[1:]] = raw_sp                 # closed in open's finally
+            if key in own and kept is not None and len(kept.t):
+                getattr(self, key).append(*cols(kept))
 
         self._stamps = _Spill(1)
         st["t"] = StampsWriter(self._stamps)
@@ -388,10 +404,12 @@ class McapSource(LogSource):
                 m = len(blk) if t_end is None else int(np.searchsorted(blk[:, 0], t_end, "right"))
                 if m == 0:
                     break
-                kept = checker.truth(self._truth_block(blk[:m]))
+                inp = self._truth_block(blk[:m])
+                kept = checker.truth(inp)
+                put("_truth", j, inp, kept, ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro"),
+                    lambda k: (k.t, k.lat, k.lon, k.h, k.vel, k.quat,
+                               *[x for x in (k.bias_accel, k.bias_gyro) if x is not None]))
                 if kept is not None and len(kept.t):
-                    self._truth.append(kept.t, kept.lat, kept.lon, kept.h, kept.vel, kept.quat,
-                                       *[x for x in (kept.bias_accel, kept.bias_gyro) if x is not None])
                     keep("tt", kept.t)
                 j += m
                 if m < len(blk):
@@ -401,10 +419,10 @@ class McapSource(LogSource):
         j = 0
         for a in range(0, imu_raw.n, self.CHECK_ROWS):
             blk = imu_raw.read(a, min(imu_raw.n, a + self.CHECK_ROWS))
-            kept = checker.imu(Imu(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7),
-                                   sampling=skel.imu.sampling))
+            inp = Imu(t=_col(blk, 0), gyro=_col(blk, 1, 4), accel=_col(blk, 4, 7), sampling=skel.imu.sampling)
+            kept = checker.imu(inp)
+            put("_imu", a, inp, kept, ("t", "gyro", "accel"), lambda k: (k.t, k.gyro, k.accel))
             if kept is not None and len(kept.t):
-                self._imu.append(kept.t, kept.gyro, kept.accel)
                 keep("t", kept.t)
             j = truth_until(j, float(blk[-1, 0]))
         truth_until(j, None)

@@ -185,9 +185,14 @@ def test_truncated_file_falls_back(gen_mcap, tmp_path):
     assert any("truncated" in x for x in w)
 
 
-def test_bad_rows_are_dropped_as_the_whole_read_drops_them(gen_log, tmp_path):
+@pytest.mark.parametrize("check_rows", [None, 7])
+def test_bad_rows_are_dropped_as_the_whole_read_drops_them(gen_log, tmp_path, monkeypatch, check_rows):
     """NaN IMU rows and a NaN truth row are dropped block by block by validate.Checker: the same
-    chunks and warnings as check_log over the whole log."""
+    chunks and warnings as check_log over the whole log (with 7-row check blocks the first IMU row
+    dropped is in the second block and the truth row in the 572nd: the kept rows before them are
+    copied from the raw spill, which the source uses as it is while nothing is dropped)."""
+    if check_rows:
+        monkeypatch.setattr(McapSource, "CHECK_ROWS", check_rows)
     g = gen_log.imu.gyro.copy()
     g[[10, 2000, 2001]] = np.nan
     q = gen_log.truth.quat.copy()

@@ -52,7 +52,12 @@ def _rows(u8: np.ndarray, offs: np.ndarray, L: int) -> np.ndarray:
 
 
 class _Decoder:
-    """Decodes the blocks of one channel into columns (only rows that decode are kept)."""
+    """Decodes the blocks of one channel into columns (only rows that decode are kept). ``hashes``:
+    False for a channel whose rows are never compared (the streamed read's IMU, truth and
+    magnetometer: their stamps must strictly increase, so no two rows are duplicates; the column
+    is then zeros)."""
+
+    hashes = True
 
     def __init__(self, name: str, schema: Schema | None, topic: str):
         self.name, self.schema, self.topic = name, schema, topic
@@ -72,7 +77,7 @@ class _Decoder:
             o = offs if idx is None else offs[idx]
             mat = _rows(u8, o, L)
             ok, cols = self.decode_mat(mat)
-            cols["hash"] = row_hash(mat)
+            cols["hash"] = row_hash(mat) if self.hashes else np.zeros(len(mat), np.uint64)
             cols["log_time"] = lts if idx is None else lts[idx]
             if idx is not None:
                 cols["#order"] = idx

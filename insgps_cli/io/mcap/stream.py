@@ -167,7 +167,10 @@ def _stream(path, mm, size, frd, topics, use_log, on_imu, on_truth, on_start, la
     def factory(cid):
         ch = scan.channels[cid]
         sc = scan.schemas.get(ch.schema_id) if ch.schema_id else None
-        return make_decoder(classify(ch, sc).name, sc, ch.topic, ch.message_encoding)
+        dec = make_decoder(classify(ch, sc).name, sc, ch.topic, ch.message_encoding)
+        if cid in handlers:
+            dec.hashes = False        # stamps strictly increasing (else NotStreamable): no duplicates to find
+        return dec
 
     def t0_of(t_ns):
         if st["t0"] is None:
