@@ -165,6 +165,7 @@ class _Writer:
         self.scalars = 0
         self.series: dict[str, int] = {}
         self._time_columns: dict = {}
+        self._sent = False                 # a part was sent and not waited for (part_sent)
 
     # -- static ------------------------------------------------------------------------------
     def static(self, path, *archetypes):
@@ -207,6 +208,7 @@ class _Writer:
         for a in range(0, len(t_ns), SEND_ROWS):
             self.rec.send_columns(path, indexes=[self.time_column(t_ns[a:a + SEND_ROWS])],
                                   columns=self.rr.Scalars.columns(scalars=v[a:a + SEND_ROWS]))
+        self._sent = True
         self.entities.add(path)
         self.rows += len(t_ns)
         self.scalars += v.size
@@ -217,6 +219,18 @@ class _Writer:
         """Wait until what was sent is encoded and written: bounds the SDK's queue (on 1 h at
         200 Hz the queued chunks otherwise add ~400 MB to the peak memory)."""
         self.rec.flush()
+        self._sent = False
+
+    def part_sent(self):
+        """A part (one call of RecordingWriter.truth / estimate / errors) is sent: the SDK's threads
+        encode and write it while the caller goes on (the replay runs the next estimator's chunk);
+        :meth:`part_start` waits for it before the next part is built and sent, so the queue holds
+        at most one part, as a flush after each part did, without leaving the other core idle."""
+        self._sent = True
+
+    def part_start(self):
+        if self._sent:
+            self.flush()
 
 
 def _strided_copy(obj, s: int, n: int, skip=(), **extra_fields):
@@ -1224,6 +1238,7 @@ class RecordingWriter:
         """A part of the truth (samples after the last one taken; the parts may overlap)."""
         if tr is None or not len(tr.t):
             return
+        self.w.part_start()
         k0 = int(np.searchsorted(tr.t, self.truth_last_t, "right"))
         if k0 >= len(tr.t):
             return
@@ -1258,6 +1273,7 @@ class RecordingWriter:
         """A part of an estimator's Result (its epochs in order, chunk after chunk)."""
         if r is None or not len(r.t):
             return
+        self.w.part_start()
         name, en = r.name, entity_name(r.name)
         if self.ref is None:                       # neither truth nor GPS: the first estimate
             self.ref = (float(r.lat[0]), float(r.lon[0]), float(r.h[0]))
@@ -1326,7 +1342,7 @@ class RecordingWriter:
             _write_observer(self.w, en, name, c, t, {k: np.asarray(v)[i] for k, v in ex.items()
                                                       if isinstance(v, np.ndarray) and len(v) == len(r.t)})
         self._held_back_drift(name, t, lat, lon, h)
-        self.w.flush()
+        self.w.part_sent()
 
     def _imu_errors(self, name, en, c, t, t_ns, x, sig):
         """The 21/27-state filter's scale factors / misalignments (x: the strided rows, states 15..) and
@@ -1369,6 +1385,7 @@ class RecordingWriter:
         """A part of an estimator's error series (metrics.ErrorSeries) against the truth."""
         if es is None or _get(es, "t") is None or not len(es.t):
             return
+        self.w.part_start()
         self.colors.setdefault(name, PALETTE[len(self.colors) % len(PALETTE)])
         en, c = entity_name(name), self.colors[name]
         e = self.err.setdefault(name, {"groups": {}, "bins": {}, "nees": False, "att": False,
@@ -1417,7 +1434,7 @@ class RecordingWriter:
                 else:
                     self._declare(path, "lines", ["NEES"], [c])
                     self.w.scalars_(path, tn, v)
-        self.w.flush()
+        self.w.part_sent()
 
     def _envelope_rows(self, path, t_ns, err, sig):
         if sig is not None:
