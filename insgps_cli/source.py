@@ -336,16 +336,7 @@ class McapSource(LogSource):
         self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
         self.facts = rep.facts             # the validation's facts (validate.Validation.facts)
         self.sampling = skel.imu.sampling
-        self.imu_t = st["t"].done()
-        self.truth_t = st["tt"].done() if self._truth is not None and st["tt"].n else None
-        tt = self.truth_t
-        if tt is not None:
-            k = int(self.imu_t.searchsorted(tt[0]))
-            if same_from(tt, self.imu_t.view(0, k + len(tt)), k):
-                self.truth_t = self.imu_t.view(k, k + len(tt))   # the truth on the IMU's epochs: one file
-                self._tstamps.close()
-                self._tstamps = None
-        self.dt_nominal = median_step(self.imu_t)
+        self._set_stamps(st["t"].done(), st["tt"].done() if self._truth is not None and st["tt"].n else None)
         mag = self.mag
         if mag is not None and len(mag.t) and isinstance(mag.field, np.ndarray):
             # checked whole (validate wants it so); from here on it is read back per chunk (32 B a sample:
@@ -358,6 +349,18 @@ class McapSource(LogSource):
 
     #: IMU rows per block fed to the Checker
     CHECK_ROWS = 1 << 16
+
+    def _set_stamps(self, imu_t, truth_t) -> None:
+        """The IMU and truth stamps (stamps.Stamps) and the nominal step; a truth on the IMU's epochs
+        becomes a view of the IMU stamps (one file: the truth's own is closed)."""
+        self.imu_t, self.truth_t = imu_t, truth_t
+        if truth_t is not None:
+            k = int(imu_t.searchsorted(truth_t[0]))
+            if same_from(truth_t, imu_t.view(0, k + len(truth_t)), k):
+                self.truth_t = imu_t.view(k, k + len(truth_t))     # the truth on the IMU's epochs: one file
+                self._tstamps.close()
+                self._tstamps = None
+        self.dt_nominal = median_step(imu_t)
 
     def _check(self, checker, raw, st, skel) -> None:
         """Feed the raw IMU and truth rows spilled by the scan to ``checker`` (the GPS first: the turn

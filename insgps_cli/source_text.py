@@ -29,7 +29,7 @@ import numpy as np
 
 from .log import Imu, Log, Truth
 from .source import McapSource, _col, _Spill, _SpilledRows
-from .stamps import StampsWriter, median_step, same_from
+from .stamps import StampsWriter, median_step
 
 #: the readers whose logs stream (io.choose_reader's names)
 READERS = ("kfgins", "csv")
@@ -175,16 +175,7 @@ class TextSource(McapSource):
         self.name, self.meta, self.t0_ns, self.time_base = str(path), skel.meta, skel.t0_ns, skel.time_base
         self.gps, self.mag, self.odometer = rep.log.gps, rep.log.mag, rep.log.odometer
         self.facts = rep.facts
-        self.imu_t = kept_t
-        self.truth_t = kept_tt if kept_tt is not None and len(kept_tt) else None
-        tt = self.truth_t
-        if tt is not None:
-            k = int(self.imu_t.searchsorted(tt[0]))
-            if same_from(tt, self.imu_t.view(0, k + len(tt)), k):
-                self.truth_t = self.imu_t.view(k, k + len(tt))   # the truth on the IMU's epochs: one file
-                self._tstamps.close()
-                self._tstamps = None
-        self.dt_nominal = median_step(self.imu_t)
+        self._set_stamps(kept_t, kept_tt if kept_tt is not None and len(kept_tt) else None)
         mag = self.mag
         if mag is not None and len(mag.t):
             n = len(mag.t)                   # checked whole; read back per chunk (as McapSource)
