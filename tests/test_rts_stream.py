@@ -112,11 +112,13 @@ def test_spill_files_are_removed(log):
     run = RtsRun(log_info(log), cfg, init, "ekf-rts")
     for c, _ in iter_chunks(log.with_(truth=None), 1000):
         run.feed(c)
-    files = [run.sp_fwd.f, run.sp_ck.f, run.sp_ev.f]
-    assert all(not f.closed for f in files)
+    files = [*run.sp_fwd.files(), run.sp_ck.f, run.sp_ev.f]
+    assert len(files) == 12 and all(not f.closed for f in files)
     list(run.smoothed())
+    out = run.sp_out.files()
+    assert out and all(not f.closed for f in out)
     run.finish()
-    assert all(f.closed for f in files) and run.sp_out.f is None
+    assert all(f.closed for f in files + out) and run.sp_out.closed
 
 
 def _replay(monkeypatch, path, out, stream):

@@ -185,6 +185,53 @@ def _col(a, i, j=None):
     return np.ascontiguousarray(a[:, i] if j is None else a[:, i:j])
 
 
+class _Columns:
+    """Rows of named column groups (``widths``: name -> columns; a shape (w1, w2) is read back as
+    (rows, w1, w2)), each group in a temporary file of its own (a :class:`_Spill`): written from the
+    arrays as they are and read back by row range straight into C-contiguous arrays, so neither a
+    row-major block is assembled on the way in nor its columns copied out on the way back (on 1 h at
+    200 Hz: the 200 MB of forward rows and the 240 MB of smoothed rows, each twice)."""
+
+    def __init__(self, widths: dict):
+        self.shapes = {k: (w if isinstance(w, tuple) else (w,)) for k, w in widths.items()}
+        self.sp = {k: _Spill(int(np.prod(sh))) for k, sh in self.shapes.items()}
+
+    @property
+    def rows(self) -> int:
+        return min(sp.rows for sp in self.sp.values())
+
+    @property
+    def nbytes(self) -> int:
+        return sum(sp.nbytes for sp in self.sp.values())
+
+    def write_at(self, row: int, **arrays) -> None:
+        for k, a in arrays.items():
+            self.sp[k].write_at(row, a)
+
+    def append(self, **arrays) -> None:
+        self.write_at(self.rows, **arrays)
+
+    def read(self, a: int, b: int) -> dict:
+        """{name: rows [a, b) of the group: (m,) for one column, (m, w) or (m, w1, w2)}."""
+        out = {}
+        for k, sp in self.sp.items():
+            x = sp.read(a, b)
+            sh = self.shapes[k]
+            out[k] = x.reshape(-1) if sh == (1,) else x.reshape((-1,) + sh)
+        return out
+
+    def files(self) -> list:
+        return [sp.f for sp in self.sp.values()]
+
+    @property
+    def closed(self) -> bool:
+        return all(sp.f is None for sp in self.sp.values())
+
+    def close(self) -> None:
+        for sp in self.sp.values():
+            sp.close()
+
+
 class RtsRun:
     """``ekf-rts`` over the log chunk by chunk, memory O(chunk): the numbers of :func:`run_rts` bit for bit.
 
@@ -203,10 +250,10 @@ class RtsRun:
     (prior P, composed correction, P after; aiding.runner keep_events), spilled beside the fixes' in
     time order (a fix before the aiding event of its epoch, as run_rts orders them)."""
 
-    #: forward row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), dv (3), then sigma (ns)
-    _F = 20
-    #: smoothed row: t, lat, lon, h, vel (3), quat (4), ba (3), bg (3), cov_att (9), then sigma (ns)
-    _S = 26
+    #: forward rows: t, lat, lon, h, vel, quat, ba, bg, dv (the IMU velocity increment), then sigma (ns)
+    _F = {"t": 1, "lat": 1, "lon": 1, "h": 1, "vel": 3, "quat": 4, "ba": 3, "bg": 3, "dv": 3}
+    #: smoothed rows: t, lat, lon, h, vel, quat, ba, bg, cov_att (3 x 3), then sigma (ns)
+    _S = {"t": 1, "lat": 1, "lon": 1, "h": 1, "vel": 3, "quat": 4, "ba": 3, "bg": 3, "catt": (3, 3)}
 
     def __init__(self, info, cfg, init, name: str, jit: bool | None = None, rows: int | None = None,
                  aiding_input=None):
@@ -230,7 +277,7 @@ class RtsRun:
         self.L = CHECKPOINT_EVERY
         self.rows = max(int(rows or CHUNK_ROWS) // self.L, 1) * self.L     # whole checkpoint blocks
         ns = self.ns = self.fwd.ns
-        self.sp_fwd = _Spill(self._F + ns)
+        self.sp_fwd = _Columns({**self._F, "sig": ns})
         self.sp_ck = _Spill(ns * ns)
         self.sp_ev = _Spill(2 * ns * ns + ns)          # per event (accepted fix, aiding epoch): posterior P, prior P, dx
         self.sp_out = self.sp_pk = None
@@ -260,12 +307,8 @@ class RtsRun:
         self._call = None
         ns, L, m = self.ns, self.L, len(rc.t)
         first = self.n == 0
-        rows = np.empty((m, self._F + ns))
-        rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = rc.t, rc.lat, rc.lon, rc.h
-        rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], rows[:, 14:17] = rc.vel, rc.quat, rc.bias_accel, rc.bias_gyro
-        rows[:, 17:20] = vv if first else vv[1:]
-        rows[:, 20:] = rc.sigma
-        self.sp_fwd.append(rows)
+        self.sp_fwd.append(t=rc.t, lat=rc.lat, lon=rc.lon, h=rc.h, vel=rc.vel, quat=rc.quat, ba=rc.bias_accel,
+                           bg=rc.bias_gyro, dv=vv if first else vv[1:], sig=rc.sigma)
         # the checkpoints this call wrote: epochs k_off + 1 .. k_off + len(t) - 1 that are multiples of L
         n_rows = m + (0 if first else 1)
         a, b = (kl + L) // L, (n_rows - 1 + kl) // L
@@ -323,7 +366,7 @@ class RtsRun:
         self.pk_k, self.pk_t = cat(self.pk_k, np.int64), cat(self.pk_t, float)
         self.pk_u = pk_u = np.unique(self.pk_k)
         self.ev_k = self.ev_fix = None
-        self.sp_out = _Spill(self._S + ns)
+        self.sp_out = _Columns({**self._S, "sig": ns})
         self.sp_pk = _Spill(ns * ns)
         ratio = np.zeros(ns)
         self._ratio = ratio
@@ -370,9 +413,8 @@ class RtsRun:
                  "quat": np.empty((nr, 4)), "ba": np.empty((nr, 3)), "bg": np.empty((nr, 3)), "sig": np.empty((nr, ns)),
                  "catt": np.empty((nr, 3, 3))}
             s_pk = np.empty((max(u1 - u0, 1), ns, ns))
-            bad = kn.smooth(L, ck, _col(fw, 1), _col(fw, 2), _col(fw, 3), _col(fw, 4, 7), _col(fw, 7, 11),
-                            _col(fw, 11, 14), _col(fw, 14, 17), _col(fw, 20, 20 + ns), _col(fw, 0), _col(fw, 17, 20),
-                            *consts, ev_k[i0:i1], rank, p_upd, r_pm, r_dx,
+            bad = kn.smooth(L, ck, fw["lat"], fw["lon"], fw["h"], fw["vel"], fw["quat"], fw["ba"], fw["bg"],
+                            fw["sig"], fw["t"], fw["dv"], *consts, ev_k[i0:i1], rank, p_upd, r_pm, r_dx,
                             np.ascontiguousarray(pk_u[u0:u1]),
                             s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
                             s_pk, ratio, *work, m_f, rmode, off, n, b_lo, b_hi, lam, Lam)
@@ -381,17 +423,10 @@ class RtsRun:
                 raise RuntimeError(f"ekf-rts: the prior P of {f'fix {e}' if e >= 0 else f'aiding event {-1 - e}'} "
                                    "is not positive definite")
             r = k0 - off
-            out = np.empty((k1 - k0, self._S + ns))
-            out[:, 0] = fw[r:, 0]
-            out[:, 1], out[:, 2], out[:, 3] = s["lat"][r:], s["lon"][r:], s["h"][r:]
-            out[:, 4:7], out[:, 7:11], out[:, 11:14], out[:, 14:17] = (s["vel"][r:], s["quat"][r:], s["ba"][r:],
-                                                                       s["bg"][r:])
-            out[:, 17:26] = s["catt"][r:].reshape(-1, 9)
-            out[:, 26:] = s["sig"][r:]
-            self.sp_out.write_at(k0, out)
+            self.sp_out.write_at(k0, t=fw["t"][r:], **{k: s[k][r:] for k in self._S if k != "t"}, sig=s["sig"][r:])
             if u1 > u0:
                 self.sp_pk.write_at(u0, s_pk[:u1 - u0])
-            del fw, ck, s, out, s_pk
+            del fw, ck, s, s_pk
 
     def smoothed(self, rows: int | None = None):
         """After the last chunk: the backward pass, then the smoothed rows in time order, ``rows`` epochs
@@ -399,7 +434,7 @@ class RtsRun:
         if self.sp_out is None:
             self._backward()
         rows = int(rows or self.rows)
-        ns, S = self.ns, self._S
+        ns = self.ns
         meta = {"init": self.fwd.init.method, "states": 15}
         for a in range(0, self.n, rows):
             b = min(self.n, a + rows)
@@ -408,10 +443,8 @@ class RtsRun:
             u0, u1 = (int(x) for x in np.searchsorted(self.pk_u, [a, b]))
             pk = self.sp_pk.read(u0, u1).reshape(-1, ns, ns)
             row = np.searchsorted(self.pk_u, self.pk_k[c0:c1]) - u0
-            yield Result(name=self.name, t=_col(o, 0), lat=_col(o, 1), lon=_col(o, 2), h=_col(o, 3),
-                         vel=_col(o, 4, 7), quat=_col(o, 7, 11), bias_accel=_col(o, 11, 14),
-                         bias_gyro=_col(o, 14, 17), sigma=_col(o, S, S + ns),
-                         cov_att=np.ascontiguousarray(o[:, 17:26].reshape(-1, 3, 3)), innovations=None,
+            yield Result(name=self.name, t=o["t"], lat=o["lat"], lon=o["lon"], h=o["h"], vel=o["vel"], quat=o["quat"],
+                         bias_accel=o["ba"], bias_gyro=o["bg"], sigma=o["sig"], cov_att=o["catt"], innovations=None,
                          p_update_t=self.pk_t[c0:c1].copy(), p_update=pk[row], meta=dict(meta))
 
     def forward_finish(self):
