@@ -7,8 +7,10 @@ by a first short replay), and the ratios that the targets are about: peak RSS of
 that of 1 h, wall time of 1 h. With --base DIR the same runs are made with the checkout in DIR
 (``python -m insgps_cli.cli`` from there), interleaved, for a before/after in one run.
 
-Usage: python bench/bench_stream.py [--base DIR] [--keep] [--estimators A,B] [DURATION_S ...]
-(default 3600 14400; estimators default ins,ekf-closed,ogg)
+Usage: python bench/bench_stream.py [--base DIR] [--keep] [--estimators A,B] [--gps-rate HZ] [DURATION_S ...]
+(default 3600 14400; estimators default ins,ekf-closed,ogg; GPS 1 Hz). The GNSS fixes and the
+estimators' innovations (one row per fix) are held whole, about 0.4 kB per fix: --gps-rate 10 shows
+that part of the growth (docs/pipeline.md, "What is held whole").
 Logs longer than 4 h are deleted after their run unless --keep (10 h at 200 Hz is ~2.4 GB).
 """
 
@@ -40,10 +42,15 @@ def main():
         i = args.index("--estimators")
         names = args[i + 1].split(",")
         del args[i:i + 2]
+    gps_rate = 1.0
+    if "--gps-rate" in args:            # e.g. --gps-rate 10 (an RTK receiver's rate)
+        i = args.index("--gps-rate")
+        gps_rate = float(args[i + 1])
+        del args[i:i + 2]
     durs = [float(x) for x in args] or [3600.0, 14400.0]
     rate = 200.0
-    print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, tactical; estimators: {', '.join(names)}, "
-          "with the recording")
+    print(f"machine: {os.cpu_count()} cores; logs: circle at {rate:g} Hz, GPS {gps_rate:g} Hz, tactical; estimators: "
+          f"{', '.join(names)}, with the recording")
     print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
           f"{os.getloadavg()[0]:.1f} (wall times are comparable only within one run; peak RSS does not depend on it)")
     d = os.environ.get("INSGPS_BENCH_DIR") or tempfile.mkdtemp(prefix="insgps-bench-")
@@ -59,14 +66,16 @@ def main():
         run(["replay", warm, *est, "-o", os.path.join(out, "w.rrd"), "--force"], cwd=cwd)
     rows = {}
     for dur in durs:
-        log = os.path.join(d, f"circle_{int(dur)}s_{int(rate)}hz.mcap")
+        tag = "" if gps_rate == 1.0 else f"_gps{gps_rate:g}"
+        log = os.path.join(d, f"circle_{int(dur)}s_{int(rate)}hz{tag}.mcap")
         made = False
         if not os.path.exists(log):
             usage = shutil.disk_usage(d)
             need = dur / 3600.0 * 250e6 * 1.3
             if usage.free < need + 5e9:
                 sys.exit(f"not enough disk in {d} for {dur:g} s ({usage.free / 1e9:.1f} GB free)")
-            w, m = run(["generate", "circle", "--duration", str(dur), "--imu-rate", str(rate), "-o", log], cwd=ROOT)
+            w, m = run(["generate", "circle", "--duration", str(dur), "--imu-rate", str(rate), "--gps-rate", str(gps_rate),
+                        "-o", log], cwd=ROOT)
             made = True
             print(f"generate {dur:g} s: {w:.1f} s, peak RSS {m:.0f} MB, {os.path.getsize(log) / 1e6:.0f} MB")
         for label, cwd in checkouts:
