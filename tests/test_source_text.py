@@ -140,14 +140,31 @@ def test_numeric_blocks_are_numeric_block(tmp_path, text, block):
     assert got.shape == whole.shape and got.tobytes() == whole.tobytes()
 
 
+@pytest.mark.parametrize("block", [3, 16, 1 << 20])
+def test_numeric_blocks_of_a_byte_range(tmp_path, block):
+    """start / stop (the mapped reader's header and footer lines): the numbers of those bytes only."""
+    body = b"".join(b"%d.5,%d,-%d\n" % (k, 2 * k, k) for k in range(40))
+    text = b"\xef\xbb\xbfname,a,b\n" + body + b"cut,li"
+    p = tmp_path / "x.csv"
+    p.write_bytes(text)
+    q = tmp_path / "y.csv"
+    q.write_bytes(body)
+    start = text.index(b"\n") + 1
+    got = np.concatenate(list(tc.numeric_blocks(p, block_bytes=block, start=start, stop=len(text) - 6)))
+    assert got.tobytes() == tc.numeric_block(q)[0].tobytes() and got.shape == (40, 3)
+
+
 @pytest.mark.parametrize("text", [b"1 2 3\n# c\n4 5 6\n", b"1 2 3\n4 5\n", b"1 2 3\n4 x 6\n", b"1,2,3\n4,,6\n",
-                                  b"1 2 3\n4 5 6 7\n"])
+                                  b"1 2 3\n4 5 6 7\n", b"1,2,3\n4,5 0,6\n", b"1,2,3\n4,5\t0,6\n"])
 def test_numeric_blocks_refuse_what_numeric_block_refuses(tmp_path, text):
+    """(the last two: a blank inside a comma-separated field is not dropped: "5 0" is not 50)"""
     p = tmp_path / "x.txt"
     p.write_bytes(text)
     assert tc.numeric_block(p) is None
     with pytest.raises(tc.NotPlain):
         list(tc.numeric_blocks(p, block_bytes=8))
+    with pytest.raises(tc.NotPlain):
+        list(tc.numeric_blocks(p))
 
 
 # ---------------------------------------------------------------------------------------- KF-GINS

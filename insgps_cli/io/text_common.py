@@ -158,6 +158,8 @@ def _plain_numbers(pa, pacsv, raw: bytes, comma: bool):
         u8 = np.frombuffer(raw, np.uint8)
         blank = (u8 == 32) | (u8 == 9) | (u8 == 13)
         if comma:
+            if _blank_inside_field(u8, blank):
+                return None, raw          # "1 2,3": one field "1 2" (not a number), never 12
             u8 = u8[~blank]
         else:
             u = u8.copy()
@@ -171,6 +173,21 @@ def _plain_numbers(pa, pacsv, raw: bytes, comma: bool):
     return got, raw
 
 
+def _blank_inside_field(u8: np.ndarray, blank: np.ndarray) -> bool:
+    """A blank (or a run of them) between two bytes of one comma-separated field ("1 2,3"): dropping
+    the blanks would join two numbers into one that no per-line reader sees."""
+    at = np.flatnonzero(~blank)
+    if len(at) < 2:
+        return False
+    gap = np.flatnonzero(np.diff(at) > 1)          # non-blank bytes with blanks between them
+    if not len(gap):
+        return False
+    a, b = u8[at[gap]], u8[at[gap + 1]]
+    sep_a = (a == 44) | (a == 10)
+    sep_b = (b == 44) | (b == 10)
+    return bool((~sep_a & ~sep_b).any())
+
+
 class NotPlain(Exception):
     """A block of a file is not plain numbers (see :func:`numeric_blocks`): read the file whole."""
 
@@ -179,14 +196,17 @@ class NotPlain(Exception):
 BLOCK_BYTES = 1 << 23
 
 
-def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, comma: bool | None = None):
+def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, comma: bool | None = None,
+                   start: int = 0, stop: int | None = None):
     """The numbers of a file that :func:`numeric_block` would parse whole, as consecutive float64
     blocks (m, ncols) of whole lines (the file read ``block_bytes`` at a time, cut after the last line
     end of each read; memory O(block)). ``skip_lines`` lines at the start are skipped (a CSV header);
     ``comma``: the separator (None: a comma on the first line read, as numeric_block decides). Blank
     lines are skipped. Raises :class:`NotPlain` (possibly after some blocks) for anything else: a
     comment, a word, an empty field, another column count than the first block's, pyarrow missing,
-    an unreadable file: the caller then reads the file whole, which reports the line."""
+    an unreadable file: the caller then reads the file whole, which reports the line. ``start`` /
+    ``stop``: the byte range of the file read (a line start / a line end; skip_lines counted from
+    ``start``, a BOM dropped only at byte 0)."""
     try:
         import pyarrow as pa
         import pyarrow.csv as pacsv
@@ -199,11 +219,19 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
         raise NotPlain(str(e)) from None
     with f:
         rest, first, ncols = b"", True, None
+        left = None if stop is None else max(stop - start, 0)
+        try:
+            if start:
+                f.seek(start)
+        except OSError as e:
+            raise NotPlain(str(e)) from None
         while True:
             try:
-                buf = f.read(block_bytes)
+                buf = f.read(block_bytes if left is None else min(block_bytes, left))
             except OSError as e:
                 raise NotPlain(str(e)) from None
+            if left is not None:
+                left -= len(buf)
             eof = not buf
             data = rest + buf if rest else buf
             end = len(data) if eof else data.rfind(b"\n") + 1
@@ -214,7 +242,7 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
             start = 0
             if first:
                 first = False
-                if data.startswith(b"\xef\xbb\xbf"):
+                if not start and data.startswith(b"\xef\xbb\xbf"):
                     start = 3
                 for _ in range(skip_lines):
                     k = data.find(b"\n", start, end)
