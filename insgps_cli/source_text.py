@@ -32,7 +32,7 @@ from .source import McapSource, _col, _Spill, _SpilledRows
 from .stamps import StampsWriter, median_step
 
 #: the readers whose logs stream (io.choose_reader's names)
-READERS = ("kfgins", "csv")
+READERS = ("kfgins", "csv", "mapped")
 
 
 class NotStreamable(Exception):
@@ -139,14 +139,17 @@ class TextSource(McapSource):
         from .errors import LogError
         from .validate import Checker, ValidationError, _apply_accept, check_accept_ids, reader_warnings
 
-        if opts:
+        if opts and reader != "mapped":
             raise NotStreamable(f"options {sorted(opts)}")
         self = cls()
         self._imu = self._truth = self._mag = self._stamps = self._tstamps = None
         scan = _Scan()
         try:
             try:
-                (_scan_kfgins if reader == "kfgins" else _scan_csv)(path, scan)
+                if reader == "mapped":
+                    _scan_mapped(path, scan, opts)
+                else:
+                    (_scan_kfgins if reader == "kfgins" else _scan_csv)(path, scan)
             except LogError as e:           # the whole read reports it, with the whole read's context
                 raise NotStreamable(str(e)) from None
             skel = scan.skel
@@ -452,3 +455,219 @@ def _first_line(p) -> str:
     if not line.strip() or len(line.splitlines()) != 1:
         raise NotStreamable("header line")
     return line
+
+
+# ------------------------------------------------------------------------------------------ mapped
+#: bytes read at the start and the end of a mapped file to find its header and its footer lines
+_EDGE_BYTES = 1 << 20
+#: line breaks str.splitlines knows besides LF and CRLF (the whole read's lines): a file with one of
+#: them near its header or footer is read whole
+_ODD_BREAKS = (b"\x0b", b"\x0c", b"\x1c", b"\x1d", b"\x1e", b"\xc2\x85", b"\xe2\x80\xa8", b"\xe2\x80\xa9")
+
+
+def _scan_mapped(path, scan: _Scan, opts: dict) -> None:
+    """A log read with a column mapping (io/mapped.py) as mapped.read reads it: every line of
+    ``mapped.read_with`` runs, with the [imu] and [truth] files read by :class:`_MappedBlocks` in
+    blocks (converted by the whole read's own ``imu_values`` / ``truth_values``); GNSS,
+    magnetometer, odometer whole. Any error of the reader: NotStreamable (the whole read reports it)."""
+    from .errors import UsageError
+    from .io import mapped as mm
+
+    opts = dict(opts)
+    mapping, imu_frame, quality = opts.pop("mapping", None), opts.pop("imu_frame", None), opts.pop("gps_quality", None)
+    if opts:
+        raise NotStreamable(f"options {sorted(opts)}")
+    try:
+        rd = mm._Reader(path, mapping, require_imu=True)
+        mm.read_with(rd, imu_frame, quality, _MappedBlocks(scan, path))
+    except UsageError as e:               # ConfigError, OutputError too; LogError is caught by open
+        raise NotStreamable(str(e)) from None
+
+
+class _MappedBlocks:
+    """The streamed read's block reader of mapped.read_with (see _scan_mapped): the plain case only
+    (its own file; delimiter ',' or whitespace; numbers only between the header and the footer;
+    required values finite; stamps strictly increasing; not an RTKLIB .tag time; no other stream
+    in the same file), else NotStreamable."""
+
+    def __init__(self, scan: _Scan, path):
+        self.scan, self.path = scan, path
+        self.truth_rel = None
+
+    def stream(self, rd, s, required, convert):
+        """Read stream ``s`` (role imu or truth) into the scan's spill; returns (rows, (time base,
+        origin, [first, last] stamp on the stream's own origin), note) as csv_stream + the array
+        conversion would give them."""
+        from .io import mapped as mm
+        from .io import text_common as tc
+
+        if s.role not in ("imu", "truth") or s.sparse:
+            raise NotStreamable(f"[{s.role}] shares another stream's file")
+        others = [st for st in rd.m.streams.values() if st is not s]
+        if any(st.sparse or (st.file is not None and st.file.resolve() == s.file.resolve()) for st in others):
+            raise NotStreamable("another stream reads this file")
+        tab = s.tab
+        delim = tab.get("delimiter", ",")
+        if delim not in (",", " ", "whitespace"):
+            raise NotStreamable(f"delimiter {delim!r}")
+        if s.time["base"] == "rtklib_tag":
+            raise NotStreamable("an RTKLIB .tag time (spread over the whole record)")
+        com = tab.get("comment")
+        if com is not None and (com[0].isalnum() or com[0] in "+-. \t"):
+            raise NotStreamable("a comment prefix that can start a number")
+        start, stop, head = _mapped_edges(s.file, tab.get("skip_rows", 0), tab.get("skip_footer", 0))
+        tbl = mm._Table(s.file, s, rd.mp, {}, head=[(k, t) for k, t, _e in head])
+        if tbl.names is not None:
+            start = _line_end(head, tbl.header_line)
+        else:
+            start = _line_end(head, tab.get("skip_rows", 0)) if tab.get("skip_rows", 0) else start
+        if stop is not None and stop <= start:
+            raise NotStreamable("no data lines between the header and the footer")
+        specs = [(q, [tbl.index(r, rd.mp, f"{s.key}.columns.{q}") for r in refs]) for q, refs in s.cols.items()]
+        extra = {"column": s.time["column"], **{k: s.time[k] for k in ("week", "cycle") if k in s.time}}
+        specs += [(q, [tbl.index(ref, rd.mp, f"{s.key}.time.{q}")]) for q, ref in extra.items()]
+        need = required + list(extra)
+        incr = s.role == "imu" and "dtheta" in s.cols
+        if s.role == "imu":
+            self.scan.incr = incr
+            sp = self.scan.imu = _Spill(13 if incr else 7)
+            rel_sp = _Spill(1) if incr and "dt" not in s.cols else None
+        else:
+            sp = self.scan.truth = _Spill(11)
+            rel_sp = None
+        rels = None if rel_sp is None else StampsWriter(rel_sp)     # the stamps, for the record's median step
+        n, org, prev, rel0 = 0, None, None, None
+        prev_v = None
+        try:
+            for d in _blocks(tc, s.file, start=start, stop=stop, comma=delim == ","):
+                m = len(d)
+                if max(i for _q, idx in specs for i in idx) >= d.shape[1]:
+                    raise NotStreamable("a mapped column past the last field")
+                raw = {q: d[:, idx] for q, idx in specs}
+                for q in need:
+                    if q in raw and not np.isfinite(raw[q]).all():
+                        raise NotStreamable(f"an empty or non-finite {q}")
+                v = raw["column"][:, 0] * s.time["factor"]
+                if s.time["base"] == "gps_sow" and (np.diff(v, prepend=v[0] if prev_v is None else prev_v)
+                                                    < -302_400.0).any():
+                    raise NotStreamable("a week rollover")
+                prev_v = float(v[-1])
+                lines = np.zeros(m, np.int64)        # line numbers only name a bad line: then the whole read runs
+                if not (np.abs(v) < 1e13).all():
+                    raise NotStreamable("time out of range")
+                base, origin, rel, note, o = mm._stream_time(s, raw, lines, s.file, rd.base_dir, rd.mp, [], org)
+                if org is None:
+                    org, first = o, (base, origin, note)
+                    rel0 = float(rel[0])
+                if not ((np.abs(rel) < 3.2e9).all() and abs(origin) < 4 * 10**18):
+                    raise NotStreamable("time out of range")
+                if not (np.isfinite(rel).all() and _strictly_after(rel, prev)):
+                    raise NotStreamable("stamps not strictly increasing")
+                x = convert(raw, rel, lines, np.nan if prev is None else prev)
+                if s.role == "imu":
+                    self.sampling = x["sampling"]
+                    sp.append(rel - rel0, x["gyro"], x["accel"], *([x["dtheta"], x["dv"]] if incr else []))
+                    if rels is not None:
+                        rels.append(rel)
+                else:
+                    sp.append(rel, x["lat"], x["lon"], x["h"], x["vel"], x["quat"])
+                prev = float(rel[-1])
+                n += m
+            if s.role == "imu" and n < 2:
+                raise NotStreamable("fewer than 2 IMU samples")
+            if not n:
+                raise NotStreamable("no data rows")
+            if rels is not None:                  # row 0's rates: the increments over the record's median step
+                med = median_step(rels.done())
+                r = sp.read(0, 1)
+                r[0, 1:4], r[0, 4:7] = r[0, 7:10] / med, r[0, 10:13] / med
+                sp.f.seek(0)
+                sp.f.write(r.data)
+        finally:
+            if rel_sp is not None:
+                rel_sp.close()
+        tbl.n_rows = n
+        rd.used.setdefault(str(s.file), set()).update(tbl.used)
+        rd.tables.setdefault(str(s.file), tbl)
+        base, origin, note = first
+        return n, (base, origin, np.array([rel0, prev])), note
+
+    def finish(self, rd, shifted, t0_ns, cb, gps, mag, odo):
+        """The truth's stamps put on the log's origin (as read_with's rel_to_t0) in its spill; the
+        scan's skeleton Log."""
+        tr = self.scan.truth
+        if tr is not None:
+            o, _rel = shifted["truth"]
+            off = (o - t0_ns) / 1e9
+            B = 1 << 16
+            for a in range(0, tr.n, B):
+                blk = tr.read(a, min(tr.n, a + B))
+                blk[:, 0] = blk[:, 0] + off
+                tr.f.seek(a * tr.ncol * 8)
+                tr.f.write(blk.data)
+        z3 = np.zeros((0, 3))
+        incr = self.scan.incr
+        imu = Imu(t=np.zeros(0), gyro=z3, accel=z3, sampling=self.sampling, **(dict(dtheta=z3, dv=z3) if incr else {}))
+        self.scan.skel = Log(imu=imu, gps=gps, mag=mag, truth=None, t0_ns=int(t0_ns), time_base=cb, meta=rd.meta,
+                             odometer=odo, path=str(self.path))
+        return self.scan.skel
+
+
+def _line_end(head, k: int) -> int:
+    """The byte just after physical line ``k`` (1-based) of the head (head: (number, text, end byte))."""
+    if k < 1:
+        return 0
+    if k > len(head):
+        raise NotStreamable("the header is past the bytes read")
+    return head[k - 1][2]
+
+
+def _mapped_edges(path, skip_rows: int, skip_footer: int):
+    """(data start byte: after skip_rows lines, footer start byte or None, the head's lines as
+    (number, text, end byte) for mapped._Table: the first _EDGE_BYTES of the file split as
+    str.splitlines splits the whole read's text (LF or CRLF only: else NotStreamable))."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(_EDGE_BYTES)
+            size = f.seek(0, 2)
+            tail = b""
+            if skip_footer:
+                f.seek(max(0, size - _EDGE_BYTES))
+                tail = f.read()
+    except OSError as e:
+        raise NotStreamable(str(e)) from None
+    if b"\x00" in raw[:4096]:
+        raise NotStreamable("binary data")
+    for part in (raw, tail):
+        if any(b in part for b in _ODD_BREAKS) or part.replace(b"\r\n", b"").find(b"\r") >= 0:
+            raise NotStreamable("line breaks other than LF and CRLF")
+    whole = len(raw) == size
+    segs = raw.split(b"\n")
+    ends, pos = [], 0
+    for seg in segs:
+        pos += len(seg) + 1
+        ends.append(pos)
+    if whole:
+        if raw.endswith(b"\n") or not raw:
+            segs, ends = segs[:-1], ends[:-1]
+    else:
+        segs, ends = segs[:-1], ends[:-1]                  # the last one may be cut
+    head = []
+    for k, (seg, end) in enumerate(zip(segs, ends)):
+        txt = seg.decode("utf-8-sig" if k == 0 else "utf-8", errors="replace")
+        head.append((k + 1, txt.removesuffix("\r"), min(end, size)))
+    start = _line_end(head, skip_rows) if skip_rows else 0
+    if start == 0 and raw.startswith(b"\xef\xbb\xbf"):
+        start = 3
+    stop = None
+    if skip_footer:
+        base = size - len(tail)
+        nl = (base + np.flatnonzero(np.frombuffer(tail, np.uint8) == 10)).tolist()
+        k = skip_footer + (1 if tail.endswith(b"\n") else 0)
+        if len(nl) >= k:
+            stop = nl[-k] + 1
+        elif base == 0:
+            stop = 0                                        # every line is footer
+        else:
+            raise NotStreamable("the footer is longer than the bytes read")
+    return start, stop, head

@@ -111,6 +111,15 @@ def _frame_matrix(mp, key, frame, axes, allow_left=False):
     return a
 
 
+def _rotate(x, a):
+    """``x @ a.T`` (v_out = a v_in for each row) as elementwise products and sums, so that every row
+    gets the same floats whatever rows it is computed with (a BLAS product of a block of rows can
+    round otherwise; the streamed read converts the rows block by block: source_text.py)."""
+    x = np.asarray(x, dtype=float)
+    a = np.asarray(a, dtype=float)
+    return x[:, 0:1] * a[:, 0] + x[:, 1:2] * a[:, 1] + x[:, 2:3] * a[:, 2]
+
+
 def _euler_dcm(r, p, y):
     """Rz(y) Ry(p) Rx(r) (our C_b^n convention)."""
     from ..rotation import euler_to_dcm
@@ -407,16 +416,21 @@ class _Mapping:
 class _Table:
     """One data file's lines after skip_rows / header / skip_footer / comments."""
 
-    def __init__(self, path: Path, s: Stream, mp: Path, lines_cache: dict):
+    def __init__(self, path: Path, s: Stream, mp: Path, lines_cache: dict, head: list | None = None):
+        """``head``: the first lines of the file only (the streamed read: the header and the lines
+        before it; ``rows`` then holds the data lines among them, ``n_rows`` is set by the caller)."""
         self.path = path
         tab = s.tab
         key = (str(path), tab.get("delimiter", ","), tab.get("header"), tab.get("skip_rows", 0),
                tab.get("skip_footer", 0), tab.get("comment"))
         self.delim = tc.DELIMITERS[tab.get("delimiter", ",")]
-        if str(path) not in lines_cache:
-            lines_cache[str(path)] = tc.read_lines(path)
-        lines = lines_cache[str(path)]
-        skip, foot = tab.get("skip_rows", 0), tab.get("skip_footer", 0)
+        if head is not None:
+            lines = head
+        else:
+            if str(path) not in lines_cache:
+                lines_cache[str(path)] = tc.read_lines(path)
+            lines = lines_cache[str(path)]
+        skip, foot = tab.get("skip_rows", 0), 0 if head is not None else tab.get("skip_footer", 0)
         lines = lines[skip:len(lines) - foot if foot else None]
         com = tab.get("comment")
         lines = [(n, ln) for n, ln in lines if ln.strip() and not (com and ln.lstrip().startswith(com))]
@@ -434,6 +448,7 @@ class _Table:
         elif has_names:
             raise ConfigError(mp, f"{s.key}.header", f"columns are given by name but header = false ({path.name})")
         self.rows = lines
+        self.n_rows = len(lines)         # the data lines (what the stream list's unused-columns entry counts)
         self.key = key
         self.used: set[int] = set()
 
@@ -550,8 +565,11 @@ def read_tag(path) -> tuple[int, float, int, list[str]]:
     return int(t_int), float(sec), int(last_tick), warnings
 
 
-def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, mp: Path, warnings: list):
-    """(log time base, origin_ns, rel_s array, note) of a stream's rows."""
+def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, mp: Path, warnings: list,
+                 org=None):
+    """(log time base, origin_ns, rel_s array, note, org) of a stream's rows; ``org`` (the week and
+    whole second of the stream's first row, as returned) given: rows after the first block, on the
+    first block's origin (the streamed read; not with an RTKLIB .tag time)."""
     ts = s.time
     v = cols["column"][:, 0] * ts["factor"]
     base = ts["base"]
@@ -560,6 +578,7 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
         raise LogError(tbl_path, f"line {int(lines[int(np.flatnonzero(big)[0])])}",
                        f"[{s.key}]: time {v[big][0]!r} s out of range (unit {ts['unit']})")
     note = f"time: {base}"
+    w0 = s0 = None
     if base == "rtklib_tag":
         tag = _resolve_file(ts["tag"], base_dir) if "tag" in ts else Path(str(tbl_path) + ".tag")
         t_int, t_sec, last_tick, w = read_tag(tag)
@@ -587,8 +606,7 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
         if badw.any():
             i = int(np.flatnonzero(badw)[0])
             raise LogError(tbl_path, f"line {int(lines[i])}", f"[{s.key}]: GPS week {week[i]!r} is not a week number")
-        w0 = int(week[0])
-        s0 = math.floor(v[0])
+        w0, s0 = org if org is not None else (int(week[0]), math.floor(v[0]))
         origin = (w0 * WEEK_S + s0) * NS
         rel = (week - w0) * float(WEEK_S) + (v - s0)
         lb = "gps"
@@ -596,7 +614,11 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
     else:
         if base == "gps_sow":
             v, _n = tc.unwrap_week(v)
-        s0 = math.floor(v[0]) if len(v) and math.isfinite(v[0]) else 0
+        if org is not None:
+            s0 = org[1]
+        else:
+            s0 = math.floor(v[0]) if len(v) and math.isfinite(v[0]) else 0
+        w0 = None
         rel = v - s0
         origin = int(s0) * NS
         lb = {"unix": "unix", "gpst_1970": "gps", "gps": "gps", "gps_sow": "gps_sow", "relative": "relative"}[base]
@@ -606,7 +628,7 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
     if ts["offset"]:
         rel = rel + ts["offset"]
         note += f"; offset {ts['offset']:+g} s"
-    return lb, origin, rel, note
+    return lb, origin, rel, note, (w0, s0)
 
 
 def _nav_matrix(frame, mp, key):
@@ -618,7 +640,7 @@ def _nav_matrix(frame, mp, key):
 def _to_ned(vec, frame_m, lat, lon):
     if isinstance(frame_m, str):
         return tc.ecef_vec_to_ned(vec, lat, lon)
-    return vec @ frame_m.T
+    return _rotate(vec, frame_m)
 
 
 def _diag_cov(sig, frame_m, lat, lon):
@@ -806,7 +828,7 @@ class _Reader:
                                s.key, warnings, len(lines), s.sparse)
         if len(lines) == 0:
             raise LogError(s.file, None, f"[{s.key}]: no data rows")
-        lb, origin, rel, note = _stream_time(s, raw, lines, s.file, self.base_dir, mp, warnings)
+        lb, origin, rel, note, _org = _stream_time(s, raw, lines, s.file, self.base_dir, mp, warnings)
         far = ~(np.abs(rel) < 3.2e9)
         if far.any() or not abs(origin) < 4 * 10**18:
             i = int(np.flatnonzero(far)[0]) if far.any() else 0
@@ -902,42 +924,63 @@ class _Reader:
                             count=len(lat), note=tnote))
 
     # -- reference trajectory
-    def truth(self, trs: Stream) -> None:
-        mp, conversions, warnings = self.mp, self.conversions, self.warnings
-        _tbl, raw, lines, self.timed["truth"], tnote = self.csv_stream(trs, ["lat", "lon", "h"])
-        lat = raw["lat"][:, 0] * trs.units["lat"]
-        lon = raw["lon"][:, 0] * trs.units["lon"]
-        h = raw["h"][:, 0] * trs.units["h"]
-        bad = (np.abs(lat) > math.pi / 2) | (np.abs(lon) > 2 * math.pi)
-        if bad.any():
-            raise LogError(trs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
-                           f"[truth] latitude/longitude out of range (units {trs.unit_names['lat']})")
-        n_t = len(lat)
-        if "vel" in raw:
-            fm = _nav_matrix(trs.tab["frame"], mp, "truth.frame")
-            vel = _to_ned(raw["vel"] * trs.units["vel"], fm, lat, lon)
+    def truth(self, trs: Stream, big=None) -> None:
+        """The [truth] stream read whole, or (``big``: the streamed read's block reader) in blocks."""
+        mp = self.mp
+        if big is None:
+            _tbl, raw, lines, self.timed["truth"], tnote = self.csv_stream(trs, ["lat", "lon", "h"])
+            self.data["truth"] = truth_values(trs, raw, lines, mp)
+            n_t = len(lines)
         else:
-            vel = np.full((n_t, 3), np.nan)
-            warnings.append(f"{trs.file.name}: the truth has no velocity columns (NaN)")
-        if "euler" in raw:
-            from ..rotation import euler_to_quat
-
-            e = raw["euler"] * trs.units["euler"]
-            quat = euler_to_quat(e[:, 0], e[:, 1], e[:, 2])
-            conversions.append("truth roll/pitch/yaw (ZYX, body FRD -> NED) -> quaternion")
-        elif "quat" in raw:
-            qq = raw["quat"]
-            quat = qq if trs.tab["quat_order"] == "wxyz" else qq[:, [3, 0, 1, 2]]
-            nq = np.linalg.norm(quat, axis=1, keepdims=True)
-            # a zero quaternion stays zero: the validation stage refuses it (truth-quat), as for every reader
-            quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.where(np.isfinite(nq), 0.0, np.nan))
-        else:
-            quat = np.full((n_t, 4), np.nan)
-            warnings.append(f"{trs.file.name}: the truth has no attitude columns (NaN)")
-        self.data["truth"] = dict(lat=lat, lon=lon, h=h, vel=vel, quat=quat)
+            n_t, self.timed["truth"], tnote = big.stream(self, trs, ["lat", "lon", "h"],
+                                                         lambda raw, rel, lines, prev: truth_values(trs, raw, lines, mp))
+        if "vel" not in trs.cols:
+            self.warnings.append(f"{trs.file.name}: the truth has no velocity columns (NaN)")
+        if "euler" in trs.cols:
+            self.conversions.append("truth roll/pitch/yaw (ZYX, body FRD -> NED) -> quaternion")
+        elif "quat" not in trs.cols:
+            self.warnings.append(f"{trs.file.name}: the truth has no attitude columns (NaN)")
         self.streams.append(dict(source=trs.file.name, schema=f"csv ({mp.name} [truth])", role="truth",
                                  frame="NED / FRD", units=", ".join(f"{q} {u}" for q, u in trs.unit_names.items()),
                                  count=n_t, note=tnote))
+
+    # -- magnetometer
+    def mag(self, ms: Stream, a_imu, frame_txt) -> None:
+        m, mp = self.m, self.mp
+        _tbl, raw, lines, self.timed["mag"], tnote = self.csv_stream(ms, ["field"])
+        if "frame" in ms.tab or "rotation" in ms.tab:
+            fr = ms.tab.get("frame", "FRD")
+            a_m = _frame_matrix(mp, "mag.frame", fr, _BODY_AXES)
+            if "rotation" in ms.tab:
+                a_m = m._rotation(ms.tab["rotation"], "mag.rotation") @ a_m
+            mframe = f"{fr.upper()} -> FRD" + (" + rotation" if "rotation" in ms.tab else "")
+        else:
+            a_m = a_imu
+            mframe = f"as [imu]: {frame_txt}"
+        fld = _rotate(raw["field"] * ms.units["field"], a_m)
+        self.data["mag"] = fld
+        self.conversions.append(f"magnetometer {ms.unit_names['field']} -> T, {mframe}")
+        self.streams.append(dict(source=ms.file.name, schema=f"csv ({mp.name} [mag])", role="mag", frame=mframe,
+                                 units=f"{ms.unit_names['field']} -> T", count=len(fld), note=tnote))
+
+    # -- wheel odometer: speed along the vehicle's forward axis (times an optional scale column,
+    # e.g. a wheel radius or a gear ratio; sign = -1 for an odometer counting backwards)
+    def odometer(self, ods: Stream) -> None:
+        mp = self.mp
+        _tbl, raw, lines, self.timed["odometer"], tnote = self.csv_stream(ods, ["speed"])
+        sign = ods.tab.get("sign", 1)
+        if sign not in (1, -1) or isinstance(sign, bool):
+            raise ConfigError(mp, "odometer.sign", f"must be 1 or -1, not {sign!r}")
+        sp = raw["speed"].reshape(-1) * ods.units["speed"] * float(sign)
+        if "scale" in raw:
+            sp = sp * raw["scale"].reshape(-1)
+        self.data["odometer"] = sp
+        self.conversions.append(f"odometer {ods.unit_names['speed']} -> m/s (forward speed)"
+                                + (", times the scale column" if "scale" in raw else "")
+                                + (", sign flipped" if sign < 0 else ""))
+        self.streams.append(dict(source=ods.file.name, schema=f"csv ({mp.name} [odometer])", role="odometer",
+                                 frame="vehicle x (forward)", units=f"{ods.unit_names['speed']} -> m/s",
+                                 count=len(sp), note=tnote))
 
     # -- common time base
     def common_time(self, first: str):
@@ -978,15 +1021,81 @@ class _Reader:
                 unused = [n for i, n in enumerate(tbl.names) if i not in self.used.get(fname, set())]
                 if unused:
                     shown = ", ".join(unused[:8]) + (f", ... ({len(unused)} in all)" if len(unused) > 8 else "")
-                    out_streams.append(tc.stream_entry(Path(fname).name, "csv columns", len(tbl.rows), None,
+                    out_streams.append(tc.stream_entry(Path(fname).name, "csv columns", tbl.n_rows, None,
                                                        note=f"not used: {shown}"))
         self.meta.update({"conversions": self.conversions, "warnings": self.warnings, "streams": out_streams})
         return self.meta
 
 
+def truth_values(trs: Stream, raw: dict, lines, mp) -> dict:
+    """The [truth] rows in canonical form (lat, lon [rad], h, vel NED, quat wxyz): element by element,
+    so that a block of rows gives the floats of the whole read (the streamed read converts blocks)."""
+    lat = raw["lat"][:, 0] * trs.units["lat"]
+    lon = raw["lon"][:, 0] * trs.units["lon"]
+    h = raw["h"][:, 0] * trs.units["h"]
+    bad = (np.abs(lat) > math.pi / 2) | (np.abs(lon) > 2 * math.pi)
+    if bad.any():
+        raise LogError(trs.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}",
+                       f"[truth] latitude/longitude out of range (units {trs.unit_names['lat']})")
+    n_t = len(lat)
+    if "vel" in raw:
+        fm = _nav_matrix(trs.tab["frame"], mp, "truth.frame")
+        vel = _to_ned(raw["vel"] * trs.units["vel"], fm, lat, lon)
+    else:
+        vel = np.full((n_t, 3), np.nan)
+    if "euler" in raw:
+        from ..rotation import euler_to_quat
+
+        e = raw["euler"] * trs.units["euler"]
+        quat = euler_to_quat(e[:, 0], e[:, 1], e[:, 2])
+    elif "quat" in raw:
+        qq = raw["quat"]
+        quat = qq if trs.tab["quat_order"] == "wxyz" else qq[:, [3, 0, 1, 2]]
+        nq = np.linalg.norm(quat, axis=1, keepdims=True)
+        # a zero quaternion stays zero: the validation stage refuses it (truth-quat), as for every reader
+        quat = np.where(nq > 0, quat / np.where(nq > 0, nq, 1), np.where(np.isfinite(nq), 0.0, np.nan))
+    else:
+        quat = np.full((n_t, 4), np.nan)
+    return dict(lat=lat, lon=lon, h=h, vel=vel, quat=quat)
+
+
+def imu_values(s: Stream, raw: dict, rel, lines, a_imu, mp, prev=None) -> dict:
+    """The IMU rows in canonical form (body FRD, SI; increments with their rates = increment / dt),
+    element by element (the streamed read converts blocks: the same floats). Without a dt column the
+    interval is the time step, the first row's the median step of the record: ``prev`` is the stamp
+    before these rows (a block of the streamed read; NaN before the first block: the caller puts the
+    whole record's median step in), None for the whole record."""
+    if "dtheta" not in raw:
+        return dict(gyro=_rotate(raw["gyro"] * s.units["gyro"], a_imu),
+                    accel=_rotate(raw["accel"] * s.units["accel"], a_imu),
+                    sampling=s.tab.get("sampling", "instantaneous"))
+    dth = _rotate(raw["dtheta"] * s.units["dtheta"], a_imu)
+    dvv = _rotate(raw["dv"] * s.units["dv"], a_imu)
+    if "dt" in raw:
+        dt = raw["dt"][:, 0] * s.units["dt"]
+        bad = ~(dt > 0)
+        if bad.any():
+            raise LogError(s.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}", "[imu] dt must be positive")
+    elif prev is None:
+        d = np.diff(rel)
+        dt = np.concatenate([[float(np.median(d))], d])
+    else:
+        dt = np.diff(rel, prepend=prev)
+    if "sampling" in s.tab and s.tab["sampling"] != "average":
+        raise ConfigError(mp, "imu.sampling", "increments are interval averages: sampling must be \"average\"")
+    return dict(gyro=dth / dt[:, None], accel=dvv / dt[:, None], sampling="average", dtheta=dth, dv=dvv)
+
+
 def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Log:
     """Read LOG (a folder, a data file, or the mapping TOML itself) with a column mapping."""
-    rd = _Reader(path, mapping, require_imu=True)
+    return read_with(_Reader(path, mapping, require_imu=True), imu_frame, gps_quality)
+
+
+def read_with(rd, imu_frame=None, gps_quality=None, big=None):
+    """:func:`read` of the reader state ``rd``; ``big`` (the streamed read's block reader,
+    source_text.py): the [imu] and [truth] files are read by ``big.stream`` in blocks instead of
+    whole (every other line of this function is the same for both), and ``big.finish`` gets the
+    assembled skeleton (its IMU and truth: the first and last stamp only)."""
     m, mp = rd.m, rd.mp
     conversions, warnings, streams, meta = rd.conversions, rd.warnings, rd.streams, rd.meta
     rd.resolve(list(m.streams))
@@ -1003,48 +1112,42 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
     # ---- IMU
     s = imu_s
     incr = "dtheta" in s.cols
-    _tbl, raw, lines, rd.timed["imu"], tnote = rd.csv_stream(s, ["dtheta", "dv", "dt"] if incr else ["gyro", "accel"])
-    if len(lines) < 2:
-        raise LogError(s.file, None, "[imu]: fewer than 2 samples")
     frame_name = s.tab.get("frame", "FRD")
     a_frame = _frame_matrix(mp, "imu.frame", frame_name, _BODY_AXES)
+    frame_notes = []
     if imu_frame_m is not None:
         a_frame = imu_frame_m
-        conversions.append(f"IMU frame {str(imu_frame).upper()} (--imu-frame, overrides the mapping's {frame_name})")
+        frame_notes.append(f"IMU frame {str(imu_frame).upper()} (--imu-frame, overrides the mapping's {frame_name})")
         frame_name = str(imu_frame).upper()
     rot = m._rotation(s.tab["rotation"], "imu.rotation") if "rotation" in s.tab else None
     a_imu = a_frame if rot is None else rot @ a_frame
     frame_txt = (f"{frame_name.upper()} -> FRD" if frame_name.upper() != "FRD" else "FRD") if "frame" in s.tab or \
         imu_frame_m is not None else "sensor axes"
     if frame_name.upper() != "FRD":
-        conversions.append(f"IMU {frame_name.upper()} -> FRD")
+        frame_notes.append(f"IMU {frame_name.upper()} -> FRD")
     if rot is not None:
         r = s.tab["rotation"]
         desc = (f"Euler {r['euler_deg']} deg ({r['convention']})" if "euler_deg" in r else "matrix")
-        conversions.append(f"IMU fixed rotation sensor -> body ({desc})")
+        frame_notes.append(f"IMU fixed rotation sensor -> body ({desc})")
         frame_txt += f" -> FRD by rotation ({desc})" if frame_txt == "sensor axes" else f" + rotation ({desc})"
-    rel = rd.timed["imu"][2]
+    required = ["dtheta", "dv", "dt"] if incr else ["gyro", "accel"]
+    if big is None:
+        _tbl, raw, lines, rd.timed["imu"], tnote = rd.csv_stream(s, required)
+        n_imu = len(lines)
+        if n_imu < 2:
+            raise LogError(s.file, None, "[imu]: fewer than 2 samples")
+        imu_kw = imu_values(s, raw, rd.timed["imu"][2], lines, a_imu, mp)
+    else:
+        n_imu, rd.timed["imu"], tnote = big.stream(rd, s, required,
+                                                   lambda raw, rel, lines, prev: imu_values(s, raw, rel, lines, a_imu,
+                                                                                            mp, prev))
+        imu_kw = None
+    conversions.extend(frame_notes)
     if incr:
-        dth = raw["dtheta"] * s.units["dtheta"] @ a_imu.T
-        dvv = raw["dv"] * s.units["dv"] @ a_imu.T
-        if "dt" in raw:
-            dt = raw["dt"][:, 0] * s.units["dt"]
-            bad = ~(dt > 0)
-            if bad.any():
-                raise LogError(s.file, f"line {int(lines[int(np.flatnonzero(bad)[0])])}", "[imu] dt must be positive")
-        else:
-            d = np.diff(rel)
-            dt = np.concatenate([[float(np.median(d))], d])
-        if "sampling" in s.tab and s.tab["sampling"] != "average":
-            raise ConfigError(mp, "imu.sampling", "increments are interval averages: sampling must be \"average\"")
-        imu_kw = dict(gyro=dth / dt[:, None], accel=dvv / dt[:, None], sampling="average", dtheta=dth, dv=dvv)
         units_txt = f"{s.unit_names['dtheta']}, {s.unit_names['dv']} (increments) -> rad, m/s"
         conversions.append(f"IMU increments {s.unit_names['dtheta']} -> rad, {s.unit_names['dv']} -> m/s; rates = "
                            "increment / dt")
     else:
-        gyro = raw["gyro"] * s.units["gyro"] @ a_imu.T
-        acc = raw["accel"] * s.units["accel"] @ a_imu.T
-        imu_kw = dict(gyro=gyro, accel=acc, sampling=s.tab.get("sampling", "instantaneous"))
         units_txt = f"{s.unit_names['gyro']}, {s.unit_names['accel']} -> rad/s, m/s^2"
         if s.unit_names["gyro"] != "rad/s" or s.unit_names["accel"] not in ("m/s^2", "m/s2", "m/s²"):
             conversions.append(f"IMU gyro {s.unit_names['gyro']} -> rad/s, accel {s.unit_names['accel']} -> m/s^2")
@@ -1053,7 +1156,7 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
     if s.time["offset"]:
         conversions.append(f"IMU time offset {s.time['offset']:+g} s")
     streams.append(dict(source=s.file.name, schema=f"csv ({mp.name} [imu])", role="imu", frame=frame_txt,
-                        units=units_txt, count=len(lines), note=tnote))
+                        units=units_txt, count=n_imu, note=tnote))
 
     # ---- GPS
     gs = m.streams.get("gps")
@@ -1063,48 +1166,13 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
             lever = [float(x) for x in gs.tab["lever_arm"]]
             meta["lever_arm"] = lever
             conversions.append(f"lever arm IMU -> antenna {lever} m (body FRD) from the mapping")
-
-    # ---- magnetometer
-    ms = m.streams.get("mag")
-    if ms is not None:
-        _tbl, raw, lines, rd.timed["mag"], tnote = rd.csv_stream(ms, ["field"])
-        if "frame" in ms.tab or "rotation" in ms.tab:
-            fr = ms.tab.get("frame", "FRD")
-            a_m = _frame_matrix(mp, "mag.frame", fr, _BODY_AXES)
-            if "rotation" in ms.tab:
-                a_m = m._rotation(ms.tab["rotation"], "mag.rotation") @ a_m
-            mframe = f"{fr.upper()} -> FRD" + (" + rotation" if "rotation" in ms.tab else "")
-        else:
-            a_m = a_imu
-            mframe = f"as [imu]: {frame_txt}"
-        fld = raw["field"] * ms.units["field"] @ a_m.T
-        rd.data["mag"] = fld
-        conversions.append(f"magnetometer {ms.unit_names['field']} -> T, {mframe}")
-        streams.append(dict(source=ms.file.name, schema=f"csv ({mp.name} [mag])", role="mag", frame=mframe,
-                            units=f"{ms.unit_names['field']} -> T", count=len(fld), note=tnote))
-
-    # ---- wheel odometer: speed along the vehicle's forward axis (times an optional scale column,
-    # e.g. a wheel radius or a gear ratio; sign = -1 for an odometer counting backwards)
-    ods = m.streams.get("odometer")
-    if ods is not None:
-        _tbl, raw, lines, rd.timed["odometer"], tnote = rd.csv_stream(ods, ["speed"])
-        sign = ods.tab.get("sign", 1)
-        if sign not in (1, -1) or isinstance(sign, bool):
-            raise ConfigError(mp, "odometer.sign", f"must be 1 or -1, not {sign!r}")
-        sp = raw["speed"].reshape(-1) * ods.units["speed"] * float(sign)
-        if "scale" in raw:
-            sp = sp * raw["scale"].reshape(-1)
-        rd.data["odometer"] = sp
-        conversions.append(f"odometer {ods.unit_names['speed']} -> m/s (forward speed)"
-                           + (", times the scale column" if "scale" in raw else "") + (", sign flipped" if sign < 0 else ""))
-        streams.append(dict(source=ods.file.name, schema=f"csv ({mp.name} [odometer])", role="odometer",
-                            frame="vehicle x (forward)", units=f"{ods.unit_names['speed']} -> m/s", count=len(sp),
-                            note=tnote))
-
-    # ---- truth
+    if m.streams.get("mag") is not None:
+        rd.mag(m.streams["mag"], a_imu, frame_txt)
+    if m.streams.get("odometer") is not None:
+        rd.odometer(m.streams["odometer"])
     trs = m.streams.get("truth")
     if trs is not None:
-        rd.truth(trs)
+        rd.truth(trs, big)
 
     # ---- common time base: t0 is the first IMU sample
     cb, shifted = rd.common_time("imu")
@@ -1116,7 +1184,6 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
         return rel_ + (o - t0_ns) / 1e9
 
     t_imu = rel_imu - rel_imu[0]        # exactly 0 at the first sample (t0_ns rounds it to the ns)
-    imu = Imu(t=t_imu, **imu_kw)
     gps = mag = truth = None
     if "gps" in rd.data:
         tg = rel_to_t0("gps")
@@ -1126,14 +1193,18 @@ def read(path, mapping=None, imu_frame=None, gps_quality=None, **_ignored) -> Lo
                             f"{t_imu[-1]:.3f} s): check the time bases and offsets in {mp.name}")
     if "mag" in rd.data:
         mag = Mag(t=rel_to_t0("mag"), field=rd.data["mag"])
-    if "truth" in rd.data:
-        truth = Truth(t=rel_to_t0("truth"), **rd.data["truth"])
+    t_truth = rel_to_t0("truth") if "truth" in rd.timed else None
     odo = Odometer(t=rel_to_t0("odometer"), speed=rd.data["odometer"]) if "odometer" in rd.data else None
-    tmap = {"imu": imu.t, "gps": None if gps is None else gps.t, "mag": None if mag is None else mag.t,
-            "truth": None if truth is None else truth.t}
+    tmap = {"imu": t_imu, "gps": None if gps is None else gps.t, "mag": None if mag is None else mag.t,
+            "truth": t_truth}
     if odo is not None:
         tmap["odometer"] = odo.t
     rd.finish_meta(tmap)
+    if big is not None:          # the IMU and truth rows are the block reader's
+        return big.finish(rd, shifted, t0_ns, cb, gps, mag, odo)
+    imu = Imu(t=t_imu, **imu_kw)
+    if "truth" in rd.data:
+        truth = Truth(t=t_truth, **rd.data["truth"])
     return Log(imu=imu, gps=gps, mag=mag, truth=truth, t0_ns=int(t0_ns), time_base=cb, meta=meta, odometer=odo)
 
 

@@ -1,0 +1,328 @@
+"""Mapped text logs (``--mapping M.toml``, io/mapped.py) streamed (source_text._scan_mapped, issue 22)
+against the whole read: the [imu] and [truth] files parsed in blocks give the chunks of
+``iter_chunks(read_log + check_log)`` bit for bit, with the same metadata and warnings, at several
+block and chunk sizes, for the layouts, units, frames, rotations and time bases the block path
+takes; everything else (comments in the data, bad or empty values, duplicates, stamps going back,
+other delimiters, .tag time, week rollovers, a stream sharing the IMU's file, ...) falls back to the
+whole read, whose warnings and one-line errors are unchanged; and the replay is the same."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_source_text import _compare, _falls_back, _whole_error, gen_log  # noqa: F401 - gen_log: a fixture
+
+from insgps_cli import chunks as chunks_mod
+from insgps_cli import source as source_mod
+from insgps_cli import source_text
+from insgps_cli.errors import ConfigError, LogError
+from insgps_cli.io import text_common as tc
+from insgps_cli.rotation import quat_to_euler
+from insgps_cli.source import MemorySource, open_source
+from insgps_cli.source_text import TextSource
+
+D2R = np.pi / 180.0
+G0 = 9.80665
+WEEK = 2303
+SOW0 = 403_575.25
+GROVES = "rotation = { euler_deg = [180.0, 0.0, 180.0], convention = \"groves\" }"
+
+
+@pytest.fixture
+def small_blocks(monkeypatch):
+    """Blocks of a few hundred lines (and Checker blocks of 1000 rows): many block boundaries."""
+    monkeypatch.setattr(tc, "BLOCK_BYTES", 40_000)
+    monkeypatch.setattr(TextSource, "CHECK_ROWS", 1000)
+
+
+def _fmt(x) -> str:
+    return repr(float(x))
+
+
+def _table(path, cols, header=None, delim=",", pre=(), post=(), eol="\n", bom=False, edit=None):
+    """A delimited text file: the columns (1-D arrays) side by side, every number as repr (exact)."""
+    m = len(cols[0])
+    rows = [delim.join(_fmt(c[k]) for c in cols) for k in range(m)]
+    if edit is not None:
+        rows = edit(rows)
+    lines = list(pre) + ([delim.join(header)] if header else []) + rows + list(post)
+    text = eol.join(lines) + (eol if not post else "")
+    Path(path).write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode())
+
+
+def _split(a):
+    a = np.asarray(a)
+    return [a[:, j] for j in range(a.shape[1])] if a.ndim == 2 else [a]
+
+
+def _files(log, d: Path, imu="rates", imu_edit=None, truth_edit=None, **kw):
+    """The generated log as a folder of someone else's files (see each mapping below)."""
+    d.mkdir(parents=True, exist_ok=True)
+    t, imu_ = log.imu.t, log.imu
+    dt = np.diff(t, prepend=t[0] - log.imu.dt_nominal)
+    if imu == "rates":
+        _table(d / "imu.csv", [t, *_split(imu_.gyro), *_split(imu_.accel)],
+               header=["t", "wx", "wy", "wz", "fx", "fy", "fz"], edit=imu_edit, **kw)
+    elif imu == "raw":          # whitespace, no header, deg/s and g in a rotated sensor frame, ms
+        c = np.array([[-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]])       # FRD -> the [180, 0, 180] sensor axes
+        _table(d / "imu.txt", [*_split(imu_.accel @ c / G0), *_split(imu_.gyro @ c / D2R), t * 1000.0],
+               delim=" ", pre=["0.1 0.2 0.3 0.4", "IMU raw log, cut first line"], post=["0.118 0.03"],
+               eol="\r\n", bom=True, edit=imu_edit)
+    elif imu == "incr-week":
+        sow = SOW0 + t
+        _table(d / "imu.csv", [np.full(len(t), WEEK), sow, *_split(imu_.gyro * dt[:, None]),
+                               *_split(imu_.accel * dt[:, None] * 1000.0)],
+               header=["week", "sow", "dthx", "dthy", "dthz", "dvx", "dvy", "dvz"], edit=imu_edit,
+               pre=["# exported by some tool", "", "# units: rad, mm/s"])
+    elif imu == "incr-dt":
+        _table(d / "imu.csv", [SOW0 + t, dt, *_split(imu_.gyro * dt[:, None]), *_split(imu_.accel * dt[:, None])],
+               header=["sow", "dt", "dthx", "dthy", "dthz", "dvx", "dvy", "dvz"], edit=imu_edit)
+    g = log.gps
+    _table(d / "gps.csv", [g.t, g.lat / D2R, g.lon / D2R, g.h, *_split(g.vel)],
+           header=["t", "lat", "lon", "h", "vn", "ve", "vd"])
+    tr = log.truth
+    e = np.column_stack(quat_to_euler(tr.quat)) / D2R
+    q = tr.quat
+    _table(d / "truth.csv", [tr.t, tr.lat / D2R, tr.lon / D2R, tr.h, tr.vel[:, 1], tr.vel[:, 0], -tr.vel[:, 2],
+                             *_split(e), q[:, 1], q[:, 2], q[:, 3], q[:, 0]],
+           header=["t", "lat", "lon", "h", "ve", "vn", "vu", "roll", "pitch", "yaw", "qx", "qy", "qz", "qw"],
+           edit=truth_edit)
+    m = log.mag
+    _table(d / "mag.csv", [m.t, *_split(m.field * 1e9)], header=["t", "mx", "my", "mz"])
+    return d
+
+
+def _mapping(d: Path, imu: str, truth: str = "euler", time="relative", extra="") -> Path:
+    tt = {"relative": 'time = { column = "t", base = "relative" }',
+          "sow": 'time = { column = "t", base = "relative", offset = 403575.25 }'}[time]
+    imu_tab = {
+        "rates": f'[imu]\nfile = "imu.csv"\nframe = "FRD"\nsampling = "average"\n'
+                 'columns = { gyro = ["wx", "wy", "wz"], accel = ["fx", "fy", "fz"] }\n'
+                 'units = { gyro = "rad/s", accel = "m/s^2" }\n' + tt + "\n",
+        "raw": f'[imu]\nfile = "imu.txt"\ndelimiter = "whitespace"\nheader = false\nskip_rows = 2\nskip_footer = 1\n'
+               f'sampling = "average"\n{GROVES}\ncolumns = {{ accel = [0, 1, 2], gyro = [3, 4, 5] }}\n'
+               'units = { accel = "g", gyro = "deg/s" }\ntime = { column = 6, unit = "ms", base = "relative", '
+               'offset = -0.125 }\n',
+        "incr-week": '[imu]\nfile = "imu.csv"\nframe = "FRD"\ncomment = "#"\n'
+                     'columns = { dtheta = ["dthx", "dthy", "dthz"], dv = ["dvx", "dvy", "dvz"] }\n'
+                     'units = { dtheta = "rad", dv = "mm/s" }\n'
+                     'time = { column = "sow", week = "week", base = "gps" }\n',
+        "incr-dt": '[imu]\nfile = "imu.csv"\nframe = "FRD"\nsampling = "average"\n'
+                   'columns = { dtheta = ["dthx", "dthy", "dthz"], dv = ["dvx", "dvy", "dvz"], dt = "dt" }\n'
+                   'units = { dtheta = "rad", dv = "m/s" }\ntime = { column = "sow", base = "gps_sow" }\n',
+    }[imu]
+    gps_time = {"rates": tt, "raw": 'time = { column = "t", base = "relative", offset = -0.125 }',
+                "incr-week": f'time = {{ column = "t", base = "gps", offset = {WEEK * 604800 + SOW0} }}',
+                "incr-dt": 'time = { column = "t", base = "gps_sow", offset = 403575.25 }'}[imu]
+    truth_cols = {"euler": 'euler = ["roll", "pitch", "yaw"] }\nunits = { euler = "deg" }',
+                  "quat": 'quat = ["qx", "qy", "qz", "qw"] }\nquat_order = "xyzw"'}[truth]
+    text = (f'version = 1\nname = "generated"\n{imu_tab}\n'
+            f'[gps]\nfile = "gps.csv"\nframe = "NED"\ncolumns = {{ lat = "lat", lon = "lon", h = "h", '
+            f'vel = ["vn", "ve", "vd"] }}\n{gps_time}\n\n'
+            f'[mag]\nfile = "mag.csv"\nframe = "FRD"\ncolumns = {{ field = ["mx", "my", "mz"] }}\n'
+            f'units = {{ field = "nT" }}\n{gps_time}\n\n'
+            f'[truth]\nfile = "truth.csv"\nframe = "ENU"\ncolumns = {{ lat = "lat", lon = "lon", h = "h", '
+            f'vel = ["ve", "vn", "vu"], {truth_cols}\n{gps_time}\n{extra}')
+    p = d / "m.toml"
+    p.write_text(text)
+    return p
+
+
+CASES = [("rates", "euler", {}), ("raw", "quat", {}), ("incr-week", "euler", {}), ("incr-dt", "quat", {})]
+
+
+@pytest.mark.parametrize("imu,truth,kw", CASES, ids=[c[0] for c in CASES])
+def test_mapped_streamed_is_the_whole_read(gen_log, tmp_path, small_blocks, imu, truth, kw):  # noqa: F811
+    d = _files(gen_log, tmp_path / imu, imu, **kw)
+    mp = _mapping(d, imu, truth)
+    src, log = _compare(d, mapping=str(mp))
+    assert len(log.imu.t) == len(gen_log.imu.t) and log.truth is not None and len(log.truth.t)
+    if imu.startswith("incr"):
+        assert log.imu.dtheta is not None
+    # and the mapping itself as LOG (its files relative to it)
+    _compare(mp, (1000,), mapping=str(mp))
+
+
+def test_mapped_large_blocks_and_imu_frame_option(gen_log, tmp_path):  # noqa: F811
+    d = _files(gen_log, tmp_path / "r", "rates")
+    mp = _mapping(d, "rates")
+    _compare(d, (1 << 16,), mapping=str(mp))
+    _compare(d, (5000,), mapping=str(mp), imu_frame="frd")
+
+
+def test_mapped_rotation_is_row_by_row(gen_log, tmp_path, small_blocks):  # noqa: F811
+    """The rotation of the rows (the drive's Groves misalignment) gives each row the same floats in
+    any block (mapped._rotate, elementwise): a BLAS matrix product of the blocks does not."""
+    from insgps_cli.io.mapped import _rotate
+
+    rng = np.random.default_rng(3)
+    a = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    x = rng.normal(size=(100_003, 3)) * 0.0174
+    whole = _rotate(x, a)
+    ranges = [(0, 7), (5, 1000), (1000, 66536), (99_990, 100_003)] + [(k, k + 1) for k in range(0, 100_003, 997)]
+    for lo, hi in ranges:      # one row: numpy's matrix-vector product rounds some rows otherwise
+        assert np.array_equal(_rotate(np.ascontiguousarray(x[lo:hi]), a), whole[lo:hi])
+    assert np.allclose(whole, x @ a.T, rtol=0, atol=1e-15)
+
+
+def _tag(path, start_s: float, last_tick_ms: int):
+    hdr = b"TIMETAG RTKLIB demo5".ljust(60, b" ")
+    body = struct.pack("<IId", 0, int(start_s), start_s - int(start_s)) + struct.pack("<II", 0, 0) + \
+        struct.pack("<II", last_tick_ms, 100)
+    Path(path).write_bytes(hdr + body)
+
+
+def _k_line(rows, k, fn):
+    rows = list(rows)
+    rows[k] = fn(rows[k])
+    return rows
+
+
+ODD = {
+    # (imu layout, rows edit of imu, mapping extra / edit, what the whole read says: None = a log)
+    "comment-in-data": ("incr-week", lambda r: _k_line(r, 2500, lambda s: "# a note: " + s), None),
+    "empty-field": ("rates", lambda r: _k_line(r, 2500, lambda s: ",".join(s.split(",")[:2] + [""] + s.split(",")[3:])),
+                    None),
+    "nan-value": ("rates", lambda r: _k_line(r, 2500, lambda s: s.replace(s.split(",")[3], "nan", 1)), None),
+    "duplicate-stamp": ("rates", lambda r: _k_line(r, 2501, lambda s: r[2500].split(",")[0] + s[s.index(","):]), None),
+    "backwards": ("rates", lambda r: r[:2500] + [r[2501], r[2500]] + r[2502:], "line"),
+    "word": ("rates", lambda r: _k_line(r, 2500, lambda s: s.replace(",", ",abc", 1)), "line"),
+    "blank-inside-field": ("rates", lambda r: _k_line(r, 2500, lambda s: s[:1] + " " + s[1:]), "line"),  # "2 5.0"
+    "ragged": ("rates", lambda r: _k_line(r, 2500, lambda s: s.rsplit(",", 1)[0]), "line"),
+    "text-column": ("rates", lambda r: [s + ",abc" for s in r], None),
+    "sow-rollover": ("incr-dt", None, None),
+    "semicolon": ("rates", None, None),
+    "tag-time": ("raw", None, None),
+    "gps-in-imu-file": ("rates", None, None),
+    "bad-row-dropped": ("rates", lambda r: _k_line(r, 2500, lambda s: s.replace(",", ",abc", 1)), None),
+}
+
+
+@pytest.mark.parametrize("how", list(ODD))
+def test_mapped_odd_files_fall_back(gen_log, tmp_path, small_blocks, how):  # noqa: F811
+    imu, edit, says = ODD[how]
+    d = tmp_path / how
+    if how == "text-column":
+        _files(gen_log, d, imu, imu_edit=edit)
+        p = d / "imu.csv"
+        lines = p.read_text().split("\n")
+        lines[0] += ",label"
+        p.write_text("\n".join(lines))
+    elif how == "semicolon":
+        _files(gen_log, d, imu)
+        p = d / "imu.csv"
+        p.write_text(p.read_text().replace(",", ";"))
+    else:
+        _files(gen_log, d, imu, imu_edit=edit)
+    mp = _mapping(d, imu)
+    text = mp.read_text()
+    if how == "sow-rollover":       # the week ends in the record: 604799.x -> 0.x
+        p = d / "imu.csv"
+        lines = p.read_text().split("\n")
+        out = [lines[0]]
+        for ln in lines[1:]:
+            if ln:
+                f = ln.split(",")
+                v = 604_780.0 + (float(f[0]) - SOW0)
+                f[0] = repr(v - 604_800.0 if v >= 604_800.0 else v)
+                ln = ",".join(f)
+            out.append(ln)
+        p.write_text("\n".join(out))
+        text = text.replace("offset = 403575.25", "offset = 604780.0")
+    elif how == "semicolon":
+        text = text.replace('[imu]\n', '[imu]\ndelimiter = ";"\n', 1)
+    elif how == "tag-time":
+        _tag(d / "imu.txt.tag", 1_751_996_000.5, int(round(gen_log.imu.t[-1] * 1000)))
+        text = text.replace('time = { column = 6, unit = "ms", base = "relative", offset = -0.125 }',
+                            'time = { column = 6, unit = "ms", base = "rtklib_tag", offset = -0.125 }')
+        text = text.replace('time = { column = "t", base = "relative", offset = -0.125 }',
+                            'time = { column = "t", base = "gpst_1970", offset = 1751996000.375 }')
+    elif how == "gps-in-imu-file":
+        text = text.replace('[mag]\nfile = "mag.csv"', '[mag]')
+        text = text.replace('columns = { field = ["mx", "my", "mz"] }', 'columns = { field = ["wx", "wy", "wz"] }')
+        text = text.replace('units = { field = "nT" }\ntime = { column = "t", base = "relative" }',
+                            'units = { field = "T" }')
+    elif how == "bad-row-dropped":
+        text = text.replace('[imu]\n', '[imu]\non_bad_row = "drop"\n', 1)
+    mp.write_text(text)
+    opened = []
+    real = source_text._scan_mapped
+
+    def spy(*a):
+        opened.append(1)
+        return real(*a)
+
+    import unittest.mock as um
+    with um.patch.object(source_text, "_scan_mapped", spy):
+        out = _falls_back(d, mapping=str(mp))
+    assert opened                          # the streamed read was tried, and gave way to the whole read
+    if says == "line":
+        assert isinstance(out, str) and "imu.csv" in out and "line 25" in out, out
+    else:
+        assert isinstance(out, list), out
+    if how in ("empty-field", "nan-value", "bad-row-dropped"):
+        assert any("line 2502" in w for w in out), out       # the whole read's warning names the line
+    if how == "duplicate-stamp":
+        assert any("line 2503" in w for w in out), out
+
+
+def test_mapped_config_error_is_the_whole_reads(gen_log, tmp_path):  # noqa: F811
+    d = _files(gen_log, tmp_path / "c", "rates")
+    mp = _mapping(d, "rates")
+    mp.write_text(mp.read_text().replace('gyro = ["wx", "wy", "wz"]', 'gyro = ["wx", "wy", "wq"]'))
+    with pytest.raises(ConfigError) as e1:
+        open_source(d, {"mapping": str(mp)}, lambda w: None)
+    import os
+    os.environ["INSGPS_READ_WHOLE"] = "1"
+    try:
+        with pytest.raises(ConfigError) as e2:
+            open_source(d, {"mapping": str(mp)}, lambda w: None)
+    finally:
+        del os.environ["INSGPS_READ_WHOLE"]
+    assert str(e1.value) == str(e2.value) and "wq" in str(e1.value)
+
+
+def test_mapped_validation_error_is_the_whole_reads(gen_log, tmp_path, small_blocks):  # noqa: F811
+    """accel in g read as m/s^2: the validation's accel-units error, the same line both ways."""
+    d = _files(gen_log, tmp_path / "u", "rates")
+    mp = _mapping(d, "rates")
+    mp.write_text(mp.read_text().replace('accel = "m/s^2"', 'accel = "mg"'))
+    with pytest.raises(LogError) as e:
+        open_source(d, {"mapping": str(mp)}, lambda w: None)
+    assert str(e.value) == _whole_error(d, mapping=str(mp))
+
+
+# ---------------------------------------------------------------------------------------- replay
+def test_replay_mapped_streamed_is_the_whole_reads(gen_log, tmp_path, monkeypatch):  # noqa: F811
+    from test_source import _replay
+
+    monkeypatch.setattr(chunks_mod, "CHUNK_ROWS", 1000)
+    monkeypatch.setattr(source_mod, "HEAD_S", 15.0)
+    monkeypatch.setattr(tc, "BLOCK_BYTES", 50_000)
+    d = _files(gen_log, tmp_path / "log", "raw")
+    mp = _mapping(d, "raw", "quat")
+    opened = []
+    real = source_text.TextSource.open.__func__
+
+    def spy(cls, *a, **k):
+        src = real(cls, *a, **k)
+        opened.append(type(src[0]))
+        return src
+
+    monkeypatch.setattr(source_text.TextSource, "open", classmethod(spy))
+    kw = {"names": ["ins", "ekf-closed"], "read": {"mapping": str(mp)}}
+    a = _replay(d, tmp_path / "a", False, monkeypatch, **kw)
+    assert opened == [TextSource]
+    b = _replay(d, tmp_path / "b", True, monkeypatch, **kw)
+    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
+    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
+    sa, sb = a[4], b[4]
+    assert sorted(sa) == sorted(sb)
+    for k in sa:
+        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
+        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert MemorySource is not None
