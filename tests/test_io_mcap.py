@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import re
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -354,8 +356,9 @@ def _without_summary(data: bytearray) -> bytearray:
 def test_damaged_chunk_with_wrong_length(tmp_path, log):
     """A damaged chunk whose record length is wrong too: where the next record starts is unknown
     from the chunk itself. With the summary's chunk index the reader goes on at the next chunk and
-    says which chunk it skipped and what it held; without a summary it stops there and keeps the
-    chunks before it (nothing after it is trusted)."""
+    says which chunk it skipped and what it held; without a summary it finds the next intact chunk
+    by scanning (a chunk whose header fields add up to its record length, then its CRC) and reads
+    on from there."""
     p = tmp_path / "ok.mcap"
     M.write_mcap(log, p, chunk_size=32 * 1024)
     with open(p, "rb") as f:
@@ -379,11 +382,55 @@ def test_damaged_chunk_with_wrong_length(tmp_path, log):
     bare = tmp_path / "bare.mcap"
     bare.write_bytes(bytes(_without_summary(data)))
     back = M.read_mcap(bare)
-    assert any("damaged or truncated" in x for x in back.meta["warnings"]), back.meta["warnings"]
-    assert not any("skipped" in x for x in back.meta["warnings"])
-    n = len(back.imu.t)
-    assert 0 < n < len(log.imu.t)
-    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[:n])
+    w = [x for x in back.meta["warnings"] if "skipped" in x]
+    assert len(w) == 1 and f"chunk {k + 1} at byte {c0}" in w[0] and "found after it" in w[0], back.meta["warnings"]
+    assert not any("damaged or truncated" in x for x in back.meta["warnings"])
+    keep2 = np.isin(log.imu.t, back.imu.t)
+    np.testing.assert_array_equal(keep2, keep)             # the same chunk lost, every other one read
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[keep])
+
+
+@pytest.mark.parametrize("how", ["insert", "delete", "across", "garbage"])
+def test_bytes_inserted_or_lost_go_on_at_the_next_intact_chunk(tmp_path, log, how):
+    """Bytes inserted into or lost from the middle of the file (a chunk's data, or across the
+    boundary of two chunks, or garbage between chunks) shift everything after them: the summary's
+    offsets are then wrong too. The reader skips the unreadable part, finds the next intact chunk
+    by scanning, reads every chunk after it, and says what it skipped and how much log time that
+    covers; read_log gives the same warnings."""
+    p = tmp_path / "ok.mcap"
+    M.write_mcap(log, p, chunk_size=32 * 1024)
+    with open(p, "rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    k = len(cis) // 2
+    raw = p.read_bytes()
+    c0, c1 = cis[k].chunk_start_offset, cis[k + 1].chunk_start_offset
+    mid = c0 + cis[k].chunk_length // 2
+    data = {"insert": raw[:mid] + b"\x5a" * 777 + raw[mid:],
+            "delete": raw[:mid] + raw[mid + 999:],
+            "across": raw[:c1 - 40] + raw[c1 + 60:],            # chunk k's message indexes and chunk k+1's header
+            "garbage": raw[:c1] + bytes(range(256)) * 3 + raw[c1:]}[how]
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data)
+    back = M.read_mcap(bad)
+    w = [x for x in back.meta["warnings"] if "skipped" in x]
+    assert len(w) == 1, back.meta["warnings"]
+    assert not any("damaged or truncated" in x or "read in full" in x for x in back.meta["warnings"])
+    keep = np.isin(log.imu.t, back.imu.t)
+    lost = np.flatnonzero(~keep)
+    assert keep[-1] and (how == "garbage") == (len(lost) == 0)        # read to the end; garbage alone loses nothing
+    if len(lost):
+        assert np.all(np.diff(lost) == 1)                             # one chunk's samples
+        chunk = k + (2 if how == "across" else 1)
+        pos = int(re.search(rf"chunk {chunk} at byte (\d+)", w[0]).group(1))
+        assert (pos == c0) if how != "across" else (c1 - 40 <= pos < c1 + 200), (pos, c0, c1, w[0])
+        # the log time between the chunks around the hole: the IMU samples' span, less up to one step
+        # (the other streams' messages are stamped between the IMU's)
+        t_gap = log.imu.t[lost[-1] + 1] - log.imu.t[lost[0] - 1]
+        dt = log.imu.t[1] - log.imu.t[0]
+        span = float(re.search(r"([0-9.]+) s of log time", w[0]).group(1))
+        assert t_gap - 2 * dt - 1e-3 <= span <= t_gap + 1e-3, (t_gap, span)
+    np.testing.assert_array_equal(back.imu.gyro, log.imu.gyro[keep])
+    assert read_log(bad).meta["warnings"] == back.meta["warnings"]
 
 
 @pytest.mark.parametrize("second", ["opcode", "length"])

@@ -310,7 +310,7 @@ def _bad_chunk_warning(scan: _Scan) -> str | None:
         f" and {len(bad) - 3} more" if len(bad) > 3 else "")
     some = "at least " if any(not b["lost"] for b in bad) else ""       # a chunk whose index is unreadable too
     held = (f"{some}{sum(lost.values())} messages (" + ", ".join(f"{topic(c)} {k}" for c, k in sorted(lost.items()))
-            + ")") if lost else "their messages"
+            + ")") if lost else ("their messages" if len(bad) > 1 else "its messages")
     span = f", {sum(spans):.3f} s of log time" if spans else ""
     return (f"MCAP file damaged: {len(bad)} chunk{'s' if len(bad) > 1 else ''} skipped, {held}{span} missing: "
             f"chunk{'s' if len(bad) > 1 else ''} {what}; the {scan.n_chunks} other chunks were read")
@@ -322,12 +322,14 @@ def _stop_warning(scan: _Scan, summary: _Summary, size: int) -> str | None:
     kept = f"kept {n} messages" + (f" from {scan.n_chunks} complete chunks" if scan.n_chunks else "")
     st = scan.stop
     if st is None:
+        # after skipped chunks (_bad_chunk_warning) the data section was read to its end, not in full
         if scan.data_end and not summary.footer:
-            return (f"MCAP file truncated after its data section (summary or footer incomplete): all {n} "
-                    f"messages were read")
+            return ("MCAP file truncated after its data section (summary or footer incomplete): "
+                    + (f"the data section was read to its end, {n} messages" if scan.bad_chunks else
+                       f"all {n} messages were read"))
         if scan.data_end and summary.problem:
-            return (f"MCAP summary section damaged ({summary.problem}); the data section is complete and was "
-                    f"read in full")
+            return (f"MCAP summary section damaged ({summary.problem}); the data section "
+                    + ("was read to its end" if scan.bad_chunks else "is complete and was read in full"))
         if scan.crc_note and not scan.bad_chunks:      # a skipped chunk already explains it
             extra = (" (messages outside chunks have no CRC of their own: they may be corrupted)"
                      if scan.unchunked else " (every chunk CRC was valid)")

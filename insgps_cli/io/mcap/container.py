@@ -212,6 +212,7 @@ class _Scan:
         # agrees with it: where to go on after a damaged chunk whose length field is wrong too
         self._chunk_at: dict = dict(summary.chunk_index) if summary.problem is None else {}
         self._starts = sorted(self._chunk_at)
+        self._t_last: int | None = None         # message end time of the last chunk read [ns]
 
     # ---- channels ----
     def wanted(self, cid: int) -> bool:
@@ -256,7 +257,13 @@ class _Scan:
         runs = _Runs()
         self._u8 = np.frombuffer(mm, np.uint8)
         try:
-            self._run(mm, n, pos, unpack, runs)
+            while True:
+                self._run(mm, n, pos, unpack, runs)
+                st = self.stop
+                if st is None or st["kind"] == "unfinished" or (q := self._resync(st["pos"] + 1)) is None:
+                    break
+                self._skip_region(st, q)        # records unreadable from st["pos"]: go on at the intact chunk at q
+                self.stop, pos = None, q
             flush = getattr(self.sink, "flush", None)
             if flush is not None:
                 flush()                         # decode the last batch here (a decoder may raise _Irregular)
@@ -346,6 +353,7 @@ class _Scan:
                     except (_Bad, struct.error, ValueError, UnicodeError) as e:
                         raise _Damaged(f"chunk {k_chunk} at byte {pos}: bad record ({e})") from None
                     self.n_chunks += 1
+                    (self._t_last,) = unpack("<Q", mm, pos + 17)      # the chunk's message end time
                     if self._chunk_at and self._chunk_at.get(pos, (None,))[0] != end - pos:
                         self._chunk_at, self._starts = {}, []     # the index disagrees with an intact chunk
                     self.end_pos = pos = q
@@ -397,15 +405,58 @@ class _Scan:
             else:
                 q = max(pos + ci[0], ci[1] + ci[2])
                 nxt = q if self._next_is_intact(q) else None
+        if nxt is None and (nxt := self._resync(pos + 1)) is not None:
+            why += f"; went on at the next intact chunk found after it, at byte {nxt}"
+        elif nxt is not None:
+            why += "; went on at the next chunk the summary lists"
         if nxt is None:
             raise _Damaged(f"chunk {k_chunk} at byte {pos}: {why}")
         index = self._indexed_messages(pos) or {}
-        span = (ci[4] - ci[3]) / 1e9 if 0 <= ci[4] - ci[3] < 10 ** 15 else None
-        self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": why + "; went on at the next chunk the summary "
-                                "lists", "lost": {k: len(v) for k, v in index.items()}, "t_span": span})
+        span = ((ci[4] - ci[3]) / 1e9 if 0 <= ci[4] - ci[3] < 10 ** 15 else None) if ci is not None else self._gap_to(nxt)
+        self.bad_chunks.append({"chunk": k_chunk, "pos": pos, "why": why, "lost": {k: len(v) for k, v in index.items()},
+                                "t_span": span})
         self._ahead.pop(pos, None)
         self.end_pos = nxt
         return nxt
+
+    def _resync(self, start: int) -> int | None:
+        """The first position at or after ``start`` where an intact chunk (or the data-end record)
+        starts, as _next_is_intact judges it (a chunk's header fields must add up to its record
+        length: a random byte string passes with odds of ~2^-60; the chunk's CRC and decompression
+        are checked when it is read); None when there is none before the end of the file. Used
+        where the file cannot be read on from its own records or the summary (bytes inserted or
+        lost inside a chunk, a damaged record between chunks): the chunks after the damage are
+        read instead of being lost."""
+        u8, n = self._u8, self.size
+        a = start
+        while a + 9 <= n:
+            b = min(n, a + (1 << 22))
+            w = u8[a:b]
+            for c in np.flatnonzero((w == _OP_CHUNK) | (w == _OP_DATA_END)):
+                q = a + int(c)
+                if self._next_is_intact(q) and q < n:
+                    return q
+            a = b
+        return None
+
+    def _gap_to(self, q: int) -> float | None:
+        """Log time [s] from the end of the last chunk read to the start of the chunk at ``q`` (what a
+        skipped region held at most), None when either is unknown."""
+        if self._t_last is None or self.mm[q] != _OP_CHUNK:
+            return None
+        (t0,) = struct.unpack_from("<Q", self.mm, q + 9)
+        d = t0 - self._t_last
+        return d / 1e9 if 0 <= d < 10 ** 15 else None
+
+    def _skip_region(self, st: dict, q: int) -> None:
+        """Reading stopped at ``st["pos"]`` (a damaged or truncated record, see _run) but an intact
+        chunk starts at ``q``: list the bytes between as skipped (what they held is unknown)."""
+        why = st.get("why") or (f"a record at byte {st['pos']} runs past the end of the file" if st["kind"] ==
+                                "truncated" else "unreadable records")
+        self.bad_chunks.append({"chunk": self.n_chunks + len(self.bad_chunks) + 1, "pos": st["pos"],
+                                "why": f"{why}; the {q - st['pos']} bytes up to byte {q} were skipped, reading went "
+                                       "on at the intact chunk found there", "lost": {}, "t_span": self._gap_to(q)})
+        self.end_pos = q
 
     def _indexed_messages(self, pos: int):
         """The message indexes of the chunk at ``pos`` where the summary's chunk index puts them
