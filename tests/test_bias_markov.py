@@ -260,18 +260,230 @@ def test_key_is_validated():
     assert config.to_si(config.resolve(None, {})[0]).bias_model == "single"
 
 
-def test_smoother_and_aiding_refuse_the_markov_states(lg):
+def test_aiding_refuses_the_markov_states(lg):
     cfg, _ = _phys_cfg(lg, bias_model="markov")
     init = initial_state(lg, cfg, None)
-    with pytest.raises(UsageError, match="bias_model"):
-        run_filter(lg, cfg, init, "closed", "x", store={"ck_every": 10, "alloc": np.zeros})
-    from insgps_cli.estimators.rts import RtsRun
-
-    with pytest.raises(UsageError, match="bias_model"):
-        RtsRun(log_info(lg), cfg, init, "ekf-rts")
     acfg = dataclasses.replace(cfg.aiding, sources=("nhc",))
     with pytest.raises(UsageError, match="aiding"):
         run_filter(lg, dataclasses.replace(cfg, aiding=acfg), init, "closed", "x")
+    from insgps_cli.estimators.rts import RtsRun, run_rts
+
+    with pytest.raises(UsageError, match="aiding"):
+        run_rts(lg, dataclasses.replace(cfg, aiding=acfg), init, "ekf-rts")
+    with pytest.raises(UsageError, match="aiding"):
+        RtsRun(log_info(lg), dataclasses.replace(cfg, aiding=acfg), init, "ekf-rts",
+               aiding_input=(lg.gps, None))
+
+
+# --- the RTS smoother (ekf-rts) with the Gauss-Markov states -------------------------------------
+def _markov_linear_model(n, dt, rng, cfg):
+    """F_k and G Qc G^T dt of the 21-state model (error_model.system_matrix / noise_gqg with markov, at
+    a manoeuvring state) with the test's bias model (tau 100 / 60 s, random walks on both parts)."""
+    from insgps_cli.rotation import euler_to_dcm
+
+    F_all, Sg_all = np.zeros((n, 21, 21)), np.zeros((n, 21, 21))
+    for k in range(1, n):
+        yaw = 0.3 * k * dt
+        c = euler_to_dcm(0.1 * math.sin(k * dt), 0.05, yaw)
+        vel = np.array([50.0 * math.cos(yaw), 50.0 * math.sin(yaw), 0.5])
+        f_n = np.array([-3.0 * math.sin(yaw), 3.0 * math.cos(yaw), -9.8]) + rng.normal(0, 0.5, 3)
+        F_all[k] = error_model.system_matrix(0.6, 500.0, *vel, c, f_n, cfg.tau_accel, cfg.tau_gyro, markov=True)
+        Sg_all[k] = error_model.noise_gqg(c, np.full(3, 1e-2), np.full(3, 1e-7), cfg.q_bias_accel * 1e3,
+                                          cfg.q_bias_gyro * 1e3, q_rw=cfg.q_bias_rw * 1e3) * dt
+    return F_all, Sg_all
+
+
+def test_smoother_backward_pass_with_the_markov_states_is_the_dense_rts():
+    """The backward pass over the 21-state model (the turn-on states' columns in the total bias rows,
+    F's pattern f_csr(21, 15, markov)) against the textbook two-pass RTS smoother in dense numpy
+    (x^s_k = x_k + C_k (x^s_k+1 - x^-_k+1), P^s_k = P_k + C_k (P^s_k+1 - P^-_k+1) C_k^T,
+    C_k = P_k Phi^T (P^-_k+1)^-1) of the closed-loop filter on the same linear model; with the pattern
+    of the single model the coupling is dropped and the answer differs."""
+    from insgps_cli.estimators import _ekf_kernel as ek
+    from insgps_cli.estimators import _rts_kernel as kn
+
+    cfg = _cfg()
+    rng = np.random.default_rng(5)
+    n, dt, L, ns = 60, 0.2, 8, 21
+    t = np.arange(n) * dt
+    F_all, Sg_all = _markov_linear_model(n, dt, rng, cfg)
+    H = np.zeros((6, ns))
+    H[:, :6] = np.eye(6)
+    R = np.diag([0.5, 0.6, 0.8, 0.05, 0.05, 0.08]) ** 2
+    fix_k = [k for k in range(3, n, 3) if not 20 <= k <= 40] + [8]        # an outage 20..40, one on a block edge
+    fix_k = sorted(set(fix_k))
+    P0 = np.diag(np.r_[np.full(3, 2.0), np.full(3, 0.3), np.full(3, 0.01), cfg.sigma0[9:15] * 30,
+                       cfg.sigma_turn_on * 30]) ** 2
+    for i in range(6):
+        P0[9 + i, 15 + i] = P0[15 + i, 9 + i] = P0[15 + i, 15 + i]
+    y = {k: rng.normal(0, 3.0, 6) for k in fix_k}
+
+    def prop(P, k):
+        phi = np.eye(ns) + F_all[k] * dt
+        Sg = Sg_all[k]
+        return phi @ (P + 0.5 * Sg) @ phi.T + 0.5 * Sg, phi
+
+    # forward: the closed-loop filter (nominal error x_nom - x fed back at each fix, reset none)
+    nom, x = np.zeros((n, ns)), np.zeros(ns)
+    P = P0.copy()
+    ck = np.zeros((n // L + 1, ns, ns))
+    ck[0] = P
+    P_post, P_prior, phis = [P0.copy()], [None], [None]
+    r_pm, r_dx, p_upd, ev_k = [], [], [], []
+    for k in range(1, n):
+        P, phi = prop(P, k)
+        x = phi @ x
+        phis.append(phi)
+        P_prior.append(P.copy())
+        if k in fix_k:
+            S = H @ P @ H.T + R
+            K = P @ H.T @ np.linalg.inv(S)
+            dx = K @ (H @ x - y[k])
+            r_pm.append(P.copy())
+            r_dx.append(dx)
+            ikh = np.eye(ns) - K @ H
+            P = ikh @ P @ ikh.T + K @ R @ K.T
+            p_upd.append(P.copy())
+            ev_k.append(k)
+            x = x - dx
+        nom[k] = x
+        P_post.append(P.copy())
+        if k % L == 0:
+            ck[k // L] = P
+
+    def smooth(fptr, fcol):
+        m = len(ev_k)
+        zeros = np.zeros(n)
+        out = {k: np.zeros(sh) for k, sh in (("lat", n), ("lon", n), ("h", n), ("vel", (n, 3)), ("quat", (n, 4)),
+                                               ("ba", (n, 3)), ("bg", (n, 3)), ("sig", (n, 15)), ("catt", (n, 3, 3)))}
+        pk_k = np.array(ev_k, dtype=np.int64)
+        s_pk, s_err = np.zeros((m, ns, ns)), np.zeros((n, ns))
+        bad = kn.smooth(L, ck, zeros, zeros, zeros, np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
+                        np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 15)), t, np.zeros((n, 3)), np.zeros(3),
+                        np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), True, fptr, fcol,
+                        pk_k, np.arange(m, dtype=np.int64), np.array(p_upd), np.array(r_pm), np.array(r_dx), pk_k,
+                        out["lat"], out["lon"], out["h"], out["vel"], out["quat"], out["ba"], out["bg"], out["sig"],
+                        out["catt"], s_pk, np.zeros(ns), np.zeros((L, ns, ns)), np.zeros((L, ns, ns)), np.zeros(L),
+                        F_all, Sg_all, s_err, m, ek.RESET_NONE, 0, n, 0, (n - 1) // L, np.zeros(ns),
+                        np.zeros((ns, ns)), 15, cfg.q_bias_rw)
+        assert bad == -1
+        return out, s_err, s_pk, pk_k
+
+    out, s_err, s_pk, pk_k = smooth(*ek.f_csr(ns, 15, True))
+    # the dense two-pass RTS of the estimate of x (x^+_k = nom_k, x^-_k+1 = Phi nom_k)
+    xs, Ps = nom[-1].copy(), P_post[-1].copy()
+    sm_x, sm_P = [None] * n, [None] * n
+    sm_x[-1], sm_P[-1] = xs, Ps
+    for k in range(n - 2, -1, -1):
+        C = P_post[k] @ phis[k + 1].T @ np.linalg.inv(P_prior[k + 1])
+        xs = nom[k] + C @ (xs - phis[k + 1] @ nom[k])
+        Ps = P_post[k] + C @ (Ps - P_prior[k + 1]) @ C.T
+        sm_x[k], sm_P[k] = xs, Ps
+    for k in range(n):
+        sig = np.sqrt(np.diag(sm_P[k]))
+        # the kernel's e_k is the error of the forward nominal, nom_k - x^s_k
+        np.testing.assert_allclose(s_err[k] / sig, (nom[k] - sm_x[k]) / sig, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(out["sig"][k], sig[:15], rtol=1e-7)
+        if k in ev_k:
+            ps = s_pk[int(np.searchsorted(pk_k, k))]
+            np.testing.assert_allclose(ps, sm_P[k], rtol=1e-6, atol=1e-9 * np.sqrt(np.outer(sig, sig)).max())
+    # the smoothing matters inside the outage: position, and the turn-on states too
+    k = 30
+    assert out["sig"][k, 0] < 0.7 * math.sqrt(P_post[k][0, 0])
+    assert math.sqrt(sm_P[k][15, 15]) < 0.95 * math.sqrt(P_post[k][15, 15])
+    # F's pattern without the markov columns drops the coupling: a different (wrong) answer
+    out_w, _, _, _ = smooth(*ek.f_csr(ns))
+    assert np.abs(out_w["sig"][:, 9:15] / out["sig"][:, 9:15] - 1).max() > 1e-3
+
+
+def test_smoother_rebuilds_the_forward_markov_model(lg):
+    """F_k and G Q G^T dt_k that the backward pass rebuilds from a forward row (_rts_kernel._fill_f)
+    are error_model's 21-state model with the turn-on states (system_matrix / noise_gqg with markov) at
+    that row's nominal and compensated specific force, as the forward kernel built them."""
+    from insgps_cli.estimators import _rts_kernel as kn
+    from insgps_cli.rotation import quat_to_dcm
+
+    cfg, _ = _phys_cfg(lg, bias_model="markov")
+    res = run_filter(lg, cfg, initial_state(lg, cfg, "truth"), "closed", "x")
+    _, dv = lg.imu.increments()
+    k0 = int(np.searchsorted(lg.imu.t, res.t[0] - 1e-9))
+    dv = np.ascontiguousarray(dv[k0:])
+    fa = -1.0 / np.asarray(cfg.tau_accel, dtype=float)
+    fg = -1.0 / np.asarray(cfg.tau_gyro, dtype=float)
+    qrw = np.array([1e-12, 2e-12, 3e-12, 1e-14, 2e-14, 3e-14])      # (the preset has none: any, to see it)
+    for k in (1, 200, len(res.t) - 1):
+        F, Sg = np.zeros((21, 21)), np.zeros((21, 21))
+        v3 = [np.asarray(x, dtype=float).reshape(3) for x in (cfg.q_accel, cfg.q_gyro, cfg.q_bias_accel, cfg.q_bias_gyro)]
+        dt = kn._fill_f(F, Sg, k, res.lat, res.h, res.vel, res.quat, res.bias_accel, res.t, dv, *v3, fa, fg, 15, qrw)
+        c = quat_to_dcm(res.quat[k - 1])
+        f_b = dv[k] / dt - res.bias_accel[k - 1]
+        Fe = error_model.system_matrix(res.lat[k - 1], res.h[k - 1], *res.vel[k - 1], c, c @ f_b, cfg.tau_accel,
+                                       cfg.tau_gyro, markov=True)
+        Qe = error_model.noise_gqg(c, cfg.q_accel, cfg.q_gyro, cfg.q_bias_accel, cfg.q_bias_gyro, q_rw=qrw) * dt
+        np.testing.assert_allclose(F, Fe, rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(Sg, Qe, rtol=1e-12, atol=1e-30)
+        assert F[9, 15] > 0 and Sg[9, 15] > 0
+
+
+@pytest.fixture(scope="module")
+def rts_markov():
+    lg = _log(duration=150.0, seed=6)
+    from insgps_cli.outages import outage_windows, remove_gps
+
+    lg, _ = remove_gps(lg, outage_windows(60.0, 30.0, None, float(lg.imu.t[-1])))
+    cfg, _ = _phys_cfg(lg, bias_model="markov")
+    init = initial_state(lg, cfg, "truth")
+    from insgps_cli.estimators.rts import run_rts
+
+    return lg, cfg, init, run_rts(lg, cfg, init, "ekf-rts")
+
+
+def test_smoother_with_the_markov_states_on_a_generated_log(rts_markov):
+    """ekf-rts with bias_model = "markov" on a consumer circle with an outage: its forward pass is
+    ekf-closed with the same model, the smoothed sigma never exceeds the filter's and equals it at the
+    end, the turn-on states stay out of the sigma output (as the filter's), and the smoothed errors
+    (truth) lie within their sigma."""
+    from insgps_cli import metrics
+
+    lg, cfg, init, sm = rts_markov
+    fwd = run_filter(lg, cfg, init, "closed", "x")
+    assert sm.meta["bias_model"] == "markov" and sm.meta["smoother"] == "rts"
+    np.testing.assert_array_equal(sm.forward.lat, fwd.lat)
+    np.testing.assert_array_equal(sm.forward.sigma, fwd.sigma)
+    assert sm.sigma.shape == fwd.sigma.shape == (len(sm.t), 15) and sm.p_update.shape[1:] == (21, 21)
+    assert len(sm.meta["sigma_ratio_max"]) == 15 and max(sm.meta["sigma_ratio_max"]) <= 1 + 1e-9
+    assert np.all(sm.sigma <= fwd.sigma * (1 + 1e-9) + 1e-15)
+    np.testing.assert_allclose(sm.sigma[-1], fwd.sigma[-1], rtol=1e-9)
+    # smoothing matters: in the outage (60-90 s) and for the biases early in the run
+    k = int(np.searchsorted(sm.t, 75.0))
+    assert np.all(sm.sigma[k, 0:3] < 0.5 * fwd.sigma[k, 0:3])
+    k = int(np.searchsorted(sm.t, 10.0))
+    assert np.all(sm.sigma[k, 12:15] < 0.5 * fwd.sigma[k, 12:15])
+    es = metrics.error_series(sm, lg.truth)
+    for err, sig in ((es.pos, es.sigma_pos), (es.bias_accel, es.sigma_bias_accel),
+                     (es.bias_gyro, es.sigma_bias_gyro)):
+        z = np.sqrt(np.mean((err / sig) ** 2))
+        assert 0.2 < z < 2.5, z
+
+
+def test_streamed_smoother_with_the_markov_states_is_run_rts(rts_markov):
+    """rts.RtsRun (forward pass chunk by chunk, backward pass per super-block) == run_rts bit for bit
+    with the Gauss-Markov states, chunk boundaries inside the outage and on checkpoint blocks."""
+    from insgps_cli.estimators.rts import CHECKPOINT_EVERY, RtsRun
+
+    lg, cfg, init, ref = rts_markov
+    L = CHECKPOINT_EVERY
+    for rows, block in ((777, None), (3 * L, L), (len(lg.imu.t), None)):
+        run = RtsRun(log_info(lg), cfg, init, "ekf-rts", rows=block)
+        fwd = concat([r for r in (run.feed(c) for c, _ in iter_chunks(lg.with_(truth=None), rows)) if r is not None],
+                     Result)
+        sm = concat(list(run.smoothed()), Result)
+        _, meta = run.finish()
+        for f in ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att",
+                  "p_update_t", "p_update"):
+            assert np.array_equal(getattr(ref, f), getattr(sm, f)), (rows, f)
+            assert np.array_equal(getattr(ref.forward, f), getattr(fwd, f)), (rows, "forward", f)
+        assert meta["bias_model"] == "markov" and meta["sigma_ratio_max"] == ref.meta["sigma_ratio_max"]
 
 
 def test_single_model_is_unchanged_by_the_key(lg):

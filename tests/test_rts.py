@@ -118,7 +118,7 @@ def test_backward_pass_equals_batch_least_squares(reset):
                     out["catt"], s_pk, np.zeros(15), np.zeros((L, 15, 15)), np.zeros((L, 15, 15)), np.zeros(L),
                     F_all, Sg_all, s_err, m, {"none": ek.RESET_NONE, "rotate": ek.RESET_ROTATE,
                                               "jacobian": ek.RESET_JACOBIAN}[reset],
-                    0, n, 0, (n - 1) // L, np.zeros(15), np.zeros((15, 15)))
+                    0, n, 0, (n - 1) // L, np.zeros(15), np.zeros((15, 15)), -1, np.zeros(6))
     assert bad == -1
 
     # --- batch least squares over theta = [x_0, u_1 .. u_{n-1}], x_k = Phi_k x_{k-1} + G_k u_k, u ~ N(0, I)
@@ -330,7 +330,8 @@ def test_backward_pass_through_aiding_events_equals_batch_least_squares():
                     np.arange(m, dtype=np.int64), np.array(p_upd), np.array(r_pm), np.array(r_dx), pk_k,
                     out["lat"], out["lon"], out["h"], out["vel"], out["quat"], out["ba"], out["bg"], out["sig"],
                     out["catt"], s_pk, np.zeros(15), np.zeros((L, 15, 15)), np.zeros((L, 15, 15)), np.zeros(L),
-                    F_all, Sg_all, s_err, m, 0, 0, n, 0, (n - 1) // L, np.zeros(15), np.zeros((15, 15)))
+                    F_all, Sg_all, s_err, m, 0, 0, n, 0, (n - 1) // L, np.zeros(15), np.zeros((15, 15)),
+                    -1, np.zeros(6))
     assert bad == -1
 
     Gs = [None]

@@ -30,12 +30,14 @@ from .._jit import entry, kernel
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
 from ._ekf_kernel import (RESET_NONE, RESET_ROTATE, _cholesky, _chol_solve, _feedback, attitude_congruence,
                           copy_into, propagate)
-from .error_model import fill_noise, fill_system_matrix
+from .error_model import fill_bias_markov, fill_noise, fill_system_matrix
 
 
 @kernel
-def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
-    """F_k and G Q G^T dt_k of the forward step k-1 -> k (closed loop: from output row k-1); returns dt_k."""
+def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, i_c, qrw):
+    """F_k and G Q G^T dt_k of the forward step k-1 -> k (closed loop: from output row k-1); returns dt_k.
+    i_c >= 0: the Gauss-Markov turn-on states there ([filter] bias_model = "markov", qrw (6,) their
+    random-walk PSDs), written as the forward kernel writes them (error_model.fill_bias_markov)."""
     dt = t[k] - t[k - 1]
     if not dt > 0:
         return dt
@@ -47,11 +49,13 @@ def _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg):
     fn2 = cb[6] * fb0 + cb[7] * fb1 + cb[8] * fb2
     fill_system_matrix(F, lat[k - 1], h[k - 1], vel[k - 1, 0], vel[k - 1, 1], vel[k - 1, 2], cb, fn0, fn1, fn2, fa, fg)
     fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
+    if i_c >= 0:
+        fill_bias_markov(F, Sg, i_c, fa, fg, qrw, dt)
     return dt
 
 
 @kernel
-def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all):
+def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all, i_c, qrw):
     """F_k and G Q G^T dt_k: from the nominal (:func:`_fill_f`), or given (F_all, Sg_all (N, n, n) when
     len(F_all) > 1: the linear-Gaussian test)."""
     if len(F_all) > 1:
@@ -59,7 +63,7 @@ def _model(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_a
         copy_into(F, F_all[k])
         copy_into(Sg, Sg_all[k])
         return dt
-    return _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg)
+    return _fill_f(F, Sg, k, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, i_c, qrw)
 
 
 @kernel
@@ -235,7 +239,7 @@ def _through_fix(lam, Lam, Pm, dx, e, Ps, d, L, S, X, v, so3, mode):
 def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, qbg, fa, fg, trap, fptr, fcol,
            ev_k, ev_j, p_upd, r_pm, r_dx, pk_k,
            s_lat, s_lon, s_h, s_vel, s_quat, s_ba, s_bg, s_sig, s_catt, s_pk, ratio_max, Pbuf, Fbuf, dtbuf,
-           F_all, Sg_all, s_err, m_fix, reset_mode, off, n_all, b_lo, b_hi, lam, Lam):
+           F_all, Sg_all, s_err, m_fix, reset_mode, off, n_all, b_lo, b_hi, lam, Lam, i_c, qrw):
     """The backward pass (see the module docstring). Forward rows lat .. sig (N, ...); events = accepted fixes
     (ev_k epoch, ev_j fix index into p_upd / r_pm / r_dx), ascending; pk_k: ascending epochs whose full smoothed
     P goes to s_pk. Outputs s_* (N, ...); ratio_max (k,) = max over epochs of smoothed / forward sigma
@@ -251,7 +255,11 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
     the row before it), ck_p[0] is the checkpoint of block b_lo; the events and pk_k are those inside
     the blocks (their epochs global); lam (ns,), Lam (ns, ns) the adjoint pair carried from the block after
     (zeros at the log's end), updated in place; ratio_max is accumulated (the caller zeroes it). The whole
-    pass is one call with off = 0, b_lo = 0, b_hi = the last block. Returns -1, or the fix index whose
+    pass is one call with off = 0, b_lo = 0, b_hi = the last block. i_c >= 0: the six Gauss-Markov
+    turn-on states at i_c.. ([filter] bias_model = "markov"; qrw (6,) their random-walk PSDs) in the F and
+    G Q G^T rebuilt from the nominal (the forward's nominal total biases, rows ba / bg, already carry its
+    decay toward the turn-on estimates), -1: none; s_sig may then have fewer columns than ns (the forward's
+    sigma output leaves the turn-on states out). Returns -1, or the fix index whose
     prior P was not positive definite."""
     linear = len(F_all) > 1
     want_err = len(s_err) > 1
@@ -284,7 +292,8 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
         jf += 1
         for k in range(k0 + 1, k1):
             r = k - k0
-            dt = _model(F, Sg, k - off, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all)
+            dt = _model(F, Sg, k - off, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all, Sg_all, i_c,
+                        qrw)
             dtbuf[r] = dt
             copy_into(Pbuf[r], Pbuf[r - 1])
             if not dt > 0:
@@ -371,7 +380,7 @@ def smooth(L_ck, ck_p, lat, lon, h, vel, quat, ba, bg, sig, t, dv, qa, qg, qba, 
                         _step_back(lam, Lam, Fbuf[r], dt, fptr, fcol, M, N, tmp)
                 else:
                     dt = _model(F, Sg, k - off, lat, h, vel, quat, ba, t, dv, qa, qg, qba, qbg, fa, fg, F_all,
-                                Sg_all)
+                                Sg_all, i_c, qrw)
                     if dt > 0:
                         _step_back(lam, Lam, F, dt, fptr, fcol, M, N, tmp)
     return -1

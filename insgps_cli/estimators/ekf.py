@@ -121,7 +121,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         if store is not None:
             raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
                              "run ekf-closed / ekf-open, or states = 15")
-    i_c = markov_index(cfg, n_imu, smoother=store is not None, mode=mode)
+    i_c = markov_index(cfg, n_imu, mode=mode)
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
     aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(sig0))
@@ -395,17 +395,15 @@ def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
     return np.concatenate(parts + [sig[15:]])
 
 
-def markov_index(cfg, n_imu: int, smoother: bool = False, mode: str = "closed") -> int:
+def markov_index(cfg, n_imu: int, mode: str = "closed") -> int:
     """The first Gauss-Markov turn-on state's index ([filter] bias_model = "markov": after the n_imu IMU
-    error states), -1 for the single-state bias model. UsageError where the model is not built: the RTS
-    smoother (its backward pass rebuilds the 15-state F) and the aiding updates."""
+    error states), -1 for the single-state bias model. UsageError where the model is not built: the
+    aiding updates. (The RTS smoother rebuilds the same F and G Q G^T with the turn-on states in its
+    backward pass: _rts_kernel._fill_f.)"""
     if getattr(cfg, "bias_model", "single") != "markov":
         return -1
     from ..errors import UsageError
 
-    if smoother:
-        raise UsageError('[filter] bias_model = "markov": the RTS smoother (ekf-rts) has the single-state bias model '
-                         'only; run ekf-closed / ekf-open, or bias_model = "single"')
     acfg = getattr(cfg, "aiding", None)
     if acfg is not None and acfg.sources and mode != "none":
         raise UsageError('[filter] bias_model = "markov": the aiding updates (--aiding) take the single-state bias '

@@ -68,7 +68,7 @@ class _Store:
 def run_rts(log, cfg, init, name, progress=None) -> Result:
     from . import _rts_kernel as kn
     from ._ekf_kernel import f_csr
-    from .ekf import reset_mode, run_filter
+    from .ekf import markov_index, markov_q, reset_mode, run_filter
 
     if float(getattr(cfg, "covariance_step", 0.0) or 0.0) > 0:
         raise UsageError("ekf-rts needs [filter] covariance_step = 0 (P propagated at every IMU sample: the "
@@ -103,12 +103,14 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
             raise RuntimeError("ekf-rts: a fix epoch is not an IMU epoch of the forward pass")
 
         ns = store["ck_p"].shape[1]          # error states (15 core, then extra ones)
+        n_sig = fwd.sigma.shape[1]           # the sigma output (not the Gauss-Markov turn-on states)
+        i_c = markov_index(cfg, 15)
         s = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)),
-             "quat": np.empty((n, 4)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)), "sig": np.empty((n, ns)),
+             "quat": np.empty((n, 4)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)), "sig": np.empty((n, n_sig)),
              "catt": np.empty((n, 3, 3))}
         s_pk = np.empty((max(len(pk_k), 1), ns, ns))
         ratio = np.zeros(ns)
-        fptr, fcol = f_csr(ns)
+        fptr, fcol = f_csr(ns, 15, i_c >= 0)
         L = CHECKPOINT_EVERY
         v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
         fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
@@ -121,7 +123,7 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                         s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
                         s_pk, ratio, np.empty((L, ns, ns)), np.empty((L, ns, ns)), np.empty(L),
                         np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)), len(ok), reset_mode(cfg),
-                        0, n, 0, (n - 1) // L, np.zeros(ns), np.zeros((ns, ns)))
+                        0, n, 0, (n - 1) // L, np.zeros(ns), np.zeros((ns, ns)), i_c, markov_q(cfg))
         spilled = store_mem.spilled
     finally:
         store.clear()
@@ -133,7 +135,7 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
     row = np.searchsorted(pk_k, np.searchsorted(t, pk_t))
     meta = dict(fwd.meta)
     meta.update({"smoother": "rts", "forward": fwd.name, "checkpoint_every": L, "spilled_bytes": int(spilled),
-                 "sigma_ratio_max": ratio.tolist(),
+                 "sigma_ratio_max": ratio[:n_sig].tolist(),
                  "note": "innovations and NIS are the forward pass's"})
     res = Result(name=name, t=fwd.t, lat=s["lat"], lon=s["lon"], h=s["h"], vel=s["vel"], quat=s["quat"],
                  bias_accel=s["ba"], bias_gyro=s["bg"], sigma=s["sig"], cov_att=s["catt"],
@@ -269,7 +271,7 @@ class RtsRun:
                              "run ekf-closed / ekf-open, or states = 15")
         from .ekf import markov_index
 
-        markov_index(cfg, n_imu, smoother=True)       # (UsageError with bias_model = "markov")
+        self.i_c = markov_index(cfg, n_imu)           # the Gauss-Markov turn-on states' index (-1: none)
         self.fwd = FilterRun(info, cfg, init, "closed", f"{name}.forward", jit=jit, aiding_input=aiding_input,
                              smoother=True)
         self.fwd.keep = self._keep
@@ -277,7 +279,8 @@ class RtsRun:
         self.L = CHECKPOINT_EVERY
         self.rows = max(int(rows or CHUNK_ROWS) // self.L, 1) * self.L     # whole checkpoint blocks
         ns = self.ns = self.fwd.ns
-        self.sp_fwd = _Columns({**self._F, "sig": ns})
+        self.n_sig = self.fwd.n_sig                     # the sigma output (not the turn-on states)
+        self.sp_fwd = _Columns({**self._F, "sig": self.n_sig})
         self.sp_ck = _Spill(ns * ns)
         self.sp_ev = _Spill(2 * ns * ns + ns)          # per event (accepted fix, aiding epoch): posterior P, prior P, dx
         self.sp_out = self.sp_pk = None
@@ -358,7 +361,7 @@ class RtsRun:
     def _backward(self):
         from . import _rts_kernel as kn
         from ._ekf_kernel import f_csr
-        from .ekf import reset_mode
+        from .ekf import markov_q, reset_mode
 
         cfg, n, L, ns = self.cfg, self.n, self.L, self.ns
         cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))  # noqa: E731
@@ -366,13 +369,13 @@ class RtsRun:
         self.pk_k, self.pk_t = cat(self.pk_k, np.int64), cat(self.pk_t, float)
         self.pk_u = pk_u = np.unique(self.pk_k)
         self.ev_k = self.ev_fix = None
-        self.sp_out = _Columns({**self._S, "sig": ns})
+        self.sp_out = _Columns({**self._S, "sig": self.n_sig})
         self.sp_pk = _Spill(ns * ns)
         ratio = np.zeros(ns)
         self._ratio = ratio
         if n == 0:
             return
-        fptr, fcol = f_csr(ns)
+        fptr, fcol = f_csr(ns, 15, self.i_c >= 0)
         v3 = lambda x: np.array(x, dtype=float).reshape(3)  # noqa: E731
         fa = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_accel])
         fg = np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro])
@@ -410,14 +413,14 @@ class RtsRun:
             u0, u1 = (int(x) for x in np.searchsorted(pk_u, [k0, k1]))
             nr = k1 - off
             s = {"lat": np.empty(nr), "lon": np.empty(nr), "h": np.empty(nr), "vel": np.empty((nr, 3)),
-                 "quat": np.empty((nr, 4)), "ba": np.empty((nr, 3)), "bg": np.empty((nr, 3)), "sig": np.empty((nr, ns)),
+                 "quat": np.empty((nr, 4)), "ba": np.empty((nr, 3)), "bg": np.empty((nr, 3)), "sig": np.empty((nr, self.n_sig)),
                  "catt": np.empty((nr, 3, 3))}
             s_pk = np.empty((max(u1 - u0, 1), ns, ns))
             bad = kn.smooth(L, ck, fw["lat"], fw["lon"], fw["h"], fw["vel"], fw["quat"], fw["ba"], fw["bg"],
                             fw["sig"], fw["t"], fw["dv"], *consts, ev_k[i0:i1], rank, p_upd, r_pm, r_dx,
                             np.ascontiguousarray(pk_u[u0:u1]),
                             s["lat"], s["lon"], s["h"], s["vel"], s["quat"], s["ba"], s["bg"], s["sig"], s["catt"],
-                            s_pk, ratio, *work, m_f, rmode, off, n, b_lo, b_hi, lam, Lam)
+                            s_pk, ratio, *work, m_f, rmode, off, n, b_lo, b_hi, lam, Lam, self.i_c, markov_q(cfg))
             if bad >= 0:
                 e = int(ev_fix[i0 + int(np.flatnonzero(rank == bad)[0])])
                 raise RuntimeError(f"ekf-rts: the prior P of {f'fix {e}' if e >= 0 else f'aiding event {-1 - e}'} "
@@ -464,7 +467,7 @@ class RtsRun:
         self.close()
         meta = dict(fmeta)
         meta.update({"smoother": "rts", "forward": self.fwd.name, "checkpoint_every": self.L,
-                     "spilled_bytes": int(spilled), "sigma_ratio_max": self._ratio.tolist(),
+                     "spilled_bytes": int(spilled), "sigma_ratio_max": self._ratio[:self.n_sig].tolist(),
                      "note": "innovations and NIS are the forward pass's"})
         return inn, meta
 
