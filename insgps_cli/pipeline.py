@@ -427,9 +427,10 @@ STREAM_SMOOTHER = True
 
 
 class _Stage:
-    """One estimator of a pass: its run (chunked, or over the whole log for the estimators that are
-    not yet: the two-pass smoother, the observer, the EKF with --aiding or restarted after an IMU
-    gap), its running statistics, its export writer and its display series."""
+    """One estimator of a pass: its run (chunked: ekf.FilterRun, ogg.ObserverRun, rts.RtsRun, each
+    restarted after IMU gaps as the pieces of a gaps.SegmentedRun; over the whole log at its last chunk
+    only when a STREAM_* switch is off: the reference), its running statistics, its export writer and
+    its display series."""
 
     def __init__(self, base, name, src, info, cfg, init, windows, job, report, rate, writer=None):
         from . import estimators as est
@@ -449,38 +450,39 @@ class _Stage:
 
         make = None
         # the EKF with --aiding: chunked (ekf.FilterRun with its aiding schedule), over the whole log (run_filter
-        # at the last chunk) when STREAM_AIDING is off or the IMU record has gaps
+        # at the last chunk) when STREAM_AIDING is off
         aided = bool(aiding) and mode is not None and mode != "none"
         if aided and not STREAM_AIDING:
             mode = None
-        # rts.RtsRun: chunked, spilled (with IMU gaps, or --aiding without STREAM_AIDING: run_rts / run_segmented
-        # over the whole log)
-        self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and not gaps and (not aiding or STREAM_AIDING)
+        # rts.RtsRun: chunked, spilled (--aiding without STREAM_AIDING, or STREAM_SMOOTHER off: run_rts /
+        # run_segmented over the whole log)
+        self.smoother = STREAM_SMOOTHER and base == "ekf-rts" and (not aiding or STREAM_AIDING)
         if self.smoother:
             from .estimators.rts import RtsRun
 
-            self.run = RtsRun(info, cfg, init, name, aiding_input=(src.gps, src.odometer) if aiding else None)
-        elif mode is not None and not (aided and gaps):
+            def make(info_, cfg_, init_, gps, mag, odometer=None):
+                # --aiding: the run's (piece's) GPS and odometer whole (the detector, the odometer updates)
+                return RtsRun(info_, cfg_, init_, name, aiding_input=(gps, odometer) if aiding else None)
+        elif mode is not None:
             from .estimators.ekf import FilterRun
 
-            def make(info_, cfg_, init_, gps, mag):
-                # --aiding: the run's GPS and odometer whole (the standstill detector, the odometer updates)
-                return FilterRun(info_, cfg_, init_, mode, name, aiding_input=(gps, src.odometer) if aided else None)
+            def make(info_, cfg_, init_, gps, mag, odometer=None):
+                return FilterRun(info_, cfg_, init_, mode, name, aiding_input=(gps, odometer) if aided else None)
         elif base == "ogg":
             from .estimators.ogg import ObserverRun
 
-            def make(info_, cfg_, init_, gps, mag):
+            def make(info_, cfg_, init_, gps, mag, odometer=None):
                 return ObserverRun(info_, cfg_, init_, name, gps, mag, src.name)
-        if self.smoother:
-            pass
-        elif make is not None and gaps:
+        if make is not None and gaps:
             from .estimators.gaps import SegmentedRun
 
-            self.run = SegmentedRun(make, src, cfg, init, name)   # restarted after each IMU gap (O(chunk))
+            # restarted after each IMU gap (O(chunk)); each piece's fixes, magnetometer, odometer windowed
+            self.run = SegmentedRun(make, src, cfg, init, name, odometer=True)
         elif make is not None:
-            self.run = make(info, cfg, init, src.gps, src.mag)
+            self.run = make(info, cfg, init, src.gps, src.mag, odometer=src.odometer)
         else:
             self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
+        self.segmented = self.smoother and gaps > 0     # the smoother's pieces deliver their rows as they end
         self.acc = RunningSummary(name, windows)
         self.windows = windows
         self.lever_arm = cfg.lever_arm
@@ -530,12 +532,13 @@ class _Stage:
         self.wall += dt
         timing["estimators_s"] += dt
         if self.smoother:
-            # rc: the forward pass's rows of the chunk; the smoothed rows after the last chunk, in time order
+            # rc: the forward pass's rows of the chunk; the smoothed rows after the last chunk (restarted
+            # after IMU gaps: after each piece's last sample), in time order
             if rc is not None and len(rc.t):
                 if self.progress is not None and not chunk.last:
                     self.progress(self.run.n, self.n_total)
                 self._forward_rows(rc, self._truth_for(rc, truth_chunk, truth), timing)
-            if chunk.last:
+            if chunk.last or self.segmented:
                 parts = self.run.smoothed()
                 while True:
                     t1 = time.monotonic()

@@ -260,22 +260,34 @@ RESTART_HEAD_S = 60.0
 
 class SegmentedRun:
     """:func:`run_segmented` chunk by chunk: the log's pieces between IMU gaps, each one a chunked run
-    (``make_run(info, cfg, init, gps, mag)``: an ``ekf.FilterRun`` or ``ogg.ObserverRun``) started
-    at its restart state when the chunks reach it, fed the part of each chunk inside it (the fixes
-    and magnetometer samples of its time span, as :func:`_sub_log` gives them), finished at its
-    last sample; the numbers of run_segmented over the whole log. ``src``: the log as a
-    source.LogSource (a Log is taken as a MemorySource): its IMU stamps (the pieces' bounds, gaps and
-    nominal steps), GPS (the restarts), magnetometer (each piece's) and, for a restart's attitude,
-    the IMU samples of the first RESTART_HEAD_S after the restart fix (read back: O(chunk)); the
-    chunks drive the runs. :meth:`feed` returns the Result of the epochs done, :meth:`finish`
-    (innovations, meta) as run_segmented's Result has them."""
+    (``make_run(info, cfg, init, gps, mag)``: an ``ekf.FilterRun``, ``ogg.ObserverRun`` or
+    ``rts.RtsRun``; with ``odometer=True`` also ``odometer=`` the piece's odometer samples, for
+    --aiding) started at its restart state when the chunks reach it, fed the part of each chunk
+    inside it (the fixes, magnetometer and odometer samples of its time span, as :func:`_sub_log`
+    gives them), finished at its last sample; the numbers of run_segmented over the whole log.
+    ``src``: the log as a source.LogSource (a Log is taken as a MemorySource): its IMU stamps (the
+    pieces' bounds, gaps and nominal steps), GPS (the restarts), magnetometer (each piece's) and, for
+    a restart's attitude, the IMU samples of the first RESTART_HEAD_S after the restart fix (read
+    back: O(chunk)); the chunks drive the runs. :meth:`feed` returns the Result of the epochs done,
+    :meth:`finish` (innovations, meta) as run_segmented's Result has them.
 
-    def __init__(self, make_run, src, cfg, init: InitialState, name: str):
+    A two-pass run (rts.RtsRun, ``smoothed``): :meth:`feed` returns its forward rows (NAME.forward);
+    at each piece's last sample its backward pass runs (spilled: O(chunk)) and the next piece restarts
+    from the piece's last smoothed epoch (run_segmented's ``parts[-1]`` is the smoothed Result);
+    :meth:`smoothed` yields the smoothed rows of the pieces finished since it was last called, in time
+    order, ``rows`` epochs per Result; :meth:`forward_finish` gives the forward passes' (innovations,
+    meta) joined as run_segmented joins ``Result.forward``."""
+
+    def __init__(self, make_run, src, cfg, init: InitialState, name: str, odometer: bool = False):
         if isinstance(src, Log):
             from ..source import MemorySource
 
             src = MemorySource(src)
         self.make_run, self.src, self.cfg, self.init, self.name = make_run, src, cfg, init, name
+        self.odometer = bool(odometer)     # make_run takes the piece's odometer (--aiding)
+        self.ready = []                    # two-pass runs finished whose smoothed rows are not delivered yet
+        self.done_fwd: list[tuple] = []    # (innovations, meta) of their forward passes
+        self.n = 0                         # epochs returned by feed (progress)
         self.max_gap = float(getattr(cfg, "max_imu_gap", 0.0) or 0.0)
         t = src.imu_t
         ks = find_gaps(t, self.max_gap, init.t)
@@ -355,6 +367,9 @@ class SegmentedRun:
                        n_imu=k_b - k_a, t_first=t_a, t_last=t_b, has_gps=gps is not None and len(gps.t) > 0,
                        has_mag=mag is not None and len(mag.t) > 0, has_truth=False, t0_ns=src.t0_ns,
                        time_base=src.time_base)
+        if self.odometer:
+            return self.make_run(info, cur_cfg, cur_init, gps, mag,
+                                 odometer=self._in(getattr(src, "odometer", None), lo, hi))
         return self.make_run(info, cur_cfg, cur_init, gps, mag)
 
     @staticmethod
@@ -384,9 +399,17 @@ class SegmentedRun:
                 r = self.run.feed(part)
                 if r is not None and len(r.t):
                     out.append(r)
+                    self.n += len(r.t)
                     self.last = _sl(r, len(r.t) - 1, len(r.t))
                 if end:
-                    self.done.append(self.run.finish())
+                    if hasattr(self.run, "smoothed"):
+                        # a two-pass run: its backward pass now; the next piece restarts from its last
+                        # smoothed epoch; its rows wait in its spill files for smoothed()
+                        if self.run.n:
+                            self.last = self.run.last_smoothed()
+                        self.ready.append(self.run)
+                    else:
+                        self.done.append(self.run.finish())
                     self.run = None
             a = b
         if not out:
@@ -395,32 +418,73 @@ class SegmentedRun:
 
         return concat(out, Result)
 
-    def finish(self):
-        if not self.done:
-            from ..errors import LogError
+    def smoothed(self, rows: int | None = None):
+        """A two-pass run's smoothed rows: those of every piece finished since the last call, in time
+        order, ``rows`` epochs (default the run's super-block) per Result; each piece's (innovations,
+        meta) kept once its rows are out (its temporary files removed)."""
+        while self.ready:
+            run = self.ready[0]
+            yield from run.smoothed(rows)
+            self.ready.pop(0)
+            self.done.append(run.finish())
+            self.done_fwd.append(run.forward_finish())
 
-            raise LogError(self.src.name, None, f"the IMU record is cut by {len(self.gaps)} gap(s) longer than "
-                           f"[filter] max_imu_gap = {self.max_gap:g} s and no piece between them has a GPS fix to "
-                           "restart from")
-        inns = [x[0] for x in self.done]
-        metas = [x[1] for x in self.done]
-        meta = dict(metas[0])
-        if len(metas) > 1:
-            for k in ("fixes_used", "fixes_rejected", "fixes_available"):
-                if all(isinstance(m.get(k), (int, np.integer)) for m in metas):
-                    meta[k] = int(sum(int(m[k]) for m in metas))
-            if all(isinstance(m.get("reanchors"), list) for m in metas):
-                meta["reanchors"] = [e for m in metas for e in m["reanchors"]]
-            meta["segments"] = len(metas)
-        meta["imu_gaps"] = self.gaps
-        inn = None
-        if all(i is not None for i in inns):
-            if len(inns) == 1:
-                inn = inns[0]
-            else:
-                kw = {}
-                for f in dataclasses.fields(Innovations):
-                    vals = [getattr(i, f.name) for i in inns]
-                    kw[f.name] = None if any(v is None for v in vals) else np.concatenate(vals, axis=0)
-                inn = Innovations(**kw)
-        return inn, meta
+    def _none_solved(self):
+        from ..errors import LogError
+
+        return LogError(self.src.name, None, f"the IMU record is cut by {len(self.gaps)} gap(s) longer than "
+                        f"[filter] max_imu_gap = {self.max_gap:g} s and no piece between them has a GPS fix to "
+                        "restart from")
+
+    def finish(self):
+        if self.ready:
+            raise RuntimeError("SegmentedRun.finish before every piece's smoothed rows were taken (smoothed())")
+        if not self.done:
+            raise self._none_solved()
+        return _join(self.done, self.gaps)
+
+    def forward_finish(self):
+        """A two-pass run's forward passes (innovations, meta), joined as run_segmented joins them."""
+        if self.ready:
+            raise RuntimeError("SegmentedRun.forward_finish before every piece's smoothed rows were taken")
+        if not self.done_fwd:
+            raise self._none_solved()
+        return _join(self.done_fwd, self.gaps, forward=True)
+
+    def close(self):
+        """Removes the temporary files of the two-pass runs not finished (an aborted replay)."""
+        for run in [self.run] + self.ready:
+            if run is not None and hasattr(run, "close"):
+                run.close()
+        self.run, self.ready = None, []
+
+
+def _join(done, gaps, forward=False):
+    """(innovations, meta) of the pieces' (innovations, meta), as :func:`_concat` joins the pieces'
+    Results (``forward``: as it joins their ``Result.forward``: with one piece, that piece's meta as it is)."""
+    inns = [x[0] for x in done]
+    metas = [x[1] for x in done]
+    meta = dict(metas[0])
+    if len(metas) > 1:
+        for k in ("fixes_used", "fixes_rejected", "fixes_available"):
+            if all(isinstance(m.get(k), (int, np.integer)) for m in metas):
+                meta[k] = int(sum(int(m[k]) for m in metas))
+        if all(isinstance(m.get("reanchors"), list) for m in metas):
+            meta["reanchors"] = [e for m in metas for e in m["reanchors"]]
+        if all(m.get("sigma_ratio_max") is not None for m in metas):
+            meta["sigma_ratio_max"] = np.max([np.asarray(m["sigma_ratio_max"], float) for m in metas],
+                                             axis=0).tolist()
+        meta["segments"] = len(metas)
+    if len(metas) > 1 or not forward:
+        meta["imu_gaps"] = gaps
+    inn = None
+    if all(i is not None for i in inns):
+        if len(inns) == 1:
+            inn = inns[0]
+        else:
+            kw = {}
+            for f in dataclasses.fields(Innovations):
+                vals = [getattr(i, f.name) for i in inns]
+                kw[f.name] = None if any(v is None for v in vals) else np.concatenate(vals, axis=0)
+            inn = Innovations(**kw)
+    return inn, meta

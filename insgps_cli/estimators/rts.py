@@ -247,10 +247,11 @@ class RtsRun:
     epochs at a time (Results named NAME, ``p_update`` the smoothed P at the considered fixes in them).
     :meth:`finish` gives the smoother's (innovations, meta) (the forward pass's innovations, as run_rts),
     :meth:`forward_finish` the forward pass's. The IMU record must have no gap the pipeline restarts at
-    (FilterRun takes none: that stays on run_rts over the whole log). With --aiding (``aiding_input`` =
-    (gps, odometer) of the run, as FilterRun's) each aiding epoch's accepted updates are one more event
-    (prior P, composed correction, P after; aiding.runner keep_events), spilled beside the fixes' in
-    time order (a fix before the aiding event of its epoch, as run_rts orders them)."""
+    (FilterRun takes none): restarted after IMU gaps, each piece is an RtsRun of a gaps.SegmentedRun.
+    With --aiding (``aiding_input`` = (gps, odometer) of the run, as FilterRun's) each aiding epoch's
+    accepted updates are one more event (prior P, composed correction, P after; aiding.runner
+    keep_events), spilled beside the fixes' in time order (a fix before the aiding event of its epoch,
+    as run_rts orders them)."""
 
     #: forward rows: t, lat, lon, h, vel, quat, ba, bg, dv (the IMU velocity increment), then sigma (ns)
     _F = {"t": 1, "lat": 1, "lon": 1, "h": 1, "vel": 3, "quat": 4, "ba": 3, "bg": 3, "dv": 3}
@@ -431,15 +432,15 @@ class RtsRun:
                 self.sp_pk.write_at(u0, s_pk[:u1 - u0])
             del fw, ck, s, s_pk
 
-    def smoothed(self, rows: int | None = None):
-        """After the last chunk: the backward pass, then the smoothed rows in time order, ``rows`` epochs
-        (default the run's super-block) per Result."""
+    def smoothed(self, rows: int | None = None, start: int = 0):
+        """After the last chunk: the backward pass, then the smoothed rows in time order from epoch
+        ``start``, ``rows`` epochs (default the run's super-block) per Result."""
         if self.sp_out is None:
             self._backward()
         rows = int(rows or self.rows)
         ns = self.ns
         meta = {"init": self.fwd.init.method, "states": 15}
-        for a in range(0, self.n, rows):
+        for a in range(int(start), self.n, rows):
             b = min(self.n, a + rows)
             o = self.sp_out.read(a, b)
             c0, c1 = (int(x) for x in np.searchsorted(self.pk_k, [a, b]))
@@ -449,6 +450,11 @@ class RtsRun:
             yield Result(name=self.name, t=o["t"], lat=o["lat"], lon=o["lon"], h=o["h"], vel=o["vel"], quat=o["quat"],
                          bias_accel=o["ba"], bias_gyro=o["bg"], sigma=o["sig"], cov_att=o["catt"], innovations=None,
                          p_update_t=self.pk_t[c0:c1].copy(), p_update=pk[row], meta=dict(meta))
+
+    def last_smoothed(self):
+        """After the last chunk: the last epoch's smoothed row (a 1-row Result; the backward pass runs
+        first if it has not): where a run restarted after an IMU gap carries its state from."""
+        return next(self.smoothed(1, start=self.n - 1))
 
     def forward_finish(self):
         """The forward pass's (innovations, meta), as FilterRun.finish (once, then kept)."""
