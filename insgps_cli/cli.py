@@ -596,6 +596,18 @@ def _print_summary(summaries):
                        f"{'inside' if nis['inside'] else 'OUTSIDE'})"
                        + (f"; the {ex} outside it (rejected or re-anchoring) have mean NIS {nis['excluded_mean']:.4g}"
                           if ex else ""))
+            w = nis.get("whiteness")
+            if w and w["white"]:
+                click.echo(f"   innovations white: lag-1 autocorrelation of every component within its 95% bound "
+                           f"(|rho| <= {max(w['bound'].values()):.3f})")
+            elif w:
+                off = sorted((k for k in w["lag1"] if abs(w["lag1"][k]) > w["bound"][k]), key=lambda k: -abs(w["lag1"][k]))
+                lo, hi = w["band_correlated"]
+                click.echo("   innovations NOT white: lag-1 autocorrelation " + ", ".join(
+                    f"{k.replace('_', ' ')} {w['lag1'][k]:+.2f}" for k in off[:3]) + (f" and {len(off) - 3} more" if len(off) > 3
+                    else "") + f" (95% bound ±{max(w['bound'][k] for k in off):.3f}); the NIS band above assumes white "
+                    f"innovations: with their correlation ({w['nis_effective_fixes']:.0f} effective of {nis['fixes']} fixes) "
+                    f"it is [{lo:.2f}, {hi:.2f}]: {'inside' if w['inside_correlated'] else 'OUTSIDE'}")
         for src, a in (s.get("aiding") or {}).items():
             if src == "still":
                 click.echo(f"   standstill detector: still at {a['epochs']} IMU epochs ({100 * a['fraction']:.1f} %)")

@@ -205,6 +205,63 @@ def _final_imu(x, sig, err) -> dict:
     return out
 
 
+#: the innovation components (Innovations.nu's columns) as the summary names them
+INNOVATION_COMPONENTS = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")
+
+
+def innovation_whiteness(inn, passed, p: float = 0.95, min_pairs: int = 20) -> dict | None:
+    """The whiteness test of a run's GNSS innovations (Bar-Shalom, Li & Kirubarajan 2001, §5.4.2):
+    the lag-1 sample autocorrelation of each normalised component z = nu / sqrt(S_ii) over the pairs
+    of consecutive fixes that are both inside the gate (a pair across an outage, a rejected fix or a
+    gap longer than 1.5 times the median fix interval is left out),
+    rho = sum z_k z_k+1 / sqrt(sum z_k^2 sum z_k+1^2). A consistent filter's innovations are white, so
+    under that hypothesis rho ~ N(0, 1/n) for n pairs; the test is two-sided at family-wise level
+    1 - p over the components present (Bonferroni), ``white`` when every |rho| is inside its bound.
+    Also the band of the mean NIS that allows for the NIS series' own correlation: the chi-square
+    band of n_eff independent fixes, n_eff by Geyer's estimator (metrics.effective_sample_size)
+    about the run's own mean: the mean of correlated fixes carries the information of fewer of them.
+    About the dof instead (as metrics.time_mean_band for the NEES), a mean far from the dof would
+    itself look like correlation and widen the band (the drive's drift-tuned run, mean NIS 2.6:
+    n_eff 2, band [2.3, 11.3]; about its own mean n_eff 250, band [5.6, 6.4]). On the drive with the
+    hand tuning (lag-1 autocorrelation 0.99, n_eff 99 of 1527 fixes, band [5.3, 6.7]) the spread of
+    the mean NIS over six placements of the outages (sd 0.44, issue 20's notes) says n_eff ~ 60:
+    the same order, where the white band [5.83, 6.17] is five times too narrow. None with fewer than ``min_pairs``
+    pairs on every component."""
+    idx = np.flatnonzero(passed)
+    if len(idx) < min_pairs + 1:
+        return None
+    t = np.asarray(inn.t, dtype=float)
+    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    a, b = idx[:-1], idx[1:]
+    ok = (b == a + 1) & (t[b] - t[a] <= 1.5 * step)
+    a, b = a[ok], b[ok]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.asarray(inn.nu, dtype=float) / np.sqrt(np.asarray(inn.s_diag, dtype=float))
+    rho, pairs = {}, {}
+    for c, name in enumerate(INNOVATION_COMPONENTS[:z.shape[1]]):
+        za, zb = z[a, c], z[b, c]
+        v = np.isfinite(za) & np.isfinite(zb)
+        n = int(v.sum())
+        if n < min_pairs:
+            continue
+        za, zb = za[v], zb[v]
+        den = float(np.sqrt(np.dot(za, za) * np.dot(zb, zb)))
+        if den > 0:
+            rho[name], pairs[name] = float(np.dot(za, zb) / den), n
+    if not rho:
+        return None
+    zq = float(np.sqrt(chisq.ppf(p ** (1.0 / len(rho)), 1)))      # two-sided N(0,1) quantile, per component
+    bound = {k: zq / np.sqrt(n) for k, n in pairs.items()}
+    white = all(abs(rho[k]) <= bound[k] for k in rho)
+    nis = np.asarray(inn.nis, dtype=float)[passed]
+    dof = float(np.mean(np.asarray(inn.dof, dtype=float)[passed]))
+    ne = M.effective_sample_size(nis)          # about the run's own mean (see the docstring)
+    lo, hi = M.chi2_band(dof, ne, p)
+    mean = float(np.mean(nis))
+    return {"lag1": rho, "bound": {k: float(v) for k, v in bound.items()}, "pairs": pairs, "white": bool(white),
+            "nis_effective_fixes": float(ne), "band_correlated": (lo, hi), "inside_correlated": bool(lo <= mean <= hi)}
+
+
 def gps_summary(inn, meta: dict) -> dict:
     """The "gps" and "nis" blocks of the summary from a run's innovations."""
     from .health import final_rejected_run
@@ -228,4 +285,7 @@ def gps_summary(inn, meta: dict) -> dict:
                       "inside": bool(band[0] <= mean_nis <= band[1]),
                       "excluded": int(outside.sum()),
                       "excluded_mean": float(np.mean(inn.nis[outside])) if outside.any() else None}
+        w = innovation_whiteness(inn, passed)
+        if w is not None:
+            out["nis"]["whiteness"] = w
     return out
