@@ -127,6 +127,10 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "nhc_min_speed": ("num", "m/s", "NHC only while the estimated speed is above this (0 = always; at a "
                           "standstill its attitude Jacobian, taken at a velocity estimate that is noise, would make "
                           "the yaw look observable)"),
+        "nhc_specific_force": ("str", "", "specific force in the accelerometer scale-factor / misalignment columns of F "
+                               "while the NHC is on (states 21 / 27): constrained (default: that of the motion the NHC "
+                               "assumes, without the vehicle's own lateral / vertical acceleration, whose velocity is the "
+                               "NHC's noise; docs/aiding.md) or measured (as without the NHC)"),
         "zupt_rate": ("num", "Hz", "rate of the ZUPT / ZARU updates while still"),
         "zupt_sigma": ("num", "m/s", "ZUPT noise sigma per NED axis"),
         "zaru_sigma": ("num", "deg/s", "ZARU noise sigma per body axis (the gyro mean over still_window)"),
@@ -166,6 +170,7 @@ STATES = (15, 21, 27)     # [filter] states (estimators/error_model.py)
 MECHANIZATIONS = ("B", "A")
 ATTITUDE_RESETS = ("rotate", "jacobian", "none")
 BIAS_MODELS = ("single", "markov")
+NHC_SPECIFIC_FORCES = ("constrained", "measured")     # [aiding] nhc_specific_force (docs/aiding.md)
 OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
                "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
 THESIS_MAG_REFERENCE_T = [18e-6, 0.0, 45e-6]   # [T] r1 = [0.18, 0, 0.45] G in NED (SPEC 6.5)
@@ -190,7 +195,7 @@ _BASE = {
                "states": 15, "attitude_reset": "rotate", "bias_model": "single"},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
-               "nhc_min_speed": 0.5, "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
+               "nhc_min_speed": 0.5, "nhc_specific_force": "constrained", "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
                "still_window": 1.0, "still_accel_std": 0.15, "still_gyro": 0.5, "still_gnss_speed": 0.2,
                "still_odometer_speed": 0.05, "odometer_sigma": 0.05, "odometer_lever_arm": [0.0, 0.0, 0.0], "odometer_scale_init": 0.0,
                "odometer_scale_sigma": 1.0, "odometer_scale_rw": 0.0},
@@ -282,6 +287,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be one of {', '.join(ATTITUDE_RESETS)}, not {val!r}")
         if key == "filter.bias_model" and val not in BIAS_MODELS:
             raise ConfigError(path, key, f"must be one of {', '.join(BIAS_MODELS)}, not {val!r}")
+        if key == "aiding.nhc_specific_force" and val not in NHC_SPECIFIC_FORCES:
+            raise ConfigError(path, key, f"must be one of {', '.join(NHC_SPECIFIC_FORCES)}, not {val!r}")
         if key == "aiding.sources":
             from .aiding import parse_list
 
@@ -484,6 +491,7 @@ class AidingConfig:
     nhc_sigma: np.ndarray = field(default_factory=lambda: np.array([0.1, 0.1]))   # m/s lateral, vertical
     nhc_lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))
     nhc_min_speed: float = 0.5             # m/s
+    nhc_specific_force: str = "constrained"  # F's accelerometer-state columns with the NHC (NHC_SPECIFIC_FORCES)
     zupt_rate: float = 10.0
     zupt_sigma: float = 0.02               # m/s
     zaru_sigma: float = 0.05 * DEG         # rad/s
@@ -511,6 +519,7 @@ def aiding_to_si(tab: dict | None, sources=None) -> AidingConfig:
         gate_probability=float(t["gate_probability"]), nhc_rate=float(t["nhc_rate"]),
         nhc_sigma=np.array([float(t["nhc_sigma_lateral"]), float(t["nhc_sigma_vertical"])]),
         nhc_lever_arm=_v3(t["nhc_lever_arm"]), nhc_min_speed=float(t["nhc_min_speed"]),
+        nhc_specific_force=str(t["nhc_specific_force"]),
         zupt_rate=float(t["zupt_rate"]), zupt_sigma=float(t["zupt_sigma"]), zaru_sigma=float(t["zaru_sigma"]) * DEG,
         still_window=float(t["still_window"]), still_accel_std=float(t["still_accel_std"]),
         still_gyro=float(t["still_gyro"]) * DEG, still_gnss_speed=float(t["still_gnss_speed"]),

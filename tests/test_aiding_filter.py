@@ -319,3 +319,36 @@ def test_odometer_scale_random_walk(car):
     b, _ = _run(car, "nhc,odometer", odometer_scale_rw=0.1)      # %/sqrt(h)
     i = a.meta["aiding"]["states"]["odometer_scale"]
     assert b.sigma[-1, i] > 1.5 * a.sigma[-1, i], (a.sigma[-1, i], b.sigma[-1, i])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_nhc_noise_does_not_drive_the_vertical_accelerometer_states(seed):
+    """The 27-state filter with NHC + ZUPT + odometer on the consumer car with the [vehicle] motion
+    (5 mm/s lateral / vertical / parked, whose acceleration the accelerometers measure; GNSS outage
+    120-180 s): with the accelerometer states' F columns at the measured specific force the NHC's noise
+    (that motion's velocity) is correlated with the gain on the z scale factor, which ends ~6 sigma off
+    and the z bias ~4 sigma (through g; the same sign on every seed); at the constrained motion's specific
+    force (the default, docs/aiding.md) both end within their sigma's reach (measured, seeds 1-3:
+    b_az -0.61 / -0.43 / -0.76 sigma, s_az 1.15 / 1.47 / 0.90; measured force 4.3 / 4.3 / 4.0 and
+    6.0 / 6.2 / 5.7). Truth: the generator's bias and drawn scale factor."""
+    import dataclasses
+
+    from insgps_cli.sim.generate import VehicleMotionSpec
+
+    g = build_generation("car", preset="consumer", duration=300.0)
+    g = dataclasses.replace(g, motion_spec=VehicleMotionSpec(sigma_lateral=0.005, sigma_vertical=0.005,
+                                                             sigma_standstill=0.005))
+    log = g.generate(seed)
+    cut, _ = remove_gps(log, outage_windows(120.0, 60.0, 1e9, float(log.imu.t[-1])))
+    out = {}
+    for force in ("constrained", "measured"):
+        doc, _ = C.resolve(None, {"filter": {"states": 27}, "aiding": {"sources": "nhc,zupt,odometer",
+                                                                      "nhc_specific_force": force}},
+                           None, physical_tuning(log.meta, log.imu, states=27))
+        cfg = C.to_si(doc)
+        res = run_filter(cut, cfg, initial_state(cut, cfg, None), "closed", "x")
+        e_b = (res.bias_accel[-1, 2] - log.truth.bias_accel[-1, 2]) / res.sigma[-1, 11]
+        e_s = (res.extra["imu_errors"][-1, 5] - log.truth.sensor_errors["scale_accel"][2]) / res.sigma[-1, 20]
+        out[force] = (e_b, e_s)
+    assert abs(out["constrained"][0]) < 2.0 and abs(out["constrained"][1]) < 2.5, out
+    assert out["measured"][0] > 3.0 and out["measured"][1] > 4.0, out

@@ -232,3 +232,85 @@ def test_zaru_prediction_with_estimated_scale_factors():
     gyro = A @ nav.cbn.T @ earth.earth_rate_ned(nav.lat) + nav.bias_gyro
     assert np.allclose(zupt.zaru_measurement(nav, gyro, 1e-3)[0], 0.0, atol=1e-18)
     assert not np.allclose(zupt.zaru_measurement(nav0, gyro, 1e-3)[0], 0.0, atol=1e-12)
+
+
+def _constrained(pc, f, w, cbn, lat, h, v):
+    from insgps_cli.aiding._nhc_kernel import constrained_specific_force
+
+    return np.array(constrained_specific_force(np.ascontiguousarray(pc.reshape(9)), *map(float, f), *map(float, w),
+                                               tuple(map(float, cbn.reshape(9))), float(lat), float(h),
+                                               *map(float, v)))
+
+
+@pytest.mark.parametrize("mount_deg", [(0.0, 0.0, 0.0), (3.0, -4.0, 20.0)])
+def test_constrained_specific_force_against_the_generator_truth(mount_deg):
+    """f_c = f - Pc d(C_n^b v^n)/dt (aiding/_nhc_kernel.py) with the body-frame velocity's rate by
+    central differences of the generator's truth (the car with its [vehicle] motion off the path) and
+    f, w the truth's ideal IMU rates: the kernel's mechanisation identity (Coriolis, transport rate,
+    gravity, w_nb x v_b) is the truth's. Without the motion the path holds the NHC exactly, so f_c is the
+    measured specific force: the constrained motion is the path's."""
+    from insgps_cli.sim import trajectory as tr
+
+    c_bv = rotation.euler_to_dcm(*np.radians(mount_deg))
+    pc = c_bv.T @ np.diag([0.0, 1.0, 1.0]) @ c_bv
+    traj = tr.scenario("car", duration=120.0)
+    wander = tr.Wander.draw(0.02, 0.01, 5.0, 16, 0.5, np.random.default_rng(5))
+    h = 1e-4
+    t = np.linspace(5.0, 115.0, 57)
+    # off the path's segment joints, where the acceleration steps (no central difference there)
+    t = t[np.min(np.abs(t[:, None] - tr.TrajectoryModel(traj).kin.breakpoints[None, :]), axis=1) > 10 * h]
+    assert len(t) > 40
+    for wd in (wander, None):
+        m = tr.TrajectoryModel(traj, wd)
+        s = m.state(t)
+        f, w = m.imu_rates(t)
+
+        def vb(tt):
+            st = m.state(tt)
+            return np.einsum("nji,nj->ni", rotation.quat_to_dcm(st["quat"]), st["vel"])
+
+        vdot = (vb(t + h) - vb(t - h)) / (2 * h)
+        cbn = rotation.quat_to_dcm(s["quat"])
+        got = np.array([_constrained(pc, f[i], w[i], cbn[i], s["lat"][i], s["h"][i], s["vel"][i])
+                        for i in range(len(t))])
+        want = f - vdot @ pc.T
+        np.testing.assert_allclose(got, want, atol=2e-6)
+        if wd is not None:
+            # the motion's acceleration is what f_c leaves out (0.1-1 m/s^2 here), the forward axis kept
+            assert np.abs(got - f).max() > 0.05
+            if not any(mount_deg):
+                np.testing.assert_array_equal(got[:, 0], f[:, 0])
+        elif not any(mount_deg):     # (the generator's IMU axes are the vehicle's)
+            np.testing.assert_allclose(got, f, atol=2e-6)
+
+
+def test_nhc_projector_only_with_the_nhc_and_accelerometer_states():
+    """run_chunk's nhc_pc: C_v^b diag(0, 1, 1) C_b^v with the NHC on and states 21 / 27 (closed, open
+    loop); zeros (F as without the NHC) for 15 states, without the NHC, without GNSS (mode none) and with
+    [aiding] nhc_specific_force = "measured"."""
+    import dataclasses
+
+    from insgps_cli import config as C
+    from insgps_cli.errors import ConfigError
+    from insgps_cli.estimators.ekf import nhc_projector
+
+    def cfg(states, sources, force="constrained", mounting=(0.0, 0.0, 0.0)):
+        doc, _ = C.resolve(None, {"filter": {"states": states},
+                                  "aiding": {"sources": sources, "nhc_specific_force": force,
+                                             "mounting": list(mounting)}})
+        return C.to_si(doc)
+
+    c_bv = rotation.euler_to_dcm(*np.radians([2.0, -3.0, 90.0]))
+    want = (c_bv.T @ np.diag([0.0, 1.0, 1.0]) @ c_bv).reshape(9)
+    for states in (21, 27):
+        for mode in ("closed", "open"):
+            got = nhc_projector(cfg(states, "nhc,odometer", mounting=(2.0, -3.0, 90.0)), states, mode)
+            np.testing.assert_allclose(got, want, atol=1e-15)
+        assert not nhc_projector(cfg(states, "nhc"), states, "none").any()
+        assert not nhc_projector(cfg(states, "zupt,odometer"), states, "closed").any()
+        assert not nhc_projector(cfg(states, "nhc", "measured"), states, "closed").any()
+    assert not nhc_projector(cfg(15, "nhc"), 15, "closed").any()
+    c = cfg(27, "nhc")
+    assert not nhc_projector(dataclasses.replace(c, aiding=None), 27, "closed").any()
+    with pytest.raises(ConfigError, match="nhc_specific_force"):
+        C.resolve(None, {"aiding": {"nhc_specific_force": "smoothed"}})

@@ -100,14 +100,17 @@ def _boundaries(rows, n):
     return np.arange(rows, n, rows)
 
 
-@pytest.mark.parametrize("mode,sources,cov_step,init", [("closed", "nhc,zupt,odometer", 0.0, None),
-                                                        ("open", "nhc,zupt,zaru,odometer", 0.0, "align"),
-                                                        ("closed", "zupt,odometer", 0.1, "align")])
-def test_filter_run_with_aiding_in_chunks_is_run_filter(car, mode, sources, cov_step, init):
+@pytest.mark.parametrize("mode,sources,cov_step,init,states", [("closed", "nhc,zupt,odometer", 0.0, None, 15),
+                                                               ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 15),
+                                                               ("closed", "zupt,odometer", 0.1, "align", 15),
+                                                               ("closed", "nhc,zupt,odometer", 0.0, None, 27),
+                                                               ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 21)])
+def test_filter_run_with_aiding_in_chunks_is_run_filter(car, mode, sources, cov_step, init, states):
     """Closed and open loop, the coarse covariance step, a run starting at the first sample (truth) or
-    30 s into the record (static alignment: the detector's first decisions are not the run's)."""
+    30 s into the record (static alignment: the detector's first decisions are not the run's); 21 / 27
+    IMU states (the NHC's constrained specific force in F, docs/aiding.md)."""
     log, win, doc = car
-    cfg = _cfg(doc, sources, covariance_step=cov_step)
+    cfg = _cfg(doc, sources, covariance_step=cov_step, states=states)
     init = initial_state(log, cfg, init)
     assert (init.t > 10.0) == (init.method == "align")
     ref = run_filter(log, cfg, init, mode, "x")
@@ -125,8 +128,10 @@ def test_filter_run_with_aiding_in_chunks_is_run_filter(car, mode, sources, cov_
         r, inn, meta, parts = _chunked(log, cfg, init, mode, rows)
         for f in RESULT_FIELDS:
             assert np.array_equal(getattr(ref, f), getattr(r, f)), (rows, f)
-        assert ref.extra.keys() == r.extra.keys() == {"odometer_scale"}
-        assert np.array_equal(ref.extra["odometer_scale"], r.extra["odometer_scale"]), rows
+        assert ref.extra.keys() == r.extra.keys() == ({"odometer_scale"} if states == 15 else
+                                                      {"odometer_scale", "imu_errors", "imu_rates"})
+        for key in ref.extra:
+            assert np.array_equal(ref.extra[key], r.extra[key]), (rows, key)
         for f in ("t", "nu", "s_diag", "nis", "dof", "accepted", "reanchor"):
             assert np.array_equal(getattr(ref.innovations, f), getattr(inn, f), equal_nan=True), (rows, f)
         _same_tree(ref.meta, meta)

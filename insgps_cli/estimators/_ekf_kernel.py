@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from .._jit import entry, kernel
+from ..aiding._nhc_kernel import constrained_specific_force
 from ..earth import radii_s
 from ..mechanization import step_a, step_b
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
@@ -641,7 +642,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
               inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
-              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode, i_c, qrw):
+              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode, i_c, qrw, nhc_pc):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
@@ -664,9 +665,15 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     bias_model = "markov", error_model.fill_bias_markov): i_c their first index (-1: none), their
     nominal turn-on estimates s[10 + i_c - 15 ..] (accelerometer, gyro), qrw (6,) the random-walk
     PSDs; the nominal total biases ba, bg then decay toward them, b^ <- c^ + (b^ - c^) exp(-dt/tau),
-    at each step."""
+    at each step. nhc_pc (9,): with the NHC on and n_imu > 15, the projector onto the axes it constrains
+    (aiding/_nhc_kernel.py: the accelerometer error states' columns of F then take the specific force
+    of the constrained motion); all zero: the measured specific force."""
     n = P.shape[0]
     extra = n_imu > N_CORE
+    use_pc = False
+    for i in range(9):
+        if nhc_pc[i] != 0.0:
+            use_pc = True
     store = ck_every > 0
     m_fix = len(g_t)
     feedback = mode == MODE_CLOSED
@@ -742,7 +749,11 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
         fill_system_matrix(F, sp[0], sp[2], vn, ve, vd, cb, fn0, fn1, fn2, fa, fg)
         fill_noise(Sg, cb, qa, qg, qba, qbg, dt)
         if extra:
-            fill_imu_states(F, Sg, cb, fb0, fb1, fb2, c0 / dt, c1 / dt, c2 / dt, n_imu, fx, qx, dt)
+            fs0, fs1, fs2 = fb0, fb1, fb2
+            if use_pc:
+                fs0, fs1, fs2 = constrained_specific_force(nhc_pc, fb0, fb1, fb2, c0 / dt, c1 / dt, c2 / dt, cb,
+                                                           sp[0], sp[2], vn, ve, vd)
+            fill_imu_states(F, Sg, cb, fs0, fs1, fs2, c0 / dt, c1 / dt, c2 / dt, n_imu, fx, qx, dt)
         if i_c >= 0:
             fill_bias_markov(F, Sg, i_c, fa, fg, qrw, dt)
             # the nominal total biases follow the mean of the model: b^' = -(b^ - c^)/tau (exact over dt)

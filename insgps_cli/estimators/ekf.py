@@ -446,6 +446,20 @@ def _imu_consts(cfg, n_imu):
             np.ascontiguousarray(getattr(cfg, "q_imu", np.zeros(12)), dtype=float).reshape(12))
 
 
+def nhc_projector(cfg, n_imu: int, mode: str) -> np.ndarray:
+    """run_chunk's nhc_pc (9,): with the NHC among the aiding sources and the accelerometer error states
+    estimated (n_imu > 15), the body-frame projector onto the vehicle axes the NHC constrains, C_v^b
+    diag(0, 1, 1) C_b^v (the accelerometer states' columns of F then take the specific force of the
+    constrained motion, aiding/_nhc_kernel.py; [aiding] nhc_specific_force = "constrained", the default);
+    zeros otherwise (the measured specific force)."""
+    acfg = getattr(cfg, "aiding", None)
+    if (n_imu <= 15 or mode == "none" or acfg is None or "nhc" not in acfg.sources
+            or getattr(acfg, "nhc_specific_force", "constrained") != "constrained"):
+        return np.zeros(9)
+    c_bv = np.asarray(acfg.c_bv, dtype=float)
+    return np.ascontiguousarray((c_bv.T @ np.diag([0.0, 1.0, 1.0]) @ c_bv).reshape(9))
+
+
 def markov_q(cfg) -> np.ndarray:
     """The random-walk PSDs (6,) that drive the Gauss-Markov turn-on states (accelerometer, gyro)."""
     return np.ascontiguousarray(getattr(cfg, "q_bias_rw", np.zeros(6)), dtype=float).reshape(6)
@@ -503,7 +517,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
-    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg), i_c, markov_q(cfg))
+    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg), i_c, markov_q(cfg), nhc_projector(cfg, n_imu, mode))
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ext = None
@@ -614,6 +628,7 @@ class FilterRun:
             fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
         self.n_imu = n_imu = int(getattr(cfg, "states", 15) or 15)
         self.i_c = markov_index(cfg, n_imu, mode=mode)
+        self.nhc_pc = nhc_projector(cfg, n_imu, mode)
         sig0 = initial_sigma(init, cfg, n_imu)
         # --aiding: the schedule built as the chunks come (aiding.runner.Schedule.streamed); ``aiding_input``
         # = (gps, odometer) of the whole run (the standstill detector's GNSS / odometer criteria, the
@@ -857,7 +872,7 @@ class FilterRun:
                            o["dx"], inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
                            ck_every, ck_p, r_pm, r_dx, inn["re"], k_last, k_off,
                            self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"], reset_mode(self.cfg),
-                           self.i_c, markov_q(self.cfg))
+                           self.i_c, markov_q(self.cfg), self.nhc_pc)
 
         k_end_last = len(t) - 1 if final else -1
         ext_h = None
