@@ -12,7 +12,8 @@ and the NEES per block:
    the epochs-inside criterion at 20 runs: the instability as a random walk) and with "jacobian" and
    "none" (the previous default) for comparison;
 3. circle tactical with states = 15, single and markov (target: still consistent);
-4. figure8 tactical with states = 27 and bias_model = "markov" (in "figure8": still consistent).
+4. figure8 tactical with states = 27 and bias_model = "markov" (in "figure8": still consistent);
+5. ("smoother", not in the default --only) ekf-rts on circle consumer and tactical, single and markov.
 
 ``--hour DATASET`` (the KF-GINS-format synthetic hour of /work/shared/bench/kfgins-hour, made by its
 gen_synth.py) and ``--base SRC`` (another checkout, e.g. /work/main): `insgps replay -e ekf-closed
@@ -20,7 +21,7 @@ gen_synth.py) and ``--base SRC`` (another checkout, e.g. /work/main): `insgps re
 directory's eval_nav.py against truth.nav (horizontal / vertical / velocity / heading RMS), and
 whether the two solutions are identical.
 
-Usage: python bench/bench_models.py [--runs 20] [--only figure8,consumer,tactical] [--duration S]
+Usage: python bench/bench_models.py [--runs 20] [--only figure8,consumer,tactical,smoother] [--duration S]
                                     [--hour DATASET --base SRC]
 """
 
@@ -45,16 +46,19 @@ CAMPAIGNS = {
                  ("circle", "consumer", 15, {"attitude_reset": "jacobian"}),
                  ("circle", "consumer", 15, {"attitude_reset": "none"})],
     "tactical": [("circle", "tactical", 15, {}), ("circle", "tactical", 15, MARKOV)],
+    # the RTS smoother (ekf-rts; its NEES with the smoothed P at the fixes), single and markov
+    "smoother": [("circle", "consumer", 15, {}, "ekf-rts"), ("circle", "consumer", 15, MARKOV, "ekf-rts"),
+                 ("circle", "tactical", 15, {}, "ekf-rts"), ("circle", "tactical", 15, MARKOV, "ekf-rts")],
 }
 
 
-def campaign(scen, preset, states, runs, duration=None, workers=None, extra=None):
+def campaign(scen, preset, states, runs, duration=None, workers=None, extra=None, estimator="ekf-closed"):
     from insgps_cli import montecarlo as mc
     from insgps_cli.sim.setup import build_generation
 
     kw = {} if duration is None else {"duration": duration}
     setup = build_generation(scen, preset=preset, imu_rate=100.0, no_mag=True, **kw)
-    spec = mc.CampaignSpec(setup=setup, estimators=("ekf-closed",), base_seed=1,
+    spec = mc.CampaignSpec(setup=setup, estimators=(estimator,), base_seed=1,
                            user_config={"filter": {"states": states, **(extra or {})}})
     mc.warm_jit(spec)
     t0 = time.perf_counter()
@@ -64,10 +68,11 @@ def campaign(scen, preset, states, runs, duration=None, workers=None, extra=None
     return s["estimators"][0], wall
 
 
-def print_campaign(scen, preset, states, e, wall, runs, extra=None):
+def print_campaign(scen, preset, states, e, wall, runs, extra=None, estimator="ekf-closed"):
     tot = e["nees"]["total"]
     opts = "".join(f", {k}={v}" for k, v in (extra or {}).items())
-    print(f"{scen} {preset} states={states}{opts}: {e['verdict'].upper()}  NEES {tot['time_mean']:.2f} "
+    print(f"{scen} {preset} states={states}{opts}{'' if estimator == 'ekf-closed' else ', ' + estimator}: "
+          f"{e['verdict'].upper()}  NEES {tot['time_mean']:.2f} "
           f"(dof {tot['dof']:.0f}, band [{tot['band'][0]:.2f}, {tot['band'][1]:.2f}] for N={tot['runs']}), "
           f"{100 * tot['fraction_inside']:.0f}% of epochs inside; NIS {e['nis']['time_mean']:.2f} "
           f"({100 * e['nis']['fraction_inside']:.0f}% inside); {e['runs_ok']}/{runs} runs ok, {wall:.0f} s")
@@ -125,9 +130,10 @@ def main():
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; {a.runs} runs per campaign")
     for key in [k for k in a.only.split(",") if k]:
-        for scen, preset, states, extra in CAMPAIGNS[key]:
-            e, wall = campaign(scen, preset, states, a.runs, a.duration, a.workers, extra)
-            print_campaign(scen, preset, states, e, wall, a.runs, extra)
+        for scen, preset, states, extra, *est in CAMPAIGNS[key]:
+            name = est[0] if est else "ekf-closed"
+            e, wall = campaign(scen, preset, states, a.runs, a.duration, a.workers, extra, name)
+            print_campaign(scen, preset, states, e, wall, a.runs, extra, name)
             sys.stdout.flush()
     if a.hour:
         if not a.base:

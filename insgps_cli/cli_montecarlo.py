@@ -34,7 +34,7 @@ installed). Every executor gives the same numbers for the same seeds. """ + SCEN
 @click.argument("profile_file", required=False, type=click.Path(dir_okay=False))
 @click.option("-n", "--runs", type=int, required=True, help="Number of runs.")
 @click.option("-e", "--estimator", "estimators", multiple=True,
-              help="Estimator (repeatable): ekf-closed, ekf-open, ins, ogg. Default: ekf-closed.")
+              help="Estimator (repeatable): ekf-closed, ekf-open, ekf-rts (NEES with the smoothed P at the fixes, NIS of its forward pass), ins, ogg. Default: ekf-closed.")
 @click.option("--preset", default="tactical", show_default=True,
               help="IMU error preset: ideal, thesis, consumer, tactical, navigation.")
 @click.option("--sensors", "sensors_path", type=click.Path(dir_okay=False), default=None,
