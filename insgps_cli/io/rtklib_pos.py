@@ -173,6 +173,10 @@ def _dms(deg_tok: str, m: float, s: float) -> float:
     return sign * (abs(d) + m / 60.0 + s / 3600.0)
 
 
+#: solution lines whose fields are converted to numbers at once (parse_pos)
+POS_BLOCK = 8192
+
+
 def parse_pos(path, quality=None) -> PosFile:
     """Read an RTKLIB .pos file (see module docstring)."""
     path = Path(path)
@@ -230,7 +234,40 @@ def parse_pos(path, quality=None) -> PosFile:
     n = len(body)
     ns = np.empty(n, dtype=np.int64)
     lines_no = np.empty(n, dtype=np.int64)
-    vals: list[list[str]] = []
+    # the value fields as float64 columns, converted POS_BLOCK lines at a time (numpy's string cast of
+    # each block, as of the whole column: the same floats); the first bad field of each column is
+    # kept to be reported when the column is asked for. A table of every field's text (the whole
+    # file as str objects and a str array) took ~20x the fixes' size at its peak (10 h at 4 Hz:
+    # 590 MB for 29 MB of fixes; notes/readers.md)
+    values: dict[int, list] = {j: [] for j in range(2, n_fields)}
+    bad_field: dict[int, tuple[int, str]] = {}
+    texts: list[list[str]] | None = [] if form == "dms" else None
+    cur: list[list[str]] = []
+
+    def flush(r0):
+        blk = np.array(cur, dtype=str)
+        for j, out in values.items():
+            if j in bad_field:
+                continue
+            try:
+                out.append(blk[:, j].astype(np.float64))
+                continue
+            except ValueError:
+                pass
+            for r, f in enumerate(cur):       # find the bad line
+                try:
+                    if "_" in f[j]:
+                        raise ValueError
+                    float(f[j])
+                except ValueError:
+                    bad_field[j] = (int(lines_no[r0 + r]), f[j])
+                    break
+            else:
+                out.append(blk[:, j].astype(np.float64))
+        if texts is not None:
+            texts.extend(cur)
+        cur.clear()
+
     gps_epoch_ns = GPS_EPOCH_UNIX_S * NS
     for r, (lineno, ln) in enumerate(body):
         f = fields(ln)
@@ -268,31 +305,26 @@ def parse_pos(path, quality=None) -> PosFile:
             raise LogError(path, f"line {lineno}", "time out of range")
         ns[r] = t_ns
         lines_no[r] = lineno
-        vals.append(f)
-
-    table = np.array(vals, dtype=str)
+        cur.append(f)
+        if len(cur) == POS_BLOCK:
+            flush(r + 1 - POS_BLOCK)
+    if cur:
+        flush(n - len(cur))
 
     def col(nm):
         if nm not in pos_of:
             return None
         j = pos_of[nm]
-        try:
-            return table[:, j].astype(np.float64)
-        except ValueError:
-            pass
-        for r, f in enumerate(vals):       # find the bad line
-            try:
-                if "_" in f[j]:
-                    raise ValueError
-                float(f[j])
-            except ValueError:
-                raise LogError(path, f"line {int(lines_no[r])}", f"column {nm}: {f[j][:40]!r} is not a number") from None
-        return table[:, j].astype(np.float64)
+        if j in bad_field:
+            lineno, text = bad_field[j]
+            raise LogError(path, f"line {lineno}", f"column {nm}: {text[:40]!r} is not a number")
+        return np.concatenate(values[j]) if len(values[j]) > 1 else values[j][0]
 
     qv = col("Q")
     if not np.all(np.isfinite(qv)) or np.any(qv != np.round(qv)) or np.any(qv < 0) or np.any(qv > 255):
         r = int(np.flatnonzero(~np.isfinite(qv) | (qv != np.round(qv)) | (qv < 0) | (qv > 255))[0])
-        raise LogError(path, f"line {int(lines_no[r])}", f"column Q: {vals[r][pos_of['Q']]!r} is not a quality flag 0..255")
+        raise LogError(path, f"line {int(lines_no[r])}",
+                       f"column Q: {fields(body[r][1])[pos_of['Q']]!r} is not a quality flag 0..255")
     q = qv.astype(np.int64)
     uq, cnt_q = np.unique(q, return_counts=True)
     q_counts = {int(a): int(b) for a, b in zip(uq, cnt_q)}
@@ -322,7 +354,7 @@ def parse_pos(path, quality=None) -> PosFile:
             jl, jo = pos_of["lat"], pos_of["lon"]
             lat_d = np.empty(n)
             lon_d = np.empty(n)
-            for r, f in enumerate(vals):
+            for r, f in enumerate(texts):
                 try:
                     lat_d[r] = _dms(f[jl], float(f[jl + 1]), float(f[jl + 2]))
                     lon_d[r] = _dms(f[jo], float(f[jo + 1]), float(f[jo + 2]))
