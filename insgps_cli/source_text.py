@@ -32,7 +32,7 @@ from .source import McapSource, _col, _Spill, _SpilledRows
 from .stamps import StampsWriter, median_step
 
 #: the readers whose logs stream (io.choose_reader's names)
-READERS = ("kfgins", "csv", "mapped")
+READERS = ("kfgins", "csv", "mapped", "rosbag2")
 
 
 class NotStreamable(Exception):
@@ -139,7 +139,7 @@ class TextSource(McapSource):
         from .errors import LogError
         from .validate import Checker, ValidationError, _apply_accept, check_accept_ids, reader_warnings
 
-        if opts and reader != "mapped":
+        if opts and reader not in ("mapped", "rosbag2"):
             raise NotStreamable(f"options {sorted(opts)}")
         self = cls()
         self._imu = self._truth = self._mag = self._stamps = self._tstamps = None
@@ -148,6 +148,10 @@ class TextSource(McapSource):
             try:
                 if reader == "mapped":
                     _scan_mapped(path, scan, opts)
+                elif reader == "rosbag2":
+                    from .source_bag import scan_rosbag2
+
+                    scan_rosbag2(path, scan, opts)
                 else:
                     (_scan_kfgins if reader == "kfgins" else _scan_csv)(path, scan)
             except LogError as e:           # the whole read reports it, with the whole read's context

@@ -137,16 +137,23 @@ def _message_count(path: Path):
 
 
 def read(path, **options) -> Log:
-    folder = Path(path)
-    info = _load_metadata(folder)
-    files, warnings = bag_files(folder, info)
     reader = _mcap_reader()
     opts = {k: v for k, v in options.items() if v is not None}
+    return read_pieces(Path(path), lambda p: reader.read(p, **opts))
+
+
+def read_pieces(folder: Path, read_one) -> Log:
+    """The bag's files read by ``read_one(path) -> Log`` in the metadata's order, checked against the
+    metadata (warnings) and merged (:func:`merge`). The streamed read (source_bag.py) passes a
+    ``read_one`` that scans a file into the source's temporary files and returns its Log with the IMU
+    and truth cut to their first and last row (all that is used of them here)."""
+    info = _load_metadata(folder)
+    files, warnings = bag_files(folder, info)
     pieces = []
     for f in files:
         p = folder / f["path"]
         try:
-            lg = reader.read(p, **opts)
+            lg = read_one(p)
         except LogError as e:
             raise LogError(p, getattr(e, "record", None),
                            f"{str(e).split(': ', 1)[-1]} (file {files.index(f) + 1} of {len(files)} of the bag "
@@ -273,9 +280,11 @@ def _piece(log: Log, a: float, b: float, last: bool) -> Log:
     return log.with_(imu=cut(log.imu), gps=cut(log.gps), mag=cut(log.mag), truth=cut(log.truth))
 
 
-def write_rosbag2(log: Log, folder, n_files: int = 3, name: str | None = None, force: bool = False) -> Path:
+def write_rosbag2(log: Log, folder, n_files: int = 3, name: str | None = None, force: bool = False,
+                  pieces: list | None = None) -> Path:
     """Write ``log`` as a rosbag2 folder of ``n_files`` MCAP files of equal duration and the
-    ``metadata.yaml`` of ``ros2 bag record`` (version 5), atomically."""
+    ``metadata.yaml`` of ``ros2 bag record`` (version 5), atomically. ``pieces``: the Logs of the
+    files instead (the tests' bags whose files overlap in time or have their own time origins)."""
     from mcap.reader import make_reader
 
     from .atomic import atomic_output
@@ -285,12 +294,15 @@ def write_rosbag2(log: Log, folder, n_files: int = 3, name: str | None = None, f
     name = name or folder.name or "bag"
     t = log.imu.t
     edges = np.linspace(float(t[0]), float(t[-1]), n_files + 1)
+    if pieces is not None:
+        n_files = len(pieces)
     with atomic_output(folder, force, directory=True) as tmp:
         entries, topics, total = [], {}, 0
         t_start = t_end = None
         for k in range(n_files):
             p = tmp / f"{name}_{k}.mcap"
-            write_mcap(_piece(log, edges[k], edges[k + 1], k == n_files - 1), p, force=True)
+            write_mcap(pieces[k] if pieces is not None else _piece(log, edges[k], edges[k + 1], k == n_files - 1), p,
+                       force=True)
             with open(p, "rb") as fh:
                 s = make_reader(fh).get_summary()
             st = s.statistics
