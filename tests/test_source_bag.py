@@ -220,3 +220,18 @@ def test_replay_bag_streamed_is_the_whole_reads(gen_log, tmp_path, monkeypatch):
     for k in sa:
         assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
         assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+
+
+def test_damaged_bags_streamed_are_the_whole_read(gen_log, tmp_path, small_blocks):  # noqa: F811
+    """tests/damaged.py's damages written as split bags (3 files, out of order at the splits, own
+    time origins): the streamed read gives what the whole read gives (the error, or the warnings and
+    chunks)."""
+    from test_source_mapped import damaged_logs, same_as_whole
+
+    kinds = {}
+    for name, lg in damaged_logs(gen_log):
+        if name == "imu-ms":
+            continue                   # (a 40 000 s log: the same as the mapped case, only slower)
+        bag = write_rosbag2(lg, tmp_path / name, 3, name="b", force=True, pieces=_pieces(lg, window=0.05, rebase=True))
+        kinds[name] = same_as_whole(bag)
+    assert sum(v == "TextSource" for v in kinds.values()) >= 3, kinds

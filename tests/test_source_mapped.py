@@ -326,3 +326,72 @@ def test_replay_mapped_streamed_is_the_whole_reads(gen_log, tmp_path, monkeypatc
         assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
         assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
     assert MemorySource is not None
+
+
+# ---------------------------------------------------------------------------------------- damaged corpus
+def same_as_whole(path, rows=(700,), **kw):
+    """open_source == load_checked_log (the whole read): the same one-line error, or the same warnings
+    and chunks (IMU, GPS, magnetometer, truth bit for bit). Returns the source's class name or the error."""
+    from insgps_cli.chunks import iter_chunks
+    from insgps_cli.pipeline import load_checked_log
+    from test_source import _same
+
+    w1, w2 = [], []
+    err1 = err2 = None
+    src = log = None
+    try:
+        src = open_source(path, kw, w1.append)
+    except LogError as e:
+        err1 = str(e)
+    try:
+        log = load_checked_log(path, kw, w2.append)
+    except LogError as e:
+        err2 = str(e)
+    try:
+        assert err1 == err2, (err1, err2)
+        if err1 is not None:
+            assert "\n" not in err1
+            return err1
+        assert w1 == w2 and src.meta == log.meta and src.t0_ns == log.t0_ns
+        for r in rows:
+            for (c1, t1), (c2, t2) in zip(src.chunks(r), iter_chunks(log, r), strict=True):
+                _same(c1.imu, c2.imu, "imu")
+                _same(c1.gps, c2.gps, "gps")
+                _same(c1.mag, c2.mag, "mag")
+                _same(t1, t2, "truth")
+        return type(src).__name__
+    finally:
+        if src is not None:
+            src.close()
+
+
+def damaged_logs(log):
+    """(name, damaged Log) of tests/damaged.py's damages (what a reader sees in a mis-declared or
+    damaged file), the gap moved into this 40 s log."""
+    import damaged as D
+
+    out = [("accel-g", D.dmg_accel_g(log)), ("gyro-deg", D.dmg_gyro_deg(log)), ("flu", D.dmg_flu(log)),
+           ("latlon-swapped", D.dmg_swapped(log)), ("latlon-radians", D.dmg_radians(log)),
+           ("imu-ms", D.dmg_imu_ms(log)), ("impossible", D.dmg_impossible(log)),
+           ("gap", D.dmg_gap(log, start=12.0, length=5.0))]
+    out += [(f"cov-{h}", D.dmg_cov(log, h)) for h in ("zero", "negative", "not-pd")]
+    out += [(f"quat-{h}", D.dmg_quat(log, h)) for h in ("zero", "vary", "scaled")]
+    return out
+
+
+@pytest.fixture(scope="module")
+def damaged(gen_log):  # noqa: F811
+    return damaged_logs(gen_log)
+
+
+def test_damaged_mapped_logs_streamed_are_the_whole_read(damaged, tmp_path, small_blocks):
+    """tests/damaged.py's mapped logs (write_mapped: header CSV, sigmas, truth quaternions) with each
+    damage: the streamed read gives what the whole read gives (the error, or the warnings and chunks)."""
+    import damaged as D
+
+    kinds = {}
+    for name, lg in damaged:
+        mp = D.write_mapped(lg, tmp_path / name)
+        kinds[name] = same_as_whole(mp.parent, mapping=str(mp))
+    streamed = [k for k, v in kinds.items() if v == "TextSource"]
+    assert len(streamed) >= 5, kinds            # (the others: the whole read's validation error, or read whole)
