@@ -100,17 +100,21 @@ def _boundaries(rows, n):
     return np.arange(rows, n, rows)
 
 
-@pytest.mark.parametrize("mode,sources,cov_step,init,states", [("closed", "nhc,zupt,odometer", 0.0, None, 15),
-                                                               ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 15),
-                                                               ("closed", "zupt,odometer", 0.1, "align", 15),
-                                                               ("closed", "nhc,zupt,odometer", 0.0, None, 27),
-                                                               ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 21)])
-def test_filter_run_with_aiding_in_chunks_is_run_filter(car, mode, sources, cov_step, init, states):
+@pytest.mark.parametrize("mode,sources,cov_step,init,states,bias", [
+    ("closed", "nhc,zupt,odometer", 0.0, None, 15, "single"), ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 15, "single"),
+    ("closed", "zupt,odometer", 0.1, "align", 15, "single"), ("closed", "nhc,zupt,odometer", 0.0, None, 27, "single"),
+    ("open", "nhc,zupt,zaru,odometer", 0.0, "align", 21, "single"), ("closed", "nhc,zupt,odometer", 0.0, None, 15, "markov"),
+    ("open", "nhc,zupt,zaru,odometer", 0.0, None, 27, "markov")])
+def test_filter_run_with_aiding_in_chunks_is_run_filter(car, mode, sources, cov_step, init, states, bias):
     """Closed and open loop, the coarse covariance step, a run starting at the first sample (truth) or
     30 s into the record (static alignment: the detector's first decisions are not the run's); 21 / 27
-    IMU states (the NHC's constrained specific force in F, docs/aiding.md)."""
+    IMU states (the NHC's constrained specific force in F, docs/aiding.md); the Gauss-Markov bias states
+    (bias_model = "markov": the odometer's scale state after them)."""
     log, win, doc = car
+    if bias == "markov":
+        doc, _ = C.resolve(None, {}, None, physical_tuning(log.meta, log.imu, states=states, bias_model="markov"))
     cfg = _cfg(doc, sources, covariance_step=cov_step, states=states)
+    assert cfg.bias_model == bias
     init = initial_state(log, cfg, init)
     assert (init.t > 10.0) == (init.method == "align")
     ref = run_filter(log, cfg, init, mode, "x")

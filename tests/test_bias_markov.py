@@ -260,12 +260,13 @@ def test_key_is_validated():
     assert config.to_si(config.resolve(None, {})[0]).bias_model == "single"
 
 
-def test_aiding_refuses_the_markov_states(lg):
+def test_smoother_with_aiding_refuses_the_markov_states(lg):
+    """The filter with aiding takes them (tests/test_aiding_markov.py); the smoother with aiding not yet."""
     cfg, _ = _phys_cfg(lg, bias_model="markov")
     init = initial_state(lg, cfg, None)
     acfg = dataclasses.replace(cfg.aiding, sources=("nhc",))
-    with pytest.raises(UsageError, match="aiding"):
-        run_filter(lg, dataclasses.replace(cfg, aiding=acfg), init, "closed", "x")
+    res = run_filter(lg, dataclasses.replace(cfg, aiding=acfg), init, "closed", "x")
+    assert res.meta["bias_model"] == "markov" and res.meta["aiding"]["sources"] == ["nhc"]
     from insgps_cli.estimators.rts import RtsRun, run_rts
 
     with pytest.raises(UsageError, match="aiding"):

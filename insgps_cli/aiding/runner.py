@@ -110,12 +110,13 @@ class Schedule:
     standstill epochs as the samples come, and :meth:`extend` schedules each block of epochs once
     their decisions are known; the updates are those of the whole-run schedule, bit for bit."""
 
-    def __init__(self, log, acfg, t, k0, feedback, reset, n_imu=15, smoother=False):
+    def __init__(self, log, acfg, t, k0, feedback, reset, n_imu=15, smoother=False, n_pre=None):
         from . import stillness
 
         imu = log.imu
         dt = imu.dt_nominal if len(imu.t) > 1 else 0.01
-        self._setup(acfg, dt, log.gps, log.odometer, feedback, reset, n_imu, smoother, float(t[0]) if len(t) else 0.0)
+        self._setup(acfg, dt, log.gps, log.odometer, feedback, reset, n_imu, smoother, float(t[0]) if len(t) else 0.0,
+                    n_pre)
         still = gmean = None
         if self.need_still:
             gps, odo = log.gps, log.odometer
@@ -131,13 +132,13 @@ class Schedule:
         self.epochs = self.extend(0, t, still, gmean)
 
     @classmethod
-    def streamed(cls, acfg, dt, gps, odometer, feedback, reset, n_imu=15, t0=0.0, smoother=False):
+    def streamed(cls, acfg, dt, gps, odometer, feedback, reset, n_imu=15, t0=0.0, smoother=False, n_pre=None):
         """The schedule of a chunked run (see the class); ``dt``: the IMU record's median step, ``gps``
         and ``odometer`` the run's whole series (the detector's GNSS / odometer criteria)."""
         from . import stillness
 
         self = cls.__new__(cls)
-        self._setup(acfg, dt, gps, odometer, feedback, reset, n_imu, smoother, t0)
+        self._setup(acfg, dt, gps, odometer, feedback, reset, n_imu, smoother, t0, n_pre)
         self.detector = None
         if self.need_still:
             self.detector = stillness.StillStream(
@@ -147,13 +148,16 @@ class Schedule:
                 odo_speed=None if odometer is None else odometer.speed, odo_speed_max=acfg.still_odometer_speed)
         return self
 
-    def _setup(self, acfg, dt, gps, odo, feedback, reset, n_imu, smoother, t0):
+    def _setup(self, acfg, dt, gps, odo, feedback, reset, n_imu, smoother, t0, n_pre=None):
         from . import nhc, odometer, zupt
 
-        #: the error states of the aiding sources, appended after the n_imu IMU error states in this
-        #: order (the odometer scale factor: index n_imu); no dynamics (F rows empty), their random walk
-        #: added to P before each update that uses them (nothing depends on them in between)
+        #: the error states of the aiding sources, appended after the filter's own n_pre (the n_imu IMU
+        #: error states, then the six Gauss-Markov turn-on states with [filter] bias_model = "markov", whose
+        #: H columns are zero: every aiding model sees the total biases 9-14) in this order (the odometer
+        #: scale factor: index n_pre); no dynamics (F rows empty), their random walk added to P before each
+        #: update that uses them (nothing depends on them in between)
         self.n_imu, self.states = int(n_imu), []
+        self.n_pre = int(n_imu if n_pre is None else n_pre)
         self.cfg, self.feedback, self.reset, self.dt = acfg, feedback, reset, float(dt)
         # the RTS smoother's forward pass (closed loop): each epoch's accepted updates kept as one event
         # (see keep_events); no covariance inflation (the ZUPT re-anchor uses the update with its prior P)
@@ -185,7 +189,7 @@ class Schedule:
                 self._odo_i = 0           # the next sample not yet given an epoch (extend)
             self.rec["odometer"] = _Records("odometer", odometer.COMPONENTS)
             self.scale_hist = _Rows(3)    # t, estimate, sigma after each odometer update
-            self.scale_index = n_imu
+            self.scale_index = self.n_pre
             self.states.append(State("odometer_scale", float(acfg.odometer_scale_init), float(acfg.odometer_scale_sigma)))
             self._scale_t = t0
         self.gate = {name: gate_threshold(acfg.gate_probability, len(r.components)) for name, r in self.rec.items()}

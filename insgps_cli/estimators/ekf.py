@@ -124,16 +124,18 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     i_c = markov_index(cfg, n_imu, mode=mode)
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
     sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
-    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=len(sig0))
+    aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=n_imu, n_pre=len(sig0))
+    _markov_aiding_smoother(i_c, aid, store is not None)
     s_extra = markov_nominal(init, n_imu, i_c)      # the turn-on parts' estimates (bias_model = "markov")
     if aid is not None and aid.states:
-        # the aiding sources' own error states (the odometer scale factor) after the IMU ones, their
-        # nominal values in s after the navigation state (_ekf_kernel._feedback: s[10 + i] += dx[15 + i])
+        # the aiding sources' own error states (the odometer scale factor) after the IMU ones (and the
+        # Gauss-Markov turn-on states), their nominal values in s after the navigation state
+        # (_ekf_kernel._feedback: s[10 + i] += dx[15 + i])
         sig0 = np.concatenate([sig0, [st.sigma for st in aid.states]])
         init = dataclasses.replace(init, sigma=sig0)
-        s_extra = (0.0,) * (aid.n_imu - 15) + tuple(st.init for st in aid.states)
-    ns = len(sig0)                  # error states: 15 core, the IMU ones, then the aiding ones
-    n_sig = ns - (N_MARKOV if i_c >= 0 else 0)   # sigma output: not the Gauss-Markov turn-on states
+        s_extra = tuple(s_extra) + (0.0,) * (aid.n_pre - 15 - len(s_extra)) + tuple(st.init for st in aid.states)
+    ns = len(sig0)                  # error states: 15 core, the IMU ones, the turn-on ones, then the aiding ones
+    n_sig = _sigma_columns(ns, i_c)  # sigma output: not the Gauss-Markov turn-on states (see _sigma_columns)
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
          "sig": np.empty((n, n_sig)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
@@ -217,9 +219,9 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         aid_meta = {"sources": list(cfg.aiding.sources), "records": aid_rec,
                     "still": None if aid.still is None else still_intervals(t, aid.still),
                     "summary": aiding_summary(aid_rec, aid.still),
-                    "states": {st.name: aid.n_imu + i for i, st in enumerate(aid.states)}}
+                    "states": {st.name: aid.n_pre + i for i, st in enumerate(aid.states)}}
         if "ext" in o:
-            extra = {st.name: o["ext"][:, aid.n_imu - 15 + i].copy() for i, st in enumerate(aid.states)}
+            extra = {st.name: o["ext"][:, aid.n_pre - 15 + i].copy() for i, st in enumerate(aid.states)}
     innovations = Innovations(t=fx["t"], nu=inn["nu"], s_diag=inn["s"], nis=inn_nis, dof=inn["dof"], accepted=inn_ok,
                               reanchor=inn["re"])
     considered = ~np.isnan(inn_nis)
@@ -228,7 +230,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         extra = {**(extra or {}), "imu_errors": o["xs"][:, :n_imu - 15], "imu_rates": o["u"]}
     return Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
-        sigma=o["sig"], cov_att=o["catt"], innovations=innovations if mode != "none" else None,
+        sigma=_strip_markov(o["sig"], ns, i_c), cov_att=o["catt"],
+        innovations=innovations if mode != "none" else None,
         p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered), extra=extra,
         meta={"mode": mode, "states": n_imu, **({"bias_model": "markov"} if i_c >= 0 else {}),
               "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
@@ -259,9 +262,10 @@ def still_intervals(t, still) -> np.ndarray:
     return np.column_stack([t[a], t[b]]) if len(a) else np.empty((0, 2))
 
 
-def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15):
+def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15, n_pre=None):
     """The aiding schedule of this run (insgps_cli.aiding.runner), None without aiding sources or
-    for the free INS."""
+    for the free INS; ``n_imu`` the IMU error states, ``n_pre`` the states before the aiding ones (the
+    IMU ones and the Gauss-Markov turn-on states)."""
     acfg = getattr(cfg, "aiding", None)
     if acfg is None or not acfg.sources or mode == "none":
         return None
@@ -273,10 +277,10 @@ def _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=15):
     from . import _ekf_kernel as kn
 
     return Schedule(log, acfg, t, k0, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu,
-                    smoother=store is not None)
+                    smoother=store is not None, n_pre=n_pre)
 
 
-def _aiding_stream(info, cfg, mode, aiding_input, n_imu, smoother=False):
+def _aiding_stream(info, cfg, mode, aiding_input, n_imu, smoother=False, n_pre=None):
     """The aiding schedule of a chunked run (FilterRun), None without aiding sources or for the free
     INS; ``aiding_input`` = (gps, odometer) of the whole run."""
     acfg = getattr(cfg, "aiding", None)
@@ -294,7 +298,7 @@ def _aiding_stream(info, cfg, mode, aiding_input, n_imu, smoother=False):
 
     dt = info.dt_nominal if info.n_imu > 1 else 0.01
     return Schedule.streamed(acfg, dt, gps, odo, feedback=mode == "closed", reset=kn._feedback, n_imu=n_imu,
-                             smoother=smoother)
+                             smoother=smoother, n_pre=n_pre)
 
 
 def warm() -> None:
@@ -380,6 +384,34 @@ def _gates(cfg):
 _CHUNK = 1 << 16
 
 
+def _markov_aiding_smoother(i_c: int, aid, smoother: bool) -> None:
+    """UsageError for the RTS smoother's forward pass with the Gauss-Markov states and aiding together
+    (each works on its own; the backward pass through the aiding events with the turn-on states, and its
+    sigma layout with aiding states after them, are not built and tested)."""
+    if i_c >= 0 and aid is not None and smoother:
+        from ..errors import UsageError
+
+        raise UsageError('[filter] bias_model = "markov" with --aiding: the RTS smoother (ekf-rts) does not take '
+                         'them together yet; run ekf-closed / ekf-open, or one of the two')
+
+
+def _sigma_columns(ns: int, i_c: int) -> int:
+    """The sigma columns the kernel writes (the first of P's diagonal): every state but the Gauss-Markov
+    turn-on ones (bias_model = "markov", at i_c..i_c+5: the total biases 9-14 are the estimates); when
+    aiding states follow them, all ns (:func:`_strip_markov` then drops the turn-on columns)."""
+    if i_c < 0:
+        return ns
+    return ns - N_MARKOV if i_c + N_MARKOV == ns else ns
+
+
+def _strip_markov(sig: np.ndarray, ns: int, i_c: int) -> np.ndarray:
+    """The result's sigma (N, k): the written columns without the turn-on states' (see _sigma_columns),
+    in state order: 15 core, the IMU ones, then any aiding states'."""
+    if i_c < 0 or sig.shape[1] != ns or i_c + N_MARKOV == ns:
+        return sig
+    return np.concatenate([sig[:, :i_c], sig[:, i_c + N_MARKOV:]], axis=1)
+
+
 def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
     """The initial error-state sigma: the 15 core ones of ``init``, then (n_imu > 15) the IMU error
     states' of the configuration ([imu] scale factor / misalignment sigmas), then ([filter] bias_model
@@ -397,17 +429,12 @@ def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
 
 def markov_index(cfg, n_imu: int, mode: str = "closed") -> int:
     """The first Gauss-Markov turn-on state's index ([filter] bias_model = "markov": after the n_imu IMU
-    error states), -1 for the single-state bias model. UsageError where the model is not built: the
-    aiding updates. (The RTS smoother rebuilds the same F and G Q G^T with the turn-on states in its
-    backward pass: _rts_kernel._fill_f.)"""
+    error states), -1 for the single-state bias model. The aiding updates take them (their H columns
+    are zero: the aiding sees the total biases, states 9-14; the aiding states come after them). (The
+    RTS smoother rebuilds the same F and G Q G^T with the turn-on states in its backward pass:
+    _rts_kernel._fill_f.)"""
     if getattr(cfg, "bias_model", "single") != "markov":
         return -1
-    from ..errors import UsageError
-
-    acfg = getattr(cfg, "aiding", None)
-    if acfg is not None and acfg.sources and mode != "none":
-        raise UsageError('[filter] bias_model = "markov": the aiding updates (--aiding) take the single-state bias '
-                         'model only for now; use bias_model = "single" with aiding')
     return n_imu
 
 
@@ -503,7 +530,7 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
     ist, xst = np.zeros(3, dtype=np.int64), np.zeros(2)
     o_dx = o["dx"] if o["dx"] is not None else np.zeros((1, ns))
     n_aid = len(aid.states) if aid is not None else 0
-    fptr, fcol = kn.f_csr(ns, aid.n_imu) if n_aid else kn.f_csr(ns, n_imu, i_c >= 0)   # aiding states' rows: no dynamics
+    fptr, fcol = kn.f_csr(ns, n_imu, i_c >= 0)      # the aiding states' rows (after the IMU's): no dynamics
     kg, ka, fxd, qx = _imu_consts(cfg, n_imu)
     if aid is not None and n_imu > 15:
         # the aiding's closed-loop resets change the scale factor / misalignment estimates: the compensation
@@ -633,13 +660,14 @@ class FilterRun:
         # --aiding: the schedule built as the chunks come (aiding.runner.Schedule.streamed); ``aiding_input``
         # = (gps, odometer) of the whole run (the standstill detector's GNSS / odometer criteria, the
         # odometer's samples)
-        self.aid = _aiding_stream(info, cfg, mode, aiding_input, len(sig0), smoother)
+        self.aid = _aiding_stream(info, cfg, mode, aiding_input, n_imu, smoother, n_pre=len(sig0))
+        _markov_aiding_smoother(self.i_c, self.aid, smoother)
         n_st = 0
         if self.aid is not None and self.aid.states:
             n_st = len(self.aid.states)
             sig0 = np.concatenate([sig0, [st.sigma for st in self.aid.states]])
         ns = self.ns = len(sig0)     # error states: 15 core, the IMU ones (states), then aiding ones
-        self.n_sig = ns - (N_MARKOV if self.i_c >= 0 else 0)     # sigma output: not the turn-on states
+        self.n_sig = _sigma_columns(ns, self.i_c)     # sigma output: not the turn-on states (_sigma_columns)
         ext = markov_nominal(init, n_imu, self.i_c)
         self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), ext, np.zeros(ns - kn.N_CORE - len(ext))])
         if n_st:
@@ -923,7 +951,8 @@ class FilterRun:
         if ext_h is not None:
             extra = {**(extra or {}), **{st.name: ext_h[keep, i].copy() for i, st in enumerate(self.aid.states)}}
         return Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
-                      bias_gyro=bg_h, sigma=o["sig"][keep], cov_att=o["catt"][keep], innovations=None,
+                      bias_gyro=bg_h, sigma=_strip_markov(o["sig"][keep], self.ns, self.i_c), cov_att=o["catt"][keep],
+                      innovations=None,
                       p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
                       extra=extra)
 
@@ -1008,5 +1037,5 @@ class FilterRun:
             still, counts = aid.still_meta()
             meta["aiding"] = {"sources": list(cfg.aiding.sources), "records": rec, "still": still,
                               "summary": aiding_summary(rec, counts),
-                              "states": {st.name: aid.n_imu + i for i, st in enumerate(aid.states)}}
+                              "states": {st.name: aid.n_pre + i for i, st in enumerate(aid.states)}}
         return (innovations if self.mode != "none" else None), meta
