@@ -448,3 +448,45 @@ def _replay_without_whole(path, tmp_path, monkeypatch, gaps, aiding, output):
         assert (tmp_path / "rep" / "index.html").exists()
     else:
         assert len(list((tmp_path / "exp").glob("*.parquet"))) == len(names)
+
+
+def test_aiding_summary_counts_every_piece(car):
+    """With IMU gaps the aiding meta joins every piece's (gaps.join_aiding): the summary's updates,
+    accepted and rejected per source are the sums of each piece's own run (run_filter on the piece, as
+    run_segmented hands it), its mean NIS that of all their accepted updates, the still fraction that of
+    all their epochs, the records and standstill intervals every piece's; the chunked run's the same."""
+    from insgps_cli.estimators.ekf import run_filter
+    from insgps_cli.estimators.gaps import run_segmented
+
+    log, cfg, init = _aided_case(car, "nhc,zupt,odometer")
+    pieces = []
+
+    def spy(sub, c, i, name, progress=None):
+        pieces.append(run_filter(sub, c, i, "closed", name))
+        return pieces[-1]
+
+    ref = run_segmented(spy, log.with_(truth=None), cfg, init, "x")
+    assert len(pieces) == 4
+    got = ref.meta["aiding"]["summary"]
+    for src in ("nhc", "zupt", "odometer"):
+        each = [p.meta["aiding"]["summary"][src] for p in pieces]
+        for k in ("updates", "accepted", "rejected"):
+            assert got[src][k] == sum(e[k] for e in each) > 0 or k == "rejected", (src, k)
+        nis = np.concatenate([p.meta["aiding"]["records"][src]["nis"][p.meta["aiding"]["records"][src]["accepted"]]
+                              for p in pieces])
+        assert got[src]["mean_nis"] == pytest.approx(float(np.mean(nis)), rel=1e-12), src
+    assert got["odometer"]["scale_factor"] == pieces[-1].meta["aiding"]["summary"]["odometer"]["scale_factor"]
+    still = sum(p.meta["aiding"]["summary"]["still"]["epochs"] for p in pieces)
+    assert got["still"]["epochs"] == still and got["still"]["fraction"] == pytest.approx(
+        still / sum(len(p.t) for p in pieces), rel=1e-15)
+    rec_t = ref.meta["aiding"]["records"]["odometer"]["t"]
+    assert rec_t[-1] > HOLES[-1][1] and np.all(np.diff(rec_t) > 0)
+    assert len(ref.meta["aiding"]["still"]) == sum(len(p.meta["aiding"]["still"]) for p in pieces)
+
+    def make(info, c, i, gps, mag, odometer=None):
+        return FilterRun(info, c, i, "closed", "x", aiding_input=(gps, odometer))
+
+    run = SegmentedRun(make, log.with_(truth=None), cfg, init, "x", odometer=True)
+    for c, _ in iter_chunks(log.with_(truth=None), 3000):
+        run.feed(c)
+    _same_tree(ref.meta["aiding"], run.finish()[1]["aiding"])

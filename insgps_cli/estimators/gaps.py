@@ -22,7 +22,9 @@ IMU sample:
 IMU samples between the end of the gap and that fix have no solution (the rows are absent from
 the Result, as the gap itself is); a piece with no fix after it is left out. The pieces' Results
 are concatenated, and ``Result.meta["imu_gaps"]`` lists every gap (start, end, length, restart
-time, the seconds without a solution), for the summary and the recording.
+time, the seconds without a solution), for the summary and the recording; with --aiding,
+``Result.meta["aiding"]`` holds every piece's update records, standstill intervals and their summary
+(:func:`join_aiding`).
 """
 
 from __future__ import annotations
@@ -199,6 +201,9 @@ def _concat(parts: list[Result], gaps: list[dict]) -> Result:
     if all(p.meta.get("sigma_ratio_max") is not None for p in parts):
         meta["sigma_ratio_max"] = np.max([np.asarray(p.meta["sigma_ratio_max"], float) for p in parts],
                                          axis=0).tolist()
+    aiding = join_aiding([p.meta for p in parts], [len(p.t) for p in parts])
+    if aiding is not None:
+        meta["aiding"] = aiding
     meta["imu_gaps"] = gaps
     meta["segments"] = len(parts)
     # a two-pass estimator (ekf-rts): its forward passes joined the same way, recorded beside it
@@ -207,6 +212,51 @@ def _concat(parts: list[Result], gaps: list[dict]) -> Result:
                   quat=cat("quat"), bias_accel=cat("bias_accel"), bias_gyro=cat("bias_gyro"), sigma=cat("sigma"),
                   cov_att=cat("cov_att"), innovations=inn, p_update_t=cat("p_update_t"), p_update=cat("p_update"),
                   extra=extra, meta=meta, forward=forward)
+
+
+def join_aiding(metas: list[dict], epochs: list[int]):
+    """The aiding meta (``meta["aiding"]`` of ekf.run_filter / FilterRun) of a run restarted after IMU
+    gaps, from its pieces' (``epochs``: each piece's epochs): every piece's update records end to end
+    per source (the ZUPT re-anchorings summed; the odometer scale history of every piece, each piece
+    restarting from the configured scale), the standstill intervals of every piece, and the summary of
+    all of them (the still fraction over every piece's epochs). None when a piece has no aiding meta.
+    With one piece, its own."""
+    aids = [m.get("aiding") for m in metas]
+    if not aids or any(not isinstance(a, dict) or not isinstance(a.get("records"), dict) for a in aids):
+        return None
+    if len(aids) == 1:
+        return aids[0]
+    from ..aiding.runner import summary
+
+    rec = {}
+    for name, r0 in aids[0]["records"].items():
+        rs = [a["records"][name] for a in aids if name in a["records"]]
+        r = {}
+        for k, v in r0.items():
+            vals = [x.get(k) for x in rs]
+            if isinstance(v, np.ndarray):
+                r[k] = np.concatenate([x for x in vals if x is not None], axis=0)
+            elif k == "reanchors":
+                r[k] = int(sum(int(x or 0) for x in vals))
+            elif k == "scale":
+                sc = [x for x in vals if isinstance(x, dict)]
+                r[k] = {c: np.concatenate([x[c] for x in sc]) for c in v}
+            else:
+                r[k] = v                          # dof, components: the same in every piece
+        if "scale" not in r0:
+            sc = [x["scale"] for x in rs if isinstance(x.get("scale"), dict)]
+            if sc:
+                r["scale"] = {c: np.concatenate([x[c] for x in sc]) for c in sc[0]}
+        rec[name] = r
+    still = None
+    if all(a.get("still") is not None for a in aids):
+        still = np.concatenate([np.asarray(a["still"], float).reshape(-1, 2) for a in aids])
+    counts = None
+    if all(isinstance((a.get("summary") or {}).get("still"), dict) for a in aids):
+        counts = (sum(int(a["summary"]["still"]["epochs"]) for a in aids), int(sum(epochs)))
+    out = dict(aids[0])
+    out.update(records=rec, still=still, summary=summary(rec, counts))
+    return out
 
 
 def run_segmented(runner, log: Log, cfg, init: InitialState, name: str, progress=None) -> Result:
@@ -288,6 +338,8 @@ class SegmentedRun:
         self.ready = []                    # two-pass runs finished whose smoothed rows are not delivered yet
         self.done_fwd: list[tuple] = []    # (innovations, meta) of their forward passes
         self.n = 0                         # epochs returned by feed (progress)
+        self.n_piece = 0                   # ... by the piece being run
+        self.epochs: list[int] = []        # epochs of every piece solved (the aiding's still fraction)
         self.max_gap = float(getattr(cfg, "max_imu_gap", 0.0) or 0.0)
         t = src.imu_t
         ks = find_gaps(t, self.max_gap, init.t)
@@ -400,6 +452,7 @@ class SegmentedRun:
                 if r is not None and len(r.t):
                     out.append(r)
                     self.n += len(r.t)
+                    self.n_piece += len(r.t)
                     self.last = _sl(r, len(r.t) - 1, len(r.t))
                 if end:
                     if hasattr(self.run, "smoothed"):
@@ -410,6 +463,8 @@ class SegmentedRun:
                         self.ready.append(self.run)
                     else:
                         self.done.append(self.run.finish())
+                    self.epochs.append(self.n_piece)
+                    self.n_piece = 0
                     self.run = None
             a = b
         if not out:
@@ -441,7 +496,7 @@ class SegmentedRun:
             raise RuntimeError("SegmentedRun.finish before every piece's smoothed rows were taken (smoothed())")
         if not self.done:
             raise self._none_solved()
-        return _join(self.done, self.gaps)
+        return _join(self.done, self.gaps, self.epochs)
 
     def forward_finish(self):
         """A two-pass run's forward passes (innovations, meta), joined as run_segmented joins them."""
@@ -449,7 +504,7 @@ class SegmentedRun:
             raise RuntimeError("SegmentedRun.forward_finish before every piece's smoothed rows were taken")
         if not self.done_fwd:
             raise self._none_solved()
-        return _join(self.done_fwd, self.gaps, forward=True)
+        return _join(self.done_fwd, self.gaps, self.epochs, forward=True)
 
     def close(self):
         """Removes the temporary files of the two-pass runs not finished (an aborted replay)."""
@@ -459,13 +514,17 @@ class SegmentedRun:
         self.run, self.ready = None, []
 
 
-def _join(done, gaps, forward=False):
-    """(innovations, meta) of the pieces' (innovations, meta), as :func:`_concat` joins the pieces'
-    Results (``forward``: as it joins their ``Result.forward``: with one piece, that piece's meta as it is)."""
+def _join(done, gaps, epochs, forward=False):
+    """(innovations, meta) of the pieces' (innovations, meta) (``epochs``: each one's epochs), as
+    :func:`_concat` joins the pieces' Results (``forward``: as it joins their ``Result.forward``: with
+    one piece, that piece's meta as it is)."""
     inns = [x[0] for x in done]
     metas = [x[1] for x in done]
     meta = dict(metas[0])
     if len(metas) > 1:
+        aiding = join_aiding(metas, epochs)
+        if aiding is not None:
+            meta["aiding"] = aiding
         for k in ("fixes_used", "fixes_rejected", "fixes_available"):
             if all(isinstance(m.get(k), (int, np.integer)) for m in metas):
                 meta[k] = int(sum(int(m[k]) for m in metas))
