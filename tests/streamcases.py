@@ -52,6 +52,32 @@ def assert_close_tree(a, b, rel, abs_, path=""):
         assert a == b, (path, a, b)
 
 
+def drop_times(x):
+    """A replay summary without its timing fields (wall times, the timing block, the spilled bytes):
+    what two runs of the same replay must agree on."""
+    if isinstance(x, dict):
+        return {k: drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
+    if isinstance(x, list):
+        return [drop_times(v) for v in x]
+    return x
+
+
+def assert_same_replay(a, b):
+    """Two replays (tests' _replay: summary, export, warnings, report lines, recorded series) equal:
+    the summary to the bit, every recorded series' times and values (NaN where NaN)."""
+    import json
+
+    import numpy as np
+
+    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
+    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
+    sa, sb = a[4], b[4]
+    assert sorted(sa) == sorted(sb)
+    for k in sa:
+        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
+        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+
+
 class ListReport:
     """A pipeline.Report keeping the lines, warnings and summaries (in-process replays)."""
 

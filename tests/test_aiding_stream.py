@@ -22,7 +22,7 @@ from insgps_cli.outages import outage_windows, remove_gps
 from insgps_cli.sim.generate import physical_tuning
 from insgps_cli.sim.setup import build_generation
 
-from streamcases import ListReport, assert_close_tree
+from streamcases import ListReport, assert_close_tree, drop_times
 
 RESULT_FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
                  "p_update")
@@ -240,12 +240,6 @@ def _replay(monkeypatch, path, out, stream):
     return pipeline.run_replay(job, rep), rep
 
 
-def _drop_times(x):
-    if isinstance(x, dict):
-        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
-    if isinstance(x, list):
-        return [_drop_times(v) for v in x]
-    return x
 
 
 def test_replay_streams_the_aided_filter_as_the_whole_log_run(tmp_path, monkeypatch):
@@ -260,7 +254,7 @@ def test_replay_streams_the_aided_filter_as_the_whole_log_run(tmp_path, monkeypa
     ref, ref_rep = _replay(monkeypatch, path, tmp_path / "whole", False)
     got, got_rep = _replay(monkeypatch, path, tmp_path / "stream", True)
 
-    assert_close_tree(_drop_times(ref), _drop_times(got), 1e-12, 1e-15)
+    assert_close_tree(drop_times(ref), drop_times(got), 1e-12, 1e-15)
     for s in got["estimators"]:
         assert s["aiding"]["zupt"]["accepted"] > 10 and s["aiding"]["odometer"]["accepted"] > 100, s["aiding"]
     for name in ("ekf-closed", "ekf-open", "ekf-rts"):

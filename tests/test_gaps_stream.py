@@ -26,7 +26,7 @@ from insgps_cli.outages import outage_windows, remove_gps
 from insgps_cli.sim.generate import physical_tuning
 from insgps_cli.sim.setup import build_generation
 
-from streamcases import ListReport, assert_close_tree
+from streamcases import ListReport, assert_close_tree, drop_times
 
 FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
           "p_update")
@@ -288,12 +288,6 @@ def no_whole(monkeypatch):
     monkeypatch.setattr(McapSource, "whole", whole)
 
 
-def _drop_times(x):
-    if isinstance(x, dict):
-        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
-    if isinstance(x, list):
-        return [_drop_times(v) for v in x]
-    return x
 
 
 def _replay(monkeypatch, path, out, stream, names, **kw):
@@ -358,7 +352,7 @@ def test_replay_streams_restarted_smoother_and_aiding(car_mcap, tmp_path, monkey
             assert len(wins) == len(ref_win) == 4, name
             for (ga, oa), (gb, ob) in zip(ref_win, wins):
                 assert np.array_equal(ga, gb) and np.array_equal(oa, ob), name
-    assert_close_tree(_drop_times(ref), _drop_times(got), 1e-12, 1e-15)
+    assert_close_tree(drop_times(ref), drop_times(got), 1e-12, 1e-15)
     for s in got["estimators"]:
         assert len(s["imu_gaps"]) == 3 and all(g["restart_t"] is not None for g in s["imu_gaps"]), s["estimator"]
         if aiding:

@@ -18,7 +18,7 @@ from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 
-from streamcases import ListReport, gate_recovery_case
+from streamcases import ListReport, drop_times, gate_recovery_case
 
 FIELDS = ("t", "lat", "lon", "h", "vel", "quat", "bias_accel", "bias_gyro", "sigma", "cov_att", "p_update_t",
           "p_update")
@@ -136,12 +136,6 @@ def _replay(monkeypatch, path, out, stream):
     return summary, rep
 
 
-def _drop_times(x):
-    if isinstance(x, dict):
-        return {k: _drop_times(v) for k, v in x.items() if not (k.endswith("_s") or k in ("timing", "spilled_bytes"))}
-    if isinstance(x, list):
-        return [_drop_times(v) for v in x]
-    return x
 
 
 def test_replay_streams_the_smoother_as_the_whole_log_run(log, tmp_path, monkeypatch):
@@ -172,7 +166,7 @@ def test_replay_streams_the_smoother_as_the_whole_log_run(log, tmp_path, monkeyp
         else:
             assert a == b, p
 
-    close(_drop_times(ref), _drop_times(got))
+    close(drop_times(ref), drop_times(got))
     rts = [s for s in got["estimators"] if s["estimator"] == "ekf-rts"][0]
     assert rts["outages"]["windows"] and rts["nees"]["epochs"] > 10
     for name in ("ekf-rts", "ekf-closed"):

@@ -24,6 +24,7 @@ from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate
 from insgps_cli.sim.trajectory import scenario
 from insgps_cli.source import McapSource, MemorySource, open_source, pairwise_sum
+from streamcases import assert_same_replay
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = [ROOT / "fixtures" / "circle_tactical.mcap", ROOT / "fixtures" / "circle_thesis.mcap"]
@@ -311,13 +312,7 @@ def test_replay_streamed_is_the_whole_reads(gen_mcap, tmp_path, monkeypatch, kw)
     monkeypatch.setattr(source_mod, "HEAD_S", 25.0)
     a = _replay(gen_mcap, tmp_path / "a", False, monkeypatch, **kw)
     b = _replay(gen_mcap, tmp_path / "b", True, monkeypatch, **kw)
-    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
-    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
-    sa, sb = a[4], b[4]
-    assert sorted(sa) == sorted(sb)
-    for k in sa:
-        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
-        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert_same_replay(a, b)
 
 
 @pytest.fixture(scope="module")
@@ -359,13 +354,7 @@ def test_replay_restarted_after_imu_gaps_streams(gap_mcap, tmp_path, monkeypatch
     a = _replay(gap_mcap, tmp_path / "a", False, monkeypatch, **kw)
     for e in a[0]["estimators"]:
         assert len(e["imu_gaps"]) == 2 and e["imu_gaps"][0]["restart_t"] is not None, e["estimator"]
-    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
-    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
-    sa, sb = a[4], b[4]
-    assert sorted(sa) == sorted(sb)
-    for k in sa:
-        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
-        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert_same_replay(a, b)
 
 
 def test_rows_by_range_are_the_whole_reads(gap_mcap):

@@ -9,7 +9,6 @@ the replay is the same."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 import shutil
 
@@ -24,6 +23,7 @@ from insgps_cli.errors import LogError
 from insgps_cli.io.rosbag2 import _piece, write_rosbag2
 from insgps_cli.source import open_source
 from insgps_cli.source_text import TextSource
+from streamcases import assert_same_replay
 
 
 @pytest.fixture
@@ -213,13 +213,7 @@ def test_replay_bag_streamed_is_the_whole_reads(gen_log, tmp_path, monkeypatch):
     a = _replay(bag, tmp_path / "a", False, monkeypatch, **kw)
     assert opened == [TextSource]
     b = _replay(bag, tmp_path / "b", True, monkeypatch, **kw)
-    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
-    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
-    sa, sb = a[4], b[4]
-    assert sorted(sa) == sorted(sb)
-    for k in sa:
-        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
-        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert_same_replay(a, b)
 
 
 def test_damaged_bags_streamed_are_the_whole_read(gen_log, tmp_path, small_blocks):  # noqa: F811

@@ -8,7 +8,6 @@ whole read, whose warnings and one-line errors are unchanged; and the replay is 
 
 from __future__ import annotations
 
-import json
 import struct
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from insgps_cli.io import text_common as tc
 from insgps_cli.rotation import quat_to_euler
 from insgps_cli.source import MemorySource, open_source
 from insgps_cli.source_text import TextSource
+from streamcases import assert_same_replay
 
 D2R = np.pi / 180.0
 G0 = 9.80665
@@ -318,13 +318,7 @@ def test_replay_mapped_streamed_is_the_whole_reads(gen_log, tmp_path, monkeypatc
     a = _replay(d, tmp_path / "a", False, monkeypatch, **kw)
     assert opened == [TextSource]
     b = _replay(d, tmp_path / "b", True, monkeypatch, **kw)
-    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
-    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
-    sa, sb = a[4], b[4]
-    assert sorted(sa) == sorted(sb)
-    for k in sa:
-        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
-        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert_same_replay(a, b)
     assert MemorySource is not None
 
 

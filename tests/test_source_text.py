@@ -8,7 +8,6 @@ unchanged."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from insgps_cli.pipeline import load_checked_log
 from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate
 from insgps_cli.sim.trajectory import scenario
+from streamcases import assert_same_replay
 from insgps_cli.source import MemorySource, open_source
 from insgps_cli.source_text import TextSource
 
@@ -371,10 +371,4 @@ def test_replay_streamed_is_the_whole_reads(kf_dir, csv_dir, tmp_path, monkeypat
     a = _replay(path, tmp_path / "a", False, monkeypatch, **kw)
     assert opened                 # the streamed source was used
     b = _replay(path, tmp_path / "b", True, monkeypatch, **kw)
-    assert json.dumps(a[0], sort_keys=True) == json.dumps(b[0], sort_keys=True)
-    assert a[1] == b[1] and a[2] == b[2] and a[3] == b[3]
-    sa, sb = a[4], b[4]
-    assert sorted(sa) == sorted(sb)
-    for k in sa:
-        assert np.array_equal(np.asarray(sa[k][0]), np.asarray(sb[k][0])), k
-        assert np.array_equal(np.asarray(sa[k][1]), np.asarray(sb[k][1]), equal_nan=True), k
+    assert_same_replay(a, b)
