@@ -37,3 +37,16 @@ def host_speed() -> float:
     for i in range(20_000_000):
         x += i
     return time.perf_counter() - t
+
+
+def stream_bench_setup():
+    """What the streaming benchmarks (bench_stream, bench_aiding_stream, bench_gaps_stream) print and
+    make first: the host-speed line, the folder of the generated logs ($INSGPS_BENCH_DIR, default a
+    temporary folder; kept there for reuse) and a temporary folder for the outputs: (logs, outputs)."""
+    import tempfile
+
+    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
+          f"{os.getloadavg()[0]:.1f} (wall times are comparable only within one run; peak RSS does not depend on it)")
+    d = os.environ.get("INSGPS_BENCH_DIR") or tempfile.mkdtemp(prefix="insgps-bench-")
+    os.makedirs(d, exist_ok=True)
+    return d, tempfile.mkdtemp(prefix="insgps-bench-out-")

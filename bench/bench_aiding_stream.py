@@ -17,10 +17,9 @@ from __future__ import annotations
 import os
 import shutil
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _measure import host_speed, run_insgps as run  # noqa: E402
+from _measure import run_insgps as run, stream_bench_setup  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -44,11 +43,7 @@ def main():
     rate = 200.0
     print(f"machine: {os.cpu_count()} cores; logs: car at {rate:g} Hz, consumer; estimators: {', '.join(names)}, "
           f"--aiding {aiding}, with the recording")
-    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
-          f"{os.getloadavg()[0]:.1f} (wall times are comparable only within one run; peak RSS does not depend on it)")
-    d = os.environ.get("INSGPS_BENCH_DIR") or tempfile.mkdtemp(prefix="insgps-bench-")
-    os.makedirs(d, exist_ok=True)
-    out = tempfile.mkdtemp(prefix="insgps-bench-out-")
+    d, out = stream_bench_setup()
     checkouts = [("this", ROOT)] + ([("base", base)] if base else [])
     est = [a for n in names for a in ("-e", n)] + ["--aiding", aiding]
 

@@ -23,10 +23,9 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _measure import _WRAP, host_speed, run_insgps  # noqa: E402
+from _measure import _WRAP, run_insgps, stream_bench_setup  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HOLE_FIRST, HOLE_EVERY, HOLE_S = 450.0, 900.0, 3.0
@@ -107,11 +106,7 @@ def main():
     rate = 200.0
     print(f"machine: {os.cpu_count()} cores; logs: car at {rate:g} Hz, consumer, a {HOLE_S:g} s IMU hole every "
           f"{HOLE_EVERY:g} s from {HOLE_FIRST:g} s; with the recording")
-    print(f"host speed now: a pure-Python loop of 2e7 additions takes {host_speed():.2f} s; load average "
-          f"{os.getloadavg()[0]:.1f} (wall times are comparable only within one run; peak RSS does not depend on it)")
-    d = os.environ.get("INSGPS_BENCH_DIR") or tempfile.mkdtemp(prefix="insgps-bench-")
-    os.makedirs(d, exist_ok=True)
-    out = tempfile.mkdtemp(prefix="insgps-bench-out-")
+    d, out = stream_bench_setup()
 
     def log_of(dur):
         plain = os.path.join(d, f"car_{int(dur)}s_{int(rate)}hz.mcap")
