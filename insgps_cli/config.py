@@ -110,6 +110,11 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "states": ("num", "", "IMU error states of the EKFs: 15 (biases; scale factors and misalignments folded into "
                    "them), 21 (+ gyro and accelerometer scale factors, as KF-GINS) or 27 (+ the six off-diagonal gyro "
                    "misalignment / non-orthogonality entries); formats/config.md"),
+        "curvature_consider": ("bool", "", "the EKFs' and the smoother's REPORTED accelerometer-bias covariance "
+                               "(sigma, envelopes, export, NEES) includes the variance of the second-order "
+                               "specific-force term the first-order filter drops (a consider covariance from the "
+                               "filter's own P; the solution and the filter's P are unchanged): the unobservable "
+                               "bias/tilt mode of a steady turn with a consumer IMU; docs/curvature.md"),
         "max_imu_gap": ("num", "s", "longest IMU gap integrated as one step; after a longer gap every estimator "
                         "restarts from the next GPS fix (position and velocity from the fix, attitude and biases "
                         "carried, P inflated) and the gap is marked in the summary and recording; 0 = never restart"),
@@ -192,7 +197,7 @@ _BASE = {
             "min_sigma_pos": [0.0, 0.0, 0.0], "min_sigma_vel": [0.0, 0.0, 0.0], "use_velocity": True,
             "velocity_delay": 0.0},
     "filter": {"q_discretization": "trapezoid", "mechanization": "B", "covariance_step": 0.0, "max_imu_gap": 1.0,
-               "states": 15, "attitude_reset": "rotate", "bias_model": "single"},
+               "states": 15, "attitude_reset": "rotate", "bias_model": "single", "curvature_consider": False},
     "aiding": {"sources": "", "mounting": [0.0, 0.0, 0.0], "gate_probability": 0.9999, "nhc_rate": 10.0,
                "nhc_sigma_lateral": 0.1, "nhc_sigma_vertical": 0.1, "nhc_lever_arm": [0.0, 0.0, 0.0],
                "nhc_min_speed": 0.5, "nhc_specific_force": "constrained", "zupt_rate": 10.0, "zupt_sigma": 0.02, "zaru_sigma": 0.05,
@@ -579,6 +584,7 @@ class FilterConfig:
     # six extra states and their covariance with the totals) and the random-walk PSDs driving them,
     # accelerometer then gyro [m/s^2, rad/s; m^2/s^5, rad^2/s^3]
     bias_model: str = "single"
+    curvature_consider: bool = False   # reported covariance: + the second-order consider term (curvature.py)
     sigma_turn_on: np.ndarray = field(default_factory=lambda: np.zeros(6))
     q_bias_rw: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
@@ -646,7 +652,7 @@ def to_si(doc: dict) -> FilterConfig:
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),
         ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")),
         states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, attitude_reset=str(flt.get("attitude_reset", "rotate")),
-        bias_model=bias_model, q_bias_rw=q_rw,
+        bias_model=bias_model, q_bias_rw=q_rw, curvature_consider=bool(flt.get("curvature_consider", False)),
         sigma_turn_on=np.concatenate([_v3(imu["accel_turn_on_bias"]) * MG, _v3(imu["gyro_turn_on_bias"]) * DEG_H]))
 
 

@@ -200,6 +200,12 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
             store["aid_k"], store["aid_n"] = aid.events()
 
     lat, lon, h, vel, quat, ba_hist, bg_hist = o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["ba"], o["bg"]
+    # [filter] curvature_consider (estimators/curvature.py): the reported covariance only; not in the RTS
+    # smoother's forward pass (run_rts adds it after the backward pass, which takes the filter's own)
+    consider = None
+    if mode != "none" and store is None and _consider_on(cfg):
+        consider = {"dv": vv, "quat_lin": quat, "ba_lin": ba_hist.copy() if mode == "open" else None,
+                    "dx": o["dx"] if mode == "open" else None}
     if mode == "open":
         dx_hist = o["dx"]
         lat, lon, h, vel, quat = correct_open_loop(lat, lon, h, vel, quat, dx_hist)
@@ -228,7 +234,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
     if n_imu > 15:
         o["u"][0] = o["u"][1] if n > 1 else 0.0       # (row 0 is the initial state: no step yet)
         extra = {**(extra or {}), "imu_errors": o["xs"][:, :n_imu - 15], "imu_rates": o["u"]}
-    return Result(
+    res = Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
         sigma=_strip_markov(o["sig"], ns, i_c), cov_att=o["catt"],
         innovations=innovations if mode != "none" else None,
@@ -238,7 +244,19 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
               "covariance_step": cov_step, "kernel": kernel, "reanchors": reanchor_events(innovations),
-              "aiding": aid_meta})
+              "aiding": aid_meta, **({"curvature_consider": True} if consider is not None else {})})
+    if consider is not None:
+        from .curvature import Consider
+
+        Consider().apply(res, consider["dv"], quat_lin=consider["quat_lin"], ba_lin=consider["ba_lin"],
+                         dx=consider["dx"], copy=False)
+    return res
+
+
+def _consider_on(cfg) -> bool:
+    """[filter] curvature_consider: the reported accelerometer-bias covariance with the second-order
+    consider term (estimators/curvature.py, docs/curvature.md)."""
+    return bool(getattr(cfg, "curvature_consider", False))
 
 
 def _p_after_aiding(inn, considered):
@@ -699,6 +717,13 @@ class FilterRun:
         # a smoother's forward pass (rts.RtsRun): keep(t, vv, k_off, nh, m) before each kernel call returns
         # (ck_every, ck_p, r_pm, r_dx, k_off) for run_chunk's store (closed loop; see run_filter's store)
         self.keep = None
+        # [filter] curvature_consider: the reported covariance of each chunk's rows (not in a smoother's
+        # forward pass: rts.RtsRun adds it after storing the filter's own, which its backward pass takes)
+        self.consider = None
+        if mode != "none" and not smoother and _consider_on(cfg):
+            from .curvature import Consider
+
+            self.consider = Consider()
 
     # -- fixes ------------------------------------------------------------------------------
     def _take_fixes(self, gps):
@@ -950,11 +975,16 @@ class FilterRun:
         extra = None if xs_h is None else {"imu_errors": xs_h, "imu_rates": o["u"][keep].copy()}
         if ext_h is not None:
             extra = {**(extra or {}), **{st.name: ext_h[keep, i].copy() for i, st in enumerate(self.aid.states)}}
-        return Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
-                      bias_gyro=bg_h, sigma=_strip_markov(o["sig"][keep], self.ns, self.i_c), cov_att=o["catt"][keep],
-                      innovations=None,
-                      p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
-                      extra=extra)
+        res = Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
+                     bias_gyro=bg_h, sigma=_strip_markov(o["sig"][keep], self.ns, self.i_c), cov_att=o["catt"][keep],
+                     innovations=None,
+                     p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
+                     extra=extra)
+        if self.consider is not None:
+            op = self.mode == "open"
+            self.consider.apply(res, vv[keep], quat_lin=o["quat"][keep], ba_lin=o["ba"][keep] if op else None,
+                                dx=o["dx"][keep] if op else None)
+        return res
 
     def _run_aided(self, run, t, o, inn, g, nh, due, aid_epochs, k_base, k_end_last, ck):
         """The kernel over rows 1 .. len(t) - 1 stopping at each aiding epoch (the run's epochs
@@ -1028,7 +1058,8 @@ class FilterRun:
                 "fixes_available": self.m_fix, "init": self.init.method, "init_note": self.init.note,
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
                 "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
-                "aiding": None, "states": self.n_imu, **({"bias_model": "markov"} if self.i_c >= 0 else {})}
+                "aiding": None, "states": self.n_imu, **({"bias_model": "markov"} if self.i_c >= 0 else {}),
+                **({"curvature_consider": True} if self.consider is not None else {})}
         aid = self.aid
         if aid is not None:
             from ..aiding.runner import summary as aiding_summary

@@ -126,7 +126,9 @@ def _restart_state(log: Log, cfg, prev: Result | None, init: InitialState, t_a: 
         sigma[3:6] = SIGMA_VEL_CARRIED
         how = "velocity carried across the gap"
     if prev is not None and prev.sigma is not None and np.all(np.isfinite(prev.sigma[-1])):
-        last = np.asarray(prev.sigma[-1], float)
+        # the filter's own sigma (with [filter] curvature_consider the reported one has the consider term,
+        # which is no part of the filter's P: the restarted filter starts from its own)
+        last = np.asarray(prev.meta.get("sigma_filter_last", prev.sigma[-1]), float)
         sigma[6:9] = np.maximum(sigma[6:9], last[6:9])
         sigma[9:15] = last[9:15]
     st = InitialState(t=float(gps.t[j]), lat=lat, lon=lon, h=h, vel=vel, quat=q, bias_accel=ba, bias_gyro=bg,
@@ -206,6 +208,8 @@ def _concat(parts: list[Result], gaps: list[dict]) -> Result:
         meta["aiding"] = aiding
     meta["imu_gaps"] = gaps
     meta["segments"] = len(parts)
+    if "sigma_filter_last" in parts[-1].meta:      # [filter] curvature_consider: the last piece's own
+        meta["sigma_filter_last"] = parts[-1].meta["sigma_filter_last"]
     # a two-pass estimator (ekf-rts): its forward passes joined the same way, recorded beside it
     forward = _concat([p.forward for p in parts], gaps) if all(p.forward is not None for p in parts) else None
     return Result(name=first.name, t=cat("t"), lat=cat("lat"), lon=cat("lon"), h=cat("h"), vel=cat("vel"),

@@ -125,6 +125,7 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                         np.zeros((1, ns, ns)), np.zeros((1, ns, ns)), np.zeros((1, ns)), len(ok), reset_mode(cfg),
                         0, n, 0, (n - 1) // L, np.zeros(ns), np.zeros((ns, ns)), i_c, markov_q(cfg))
         spilled = store_mem.spilled
+        dv = np.asarray(store["dv"]) if _consider_on(cfg) else None
     finally:
         store.clear()
         store_mem.close()
@@ -142,7 +143,21 @@ def run_rts(log, cfg, init, name, progress=None) -> Result:
                  innovations=fwd.innovations, p_update_t=pk_t, p_update=s_pk[row] if len(pk_k) else s_pk[:0],
                  meta=meta)
     res.forward = fwd
+    if dv is not None:
+        # [filter] curvature_consider: the reported covariance of the smoothed rows and of the forward pass's
+        # (after the backward pass, which takes the filter's own sigma and P)
+        from .curvature import Consider
+
+        Consider().apply(res, dv, copy=False)
+        Consider().apply(fwd, dv)
+        res.meta["curvature_consider"] = fwd.meta["curvature_consider"] = True
     return res
+
+
+def _consider_on(cfg) -> bool:
+    from .ekf import _consider_on as on
+
+    return on(cfg)
 
 
 class _Spill:
@@ -291,6 +306,11 @@ class RtsRun:
         self.ev_k, self.ev_fix, self.pk_k, self.pk_t = [], [], [], []     # ev_fix: the fix's number, -1 - i: aiding
         self._call = None
         self._fwd_end = None
+        self.consider = _consider_on(cfg)     # [filter] curvature_consider: forward rows and smoothed rows
+        if self.consider:
+            from .curvature import Consider
+
+            self.c_fwd = Consider()
         self._ratio = None
         self._spilled = 0
 
@@ -357,6 +377,8 @@ class RtsRun:
         self.pk_t.append(np.asarray(pt, dtype=float))
         self.n_fix += len(part["t"])
         self.n += m
+        if self.consider:       # after the filter's own sigma is stored (the backward pass takes it)
+            self.c_fwd.apply(rc, vv if first else vv[1:])
         return rc
 
     def _backward(self):
@@ -440,6 +462,11 @@ class RtsRun:
         rows = int(rows or self.rows)
         ns = self.ns
         meta = {"init": self.fwd.init.method, "states": 15}
+        consider = None
+        if self.consider and start == 0:      # [filter] curvature_consider, over the rows in order
+            from .curvature import Consider
+
+            consider = Consider()
         for a in range(int(start), self.n, rows):
             b = min(self.n, a + rows)
             o = self.sp_out.read(a, b)
@@ -447,9 +474,12 @@ class RtsRun:
             u0, u1 = (int(x) for x in np.searchsorted(self.pk_u, [a, b]))
             pk = self.sp_pk.read(u0, u1).reshape(-1, ns, ns)
             row = np.searchsorted(self.pk_u, self.pk_k[c0:c1]) - u0
-            yield Result(name=self.name, t=o["t"], lat=o["lat"], lon=o["lon"], h=o["h"], vel=o["vel"], quat=o["quat"],
+            res = Result(name=self.name, t=o["t"], lat=o["lat"], lon=o["lon"], h=o["h"], vel=o["vel"], quat=o["quat"],
                          bias_accel=o["ba"], bias_gyro=o["bg"], sigma=o["sig"], cov_att=o["catt"], innovations=None,
                          p_update_t=self.pk_t[c0:c1].copy(), p_update=pk[row], meta=dict(meta))
+            if consider is not None:
+                consider.apply(res, self.sp_fwd.sp["dv"].read(a, b).reshape(-1, 3), copy=False)
+            yield res
 
     def last_smoothed(self):
         """After the last chunk: the last epoch's smoothed row (a 1-row Result; the backward pass runs
@@ -460,6 +490,8 @@ class RtsRun:
         """The forward pass's (innovations, meta), as FilterRun.finish (once, then kept)."""
         if self._fwd_end is None:
             self._fwd_end = self.fwd.finish()
+            if self.consider:
+                self._fwd_end[1]["curvature_consider"] = True
         return self._fwd_end
 
     def finish(self):
@@ -472,6 +504,8 @@ class RtsRun:
         spilled = sum(sp.nbytes for sp in spills if sp is not None)
         self.close()
         meta = dict(fmeta)
+        if self.consider:
+            meta["curvature_consider"] = True
         meta.update({"smoother": "rts", "forward": self.fwd.name, "checkpoint_every": self.L,
                      "spilled_bytes": int(spilled), "sigma_ratio_max": self._ratio[:self.n_sig].tolist(),
                      "note": "innovations and NIS are the forward pass's"})
