@@ -158,11 +158,13 @@ def _mode_halves(R, seeds, runs):
     for a, b in ((0, half), (half, runs)):
         m = slice(a, b)
         big = R[m, 1] > 6
-        print(f"  seeds {seeds[a]}-{seeds[b - 1]}: mode NEES at the first fix {R[m, 0].mean():.2f}/2, time mean "
-              f"{R[m, 1].mean():.2f}/2; attitude {R[m, 2].mean():.2f}, gyro bias {R[m, 3].mean():.2f}, total "
-              f"{R[m, 4].mean():.2f}; {int(big.sum())} seeds with mode NEES > 6 (attitude {R[m, 2][big].mean():.2f}, "
-              f"total {R[m, 4][big].mean():.2f}); the others: attitude {R[m, 2][~big].mean():.2f}, gyro bias "
-              f"{R[m, 3][~big].mean():.2f}, total {R[m, 4][~big].mean():.2f}")
+        line = (f"  seeds {seeds[a]}-{seeds[b - 1]}: mode NEES at the first fix {R[m, 0].mean():.2f}/2, time mean "
+                f"{R[m, 1].mean():.2f}/2; attitude {R[m, 2].mean():.2f}, gyro bias {R[m, 3].mean():.2f}, total "
+                f"{R[m, 4].mean():.2f}; {int(big.sum())} seeds with mode NEES > 6")
+        if big.any() and not big.all():
+            line += (f" (attitude {R[m, 2][big].mean():.2f}, total {R[m, 4][big].mean():.2f}); the others: attitude "
+                     f"{R[m, 2][~big].mean():.2f}, gyro bias {R[m, 3][~big].mean():.2f}, total {R[m, 4][~big].mean():.2f}")
+        print(line)
 
 
 def main():
