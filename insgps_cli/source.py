@@ -343,7 +343,8 @@ class McapSource(LogSource):
             # 100 Hz in our logs, 46 MB over 4 h)
             n = len(mag.t)
             self._mag = _Spill(4)
-            self._mag.append(mag.t, mag.field)
+            for a in range(0, n, self.CHECK_ROWS):    # in blocks: one (n, 4) copy was 46 MB at 4 h, the read's peak
+                self._mag.append(mag.t[a:a + self.CHECK_ROWS], mag.field[a:a + self.CHECK_ROWS])
             self.mag = dataclasses.replace(mag, t=_SpilledRows(self._mag, n, 0), field=_SpilledRows(self._mag, n, 1, 4))
         return self, reader_warnings(skel) + [f.message for f in rep.warnings]
 

@@ -235,26 +235,33 @@ def _stream(path, mm, size, frd, topics, use_log, on_imu, on_truth, on_start, la
     if mag_ids:
         handlers[mag_ids[0]] = mag_block
     sink = _StreamedChannels(factory, handlers)
-    scan = _Scan(mm, size, summary, sink, want)
     try:
-        scan.run()
-    except _Irregular:
-        raise NotStreamable("irregular payloads") from None
-    scan.record = None
-    if scan.stop is not None or scan.bad_chunks or scan.crc_note or scan.unchunked or set(scan.channels) - set(
-            summary.channels):
-        raise NotStreamable("the file is damaged, truncated or has messages outside chunks")
-    try:
-        log = _assemble(path, scan, summary, sink, sink.decoders, frd, topics, use_log)
-    except LogError:
-        raise NotStreamable("the whole read raises") from None
-    if st["t0"] is None or log.t0_ns != st["t0"] or log.imu.sampling != st["sampling"]:
-        raise NotStreamable("t0 or the IMU sampling known only after the first IMU block")
-    if labels_out is not None:
-        labels_out.update(chosen_topics)
-    if log.mag is not None:
-        k = mag_st["n"]
-        if k != mag_n:
-            raise NotStreamable("fewer magnetometer messages than the summary counts")
-        log = log.with_(mag=Mag(t=mag_st["t"], field=mag_st["field"]))
-    return log
+        scan = _Scan(mm, size, summary, sink, want)
+        try:
+            scan.run()
+        except _Irregular:
+            raise NotStreamable("irregular payloads") from None
+        scan.record = None
+        if scan.stop is not None or scan.bad_chunks or scan.crc_note or scan.unchunked or set(scan.channels) - set(
+                summary.channels):
+            raise NotStreamable("the file is damaged, truncated or has messages outside chunks")
+        try:
+            log = _assemble(path, scan, summary, sink, sink.decoders, frd, topics, use_log)
+        except LogError:
+            raise NotStreamable("the whole read raises") from None
+        if st["t0"] is None or log.t0_ns != st["t0"] or log.imu.sampling != st["sampling"]:
+            raise NotStreamable("t0 or the IMU sampling known only after the first IMU block")
+        if labels_out is not None:
+            labels_out.update(chosen_topics)
+        if log.mag is not None:
+            k = mag_st["n"]
+            if k != mag_n:
+                raise NotStreamable("fewer magnetometer messages than the summary counts")
+            log = log.with_(mag=Mag(t=mag_st["t"], field=mag_st["field"]))
+        return log
+    finally:
+        # the closures above and the scan refer to each other (factory -> scan -> sink -> factory, the
+        # handlers -> mag_st): a cycle only the cyclic collector frees, so without this the magnetometer's
+        # arrays (32 B a sample: 44 MB at 4 h of 100 Hz) stayed resident for the whole replay
+        sink.handlers = {}
+        sink.factory = None

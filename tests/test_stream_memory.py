@@ -1,0 +1,76 @@
+"""What a streamed replay holds (issue 22, "memory O(chunk)"): the pieces that used to grow with the
+log's length and are now freed or read in blocks, checked by spies (what is built, what stays alive)
+and against the whole read (the same numbers)."""
+
+from __future__ import annotations
+
+import gc
+import weakref
+
+import numpy as np
+import pytest
+
+from insgps_cli import source as source_mod
+from insgps_cli.io import write_log
+from insgps_cli.io.mcap import stream as stream_mod
+from insgps_cli.pipeline import load_checked_log
+from insgps_cli.sim import gnss, sensors
+from insgps_cli.sim.generate import generate
+from insgps_cli.sim.trajectory import scenario
+from insgps_cli.source import McapSource
+
+
+@pytest.fixture(scope="module")
+def mag_mcap(tmp_path_factory):
+    """40 s circle at 100 Hz with a 50 Hz magnetometer (~2000 samples) and GPS velocity."""
+    lg = generate(scenario("circle", duration=40.0), imu_rate=100.0, imu_spec=sensors.get_preset("tactical"),
+                  preset_name="tactical", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                  mag_spec=gnss.MagSpec(rate=50.0, noise=(1e-7,) * 3), seed=11)
+    p = tmp_path_factory.mktemp("mem") / "log.mcap"
+    write_log(lg, p, force=True)
+    return p
+
+
+def test_the_streamed_magnetometer_arrays_die_with_the_read(mag_mcap, monkeypatch):
+    """The scan's closures and the scan referred to each other: the magnetometer's whole arrays
+    (filled by the scan, checked whole, then spilled) lived until the cyclic collector ran, i.e. for
+    most of the replay (44 MB at 4 h of 100 Hz). With the collector off they must die when the source
+    is open."""
+    refs = []
+    real = stream_mod.stream_mcap
+
+    def spy(*a, **k):
+        log = real(*a, **k)
+        refs.extend([weakref.ref(log.mag.t), weakref.ref(log.mag.field)])
+        return log
+
+    monkeypatch.setattr(stream_mod, "stream_mcap", spy)
+    gc.collect()
+    gc.disable()
+    try:
+        src, _ = McapSource.open(mag_mcap, {})
+        try:
+            assert len(refs) == 2 and len(src.mag.t) > 1900
+            assert [r() for r in refs] == [None, None]
+        finally:
+            src.close()
+    finally:
+        gc.enable()
+
+
+@pytest.mark.parametrize("rows", [7, 1000, 1 << 16])
+def test_the_magnetometer_spilled_in_blocks_is_the_whole_reads(mag_mcap, monkeypatch, rows):
+    """Spilled CHECK_ROWS samples at a time (one (n, 4) copy was the 4 h read's peak): every sample in
+    place, the whole read's numbers bit for bit, read back whole and by ranges."""
+    monkeypatch.setattr(McapSource, "CHECK_ROWS", rows)
+    log = load_checked_log(mag_mcap, {}, lambda w: None)
+    src, _ = McapSource.open(mag_mcap, {})
+    try:
+        m = src.whole().mag
+        assert np.array_equal(m.t, log.mag.t) and np.array_equal(m.field, log.mag.field)
+        part = src.mag_range(995, 1013)
+        assert np.array_equal(part.t[0:18], log.mag.t[995:1013])
+        assert np.array_equal(part.field[0:18], log.mag.field[995:1013])
+    finally:
+        src.close()
+
