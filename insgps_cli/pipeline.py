@@ -519,6 +519,7 @@ class _Stage:
             if base == "ekf-rts":
                 writer.declare(f"{name}.forward", clock, True)
         self.n_out = self.n_err = 0
+        self.n_done = 0            # epochs delivered (the progress)
         self.shown, self.err_shown = [], []
         self.held_rows = []        # without truth, in the outage windows: (t, lat, lon, h) for the drift
         self.forward = None
@@ -552,8 +553,10 @@ class _Stage:
             return
         if rc is None or not len(rc.t):
             return
+        self.n_done += len(rc.t)
         if self.progress is not None and not chunk.last:
-            self.progress(self.n_out + len(rc.t), self.n_total)
+            # the epochs done so far (n_out counts only what --report keeps: the progress said 2 % all run)
+            self.progress(self.n_done, self.n_total)
         if getattr(rc, "forward", None) is not None:
             self.forward = rc.forward
         self._take(rc, self._truth_for(rc, truth_chunk, truth), timing)

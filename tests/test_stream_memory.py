@@ -74,3 +74,24 @@ def test_the_magnetometer_spilled_in_blocks_is_the_whole_reads(mag_mcap, monkeyp
     finally:
         src.close()
 
+
+def test_the_progress_counts_the_epochs_done(mag_mcap, monkeypatch):
+    """The progress of each estimator is the epochs delivered so far (it counted only what --report
+    keeps, so without --report it said the first chunk's share all run)."""
+    from insgps_cli import chunks as chunks_mod
+    from insgps_cli.pipeline import ReplayJob, run_replay
+    from streamcases import ListReport
+
+    calls: dict = {}
+
+    class Rep(ListReport):
+        def progress(self, name):
+            return lambda k, n: calls.setdefault(name, []).append((k, n))
+
+    monkeypatch.setattr(chunks_mod, "CHUNK_ROWS", 1000)
+    s = run_replay(ReplayJob(log_path=str(mag_mcap), names=["ins", "ekf-closed"]), Rep())
+    for e in s["estimators"]:
+        ks = [k for k, _ in calls[e["estimator"]]]
+        n = calls[e["estimator"]][-1][1]
+        assert ks[-1] == n == e["epochs"]                       # "done" at the end
+        assert ks[:-1] == list(range(1000, e["epochs"], 1000))    # after each chunk but the last
