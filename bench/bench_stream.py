@@ -9,8 +9,10 @@ that of 1 h, wall time of 1 h. With --base DIR the same runs are made with the c
 
 Usage: python bench/bench_stream.py [--base DIR] [--keep] [--estimators A,B] [--gps-rate HZ] [DURATION_S ...]
 (default 3600 14400; estimators default ins,ekf-closed,ogg; GPS 1 Hz). The GNSS fixes and the
-estimators' innovations (one row per fix) are held whole, about 0.4 kB per fix: --gps-rate 10 shows
-that part of the growth (docs/pipeline.md, "What is held whole").
+estimators' innovations (one row per fix) are held whole, about 0.4 kB per fix, and the read decodes,
+assembles and checks the fixes whole (~1.2 kB per fix, transient): --gps-rate 10 shows that part of
+the growth (docs/pipeline.md, "What is still held"). Measured 2026-12-24 (load 4-7): 1 Hz 389 / 433 MB
+= 1.11 (the base 659c8f5 in the same run 390 / 432); at 10 Hz ~1.2.
 Logs longer than 4 h are deleted after their run unless --keep (10 h at 200 Hz is ~2.4 GB).
 """
 
