@@ -157,18 +157,27 @@ class Consider:
         sigma = res.sigma
         held_rows = np.broadcast_to(np.diagonal(self.held), (n, 3)).copy()
         if m:
+            # the mean specific force since the previous fix (its running sum and time: the previous fix's,
+            # the carried one for the first of this call)
+            prev_cs = np.concatenate([self.cs_fix[None], cs_at[:-1]])
+            prev_t = np.concatenate([[self.t_fix], t[k[:-1]]])
+            T = t[k] - prev_t
+            ok = T > 0
             f_b = np.empty((m, 3))
-            for j in range(m):              # the mean specific force since the previous fix (sequential)
-                T = float(t[k[j]]) - self.t_fix
-                if T > 0:
-                    f_b[j] = (cs_at[j] - self.cs_fix) / T - ba_lin[k[j]]
-                elif self.f_last is not None:
-                    f_b[j] = self.f_last
-                else:
-                    dt = float(t[k[j]] - t[k[j] - 1]) if k[j] > 0 else 0.0
-                    f_b[j] = np.asarray(dv[k[j]], float) / dt - ba_lin[k[j]] if dt > 0 else (0.0, 0.0, -9.80665)
-                self.f_last = f_b[j].copy()
-                self.cs_fix, self.t_fix = cs_at[j].copy(), float(t[k[j]])
+            f_b[ok] = (cs_at[ok] - prev_cs[ok]) / T[ok, None] - ba_lin[k[ok]]
+            if not ok.all():            # fixes on the same epoch: the previous fix's force
+                last = np.maximum.accumulate(np.where(ok, np.arange(m), -1))
+                for j in np.flatnonzero(~ok):
+                    if last[j] >= 0:
+                        f_b[j] = f_b[last[j]]
+                    elif self.f_last is not None:
+                        f_b[j] = self.f_last
+                    else:
+                        dt = float(t[k[j]] - t[k[j] - 1]) if k[j] > 0 else 0.0
+                        f_b[j] = (np.asarray(dv[k[j]], float) / dt - ba_lin[k[j]] if dt > 0
+                                  else (0.0, 0.0, -9.80665))
+            self.f_last = f_b[-1].copy()
+            self.cs_fix, self.t_fix = cs_at[-1].copy(), float(t[k[-1]])
             p_upd = np.array(res.p_update, dtype=float) if copy else res.p_update
             res.p_update = p_upd
             dP = ba_consider(p_upd, quat_lin[k], f_b, None if dx is None else dx[k])
