@@ -107,13 +107,18 @@ def nis_text(res):
               help="Aiding sources of the tuned filter (replay's --aiding: nhc, zupt, zaru, odometer, comma-separated); "
                    "their [aiding] sigmas are tuned too, by the likelihood of their updates [default: the --config's "
                    "[aiding] sources]. The aiding updates take the 15-state model only: states auto means 15.")
+@click.option("--gnss-error-model", "gnss_error_model", type=click.Choice(["white", "markov"]), default=None,
+              help="The receiver's position error model of the tuned filter ([gps] error_model): markov adds a "
+                   "Gauss-Markov error per axis whose sigma and correlation time are tuned too [default: the "
+                   "--config's, else white].")
 @click.option("--scan/--no-scan", default=True, show_default=True,
               help="After the search, scan each scale (4 filter runs each) for its likelihood interval.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @progress_option
 @reader_options
 def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion,
-         drift_specs, nis_band, velocity_delay, aiding_opt, scan, force, progress_mode, **reader_values):
+         drift_specs, nis_band, velocity_delay, aiding_opt, gnss_error_model, scan, force, progress_mode,
+         **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
     import math
@@ -150,6 +155,8 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
         last[0] = k
         bar(k, n)
 
+    if gnss_error_model is not None:
+        base["gps"]["error_model"] = gnss_error_model
     if aiding_opt is not None:
         from .aiding.base import parse_list
 

@@ -90,6 +90,14 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "velocity_delay": ("num", "s", "the receiver's velocity is valid this long before its fix's stamp (RTKLIB's "
                            "mean over the epoch interval: half the step); each fix then gets the velocity at its stamp, "
                            "interpolated between the rows (insgps_cli/gnss_model.py; insgps tune measures it); 0 = as is"),
+        "error_model": ("str", "", "the receiver's position error in the EKFs: white (the fix sigmas alone; default) or "
+                        "markov (plus a first-order Gauss-Markov error per axis N, E, D of sigma markov_sigma and "
+                        "correlation time markov_tau, three more error states: an RTK solution's time-correlated "
+                        "errors; formats/config.md)"),
+        "markov_sigma": ("vec", "m", "error_model = markov: steady-state sigma of the receiver's Gauss-Markov position "
+                         "error (N, E, D; [h, h, v] for horizontal / vertical)"),
+        "markov_tau": ("vec", "s", "error_model = markov: correlation time of the receiver's Gauss-Markov position "
+                       "error (N, E, D)"),
     },
     "filter": {
         "q_discretization": ("str", "", "first (Q = G Qc G' dt) or trapezoid (KF-GINS)"),
@@ -175,6 +183,7 @@ STATES = (15, 21, 27)     # [filter] states (estimators/error_model.py)
 MECHANIZATIONS = ("B", "A")
 ATTITUDE_RESETS = ("rotate", "jacobian", "none")
 BIAS_MODELS = ("single", "markov")
+GNSS_ERROR_MODELS = ("white", "markov")     # [gps] error_model (estimators/error_model.py gnss_markov_*)
 NHC_SPECIFIC_FORCES = ("constrained", "measured")     # [aiding] nhc_specific_force (docs/aiding.md)
 OGG_CHOICES = {"ogg.earth_model": ("paper", "ned"), "ogg.normalization": ("unit", "none"),
                "ogg.initial_velocity": ("gps", "thesis"), "ogg.velocity_interpolation": ("linear", "hold")}
@@ -292,6 +301,8 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be one of {', '.join(ATTITUDE_RESETS)}, not {val!r}")
         if key == "filter.bias_model" and val not in BIAS_MODELS:
             raise ConfigError(path, key, f"must be one of {', '.join(BIAS_MODELS)}, not {val!r}")
+        if key == "gps.error_model" and val not in GNSS_ERROR_MODELS:
+            raise ConfigError(path, key, f"must be one of {', '.join(GNSS_ERROR_MODELS)}, not {val!r}")
         if key == "aiding.nhc_specific_force" and val not in NHC_SPECIFIC_FORCES:
             raise ConfigError(path, key, f"must be one of {', '.join(NHC_SPECIFIC_FORCES)}, not {val!r}")
         if key == "aiding.sources":
@@ -587,6 +598,10 @@ class FilterConfig:
     curvature_consider: bool = False   # reported covariance: + the second-order consider term (curvature.py)
     sigma_turn_on: np.ndarray = field(default_factory=lambda: np.zeros(6))
     q_bias_rw: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    # [gps] error_model = "markov": the receiver's Gauss-Markov position error (N, E, D) [m, s]
+    gnss_error_model: str = "white"
+    gnss_markov_sigma: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gnss_markov_tau: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
 
 
 def _v3(x):
@@ -622,6 +637,7 @@ def to_si(doc: dict) -> FilterConfig:
                           "initial sigmas must be positive (P0 must be positive definite)")
     states = int(flt.get("states", 15))
     sigma_imu0, q_imu = _imu_error_states(imu, states)
+    gnss_model, gm_sigma, gm_tau = _gnss_markov(gps)
     keys = [k for k in ("latitude", "longitude", "height") if k in ini]
     if keys and len(keys) < 3:
         missing = [k for k in ("latitude", "longitude", "height") if k not in ini]
@@ -653,7 +669,28 @@ def to_si(doc: dict) -> FilterConfig:
         ogg=ogg_to_si(doc.get("ogg")), aiding=aiding_to_si(doc.get("aiding")),
         states=states, sigma_imu0=sigma_imu0, q_imu=q_imu, attitude_reset=str(flt.get("attitude_reset", "rotate")),
         bias_model=bias_model, q_bias_rw=q_rw, curvature_consider=bool(flt.get("curvature_consider", False)),
+        gnss_error_model=gnss_model, gnss_markov_sigma=gm_sigma, gnss_markov_tau=gm_tau,
         sigma_turn_on=np.concatenate([_v3(imu["accel_turn_on_bias"]) * MG, _v3(imu["gyro_turn_on_bias"]) * DEG_H]))
+
+
+def _gnss_markov(gps: dict):
+    """([gps] error_model, markov_sigma (3,) m, markov_tau (3,) s) in SI; with "markov" both must be given,
+    sigma positive and tau finite (an infinite tau is a random constant, not a stationary error: P0 and
+    the process would disagree)."""
+    model = str(gps.get("error_model", "white"))
+    sig = _v3(gps.get("markov_sigma", 0.0))
+    tau = _v3(gps.get("markov_tau", float("inf")))
+    if model != "markov":
+        return model, sig, tau
+    for key in ("markov_sigma", "markov_tau"):
+        if key not in gps:
+            raise ConfigError(None, f"gps.{key}", 'must be given with [gps] error_model = "markov"')
+    if not np.all(sig > 0):
+        raise ConfigError(None, "gps.markov_sigma", 'must be positive on every axis with [gps] error_model = "markov" '
+                          '(the Gauss-Markov states\' P0; 0: error_model = "white")')
+    if not np.all(np.isfinite(tau)):
+        raise ConfigError(None, "gps.markov_tau", 'must be finite with [gps] error_model = "markov"')
+    return model, sig, tau
 
 
 def _check_markov(imu, tau_a, tau_g, bi_a, bi_g):

@@ -47,6 +47,17 @@ Deterministic stages:
    on which the innovations do not bound it. Ten minutes of a tactical IMU bound its bias random walks
    from above only (bench/bench_tune.py): their value is then the prior's, and the output says so.
 
+With the receiver's Gauss-Markov position error in the base tuning (``[gps] error_model = "markov"``,
+``insgps tune --gnss-error-model markov``), its sigma (from the base's ``markov_sigma`` or the white
+part's start) and correlation time (from ``markov_tau`` or 10 s), each horizontal (N and E together)
+and vertical, are four more scales of θ (prior σ ln 10 each), searched with the rest by the same
+likelihood; the receiver's covariance is then taken as the total error it is meant to be and the
+white part becomes constant sigmas (``use_receiver_covariance = false``, ``sigma_pos`` / ``sigma_vel``
+tuned from its median: a floor cannot take it below the receiver's sigma). A time-correlated
+receiver error shows as innovations correlated from fix to fix, which the Gauss-Markov states whiten,
+and the likelihood is that of the whitened innovations; the white part (the GNSS scales above) is
+searched with them.
+
 With aiding sources in the base tuning (``[aiding] sources``), their sigmas (AIDING_PARAMS) are scales
 of theta too, and −2 ln L of the aiding updates (:func:`aiding_neg2_loglik`) is added, each aiding scale
 refined alone after the search (bounded Brent: Powell's line searches stop at their bracket). On a
@@ -83,6 +94,13 @@ from .allan import DEG_H
 WHITE_CLUSTERS = (1, 2, 4, 8)
 #: the tuned scales, in the order of theta
 PARAMS = ("arw", "vrw", "gyro_bias_rw", "accel_bias_rw", "gnss_pos", "gnss_vel")
+#: the receiver's Gauss-Markov position error's scales ([gps] error_model = "markov" in the base tuning):
+#: its sigma and its correlation time, horizontal (N, E together) and vertical, after the aiding sigmas
+GNSS_MARKOV_PARAMS = ("gnss_markov_sigma_h", "gnss_markov_sigma_v", "gnss_markov_tau_h", "gnss_markov_tau_v")
+#: their starts when the base tuning gives none: sigma as the white part's start, tau [s]
+GNSS_MARKOV_TAU0 = 10.0
+#: the coarse grid of their start (steps of ln 3 on the sigma and tau scales, :func:`tune`)
+GM_GRID = (-1, 0, 1, 2, 3)
 #: the [aiding] sigmas tuned with each aiding source (``[aiding] sources`` of the base tuning), appended
 #: to PARAMS in this order
 AIDING_PARAMS = {"nhc": ("nhc_sigma_lateral", "nhc_sigma_vertical"), "zupt": ("zupt_sigma",),
@@ -367,6 +385,10 @@ def held_neg2_loglik(res, held, cfg, cap: float = GATE_CAP) -> tuple[float, int]
         r2 = np.where(np.isfinite(r2), r2, np.asarray(cfg.gps_sigma_pos, float) ** 2)
     else:
         r2 = np.broadcast_to(np.asarray(cfg.gps_sigma_pos, float) ** 2, e.shape)
+    if getattr(cfg, "gnss_error_model", "white") == "markov":
+        # the receiver's Gauss-Markov error of a held-back fix: its stationary variance (the estimate of it
+        # at the outage's start has decayed over the outage; the Result keeps no P of those states)
+        r2 = r2 + np.asarray(cfg.gnss_markov_sigma, float) ** 2
     s = sp2 + r2
     ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1)
     nis = np.minimum(np.sum(e[ok] ** 2 / s[ok], axis=1), chi2.ppf(cap, 3))
@@ -433,9 +455,14 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     gps0 = base_doc["gps"]
     has_cov = log.gps is not None and log.gps.pos_cov is not None and bool(gps0.get("use_receiver_covariance", True))
     const = False
+    gnss_markov = str(gps0.get("error_model", "white")) == "markov"
     if has_cov:
         d = np.sqrt(np.diagonal(log.gps.pos_cov, axis1=1, axis2=2))
-        const = bool(np.all(np.nanmax(d, axis=0) <= 1.001 * np.nanmin(d, axis=0)))
+        # with the receiver's Gauss-Markov error tuned, its covariance is taken as the total (white +
+        # correlated) error it is meant to be: the white part becomes constant sigmas tuned from its
+        # median, the correlated one the Gauss-Markov states' (a floor could not take the white part below
+        # the receiver's sigma: on the rtklibexplorer drive RTKLIB's 1 cm against a fix-to-fix scatter of 5 mm)
+        const = gnss_markov or bool(np.all(np.nanmax(d, axis=0) <= 1.001 * np.nanmin(d, axis=0)))
     if has_cov and not const:
         # the receiver's sigmas vary: tune the floors on them (scales below 1 would do nothing)
         keys = ("min_sigma_pos", "min_sigma_vel")
@@ -445,7 +472,8 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         start["gnss_pos"] = np.maximum(np.maximum(sp, np.asarray(gps0.get("min_sigma_pos", 0.0), float)), 1e-3)
         start["gnss_vel"] = np.maximum(np.maximum(sv, np.asarray(gps0.get("min_sigma_vel", 0.0), float)), 1e-3)
     elif const:
-        # a constant receiver sigma (a simulator's): tune constant sigmas in place of the receiver's
+        # a constant receiver sigma (a simulator's), or the white part of the Gauss-Markov model: tune
+        # constant sigmas in place of the receiver's
         keys = ("sigma_pos", "sigma_vel")
         start["gnss_pos"] = np.sqrt(np.nanmedian(np.diagonal(log.gps.pos_cov, axis1=1, axis2=2), axis=0))
         start["gnss_vel"] = (np.sqrt(np.nanmedian(np.diagonal(log.gps.vel_cov, axis1=1, axis2=2), axis=0))
@@ -457,9 +485,18 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         start["gnss_vel"] = np.broadcast_to(np.asarray(gps0["sigma_vel"], float), (3,)).copy()
 
     aid_keys = aiding_params(base_doc)
-    params = PARAMS + aid_keys
+    # the receiver's Gauss-Markov position error (error_model = "markov"): its sigma and tau are scales too
+    gm_keys = GNSS_MARKOV_PARAMS if gnss_markov else ()
+    params = PARAMS + aid_keys + gm_keys
     for k in aid_keys:
         start[k] = np.asarray(float(base_doc["aiding"][k]))
+    if gm_keys:
+        sg0 = (np.broadcast_to(np.asarray(gps0["markov_sigma"], float), (3,)).copy()
+               if "markov_sigma" in gps0 else np.asarray(start["gnss_pos"], float).copy())
+        tau0 = (np.broadcast_to(np.asarray(gps0["markov_tau"], float), (3,)).copy()
+                if "markov_tau" in gps0 else np.full(3, GNSS_MARKOV_TAU0))
+        start["gnss_markov_sigma_h"], start["gnss_markov_sigma_v"] = sg0[:2], sg0[2:]
+        start["gnss_markov_tau_h"], start["gnss_markov_tau_v"] = tau0[:2], tau0[2:]
 
     def tables(theta):
         v = {p: (start[p] * math.exp(th)).tolist() for p, th in zip(params, theta)}
@@ -469,6 +506,9 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         gps = {keys[0]: v["gnss_pos"], keys[1]: v["gnss_vel"], "velocity_delay": velocity_delay}
         if const:
             gps["use_receiver_covariance"] = False
+        if gm_keys:
+            gps.update(error_model="markov", markov_sigma=v["gnss_markov_sigma_h"] + v["gnss_markov_sigma_v"],
+                       markov_tau=v["gnss_markov_tau_h"] + v["gnss_markov_tau_v"])
         out = {"imu": imu, "gps": gps}
         if aid_keys:
             out["aiding"] = {k: float(v[k]) for k in aid_keys}
@@ -484,8 +524,8 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
 
     cache, hist = {}, []
     total = (max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(params) if scan else 0)
-             + AID_REFINE_RUNS * len(aid_keys))
-    prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * len(aid_keys))
+             + AID_REFINE_RUNS * len(aid_keys) + (len(GM_GRID) ** 2 if gm_keys else 0))
+    prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * (len(aid_keys) + len(gm_keys)))
 
     run_log, held = log, None
     # more schedules of simulated outages (drift_outages): the drift search (and its NIS constraint) pools
@@ -532,6 +572,23 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
 
     x0 = np.zeros(len(params))
     first = run(x0)
+    if gm_keys:
+        # the Gauss-Markov error's start: a coarse grid of its sigma and tau (horizontal and vertical scaled
+        # together, steps of ln 3: sigma x1/3..x27, tau x1/3..x27 of their starts), the best point the
+        # search's start. Powell's line searches from the white part's sigma and 10 s alone stopped in a
+        # poorer optimum on a generated log (sigma x3, tau x2.5 of the generator's, -2 ln L 430 above
+        # the generator's own values)
+        i_s = [params.index(k) for k in GNSS_MARKOV_PARAMS[:2]]
+        i_t = [params.index(k) for k in GNSS_MARKOV_PARAMS[2:]]
+        best_x, best_f = x0, objective(x0)
+        for ks in GM_GRID:
+            for kt in GM_GRID:
+                th = np.zeros(len(params))
+                th[i_s], th[i_t] = ks * math.log(3.0), kt * math.log(3.0)
+                f = objective(th)
+                if f < best_f:
+                    best_x, best_f = th, f
+        x0 = best_x
     # Powell's method: a line search along each log-scale in turn (both directions), then along the
     # directions it has learnt. Measured on the tactical 600 s circle, 80 runs: -2 ln(posterior) 5412.5
     # after 67 runs against 5423.6 for Nelder-Mead (steps ln 3 up from theta = 0) after 79, whose result
@@ -546,7 +603,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         # and Powell's line searches stop at their bracket (scipy's Brent tolerance is 100 xtol): measured on a
         # generated car, every aiding scale ended at exactly -1.618 ln 3 (x0.169) while the likelihood's minimum
         # lay at the generator's value. So each is refined alone (bounded Brent, the others held), in turn
-        for i in range(len(PARAMS), len(params)):
+        for i in range(len(PARAMS), len(PARAMS) + len(aid_keys)):
             def along(x, i=i):
                 th = np.array(theta, dtype=float)
                 th[i] = x

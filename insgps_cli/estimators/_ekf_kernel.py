@@ -31,7 +31,7 @@ from ..earth import radii_s
 from ..mechanization import step_a, step_b
 from ..rotation import quat_mul_s, quat_to_dcm_s, rotvec_to_quat_s
 from .error_model import (f_pattern, fill_bias_markov, fill_imu_states, fill_noise, fill_system_matrix, gain_inverse,
-                          gps_model)
+                          gnss_markov_measurement, gnss_markov_step, gps_model)
 
 MODE_CLOSED, MODE_OPEN, MODE_NONE = 0, 1, 2
 #: what the closed-loop reset C <- Exp(phi^) C does to P ([filter] attitude_reset): nothing (KF-GINS),
@@ -508,13 +508,15 @@ def _joseph(P, dx, W, L, m, Hc, Rc, nu, K, N, M, X, row):
 def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
                 g_lat, g_lon, g_h, g_vel, dt_align, g_pcov, g_vcov, use_pcov, use_vcov, r_default, gate, lever,
                 inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, store, r_pm, r_dx, g_t, inn_re,
-                H, Hc, W, K, M, N, X, m6, v6, idx, kg, ka, n_imu, reset_mode):
+                H, Hc, W, K, M, N, X, m6, v6, idx, kg, ka, n_imu, reset_mode, i_p):
     """One fix: the innovation and H of error_model.gps_model, the gate and the update, for an n-state
     filter (n = P.shape[0]; H's columns past what gps_model writes stay zero). Work arrays: H, Hc (6, n),
     W, K (n, 6), M, N, X (n, n), m6 (4, 6, 6) (R, the present components' R, S, chol S), v6 (4, 6)
     (z, nu, y, row), idx (6,) int64. Returns False when S is not positive definite (fix skipped).
     ``store`` (for the RTS smoother): an accepted fix's prior P into r_pm[j] and its correction dx
-    (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P."""
+    (before the reset) into r_dx[j]; a gate recovery then uses the fix without inflating P. i_p >= 0: the
+    receiver's Gauss-Markov position error states there (error_model.gnss_markov_measurement), the
+    nominal s[10 + i_p - 15 ..] = -e^ (the correction of the fix)."""
     n = P.shape[0]
     R = m6[0]
     Rc = m6[1]
@@ -524,6 +526,9 @@ def _gps_update(j, tk, dt, cth0, cth1, cth2, s, ba, bg, P, dx, feedback,
     nu = v6[1]
     y = v6[2]
     gps_model(s, cth0 / dt, cth1 / dt, cth2 / dt, lever, g_lat, g_lon, g_h, g_vel, dt_align, z, H, n_imu)
+    if i_p >= 0:
+        e = 10 + i_p - N_CORE       # the nominal holds the fix correction -e^ (run_chunk's docstring)
+        gnss_markov_measurement(z, H, i_p, -s[e], -s[e + 1], -s[e + 2])
     # R (6x6) and the components present (their rows of H and entries of R compressed to the first m)
     for r in range(6):
         for c in range(6):
@@ -642,7 +647,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
               s, ba, bg, P, dx, prev, Phi, S_acc, F1, ist, xst, F, Sg, M, fptr, fcol,
               o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg, o_dx,
               inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t, ck_every, ck_p, r_pm, r_dx, inn_re,
-              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode, i_c, qrw, nhc_pc):
+              k_last, k_off, n_imu, kg, ka, fx, qx, o_xs, o_u, reset_mode, i_c, qrw, nhc_pc, i_p, gm_rate, gm_var):
     """Samples k_beg .. k_end-1 (k >= 1) of ekf.run_filter. ``t`` may be one chunk of the log (row 0 the
     last epoch of the chunk before, whose outputs are already in row 0 of the o_* arrays): ``k_last`` is
     the row of the log's last epoch (-1: not in this chunk; the coarse covariance step propagates
@@ -667,7 +672,13 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
     PSDs; the nominal total biases ba, bg then decay toward them, b^ <- c^ + (b^ - c^) exp(-dt/tau),
     at each step. nhc_pc (9,): with the NHC on and n_imu > 15, the projector onto the axes it constrains
     (aiding/_nhc_kernel.py: the accelerometer error states' columns of F then take the specific force
-    of the constrained motion); all zero: the measured specific force."""
+    of the constrained motion); all zero: the measured specific force. The receiver's Gauss-Markov
+    position error ([gps] error_model = "markov"): i_p its first state (-1: none; no F entries, the
+    exact transition error_model.gnss_markov_step after each propagation of P), gm_rate (3,) 1/tau,
+    gm_var (3,) sigma^2. Their error states are de = e^ - e (estimate minus truth, as dr: z_r = dr + de
+    - noise, H = +I); the nominal s[10 + i_p - 15 ..] holds the fix's correction u = -e^, so that the
+    generic closed-loop reset s += dx of the sensor-error states (_feedback) is e^ <- e^ - de^ (never
+    anything into the navigation state); it decays as the process's mean, u <- u exp(-dt/tau)."""
     n = P.shape[0]
     extra = n_imu > N_CORE
     use_pc = False
@@ -762,11 +773,16 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                 cg = s[13 + i_c - N_CORE + i]
                 ba[i] = ca + (ba[i] - ca) * math.exp(fa[i] * dt)
                 bg[i] = cg + (bg[i] - cg) * math.exp(fg[i] * dt)
+        if i_p >= 0:
+            for i in range(3):
+                s[10 + i_p - N_CORE + i] *= math.exp(-dt * gm_rate[i])
         tk = t[k]
         if not coarse:
             propagate(P, F, dt, Sg, trap, fptr, fcol, work)
             if openl:
                 phi_vec(dx, F, dt, fptr, fcol, tmp)
+            if i_p >= 0:
+                gnss_markov_step(P, dx, i_p, gm_rate, gm_var, dt, openl)
         else:
             nacc = ist[I_NACC]
             if nacc == 0:
@@ -800,6 +816,8 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                             tmp[a] = acc
                         for a in range(n):
                             dx[a] = tmp[a]
+                if i_p >= 0:
+                    gnss_markov_step(P, dx, i_p, gm_rate, gm_var, xst[X_ACC_T], openl)
                 ist[I_NACC] = 0
         # --- GPS updates due by this epoch
         while j < m_fix and g_t[j] <= tk + 1e-6:
@@ -810,7 +828,7 @@ def run_chunk(k_beg, k_end, mode, alg, t, th, vv, gy, ac,
                         g_lat[j], g_lon[j], g_h[j], g_vel[j], tk - g_t[j], g_pcov[j], g_vcov[j], use_pcov, use_vcov,
                         r_default, gate, lever, inn_nu, inn_s, inn_nis, inn_dof, inn_ok, p_upd, p_upd_t,
                         store, r_pm, r_dx, g_t, inn_re, H, Hc, W, K, M, N, work[0], m6, v6, idx, kg, ka, n_imu,
-                        reset_mode)
+                        reset_mode, i_p)
             j += 1
         _write_outputs(k, s, ba, bg, P, dx, openl, o_lat, o_lon, o_h, o_vel, o_quat, o_sig, o_catt, o_ba, o_bg,
                        o_dx, True)

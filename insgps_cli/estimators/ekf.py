@@ -30,7 +30,7 @@ from .. import chisq, earth, rotation
 from ..config import FilterConfig
 from ..log import Log
 from .base import Innovations, InitialState, Result
-from .error_model import N_MARKOV
+from .error_model import N_GNSS_MARKOV, N_MARKOV
 
 MODES = ("closed", "open", "none")
 
@@ -122,8 +122,11 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
             raise UsageError(f"[filter] states = {n_imu}: the RTS smoother (ekf-rts) has the 15-state model only; "
                              "run ekf-closed / ekf-open, or states = 15")
     i_c = markov_index(cfg, n_imu, mode=mode)
+    i_p = gnss_markov_index(cfg, n_imu, i_c, mode)
+    if i_p >= 0 and store is not None:
+        _gnss_markov_smoother()
     cov_step = float(getattr(cfg, "covariance_step", 0.0) or 0.0)
-    sig0 = initial_sigma(init, cfg, n_imu)          # 15 core, then the IMU error states ([filter] states)
+    sig0 = initial_sigma(init, cfg, n_imu, i_p >= 0)  # 15 core, the IMU error states ([filter] states), hidden ones
     aid = _aiding_schedule(log, cfg, t, k0, mode, cov_step, store, n_imu=n_imu, n_pre=len(sig0))
     _markov_aiding_smoother(i_c, aid, store is not None)
     s_extra = markov_nominal(init, n_imu, i_c)      # the turn-on parts' estimates (bias_model = "markov")
@@ -135,7 +138,8 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         init = dataclasses.replace(init, sigma=sig0)
         s_extra = tuple(s_extra) + (0.0,) * (aid.n_pre - 15 - len(s_extra)) + tuple(st.init for st in aid.states)
     ns = len(sig0)                  # error states: 15 core, the IMU ones, the turn-on ones, then the aiding ones
-    n_sig = _sigma_columns(ns, i_c)  # sigma output: not the Gauss-Markov turn-on states (see _sigma_columns)
+    i_h, n_h = hidden_states(n_imu, i_c, i_p)
+    n_sig = _sigma_columns(ns, i_h, n_h)  # sigma output: not the Gauss-Markov states (see _sigma_columns)
     # outputs, preallocated once; the kernels write row k at IMU epoch t[k]
     o = {"lat": np.empty(n), "lon": np.empty(n), "h": np.empty(n), "vel": np.empty((n, 3)), "quat": np.empty((n, 4)),
          "sig": np.empty((n, n_sig)), "catt": np.empty((n, 3, 3)), "ba": np.empty((n, 3)), "bg": np.empty((n, 3)),
@@ -189,7 +193,7 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
            "dof": np.zeros(m_fix, dtype=np.int64), "ok": np.zeros(m_fix, dtype=bool),
            "p": np.empty((m_fix, ns, ns)) if p_upd is None else p_upd, "pt": np.full(m_fix, np.nan),
            "re": np.zeros(m_fix, dtype=np.int64)}
-    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c)
+    args = (t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c, i_p)
     kernel = "numba" if jit else "python"
     _run(*args, jit, aid=aid)
     if progress is not None:
@@ -236,10 +240,11 @@ def run_filter(log: Log, cfg: FilterConfig, init: InitialState, mode: str, name:
         extra = {**(extra or {}), "imu_errors": o["xs"][:, :n_imu - 15], "imu_rates": o["u"]}
     res = Result(
         name=name, t=t, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_hist, bias_gyro=bg_hist,
-        sigma=_strip_markov(o["sig"], ns, i_c), cov_att=o["catt"],
+        sigma=_strip_markov(o["sig"], ns, i_h, n_h), cov_att=o["catt"],
         innovations=innovations if mode != "none" else None,
         p_update_t=inn["pt"][considered], p_update=_p_after_aiding(inn, considered), extra=extra,
         meta={"mode": mode, "states": n_imu, **({"bias_model": "markov"} if i_c >= 0 else {}),
+              **({"gnss_error_model": "markov"} if i_p >= 0 else {}),
               "fixes_used": fixes_used, "fixes_rejected": int((considered & ~inn_ok).sum()),
               "fixes_available": m_fix, "init": init.method, "init_note": init.note,
               "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
@@ -413,35 +418,73 @@ def _markov_aiding_smoother(i_c: int, aid, smoother: bool) -> None:
                          'them together yet; run ekf-closed / ekf-open, or one of the two')
 
 
-def _sigma_columns(ns: int, i_c: int) -> int:
+def hidden_states(n_imu: int, i_c: int, i_p: int) -> tuple[int, int]:
+    """(first index, count) of the block of Gauss-Markov states after the n_imu IMU ones that the sigma
+    output leaves out: the six turn-on states (bias_model = "markov", at i_c) and the receiver's three
+    position error states ([gps] error_model = "markov", at i_p, after them); (-1, 0) without either."""
+    n_h = (N_MARKOV if i_c >= 0 else 0) + (N_GNSS_MARKOV if i_p >= 0 else 0)
+    return (n_imu if n_h else -1), n_h
+
+
+def _sigma_columns(ns: int, i_c: int, n_h: int = N_MARKOV) -> int:
     """The sigma columns the kernel writes (the first of P's diagonal): every state but the Gauss-Markov
-    turn-on ones (bias_model = "markov", at i_c..i_c+5: the total biases 9-14 are the estimates); when
-    aiding states follow them, all ns (:func:`_strip_markov` then drops the turn-on columns)."""
+    ones (bias_model = "markov": the turn-on states, the total biases 9-14 are the estimates; [gps]
+    error_model = "markov": the receiver's position error), the n_h states from i_c (:func:`hidden_states`);
+    when aiding states follow them, all ns (:func:`_strip_markov` then drops the hidden columns)."""
     if i_c < 0:
         return ns
-    return ns - N_MARKOV if i_c + N_MARKOV == ns else ns
+    return ns - n_h if i_c + n_h == ns else ns
 
 
-def _strip_markov(sig: np.ndarray, ns: int, i_c: int) -> np.ndarray:
-    """The result's sigma (N, k): the written columns without the turn-on states' (see _sigma_columns),
+def _strip_markov(sig: np.ndarray, ns: int, i_c: int, n_h: int = N_MARKOV) -> np.ndarray:
+    """The result's sigma (N, k): the written columns without the hidden states' (see _sigma_columns),
     in state order: 15 core, the IMU ones, then any aiding states'."""
-    if i_c < 0 or sig.shape[1] != ns or i_c + N_MARKOV == ns:
+    if i_c < 0 or sig.shape[1] != ns or i_c + n_h == ns:
         return sig
-    return np.concatenate([sig[:, :i_c], sig[:, i_c + N_MARKOV:]], axis=1)
+    return np.concatenate([sig[:, :i_c], sig[:, i_c + n_h:]], axis=1)
 
 
-def initial_sigma(init: InitialState, cfg, n_imu: int) -> np.ndarray:
+def gnss_markov_index(cfg, n_imu: int, i_c: int, mode: str = "closed") -> int:
+    """The first of the receiver's Gauss-Markov position error states ([gps] error_model = "markov":
+    after the IMU states and the six turn-on states, before any aiding states), -1 for the white model
+    or the free INS (no fixes)."""
+    if getattr(cfg, "gnss_error_model", "white") != "markov" or mode == "none":
+        return -1
+    return n_imu + (N_MARKOV if i_c >= 0 else 0)
+
+
+def gnss_markov_consts(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """run_chunk's (gm_rate, gm_var) (3,) each: 1/tau and sigma^2 of the receiver's Gauss-Markov position
+    error ([gps] markov_tau, markov_sigma; zeros for the white model)."""
+    if getattr(cfg, "gnss_error_model", "white") != "markov":
+        return np.zeros(3), np.zeros(3)
+    tau = np.asarray(cfg.gnss_markov_tau, dtype=float).reshape(3)
+    sig = np.asarray(cfg.gnss_markov_sigma, dtype=float).reshape(3)
+    return np.ascontiguousarray(1.0 / tau), np.ascontiguousarray(sig ** 2)
+
+
+def _gnss_markov_smoother() -> None:
+    from ..errors import UsageError
+
+    raise UsageError('[gps] error_model = "markov": the RTS smoother (ekf-rts) has no receiver position error states '
+                     'yet; run ekf-closed / ekf-open, or error_model = "white"')
+
+
+def initial_sigma(init: InitialState, cfg, n_imu: int, gnss_markov: bool = False) -> np.ndarray:
     """The initial error-state sigma: the 15 core ones of ``init``, then (n_imu > 15) the IMU error
     states' of the configuration ([imu] scale factor / misalignment sigmas), then ([filter] bias_model
-    = "markov") the six turn-on parts' ([imu] *_turn_on_bias), then any states of ``init`` beyond its
-    15 (aiding)."""
+    = "markov") the six turn-on parts' ([imu] *_turn_on_bias), then (``gnss_markov``: [gps] error_model
+    = "markov") the receiver's position error's stationary sigma ([gps] markov_sigma), then any states
+    of ``init`` beyond its 15 (aiding)."""
     sig = np.asarray(init.sigma, dtype=float)
     markov = getattr(cfg, "bias_model", "single") == "markov"
-    if n_imu <= 15 and not markov:
+    if n_imu <= 15 and not markov and not gnss_markov:
         return sig
     parts = [sig[:15], np.asarray(cfg.sigma_imu0, dtype=float)[:n_imu - 15]]
     if markov:
         parts.append(np.asarray(cfg.sigma_turn_on, dtype=float).reshape(N_MARKOV))
+    if gnss_markov:
+        parts.append(np.asarray(cfg.gnss_markov_sigma, dtype=float).reshape(N_GNSS_MARKOV))
     return np.concatenate(parts + [sig[15:]])
 
 
@@ -510,7 +553,7 @@ def markov_q(cfg) -> np.ndarray:
     return np.ascontiguousarray(getattr(cfg, "q_bias_rw", np.zeros(6)), dtype=float).reshape(6)
 
 
-def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c, jit, aid=None):
+def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, progress, n_imu, i_c, i_p, jit, aid=None):
     """The loop of :mod:`._ekf_kernel` in chunks (progress between them); compiled, or as plain Python.
     With ``aid`` (an aiding schedule, insgps_cli.aiding.runner) a chunk also ends at each aiding
     epoch, where the aiding updates are applied to the state arrays and the epoch's outputs rewritten."""
@@ -562,7 +605,8 @@ def _run(t, th, vv, imu, k0, s0, ba, bg, P, fx, inn, o, cfg, mode, cov_step, pro
              o["lat"], o["lon"], o["h"], o["vel"], o["quat"], o["sig"], o["catt"], o["ba"], o["bg"], o_dx,
              inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
              o["ck_every"], o["ck_p"], o["r_pm"], o["r_dx"], inn["re"])
-    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg), i_c, markov_q(cfg), nhc_projector(cfg, n_imu, mode))
+    imu_args = (n_imu, kg, ka, fxd, qx, o["xs"], o["u"], reset_mode(cfg), i_c, markov_q(cfg), nhc_projector(cfg, n_imu, mode),
+                i_p, *gnss_markov_consts(cfg))
     k = 1
     epochs = aid.epochs if aid is not None else np.empty(0, dtype=np.int64)
     ext = None
@@ -673,8 +717,12 @@ class FilterRun:
             fg=np.array([0.0 if math.isinf(x) else -1.0 / x for x in cfg.tau_gyro]))
         self.n_imu = n_imu = int(getattr(cfg, "states", 15) or 15)
         self.i_c = markov_index(cfg, n_imu, mode=mode)
+        self.i_p = gnss_markov_index(cfg, n_imu, self.i_c, mode)
+        if self.i_p >= 0 and smoother:
+            _gnss_markov_smoother()
+        self.gm_rate, self.gm_var = gnss_markov_consts(cfg)
         self.nhc_pc = nhc_projector(cfg, n_imu, mode)
-        sig0 = initial_sigma(init, cfg, n_imu)
+        sig0 = initial_sigma(init, cfg, n_imu, self.i_p >= 0)
         # --aiding: the schedule built as the chunks come (aiding.runner.Schedule.streamed); ``aiding_input``
         # = (gps, odometer) of the whole run (the standstill detector's GNSS / odometer criteria, the
         # odometer's samples)
@@ -685,7 +733,8 @@ class FilterRun:
             n_st = len(self.aid.states)
             sig0 = np.concatenate([sig0, [st.sigma for st in self.aid.states]])
         ns = self.ns = len(sig0)     # error states: 15 core, the IMU ones (states), then aiding ones
-        self.n_sig = _sigma_columns(ns, self.i_c)     # sigma output: not the turn-on states (_sigma_columns)
+        self.i_h, self.n_h = hidden_states(n_imu, self.i_c, self.i_p)
+        self.n_sig = _sigma_columns(ns, self.i_h, self.n_h)     # sigma output: not the Gauss-Markov states
         ext = markov_nominal(init, n_imu, self.i_c)
         self.s = np.concatenate([np.array(init.nav_tuple(), dtype=float), ext, np.zeros(ns - kn.N_CORE - len(ext))])
         if n_st:
@@ -925,7 +974,7 @@ class FilterRun:
                            o["dx"], inn["nu"], inn["s"], inn["nis"], inn["dof"], inn["ok"], inn["p"], inn["pt"],
                            ck_every, ck_p, r_pm, r_dx, inn["re"], k_last, k_off,
                            self.n_imu, self.kg, self.ka, self.fxd, self.qx, o["xs"], o["u"], reset_mode(self.cfg),
-                           self.i_c, markov_q(self.cfg), self.nhc_pc)
+                           self.i_c, markov_q(self.cfg), self.nhc_pc, self.i_p, self.gm_rate, self.gm_var)
 
         k_end_last = len(t) - 1 if final else -1
         ext_h = None
@@ -976,7 +1025,8 @@ class FilterRun:
         if ext_h is not None:
             extra = {**(extra or {}), **{st.name: ext_h[keep, i].copy() for i, st in enumerate(self.aid.states)}}
         res = Result(name=self.name, t=tt, lat=lat, lon=lon, h=h, vel=vel, quat=quat, bias_accel=ba_h,
-                     bias_gyro=bg_h, sigma=_strip_markov(o["sig"][keep], self.ns, self.i_c), cov_att=o["catt"][keep],
+                     bias_gyro=bg_h, sigma=_strip_markov(o["sig"][keep], self.ns, self.i_h, self.n_h),
+                     cov_att=o["catt"][keep],
                      innovations=None,
                      p_update_t=p_upd_t, p_update=p_upd, meta={"init": self.init.method, "states": self.n_imu},
                      extra=extra)
@@ -1059,7 +1109,8 @@ class FilterRun:
                 "q_discretization": cfg.q_discretization, "mechanization": cfg.mechanization,
                 "covariance_step": self.cov_step, "kernel": "numba" if self.jit else "python", "reanchors": reanchor_events(innovations),
                 "aiding": None, "states": self.n_imu, **({"bias_model": "markov"} if self.i_c >= 0 else {}),
-                **({"curvature_consider": True} if self.consider is not None else {})}
+                **({"curvature_consider": True} if self.consider is not None else {}),
+                **({"gnss_error_model": "markov"} if self.i_p >= 0 else {})}
         aid = self.aid
         if aid is not None:
             from ..aiding.runner import summary as aiding_summary

@@ -161,6 +161,57 @@ def fill_bias_markov(F, Sg, i_c, fa, fg, qrw, dt):
         Sg[i_c + 3 + i, 12 + i] = qg
 
 
+#: the receiver's Gauss-Markov position error states ([gps] error_model = "markov"): N, E, D, after the
+#: IMU states and the six turn-on states (bias_model = "markov"), before any aiding states
+N_GNSS_MARKOV = 3
+
+
+@kernel
+def gnss_markov_step(P, dx, i_p, rate, var, dt, openl):
+    """The exact transition of the receiver's Gauss-Markov position error states i_p..i_p+2 over dt
+    ([gps] error_model = "markov"; e' = -e/tau + w, E[w w'] = 2 sigma^2/tau delta): with phi = exp(-dt/tau),
+    P <- G P G^T + Q, G the identity but phi on those states, Q = sigma^2 (1 - phi^2) on their diagonal
+    (van Loan's Phi and Q of the scalar process, exactly); open loop (``openl``) also dx_e <- phi dx_e.
+    The states have no F entries of their own (their rows and columns of F are zero: nothing drives
+    them but their noise, they drive nothing), so applied after the propagation of the rest with
+    I + F dt over the same dt it completes the step exactly: the two transitions act on disjoint
+    blocks. rate (3,) = 1/tau, var (3,) = sigma^2."""
+    n = P.shape[0]
+    for a in range(3):
+        i = i_p + a
+        ph = math.exp(-dt * rate[a])
+        for c in range(n):
+            P[i, c] *= ph
+        for r in range(n):
+            P[r, i] *= ph
+        P[i, i] += var[a] * (1.0 - ph * ph)
+        if openl:
+            dx[i] *= ph
+
+
+@kernel
+def gnss_markov_measurement(z, H, i_p, e0, e1, e2):
+    """The receiver's Gauss-Markov position error in the GNSS position rows ([gps] error_model =
+    "markov"): the fix is p~ = p_ant + e + white noise, so the predicted fix is the INS's antenna
+    position plus the estimate e^ (e0, e1, e2, NED m) and z_r = p^_ant + e^ - p~; with the state
+    de = e^ - e (estimate minus truth, as every error state), z_r = H_r dx + de - noise: H[a, i_p + a]
+    = +1 for the position rows a = 0..2 (the lever arm's columns unchanged); the velocity rows stay
+    those of the white model."""
+    z[0] += e0
+    z[1] += e1
+    z[2] += e2
+    for a in range(3):
+        H[a, i_p + a] = 1.0
+
+
+def gnss_markov_transition(tau, sigma, dt):
+    """(phi (3,), q (3,)) of :func:`gnss_markov_step` over dt for tau, sigma (3,) each."""
+    tau = np.broadcast_to(np.asarray(tau, dtype=float), (3,))
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (3,))
+    ph = np.exp(-dt / tau)
+    return ph, sig ** 2 * (1.0 - ph ** 2)
+
+
 #: the Gauss-Markov bias model's extra states (bias_model = "markov"): the turn-on parts of the
 #: accelerometer and gyro biases, after the n_imu IMU error states
 N_MARKOV = 6
@@ -406,13 +457,19 @@ def noise_gqg(cbn, q_accel, q_gyro, q_bias_accel, q_bias_gyro, n_imu=15, q_x=Non
     return Q
 
 
-def gps_innovation(s, omega_ib_b, lever, gps_lat, gps_lon, gps_h, gps_vel, dt_align=0.0, n_imu=15, n_states=None):
+def gps_innovation(s, omega_ib_b, lever, gps_lat, gps_lon, gps_h, gps_vel, dt_align=0.0, n_imu=15, n_states=None,
+                   i_gm=-1, e_gm=None):
     """(z (6,), H (6 x n_states)) of :func:`gps_model` for the state s (10,), n_imu IMU error states
-    (n_states >= n_imu: aiding states after them, zero columns here)."""
+    (n_states >= n_imu: aiding states after them, zero columns here); ``i_gm`` >= 0: the receiver's
+    Gauss-Markov position error states there with the estimate ``e_gm`` (3,) NED m
+    (:func:`gnss_markov_measurement`)."""
     z, H = np.empty(6), np.empty((6, n_imu if n_states is None else n_states))
     w = np.asarray(omega_ib_b, dtype=float)
     gps_model(np.asarray(s, dtype=float), float(w[0]), float(w[1]), float(w[2]), np.asarray(lever, dtype=float),
               gps_lat, gps_lon, gps_h, np.asarray(gps_vel, dtype=float), dt_align, z, H, n_imu)
+    if i_gm >= 0:
+        e = np.zeros(3) if e_gm is None else np.asarray(e_gm, dtype=float)
+        gnss_markov_measurement(z, H, int(i_gm), float(e[0]), float(e[1]), float(e[2]))
     return z, H
 
 

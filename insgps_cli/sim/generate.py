@@ -122,7 +122,7 @@ def log_meta(traj: Trajectory, *, imu_rate, imu_spec, preset_name, gps_spec, gps
         "scenario_params": _jsonable(traj.params), "preset": preset_name, "gps_preset": gps_preset, "seed": int(seed),
         "imu_rate": float(imu_rate), "imu_sampling": imu_sampling,
         "imu_error_spec": _jsonable(dataclasses.asdict(imu_spec)),
-        "gps_spec": _jsonable(dataclasses.asdict(gps_spec)),
+        "gps_spec": _gps_spec_meta(gps_spec),
         "mag_spec": None if mag_spec is None else _jsonable(dataclasses.asdict(mag_spec)),
         "lever_arm": list(map(float, gps_spec.lever_arm)),
         "mag_reference_ned": None if mag_spec is None else list(map(float, mag_spec.reference_ned)),
@@ -139,6 +139,16 @@ def log_meta(traj: Trajectory, *, imu_rate, imu_spec, preset_name, gps_spec, gps
     if motion_spec is not None:
         meta["vehicle_motion_spec"] = _jsonable(dataclasses.asdict(motion_spec))
     return meta
+
+
+def _gps_spec_meta(gps_spec) -> dict:
+    """The GPS spec for the log's metadata: without the Gauss-Markov keys while it is off (the metadata
+    of before, bit for bit)."""
+    d = _jsonable(dataclasses.asdict(gps_spec))
+    if not gps_spec.markov:
+        d.pop("markov_sigma", None)
+        d.pop("markov_tau", None)
+    return d
 
 
 def _jsonable(x):
@@ -268,6 +278,11 @@ def physical_tuning(meta: dict, imu_data=None, f_rms: float | None = None, w_rms
     if isinstance(g, dict):
         gps = {"sigma_pos": [float(x) for x in g["sigma_pos"]], "sigma_vel": [float(x) for x in g["sigma_vel"]],
                "lever_arm": [float(x) for x in g["lever_arm"]]}
+        if any(float(x) > 0 for x in g.get("markov_sigma", ())):
+            # the receiver's Gauss-Markov position error: the filter's three error states of the same model
+            # (a zero-sigma axis gets a negligible one: the states need P0 > 0)
+            gps.update(error_model="markov", markov_sigma=[max(float(x), 1e-6) for x in g["markov_sigma"]],
+                       markov_tau=[float(x) if float(x) > 0 else 1.0 for x in g["markov_tau"]])
     # A log with no white noise at all (ideal, thesis) would give a filter with Q ~ 0 that trusts its
     # linearised model blindly: with the thesis's 0.01 rad/s gyro biases the first minute's degrees of
     # attitude error then leave it overconfident (measured: NIS 456, NEES 5e5 over the circle). A

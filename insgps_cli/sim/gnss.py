@@ -4,7 +4,11 @@ GPS (antenna fixes, NED noise)::
 
     p_ant = p + D_R⁻¹ C_b^n ℓ^b                                        (lever arm ℓ^b, body FRD, IMU -> antenna)
     v_ant = v^n + C_b^n (ω_ib^b × ℓ^b) − ω_in^n × (C_b^n ℓ^b)          (SPEC §5.4)
-    p_GPS = p_ant ⊕ n_p   (n_p ~ N(0, diag σ_pos²) in NED metres, converted with D_R⁻¹ at p_ant)
+    p_GPS = p_ant ⊕ (e + n_p)   (n_p ~ N(0, diag σ_pos²) in NED metres, converted with D_R⁻¹ at p_ant)
+    e_k = φ e_{k−1} + σ_m sqrt(1 − φ²) ν_k,  φ = exp(−Δt/τ_m),  e_0 = σ_m ν_0
+                          (the receiver's Gauss-Markov position error per axis N, E, D: ``markov_sigma`` σ_m,
+                          ``markov_tau`` τ_m; off, e = 0, by default; the log's pos_cov is σ_pos² alone,
+                          as a receiver's formal covariance knows nothing of it)
     v_GPS = v_ant + n_v   (n_v ~ N(0, diag σ_vel²))
 
 Magnetometer (body FRD, tesla)::
@@ -13,7 +17,8 @@ Magnetometer (body FRD, tesla)::
 
 Randomness: noise is drawn for every epoch from the caller's generator in a fixed order (position
 (M, 3) then velocity (M, 3)) BEFORE outage epochs are removed, so outages do not change the noise on
-the epochs that remain.
+the epochs that remain. The Gauss-Markov error's normals come from a stream of their own
+(:func:`markov_rng`), drawn only when it is on: a log without it is the log of before, bit for bit.
 """
 
 from __future__ import annotations
@@ -87,13 +92,17 @@ class GpsSpec:
     ``rate`` [Hz]; ``sigma_pos`` (N, E, D) [m] and ``sigma_vel`` (N, E, D) [m/s] 1σ white noise;
     ``lever_arm`` (3,) [m] body FRD, IMU -> antenna; ``outages``: (start_s, duration_s) windows, in
     the log's time base, in which there is no fix (epochs with start <= t < start + duration are
-    removed)."""
+    removed); ``markov_sigma`` (N, E, D) [m] and ``markov_tau`` (N, E, D) [s]: the receiver's
+    first-order Gauss-Markov position error (an RTK solution's time-correlated error), off while every
+    sigma is 0 (the default); tau must be positive where sigma is."""
 
     rate: float = 1.0
     sigma_pos: Any = (0.1, 0.1, 0.1)
     sigma_vel: Any = (0.1, 0.1, 0.1)
     lever_arm: Any = (0.0, 0.0, 0.0)
     outages: Any = ()
+    markov_sigma: Any = (0.0, 0.0, 0.0)
+    markov_tau: Any = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         object.__setattr__(self, "rate", _positive_rate("rate", self.rate))
@@ -101,6 +110,16 @@ class GpsSpec:
         object.__setattr__(self, "sigma_vel", _triple("sigma_vel", self.sigma_vel, sigma=True))
         object.__setattr__(self, "lever_arm", _triple("lever_arm", self.lever_arm, sigma=False))
         object.__setattr__(self, "outages", _outages(self.outages))
+        object.__setattr__(self, "markov_sigma", _triple("markov_sigma", self.markov_sigma, sigma=True))
+        object.__setattr__(self, "markov_tau", _triple("markov_tau", self.markov_tau, sigma=True))
+        for sg, tau in zip(self.markov_sigma, self.markov_tau):
+            if sg > 0 and not tau > 0:
+                raise ValueError(f"markov_tau must be > 0 s where markov_sigma is > 0, got {self.markov_tau}")
+
+    @property
+    def markov(self) -> bool:
+        """True when the receiver's Gauss-Markov position error is on."""
+        return any(x > 0 for x in self.markov_sigma)
 
 
 GPS_PRESETS: dict[str, GpsSpec] = {
@@ -231,8 +250,36 @@ def outage_mask(t, outages) -> np.ndarray:
 
 
 # --- GPS --------------------------------------------------------------------------------------
+def markov_rng(seed: int) -> np.random.Generator:
+    """The stream of the receiver's Gauss-Markov position error of a seed: the sixth child of the seed's
+    SeedSequence (the generator's five streams, sim/generate.streams, are the first five: unchanged)."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(6)[5])
+
+
+def markov_position_error(t, spec: GpsSpec, normals, prev=None) -> np.ndarray:
+    """The receiver's Gauss-Markov position error (M, 3) NED [m] at the epochs t (M,) from the standard
+    normals (M, 3): e_k = phi e_{k-1} + sigma sqrt(1 - phi^2) nu_k, phi = exp(-(t_k - t_{k-1})/tau)
+    (the exact discrete process), starting stationary (e_0 = sigma nu_0) or, with ``prev`` = (t, e (3,))
+    of the epoch before (the generator in time chunks), from it."""
+    t = np.asarray(t, dtype=float)
+    nu = np.asarray(normals, dtype=float).reshape(len(t), 3)
+    sg = np.asarray(spec.markov_sigma, dtype=float)
+    tau = np.where(sg > 0, np.asarray(spec.markov_tau, dtype=float), 1.0)
+    out = np.empty((len(t), 3))
+    t_prev, e = (None, None) if prev is None else (float(prev[0]), np.asarray(prev[1], dtype=float))
+    for k in range(len(t)):
+        if e is None:
+            e = sg * nu[k]
+        else:
+            ph = np.exp(-(t[k] - t_prev) / tau)
+            e = ph * e + sg * np.sqrt(1.0 - ph * ph) * nu[k]
+        out[k] = e
+        t_prev = t[k]
+    return out
+
+
 def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: np.random.Generator | None,
-                 normals=None) -> Gps:
+                 normals=None, markov_error=None) -> Gps:
     """GPS antenna fixes from the TRUE IMU-point trajectory sampled at the GPS epochs.
 
     t (M,) [s]; lat, lon [rad], h [m] (M,) WGS-84; ``vel_ned`` (M, 3) [m/s]; ``quat`` (M, 4) q_b^n
@@ -240,7 +287,9 @@ def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: 
     with antenna position/velocity plus noise, diagonal ``pos_cov`` (σ_pos² [m²], NED) and
     ``vel_cov`` (σ_vel² [(m/s)²]), the epochs inside ``spec.outages`` removed. ``normals``: the
     (position, velocity) standard normals, each (M, 3), instead of drawing them from ``rng`` (the
-    generator in time chunks draws each from its own copy of the stream)."""
+    generator in time chunks draws each from its own copy of the stream). ``markov_error`` (M, 3): the
+    receiver's Gauss-Markov position error at the epochs (:func:`markov_position_error`), added to the
+    white position noise (None: none)."""
     t = np.asarray(t, dtype=float)
     m = len(t)
     lat, lon, h = (np.broadcast_to(np.asarray(x, dtype=float), (m,)) for x in (lat, lon, h))
@@ -262,6 +311,8 @@ def simulate_gps(t, lat, lon, h, vel_ned, quat, omega_ib_b, spec: GpsSpec, rng: 
     sv = np.asarray(spec.sigma_vel, dtype=float)
     z_p, z_v = (rng.standard_normal((m, 3)), None) if normals is None else normals
     n_p = z_p * sp
+    if markov_error is not None:
+        n_p = n_p + np.asarray(markov_error, dtype=float).reshape(m, 3)
     n_v = (rng.standard_normal((m, 3)) if normals is None else z_v) * sv
     dlat, dlon, dh = earth.ned_increment_to_geodetic(lat_a, h_a, n_p)
     lat_g, lon_g, h_g = lat_a + dlat, lon_a + dlon, h_a + dh

@@ -196,6 +196,8 @@ class GeneratedLog:
         for j in range(0, m, 1 << 16):
             gps_v.standard_normal((min(m - j, 1 << 16), 3))
         st["gps_v"] = gps_v
+        if self.gps_spec.markov:
+            st["gps_gm"] = gnss.markov_rng(self.seed)
         if self.odometer_spec is not None:
             spec = self.odometer_spec
             st["odo_scale"] = float(spec.scale_mean + spec.scale_sigma * rng_odo.standard_normal())
@@ -228,8 +230,15 @@ class GeneratedLog:
             gi = _epochs(k0, k1, *plan.gps) - k0
             m = len(gi)
             normals = (st["gps_p"].standard_normal((m, 3)), st["gps_v"].standard_normal((m, 3)))
+            e_gm = None
+            if "gps_gm" in st and m:
+                # the receiver's Gauss-Markov position error, carried from the last epoch of the piece before
+                e_gm = gnss.markov_position_error(t[gi], self.gps_spec, st["gps_gm"].standard_normal((m, 3)),
+                                                  st.get("gps_gm_prev"))
+                st["gps_gm_prev"] = (float(t[gi][-1]), e_gm[-1].copy())
             gps = gnss.simulate_gps(t[gi], state["lat"][gi], state["lon"][gi], state["h"][gi], state["vel"][gi],
-                                    state["quat"][gi], w_b[gi], self.gps_spec, None, normals=normals)
+                                    state["quat"][gi], w_b[gi], self.gps_spec, None, normals=normals,
+                                    markov_error=e_gm)
             mag = None
             if plan.mag is not None:
                 mi = _epochs(k0, k1, *plan.mag) - k0
