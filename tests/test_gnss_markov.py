@@ -258,6 +258,15 @@ def test_generated_log_carries_the_error_and_defaults_are_unchanged():
     assert "error_model" not in physical_tuning(a.meta, a.imu)["gps"]
     with pytest.raises(ValueError, match="markov_tau"):
         gnss.GpsSpec(markov_sigma=1.0)
+    # a sensor profile's [gps] table: both keys together, each checked with the other
+    s = gnss.gps_spec_from_mapping({"markov_sigma": [0.3, 0.3, 0.5], "markov_tau": 20.0}, "s.toml", section="gps")
+    assert s.markov and s.markov_tau == (20.0, 20.0, 20.0)
+    with pytest.raises(ConfigError) as exc:
+        gnss.gps_spec_from_mapping({"markov_sigma": 0.3}, "s.toml", section="gps")
+    assert exc.value.key == "gps.markov_sigma"
+    with pytest.raises(ConfigError) as exc:
+        gnss.gps_spec_from_mapping({"markov_sigma": 0.3, "markov_tau": -1.0}, "s.toml", section="gps")
+    assert exc.value.key == "gps.markov_tau"
 
 
 @pytest.fixture(scope="module")

@@ -170,6 +170,10 @@ def get_mag_preset(name: str) -> MagSpec:
     return _get(MAG_PRESETS, "magnetometer", name)
 
 
+#: keys validated together with another of the same table (GpsSpec's cross-check)
+_PARTNERS = {"markov_sigma": ("markov_tau",)}
+
+
 def _from_mapping(cls, presets, kind, d, path, section):
     pre = f"{section}." if section else ""
     if not isinstance(d, Mapping):
@@ -185,9 +189,14 @@ def _from_mapping(cls, presets, kind, d, path, section):
     for k in kwargs:
         if k not in names:
             raise ConfigError(path, pre + k, f"unknown key; valid keys: preset, {', '.join(names)}")
-    for k, v in kwargs.items():   # validate one key at a time so that the error names it
+    # validate one key at a time so that the error names it; markov_sigma with the table's markov_tau
+    # (checked alone first), which it needs
+    checked_with = {p for ps in _PARTNERS.values() for p in ps}
+    for k in [k for k in kwargs if k in checked_with] + [k for k in kwargs if k not in checked_with]:
+        v = kwargs[k]
+        partner = {k2: kwargs[k2] for k2 in _PARTNERS.get(k, ()) if k2 in kwargs}
         try:
-            replace(base, **{k: v})
+            replace(base, **{k: v}, **partner)
         except ValueError as exc:
             raise ConfigError(path, pre + k, str(exc)) from None
     return replace(base, **kwargs)
