@@ -116,7 +116,7 @@ def _update_args(n, P, dx, rng):
         inn_re=np.zeros(m, dtype=np.int64), H=np.zeros((6, n)), Hc=np.zeros((6, n)), W=np.zeros((n, 6)),
         K=np.zeros((n, 6)), M=np.zeros((n, n)), N=np.zeros((n, n)), X=np.zeros((n, n)), m6=np.zeros((4, 6, 6)), v6=np.zeros((4, 6)),
         idx=np.zeros(6, dtype=np.int64), kg=np.eye(3).reshape(9), ka=np.eye(3).reshape(9), n_imu=15,
-        reset_jac=False)
+        reset_jac=False, i_p=-1)
 
 
 @pytest.mark.parametrize("n", [16, 21])
