@@ -231,8 +231,25 @@ class _Spill:
                 raise OSError("the spilled log is shorter than written")
         return out
 
+    def patch(self, rows, cols, vals) -> None:
+        """Single values overwritten in place (row, column, value): the IMU's repaired spikes."""
+        for r, c, v in sorted(zip(np.asarray(rows).tolist(), np.asarray(cols).tolist(), np.asarray(vals, float).tolist())):
+            self.f.seek((int(r) * self.ncol + int(c)) * 8)
+            self.f.write(np.float64(v).tobytes())
+
     def close(self) -> None:
         self.f.close()
+
+
+#: the first column of each IMU signal in an IMU spill (t, gyro, accel[, dtheta, dv])
+_IMU_COL = {"gyro": 1, "accel": 4, "dtheta": 7, "dv": 10}
+
+
+def _patch_imu(spill: "_Spill", repairs) -> None:
+    """The Checker's repaired IMU values (validate.Checker.imu_repairs) written into the kept rows' spill."""
+    rows, names, axes, vals = repairs
+    if len(rows):
+        spill.patch(rows, [_IMU_COL[k] + int(a) for k, a in zip(names, axes)], vals)
 
 
 class _SpilledRows:
@@ -322,6 +339,7 @@ class McapSource(LogSource):
             rep = checker.finish(skel.gps, skel.mag, skel.odometer)
             if rep.errors:
                 raise ValidationError(str(path), rep.errors[0])
+            _patch_imu(self._imu, checker.imu_repairs())
             if getattr(checker, "truth_dropped", False) and self._truth is not None:
                 self._truth.close()
                 self._truth = None

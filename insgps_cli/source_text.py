@@ -28,7 +28,7 @@ import dataclasses
 import numpy as np
 
 from .log import Imu, Log, Truth
-from .source import McapSource, _col, _Spill, _SpilledRows
+from .source import McapSource, _col, _patch_imu, _Spill, _SpilledRows
 from .stamps import StampsWriter, median_step
 
 #: the readers whose logs stream (io.choose_reader's names)
@@ -137,7 +137,7 @@ class TextSource(McapSource):
     @classmethod
     def open(cls, reader: str, path, opts: dict, accept=()) -> tuple["TextSource", list[str]]:
         from .errors import LogError
-        from .validate import Checker, ValidationError, _apply_accept, check_accept_ids, reader_warnings
+        from .validate import Checker, ValidationError, reader_warnings
 
         if opts and reader not in ("mapped", "rosbag2"):
             raise NotStreamable(f"options {sorted(opts)}")
@@ -158,17 +158,17 @@ class TextSource(McapSource):
                 raise NotStreamable(str(e)) from None
             skel = scan.skel
             self._incr, self._tbias, self.sampling = scan.incr, scan.tbias, skel.imu.sampling
-            # as validate.check_log: the Checker without --accept, then the overrides (validate._apply_accept)
-            checker = Checker(path, meta=skel.meta if isinstance(skel.meta, dict) else None)
+            # as validate.check_log (the --accept overrides applied at finish; imu-spikes: the spikes kept as read)
+            checker = Checker(path, meta=skel.meta if isinstance(skel.meta, dict) else None, accept=accept)
             kept_t, kept_tt = self._check(checker, scan, skel)
             if checker.unsorted:
                 raise NotStreamable("the checker found stamps going backwards")
             rep = checker.finish(skel.gps, skel.mag, skel.odometer)
-            _apply_accept(rep, set(check_accept_ids(accept)))
             if {"imu-mostly-bad", "imu-too-short"} & rep.codes():
                 raise NotStreamable("no usable IMU record")
             if rep.errors:
                 raise ValidationError(path, rep.errors[0])
+            _patch_imu(self._imu, checker.imu_repairs())
             if checker._truth_none() and self._truth is not None:
                 self._truth.close()
                 self._truth, kept_tt = None, None

@@ -38,6 +38,19 @@ Cleaning (all readers)
     integrate across an IMU gap longer than ``[filter] max_imu_gap`` (they restart after it, see
     estimators/gaps.py).
 
+Isolated spikes (``imu-spikes``, warning; insgps_cli/spikes.py)
+    After that cleaning, a one-sample value far from both its neighbours while they agree with each
+    other and the signal beyond them is smooth, above 8x the local robust spread (the MAD of the
+    second differences over 32 samples each side) and above an absolute floor (10 m/s^2, 1 rad/s;
+    for increments x their step), is a corrupted value (a damaged digit in a text log), judged per
+    axis of the gyro, accelerometer and increments. It is repaired: replaced by the mean of its
+    two neighbours (the first / last sample by its one neighbour), on that axis of that signal only
+    (dropping the row would lose its interval's g dt of integrated specific force); the warning
+    counts them and names the first (row as read, time, value, neighbours, local spread).
+    ``--accept imu-spikes`` keeps them as read. Real vibration, shocks lasting 3 samples or more,
+    turns, steps and the real datasets give no finding (bench/bench_spikes.py fp). The checks
+    below see the repaired values.
+
 Time base
     An IMU whose median step is longer than 1 s (no IMU samples that slowly), or an IMU and GPS
     whose spans differ by a factor near 1e3, 1e6 or 1e9 (one clock in ms, us or ns), is an error.
@@ -150,7 +163,7 @@ from typing import Any
 
 import numpy as np
 
-from . import earth
+from . import earth, spikes
 from .errors import LogError, UsageError
 from .log import Gps, Imu, Log, Mag, Truth
 
@@ -193,6 +206,8 @@ CHECKS = {
     "imu-mostly-bad": ("imu", "more than half of the IMU rows unusable"),
     "imu-too-short": ("imu", "fewer than 2 usable IMU samples"),
     "imu-impossible": ("imu", "values no sensor produces (|f| > 1e5 m/s^2, |omega| > 1e4 rad/s)"),
+    "imu-spikes": ("imu", "isolated one-sample spikes (repaired from their neighbours; --accept imu-spikes keeps "
+                          "them as read)"),
     "imu-unsorted": ("imu", "time stamps going backwards (sorted)"),
     "imu-duplicates": ("imu", "duplicate time stamps (dropped)"),
     "imu-gaps": ("imu", "gaps in the IMU record (the estimators restart after those longer than "
@@ -323,15 +338,16 @@ def validate(log: Log, path=None, accept=()) -> Validation:
     """All checks, then the --accept overrides: an accepted error becomes a warning that says so.
     Never raises for bad data."""
     acc = set(check_accept_ids(accept))
-    rep = run_checks(log, path)
+    rep = run_checks(log, path, keep_spikes="imu-spikes" in acc)
     _apply_accept(rep, acc)
     return rep
 
 
 def _validate_whole(log: Log, path=None, accept=()) -> Validation:
     """The whole-log validation (unsorted logs; the reference the :class:`Checker` is tested against)."""
-    rep = _run_checks_whole(log, path)
-    _apply_accept(rep, set(check_accept_ids(accept)))
+    acc = set(check_accept_ids(accept))
+    rep = _run_checks_whole(log, path, keep_spikes="imu-spikes" in acc)
+    _apply_accept(rep, acc)
     return rep
 
 
@@ -486,20 +502,21 @@ def _horizontal_distance(lat1, lon1, lat2, lon2):
 
 
 # ------------------------------------------------------------------------------------------------
-def run_checks(log: Log, path=None) -> SanityReport:
+def run_checks(log: Log, path=None, keep_spikes: bool = False) -> SanityReport:
     """All checks; never raises for bad data (errors are findings of level "error"). A sorted log
     goes through the :class:`Checker` fed in blocks (what a streamed read does: the same findings),
-    an unsorted one through the whole-log checks, which sort."""
-    rep = _validate_stream(log, path)
-    return rep if rep is not None else _run_checks_whole(log, path)
+    an unsorted one through the whole-log checks, which sort. ``keep_spikes``: the isolated spikes
+    found are kept as read (--accept imu-spikes), not repaired."""
+    rep = _validate_stream(log, path, ("imu-spikes",) if keep_spikes else ())
+    return rep if rep is not None else _run_checks_whole(log, path, keep_spikes)
 
 
-def _run_checks_whole(log: Log, path=None) -> SanityReport:
+def _run_checks_whole(log: Log, path=None, keep_spikes: bool = False) -> SanityReport:
     with np.errstate(all="ignore"):     # absurd values are findings, not numpy warnings on stderr
-        return _run_checks(log, path)
+        return _run_checks(log, path, keep_spikes)
 
 
-def _run_checks(log: Log, path) -> SanityReport:
+def _run_checks(log: Log, path, keep_spikes: bool = False) -> SanityReport:
     rep = SanityReport(log=log)
     lab = _labels(log)
     facts = rep.facts
@@ -509,13 +526,16 @@ def _run_checks(log: Log, path) -> SanityReport:
     n_imu = len(imu.t)
     req = ["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(imu, k) is not None]
     rep.ran.update({"imu-nan", "imu-mostly-bad", "imu-too-short", "imu-unsorted", "imu-duplicates", "imu-impossible"})
+    raw_rows = _kept_raw_rows(imu, req)
     imu, nbad = _clean_stream(imu, req, "imu", lab["imu"], rep)
     if n_imu and nbad > 0.5 * n_imu:
         rep.findings.append(Finding("error", "imu", "imu-mostly-bad",
                                     f"{lab['imu']}: {nbad} of {n_imu} rows have NaN/Inf values; the IMU data is "
                                     "unusable (check the columns/fields and units of the source)"))
         return rep
-    imu = _drop_impossible_imu(imu, lab["imu"], rep)
+    imu, kept = _drop_impossible_imu(imu, lab["imu"], rep)
+    rep.ran.add("imu-spikes")
+    imu = _repair_spikes(imu, raw_rows[kept], lab["imu"], rep, keep_spikes)
     if len(imu.t) < 2:
         rep.findings.append(Finding("error", "imu", "imu-too-short",
                                     f"{lab['imu']}: {len(imu.t)} usable samples; at least 2 are needed"))
@@ -592,11 +612,86 @@ def _fraction_error(nbad: int, n: int) -> bool:
     return nbad > IMPOSSIBLE_ERROR_FRACTION * n
 
 
-def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> Imu:
-    """Rows with values no IMU produces dropped; more than 1 % of them an error."""
+def _kept_raw_rows(imu: Imu, req: list[str]) -> np.ndarray:
+    """The raw row index (as read) of each row :func:`_clean_stream` keeps, in its order."""
+    t = np.asarray(imu.t, dtype=float)
+    idx = np.flatnonzero(_finite_rows(t, *[getattr(imu, k) for k in req])) if len(t) else np.zeros(0, np.int64)
+    tt = t[idx]
+    if len(tt) > 1 and (np.diff(tt) < 0).any():
+        o = np.argsort(tt, kind="stable")
+        idx, tt = idx[o], tt[o]
+    if len(tt) > 1 and (np.diff(tt) == 0).any():
+        idx = idx[np.concatenate([[True], np.diff(tt) != 0])]
+    return idx
+
+
+_SPIKE_UNITS = {"gyro": "rad/s", "accel": "m/s^2", "dtheta": "rad", "dv": "m/s"}
+
+
+def _spike_fields(imu) -> list[str]:
+    return [k for k in spikes.FIELDS if getattr(imu, k, None) is not None]
+
+
+def _repair_spikes(imu: Imu, raw_rows: np.ndarray, label: str, rep: SanityReport, keep: bool) -> Imu:
+    """The isolated one-sample spikes of the cleaned IMU (insgps_cli/spikes.py) found, reported,
+    and repaired from their neighbours unless ``keep``."""
+    names = _spike_fields(imu)
+    hits = spikes.scan({k: getattr(imu, k) for k in names}, np.asarray(imu.t, float), raw_rows)
+    f = _spike_finding(label, hits, keep, rep.facts)
+    if f is None:
+        return imu
+    rep.findings.append(f)
+    if keep:
+        return imu
+    cols = spikes.apply({k: getattr(imu, k) for k in names}, 0, *hits.repairs())
+    return dataclasses.replace(imu, **{k: v for k, v in cols.items() if v is not getattr(imu, k)})
+
+
+def _spike_finding(label, hits, keep: bool, facts: dict) -> Finding | None:
+    facts["imu_spikes"] = {"rows": hits.n_rows, "values": hits.n_values, "repaired": bool(hits.n_rows and not keep)}
+    if not hits.n_rows:
+        return None
+    (row, _, axis), name, t_k, val, left, right, spread, raw = hits.first
+    u = _SPIKE_UNITS[name]
+    nb = [f"{x:.6g}" for x in (left, right) if math.isfinite(x)]
+    n = hits.n_rows
+    raw += 1
+    what = (f"{label}: {n} isolated one-sample spike{'s' if n > 1 else ''} ({hits.n_values} value"
+            f"{'s' if hits.n_values > 1 else ''} far from both neighbours while the neighbours agree, above "
+            f"{spikes.K:g}x the local spread and the floor of {spikes.FLOOR['accel']:g} m/s^2 / "
+            f"{spikes.FLOOR['gyro']:g} rad/s; first: row {raw}, {_fmt_t(t_k)}, {name} {'xyz'[axis]} = {val:.6g} {u} "
+            f"against its neighbour{'s' if len(nb) > 1 else ''} {' and '.join(nb)}, local spread {spread:.3g})")
+    if keep:
+        return Finding("warning", "imu", "imu-spikes", what + ": kept as read (--accept imu-spikes)",
+                       f"IMU row {raw}", accepted=True)
+    return Finding("warning", "imu", "imu-spikes",
+                   what + ": each replaced by the mean of its neighbours (to keep them as read: --accept imu-spikes)",
+                   f"IMU row {raw}")
+
+
+def _no_repairs():
+    z = np.zeros(0, np.int64)
+    return z, [], z, np.zeros(0)
+
+
+def apply_imu_repairs(imu: Imu, repairs, offset: int = 0) -> Imu:
+    """``imu`` (rows ``offset`` ... of the kept stream) with the repairs of :meth:`Checker.imu_repairs`
+    that fall in it (the arrays that change copied)."""
+    rows, names, axes, vals = repairs
+    if not len(rows):
+        return imu
+    fld = np.array([spikes.FIELDS.index(k) for k in names], np.int64)
+    present = [k for k in spikes.FIELDS if getattr(imu, k, None) is not None]
+    cols = spikes.apply({k: getattr(imu, k) for k in present}, offset, rows, fld, axes, vals)
+    return dataclasses.replace(imu, **{k: v for k, v in cols.items() if v is not getattr(imu, k)})
+
+
+def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> tuple[Imu, np.ndarray]:
+    """Rows with values no IMU produces dropped; more than 1 % of them an error. Returns the IMU
+    and the mask of the rows kept."""
     n = len(imu.t)
     if n == 0:
-        return imu
+        return imu, np.ones(0, bool)
     a = np.linalg.norm(np.asarray(imu.accel, float), axis=1)
     w = np.linalg.norm(np.asarray(imu.gyro, float), axis=1)
     bad = (a > ACCEL_IMPOSSIBLE) | (w > GYRO_IMPOSSIBLE)
@@ -607,10 +702,10 @@ def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> Imu:
             bad |= (np.linalg.norm(np.asarray(imu.dtheta, float), axis=1) > GYRO_IMPOSSIBLE * 10 * step)
     nb = int(bad.sum())
     if not nb:
-        return imu
+        return imu, ~bad
     k = int(np.flatnonzero(bad)[0])
     rep.findings.append(_impossible_imu_finding(label, nb, n, float(a[bad].max()), float(w[bad].max()), k, imu.t[k]))
-    return _take(imu, ~bad)
+    return _take(imu, ~bad), ~bad
 
 
 def _impossible_imu_finding(label, nb, n, worst_a, worst_w, k, t_k) -> Finding:
@@ -1947,6 +2042,8 @@ class Checker:
         self._med_w = self._k = None
         self._wrem = None                 # rows of the window in progress
         self._prev_row = None             # (t, gyro, accel) of the last kept row
+        self._spk: spikes.Stage | None = None   # the spike check: kept rows held until judged
+        self._keep_spikes = "imu-spikes" in self.accept
         self._wins: dict[str, list] = {k: [] for k in ("tm", "fm", "fs", "wm", "xdv", "ydv", "xdth", "ydth")}
         # truth
         self._trows: _RowCleaner | None = None
@@ -2055,6 +2152,8 @@ class Checker:
             self._incr = block.dtheta is not None and block.dv is not None
             self._sampling = block.sampling
             self._irows = _RowCleaner(["gyro", "accel"] + [k for k in ("dtheta", "dv") if getattr(block, k) is not None])
+            self._spk = spikes.Stage(_spike_fields(block), keep=self._keep_spikes)
+        raw0 = self._irows.n
         keep = self._irows(block)
         t = np.asarray(block.t, float)
         idx = np.flatnonzero(keep)
@@ -2099,9 +2198,27 @@ class Checker:
         ok = ~bad
         keep[idx[bad]] = False
         if ok.any():
-            self._imu_final(tc[ok], g[ok], a[ok], None if dth is None else dth[ok], None if dv is None else dv[ok],
-                            wn[ok])
+            cols = {"gyro": g[ok], "accel": a[ok]}
+            if dth is not None:
+                cols.update(dtheta=dth[ok], dv=dv[ok])
+            self._spike_release(self._spk.feed(tc[ok], cols, raw0 + idx[ok]))
         return keep
+
+    def _spike_release(self, rel):
+        """Rows the spike check has judged (repaired unless --accept imu-spikes) to the other checks."""
+        if rel is None:
+            return
+        t, c, _ = rel
+        self._imu_final(t, c["gyro"], c["accel"], c.get("dtheta"), c.get("dv"), np.linalg.norm(c["gyro"], axis=1))
+
+    def imu_repairs(self):
+        """The repaired values of the kept IMU rows (after :meth:`finish`): (rows of the kept stream,
+        signal names, axes, values), to apply to the rows returned by :meth:`imu`
+        (:func:`apply_imu_repairs`); empty with --accept imu-spikes."""
+        if self._spk is None or self._keep_spikes:
+            return _no_repairs()
+        r, f, a, v = self._spk.hits.repairs()
+        return r, [spikes.FIELDS[j] for j in f], a, v
 
     def _imu_final(self, t, g, a, dth, dv, wn):
         m = len(t)
@@ -2420,6 +2537,8 @@ class Checker:
 
     def _finish(self, gps, mag, odometer) -> Validation:
         lab = self.lab
+        if self._spk is not None and not self.unsorted:
+            self._spike_release(self._spk.flush())
         raw = Log(imu=None, gps=gps, mag=mag, truth=None, meta=self.meta, odometer=odometer)
         rep = Validation(log=raw)
         facts = rep.facts
@@ -2434,6 +2553,13 @@ class Checker:
         if self._imp is not None:
             nb, k, tk, wa, ww = self._imp
             rep.findings.append(_impossible_imu_finding(lab["imu"], nb, self._n_clean, wa, ww, k, tk))
+        rep.ran.add("imu-spikes")
+        if self._spk is not None:
+            f = _spike_finding(lab["imu"], self._spk.hits, self._keep_spikes, facts)
+            if f is not None:
+                rep.findings.append(f)
+        else:
+            facts["imu_spikes"] = {"rows": 0, "values": 0, "repaired": False}
         if self._incr:
             step = self._dt_clean.median()
             step = 0.0 if step is None else max(step, 0.0)
@@ -2704,7 +2830,7 @@ def _validate_stream(log: Log, path=None, accept=(), block: int = 65536) -> Vali
         rep.log = log
         return rep
     imu_c = imu if keep_i.all() else _take(imu, keep_i)
-    imu_c = dataclasses.replace(imu_c, t=np.asarray(imu_c.t, float))
+    imu_c = apply_imu_repairs(dataclasses.replace(imu_c, t=np.asarray(imu_c.t, float)), ck.imu_repairs())
     truth_c = None
     if tr is not None and not ck._truth_none():
         truth_c = tr if keep_t.all() else _take(tr, keep_t)

@@ -422,6 +422,76 @@ def dmg_gap(log, start=60.0, length=30.0):
                             if getattr(i, k) is not None})
 
 
+def dmg_spikes(log, spikes, field="accel"):
+    """One-sample spikes: ``spikes`` = [(row, axis, amount in rate units)] added to ``field`` (gyro or
+    accel) and to its increment (x the row's step) when the log has them: a corrupted value."""
+    i = log.imu
+    t = np.asarray(i.t, float)
+    inc = {"accel": "dv", "gyro": "dtheta"}[field]
+    x = np.array(getattr(i, field), float)
+    d = None if getattr(i, inc) is None else np.array(getattr(i, inc), float)
+    for row, axis, amount in spikes:
+        x[row, axis] += amount
+        if d is not None:
+            dt = t[row] - t[row - 1] if row > 0 else t[1] - t[0]
+            d[row, axis] += amount * dt
+    kw = {field: x}
+    if d is not None:
+        kw[inc] = d
+    return imu_with(log, **kw)
+
+
+def vibrate(log, seed=0, engine=1.0, road=0.5, shock_every=4.0, shock_g=(1.5, 4.0), shock_samples=(3, 8),
+            gyro_scale=0.05, quantum=None):
+    """A car's vibration added to a generated IMU (rates and increments alike): an engine's two
+    harmonics at a drifting 20-35 Hz (``engine`` m/s^2 per axis), road roughness (AR(1) noise of sd
+    ``road`` m/s^2), and shocks (a pothole) every ``shock_every`` s on average: half-sine pulses of
+    ``shock_g`` g lasting ``shock_samples`` samples, sampled at a random phase; the gyro gets the
+    same shapes x ``gyro_scale`` rad/s per m/s^2 (pitch/roll of the body). ``quantum``: (accel,
+    gyro) resolution the rates are rounded to (a consumer part: 0.0024 m/s^2, 0.0011 rad/s)."""
+    rng = np.random.default_rng(seed)
+    i = log.imu
+    t = np.asarray(i.t, float)
+    n = len(t)
+    dt = np.diff(t, prepend=t[0] - (t[1] - t[0]))
+    rate = 1.0 / float(np.median(dt))
+    f0 = 27.5 + 7.5 * np.sin(2 * np.pi * t / 60.0)
+    f0 = np.minimum(f0, 0.45 * rate)              # below Nyquist at any rate
+    ph = 2 * np.pi * np.cumsum(f0 * dt)
+    vib = np.zeros((n, 3))
+    for ax in range(3):
+        a = engine * rng.uniform(0.5, 1.0)
+        vib[:, ax] = a * np.sin(ph + rng.uniform(0, 2 * np.pi)) + 0.4 * a * np.sin(2 * ph + rng.uniform(0, 2 * np.pi))
+    e = rng.normal(0.0, road * np.sqrt(1 - 0.7 ** 2), (n, 3))
+    r = np.zeros((n, 3))
+    for k in range(1, n):
+        r[k] = 0.7 * r[k - 1] + e[k]
+    vib += r
+    if shock_every:
+        k = 0
+        while True:
+            k += int(rng.exponential(shock_every * rate)) + 1
+            D = int(rng.integers(shock_samples[0], shock_samples[1] + 1))
+            if k + D >= n:
+                break
+            phi = rng.uniform(0, 1)
+            pulse = np.sin(np.pi * (np.arange(D) + phi) / D)
+            peak = rng.uniform(*shock_g) * G0
+            vib[k:k + D, 2] -= peak * pulse
+            vib[k:k + D, 0] += 0.3 * peak * pulse * rng.choice([-1, 1])
+    gvib = gyro_scale * vib[:, [1, 0, 2]] * np.array([1.0, -1.0, 0.2])
+    acc = np.asarray(i.accel, float) + vib
+    gyr = np.asarray(i.gyro, float) + gvib
+    if quantum is not None:
+        acc = np.round(acc / quantum[0]) * quantum[0]
+        gyr = np.round(gyr / quantum[1]) * quantum[1]
+    kw = {"accel": acc, "gyro": gyr}
+    if i.dv is not None:
+        kw["dv"] = acc * dt[:, None]
+        kw["dtheta"] = gyr * dt[:, None]
+    return imu_with(log, **kw)
+
+
 # ------------------------------------------------------------------------------------------------ corpus
 def corpus(root: Path, insgps: list[str]) -> list[tuple[str, str, list[str]]]:
     """(class, case name, argv after the insgps command) for the whole corpus, built under root."""

@@ -87,7 +87,10 @@ def feed(log, block, accept=(), truth_block=None, gps_first=True):
     if tr is not None and not len(tr.t):
         ck.truth(tr)
     rep = ck.finish(log.gps, log.mag, log.odometer)
-    return rep, _concat(kept_i), _concat(kept_t), ck
+    ki = _concat(kept_i)
+    if ki is not None:
+        ki = V.apply_imu_repairs(ki, ck.imu_repairs())
+    return rep, ki, _concat(kept_t), ck
 
 
 def _close(a, b, path="facts"):
@@ -190,13 +193,18 @@ CASES = {
     "mag-gauss": lambda lg: lg.with_(mag=dataclasses.replace(lg.mag, field=lg.mag.field * 1e4)),
     "no-increments": lambda lg: D.imu_with(lg, dtheta=None, dv=None),
     "no-increments-gyro-deg": lambda lg: D.dmg_gyro_deg(D.imu_with(lg, dtheta=None, dv=None)),
+    # isolated spikes (spikes.py): on 7- and 333-row block boundaries, the first and last rows, 2 apart,
+    # next to dropped NaN/impossible rows, one gyro axis
+    "spikes": lambda lg: D.dmg_spikes(D.dmg_spikes(_nan_dup_impossible(lg), [
+        (0, 0, 50.0), (7, 1, 30.0), (333, 2, -40.0), (665, 0, 25.0), (1200, 1, 30.0), (1202, 1, -30.0),
+        (554, 2, 60.0), (len(lg.imu.t) - 1, 1, 45.0)], "accel"), [(1500, 2, 8.0), (1501, 0, -5.0)], "gyro"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
 @pytest.mark.parametrize("block", [1, 7, 333, 65536])
 def test_checker_equals_whole_log(fig8, case, block):
-    if block == 1 and case not in ("clean", "nan-dup-impossible", "gyro-deg", "gap"):
+    if block == 1 and case not in ("clean", "nan-dup-impossible", "gyro-deg", "gap", "spikes"):
         pytest.skip("1-row blocks: a few cases (slow)")
     same(CASES[case](fig8), block, truth_block=block if block > 1 else 5)
 
