@@ -1465,12 +1465,17 @@ class RecordingWriter:
                 x = _wrapped(x)
             with np.errstate(all="ignore"):
                 lim = np.fmax(3.0 * np.abs(sg), np.abs(x)) * scale
-            bins = e["bins"].setdefault(group, {})
+            bins = e["bins"].get(group)
+            if bins is None:         # allocated once: (a dict of (3,) arrays, filled as the run went, left
+                # small blocks among each chunk's large temporaries: the heap kept growing, ~2 MB a chunk)
+                bins = e["bins"][group] = (np.full((self.RANGE_BINS + 1, 3), np.nan),
+                                           np.zeros(self.RANGE_BINS + 1, dtype=bool))
             starts = np.flatnonzero(np.concatenate([[True], b[1:] != b[:-1]]))   # t in order: runs of a bin
             mx = np.fmax.reduceat(lim, starts, axis=0)
-            for k, row in zip(b[starts].tolist(), mx):
-                old = bins.get(k)
-                bins[k] = row if old is None else np.fmax(old, row)
+            k = b[starts]                     # distinct (t in order): one run per bin
+            arr, seen = bins
+            arr[k] = np.where(seen[k][:, None], np.fmax(arr[k], mx), mx)
+            seen[k] = True
         e.setdefault("t_first", float(t[0]))
         e["t_last"] = float(t[-1])
 
@@ -1482,12 +1487,13 @@ class RecordingWriter:
         width = max((s1 - s0) / self.RANGE_BINS, 1e-9)
         cut_bin = int(np.clip(((t0 + 0.05 * (t1 - t0)) - s0) // width, 0, self.RANGE_BINS))
         out = {}
-        for group, bins in e["bins"].items():
-            vals = [v for k, v in bins.items() if k >= cut_bin]
-            if not vals:
+        for group, (arr, seen) in e["bins"].items():
+            sel = seen.copy()
+            sel[:cut_bin] = False
+            if not sel.any():
                 continue
             with np.errstate(all="ignore"):
-                lim = np.nanmax(np.vstack(vals), axis=0)
+                lim = np.nanmax(arr[sel], axis=0)
             out[group] = [nice_half_range(float(x)) for x in lim]
         return out
 

@@ -95,3 +95,48 @@ def test_the_progress_counts_the_epochs_done(mag_mcap, monkeypatch):
         n = calls[e["estimator"]][-1][1]
         assert ks[-1] == n == e["epochs"]                       # "done" at the end
         assert ks[:-1] == list(range(1000, e["epochs"], 1000))    # after each chunk but the last
+
+
+@pytest.mark.parametrize("parts", [1, 3, 17])
+def test_the_recordings_range_bins_are_the_per_sample_maxima(parts):
+    """RecordingWriter's error-view ranges from its running bins (one preallocated array per group
+    now, a dict of small arrays before, which left small blocks among each chunk's temporaries: the
+    heap kept growing) against the maxima taken sample by sample: over the samples whose bin is at or
+    after the bin of the run's first 5 %, max(3 sigma, |error|) per axis (NaN ignored), any chunking."""
+    from types import SimpleNamespace
+
+    from insgps_cli import recording as R
+
+    rng = np.random.default_rng(5)
+    n = 5000
+    t = np.sort(rng.uniform(0.0, 1000.0, n))
+    es = {"t": t}
+    for _g, f, sf, _s in R.ERROR_GROUPS[:2]:
+        es[f] = rng.normal(size=(n, 3)) * rng.uniform(0.1, 3.0, (n, 1))
+        es[sf] = np.abs(rng.normal(size=(n, 3)))
+    es["pos"][rng.integers(0, n, 40), 1] = np.nan
+    w = SimpleNamespace(span=(0.0, 1000.0), RANGE_BINS=R.RecordingWriter.RANGE_BINS)
+    width = 1000.0 / w.RANGE_BINS
+    b = np.clip((t / width).astype(np.int64), 0, w.RANGE_BINS)
+    # chunk boundaries inside a bin, the largest error of each axis just before one (it must survive the
+    # next chunk's rows of the same bin), larger ones inside the first 5 % (left out)
+    inside = np.flatnonzero(b[1:] == b[:-1]) + 1
+    cuts = list(inside[np.linspace(len(inside) // 3, len(inside) - 1, parts - 1).astype(int)]) if parts > 1 else []
+    j = cuts[0] - 1 if cuts else n // 2
+    es["pos"][j] = [40.0, -50.0, 60.0]
+    es["vel"][j] = [-7.0, 8.0, 9.0]
+    es["pos"][3] = [900.0, 900.0, 900.0]
+    es["sigma_vel"][4] = [300.0, 300.0, 300.0]
+    e = {"bins": {}}
+    present = {"position": True, "velocity": True}
+    for idx in np.split(np.arange(n), cuts):
+        part = SimpleNamespace(**{k: v[idx] for k, v in es.items()}, att=None, sigma_att=None, bias_accel=None,
+                               sigma_bias_accel=None, bias_gyro=None, sigma_bias_gyro=None)
+        R.RecordingWriter._range_bins(w, e, part, present)
+    got = R.RecordingWriter._error_ranges(w, e)
+    cut = int(np.clip((t[0] + 0.05 * (t[-1] - t[0])) // width, 0, w.RANGE_BINS))
+    m = b >= cut
+    assert got["position"] == [R.nice_half_range(x) for x in (40.0, 50.0, 60.0)]
+    for g, f, sf, _s in R.ERROR_GROUPS[:2]:
+        lim = np.nanmax(np.fmax(3.0 * np.abs(es[sf][m]), np.abs(es[f][m])), axis=0)
+        assert got[g] == [R.nice_half_range(float(x)) for x in lim], g
