@@ -1472,9 +1472,9 @@ class RecordingWriter:
                                            np.zeros(self.RANGE_BINS + 1, dtype=bool))
             starts = np.flatnonzero(np.concatenate([[True], b[1:] != b[:-1]]))   # t in order: runs of a bin
             mx = np.fmax.reduceat(lim, starts, axis=0)
-            k = b[starts]                     # distinct (t in order): one run per bin
+            k = b[starts]                     # one run per bin when t is in order; fmax.at also takes repeats
             arr, seen = bins
-            arr[k] = np.where(seen[k][:, None], np.fmax(arr[k], mx), mx)
+            np.fmax.at(arr, k, mx)            # arr starts NaN: fmax(NaN, x) = x
             seen[k] = True
         e.setdefault("t_first", float(t[0]))
         e["t_last"] = float(t[-1])

@@ -140,3 +140,22 @@ def test_the_recordings_range_bins_are_the_per_sample_maxima(parts):
     for g, f, sf, _s in R.ERROR_GROUPS[:2]:
         lim = np.nanmax(np.fmax(3.0 * np.abs(es[sf][m]), np.abs(es[f][m])), axis=0)
         assert got[g] == [R.nice_half_range(float(x)) for x in lim], g
+
+
+def test_the_recordings_range_bins_take_a_bin_met_twice_in_one_call():
+    """A chunk whose rows are not in time order (a bin's rows in two separate runs of one call): both
+    runs count (the larger error first, a smaller one of the same bin later must not replace it)."""
+    from types import SimpleNamespace
+
+    from insgps_cli import recording as R
+
+    t = np.array([0.0, 100.1, 300.0, 100.2, 999.9])
+    pos = np.array([[0.1] * 3, [40.0, -50.0, 60.0], [0.2] * 3, [0.3] * 3, [0.1] * 3])
+    part = SimpleNamespace(t=t, pos=pos, sigma_pos=np.full((5, 3), 0.01), vel=None, sigma_vel=None, att=None,
+                           sigma_att=None, bias_accel=None, sigma_bias_accel=None, bias_gyro=None,
+                           sigma_bias_gyro=None)
+    w = SimpleNamespace(span=(0.0, 1000.0), RANGE_BINS=R.RecordingWriter.RANGE_BINS)
+    e = {"bins": {}}
+    R.RecordingWriter._range_bins(w, e, part, {"position": True})
+    got = R.RecordingWriter._error_ranges(w, e)
+    assert got["position"] == [R.nice_half_range(x) for x in (40.0, 50.0, 60.0)]
