@@ -40,6 +40,8 @@ the same record fed in blocks of any size (:class:`Stage`) give the same verdict
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 #: samples on each side of the local spread's window
@@ -118,7 +120,8 @@ def judge(x: np.ndarray, t: np.ndarray, b0: int, lo: int, hi: int, n: int | None
     col = ca[:, None]
     d2 = np.abs(x[kl - 1, col] - 2.0 * x[kl, col] + x[kl + 1, col])
     d2 = np.where(ok, d2, np.nan)
-    with np.errstate(invalid="ignore"), _quiet():
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)     # nanmedian's 'All-NaN slice': no window, s = 0
         s = _MAD * 0.5 * np.nanmedian(d2, axis=1)
     s = np.where(np.isfinite(s), s, 0.0)
     hit = ae[ci, ca] > K * s
@@ -153,20 +156,6 @@ def _none():
     return np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z
 
 
-class _quiet:
-    """nanmedian's 'All-NaN slice' RuntimeWarning off (a candidate without a window: s = 0)."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *a):
-        return self._w.__exit__(*a)
-
-
 FIELDS = ("dtheta", "dv", "gyro", "accel")   # the increments first: what the strapdown integrates
 
 
@@ -198,9 +187,6 @@ class Hits:
 
     def repairs(self):
         """(rows, signal indices into FIELDS, axes, repaired values), sorted by (row, signal, axis)."""
-        if not self._parts:
-            z = np.zeros(0, np.int64)
-            return z, z, z, np.zeros(0)
         return self.table()[:4]
 
     def table(self):

@@ -643,7 +643,11 @@ def _repair_spikes(imu: Imu, raw_rows: np.ndarray, label: str, rep: SanityReport
     rep.findings.append(f)
     if keep:
         return imu
-    cols = spikes.apply({k: getattr(imu, k) for k in names}, 0, *hits.repairs())
+    return _imu_with(imu, spikes.apply({k: getattr(imu, k) for k in names}, 0, *hits.repairs()))
+
+
+def _imu_with(imu: Imu, cols: dict) -> Imu:
+    """``imu`` with the signals of ``cols`` that :func:`spikes.apply` changed (copies) in place of its own."""
     return dataclasses.replace(imu, **{k: v for k, v in cols.items() if v is not getattr(imu, k)})
 
 
@@ -681,9 +685,7 @@ def apply_imu_repairs(imu: Imu, repairs, offset: int = 0) -> Imu:
     if not len(rows):
         return imu
     fld = np.array([spikes.FIELDS.index(k) for k in names], np.int64)
-    present = [k for k in spikes.FIELDS if getattr(imu, k, None) is not None]
-    cols = spikes.apply({k: getattr(imu, k) for k in present}, offset, rows, fld, axes, vals)
-    return dataclasses.replace(imu, **{k: v for k, v in cols.items() if v is not getattr(imu, k)})
+    return _imu_with(imu, spikes.apply({k: getattr(imu, k) for k in _spike_fields(imu)}, offset, rows, fld, axes, vals))
 
 
 def _drop_impossible_imu(imu: Imu, label: str, rep: SanityReport) -> tuple[Imu, np.ndarray]:

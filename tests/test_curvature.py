@@ -10,7 +10,6 @@ smoother, runs restarted after IMU gaps)."""
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -176,7 +175,6 @@ def _expected_sigma(log, init, off, mode):
     dv = dv[k0:]
     t = off.t
     sig = off.sigma.copy()
-    held = np.zeros(3)
     k_prev = 0
     rows = np.searchsorted(t, off.p_update_t - 1e-9)
     dPs = []
@@ -188,7 +186,7 @@ def _expected_sigma(log, init, off, mode):
         held_next = np.diag(dP)
         end = rows[j + 1] if j + 1 < len(rows) else len(t)
         sig[k:end, 9:12] = np.sqrt(off.sigma[k:end, 9:12] ** 2 + held_next)
-        held, k_prev = held_next, k
+        k_prev = k
     return sig, np.array(dPs)
 
 
@@ -276,21 +274,13 @@ def test_smoother_reports_the_term_and_streams_bit_for_bit(circle):
         assert meta["curvature_consider"] is True and f_meta["curvature_consider"] is True
 
 
-def _cut(log, holes):
-    t = log.imu.t
-    drop = np.zeros(len(t), dtype=bool)
-    for a, b in holes:
-        drop |= (t > a) & (t < b)
-    imu = dataclasses.replace(log.imu, **{f.name: getattr(log.imu, f.name)[~drop] for f in dataclasses.fields(log.imu)
-                                           if isinstance(getattr(log.imu, f.name), np.ndarray)})
-    return log.with_(imu=imu)
-
-
 @pytest.mark.parametrize("base", ["ekf-closed", "ekf-rts"])
 def test_restart_after_an_imu_gap_carries_the_filters_own_sigma(circle, base):
     """A run restarted after an IMU gap starts from the filter's own bias sigma: the same solution with
     the option on and off, whole and chunked."""
-    log = _cut(circle, ((60.0, 63.0),))
+    from test_gaps_stream import cut_imu
+
+    log = cut_imu(circle, ((60.0, 63.0),))
     c0, c1 = _cfg(log, False), _cfg(log, True)
     init = initial_state(log, c0, "truth")
     off = get(base)(log, c0, init, base)

@@ -15,21 +15,20 @@ import math
 
 import numpy as np
 import pytest
-from scipy.linalg import expm
 
 from insgps_cli import config, earth, rotation
 from insgps_cli.chunks import concat, iter_chunks, log_info
 from insgps_cli.errors import ConfigError, UsageError
 from insgps_cli.estimators import error_model
-from insgps_cli.estimators.base import InitialState, Result
+from insgps_cli.estimators.base import Result
 from insgps_cli.estimators.ekf import FilterRun, run_filter
 from insgps_cli.estimators.init import initial_state
-from insgps_cli.log import Imu, Log
 from insgps_cli.sim import gnss, sensors
 from insgps_cli.sim.generate import generate, physical_tuning
 from insgps_cli.sim.trajectory import scenario
 
 from streamcases import gate_recovery_case
+from test_bias_markov import _init, _static_log, _van_loan  # the static log, its initial state, van Loan
 
 SIG, TAU = [0.3, 0.5, 0.8], [20.0, 45.0, 90.0]
 GM = {"error_model": "markov", "markov_sigma": SIG, "markov_tau": TAU}
@@ -125,27 +124,6 @@ def test_h_equals_finite_differences_of_the_measurement(seed, n_imu):
 
 
 # --- covariance: van Loan and the stationary variance -------------------------------------------------
-def _van_loan(F, Qc, T):
-    n = F.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n], M[:n, n:], M[n:, n:] = -F, Qc, F.T
-    E = expm(M * T)
-    Phi = E[n:, n:].T
-    return Phi, Phi @ E[:n, n:]
-
-
-def _static_log(seconds, rate=100.0):
-    n = int(round(seconds * rate)) + 1
-    t = np.arange(n) / rate
-    imu = Imu(t=t, gyro=np.zeros((n, 3)), accel=np.tile([0.0, 0.0, -9.80665], (n, 1)))
-    return Log(imu=imu, gps=None)
-
-
-def _init(cfg):
-    return InitialState(t=0.0, lat=0.7, lon=0.1, h=10.0, vel=np.zeros(3), quat=np.array([1.0, 0.0, 0.0, 0.0]),
-                        bias_accel=np.zeros(3), bias_gyro=np.zeros(3), sigma=cfg.sigma0, method="test")
-
-
 @pytest.mark.parametrize("disc,step,mode", [("trapezoid", 0.0, "closed"), ("first", 0.0, "open"),
                                             ("trapezoid", 0.1, "closed"), ("first", 0.25, "open")])
 def test_propagated_covariance_is_the_exact_discretisation(disc, step, mode):

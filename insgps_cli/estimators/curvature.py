@@ -29,8 +29,6 @@ compensated specific force over the interval since the previous one, and held un
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from .. import rotation
@@ -93,11 +91,6 @@ def ba_consider(P, quat, f_b, dx=None) -> np.ndarray:
     _, cov = remainder_moments(S, f_n, m)
     out = Ct @ cov @ C
     return 0.5 * (out + np.swapaxes(out, -1, -2))
-
-
-def enabled(cfg) -> bool:
-    """[filter] curvature_consider of the configuration."""
-    return bool(getattr(cfg, "curvature_consider", False))
 
 
 BA = slice(9, 12)
