@@ -706,3 +706,49 @@ def test_resync_after_a_damaged_chunk_accepts_only_intact_records():
     for op in (1, 7):                      # the header, message indexes: not where a chunk's successor is
         assert not any(scan._next_is_intact(q) for q in starts[op])
     assert scan._next_is_intact(len(data)) and not scan._next_is_intact(len(data) - 5)
+
+
+def test_twist_covariance_keeps_only_its_linear_block(tmp_path):
+    """The velocity's 6x6 twist covariance is decoded to its linear 3x3 block only (72 of 288 B a
+    message: at a 10 Hz receiver the read held the other 216 B for every fix), by the vectorised
+    decoder and by the mcap_ros2 fallback, and the reader's vel_cov is that block in NED. Every
+    element of the 6x6 differs, so a wrong pick of elements shows."""
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    from insgps_cli.io.mcap import cdr
+    from tests.test_io_mcap_foreign import FIX, IMU, T0, T_ENU_NED, TWC, _schema, fix_msg, imu_msg, msgdef
+
+    rng = np.random.default_rng(7)
+    t = T0 + np.arange(400) * 5_000_000
+    tg = t[::40]
+    full = rng.normal(size=(len(tg), 6, 6))
+    full = full @ full.transpose(0, 2, 1) + 6 * np.eye(6)        # positive definite, all 36 distinct
+    p = tmp_path / "twc.mcap"
+    with open(p, "wb") as f:
+        w = Ros2Writer(f, chunk_size=4096)
+        sch = {n: w.register_msgdef(n, msgdef(n)) for n in (IMU, FIX, TWC)}
+        msgs = [(x, "/imu", IMU, imu_msg(x, [0, 0, 0], [0, 0, 9.8])) for x in t]
+        msgs += [(x, "/fix", FIX, fix_msg(x, 47.0, 8.0, 400.0)) for x in tg]
+        msgs += [(x, "/vel", TWC, {"header": {"stamp": {"sec": int(x // 10 ** 9), "nanosec": int(x % 10 ** 9)},
+                                              "frame_id": "gps"},
+                                   "twist": {"twist": {"linear": {"x": 1.0, "y": 2.0, "z": 3.0},
+                                                       "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                                             "covariance": full[k].ravel().tolist()}})
+                 for k, x in enumerate(tg)]
+        for x, topic, name, m in sorted(msgs, key=lambda r: r[0]):
+            w.write_message(topic, sch[name], m, log_time=int(x), publish_time=int(x))
+        w.finish()
+    log = read_log(p)
+    np.testing.assert_array_equal(log.gps.vel_cov, T_ENU_NED @ full[:, :3, :3] @ T_ENU_NED.T)
+    # the decoded column: (k, 9), the block row-major; no 36-wide column
+    with open(p, "rb") as f:
+        pay = [m.data for _s, c, m in make_reader(f).iter_messages() if c.topic == "/vel"]
+    mat = np.frombuffer(b"".join(pay), np.uint8).reshape(len(pay), -1)
+    ok, cols, _s = cdr.cdr_decode_rows(TWC, mat)
+    assert ok.all() and set(cols) == {"sec", "nanosec", "linear", "linear_covariance"}
+    np.testing.assert_array_equal(cols["linear_covariance"], full[:, :3, :3].reshape(-1, 9))
+    dec = cdr._CdrDecoder(TWC, _schema(TWC), "/vel")
+    dec.slow = True                                              # message by message through mcap_ros2
+    ok, slow = dec.decode_mat(mat)
+    assert ok.all() and slow["linear_covariance"].shape == (len(tg), 9)
+    np.testing.assert_array_equal(slow["linear_covariance"], full[:, :3, :3].reshape(-1, 9))

@@ -519,8 +519,8 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
                 stream_info[c]["note"] = "not used: no GPS fixes"
         else:
             v = ned_to_enu(vcols["linear"])
-            if "covariance" in vcols:
-                cv = cov_ned_to_enu(vcols["covariance"].reshape(-1, 6, 6)[:, :3, :3])
+            if "linear_covariance" in vcols:
+                cv = cov_ned_to_enu(vcols["linear_covariance"].reshape(-1, 3, 3))
                 unknown = ~np.isfinite(cv).all(axis=(1, 2)) | (np.diagonal(cv, axis1=1, axis2=2) <= 0).any(axis=1)
                 cv[unknown] = np.nan
             else:

@@ -48,13 +48,19 @@ CDR_OUT: dict[str, tuple] = {
             ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
     S_LOCFIX_ROS: (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1),
                    ("position_covariance", "f8", 9), ("position_covariance_type", "u1", 1)),
-    S_TWC: (("linear", "f8", 3), ("covariance", "f8", 36)),
+    S_TWC: (("linear", "f8", 3), ("linear_covariance", "f8", 9)),
     S_TW: (("linear", "f8", 3),),
     S_MAG: (("magnetic_field", "f8", 3),),
     S_ODOM: (("position", "f8", 3), ("orientation", "f8", 4), ("linear", "f8", 3), ("angular", "f8", 3)),
     S_TRUTH_CDR: (("latitude", "f8", 1), ("longitude", "f8", 1), ("altitude", "f8", 1), ("velocity_ned", "f8", 3),
                   ("orientation", "f8", 4), ("bias_accel", "f8", 3), ("bias_gyro", "f8", 3)),
 }
+
+
+#: kept columns that are a part of a wire field: (schema, column) -> (wire field, its elements kept). The
+#: velocity's 6x6 twist covariance (288 B a message) is used only for its linear 3x3 block (row-major)
+_LIN3 = (0, 1, 2, 6, 7, 8, 12, 13, 14)
+CDR_PICK: dict[tuple[str, str], tuple[str, tuple[int, ...]]] = {(S_TWC, "linear_covariance"): ("covariance", _LIN3)}
 
 
 def _xyz(o, names="xyz"):
@@ -68,7 +74,7 @@ ROS2_GET: dict[str, Callable] = {
                       m.position_covariance_type),
     S_LOCFIX_ROS: lambda m: (m.latitude, m.longitude, m.altitude, list(m.position_covariance),
                              m.position_covariance_type),
-    S_TWC: lambda m: (_xyz(m.twist.twist.linear), list(m.twist.covariance)),
+    S_TWC: lambda m: (_xyz(m.twist.twist.linear), [m.twist.covariance[i] for i in _LIN3]),
     S_TW: lambda m: (_xyz(m.twist.linear),),
     S_MAG: lambda m: (_xyz(m.magnetic_field),),
     S_ODOM: lambda m: (_xyz(m.pose.pose.position), _xyz(m.pose.pose.orientation, "xyzw"),
@@ -151,7 +157,8 @@ def _dtype(name: str, lens: tuple, big: bool, itemsize: int) -> np.dtype:
 def cdr_decode_rows(name: str, mat: np.ndarray):
     """Vectorised decode of ``mat`` ((k, L) uint8, one CDR payload per row, all of length L).
 
-    Returns (ok (k,) bool, columns {field: (k, ...)} for :data:`CDR_OUT` plus ``sec``/``nanosec``,
+    Returns (ok (k,) bool, columns {field: (k, ...)} for :data:`CDR_OUT` (parts of a field: :data:`CDR_PICK`)
+    plus ``sec``/``nanosec``,
     strings {field: list of distinct values}). Rows that do not fit a layout (other
     encapsulations, strings without NUL, lengths that do not add up) have ok False."""
     k, L = mat.shape
@@ -214,7 +221,8 @@ def _split(name, mat, rows, lens, big, L, nstr, ok, cols, strings):
     cols["sec"][idx] = rec["sec"]
     cols["nanosec"][idx] = rec["nanosec"]
     for f, _dt, _c in CDR_OUT[name]:
-        cols[f][idx] = rec[f]
+        src, pick = CDR_PICK.get((name, f), (f, None))
+        cols[f][idx] = rec[src] if pick is None else rec[src][:, pick]
     for f in names:
         if not f.endswith("#len") and dt.fields[f][0].kind == "S":
             s = strings.setdefault(f, set())
