@@ -810,6 +810,10 @@ def _quat_off_finding(label, med, spread, noff, n, qmin, qmax, k, t_k) -> Findin
                    f"truth row {k + 1}")
 
 
+#: fixes per block of the covariance checks (bounds their temporaries)
+COV_CHECK_ROWS = 1 << 14
+
+
 def _check_gps_cov_values(gps: Gps, label: str, rep: SanityReport) -> Gps:
     """All-zero covariances read as unknown (warning); negative or not positive definite ones an
     error, replaced by unknown (NaN) when accepted."""
@@ -829,14 +833,19 @@ def _check_gps_cov_values(gps: Gps, label: str, rep: SanityReport) -> Gps:
                 f"(as every reader does): " + (NO_COV_NOTE if key == "pos_cov" else NO_VEL_COV_NOTE)))
         test = fin & ~zero
         bad = np.zeros(len(c), bool)
-        if test.any():
-            ct = c[test]
+        # in blocks of fixes: the symmetric part, the asymmetry and the eigenvalues are (n, 3, 3)
+        # temporaries, five of them for the whole GPS at once (~0.4 kB a fix: 60 MB at 4 h of 10 Hz)
+        for a in range(0, len(c), COV_CHECK_ROWS):
+            sel = np.flatnonzero(test[a:a + COV_CHECK_ROWS]) + a
+            if not len(sel):
+                continue
+            ct = c[sel]
             sym = 0.5 * (ct + np.swapaxes(ct, 1, 2))
             asym = np.abs(ct - np.swapaxes(ct, 1, 2)).max(axis=(1, 2)) > 1e-6 * np.abs(ct).max(axis=(1, 2))
             diag = np.diagonal(ct, axis1=1, axis2=2)
             eig = np.linalg.eigvalsh(sym)
             b = (diag <= 0).any(axis=1) | (eig[:, 0] <= 0) | asym
-            bad[np.flatnonzero(test)[b]] = True
+            bad[sel[b]] = True
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             ck = c[k]

@@ -159,3 +159,108 @@ def test_the_recordings_range_bins_take_a_bin_met_twice_in_one_call():
     R.RecordingWriter._range_bins(w, e, part, {"position": True})
     got = R.RecordingWriter._error_ranges(w, e)
     assert got["position"] == [R.nice_half_range(x) for x in (40.0, 50.0, 60.0)]
+
+
+def _small_filter_case():
+    from test_stream import _cfg
+
+    lg = generate(scenario("figure8", duration=60.0), imu_rate=50.0, imu_spec=sensors.get_preset("consumer"),
+                  preset_name="consumer", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                  mag_spec=None, seed=4)
+    cfg, init = _cfg(lg)
+    return lg, cfg, init
+
+
+def test_the_filters_chunk_innovations_do_not_stay_alive():
+    """ekf.FilterRun kept every chunk's innovation rows as arrays until the end of the run (~130 B a
+    fix: 19 MB at 4 h of 10 Hz GNSS, in small blocks between the chunks' large temporaries); they go to
+    a temporary file now: with the collector off, a chunk's arrays die when the next chunk's come.
+    The run's innovations are still run_filter's, bit for bit and with their dtypes."""
+    from insgps_cli.chunks import iter_chunks, log_info
+    from insgps_cli.estimators.ekf import FilterRun, run_filter
+
+    lg, cfg, init = _small_filter_case()
+    run = FilterRun(log_info(lg), cfg, init, "closed", "x")
+    refs = []
+    gc.disable()
+    try:
+        for c, _ in iter_chunks(lg.with_(truth=None), 400):
+            run.feed(c)
+            part = run.inn_last
+            if part is not None and len(part["t"]):
+                refs.append([weakref.ref(v) for v in part.values()])
+            part = None
+        assert len(refs) > 3
+        assert not [r for rs in refs[:-1] for r in rs if r() is not None]
+    finally:
+        gc.enable()
+    inn, _meta = run.finish()
+    ref = run_filter(lg, cfg, init, "closed", "x").innovations
+    for f in ("t", "nu", "s_diag", "nis", "dof", "accepted", "reanchor"):
+        a, b = getattr(ref, f), getattr(inn, f)
+        assert a.dtype == b.dtype and a.shape == b.shape, f
+        assert np.array_equal(a, b, equal_nan=True), f
+
+
+@pytest.mark.parametrize("block", [1, 7, None])
+def test_the_innovation_rows_read_back_in_blocks_are_the_rows_written(monkeypatch, block):
+    from insgps_cli.estimators import ekf
+
+    if block is not None:
+        monkeypatch.setattr(ekf._InnovationRows, "BLOCK", block)
+    rng = np.random.default_rng(3)
+    parts = []
+    for m in (5, 0, 1, 23, 9):
+        nu = rng.normal(size=(m, 6))
+        nu[rng.random((m, 6)) < 0.3] = np.nan
+        parts.append({"t": rng.random(m) * 100, "nu": nu, "s": rng.random((m, 6)), "nis": rng.random(m) * 9,
+                      "dof": rng.integers(0, 7, m), "ok": rng.random(m) < 0.5, "re": rng.integers(0, 3, m)})
+    rows = ekf._InnovationRows()
+    for p in parts:
+        rows.append(p)
+    got = rows.read()
+    assert rows.spill is None                      # the file is closed
+    for k in parts[0]:
+        want = np.concatenate([p[k] for p in parts])
+        assert got[k].dtype == want.dtype and got[k].shape == want.shape, k
+        assert np.array_equal(got[k].view(np.uint8), want.view(np.uint8)), k          # bit for bit (NaN too)
+    empty = ekf._InnovationRows().read()
+    assert empty["nu"].shape == (0, 6) and empty["ok"].dtype == bool
+
+
+@pytest.mark.parametrize("block", [1, 7, 1 << 20])
+def test_the_gps_covariance_checks_in_blocks_are_the_whole_checks(monkeypatch, block):
+    """validate's covariance checks (zero, negative variance, asymmetric, not positive definite) run in
+    blocks of fixes (their (n, 3, 3) temporaries were ~0.4 kB a fix at once): the same findings and
+    covariances at any block size."""
+    import dataclasses
+
+    from insgps_cli import validate as V
+    from insgps_cli.log import Gps
+
+    rng = np.random.default_rng(5)
+    m = 50
+    a = rng.normal(size=(m, 3, 3))
+    pc = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    pc[3] = 0.0                                      # all zero: unknown
+    pc[8, 1, 1] = -1.0                               # negative variance
+    pc[20, 0, 2] += 0.5                              # not symmetric
+    pc[33] = np.eye(3) + 2.0 * (1 - np.eye(3))      # symmetric, positive diagonal, not PD (eigenvalue -1)
+    pc[40, 2, 2] = np.nan
+    vc = pc[::-1].copy() * 0.01
+    g = Gps(t=np.arange(m, dtype=float), lat=np.full(m, 0.8), lon=np.full(m, 0.1), h=np.zeros(m), pos_cov=pc,
+            vel=np.zeros((m, 3)), vel_cov=vc)
+
+    def check(rows):
+        monkeypatch.setattr(V, "COV_CHECK_ROWS", rows)
+        rep = V.Validation(log=None)
+        out = V._check_gps_cov_values(dataclasses.replace(g), "gps", rep)
+        return out, [(f.level, f.code, f.message) for f in rep.findings]
+
+    ref, ref_f = check(1 << 30)
+    out, f = check(block)
+    assert f == ref_f and {c for _l, c, _m in f} == {"gps-cov-zero", "gps-cov-invalid"}
+    assert any("3 of 50 fixes have an invalid position covariance (first at fix 9" in x[2] for x in f)
+    for k in ("pos_cov", "vel_cov"):
+        assert np.array_equal(getattr(out, k), getattr(ref, k), equal_nan=True)
+    assert np.isnan(out.pos_cov[[3, 8, 20, 33]]).all() and not np.isnan(out.pos_cov[[0, 1, 49]]).any()

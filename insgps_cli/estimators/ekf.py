@@ -683,6 +683,49 @@ def correct_open_loop(lat, lon, h, vel, quat, dx):
     return lat_c, lon_c, h_c, vel_c, quat_c
 
 
+class _InnovationRows:
+    """The innovation rows of a run (t, nu, s, nis, dof, ok, re: 17 float64 columns a fix, the integers
+    and flags exactly) appended chunk by chunk to an anonymous temporary file, read back once at the end
+    into arrays of the run's length (in blocks: no second copy of the whole)."""
+
+    COLS = (("t", 1, np.float64), ("nu", 6, np.float64), ("s", 6, np.float64), ("nis", 1, np.float64),
+            ("dof", 1, np.int64), ("ok", 1, np.bool_), ("re", 1, np.int64))
+    BLOCK = 1 << 15
+
+    def __init__(self):
+        self.spill = None
+
+    def append(self, part: dict) -> None:
+        m = len(part["t"])
+        if not m:
+            return
+        if self.spill is None:
+            from .rts import _Spill
+
+            self.spill = _Spill(sum(w for _k, w, _d in self.COLS))
+        a = np.empty((m, self.spill.cols))
+        j = 0
+        for key, w, _dt in self.COLS:
+            a[:, j:j + w] = np.asarray(part[key]).reshape(m, w)
+            j += w
+        self.spill.append(a)
+
+    def read(self) -> dict:
+        """{key: array} of every row appended, in order (and the file closed)."""
+        n = 0 if self.spill is None else self.spill.rows
+        out = {key: np.empty((n, w) if w > 1 else n, dtype=dt) for key, w, dt in self.COLS}
+        for a in range(0, n, self.BLOCK):
+            blk = self.spill.read(a, min(a + self.BLOCK, n))
+            j = 0
+            for key, w, _dt in self.COLS:
+                out[key][a:a + len(blk)] = blk[:, j] if w == 1 else blk[:, j:j + w]
+                j += w
+        if self.spill is not None:
+            self.spill.close()
+            self.spill = None
+        return out
+
+
 class FilterRun:
     """:func:`run_filter` over the log chunk by chunk (``insgps_cli.chunks``): the filter's state, the
     fixes not yet due and the innovations of the last fixes (the gate recovery looks back to the last
@@ -761,7 +804,12 @@ class FilterRun:
         # fixes: the pending ones (not yet due) and the recent history (innovations kept for the gate)
         self.fx = None           # dict of arrays: t, lat, lon, h, vel, pcov, vcov (pending)
         self.hist = None         # dict of innovation arrays of past fixes still needed
-        self.inn_parts = []      # the innovations of every fix considered or passed, in order
+        # the innovations of every fix considered or passed, in order: each chunk's rows written to a
+        # temporary file (_InnovationRows), the last chunk's also kept (inn_last: the smoother's forward
+        # pass takes it); held as arrays they were ~130 B a fix for the whole run, and their small
+        # per-chunk blocks, left between the chunks' large temporaries, kept the heap from shrinking
+        self.inn_rows = _InnovationRows()
+        self.inn_last = None
         self.m_fix = 0
         # a smoother's forward pass (rts.RtsRun): keep(t, vv, k_off, nh, m) before each kernel call returns
         # (ck_every, ck_p, r_pm, r_dx, k_off) for run_chunk's store (closed loop; see run_filter's store)
@@ -988,8 +1036,8 @@ class FilterRun:
                 self.kept_events = (k_ev.copy(),) + tuple(a[:n_ev] for a in self.kept_events)
         # the fixes of this call that are new: their innovations, in order
         new = slice(nh, nh + due)
-        self.inn_parts.append({"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in
-                                                             ("nu", "s", "nis", "dof", "ok", "re")}})
+        self.inn_last = {"t": g["t"][new].copy(), **{k: inn[k][new].copy() for k in ("nu", "s", "nis", "dof", "ok", "re")}}
+        self.inn_rows.append(self.inn_last)
         self._keep_history(g, inn, nh + due)
         considered = ~np.isnan(inn["nis"][new])
         p_upd_t, p_upd = inn["pt"][new][considered], inn["p"][new][considered]
@@ -1092,15 +1140,13 @@ class FilterRun:
         fx = self.fx
         if fx is not None and len(fx["t"]):
             k = len(fx["t"])
-            self.inn_parts.append({"t": fx["t"], "nu": np.full((k, 6), np.nan), "s": np.full((k, 6), np.nan),
-                                   "nis": np.full(k, np.nan), "dof": np.zeros(k, dtype=np.int64),
-                                   "ok": np.zeros(k, dtype=bool), "re": np.zeros(k, dtype=np.int64)})
-        parts = self.inn_parts
-        cat = (lambda key, empty: np.concatenate([p[key] for p in parts]) if parts else empty)  # noqa: E731
-        innovations = Innovations(t=cat("t", np.empty(0)), nu=cat("nu", np.empty((0, 6))),
-                                  s_diag=cat("s", np.empty((0, 6))), nis=cat("nis", np.empty(0)),
-                                  dof=cat("dof", np.zeros(0, dtype=np.int64)), accepted=cat("ok", np.zeros(0, bool)),
-                                  reanchor=cat("re", np.zeros(0, dtype=np.int64)))
+            self.inn_rows.append({"t": fx["t"], "nu": np.full((k, 6), np.nan), "s": np.full((k, 6), np.nan),
+                                  "nis": np.full(k, np.nan), "dof": np.zeros(k, dtype=np.int64),
+                                  "ok": np.zeros(k, dtype=bool), "re": np.zeros(k, dtype=np.int64)})
+        a = self.inn_rows.read()
+        innovations = Innovations(t=a["t"], nu=a["nu"], s_diag=a["s"], nis=a["nis"], dof=a["dof"], accepted=a["ok"],
+                                  reanchor=a["re"])
+        a = None
         considered = ~np.isnan(innovations.nis)
         cfg = self.cfg
         meta = {"mode": self.mode, "fixes_used": int(innovations.accepted.sum()),

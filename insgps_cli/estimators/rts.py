@@ -339,7 +339,7 @@ class RtsRun:
         if b >= a:
             self.sp_ck.append(ck[a:b + 1])
         # the fixes of this call: the considered ones' epochs (the smoothed P goes there), the accepted ones
-        part = self.fwd.inn_parts[-1]
+        part = self.fwd.inn_last
         considered = ~np.isnan(part["nis"])
         okc = part["ok"][considered]
         pt = rc.p_update_t

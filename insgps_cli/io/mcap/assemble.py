@@ -479,8 +479,9 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
             warnings.append(f"{int(bad.sum())} GPS fixes on {topic} without a valid latitude/longitude/altitude "
                             f"dropped")
             keep &= ~bad
-        t = t[keep]
-        cols = {k: v[keep] for k, v in cols.items()}
+        if not keep.all():
+            t = t[keep]
+            cols = {k: v[keep] for k, v in cols.items()}
         m = len(t)
         if m:
             pos_cov, cnote = _fix_covariance(cols["position_covariance"], cols["position_covariance_type"])
@@ -499,6 +500,7 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
             if vconv:
                 conversions.append(vconv)
             overlap_check("gps", t, topic)
+        cols = None                          # the decoded columns: converted into gps
         for c in fix_ids:
             stream_info[c] = {"role": "gps", "frame": "ENU -> NED (covariance)", "units": "deg, m, m^2", "t": t}
             if not m:
@@ -525,7 +527,9 @@ def _assemble(path, scan: _Scan, summary: _Summary, sink, decoders, frd, topics,
                 cv[unknown] = np.nan
             else:
                 cv = np.full((len(vt), 3, 3), np.nan)
+            vcols = None                     # the decoded columns: converted into v, cv
             vel, vel_cov, unmatched, max_off = _attach(gps_t, vt, v, cv)
+            v = cv = None
             gps = Gps(t=gps.t, lat=gps.lat, lon=gps.lon, h=gps.h, pos_cov=gps.pos_cov, vel=vel, vel_cov=vel_cov)
             conversions.append(f"GPS velocity {topic}: ENU -> NED, attached to the nearest fix within half the GPS "
                                f"period (largest offset {max_off * 1e3:.1f} ms)")
