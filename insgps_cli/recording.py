@@ -510,6 +510,9 @@ def error_groups(es) -> dict[str, bool]:
 
 
 def _write_innovations(w, en, name, color, inn):
+    """The innovation series of one estimator, built SEND_ROWS rows at a time (the rows and calls of
+    one whole build: every series at 10 Hz GNSS is ~0.3 MB an hour of log per column, and the
+    temporaries of a whole build were several of them at once)."""
     from . import chisq
 
     t = np.asarray(inn.t, float)
@@ -517,40 +520,43 @@ def _write_innovations(w, en, name, color, inn):
     idx = np.arange(len(t))[::s]
     nu = _arr(getattr(inn, "nu", None), 6)
     sd = _arr(getattr(inn, "s_diag", None), 6)
+    blocks = lambda rows: (rows[a:a + SEND_ROWS] for a in range(0, len(rows), SEND_ROWS))  # noqa: E731
     if nu is not None:
         for j, comp in enumerate(INNOV_NAMES):
-            v = nu[idx, j]
-            ok = np.isfinite(v)
-            if not ok.any():
+            rows = idx[np.isfinite(nu[idx, j])]
+            if not len(rows):
                 continue
             path = f"/innovation/{en}/{comp}"
             if sd is not None:
-                bound = 3.0 * np.sqrt(np.clip(sd[idx, j], 0.0, None))
                 w.lines(path, ["innovation", "+3√S", "−3√S"], [color, SIGMA_COLOR, SIGMA_COLOR], [1.5, 1.0, 1.0])
-                w.scalars_(path, _ns(t[idx][ok]), np.column_stack([v[ok], bound[ok], -bound[ok]]))
+                for r in blocks(rows):
+                    bound = 3.0 * np.sqrt(np.clip(sd[r, j], 0.0, None))
+                    w.scalars_(path, _ns(t[r]), np.column_stack([nu[r, j], bound, -bound]))
             else:
                 w.lines(path, ["innovation"], [color])
-                w.scalars_(path, _ns(t[idx][ok]), v[ok])
+                for r in blocks(rows):
+                    w.scalars_(path, _ns(t[r]), nu[r, j])
     nis = getattr(inn, "nis", None)
     if nis is None:
         return
-    nis = np.asarray(nis, float)[idx]
+    nis = np.asarray(nis, float)
     dof = getattr(inn, "dof", None)
-    dof = np.full(len(idx), 6, int) if dof is None else np.asarray(dof)[idx].astype(int)
-    ok = np.isfinite(nis) & (dof > 0)
-    if ok.any():
-        lo = chisq.ppf(0.025, dof[ok])
-        hi = chisq.ppf(0.975, dof[ok])
+    dof = np.full(len(t), 6, int) if dof is None else np.asarray(dof).astype(int)
+    ok = np.isfinite(nis[idx]) & (dof[idx] > 0)
+    rows = idx[ok]
+    if len(rows):
         path = f"/innovation/{en}/nis"
         w.lines(path, ["NIS", "χ² 2.5%", "χ² 97.5%"], [color, BOUND_COLOR, BOUND_COLOR], [1.5, 1.0, 1.0])
-        w.scalars_(path, _ns(t[idx][ok]), np.column_stack([nis[ok], lo, hi]))
+        for r in blocks(rows):
+            w.scalars_(path, _ns(t[r]), np.column_stack([nis[r], chisq.ppf(0.025, dof[r]), chisq.ppf(0.975, dof[r])]))
     acc = getattr(inn, "accepted", None)
     if acc is not None:
-        rej = ok & ~np.asarray(acc, bool)[idx]
-        if rej.any():
+        rej = idx[ok & ~np.asarray(acc, bool)[idx]]
+        if len(rej):
             path = f"/innovation/{en}/rejected"
             w.points(path, ["rejected"], [REJECT_COLOR], markers="cross", sizes=6.0)
-            w.scalars_(path, _ns(t[idx][rej]), nis[rej])
+            for r in blocks(rej):
+                w.scalars_(path, _ns(t[r]), nis[r])
 
 
 # --------------------------------------------------------------------------------------------

@@ -264,3 +264,64 @@ def test_the_gps_covariance_checks_in_blocks_are_the_whole_checks(monkeypatch, b
     for k in ("pos_cov", "vel_cov"):
         assert np.array_equal(getattr(out, k), getattr(ref, k), equal_nan=True)
     assert np.isnan(out.pos_cov[[3, 8, 20, 33]]).all() and not np.isnan(out.pos_cov[[0, 1, 49]]).any()
+
+
+@pytest.mark.parametrize("send_rows,rate", [(7, None), (16384, None), (5, 4.0)])
+def test_the_recordings_innovation_series_built_in_blocks(monkeypatch, send_rows, rate):
+    """recording._write_innovations builds each series SEND_ROWS rows at a time: the values sent are
+    the definition's (nu, +-3 sqrt(S) where the component exists; NIS with scipy's chi-square 2.5 / 97.5 %
+    bounds where considered; the gate's rejected fixes), every call at most SEND_ROWS rows."""
+    from scipy.stats import chi2
+
+    from insgps_cli import recording as R
+    from insgps_cli.estimators.base import Innovations
+
+    monkeypatch.setattr(R, "SEND_ROWS", send_rows)
+    rng = np.random.default_rng(8)
+    m = 103
+    t = np.arange(m) * 0.1
+    nu = rng.normal(size=(m, 6))
+    nu[rng.random((m, 6)) < 0.2] = np.nan
+    nu[:, 5] = np.nan                                   # a component never present
+    sd = rng.random((m, 6)) + 0.01
+    nis = rng.random(m) * 12
+    nis[rng.random(m) < 0.1] = np.nan
+    dof = rng.integers(0, 7, m)
+    acc = rng.random(m) < 0.8
+    inn = Innovations(t=t, nu=nu, s_diag=sd, nis=nis, dof=dof, accepted=acc)
+
+    class W:
+        max_rate_hz = rate
+
+        def __init__(self):
+            self.sent = {}
+
+        def lines(self, *a, **k):
+            pass
+
+        points = lines
+
+        def scalars_(self, path, t_ns, v):
+            v = np.asarray(v, float)
+            assert len(t_ns) == len(v) <= send_rows
+            self.sent.setdefault(path, []).append((np.asarray(t_ns), v.reshape(len(v), -1)))
+
+    w = W()
+    R._write_innovations(w, "e", "e", [1, 2, 3], inn)
+    got = {p: (np.concatenate([a for a, _ in x]), np.concatenate([b for _, b in x])) for p, x in w.sent.items()}
+    idx = np.arange(m)[::1 if rate is None else 3]      # 10 Hz -> at most 4 Hz: every third fix
+    want = {}
+    for j, comp in enumerate(R.INNOV_NAMES):
+        k = idx[np.isfinite(nu[idx, j])]
+        if len(k):
+            b = 3 * np.sqrt(sd[k, j])
+            want[f"/innovation/e/{comp}"] = (np.round(t[k] * 1e9).astype(np.int64), np.column_stack([nu[k, j], b, -b]))
+    k = idx[np.isfinite(nis[idx]) & (dof[idx] > 0)]
+    want["/innovation/e/nis"] = (np.round(t[k] * 1e9).astype(np.int64),
+                                 np.column_stack([nis[k], chi2.ppf(0.025, dof[k]), chi2.ppf(0.975, dof[k])]))
+    k = k[~acc[k]]
+    want["/innovation/e/rejected"] = (np.round(t[k] * 1e9).astype(np.int64), nis[k][:, None])
+    assert set(got) == set(want) and "/innovation/e/vel_d" not in got
+    for p in want:
+        assert np.array_equal(got[p][0], want[p][0]), p
+        np.testing.assert_allclose(got[p][1], want[p][1], rtol=1e-12, atol=0, err_msg=p)
