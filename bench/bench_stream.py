@@ -8,11 +8,12 @@ that of 1 h, wall time of 1 h. With --base DIR the same runs are made with the c
 (``python -m insgps_cli.cli`` from there), interleaved, for a before/after in one run.
 
 Usage: python bench/bench_stream.py [--base DIR] [--keep] [--estimators A,B] [--gps-rate HZ] [DURATION_S ...]
-(default 3600 14400; estimators default ins,ekf-closed,ogg; GPS 1 Hz). The GNSS fixes and the
-estimators' innovations (one row per fix) are held whole, about 0.4 kB per fix, and the read decodes,
-assembles and checks the fixes whole (~1.2 kB per fix, transient): --gps-rate 10 shows that part of
-the growth (docs/pipeline.md, "What is still held"). Measured 2026-12-24 (load 4-7): 1 Hz 389 / 433 MB
-= 1.11 (the base 659c8f5 in the same run 390 / 432); at 10 Hz ~1.2.
+(default 3600 14400; estimators default ins,ekf-closed,ogg; GPS 1 Hz). The GNSS fixes are held
+whole (the Gps ~200 B a fix, the observer's copy and the NEES series ~100 B; the EKF's innovations are
+spilled per chunk and read back at the end, ~130 B), and the read decodes, assembles and checks the
+fixes whole (transient): --gps-rate 10 shows that part of the growth (docs/pipeline.md, "What is still
+held"). Measured 2026-12-25 (load 4-9, the base 659c8f5 in the same run): 1 Hz 386 / 410 MB = 1.06
+(base 390 / 441 = 1.13); 10 Hz 413 / 464 = 1.12 and 412 / 469 = 1.14 (base 1.20, 1.26).
 Logs longer than 4 h are deleted after their run unless --keep (10 h at 200 Hz is ~2.4 GB).
 """
 
