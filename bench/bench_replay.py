@@ -8,9 +8,12 @@ phases from the summary; then time and memory per hour of log.
 With ``--base DIR`` the warm runs are made ``--rounds`` times (default 3) alternating this checkout
 and the one in DIR (``python -m insgps_cli.cli`` from there, each with a JIT cache of its own,
 filled by a first run), and the medians and the ratios this / base are printed: a before/after in
-one run on the same host load. ``--estimators A,B`` replaces the estimator list (e.g. ekf-rts).
+one run on the same host load. ``--base DIR=PYTHON`` runs that checkout with its own interpreter
+(its own venv, e.g. an old tree whose dependencies differ); ``--base`` may be given several times
+(each base alternated with this checkout in every round; the host speed is printed before each
+round). ``--estimators A,B`` replaces the estimator list (e.g. ekf-rts).
 
-Usage: python bench/bench_replay.py [--base DIR] [--rounds N] [--estimators A,B] [DURATION_S ...]
+Usage: python bench/bench_replay.py [--base DIR[=PYTHON]]... [--rounds N] [--estimators A,B] [DURATION_S ...]
 (default: 3600; e.g. 900 3600 14400 for scaling). Logs are generated once into $INSGPS_BENCH_DIR
 (default: a temporary folder) and reused from there; $INSGPS_BENCH_JIT keeps the JIT caches (then the
 "cold" run is cold only the first time).
@@ -36,9 +39,10 @@ _WRAP = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
          "print(p.returncode, w, r.ru_utime + r.ru_stime, r.ru_maxrss)")
 
 
-def run(args, env=None, cwd=None):
-    """(wall [s], CPU [s], peak RSS [MB]) of one `insgps` command in a fresh wrapper process."""
-    p = subprocess.run([sys.executable, "-c", _WRAP, sys.executable, "-m", "insgps_cli.cli", *args],
+def run(args, env=None, cwd=None, python=None):
+    """(wall [s], CPU [s], peak RSS [MB]) of one `insgps` command in a fresh wrapper process
+    (``python``: the interpreter that runs it, default this one)."""
+    p = subprocess.run([sys.executable, "-c", _WRAP, python or sys.executable, "-m", "insgps_cli.cli", *args],
                        capture_output=True, text=True, env={**os.environ, **(env or {})}, cwd=cwd)
     rc, wall, cpu, peak = p.stdout.split()
     if int(rc):
@@ -55,11 +59,13 @@ def _phases(sj):
 
 def main():
     args = sys.argv[1:]
-    base, rounds = None, 3
-    if "--base" in args:
+    bases, rounds = [], 3
+    while "--base" in args:
         i = args.index("--base")
-        base = os.path.abspath(args[i + 1])
+        d, _, py = args[i + 1].partition("=")
+        bases.append((os.path.abspath(d), py or None))
         del args[i:i + 2]
+    base = bool(bases)
     if "--rounds" in args:
         i = args.index("--rounds")
         rounds = int(args[i + 1])
@@ -85,8 +91,12 @@ def main():
     est = [a for n in names for a in ("-e", n)]
     rrd, sj = os.path.join(tmp.name, "run.rrd"), os.path.join(tmp.name, "s.json")
     jit = os.environ.get("INSGPS_BENCH_JIT") or tmp.name      # JIT caches kept there between bench runs
-    caches = {"this": os.path.join(jit, "jit-this"), "base": os.path.join(jit, "jit-base")}
-    checkouts = [("this", ROOT)] + ([("base", base)] if base else [])
+    labels = ["base"] if len(bases) == 1 else [f"base:{os.path.basename(b)}" for b, _ in bases]
+    checkouts = [("this", ROOT, None)] + [(lb, b, py) for lb, (b, py) in zip(labels, bases)]
+    for lb, b, py in checkouts[1:]:
+        print(f"{lb} = {b}" + (f" (run by {py})" if py else ""))
+    caches = {lb: os.path.join(jit, "jit-this" if lb == "this" else "jit-" + lb.replace(":", "-"))
+              for lb, _, _ in checkouts}
     for dur in durs:
         log = os.path.join(d, f"circle_{int(dur)}s_{int(rate)}hz.mcap")
         if not os.path.exists(log):
@@ -94,16 +104,18 @@ def main():
             print(f"generate {dur:g} s: {w:.1f} s, peak RSS {m:.0f} MB, {os.path.getsize(log) / 1e6:.1f} MB")
         cmd = ["replay", log, *est, "-o", rrd, "--summary-json", sj, "--force", "--progress", "never"]
         res = {}
-        for label, cwd in checkouts:
+        for label, cwd, py in checkouts:
             cold = not os.path.exists(caches[label])
-            w, c, m = run(cmd, env={"NUMBA_CACHE_DIR": caches[label]}, cwd=cwd)
+            w, c, m = run(cmd, env={"NUMBA_CACHE_DIR": caches[label]}, cwd=cwd, python=py)
             if cold:
                 kern, ph = _phases(sj)
                 print(f"{label}: replay {dur:g} s, cold JIT cache: {w:.1f} s wall, {c:.1f} s CPU, peak RSS {m:.0f} MB; "
                       f"estimators: {kern}")
         for r in range(rounds if base else 1):
-            for label, cwd in checkouts:
-                w, c, m = run(cmd, env={"NUMBA_CACHE_DIR": caches[label]}, cwd=cwd)
+            if base:
+                print(f"round {r + 1}: host speed {host_speed():.2f} s (2e7 additions), load {os.getloadavg()[0]:.1f}")
+            for label, cwd, py in checkouts:
+                w, c, m = run(cmd, env={"NUMBA_CACHE_DIR": caches[label]}, cwd=cwd, python=py)
                 kern, ph = _phases(sj)
                 res.setdefault(label, []).append((w, c, m))
                 phases = ", ".join(f"{k[:-2]} {v:.1f}" for k, v in ph.items() if v)
@@ -114,9 +126,11 @@ def main():
         med = {k: tuple(statistics.median(x[i] for x in v) for i in range(3)) for k, v in res.items()}
         for k, (w, c, m) in med.items():
             print(f"{k}: median of {len(res[k])} warm runs: {w:.1f} s wall, {c:.1f} s CPU, peak RSS {m:.0f} MB")
-        if base:
-            (w1, c1, m1), (w0, c0, m0) = med["this"], med["base"]
-            print(f"this / base: wall {w1 / w0:.2f}, CPU {c1 / c0:.2f}, peak RSS {m1 / m0:.2f}")
+        for lb in labels if base else []:
+            (w1, c1, m1), (w0, c0, m0) = med["this"], med[lb]
+            rw = statistics.median(a[0] / b[0] for a, b in zip(res["this"], res[lb]))
+            print(f"this / {lb}: wall {w1 / w0:.2f}, CPU {c1 / c0:.2f}, peak RSS {m1 / m0:.2f} (ratio of the medians; "
+                  f"median of the rounds' wall ratios {rw:.2f})")
         rows.append((dur, *med["this"]))
     if len(rows) > 1:
         print(f"{'log [h]':>8} {'wall [s]':>9} {'CPU [s]':>8} {'s per h':>8} {'peak RSS [MB]':>14} {'MB per h':>9}")
