@@ -376,8 +376,15 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
     for n in names:
         name = n if passes == 1 else f"{n}.pass{k + 1}"
         stages.append(_Stage(n, name, log, info, cfg, init, windows, job, report, rate, writer))
+    pool = None
+    if sum(st.concurrent for st in stages):
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=sum(st.concurrent for st in stages), thread_name_prefix="insgps-run")
     try:
         for chunk, truth in log.chunks():
+            for st in stages:
+                st.submit(chunk, pool)      # the concurrent runs' chunk starts now, beside what follows
             if truth_stride is not None and truth is not None:
                 t1 = time.monotonic()
                 writer.truth(truth, stride=truth_stride)
@@ -409,13 +416,26 @@ def _run_pass(k, passes, names, log, held_back, windows, cfg, init, job, report,
                 if fwd is not None:
                     results.append(fwd[0])
     except BaseException:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)     # no run left writing its state
         for st in stages:
             st.abort()
         if writer is not None:
             writer.abort()
             rrd_state["writer"] = None
         raise
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
 
+
+#: the EKF runs (ekf.FilterRun without --aiding: one nogil numba kernel call per chunk; nothing but the
+#: chunk's arrays read, its own state, fresh output arrays and its own innovation spill written) each run
+#: a chunk in a worker thread of their own while the main thread runs the other estimators and the
+#: statistics, export and recording of the chunk, the stages taken in order as before (the same numbers:
+#: each run's chunks one after the other, its state touched by nobody else). Measured: docs/pipeline.md
+#: "Concurrent runs". False: one after the other.
+CONCURRENT_RUNS = True
 
 #: the EKF with --aiding chunk by chunk (ekf.FilterRun); False: over the whole log at its last chunk
 #: (run_filter), the reference tests/test_aiding_stream.py compares the streamed replay with
@@ -483,6 +503,10 @@ class _Stage:
         else:
             self.run = _WholeLog(est.get(base), sensors, cfg, init, name, self.progress)
         self.segmented = self.smoother and gaps > 0     # the smoother's pieces deliver their rows as they end
+        from .estimators.ekf import FilterRun
+
+        self.concurrent = CONCURRENT_RUNS and isinstance(self.run, FilterRun) and self.run.aid is None
+        self.pending = None        # the chunk's run in a worker thread (concurrent): its future
         self.acc = RunningSummary(name, windows)
         self.windows = windows
         self.lever_arm = cfg.lever_arm
@@ -526,12 +550,25 @@ class _Stage:
         self.truth_prev = None
         self.fwd_shown = {"n_out": 0, "n_err": 0, "shown": [], "err_shown": []}   # the smoother's forward pass
 
-    def feed(self, chunk, truth_chunk, truth, timing):
+    def submit(self, chunk, pool):
+        """A concurrent run's chunk started in a worker thread (feed takes its result)."""
+        if self.concurrent:
+            self.pending = pool.submit(self._timed_feed, chunk)
+
+    def _timed_feed(self, chunk):
         t1 = time.monotonic()
         rc = self.run.feed(chunk)
-        dt = time.monotonic() - t1
-        self.wall += dt
-        timing["estimators_s"] += dt
+        return rc, time.monotonic() - t1
+
+    def feed(self, chunk, truth_chunk, truth, timing):
+        t1 = time.monotonic()
+        if self.pending is not None:
+            fut, self.pending = self.pending, None
+            rc, dt_run = fut.result()
+        else:
+            rc, dt_run = self._timed_feed(chunk)
+        self.wall += dt_run                               # the run's own time
+        timing["estimators_s"] += time.monotonic() - t1   # what the pipeline waited for it
         if self.smoother:
             # rc: the forward pass's rows of the chunk; the smoothed rows after the last chunk (restarted
             # after IMU gaps: after each piece's last sample), in time order
