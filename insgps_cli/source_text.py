@@ -6,7 +6,8 @@ parsed in byte blocks of whole lines (``text_common.numeric_blocks``: pyarrow's 
 parser of the whole read's ``numeric_block``), converted per block exactly as the whole read
 converts the arrays (the same element-wise operations, so the same floats) and written to anonymous
 temporary files (rows of float64, ``source._Spill``). The GNSS fixes, magnetometer and odometer
-(1-100 Hz) are read whole by the whole read's own functions. Then ``validate.Checker`` gets the
+(1-100 Hz) are read whole by the whole read's own functions (a mapped stream in the IMU's file:
+parsed from the IMU's blocks, see :class:`_MappedBlocks`). Then ``validate.Checker`` gets the
 GPS first and the IMU and truth rows in step, 65 536 rows at a time, as ``validate.check_log``
 feeds it for the whole log (so the findings, facts and kept rows are those of the whole read); the
 rows it keeps go to a second temporary file, read back chunk by chunk (``source.McapSource``'s
@@ -488,11 +489,18 @@ def _scan_mapped(path, scan: _Scan, opts: dict) -> None:
         raise NotStreamable(str(e)) from None
 
 
+#: the mapping's delimiters as text_common.numeric_blocks' separator (" ": runs of whitespace)
+_SEPARATORS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "|": "|", " ": " ", "whitespace": " "}
+
+
 class _MappedBlocks:
     """The streamed read's block reader of mapped.read_with (see _scan_mapped): the plain case only
-    (its own file; delimiter ',' or whitespace; numbers only between the header and the footer;
-    required values finite; stamps strictly increasing; not an RTKLIB .tag time; no other stream
-    in the same file), else NotStreamable."""
+    (numbers only between the header and the footer, any of the mapping's delimiters; required
+    values finite; stamps strictly increasing), else NotStreamable. An RTKLIB .tag time spreads the
+    ticks over the record's span: its last tick is read from the file's tail first (and checked
+    against the last block's at the end). Streams sharing the IMU's file ([gps], [mag], [odometer]
+    without a file of their own, the same layout) are parsed from the IMU's blocks and handed to
+    mapped's csv_stream (rd.shared), which does the rest as for the whole read."""
 
     def __init__(self, scan: _Scan, path):
         self.scan, self.path = scan, path
@@ -507,15 +515,19 @@ class _MappedBlocks:
 
         if s.role not in ("imu", "truth") or s.sparse:
             raise NotStreamable(f"[{s.role}] shares another stream's file")
-        others = [st for st in rd.m.streams.values() if st is not s]
-        if any(st.sparse or (st.file is not None and st.file.resolve() == s.file.resolve()) for st in others):
+        here = s.file.resolve()
+        others = [st for st in rd.m.streams.values() if st is not s and st.file is not None
+                  and st.file.resolve() == here]
+        if s.role != "imu" and others:
             raise NotStreamable("another stream reads this file")
+        for st in others:
+            if not (st.sparse and st.role in ("gps", "mag", "odometer") and st.tab.get("format", "csv") == "csv"):
+                raise NotStreamable(f"[{st.role}] reads the IMU's file with its own layout")
         tab = s.tab
         delim = tab.get("delimiter", ",")
-        if delim not in (",", " ", "whitespace"):
+        if delim not in _SEPARATORS:
             raise NotStreamable(f"delimiter {delim!r}")
-        if s.time["base"] == "rtklib_tag":
-            raise NotStreamable("an RTKLIB .tag time (spread over the whole record)")
+        sep = _SEPARATORS[delim]
         com = tab.get("comment")
         if com is not None and (com[0].isalnum() or com[0] in "+-. \t"):
             raise NotStreamable("a comment prefix that can start a number")
@@ -527,10 +539,23 @@ class _MappedBlocks:
             start = _line_end(head, tab.get("skip_rows", 0)) if tab.get("skip_rows", 0) else start
         if stop is not None and stop <= start:
             raise NotStreamable("no data lines between the header and the footer")
-        specs = [(q, [tbl.index(r, rd.mp, f"{s.key}.columns.{q}") for r in refs]) for q, refs in s.cols.items()]
-        extra = {"column": s.time["column"], **{k: s.time[k] for k in ("week", "cycle") if k in s.time}}
-        specs += [(q, [tbl.index(ref, rd.mp, f"{s.key}.time.{q}")]) for q, ref in extra.items()]
-        need = required + list(extra)
+        specs, need = _specs(tbl, s, rd.mp), required + list(_time_cols(s))
+        # the streams sharing this file: their own table (columns by their names) on the same lines
+        shared = []
+        for st in others:
+            t2 = mm._Table(s.file, st, rd.mp, {}, head=[(k, t) for k, t, _e in head])
+            if (t2.key[1:], t2.header_line, t2.names) != (tbl.key[1:], tbl.header_line, tbl.names):
+                raise NotStreamable(f"[{st.role}] reads the IMU's file with its own layout")
+            shared.append((st, t2, _specs(t2, st, rd.mp), mm.stream_required(st) + list(_time_cols(st)), []))
+        last = max(i for sp_ in [specs] + [x[2] for x in shared] for _q, idx in sp_ for i in idx)
+        tag = None
+        if s.time["base"] == "rtklib_tag":      # the span of the ticks: the last one from the file's tail
+            row = _last_row(s.file, start, stop, sep)
+            ti = dict(specs)["column"][0]
+            if ti >= len(row):
+                raise NotStreamable("a mapped column past the last field")
+            tag = dict(first=None, last=row[ti] * s.time["factor"],
+                       info=mm.read_tag(mm.tag_path(s, s.file, rd.base_dir)))
         incr = s.role == "imu" and "dtheta" in s.cols
         if s.role == "imu":
             self.scan.incr = incr
@@ -543,14 +568,21 @@ class _MappedBlocks:
         n, org, prev, rel0 = 0, None, None, None
         prev_v = None
         try:
-            for d in _blocks(tc, s.file, start=start, stop=stop, comma=delim == ","):
+            for d in _blocks(tc, s.file, start=start, stop=stop, comma=sep):
                 m = len(d)
-                if max(i for _q, idx in specs for i in idx) >= d.shape[1]:
+                if last >= d.shape[1]:
                     raise NotStreamable("a mapped column past the last field")
                 raw = {q: d[:, idx] for q, idx in specs}
                 for q in need:
                     if q in raw and not np.isfinite(raw[q]).all():
                         raise NotStreamable(f"an empty or non-finite {q}")
+                for _st, _t2, sspecs, sneed, parts in shared:     # a row without them: dropped (as _drop_nan)
+                    r2 = {q: d[:, idx] for q, idx in sspecs}
+                    ok = np.ones(m, bool)
+                    for q in sneed:
+                        if q in r2:
+                            ok &= np.isfinite(r2[q]).all(axis=1)
+                    parts.append(r2 if ok.all() else {q: x[ok] for q, x in r2.items()})
                 v = raw["column"][:, 0] * s.time["factor"]
                 if s.time["base"] == "gps_sow" and (np.diff(v, prepend=v[0] if prev_v is None else prev_v)
                                                     < -302_400.0).any():
@@ -559,7 +591,16 @@ class _MappedBlocks:
                 lines = np.zeros(m, np.int64)        # line numbers only name a bad line: then the whole read runs
                 if not (np.abs(v) < 1e13).all():
                     raise NotStreamable("time out of range")
-                base, origin, rel, note, o = mm._stream_time(s, raw, lines, s.file, rd.base_dir, rd.mp, [], org)
+                span = None
+                if tag is not None:
+                    if tag["first"] is None:
+                        tag["first"] = v[0]
+                    span = (tag["first"], tag["last"], tag["info"])
+                    if not span[1] > span[0]:
+                        raise NotStreamable("the last tick is not after the first")
+                # the whole read's warnings of the time (a .tag file's) once, at the first block
+                base, origin, rel, note, o = mm._stream_time(s, raw, lines, s.file, rd.base_dir, rd.mp,
+                                                             rd.warnings if org is None else [], org, span)
                 if org is None:
                     org, first = o, (base, origin, note)
                     rel0 = float(rel[0])
@@ -581,6 +622,8 @@ class _MappedBlocks:
                 raise NotStreamable("fewer than 2 IMU samples")
             if not n:
                 raise NotStreamable("no data rows")
+            if tag is not None and prev_v != float(tag["last"]):
+                raise NotStreamable("the tail's last tick is not the last block's")
             if rels is not None:                  # row 0's rates: the increments over the record's median step
                 med = median_step(rels.done())
                 r = sp.read(0, 1)
@@ -593,6 +636,12 @@ class _MappedBlocks:
         tbl.n_rows = n
         rd.used.setdefault(str(s.file), set()).update(tbl.used)
         rd.tables.setdefault(str(s.file), tbl)
+        for st, t2, sspecs, _need, parts in shared:
+            t2.n_rows = n
+            cols = {}
+            for q, _i in sspecs:            # one quantity at a time: its blocks freed as it is joined
+                cols[q] = np.concatenate([p.pop(q) for p in parts])
+            rd.shared[st.key] = (t2, cols)
         base, origin, note = first
         return n, (base, origin, np.array([rel0, prev])), note
 
@@ -615,6 +664,47 @@ class _MappedBlocks:
         self.scan.skel = Log(imu=imu, gps=gps, mag=mag, truth=None, t0_ns=int(t0_ns), time_base=cb, meta=rd.meta,
                              odometer=odo, path=str(self.path))
         return self.scan.skel
+
+
+def _specs(tbl, s, mp):
+    """(quantity, [field indexes]) of a stream's columns and time columns, as mapped._read_columns."""
+    specs = [(q, [tbl.index(r, mp, f"{s.key}.columns.{q}") for r in refs]) for q, refs in s.cols.items()]
+    return specs + [(q, [tbl.index(ref, mp, f"{s.key}.time.{q}")]) for q, ref in _time_cols(s).items()]
+
+
+def _time_cols(s) -> dict:
+    return {"column": s.time["column"], **{k: s.time[k] for k in ("week", "cycle") if k in s.time}}
+
+
+def _last_row(path, start: int, stop, sep: str) -> np.ndarray:
+    """The numbers of the last non-blank line of the bytes [start, stop) of a file (stop None: its
+    end), parsed as numeric_blocks parses it (the same floats): the last data line of a plain file."""
+    from .io import text_common as tc
+
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+
+        with open(path, "rb") as f:
+            end = f.seek(0, 2) if stop is None else stop
+            a = max(start, end - _EDGE_BYTES)
+            f.seek(a)
+            raw = f.read(end - a)
+    except (ImportError, OSError) as e:
+        raise NotStreamable(str(e)) from None
+    body = raw.rstrip(b" \t\r\n")
+    k = body.rfind(b"\n")
+    if k < 0 and a > start:
+        raise NotStreamable("the last line is longer than the bytes read")
+    line = body[k + 1:]
+    if not line:
+        raise NotStreamable("no data line")
+    if sep == "\t" and raw[k + 1:k + 2] == b"\t":
+        raise NotStreamable("a leading tab")
+    got, _raw = tc._plain_numbers(pa, pacsv, line + b"\n", sep)
+    if got is None or len(got) != 1:
+        raise NotStreamable("the last line is not plain numbers")
+    return got[0]
 
 
 def _line_end(head, k: int) -> int:

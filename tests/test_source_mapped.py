@@ -195,9 +195,13 @@ ODD = {
     "ragged": ("rates", lambda r: _k_line(r, 2500, lambda s: s.rsplit(",", 1)[0]), "line"),
     "text-column": ("rates", lambda r: [s + ",abc" for s in r], None),
     "sow-rollover": ("incr-dt", None, None),
-    "semicolon": ("rates", None, None),
-    "tag-time": ("raw", None, None),
-    "gps-in-imu-file": ("rates", None, None),
+    "tag-repeated-tick": ("raw", lambda r: _k_line(r, 2501, lambda s: " ".join(s.split(" ")[:6] + [r[2500].split(" ")[6]])),
+                          "line"),
+    # [mag] in the IMU's file on its own time column, with a duplicate stamp (the whole read's warning names the line)
+    "shared-mag-duplicate-stamp": ("rates", lambda r: [s + "," + (r[2500] if k == 2501 else s).split(",")[0] for k, s in enumerate(r)],
+                                   None),
+    "tag-last-line-word": ("raw", lambda r: r[:-1] + [r[-1] + " end"], None),
+    "mag-own-layout": ("rates", None, None),
     "bad-row-dropped": ("rates", lambda r: _k_line(r, 2500, lambda s: s.replace(",", ",abc", 1)), None),
 }
 
@@ -206,16 +210,12 @@ ODD = {
 def test_mapped_odd_files_fall_back(gen_log, tmp_path, small_blocks, how):  # noqa: F811
     imu, edit, says = ODD[how]
     d = tmp_path / how
-    if how == "text-column":
+    if how in ("text-column", "shared-mag-duplicate-stamp"):
         _files(gen_log, d, imu, imu_edit=edit)
         p = d / "imu.csv"
         lines = p.read_text().split("\n")
-        lines[0] += ",label"
+        lines[0] += ",label" if how == "text-column" else ",tm"
         p.write_text("\n".join(lines))
-    elif how == "semicolon":
-        _files(gen_log, d, imu)
-        p = d / "imu.csv"
-        p.write_text(p.read_text().replace(",", ";"))
     else:
         _files(gen_log, d, imu, imu_edit=edit)
     mp = _mapping(d, imu)
@@ -233,19 +233,13 @@ def test_mapped_odd_files_fall_back(gen_log, tmp_path, small_blocks, how):  # no
             out.append(ln)
         p.write_text("\n".join(out))
         text = text.replace("offset = 403575.25", "offset = 604780.0")
-    elif how == "semicolon":
-        text = text.replace('[imu]\n', '[imu]\ndelimiter = ";"\n', 1)
-    elif how == "tag-time":
-        _tag(d / "imu.txt.tag", 1_751_996_000.5, int(round(gen_log.imu.t[-1] * 1000)))
-        text = text.replace('time = { column = 6, unit = "ms", base = "relative", offset = -0.125 }',
-                            'time = { column = 6, unit = "ms", base = "rtklib_tag", offset = -0.125 }')
-        text = text.replace('time = { column = "t", base = "relative", offset = -0.125 }',
-                            'time = { column = "t", base = "gpst_1970", offset = 1751996000.375 }')
-    elif how == "gps-in-imu-file":
-        text = text.replace('[mag]\nfile = "mag.csv"', '[mag]')
-        text = text.replace('columns = { field = ["mx", "my", "mz"] }', 'columns = { field = ["wx", "wy", "wz"] }')
-        text = text.replace('units = { field = "nT" }\ntime = { column = "t", base = "relative" }',
-                            'units = { field = "T" }')
+    elif how.startswith("tag-"):
+        text = _tag_time(gen_log, d, text)
+    elif how == "shared-mag-duplicate-stamp":
+        text = _mag_in_imu_file(text).replace('[mag]\n', '[mag]\ntime = { column = "tm", base = "relative" }\n')
+    elif how == "mag-own-layout":    # the IMU's file named by [mag] itself, with a layout of its own
+        text = _mag_in_imu_file(text).replace('[mag]\n', '[mag]\nfile = "imu.csv"\ncomment = "%"\n'
+                                              'time = { column = "t", base = "relative" }\n')
     elif how == "bad-row-dropped":
         text = text.replace('[imu]\n', '[imu]\non_bad_row = "drop"\n', 1)
     mp.write_text(text)
@@ -261,13 +255,171 @@ def test_mapped_odd_files_fall_back(gen_log, tmp_path, small_blocks, how):  # no
         out = _falls_back(d, mapping=str(mp))
     assert opened                          # the streamed read was tried, and gave way to the whole read
     if says == "line":
-        assert isinstance(out, str) and "imu.csv" in out and "line 25" in out, out
+        assert isinstance(out, str) and ("imu.csv" in out or "imu.txt" in out) and "line 25" in out, out
     else:
         assert isinstance(out, list), out
     if how in ("empty-field", "nan-value", "bad-row-dropped"):
         assert any("line 2502" in w for w in out), out       # the whole read's warning names the line
-    if how == "duplicate-stamp":
+    if how in ("duplicate-stamp", "shared-mag-duplicate-stamp"):
         assert any("line 2503" in w for w in out), out
+
+
+def _tag_time(log, d: Path, text: str, last_ms=None, trailing=b"") -> str:
+    """The "raw" layout's IMU ticks [ms] spread over an RTKLIB .tag file's span (its GPS and truth on
+    GPST), as the rtklibexplorer logs are read (formats/examples/rtklibexplorer-*.toml)."""
+    _tag(d / "imu.txt.tag", 1_751_996_000.5, int(round(log.imu.t[-1] * 1000)) if last_ms is None else last_ms)
+    if trailing:
+        with open(d / "imu.txt.tag", "ab") as f:
+            f.write(trailing)
+    text = text.replace('time = { column = 6, unit = "ms", base = "relative", offset = -0.125 }',
+                        'time = { column = 6, unit = "ms", base = "rtklib_tag", offset = -0.125 }')
+    return text.replace('time = { column = "t", base = "relative", offset = -0.125 }',
+                        'time = { column = "t", base = "gpst_1970", offset = 1751996000.375 }')
+
+
+def _mag_in_imu_file(text: str) -> str:
+    """[mag] without a file of its own: the IMU's file (its gyro columns as the field), layout and time."""
+    text = text.replace('[mag]\nfile = "mag.csv"', '[mag]')
+    text = text.replace('columns = { field = ["mx", "my", "mz"] }', 'columns = { field = ["wx", "wy", "wz"] }')
+    return text.replace('units = { field = "nT" }\ntime = { column = "t", base = "relative" }', 'units = { field = "T" }')
+
+
+@pytest.fixture(scope="module")
+def short_log():
+    """14 s circle at 100 Hz with a 50 Hz magnetometer (long enough for _compare's 10 s head)."""
+    from insgps_cli.sim import gnss, sensors
+    from insgps_cli.sim.generate import generate
+    from insgps_cli.sim.trajectory import scenario
+
+    return generate(scenario("circle", duration=14.0), imu_rate=100.0, imu_spec=sensors.get_preset("tactical"),
+                    preset_name="tactical", gps_spec=gnss.get_gps_preset("realistic"), gps_preset="realistic",
+                    mag_spec=gnss.MagSpec(rate=50.0, noise=(1e-7,) * 3), seed=12)
+
+
+def _vn_like(log, d: Path) -> Path:
+    """A VN-310E-like file (instinct-vn310e.toml): GPS week + seconds of week, increments over a dt
+    column, the magnetometer in the same file ("nan" on the rows between its samples: dropped), a
+    header with [unit] suffixes and columns nobody reads."""
+    t, imu_ = log.imu.t, log.imu
+    dt = np.diff(t, prepend=t[0] - imu_.dt_nominal)
+    k = np.searchsorted(log.mag.t, t)
+    hit = (k < len(log.mag.t)) & (np.abs(log.mag.t[np.minimum(k, len(log.mag.t) - 1)] - t) < 1e-9)
+    fld = np.full((len(t), 3), np.nan)
+    fld[hit] = log.mag.field[k[hit]] * 1e4
+    _table(d / "imu.csv", [t, np.full(len(t), WEEK), SOW0 + t, dt, *_split(imu_.gyro * dt[:, None] / D2R),
+                           *_split(imu_.accel * dt[:, None]), *_split(fld), np.full(len(t), 34.86)],
+           header=["Time [s]", "Time::GpsWeek", "GpsTow [s]", "IMU::DeltaTime [s]", "IMU::DeltaTheta::X [deg]",
+                   "IMU::DeltaTheta::Y [deg]", "IMU::DeltaTheta::Z [deg]", "IMU::DeltaVel::X [m/s]",
+                   "IMU::DeltaVel::Y [m/s]", "IMU::DeltaVel::Z [m/s]", "IMU::Mag::X [Gauss]", "IMU::Mag::Y [Gauss]",
+                   "IMU::Mag::Z [Gauss]", "IMU::Temp [Celsius]"])
+    g = log.gps
+    _table(d / "gps.csv", [np.full(len(g.t), WEEK), SOW0 + g.t, g.lat / D2R, g.lon / D2R, g.h, *_split(g.vel)],
+           header=["week", "sow", "lat", "lon", "h", "vn", "ve", "vd"])
+    text = ('version = 1\n[imu]\nfile = "imu.csv"\nheader = true\nframe = "FRD"\n'
+            'columns = { dtheta = ["IMU::DeltaTheta::X", "IMU::DeltaTheta::Y", "IMU::DeltaTheta::Z"], '
+            'dv = ["IMU::DeltaVel::X [m/s]", "IMU::DeltaVel::Y [m/s]", "IMU::DeltaVel::Z [m/s]"], '
+            'dt = "IMU::DeltaTime [s]" }\nunits = { dtheta = "deg", dv = "m/s", dt = "s" }\n'
+            'time = { column = "GpsTow [s]", week = "Time::GpsWeek", base = "gps" }\n'
+            '[mag]\ncolumns = { field = ["IMU::Mag::X [Gauss]", "IMU::Mag::Y [Gauss]", "IMU::Mag::Z [Gauss]"] }\n'
+            'units = { field = "gauss" }\n'
+            '[gps]\nfile = "gps.csv"\nframe = "NED"\ncolumns = { lat = "lat", lon = "lon", h = "h", '
+            'vel = ["vn", "ve", "vd"] }\ntime = { column = "sow", week = "week", base = "gps" }\n')
+    (d / "m.toml").write_text(text)
+    return d / "m.toml"
+
+
+def _streamed_case(log, d: Path, how: str) -> Path:
+    """The layouts that were read whole before: a .tag time (rates, increments without dt, a span
+    that warns, a cut tag record), other delimiters, a magnetometer in the IMU's file."""
+    if how == "vn-like":
+        d.mkdir(parents=True)
+        return _vn_like(log, d)
+    imu = {"tag": "raw", "tag-warn": "raw", "tag-incr": "incr-week", "vn-like": None}.get(how, "rates")
+    _files(log, d, imu)
+    mp = _mapping(d, imu)
+    text = mp.read_text()
+    if how in ("tag", "tag-warn"):        # -warn: the tag's span 2 % off the ticks', a cut record at its end
+        text = _tag_time(log, d, text, *((int(round(log.imu.t[-1] * 1020)), b"\x01\x02\x03") if how == "tag-warn"
+                                         else ()))
+    elif how == "tag-incr":              # increments with their intervals from the scaled ticks
+        p = d / "imu.csv"
+        lines = p.read_text().split("\n")
+        out = []
+        for ln in lines:
+            f = ln.split(",")
+            if len(f) == 8 and not ln.startswith("week"):
+                f[1] = repr(round((float(f[1]) - SOW0) * 1000.0, 3))
+                ln = ",".join(f)
+            out.append(ln)
+        p.write_text("\n".join(out))
+        _tag(d / "imu.csv.tag", 1_751_996_000.5, int(round(log.imu.t[-1] * 1000)))
+        text = text.replace('time = { column = "sow", week = "week", base = "gps" }',
+                            'time = { column = "sow", unit = "ms", base = "rtklib_tag" }')
+        text = text.replace(f'time = {{ column = "t", base = "gps", offset = {WEEK * 604800 + SOW0} }}',
+                            'time = { column = "t", base = "gpst_1970", offset = 1751996000.5 }')
+    elif how in ("semicolon", "tab", "pipe"):
+        sep = {"semicolon": ";", "tab": "\t", "pipe": "|"}[how]
+        for name in ("imu.csv", "truth.csv"):
+            p = d / name
+            p.write_text(p.read_text().replace(",", sep))
+        text = text.replace('[imu]\n', f'[imu]\ndelimiter = "{sep!s}"\n'.replace("\t", "\\t"), 1)
+        text = text.replace('[truth]\n', f'[truth]\ndelimiter = "{sep!s}"\n'.replace("\t", "\\t"), 1)
+    elif how == "mag-in-imu-file":
+        text = _mag_in_imu_file(text)
+    mp.write_text(text)
+    return mp
+
+
+STREAMED = ["tag", "tag-warn", "tag-incr", "semicolon", "tab", "pipe", "mag-in-imu-file", "vn-like"]
+
+
+@pytest.mark.parametrize("how", STREAMED)
+@pytest.mark.parametrize("block", [1, 7, 333, 40_000])
+def test_mapped_tag_delimiters_shared_file_stream(short_log, tmp_path, monkeypatch, how, block):
+    """Read in blocks (of 1 byte: every line its own block; 7 and 333: block ends inside a line) ==
+    the whole read: rows, stamps, metadata, warnings (the .tag file's in the whole read's order)."""
+    monkeypatch.setattr(tc, "BLOCK_BYTES", block)
+    monkeypatch.setattr(TextSource, "CHECK_ROWS", 1000)
+    mp = _streamed_case(short_log, tmp_path / how, how)
+    src, log = _compare(mp.parent, (250, 1000), mapping=str(mp))
+    assert len(log.imu.t) == len(short_log.imu.t)
+    if how.startswith("tag"):
+        assert "RTKLIB .tag" in str(log.meta["streams"])
+    if how == "tag-warn":
+        w = []
+        open_source(mp.parent, {"mapping": str(mp)}, w.append).close()
+        assert [x for x in w if "trailing bytes" in x or "differ by a factor 1.020" in x] == w[:2], w
+    if how in ("mag-in-imu-file", "vn-like"):
+        assert log.mag is not None and len(log.mag.t) == (len(short_log.mag.t) if how == "vn-like" else len(log.imu.t))
+        assert src.mag is not None
+
+
+def test_mapped_tag_time_tail_in_doubt_reads_whole(short_log, tmp_path, monkeypatch):
+    """The last tick read from the tail is checked against the last block's: when they differ (here a
+    tail parse made wrong on purpose) the log is read whole, with the whole read's rows."""
+    monkeypatch.setattr(tc, "BLOCK_BYTES", 333)
+    mp = _streamed_case(short_log, tmp_path / "tag", "tag")
+    real = source_text._last_row
+    monkeypatch.setattr(source_text, "_last_row", lambda *a: real(*a) + 1.0)
+    assert isinstance(_falls_back(mp.parent, mapping=str(mp)), list)
+
+
+def test_mapped_tag_time_is_the_authors_conversion(short_log, tmp_path):
+    """The streamed .tag time against the rtklibexplorer author's own formula (convert_imu_file.py,
+    data README): ts = start + (t_ms - t_ms[0]) (end - start) / (t_ms[-1] - t_ms[0]), plus the offset."""
+    mp = _streamed_case(short_log, tmp_path / "tag", "tag")
+    src = open_source(mp.parent, {"mapping": str(mp)}, lambda w: None)
+    try:
+        assert isinstance(src, TextSource)
+        ms = short_log.imu.t * 1000.0
+        last = int(round(short_log.imu.t[-1] * 1000))
+        ts = (ms - ms[0]) * (last / 1000.0) / (ms[-1] - ms[0]) - 0.125
+        t = np.asarray(src.imu_rows(0, len(ms)).t)
+        assert np.allclose(t, ts - ts[0], rtol=0, atol=1e-9)
+        start_gpst = 1_751_996_000.5 - 315_964_800           # GPST seconds since the GPS epoch
+        assert abs(src.t0_ns / 1e9 - (start_gpst - 0.125)) < 1e-6
+    finally:
+        src.close()
 
 
 def test_mapped_config_error_is_the_whole_reads(gen_log, tmp_path):  # noqa: F811

@@ -167,6 +167,45 @@ def test_numeric_blocks_refuse_what_numeric_block_refuses(tmp_path, text):
         list(tc.numeric_blocks(p))
 
 
+def _per_line(text: bytes, sep):
+    """The mapped whole read's numbers of a text (mapped._Table + text_common.parse_numeric's per-line
+    path: blank lines dropped, fields split at the delimiter and stripped, float() of each)."""
+    rows = [(k + 1, ln) for k, ln in enumerate(text.decode().splitlines()) if ln.strip()]
+    d = tc.DELIMITERS[sep]
+    n = len(tc.split_fields(rows[0][1], d))
+    data, _lines, dropped, _f = tc.parse_numeric("x", rows, d, list(range(n)), [str(j) for j in range(n)])
+    assert not dropped
+    return data
+
+
+@pytest.mark.parametrize("sep", [";", "|", "\t", ",", " "])
+@pytest.mark.parametrize("block", [1, 5, 1 << 20])
+def test_numeric_blocks_with_a_separator(tmp_path, sep, block):
+    """The mapping's delimiters: the numbers of the per-line whole read, with blanks around the fields,
+    a blank (or whitespace-only) line inside, CRLF, a last line without its end."""
+    rows = [[1.5, -2e-3, 7.0], [0.25, 3.0, -0.0], [1e10, 4.125, 9.0], [2.0, 1.0, 0.5]]
+    fmt = [" %r%s%r %s %r", "%r%s%r%s%r  ", "%r %s %r%s%r", "%r%s%r%s%r"]
+    lines = [(f % (a, sep, b, sep, c)).encode() for f, (a, b, c) in zip(fmt, rows)]
+    if sep == "\t":
+        lines = [ln.lstrip() for ln in lines]                  # a leading tab would be an empty first field
+    text = lines[0] + b"\r\n" + lines[1] + b"\n   \n" + lines[2] + b"\n\n" + lines[3]
+    p = tmp_path / "x.txt"
+    p.write_bytes(text)
+    got = np.concatenate(list(tc.numeric_blocks(p, block_bytes=block, comma=sep)))
+    want = _per_line(text, sep)
+    assert got.shape == (4, 3) and got.tobytes() == want.tobytes() == np.array(rows).tobytes()
+
+
+@pytest.mark.parametrize("block", [1, 3, 1 << 20])
+def test_numeric_blocks_tab_keeps_a_leading_empty_field(tmp_path, block):
+    """Tab-separated: a line starting with a tab has an empty first field (the whole read's NaN, or a
+    bad line): not plain, never the numbers shifted one column left."""
+    p = tmp_path / "x.tsv"
+    p.write_bytes(b"\t1\t2\n\t3\t4\n")
+    with pytest.raises(tc.NotPlain):
+        list(tc.numeric_blocks(p, block_bytes=block, comma="\t"))
+
+
 # ---------------------------------------------------------------------------------------- KF-GINS
 def test_kfgins_streamed_is_the_whole_read(kf_dir, small_blocks):
     src, log = _compare(kf_dir)

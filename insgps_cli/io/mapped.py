@@ -533,6 +533,8 @@ def _drop_nan(tbl_path, raw: dict, lines, required, key, warnings, total, sparse
                            f"{', '.join(required)} (first at line {int(lines[int(np.flatnonzero(bad)[0])])})")
         warnings.append(f"{Path(tbl_path).name}: {nb} [{key}] rows with empty or non-finite "
                         f"{'/'.join(required)} dropped (first at line {int(lines[int(np.flatnonzero(bad)[0])])})")
+    if not bad.any():
+        return raw, lines               # (no copy of a stream without such rows)
     keep = ~bad
     return {q: v[keep] for q, v in raw.items()}, lines[keep]
 
@@ -565,11 +567,19 @@ def read_tag(path) -> tuple[int, float, int, list[str]]:
     return int(t_int), float(sec), int(last_tick), warnings
 
 
+def tag_path(s: Stream, tbl_path: Path, base_dir: Path) -> Path:
+    """The RTKLIB time-tag file of a stream with base = "rtklib_tag": [time] tag, else DATA.tag."""
+    ts = s.time
+    return _resolve_file(ts["tag"], base_dir) if "tag" in ts else Path(str(tbl_path) + ".tag")
+
+
 def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, mp: Path, warnings: list,
-                 org=None):
+                 org=None, span=None):
     """(log time base, origin_ns, rel_s array, note, org) of a stream's rows; ``org`` (the week and
     whole second of the stream's first row, as returned) given: rows after the first block, on the
-    first block's origin (the streamed read; not with an RTKLIB .tag time)."""
+    first block's origin (the streamed read). An RTKLIB .tag time spreads the ticks over the whole
+    record: ``span`` (the streamed read: the first and last tick of the record, times the unit, and
+    read_tag's result) gives it for a block of rows, else the rows are the whole record."""
     ts = s.time
     v = cols["column"][:, 0] * ts["factor"]
     base = ts["base"]
@@ -580,21 +590,22 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
     note = f"time: {base}"
     w0 = s0 = None
     if base == "rtklib_tag":
-        tag = _resolve_file(ts["tag"], base_dir) if "tag" in ts else Path(str(tbl_path) + ".tag")
-        t_int, t_sec, last_tick, w = read_tag(tag)
+        tag = tag_path(s, tbl_path, base_dir)
+        t_int, t_sec, last_tick, w = read_tag(tag) if span is None else span[2]
         warnings.extend(w)
-        if len(v) < 2:
+        if span is None and len(v) < 2:
             raise LogError(tbl_path, None, f"[{s.key}]: fewer than 2 rows to spread over the time-tag span")
         keep, w = tc.check_time(tbl_path, v, lines, f"[{s.key}] tick")
         if (~keep).any():
             raise LogError(tbl_path, f"line {int(lines[int(np.flatnonzero(~keep)[0])])}",
                            f"[{s.key}]: repeated IMU tick; the .tag interpolation needs increasing ticks")
-        span = v[-1] - v[0]
+        v0, v1 = (v[0], v[-1]) if span is None else span[:2]
+        span = v1 - v0
         scale = (last_tick / 1000.0) / span
         if not (0.99 < scale < 1.01):
             warnings.append(f"{tbl_path.name}: the .tag span {last_tick / 1000:.3f} s and the tick span {span:.3f} s "
                             f"differ by a factor {scale:.3f}: check [{s.key}.time] unit")
-        rel = (v - v[0]) * scale
+        rel = (v - v0) * scale
         origin = (t_int - GPS_EPOCH_UNIX_S) * NS + int(round(t_sec * 1e9))
         note = f"time: RTKLIB .tag {tag.name} (GPST start + ticks scaled by {scale:.9f})"
         lb = "gps"
@@ -629,6 +640,12 @@ def _stream_time(s: Stream, cols: dict, lines, tbl_path: Path, base_dir: Path, m
         rel = rel + ts["offset"]
         note += f"; offset {ts['offset']:+g} s"
     return lb, origin, rel, note, (w0, s0)
+
+
+def stream_required(s: Stream) -> list[str]:
+    """The quantities a [gps] (csv), [mag] or [odometer] row needs (a row without them is dropped)."""
+    return {"gps": ["ecef"] if "ecef" in s.cols else ["lat", "lon", "h"], "mag": ["field"],
+            "odometer": ["speed"]}[s.role]
 
 
 def _nav_matrix(frame, mp, key):
@@ -743,6 +760,9 @@ class _Reader:
             if k in m.doc:
                 self.meta[k] = m.doc[k]
         self.lines_cache: dict = {}
+        #: the streamed read (source_text._MappedBlocks): {role: (_Table, raw columns)} of the streams that
+        #: share the IMU's file, parsed in the IMU's blocks; csv_stream takes them instead of the file
+        self.shared: dict = {}
         self.timed: dict = {}       # role -> (base, origin_ns, rel)
         self.data: dict = {}
         self.used: dict = {}
@@ -817,12 +837,17 @@ class _Reader:
     # -- one CSV stream: columns read, NaN rows dropped, time on the stream's own base
     def csv_stream(self, s: Stream, required: list[str]):
         mp, warnings = self.mp, self.warnings
-        tbl = _Table(s.file, s, mp, self.lines_cache)
+        shared = self.shared.pop(s.key, None)
         extra = {"column": s.time["column"]}
         for k in ("week", "cycle"):
             if k in s.time:
                 extra[k] = s.time[k]
-        raw, lines, w = _read_columns(tbl, s, mp, extra)
+        if shared is None:
+            tbl = _Table(s.file, s, mp, self.lines_cache)
+            raw, lines, w = _read_columns(tbl, s, mp, extra)
+        else:               # parsed with the IMU's blocks; line numbers unknown (only a bad line needs one)
+            tbl, raw = shared
+            lines, w = np.zeros(len(raw["column"]), np.int64), []
         warnings.extend(w)
         raw, lines = _drop_nan(s.file, raw, lines, required + ["column"] + [k for k in ("week", "cycle") if k in extra],
                                s.key, warnings, len(lines), s.sparse)
@@ -835,10 +860,13 @@ class _Reader:
             raise LogError(s.file, f"line {int(lines[i])}", f"[{s.key}]: time out of range for base {s.time['base']} "
                            f"(unit {s.time['unit']})")
         keep, w = tc.check_time(s.file, rel, lines, f"[{s.key}]")
+        if shared is not None and w:
+            raise LogError(s.file, None, f"[{s.key}]: duplicate stamps (the whole read names the line)")
         warnings.extend(w)
-        raw = {q: v[keep] for q, v in raw.items()}
-        rel = rel[keep]
-        lines = lines[keep]
+        if not keep.all():
+            raw = {q: v[keep] for q, v in raw.items()}
+            rel = rel[keep]
+            lines = lines[keep]
         self.used.setdefault(str(s.file), set()).update(tbl.used)
         self.tables.setdefault(str(s.file), tbl)
         return tbl, raw, lines, (lb, origin, rel), note
@@ -861,8 +889,7 @@ class _Reader:
             st = stream_meta(p, gs.file)
             streams.append(dict((k, st[k]) for k in ("source", "schema", "role", "frame", "units", "count", "note")))
             return
-        req = ["ecef"] if "ecef" in gs.cols else ["lat", "lon", "h"]
-        _tbl, raw, lines, self.timed["gps"], tnote = self.csv_stream(gs, req)
+        _tbl, raw, lines, self.timed["gps"], tnote = self.csv_stream(gs, stream_required(gs))
         if "quality" in gs.cols:
             acc_q = quality if quality is not None else gs.tab.get("quality")
             if acc_q is not None:
@@ -947,7 +974,7 @@ class _Reader:
     # -- magnetometer
     def mag(self, ms: Stream, a_imu, frame_txt) -> None:
         m, mp = self.m, self.mp
-        _tbl, raw, lines, self.timed["mag"], tnote = self.csv_stream(ms, ["field"])
+        _tbl, raw, lines, self.timed["mag"], tnote = self.csv_stream(ms, stream_required(ms))
         if "frame" in ms.tab or "rotation" in ms.tab:
             fr = ms.tab.get("frame", "FRD")
             a_m = _frame_matrix(mp, "mag.frame", fr, _BODY_AXES)
@@ -967,7 +994,7 @@ class _Reader:
     # e.g. a wheel radius or a gear ratio; sign = -1 for an odometer counting backwards)
     def odometer(self, ods: Stream) -> None:
         mp = self.mp
-        _tbl, raw, lines, self.timed["odometer"], tnote = self.csv_stream(ods, ["speed"])
+        _tbl, raw, lines, self.timed["odometer"], tnote = self.csv_stream(ods, stream_required(ods))
         sign = ods.tab.get("sign", 1)
         if sign not in (1, -1) or isinstance(sign, bool):
             raise ConfigError(mp, "odometer.sign", f"must be 1 or -1, not {sign!r}")

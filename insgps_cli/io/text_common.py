@@ -149,32 +149,35 @@ def numeric_block(path) -> tuple[np.ndarray, np.ndarray] | None:
     return (got, lines) if len(lines) == len(got) else None
 
 
-def _plain_numbers(pa, pacsv, raw: bytes, comma: bool):
+def _plain_numbers(pa, pacsv, raw: bytes, comma):
     """(every field of ``raw`` as float64 (n, ncols) or None, the bytes parsed): ``raw`` as it is,
-    else with its blanks normalised once as a numpy byte array (tabs -> spaces, runs -> one space,
-    none at line ends; with commas: every blank dropped)."""
-    got = _arrow_numbers(pa, pacsv, raw, "," if comma else " ")
+    else with its blanks normalised once as a numpy byte array (whitespace-separated: tabs -> spaces,
+    runs -> one space, none at line ends; with a separator character: every blank dropped).
+    ``comma``: True for ",", False for whitespace, or the separator itself (",", ";", "|", "\t")."""
+    sep = "," if comma is True else " " if comma is False else comma
+    got = _arrow_numbers(pa, pacsv, raw, sep)
     if got is None:
         u8 = np.frombuffer(raw, np.uint8)
         blank = (u8 == 32) | (u8 == 9) | (u8 == 13)
-        if comma:
-            if _blank_inside_field(u8, blank):
+        if sep != " ":
+            blank &= u8 != ord(sep)
+            if _blank_inside_field(u8, blank, ord(sep)):
                 return None, raw          # "1 2,3": one field "1 2" (not a number), never 12
             u8 = u8[~blank]
         else:
             u = u8.copy()
             u[blank] = 32
-            sep = blank | (u8 == 10)
+            sep_ = blank | (u8 == 10)
             # a blank after a blank, a newline or the start goes; then a blank before a newline or the end
-            u = u[~(blank & np.concatenate(([True], sep[:-1])))]
+            u = u[~(blank & np.concatenate(([True], sep_[:-1])))]
             u8 = u[~((u == 32) & np.concatenate(((u == 10)[1:], [True])))]
         raw = u8.tobytes()
-        got = _arrow_numbers(pa, pacsv, raw, "," if comma else " ")
+        got = _arrow_numbers(pa, pacsv, raw, sep)
     return got, raw
 
 
-def _blank_inside_field(u8: np.ndarray, blank: np.ndarray) -> bool:
-    """A blank (or a run of them) between two bytes of one comma-separated field ("1 2,3"): dropping
+def _blank_inside_field(u8: np.ndarray, blank: np.ndarray, sep: int = 44) -> bool:
+    """A blank (or a run of them) between two bytes of one ``sep``-separated field ("1 2,3"): dropping
     the blanks would join two numbers into one that no per-line reader sees."""
     at = np.flatnonzero(~blank)
     if len(at) < 2:
@@ -183,8 +186,8 @@ def _blank_inside_field(u8: np.ndarray, blank: np.ndarray) -> bool:
     if not len(gap):
         return False
     a, b = u8[at[gap]], u8[at[gap + 1]]
-    sep_a = (a == 44) | (a == 10)
-    sep_b = (b == 44) | (b == 10)
+    sep_a = (a == sep) | (a == 10)
+    sep_b = (b == sep) | (b == 10)
     return bool((~sep_a & ~sep_b).any())
 
 
@@ -201,7 +204,8 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
     """The numbers of a file that :func:`numeric_block` would parse whole, as consecutive float64
     blocks (m, ncols) of whole lines (the file read ``block_bytes`` at a time, cut after the last line
     end of each read; memory O(block)). ``skip_lines`` lines at the start are skipped (a CSV header);
-    ``comma``: the separator (None: a comma on the first line read, as numeric_block decides). Blank
+    ``comma``: the separator (True ",", False whitespace, or the character itself: ",", ";", "|",
+    "\t"; None: a comma on the first line read, as numeric_block decides). Blank
     lines are skipped. Raises :class:`NotPlain` (possibly after some blocks) for anything else: a
     comment, a word, an empty field, another column count than the first block's, pyarrow missing,
     an unreadable file: the caller then reads the file whole, which reports the line. ``start`` /
@@ -250,7 +254,8 @@ def numeric_blocks(path, skip_lines: int = 0, block_bytes: int | None = None, co
                 if comma is None:
                     k = data.find(b"\n", start, end)
                     comma = data.find(b",", start, end if k < 0 else k) >= 0
-            while start < end and data[start] in b" \t\r\n":     # blank lines between blocks (and leading blanks)
+                lead = b" \r\n" if comma == "\t" else b" \t\r\n"   # a leading tab: an empty first field
+            while start < end and data[start] in lead:     # blank lines between blocks (and leading blanks)
                 start += 1
             if start < end:
                 got, _raw = _plain_numbers(pa, pacsv, memoryview(data)[start:end], comma)   # no copy of the block
