@@ -14,8 +14,13 @@ read: the behaviour before the check); prints per case the corrupted line, wheth
 it at that row, the 3-D max and horizontal RMS error of both runs and of the clean dataset, and a
 summary (found / missed, tracebacks, multi-line errors, the error figures' medians and maxima).
 
+``implausible``: one KF-GINS IMU line's dv x set beyond the reader's 10 m/s plausibility limit (which
+refused the whole file before): repaired by the reader vs the line dropped vs clean: the sum of dv
+over the record against the clean one, the next row's accelerometer, the replay's h RMS / 3-D max.
+
 Usage: python bench/bench_spikes.py fp [--data /work/shared/data]
        python bench/bench_spikes.py campaign DATASET [--cases N] [--seed S] [--work DIR]
+       python bench/bench_spikes.py implausible DATASET [--line L] [--value V] [--outage S:L] [--work DIR]
 """
 
 from __future__ import annotations
@@ -133,9 +138,13 @@ def _replay(d, extra=()):
     out = r.stdout + r.stderr
     m = re.search(r"horizontal position RMS ([\d.]+) m, 3-D max ([\d.]+) m", out)
     rows = re.findall(r"spikes?.*?first: row (\d+)", out)
+    # the outage table's rows: start - end, N, E, horizontal, height, 3-D drift
+    outs = [tuple(float(x) for x in o) for o in
+            re.findall(r"\n\s+[\d.]+ – [\d.]+\s+[\d.]+\s+[\d.]+\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)", out)]
     return {"rc": r.returncode, "tb": "Traceback" in out, "h_rms": float(m.group(1)) if m else None,
             "max": float(m.group(2)) if m else None, "row": int(rows[0]) if rows else None,
-            "err": [x for x in r.stderr.splitlines() if "error" in x.lower()], "anchors": out.count("re-anchored")}
+            "err": [x for x in r.stderr.splitlines() if "error" in x.lower()], "anchors": out.count("re-anchored"),
+            "outages": outs}
 
 
 def campaign(ds: Path, cases: int, seed: int, work: Path | None):
@@ -175,6 +184,44 @@ def campaign(ds: Path, cases: int, seed: int, work: Path | None):
                   f"{np.median(y):.3f} max {y.max():.3f} | clean {clean[key]}")
 
 
+# ------------------------------------------------------------------------------------------ implausible
+def implausible(ds: Path, line: int, value: float, work: Path | None, outage: str | None):
+    """One KF-GINS IMU line's dv x set beyond the reader's 10 m/s plausibility limit: read (the reader
+    repairs it from its neighbours), against the same line dropped and the clean dataset: the
+    integrated specific force (the sum of dv over the record, body axes) and the replay's figures."""
+    from insgps_cli.io import read_log
+
+    work = Path(work or tempfile.mkdtemp(prefix="spikes-implausible-"))
+    imu_name = next(p.name for p in ds.iterdir() if p.name.lower().startswith("imu"))
+    lines = (ds / imu_name).read_text().split("\n")
+    k = line - 1
+    f = lines[k].split()
+    print(f"line {line}: dv x {f[4]} -> {value!r} m/s" + (f"; GNSS outage {outage}" if outage else ""))
+    f[4] = repr(value)
+    variants = {"clean": lines, "repaired": lines[:k] + [" ".join(f)] + lines[k + 1:],
+                "line dropped": lines[:k] + lines[k + 1:]}
+    logs, res = {}, {}
+    for name, text in variants.items():
+        d = work / name.replace(" ", "_")
+        shutil.rmtree(d, ignore_errors=True)
+        shutil.copytree(ds, d)
+        (d / imu_name).write_text("\n".join(text))
+        logs[name] = read_log(d)
+        res[name] = _replay(d, ["--gnss-outage", outage] if outage else [])
+    c = logs["clean"].imu
+    sc = np.sum(c.dv, axis=0)
+    print(f"{'':14s} {'sum dv - clean [m/s] (x, y, z)':36s} {'accel z at the next row [m/s^2]':32s} h RMS / 3-D max [m]"
+          + ("   outage drift horizontal / height / 3-D [m]" if outage else ""))
+    for name, lg in logs.items():
+        i = lg.imu
+        dsum = np.sum(i.dv, axis=0) - sc
+        j = int(np.searchsorted(i.t, c.t[k] + 1e-9))          # the row after the corrupted one
+        print(f"{name:14s} {np.array2string(dsum, precision=6, floatmode='fixed'):36s} "
+              f"{i.accel[j, 2]:10.4f} (clean {c.accel[k + 1, 2]:.4f})      {res[name]['h_rms']} / {res[name]['max']}"
+              f"{'  rc ' + str(res[name]['rc']) if res[name]['rc'] else ''}"
+              + ("   " + "; ".join(" / ".join(f"{x:.3f}" for x in o) for o in res[name]["outages"]) if outage else ""))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -185,10 +232,18 @@ def main():
     p.add_argument("--cases", type=int, default=30)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--work")
+    p = sub.add_parser("implausible")
+    p.add_argument("dataset")
+    p.add_argument("--line", type=int, default=8001)
+    p.add_argument("--value", type=float, default=48.9)
+    p.add_argument("--outage", help="a --gnss-outage START:LENGTH around the line (the drift it causes)")
+    p.add_argument("--work")
     a = ap.parse_args()
     print(f"load {os.getloadavg()[0]:.1f}")
     if a.cmd == "fp":
         fp(Path(a.data))
+    elif a.cmd == "implausible":
+        implausible(Path(a.dataset), a.line, a.value, a.work, a.outage)
     else:
         campaign(Path(a.dataset), a.cases, a.seed, a.work)
 

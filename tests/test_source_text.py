@@ -289,8 +289,10 @@ def test_kfgins_odd_files_fall_back(kf_dir, tmp_path, small_blocks, how):
     f, fn = edits[how]
     d = _variant(kf_dir, tmp_path / how, _edit_line(f, k, fn), files=(f,))
     out = _falls_back(d)
-    if how in ("word", "ragged", "big-increment", "bad-sow", "nav-lat", "nav-week-mix", "backwards"):
+    if how in ("word", "ragged", "bad-sow", "nav-lat", "nav-week-mix", "backwards"):
         assert isinstance(out, str) and f in out and "line" in out, out      # one line naming file and line
+    if how == "big-increment":                    # one such line: repaired by the whole read, with its warning
+        assert any("beyond 10 rad or 10 m/s" in w and f"line {k + 1}," in w for w in out), out
     if how == "duplicate-stamp":
         assert any("duplicate" in w for w in out)
 

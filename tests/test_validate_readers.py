@@ -27,7 +27,8 @@ ALL = D.KINDS
 E, W = "error", "warning"
 
 #: (class, damage on the log or None, mapped options, readers, severity, check ids (any of them))
-#: severity "reader": the reader itself refuses the file with a one-line LogError containing the text
+#: severity "reader": the reader itself refuses the file with a one-line LogError containing the text;
+#: "reader-warning": the reader reads it with a one-line warning containing the text, and no check errs
 MATRIX = [
     ("accelerometer in g", D.dmg_accel_g, {}, ALL, E, {"accel-units"}),
     ("gyro in deg/s (KF-GINS: increments in degrees)", D.dmg_gyro_deg, {}, ALL, E, {"gyro-deg"}),
@@ -46,9 +47,12 @@ MATRIX = [
      {"imu-impossible"}),
     ("values no sensor produces (one row)", lambda lg: D.dmg_impossible(lg, every=10 ** 9), {},
      ("csv", "mapped", "mcap"), W, {"imu-impossible"}),
-    # the KF-GINS reader refuses increments beyond 10 rad or 10 m/s itself, naming the line
+    # the KF-GINS reader judges increments beyond 10 rad or 10 m/s itself: one isolated line is repaired
+    # (a warning of the reader), many refuse the file naming the first line
     ("values no sensor produces (one row)", lambda lg: D.dmg_impossible(lg, every=10 ** 9), {}, ("kfgins",),
-     "reader", "increments larger than 10 rad or 10 m/s"),
+     "reader-warning", "replaced by the mean of its neighbours"),
+    ("values no sensor produces (5 % of the rows)", D.dmg_impossible, {}, ("kfgins",), "reader",
+     "increments larger than 10 rad or 10 m/s"),
     ("GPS covariance zero", lambda lg: D.dmg_cov(lg, "zero"), {}, ALL, W, {"gps-cov-zero", "gps-no-cov"}),
     ("GPS covariance negative", lambda lg: D.dmg_cov(lg, "negative"), {}, ("csv", "mapped", "mcap"), E,
      {"gps-cov-invalid"}),
@@ -95,6 +99,11 @@ def test_class_in_reader(base, tmp_path, i):
         assert want in msg and "\n" not in msg and str(p.name) in msg, msg
         return
     got = read_log(p)
+    if sev == "reader-warning":
+        w = [x for x in got.meta["warnings"] if want in x]
+        assert len(w) == 1 and "\n" not in w[0], got.meta["warnings"]
+        assert not validate(got, p).errors
+        return
     rep = validate(got, p)
     found = [f for f in rep.findings if f.code in want]
     assert found, f"{cls} / {kind}: expected {want}, got {[(f.level, f.code, f.message) for f in rep.findings]}"

@@ -118,12 +118,65 @@ def read_imu_file(path):
         rec = "line"
     sow, keep, w = _sow(path, data[:, 0], lines, "IMU", rec)
     warnings += w
-    big = np.abs(data[:, 1:7]) > 10.0
-    if big.any():
-        r = int(np.flatnonzero(big.any(axis=1))[0])
-        raise LogError(path, f"{rec} {int(lines[r])}", "increments larger than 10 rad or 10 m/s: not a KF-GINS IMU "
-                       "file (increments in rad and m/s), or rates instead of increments")
-    return sow[keep], data[keep, 1:4], data[keep, 4:7], warnings
+    sow, dth, dv, lines = sow[keep], data[keep, 1:4], data[keep, 4:7], lines[keep]
+    dth, dv, w = _implausible(path, sow, dth, dv, lines, rec)
+    return sow, dth, dv, warnings + w
+
+
+#: an increment beyond this (rad, m/s: 10 m/s in one step is 200 g at 200 Hz) is no IMU's
+PLAUSIBLE = 10.0
+#: implausible lines repaired as corrupted samples at most: this many, and one per REPAIR_PER lines
+MAX_REPAIRED, REPAIR_PER = 10, 1000
+
+
+def _implausible(path, sow, dth, dv, lines, rec):
+    """(dtheta, dv, warnings) with the values beyond :data:`PLAUSIBLE` repaired, when they are few
+    (at most :data:`MAX_REPAIRED` lines, one per :data:`REPAIR_PER`) and each is an isolated
+    one-sample spike of its axis (insgps_cli/spikes.py, the ``imu-spikes`` check's detector on the
+    increments): replaced by the mean of its two neighbours (the interval's integrated specific force
+    / rotation to within the noise; dropping the line would lose its g dt and stretch the next
+    line's interval over two steps). Else a LogError naming the line: many such lines are not a
+    KF-GINS IMU file (increments in rad and m/s) or hold rates instead of increments."""
+    big = np.abs(np.concatenate([dth, dv], axis=1)) > PLAUSIBLE
+    rows = np.flatnonzero(big.any(axis=1))
+    if not len(rows):
+        return dth, dv, []
+    allowed = max(1, min(MAX_REPAIRED, len(sow) // REPAIR_PER))
+    what = "not a KF-GINS IMU file (increments in rad and m/s), or rates instead of increments"
+    if len(rows) > allowed:
+        raise LogError(path, f"{rec} {int(lines[rows[0]])}", f"increments larger than 10 rad or 10 m/s on "
+                       f"{len(rows)} {rec}s of {len(sow)} (the first here; at most {allowed} are repaired as "
+                       f"corrupted samples): {what}")
+    from .. import spikes
+
+    cols = {"dtheta": dth, "dv": dv}
+    hr, hf, ha, hv = spikes.scan(cols, sow - sow[0]).repairs()
+    found = {(int(r), spikes.FIELDS[f], int(a)): k for k, (r, f, a) in enumerate(zip(hr, hf, ha))}
+    take = []
+    for r, j in zip(*np.nonzero(big)):
+        name, ax = ("dtheta", "rad") if j < 3 else ("dv", "m/s")
+        k = found.get((int(r), name, int(j % 3)))
+        if k is None:
+            x = cols[name][:, j % 3]
+            nb = " / ".join(f"{x[i]:.6g}" for i in (r - 1, r + 1) if 0 <= i < len(x))
+            raise LogError(path, f"{rec} {int(lines[r])}", f"{name} {'xyz'[j % 3]} = {x[r]:.6g} {ax}, beyond "
+                           f"10 {ax}, and not an isolated one-sample spike (neighbours {nb or 'none'}) that could "
+                           f"be repaired: {what}")
+        take.append(k)
+    take = np.array(take)
+    out = spikes.apply(cols, 0, hr[take], hf[take], ha[take], hv[take])
+    r0, j0 = int(rows[0]), int(np.flatnonzero(big[rows[0]])[0])
+    name, unit = ("dtheta", "rad") if j0 < 3 else ("dv", "m/s")
+    x = cols[name][:, j0 % 3]
+    n = len(rows)
+    one = n == 1 and len(take) == 1
+    msg = (f"{Path(path).name}: {n} {rec}{'' if n == 1 else 's'} with an increment beyond 10 rad or 10 m/s, "
+           f"{'an isolated one-sample spike' if n == 1 else 'each an isolated one-sample spike'} ({len(take)} value"
+           f"{'' if len(take) == 1 else 's'}; {'' if one else 'first: '}{rec} {int(lines[r0])}, {name} {'xyz'[j0 % 3]} = "
+           f"{x[r0]:.6g} {unit} against its neighbours "
+           f"{' / '.join(f'{x[i]:.6g}' for i in (r0 - 1, r0 + 1) if 0 <= i < len(x))}): "
+           f"{'replaced' if one else 'each replaced'} by the mean of its neighbours")
+    return out["dtheta"], out["dv"], [msg]
 
 
 def odometer_note(path) -> str:
@@ -226,7 +279,7 @@ def _classify(path: Path) -> str | None:
             with open(path, "rb") as f:
                 a = np.frombuffer(f.read(56 * 20 if size >= 56 * 20 else size), dtype="<f8").reshape(-1, 7)
             if np.all(np.isfinite(a)) and 0 <= a[0, 0] <= WEEK_S and np.all(np.diff(a[:, 0]) > 0) \
-                    and np.all(np.abs(a[:, 1:]) < 10):
+                    and _increments(a[:, 1:]):
                 return "imu"
             return None
         rows, delim = _rows(path, tc.read_lines(path, max_bytes=16384))
@@ -253,14 +306,20 @@ def _classify(path: Path) -> str | None:
     if not (0 <= sow[0] <= WEEK_S):
         # increments of a KF-GINS IMU file on another clock (ms, Unix seconds): reported by the reader
         # with the value, when the folder also holds a KF-GINS GNSS file
-        return "imu_badtime" if nc in (7, 8) and np.all(np.abs(a[:, 1:7]) < 10) else None
+        return "imu_badtime" if nc in (7, 8) and _increments(a[:, 1:7]) else None
     dt = float(np.median(np.diff(sow)))
-    if nc in (7, 8) and dt <= 0.05 and np.all(np.abs(a[:, 1:7]) < 10):
+    if nc in (7, 8) and dt <= 0.05 and _increments(a[:, 1:7]):
         return "imu"
     if nc in (7, 13) and np.all(np.abs(a[:, 1]) <= 90) and np.all(np.abs(a[:, 2]) <= 360) \
             and np.all(np.abs(a[:, 3]) < 1e5):
         return "gnss"           # sigma signs etc. are checked when the file is read, with line numbers
     return None
+
+
+def _increments(a) -> bool:
+    """The first lines' columns 2-7 look like increments (rad, m/s): every line below the plausibility
+    limit but one at most (a corrupted line, repaired by the reader: :func:`_implausible`)."""
+    return int((np.abs(a) >= PLAUSIBLE).any(axis=1).sum()) <= 1 and len(a) >= 2
 
 
 def _is_output(p: Path) -> bool:
