@@ -46,16 +46,17 @@ def _counts(imu) -> tuple[int, int, int]:
     """Spike rows found at the default thresholds and with every threshold / 2 and / 4."""
     from insgps_cli import spikes as S
 
-    base = (S.K, S.RATIO, dict(S.FLOOR))
+    base = (S.K, S.RATIO, dict(S.FLOOR), dict(S.PAIR_FLOOR))
     out = []
     try:
         for f in (1.0, 2.0, 4.0):
             S.K, S.RATIO = base[0] / f, base[1] / f
             S.FLOOR = {k: v / f for k, v in base[2].items()}
+            S.PAIR_FLOOR = {k: v / f for k, v in base[3].items()}
             cols = {k: getattr(imu, k) for k in S.FIELDS if getattr(imu, k, None) is not None}
             out.append(S.scan(cols, np.asarray(imu.t, float)).n_rows)
     finally:
-        S.K, S.RATIO, S.FLOOR = base[0], base[1], base[2]
+        S.K, S.RATIO, S.FLOOR, S.PAIR_FLOOR = base
     return tuple(out)
 
 

@@ -26,15 +26,27 @@ strapdown integrates):
 
 The first and last samples have one neighbour: ``e = x[0] - x[1]`` with ``c = right`` (the steps
 after x[1]; mirrored at the end). Two spikes with one good sample between them are both
-found (the min of the outer steps); two corrupted samples in a row are not "isolated" and are
-left (as is any spike in a record of fewer than 4 samples).
+found (the min of the outer steps). A record of 3 samples: its middle one is judged (c = its
+neighbours' disagreement, no spread), not its ends (one step beyond a neighbour: a step looks the
+same); of 2 samples nothing (which one is off?).
+
+Two corrupted samples in a row (a damaged block across a line end) have a neighbour that is itself
+off: judged as a pair (a, a + 1) against the line between its outer neighbours x[a-1], x[a+2]
+(``e_a = x[a] - (2 x[a-1] + x[a+2]) / 3``, mirrored for a + 1): both excursions above RATIO x
+``max(|x[a+2] - x[a-1]|, the SIDE steps beyond x[a-1] AND beyond x[a+2])`` (smooth on both
+sides: a burst of vibration is rough on one), above K x the local spread (the second differences
+containing either sample left out) and above :data:`PAIR_FLOOR`, the full scale of a vehicle's IMU
+(50 g, 40 rad/s): a real shock two samples long (a pothole at 50 Hz, tests/test_validate_spikes.py)
+has exactly a pair's shape, and only a value no such sensor can output tells the corruption apart.
+A pair is repaired to that line; pairs at the record's first or last two samples, three or more in
+a row, and pairs below the pair floor are left.
 
 Repair: the value is replaced by the mean of its two neighbours (at the ends: the one
-neighbour), on the flagged axis of the flagged signal only. For an increment that is the
+neighbour; a pair: see above), on the flagged axis of the flagged signal only. For an increment that is the
 integrated specific force / rotation of the interval to within the noise; dropping the row instead
 would lose the interval's g dt of integrated specific force (5 cm/s per 5 ms row), and keeping it
 keeps the corruption. Every judgment uses the values as read (a repair never feeds the next), and
-each depends only on the samples within :data:`HALF` + 1 rows of it, so a record judged whole and
+each depends only on the samples within :data:`HALF` + 2 rows of it, so a record judged whole and
 the same record fed in blocks of any size (:class:`Stage`) give the same verdicts and repairs.
 """
 
@@ -54,25 +66,44 @@ RATIO = 3.0
 SIDE = 3
 #: absolute floor of |e| per signal, in rate units (m/s^2, rad/s); increments: x their step
 FLOOR = {"accel": 10.0, "gyro": 1.0, "dv": 10.0, "dtheta": 1.0}
+#: the floor of a pair (two corrupted samples in a row), in rate units: beyond the full scale of the
+#: IMUs a vehicle carries (50 g; 40 rad/s = 2300 deg/s): a real shock of two samples (a pothole
+#: sampled at 50 Hz) has the shape of a pair and stays below it, as the sensor saturates
+PAIR_FLOOR = {"accel": 490.0, "gyro": 40.0, "dv": 490.0, "dtheta": 40.0}
 INCREMENTS = ("dtheta", "dv")
-#: rows after a sample that its verdict needs (its window's last second difference)
-AHEAD = HALF + 1
+#: rows after a sample that its verdict needs (its window's last second difference; a pair's first
+#: sample: the window of the pair)
+AHEAD = HALF + 2
 #: rows before a sample that its verdict needs
-BEHIND = HALF + 1
+BEHIND = HALF + 2
 _MAD = 1.4826
 
 
 def judge(x: np.ndarray, t: np.ndarray, b0: int, lo: int, hi: int, n: int | None, increment: bool,
-          floor: float):
+          floor: float, pair_floor: float = np.inf):
     """The spikes among rows [lo, hi) (global indices) of one signal ``x`` (m, 3) whose row 0 is
     global row ``b0`` (stamps ``t``). ``n``: the record's length when the rows given end it, else
     None (then every judged row must have :data:`AHEAD` rows after it in ``x``). The rows from
     ``lo - BEHIND`` (or 0) must be in ``x``. Returns (global rows, axes, excursions e, local spreads
     s, repaired values), rows ascending, axes ascending within a row."""
+    single = _single(x, t, b0, lo, hi, n, increment, floor)
+    pair = _pairs(x, t, b0, lo, hi, n, increment, pair_floor) if np.isfinite(pair_floor) else _none()
+    if not len(pair[0]):
+        return single
+    # a sample of a pair is the pair's (its repair: the line between the pair's outer neighbours)
+    mine = set(zip(pair[0].tolist(), pair[1].tolist()))
+    keep = np.array([(r, a) not in mine for r, a in zip(single[0].tolist(), single[1].tolist())], bool)
+    rows, axes, e, sp, rp = (np.concatenate([a[keep] if len(a) else a, b]) for a, b in zip(single, pair))
+    o = np.lexsort((axes, rows))
+    return rows[o], axes[o], e[o], sp[o], rp[o]
+
+
+def _single(x, t, b0, lo, hi, n, increment, floor):
+    """:func:`judge`'s one-sample spikes."""
     m = len(x)
     end = b0 + m if n is None else n            # one past the last row that exists
     g = np.arange(lo, hi)
-    if not len(g) or end < 4:
+    if not len(g) or end < 3:
         return _none()
     xs = _padded(x, lo - b0, len(g), SIDE + 1)
     P = SIDE + 1
@@ -101,12 +132,16 @@ def judge(x: np.ndarray, t: np.ndarray, b0: int, lo: int, hi: int, n: int | None
 
     with np.errstate(invalid="ignore"):
         out_l, out_r = _side(at, gr, end, -1), _side(at, gr, end, 1)
-        c = np.maximum(np.abs(at(1) - at(-1)), np.minimum(out_l, out_r))
+        lr = np.minimum(out_l, out_r)
+        lr = np.where(np.isinf(lr), 0.0, lr)    # neither side has a step (the middle of 3 samples)
+        c = np.maximum(np.abs(at(1) - at(-1)), lr)
         rep = 0.5 * (at(-1) + at(1))
         fr, lr = first[r], last[r]
         c[fr], rep[fr] = out_r[fr], at(1)[fr]
         c[lr], rep[lr] = out_l[lr], at(-1)[lr]
     cand = big[r] & (ae[r] > RATIO * c)
+    if end == 3:                                # 3 samples: an end has one step beyond its neighbour,
+        cand[gr != 1] = False                   # a step there looks the same: the middle one only
     ci, ca = np.nonzero(cand)
     if not len(ci):
         return _none()
@@ -127,6 +162,79 @@ def judge(x: np.ndarray, t: np.ndarray, b0: int, lo: int, hi: int, n: int | None
     hit = ae[ci, ca] > K * s
     ci, ca, s, rep_c = ci[hit], ca[hit], s[hit], rep_c[hit]
     return g[ci], ca, e[ci, ca], s, rep_c
+
+
+def _pairs(x, t, b0, lo, hi, n, increment, floor):
+    """:func:`judge`'s two corrupted samples in a row: the rows [lo, hi) that are one of a pair (a,
+    a + 1) whose excursions from the line between its outer neighbours x[a-1], x[a+2] both pass the
+    one-sample tests, the signal smooth beyond the outer neighbours on BOTH sides (a burst of
+    vibration is rough on one side at least); repaired to that line. Pairs need an outer neighbour on
+    each side (not the record's first or last two samples)."""
+    m = len(x)
+    end = b0 + m if n is None else n
+    g = np.arange(lo, hi)
+    if not len(g) or end < 4:
+        return _none()
+    P = SIDE + 2
+    xs = _padded(x, lo - b0, len(g), P)
+    ts = _padded(t, lo - b0, len(g), 2) if increment else None
+    idx = np.arange(len(g))
+    out = []
+    for member in (0, 1):                        # g is the pair's first / second sample
+        a = g - member
+
+        def at(off, sel=slice(None)):            # x[a + off] (rows clipped to x)
+            return xs[P - member + off + idx[sel]]
+
+        ok = (a >= 1) & (a + 2 <= end - 1)
+        p, q = at(-1), at(2)
+        ba, bb = p + (q - p) / 3.0, p + 2.0 * (q - p) / 3.0
+        ea, eb = at(0) - ba, at(1) - bb
+        fl = floor
+        if increment:                            # the longest of the pair's three steps
+            tt = [ts[2 - member + k + idx] for k in (-1, 0, 1, 2)]
+            fl = floor * np.maximum.reduce([tt[1] - tt[0], tt[2] - tt[1], tt[3] - tt[2]])[:, None]
+        big = ok[:, None] & (np.abs(ea) > fl) & (np.abs(eb) > fl)
+        r = np.flatnonzero(big.any(axis=1))
+        if not len(r):
+            continue
+        ar = a[r]
+        with np.errstate(invalid="ignore"):
+            left = right = None
+            for j in range(SIDE):                # steps beyond x[a-1] and beyond x[a+2]
+                dl = np.where((ar - 2 - j >= 0)[:, None], np.abs(at(-1 - j, r) - at(-2 - j, r)), -np.inf)
+                dr = np.where((ar + 3 + j <= end - 1)[:, None], np.abs(at(3 + j, r) - at(2 + j, r)), -np.inf)
+                left = dl if left is None else np.maximum(left, dl)
+                right = dr if right is None else np.maximum(right, dr)
+            side = np.maximum(left, right)
+            side = np.where(np.isneginf(side), 0.0, side)
+            c = np.maximum(np.abs(q[r] - p[r]), side)
+        ear, ebr = ea[r], eb[r]
+        cand = big[r] & (np.abs(ear) > RATIO * c) & (np.abs(ebr) > RATIO * c)
+        ci, ca = np.nonzero(cand)
+        if not len(ci):
+            continue
+        # the local spread: second differences k in [a - HALF, a + 1 + HALF], 1 <= k <= end - 2,
+        # those containing x[a] or x[a + 1] (k = a - 1 .. a + 2) left out
+        offs = np.array([k for k in range(-HALF, HALF + 2) if not -1 <= k <= 2])
+        kk = ar[ci][:, None] + offs[None, :]
+        okk = (kk >= 1) & (kk <= end - 2)
+        kl = np.clip(kk - b0, 1, m - 2)
+        col = ca[:, None]
+        d2 = np.where(okk, np.abs(x[kl - 1, col] - 2.0 * x[kl, col] + x[kl + 1, col]), np.nan)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            sp = _MAD * 0.5 * np.nanmedian(d2, axis=1)
+        sp = np.where(np.isfinite(sp), sp, 0.0)
+        e1, e2 = ear[ci, ca], ebr[ci, ca]
+        hit = (np.abs(e1) > K * sp) & (np.abs(e2) > K * sp)
+        rows = r[ci][hit]
+        mine = (e1 if member == 0 else e2)[hit]
+        fix = (ba if member == 0 else bb)[rows, ca[hit]]
+        out.append((g[rows], ca[hit], mine, sp[hit], fix))
+    if not out:
+        return _none()
+    return tuple(np.concatenate(c) for c in zip(*out))
 
 
 def _padded(x, a, cnt, p):
@@ -233,7 +341,7 @@ def scan(cols: dict, t: np.ndarray, extra=None) -> Hits:
         if x is None:
             continue
         x = np.asarray(x, float)
-        hits.add(name, x, t, 0, judge(x, t, 0, 0, n, n, name in INCREMENTS, FLOOR[name]), extra)
+        hits.add(name, x, t, 0, judge(x, t, 0, 0, n, n, name in INCREMENTS, FLOOR[name], PAIR_FLOOR[name]), extra)
     return hits
 
 
@@ -273,7 +381,7 @@ class Stage:
         now = Hits()
         for k in self.names:
             x = self.cols[k]
-            res = judge(x, self.t, self.b0, lo, hi, n, k in INCREMENTS, FLOOR[k])
+            res = judge(x, self.t, self.b0, lo, hi, n, k in INCREMENTS, FLOOR[k], PAIR_FLOOR[k])
             now.add(k, x, self.t, self.b0, res)
             self.hits.add(k, x, self.t, self.b0, res, self.extra)
         a, b = lo - self.b0, hi - self.b0

@@ -47,9 +47,11 @@ Isolated spikes (``imu-spikes``, warning; insgps_cli/spikes.py)
     two neighbours (the first / last sample by its one neighbour), on that axis of that signal only
     (dropping the row would lose its interval's g dt of integrated specific force); the warning
     counts them and names the first (row as read, time, value, neighbours, local spread).
-    ``--accept imu-spikes`` keeps them as read. Real vibration, shocks lasting 3 samples or more,
-    turns, steps and the real datasets give no finding (bench/bench_spikes.py fp). The checks
-    below see the repaired values.
+    ``--accept imu-spikes`` keeps them as read. Two corrupted samples in a row beyond any vehicle
+    IMU's full scale (50 g, 40 rad/s) are found the same way against their outer neighbours and
+    repaired to the line between them (a real shock of two samples stays below it). Real vibration,
+    shocks lasting 3 samples or more, turns, steps and the real datasets give no finding
+    (bench/bench_spikes.py fp). The checks below see the repaired values.
 
 Time base
     An IMU whose median step is longer than 1 s (no IMU samples that slowly), or an IMU and GPS
@@ -206,7 +208,7 @@ CHECKS = {
     "imu-mostly-bad": ("imu", "more than half of the IMU rows unusable"),
     "imu-too-short": ("imu", "fewer than 2 usable IMU samples"),
     "imu-impossible": ("imu", "values no sensor produces (|f| > 1e5 m/s^2, |omega| > 1e4 rad/s)"),
-    "imu-spikes": ("imu", "isolated one-sample spikes (repaired from their neighbours; --accept imu-spikes keeps "
+    "imu-spikes": ("imu", "isolated spikes of one or two samples (repaired from their neighbours; --accept imu-spikes keeps "
                           "them as read)"),
     "imu-unsorted": ("imu", "time stamps going backwards (sorted)"),
     "imu-duplicates": ("imu", "duplicate time stamps (dropped)"),
@@ -660,7 +662,7 @@ def _spike_finding(label, hits, keep: bool, facts: dict) -> Finding | None:
     nb = [f"{x:.6g}" for x in (left, right) if math.isfinite(x)]
     n = hits.n_rows
     raw += 1
-    what = (f"{label}: {n} isolated one-sample spike{'s' if n > 1 else ''} ({hits.n_values} value"
+    what = (f"{label}: {n} isolated spike{'s' if n > 1 else ''} of one or two samples ({hits.n_values} value"
             f"{'s' if hits.n_values > 1 else ''} far from both neighbours while the neighbours agree, above "
             f"{spikes.K:g}x the local spread and the floor of {spikes.FLOOR['accel']:g} m/s^2 / "
             f"{spikes.FLOOR['gyro']:g} rad/s; first: row {raw}, {_fmt_t(t_k)}, {name} {'xyz'[axis]} = {val:.6g} {u} "
@@ -669,7 +671,8 @@ def _spike_finding(label, hits, keep: bool, facts: dict) -> Finding | None:
         return Finding("warning", "imu", "imu-spikes", what + ": kept as read (--accept imu-spikes)",
                        f"IMU row {raw}", accepted=True)
     return Finding("warning", "imu", "imu-spikes",
-                   what + ": each replaced by the mean of its neighbours (to keep them as read: --accept imu-spikes)",
+                   what + ": each replaced from its neighbours (their mean; two in a row: the line between their outer "
+                   "neighbours; to keep them as read: --accept imu-spikes)",
                    f"IMU row {raw}")
 
 

@@ -1,6 +1,6 @@
 """KF-GINS IMU lines beyond the reader's plausibility limit (io/kfgins.py ``_implausible``): an
-increment above 10 rad or 10 m/s in one step is no IMU's. One such line (a corrupted digit) that is an
-isolated one-sample spike (insgps_cli/spikes.py's detector on the increments) is repaired from its
+increment above 10 rad or 10 m/s in one step is no IMU's. One such line (a corrupted digit), or two in a
+row, that is an isolated spike (insgps_cli/spikes.py's detector on the increments) is repaired from its
 neighbours with one warning line; the file is read. Many such lines, or one that is not isolated, refuse
 the file with one line naming it and the line. The repair keeps the record's integrated specific force
 (the sum of dv, against the generator's values); dropping the line would lose the interval's g dt."""
@@ -133,7 +133,24 @@ def test_many_implausible_lines_refuse_the_file(tmp_path, sim):
     assert (d / IMU).read_bytes() == before
 
 
-@pytest.mark.parametrize("edits,line", [({3000: {4: 48.9}, 3001: {4: 47.0}}, 3001),     # two in a row
+def test_two_implausible_lines_in_a_row_are_repaired(tmp_path, sim):
+    """Two corrupted lines in a row (a damaged block across a line end): each replaced by the line
+    between the pair's outer neighbours (spikes.py's pairs, beyond the 50 g pair floor)."""
+    clean = read_log(write_kfgins(tmp_path / "clean", sim)).imu
+    log = read_log(_damaged(tmp_path, sim, {3000: {4: 48.9}, 3001: {4: 23.0}}))
+    w = [x for x in log.meta["warnings"] if "beyond 10 rad or 10 m/s" in x]
+    assert len(w) == 1 and "2 lines" in w[0] and "line 3001," in w[0], w
+    p, q = clean.dv[2999, 0], clean.dv[3002, 0]
+    assert log.imu.dv[3000, 0] == pytest.approx(p + (q - p) / 3, abs=1e-15)
+    assert log.imu.dv[3001, 0] == pytest.approx(p + 2 * (q - p) / 3, abs=1e-15)
+    mask = np.ones(clean.dv.shape, bool)
+    mask[3000:3002, 0] = False
+    assert np.array_equal(log.imu.dv[mask], clean.dv[mask])
+    err = abs(np.sum(log.imu.dv[:, 0]) - np.sum(sim.imu.dv[:, 0]))
+    assert err <= 2 * np.abs(np.diff(sim.imu.dv[:, 0])).max()
+
+
+@pytest.mark.parametrize("edits,line", [({3000: {4: 48.9}, 3001: {4: 47.0}, 3002: {4: 46.0}}, 3001),   # 3 in a row
                                         ({k: {4: 30.0 + k % 7} for k in range(100, 6001)}, 101)])   # rates
 def test_implausible_lines_that_are_not_isolated_refuse_the_file(tmp_path, sim, edits, line):
     d = _damaged(tmp_path, sim, edits)

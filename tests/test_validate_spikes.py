@@ -73,7 +73,7 @@ def test_spikes_found_at_their_rows_in_both_paths(fig8, block):
     assert rep.facts["imu_spikes"] == {"rows": len(want), "values": 2 * len(want), "repaired": True}
     # the message: file/stream, the first row (as read, 1-based), its time, the value and the neighbours
     m = f[0].message
-    assert f"{len(want)} isolated one-sample spikes" in m and "first: row 1," in m and "t = 0.000 s" in m
+    assert f"{len(want)} isolated spikes of one or two samples" in m and "first: row 1," in m and "t = 0.000 s" in m
     assert f[0].record == "IMU row 1" and "--accept imu-spikes" in m and "\n" not in m
 
 
@@ -188,7 +188,7 @@ def test_shapes_that_are_not_isolated_spikes():
     y = g.copy()
     y[2000:2009, 1] = [0.43, 0.752, -0.654, -0.521, 0.919, -0.819, 0.343, 0.519, 0.519]
     assert _scan_rates(t, a, y).n_rows == 0
-    # two corrupted samples in a row: left (documented), the rows around are not touched
+    # two corrupted samples in a row below the pair floor (a real 2-sample shock looks the same): left
     x = a.copy()
     x[2500:2502, 0] += [40.0, -40.0]
     assert _scan_rates(t, x, g).n_rows == 0
@@ -254,13 +254,103 @@ def test_stage_equals_scan_at_any_block_size():
 
 
 def test_short_records():
+    """Records of 3 samples: the middle one is judged against its two neighbours (an end has one step
+    beyond its neighbour: a step looks the same); 2 samples cannot tell which one is off."""
     for n in (0, 1, 2, 3, 4, 5):
         t = np.arange(n) * 0.01
-        a = np.zeros((n, 3))
-        if n:
-            a[n // 2, 0] = 100.0
-        h = S.scan({"accel": a}, t)
-        assert h.n_rows == (1 if n >= 4 else 0)
+        for k in range(n):
+            a = np.full((n, 3), 0.01) + 0.001 * np.arange(n)[:, None]
+            a[k, 0] = 100.0
+            h = S.scan({"accel": a}, t)
+            judged = n >= 4 or (n == 3 and k == 1)
+            assert h.n_rows == (1 if judged else 0), (n, k)
+            if judged:
+                rows, _f, axes, vals = h.repairs()
+                nb = [a[i, 0] for i in (k - 1, k + 1) if 0 <= i < n]
+                assert rows.tolist() == [k] and axes.tolist() == [0] and vals[0] == pytest.approx(np.mean(nb) if len(nb) == 2 else nb[0])
+        # no finding in a clean short record, nor a step
+        c = np.full((n, 3), 0.01)
+        assert S.scan({"accel": c}, t).n_rows == 0
+        if n >= 2:
+            c[n // 2:, 0] = 50.0
+            assert S.scan({"accel": c}, t).n_rows == 0
+    # the 3-sample middle: its neighbours must agree
+    assert S.scan({"accel": np.array([[0.0] * 3, [100.0, 0, 0], [60.0, 0, 0]])}, np.arange(3) * 0.01).n_rows == 0
+
+
+def _pair_case(rate=200.0, n=3000):
+    """A level consumer-like record with two corrupted accel / dv samples in a row (a damaged text block
+    across two lines), beyond the pair floor."""
+    t, a, g = _level(n=n, sd_a=0.05)
+    return t, a, g
+
+
+@pytest.mark.parametrize("where", [1500, 1, 2996])
+def test_two_corrupted_samples_in_a_row_are_found_and_repaired(where):
+    t, a, g = _pair_case()
+    x = a.copy()
+    x[where, 2] = 2400.0                       # e.g. "-9.81" -> "2400" and "-9.79" -> "-880"
+    x[where + 1, 2] = -880.0
+    h = S.scan({"accel": x, "gyro": g}, t)
+    rows, fld, axes, vals = h.repairs()
+    assert rows.tolist() == [where, where + 1] and axes.tolist() == [2, 2]
+    p, q = x[where - 1, 2], x[where + 2, 2]    # the line between the outer neighbours (as read)
+    assert vals[0] == pytest.approx(p + (q - p) / 3) and vals[1] == pytest.approx(p + 2 * (q - p) / 3)
+    assert np.abs(vals - a[where:where + 2, 2]).max() < 4 * 0.05 * 4
+    # in blocks (a pair on a block boundary) == the whole record
+    for block in (1, 2, where, where + 1, 700):
+        st = S.Stage(["gyro", "accel"])
+        for i in range(0, len(t), block):
+            st.feed(t[i:i + block], {"accel": x[i:i + block], "gyro": g[i:i + block]}, np.arange(i, min(i + block, len(t))))
+        st.flush()
+        for u, v in zip(st.hits.table(), h.table()):
+            assert np.array_equal(u, v), block
+
+
+@pytest.mark.parametrize("calm,found", [((16, 16), True), ((16, 15), False)])
+def test_pair_against_the_local_spread(calm, found):
+    """A pair inside a calm stretch of L + R samples within a Nyquist vibration of +-100 m/s^2 (second
+    differences 400): the spread's window holds 62 second differences (the 4 that contain a sample of
+    the pair left out); 32 calm ones keep the median low and the pair is found, 31 let the vibration's
+    decide and it is not (its excursions 2400 / 1800 below 8x that spread)."""
+    t, a, _g = _pair_case()
+    x = a.copy()
+    L, R = calm
+    keep = np.zeros(len(t), bool)
+    keep[1500 - L:1502 + R] = True
+    x[~keep, 2] += (100.0 * (-1.0) ** np.arange(len(t)))[~keep]
+    x[1500:1502, 2] = [2400.0, 1800.0]
+    assert S.scan({"accel": x}, t).repairs()[0].tolist() == ([1500, 1501] if found else [])
+
+
+def test_pairs_that_are_real_or_not_isolated_are_left():
+    t, a, g = _pair_case()
+    # below the pair floor (a real 2-sample shock: a pothole at 50 Hz, here 40 g): not found
+    x = a.copy()
+    x[1500:1502, 2] += [-400.0, -380.0]
+    assert S.scan({"accel": x}, t).n_rows == 0
+    # three in a row beyond the pair floor: not found (a shock of 3 samples, or not isolated)
+    x = a.copy()
+    x[1500:1503, 2] = [-600.0, -620.0, -580.0]
+    assert S.scan({"accel": x}, t).n_rows == 0
+    # (values the one-sample test cannot take for one spike beside a good sample)
+    x = a.copy()
+    x[1500:1502, 2] = [2400.0, 1800.0]
+    assert S.scan({"accel": x}, t).repairs()[0].tolist() == [1500, 1501]
+    # rough beyond the pair on one side (a plateau right after it): not found
+    x[1503:1506, 2] += [1000.0, 1000.0, 1000.0]
+    assert S.scan({"accel": x}, t).n_rows == 0
+    # the record's first / last two samples: no outer neighbour on one side
+    for r in (0, len(t) - 2):
+        x = a.copy()
+        x[r:r + 2, 2] = [2400.0, 1800.0]
+        assert S.scan({"accel": x}, t).n_rows == 0
+    # a pair beside a one-sample spike: both found, each its own repair
+    x = a.copy()
+    x[1500:1502, 2] = [2400.0, -880.0]
+    x[1510, 1] += 50.0
+    rows, _f, axes, _v = S.scan({"accel": x}, t).repairs()
+    assert list(zip(rows.tolist(), axes.tolist())) == [(1500, 2), (1501, 2), (1510, 1)]
 
 
 # ------------------------------------------------------------------------------- sources and replay
@@ -278,7 +368,7 @@ def test_streamed_text_source_gives_the_repaired_numbers(fig8, tmp_path, monkeyp
     d = D.write_kfgins(lg, tmp_path / "kf")
     src, log = _compare(d, (333, 1000))
     w = [x for x in src._warnings if "spike" in x]
-    assert len(w) == 1 and "3 isolated one-sample spikes" in w[0] and "first: row 41," in w[0]
+    assert len(w) == 1 and "3 isolated spikes of one or two samples" in w[0] and "first: row 41," in w[0]
     raw = np.asarray(lg.imu.dv)
     assert log.imu.dv[1000, 0] == 0.5 * (raw[999, 0] + raw[1001, 0])
     src, log2 = _compare(d, (1000,), accept=("imu-spikes",))
@@ -330,7 +420,7 @@ def test_replay_of_a_corrupted_kfgins_log_is_the_clean_one(tmp_path):
     s0, _ = run(clean)
     s1, err1 = run(bad)
     s2, err2 = run(bad, "--accept", "imu-spikes")
-    assert "1 isolated one-sample spike " in err1 and "kept as read" in err2
+    assert "1 isolated spike of one or two samples " in err1 and "kept as read" in err2
     e0, e1, e2 = (s["estimators"][0]["errors"]["position_m"]["3d"] for s in (s0, s1, s2))
     assert abs(e1["max"] - e0["max"]) < 0.01 and abs(e1["rms"] - e0["rms"]) < 0.01
     assert e2["max"] > e0["max"] + 0.5

@@ -132,8 +132,9 @@ MAX_REPAIRED, REPAIR_PER = 10, 1000
 def _implausible(path, sow, dth, dv, lines, rec):
     """(dtheta, dv, warnings) with the values beyond :data:`PLAUSIBLE` repaired, when they are few
     (at most :data:`MAX_REPAIRED` lines, one per :data:`REPAIR_PER`) and each is an isolated
-    one-sample spike of its axis (insgps_cli/spikes.py, the ``imu-spikes`` check's detector on the
-    increments): replaced by the mean of its two neighbours (the interval's integrated specific force
+    spike of one or two lines on its axis (insgps_cli/spikes.py, the ``imu-spikes`` check's detector on
+    the increments): replaced from its neighbours (the mean of the two; a pair: the line between its
+    outer neighbours), which is the interval's integrated specific force
     / rotation to within the noise; dropping the line would lose its g dt and stretch the next
     line's interval over two steps). Else a LogError naming the line: many such lines are not a
     KF-GINS IMU file (increments in rad and m/s) or hold rates instead of increments."""
@@ -160,7 +161,7 @@ def _implausible(path, sow, dth, dv, lines, rec):
             x = cols[name][:, j % 3]
             nb = " / ".join(f"{x[i]:.6g}" for i in (r - 1, r + 1) if 0 <= i < len(x))
             raise LogError(path, f"{rec} {int(lines[r])}", f"{name} {'xyz'[j % 3]} = {x[r]:.6g} {ax}, beyond "
-                           f"10 {ax}, and not an isolated one-sample spike (neighbours {nb or 'none'}) that could "
+                           f"10 {ax}, and not an isolated spike of one or two lines (neighbours {nb or 'none'}) that could "
                            f"be repaired: {what}")
         take.append(k)
     take = np.array(take)
@@ -169,13 +170,14 @@ def _implausible(path, sow, dth, dv, lines, rec):
     name, unit = ("dtheta", "rad") if j0 < 3 else ("dv", "m/s")
     x = cols[name][:, j0 % 3]
     n = len(rows)
-    one = n == 1 and len(take) == 1
+    pairs = bool((np.diff(rows) == 1).any())
+    how = ("each replaced from its neighbours (two in a row: by the line between their outer neighbours)" if pairs
+           else "replaced by the mean of its neighbours" if n == 1 else "each replaced by the mean of its neighbours")
     msg = (f"{Path(path).name}: {n} {rec}{'' if n == 1 else 's'} with an increment beyond 10 rad or 10 m/s, "
-           f"{'an isolated one-sample spike' if n == 1 else 'each an isolated one-sample spike'} ({len(take)} value"
-           f"{'' if len(take) == 1 else 's'}; {'' if one else 'first: '}{rec} {int(lines[r0])}, {name} {'xyz'[j0 % 3]} = "
-           f"{x[r0]:.6g} {unit} against its neighbours "
-           f"{' / '.join(f'{x[i]:.6g}' for i in (r0 - 1, r0 + 1) if 0 <= i < len(x))}): "
-           f"{'replaced' if one else 'each replaced'} by the mean of its neighbours")
+           f"{'an isolated spike' if n == 1 else 'isolated spikes of one or two lines'} ({len(take)} value"
+           f"{'' if len(take) == 1 else 's'}; {'' if len(take) == 1 else 'first: '}{rec} {int(lines[r0])}, {name} "
+           f"{'xyz'[j0 % 3]} = {x[r0]:.6g} {unit} against its neighbours "
+           f"{' / '.join(f'{x[i]:.6g}' for i in (r0 - 1, r0 + 1) if 0 <= i < len(x))}): {how}")
     return out["dtheta"], out["dv"], [msg]
 
 
