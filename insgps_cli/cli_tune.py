@@ -26,13 +26,18 @@ def outage_spec_text(spec):
 
 def interval_text(name, iv, prior_sigma):
     """One scale's likelihood interval for the output: factors on its tuned value, or what the
-    innovations do not bound (tune.likelihood_interval)."""
+    innovations do not bound (tune.likelihood_interval); the time offset's as milliseconds each way."""
     import math
 
-    from .tune import SCAN_STEP, SCAN_STEPS
+    from .tune import SCAN_STEP, SCAN_STEPS, TIME_PARAM, TIME_UNIT
 
     span = math.exp(SCAN_STEP * SCAN_STEPS)
     lo, hi = iv
+    if name == TIME_PARAM:
+        ms = lambda f: f"{1000.0 * TIME_UNIT * math.log(f):+.1f} ms"  # noqa: E731
+        far = 1000.0 * TIME_UNIT * SCAN_STEP * SCAN_STEPS
+        return (f"{name} " + (ms(lo) if lo is not None else f"below -{far:.0f} ms (unbounded)") + ".."
+                + (ms(hi) if hi is not None else f"above +{far:.0f} ms (unbounded)"))
     if lo is None and hi is None:
         what = f"not bounded within x1/{span:.0f}..x{span:.0f} (the innovations do not see it"
         what += f"; it stays at its prior, sigma x{math.exp(prior_sigma):.3g})" if prior_sigma < 0.5 else ")"
@@ -97,8 +102,9 @@ def nis_text(res):
                    "pools with --outages, each in a run of its own (the drift over all their outages; with --nis-band "
                    "the mean NIS of the runs): the NIS and the drift of a tuning change with where the outages fall.")
 @click.option("--nis-band", is_flag=True,
-              help="With --criterion drift: the drift search keeps the tuned run's NIS (the statistic the replay "
-                   "reports: the mean over the fixes inside the gate) inside its 95 % band, as a constraint.")
+              help="The search keeps the tuned run's NIS (the statistic the replay reports: the mean over the fixes "
+                   "inside the gate) inside its 95 % band, as a constraint: the drift search with --criterion drift, "
+                   "the likelihood search with --criterion likelihood.")
 @click.option("--velocity-delay", "velocity_delay", default=None, metavar="auto|SECONDS",
               help="[gps] velocity_delay of the tuned filter: the lag of the receiver's velocity behind its fix stamps; "
                    "auto: measured from the fixes alone (positions' central difference against the velocity rows; 0 "
@@ -111,13 +117,18 @@ def nis_text(res):
               help="The receiver's position error model of the tuned filter ([gps] error_model): markov adds a "
                    "Gauss-Markov error per axis whose sigma and correlation time are tuned too [default: the "
                    "--config's, else white].")
+@click.option("--time-offset", "time_offset", default=None, metavar="auto|SECONDS",
+              help="[gps] time_offset of the tuned filter: the fixes are valid this long after their stamps on the IMU's "
+                   "clock (a logging delay the log's stamps do not remove); auto: tuned with the noise by the same "
+                   "criterion (searched alone first within +-0.3 s) [default: the --config's value if it sets one, "
+                   "else 0].")
 @click.option("--scan/--no-scan", default=True, show_default=True,
               help="After the search, scan each scale (4 filter runs each) for its likelihood interval.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @progress_option
 @reader_options
 def tune(log_path, output, config_path, preset, init_method, max_evals, states_opt, outage_spec, criterion,
-         drift_specs, nis_band, velocity_delay, aiding_opt, gnss_error_model, scan, force, progress_mode,
+         drift_specs, nis_band, velocity_delay, aiding_opt, gnss_error_model, time_offset, scan, force, progress_mode,
          **reader_values):
     """Estimate the process and measurement noise (ARW, VRW, bias random walks, GNSS sigmas) from
     LOG itself and write a tuning that `insgps replay --config` takes."""
@@ -128,7 +139,7 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
     from .pipeline import load_checked_log
     from .progress import Progress, resolve_mode
     from .sim.generate import physical_tuning
-    from .tune import tune as run_tune, tune_states
+    from .tune import TIME_PARAM, TIME_UNIT, tune as run_tune, tune_states
 
     _check_output(output, force)
     log = load_checked_log(log_path, reader_kwargs(**reader_values), lambda w: click.echo(f"warning: {w}", err=True))
@@ -177,10 +188,6 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
         from .errors import UsageError
 
         raise UsageError("--criterion drift needs --outages START:LENGTH[:PERIOD] (the simulated outages it scores)")
-    if nis_band and criterion != "drift":
-        from .errors import UsageError
-
-        raise UsageError("--nis-band constrains the drift search: it needs --criterion drift (and --outages)")
     if outage_spec is not None:
         from .outages import outage_windows
 
@@ -207,8 +214,18 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
             raise UsageError(f"--velocity-delay must be auto or a number of seconds, not {velocity_delay!r}") from None
         if not (math.isfinite(velocity_delay) and abs(velocity_delay) <= 1.0):
             raise UsageError(f"--velocity-delay must be within [-1, 1] s, not {velocity_delay}")
+    if time_offset is not None and time_offset != "auto":
+        from .errors import UsageError
+
+        try:
+            time_offset = float(time_offset)
+        except ValueError:
+            raise UsageError(f"--time-offset must be auto or a number of seconds, not {time_offset!r}") from None
+        if not (math.isfinite(time_offset) and abs(time_offset) <= 1.0):
+            raise UsageError(f"--time-offset must be within [-1, 1] s, not {time_offset}")
     kw = dict(init_method=init_method, max_evals=max_evals, progress=progress, scan=scan, outages=windows,
-              criterion=criterion, velocity_delay=velocity_delay, nis_band=nis_band, drift_outages=more)
+              criterion=criterion, velocity_delay=velocity_delay, nis_band=nis_band, drift_outages=more,
+              time_offset=time_offset)
     if states_opt == "auto":
         res = tune_states(log, base, **kw)
     else:
@@ -222,7 +239,12 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
         doc[sec].update(tab)
     cfgmod.validate(doc)
     g = lambda v: "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"  # noqa: E731
+    import shlex
+    import sys
+
+    argv = sys.argv[sys.argv.index("tune"):] if "tune" in sys.argv else None
     lines = [f"insgps {__version__} tune {log_path}: base preset {name}" + (f" + {config_path}" if config_path else ""),
+             ] + ([f"command: insgps {shlex.join(argv)}"] if argv else []) + [
              f"stage 1 (IMU samples, Hadamard variance at 1-8 samples): arw {g(res.white[0])} deg/sqrt(h), "
              f"vrw {g(res.white[1])} m/s/sqrt(h); their prior sigma (the spread over the cluster sizes) "
              f"x{math.exp(res.prior_sigma[0]):.3g}, x{math.exp(res.prior_sigma[1]):.3g}",
@@ -233,6 +255,11 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
              f"{res.nis:.2f}",
              delay_text(res),
              nis_text(res),
+             ] + ([] if not res.nis_constrained else [
+             f"NIS constraint (--nis-band): the likelihood searched again from its free optimum (-2 ln L "
+             f"{res.nis_constrained['neg2ll_free']:.1f}, NIS {res.nis_constrained['nis_free']:.2f}) with the NIS kept in "
+             f"its band ({res.nis_constrained['runs']} filter runs): -2 ln L {res.neg2ll:.1f}"]) + [
+
              (f"[filter] states {res.states}: " + ("chosen by the likelihood, -2 ln L at each optimum: " + ", ".join(
                  f"{k} states {v[0]:.1f}" for k, v in res.candidates.items()) if res.candidates else "as given")
               + ("; states > 15 refuse ekf-rts (tune --states 15 for it)" if res.states > 15 else "")),
@@ -247,13 +274,21 @@ def tune(log_path, output, config_path, preset, init_method, max_evals, states_o
                                                   if len(res.drift.get("nis_runs") or []) > 1 else "") + ")"
                 if res.drift.get("nis_band") and res.drift.get("nis_ml") is not None else "") + "; -2 ln L now "
              f"{res.neg2ll:.1f} (the intervals below are the likelihood's, around its optimum)"]) + [
-             "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(res.params, res.theta)),
+             "scales found: " + ", ".join(f"{p} x{math.exp(t):.3g} (from {g(res.start[p])})" for p, t in zip(res.params, res.theta)
+                                          if p != TIME_PARAM),
+             ] + ([] if res.time_offset_start is None else [
+             f"GNSS time offset {1000.0 * res.time_offset:+.1f} ms (the fixes valid that long after their stamps on the "
+             f"IMU's clock; from {1000.0 * res.time_offset_start:+.1f} ms), tuned with the scales"]) + [
              ] + ([] if res.intervals is None else [
-             "identifiability (conditional 95 % likelihood interval of each scale on its value at the likelihood's "
-             f"optimum, the others held; {res.scan_runs} filter runs):"] + [
+             "identifiability (conditional 95 % likelihood interval of each scale on its value at the "
+             + ("NIS-constrained optimum (an interval that leaves out x1 is the likelihood's pull against the "
+                "constraint)" if res.nis_constrained else "likelihood's optimum")
+             + f", the others held; {res.scan_runs} filter runs):"] + [
              "  " + interval_text(p, iv, ps) for p, iv, ps in zip(res.params, res.intervals, res.prior_sigma)]) + [
              ] + ([] if not res.unconverged else [
-             f"NOT CONVERGED: the scan found {res.unconverged[0][0]} x{res.unconverged[0][1]:.3g} better by "
+             f"NOT CONVERGED: the scan found {res.unconverged[0][0]} "
+             + (f"{1000.0 * TIME_UNIT * math.log(res.unconverged[0][1]):+.1f} ms" if res.unconverged[0][0] == TIME_PARAM
+                else f"x{res.unconverged[0][1]:.3g}") + " better by "
              f"{res.unconverged[0][2]:.1f} in -2 ln(posterior); run again with a larger --max-evals"]) + [
              "tuned keys: imu." + ", imu.".join(res.doc["imu"]) + ", gps." + ", gps.".join(res.doc["gps"])
              + "".join(", aiding." + k for k in res.doc.get("aiding", {}))

@@ -90,6 +90,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "velocity_delay": ("num", "s", "the receiver's velocity is valid this long before its fix's stamp (RTKLIB's "
                            "mean over the epoch interval: half the step); each fix then gets the velocity at its stamp, "
                            "interpolated between the rows (insgps_cli/gnss_model.py; insgps tune measures it); 0 = as is"),
+        "time_offset": ("num", "s", "the fixes are valid this long after their stamps on the IMU's clock (an IMU logging "
+                        "delay the log's time stamps do not remove shows here): every fix's stamp moved by it before "
+                        "the filter (insgps_cli/gnss_model.py; insgps tune --time-offset auto estimates it); 0 = as is"),
         "error_model": ("str", "", "the receiver's position error in the EKFs: white (the fix sigmas alone; default) or "
                         "markov (plus a first-order Gauss-Markov error per axis N, E, D of sigma markov_sigma and "
                         "correlation time markov_tau, three more error states: an RTK solution's time-correlated "
@@ -334,7 +337,7 @@ def _check_value(path, key, kind, val, unit=""):
             raise ConfigError(path, key, f"must be in [0, 1), not {v}")
         if key == "gps.gate_reset_after" and not (v >= 0 and v == int(v)):
             raise ConfigError(path, key, f"must be a whole number >= 0 (0 = never), not {v}")
-        if key == "gps.velocity_delay" and not (math.isfinite(v) and abs(v) <= 1.0):
+        if key in ("gps.velocity_delay", "gps.time_offset") and not (math.isfinite(v) and abs(v) <= 1.0):
             raise ConfigError(path, key, f"must be within [-1, 1] s, not {v}")
         if key == "gps.reanchor_timeout" and not (v >= 0 and math.isfinite(v)):
             raise ConfigError(path, key, f"must be >= 0 s (0 = never), not {v}")
@@ -583,6 +586,7 @@ class FilterConfig:
     min_sigma_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     min_sigma_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     velocity_delay: float = 0.0             # s: the GNSS velocity rows lag their stamps (gnss_model.py)
+    gps_time_offset: float = 0.0            # s: the fixes are valid this long after their stamps (gnss_model.py)
     ogg: OggConfig = field(default_factory=OggConfig)
     aiding: AidingConfig = field(default_factory=AidingConfig)
     attitude_reset: str = "rotate"  # closed-loop reset's effect on P: rotate | jacobian | none
@@ -663,6 +667,7 @@ def to_si(doc: dict) -> FilterConfig:
         gate_reset_after=int(gps.get("gate_reset_after", 2)),
         reanchor_timeout=float(gps.get("reanchor_timeout", 5.0)), min_sigma_pos=_v3(gps.get("min_sigma_pos", 0.0)),
         min_sigma_vel=_v3(gps.get("min_sigma_vel", 0.0)), velocity_delay=float(gps.get("velocity_delay", 0.0)),
+        gps_time_offset=float(gps.get("time_offset", 0.0)),
         q_discretization=flt["q_discretization"], mechanization=flt.get("mechanization", "B"),
         covariance_step=float(flt.get("covariance_step", 0.0)),
         max_imu_gap=float(flt.get("max_imu_gap", 1.0)),

@@ -1,4 +1,4 @@
-"""The GNSS velocity's time of validity (``[gps] velocity_delay``).
+"""The GNSS fixes' times of validity (``[gps] velocity_delay``, ``[gps] time_offset``).
 
 A receiver's velocity is not always the velocity at the fix's time stamp. RTKLIB's solution velocity
 on the rtklibexplorer drive is the mean velocity over the epoch interval that ends at the stamp:
@@ -20,6 +20,15 @@ the positions' central difference (p(T + Δ) − p(T − Δ)) / 2Δ, an estimate
 rows at T + d, least squares over d in [−Δ, Δ]; kept only when it lowers the residual sum of squares
 significantly (n ln(RSS(0) / RSS(d)) > the 99.9 % point of χ²₁), else 0: a receiver whose velocity is
 the instantaneous one (a simulator's) keeps 0.
+
+``time_offset = d`` moves every fix (position and velocity together) to stamp + d on the IMU's clock
+(:func:`shift_fixes`): the two sensors' clocks disagree by d, e.g. an IMU logging delay that the log's
+time axis does not remove. The fixes alone cannot tell it (a constant shift of all of them); the IMU
+can: a position error of d times the velocity, 12 mm per millisecond at 12 m/s against an RTK fix's
+centimetre. ``insgps tune --time-offset auto`` estimates it by the innovation likelihood with the noise
+(insgps_cli/tune.py). Applied first, to the whole log's fixes: a simulated outage schedule is then a set
+of windows on the IMU's clock (the held-back fixes at their moved stamps), and ``velocity_delay`` is
+relative to the moved stamps.
 """
 
 from __future__ import annotations
@@ -46,6 +55,14 @@ def median_step(t) -> float:
     d = np.diff(np.asarray(t, dtype=float))
     d = d[d > 0]
     return float(np.median(d)) if len(d) else math.nan
+
+
+def shift_fixes(gps, offset: float):
+    """The fixes ``gps`` (log.Gps) with every stamp moved by ``offset`` [s] (``[gps] time_offset``: the fixes are
+    valid that long after their stamps on the IMU's clock). Returns ``gps`` itself when ``offset`` is 0."""
+    if gps is None or not offset:
+        return gps
+    return dataclasses.replace(gps, t=np.asarray(gps.t, dtype=float) + float(offset))
 
 
 def retime_velocity(gps, delay: float):
@@ -140,4 +157,4 @@ def estimate_velocity_delay(gps, grid_step: float = 0.001) -> DelayEstimate | No
                          rms=np.sqrt(np.mean(e1 ** 2, axis=0)), n=n, statistic=stat)
 
 
-__all__ = ["retime_velocity", "estimate_velocity_delay", "DelayEstimate", "median_step"]
+__all__ = ["shift_fixes", "retime_velocity", "estimate_velocity_delay", "DelayEstimate", "median_step"]

@@ -166,6 +166,12 @@ def _run_replay(job: ReplayJob, report: Report, state: dict) -> dict | None:
     if passes > 1 and (gnss_outage is None or len(gnss_outage) != 3):
         raise UsageError("--outage-passes needs --gnss-outage START:LENGTH:PERIOD (the passes shift the starts by "
                          "PERIOD / passes)")
+    if cfg.gps_time_offset and log.gps is not None:
+        # the fixes moved onto the IMU's clock ([gps] time_offset) before anything else: the simulated outages
+        # are then windows on that clock, and the velocity is retimed relative to the moved stamps
+        from .gnss_model import shift_fixes
+
+        log = log.with_(gps=shift_fixes(log.gps, cfg.gps_time_offset))
     full_log = log
     results, errs, summaries = [], {}, []
     pooled = {n: [] for n in names}

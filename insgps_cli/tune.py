@@ -75,6 +75,24 @@ a small drift: on the rtklibexplorer drive, with outages 50:15:60, the held-out 
 drifted 16.4 m RMS, the drift search's 8.1 m, and 7.0 m on the judged outages 80:15:60 against the
 hand tuning's 8.08 m).
 
+The IMU-GNSS time offset (``time_offset = "auto"``, ``--time-offset auto``; ``[gps] time_offset``,
+gnss_model.shift_fixes): an additive entry of θ (in TIME_UNIT seconds, prior σ TIME_PRIOR), searched alone
+first (a grid of one IMU step over ±TIME_SPAN, then bounded Brent within a step of the grid's best: the
+filter takes each fix at an IMU epoch, so −2 ln L is rough on that scale), then with the rest by Powell.
+A misalignment d of the two clocks is a position error d × speed (12 mm per ms at 12 m/s against an RTK
+fix's centimetre) that the other scales would absorb: on the rtklibexplorer drive (its mapping with the
+author's −0.125 s IMU logging delay) +71.9 ms, −2 ln L 1 528 below the Gauss-Markov tuning without it,
+and the replay's drift over the outages 80:15:60 9.59 → 7.30 m.
+
+With ``nis_band`` and the likelihood criterion: after the free search (and the aiding refinement), the
+likelihood searched again from its optimum over the GNSS white sigmas alone (NIS_PARAMS: R, the part of S
+that is the measurement's), the other scales held, with the run's replay NIS kept in the inner half of
+its band (:func:`nis_penalty` with NIS_WEIGHT_LIKELIHOOD). The capped likelihood's optimum is not where
+the in-gate mean NIS is its dof when the innovations are heavier-tailed than normal (rejections and
+re-anchors: the drive's free optimum 4.89 for 6 dof); the constrained optimum is the likeliest tuning
+whose NIS the replay's band accepts (drive: −2 ln L 1 001 above the free one, NIS 5.92; judged outages
+80:15:60: drift 7.21 m against the hand tuning's 8.15, NIS 5.90 inside both bands).
+
 The base tuning (what is not tuned: P0 from the turn-on biases, lever arm, gate...) is the
 ``default`` preset unless a preset or ``--config`` is given: a generated log's ``physical`` preset
 is its generator's truth, which a tuning meant to find it must not start from.
@@ -101,6 +119,16 @@ GNSS_MARKOV_PARAMS = ("gnss_markov_sigma_h", "gnss_markov_sigma_v", "gnss_markov
 GNSS_MARKOV_TAU0 = 10.0
 #: the coarse grid of their start (steps of ln 3 on the sigma and tau scales, :func:`tune`)
 GM_GRID = (-1, 0, 1, 2, 3)
+#: the IMU-GNSS time offset ([gps] time_offset, ``time_offset="auto"``): an additive entry of theta (not a log-scale)
+#: in units of TIME_UNIT seconds, after the Gauss-Markov scales; first searched alone within +-TIME_SPAN s of its
+#: start (a grid of one IMU step, then bounded Brent within a step of the grid's best in at most TIME_RUNS filter
+#: runs), then with the rest
+TIME_PARAM = "gnss_time_offset"
+TIME_UNIT = 0.05
+TIME_SPAN = 0.3
+TIME_RUNS = 10
+#: its prior sigma [s]: wide (the search's span is the real limit)
+TIME_PRIOR = 1.0
 #: the [aiding] sigmas tuned with each aiding source (``[aiding] sources`` of the base tuning), appended
 #: to PARAMS in this order
 AIDING_PARAMS = {"nhc": ("nhc_sigma_lateral", "nhc_sigma_vertical"), "zupt": ("zupt_sigma",),
@@ -112,6 +140,15 @@ AID_REFINE_RUNS = 14
 #: the drift criterion's NIS constraint: weight, and the part of the band it aims inside
 NIS_WEIGHT = 400.0
 NIS_INNER = 0.5
+#: the NIS constraint's weight on the likelihood search: -2 ln L changes by hundreds where the NIS moves by a
+#: tenth (the rtklibexplorer drive: 560 between the free optimum, NIS 4.89, and the band), so NIS_WEIGHT would
+#: leave the constrained optimum outside the inner half (NIS 5.89 for the inner half's 5.93: 5.82 on the judged
+#: outages, on the white band's edge); this one keeps it within a hundredth of a half band of it
+NIS_WEIGHT_LIKELIHOOD = 1.0e5
+#: the constrained likelihood search's first steps (log-scale; it starts at the free optimum), and the scales it
+#: moves (the GNSS white sigmas: R)
+NIS_STEP = math.log(1.5)
+NIS_PARAMS = ("gnss_pos", "gnss_vel")
 #: prior standard deviation of each log-scale past the white noises (whose prior is measured:
 #: :func:`white_prior_sigma`)
 PRIOR_SIGMA = (math.log(10.0), math.log(10.0), math.log(10.0), math.log(10.0))
@@ -239,6 +276,11 @@ class TuneResult:
     delay_estimate: object = None     # gnss_model.DelayEstimate when measured ("auto")
     states: int = 15                  # [filter] states of the tuned filter
     candidates: dict = field(default_factory=dict)   # states -> (-2 ln L at its optimum, mean NIS) when chosen
+    time_offset: float = 0.0          # s, [gps] time_offset of every run (tuned when time_offset_start is not None)
+    time_offset_start: float | None = None
+    # nis_band with the likelihood criterion: {neg2ll_free, nis_free (at the free optimum), runs (of the
+    # constrained search)}, else None
+    nis_constrained: dict | None = None
 
 
 def aiding_sources(doc) -> tuple:
@@ -395,24 +437,24 @@ def held_neg2_loglik(res, held, cfg, cap: float = GATE_CAP) -> tuple[float, int]
     return float(np.sum(nis + np.sum(np.log(s[ok]), axis=1) + 3 * math.log(2 * math.pi))), int(ok.sum())
 
 
-def nis_penalty(nis: dict | None) -> float:
+def nis_penalty(nis: dict | None, weight: float = NIS_WEIGHT) -> float:
     """The drift criterion's NIS constraint (``nis_band``): 0 while the run's replay NIS (:func:`replay_nis`)
     lies in the inner half of its 95 % band (so that the same tuning judged on other outages, whose NIS
     differs by a few hundredths, still lands inside it), else NIS_WEIGHT x (distance / half band)²: a
     half band outside costs 100, against n ln(mean d²) changing by 1.9 for a 10 % change of the drift
     over 9 outages."""
     if not nis:
-        return NIS_WEIGHT
+        return weight
     m, (lo, hi) = nis["dof"], nis["band_time_mean"]
     lo_in, hi_in = m - NIS_INNER * (m - lo), m + NIS_INNER * (hi - m)
     x = nis["mean"]
     dist = (lo_in - x) / (m - lo) if x < lo_in else (x - hi_in) / (hi - m) if x > hi_in else 0.0
-    return NIS_WEIGHT * dist * dist
+    return weight * dist * dist
 
 
 def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress=None, scan: bool = True,
          outages=None, criterion: str = "likelihood", velocity_delay="auto", nis_band: bool = False,
-         drift_outages=()) -> TuneResult:
+         drift_outages=(), time_offset=None) -> TuneResult:
     """Tune ``base_doc`` (a resolved configuration, datasheet units) on ``log`` (module docstring).
     ``progress(k, n, text)`` is called after each filter run. ``scan``: afterwards the conditional
     likelihood interval of each scale (:func:`likelihood_interval`, up to 2·SCAN_STEPS runs each).
@@ -425,14 +467,19 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
     replay's outage statistic), i.e. the -2 ln L of the maxima as zero-mean normal with a free
     variance. Cross-validation in time when the outages the result is judged on are others. ``nis_band``
     (with "drift"): the drift search is constrained to keep the run's NIS, the replay's statistic, in its
-    band (:func:`nis_penalty`). ``drift_outages``: more schedules of simulated outages [[(a, b), ...], ...]
+    band (:func:`nis_penalty`); with "likelihood" the likelihood search is (a constrained maximum
+    likelihood: the in-gate mean NIS at the likelihood's optimum is not its dof when the innovations have
+    heavier tails than normal, module docstring). ``drift_outages``: more schedules of simulated outages [[(a, b), ...], ...]
     that the drift search pools with ``outages`` (each a run of its own: the drift over all their outages,
     the NIS as the mean of the runs'): the NIS of a tuning changes with where the outages fall by more
     than its band's width (the drive: 5.10 vs 6.01 for starts 80 and 50), so one schedule does not
     constrain it for another.
     ``velocity_delay``: the GNSS velocity's lag behind its stamps ([gps] velocity_delay) in every run, a
     number [s] or "auto": measured from the fixes alone first (gnss_model.estimate_velocity_delay; 0 unless
-    significant), and written to the result."""
+    significant), and written to the result.
+    ``time_offset``: the fixes' time offset on the IMU's clock ([gps] time_offset, gnss_model.shift_fixes) in
+    every run: None = the base tuning's, a number [s], or "auto": tuned with the rest by the same criterion
+    (module docstring), and written to the result."""
     from scipy.optimize import minimize, minimize_scalar
 
     from . import config as cfgmod
@@ -498,12 +545,24 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         start["gnss_markov_sigma_h"], start["gnss_markov_sigma_v"] = sg0[:2], sg0[2:]
         start["gnss_markov_tau_h"], start["gnss_markov_tau_v"] = tau0[:2], tau0[2:]
 
+    t_keys = (TIME_PARAM,) if time_offset == "auto" else ()
+    fixed_offset = (float(gps0.get("time_offset", 0.0)) if time_offset is None else
+                    float(gps0.get("time_offset", 0.0)) if time_offset == "auto" else float(time_offset))
+    if t_keys:
+        params = params + t_keys
+        start[TIME_PARAM] = np.asarray(fixed_offset)
+
+    def offset_of(theta):
+        return float(start[TIME_PARAM] + TIME_UNIT * theta[params.index(TIME_PARAM)]) if t_keys else fixed_offset
+
     def tables(theta):
-        v = {p: (start[p] * math.exp(th)).tolist() for p, th in zip(params, theta)}
+        v = {p: (start[p] * math.exp(th)).tolist() for p, th in zip(params, theta) if p != TIME_PARAM}
         imu = {"arw": v["arw"], "vrw": v["vrw"], "gyro_bias_instability": 0.0, "gyro_bias_tau": math.inf,
                "gyro_bias_rw": v["gyro_bias_rw"], "accel_bias_instability": 0.0, "accel_bias_tau": math.inf,
                "accel_bias_rw": v["accel_bias_rw"]}
         gps = {keys[0]: v["gnss_pos"], keys[1]: v["gnss_vel"], "velocity_delay": velocity_delay}
+        if t_keys or fixed_offset:
+            gps["time_offset"] = offset_of(theta)
         if const:
             gps["use_receiver_covariance"] = False
         if gm_keys:
@@ -524,33 +583,48 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
 
     cache, hist = {}, []
     total = (max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(params) if scan else 0)
-             + AID_REFINE_RUNS * len(aid_keys) + (len(GM_GRID) ** 2 if gm_keys else 0))
-    prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * (len(aid_keys) + len(gm_keys)))
+             + AID_REFINE_RUNS * len(aid_keys) + (len(GM_GRID) ** 2 if gm_keys else 0) + ((TIME_RUNS + 2 * int(TIME_SPAN / max(float(log.imu.dt_nominal), 1e-3)) + 1) if t_keys else 0))
+    prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * (len(aid_keys) + len(gm_keys))
+                       + (TIME_PRIOR / TIME_UNIT,) * len(t_keys))
 
-    run_log, held = log, None
     # more schedules of simulated outages (drift_outages): the drift search (and its NIS constraint) pools
     # them; the likelihood search takes the first one (outages)
     schedules = [list(outages)] + [list(w) for w in (drift_outages or ())] if outages else []
-    sched_logs = []
-    if outages:
-        from .outages import remove_gps
+    from .gnss_model import shift_fixes
+    from .outages import remove_gps
 
+    prepared = {}
+
+    def prep(d):
+        """(run log, held-back points, [(log, held-back fixes, windows)] per schedule) with the fixes at time
+        offset d, as the replay builds them: the fixes shifted onto the IMU's clock, then the outages cut out,
+        then the velocity retimed."""
+        key = round(float(d), 9)
+        if key in prepared:
+            return prepared[key]
+        sched_logs = []
+        lg_d = log.with_(gps=shift_fixes(log.gps, d)) if d else log
         for wins in schedules:
-            lg_k, held_k = remove_gps(log, wins)
+            lg_k, held_k = remove_gps(lg_d, wins)
             held_k = held_k if held_k is not None and len(held_k.t) else None
             if velocity_delay:          # as the replay does: after the outages are cut out
                 lg_k = lg_k.with_(gps=retime_velocity(lg_k.gps, velocity_delay))
             sched_logs.append((lg_k, held_k, wins))
-        run_log, held_all = sched_logs[0][0], sched_logs[0][1]
-        held = held_points(held_all, outages)
-    elif velocity_delay:
-        run_log = run_log.with_(gps=retime_velocity(run_log.gps, velocity_delay))
+        if outages:
+            out = (sched_logs[0][0], held_points(sched_logs[0][1], outages), sched_logs)
+        else:
+            out = (lg_d.with_(gps=retime_velocity(lg_d.gps, velocity_delay)) if velocity_delay else lg_d, None, [])
+        if len(prepared) > 64:          # the offset search visits a few dozen offsets
+            prepared.clear()
+        prepared[key] = out
+        return out
 
     def run(theta):
         key = tuple(np.round(theta, 10))
         if key in cache:
             return cache[key]
         cfg = cfgmod.to_si(doc_of(theta))
+        run_log, held, _ = prep(cfg.gps_time_offset)
         init = initial_state(run_log, cfg, init_method)
         res = run_filter(run_log, cfg, init, "closed", "tune")
         v, nfix, nis = innovation_neg2_loglik(res.innovations)
@@ -566,9 +640,19 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
                      + ", ".join(f"{p} x{math.exp(t):.3g}" for p, t in zip(params, theta)))
         return out
 
+    # nis_band with the likelihood criterion: after the free search, the likelihood searched again from its
+    # optimum with the run's replay NIS kept inside its band (with the drift criterion the drift search is
+    # constrained, and the likelihood free). From the start, the constraint's penalty would steer the search
+    # (measured on the rtklibexplorer drive: the time offset to -145 ms, -2 ln L 9700 above the free optimum)
+    nis_constrained = False
+
     def objective(theta):
-        v = run(theta)[0]
-        return v + float(np.sum((np.asarray(theta) / prior) ** 2)) if math.isfinite(v) else 1e300
+        out = run(theta)
+        v = out[0]
+        if not math.isfinite(v):
+            return 1e300
+        return v + float(np.sum((np.asarray(theta) / prior) ** 2)) + (nis_penalty(out[3], NIS_WEIGHT_LIKELIHOOD)
+                                                                     if nis_constrained else 0.0)
 
     x0 = np.zeros(len(params))
     first = run(x0)
@@ -589,6 +673,31 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
                 if f < best_f:
                     best_x, best_f = th, f
         x0 = best_x
+    if t_keys:
+        # the time offset first, alone (bounded Brent from the start point): the fixes' misalignment in time is
+        # a position error of offset x speed, which every other scale would otherwise absorb (on the
+        # rtklibexplorer drive -2 ln L falls by ~1200 between the mapping's offset and the optimum 60 ms away)
+        i_t = params.index(TIME_PARAM)
+
+        def along_t(x):
+            th = np.array(x0, dtype=float)
+            th[i_t] = x
+            return objective(th)
+
+        # a grid of one IMU step first: the filter takes each fix at an IMU epoch, so -2 ln L is rough on that
+        # scale (measured on a generated figure eight stamped 60 ms early: -17 657 at 60 ms, -17 643 at 55,
+        # -17 649 at 50), and a line search from one point stops in the nearest dip (49.7 ms there)
+        step = max(float(log.imu.dt_nominal), 1e-3) / TIME_UNIT
+        n_grid = int(TIME_SPAN / TIME_UNIT / step)
+        grid = [k * step for k in range(-n_grid, n_grid + 1)]
+        f_grid = [along_t(x) for x in grid]
+        k_best = int(np.argmin(f_grid))
+        rt = minimize_scalar(along_t, bounds=(grid[k_best] - step, grid[k_best] + step), method="bounded",
+                             options={"xatol": 0.0005 / TIME_UNIT, "maxiter": TIME_RUNS})
+        x_t, f_t = (float(rt.x), float(rt.fun)) if rt.fun < f_grid[k_best] else (grid[k_best], f_grid[k_best])
+        if f_t < objective(x0):
+            x0 = np.array(x0, dtype=float)
+            x0[i_t] = x_t
     # Powell's method: a line search along each log-scale in turn (both directions), then along the
     # directions it has learnt. Measured on the tactical 600 s circle, 80 runs: -2 ln(posterior) 5412.5
     # after 67 runs against 5423.6 for Nelder-Mead (steps ln 3 up from theta = 0) after 79, whose result
@@ -613,6 +722,28 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
                                  method="bounded", options={"xatol": 0.01, "maxiter": AID_REFINE_RUNS})
             if ri.fun < objective(theta):
                 theta[i] = float(ri.x)
+    constrained = None
+    if nis_band and criterion == "likelihood":
+        free = run(theta)
+        n_before = len(hist)
+        nis_constrained = True
+        if nis_penalty(free[3]) > 0.0:
+            # over the GNSS white sigmas alone (NIS_PARAMS), the rest held at the free optimum: the NIS is the
+            # innovations normalised by S, and R is the part of S that is the measurement's
+            i_r = [params.index(k) for k in NIS_PARAMS]
+            th_free = np.array(theta, dtype=float)
+
+            def on_r(x):
+                th = th_free.copy()
+                th[i_r] = x
+                return th
+
+            rc = minimize(lambda x: objective(on_r(x)), th_free[i_r], method="Powell",
+                          options={"direc": NIS_STEP * np.eye(len(i_r)), "maxfev": max(max_evals - 1, 1),
+                                   "xtol": 0.02, "ftol": 1e-5})
+            if rc.fun < objective(theta):
+                theta = on_r(np.asarray(rc.x, dtype=float))
+        constrained = {"neg2ll_free": free[0], "nis_free": (free[3] or {}).get("mean"), "runs": len(hist) - n_before}
     best = run(theta)
     better = []
     if scan:
@@ -648,7 +779,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
             if key not in dcache:
                 cfg = cfgmod.to_si(doc_of(full(phi)))
                 ds, ns = [], []
-                for lg_k, held_k, wins in sched_logs:
+                for lg_k, held_k, wins in prep(cfg.gps_time_offset)[2]:
                     res = run_filter(lg_k, cfg, initial_state(lg_k, cfg, init_method), "closed", "tune")
                     if held_k is not None:
                         rows = outage_drift(res, wins, held_k.t, held_k.lat, held_k.lon, held_k.h,
@@ -689,9 +820,9 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         best = run(theta)
         n_end = ncache[tuple(np.round(np.asarray(r2.x, float), 10))] or {}
         drift = {"windows": len(d_end), "rms_ml": float(np.sqrt(np.mean(d_ml ** 2))),
-                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache) * len(sched_logs),
+                 "rms": float(np.sqrt(np.mean(d_end ** 2))), "runs": len(dcache) * len(schedules),
                  "nis_band": bool(nis_band), "nis_ml": (ncache[tuple(np.round(phi0, 10))] or {}).get("mean"),
-                 "schedules": len(sched_logs), "nis_runs": n_end.get("runs"), "nis_mean": n_end.get("mean")}
+                 "schedules": len(schedules), "nis_runs": n_end.get("runs"), "nis_mean": n_end.get("mean")}
     tuned = tables(theta)
     states = int(base_doc.get("filter", {}).get("states", 15))
     names = params
@@ -701,7 +832,9 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
                       gnss_keys=keys, history=hist, prior_sigma=prior.tolist(), intervals=intervals,
                       scan_runs=scan_runs, unconverged=better[-1:] or None, drift=drift, nis_replay=best[3],
                       velocity_delay=velocity_delay, delay_estimate=delay_est,
-                      held_outages=len(outages or ()), params=names)
+                      held_outages=len(outages or ()), params=names,
+                      time_offset=offset_of(theta), time_offset_start=fixed_offset if t_keys else None,
+                      nis_constrained=constrained)
 
 
 def tune_states(log, base_doc: dict, candidates=STATE_CANDIDATES, *, progress=None, **kw) -> TuneResult:

@@ -1,5 +1,6 @@
 """The NIS `insgps tune` reports and constrains: the replay's own statistic (statistics.gps_summary) of the
-tuned run, and the drift criterion's penalty outside the inner half of its band."""
+tuned run, and the drift criterion's penalty outside the inner half of its band (the likelihood search's
+constraint, --nis-band without --criterion drift: tests/test_tune_time_offset.py)."""
 
 from __future__ import annotations
 
@@ -40,18 +41,6 @@ def test_nis_penalty_is_zero_in_the_inner_half_of_the_band():
     assert tune.nis_penalty({**band, "mean": 6.5}) == pytest.approx(tune.NIS_WEIGHT * (0.4 / 0.2) ** 2)
     assert tune.nis_penalty({**band, "mean": 3.0}) > tune.nis_penalty({**band, "mean": 5.0}) > 0
     assert tune.nis_penalty(None) == tune.NIS_WEIGHT
-
-
-def test_nis_band_needs_the_drift_criterion(tmp_path):
-    from insgps_cli.io import write_log
-    from insgps_cli.sim.setup import build_generation
-
-    path = str(tmp_path / "c")
-    write_log(build_generation("circle", preset="tactical", duration=30.0, no_mag=True).generate(1), path)
-    p = subprocess.run([sys.executable, "-m", "insgps_cli.cli", "tune", path, "-o", str(tmp_path / "x.toml"),
-                        "--nis-band"], capture_output=True, text=True)
-    assert p.returncode != 0 and "--nis-band" in p.stderr and "--criterion drift" in p.stderr
-    assert "Traceback" not in p.stderr
 
 
 def test_drift_search_pools_the_schedules_as_the_replays_do(tmp_path):
