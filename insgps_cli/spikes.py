@@ -146,19 +146,8 @@ def _single(x, t, b0, lo, hi, n, increment, floor):
     if not len(ci):
         return _none()
     rep_c, ci = rep[ci, ca], r[ci]
-    # the local robust spread at each candidate: second differences k in [i - HALF, i + HALF],
-    # 1 <= k <= end - 2, |k - i| > 1
-    offs = np.array([k for k in range(-HALF, HALF + 1) if abs(k) > 1])
-    kk = g[ci][:, None] + offs[None, :]
-    ok = (kk >= 1) & (kk <= end - 2)
-    kl = np.clip(kk - b0, 1, m - 2)
-    col = ca[:, None]
-    d2 = np.abs(x[kl - 1, col] - 2.0 * x[kl, col] + x[kl + 1, col])
-    d2 = np.where(ok, d2, np.nan)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)     # nanmedian's 'All-NaN slice': no window, s = 0
-        s = _MAD * 0.5 * np.nanmedian(d2, axis=1)
-    s = np.where(np.isfinite(s), s, 0.0)
+    # the local robust spread at each candidate: second differences k in [i - HALF, i + HALF], |k - i| > 1
+    s = _spread(x, b0, end, g[ci], ca, [k for k in range(-HALF, HALF + 1) if abs(k) > 1])
     hit = ae[ci, ca] > K * s
     ci, ca, s, rep_c = ci[hit], ca[hit], s[hit], rep_c[hit]
     return g[ci], ca, e[ci, ca], s, rep_c
@@ -214,18 +203,9 @@ def _pairs(x, t, b0, lo, hi, n, increment, floor):
         ci, ca = np.nonzero(cand)
         if not len(ci):
             continue
-        # the local spread: second differences k in [a - HALF, a + 1 + HALF], 1 <= k <= end - 2,
-        # those containing x[a] or x[a + 1] (k = a - 1 .. a + 2) left out
-        offs = np.array([k for k in range(-HALF, HALF + 2) if not -1 <= k <= 2])
-        kk = ar[ci][:, None] + offs[None, :]
-        okk = (kk >= 1) & (kk <= end - 2)
-        kl = np.clip(kk - b0, 1, m - 2)
-        col = ca[:, None]
-        d2 = np.where(okk, np.abs(x[kl - 1, col] - 2.0 * x[kl, col] + x[kl + 1, col]), np.nan)
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            sp = _MAD * 0.5 * np.nanmedian(d2, axis=1)
-        sp = np.where(np.isfinite(sp), sp, 0.0)
+        # the local spread: second differences k in [a - HALF, a + 1 + HALF], those containing x[a] or
+        # x[a + 1] (k = a - 1 .. a + 2) left out
+        sp = _spread(x, b0, end, ar[ci], ca, [k for k in range(-HALF, HALF + 2) if not -1 <= k <= 2])
         e1, e2 = ear[ci, ca], ebr[ci, ca]
         hit = (np.abs(e1) > K * sp) & (np.abs(e2) > K * sp)
         rows = r[ci][hit]
@@ -235,6 +215,23 @@ def _pairs(x, t, b0, lo, hi, n, increment, floor):
     if not out:
         return _none()
     return tuple(np.concatenate(c) for c in zip(*out))
+
+
+def _spread(x, b0, end, centres, axes, offs):
+    """The local robust spread (MAD of the second differences / 2) at each of the global rows
+    ``centres`` on its axis ``axes`` of ``x`` (whose row 0 is global row ``b0``; the record ends
+    before ``end``): over the second differences k = centre + offs with 1 <= k <= end - 2; 0 where
+    none is."""
+    m = len(x)
+    kk = np.asarray(centres)[:, None] + np.asarray(offs)[None, :]
+    ok = (kk >= 1) & (kk <= end - 2)
+    kl = np.clip(kk - b0, 1, m - 2)
+    col = np.asarray(axes)[:, None]
+    d2 = np.where(ok, np.abs(x[kl - 1, col] - 2.0 * x[kl, col] + x[kl + 1, col]), np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)     # nanmedian's 'All-NaN slice': no window, s = 0
+        s = _MAD * 0.5 * np.nanmedian(d2, axis=1)
+    return np.where(np.isfinite(s), s, 0.0)
 
 
 def _padded(x, a, cnt, p):

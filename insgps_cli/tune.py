@@ -546,8 +546,10 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         start["gnss_markov_tau_h"], start["gnss_markov_tau_v"] = tau0[:2], tau0[2:]
 
     t_keys = (TIME_PARAM,) if time_offset == "auto" else ()
-    fixed_offset = (float(gps0.get("time_offset", 0.0)) if time_offset is None else
-                    float(gps0.get("time_offset", 0.0)) if time_offset == "auto" else float(time_offset))
+    fixed_offset = float(gps0.get("time_offset", 0.0)) if time_offset in (None, "auto") else float(time_offset)
+    # the offset search's grid (t_keys): one IMU step (in TIME_UNIT) over +-TIME_SPAN
+    t_step = max(float(log.imu.dt_nominal), 1e-3) / TIME_UNIT if t_keys else None
+    n_grid = int(TIME_SPAN / TIME_UNIT / t_step) if t_keys else 0
     if t_keys:
         params = params + t_keys
         start[TIME_PARAM] = np.asarray(fixed_offset)
@@ -583,7 +585,7 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
 
     cache, hist = {}, []
     total = (max_evals * (2 if criterion == "drift" else 1) + (2 * SCAN_STEPS * len(params) if scan else 0)
-             + AID_REFINE_RUNS * len(aid_keys) + (len(GM_GRID) ** 2 if gm_keys else 0) + ((TIME_RUNS + 2 * int(TIME_SPAN / max(float(log.imu.dt_nominal), 1e-3)) + 1) if t_keys else 0))
+             + AID_REFINE_RUNS * len(aid_keys) + (len(GM_GRID) ** 2 if gm_keys else 0) + ((TIME_RUNS + 2 * n_grid + 1) if t_keys else 0))
     prior = np.asarray(white_sigma + PRIOR_SIGMA + (math.log(10.0),) * (len(aid_keys) + len(gm_keys))
                        + (TIME_PRIOR / TIME_UNIT,) * len(t_keys))
 
@@ -687,12 +689,10 @@ def tune(log, base_doc: dict, *, init_method=None, max_evals: int = 80, progress
         # a grid of one IMU step first: the filter takes each fix at an IMU epoch, so -2 ln L is rough on that
         # scale (measured on a generated figure eight stamped 60 ms early: -17 657 at 60 ms, -17 643 at 55,
         # -17 649 at 50), and a line search from one point stops in the nearest dip (49.7 ms there)
-        step = max(float(log.imu.dt_nominal), 1e-3) / TIME_UNIT
-        n_grid = int(TIME_SPAN / TIME_UNIT / step)
-        grid = [k * step for k in range(-n_grid, n_grid + 1)]
+        grid = [k * t_step for k in range(-n_grid, n_grid + 1)]
         f_grid = [along_t(x) for x in grid]
         k_best = int(np.argmin(f_grid))
-        rt = minimize_scalar(along_t, bounds=(grid[k_best] - step, grid[k_best] + step), method="bounded",
+        rt = minimize_scalar(along_t, bounds=(grid[k_best] - t_step, grid[k_best] + t_step), method="bounded",
                              options={"xatol": 0.0005 / TIME_UNIT, "maxiter": TIME_RUNS})
         x_t, f_t = (float(rt.x), float(rt.fun)) if rt.fun < f_grid[k_best] else (grid[k_best], f_grid[k_best])
         if f_t < objective(x0):

@@ -153,13 +153,19 @@ def _implausible(path, sow, dth, dv, lines, rec):
     cols = {"dtheta": dth, "dv": dv}
     hr, hf, ha, hv = spikes.scan(cols, sow - sow[0]).repairs()
     found = {(int(r), spikes.FIELDS[f], int(a)): k for k, (r, f, a) in enumerate(zip(hr, hf, ha))}
+    def column(j):          # column j of [dtheta | dv]: (name, unit, its values on that axis)
+        name, unit = ("dtheta", "rad") if j < 3 else ("dv", "m/s")
+        return name, unit, cols[name][:, j % 3]
+
+    def neighbours(x, r):
+        return " / ".join(f"{x[i]:.6g}" for i in (r - 1, r + 1) if 0 <= i < len(x))
+
     take = []
     for r, j in zip(*np.nonzero(big)):
-        name, ax = ("dtheta", "rad") if j < 3 else ("dv", "m/s")
+        name, ax, x = column(j)
         k = found.get((int(r), name, int(j % 3)))
         if k is None:
-            x = cols[name][:, j % 3]
-            nb = " / ".join(f"{x[i]:.6g}" for i in (r - 1, r + 1) if 0 <= i < len(x))
+            nb = neighbours(x, r)
             raise LogError(path, f"{rec} {int(lines[r])}", f"{name} {'xyz'[j % 3]} = {x[r]:.6g} {ax}, beyond "
                            f"10 {ax}, and not an isolated spike of one or two lines (neighbours {nb or 'none'}) that could "
                            f"be repaired: {what}")
@@ -167,8 +173,7 @@ def _implausible(path, sow, dth, dv, lines, rec):
     take = np.array(take)
     out = spikes.apply(cols, 0, hr[take], hf[take], ha[take], hv[take])
     r0, j0 = int(rows[0]), int(np.flatnonzero(big[rows[0]])[0])
-    name, unit = ("dtheta", "rad") if j0 < 3 else ("dv", "m/s")
-    x = cols[name][:, j0 % 3]
+    name, unit, x = column(j0)
     n = len(rows)
     pairs = bool((np.diff(rows) == 1).any())
     how = ("each replaced from its neighbours (two in a row: by the line between their outer neighbours)" if pairs
@@ -176,8 +181,7 @@ def _implausible(path, sow, dth, dv, lines, rec):
     msg = (f"{Path(path).name}: {n} {rec}{'' if n == 1 else 's'} with an increment beyond 10 rad or 10 m/s, "
            f"{'an isolated spike' if n == 1 else 'isolated spikes of one or two lines'} ({len(take)} value"
            f"{'' if len(take) == 1 else 's'}; {'' if len(take) == 1 else 'first: '}{rec} {int(lines[r0])}, {name} "
-           f"{'xyz'[j0 % 3]} = {x[r0]:.6g} {unit} against its neighbours "
-           f"{' / '.join(f'{x[i]:.6g}' for i in (r0 - 1, r0 + 1) if 0 <= i < len(x))}): {how}")
+           f"{'xyz'[j0 % 3]} = {x[r0]:.6g} {unit} against its neighbours {neighbours(x, r0)}): {how}")
     return out["dtheta"], out["dv"], [msg]
 
 
